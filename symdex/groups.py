@@ -231,3 +231,12 @@ def block_permutation(group: CyclicGroup, block_perm: Sequence[int], block: Repr
         perm.extend(src * d + p for p in gen.perm)
         sign.extend(gen.sign)
     return Representation(group, SignedPerm(tuple(perm), tuple(sign)), f"agents({block.name})")
+
+
+def axial(r3: Representation) -> Representation:
+    """Pseudovectors (angular velocity, torque): v -> det(Q) Q v, so a mirror also flips their sense."""
+    images = []
+    for g in r3.group.elements:
+        det = round(float(np.linalg.det(r3(g).matrix())))
+        images.append(SignedPerm(r3(g).perm, tuple(det * s for s in r3(g).sign)))
+    return Representation(r3.group, images[1 % r3.group.order], f"axial({r3.name})")

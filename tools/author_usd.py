@@ -3,7 +3,8 @@
     python tools/author_usd.py [--out usd]
 
 Writes usd/robots/uf850_allegro_{right,left}.usda and the scenes usd/scenes/tabletop.usda (the
-bimanual robot) and usd/scenes/four_arm_table.usda (four arms, C4). The output is a
+bimanual robot), usd/scenes/box_lift.usda (tabletop + box) and usd/scenes/four_arm_table.usda
+(four arms, C4). The output is a
 pure function of the description: running the tool twice gives byte-identical files.
 """
 
@@ -18,7 +19,7 @@ import numpy as np
 from pxr import Gf, Sdf, Usd, UsdGeom, UsdPhysics, UsdShade, Vt
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from robot_description import Body, Joint, Robot, Shape, left_robot, right_robot  # noqa: E402
+from robot_description import Body, Joint, Robot, Shape, box_inertia, left_robot, right_robot  # noqa: E402
 
 ROBOT_FRICTION = (1.5, 1.0, 0.0)  # static, dynamic, restitution (release)
 TABLE_FRICTION = (1.0, 1.0, 0.0)
@@ -26,6 +27,9 @@ TABLE_SIZE = (0.8, 1.2)  # x, y: the 1.2 x 0.8 m top, long side across the two a
 TABLE_THICKNESS = 0.04
 TABLE_HEIGHT = 0.82  # the top is the env frame's z = 0, the floor lies at z = -0.82
 ROBOT_BASES = {"right": (-0.274, -0.475, 0.01), "left": (-0.274, 0.475, 0.01)}
+# A cardboard tote: 0.2 x 0.3 x 0.15 m, 0.3 kg (the middle of the release's [0.1, 0.5] kg mass
+# randomisation), long side between the hands; friction at the middle of the [0.24, 1.6] range.
+BOX_LIFT_BOX = {"half_extents": (0.1, 0.15, 0.075), "mass": 0.3, "x": 0.1, "friction": (0.92, 0.92, 0.0)}
 FOUR_ARM_TABLE = 1.2
 FOUR_ARM_BASE = (-0.55, 0.0, 0.01)  # arm 0; arm k is turned k quarter turns about the table's centre
 
@@ -159,9 +163,7 @@ def _hand_mount(stage: Usd.Stage, root: str, flange: Body, palm: Body) -> None:
 
 def write_robot(robot: Robot, path: Path) -> None:
     stage = _new_stage(path)
-    UsdGeom.SetStageUpAxis(stage, UsdGeom.Tokens.z)
-    UsdGeom.SetStageMetersPerUnit(stage, 1.0)
-    UsdPhysics.SetStageKilogramsPerUnit(stage, 1.0)
+    _stage_metadata(stage)
     root = f"/{robot.name}"
     root_prim = UsdGeom.Xform.Define(stage, root).GetPrim()
     stage.SetDefaultPrim(root_prim)
@@ -196,11 +198,15 @@ def _static_box(stage: Usd.Stage, path: str, center, half, color, material: UsdS
            material)
 
 
-def _scene_stage(path: Path) -> Usd.Stage:
-    stage = _new_stage(path)
+def _stage_metadata(stage: Usd.Stage) -> None:
     UsdGeom.SetStageUpAxis(stage, UsdGeom.Tokens.z)
     UsdGeom.SetStageMetersPerUnit(stage, 1.0)
     UsdPhysics.SetStageKilogramsPerUnit(stage, 1.0)
+
+
+def _scene_stage(path: Path) -> Usd.Stage:
+    stage = _new_stage(path)
+    _stage_metadata(stage)
     stage.SetDefaultPrim(UsdGeom.Xform.Define(stage, "/World").GetPrim())
     scene = UsdPhysics.Scene.Define(stage, "/World/physics")
     scene.CreateGravityDirectionAttr(Gf.Vec3f(0, 0, -1))
@@ -252,6 +258,33 @@ def write_four_arm_table(path: Path, right_file: Path) -> None:
     stage.GetRootLayer().Save()
 
 
+def _free_box(stage: Usd.Stage, path: str, center, half, mass: float, color, friction) -> None:
+    """A free rigid box with the inertia of a solid box of that mass, resting where it is placed."""
+    xform = UsdGeom.Xform.Define(stage, path)
+    _set_pose(xform, center, np.eye(3))
+    prim = xform.GetPrim()
+    UsdPhysics.RigidBodyAPI.Apply(prim)
+    mass_api = UsdPhysics.MassAPI.Apply(prim)
+    mass_api.CreateMassAttr(mass)
+    mass_api.CreateCenterOfMassAttr(Gf.Vec3f(0, 0, 0))
+    mass_api.CreateDiagonalInertiaAttr(_vec(np.diag(box_inertia(mass, half))))
+    mass_api.CreatePrincipalAxesAttr(Gf.Quatf(1, 0, 0, 0))
+    material = _physics_material(stage, f"{path}_material", friction)
+    _shape(stage, f"{path}/collision", Shape("collision", "box", np.zeros(3), np.eye(3), tuple(half), color), material)
+
+
+def write_box_lift(path: Path, tabletop: Path) -> None:
+    """Box-lift: the bimanual tabletop plus a free box between the hands, centred on the mirror plane."""
+    stage = _new_stage(path)
+    _stage_metadata(stage)
+    stage.GetRootLayer().defaultPrim = "World"
+    stage.GetRootLayer().subLayerPaths.append(f"./{tabletop.name}")
+    half = BOX_LIFT_BOX["half_extents"]
+    _free_box(stage, "/World/box", (BOX_LIFT_BOX["x"], 0.0, half[2]), half, BOX_LIFT_BOX["mass"],
+              (0.75, 0.55, 0.25), BOX_LIFT_BOX["friction"])
+    stage.GetRootLayer().Save()
+
+
 def _new_stage(path: Path) -> Usd.Stage:
     """A stage whose root layer is ``path``, so relative references resolve while authoring."""
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -272,6 +305,7 @@ def main(argv: list[str] | None = None) -> None:
         files[side] = args.out / "robots" / f"{robot.name}.usda"
         write_robot(robot, files[side])
     write_tabletop(args.out / "scenes" / "tabletop.usda", files)
+    write_box_lift(args.out / "scenes" / "box_lift.usda", args.out / "scenes" / "tabletop.usda")
     write_four_arm_table(args.out / "scenes" / "four_arm_table.usda", files["right"])
     for f in sorted(args.out.rglob("*.usda")):
         print(f"wrote {f}")

@@ -130,7 +130,7 @@ def _rotation_z_to(direction: np.ndarray) -> np.ndarray:
     return np.eye(3) + vx + vx @ vx * (1.0 / (1.0 + c))
 
 
-def _box_inertia(mass: float, half: tuple[float, float, float]) -> np.ndarray:
+def box_inertia(mass: float, half: tuple[float, float, float]) -> np.ndarray:
     x, y, z = (2 * h for h in half)
     return np.diag([mass * (y * y + z * z) / 12, mass * (x * x + z * z) / 12, mass * (x * x + y * y) / 12])
 
@@ -250,14 +250,14 @@ def allegro_hand(prefix: str, palm_pose: tuple[np.ndarray, np.ndarray], parent: 
         return palm_pos + palm_rot @ pos, palm_rot @ rot
 
     half, center = PALM_BOX
-    palm = Body(f"{prefix}palm_link", palm_pos, palm_rot, PALM_MASS, center, _box_inertia(PALM_MASS, half),
+    palm = Body(f"{prefix}palm_link", palm_pos, palm_rot, PALM_MASS, center, box_inertia(PALM_MASS, half),
                 (Shape("collision", "box", center, np.eye(3), half, HAND_COLOR),), "hand")
     bodies = [palm]
     joints: list[Joint] = []
 
     def add_link(name: str, pos: np.ndarray, rot: np.ndarray, mass: float, box, box_center, tip=None) -> Body:
         shapes = [Shape("collision", "box", box_center, np.eye(3), box, HAND_COLOR)]
-        inertia = _box_inertia(mass, box)
+        inertia = box_inertia(mass, box)
         if tip is not None:
             radius, length, z = tip
             shapes.append(Shape("tip", "capsule", np.array([0, 0, z]), np.eye(3), (radius, length), TIP_COLOR))

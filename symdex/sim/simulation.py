@@ -119,6 +119,9 @@ class Simulation:
             nconmax=config.solver.nconmax,
             njmax=config.solver.njmax,
         )
+        self.contact_sensor = None
+        self.contacts = None
+        self.observables = None
         self.state_0 = self.model.state()
         self.state_1 = self.model.state()
         self.control = self.model.control()
@@ -221,11 +224,31 @@ class Simulation:
             device=self.device,
         )
 
+    def enable_contact_sensing(self, local_bodies: list[int]) -> wp.array:
+        """Measure the total contact force on these bodies (world-local indices) in every world.
+
+        Returns the sensor's (worlds * len(local_bodies),) vec3 array, refreshed after every policy
+        step, rows ordered world by world. The forces are MuJoCo's own contact forces.
+        """
+        from newton.sensors import SensorContact
+
+        indices = [w * self.bodies_per_world + b for w in range(self.num_worlds) for b in local_bodies]
+        self.contact_sensor = SensorContact(self.model, sensing_bodies=indices, request_contact_attributes=False)
+        pipeline = newton.CollisionPipeline(self.model, rigid_contact_max=self.solver.get_max_contact_count(),
+                                            soft_contact_max=0)
+        self.contacts = pipeline.contacts()
+        self.observables = self.solver.observables(kinds=self.contact_sensor.solver_observable_kinds,
+                                                   contacts=self.contacts)
+        return self.contact_sensor.total_force
+
     def simulate(self) -> None:
         """``decimation`` physics substeps; the state ends in ``state_0``."""
         for _ in range(self.config.decimation):
-            self.solver.step(self.state_0, self.state_1, self.control, None, self.config.physics_dt)
+            self.solver.step(self.state_0, self.state_1, self.control, self.contacts, self.config.physics_dt,
+                             observables=self.observables)
             self.state_0, self.state_1 = self.state_1, self.state_0
+        if self.contact_sensor is not None:
+            self.contact_sensor.update(self.state_0, self.contacts, observables=self.observables)
 
     def step(self, actions) -> None:
         """One policy step: actions (worlds, robot dofs) as a warp array, torch tensor or array."""

@@ -148,3 +148,25 @@ def derive_symmetry(sim: Simulation, group: CyclicGroup, r3: Representation) -> 
                             f"of the transformed frame (off by {off[bad]:.2e})")
     agent_perm = tuple(robot_body[int(body_image[r.link_bodies[0]])] for r in sim.robots)
     return SceneSymmetry(group, r3, rotation_rep(r3), joints, agent_perm, body_image, exact)
+
+
+def agent_joint_representation(symmetry: SceneSymmetry, agent_dofs: int) -> Representation:
+    """The action on one agent's own joint vector, seen by whichever agent holds a subtask.
+
+    Agent a's joints in state s become agent g(a)'s joints in g.s, with the signs of g(a)'s block
+    of the scene representation. That is one 22-D signed representation only if every block maps
+    joint j onto joint j with the same signs, which is checked here.
+    """
+    gen = symmetry.joints(1)
+    blocks = len(symmetry.agent_perm)
+    signs = None
+    for a in range(blocks):
+        target = symmetry.agent_perm[a]
+        for j in range(agent_dofs):
+            if gen.perm[target * agent_dofs + j] != a * agent_dofs + j:
+                raise SymmetryError(f"joint {j} of agent {a} does not map onto joint {j} of agent {target}")
+        block = gen.sign[target * agent_dofs:(target + 1) * agent_dofs]
+        if signs is not None and block != signs:
+            raise SymmetryError("agents' joint signs differ: no single per-agent joint representation")
+        signs = block
+    return Representation(symmetry.group, SignedPerm(tuple(range(agent_dofs)), tuple(signs)), "agent_joints")

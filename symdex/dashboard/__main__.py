@@ -1,0 +1,66 @@
+"""``python -m symdex.dashboard``: serve a symmetric rollout, or replay a recorded one.
+
+    python -m symdex.dashboard --task tabletop            # the bare scene, random mirrored actions
+    python -m symdex.dashboard --task four_arm_table      # C4: four rotated copies
+    python -m symdex.dashboard --task box_lift --checkpoint model_1000.pt
+    python -m symdex.dashboard --replay rollout.npz
+"""
+
+from __future__ import annotations
+
+import argparse
+
+from symdex.groups import C2, C4, CyclicGroup, Representation, mirror_xz, quarter_turn_z
+
+# Bare scenes whose symmetry is not the bimanual xz mirror.
+SCENE_GROUPS: dict[str, tuple[CyclicGroup, Representation]] = {"four_arm_table": (C4, quarter_turn_z())}
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(prog="python -m symdex.dashboard", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    what = parser.add_mutually_exclusive_group(required=True)
+    what.add_argument("--task", help="a task (box_lift) or a bare scene of usd/scenes (tabletop, four_arm_table)")
+    what.add_argument("--replay", metavar="FILE", help="play back a recording saved from the dashboard")
+    parser.add_argument("--checkpoint", metavar="PATH", help="runner checkpoint whose policy drives a task")
+    parser.add_argument("--model", choices=("equivariant", "mlp"), default="equivariant",
+                        help="network family the checkpoint was trained with (default hidden sizes)")
+    parser.add_argument("--host", default="127.0.0.1")
+    parser.add_argument("--port", type=int, default=8080, help="0 picks a free port")
+    parser.add_argument("--device", default="cpu")
+    parser.add_argument("--seed", type=int, default=0)
+    args = parser.parse_args(argv)
+
+    import warp as wp
+
+    wp.config.quiet = True
+    wp.config.log_level = wp.LOG_WARNING
+    from symdex.dashboard.app import Dashboard, serve_forever
+    from symdex.dashboard.recording import ReplaySource
+    from symdex.dashboard.rollout import RolloutSource, SceneRollout
+    from symdex.dashboard.task import TASKS, TaskRollout, checkpoint_policy, make_task_env
+
+    source: RolloutSource
+    if args.replay:
+        source = ReplaySource(args.replay, device=args.device)
+    elif args.task in TASKS:
+        from symdex.learning.ppo import equivariant_actor_critic, mlp_actor_critic
+
+        env = make_task_env(args.task, args.device)
+        factory = equivariant_actor_critic() if args.model == "equivariant" else mlp_actor_critic()
+        policy = checkpoint_policy(args.checkpoint, env, factory) if args.checkpoint else None
+        source = TaskRollout(env, policy, task=args.task)
+    else:
+        if args.checkpoint:
+            parser.error(f"--checkpoint needs a task ({', '.join(sorted(TASKS))}); {args.task!r} is a bare scene")
+        from symdex.sim.simulation import SimConfig, Simulation
+        from symdex.sim.symmetry import derive_symmetry
+
+        group, r3 = SCENE_GROUPS.get(args.task, (C2, mirror_xz()))
+        sim = Simulation(SimConfig(scene=args.task, num_worlds=group.order, device=args.device))
+        source = SceneRollout(sim, derive_symmetry(sim, group, r3))
+    serve_forever(Dashboard(source, host=args.host, port=args.port, seed=args.seed))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,90 @@
+"""uPlot charts of named series over a step axis, made on first sight of each chart's title."""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from collections.abc import Mapping, Sequence
+
+import numpy as np
+import viser
+from viser import uplot
+
+PALETTE = ("#2563eb", "#dc2626", "#16a34a", "#9333ea", "#ea580c", "#0891b2", "#ca8a04", "#db2777")
+
+
+class SeriesPlot:
+    """One chart. A series missing or NaN at a step holds its last value (uPlot's Float64Array data
+    cannot carry gaps); steps before every series has had a value are left out."""
+
+    def __init__(self, gui: viser.GuiApi, title: str, labels: Sequence[str], x_label: str, history: int) -> None:
+        self.title = title
+        self.labels = tuple(labels)
+        self._gui = gui
+        self._x_label = x_label
+        self._x: deque[float] = deque(maxlen=history)
+        self._rows: deque[tuple[float, ...]] = deque(maxlen=history)
+        self._last = [math.nan] * len(self.labels)
+        self._handle: viser.GuiUplotHandle | None = None
+        self._dirty = False
+
+    def clear(self) -> None:
+        self._x.clear()
+        self._rows.clear()
+        self._last = [math.nan] * len(self.labels)
+        self._dirty = True
+
+    def add(self, x: float, values: Mapping[str, float]) -> None:
+        for i, label in enumerate(self.labels):
+            value = values.get(label, math.nan)
+            if math.isfinite(value):
+                self._last[i] = value
+        if not all(math.isfinite(v) for v in self._last):
+            return
+        self._x.append(x)
+        self._rows.append(tuple(self._last))
+        self._dirty = True
+
+    def data(self) -> tuple[np.ndarray, ...]:
+        rows = np.asarray(self._rows, dtype=np.float64).reshape(len(self._rows), len(self.labels))
+        return (np.asarray(self._x, dtype=np.float64), *rows.T)
+
+    def push(self) -> None:
+        """Send the data if it changed; the chart itself appears with its first point."""
+        if not self._dirty or (self._handle is None and not self._x):
+            return
+        self._dirty = False
+        if self._handle is not None:
+            self._handle.data = self.data()
+            return
+        series = (uplot.Series(label=self._x_label),
+                  *(uplot.Series(label=label, stroke=PALETTE[i % len(PALETTE)], width=2)
+                    for i, label in enumerate(self.labels)))
+        self._handle = self._gui.add_uplot(self.data(), series, title=self.title,
+                                           scales={"x": uplot.Scale(time=False)}, aspect=1.6)
+
+
+class PlotGroup:
+    """Charts inside one GUI folder, keyed by title; series labels are fixed by a chart's first values."""
+
+    def __init__(self, gui: viser.GuiApi, folder: viser.GuiFolderHandle, x_label: str, history: int = 2000) -> None:
+        self._gui = gui
+        self._folder = folder
+        self._x_label = x_label
+        self._history = history
+        self.plots: dict[str, SeriesPlot] = {}
+
+    def clear(self) -> None:
+        for plot in self.plots.values():
+            plot.clear()
+
+    def add(self, x: float, curves: Mapping[str, Mapping[str, float]]) -> None:
+        for title, values in curves.items():
+            if title not in self.plots:
+                self.plots[title] = SeriesPlot(self._gui, title, list(values), self._x_label, self._history)
+            self.plots[title].add(x, values)
+
+    def push(self) -> None:
+        with self._folder:  # viser places new elements by the calling thread's open container
+            for plot in self.plots.values():
+                plot.push()

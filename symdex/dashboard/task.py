@@ -1,0 +1,166 @@
+"""Task environments (``symdex.learning.vec_env``'s contract) as symmetric rollouts, and trained policies.
+
+The vec_env contract resets worlds at random; a symmetric rollout needs world g to start from g.s0
+for one sampled s0. ``OrbitEnv`` adds exactly that (``reset_orbit``), plus the simulation and
+symmetry the mirror error is measured with. A task module registered in ``TASKS`` provides
+``make_env(num_envs: int, device: str) -> OrbitEnv``.
+"""
+
+from __future__ import annotations
+
+import importlib
+import re
+from collections.abc import Mapping
+from typing import Protocol
+
+import numpy as np
+import torch
+from tensordict import TensorDict
+
+from symdex.dashboard.rollout import Frame, Policy, SourceInfo, action_modes, mirror_error, world_labels
+from symdex.groups import C2, CyclicGroup
+from symdex.learning.ppo import ModelFactory
+from symdex.learning.runner import CheckpointError, _read_checkpoint, scatter_subtask_actions
+from symdex.learning.vec_env import SymmetricVecEnv
+from symdex.sim.simulation import Simulation
+from symdex.sim.symmetry import SceneSymmetry
+
+TASKS: dict[str, tuple[str, CyclicGroup]] = {"box_lift": ("symdex.tasks.box_lift", C2)}
+"""Task name -> (module providing ``make_env(num_envs, device)``, the task's symmetry group)."""
+
+
+class OrbitEnv(SymmetricVecEnv, Protocol):
+    """A task environment that can start its worlds on one group orbit."""
+
+    sim: Simulation  # world n of the env is world n of the simulation
+    symmetry: SceneSymmetry
+
+    def reset_orbit(self, seed: int) -> TensorDict:
+        """Sample one start s0 from ``seed``; world n starts from (n mod |G|).s0, its subtask assignment
+        (``subtask_agent``) and mirrored flag following. Returns the observations, as ``reset`` does."""
+        ...
+
+
+def make_task_env(task: str, device: str) -> OrbitEnv:
+    """The registered task's environment with one world per group element."""
+    if task not in TASKS:
+        raise ValueError(f"unknown task {task!r}; known tasks: {sorted(TASKS)}")
+    name, group = TASKS[task]
+    try:
+        module = importlib.import_module(name)
+    except ModuleNotFoundError as error:
+        if error.name not in (name, name.rsplit(".", 1)[0]):
+            raise  # the task exists but something it imports is missing
+        raise RuntimeError(f"task {task!r} is not available yet: {name} cannot be imported ({error}). "
+                           "The bare scene works now: --task tabletop") from error
+    return module.make_env(num_envs=group.order, device=device)
+
+
+def checkpoint_policy(path: str, env: SymmetricVecEnv, model_factory: ModelFactory) -> Policy:
+    """The deterministic joint policy of a runner checkpoint: each subtask's actor mean, written into
+    the arm that holds the subtask. Only the actors are loaded, so any number of worlds fits."""
+    state = _read_checkpoint(path)
+    saved = [tuple(s) for s in state["signature"]["subtasks"]]
+    wanted = [(s.name, s.obs_dim, s.critic_obs_dim, s.action_dim) for s in env.subtasks]
+    if saved != wanted:
+        raise CheckpointError(f"{path}: saved for subtasks {saved}, the environment has {wanted}")
+    actors = {}
+    for spec in env.subtasks:
+        actor = model_factory(spec).actor
+        try:
+            actor.load_state_dict(state["algorithms"][spec.name]["actor"])
+        except (KeyError, RuntimeError) as error:
+            raise CheckpointError(f"{path}: the actor of subtask {spec.name!r} does not load: {error}") from error
+        actors[spec.name] = actor.eval().to(env.device)
+
+    def act(obs: TensorDict) -> torch.Tensor:
+        with torch.inference_mode():
+            means = [actors[s.name](obs[s.name]["policy"]) for s in env.subtasks]
+            return scatter_subtask_actions(means, env.subtask_agent, env.num_agents)
+
+    return act
+
+
+def _subtask_of(term: str, names: tuple[str, ...]) -> str | None:
+    """The subtask a logged term belongs to, by a name token in its key (e.g. ``reward/lift/height``)."""
+    tokens = set(re.split(r"[/.:]", term))
+    return next((name for name in names if name in tokens), None)
+
+
+class TaskRollout:
+    """A task environment with one world per group element, restarted on an orbit after every episode.
+
+    Episode e after ``reset(seed)`` starts from the orbit of ``seed + e``. Plots: each subtask's
+    reward per world, the logged reward terms (grouped by subtask where their key names one), and
+    the successful episodes per world so far.
+    """
+
+    def __init__(self, env: OrbitEnv, policy: Policy | None = None, task: str = "task") -> None:
+        order = env.symmetry.group.order
+        if env.num_envs != order:
+            raise ValueError(f"a symmetric rollout under {env.symmetry.group} needs {order} worlds, "
+                             f"the environment has {env.num_envs}")
+        self.env = env
+        self.model = env.sim.model
+        self._modes = action_modes(env.symmetry.joints, policy)
+        self.action_modes = tuple(self._modes)
+        self._mode = self.action_modes[0]
+        self._labels = world_labels(order)
+        self._names = tuple(s.name for s in env.subtasks)
+        self.info = SourceInfo(
+            scene=env.sim.config.scene, r3=env.symmetry.r3, dt=env.sim.config.policy_dt,
+            title=f"**{task}** (subtasks {', '.join(self._names)}) under {env.symmetry.group}: "
+                  f"{order} worlds, {', '.join(self._labels)}")
+        self._seed = 0
+        self._start(0, 0)
+
+    def set_action_mode(self, mode: str) -> None:
+        if mode not in self._modes:
+            raise ValueError(f"unknown action mode {mode!r}; choose from {self.action_modes}")
+        self._mode = mode
+
+    def _start(self, seed: int, episode: int) -> None:
+        self._obs = self.env.reset_orbit(seed + episode)
+        self._episode = episode
+        if episode == 0:
+            self._seed = seed
+            self._step = 0
+            self._policy = self._modes[self._mode](seed)
+            self._successes = np.zeros(self.env.num_envs)
+
+    def reset(self, seed: int) -> Frame:
+        self._start(seed, 0)
+        return self._frame({})
+
+    def step(self) -> Frame:
+        obs, rewards, dones, extras = self.env.step(self._policy(self._obs).to(self.env.device))
+        self._obs = obs
+        self._step += 1
+        ended = dones.cpu().numpy()
+        self._successes += (extras["success"].cpu().numpy() & ended)
+        curves: dict[str, dict[str, float]] = {}
+        reward = rewards.cpu().numpy()
+        for k, name in enumerate(self._names):
+            curves[f"reward: {name}"] = dict(zip(self._labels, map(float, reward[:, k])))
+        for term, value in extras["log"].items():
+            owner = _subtask_of(term, self._names)
+            curves.setdefault(f"terms: {owner}" if owner else "terms", {})[term] = float(value)
+        curves["successful episodes"] = dict(zip(self._labels, map(float, self._successes)))
+        if ended.any():
+            # The env auto-reset the finished worlds at random; put all of them back on an orbit.
+            self._start(self._seed, self._episode + 1)
+        return self._frame(curves)
+
+    def _assignment(self) -> str:
+        agents = self.env.subtask_agent.cpu().numpy()
+        robots = [r.name for r in self.env.sim.robots]
+        rows = [f"| {label} | " + " | ".join(robots[a] for a in agents[n]) + " |"
+                for n, label in enumerate(self._labels)]
+        return "\n".join([f"| world | {' | '.join(self._names)} |", "|---" * (len(self._names) + 1) + "|", *rows])
+
+    def _frame(self, curves: Mapping[str, Mapping[str, float]]) -> Frame:
+        sim = self.env.sim
+        body_q = sim.body_poses().copy()  # on CPU a view of the state, which later steps overwrite
+        return Frame(step=self._step, episode=self._episode, body_q=body_q,
+                     mirror=mirror_error(self.env.symmetry, sim.robot_q(), body_q),
+                     curves=curves, assignment=self._assignment())

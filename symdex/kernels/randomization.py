@@ -1,0 +1,130 @@
+"""Per-world episode resets and curriculum domain randomisation, sampled on device.
+
+A randomised quantity with range [lo, hi] is drawn, as in the release, from a normal around the
+midpoint whose standard deviation widens with the curriculum, clipped to the range; at the last
+stage it is uniform over the range. Stage 0 is therefore deterministic at the midpoint.
+"""
+
+import warp as wp
+
+MAX_STAGE = 10
+
+
+@wp.func
+def curriculum_sample(state: wp.uint32, lo: float, hi: float, stage: int) -> float:
+    mid = 0.5 * (lo + hi)
+    half = 0.5 * (hi - lo)
+    if stage >= MAX_STAGE:
+        return lo + (hi - lo) * wp.randf(state)
+    sigma = half * float(stage) / float(MAX_STAGE)
+    return wp.clamp(mid + sigma * wp.randn(state), lo, hi)
+
+
+@wp.func
+def world_rng(seed: int, counter: wp.array(dtype=int), world: int, stream: int) -> wp.uint32:
+    """An independent stream per (reset round, world, purpose): reproducible from (seed, counter)."""
+    return wp.rand_init(seed, ((counter[0] * 65536 + world) * 16 + stream))
+
+
+@wp.kernel
+def reset_episodes(
+    reset_mask: wp.array(dtype=bool),
+    seed: int,
+    counter: wp.array(dtype=int),
+    mirror_probability: float,
+    allow_mirror: wp.array(dtype=bool),  # False in worlds whose first reset must not be mirrored
+    joint_perm: wp.array(dtype=int),  # the generator's joint representation (signed permutation)
+    joint_sign: wp.array(dtype=float),
+    default_q: wp.array(dtype=float),
+    agent_perm: wp.array(dtype=int),  # the generator's permutation of agents
+    mirrored: wp.array(dtype=bool),
+    subtask_agent: wp.array2d(dtype=int),
+    robot_reset_q: wp.array2d(dtype=float),
+    episode_length: wp.array(dtype=int),
+    success_steps: wp.array(dtype=int),
+    last_actions: wp.array2d(dtype=float),
+):
+    w = wp.tid()
+    if not reset_mask[w]:
+        return
+    state = world_rng(seed, counter, w, 0)
+    m = allow_mirror[w] and wp.randf(state) < mirror_probability
+    mirrored[w] = m
+    # The group action on agent-task pairs: mirroring a two-arm scene swaps which arm holds which subtask.
+    for k in range(agent_perm.shape[0]):
+        if m:
+            subtask_agent[w, k] = agent_perm[k]
+        else:
+            subtask_agent[w, k] = k
+    for j in range(default_q.shape[0]):
+        if m:
+            robot_reset_q[w, j] = joint_sign[j] * default_q[joint_perm[j]]
+        else:
+            robot_reset_q[w, j] = default_q[j]
+        last_actions[w, j] = 0.0
+    episode_length[w] = 0
+    success_steps[w] = 0
+
+
+@wp.kernel
+def randomize_object_physics(
+    reset_mask: wp.array(dtype=bool),
+    seed: int,
+    counter: wp.array(dtype=int),
+    stage: wp.array(dtype=int),
+    object_body: wp.array(dtype=int),  # (worlds,) global body index of the randomised object
+    mass_range: wp.vec2,
+    friction_range: wp.vec2,
+    nominal_inertia: wp.mat33,  # at nominal_mass; inertia scales with mass for a fixed shape
+    nominal_mass: float,
+    friction_shapes: wp.array2d(dtype=int),  # (worlds, shapes) that share the sampled friction
+    body_mass: wp.array(dtype=float),
+    body_inv_mass: wp.array(dtype=float),
+    body_inertia: wp.array(dtype=wp.mat33),
+    body_inv_inertia: wp.array(dtype=wp.mat33),
+    shape_mu: wp.array(dtype=float),
+    sampled: wp.array2d(dtype=float),  # (worlds, 2): mass, friction, for privileged observations
+):
+    w = wp.tid()
+    if not reset_mask[w]:
+        return
+    state = world_rng(seed, counter, w, 1)
+    s = stage[0]
+    mass = curriculum_sample(state, mass_range[0], mass_range[1], s)
+    mu = curriculum_sample(state, friction_range[0], friction_range[1], s)
+    b = object_body[w]
+    inertia = nominal_inertia * (mass / nominal_mass)
+    body_mass[b] = mass
+    body_inv_mass[b] = 1.0 / mass
+    body_inertia[b] = inertia
+    body_inv_inertia[b] = wp.inverse(inertia)
+    for i in range(friction_shapes.shape[1]):
+        shape_mu[friction_shapes[w, i]] = mu
+    sampled[w, 0] = mass
+    sampled[w, 1] = mu
+
+
+@wp.kernel
+def random_object_force(
+    seed: int,
+    step_counter: wp.array(dtype=int),
+    stage: wp.array(dtype=int),
+    max_force: float,
+    object_body: wp.array(dtype=int),
+    body_f_a: wp.array(dtype=wp.spatial_vector),
+    body_f_b: wp.array(dtype=wp.spatial_vector),
+):
+    """A fresh random push on the object every policy step, written to both state buffers."""
+    w = wp.tid()
+    state = world_rng(seed, step_counter, w, 2)
+    scale = max_force * float(wp.min(stage[0], MAX_STAGE)) / float(MAX_STAGE)
+    f = wp.vec3(wp.randf(state) * 2.0 - 1.0, wp.randf(state) * 2.0 - 1.0, wp.randf(state) * 2.0 - 1.0) * scale
+    wrench = wp.spatial_vector(f, wp.vec3(0.0))
+    b = object_body[w]
+    body_f_a[b] = wrench
+    body_f_b[b] = wrench
+
+
+@wp.kernel
+def advance_counter(counter: wp.array(dtype=int)):
+    counter[0] = counter[0] + 1

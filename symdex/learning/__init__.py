@@ -1,0 +1,1 @@
+"""Learning components of SYMDEX: equivariant actor-critic networks and their training glue."""

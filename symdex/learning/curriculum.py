@@ -1,0 +1,79 @@
+"""Success-gated curriculum: every ``update_freq`` iterations, advance a stage if training succeeds.
+
+The paper (Appendix, curriculum) checks every 100 policy updates whether the training success rate
+(the release: the last 1000 finished episodes) exceeds 0.7 and then moves to the next of 10 stages.
+Two choices beyond that: a check needs a full window (a handful of lucky early episodes must not
+advance the stage), and the window is emptied on advancing, so the next decision is measured on
+the new stage only rather than on episodes of the easier one.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, Protocol
+
+import torch
+
+
+@dataclass(frozen=True)
+class CurriculumConfig:
+    enabled: bool = True
+    update_freq: int = 100
+    threshold: float = 0.7
+    window: int = 1000
+    max_stage: int = 10
+
+
+class CurriculumEnv(Protocol):
+    def set_curriculum_stage(self, stage: int) -> None: ...
+
+
+class CurriculumManager:
+    """Tracks finished episodes' success and advances ``stage`` (0..max_stage) on the environment."""
+
+    def __init__(self, cfg: CurriculumConfig) -> None:
+        if cfg.update_freq < 1 or cfg.window < 1:
+            raise ValueError(f"update_freq and window must be positive, got {cfg}")
+        self.cfg = cfg
+        self.stage = 0
+        self._successes = torch.zeros(0)
+
+    def record(self, successes: torch.Tensor) -> None:
+        """Append the outcomes (bool, in finishing order) of newly finished episodes."""
+        joined = torch.cat([self._successes, successes.detach().float().cpu().flatten()])
+        self._successes = joined[-self.cfg.window :]
+
+    @property
+    def num_episodes(self) -> int:
+        return int(self._successes.numel())
+
+    @property
+    def success_rate(self) -> float:
+        """Mean success over the window; NaN while no episode has finished."""
+        return float(self._successes.mean()) if self.num_episodes else float("nan")
+
+    def on_iteration_end(self, iteration: int, env: CurriculumEnv) -> bool:
+        """Call after ``iteration`` iterations have completed (1-based); returns whether the stage advanced."""
+        cfg = self.cfg
+        if (
+            not cfg.enabled
+            or iteration % cfg.update_freq != 0
+            or self.stage >= cfg.max_stage
+            or self.num_episodes < cfg.window
+            or self.success_rate <= cfg.threshold
+        ):
+            return False
+        self.stage += 1
+        self._successes = torch.zeros(0)
+        env.set_curriculum_stage(self.stage)
+        return True
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"stage": self.stage, "successes": self._successes.clone()}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        stage = int(state["stage"])
+        if not 0 <= stage <= self.cfg.max_stage:
+            raise ValueError(f"curriculum stage {stage} outside 0..{self.cfg.max_stage}")
+        self.stage = stage
+        self._successes = state["successes"].float().cpu()[-self.cfg.window :]

@@ -1,0 +1,459 @@
+"""Multi-critic PPO runner (the paper's Algorithm 1): one actor-critic per subtask.
+
+Each rollout step, subtask ``k``'s policy acts on its observation in every world and its action is
+written into the slice of the arm that holds ``k`` there (``env.subtask_agent``); subtask ``k``'s
+PPO stores that (observation, action, reward ``rewards[:, k]``) stream, so whichever arm did the
+subtask, its own critic, GAE, value normaliser and optimisers see it. Dones are shared.
+
+rsl_rl's ``OnPolicyRunner`` and ``Logger`` are not used: they drive one PPO over one reward, and
+their logger is tied to rsl_rl's config dict. Reused: ``LogWriter`` (the writer interface, so
+rsl_rl's W&B/Neptune writers or a dashboard plug in) and the rollout-under-inference-mode pattern.
+
+Exact resume: a checkpoint holds models, optimisers, value normalisers, curriculum, iteration,
+config and the torch/numpy/python (and CUDA) RNG states, plus the environment's own state (incl.
+its RNG) when the environment is a ``StatefulEnv``. With that, N iterations equal k iterations,
+save, load into a fresh runner and environment, and N - k more. An environment without state is
+reset on load (the resumed run is then statistically, not bitwise, the same). Episode statistics
+kept only for logging restart after a load.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import io
+import math
+import os
+import random
+import tempfile
+import time
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import torch
+from rsl_rl.utils.log_writer import LogWriter
+from tensordict import TensorDict
+
+from symdex.learning.curriculum import CurriculumConfig, CurriculumManager
+from symdex.learning.ppo import ModelFactory, PPOConfig, SubtaskPPO, check_finite
+from symdex.learning.storage import SubtaskRolloutStorage
+from symdex.learning.vec_env import StatefulEnv, SymmetricVecEnv
+
+MetricsCallback = Callable[[int, Mapping[str, float]], None]
+"""Called after every iteration with (iteration, metrics); e.g. a live dashboard."""
+
+_MAGIC = b"SYMDEX-CHECKPOINT v1\n"
+_FORMAT_VERSION = 1
+
+
+class CheckpointError(RuntimeError):
+    """A checkpoint file is unreadable, corrupt, or does not fit this runner."""
+
+
+class TensorBoardLogWriter(LogWriter):
+    """rsl_rl's writer interface over ``torch.utils.tensorboard.SummaryWriter``."""
+
+    def __init__(self, log_dir: str) -> None:
+        from torch.utils.tensorboard import SummaryWriter
+
+        self._writer = SummaryWriter(log_dir=log_dir, flush_secs=10)
+
+    def add_scalar(self, tag: str, scalar_value: float, global_step: int) -> None:
+        self._writer.add_scalar(tag, scalar_value, global_step)
+
+    def stop(self) -> None:
+        self._writer.close()
+
+
+@dataclass(frozen=True)
+class RunnerConfig:
+    """Runner hyper-parameters; defaults are the paper's (horizon 64, curriculum) and the release's
+    evaluation schedule (every 20 iterations, 100 deterministic steps)."""
+
+    num_steps_per_env: int = 64
+    ppo: PPOConfig = PPOConfig()
+    subtask_ppo: Mapping[str, PPOConfig] = field(default_factory=dict)  # per-subtask overrides
+    curriculum: CurriculumConfig = CurriculumConfig()
+    eval_interval: int = 20  # 0: never during learn()
+    eval_steps: int = 100
+    save_interval: int = 100  # 0: only at the end of learn()
+    seed: int = 0
+
+    def ppo_for(self, subtask: str) -> PPOConfig:
+        return self.subtask_ppo.get(subtask, self.ppo)
+
+
+@dataclass(frozen=True)
+class EvalResult:
+    """Success of each world's first episode; split by whether that episode started mirrored.
+
+    Worlds whose first episode did not finish within the evaluated steps are left out of the rates
+    (their start's mirror flag is only reported when an episode ends) and counted in ``num_unfinished``.
+    """
+
+    success_rate: float
+    success_original: float
+    success_mirrored: float
+    num_original: int
+    num_mirrored: int
+    num_unfinished: int
+
+
+def scatter_subtask_actions(
+    actions: Sequence[torch.Tensor], subtask_agent: torch.Tensor, num_agents: int
+) -> torch.Tensor:
+    """Joint action (N, num_agents * D): subtask k's action (N, D) goes to arm ``subtask_agent[n, k]``.
+
+    Arms holding no subtask get zeros; two subtasks on one arm in any world raise.
+    """
+    stacked = torch.stack(list(actions), dim=1)  # (N, K, D)
+    n, k, d = stacked.shape
+    load = torch.zeros(n, num_agents, dtype=torch.long, device=stacked.device)
+    load.scatter_add_(1, subtask_agent, torch.ones_like(subtask_agent))
+    overloaded = (load > 1).any(dim=1)
+    if bool(overloaded.any()):
+        world = int(overloaded.nonzero()[0, 0])
+        raise ValueError(
+            f"subtask_agent assigns two subtasks to one arm in world {world}: {subtask_agent[world].tolist()}"
+        )
+    joint = stacked.new_zeros(n, num_agents, d)
+    joint.scatter_(1, subtask_agent.unsqueeze(-1).expand(n, k, d), stacked)
+    return joint.reshape(n, num_agents * d)
+
+
+def seed_everything(seed: int) -> None:
+    random.seed(seed)
+    np.random.seed(seed)
+    torch.manual_seed(seed)  # also seeds every CUDA device
+
+
+class MultiTaskPPORunner:
+    """Trains ``env.subtasks`` with one ``SubtaskPPO`` each; see the module docstring."""
+
+    def __init__(
+        self,
+        env: SymmetricVecEnv,
+        model_factory: ModelFactory,
+        cfg: RunnerConfig = RunnerConfig(),
+        log_writers: Sequence[LogWriter] = (),
+        callbacks: Sequence[MetricsCallback] = (),
+    ) -> None:
+        self.env = env
+        self.cfg = cfg
+        self.device = str(env.device)
+        self.log_writers = list(log_writers)
+        self.callbacks = list(callbacks)
+        self._validate_env()
+        unknown = set(cfg.subtask_ppo) - {s.name for s in env.subtasks}
+        if unknown:
+            raise ValueError(f"subtask_ppo names unknown subtasks {sorted(unknown)}")
+        seed_everything(cfg.seed)
+        obs = env.get_observations()
+        self._check_obs_shapes(obs)
+        self.algorithms: dict[str, SubtaskPPO] = {}
+        for spec in env.subtasks:
+            storage = SubtaskRolloutStorage(
+                env.num_envs, cfg.num_steps_per_env, obs[spec.name], spec.action_dim, self.device
+            )
+            self.algorithms[spec.name] = SubtaskPPO(
+                spec, model_factory(spec), cfg.ppo_for(spec.name), storage, self.device
+            )
+        self.curriculum = CurriculumManager(cfg.curriculum)
+        self.iteration = 0
+        self._obs = obs
+
+    def _validate_env(self) -> None:
+        env = self.env
+        names = [s.name for s in env.subtasks]
+        if len(set(names)) != len(names):
+            raise ValueError(f"subtask names must be unique, got {names}")
+        if len(names) > env.num_agents:
+            raise ValueError(f"{len(names)} subtasks for {env.num_agents} agents")
+        if env.num_actions != env.num_agents * env.agent_action_dim:
+            raise ValueError(f"num_actions {env.num_actions} != num_agents * agent_action_dim")
+        for spec in env.subtasks:
+            if spec.action_dim != env.agent_action_dim:
+                raise ValueError(
+                    f"subtask {spec.name!r} has action_dim {spec.action_dim}, arms take {env.agent_action_dim}"
+                )
+
+    def _check_obs_shapes(self, obs: TensorDict) -> None:
+        for spec in self.env.subtasks:
+            for key, dim in (("policy", spec.obs_dim), ("critic", spec.critic_obs_dim)):
+                shape = tuple(obs[spec.name][key].shape)
+                if shape != (self.env.num_envs, dim):
+                    expected = (self.env.num_envs, dim)
+                    raise ValueError(f"subtask {spec.name!r} {key} obs has shape {shape}, expected {expected}")
+
+    # ------------------------------------------------------------------ rollout and training
+
+    def _env_step(
+        self, actions: Sequence[torch.Tensor]
+    ) -> tuple[TensorDict, torch.Tensor, torch.Tensor, dict[str, Any]]:
+        joint = scatter_subtask_actions(actions, self.env.subtask_agent, self.env.num_agents)
+        obs, rewards, dones, extras = self.env.step(joint)
+        final = extras.get("final_observations")
+        for k, name in enumerate(self.algorithms):
+            terms = {"policy obs": obs[name]["policy"], "critic obs": obs[name]["critic"], "reward": rewards[:, k]}
+            if final is not None:
+                terms["final critic obs"] = final[name]["critic"]
+            check_finite(name, terms)
+        return obs, rewards, dones, extras
+
+    def _rollout(self) -> dict[str, Any]:
+        env, steps = self.env, self.cfg.num_steps_per_env
+        flags = torch.zeros(3, steps, env.num_envs, dtype=torch.bool, device=self.device)  # done, success, mirrored
+        reward_sum = torch.zeros(len(self.algorithms), device=self.device)
+        env_log: dict[str, float] = {}
+        obs = self._obs
+        with torch.inference_mode():
+            for step in range(steps):
+                actions = [alg.act(obs[name]) for name, alg in self.algorithms.items()]
+                obs, rewards, dones, extras = self._env_step(actions)
+                time_outs = extras["time_outs"] & dones  # a timeout is a kind of done; never bootstrap a live world
+                final = extras.get("final_observations")
+                for k, (name, alg) in enumerate(self.algorithms.items()):
+                    alg.process_env_step(rewards[:, k], dones, time_outs, None if final is None else final[name])
+                reward_sum += rewards.sum(dim=0)
+                flags[:, step] = torch.stack([dones, extras["success"] & dones, extras["mirrored"] & dones])
+                for key, value in extras["log"].items():
+                    env_log[key] = env_log.get(key, 0.0) + float(value) / steps
+            for name, alg in self.algorithms.items():
+                alg.compute_returns(obs[name])
+        self._obs = obs
+        done, success, mirrored = flags
+        # Time-major boolean indexing keeps the order in which the episodes finished.
+        self.curriculum.record(success[done])
+        return {
+            "reward_mean": (reward_sum / (steps * env.num_envs)).tolist(),
+            "counts": torch.stack(
+                [(done & ~mirrored).sum(), (success & ~mirrored).sum(), mirrored.sum(), (success & mirrored).sum()]
+            ).tolist(),
+            "env_log": env_log,
+        }
+
+    def learn(self, num_iterations: int, checkpoint_dir: str | None = None) -> None:
+        """Run ``num_iterations`` more iterations; checkpoint every ``save_interval`` and at the end."""
+        for _ in range(num_iterations):
+            start = time.perf_counter()
+            rollout = self._rollout()
+            collected = time.perf_counter()
+            losses = {name: alg.update() for name, alg in self.algorithms.items()}
+            learned = time.perf_counter()
+            self.iteration += 1
+            self.curriculum.on_iteration_end(self.iteration, self.env)
+            metrics = self._metrics(rollout, losses, collected - start, learned - start)
+            if self.cfg.eval_interval and self.iteration % self.cfg.eval_interval == 0:
+                result = self.evaluate(self.cfg.eval_steps)
+                metrics.update(
+                    {
+                        "eval/success": result.success_rate,
+                        "eval/success_original": result.success_original,
+                        "eval/success_mirrored": result.success_mirrored,
+                    }
+                )
+            self._publish(metrics)
+            if checkpoint_dir is not None and self._save_due():
+                self.save(os.path.join(checkpoint_dir, f"model_{self.iteration}.pt"))
+        if checkpoint_dir is not None and not self._save_due():
+            self.save(os.path.join(checkpoint_dir, f"model_{self.iteration}.pt"))
+
+    def _save_due(self) -> bool:
+        return bool(self.cfg.save_interval) and self.iteration % self.cfg.save_interval == 0
+
+    def _metrics(
+        self, rollout: dict[str, Any], losses: dict[str, dict[str, float]], collect_s: float, total_s: float
+    ) -> dict[str, float]:
+        steps = self.cfg.num_steps_per_env * self.env.num_envs
+        metrics: dict[str, float] = {
+            "curriculum/stage": float(self.curriculum.stage),
+            "episode/success_window": self.curriculum.success_rate,
+            "perf/steps_per_s": steps / total_s,
+            "perf/collect_steps_per_s": steps / collect_s,
+        }
+        for name, mean in zip(self.algorithms, rollout["reward_mean"]):
+            metrics[f"reward/{name}"] = mean
+        for name, loss in losses.items():
+            for key, value in loss.items():
+                tag = f"lr/{name}/{key.removesuffix('_lr')}" if key.endswith("_lr") else f"loss/{name}/{key}"
+                metrics[tag] = value
+        done_orig, success_orig, done_mirr, success_mirr = rollout["counts"]
+        metrics["episode/count"] = float(done_orig + done_mirr)
+        metrics["episode/success"] = _ratio(success_orig + success_mirr, done_orig + done_mirr)
+        metrics["episode/success_original"] = _ratio(success_orig, done_orig)
+        metrics["episode/success_mirrored"] = _ratio(success_mirr, done_mirr)
+        metrics.update({f"env/{key}": value for key, value in rollout["env_log"].items()})
+        return metrics
+
+    def _publish(self, metrics: dict[str, float]) -> None:
+        for writer in self.log_writers:
+            for tag, value in metrics.items():
+                if not math.isnan(value):  # NaN marks "no episodes to measure this time": nothing to plot
+                    writer.add_scalar(tag, value, self.iteration)
+        for callback in self.callbacks:
+            callback(self.iteration, metrics)
+
+    # ------------------------------------------------------------------ evaluation
+
+    def evaluate(self, num_steps: int) -> EvalResult:
+        """Deterministic actions on all worlds from fresh resets; success of each world's first episode.
+
+        Training continues from the state evaluation leaves the worlds in (each world's episodes
+        remain valid; no rollout is in flight between iterations).
+        """
+        for alg in self.algorithms.values():
+            alg.train_mode(False)
+        n = self.env.num_envs
+        finished, success, mirrored = (torch.zeros(n, dtype=torch.bool, device=self.device) for _ in range(3))
+        with torch.inference_mode():
+            obs = self.env.reset()
+            for _ in range(num_steps):
+                actions = [alg.act_inference(obs[name]) for name, alg in self.algorithms.items()]
+                obs, _, dones, extras = self._env_step(actions)
+                first = dones & ~finished
+                success |= first & extras["success"]
+                mirrored |= first & extras["mirrored"]
+                finished |= dones
+        for alg in self.algorithms.values():
+            alg.train_mode(True)
+        self._obs = obs
+        counts = torch.stack(
+            [(finished & ~mirrored).sum(), (success & ~mirrored).sum(), mirrored.sum(), (success & mirrored).sum()]
+        ).tolist()
+        done_orig, success_orig, done_mirr, success_mirr = counts
+        return EvalResult(
+            success_rate=_ratio(success_orig + success_mirr, done_orig + done_mirr),
+            success_original=_ratio(success_orig, done_orig),
+            success_mirrored=_ratio(success_mirr, done_mirr),
+            num_original=done_orig,
+            num_mirrored=done_mirr,
+            num_unfinished=n - done_orig - done_mirr,
+        )
+
+    # ------------------------------------------------------------------ checkpoints
+
+    def _signature(self) -> dict[str, Any]:
+        return {
+            "num_envs": self.env.num_envs,
+            "subtasks": [[s.name, s.obs_dim, s.critic_obs_dim, s.action_dim] for s in self.env.subtasks],
+        }
+
+    def save(self, path: str) -> None:
+        """Write a checkpoint atomically: a temporary file in the same folder, then ``os.replace``."""
+        payload = {
+            "format_version": _FORMAT_VERSION,
+            "signature": self._signature(),
+            "config": dataclasses.asdict(self.cfg),
+            "iteration": self.iteration,
+            "algorithms": {name: alg.state_dict() for name, alg in self.algorithms.items()},
+            "curriculum": self.curriculum.state_dict(),
+            "env": self.env.state_dict() if isinstance(self.env, StatefulEnv) else None,
+            "rng": _rng_state(),
+        }
+        buffer = io.BytesIO()
+        torch.save(payload, buffer)
+        data = buffer.getvalue()
+        folder = os.path.dirname(os.path.abspath(path))
+        os.makedirs(folder, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=folder, prefix=f".{os.path.basename(path)}.", suffix=".tmp")
+        try:
+            with os.fdopen(fd, "wb") as f:
+                f.write(_MAGIC + hashlib.sha256(data).hexdigest().encode() + b"\n" + data)
+                f.flush()
+                os.fsync(f.fileno())
+            os.replace(tmp, path)
+        except BaseException:
+            os.unlink(tmp)
+            raise
+
+    def load(self, path: str, allow_config_change: bool = False) -> None:
+        """Restore a checkpoint written by ``save``; raise ``CheckpointError`` if it is corrupt or does not fit.
+
+        The configuration must equal the saved one unless ``allow_config_change`` (then this runner's
+        config applies, but optimiser learning rates still come from the checkpoint). After a failed
+        load the runner is in an undefined state: build a fresh one.
+        """
+        state = _read_checkpoint(path)
+        if state.get("format_version") != _FORMAT_VERSION:
+            version = state.get("format_version")
+            raise CheckpointError(f"{path}: format version {version!r}, expected {_FORMAT_VERSION}")
+        try:
+            if state["signature"] != self._signature():
+                raise CheckpointError(f"{path}: saved for {state['signature']}, this runner has {self._signature()}")
+            differences = _differences(state["config"], dataclasses.asdict(self.cfg))
+            if differences and not allow_config_change:
+                raise CheckpointError(f"{path}: config differs in {differences} (allow_config_change=True accepts)")
+            for name, alg in self.algorithms.items():
+                try:
+                    alg.load_state_dict(state["algorithms"][name])
+                except (KeyError, RuntimeError, ValueError) as err:
+                    raise CheckpointError(f"{path}: subtask {name!r} does not load: {err}") from err
+            self.curriculum.load_state_dict(state["curriculum"])
+            if state["env"] is not None and isinstance(self.env, StatefulEnv):
+                self.env.load_state_dict(state["env"])
+                env_stage, stage = self.env.curriculum_stage, self.curriculum.stage
+                if env_stage != stage:
+                    raise CheckpointError(f"{path}: environment stage {env_stage} != curriculum stage {stage}")
+            else:
+                self.env.set_curriculum_stage(self.curriculum.stage)
+                self.env.reset()
+            self.iteration = int(state["iteration"])
+            _set_rng_state(state["rng"])
+        except (KeyError, TypeError, ValueError) as err:
+            raise CheckpointError(f"{path}: incomplete or inconsistent checkpoint: {err!r}") from err
+        self._obs = self.env.get_observations()
+
+
+def _ratio(numerator: int, denominator: int) -> float:
+    return numerator / denominator if denominator else float("nan")
+
+
+def _differences(saved: Any, current: Any, prefix: str = "") -> list[str]:
+    if isinstance(saved, dict) and isinstance(current, dict):
+        keys = sorted(set(saved) | set(current))
+        return [d for key in keys for d in _differences(saved.get(key), current.get(key), f"{prefix}{key}.")]
+    return [] if saved == current else [f"{prefix[:-1]}: saved {saved!r}, now {current!r}"]
+
+
+def _read_checkpoint(path: str) -> dict[str, Any]:
+    try:
+        with open(path, "rb") as f:
+            raw = f.read()
+    except OSError as err:
+        raise CheckpointError(f"cannot read checkpoint {path}: {err}") from err
+    header_end = len(_MAGIC) + 65  # sha256 hex digest and newline
+    if not raw.startswith(_MAGIC) or len(raw) < header_end:
+        raise CheckpointError(f"{path} is not a SYMDEX checkpoint (bad header)")
+    digest, data = raw[len(_MAGIC) : header_end - 1], raw[header_end:]
+    if hashlib.sha256(data).hexdigest().encode() != digest:
+        raise CheckpointError(f"{path} is corrupt: checksum mismatch (truncated or modified file)")
+    try:
+        # CPU first: RNG states must stay CPU tensors; model/optimiser loads move tensors to their devices.
+        state = torch.load(io.BytesIO(data), map_location="cpu", weights_only=True)
+    except Exception as err:  # the checksum matched, so this is a foreign or version-incompatible payload
+        raise CheckpointError(f"{path}: payload does not unpickle: {err}") from err
+    if not isinstance(state, dict):
+        raise CheckpointError(f"{path}: payload is a {type(state).__name__}, not a checkpoint dict")
+    return state
+
+
+def _rng_state() -> dict[str, Any]:
+    kind, keys, pos, has_gauss, cached = np.random.get_state()
+    return {
+        "torch": torch.get_rng_state(),
+        "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else None,
+        "numpy": [kind, torch.from_numpy(keys.astype(np.int64)), pos, has_gauss, cached],
+        "python": random.getstate(),
+    }
+
+
+def _set_rng_state(state: dict[str, Any]) -> None:
+    torch.set_rng_state(state["torch"])
+    # A checkpoint moved between CPU-only and CUDA machines cannot resume bitwise anyway; keep going.
+    if state["cuda"] is not None and torch.cuda.is_available() and len(state["cuda"]) == torch.cuda.device_count():
+        torch.cuda.set_rng_state_all(state["cuda"])
+    kind, keys, pos, has_gauss, cached = state["numpy"]
+    np.random.set_state((kind, keys.numpy().astype(np.uint32), pos, has_gauss, cached))
+    random.setstate(state["python"])

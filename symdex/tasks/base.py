@@ -1,0 +1,341 @@
+"""What every SYMDEX task env shares: the episode loop around a batched Simulation.
+
+A task subclass declares its scene, subtasks, observation layouts, reward terms and kernels; this
+base runs the step (actions -> PD targets -> physics -> task kernels -> resets) on device, keeps the
+per-world episode buffers, mirrors worlds at reset with the group action on agent-task pairs, and
+exposes everything as zero-copy torch tensors in the shape of ``symdex.learning.vec_env``.
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from dataclasses import dataclass, field
+from typing import Any
+
+import newton
+import numpy as np
+import torch
+import warp as wp
+from tensordict import TensorDict
+
+from ..groups import C2, Representation, mirror_xz
+from ..kernels.randomization import MAX_STAGE, advance_counter, reset_episodes
+from ..learning.vec_env import SubtaskSpec
+from ..sim.simulation import SimConfig, Simulation
+from ..sim.symmetry import SceneSymmetry, agent_joint_representation, derive_symmetry
+from .observations import ObsLayout
+
+
+@dataclass
+class EnvConfig:
+    num_envs: int = 16
+    device: str = "cpu"
+    seed: int = 0
+    episode_length: int = 100  # policy steps (5 s at 20 Hz)
+    mirror_probability: float = 0.5
+    mirror_first_reset: bool = True
+    obs_clip: float = 50.0
+    curriculum_stage: int = 0
+    sim: SimConfig = field(default_factory=SimConfig)
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.mirror_probability <= 1.0:
+            raise ValueError(f"mirror_probability must be in [0, 1], got {self.mirror_probability}")
+        if self.episode_length < 1:
+            raise ValueError(f"episode_length must be positive, got {self.episode_length}")
+        if not 0 <= self.curriculum_stage <= MAX_STAGE:
+            raise ValueError(f"curriculum_stage must be in 0..{MAX_STAGE}, got {self.curriculum_stage}")
+
+
+@dataclass(frozen=True)
+class Penalty:
+    """A penalty weight that grows geometrically from ``start`` (stage 0) to ``end`` (last stage)."""
+
+    start: float
+    end: float
+
+    def at(self, stage: int) -> float:
+        if self.start == 0.0 or self.end == 0.0 or (self.start > 0) != (self.end > 0):
+            return self.start + (self.end - self.start) * stage / MAX_STAGE
+        return self.start * (self.end / self.start) ** (stage / MAX_STAGE)
+
+
+class TaskEnv(ABC):
+    """Base of the task envs; see the module docstring. Subclasses fill the ``_task_*`` hooks."""
+
+    scene: str
+    subtask_names: tuple[str, ...]
+    obs_layout: ObsLayout
+    critic_layout: ObsLayout
+    term_names: tuple[str, ...]
+
+    def __init__(self, env: EnvConfig) -> None:
+        self.cfg = env
+        sim_cfg = SimConfig(**{**env.sim.__dict__, "scene": self.scene, "num_worlds": env.num_envs, "device": env.device})
+        self.sim = Simulation(sim_cfg)
+        self.wp_device = self.sim.device
+        self.device = torch.device("cuda", self.wp_device.ordinal) if self.wp_device.is_cuda else torch.device("cpu")
+        self.num_envs = env.num_envs
+        self.num_agents = len(self.sim.robots)
+        self.agent_action_dim = len(self.sim.robots[0].joint_names)
+        self.num_actions = self.sim.robot_dofs
+        self.max_episode_length = env.episode_length
+        self.group = C2
+        self.symmetry: SceneSymmetry = derive_symmetry(self.sim, C2, mirror_xz())
+        self.agent_joint_rep: Representation = agent_joint_representation(self.symmetry, self.agent_action_dim)
+        self.subtasks = self._subtask_specs()
+        self.num_subtasks = len(self.subtasks)
+        n, k = self.num_envs, self.num_subtasks
+        self.obs_dim = self.subtasks[0].obs_dim
+        self.critic_dim = self.subtasks[0].critic_obs_dim
+        dev = self.wp_device
+
+        def zeros(shape, dtype=float):
+            return wp.zeros(shape, dtype=dtype, device=dev)
+
+        self.seed = int(env.seed)
+        self.reset_counter = zeros(1, int)
+        self.step_counter = zeros(1, int)
+        self.stage = zeros(1, int)
+        self.mirrored = zeros(n, bool)
+        self.allow_mirror = wp.array(np.full(n, env.mirror_first_reset), dtype=bool, device=dev)
+        self.subtask_agent_wp = zeros((n, k), int)
+        self.episode_length = zeros(n, int)
+        self.success_steps = zeros(n, int)
+        self.last_actions = zeros((n, self.num_actions))
+        self.obs = zeros((k * n, self.obs_dim))
+        self.critic = zeros((k * n, self.critic_dim))
+        self.final_obs = zeros((k * n, self.obs_dim))
+        self.final_critic = zeros((k * n, self.critic_dim))
+        self.rewards = zeros((n, k))
+        self.terms = zeros((n, k, len(self.term_names)))
+        self.success = zeros(n, bool)
+        self.terminated = zeros(n, bool)
+        self.time_out = zeros(n, bool)
+        self.done = zeros(n, bool)
+        self.ended_mirrored = zeros(n, bool)
+        self.nonfinite = zeros(n, bool)
+        gen = self.symmetry.joints(1)
+        self._joint_perm = wp.array(np.asarray(gen.perm, dtype=np.int32), dtype=int, device=dev)
+        self._joint_sign = wp.array(np.asarray(gen.sign, dtype=np.float32), dtype=float, device=dev)
+        self._agent_perm = wp.array(np.asarray(self.symmetry.agent_perm, dtype=np.int32), dtype=int, device=dev)
+        self._default_q = wp.array(np.clip(self.sim.default_q, *self.sim.joint_limits()).astype(np.float32),
+                                   dtype=float, device=dev)
+        self._task_setup()
+        self._torch_views()
+        self.set_curriculum_stage(env.curriculum_stage)
+        self.reset()
+
+    # --- declared by tasks --------------------------------------------------------------------
+    @abstractmethod
+    def _task_setup(self) -> None:
+        """Allocate the task's buffers and kernel constants (called once, before the first reset)."""
+
+    @abstractmethod
+    def _task_reset(self, mask: wp.array) -> None:
+        """Write the task's objects and randomised physics for the masked worlds."""
+
+    @abstractmethod
+    def _task_observations(self, obs: wp.array, critic: wp.array) -> None:
+        """Write every subtask's policy and critic observation rows (row k * num_envs + w)."""
+
+    @abstractmethod
+    def _task_evaluate(self) -> None:
+        """Update success/terminated/time_out, then rewards and terms."""
+
+    @abstractmethod
+    def _task_weights(self, stage: int) -> np.ndarray:
+        """Reward weights per term at a curriculum stage."""
+
+    def _task_pre_physics(self) -> None:
+        """Per-step forces etc. before the physics substeps."""
+
+    # --- the contract -------------------------------------------------------------------------
+    def _subtask_specs(self) -> tuple[SubtaskSpec, ...]:
+        joints = self.agent_joint_rep
+        d = self.agent_action_dim
+        obs_rep = self.obs_layout.representation(self.symmetry.r3, joints)
+        critic_rep = self.critic_layout.representation(self.symmetry.r3, joints)
+        return tuple(
+            SubtaskSpec(name, self.obs_layout.dim(d), self.critic_layout.dim(d), d, obs_rep, critic_rep, joints)
+            for name in self.subtask_names
+        )
+
+    def _torch_views(self) -> None:
+        n, k = self.num_envs, self.num_subtasks
+        self.subtask_agent = wp.to_torch(self.subtask_agent_wp)
+        self.episode_length_buf = wp.to_torch(self.episode_length)
+        self._obs_t = wp.to_torch(self.obs).view(k, n, self.obs_dim)
+        self._critic_t = wp.to_torch(self.critic).view(k, n, self.critic_dim)
+        self._final_obs_t = wp.to_torch(self.final_obs).view(k, n, self.obs_dim)
+        self._final_critic_t = wp.to_torch(self.final_critic).view(k, n, self.critic_dim)
+        self._rewards_t = wp.to_torch(self.rewards)
+        self._terms_t = wp.to_torch(self.terms)
+        self._done_t = wp.to_torch(self.done)
+        self._time_out_t = wp.to_torch(self.time_out)
+        self._success_t = wp.to_torch(self.success)
+        self._ended_mirrored_t = wp.to_torch(self.ended_mirrored)
+        self._mirrored_t = wp.to_torch(self.mirrored)
+        self._nonfinite_t = wp.to_torch(self.nonfinite)
+
+    def _group(self, obs: torch.Tensor, critic: torch.Tensor) -> TensorDict:
+        return TensorDict(
+            {name: TensorDict({"policy": obs[i], "critic": critic[i]}, batch_size=[self.num_envs])
+             for i, name in enumerate(self.subtask_names)},
+            batch_size=[self.num_envs],
+        )
+
+    def get_observations(self) -> TensorDict:
+        return self._group(self._obs_t, self._critic_t)
+
+    @property
+    def curriculum_stage(self) -> int:
+        return self._stage
+
+    def set_curriculum_stage(self, stage: int) -> None:
+        if not 0 <= stage <= MAX_STAGE:
+            raise ValueError(f"curriculum stage must be in 0..{MAX_STAGE}, got {stage}")
+        self._stage = int(stage)
+        self.stage.assign(np.array([stage], dtype=np.int32))
+        self.weights = wp.array(self._task_weights(stage).astype(np.float32), dtype=float, device=self.wp_device)
+
+    def reset(self) -> TensorDict:
+        """Reset every world (a fresh start of all episodes)."""
+        self.done.fill_(True)
+        self._reset_done_worlds()
+        self._task_observations(self.obs, self.critic)
+        return self.get_observations()
+
+    def _reset_done_worlds(self) -> None:
+        sim = self.sim
+        wp.launch(reset_episodes, dim=self.num_envs, device=self.wp_device, inputs=[
+            self.done, self.seed, self.reset_counter, self.cfg.mirror_probability, self.allow_mirror,
+            self._joint_perm, self._joint_sign, self._default_q, self._agent_perm, self.mirrored,
+            self.subtask_agent_wp, sim._reset_q, self.episode_length, self.success_steps, self.last_actions])
+        self._task_reset(self.done)
+        wp.copy(sim._reset_mask, self.done, count=self.num_envs)
+        sim._reset_qd.zero_()
+        sim.reset_device()
+        self.allow_mirror.fill_(True)
+        wp.launch(advance_counter, dim=1, inputs=[self.reset_counter], device=self.wp_device)
+
+    def step(self, actions: torch.Tensor) -> tuple[TensorDict, torch.Tensor, torch.Tensor, dict[str, Any]]:
+        if actions.shape != (self.num_envs, self.num_actions):
+            raise ValueError(f"actions must have shape {(self.num_envs, self.num_actions)}, got {tuple(actions.shape)}")
+        actions_wp = wp.from_torch(actions.detach().to(self.device, torch.float32).contiguous())
+        wp.launch(_store_actions, dim=(self.num_envs, self.num_actions), device=self.wp_device,
+                  inputs=[actions_wp, self.sim.config.actions.clip, self.last_actions])
+        self.sim.apply_actions(self.last_actions)
+        self._task_pre_physics()
+        self.sim.simulate()
+        wp.launch(_flag_nonfinite, dim=self.num_envs, device=self.wp_device, inputs=[
+            self.sim.state_0.joint_q, self.sim.state_0.joint_qd, self.sim.coords_per_world, self.sim.dofs_per_world,
+            self.nonfinite])
+        self._task_evaluate()
+        wp.launch(_finish_step, dim=self.num_envs, device=self.wp_device, inputs=[
+            self.terminated, self.time_out, self.mirrored, self.done, self.ended_mirrored])
+        self._task_observations(self.final_obs, self.final_critic)
+        wp.launch(_discard_nonfinite_worlds, dim=(self.num_envs, self.num_subtasks), device=self.wp_device,
+                  inputs=[self.nonfinite, self.rewards, self.terms, self.final_obs, self.final_critic])
+        self._reset_done_worlds()
+        self._task_observations(self.obs, self.critic)
+        wp.launch(advance_counter, dim=1, inputs=[self.step_counter], device=self.wp_device)
+        extras = {
+            "time_outs": self._time_out_t.clone(),
+            "success": self._success_t.clone(),
+            "mirrored": self._ended_mirrored_t.clone(),
+            "final_observations": self._group(self._final_obs_t, self._final_critic_t),
+            "log": self._log(),
+        }
+        return self.get_observations(), self._rewards_t.clone(), self._done_t.clone(), extras
+
+    def _log(self) -> dict[str, torch.Tensor]:
+        """Per-subtask means of each weighted reward term (device scalars: no host sync here)."""
+        means = self._terms_t.mean(dim=0)
+        log = {f"reward/{s}/{t}": means[i, j] for i, s in enumerate(self.subtask_names)
+               for j, t in enumerate(self.term_names)}
+        log["sim/nonfinite_resets"] = self._nonfinite_t.float().sum()
+        log["curriculum/stage"] = torch.tensor(float(self._stage))
+        return log
+
+    # --- checkpointable state -----------------------------------------------------------------
+    _STATE_ARRAYS = ("reset_counter", "step_counter", "mirrored", "allow_mirror", "subtask_agent_wp",
+                     "episode_length", "success_steps", "last_actions", "obs", "critic")
+
+    def state_dict(self) -> dict[str, Any]:
+        """Episode buffers, RNG counters and the physics state (MuJoCo's warm start is not included)."""
+        sim = self.sim
+        state = {name: getattr(self, name).numpy().copy() for name in self._STATE_ARRAYS}
+        state.update(joint_q=sim.state_0.joint_q.numpy().copy(), joint_qd=sim.state_0.joint_qd.numpy().copy(),
+                     joint_target_q=sim.control.joint_target_q.numpy().copy(), command=sim.command.numpy().copy(),
+                     stage=self._stage, seed=self.seed)
+        state.update(self._task_state())
+        return state
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        sim = self.sim
+        for name in self._STATE_ARRAYS:
+            getattr(self, name).assign(state[name])
+        sim.state_0.joint_q.assign(state["joint_q"])
+        sim.state_0.joint_qd.assign(state["joint_qd"])
+        sim.control.joint_target_q.assign(state["joint_target_q"])
+        sim.command.assign(state["command"])
+        self.seed = int(state["seed"])
+        self._load_task_state(state)
+        self.set_curriculum_stage(int(state["stage"]))
+        sim._reset_mask.assign(np.append(np.ones(self.num_envs, bool), False))
+        newton.eval_fk(sim.model, sim.state_0.joint_q, sim.state_0.joint_qd, sim.state_0)
+        sim.solver.reset(sim.state_0, world_mask=sim._reset_mask, flags=0)
+
+    def _task_state(self) -> dict[str, Any]:
+        return {}
+
+    def _load_task_state(self, state: dict[str, Any]) -> None:
+        pass
+
+
+@wp.kernel
+def _store_actions(actions: wp.array2d(dtype=float), clip: float, last_actions: wp.array2d(dtype=float)):
+    w, j = wp.tid()
+    last_actions[w, j] = wp.clamp(actions[w, j], -clip, clip)
+
+
+@wp.kernel
+def _flag_nonfinite(joint_q: wp.array(dtype=float), joint_qd: wp.array(dtype=float), coords: int, dofs: int,
+                    out: wp.array(dtype=bool)):
+    w = wp.tid()
+    bad = bool(False)
+    for i in range(coords):
+        if not wp.isfinite(joint_q[w * coords + i]):
+            bad = True
+    for i in range(dofs):
+        if not wp.isfinite(joint_qd[w * dofs + i]):
+            bad = True
+    out[w] = bad
+
+
+@wp.kernel
+def _finish_step(terminated: wp.array(dtype=bool), time_out: wp.array(dtype=bool), mirrored: wp.array(dtype=bool),
+                 done: wp.array(dtype=bool), ended_mirrored: wp.array(dtype=bool)):
+    w = wp.tid()
+    done[w] = terminated[w] or time_out[w]
+    ended_mirrored[w] = mirrored[w]
+
+
+@wp.kernel
+def _discard_nonfinite_worlds(nonfinite: wp.array(dtype=bool), rewards: wp.array2d(dtype=float),
+                              terms: wp.array3d(dtype=float), final_obs: wp.array2d(dtype=float),
+                              final_critic: wp.array2d(dtype=float)):
+    """A diverged world is terminated and reset; its last reward and observation are zeroed so no
+    NaN reaches the learner (the count is logged as sim/nonfinite_resets)."""
+    w, k = wp.tid()
+    if not nonfinite[w]:
+        return
+    rewards[w, k] = 0.0
+    for t in range(terms.shape[2]):
+        terms[w, k, t] = 0.0
+    row = k * nonfinite.shape[0] + w
+    for i in range(final_obs.shape[1]):
+        final_obs[row, i] = 0.0
+    for i in range(final_critic.shape[1]):
+        final_critic[row, i] = 0.0

@@ -1,0 +1,257 @@
+"""Box-lift: both hands approach the box from its sides, lift it and hold it at a target pose.
+
+Two subtasks, mirror images of each other: the arm holding subtask k aligns its palm with the box
+side facing it and lifts with the other arm. Terms and weights follow the authors' release
+(weights per policy step); see BoxLiftRewards for the differences.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import newton
+import numpy as np
+import warp as wp
+
+from ..kernels import box_lift as kernels
+from ..kernels.geometry import yaw_rotation
+from ..kernels.randomization import MAX_STAGE, curriculum_sample, random_object_force, randomize_object_physics, world_rng
+from .base import EnvConfig, Penalty, TaskEnv
+from .observations import ObsLayout, ObsTerm
+
+POLICY_TERMS = (
+    ObsTerm("palm_position", "position"), ObsTerm("palm_rotation", "rotation"),
+    ObsTerm("joint_position", "joints"), ObsTerm("joint_velocity", "joints"),
+    ObsTerm("box_position", "position"), ObsTerm("box_rotation", "rotation"),
+    ObsTerm("side_position", "position"), ObsTerm("side_rotation", "rotation"),
+    ObsTerm("box_half_length", "scalar"), ObsTerm("last_action", "joints"),
+)
+PRIVILEGED_TERMS = (
+    ObsTerm("box_linear_velocity", "velocity"), ObsTerm("box_angular_velocity", "angular_velocity"),
+    ObsTerm("other_palm_position", "position"), ObsTerm("other_palm_rotation", "rotation"),
+    ObsTerm("box_mass", "scalar"), ObsTerm("box_friction", "scalar"), ObsTerm("episode_progress", "scalar"),
+)
+BOX_LIFT_TERMS = ("palm_distance", "palm_rotation", "progress", "box_rotation", "arm_contact", "energy", "success")
+
+# The palm's target orientation on the box's -y side, in the box frame (columns: palm x, y, z):
+# palm normal (-x) pointing into the box, fingers (z) along the box's +x.
+RIGHT_APPROACH = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
+PALM_SURFACE_POINT = (-0.0297, 0.0, -0.0475)  # inner face of the Allegro palm, palm frame
+ARM_CONTACT_LINKS = 5  # arm links 1-5 (the release's collision set)
+
+
+@dataclass
+class BoxLiftRewards:
+    """Weights per policy step. Palm distance/rotation, progress, box orientation and the bonus are
+    the release's; the safety penalties ramp with the curriculum from the release's starting values
+    to the paper's final ones (Table 5: collision -1000, energy -1e-3)."""
+
+    palm_distance: float = 0.3
+    palm_rotation: float = 0.05
+    progress: float = 20.0
+    box_rotation: float = 4.0
+    success: float = 2000.0
+    arm_contact: Penalty = field(default_factory=lambda: Penalty(-10.0, -1000.0))
+    energy: Penalty = field(default_factory=lambda: Penalty(-1e-6, -1e-3))
+
+
+@dataclass
+class BoxLiftRandomization:
+    """Ranges at the last curriculum stage (paper Table 5; release reset ranges)."""
+
+    box_x: tuple[float, float] = (0.0, 0.2)
+    box_y: tuple[float, float] = (-0.1, 0.1)
+    box_yaw: tuple[float, float] = (-0.7, 0.7)
+    # The paper introduces box-lift's pose randomisation from the start; set True to widen it with the curriculum.
+    pose_follows_curriculum: bool = False
+    mass: tuple[float, float] = (0.1, 0.5)
+    friction: tuple[float, float] = (0.24, 1.6)
+    object_force: float = 0.5  # N
+    object_position_noise: float = 0.01  # m, uniform
+    joint_position_noise: float = 0.005  # rad, normal
+
+
+@dataclass
+class BoxLiftConfig:
+    env: EnvConfig = field(default_factory=EnvConfig)
+    rewards: BoxLiftRewards = field(default_factory=BoxLiftRewards)
+    randomization: BoxLiftRandomization = field(default_factory=BoxLiftRandomization)
+    goal: tuple[float, float, float] = (0.15, 0.0, 0.18)
+    goal_tolerance: float = 0.05
+    hold_steps: int = 20
+    align_distance: float = 0.1
+    align_angle: float = 0.5
+    drop_height: float = -0.2  # below the table top: the box fell off
+    contact_threshold: float = 0.1  # N
+
+
+class BoxLiftEnv(TaskEnv):
+    scene = "box_lift"
+    subtask_names = ("side_a", "side_b")  # side_a: the right arm's in an unmirrored world
+    obs_layout = ObsLayout(POLICY_TERMS)
+    critic_layout = ObsLayout(POLICY_TERMS + PRIVILEGED_TERMS)
+    term_names = BOX_LIFT_TERMS
+
+    def __init__(self, config: BoxLiftConfig) -> None:
+        self.task = config
+        super().__init__(config.env)
+
+    def _task_setup(self) -> None:
+        sim, model, dev = self.sim, self.sim.model, self.wp_device
+        if self.num_agents != 2:
+            raise ValueError(f"box-lift needs two arms, the scene has {self.num_agents}")
+        labels = sim.world_body_labels
+        if "/World/box" not in labels:
+            raise ValueError(f"scene {sim.scene_file} has no /World/box body")
+        box = labels.index("/World/box")
+        n, bodies = self.num_envs, sim.bodies_per_world
+        shape_body = model.shape_body.numpy()
+        box_shape = int(np.flatnonzero(shape_body == box)[0])
+        half = model.shape_scale.numpy()[box_shape]
+        base_y = [sim.body_poses()[0, r.link_bodies[0], 1] for r in sim.robots]
+        mirror = np.diag([1.0, -1.0, 1.0])
+        approach = [RIGHT_APPROACH if y < 0 else mirror @ RIGHT_APPROACH @ mirror for y in base_y]
+        layout = kernels.BoxLiftLayout()
+        layout.bodies_per_world = bodies
+        layout.box_body = box
+        layout.palm_body = wp.array([r.palm_body for r in sim.robots], dtype=int, device=dev)
+        layout.side_sign = wp.array([-1.0 if y < 0 else 1.0 for y in base_y], dtype=float, device=dev)
+        layout.approach = wp.array(np.stack(approach).astype(np.float32), dtype=wp.mat33, device=dev)
+        layout.palm_point = wp.vec3(*PALM_SURFACE_POINT)
+        layout.half_length = float(half[1])
+        layout.agent_dofs = self.agent_action_dim
+        layout.arm_dofs = 6
+        layout.goal = wp.vec3(*self.task.goal)
+        self.layout = layout
+        self.box_half_extents = tuple(float(h) for h in half)
+        self.box_body = wp.array(np.arange(n) * bodies + box, dtype=int, device=dev)
+        box_joint = int(np.flatnonzero(model.joint_child.numpy()[: len(sim.world_joint_labels)] == box)[0])
+        self.box_coord = int(model.joint_q_start.numpy()[box_joint])
+        self.box_dof = int(model.joint_qd_start.numpy()[box_joint])
+        self.nominal_mass = float(model.body_mass.numpy()[box])
+        self.nominal_inertia = wp.mat33(*model.body_inertia.numpy()[box].ravel().tolist())
+        robot_or_box = [i for i in range(len(shape_body) // n) if shape_body[i] == box or
+                        any(shape_body[i] in r.link_bodies for r in sim.robots)]
+        shapes_per_world = len(shape_body) // n
+        self.friction_shapes = wp.array(np.arange(n)[:, None] * shapes_per_world + np.asarray(robot_or_box)[None],
+                                        dtype=int, device=dev)
+        self.initial_box_p = wp.zeros(n, dtype=wp.vec3, device=dev)
+        self.object_params = wp.array(np.tile([self.nominal_mass, 1.0], (n, 1)).astype(np.float32), dtype=float,
+                                      device=dev)
+        links = [b for r in sim.robots for b in r.link_bodies[1:1 + ARM_CONTACT_LINKS]]
+        self.link_force = sim.enable_contact_sensing(links)
+        self._full_stage = wp.array([MAX_STAGE], dtype=int, device=dev)
+        self.ke = model.joint_target_ke
+        self.kd = model.joint_target_kd
+
+    def _task_weights(self, stage: int) -> np.ndarray:
+        r = self.task.rewards
+        return np.array([r.palm_distance, r.palm_rotation, r.progress, r.box_rotation, r.arm_contact.at(stage),
+                         r.energy.at(stage), r.success])
+
+    def _task_reset(self, mask: wp.array) -> None:
+        rnd, sim = self.task.randomization, self.sim
+        pose_stage = self.stage if rnd.pose_follows_curriculum else self._full_stage
+        wp.launch(_reset_box, dim=self.num_envs, device=self.wp_device, inputs=[
+            mask, self.seed, self.reset_counter, pose_stage, self.mirrored,
+            wp.vec2(*rnd.box_x), wp.vec2(*rnd.box_y), wp.vec2(*rnd.box_yaw), self.box_half_extents[2],
+            self.box_coord, self.box_dof, sim.coords_per_world, sim.dofs_per_world,
+            sim.state_0.joint_q, sim.state_0.joint_qd, self.initial_box_p])
+        model = sim.model
+        wp.launch(randomize_object_physics, dim=self.num_envs, device=self.wp_device, inputs=[
+            mask, self.seed, self.reset_counter, self.stage, self.box_body, wp.vec2(*rnd.mass),
+            wp.vec2(*rnd.friction), self.nominal_inertia, self.nominal_mass, self.friction_shapes,
+            model.body_mass, model.body_inv_mass, model.body_inertia, model.body_inv_inertia,
+            model.shape_material_mu, self.object_params])
+        sim.solver.notify_model_changed(newton.ModelFlags.BODY_INERTIAL_PROPERTIES | newton.ModelFlags.SHAPE_PROPERTIES)
+
+    def _task_pre_physics(self) -> None:
+        s = self.sim
+        wp.launch(random_object_force, dim=self.num_envs, device=self.wp_device, inputs=[
+            self.seed, self.step_counter, self.stage, self.task.randomization.object_force, self.box_body,
+            s.state_0.body_f, s.state_1.body_f])
+
+    def _noise_scale(self) -> float:
+        return self._stage / MAX_STAGE
+
+    def _task_observations(self, obs: wp.array, critic: wp.array) -> None:
+        s, rnd = self.sim, self.task.randomization
+        wp.launch(kernels.box_lift_observations, dim=(self.num_envs, self.num_subtasks), device=self.wp_device,
+                  inputs=[self.layout, s.state_0.body_q, s.state_0.body_qd, s.state_0.joint_q, s.state_0.joint_qd,
+                          s.coord_index, s.dof_index, s.joint_lower, s.joint_upper, self.subtask_agent_wp,
+                          self.last_actions, self.object_params, self.episode_length, self.max_episode_length,
+                          self.seed, self.step_counter, rnd.object_position_noise * self._noise_scale(),
+                          rnd.joint_position_noise * self._noise_scale(), self.cfg.obs_clip, obs, critic])
+
+    def _task_evaluate(self) -> None:
+        s, t = self.sim, self.task
+        wp.launch(kernels.box_lift_success, dim=self.num_envs, device=self.wp_device, inputs=[
+            self.layout, s.state_0.body_q, t.goal_tolerance, t.hold_steps, t.drop_height, self.episode_length,
+            self.max_episode_length, self.nonfinite, self.success_steps, self.success, self.terminated, self.time_out])
+        wp.launch(kernels.box_lift_rewards, dim=(self.num_envs, self.num_subtasks), device=self.wp_device, inputs=[
+            self.layout, s.state_0.body_q, s.state_0.joint_q, s.state_0.joint_qd, s.coord_index, s.dof_index,
+            s.control.joint_target_q, self.ke, self.kd, self.link_force, ARM_CONTACT_LINKS, t.contact_threshold,
+            self.subtask_agent_wp, self.initial_box_p, self.success, t.align_distance, t.align_angle, self.weights,
+            self.terms, self.rewards])
+
+    def _task_state(self) -> dict:
+        model = self.sim.model
+        return {"initial_box_p": self.initial_box_p.numpy().copy(), "object_params": self.object_params.numpy().copy(),
+                "body_mass": model.body_mass.numpy().copy(), "body_inv_mass": model.body_inv_mass.numpy().copy(),
+                "body_inertia": model.body_inertia.numpy().copy(),
+                "body_inv_inertia": model.body_inv_inertia.numpy().copy(),
+                "shape_material_mu": model.shape_material_mu.numpy().copy()}
+
+    def _load_task_state(self, state: dict) -> None:
+        model = self.sim.model
+        self.initial_box_p.assign(state["initial_box_p"])
+        self.object_params.assign(state["object_params"])
+        for name in ("body_mass", "body_inv_mass", "body_inertia", "body_inv_inertia", "shape_material_mu"):
+            getattr(model, name).assign(state[name])
+        self.sim.solver.notify_model_changed(newton.ModelFlags.BODY_INERTIAL_PROPERTIES |
+                                             newton.ModelFlags.SHAPE_PROPERTIES)
+
+
+@wp.kernel
+def _reset_box(
+    reset_mask: wp.array(dtype=bool),
+    seed: int,
+    counter: wp.array(dtype=int),
+    stage: wp.array(dtype=int),
+    mirrored: wp.array(dtype=bool),
+    x_range: wp.vec2,
+    y_range: wp.vec2,
+    yaw_range: wp.vec2,
+    half_height: float,
+    box_coord: int,
+    box_dof: int,
+    coords_per_world: int,
+    dofs_per_world: int,
+    joint_q: wp.array(dtype=float),
+    joint_qd: wp.array(dtype=float),
+    initial_box_p: wp.array(dtype=wp.vec3),
+):
+    w = wp.tid()
+    if not reset_mask[w]:
+        return
+    state = world_rng(seed, counter, w, 4)
+    x = curriculum_sample(state, x_range[0], x_range[1], stage[0])
+    y = curriculum_sample(state, y_range[0], y_range[1], stage[0])
+    yaw = curriculum_sample(state, yaw_range[0], yaw_range[1], stage[0])
+    if mirrored[w]:
+        # The mirror image of the sampled state: y -> -y and a yaw turns the other way.
+        y = -y
+        yaw = -yaw
+    p = wp.vec3(x, y, half_height + 0.0005)
+    q = yaw_rotation(yaw)
+    c = w * coords_per_world + box_coord
+    for i in range(3):
+        joint_q[c + i] = p[i]
+    joint_q[c + 3] = q[0]
+    joint_q[c + 4] = q[1]
+    joint_q[c + 5] = q[2]
+    joint_q[c + 6] = q[3]
+    d = w * dofs_per_world + box_dof
+    for i in range(6):
+        joint_qd[d + i] = 0.0
+    initial_box_p[w] = p

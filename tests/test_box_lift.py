@@ -1,0 +1,334 @@
+"""Box-lift kernels against independent NumPy references, their symmetry, and scripted cases."""
+
+import numpy as np
+import pytest
+import torch
+import warp as wp
+
+from symdex.tasks import make_env
+from symdex.tasks.base import EnvConfig
+from symdex.tasks.box_lift import PALM_SURFACE_POINT, RIGHT_APPROACH, BoxLiftConfig, BoxLiftEnv
+
+H = np.diag([1.0, -1.0, 1.0])
+
+
+def quat_to_matrix(q):
+    x, y, z, w = np.asarray(q, dtype=np.float64) / np.linalg.norm(q)
+    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+                     [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+                     [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
+
+
+def angle(a, b):
+    return np.arccos(np.clip((np.trace(a.T @ b) - 1) / 2, -1, 1))
+
+
+@pytest.fixture(scope="module")
+def env() -> BoxLiftEnv:
+    return BoxLiftEnv(BoxLiftConfig(env=EnvConfig(num_envs=4, seed=3)))
+
+
+def set_state(env, q, box_p, box_yaw, last_actions=None, mirrored=None):
+    """Write robot joints, box pose, subtask assignment and last actions for every world, then FK."""
+    sim = env.sim
+    joint_q = sim.state_0.joint_q.numpy()
+    joint_q[sim._robot_coords] = q
+    for w in range(env.num_envs):
+        c = w * sim.coords_per_world + env.box_coord
+        half = box_yaw[w] / 2
+        joint_q[c:c + 7] = [*box_p[w], 0.0, 0.0, np.sin(half), np.cos(half)]
+    sim.state_0.joint_q.assign(joint_q)
+    sim.state_0.joint_qd.zero_()
+    sim.control.joint_target_q.assign(joint_q)
+    sim.command.assign(q.astype(np.float32))
+    if last_actions is not None:
+        env.last_actions.assign(last_actions.astype(np.float32))
+    if mirrored is not None:
+        env.mirrored.assign(mirrored)
+        env.subtask_agent_wp.assign(np.where(np.asarray(mirrored)[:, None], [[1, 0]], [[0, 1]]).astype(np.int32))
+    sim._reset_q.assign(q.astype(np.float32))
+    sim._reset_qd.zero_()
+    sim._reset_mask.assign(np.append(np.ones(env.num_envs, bool), False))
+    sim.reset_device()
+    env.link_force.zero_()
+
+
+def random_state(env, seed):
+    rng = np.random.default_rng(seed)
+    lower, upper = env.sim.joint_limits()
+    lower, upper = np.maximum(lower, -np.pi), np.minimum(upper, np.pi)
+    q = rng.uniform(lower, upper, (env.num_envs, env.num_actions))
+    box_p = np.column_stack([rng.uniform(-0.1, 0.3, env.num_envs), rng.uniform(-0.2, 0.2, env.num_envs),
+                             rng.uniform(0.08, 0.4, env.num_envs)])
+    return q, box_p, rng.uniform(-1.0, 1.0, env.num_envs), rng.uniform(-1, 1, (env.num_envs, env.num_actions)), \
+        rng.random(env.num_envs) < 0.5
+
+
+def reference_observation(env, w, k):
+    sim, layout = env.sim, env.layout
+    body_q = sim.state_0.body_q.numpy().astype(np.float64)
+    base = w * sim.bodies_per_world
+    agent = int(env.subtask_agent[w, k])
+    palm = body_q[base + sim.robots[agent].palm_body]
+    box = body_q[base + env.layout.box_body]
+    box_r = quat_to_matrix(box[3:])
+    side_sign = -1.0 if agent == 0 else 1.0
+    approach = RIGHT_APPROACH if agent == 0 else H @ RIGHT_APPROACH @ H
+    dofs = np.arange(agent * 22, agent * 22 + 22)
+    q = sim.state_0.joint_q.numpy()[sim._robot_coords[w, dofs]]
+    qd = sim.state_0.joint_qd.numpy()[sim._robot_dofs[w, dofs]]
+    lower, upper = sim.joint_limits()
+    qn = 2 * (q - lower[dofs]) / (upper[dofs] - lower[dofs]) - 1
+    obs = np.concatenate([palm[:3], quat_to_matrix(palm[3:]).ravel(), qn, qd, box[:3], box_r.ravel(),
+                          box[:3] + box_r @ [0.0, side_sign * layout.half_length, 0.0], (box_r @ approach).ravel(),
+                          [layout.half_length], env.last_actions.numpy()[w, dofs]])
+    twist = sim.state_0.body_qd.numpy()[base + env.layout.box_body]
+    other = body_q[base + sim.robots[1 - agent].palm_body]
+    params = env.object_params.numpy()[w]
+    critic = np.concatenate([obs, twist[:3], twist[3:], other[:3], quat_to_matrix(other[3:]).ravel(), params,
+                             [env.episode_length.numpy()[w] / env.max_episode_length]])
+    return np.clip(obs, -50, 50), np.clip(critic, -50, 50)
+
+
+def palm_terms(env, w, agent):
+    sim, layout = env.sim, env.layout
+    body_q = sim.state_0.body_q.numpy().astype(np.float64)
+    base = w * sim.bodies_per_world
+    palm = body_q[base + sim.robots[agent].palm_body]
+    box = body_q[base + layout.box_body]
+    box_r, palm_r = quat_to_matrix(box[3:]), quat_to_matrix(palm[3:])
+    side = box[:3] + box_r @ [0.0, (-1.0 if agent == 0 else 1.0) * layout.half_length, 0.0]
+    approach = RIGHT_APPROACH if agent == 0 else H @ RIGHT_APPROACH @ H
+    return np.linalg.norm(palm[:3] + palm_r @ PALM_SURFACE_POINT - side), angle(palm_r, box_r @ approach)
+
+
+def reference_rewards(env, w, k):
+    sim, cfg = env.sim, env.task
+    agent = int(env.subtask_agent[w, k])
+    body_q = sim.state_0.body_q.numpy().astype(np.float64)
+    box = body_q[w * sim.bodies_per_world + env.layout.box_body]
+    distance, rot = palm_terms(env, w, agent)
+    aligned = all(d < cfg.align_distance and a < cfg.align_angle for d, a in (palm_terms(env, w, a) for a in (0, 1)))
+    goal = np.asarray(cfg.goal)
+    progress = max(np.linalg.norm(goal - env.initial_box_p.numpy()[w]) - np.linalg.norm(goal - box[:3]), 0) if aligned else 0
+    force = env.link_force.numpy().reshape(env.num_envs, 2, 5, 3)[w, agent]
+    touching = float((np.linalg.norm(force, axis=-1) > cfg.contact_threshold).any())
+    dofs = np.arange(agent * 22 + 6, agent * 22 + 22)
+    qi, vi = sim._robot_coords[w, dofs], sim._robot_dofs[w, dofs]
+    q, qd = sim.state_0.joint_q.numpy()[qi], sim.state_0.joint_qd.numpy()[vi]
+    target = sim.control.joint_target_q.numpy()[qi]
+    torque = sim.model.joint_target_ke.numpy()[vi] * (target - q) - sim.model.joint_target_kd.numpy()[vi] * qd
+    values = np.array([-distance, -rot, progress, 2.5 - angle(quat_to_matrix(box[3:]), np.eye(3)), touching,
+                       np.abs(torque * qd).sum(), float(env.success.numpy()[w])])
+    return env._task_weights(env.curriculum_stage) * values
+
+
+def test_observations_match_the_numpy_reference(env):
+    for seed in range(3):
+        set_state(env, *random_state(env, seed))
+        env._task_observations(env.obs, env.critic)
+        obs, critic = env.get_observations(), env.get_observations()
+        for k, name in enumerate(env.subtask_names):
+            for w in range(env.num_envs):
+                ref_obs, ref_critic = reference_observation(env, w, k)
+                np.testing.assert_allclose(obs[name]["policy"][w].numpy(), ref_obs, atol=2e-5)
+                np.testing.assert_allclose(critic[name]["critic"][w].numpy(), ref_critic, atol=2e-5)
+
+
+def test_rewards_match_the_numpy_reference(env):
+    rng = np.random.default_rng(11)
+    for seed in range(3):
+        q, box_p, yaw, actions, mirrored = random_state(env, 20 + seed)
+        set_state(env, q, box_p, yaw, actions, mirrored)
+        env.initial_box_p.assign(np.column_stack([rng.uniform(0, 0.2, 4), rng.uniform(-.1, .1, 4), np.full(4, .0755)]))
+        env.episode_length.zero_()
+        env.success_steps.zero_()
+        env.sim.step(torch.as_tensor(actions, dtype=torch.float32))  # physics, contacts and PD torques
+        env._task_evaluate()
+        terms = env._terms_t.numpy()
+        for w in range(env.num_envs):
+            for k in range(env.num_subtasks):
+                np.testing.assert_allclose(terms[w, k], reference_rewards(env, w, k), rtol=1e-4, atol=1e-4)
+                assert env._rewards_t[w, k].item() == pytest.approx(terms[w, k].sum(), rel=1e-5, abs=1e-4)
+
+
+def mirror_box(box_p, yaw):
+    return box_p * [1, -1, 1], -yaw
+
+
+def test_observations_are_equivariant_and_rewards_invariant(env):
+    """World 1 holds g.s of world 0 (and world 3 of world 2) with the agent-task pairs swapped."""
+    rep = env.symmetry.joints(1)
+    obs_rep = env.subtasks[0].obs_rep(1)
+    critic_rep = env.subtasks[0].critic_obs_rep(1)
+    q, box_p, yaw, actions, _ = random_state(env, 5)
+    lower, upper = env.sim.joint_limits()
+    q = np.clip(env.sim.default_q + np.random.default_rng(5).normal(0, 0.15, q.shape), lower, upper)
+    for a, b in ((0, 1), (2, 3)):
+        q[b], actions[b] = rep.apply(q[a]), rep.apply(actions[a])
+        box_p[b], yaw[b] = mirror_box(box_p[a], yaw[a])
+    box_p[:, 2] = 0.0755
+    set_state(env, q, box_p, yaw, actions, np.array([False, True, True, False]))
+    env.object_params.assign(np.tile([0.3, 0.9], (4, 1)).astype(np.float32))
+    env.initial_box_p.assign(box_p.astype(np.float32))
+    for step in range(6):
+        env._task_observations(env.obs, env.critic)
+        env._task_evaluate()
+        obs, rewards = env.get_observations(), env._rewards_t.numpy()
+        tol = 1e-5 if step == 0 else 2e-3  # after physics: float32 solver round-off, not bitwise symmetric
+        for name in env.subtask_names:
+            for a, b in ((0, 1), (2, 3)):
+                np.testing.assert_allclose(obs[name]["policy"][b].numpy(), obs_rep.apply(obs[name]["policy"][a].numpy()),
+                                           atol=tol)
+                np.testing.assert_allclose(obs[name]["critic"][b].numpy(),
+                                           critic_rep.apply(obs[name]["critic"][a].numpy()), atol=tol)
+        for a, b in ((0, 1), (2, 3)):
+            np.testing.assert_allclose(rewards[b], rewards[a], rtol=1e-3, atol=tol * 10)
+        env.sim.step(torch.as_tensor(env.last_actions.numpy()))
+
+
+def test_reset_distribution_is_symmetric():
+    env = BoxLiftEnv(BoxLiftConfig(env=EnvConfig(num_envs=64, seed=1, mirror_first_reset=False)))
+    assert not env._mirrored_t.any(), "the first reset is not mirrored when the flag says so"
+    ys, yaws, mirrored = [], [], []
+    box_q = lambda: env.sim.state_0.joint_q.numpy().reshape(64, -1)[:, env.box_coord:env.box_coord + 7]
+    for _ in range(6):
+        env.reset()
+        pose = box_q()
+        ys.append(pose[:, 1])
+        yaws.append(2 * np.arctan2(pose[:, 5], pose[:, 6]))
+        mirrored.append(env._mirrored_t.numpy().copy())
+        agent = env.subtask_agent.numpy()
+        np.testing.assert_array_equal(agent[:, 0], mirrored[-1].astype(int))
+        np.testing.assert_array_equal(agent[:, 1], 1 - mirrored[-1].astype(int))
+    ys, yaws, mirrored = np.concatenate(ys), np.concatenate(yaws), np.concatenate(mirrored)
+    assert 0.4 < mirrored.mean() < 0.6
+    assert ys.min() >= -0.1 - 1e-6 and ys.max() <= 0.1 + 1e-6
+    # A symmetric distribution: the empirical CDFs of y and -y (and of yaw and -yaw) agree.
+    grid = np.linspace(-0.1, 0.1, 21)
+    for v in (ys, yaws):
+        cdf = np.searchsorted(np.sort(v), grid * (7 if v is yaws else 1)) / len(v)
+        cdf_neg = np.searchsorted(np.sort(-v), grid * (7 if v is yaws else 1)) / len(v)
+        assert np.abs(cdf - cdf_neg).max() < 0.1
+
+
+def solve_palm_ik(env, target_p, target_r, iterations=200):
+    """Damped least squares on the right arm's six joints, with Newton's FK in the loop."""
+    sim = env.sim
+    palm = sim.robots[0].palm_body
+    q = np.clip(sim.default_q.copy(), *sim.joint_limits())
+
+    def residual(qv):
+        sim.reset(np.ones(env.num_envs, bool), np.tile(qv, (env.num_envs, 1)))
+        b = sim.body_poses()[0, palm].astype(np.float64)
+        r = quat_to_matrix(b[3:])
+        return np.concatenate([b[:3] + r @ PALM_SURFACE_POINT - target_p, 0.1 * (r - target_r).ravel()])
+
+    for _ in range(iterations):
+        e = residual(q)
+        if np.linalg.norm(e) < 1e-6:
+            break
+        jac = np.zeros((12, 6))
+        for j in range(6):
+            dq = np.zeros_like(q)
+            dq[j] = 1e-4
+            jac[:, j] = (residual(q + dq) - e) / 1e-4
+        q[:6] += np.clip(-np.linalg.lstsq(jac, e, rcond=None)[0], -0.2, 0.2)
+    return q
+
+
+def test_scripted_box_at_target_with_aligned_palms(env):
+    """Box held at the goal, both palms on its sides: hand-computed reward, success on the 20th step."""
+    cfg, layout = env.task, env.layout
+    goal = np.asarray(cfg.goal)
+    q = solve_palm_ik(env, goal + [0.0, -layout.half_length, 0.0], RIGHT_APPROACH)
+    q = np.concatenate([q[:22], env.symmetry.joints(1).apply(q)[22:]])  # the left arm mirrors the right
+    n = env.num_envs
+    set_state(env, np.tile(q, (n, 1)), np.tile(goal, (n, 1)), np.zeros(n), np.zeros((n, 44)), np.zeros(n, bool))
+    start = np.array([0.1, 0.0, 0.0755])
+    env.initial_box_p.assign(np.tile(start, (n, 1)).astype(np.float32))
+    env.episode_length.zero_()
+    env.success_steps.zero_()
+    for agent in (0, 1):
+        d, a = palm_terms(env, 0, agent)
+        assert d < 1e-4 and a < 1e-3
+    w = cfg.rewards
+    expected = w.progress * np.linalg.norm(goal - start) + w.box_rotation * 2.5  # alignment terms ~0
+    for step in range(1, cfg.hold_steps + 1):
+        env._task_evaluate()
+        succeeded = bool(env.success.numpy()[0])
+        assert succeeded == (step == cfg.hold_steps)
+        assert bool(env.terminated.numpy()[0]) == succeeded and not env.time_out.numpy()[0]
+        bonus = w.success if succeeded else 0.0
+        np.testing.assert_allclose(env._rewards_t.numpy()[0], expected + bonus, atol=1e-3)
+    assert env.success_steps.numpy()[0] == cfg.hold_steps
+
+
+def test_arm_link_on_the_table_is_penalised(env):
+    q = np.tile(np.clip(env.sim.default_q, *env.sim.joint_limits()), (env.num_envs, 1))
+    q[0, 1:3] = (-1.65, -1.6)  # world 0: the right arm folds back and its forearm (link 4) hits the table
+    set_state(env, q, np.tile([0.1, 0.0, 0.0755], (env.num_envs, 1)), np.zeros(env.num_envs),
+              np.zeros((env.num_envs, 44)), np.zeros(env.num_envs, bool))
+    env.sim.step(torch.zeros(env.num_envs, 44))
+    env._task_evaluate()
+    contact = env._terms_t[:, :, 4].numpy()
+    weight = env._task_weights(env.curriculum_stage)[4]
+    assert contact[0, 0] == pytest.approx(weight)  # side_a is held by the right arm in world 0
+    assert contact[0, 1] == 0.0 and np.all(contact[1:] == 0.0)
+
+
+def test_timeouts_are_flagged_apart_from_failures():
+    env = BoxLiftEnv(BoxLiftConfig(env=EnvConfig(num_envs=2, episode_length=5)))
+    for step in range(1, 6):
+        _, rewards, dones, extras = env.step(torch.zeros(2, 44))
+        assert torch.isfinite(rewards).all()
+        assert bool(dones.all()) == (step == 5) and bool(extras["time_outs"].all()) == (step == 5)
+    assert not extras["success"].any()
+    assert set(extras["final_observations"].keys()) == set(env.subtask_names)
+    assert (env.episode_length_buf == 0).all()
+
+
+def test_randomization_stage_zero_is_the_midpoint_and_stage_ten_spans_the_range():
+    cfg = BoxLiftConfig(env=EnvConfig(num_envs=32, seed=4))
+    env = BoxLiftEnv(cfg)
+    rnd = cfg.randomization
+    params = env.object_params.numpy()
+    np.testing.assert_allclose(params[:, 0], np.mean(rnd.mass), rtol=1e-6)
+    np.testing.assert_allclose(params[:, 1], np.mean(rnd.friction), rtol=1e-6)
+    mu = env.sim.model.shape_material_mu.numpy()[env.friction_shapes.numpy()]
+    np.testing.assert_allclose(mu, np.mean(rnd.friction), rtol=1e-6)
+    env.set_curriculum_stage(10)
+    samples = []
+    for _ in range(4):
+        env.reset()
+        samples.append(env.object_params.numpy().copy())
+    samples = np.concatenate(samples)
+    for col, (lo, hi) in enumerate((rnd.mass, rnd.friction)):
+        assert samples[:, col].min() >= lo - 1e-6 and samples[:, col].max() <= hi + 1e-6
+        assert samples[:, col].min() < lo + 0.1 * (hi - lo) and samples[:, col].max() > hi - 0.1 * (hi - lo)
+    np.testing.assert_allclose(env.sim.model.body_mass.numpy()[env.box_body.numpy()], samples[-32:, 0], rtol=1e-6)
+    weights0, weights10 = env._task_weights(0), env._task_weights(10)
+    assert weights0[4] == pytest.approx(-10.0) and weights10[4] == pytest.approx(-1000.0)
+    assert weights0[5] == pytest.approx(-1e-6) and weights10[5] == pytest.approx(-1e-3)
+
+
+def test_a_diverged_world_is_reset_and_reported(env):
+    env.reset()
+    q = env.sim.state_0.joint_q.numpy()
+    q[env.sim._robot_coords[1, 3]] = np.nan
+    env.sim.state_0.joint_q.assign(q)
+    obs, rewards, dones, extras = env.step(torch.zeros(env.num_envs, 44))
+    assert bool(dones[1]) and not bool(extras["time_outs"][1])
+    assert extras["log"]["sim/nonfinite_resets"].item() >= 1
+    assert torch.isfinite(rewards).all()
+    for name in env.subtask_names:
+        assert torch.isfinite(obs[name]["policy"]).all() and torch.isfinite(extras["final_observations"][name]["policy"]).all()
+
+
+def test_bad_input_is_rejected(env):
+    with pytest.raises(ValueError, match="actions must have shape"):
+        env.step(torch.zeros(env.num_envs, 22))
+    with pytest.raises(KeyError, match="unknown task 'box_lfit'"):
+        make_env("box_lfit")
+    with pytest.raises(ValueError, match="curriculum stage"):
+        env.set_curriculum_stage(11)

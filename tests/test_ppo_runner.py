@@ -1,0 +1,428 @@
+"""Multi-critic PPO runner on the toy symmetric environment (CPU)."""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import math
+import os
+
+import pytest
+import torch
+from tensordict import TensorDict
+from torch import nn
+
+from symdex.groups import C2, trivial
+from symdex.learning import runner as runner_module
+from symdex.learning.curriculum import CurriculumConfig, CurriculumManager
+from symdex.learning.equivariant import SymmetricNormalizer, equivariance_error
+from symdex.learning.ppo import (
+    ActorCritic,
+    NonFiniteError,
+    PPOConfig,
+    SubtaskPPO,
+    check_finite,
+    equivariant_actor_critic,
+    mlp_actor_critic,
+)
+from symdex.learning.runner import (
+    CheckpointError,
+    MultiTaskPPORunner,
+    RunnerConfig,
+    TensorBoardLogWriter,
+    scatter_subtask_actions,
+)
+from symdex.learning.storage import SubtaskRolloutStorage
+from symdex.learning.vec_env import SubtaskSpec
+from tests.toy_envs import ToyReachEnv
+
+SMALL = mlp_actor_critic((32, 32))
+SMALL_EQUIVARIANT = equivariant_actor_critic((32, 32), obs_normalization=True)
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _one_thread():
+    # The networks and batches here are tiny: intra-op threads only add overhead (10x on a busy
+    # 2-core machine), and one thread keeps CPU results reproducible run to run.
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+def small_config(**overrides) -> RunnerConfig:
+    base = dict(
+        num_steps_per_env=8,
+        ppo=PPOConfig(num_learning_epochs=2, num_mini_batches=4),
+        curriculum=CurriculumConfig(enabled=False),
+        eval_interval=0,
+    )
+    base.update(overrides)
+    return RunnerConfig(**base)
+
+
+# The paper's PPO settings (boxLift's entropy 0), on 64 worlds with a 16-step horizon.
+LEARNING = RunnerConfig(
+    num_steps_per_env=16, ppo=PPOConfig(entropy_coef=0.0), curriculum=CurriculumConfig(enabled=False), eval_interval=0
+)
+
+
+def test_learns_toy_problem_from_both_sides():
+    env = ToyReachEnv(num_envs=64, seed=0)
+    runner = MultiTaskPPORunner(env, mlp_actor_critic((64, 64)), LEARNING)
+    before = runner.evaluate(30)
+    assert before.success_rate < 0.3
+    for _ in range(4):  # at most 20 iterations
+        runner.learn(5)
+        result = runner.evaluate(30)
+        if result.success_original >= 0.9 and result.success_mirrored >= 0.9:
+            break
+    assert result.success_original >= 0.9 and result.success_mirrored >= 0.9, result
+    assert result.num_original > 0 and result.num_mirrored > 0
+    assert result.num_original + result.num_mirrored + result.num_unfinished == env.num_envs
+
+
+def test_equivariant_models_learn_and_stay_equivariant():
+    env = ToyReachEnv(num_envs=64, seed=0)
+    runner = MultiTaskPPORunner(env, equivariant_actor_critic((64, 64), obs_normalization=True), LEARNING)
+    runner.learn(10)
+    result = runner.evaluate(30)
+    assert result.success_original >= 0.9 and result.success_mirrored >= 0.9, result
+    obs = env.get_observations()
+    for spec in env.subtasks:
+        alg = runner.algorithms[spec.name]
+        # Rollouts run under inference mode, where the equivariant layers reuse cached projected
+        # weights; they must have followed the optimiser's updates.
+        with torch.inference_mode():
+            acted = alg.act_inference(obs[spec.name])
+        assert torch.allclose(acted, alg.actor(obs[spec.name]["policy"]), atol=1e-6)
+        assert isinstance(alg.actor.normalizer, SymmetricNormalizer)
+        assert int(alg.actor.normalizer.count) == 10 * 16 * 64 * C2.order  # updated after every iteration
+        x = torch.randn(128, spec.obs_dim)
+        assert equivariance_error(alg.actor, spec.obs_rep, spec.action_rep, x) < 1e-5
+        xc = torch.randn(128, spec.critic_obs_dim)
+        assert equivariance_error(alg.critic, spec.critic_obs_rep, trivial(C2, 1), xc) < 1e-5
+
+
+class _ZeroMeanActor(nn.Module):
+    def __init__(self) -> None:
+        super().__init__()
+        self.log_std = nn.Parameter(torch.zeros(1))
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        return torch.zeros_like(obs)
+
+    def distribution(self, obs: torch.Tensor) -> torch.distributions.Normal:
+        return torch.distributions.Normal(self(obs), self.log_std.exp().expand_as(obs))
+
+
+class _FirstFeatureCritic(nn.Module):
+    """V(x) = x[0]: values are set through the observations."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.scale = nn.Parameter(torch.ones(()))
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        return self.scale * obs[:, :1]
+
+
+def _obs(x: float) -> TensorDict:
+    return TensorDict({"policy": torch.tensor([[x]]), "critic": torch.tensor([[x]])}, [1])
+
+
+@pytest.mark.parametrize(
+    "mode, bootstrapped_r1",
+    [
+        ("final observation", 0.5 + 0.99 * 11.0),  # timeout: V(final obs) = 11
+        ("fallback", 0.5 + 0.99 * 3.0),  # timeout without final obs: V(s_1) = 3, as rsl_rl
+        ("terminal", 0.5),  # a real terminal state is not bootstrapped
+    ],
+)
+def test_timeout_bootstrap_three_steps(mode: str, bootstrapped_r1: float):
+    # Values V(s_0..s_2) = 2, 3, 5 and V(s_3) = 7; rewards 1, 0.5, -1; the episode ends after step 1
+    # and s_2 is the first state of the next episode.
+    rep = trivial(C2, 1)
+    spec = SubtaskSpec("s", 1, 1, 1, rep, rep, rep)
+    storage = SubtaskRolloutStorage(1, 3, _obs(0.0), 1, "cpu")
+    models = ActorCritic(_ZeroMeanActor(), _FirstFeatureCritic())
+    ppo = SubtaskPPO(spec, models, PPOConfig(normalize_value=False), storage, "cpu")
+    timeout = mode != "terminal"
+    final = _obs(11.0) if mode == "final observation" else None
+    for x, reward, done, time_out in ((2.0, 1.0, False, False), (3.0, 0.5, True, timeout), (5.0, -1.0, False, False)):
+        ppo.act(_obs(x))
+        ppo.process_env_step(torch.tensor([reward]), torch.tensor([done]), torch.tensor([time_out]), final)
+    ppo.compute_returns(_obs(7.0))
+
+    gamma, lam = 0.99, 0.95
+    a2 = -1.0 + gamma * 7.0 - 5.0
+    a1 = bootstrapped_r1 - 3.0  # done: nothing flows back from s_2
+    a0 = (1.0 + gamma * 3.0 - 2.0) + gamma * lam * a1
+    assert storage.rewards[:, 0, 0].tolist() == pytest.approx([1.0, bootstrapped_r1, -1.0])
+    assert storage.advantages[:, 0, 0].tolist() == pytest.approx([a0, a1, a2])
+    assert storage.returns[:, 0, 0].tolist() == pytest.approx([a0 + 2.0, a1 + 3.0, a2 + 5.0])
+
+
+def test_scatter_places_each_subtask_on_its_arm():
+    fetch = torch.tensor([[1.0, 2.0], [3.0, 4.0], [5.0, 6.0]])
+    home = -fetch
+    subtask_agent = torch.tensor([[0, 1], [1, 0], [1, 0]])
+    joint = scatter_subtask_actions([fetch, home], subtask_agent, num_agents=2)
+    expected = torch.tensor([[1.0, 2.0, -1.0, -2.0], [-3.0, -4.0, 3.0, 4.0], [-5.0, -6.0, 5.0, 6.0]])
+    assert torch.equal(joint, expected)
+    with pytest.raises(ValueError, match="world 1"):
+        scatter_subtask_actions([fetch, home], torch.tensor([[0, 1], [1, 1], [1, 0]]), num_agents=2)
+
+
+class _RecordingEnv(ToyReachEnv):
+    def __init__(self, **kwargs) -> None:
+        self.calls: list[tuple[torch.Tensor, torch.Tensor]] = []
+        super().__init__(**kwargs)
+
+    def step(self, actions: torch.Tensor):
+        self.calls.append((self.subtask_agent.clone(), actions.clone()))
+        return super().step(actions)
+
+
+def test_rollout_actions_follow_subtask_agent():
+    env = _RecordingEnv(num_envs=16, max_episode_length=3, seed=1)
+    runner = MultiTaskPPORunner(env, SMALL, small_config())
+    runner._rollout()  # keeps the storage filled (update() would clear it)
+    assert len(env.calls) == 8
+    both = set()
+    for step, (subtask_agent, joint) in enumerate(env.calls):
+        per_arm = joint.view(16, 2, 2)
+        for k, name in enumerate(runner.algorithms):
+            stored = runner.algorithms[name].storage.actions[step]
+            assert torch.equal(per_arm[torch.arange(16), subtask_agent[:, k]], stored)
+        both.update(subtask_agent[:, 0].tolist())
+    assert both == {0, 1}  # both arms fetched at some point (mirrored and original worlds)
+
+
+class _StageRecorder:
+    def __init__(self) -> None:
+        self.stages: list[int] = []
+
+    def set_curriculum_stage(self, stage: int) -> None:
+        self.stages.append(stage)
+
+
+def test_curriculum_advances_exactly_when_it_should():
+    env = _StageRecorder()
+    cur = CurriculumManager(CurriculumConfig(update_freq=3, threshold=0.7, window=10, max_stage=2))
+    cur.record(torch.tensor([False] * 3 + [True] * 7))  # rate 0.7: not above the threshold
+    assert [cur.on_iteration_end(i, env) for i in (1, 2, 3)] == [False, False, False]
+    cur.record(torch.tensor([True]))  # the window keeps the last 10 (one False drops out): rate 0.8
+    assert not cur.on_iteration_end(4, env)  # not a multiple of update_freq
+    assert cur.on_iteration_end(6, env) and cur.stage == 1 and env.stages == [1]
+    cur.record(torch.ones(9, dtype=torch.bool))  # window emptied on advancing: 9 < 10 episodes
+    assert not cur.on_iteration_end(9, env)
+    cur.record(torch.ones(1, dtype=torch.bool))
+    saved = cur.state_dict()
+    assert cur.on_iteration_end(12, env) and env.stages == [1, 2]
+    cur.record(torch.ones(10, dtype=torch.bool))
+    assert not cur.on_iteration_end(15, env) and cur.stage == 2  # max stage
+    restored = CurriculumManager(cur.cfg)
+    restored.load_state_dict(saved)
+    assert restored.stage == 1 and restored.success_rate == 1.0
+    assert restored.on_iteration_end(12, env) and restored.stage == 2
+
+
+def _resume_config() -> RunnerConfig:
+    # Adaptive lr, an evaluation after the resume point and curriculum advances all have to survive;
+    # threshold -1 advances whenever the window is full, so the stage moves at iterations 2 and 4.
+    return small_config(
+        ppo=PPOConfig(num_learning_epochs=2, num_mini_batches=4, schedule="adaptive"),
+        curriculum=CurriculumConfig(update_freq=2, threshold=-1.0, window=5),
+        eval_interval=3,
+        eval_steps=10,
+        seed=7,
+    )
+
+
+def _snapshot(runner: MultiTaskPPORunner) -> dict[str, torch.Tensor]:
+    out = {}
+    for name, alg in runner.algorithms.items():
+        for part, module in (("actor", alg.actor), ("critic", alg.critic)):
+            out.update({f"{name}.{part}.{k}": v for k, v in module.state_dict().items()})
+        out[f"{name}.value_norm"] = alg.value_normalizer._mean.clone()
+        out[f"{name}.actor_lr"] = torch.tensor(alg.actor_optimizer.param_groups[0]["lr"])
+        exp_avg = [s["exp_avg"] for s in alg.actor_optimizer.state.values()]
+        out[f"{name}.adam"] = torch.cat([e.flatten() for e in exp_avg])
+    out.update({f"env.{k}": v for k, v in runner.env.state_dict().items() if isinstance(v, torch.Tensor)})
+    out["stage"] = torch.tensor(runner.curriculum.stage)
+    out["rng"] = torch.rand(3)
+    return out
+
+
+@pytest.mark.parametrize("factory", [SMALL, SMALL_EQUIVARIANT], ids=["mlp", "equivariant"])
+def test_checkpoint_resume_equals_uninterrupted(tmp_path, factory):
+    straight = MultiTaskPPORunner(ToyReachEnv(num_envs=16, max_episode_length=6, seed=3), factory, _resume_config())
+    straight.learn(4)
+    expected = _snapshot(straight)
+
+    first = MultiTaskPPORunner(ToyReachEnv(num_envs=16, max_episode_length=6, seed=3), factory, _resume_config())
+    first.learn(2)
+    path = str(tmp_path / "ckpt.pt")
+    first.save(path)
+    assert os.listdir(tmp_path) == ["ckpt.pt"]  # the temporary file was renamed, none left behind
+    resumed = MultiTaskPPORunner(ToyReachEnv(num_envs=16, max_episode_length=6, seed=99), factory, _resume_config())
+    resumed.load(path)
+    assert resumed.iteration == 2
+    resumed.learn(2)
+    got = _snapshot(resumed)
+
+    assert expected["stage"] == 2  # the curriculum moved, so its restored state mattered
+    assert got.keys() == expected.keys()
+    for key in expected:
+        assert torch.equal(got[key], expected[key]), key
+
+
+def test_bad_checkpoints_raise_clear_errors(tmp_path):
+    runner = MultiTaskPPORunner(ToyReachEnv(num_envs=8, seed=0), SMALL, small_config())
+    runner.learn(1)
+    path = tmp_path / "ckpt.pt"
+    runner.save(str(path))
+    good = path.read_bytes()
+
+    flipped = bytearray(good)
+    flipped[len(good) // 2] ^= 0xFF
+    (tmp_path / "flipped.pt").write_bytes(bytes(flipped))
+    (tmp_path / "truncated.pt").write_bytes(good[: len(good) - 100])
+    (tmp_path / "garbage.pt").write_bytes(b"definitely not a checkpoint")
+    fresh = MultiTaskPPORunner(ToyReachEnv(num_envs=8, seed=0), SMALL, small_config())
+    for name, message in (
+        ("flipped.pt", "corrupt"),
+        ("truncated.pt", "corrupt"),
+        ("garbage.pt", "not a SYMDEX checkpoint"),
+        ("missing.pt", "cannot read"),
+    ):
+        with pytest.raises(CheckpointError, match=message):
+            fresh.load(str(tmp_path / name))
+
+    # Well-formed files (valid checksum) whose content is not a usable checkpoint.
+    for name, payload, message in (
+        ("future.pt", {"format_version": 2}, "format version 2"),
+        ("partial.pt", {"format_version": 1}, "incomplete or inconsistent"),
+    ):
+        buffer = io.BytesIO()
+        torch.save(payload, buffer)
+        data = buffer.getvalue()
+        header = runner_module._MAGIC + hashlib.sha256(data).hexdigest().encode() + b"\n"
+        (tmp_path / name).write_bytes(header + data)
+        with pytest.raises(CheckpointError, match=message):
+            fresh.load(str(tmp_path / name))
+
+    other_config = MultiTaskPPORunner(ToyReachEnv(num_envs=8), SMALL, small_config(num_steps_per_env=4))
+    with pytest.raises(CheckpointError, match="num_steps_per_env"):
+        other_config.load(str(path))
+    other_envs = MultiTaskPPORunner(ToyReachEnv(num_envs=4), SMALL, small_config())
+    with pytest.raises(CheckpointError, match="num_envs"):
+        other_envs.load(str(path))
+    other_model = MultiTaskPPORunner(ToyReachEnv(num_envs=8), mlp_actor_critic((16,)), small_config())
+    with pytest.raises(CheckpointError, match="subtask 'fetch' does not load"):
+        other_model.load(str(path))
+
+
+class _NaNEnv(ToyReachEnv):
+    """Puts a NaN into one subtask's reward or critic observation at the third step."""
+
+    def __init__(self, target: str, **kwargs) -> None:
+        self.target = target
+        self.steps = 0
+        super().__init__(**kwargs)
+
+    def step(self, actions: torch.Tensor):
+        obs, rewards, dones, extras = super().step(actions)
+        self.steps += 1
+        if self.steps == 3:
+            if self.target == "reward":
+                rewards[[5, 9], 1] = math.nan
+            else:
+                obs["fetch"]["critic"][[12, 7], 0] = math.inf
+        return obs, rewards, dones, extras
+
+
+@pytest.mark.parametrize(
+    "target, message",
+    [
+        ("reward", "reward for subtask 'home', first in world 5"),
+        ("obs", "critic obs for subtask 'fetch', first in world 7"),
+    ],
+)
+def test_non_finite_input_names_subtask_term_and_world(target: str, message: str):
+    runner = MultiTaskPPORunner(_NaNEnv(target, num_envs=16), SMALL, small_config())
+    with pytest.raises(NonFiniteError, match=message):
+        runner.learn(1)
+
+
+def test_non_finite_loss_names_world_of_the_sample():
+    # Mini-batch samples come shuffled; the error names the lowest world among the bad samples.
+    worlds = torch.tensor([4, 11, 2, 9])
+    terms = {"surrogate loss": torch.zeros(4), "value loss": torch.tensor([0.0, math.nan, 1.0, math.inf])}
+    with pytest.raises(NonFiniteError, match="value loss for subtask 'fetch', first in world 9"):
+        check_finite("fetch", terms, worlds)
+
+
+class _FirstEpisodeEnv(ToyReachEnv):
+    """Episodes last at most 4 steps; a world's first episode succeeds iff mirrored, every later one succeeds."""
+
+    def __init__(self, **kwargs) -> None:
+        super().__init__(max_episode_length=4, **kwargs)
+        self.episodes = torch.zeros(self.num_envs, dtype=torch.long)
+
+    def reset(self):
+        self.episodes = torch.zeros(self.num_envs, dtype=torch.long)
+        return super().reset()
+
+    def step(self, actions: torch.Tensor):
+        obs, rewards, dones, extras = super().step(actions)
+        extras["success"] = dones & torch.where(self.episodes == 0, extras["mirrored"], True)
+        self.episodes += dones.long()
+        return obs, rewards, dones, extras
+
+
+def test_evaluate_splits_first_episodes_by_mirroring():
+    env = _FirstEpisodeEnv(num_envs=32, seed=5)
+    runner = MultiTaskPPORunner(env, SMALL, small_config())
+    result = runner.evaluate(10)
+    assert result.success_original == 0.0 and result.success_mirrored == 1.0
+    assert result.num_original + result.num_mirrored == 32 and result.num_unfinished == 0
+    assert result.success_rate == result.num_mirrored / 32
+    short = runner.evaluate(3)  # too short for most first episodes: those count as unfinished
+    assert short.num_unfinished > 0
+    assert short.num_original + short.num_mirrored + short.num_unfinished == 32
+
+
+def test_logging_writes_tensorboard_and_calls_back(tmp_path):
+    seen: list[tuple[int, dict[str, float]]] = []
+    writer = TensorBoardLogWriter(str(tmp_path))
+    runner = MultiTaskPPORunner(
+        ToyReachEnv(num_envs=16, max_episode_length=5),
+        SMALL,
+        small_config(eval_interval=1, eval_steps=6, save_interval=2),
+        log_writers=[writer],
+        callbacks=[lambda it, m: seen.append((it, dict(m)))],
+    )
+    runner.learn(3, checkpoint_dir=str(tmp_path / "ckpt"))
+    writer.stop()
+    assert [it for it, _ in seen] == [1, 2, 3]
+    assert sorted(os.listdir(tmp_path / "ckpt")) == ["model_2.pt", "model_3.pt"]  # every 2nd and the last
+    metrics = seen[-1][1]
+    for key in (
+        "reward/fetch",
+        "reward/home",
+        "episode/success",
+        "episode/success_original",
+        "episode/success_mirrored",
+        "eval/success_original",
+        "eval/success_mirrored",
+        "curriculum/stage",
+        "perf/steps_per_s",
+        "loss/fetch/surrogate",
+        "loss/home/value",
+        "lr/home/actor",
+        "env/fetch_distance",
+    ):
+        assert key in metrics, key
+    assert any(f.startswith("events.out.tfevents") for f in os.listdir(tmp_path))
