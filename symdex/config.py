@@ -6,6 +6,7 @@ typo in a config must never silently fall back to a default.
 
 from __future__ import annotations
 
+import collections.abc
 import dataclasses
 import tomllib
 import types
@@ -23,6 +24,8 @@ class ConfigError(ValueError):
 
 
 def _convert(value: Any, annotation: Any, where: str) -> Any:
+    if annotation is Any:  # checked later against the dataclass it is meant for
+        return value
     origin = typing.get_origin(annotation)
     if dataclasses.is_dataclass(annotation):
         if not isinstance(value, dict):
@@ -41,6 +44,11 @@ def _convert(value: Any, annotation: Any, where: str) -> Any:
             except ConfigError as error:
                 errors.append(str(error))
         raise ConfigError("; ".join(errors))
+    if origin is typing.Literal:
+        choices = typing.get_args(annotation)
+        if value not in choices:
+            raise ConfigError(f"{where}: expected one of {list(choices)}, got {value!r}")
+        return value
     if origin is tuple:
         args = typing.get_args(annotation)
         if not isinstance(value, (list, tuple)):
@@ -50,7 +58,7 @@ def _convert(value: Any, annotation: Any, where: str) -> Any:
         if len(args) != len(value):
             raise ConfigError(f"{where}: expected {len(args)} values, got {len(value)}")
         return tuple(_convert(v, a, f"{where}[{i}]") for i, (v, a) in enumerate(zip(args, value)))
-    if origin is dict:
+    if origin in (dict, collections.abc.Mapping):
         key_type, value_type = typing.get_args(annotation)
         if not isinstance(value, dict):
             raise ConfigError(f"{where}: expected a table, got {type(value).__name__}")

@@ -1,48 +1,207 @@
-"""Main entry point: ``python -m symdex.train``.
+"""Train SYMDEX subtask policies: ``python -m symdex.train [--config NAME] [overrides]``.
 
-Until the box-lift task and the multi-critic runner are wired in, this builds the bimanual scene,
-checks its mirror symmetry and steps it with zero actions, reporting the step rate. It says so.
+A run reads a TOML config from configs/ (the default, ``cpu_default``, trains the approach phase of
+box-lift on 16 CPU worlds in a few minutes), builds the task env and one equivariant
+actor-critic per subtask, and runs the multi-critic PPO runner with TensorBoard logs, atomic
+checkpoints (``--resume`` continues exactly), periodic evaluation on original and mirrored starts,
+and ONNX export of every subtask policy at the end.
 """
 
 from __future__ import annotations
 
 import argparse
+import copy
+import dataclasses
+import json
+import os
+import sys
 import time
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
 
-import numpy as np
+from .config import CONFIG_ROOT, ConfigError, from_dict
+
+ALGORITHMS = ("symdex", "symdex-mlp")
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    hidden_dims: tuple[int, ...] = (256, 256, 256)
+    activation: str = "elu"
+    # Symmetrised statistics keep the networks exactly equivariant (the release runs without).
+    obs_normalization: bool = True
+    init_std: float = 1.0  # the Gaussian policy's initial standard deviation (in action units, |a| <= 1)
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    name: str = "box_lift"
+    description: str = ""
+    task: str = "box_lift"
+    algo: Literal["symdex", "symdex-mlp"] = "symdex"
+    max_iterations: int = 1500
+    log_dir: str = "runs"
+    torch_threads: int = 0  # 0: leave torch's default
+    model: ModelConfig = field(default_factory=ModelConfig)
+    runner: dict[str, Any] = field(default_factory=dict)  # RunnerConfig fields
+    task_config: dict[str, Any] = field(default_factory=dict)  # the task's config dataclass fields
+
+
+def load_train_config(name_or_path: str) -> TrainConfig:
+    path = Path(name_or_path)
+    if not path.suffix:
+        path = CONFIG_ROOT / f"{name_or_path}.toml"
+    if not path.is_file():
+        available = sorted(p.stem for p in CONFIG_ROOT.glob("*.toml"))
+        raise ConfigError(f"config {name_or_path!r} not found at {path}; available: {available}")
+    try:
+        data = tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as error:
+        raise ConfigError(f"{path}: not valid TOML: {error}") from error
+    for table in ("runner", "task_config"):
+        if table in data and not isinstance(data[table], dict):
+            raise ConfigError(f"{path}: [{table}] must be a table")
+    return from_dict(TrainConfig, data, str(path))
+
+
+def build(cfg: TrainConfig, num_envs: int | None, device: str | None, seed: int | None):
+    """The env and runner a config describes, with the command line's overrides applied."""
+    from .learning.ppo import equivariant_actor_critic, mlp_actor_critic
+    from .learning.runner import MultiTaskPPORunner, RunnerConfig
+    from .tasks import task_classes
+
+    env_class, task_config_class = task_classes(cfg.task)
+    task_data = json.loads(json.dumps(cfg.task_config))
+    env_data = task_data.setdefault("env", {})
+    for key, value in (("num_envs", num_envs), ("device", device), ("seed", seed)):
+        if value is not None:
+            env_data[key] = value
+    task_config = from_dict(task_config_class, task_data, f"{cfg.name}.task_config")
+    runner_data = dict(cfg.runner)
+    if seed is not None:
+        runner_data["seed"] = seed
+    runner_config = from_dict(RunnerConfig, runner_data, f"{cfg.name}.runner")
+    env = env_class(task_config)
+    m = cfg.model
+    factory = (equivariant_actor_critic(m.hidden_dims, m.activation, m.obs_normalization, m.init_std)
+               if cfg.algo == "symdex" else mlp_actor_critic(m.hidden_dims, m.activation, m.init_std))
+    return env, MultiTaskPPORunner(env, factory, runner_config)
+
+
+def export_policies(runner, out_dir: Path) -> list[Path]:
+    """Each subtask's deterministic policy as ONNX (and TorchScript), from its plain network."""
+    import torch
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    written = []
+    for spec in runner.env.subtasks:
+        actor = runner.algorithms[spec.name].actor
+        plain = actor.to_plain() if hasattr(actor, "to_plain") else copy.deepcopy(actor.mlp)
+        plain = plain.cpu().eval()
+        example = torch.zeros(2, spec.obs_dim)
+        onnx_path = out_dir / f"{spec.name}.onnx"
+        torch.onnx.export(plain, (example,), str(onnx_path), input_names=["obs"], output_names=["action"],
+                          dynamic_shapes=({0: torch.export.Dim("batch")},), verbose=False)
+        torch.jit.trace(plain, example).save(str(out_dir / f"{spec.name}.pt"))
+        written.append(onnx_path)
+    return written
+
+
+class ProgressPrinter:
+    """A progress bar with throughput, reward and success, fed by the runner's callbacks."""
+
+    def __init__(self, total: int, start: int) -> None:
+        from tqdm import tqdm
+
+        self.bar = tqdm(total=total, initial=start, unit="it", dynamic_ncols=True, file=sys.stdout,
+                        disable=None if sys.stdout.isatty() else True)
+        self.interactive = not self.bar.disable
+        self.history: list[tuple[int, float]] = []
+
+    def __call__(self, iteration: int, metrics: dict[str, float]) -> None:
+        reward = sum(v for k, v in metrics.items() if k.startswith("reward/") and k.count("/") == 1)
+        self.history.append((iteration, reward))
+        text = (f"reward {reward:8.3f}  success {metrics.get('episode/success', float('nan')):.2f}  "
+                f"stage {int(metrics.get('curriculum/stage', 0))}  {metrics.get('perf/steps_per_s', 0):,.0f} steps/s")
+        if "eval/success" in metrics:
+            text += (f"  eval orig {metrics['eval/success_original']:.2f} "
+                     f"mirr {metrics['eval/success_mirrored']:.2f}")
+        if self.interactive:
+            self.bar.set_postfix_str(text)
+            self.bar.update(1)
+        else:
+            print(f"iter {iteration:5d}  {text}", flush=True)
+
+    def close(self) -> None:
+        self.bar.close()
 
 
 def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(prog="python -m symdex.train", description=__doc__)
-    parser.add_argument("--scene", default="tabletop")
-    parser.add_argument("--num-envs", type=int, default=16)
-    parser.add_argument("--device", default="cpu")
-    parser.add_argument("--steps", type=int, default=100, help="policy steps to run")
+    parser = argparse.ArgumentParser(prog="python -m symdex.train", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--config", default="cpu_default", help="a name under configs/ or a .toml path")
+    parser.add_argument("--task", help="override the config's task")
+    parser.add_argument("--algo", choices=ALGORITHMS)
+    parser.add_argument("--num-envs", type=int)
+    parser.add_argument("--device", help="cpu or cuda[:N]")
+    parser.add_argument("--seed", type=int)
+    parser.add_argument("--max-iterations", type=int, help="total iterations of the run (resumed runs included)")
+    parser.add_argument("--resume", help="checkpoint to continue from")
+    parser.add_argument("--log-dir", help="run directory (default: <config log_dir>/<name>)")
     args = parser.parse_args(argv)
 
+    try:
+        cfg = load_train_config(args.config)
+    except ConfigError as error:
+        parser.exit(2, f"error: {error}\n")
+    overrides = {k: v for k, v in (("task", args.task), ("algo", args.algo), ("max_iterations", args.max_iterations))
+                 if v is not None}
+    cfg = dataclasses.replace(cfg, **overrides)
+
+    import torch
     import warp as wp
 
     wp.config.quiet = True
     wp.config.log_level = wp.LOG_WARNING
-    from .groups import C2, mirror_xz
-    from .sim.simulation import SimConfig, Simulation, describe
-    from .sim.symmetry import derive_symmetry
+    if cfg.torch_threads:
+        torch.set_num_threads(cfg.torch_threads)
+    from .learning.runner import CheckpointError, TensorBoardLogWriter
 
-    print("symdex: no task is wired in yet; building the scene and stepping it with zero actions.")
-    sim = Simulation(SimConfig(scene=args.scene, num_worlds=args.num_envs, device=args.device))
-    print(describe(sim))
-    symmetry = derive_symmetry(sim, C2, mirror_xz())
-    print(f"mirror symmetry derived from the model: joint signs {symmetry.joints(1).sign[:22]}")
-    zeros = np.zeros((sim.num_worlds, sim.robot_dofs), dtype=np.float32)
-    sim.step(zeros)
+    run_dir = Path(args.log_dir or os.path.join(cfg.log_dir, cfg.name))
+    print(f"symdex: {cfg.name} ({cfg.task}, {cfg.algo}){': ' + cfg.description if cfg.description else ''}")
     start = time.perf_counter()
-    for _ in range(args.steps):
-        sim.step(zeros)
-    wp.synchronize_device(sim.device)
-    elapsed = time.perf_counter() - start
-    drift = np.abs(sim.robot_q() - np.clip(sim.default_q, *sim.joint_limits())).max()
-    print(f"{args.steps} policy steps in {elapsed:.2f} s: {args.steps * sim.num_worlds / elapsed:.0f} env-steps/s; "
-          f"max joint drift from the default pose {drift:.2e} rad")
+    try:
+        env, runner = build(cfg, args.num_envs, args.device, args.seed)
+    except (ConfigError, KeyError) as error:
+        parser.exit(2, f"error: {error}\n")
+    print(f"built {env.num_envs} worlds on {env.sim.device} in {time.perf_counter() - start:.1f} s; "
+          f"subtasks {[s.name for s in env.subtasks]}, obs {env.obs_dim}, critic {env.critic_dim}; logs in {run_dir}")
+    if args.resume:
+        try:
+            runner.load(args.resume)
+        except CheckpointError as error:
+            parser.exit(2, f"error: cannot resume: {error}\n")
+        print(f"resumed from {args.resume} at iteration {runner.iteration}")
+    writer = TensorBoardLogWriter(str(run_dir / "tensorboard"))
+    runner.log_writers.append(writer)
+    progress = ProgressPrinter(cfg.max_iterations, runner.iteration)
+    runner.callbacks.append(progress)
+    remaining = max(cfg.max_iterations - runner.iteration, 0)
+    try:
+        runner.learn(remaining, checkpoint_dir=str(run_dir / "checkpoints"))
+    finally:
+        progress.close()
+        writer.stop()
+    result = runner.evaluate(runner.cfg.eval_steps)
+    print(f"evaluation: success {result.success_rate:.2f} (original {result.success_original:.2f} on "
+          f"{result.num_original}, mirrored {result.success_mirrored:.2f} on {result.num_mirrored})")
+    if len(progress.history) >= 2:
+        first, last = progress.history[0], progress.history[-1]
+        print(f"mean reward per step: iteration {first[0]} {first[1]:.3f} -> iteration {last[0]} {last[1]:.3f}")
+    for path in export_policies(runner, run_dir / "export"):
+        print(f"exported {path}")
 
 
 if __name__ == "__main__":

@@ -4,7 +4,9 @@ The server sends frames of [8-byte length, 8-byte compressed length, zstd msgpac
 {"messages", "binaryBufferLengths"}, 8-byte-aligned raw buffers]; arrays inside the messages are
 placeholders ``{"__binary_index", "dtype"}`` into those buffers (flattened: the receiver knows the
 shapes). The client sends plain msgpack messages, e.g. a button press is a ``GuiUpdateMessage``
-setting its ``value``. This client keeps the latest state of every GUI element and scene node.
+setting its ``value``; the server counts a client as connected (and runs its GUI callbacks) only
+after the client has reported its camera, as a browser does at once. This client keeps the latest
+state of every GUI element and scene node.
 """
 
 from __future__ import annotations
@@ -55,18 +57,21 @@ class ViserClient:
         self.gui: dict[str, dict[str, Any]] = {}
         self.scene: dict[str, dict[str, Any]] = {}
         self.message_types: set[str] = set()
-        self._changed = threading.Condition()
+        self.lock = threading.Condition()  # held while messages are applied; notified after
         self._thread = threading.Thread(target=self._receive, daemon=True)
         self._thread.start()
+        self.send({"type": "ViewerCameraMessage", "wxyz": (1.0, 0.0, 0.0, 0.0), "position": (-3.0, 0.0, 2.0),
+                   "fov": 0.8, "near": 0.01, "far": 100.0, "image_height": 720, "image_width": 1280,
+                   "look_at": (0.0, 0.0, 0.0), "up_direction": (0.0, 0.0, 1.0)})
 
     def _receive(self) -> None:
         try:
             for raw in self._ws:
                 messages = decode_frame(raw)
-                with self._changed:
+                with self.lock:
                     for message in messages:
                         self._apply(message)
-                    self._changed.notify_all()
+                    self.lock.notify_all()
         except websockets.exceptions.ConnectionClosed:
             pass
 
@@ -92,9 +97,11 @@ class ViserClient:
             self.scene[message["name"]] = message
 
     def wait_for(self, predicate: Callable[[], T | None], timeout: float = 30.0, what: str = "") -> T:
-        """Wait until ``predicate()`` (called under the state lock) returns something truthy; return it."""
+        """Wait until ``predicate()`` (called under the state lock) returns something truthy; return it.
+
+        Re-checked on every message and every 50 ms, for predicates that also read server-side state."""
         deadline = time.monotonic() + timeout
-        with self._changed:
+        with self.lock:
             while True:
                 result = predicate()
                 if result:
@@ -102,7 +109,7 @@ class ViserClient:
                 left = deadline - time.monotonic()
                 if left <= 0:
                     raise TimeoutError(f"timed out after {timeout} s waiting for {what or predicate}")
-                self._changed.wait(left)
+                self.lock.wait(min(left, 0.05))
 
     def element(self, kind: str, label: str) -> dict[str, Any] | None:
         """The GUI element of message type ``kind`` (e.g. "GuiButtonMessage") with this label."""
@@ -121,3 +128,65 @@ class ViserClient:
     def close(self) -> None:
         self._ws.close()
         self._thread.join(timeout=5)
+
+
+CHROMIUM_FLAGS = ("--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+                  "--disable-background-networking", "--disable-component-update", "--disable-sync")
+
+
+def screenshot(url: str, path: str, user_data_dir: str, chromium: str = "/usr/bin/chromium",
+               ready_js: str = "document.body.innerText.includes('mirror error')", settle_s: float = 5.0,
+               timeout: float = 90.0, size: tuple[int, int] = (1600, 1000)) -> None:
+    """Open ``url`` in headless Chromium, wait until ``ready_js`` is true (the GUI has arrived; a plain
+    ``--screenshot`` fires before it does), let the 3-D view settle, and save a PNG to ``path``."""
+    import base64
+    import json
+    import re
+    import subprocess
+    import urllib.request
+
+    process = subprocess.Popen(
+        [chromium, *CHROMIUM_FLAGS, f"--user-data-dir={user_data_dir}", "--remote-debugging-port=0",
+         f"--window-size={size[0]},{size[1]}", "about:blank"],
+        stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + timeout
+        assert process.stderr is not None
+        for line in process.stderr:
+            found = re.search(r"DevTools listening on ws://([^/]+)/", line)
+            if found:
+                break
+            if time.monotonic() > deadline:
+                raise TimeoutError("Chromium did not open its DevTools port")
+        else:
+            raise RuntimeError(f"Chromium exited with {process.wait()} before opening its DevTools port")
+        with urllib.request.urlopen(f"http://{found.group(1)}/json/list") as response:
+            page = next(t for t in json.load(response) if t["type"] == "page")
+        with connect(page["webSocketDebuggerUrl"], max_size=None) as cdp:
+            counter = iter(range(1, 1 << 30))
+
+            def call(method: str, **params: Any) -> dict[str, Any]:
+                ident = next(counter)
+                cdp.send(json.dumps({"id": ident, "method": method, "params": params}))
+                while True:
+                    reply = json.loads(cdp.recv(timeout=max(1.0, deadline - time.monotonic())))
+                    if reply.get("id") == ident:
+                        if "error" in reply:
+                            raise RuntimeError(f"CDP {method}: {reply['error']}")
+                        return reply["result"]
+
+            call("Page.navigate", url=url)
+            while True:
+                result = call("Runtime.evaluate", expression=f"Boolean({ready_js})", returnByValue=True)
+                if result["result"].get("value"):
+                    break
+                if time.monotonic() > deadline:
+                    raise TimeoutError(f"the page never satisfied {ready_js}")
+                time.sleep(0.5)
+            time.sleep(settle_s)
+            image = call("Page.captureScreenshot", format="png")["data"]
+        with open(path, "wb") as f:
+            f.write(base64.b64decode(image))
+    finally:
+        process.kill()
+        process.wait()

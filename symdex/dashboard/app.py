@@ -23,14 +23,15 @@ from symdex.dashboard.plots import PlotGroup
 from symdex.dashboard.recording import Recorder, save_recording
 from symdex.dashboard.rollout import Frame, LiveRollout, RolloutSource
 
-IDLE_S = 1.0 / 30.0  # redraw period while paused (display options still apply)
+IDLE_S = 1.0 / 15.0  # redraw period while paused, so display options still apply
+CAMERA_PITCH_DEG, CAMERA_YAW_DEG = -30.0, 15.0
 
 
 def _readout(frame: Frame, worst: tuple[float, float]) -> str:
     return (f"**step** {frame.step} · **episode** {frame.episode}\n\n"
             "| mirror error | now | max since reset |\n|---|---|---|\n"
-            f"| joints [rad] | {frame.mirror.joints:.3e} | {worst[0]:.3e} |\n"
-            f"| bodies [m] | {frame.mirror.bodies:.3e} | {worst[1]:.3e} |")
+            f"| joints [rad] | {frame.mirror.joints:.2e} | {worst[0]:.2e} |\n"
+            f"| bodies [m] | {frame.mirror.bodies:.2e} | {worst[1]:.2e} |")
 
 
 class Dashboard:
@@ -41,7 +42,7 @@ class Dashboard:
         self.source = source
         self.viewer = ViewerViser(host=host, port=port, paused=True, verbose=verbose, label="SYMDEX dashboard")
         self.server: viser.ViserServer = self.viewer.server
-        self.url = f"http://{host}:{self.server.get_port()}"
+        self.url = f"http://{self.server.get_host()}:{self.server.get_port()}"
         self.viewer.picking_enabled = False  # dragging a body would break the symmetry on show
         self.viewer.set_model(source.model)
         self._state = source.model.state()
@@ -55,23 +56,30 @@ class Dashboard:
         layout = layout_worlds(source.info.r3, first.body_q[0, :, :3].astype(np.float64))
         self.viewer.world_offsets = wp.array(layout.offsets, dtype=wp.vec3, device=source.model.device)
         add_markers(self.server.scene, source.info.r3, layout)
-        span = layout.offsets.max(axis=0) - layout.offsets.min(axis=0)
-        distance = 1.2 * float(np.linalg.norm(span)) + 4.0 * layout.radius
-        self.viewer.set_camera(wp.vec3(-distance, 0.0, 0.7 * distance), pitch=-35.0, yaw=0.0)
+        self._aim_camera(layout.centres, layout.radius)
         self._build_gui(recording_path)
         self.viewer.set_reset_callback(lambda: self._reset(self._seed))
-        self._reset(seed, first)
+        self._show(first)
+
+    def _aim_camera(self, centres: np.ndarray, radius: float) -> None:
+        """From behind the robots (-x), a little to the side so a mirror plane shows as a sheet."""
+        pitch, yaw = np.deg2rad(CAMERA_PITCH_DEG), np.deg2rad(CAMERA_YAW_DEG)
+        front = np.array([np.cos(yaw) * np.cos(pitch), np.sin(yaw) * np.cos(pitch), np.sin(pitch)])
+        span = float(np.linalg.norm(centres.max(axis=0) - centres.min(axis=0)))
+        position = centres.mean(axis=0) - front * (1.6 * span + 4.0 * radius)
+        self.viewer.set_camera(wp.vec3(*position), pitch=CAMERA_PITCH_DEG, yaw=CAMERA_YAW_DEG)
 
     # --- GUI ------------------------------------------------------------------------------------
     def _build_gui(self, recording_path: str) -> None:
         gui, source = self.server.gui, self.source
+        gui.configure_theme(control_width="large")  # room for the readout table and the plots
         with gui.add_folder("Symmetric rollout", order=1.0):
             gui.add_markdown(source.info.title)
             if isinstance(source, LiveRollout):
-                self.seed = gui.add_number("Seed", initial_value=self._seed, min=0, step=1)
-                self.actions = gui.add_dropdown("Actions", source.action_modes, initial_value=source.action_modes[0])
-                self.seed.on_update(lambda event: self._commands.put(("seed", int(event.target.value))))
-                self.actions.on_update(lambda event: self._commands.put(("actions", str(event.target.value))))
+                seed = gui.add_number("Seed", initial_value=self._seed, min=0, step=1)
+                actions = gui.add_dropdown("Actions", source.action_modes, initial_value=source.action_modes[0])
+                seed.on_update(lambda event: self._commands.put(("seed", int(event.target.value))))
+                actions.on_update(lambda event: self._commands.put(("actions", str(event.target.value))))
             self.readout = gui.add_markdown("")
             self.recording_file = gui.add_text("Recording file", initial_value=recording_path)
             save = gui.add_button("Save recording")
@@ -106,8 +114,8 @@ class Dashboard:
                                          f"{self.source.model.world_count} worlds to `{written.resolve()}`")
 
     # --- frames ---------------------------------------------------------------------------------
-    def _reset(self, seed: int, frame: Frame | None = None) -> None:
-        self._show(self.source.reset(seed) if frame is None else frame)
+    def _reset(self, seed: int) -> None:
+        self._show(self.source.reset(seed))
 
     def _show(self, frame: Frame) -> None:
         self._frame = frame

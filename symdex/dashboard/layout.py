@@ -15,8 +15,8 @@ import numpy as np
 import viser
 import viser.transforms as tf
 
-from symdex.groups import Representation
 from symdex.dashboard.rollout import world_labels
+from symdex.groups import Representation
 
 GAP = 0.9  # m between neighbouring worlds' link origins; arms and fingers reach past them
 

@@ -10,6 +10,7 @@ frame has no value, ``assignment`` (T,) str; ``meta`` is JSON naming the format 
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from collections import deque
 from collections.abc import Iterable, Sequence
@@ -112,7 +113,7 @@ class ReplaySource:
 
     def __init__(self, path: str | Path, device: str = "cpu") -> None:
         self.info, self.frames = load_recording(path)
-        self.info = SourceInfo(self.info.scene, self.info.r3, self.info.dt, f"Replay of `{path}`: {self.info.title}")
+        self.info = dataclasses.replace(self.info, title=f"Replay of `{path}`: {self.info.title}")
         worlds, bodies = self.frames[0].body_q.shape[:2]
         self.model = scene_model(self.info.scene, worlds, device)
         if self.model.body_count != worlds * bodies:

@@ -46,7 +46,7 @@ class DashboardLogWriter:
         self._owns_server = server is None
         self.server = viser.ViserServer(host=host, port=port, label="SYMDEX training", verbose=False) \
             if server is None else server
-        self.url = f"http://{host}:{self.server.get_port()}"
+        self.url = f"http://{self.server.get_host()}:{self.server.get_port()}"
         gui = self.server.gui
         with gui.add_folder("Training", order=3.0) as folder:
             self.status = gui.add_markdown("waiting for the first iteration")

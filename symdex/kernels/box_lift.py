@@ -8,7 +8,7 @@ sensor directly. Subtask ``k`` of world ``w`` is observed and rewarded from the 
 import warp as wp
 
 from .geometry import body_position, body_rotation, normalized_joint, rotation_angle, write_mat33, write_vec3
-from .randomization import world_rng
+from .randomization import MAX_STAGE, world_rng
 
 # Reward term columns, in the order of BOX_LIFT_TERMS in symdex.tasks.box_lift.
 TERM_PALM_DISTANCE = 0
@@ -70,8 +70,9 @@ def box_lift_observations(
     max_episode_length: int,
     noise_seed: int,
     noise_counter: wp.array(dtype=int),
-    object_noise: float,  # uniform half-width on the box position [m]
-    joint_noise: float,  # standard deviation on joint positions [rad]
+    stage: wp.array(dtype=int),  # observation noise widens with the curriculum, none at stage 0
+    object_noise_max: float,  # uniform half-width on the box position at the last stage [m]
+    joint_noise_max: float,  # standard deviation on joint positions at the last stage [rad]
     clip: float,
     obs: wp.array2d(dtype=float),  # (subtasks * worlds, obs dim), row k * worlds + w
     critic: wp.array2d(dtype=float),  # (subtasks * worlds, critic dim)
@@ -83,6 +84,9 @@ def box_lift_observations(
     other = 1 - agent
     base = w * layout.bodies_per_world
     rng = world_rng(noise_seed, noise_counter, w, 3 + k)
+    noise_scale = float(wp.min(stage[0], MAX_STAGE)) / float(MAX_STAGE)
+    object_noise = object_noise_max * noise_scale
+    joint_noise = joint_noise_max * noise_scale
 
     palm = base + layout.palm_body[agent]
     box = base + layout.box_body

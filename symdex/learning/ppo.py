@@ -113,14 +113,18 @@ def mlp_actor_critic(
 
 
 def equivariant_actor_critic(
-    hidden_dims: Sequence[int] = (256, 256, 256), activation: str = "elu", obs_normalization: bool = False
+    hidden_dims: Sequence[int] = (256, 256, 256),
+    activation: str = "elu",
+    obs_normalization: bool = False,
+    init_std: float = 1.0,
 ) -> ModelFactory:
     """SYMDEX's networks: a G-equivariant Gaussian actor and a G-invariant critic per subtask."""
 
     def build(spec: SubtaskSpec) -> ActorCritic:
         return ActorCritic(
             actor=EquivariantGaussianActor(
-                spec.obs_rep, spec.action_rep, hidden_dims, activation, obs_normalization=obs_normalization
+                spec.obs_rep, spec.action_rep, hidden_dims, activation, obs_normalization=obs_normalization,
+                init_log_std=math.log(init_std),
             ),
             critic=InvariantValue(spec.critic_obs_rep, hidden_dims, activation, obs_normalization=obs_normalization),
         )

@@ -149,6 +149,12 @@ class MultiTaskPPORunner:
         unknown = set(cfg.subtask_ppo) - {s.name for s in env.subtasks}
         if unknown:
             raise ValueError(f"subtask_ppo names unknown subtasks {sorted(unknown)}")
+        batch = env.num_envs * cfg.num_steps_per_env
+        for spec in env.subtasks:
+            minibatches = cfg.ppo_for(spec.name).num_mini_batches
+            if batch // minibatches < 2:  # advantage normalisation needs two samples per minibatch
+                raise ValueError(f"{env.num_envs} worlds x {cfg.num_steps_per_env} steps cannot be split into "
+                                 f"{minibatches} minibatches of at least 2 samples (subtask {spec.name!r})")
         seed_everything(cfg.seed)
         obs = env.get_observations()
         self._check_obs_shapes(obs)
@@ -206,7 +212,7 @@ class MultiTaskPPORunner:
         env, steps = self.env, self.cfg.num_steps_per_env
         flags = torch.zeros(3, steps, env.num_envs, dtype=torch.bool, device=self.device)  # done, success, mirrored
         reward_sum = torch.zeros(len(self.algorithms), device=self.device)
-        env_log: dict[str, float] = {}
+        env_log: dict[str, Any] = {}  # summed as given (device tensors stay on device: one sync per key at the end)
         obs = self._obs
         with torch.inference_mode():
             for step in range(steps):
@@ -219,7 +225,7 @@ class MultiTaskPPORunner:
                 reward_sum += rewards.sum(dim=0)
                 flags[:, step] = torch.stack([dones, extras["success"] & dones, extras["mirrored"] & dones])
                 for key, value in extras["log"].items():
-                    env_log[key] = env_log.get(key, 0.0) + float(value) / steps
+                    env_log[key] = env_log.get(key, 0.0) + value
             for name, alg in self.algorithms.items():
                 alg.compute_returns(obs[name])
         self._obs = obs
@@ -231,7 +237,7 @@ class MultiTaskPPORunner:
             "counts": torch.stack(
                 [(done & ~mirrored).sum(), (success & ~mirrored).sum(), mirrored.sum(), (success & mirrored).sum()]
             ).tolist(),
-            "env_log": env_log,
+            "env_log": {key: float(value) / steps for key, value in env_log.items()},
         }
 
     def learn(self, num_iterations: int, checkpoint_dir: str | None = None) -> None:

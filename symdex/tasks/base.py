@@ -8,6 +8,7 @@ exposes everything as zero-copy torch tensors in the shape of ``symdex.learning.
 
 from __future__ import annotations
 
+import warnings
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
 from typing import Any
@@ -36,6 +37,7 @@ class EnvConfig:
     mirror_first_reset: bool = True
     obs_clip: float = 50.0
     curriculum_stage: int = 0
+    cuda_graph: bool = True  # capture the step on CUDA devices (ignored on CPU)
     sim: SimConfig = field(default_factory=SimConfig)
 
     def __post_init__(self) -> None:
@@ -115,6 +117,9 @@ class TaskEnv(ABC):
         self.done = zeros(n, bool)
         self.ended_mirrored = zeros(n, bool)
         self.nonfinite = zeros(n, bool)
+        self.actions_in = zeros((n, self.num_actions))
+        self._graph = None
+        self._graph_failed = False
         gen = self.symmetry.joints(1)
         self._joint_perm = wp.array(np.asarray(gen.perm, dtype=np.int32), dtype=int, device=dev)
         self._joint_sign = wp.array(np.asarray(gen.sign, dtype=np.float32), dtype=float, device=dev)
@@ -163,7 +168,7 @@ class TaskEnv(ABC):
 
     def _torch_views(self) -> None:
         n, k = self.num_envs, self.num_subtasks
-        self.subtask_agent = wp.to_torch(self.subtask_agent_wp)
+        self._subtask_agent_t = wp.to_torch(self.subtask_agent_wp)
         self.episode_length_buf = wp.to_torch(self.episode_length)
         self._obs_t = wp.to_torch(self.obs).view(k, n, self.obs_dim)
         self._critic_t = wp.to_torch(self.critic).view(k, n, self.critic_dim)
@@ -177,6 +182,7 @@ class TaskEnv(ABC):
         self._ended_mirrored_t = wp.to_torch(self.ended_mirrored)
         self._mirrored_t = wp.to_torch(self.mirrored)
         self._nonfinite_t = wp.to_torch(self.nonfinite)
+        self._actions_t = wp.to_torch(self.actions_in)
 
     def _group(self, obs: torch.Tensor, critic: torch.Tensor) -> TensorDict:
         return TensorDict(
@@ -184,6 +190,11 @@ class TaskEnv(ABC):
              for i, name in enumerate(self.subtask_names)},
             batch_size=[self.num_envs],
         )
+
+    @property
+    def subtask_agent(self) -> torch.Tensor:
+        """(N, K) long: the arm holding subtask k in world n for the current observation."""
+        return self._subtask_agent_t.long()
 
     def get_observations(self) -> TensorDict:
         return self._group(self._obs_t, self._critic_t)
@@ -197,7 +208,11 @@ class TaskEnv(ABC):
             raise ValueError(f"curriculum stage must be in 0..{MAX_STAGE}, got {stage}")
         self._stage = int(stage)
         self.stage.assign(np.array([stage], dtype=np.int32))
-        self.weights = wp.array(self._task_weights(stage).astype(np.float32), dtype=float, device=self.wp_device)
+        weights = self._task_weights(stage).astype(np.float32)
+        if not hasattr(self, "weights"):
+            self.weights = wp.array(weights, dtype=float, device=self.wp_device)
+        else:  # in place: a captured step graph holds this array's address
+            self.weights.assign(weights)
 
     def reset(self) -> TensorDict:
         """Reset every world (a fresh start of all episodes)."""
@@ -222,9 +237,38 @@ class TaskEnv(ABC):
     def step(self, actions: torch.Tensor) -> tuple[TensorDict, torch.Tensor, torch.Tensor, dict[str, Any]]:
         if actions.shape != (self.num_envs, self.num_actions):
             raise ValueError(f"actions must have shape {(self.num_envs, self.num_actions)}, got {tuple(actions.shape)}")
-        actions_wp = wp.from_torch(actions.detach().to(self.device, torch.float32).contiguous())
+        self._actions_t.copy_(actions.detach())
+        if self._graph is not None:
+            wp.capture_launch(self._graph)
+        elif self.cfg.cuda_graph and self.wp_device.is_cuda and not self._graph_failed:
+            # The whole step (physics substeps, task kernels, resets and randomisation) is recorded once
+            # and replayed: no host work and no synchronisation inside it.
+            try:
+                with wp.ScopedCapture(device=self.wp_device) as capture:
+                    self._step_on_device()
+            except Exception as error:  # noqa: BLE001 - any capture failure falls back to eager launches
+                self._graph_failed = True
+                warnings.warn(f"CUDA graph capture of the env step failed ({error}); stepping without a graph",
+                              stacklevel=2)
+                self._step_on_device()
+            else:
+                self._graph = capture.graph
+                wp.capture_launch(self._graph)
+        else:
+            self._step_on_device()
+        extras = {
+            "time_outs": self._time_out_t.clone(),
+            "success": self._success_t.clone(),
+            "mirrored": self._ended_mirrored_t.clone(),
+            "final_observations": self._group(self._final_obs_t, self._final_critic_t),
+            "log": self._log(),
+        }
+        return self.get_observations(), self._rewards_t.clone(), self._done_t.clone(), extras
+
+    def _step_on_device(self) -> None:
+        """One policy step, kernels only, from the persistent action buffer."""
         wp.launch(_store_actions, dim=(self.num_envs, self.num_actions), device=self.wp_device,
-                  inputs=[actions_wp, self.sim.config.actions.clip, self.last_actions])
+                  inputs=[self.actions_in, self.sim.config.actions.clip, self.last_actions])
         self.sim.apply_actions(self.last_actions)
         self._task_pre_physics()
         self.sim.simulate()
@@ -240,14 +284,6 @@ class TaskEnv(ABC):
         self._reset_done_worlds()
         self._task_observations(self.obs, self.critic)
         wp.launch(advance_counter, dim=1, inputs=[self.step_counter], device=self.wp_device)
-        extras = {
-            "time_outs": self._time_out_t.clone(),
-            "success": self._success_t.clone(),
-            "mirrored": self._ended_mirrored_t.clone(),
-            "final_observations": self._group(self._final_obs_t, self._final_critic_t),
-            "log": self._log(),
-        }
-        return self.get_observations(), self._rewards_t.clone(), self._done_t.clone(), extras
 
     def _log(self) -> dict[str, torch.Tensor]:
         """Per-subtask means of each weighted reward term (device scalars: no host sync here)."""
@@ -263,35 +299,40 @@ class TaskEnv(ABC):
                      "episode_length", "success_steps", "last_actions", "obs", "critic")
 
     def state_dict(self) -> dict[str, Any]:
-        """Episode buffers, RNG counters and the physics state (MuJoCo's warm start is not included)."""
+        """Episode buffers, RNG counters and the physics state (MuJoCo's warm start is not included),
+        as CPU tensors so that checkpoints load with ``torch.load(weights_only=True)``."""
         sim = self.sim
-        state = {name: getattr(self, name).numpy().copy() for name in self._STATE_ARRAYS}
-        state.update(joint_q=sim.state_0.joint_q.numpy().copy(), joint_qd=sim.state_0.joint_qd.numpy().copy(),
-                     joint_target_q=sim.control.joint_target_q.numpy().copy(), command=sim.command.numpy().copy(),
-                     stage=self._stage, seed=self.seed)
-        state.update(self._task_state())
+        arrays = {name: getattr(self, name) for name in self._STATE_ARRAYS}
+        arrays.update(joint_q=sim.state_0.joint_q, joint_qd=sim.state_0.joint_qd,
+                      joint_target_q=sim.control.joint_target_q, command=sim.command, **self._task_arrays())
+        state: dict[str, Any] = {name: torch.from_numpy(a.numpy().copy()) for name, a in arrays.items()}
+        state.update(stage=self._stage, seed=self.seed)
         return state
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         sim = self.sim
-        for name in self._STATE_ARRAYS:
-            getattr(self, name).assign(state[name])
-        sim.state_0.joint_q.assign(state["joint_q"])
-        sim.state_0.joint_qd.assign(state["joint_qd"])
-        sim.control.joint_target_q.assign(state["joint_target_q"])
-        sim.command.assign(state["command"])
+        arrays = {name: getattr(self, name) for name in self._STATE_ARRAYS}
+        arrays.update(joint_q=sim.state_0.joint_q, joint_qd=sim.state_0.joint_qd,
+                      joint_target_q=sim.control.joint_target_q, command=sim.command, **self._task_arrays())
+        missing = sorted(set(arrays) - set(state))
+        if missing:
+            raise KeyError(f"environment state lacks {missing}")
+        for name, array in arrays.items():
+            array.assign(np.asarray(state[name]))
         self.seed = int(state["seed"])
-        self._load_task_state(state)
+        self._graph = None  # the seed is a launch argument: re-record the step
+        self._task_state_loaded()
         self.set_curriculum_stage(int(state["stage"]))
         sim._reset_mask.assign(np.append(np.ones(self.num_envs, bool), False))
         newton.eval_fk(sim.model, sim.state_0.joint_q, sim.state_0.joint_qd, sim.state_0)
         sim.solver.reset(sim.state_0, world_mask=sim._reset_mask, flags=0)
 
-    def _task_state(self) -> dict[str, Any]:
+    def _task_arrays(self) -> dict[str, wp.array]:
+        """The task's own arrays that belong in a checkpoint (written back in place on load)."""
         return {}
 
-    def _load_task_state(self, state: dict[str, Any]) -> None:
-        pass
+    def _task_state_loaded(self) -> None:
+        """Called after the task's arrays were restored (e.g. to notify the solver)."""
 
 
 @wp.kernel

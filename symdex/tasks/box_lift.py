@@ -171,17 +171,14 @@ class BoxLiftEnv(TaskEnv):
             self.seed, self.step_counter, self.stage, self.task.randomization.object_force, self.box_body,
             s.state_0.body_f, s.state_1.body_f])
 
-    def _noise_scale(self) -> float:
-        return self._stage / MAX_STAGE
-
     def _task_observations(self, obs: wp.array, critic: wp.array) -> None:
         s, rnd = self.sim, self.task.randomization
         wp.launch(kernels.box_lift_observations, dim=(self.num_envs, self.num_subtasks), device=self.wp_device,
                   inputs=[self.layout, s.state_0.body_q, s.state_0.body_qd, s.state_0.joint_q, s.state_0.joint_qd,
                           s.coord_index, s.dof_index, s.joint_lower, s.joint_upper, self.subtask_agent_wp,
                           self.last_actions, self.object_params, self.episode_length, self.max_episode_length,
-                          self.seed, self.step_counter, rnd.object_position_noise * self._noise_scale(),
-                          rnd.joint_position_noise * self._noise_scale(), self.cfg.obs_clip, obs, critic])
+                          self.seed, self.step_counter, self.stage, rnd.object_position_noise,
+                          rnd.joint_position_noise, self.cfg.obs_clip, obs, critic])
 
     def _task_evaluate(self) -> None:
         s, t = self.sim, self.task
@@ -194,20 +191,13 @@ class BoxLiftEnv(TaskEnv):
             self.subtask_agent_wp, self.initial_box_p, self.success, t.align_distance, t.align_angle, self.weights,
             self.terms, self.rewards])
 
-    def _task_state(self) -> dict:
+    def _task_arrays(self) -> dict[str, wp.array]:
         model = self.sim.model
-        return {"initial_box_p": self.initial_box_p.numpy().copy(), "object_params": self.object_params.numpy().copy(),
-                "body_mass": model.body_mass.numpy().copy(), "body_inv_mass": model.body_inv_mass.numpy().copy(),
-                "body_inertia": model.body_inertia.numpy().copy(),
-                "body_inv_inertia": model.body_inv_inertia.numpy().copy(),
-                "shape_material_mu": model.shape_material_mu.numpy().copy()}
+        return {"initial_box_p": self.initial_box_p, "object_params": self.object_params,
+                "body_mass": model.body_mass, "body_inv_mass": model.body_inv_mass, "body_inertia": model.body_inertia,
+                "body_inv_inertia": model.body_inv_inertia, "shape_material_mu": model.shape_material_mu}
 
-    def _load_task_state(self, state: dict) -> None:
-        model = self.sim.model
-        self.initial_box_p.assign(state["initial_box_p"])
-        self.object_params.assign(state["object_params"])
-        for name in ("body_mass", "body_inv_mass", "body_inertia", "body_inv_inertia", "shape_material_mu"):
-            getattr(model, name).assign(state[name])
+    def _task_state_loaded(self) -> None:
         self.sim.solver.notify_model_changed(newton.ModelFlags.BODY_INERTIAL_PROPERTIES |
                                              newton.ModelFlags.SHAPE_PROPERTIES)
 

@@ -1,0 +1,312 @@
+"""The viser dashboard, driven through viser's websocket protocol as a browser would (CPU, 2 worlds)."""
+
+from __future__ import annotations
+
+import re
+import shutil
+import subprocess
+import sys
+import time
+import urllib.request
+
+import numpy as np
+import pytest
+import torch
+import viser
+from tensordict import TensorDict
+
+from symdex.dashboard.app import Dashboard
+from symdex.dashboard.recording import ReplaySource, load_recording
+from symdex.dashboard.rollout import SceneRollout, mirror_error
+from symdex.dashboard.task import TaskRollout, checkpoint_policy, make_task_env
+from symdex.dashboard.training import DashboardLogWriter
+from symdex.groups import C2, trivial
+from symdex.learning.curriculum import CurriculumConfig
+from symdex.learning.ppo import PPOConfig, mlp_actor_critic
+from symdex.learning.runner import MultiTaskPPORunner, RunnerConfig, scatter_subtask_actions
+from symdex.learning.vec_env import SubtaskSpec
+from tests.dashboard_client import ViserClient, screenshot
+from tests.toy_envs import ToyReachEnv
+
+SYMMETRIC_TOL = 1e-4  # float32 FK and MuJoCo round-off stay near 1e-6; the tolerance leaves 100x
+READOUT = re.compile(r"\*\*step\*\* (\d+).*\| joints \[rad\] \| (\S+) \| (\S+) \|\n\| bodies \[m\] \| (\S+) \| (\S+) \|",
+                     re.S)
+H = np.diag([1.0, -1.0, 1.0])
+
+
+@pytest.fixture(scope="module")
+def dashboard(tabletop, tabletop_symmetry):
+    board = Dashboard(SceneRollout(tabletop, tabletop_symmetry), port=0)
+    board.start()
+    yield board
+    board.close()
+
+
+@pytest.fixture(scope="module")
+def client(dashboard):
+    viewer = ViserClient(dashboard.server.get_port())
+    viewer.wait_for(lambda: viewer.element("GuiButtonMessage", "Save recording"), what="the GUI")
+    yield viewer
+    viewer.close()
+
+
+def readout(client: ViserClient) -> tuple[int, float, float] | None:
+    """(step, joint error, body error) from the mirror-error markdown, as the browser shows it."""
+    for text in client.markdowns():
+        found = READOUT.search(text)
+        if found:
+            return int(found[1]), float(found[2]), float(found[4])
+    return None
+
+
+def wait_step(client: ViserClient, step: int) -> tuple[int, float, float]:
+    return client.wait_for(lambda: (r := readout(client)) and r[0] == step and r, what=f"step {step}")
+
+
+def press(client: ViserClient, label: str) -> None:
+    client.set_value(client.element("GuiButtonMessage", label)["uuid"], True)
+
+
+def choose(client: ViserClient, kind: str, label: str, value) -> None:
+    client.set_value(client.element(kind, label)["uuid"], value)
+
+
+def instance_positions(client: ViserClient) -> np.ndarray:
+    """Every drawn shape instance's position, all batches together."""
+    with client.lock:
+        batches = [n["props"]["batched_positions"] for n in client.scene.values() if n["type"] == "BatchedMeshesMessage"]
+    return np.concatenate([np.asarray(b, dtype=np.float64).reshape(-1, 3) for b in batches] or [np.zeros((0, 3))])
+
+
+def test_scene_controls_and_plots_arrive(client, tabletop):
+    # Every shape of both worlds is drawn (as instances of batched meshes), with the world labels
+    # and the mirror plane.
+    client.wait_for(lambda: len(instance_positions(client)) == tabletop.model.shape_count, what="all shapes")
+    labels = {n["props"]["text"] for n in client.scene.values() if n["type"] == "LabelMessage"}
+    assert labels == {"s0", "g·s0"} and "/symmetry/mirror_plane" in client.scene
+    for kind, label in [("GuiCheckboxMessage", "Pause"), ("GuiButtonMessage", "Step"), ("GuiButtonMessage", "Reset"),
+                        ("GuiNumberMessage", "Seed"), ("GuiDropdownMessage", "Actions"),
+                        ("GuiTextMessage", "Recording file"), ("GuiButtonMessage", "Save recording")]:
+        assert client.element(kind, label) is not None, f"{label} is missing"
+    plot = client.wait_for(lambda: next((m for m in client.gui.values() if m["type"] == "GuiUplotMessage"), None))
+    assert plot["props"]["title"] == "joint tracking error [rad]"
+    assert [s["label"] for s in plot["props"]["series"]] == ["step", "s0", "g·s0"]
+    assert any("No task is wired" in text for text in client.markdowns())
+
+
+def test_step_advances_both_worlds_and_the_picture_is_mirrored(client, dashboard, tabletop):
+    step = readout(client)[0]
+    before, q_before = instance_positions(client), tabletop.robot_q()
+    press(client, "Step")
+    wait_step(client, step + 1)
+    after = client.wait_for(lambda: [p] if (p := instance_positions(client)).shape == before.shape
+                            and np.abs(p - before).max() > 1e-4 else None, what="the shapes to move")[0]
+    moved = np.abs(after - before).max(axis=1)
+    assert moved[before[:, 1] < 0].max() > 1e-4 and moved[before[:, 1] > 0].max() > 1e-4  # world 0 is drawn at -y
+    assert np.all(np.abs(tabletop.robot_q() - q_before).max(axis=1) > 1e-4)
+    # The worlds are drawn mirrored about y = 0: every drawn shape has a drawn mirror image.
+    gaps = np.linalg.norm(after[:, None, :] @ H - after[None, :, :], axis=2).min(axis=1)
+    assert gaps.max() < SYMMETRIC_TOL
+
+
+def test_mirrored_random_actions_have_no_mirror_error(client):
+    choose(client, "GuiDropdownMessage", "Actions", "random, mirrored")
+    choose(client, "GuiNumberMessage", "Seed", 5)
+    wait_step(client, 0)
+    for step in range(1, 4):
+        press(client, "Step")
+        _, joints, bodies = wait_step(client, step)
+        assert joints < SYMMETRIC_TOL and bodies < SYMMETRIC_TOL
+
+
+def test_unmirrored_actions_show_a_mirror_error(client, dashboard):
+    choose(client, "GuiDropdownMessage", "Actions", "random, un-mirrored")
+    wait_step(client, 0)
+    for step in (1, 2):  # ViewerViser folds presses that arrive between two frames into one step
+        press(client, "Step")
+        _, joints, bodies = wait_step(client, step)
+    assert joints > 1e-2 and bodies > 1e-3
+    frame = dashboard.frame
+    assert frame.mirror.joints == pytest.approx(joints, rel=1e-2)
+    choose(client, "GuiDropdownMessage", "Actions", "random, mirrored")
+    wait_step(client, 0)
+
+
+def test_seed_starts_an_orbit(client, tabletop, tabletop_symmetry):
+    choose(client, "GuiNumberMessage", "Seed", 11)
+    client.wait_for(lambda: tabletop.robot_q()[0, 0] != pytest.approx(tabletop.default_q[0], abs=1e-6) and
+                    (r := readout(client)) and r[0] == 0, what="the reset to seed 11")
+    q = tabletop.robot_q()
+    assert np.abs(q[1] - tabletop_symmetry.joints.apply(1, q[0])).max() < 1e-6
+
+
+def test_recording_round_trips_and_replays(client, dashboard, tmp_path):
+    start = readout(client)[0]
+    for step in range(start + 1, start + 3):
+        press(client, "Step")
+        wait_step(client, step)
+    path = tmp_path / "rollout.npz"
+    choose(client, "GuiTextMessage", "Recording file", str(path))
+    client.wait_for(lambda: dashboard.recording_file.value == str(path), what="the file name to arrive")
+    press(client, "Save recording")
+    client.wait_for(lambda: any(t.startswith("saved") for t in client.markdowns()), what="the save")
+    recorded = list(dashboard._recorder.frames)
+    info, frames = load_recording(path)
+    assert info.scene == "tabletop" and info.r3.name == dashboard.source.info.r3.name and len(frames) == len(recorded)
+    for mine, theirs in zip(recorded, frames):
+        np.testing.assert_array_equal(mine.body_q, theirs.body_q)
+        assert (mine.step, mine.mirror, mine.curves, mine.assignment) == \
+               (theirs.step, theirs.mirror, theirs.curves, theirs.assignment)
+    replay = ReplaySource(path)
+    assert replay.reset(0).step == frames[0].step
+    np.testing.assert_array_equal(replay.step().body_q, frames[1].body_q)
+
+    # The CLI serves the replay: it prints the URL, the page loads, the recorded readout arrives.
+    process = subprocess.Popen([sys.executable, "-m", "symdex.dashboard", "--replay", str(path), "--port", "0"],
+                               stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+    try:
+        line = next(line for line in process.stdout if line.startswith("SYMDEX dashboard:"))
+        url = line.split()[-1]
+        with urllib.request.urlopen(url) as response:
+            assert response.status == 200
+        viewer = ViserClient(int(url.rsplit(":", 1)[1]))
+        assert wait_step(viewer, frames[0].step)[1] == pytest.approx(frames[0].mirror.joints, rel=1e-2, abs=1e-12)
+        press(viewer, "Step")
+        wait_step(viewer, frames[1].step)
+        viewer.close()
+    finally:
+        process.terminate()
+        process.wait(timeout=30)
+
+
+def test_training_view_gets_live_curves_cheaply(dashboard, client):
+    writer = DashboardLogWriter(dashboard.server, refresh_s=0.05)
+    cfg = RunnerConfig(num_steps_per_env=8, ppo=PPOConfig(num_learning_epochs=1, num_mini_batches=2),
+                       curriculum=CurriculumConfig(enabled=False), eval_interval=0, save_interval=0)
+    runner = MultiTaskPPORunner(ToyReachEnv(num_envs=16), mlp_actor_critic((16,)), cfg, callbacks=[writer])
+    runner.learn(3)
+
+    def chart(title: str):
+        return next((m for m in client.gui.values() if m["type"] == "GuiUplotMessage"
+                     and m["props"]["title"] == title and len(m["props"]["data"][0]) == 3), None)
+
+    rewards = client.wait_for(lambda: chart("mean reward per subtask"), what="the reward curves")
+    assert [s["label"] for s in rewards["props"]["series"]] == ["iteration", "fetch", "home"]
+    assert list(rewards["props"]["data"][0]) == [1.0, 2.0, 3.0]
+    assert client.wait_for(lambda: chart("throughput [env steps/s]"), what="the throughput curve")
+    assert client.wait_for(lambda: chart("curriculum stage"), what="the curriculum curve")
+
+    metrics = {f"reward/{name}": 1.0 for name in ("fetch", "home")} | {"perf/steps_per_s": 1e5}
+    started = time.perf_counter()
+    for iteration in range(10_000):
+        writer(iteration, metrics)
+    per_call = (time.perf_counter() - started) / 10_000
+    writer.close()
+    assert per_call < 50e-6, f"{per_call * 1e6:.1f} us per iteration"
+
+
+class OrbitReachEnv:
+    """A stand-in task on the tabletop scene: "reach" (the arm on the start's side) keeps still, so
+    does "rest"; world 1 is the mirror of world 0, so its arms' roles are swapped."""
+
+    def __init__(self, sim, symmetry, max_episode_length: int = 3) -> None:
+        self.sim, self.symmetry, self.group = sim, symmetry, C2
+        self.num_envs, self.num_agents, self.agent_action_dim, self.num_actions = 2, 2, 22, 44
+        self.max_episode_length, self.device = max_episode_length, "cpu"
+        rep = trivial(C2, 22)
+        self.subtasks = tuple(SubtaskSpec(name, 22, 22, 22, rep, rep, rep) for name in ("reach", "rest"))
+        self.episode_length_buf = torch.zeros(2, dtype=torch.long)
+        self.curriculum_stage = 0
+        self.reset_orbit(0)
+
+    def reset_orbit(self, seed: int) -> TensorDict:
+        q0 = np.clip(self.sim.default_q + np.random.default_rng(seed).normal(0, 0.1, 44), *self.sim.joint_limits())
+        self.sim.reset(np.ones(2, bool), np.stack([q0, self.symmetry.joints.apply(1, q0)]))
+        self.subtask_agent = torch.tensor([[0, 1], [1, 0]])  # s0 puts "reach" on the right arm
+        self.episode_length_buf.zero_()
+        return self.get_observations()
+
+    def _arms(self) -> torch.Tensor:
+        q = torch.as_tensor(self.sim.robot_q() - self.sim.default_q).view(2, 2, 22)
+        return q[torch.arange(2)[:, None], self.subtask_agent]  # (worlds, subtasks, 22)
+
+    def get_observations(self) -> TensorDict:
+        arms = self._arms().float()
+        return TensorDict({s.name: TensorDict({"policy": arms[:, k], "critic": arms[:, k]}, batch_size=[2])
+                           for k, s in enumerate(self.subtasks)}, batch_size=[2])
+
+    def step(self, actions: torch.Tensor):
+        self.sim.step(actions)
+        self.episode_length_buf += 1
+        rewards = -(self._arms() ** 2).sum(dim=2).float()
+        dones = self.episode_length_buf >= self.max_episode_length
+        extras = {"time_outs": dones, "success": dones.clone(), "mirrored": torch.tensor([False, True]),
+                  "log": {"reward/reach/still": float(rewards[:, 0].mean()), "steps": 1.0}}
+        if bool(dones.any()):  # the contract's auto-reset: random starts, here both worlds mirrored
+            self.reset_orbit(int(torch.randint(1000, (1,))))
+            self.subtask_agent = self.subtask_agent.flip(0)
+        return self.get_observations(), rewards, dones, extras
+
+    def reset(self) -> TensorDict:
+        return self.reset_orbit(0)
+
+    def set_curriculum_stage(self, stage: int) -> None:
+        self.curriculum_stage = stage
+
+
+def test_task_rollout_follows_the_env_contract(tabletop, tabletop_symmetry):
+    env = OrbitReachEnv(tabletop, tabletop_symmetry)
+    rollout = TaskRollout(env, task="reach")
+    rollout.set_action_mode("random, mirrored")
+    frame = rollout.reset(3)
+    assert "| s0 | right_robot | left_robot |" in frame.assignment
+    assert "| g·s0 | left_robot | right_robot |" in frame.assignment
+    frames = [rollout.step() for _ in range(4)]
+    first = frames[0].curves
+    assert set(first) == {"reward: reach", "reward: rest", "terms: reach", "terms", "successful episodes"}
+    assert first["reward: reach"]["s0"] == pytest.approx(first["reward: reach"]["g·s0"], rel=1e-4)
+    assert first["terms"] == {"steps": 1.0}
+    ended = frames[2]  # the episode ended at its third step: a new orbit starts
+    assert ended.episode == 1 and ended.curves["successful episodes"] == {"s0": 1.0, "g·s0": 1.0}
+    assert "| s0 | right_robot | left_robot |" in ended.assignment
+    assert all(f.mirror.joints < SYMMETRIC_TOL and f.mirror.bodies < SYMMETRIC_TOL for f in frames)
+    np.testing.assert_allclose(
+        mirror_error(tabletop_symmetry, tabletop.robot_q(), tabletop.body_poses()).joints, frames[-1].mirror.joints)
+
+
+def test_checkpoint_policy_acts_like_the_trained_runner(tmp_path):
+    cfg = RunnerConfig(num_steps_per_env=8, ppo=PPOConfig(num_learning_epochs=1, num_mini_batches=2),
+                       curriculum=CurriculumConfig(enabled=False), eval_interval=0, save_interval=0)
+    factory = mlp_actor_critic((16,))
+    runner = MultiTaskPPORunner(ToyReachEnv(num_envs=16), factory, cfg)
+    runner.learn(1, checkpoint_dir=str(tmp_path))
+    env = ToyReachEnv(num_envs=2, seed=1)  # any number of worlds loads
+    policy = checkpoint_policy(str(tmp_path / "model_1.pt"), env, factory)
+    obs = env.get_observations()
+    with torch.inference_mode():
+        expected = scatter_subtask_actions([runner.algorithms[s.name].act_inference(obs[s.name]) for s in env.subtasks],
+                                           env.subtask_agent, env.num_agents)
+    torch.testing.assert_close(policy(obs), expected)
+
+
+def test_unknown_task_is_named():
+    with pytest.raises(ValueError, match="unknown task 'no_such_task'"):
+        make_task_env("no_such_task", "cpu")
+
+
+CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
+
+
+@pytest.mark.skipif(CHROMIUM is None, reason="headless Chromium is not installed (Debian: apt-get install -y "
+                                              "--no-install-recommends chromium); .ci/run installs it")
+def test_screenshot_in_headless_chromium(dashboard, client, tmp_path):
+    path = tmp_path / "dashboard.png"
+    screenshot(dashboard.url, str(path), str(tmp_path / "profile"), chromium=CHROMIUM,
+               ready_js="document.body.innerText.includes('mirror error') && document.querySelectorAll('canvas').length > 1")
+    from PIL import Image  # installed with tensorboard
+
+    image = np.asarray(Image.open(path).convert("RGB"))
+    assert image.shape[0] > 500 and image.shape[1] > 800
+    # The 3-D view (left half) shows the scene, not a blank canvas: many distinct colours.
+    view = image[:, : image.shape[1] // 2]
+    assert view.std() > 10 and len(np.unique(view.reshape(-1, 3), axis=0)) > 100

@@ -1,0 +1,146 @@
+"""The runner on the real box-lift env, the train CLI end to end, configs and the benchmark smoke test."""
+
+import dataclasses
+import math
+
+import numpy as np
+import onnx
+import pytest
+import torch
+from onnx.reference import ReferenceEvaluator
+
+from symdex.config import ConfigError, from_dict, load
+from symdex.learning.ppo import PPOConfig, equivariant_actor_critic
+from symdex.learning.runner import MultiTaskPPORunner, RunnerConfig
+from symdex.tasks.base import EnvConfig
+from symdex.tasks.box_lift import BoxLiftConfig, BoxLiftEnv
+from symdex.train import TrainConfig, load_train_config, main
+
+TINY_RUNNER = RunnerConfig(num_steps_per_env=6, eval_interval=0, save_interval=0,
+                           ppo=PPOConfig(num_mini_batches=2, num_learning_epochs=2))
+
+
+def tiny_env(seed: int = 0) -> BoxLiftEnv:
+    return BoxLiftEnv(BoxLiftConfig(env=EnvConfig(num_envs=2, seed=seed, episode_length=8)))
+
+
+def test_runner_trains_box_lift_end_to_end_and_resumes(tmp_path):
+    env = tiny_env()
+    runner = MultiTaskPPORunner(env, equivariant_actor_critic((32, 32), obs_normalization=True), TINY_RUNNER)
+    seen = []
+    runner.callbacks.append(lambda it, m: seen.append(m))
+    runner.learn(2)
+    assert runner.iteration == 2 and len(seen) == 2
+    for metrics in seen:
+        assert all(math.isfinite(v) or math.isnan(v) for v in metrics.values())
+        assert math.isfinite(metrics["reward/side_a"]) and "env/reward/side_a/palm_distance" in metrics
+    path = tmp_path / "ckpt.pt"
+    runner.save(str(path))
+
+    fresh_env = tiny_env(seed=9)
+    fresh = MultiTaskPPORunner(fresh_env, equivariant_actor_critic((32, 32), obs_normalization=True), TINY_RUNNER)
+    fresh.load(str(path))
+    assert fresh.iteration == 2
+    for name in env.subtask_names:
+        np.testing.assert_array_equal(fresh_env.get_observations()[name]["policy"].numpy(),
+                                      env.get_observations()[name]["policy"].numpy())
+        for a, b in zip(runner.algorithms[name].actor.parameters(), fresh.algorithms[name].actor.parameters()):
+            torch.testing.assert_close(a, b, rtol=0, atol=0)
+    # The physics state and RNG counters came back; only MuJoCo's solver warm start did not.
+    actions = torch.zeros(2, 44)
+    _, r_a, _, _ = env.step(actions)
+    _, r_b, _, _ = fresh_env.step(actions)
+    torch.testing.assert_close(r_a, r_b, rtol=1e-3, atol=1e-3)
+
+
+def write_tiny_config(tmp_path):
+    text = """
+name = "tiny"
+task = "box_lift"
+max_iterations = 1
+[model]
+hidden_dims = [16, 16]
+[runner]
+num_steps_per_env = 4
+eval_interval = 0
+eval_steps = 8
+save_interval = 1
+[runner.ppo]
+num_mini_batches = 2
+num_learning_epochs = 2
+[task_config.env]
+num_envs = 2
+episode_length = 8
+"""
+    path = tmp_path / "tiny.toml"
+    path.write_text(text)
+    return path
+
+
+def test_train_cli_writes_checkpoints_and_matching_onnx_policies(tmp_path, capsys):
+    config = write_tiny_config(tmp_path)
+    run = tmp_path / "run"
+    main(["--config", str(config), "--log-dir", str(run), "--seed", "3"])
+    out = capsys.readouterr().out
+    assert "evaluation: success" in out and "exported" in out
+    checkpoint = run / "checkpoints" / "model_1.pt"
+    assert checkpoint.is_file() and any((run / "tensorboard").iterdir())
+    env = tiny_env()
+    runner = MultiTaskPPORunner(env, equivariant_actor_critic((16, 16), obs_normalization=True),
+                                dataclasses.replace(TINY_RUNNER, num_steps_per_env=4, eval_steps=8, save_interval=1,
+                                                    seed=3))
+    # The CLI's run config differs (e.g. its seed override): the weights are what is compared here.
+    runner.load(str(checkpoint), allow_config_change=True)
+    obs = env.get_observations()
+    for name in env.subtask_names:
+        session = ReferenceEvaluator(onnx.load(str(run / "export" / f"{name}.onnx")))
+        x = obs[name]["policy"].numpy()
+        expected = runner.algorithms[name].actor(torch.as_tensor(x)).detach().numpy()
+        np.testing.assert_allclose(session.run(None, {"obs": x})[0], expected, atol=1e-5)
+    # Resuming past the end trains nothing more and still exports.
+    main(["--config", str(config), "--log-dir", str(run), "--resume", str(checkpoint), "--seed", "3"])
+    assert "resumed from" in capsys.readouterr().out
+
+
+def test_a_corrupt_checkpoint_stops_the_cli_with_a_clear_message(tmp_path):
+    config = write_tiny_config(tmp_path)
+    bad = tmp_path / "bad.pt"
+    bad.write_bytes(b"not a checkpoint")
+    with pytest.raises(SystemExit) as stop:
+        main(["--config", str(config), "--log-dir", str(tmp_path / "run"), "--resume", str(bad)])
+    assert stop.value.code == 2
+
+
+def test_configs_are_loaded_strictly(tmp_path):
+    for name in ("cpu_default", "box_lift"):
+        cfg = load_train_config(name)
+        assert isinstance(cfg, TrainConfig) and cfg.task == "box_lift"
+    paper = load_train_config("box_lift")
+    assert paper.task_config["env"]["num_envs"] == 4096 and paper.runner["ppo"]["clip_param"] == 0.15
+    bad = tmp_path / "bad.toml"
+    bad.write_text('task = "box_lift"\nmax_iteratons = 3\n')
+    with pytest.raises(ConfigError, match="unknown key.*max_iteratons"):
+        load_train_config(str(bad))
+    bad.write_text("task = [unclosed\n")
+    with pytest.raises(ConfigError, match="not valid TOML"):
+        load_train_config(str(bad))
+    with pytest.raises(ConfigError, match="not found"):
+        load_train_config("no_such_config")
+    with pytest.raises(ConfigError, match="expected a number"):
+        from_dict(BoxLiftConfig, {"goal_tolerance": "near"})
+    with pytest.raises(ConfigError, match=r"env\.num_envs: expected int"):
+        from_dict(BoxLiftConfig, {"env": {"num_envs": 2.5}})
+    with pytest.raises(ConfigError, match="mirror_probability"):
+        from_dict(BoxLiftConfig, {"env": {"mirror_probability": 2.0}})
+    with pytest.raises(ConfigError, match="not found"):
+        load(BoxLiftConfig, tmp_path / "missing.toml")
+
+
+def test_benchmark_runs_on_cpu():
+    from symdex.bench import measure, table
+
+    row = measure("box_lift", 4, "cpu", repeats=1, horizon=4, iterations=1)
+    for key in ("a_physics_env_steps_per_s", "b_env_env_steps_per_s", "c_inference_env_steps_per_s",
+                "d_update_env_steps_per_s", "e_train_env_steps_per_s"):
+        assert row[key] > 0
+    assert "(b) env step" in table([row])
