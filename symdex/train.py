@@ -66,8 +66,9 @@ def load_train_config(name_or_path: str) -> TrainConfig:
     return from_dict(TrainConfig, data, str(path))
 
 
-def build(cfg: TrainConfig, num_envs: int | None, device: str | None, seed: int | None):
-    """The env and runner a config describes, with the command line's overrides applied."""
+def build(cfg: TrainConfig, num_envs: int | None, device: str | None, seed: int | None, orbit: bool = False):
+    """The env and runner a config describes, with the command line's overrides applied; ``orbit``
+    pairs the worlds as mirror images (for viewing a policy, see EnvConfig.orbit)."""
     from .learning.ppo import equivariant_actor_critic, mlp_actor_critic
     from .learning.runner import MultiTaskPPORunner, RunnerConfig
     from .tasks import task_classes
@@ -75,7 +76,7 @@ def build(cfg: TrainConfig, num_envs: int | None, device: str | None, seed: int 
     env_class, task_config_class = task_classes(cfg.task)
     task_data = json.loads(json.dumps(cfg.task_config))
     env_data = task_data.setdefault("env", {})
-    for key, value in (("num_envs", num_envs), ("device", device), ("seed", seed)):
+    for key, value in (("num_envs", num_envs), ("device", device), ("seed", seed), ("orbit", orbit or None)):
         if value is not None:
             env_data[key] = value
     task_config = from_dict(task_config_class, task_data, f"{cfg.name}.task_config")
@@ -150,6 +151,8 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--max-iterations", type=int, help="total iterations of the run (resumed runs included)")
     parser.add_argument("--resume", help="checkpoint to continue from")
     parser.add_argument("--log-dir", help="run directory (default: <config log_dir>/<name>)")
+    parser.add_argument("--dashboard", nargs="?", type=int, const=8080, metavar="PORT",
+                        help="serve live training curves on 127.0.0.1:PORT (default 8080)")
     args = parser.parse_args(argv)
 
     try:
@@ -188,12 +191,21 @@ def main(argv: list[str] | None = None) -> None:
     runner.log_writers.append(writer)
     progress = ProgressPrinter(cfg.max_iterations, runner.iteration)
     runner.callbacks.append(progress)
+    dashboard = None
+    if args.dashboard is not None:
+        from .dashboard.training import DashboardLogWriter
+
+        dashboard = DashboardLogWriter(port=args.dashboard)
+        runner.callbacks.append(dashboard)
+        print(f"training dashboard: {dashboard.url}")
     remaining = max(cfg.max_iterations - runner.iteration, 0)
     try:
         runner.learn(remaining, checkpoint_dir=str(run_dir / "checkpoints"))
     finally:
         progress.close()
         writer.stop()
+        if dashboard is not None:
+            dashboard.close()
     result = runner.evaluate(runner.cfg.eval_steps)
     print(f"evaluation: success {result.success_rate:.2f} (original {result.success_original:.2f} on "
           f"{result.num_original}, mirrored {result.success_mirrored:.2f} on {result.num_mirrored})")

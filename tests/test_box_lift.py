@@ -332,3 +332,26 @@ def test_bad_input_is_rejected(env):
         make_env("box_lfit")
     with pytest.raises(ValueError, match="curriculum stage"):
         env.set_curriculum_stage(11)
+
+
+def test_orbit_mode_keeps_mirror_pairs_under_full_randomisation():
+    """World 1 starts as g . world 0 (random box pose, mass, friction, pushes at stage 10) and, with
+    mirrored actions, stays so: observation equivariance and reward invariance through contact."""
+    env = BoxLiftEnv(BoxLiftConfig(env=EnvConfig(num_envs=2, seed=5, orbit=True, curriculum_stage=10)))
+    obs_rep, critic_rep, rep = env.subtasks[0].obs_rep(1), env.subtasks[0].critic_obs_rep(1), env.symmetry.joints(1)
+    obs = env.reset_orbit(17)
+    assert env._mirrored_t.tolist() == [False, True]
+    assert env.object_params.numpy()[0].tolist() == env.object_params.numpy()[1].tolist()
+    rng = np.random.default_rng(0)
+    for step in range(8):
+        tol = 1e-5 if step == 0 else 5e-3
+        for name in env.subtask_names:
+            np.testing.assert_allclose(obs[name]["policy"][1].numpy(), obs_rep.apply(obs[name]["policy"][0].numpy()),
+                                       atol=tol)
+            np.testing.assert_allclose(obs[name]["critic"][1].numpy(),
+                                       critic_rep.apply(obs[name]["critic"][0].numpy()), atol=tol)
+        a = rng.uniform(-1, 1, (1, 44))
+        obs, rewards, _, _ = env.step(torch.as_tensor(np.concatenate([a, rep.apply(a)]), dtype=torch.float32))
+        np.testing.assert_allclose(rewards[1].numpy(), rewards[0].numpy(), rtol=1e-3, atol=5e-2)
+    with pytest.raises(RuntimeError, match="orbit"):
+        BoxLiftEnv(BoxLiftConfig(env=EnvConfig(num_envs=2))).reset_orbit(0)

@@ -1,4 +1,5 @@
-"""The viser dashboard, driven through viser's websocket protocol as a browser would (CPU, 2 worlds)."""
+"""The viser dashboard, driven through viser's websocket protocol as a browser would (CPU; the tabletop
+scene with 2 worlds, and the C4 scene with 4)."""
 
 from __future__ import annotations
 
@@ -12,25 +13,28 @@ import urllib.request
 import numpy as np
 import pytest
 import torch
-import viser
 from tensordict import TensorDict
 
 from symdex.dashboard.app import Dashboard
+from symdex.dashboard.layout import layout_worlds
 from symdex.dashboard.recording import ReplaySource, load_recording
 from symdex.dashboard.rollout import SceneRollout, mirror_error
-from symdex.dashboard.task import TaskRollout, checkpoint_policy, make_task_env
+from symdex.dashboard.__main__ import main
+from symdex.dashboard.task import TaskRollout, checkpoint_policy
 from symdex.dashboard.training import DashboardLogWriter
-from symdex.groups import C2, trivial
+from symdex.groups import C2, C4, quarter_turn_z, trivial
 from symdex.learning.curriculum import CurriculumConfig
 from symdex.learning.ppo import PPOConfig, mlp_actor_critic
 from symdex.learning.runner import MultiTaskPPORunner, RunnerConfig, scatter_subtask_actions
 from symdex.learning.vec_env import SubtaskSpec
+from symdex.sim.simulation import SimConfig, Simulation, SolverConfig
+from symdex.sim.symmetry import derive_symmetry
 from tests.dashboard_client import ViserClient, screenshot
 from tests.toy_envs import ToyReachEnv
 
 SYMMETRIC_TOL = 1e-4  # float32 FK and MuJoCo round-off stay near 1e-6; the tolerance leaves 100x
-READOUT = re.compile(r"\*\*step\*\* (\d+).*\| joints \[rad\] \| (\S+) \| (\S+) \|\n\| bodies \[m\] \| (\S+) \| (\S+) \|",
-                     re.S)
+READOUT = re.compile(r"\*\*step\*\* (\d+).*\| joints \[rad\] \| (\S+) \| (\S+) \|\n"
+                     r"\| bodies \[m\] \| (\S+) \| (\S+) \|", re.S)
 H = np.diag([1.0, -1.0, 1.0])
 
 
@@ -74,7 +78,8 @@ def choose(client: ViserClient, kind: str, label: str, value) -> None:
 def instance_positions(client: ViserClient) -> np.ndarray:
     """Every drawn shape instance's position, all batches together."""
     with client.lock:
-        batches = [n["props"]["batched_positions"] for n in client.scene.values() if n["type"] == "BatchedMeshesMessage"]
+        batches = [n["props"]["batched_positions"] for n in client.scene.values()
+                   if n["type"] == "BatchedMeshesMessage"]
     return np.concatenate([np.asarray(b, dtype=np.float64).reshape(-1, 3) for b in batches] or [np.zeros((0, 3))])
 
 
@@ -265,13 +270,30 @@ def test_task_rollout_follows_the_env_contract(tabletop, tabletop_symmetry):
     first = frames[0].curves
     assert set(first) == {"reward: reach", "reward: rest", "terms: reach", "terms", "successful episodes"}
     assert first["reward: reach"]["s0"] == pytest.approx(first["reward: reach"]["g·s0"], rel=1e-4)
-    assert first["terms"] == {"steps": 1.0}
+    assert first["terms"] == {"steps": 1.0} and set(first["terms: reach"]) == {"reward/still"}
     ended = frames[2]  # the episode ended at its third step: a new orbit starts
     assert ended.episode == 1 and ended.curves["successful episodes"] == {"s0": 1.0, "g·s0": 1.0}
     assert "| s0 | right_robot | left_robot |" in ended.assignment
     assert all(f.mirror.joints < SYMMETRIC_TOL and f.mirror.bodies < SYMMETRIC_TOL for f in frames)
     np.testing.assert_allclose(
         mirror_error(tabletop_symmetry, tabletop.robot_q(), tabletop.body_poses()).joints, frames[-1].mirror.joints)
+
+
+def test_c4_scene_shows_four_turned_copies():
+    # Elliptic friction cones: MuJoCo's pyramidal ones (the project default) are not invariant under a
+    # quarter turn, and this dashboard shows it (about 1e-3 rad after two random steps).
+    sim = Simulation(SimConfig(scene="four_arm_table", num_worlds=4, solver=SolverConfig(cone="elliptic")))
+    symmetry = derive_symmetry(sim, C4, quarter_turn_z())
+    rollout = SceneRollout(sim, symmetry)
+    frame = rollout.reset(2)
+    frames = [rollout.step() for _ in range(2)]
+    assert all(f.mirror.joints < SYMMETRIC_TOL and f.mirror.bodies < SYMMETRIC_TOL for f in [frame, *frames])
+    assert np.abs(frames[-1].body_q[1:, :, :3] - frames[-1].body_q[:1, :, :3]).max() > 0.1  # turned, not copies
+    layout = layout_worlds(symmetry.r3, frame.body_q[0, :, :3].astype(np.float64))
+    turn = symmetry.r3(1).matrix()
+    np.testing.assert_allclose(layout.offsets[1:], layout.offsets[:-1] @ turn.T, atol=1e-9)
+    gaps = [np.linalg.norm(a - b) for i, a in enumerate(layout.centres) for b in layout.centres[i + 1:]]
+    assert min(gaps) > 2 * layout.radius  # the four tables do not overlap
 
 
 def test_checkpoint_policy_acts_like_the_trained_runner(tmp_path):
@@ -281,7 +303,7 @@ def test_checkpoint_policy_acts_like_the_trained_runner(tmp_path):
     runner = MultiTaskPPORunner(ToyReachEnv(num_envs=16), factory, cfg)
     runner.learn(1, checkpoint_dir=str(tmp_path))
     env = ToyReachEnv(num_envs=2, seed=1)  # any number of worlds loads
-    policy = checkpoint_policy(str(tmp_path / "model_1.pt"), env, factory)
+    policy = checkpoint_policy(str(tmp_path / "model_1.pt"), env, {s.name: factory(s).actor for s in env.subtasks})
     obs = env.get_observations()
     with torch.inference_mode():
         expected = scatter_subtask_actions([runner.algorithms[s.name].act_inference(obs[s.name]) for s in env.subtasks],
@@ -289,9 +311,11 @@ def test_checkpoint_policy_acts_like_the_trained_runner(tmp_path):
     torch.testing.assert_close(policy(obs), expected)
 
 
-def test_unknown_task_is_named():
-    with pytest.raises(ValueError, match="unknown task 'no_such_task'"):
-        make_task_env("no_such_task", "cpu")
+def test_clear_errors_for_what_cannot_be_shown():
+    with pytest.raises(TypeError, match=r"ToyReachEnv lacks \['reset_orbit', 'sim', 'symmetry'\]"):
+        TaskRollout(ToyReachEnv(num_envs=2))
+    with pytest.raises(SystemExit):  # a checkpoint holds a task's policies; a bare scene has no task
+        main(["--task", "tabletop", "--checkpoint", "model.pt", "--port", "0"])
 
 
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
@@ -301,8 +325,9 @@ CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
                                               "--no-install-recommends chromium); .ci/run installs it")
 def test_screenshot_in_headless_chromium(dashboard, client, tmp_path):
     path = tmp_path / "dashboard.png"
-    screenshot(dashboard.url, str(path), str(tmp_path / "profile"), chromium=CHROMIUM,
-               ready_js="document.body.innerText.includes('mirror error') && document.querySelectorAll('canvas').length > 1")
+    # Ready when the readout and both canvases (the 3-D view and the uPlot chart) are on the page.
+    ready = "document.body.innerText.includes('mirror error') && document.querySelectorAll('canvas').length > 1"
+    screenshot(dashboard.url, str(path), str(tmp_path / "profile"), chromium=CHROMIUM, ready_js=ready)
     from PIL import Image  # installed with tensorboard
 
     image = np.asarray(Image.open(path).convert("RGB"))

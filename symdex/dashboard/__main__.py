@@ -9,6 +9,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 
 from symdex.groups import C2, C4, CyclicGroup, Representation, mirror_xz, quarter_turn_z
 
@@ -23,8 +24,8 @@ def main(argv: list[str] | None = None) -> None:
     what.add_argument("--task", help="a task (box_lift) or a bare scene of usd/scenes (tabletop, four_arm_table)")
     what.add_argument("--replay", metavar="FILE", help="play back a recording saved from the dashboard")
     parser.add_argument("--checkpoint", metavar="PATH", help="runner checkpoint whose policy drives a task")
-    parser.add_argument("--model", choices=("equivariant", "mlp"), default="equivariant",
-                        help="network family the checkpoint was trained with (default hidden sizes)")
+    parser.add_argument("--config", default="cpu_default",
+                        help="training config (configs/) the task env and the checkpoint's networks follow")
     parser.add_argument("--host", default="127.0.0.1")
     parser.add_argument("--port", type=int, default=8080, help="0 picks a free port")
     parser.add_argument("--device", default="cpu")
@@ -38,18 +39,24 @@ def main(argv: list[str] | None = None) -> None:
     from symdex.dashboard.app import Dashboard, serve_forever
     from symdex.dashboard.recording import ReplaySource
     from symdex.dashboard.rollout import RolloutSource, SceneRollout
-    from symdex.dashboard.task import TASKS, TaskRollout, checkpoint_policy, make_task_env
+    from symdex.dashboard.task import NotAnOrbitEnv, TaskRollout, checkpoint_policy
+    from symdex.tasks import TASKS
 
     source: RolloutSource
     if args.replay:
         source = ReplaySource(args.replay, device=args.device)
     elif args.task in TASKS:
-        from symdex.learning.ppo import equivariant_actor_critic, mlp_actor_critic
+        from symdex.train import build, load_train_config
 
-        env = make_task_env(args.task, args.device)
-        factory = equivariant_actor_critic() if args.model == "equivariant" else mlp_actor_critic()
-        policy = checkpoint_policy(args.checkpoint, env, factory) if args.checkpoint else None
-        source = TaskRollout(env, policy, task=args.task)
+        # One world per element of the task's group (C2), built and networked as the config trains them.
+        cfg = dataclasses.replace(load_train_config(args.config), task=args.task)
+        env, runner = build(cfg, num_envs=C2.order, device=args.device, seed=args.seed, orbit=True)
+        actors = {name: algorithm.actor for name, algorithm in runner.algorithms.items()}
+        policy = checkpoint_policy(args.checkpoint, env, actors) if args.checkpoint else None
+        try:
+            source = TaskRollout(env, policy, task=args.task)
+        except NotAnOrbitEnv as error:
+            parser.exit(2, f"error: {error}\n")
     else:
         if args.checkpoint:
             parser.error(f"--checkpoint needs a task ({', '.join(sorted(TASKS))}); {args.task!r} is a bare scene")

@@ -50,22 +50,23 @@ class SeriesPlot:
         return (np.asarray(self._x, dtype=np.float64), *rows.T)
 
     def push(self) -> None:
-        """Send the data if it changed; the chart itself appears with its first point."""
-        if not self._dirty or (self._handle is None and not self._x):
-            return
-        self._dirty = False
-        if self._handle is not None:
+        """Create the chart (possibly still empty) or send its data if it changed."""
+        if self._handle is None:
+            series = (uplot.Series(label=self._x_label),
+                      *(uplot.Series(label=label, stroke=PALETTE[i % len(PALETTE)], width=2)
+                        for i, label in enumerate(self.labels)))
+            # A wide value axis: throughput and rewards have long tick labels.
+            self._handle = self._gui.add_uplot(self.data(), series, title=self.title, aspect=1.6,
+                                               scales={"x": uplot.Scale(time=False)},
+                                               axes=(uplot.Axis(), uplot.Axis(size=64)))
+        elif self._dirty:
             self._handle.data = self.data()
-            return
-        series = (uplot.Series(label=self._x_label),
-                  *(uplot.Series(label=label, stroke=PALETTE[i % len(PALETTE)], width=2)
-                    for i, label in enumerate(self.labels)))
-        self._handle = self._gui.add_uplot(self.data(), series, title=self.title,
-                                           scales={"x": uplot.Scale(time=False)}, aspect=1.6)
+        self._dirty = False
 
 
 class PlotGroup:
-    """Charts inside one GUI folder, keyed by title; series labels are fixed by a chart's first values."""
+    """Charts inside one GUI folder, in order of first sight of their titles; a chart's series labels
+    are those of its first values."""
 
     def __init__(self, gui: viser.GuiApi, folder: viser.GuiFolderHandle, x_label: str, history: int = 2000) -> None:
         self._gui = gui

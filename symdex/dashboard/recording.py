@@ -13,16 +13,14 @@ from __future__ import annotations
 import dataclasses
 import json
 from collections import deque
-from collections.abc import Iterable, Sequence
+from collections.abc import Sequence
 from pathlib import Path
 
-import newton
 import numpy as np
-from newton.solvers import SolverMuJoCo
 
 from symdex.dashboard.rollout import Frame, MirrorError, SourceInfo
 from symdex.groups import CyclicGroup, Representation, SignedPerm
-from symdex.sim.assets import scene_path
+from symdex.sim.simulation import build_model
 
 FORMAT = "symdex-rollout"
 VERSION = 1
@@ -89,23 +87,11 @@ class Recorder:
     def __init__(self, capacity: int = 5000) -> None:
         self.frames: deque[Frame] = deque(maxlen=capacity)
 
-    def restart(self, frames: Iterable[Frame] = ()) -> None:
+    def restart(self) -> None:
         self.frames.clear()
-        self.frames.extend(frames)
 
     def append(self, frame: Frame) -> None:
         self.frames.append(frame)
-
-
-def scene_model(scene: str, num_worlds: int, device: str = "cpu") -> newton.Model:
-    """The scene's Newton model with ``num_worlds`` worlds, as ``Simulation`` builds it, for drawing only."""
-    world = newton.ModelBuilder()
-    SolverMuJoCo.register_custom_attributes(world)  # the scene USD carries MuJoCo attributes
-    world.add_usd(str(scene_path(scene)), joint_ordering="dfs", enable_self_collisions=False)
-    builder = newton.ModelBuilder()
-    SolverMuJoCo.register_custom_attributes(builder)
-    builder.replicate(world, num_worlds)
-    return builder.finalize(device=device)
 
 
 class ReplaySource:
@@ -115,7 +101,7 @@ class ReplaySource:
         self.info, self.frames = load_recording(path)
         self.info = dataclasses.replace(self.info, title=f"Replay of `{path}`: {self.info.title}")
         worlds, bodies = self.frames[0].body_q.shape[:2]
-        self.model = scene_model(self.info.scene, worlds, device)
+        self.model, _ = build_model(self.info.scene, worlds, device)
         if self.model.body_count != worlds * bodies:
             raise RecordingError(f"{path}: recorded {bodies} bodies per world, scene {self.info.scene!r} now has "
                                  f"{self.model.body_count // worlds}")

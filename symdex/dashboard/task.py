@@ -1,32 +1,30 @@
 """Task environments (``symdex.learning.vec_env``'s contract) as symmetric rollouts, and trained policies.
 
 The vec_env contract resets worlds at random; a symmetric rollout needs world g to start from g.s0
-for one sampled s0. ``OrbitEnv`` adds exactly that (``reset_orbit``), plus the simulation and
-symmetry the mirror error is measured with. A task module registered in ``TASKS`` provides
-``make_env(num_envs: int, device: str) -> OrbitEnv``.
+for one sampled s0, and to stay g-related while it runs (per-world random pushes and observation
+noise must be drawn once per orbit and transformed by g). ``OrbitEnv`` adds exactly that
+(``reset_orbit``), plus the simulation and symmetry the mirror error is measured with.
 """
 
 from __future__ import annotations
 
-import importlib
-import re
 from collections.abc import Mapping
 from typing import Protocol
 
 import numpy as np
 import torch
 from tensordict import TensorDict
+from torch import nn
 
 from symdex.dashboard.rollout import Frame, Policy, SourceInfo, action_modes, mirror_error, world_labels
-from symdex.groups import C2, CyclicGroup
-from symdex.learning.ppo import ModelFactory
-from symdex.learning.runner import CheckpointError, _read_checkpoint, scatter_subtask_actions
+from symdex.learning.runner import CheckpointError, read_checkpoint, scatter_subtask_actions
 from symdex.learning.vec_env import SymmetricVecEnv
 from symdex.sim.simulation import Simulation
 from symdex.sim.symmetry import SceneSymmetry
 
-TASKS: dict[str, tuple[str, CyclicGroup]] = {"box_lift": ("symdex.tasks.box_lift", C2)}
-"""Task name -> (module providing ``make_env(num_envs, device)``, the task's symmetry group)."""
+
+class NotAnOrbitEnv(TypeError):
+    """The environment cannot start its worlds on one orbit, so it cannot be shown as a symmetric rollout."""
 
 
 class OrbitEnv(SymmetricVecEnv, Protocol):
@@ -37,41 +35,27 @@ class OrbitEnv(SymmetricVecEnv, Protocol):
 
     def reset_orbit(self, seed: int) -> TensorDict:
         """Sample one start s0 from ``seed``; world n starts from (n mod |G|).s0, its subtask assignment
-        (``subtask_agent``) and mirrored flag following. Returns the observations, as ``reset`` does."""
+        (``subtask_agent``) and mirrored flag following. Returns the observations, as ``reset`` does.
+        Until the next reset, world n's random pushes and observation noise are g applied to those of
+        world n - (n mod |G|), so that a g-equivariant policy keeps the worlds g-related."""
         ...
 
 
-def make_task_env(task: str, device: str) -> OrbitEnv:
-    """The registered task's environment with one world per group element."""
-    if task not in TASKS:
-        raise ValueError(f"unknown task {task!r}; known tasks: {sorted(TASKS)}")
-    name, group = TASKS[task]
-    try:
-        module = importlib.import_module(name)
-    except ModuleNotFoundError as error:
-        if error.name not in (name, name.rsplit(".", 1)[0]):
-            raise  # the task exists but something it imports is missing
-        raise RuntimeError(f"task {task!r} is not available yet: {name} cannot be imported ({error}). "
-                           "The bare scene works now: --task tabletop") from error
-    return module.make_env(num_envs=group.order, device=device)
-
-
-def checkpoint_policy(path: str, env: SymmetricVecEnv, model_factory: ModelFactory) -> Policy:
-    """The deterministic joint policy of a runner checkpoint: each subtask's actor mean, written into
-    the arm that holds the subtask. Only the actors are loaded, so any number of worlds fits."""
-    state = _read_checkpoint(path)
+def checkpoint_policy(path: str, env: SymmetricVecEnv, actors: Mapping[str, nn.Module]) -> Policy:
+    """The deterministic joint policy of a runner checkpoint: the checkpoint's actor weights are loaded
+    into ``actors`` (subtask name -> network, built as for training), each subtask's mean action is
+    written into the arm that holds the subtask. Only the actors are read, so any number of worlds fits."""
+    state = read_checkpoint(path)
     saved = [tuple(s) for s in state["signature"]["subtasks"]]
     wanted = [(s.name, s.obs_dim, s.critic_obs_dim, s.action_dim) for s in env.subtasks]
     if saved != wanted:
         raise CheckpointError(f"{path}: saved for subtasks {saved}, the environment has {wanted}")
-    actors = {}
     for spec in env.subtasks:
-        actor = model_factory(spec).actor
         try:
-            actor.load_state_dict(state["algorithms"][spec.name]["actor"])
+            actors[spec.name].load_state_dict(state["algorithms"][spec.name]["actor"])
         except (KeyError, RuntimeError) as error:
             raise CheckpointError(f"{path}: the actor of subtask {spec.name!r} does not load: {error}") from error
-        actors[spec.name] = actor.eval().to(env.device)
+        actors[spec.name].eval()
 
     def act(obs: TensorDict) -> torch.Tensor:
         with torch.inference_mode():
@@ -81,10 +65,14 @@ def checkpoint_policy(path: str, env: SymmetricVecEnv, model_factory: ModelFacto
     return act
 
 
-def _subtask_of(term: str, names: tuple[str, ...]) -> str | None:
-    """The subtask a logged term belongs to, by a name token in its key (e.g. ``reward/lift/height``)."""
-    tokens = set(re.split(r"[/.:]", term))
-    return next((name for name in names if name in tokens), None)
+def _plot_of(term: str, names: tuple[str, ...]) -> tuple[str, str]:
+    """(chart, series label) of a logged term: a term whose key has a subtask's name as one of its
+    ``/``-separated parts (``reward/side_a/progress``) goes to that subtask's chart, without that part."""
+    parts = term.split("/")
+    owner = next((name for name in names if name in parts), None)
+    if owner is None:
+        return "terms", term
+    return f"terms: {owner}", "/".join(p for p in parts if p != owner)
 
 
 class TaskRollout:
@@ -96,6 +84,10 @@ class TaskRollout:
     """
 
     def __init__(self, env: OrbitEnv, policy: Policy | None = None, task: str = "task") -> None:
+        missing = [name for name in ("reset_orbit", "sim", "symmetry") if not hasattr(env, name)]
+        if missing:
+            raise NotAnOrbitEnv(f"{type(env).__name__} lacks {missing}: a symmetric rollout needs an environment "
+                                "that can start its worlds on one orbit (symdex.dashboard.task.OrbitEnv)")
         order = env.symmetry.group.order
         if env.num_envs != order:
             raise ValueError(f"a symmetric rollout under {env.symmetry.group} needs {order} worlds, "
@@ -111,7 +103,6 @@ class TaskRollout:
             scene=env.sim.config.scene, r3=env.symmetry.r3, dt=env.sim.config.policy_dt,
             title=f"**{task}** (subtasks {', '.join(self._names)}) under {env.symmetry.group}: "
                   f"{order} worlds, {', '.join(self._labels)}")
-        self._seed = 0
         self._start(0, 0)
 
     def set_action_mode(self, mode: str) -> None:
@@ -143,8 +134,8 @@ class TaskRollout:
         for k, name in enumerate(self._names):
             curves[f"reward: {name}"] = dict(zip(self._labels, map(float, reward[:, k])))
         for term, value in extras["log"].items():
-            owner = _subtask_of(term, self._names)
-            curves.setdefault(f"terms: {owner}" if owner else "terms", {})[term] = float(value)
+            chart, label = _plot_of(term, self._names)
+            curves.setdefault(chart, {})[label] = float(value)
         curves["successful episodes"] = dict(zip(self._labels, map(float, self._successes)))
         if ended.any():
             # The env auto-reset the finished worlds at random; put all of them back on an orbit.

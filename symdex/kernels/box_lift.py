@@ -83,7 +83,7 @@ def box_lift_observations(
     agent = subtask_agent[w, k]
     other = 1 - agent
     base = w * layout.bodies_per_world
-    rng = world_rng(noise_seed, noise_counter, w, 3 + k)
+    rng = world_rng(noise_seed, noise_counter, w, 3 + k, 0)
     noise_scale = float(wp.min(stage[0], MAX_STAGE)) / float(MAX_STAGE)
     object_noise = object_noise_max * noise_scale
     joint_noise = joint_noise_max * noise_scale

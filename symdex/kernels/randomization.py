@@ -21,9 +21,16 @@ def curriculum_sample(state: wp.uint32, lo: float, hi: float, stage: int) -> flo
 
 
 @wp.func
-def world_rng(seed: int, counter: wp.array(dtype=int), world: int, stream: int) -> wp.uint32:
-    """An independent stream per (reset round, world, purpose): reproducible from (seed, counter)."""
-    return wp.rand_init(seed, ((counter[0] * 65536 + world) * 16 + stream))
+def world_rng(seed: int, counter: wp.array(dtype=int), world: int, stream: int, orbit: int) -> wp.uint32:
+    """An independent stream per (reset round, world, purpose): reproducible from (seed, counter).
+
+    With ``orbit`` set, worlds 2i and 2i + 1 share their draws: world 2i + 1 is then the mirror
+    image of world 2i (the mirror flag is forced, mirrored quantities are transformed).
+    """
+    source = world
+    if orbit != 0:
+        source = world // 2
+    return wp.rand_init(seed, ((counter[0] * 65536 + source) * 16 + stream))
 
 
 @wp.kernel
@@ -37,6 +44,7 @@ def reset_episodes(
     joint_sign: wp.array(dtype=float),
     default_q: wp.array(dtype=float),
     agent_perm: wp.array(dtype=int),  # the generator's permutation of agents
+    orbit: int,
     mirrored: wp.array(dtype=bool),
     subtask_agent: wp.array2d(dtype=int),
     robot_reset_q: wp.array2d(dtype=float),
@@ -47,8 +55,10 @@ def reset_episodes(
     w = wp.tid()
     if not reset_mask[w]:
         return
-    state = world_rng(seed, counter, w, 0)
+    state = world_rng(seed, counter, w, 0, orbit)
     m = allow_mirror[w] and wp.randf(state) < mirror_probability
+    if orbit != 0:
+        m = w % 2 == 1
     mirrored[w] = m
     # The group action on agent-task pairs: mirroring a two-arm scene swaps which arm holds which subtask.
     for k in range(agent_perm.shape[0]):
@@ -84,11 +94,12 @@ def randomize_object_physics(
     body_inv_inertia: wp.array(dtype=wp.mat33),
     shape_mu: wp.array(dtype=float),
     sampled: wp.array2d(dtype=float),  # (worlds, 2): mass, friction, for privileged observations
+    orbit: int,
 ):
     w = wp.tid()
     if not reset_mask[w]:
         return
-    state = world_rng(seed, counter, w, 1)
+    state = world_rng(seed, counter, w, 1, orbit)
     s = stage[0]
     mass = curriculum_sample(state, mass_range[0], mass_range[1], s)
     mu = curriculum_sample(state, friction_range[0], friction_range[1], s)
@@ -113,12 +124,15 @@ def random_object_force(
     object_body: wp.array(dtype=int),
     body_f_a: wp.array(dtype=wp.spatial_vector),
     body_f_b: wp.array(dtype=wp.spatial_vector),
+    orbit: int,
 ):
     """A fresh random push on the object every policy step, written to both state buffers."""
     w = wp.tid()
-    state = world_rng(seed, step_counter, w, 2)
+    state = world_rng(seed, step_counter, w, 2, orbit)
     scale = max_force * float(wp.min(stage[0], MAX_STAGE)) / float(MAX_STAGE)
     f = wp.vec3(wp.randf(state) * 2.0 - 1.0, wp.randf(state) * 2.0 - 1.0, wp.randf(state) * 2.0 - 1.0) * scale
+    if orbit != 0 and w % 2 == 1:
+        f = wp.vec3(f[0], -f[1], f[2])  # a force is a polar vector: mirrored like a position
     wrench = wp.spatial_vector(f, wp.vec3(0.0))
     b = object_body[w]
     body_f_a[b] = wrench

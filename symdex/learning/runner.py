@@ -381,7 +381,7 @@ class MultiTaskPPORunner:
         config applies, but optimiser learning rates still come from the checkpoint). After a failed
         load the runner is in an undefined state: build a fresh one.
         """
-        state = _read_checkpoint(path)
+        state = read_checkpoint(path)
         if state.get("format_version") != _FORMAT_VERSION:
             version = state.get("format_version")
             raise CheckpointError(f"{path}: format version {version!r}, expected {_FORMAT_VERSION}")
@@ -423,7 +423,7 @@ def _differences(saved: Any, current: Any, prefix: str = "") -> list[str]:
     return [] if saved == current else [f"{prefix[:-1]}: saved {saved!r}, now {current!r}"]
 
 
-def _read_checkpoint(path: str) -> dict[str, Any]:
+def read_checkpoint(path: str) -> dict[str, Any]:
     try:
         with open(path, "rb") as f:
             raw = f.read()

@@ -77,6 +77,19 @@ class RobotLayout:
     link_bodies: tuple[int, ...]  # every body of the robot, in Newton order
 
 
+def build_model(scene: str | Path, num_worlds: int, device, contact_gap: float = 0.005
+                ) -> tuple[newton.Model, newton.ModelBuilder]:
+    """The scene replicated into ``num_worlds`` worlds at the origin, and the one-world builder."""
+    world = newton.ModelBuilder()
+    SolverMuJoCo.register_custom_attributes(world)  # before the import: the USD carries mjc:* attributes
+    world.rigid_gap = contact_gap
+    world.add_usd(str(scene_path(str(scene))), joint_ordering="dfs", enable_self_collisions=False)
+    builder = newton.ModelBuilder()
+    SolverMuJoCo.register_custom_attributes(builder)
+    builder.replicate(world, num_worlds)
+    return builder.finalize(device=device), world
+
+
 class Simulation:
     """N replicated worlds of one scene, stepped at ``physics_dt`` with ``decimation`` substeps."""
 
@@ -91,17 +104,9 @@ class Simulation:
         path = scene_path(config.scene)
         self.scene_file: Path = path
         robots = read_robots(path)
-
-        world = newton.ModelBuilder()
-        SolverMuJoCo.register_custom_attributes(world)
-        world.rigid_gap = config.contact_gap
-        world.add_usd(str(path), joint_ordering="dfs", enable_self_collisions=False)
+        self.model, world = build_model(path, config.num_worlds, self.device, config.contact_gap)
         self.world_joint_labels = list(world.joint_label)
         self.world_body_labels = list(world.body_label)
-        builder = newton.ModelBuilder()
-        SolverMuJoCo.register_custom_attributes(builder)
-        builder.replicate(world, config.num_worlds)
-        self.model = builder.finalize(device=self.device)
 
         self.coords_per_world = world.joint_coord_count
         self.dofs_per_world = world.joint_dof_count

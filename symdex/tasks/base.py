@@ -38,6 +38,9 @@ class EnvConfig:
     obs_clip: float = 50.0
     curriculum_stage: int = 0
     cuda_graph: bool = True  # capture the step on CUDA devices (ignored on CPU)
+    # Mirror pairs for viewing and symmetry checks: world 2i + 1 always starts (and is pushed) as the
+    # mirror image of world 2i; needs an even world count; observation noise is off.
+    orbit: bool = False
     sim: SimConfig = field(default_factory=SimConfig)
 
     def __post_init__(self) -> None:
@@ -45,6 +48,8 @@ class EnvConfig:
             raise ValueError(f"mirror_probability must be in [0, 1], got {self.mirror_probability}")
         if self.episode_length < 1:
             raise ValueError(f"episode_length must be positive, got {self.episode_length}")
+        if self.orbit and self.num_envs % 2:
+            raise ValueError(f"orbit mode pairs worlds: num_envs must be even, got {self.num_envs}")
         if not 0 <= self.curriculum_stage <= MAX_STAGE:
             raise ValueError(f"curriculum_stage must be in 0..{MAX_STAGE}, got {self.curriculum_stage}")
 
@@ -124,6 +129,7 @@ class TaskEnv(ABC):
         self._joint_perm = wp.array(np.asarray(gen.perm, dtype=np.int32), dtype=int, device=dev)
         self._joint_sign = wp.array(np.asarray(gen.sign, dtype=np.float32), dtype=float, device=dev)
         self._agent_perm = wp.array(np.asarray(self.symmetry.agent_perm, dtype=np.int32), dtype=int, device=dev)
+        self._orbit = int(env.orbit)
         self._default_q = wp.array(np.clip(self.sim.default_q, *self.sim.joint_limits()).astype(np.float32),
                                    dtype=float, device=dev)
         self._task_setup()
@@ -221,11 +227,19 @@ class TaskEnv(ABC):
         self._task_observations(self.obs, self.critic)
         return self.get_observations()
 
+    def reset_orbit(self, seed: int) -> TensorDict:
+        """Restart every world on new draws from ``seed``; in orbit mode world 2i + 1 is g . world 2i."""
+        if not self.cfg.orbit:
+            raise RuntimeError("reset_orbit needs EnvConfig(orbit=True): otherwise worlds draw independently")
+        self.seed = int(seed)
+        self._graph = None  # the seed is a launch argument: re-record the step
+        return self.reset()
+
     def _reset_done_worlds(self) -> None:
         sim = self.sim
         wp.launch(reset_episodes, dim=self.num_envs, device=self.wp_device, inputs=[
             self.done, self.seed, self.reset_counter, self.cfg.mirror_probability, self.allow_mirror,
-            self._joint_perm, self._joint_sign, self._default_q, self._agent_perm, self.mirrored,
+            self._joint_perm, self._joint_sign, self._default_q, self._agent_perm, self._orbit, self.mirrored,
             self.subtask_agent_wp, sim._reset_q, self.episode_length, self.success_steps, self.last_actions])
         self._task_reset(self.done)
         wp.copy(sim._reset_mask, self.done, count=self.num_envs)

@@ -156,29 +156,30 @@ class BoxLiftEnv(TaskEnv):
             mask, self.seed, self.reset_counter, pose_stage, self.mirrored,
             wp.vec2(*rnd.box_x), wp.vec2(*rnd.box_y), wp.vec2(*rnd.box_yaw), self.box_half_extents[2],
             self.box_coord, self.box_dof, sim.coords_per_world, sim.dofs_per_world,
-            sim.state_0.joint_q, sim.state_0.joint_qd, self.initial_box_p])
+            sim.state_0.joint_q, sim.state_0.joint_qd, self.initial_box_p, self._orbit])
         model = sim.model
         wp.launch(randomize_object_physics, dim=self.num_envs, device=self.wp_device, inputs=[
             mask, self.seed, self.reset_counter, self.stage, self.box_body, wp.vec2(*rnd.mass),
             wp.vec2(*rnd.friction), self.nominal_inertia, self.nominal_mass, self.friction_shapes,
             model.body_mass, model.body_inv_mass, model.body_inertia, model.body_inv_inertia,
-            model.shape_material_mu, self.object_params])
+            model.shape_material_mu, self.object_params, self._orbit])
         sim.solver.notify_model_changed(newton.ModelFlags.BODY_INERTIAL_PROPERTIES | newton.ModelFlags.SHAPE_PROPERTIES)
 
     def _task_pre_physics(self) -> None:
         s = self.sim
         wp.launch(random_object_force, dim=self.num_envs, device=self.wp_device, inputs=[
             self.seed, self.step_counter, self.stage, self.task.randomization.object_force, self.box_body,
-            s.state_0.body_f, s.state_1.body_f])
+            s.state_0.body_f, s.state_1.body_f, self._orbit])
 
     def _task_observations(self, obs: wp.array, critic: wp.array) -> None:
         s, rnd = self.sim, self.task.randomization
+        noise = 0.0 if self.cfg.orbit else 1.0  # observation noise would break the exact mirror pairs
         wp.launch(kernels.box_lift_observations, dim=(self.num_envs, self.num_subtasks), device=self.wp_device,
                   inputs=[self.layout, s.state_0.body_q, s.state_0.body_qd, s.state_0.joint_q, s.state_0.joint_qd,
                           s.coord_index, s.dof_index, s.joint_lower, s.joint_upper, self.subtask_agent_wp,
                           self.last_actions, self.object_params, self.episode_length, self.max_episode_length,
-                          self.seed, self.step_counter, self.stage, rnd.object_position_noise,
-                          rnd.joint_position_noise, self.cfg.obs_clip, obs, critic])
+                          self.seed, self.step_counter, self.stage, noise * rnd.object_position_noise,
+                          noise * rnd.joint_position_noise, self.cfg.obs_clip, obs, critic])
 
     def _task_evaluate(self) -> None:
         s, t = self.sim, self.task
@@ -220,11 +221,12 @@ def _reset_box(
     joint_q: wp.array(dtype=float),
     joint_qd: wp.array(dtype=float),
     initial_box_p: wp.array(dtype=wp.vec3),
+    orbit: int,
 ):
     w = wp.tid()
     if not reset_mask[w]:
         return
-    state = world_rng(seed, counter, w, 4)
+    state = world_rng(seed, counter, w, 4, orbit)
     x = curriculum_sample(state, x_range[0], x_range[1], stage[0])
     y = curriculum_sample(state, y_range[0], y_range[1], stage[0])
     yaw = curriculum_sample(state, yaw_range[0], yaw_range[1], stage[0])
