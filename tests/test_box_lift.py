@@ -297,9 +297,9 @@ def test_randomization_stage_zero_is_the_midpoint_and_stage_ten_spans_the_range(
     np.testing.assert_allclose(params[:, 1], np.mean(rnd.friction), rtol=1e-6)
     mu = env.sim.model.shape_material_mu.numpy()[env.friction_shapes.numpy()]
     np.testing.assert_allclose(mu, np.mean(rnd.friction), rtol=1e-6)
-    env.set_curriculum_stage(10)
     samples = []
-    for _ in range(4):
+    for _ in range(4):  # mass is drawn per world at each stage change, friction per episode
+        env.set_curriculum_stage(10)
         env.reset()
         samples.append(env.object_params.numpy().copy())
     samples = np.concatenate(samples)

@@ -1,5 +1,10 @@
 """Per-world episode resets and curriculum domain randomisation, sampled on device.
 
+Friction is drawn per episode. Mass is drawn per world when the curriculum stage changes (and at
+start-up): MuJoCo re-derives its mass-dependent constants for every world on each mass change,
+which per episode would cost as much as the physics itself (measured: 74 ms per call at 64 CPU
+worlds against 155 ms for the six substeps).
+
 A randomised quantity with range [lo, hi] is drawn, as in the release, from a normal around the
 midpoint whose standard deviation widens with the curriculum, clipped to the range; at the last
 stage it is uniform over the range. Stage 0 is therefore deterministic at the midpoint.
@@ -77,41 +82,52 @@ def reset_episodes(
 
 
 @wp.kernel
-def randomize_object_physics(
-    reset_mask: wp.array(dtype=bool),
+def randomize_object_mass(
     seed: int,
     counter: wp.array(dtype=int),
     stage: wp.array(dtype=int),
     object_body: wp.array(dtype=int),  # (worlds,) global body index of the randomised object
     mass_range: wp.vec2,
-    friction_range: wp.vec2,
     nominal_inertia: wp.mat33,  # at nominal_mass; inertia scales with mass for a fixed shape
     nominal_mass: float,
-    friction_shapes: wp.array2d(dtype=int),  # (worlds, shapes) that share the sampled friction
     body_mass: wp.array(dtype=float),
     body_inv_mass: wp.array(dtype=float),
     body_inertia: wp.array(dtype=wp.mat33),
     body_inv_inertia: wp.array(dtype=wp.mat33),
-    shape_mu: wp.array(dtype=float),
     sampled: wp.array2d(dtype=float),  # (worlds, 2): mass, friction, for privileged observations
     orbit: int,
 ):
     w = wp.tid()
-    if not reset_mask[w]:
-        return
     state = world_rng(seed, counter, w, 1, orbit)
-    s = stage[0]
-    mass = curriculum_sample(state, mass_range[0], mass_range[1], s)
-    mu = curriculum_sample(state, friction_range[0], friction_range[1], s)
+    mass = curriculum_sample(state, mass_range[0], mass_range[1], stage[0])
     b = object_body[w]
     inertia = nominal_inertia * (mass / nominal_mass)
     body_mass[b] = mass
     body_inv_mass[b] = 1.0 / mass
     body_inertia[b] = inertia
     body_inv_inertia[b] = wp.inverse(inertia)
+    sampled[w, 0] = mass
+
+
+@wp.kernel
+def randomize_friction(
+    reset_mask: wp.array(dtype=bool),
+    seed: int,
+    counter: wp.array(dtype=int),
+    stage: wp.array(dtype=int),
+    friction_range: wp.vec2,
+    friction_shapes: wp.array2d(dtype=int),  # (worlds, shapes) that share the sampled friction
+    shape_mu: wp.array(dtype=float),
+    sampled: wp.array2d(dtype=float),
+    orbit: int,
+):
+    w = wp.tid()
+    if not reset_mask[w]:
+        return
+    state = world_rng(seed, counter, w, 5, orbit)
+    mu = curriculum_sample(state, friction_range[0], friction_range[1], stage[0])
     for i in range(friction_shapes.shape[1]):
         shape_mu[friction_shapes[w, i]] = mu
-    sampled[w, 0] = mass
     sampled[w, 1] = mu
 
 

@@ -103,6 +103,7 @@ class TaskEnv(ABC):
         self.seed = int(env.seed)
         self.reset_counter = zeros(1, int)
         self.step_counter = zeros(1, int)
+        self.stage_counter = zeros(1, int)
         self.stage = zeros(1, int)
         self.mirrored = zeros(n, bool)
         self.allow_mirror = wp.array(np.full(n, env.mirror_first_reset), dtype=bool, device=dev)
@@ -161,6 +162,9 @@ class TaskEnv(ABC):
     def _task_pre_physics(self) -> None:
         """Per-step forces etc. before the physics substeps."""
 
+    def _task_stage_changed(self) -> None:
+        """Randomisation drawn once per curriculum stage (outside the step)."""
+
     # --- the contract -------------------------------------------------------------------------
     def _subtask_specs(self) -> tuple[SubtaskSpec, ...]:
         joints = self.agent_joint_rep
@@ -210,6 +214,10 @@ class TaskEnv(ABC):
         return self._stage
 
     def set_curriculum_stage(self, stage: int) -> None:
+        self._apply_stage(stage)
+        self._task_stage_changed()
+
+    def _apply_stage(self, stage: int) -> None:
         if not 0 <= stage <= MAX_STAGE:
             raise ValueError(f"curriculum stage must be in 0..{MAX_STAGE}, got {stage}")
         self._stage = int(stage)
@@ -219,6 +227,7 @@ class TaskEnv(ABC):
             self.weights = wp.array(weights, dtype=float, device=self.wp_device)
         else:  # in place: a captured step graph holds this array's address
             self.weights.assign(weights)
+        self._graph = None  # what the step records can depend on the stage (e.g. no friction updates at 0)
 
     def reset(self) -> TensorDict:
         """Reset every world (a fresh start of all episodes)."""
@@ -309,7 +318,7 @@ class TaskEnv(ABC):
         return log
 
     # --- checkpointable state -----------------------------------------------------------------
-    _STATE_ARRAYS = ("reset_counter", "step_counter", "mirrored", "allow_mirror", "subtask_agent_wp",
+    _STATE_ARRAYS = ("reset_counter", "step_counter", "stage_counter", "mirrored", "allow_mirror", "subtask_agent_wp",
                      "episode_length", "success_steps", "last_actions", "obs", "critic")
 
     def state_dict(self) -> dict[str, Any]:
@@ -335,8 +344,8 @@ class TaskEnv(ABC):
             array.assign(np.asarray(state[name]))
         self.seed = int(state["seed"])
         self._graph = None  # the seed is a launch argument: re-record the step
+        self._apply_stage(int(state["stage"]))  # the stage's draws were restored with the arrays
         self._task_state_loaded()
-        self.set_curriculum_stage(int(state["stage"]))
         sim._reset_mask.assign(np.append(np.ones(self.num_envs, bool), False))
         newton.eval_fk(sim.model, sim.state_0.joint_q, sim.state_0.joint_qd, sim.state_0)
         sim.solver.reset(sim.state_0, world_mask=sim._reset_mask, flags=0)

@@ -15,7 +15,15 @@ import warp as wp
 
 from ..kernels import box_lift as kernels
 from ..kernels.geometry import yaw_rotation
-from ..kernels.randomization import MAX_STAGE, curriculum_sample, random_object_force, randomize_object_physics, world_rng
+from ..kernels.randomization import (
+    MAX_STAGE,
+    advance_counter,
+    curriculum_sample,
+    random_object_force,
+    randomize_friction,
+    randomize_object_mass,
+    world_rng,
+)
 from .base import EnvConfig, Penalty, TaskEnv
 from .observations import ObsLayout, ObsTerm
 
@@ -136,8 +144,12 @@ class BoxLiftEnv(TaskEnv):
         self.friction_shapes = wp.array(np.arange(n)[:, None] * shapes_per_world + np.asarray(robot_or_box)[None],
                                         dtype=int, device=dev)
         self.initial_box_p = wp.zeros(n, dtype=wp.vec3, device=dev)
-        self.object_params = wp.array(np.tile([self.nominal_mass, 1.0], (n, 1)).astype(np.float32), dtype=float,
-                                      device=dev)
+        mid_friction = float(np.mean(self.task.randomization.friction))
+        self.object_params = wp.array(np.tile([self.nominal_mass, mid_friction], (n, 1)).astype(np.float32),
+                                      dtype=float, device=dev)
+        mu = model.shape_material_mu.numpy()
+        mu[self.friction_shapes.numpy().ravel()] = mid_friction
+        model.shape_material_mu.assign(mu)
         links = [b for r in sim.robots for b in r.link_bodies[1:1 + ARM_CONTACT_LINKS]]
         self.link_force = sim.enable_contact_sensing(links)
         self._full_stage = wp.array([MAX_STAGE], dtype=int, device=dev)
@@ -157,13 +169,22 @@ class BoxLiftEnv(TaskEnv):
             wp.vec2(*rnd.box_x), wp.vec2(*rnd.box_y), wp.vec2(*rnd.box_yaw), self.box_half_extents[2],
             self.box_coord, self.box_dof, sim.coords_per_world, sim.dofs_per_world,
             sim.state_0.joint_q, sim.state_0.joint_qd, self.initial_box_p, self._orbit])
-        model = sim.model
-        wp.launch(randomize_object_physics, dim=self.num_envs, device=self.wp_device, inputs=[
-            mask, self.seed, self.reset_counter, self.stage, self.box_body, wp.vec2(*rnd.mass),
-            wp.vec2(*rnd.friction), self.nominal_inertia, self.nominal_mass, self.friction_shapes,
-            model.body_mass, model.body_inv_mass, model.body_inertia, model.body_inv_inertia,
-            model.shape_material_mu, self.object_params, self._orbit])
-        sim.solver.notify_model_changed(newton.ModelFlags.BODY_INERTIAL_PROPERTIES | newton.ModelFlags.SHAPE_PROPERTIES)
+        if self._stage == 0:
+            return  # stage 0 keeps friction at the middle of its range: nothing to write or notify
+        wp.launch(randomize_friction, dim=self.num_envs, device=self.wp_device, inputs=[
+            mask, self.seed, self.reset_counter, self.stage, wp.vec2(*rnd.friction), self.friction_shapes,
+            sim.model.shape_material_mu, self.object_params, self._orbit])
+        sim.solver.notify_model_changed(newton.ModelFlags.SHAPE_PROPERTIES)
+
+    def _task_stage_changed(self) -> None:
+        """Draw every world's box mass for the new stage (see symdex.kernels.randomization)."""
+        model, rnd = self.sim.model, self.task.randomization
+        wp.launch(randomize_object_mass, dim=self.num_envs, device=self.wp_device, inputs=[
+            self.seed, self.stage_counter, self.stage, self.box_body, wp.vec2(*rnd.mass), self.nominal_inertia,
+            self.nominal_mass, model.body_mass, model.body_inv_mass, model.body_inertia, model.body_inv_inertia,
+            self.object_params, self._orbit])
+        self.sim.solver.notify_model_changed(newton.ModelFlags.BODY_INERTIAL_PROPERTIES)
+        wp.launch(advance_counter, dim=1, inputs=[self.stage_counter], device=self.wp_device)
 
     def _task_pre_physics(self) -> None:
         s = self.sim
