@@ -14,6 +14,7 @@ import copy
 import dataclasses
 import json
 import os
+import signal
 import sys
 import time
 import tomllib
@@ -110,6 +111,35 @@ def export_policies(runner, out_dir: Path) -> list[Path]:
     return written
 
 
+class StopRequest:
+    """SIGTERM/SIGINT finish the running iteration, then the run saves a checkpoint and exports.
+
+    Time-limited jobs (a GPU lease, a cluster slot) end with SIGTERM: without this the work since
+    the last periodic checkpoint would be lost.
+    """
+
+    class Stop(Exception):
+        pass
+
+    def __init__(self) -> None:
+        self.requested = False
+        self._previous = {sig: signal.signal(sig, self._handle) for sig in (signal.SIGTERM, signal.SIGINT)}
+
+    def _handle(self, signum, frame) -> None:
+        if self.requested:  # a second signal: stop at once
+            signal.default_int_handler(signum, frame)
+        self.requested = True
+        print(f"\nsymdex: {signal.Signals(signum).name} received, stopping after this iteration", flush=True)
+
+    def __call__(self, iteration: int, metrics: dict[str, float]) -> None:
+        if self.requested:
+            raise StopRequest.Stop
+
+    def restore(self) -> None:
+        for sig, handler in self._previous.items():
+            signal.signal(sig, handler)
+
+
 class ProgressPrinter:
     """A progress bar with throughput, reward and success, fed by the runner's callbacks."""
 
@@ -198,10 +228,18 @@ def main(argv: list[str] | None = None) -> None:
         dashboard = DashboardLogWriter(port=args.dashboard)
         runner.callbacks.append(dashboard)
         print(f"training dashboard: {dashboard.url}")
+    stop = StopRequest()
+    runner.callbacks.append(stop)
     remaining = max(cfg.max_iterations - runner.iteration, 0)
+    checkpoints = run_dir / "checkpoints"
     try:
-        runner.learn(remaining, checkpoint_dir=str(run_dir / "checkpoints"))
+        runner.learn(remaining, checkpoint_dir=str(checkpoints))
+    except StopRequest.Stop:
+        path = checkpoints / f"model_{runner.iteration}.pt"
+        runner.save(str(path))
+        print(f"stopped at iteration {runner.iteration}; saved {path}")
     finally:
+        stop.restore()
         progress.close()
         writer.stop()
         if dashboard is not None:

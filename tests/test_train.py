@@ -144,3 +144,27 @@ def test_benchmark_runs_on_cpu():
                 "d_update_env_steps_per_s", "e_train_env_steps_per_s"):
         assert row[key] > 0
     assert "(b) env step" in table([row])
+
+
+def test_sigterm_saves_a_checkpoint_and_exports(tmp_path):
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    config = write_tiny_config(tmp_path)
+    config.write_text(config.read_text().replace("max_iterations = 1", "max_iterations = 10000")
+                      .replace("save_interval = 1", "save_interval = 0"))
+    run = tmp_path / "run"
+    process = subprocess.Popen([sys.executable, "-m", "symdex.train", "--config", str(config), "--log-dir", str(run)],
+                               stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    deadline = time.time() + 240
+    for line in process.stdout:
+        if line.startswith("iter ") or time.time() > deadline:
+            break
+    os.kill(process.pid, signal.SIGTERM)
+    out, _ = process.communicate(timeout=240)
+    assert process.returncode == 0, out
+    assert "SIGTERM received" in out and "stopped at iteration" in out
+    assert list((run / "checkpoints").glob("model_*.pt")) and (run / "export" / "side_a.onnx").is_file()

@@ -81,6 +81,43 @@ def reset_episodes(
     success_steps[w] = 0
 
 
+@wp.func
+def set_object_mass(b: int, mass: float, nominal_inertia: wp.mat33, nominal_mass: float,
+                    body_mass: wp.array(dtype=float), body_inv_mass: wp.array(dtype=float),
+                    body_inertia: wp.array(dtype=wp.mat33), body_inv_inertia: wp.array(dtype=wp.mat33)):
+    inertia = nominal_inertia * (mass / nominal_mass)
+    body_mass[b] = mass
+    body_inv_mass[b] = 1.0 / mass
+    body_inertia[b] = inertia
+    body_inv_inertia[b] = wp.inverse(inertia)
+
+
+@wp.func
+def set_world_friction(w: int, mu: float, friction_shapes: wp.array2d(dtype=int), shape_mu: wp.array(dtype=float)):
+    for i in range(friction_shapes.shape[1]):
+        shape_mu[friction_shapes[w, i]] = mu
+
+
+@wp.kernel
+def apply_object_params(
+    params: wp.array2d(dtype=float),  # (worlds, 2): mass, friction
+    object_body: wp.array(dtype=int),
+    nominal_inertia: wp.mat33,
+    nominal_mass: float,
+    friction_shapes: wp.array2d(dtype=int),
+    body_mass: wp.array(dtype=float),
+    body_inv_mass: wp.array(dtype=float),
+    body_inertia: wp.array(dtype=wp.mat33),
+    body_inv_inertia: wp.array(dtype=wp.mat33),
+    shape_mu: wp.array(dtype=float),
+):
+    """Write saved per-world draws back into the model (checkpoints keep the draws, not the model)."""
+    w = wp.tid()
+    set_object_mass(object_body[w], params[w, 0], nominal_inertia, nominal_mass, body_mass, body_inv_mass,
+                    body_inertia, body_inv_inertia)
+    set_world_friction(w, params[w, 1], friction_shapes, shape_mu)
+
+
 @wp.kernel
 def randomize_object_mass(
     seed: int,
@@ -100,12 +137,8 @@ def randomize_object_mass(
     w = wp.tid()
     state = world_rng(seed, counter, w, 1, orbit)
     mass = curriculum_sample(state, mass_range[0], mass_range[1], stage[0])
-    b = object_body[w]
-    inertia = nominal_inertia * (mass / nominal_mass)
-    body_mass[b] = mass
-    body_inv_mass[b] = 1.0 / mass
-    body_inertia[b] = inertia
-    body_inv_inertia[b] = wp.inverse(inertia)
+    set_object_mass(object_body[w], mass, nominal_inertia, nominal_mass, body_mass, body_inv_mass, body_inertia,
+                    body_inv_inertia)
     sampled[w, 0] = mass
 
 
@@ -126,8 +159,7 @@ def randomize_friction(
         return
     state = world_rng(seed, counter, w, 5, orbit)
     mu = curriculum_sample(state, friction_range[0], friction_range[1], stage[0])
-    for i in range(friction_shapes.shape[1]):
-        shape_mu[friction_shapes[w, i]] = mu
+    set_world_friction(w, mu, friction_shapes, shape_mu)
     sampled[w, 1] = mu
 
 

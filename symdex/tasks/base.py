@@ -318,8 +318,10 @@ class TaskEnv(ABC):
         return log
 
     # --- checkpointable state -----------------------------------------------------------------
+    # Observations are not saved: they are recomputed from the restored state, which keeps a
+    # 4096-world checkpoint a few MB.
     _STATE_ARRAYS = ("reset_counter", "step_counter", "stage_counter", "mirrored", "allow_mirror", "subtask_agent_wp",
-                     "episode_length", "success_steps", "last_actions", "obs", "critic")
+                     "episode_length", "success_steps", "last_actions")
 
     def state_dict(self) -> dict[str, Any]:
         """Episode buffers, RNG counters and the physics state (MuJoCo's warm start is not included),
@@ -349,6 +351,7 @@ class TaskEnv(ABC):
         sim._reset_mask.assign(np.append(np.ones(self.num_envs, bool), False))
         newton.eval_fk(sim.model, sim.state_0.joint_q, sim.state_0.joint_qd, sim.state_0)
         sim.solver.reset(sim.state_0, world_mask=sim._reset_mask, flags=0)
+        self._task_observations(self.obs, self.critic)
 
     def _task_arrays(self) -> dict[str, wp.array]:
         """The task's own arrays that belong in a checkpoint (written back in place on load)."""

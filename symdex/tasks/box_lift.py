@@ -18,6 +18,7 @@ from ..kernels.geometry import yaw_rotation
 from ..kernels.randomization import (
     MAX_STAGE,
     advance_counter,
+    apply_object_params,
     curriculum_sample,
     random_object_force,
     randomize_friction,
@@ -214,12 +215,13 @@ class BoxLiftEnv(TaskEnv):
             self.terms, self.rewards])
 
     def _task_arrays(self) -> dict[str, wp.array]:
-        model = self.sim.model
-        return {"initial_box_p": self.initial_box_p, "object_params": self.object_params,
-                "body_mass": model.body_mass, "body_inv_mass": model.body_inv_mass, "body_inertia": model.body_inertia,
-                "body_inv_inertia": model.body_inv_inertia, "shape_material_mu": model.shape_material_mu}
+        return {"initial_box_p": self.initial_box_p, "object_params": self.object_params}
 
     def _task_state_loaded(self) -> None:
+        model = self.sim.model
+        wp.launch(apply_object_params, dim=self.num_envs, device=self.wp_device, inputs=[
+            self.object_params, self.box_body, self.nominal_inertia, self.nominal_mass, self.friction_shapes,
+            model.body_mass, model.body_inv_mass, model.body_inertia, model.body_inv_inertia, model.shape_material_mu])
         self.sim.solver.notify_model_changed(newton.ModelFlags.BODY_INERTIAL_PROPERTIES |
                                              newton.ModelFlags.SHAPE_PROPERTIES)
 
