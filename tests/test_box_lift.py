@@ -355,3 +355,16 @@ def test_orbit_mode_keeps_mirror_pairs_under_full_randomisation():
         np.testing.assert_allclose(rewards[1].numpy(), rewards[0].numpy(), rtol=1e-3, atol=5e-2)
     with pytest.raises(RuntimeError, match="orbit"):
         BoxLiftEnv(BoxLiftConfig(env=EnvConfig(num_envs=2))).reset_orbit(0)
+
+
+def test_transformed_observations_kernel_applies_the_representation(env):
+    set_state(env, *random_state(env, 42))
+    env._task_observations(env.obs, env.critic)
+    obs, image = env.get_observations(), env.transformed_observations(1)
+    spec = env.subtasks[0]
+    for name in env.subtask_names:
+        np.testing.assert_array_equal(image[name]["policy"].numpy(), spec.obs_rep.apply(1, obs[name]["policy"].numpy()))
+        np.testing.assert_array_equal(image[name]["critic"].numpy(),
+                                      spec.critic_obs_rep.apply(1, obs[name]["critic"].numpy()))
+    twice = env.transformed_observations(0)  # the identity leaves the observations as they are
+    np.testing.assert_array_equal(twice[env.subtask_names[0]]["policy"].numpy(), obs[env.subtask_names[0]]["policy"].numpy())

@@ -45,3 +45,13 @@ def normalized_joint(q: float, lower: float, upper: float) -> float:
 @wp.func
 def yaw_rotation(yaw: float) -> wp.quat:
     return wp.quat_from_axis_angle(wp.vec3(0.0, 0.0, 1.0), yaw)
+
+
+@wp.kernel
+def signed_permutation_rows(
+    src: wp.array2d(dtype=float), perm: wp.array(dtype=int), sign: wp.array(dtype=float),
+    dst: wp.array2d(dtype=float),
+):
+    """dst[r, i] = sign[i] * src[r, perm[i]]: a group element acting on every observation row."""
+    r, i = wp.tid()
+    dst[r, i] = sign[i] * src[r, perm[i]]

@@ -20,6 +20,7 @@ import warp as wp
 from tensordict import TensorDict
 
 from ..groups import C2, Representation, mirror_xz
+from ..kernels.geometry import signed_permutation_rows
 from ..kernels.randomization import MAX_STAGE, advance_counter, reset_episodes
 from ..learning.vec_env import SubtaskSpec
 from ..sim.simulation import SimConfig, Simulation
@@ -126,6 +127,7 @@ class TaskEnv(ABC):
         self.actions_in = zeros((n, self.num_actions))
         self._graph = None
         self._graph_failed = False
+        self._transform_buffers: dict[tuple[str, int], tuple[wp.array, wp.array, wp.array]] = {}
         gen = self.symmetry.joints(1)
         self._joint_perm = wp.array(np.asarray(gen.perm, dtype=np.int32), dtype=int, device=dev)
         self._joint_sign = wp.array(np.asarray(gen.sign, dtype=np.float32), dtype=float, device=dev)
@@ -208,6 +210,24 @@ class TaskEnv(ABC):
 
     def get_observations(self) -> TensorDict:
         return self._group(self._obs_t, self._critic_t)
+
+    def transformed_observations(self, g: int = 1) -> TensorDict:
+        """g . o for every subtask's current observations, computed on device (for augmentation
+        baselines and symmetry checks): rho_O(g) applied row by row, policy and critic groups."""
+        out = {}
+        for name, src, rep in (("obs", self.obs, self.subtasks[0].obs_rep), ("critic", self.critic,
+                                                                              self.subtasks[0].critic_obs_rep)):
+            image = rep(g)
+            key = (name, g)
+            if key not in self._transform_buffers:
+                self._transform_buffers[key] = (
+                    wp.array(np.asarray(image.perm, dtype=np.int32), dtype=int, device=self.wp_device),
+                    wp.array(np.asarray(image.sign, dtype=np.float32), dtype=float, device=self.wp_device),
+                    wp.zeros(src.shape, dtype=float, device=self.wp_device))
+            perm, sign, dst = self._transform_buffers[key]
+            wp.launch(signed_permutation_rows, dim=src.shape, inputs=[src, perm, sign, dst], device=self.wp_device)
+            out[name] = wp.to_torch(dst).view(self.num_subtasks, self.num_envs, -1)
+        return self._group(out["obs"], out["critic"])
 
     @property
     def curriculum_stage(self) -> int:
