@@ -248,8 +248,10 @@ def main(argv: list[str] | None = None) -> None:
     print(f"evaluation: success {result.success_rate:.2f} (original {result.success_original:.2f} on "
           f"{result.num_original}, mirrored {result.success_mirrored:.2f} on {result.num_mirrored})")
     if len(progress.history) >= 2:
-        first, last = progress.history[0], progress.history[-1]
-        print(f"mean reward per step: iteration {first[0]} {first[1]:.3f} -> iteration {last[0]} {last[1]:.3f}")
+        span = max(1, min(5, len(progress.history) // 2))  # per-iteration means are noisy: average a few
+        first = sum(r for _, r in progress.history[:span]) / span
+        last = sum(r for _, r in progress.history[-span:]) / span
+        print(f"mean reward per step: first {span} iterations {first:.3f} -> last {span} iterations {last:.3f}")
     for path in export_policies(runner, run_dir / "export"):
         print(f"exported {path}")
 

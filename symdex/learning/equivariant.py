@@ -514,7 +514,7 @@ class EquivariantActorModel(_RslRlModel):
         return _ExportedPolicy(self.net.to_plain(), self.obs_dim)
 
     def as_onnx(self, verbose: bool = False) -> nn.Module:
-        return _ExportedPolicy(self.net.to_plain(), self.obs_dim)
+        return self.as_jit()  # the plain network exports to both
 
 
 class InvariantCriticModel(_RslRlModel):

@@ -23,14 +23,17 @@ from .assets import AssetError, RobotInfo, read_robots, scene_path
 
 @dataclass
 class SolverConfig:
-    """MuJoCo solver settings; Newton picks per-world contact and constraint capacities when None."""
+    """MuJoCo solver settings. Capacities are per world: two hands on a box and the table need far
+    more constraint rows than the 64 Newton would allot, and an overflow drops contacts (MuJoCo
+    only prints a warning). ``cone="elliptic"`` is needed for exact C4 symmetry: pyramidal friction
+    cones are only mirror-, not quarter-turn-, symmetric."""
 
     iterations: int = 20
     ls_iterations: int = 10
     integrator: str = "implicitfast"
     cone: str = "pyramidal"
-    nconmax: int | None = None
-    njmax: int | None = None
+    nconmax: int | None = 100
+    njmax: int | None = 400
 
 
 @dataclass
