@@ -361,8 +361,7 @@ def test_transformed_observations_kernel_applies_the_representation(env):
     set_state(env, *random_state(env, 42))
     env._task_observations(env.obs, env.critic)
     obs, image = env.get_observations(), env.transformed_observations(1)
-    spec = env.subtasks[0]
-    for name in env.subtask_names:
+    for name, spec in zip(env.subtask_names, env.subtasks):
         np.testing.assert_array_equal(image[name]["policy"].numpy(), spec.obs_rep.apply(1, obs[name]["policy"].numpy()))
         np.testing.assert_array_equal(image[name]["critic"].numpy(),
                                       spec.critic_obs_rep.apply(1, obs[name]["critic"].numpy()))

@@ -127,7 +127,7 @@ class TaskEnv(ABC):
         self.actions_in = zeros((n, self.num_actions))
         self._graph = None
         self._graph_failed = False
-        self._transform_buffers: dict[tuple[str, int], tuple[wp.array, wp.array, wp.array]] = {}
+        self._transform_maps: dict[tuple[str, str, int], tuple[wp.array, wp.array]] = {}
         gen = self.symmetry.joints(1)
         self._joint_perm = wp.array(np.asarray(gen.perm, dtype=np.int32), dtype=int, device=dev)
         self._joint_sign = wp.array(np.asarray(gen.sign, dtype=np.float32), dtype=float, device=dev)
@@ -213,21 +213,24 @@ class TaskEnv(ABC):
 
     def transformed_observations(self, g: int = 1) -> TensorDict:
         """g . o for every subtask's current observations, computed on device (for augmentation
-        baselines and symmetry checks): rho_O(g) applied row by row, policy and critic groups."""
-        out = {}
-        for name, src, rep in (("obs", self.obs, self.subtasks[0].obs_rep), ("critic", self.critic,
-                                                                              self.subtasks[0].critic_obs_rep)):
-            image = rep(g)
-            key = (name, g)
-            if key not in self._transform_buffers:
-                self._transform_buffers[key] = (
-                    wp.array(np.asarray(image.perm, dtype=np.int32), dtype=int, device=self.wp_device),
-                    wp.array(np.asarray(image.sign, dtype=np.float32), dtype=float, device=self.wp_device),
-                    wp.zeros(src.shape, dtype=float, device=self.wp_device))
-            perm, sign, dst = self._transform_buffers[key]
-            wp.launch(signed_permutation_rows, dim=src.shape, inputs=[src, perm, sign, dst], device=self.wp_device)
-            out[name] = wp.to_torch(dst).view(self.num_subtasks, self.num_envs, -1)
-        return self._group(out["obs"], out["critic"])
+        baselines and symmetry checks): each subtask's rho_O(g) applied row by row to its policy and
+        critic observations."""
+        n = self.num_envs
+        out = {"obs": wp.zeros_like(self.obs), "critic": wp.zeros_like(self.critic)}
+        for k, spec in enumerate(self.subtasks):
+            for name, src, rep in (("obs", self.obs, spec.obs_rep), ("critic", self.critic, spec.critic_obs_rep)):
+                key = (spec.name, name, g)
+                if key not in self._transform_maps:
+                    image = rep(g)
+                    self._transform_maps[key] = (
+                        wp.array(np.asarray(image.perm, dtype=np.int32), dtype=int, device=self.wp_device),
+                        wp.array(np.asarray(image.sign, dtype=np.float32), dtype=float, device=self.wp_device))
+                perm, sign = self._transform_maps[key]
+                rows = slice(k * n, (k + 1) * n)
+                wp.launch(signed_permutation_rows, dim=(n, src.shape[1]), device=self.wp_device,
+                          inputs=[src[rows], perm, sign, out[name][rows]])
+        return self._group(wp.to_torch(out["obs"]).view(self.num_subtasks, n, -1),
+                           wp.to_torch(out["critic"]).view(self.num_subtasks, n, -1))
 
     @property
     def curriculum_stage(self) -> int:
