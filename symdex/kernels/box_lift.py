@@ -159,12 +159,11 @@ def box_lift_success(
 
 
 @wp.func
-def palm_aligned_to_side(layout: BoxLiftLayout, body_q: wp.array(dtype=wp.transform), base: int, agent: int,
-                         max_distance: float, max_angle: float) -> bool:
+def palm_alignment(layout: BoxLiftLayout, body_q: wp.array(dtype=wp.transform), base: int, agent: int):
+    """Distance from the palm's inner face to its box side, and angle to the target palm frame."""
     side_p, side_r = side_frame(layout, body_q, base, agent)
     distance = wp.length(palm_contact_point(layout, body_q, base, agent) - side_p)
-    angle = rotation_angle(body_rotation(body_q, base + layout.palm_body[agent]), side_r)
-    return distance < max_distance and angle < max_angle
+    return distance, rotation_angle(body_rotation(body_q, base + layout.palm_body[agent]), side_r)
 
 
 @wp.kernel
@@ -196,14 +195,10 @@ def box_lift_rewards(
     box = base + layout.box_body
     box_p = body_position(body_q, box)
 
-    side_p, side_r = side_frame(layout, body_q, base, agent)
-    palm_distance = wp.length(palm_contact_point(layout, body_q, base, agent) - side_p)
-    palm_angle = rotation_angle(body_rotation(body_q, base + layout.palm_body[agent]), side_r)
-
-    both_aligned = bool(True)
-    for a in range(2):
-        if not palm_aligned_to_side(layout, body_q, base, a, align_distance, align_angle):
-            both_aligned = False
+    palm_distance, palm_angle = palm_alignment(layout, body_q, base, agent)
+    other_distance, other_angle = palm_alignment(layout, body_q, base, 1 - agent)
+    both_aligned = (palm_distance < align_distance and palm_angle < align_angle
+                    and other_distance < align_distance and other_angle < align_angle)
     progress = float(0.0)
     if both_aligned:
         progress = wp.max(wp.length(layout.goal - initial_box_p[w]) - wp.length(layout.goal - box_p), 0.0)
