@@ -100,6 +100,3 @@ def load(cls: type[T], path: str | Path) -> T:
         raise ConfigError(f"{file}: not valid TOML: {error}") from error
     return from_dict(cls, data, str(file))
 
-
-def to_dict(config: Any) -> dict[str, Any]:
-    return dataclasses.asdict(config)

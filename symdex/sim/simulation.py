@@ -316,9 +316,3 @@ class Simulation:
     def joint_limits(self) -> tuple[np.ndarray, np.ndarray]:
         return self.joint_lower.numpy(), self.joint_upper.numpy()
 
-
-def describe(sim: Simulation) -> str:
-    robots = ", ".join(f"{r.name} ({len(r.joint_names)} joints)" for r in sim.robots)
-    return (f"{sim.scene_file.name}: {sim.num_worlds} worlds on {sim.device}, robots {robots}, "
-            f"{sim.bodies_per_world} bodies per world, physics dt {sim.config.physics_dt:.5f} s x "
-            f"{sim.config.decimation} = {1.0 / sim.config.policy_dt:.0f} Hz policy")

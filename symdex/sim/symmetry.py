@@ -38,10 +38,6 @@ class SceneSymmetry:
     body_image: np.ndarray  # (bodies per world,) generator image of each body
     body_local: np.ndarray  # (bodies per world, 3, 3) m_b with R_{image}(g.q) = Q R_b(q) m_b
 
-    @property
-    def q_matrix(self) -> np.ndarray:
-        return self.r3(1).matrix()
-
 
 def _quat_to_matrix(q: np.ndarray) -> np.ndarray:
     x, y, z, w = q / np.linalg.norm(q)

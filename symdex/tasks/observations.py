@@ -50,6 +50,3 @@ class ObsLayout:
         by_kind = {"position": r3, "velocity": r3, "angular_velocity": axial(r3), "rotation": rotation_rep(r3),
                    "scalar": trivial(r3.group), "joints": joints}
         return direct_sum([by_kind[t.kind] for t in self.terms], name="obs")
-
-    def extended(self, *terms: ObsTerm) -> ObsLayout:
-        return ObsLayout(self.terms + tuple(terms))
