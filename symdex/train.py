@@ -207,8 +207,8 @@ def main(argv: list[str] | None = None) -> None:
     start = time.perf_counter()
     try:
         env, runner = build(cfg, args.num_envs, args.device, args.seed)
-    except (ConfigError, KeyError) as error:
-        parser.exit(2, f"error: {error}\n")
+    except (ConfigError, KeyError, ValueError) as error:
+        parser.exit(2, f"error: {error.args[0] if isinstance(error, KeyError) else error}\n")
     print(f"built {env.num_envs} worlds on {env.sim.device} in {time.perf_counter() - start:.1f} s; "
           f"subtasks {[s.name for s in env.subtasks]}, obs {env.obs_dim}, critic {env.critic_dim}; logs in {run_dir}")
     if args.resume:
