@@ -24,7 +24,9 @@ from typing import Any, Literal
 
 from .config import CONFIG_ROOT, ConfigError, from_dict
 
-ALGORITHMS = ("symdex", "symdex-mlp")
+# symdex: equivariant actor-critic per subtask (the paper's method). symdex-mlp: the same structure
+# with plain MLPs. symdex-aug: plain MLPs trained on every sample and its group images (SM-aug).
+ALGORITHMS = ("symdex", "symdex-mlp", "symdex-aug")
 
 
 @dataclass(frozen=True)
@@ -41,7 +43,7 @@ class TrainConfig:
     name: str = "box_lift"
     description: str = ""
     task: str = "box_lift"
-    algo: Literal["symdex", "symdex-mlp"] = "symdex"
+    algo: Literal["symdex", "symdex-mlp", "symdex-aug"] = "symdex"
     max_iterations: int = 1500
     log_dir: str = "runs"
     torch_threads: int = 0  # 0: leave torch's default
@@ -85,6 +87,11 @@ def build(cfg: TrainConfig, num_envs: int | None, device: str | None, seed: int 
     if seed is not None:
         runner_data["seed"] = seed
     runner_config = from_dict(RunnerConfig, runner_data, f"{cfg.name}.runner")
+    if cfg.algo == "symdex-aug":
+        augmented = lambda ppo: dataclasses.replace(ppo, symmetry_augmentation=True)  # noqa: E731
+        runner_config = dataclasses.replace(
+            runner_config, ppo=augmented(runner_config.ppo),
+            subtask_ppo={name: augmented(ppo) for name, ppo in runner_config.subtask_ppo.items()})
     env = env_class(task_config)
     m = cfg.model
     factory = (equivariant_actor_critic(m.hidden_dims, m.activation, m.obs_normalization, m.init_std)

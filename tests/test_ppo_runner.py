@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import io
 import math
@@ -426,3 +427,24 @@ def test_logging_writes_tensorboard_and_calls_back(tmp_path):
     ):
         assert key in metrics, key
     assert any(f.startswith("events.out.tfevents") for f in os.listdir(tmp_path))
+
+
+def test_symmetry_augmentation_trains_on_group_images():
+    """SM-aug: each minibatch is followed by its mirror images (g.o, g.a), with the original
+    advantages and old log-probabilities; a plain MLP then learns both sides."""
+    env = ToyReachEnv(num_envs=64, seed=0)
+    config = dataclasses.replace(LEARNING, ppo=dataclasses.replace(LEARNING.ppo, symmetry_augmentation=True))
+    runner = MultiTaskPPORunner(env, mlp_actor_critic((64, 64)), config)
+    spec, alg = env.subtasks[0], runner.algorithms[env.subtasks[0].name]
+    seen = []
+    original = alg.actor.distribution
+    alg.actor.distribution = lambda obs: seen.append(obs.detach().clone()) or original(obs)
+    runner.learn(1)
+    alg.actor.distribution = original
+    update_inputs = [x for x in seen if x.shape[0] == 2 * (16 * 64 // LEARNING.ppo.num_mini_batches)]
+    assert update_inputs, "the update saw no augmented minibatch"
+    half = update_inputs[0].shape[0] // 2
+    torch.testing.assert_close(update_inputs[0][half:], spec.obs_rep.apply(1, update_inputs[0][:half]))
+    runner.learn(9)
+    result = runner.evaluate(30)
+    assert result.success_original >= 0.9 and result.success_mirrored >= 0.9, result

@@ -168,3 +168,16 @@ def test_sigterm_saves_a_checkpoint_and_exports(tmp_path):
     assert process.returncode == 0, out
     assert "SIGTERM received" in out and "stopped at iteration" in out
     assert list((run / "checkpoints").glob("model_*.pt")) and (run / "export" / "side_a.onnx").is_file()
+
+
+def test_algorithms_select_networks_and_augmentation(tmp_path):
+    from symdex.learning.equivariant import EquivariantGaussianActor
+    from symdex.train import build
+
+    cfg = load_train_config(str(write_tiny_config(tmp_path)))
+    for algo, equivariant, augmented in (("symdex", True, False), ("symdex-mlp", False, False),
+                                         ("symdex-aug", False, True)):
+        _, runner = build(dataclasses.replace(cfg, algo=algo), num_envs=2, device="cpu", seed=0)
+        for alg in runner.algorithms.values():
+            assert isinstance(alg.actor, EquivariantGaussianActor) == equivariant
+            assert alg.cfg.symmetry_augmentation == augmented

@@ -154,6 +154,10 @@ class PPOConfig:
     # applied to the actor's learning rate only: the KL measures the policy's step, not the critic's.
     schedule: Literal["fixed", "adaptive"] = "fixed"
     desired_kl: float = 0.01
+    # SYMDEX-aug: every minibatch also trains on its group images (g.o, g.a) with the original
+    # advantages, returns and old log-probabilities (exact for the equivariant optimum, where
+    # pi(g.a | g.o) = pi(a | o)). For non-equivariant networks; equivariant ones need no augmentation.
+    symmetry_augmentation: bool = False
 
 
 class SubtaskPPO:
@@ -175,6 +179,9 @@ class SubtaskPPO:
         self.value_normalizer = EmpiricalNormalization(1).to(device) if cfg.normalize_value else None
         self.storage = storage
         self._transition = SubtaskRolloutStorage.Transition()
+        group = spec.obs_rep.group
+        self._images = [(spec.obs_rep(g), spec.critic_obs_rep(g), spec.action_rep(g))
+                        for g in group.elements if g != 0] if cfg.symmetry_augmentation else []
 
     def _normalize(self, values: torch.Tensor) -> torch.Tensor:
         return values if self.value_normalizer is None else self.value_normalizer(values)
@@ -230,16 +237,21 @@ class SubtaskPPO:
         for worlds, batch in st.mini_batches(cfg.num_mini_batches, cfg.num_learning_epochs):
             adv = batch.advantages.squeeze(-1)  # type: ignore[union-attr]
             adv = (adv - adv.mean()) / (adv.std() + 1e-8)
-            dist = self.actor.distribution(batch.observations["policy"])  # type: ignore[index]
-            log_prob = dist.log_prob(batch.actions).sum(-1)
+            obs, critic_obs, actions = self._augmented(batch)
+            copies = 1 + len(self._images)
+            batch_size = adv.shape[0]
+            adv, worlds = adv.repeat(copies), worlds.repeat(copies)
+            dist = self.actor.distribution(obs)
+            log_prob = dist.log_prob(actions).sum(-1)
             entropy = dist.entropy().sum(-1)
-            ratio = torch.exp(log_prob - batch.old_actions_log_prob.squeeze(-1))  # type: ignore[union-attr]
+            old_log_prob = batch.old_actions_log_prob.squeeze(-1).repeat(copies)  # type: ignore[union-attr]
+            ratio = torch.exp(log_prob - old_log_prob)
             clipped_ratio = ratio.clamp(1.0 - cfg.clip_param, 1.0 + cfg.clip_param)
             surrogate = torch.max(-adv * ratio, -adv * clipped_ratio)
 
-            values = self.critic(batch.observations["critic"])  # type: ignore[index]
-            old_values = self._normalize(batch.values)  # type: ignore[arg-type]
-            returns = self._normalize(batch.returns)  # type: ignore[arg-type]
+            values = self.critic(critic_obs)
+            old_values = self._normalize(batch.values).repeat(copies, 1)  # type: ignore[arg-type]
+            returns = self._normalize(batch.returns).repeat(copies, 1)  # type: ignore[arg-type]
             clipped_values = old_values + (values - old_values).clamp(-cfg.value_clip_param, cfg.value_clip_param)
             value_loss = torch.max((values - returns).square(), (clipped_values - returns).square()).squeeze(-1)
             check_finite(self.name, {"surrogate loss": surrogate, "value loss": value_loss, "entropy": entropy}, worlds)
@@ -256,7 +268,8 @@ class SubtaskPPO:
 
             with torch.no_grad():
                 old_dist = Normal(*batch.old_distribution_params)  # type: ignore[misc]
-                kl = kl_divergence(old_dist, Normal(dist.mean, dist.stddev)).sum(-1).mean()
+                new_dist = Normal(dist.mean[:batch_size], dist.stddev[:batch_size])  # the samples actually taken
+                kl = kl_divergence(old_dist, new_dist).sum(-1).mean()
                 sums += torch.stack([surrogate.mean(), value_loss.mean(), entropy.mean(), kl])
             if cfg.schedule == "adaptive":
                 self._adapt_actor_lr(float(kl))
@@ -271,6 +284,15 @@ class SubtaskPPO:
             "actor_lr": self.actor_optimizer.param_groups[0]["lr"],
             "critic_lr": self.critic_optimizer.param_groups[0]["lr"],
         }
+
+    def _augmented(self, batch) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """The minibatch's policy/critic observations and actions, followed by their group images."""
+        obs, critic_obs, actions = batch.observations["policy"], batch.observations["critic"], batch.actions
+        if not self._images:
+            return obs, critic_obs, actions
+        return (torch.cat([obs] + [o.apply(obs) for o, _, _ in self._images]),
+                torch.cat([critic_obs] + [c.apply(critic_obs) for _, c, _ in self._images]),
+                torch.cat([actions] + [a.apply(actions) for _, _, a in self._images]))
 
     def _update_normalizers(self) -> None:
         # After the epochs, as rsl_rl does: the statistics used during an update stay fixed.
