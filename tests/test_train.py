@@ -80,9 +80,10 @@ episode_length = 8
 def test_train_cli_writes_checkpoints_and_matching_onnx_policies(tmp_path, capsys):
     config = write_tiny_config(tmp_path)
     run = tmp_path / "run"
-    main(["--config", str(config), "--log-dir", str(run), "--seed", "3"])
+    main(["--config", str(config), "--log-dir", str(run), "--seed", "3", "--dashboard", "0"])
     out = capsys.readouterr().out
     assert "evaluation: success" in out and "exported" in out
+    assert "training dashboard: http://127.0.0.1:" in out
     checkpoint = run / "checkpoints" / "model_1.pt"
     assert checkpoint.is_file() and any((run / "tensorboard").iterdir())
     env = tiny_env()
