@@ -349,32 +349,36 @@ class TaskEnv(ABC):
     def state_dict(self) -> dict[str, Any]:
         """Episode buffers, RNG counters and the physics state (MuJoCo's warm start is not included),
         as CPU tensors so that checkpoints load with ``torch.load(weights_only=True)``."""
-        sim = self.sim
-        arrays = {name: getattr(self, name) for name in self._STATE_ARRAYS}
-        arrays.update(joint_q=sim.state_0.joint_q, joint_qd=sim.state_0.joint_qd,
-                      joint_target_q=sim.control.joint_target_q, command=sim.command, **self._task_arrays())
-        state: dict[str, Any] = {name: torch.from_numpy(a.numpy().copy()) for name, a in arrays.items()}
+        state: dict[str, Any] = {name: torch.from_numpy(a.numpy().copy())
+                                 for name, a in self._checkpoint_arrays().items()}
         state.update(stage=self._stage, seed=self.seed)
         return state
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         sim = self.sim
-        arrays = {name: getattr(self, name) for name in self._STATE_ARRAYS}
-        arrays.update(joint_q=sim.state_0.joint_q, joint_qd=sim.state_0.joint_qd,
-                      joint_target_q=sim.control.joint_target_q, command=sim.command, **self._task_arrays())
+        arrays = self._checkpoint_arrays()
         missing = sorted(set(arrays) - set(state))
         if missing:
             raise KeyError(f"environment state lacks {missing}")
         for name, array in arrays.items():
             array.assign(np.asarray(state[name]))
         self.seed = int(state["seed"])
-        self._graph = None  # the seed is a launch argument: re-record the step
-        self._apply_stage(int(state["stage"]))  # the stage's draws were restored with the arrays
+        # Also re-records the step graph, whose launches take the seed as an argument; the stage's
+        # draws were restored with the arrays.
+        self._apply_stage(int(state["stage"]))
         self._task_state_loaded()
         sim._reset_mask.assign(np.append(np.ones(self.num_envs, bool), False))
         newton.eval_fk(sim.model, sim.state_0.joint_q, sim.state_0.joint_qd, sim.state_0)
         sim.solver.reset(sim.state_0, world_mask=sim._reset_mask, flags=0)
         self._task_observations(self.obs, self.critic)
+
+    def _checkpoint_arrays(self) -> dict[str, wp.array]:
+        """Every array a checkpoint holds, by name: episode buffers, physics state, the task's own."""
+        sim = self.sim
+        arrays = {name: getattr(self, name) for name in self._STATE_ARRAYS}
+        arrays.update(joint_q=sim.state_0.joint_q, joint_qd=sim.state_0.joint_qd,
+                      joint_target_q=sim.control.joint_target_q, command=sim.command, **self._task_arrays())
+        return arrays
 
     def _task_arrays(self) -> dict[str, wp.array]:
         """The task's own arrays that belong in a checkpoint (written back in place on load)."""

@@ -139,9 +139,9 @@ class BoxLiftEnv(TaskEnv):
         self.box_dof = int(model.joint_qd_start.numpy()[box_joint])
         self.nominal_mass = float(model.body_mass.numpy()[box])
         self.nominal_inertia = wp.mat33(*model.body_inertia.numpy()[box].ravel().tolist())
-        robot_or_box = [i for i in range(len(shape_body) // n) if shape_body[i] == box or
-                        any(shape_body[i] in r.link_bodies for r in sim.robots)]
         shapes_per_world = len(shape_body) // n
+        robot_or_box = [i for i in range(shapes_per_world) if shape_body[i] == box or
+                        any(shape_body[i] in r.link_bodies for r in sim.robots)]
         self.friction_shapes = wp.array(np.arange(n)[:, None] * shapes_per_world + np.asarray(robot_or_box)[None],
                                         dtype=int, device=dev)
         self.initial_box_p = wp.zeros(n, dtype=wp.vec3, device=dev)
