@@ -18,6 +18,7 @@ from symdex.learning import runner as runner_module
 from symdex.learning.curriculum import CurriculumConfig, CurriculumManager
 from symdex.learning.equivariant import SymmetricNormalizer, equivariance_error
 from symdex.learning.ppo import (
+    NO_WORLD,
     ActorCritic,
     NonFiniteError,
     PPOConfig,
@@ -31,6 +32,7 @@ from symdex.learning.runner import (
     MultiTaskPPORunner,
     RunnerConfig,
     TensorBoardLogWriter,
+    lowest_overloaded_world,
     scatter_subtask_actions,
 )
 from symdex.learning.storage import SubtaskRolloutStorage
@@ -171,8 +173,31 @@ def test_scatter_places_each_subtask_on_its_arm():
     joint = scatter_subtask_actions([fetch, home], subtask_agent, num_agents=2)
     expected = torch.tensor([[1.0, 2.0, -1.0, -2.0], [-3.0, -4.0, 3.0, 4.0], [-5.0, -6.0, 5.0, 6.0]])
     assert torch.equal(joint, expected)
-    with pytest.raises(ValueError, match="world 1"):
-        scatter_subtask_actions([fetch, home], torch.tensor([[0, 1], [1, 1], [1, 0]]), num_agents=2)
+    assert int(lowest_overloaded_world(subtask_agent, num_agents=2)) == NO_WORLD
+    assert int(lowest_overloaded_world(torch.tensor([[0, 1], [1, 1], [0, 0]]), num_agents=2)) == 1
+
+
+class _OverloadingEnv(ToyReachEnv):
+    """Assigns both subtasks to arm 1 in world 6 from the second step on."""
+
+    steps = 0
+
+    @property
+    def subtask_agent(self) -> torch.Tensor:
+        agents = super().subtask_agent
+        if self.steps > 0:
+            agents[6] = 1
+        return agents
+
+    def step(self, actions: torch.Tensor):
+        self.steps += 1
+        return super().step(actions)
+
+
+def test_rollout_raises_on_two_subtasks_for_one_arm():
+    runner = MultiTaskPPORunner(_OverloadingEnv(num_envs=8), SMALL, small_config())
+    with pytest.raises(ValueError, match="two subtasks to one arm in world 6"):
+        runner.learn(1)
 
 
 class _RecordingEnv(ToyReachEnv):
@@ -363,6 +388,55 @@ def test_non_finite_loss_names_world_of_the_sample():
     terms = {"surrogate loss": torch.zeros(4), "value loss": torch.tensor([0.0, math.nan, 1.0, math.inf])}
     with pytest.raises(NonFiniteError, match="value loss for subtask 'fetch', first in world 9"):
         check_finite("fetch", terms, worlds)
+
+
+def _training_state(alg: SubtaskPPO) -> list[torch.Tensor]:
+    optimizer_state = [v for opt in (alg.actor_optimizer, alg.critic_optimizer) for s in opt.state.values()
+                       for v in s.values() if torch.is_tensor(v)]
+    return [t.detach().clone() for t in (*alg.actor.parameters(), *alg.critic.parameters(), *optimizer_state)]
+
+
+@pytest.mark.parametrize("previous_updates", [0, 1])
+def test_non_finite_loss_restores_the_models(previous_updates: int):
+    """A NaN loss surfaces after the epochs; networks and optimisers are as before that update."""
+    runner = MultiTaskPPORunner(ToyReachEnv(num_envs=16), SMALL_EQUIVARIANT, small_config())
+    runner.learn(previous_updates)
+    runner._rollout()
+    alg = runner.algorithms["home"]
+    before = _training_state(alg)
+    alg.storage.actions_log_prob = alg.storage.actions_log_prob.clone()
+    alg.storage.actions_log_prob[3, 11] = math.nan  # one sample of world 11: its ratio is NaN
+    with pytest.raises(NonFiniteError, match="surrogate loss for subtask 'home', first in world 11"):
+        alg.update()
+    after = _training_state(alg)
+    assert len(after) == len(before)
+    assert all(torch.equal(b, a) for b, a in zip(before, after))
+    runner.algorithms["fetch"].storage.clear()  # its update was not run here
+    runner.learn(1)  # the runner trains on from the restored state
+    assert all(torch.isfinite(p).all() for p in alg.actor.parameters())
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+def test_cuda_graph_update_matches_eager():
+    """Replaying the captured minibatch step gives the eager step's parameters and losses."""
+    results = []
+    for graphed in (True, False):
+        config = small_config(ppo=PPOConfig(num_learning_epochs=2, num_mini_batches=4, cuda_graph=graphed))
+        runner = MultiTaskPPORunner(ToyReachEnv(num_envs=64, device="cuda"), SMALL_EQUIVARIANT, config)
+        losses = []
+        for _ in range(3):  # warm-up and capture in the first update, replays after
+            runner._rollout()
+            torch.manual_seed(1)
+            losses.append([alg.update() for alg in runner.algorithms.values()])
+        assert all((alg._graph is not None) == graphed for alg in runner.algorithms.values())
+        params = [p.detach().cpu() for alg in runner.algorithms.values() for p in alg.actor.parameters()]
+        results.append((losses, params))
+    (graph_losses, graph_params), (eager_losses, eager_params) = results
+    for a, b in zip(graph_params, eager_params):
+        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-5)
+    for a, b in zip(graph_losses, eager_losses):
+        for la, lb in zip(a, b):
+            assert la == pytest.approx(lb, rel=1e-3, abs=1e-5)
 
 
 class _FirstEpisodeEnv(ToyReachEnv):

@@ -177,6 +177,10 @@ class EquivariantLinear(nn.Module):
         self._cache = None
         return super().train(mode)
 
+    def parameters_changed(self) -> None:
+        """Drop the cached projection after an update its version counters miss (CUDA graph replays)."""
+        self._cache = None
+
     def to_plain(self) -> nn.Linear:
         w, b = self.projected()
         linear = nn.Linear(self.in_features, self.out_features, bias=b is not None, device=w.device, dtype=w.dtype)

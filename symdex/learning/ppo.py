@@ -22,6 +22,7 @@ skip would corrupt the optimiser's moments and the value statistics for the rest
 from __future__ import annotations
 
 import math
+import warnings
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any, Literal
@@ -33,7 +34,8 @@ from tensordict import TensorDict
 from torch import nn
 from torch.distributions import Normal, kl_divergence
 
-from symdex.learning.equivariant import EquivariantGaussianActor, InvariantValue
+from symdex.groups import SignedPerm
+from symdex.learning.equivariant import EquivariantGaussianActor, EquivariantLinear, InvariantValue
 from symdex.learning.storage import SubtaskRolloutStorage
 from symdex.learning.vec_env import SubtaskSpec
 
@@ -48,18 +50,58 @@ class NonFiniteError(FloatingPointError):
         self.world = world
 
 
-def check_finite(subtask: str, terms: Mapping[str, torch.Tensor], worlds: torch.Tensor | None = None) -> None:
-    """Raise ``NonFiniteError`` for the first term (in order) holding a NaN/Inf, naming its lowest bad world.
+NO_WORLD = torch.iinfo(torch.long).max  # "no bad world seen" in device-side minima
 
-    Row i of every term belongs to world ``worlds[i]`` (default: world i).
-    """
-    bad_rows = [~torch.isfinite(t).reshape(t.shape[0], -1).all(dim=1) for t in terms.values()]
-    if not bool(torch.stack([rows.any() for rows in bad_rows]).any()):  # one device sync for all terms
-        return
-    for term, rows in zip(terms, bad_rows):
-        if bool(rows.any()):
-            world = rows.nonzero()[0, 0] if worlds is None else worlds[rows].min()
-            raise NonFiniteError(subtask, term, int(world))
+
+class FiniteGuard:
+    """Device-side NaN/Inf bookkeeping. ``record`` costs no host sync (and is CUDA-graph safe once
+    its terms have been seen); ``raise_if_any`` syncs once and raises ``NonFiniteError`` for the
+    first ``record`` call that saw a non-finite value: its first bad term and the lowest world
+    holding it. Later calls are ignored, since a NaN that reached the networks spreads everywhere."""
+
+    def __init__(self) -> None:
+        self._lowest_bad_world: dict[tuple[str, str], torch.Tensor] = {}
+        self._seen: torch.Tensor | None = None
+
+    def record(self, subtask: str, terms: Mapping[str, torch.Tensor], worlds: torch.Tensor | None = None) -> None:
+        """Row i of every term belongs to world ``worlds[i]`` (default: world i)."""
+        lowest = []
+        for values in terms.values():
+            rows = values.reshape(values.shape[0], -1)
+            world = torch.arange(rows.shape[0], device=rows.device) if worlds is None else worlds
+            lowest.append(torch.where(torch.isfinite(rows).all(dim=1), NO_WORLD, world).min())
+        found = torch.stack(lowest) != NO_WORLD
+        if self._seen is None:
+            self._seen = torch.zeros((), dtype=torch.bool, device=found.device)
+        first = found.any() & ~self._seen
+        for term, world in zip(terms, lowest):
+            slot = self._lowest_bad_world.setdefault((subtask, term), torch.full_like(world, NO_WORLD))
+            slot.copy_(torch.where(first, world, slot))
+        self._seen.logical_or_(found.any())
+
+    def raise_if_any(self) -> None:
+        """Raise for what was recorded, and forget it."""
+        if not self._lowest_bad_world:
+            return
+        keys = list(self._lowest_bad_world)
+        worlds = torch.stack(list(self._lowest_bad_world.values())).tolist()
+        self.reset()
+        for (subtask, term), world in zip(keys, worlds):
+            if world != NO_WORLD:
+                raise NonFiniteError(subtask, term, world)
+
+    def reset(self) -> None:
+        for slot in self._lowest_bad_world.values():
+            slot.fill_(NO_WORLD)
+        if self._seen is not None:
+            self._seen.fill_(False)
+
+
+def check_finite(subtask: str, terms: Mapping[str, torch.Tensor], worlds: torch.Tensor | None = None) -> None:
+    """Raise ``NonFiniteError`` now for the first term (in order) holding a NaN/Inf, naming its lowest bad world."""
+    guard = FiniteGuard()
+    guard.record(subtask, terms, worlds)
+    guard.raise_if_any()
 
 
 @dataclass(frozen=True)
@@ -158,10 +200,21 @@ class PPOConfig:
     # advantages, returns and old log-probabilities (exact for the equivariant optimum, where
     # pi(g.a | g.o) = pi(a | o)). For non-equivariant networks; equivariant ones need no augmentation.
     symmetry_augmentation: bool = False
+    # Replay each minibatch step from a CUDA graph (CUDA devices with a fixed schedule only; the
+    # adaptive schedule reads the KL on the host every minibatch).
+    cuda_graph: bool = True
 
 
 class SubtaskPPO:
-    """Collects one subtask's transitions during a rollout and runs its PPO update."""
+    """Collects one subtask's transitions during a rollout and runs its PPO update.
+
+    On CUDA (``PPOConfig.cuda_graph``, fixed learning rates) one minibatch step (forward, backward,
+    clipping, both Adam steps, loss sums and NaN bookkeeping) is captured in a CUDA graph after a few
+    eager warm-up steps and replayed for every later minibatch: the update is otherwise bound by
+    kernel launches, not by the GPU. Minibatches are gathered into fixed buffers the graph reads.
+    """
+
+    _WARMUP_STEPS = 3  # eager steps on a side stream before capture (lazy optimiser state, cuBLAS handles)
 
     def __init__(
         self, spec: SubtaskSpec, models: ActorCritic, cfg: PPOConfig, storage: SubtaskRolloutStorage, device: str
@@ -171,17 +224,26 @@ class SubtaskPPO:
         self.device = device
         self.actor = models.actor.to(device)
         self.critic = models.critic.to(device)
+        self._graphed = cfg.cuda_graph and cfg.schedule == "fixed" and torch.device(device).type == "cuda"
         optimizer_class = resolve_optimizer(cfg.optimizer)
         # Not fused=True: the fused step updates parameters without bumping their version counter,
-        # which EquivariantLinear's cached projected weights rely on (they would go stale).
-        self.actor_optimizer = optimizer_class(self.actor.parameters(), lr=cfg.actor_lr)
-        self.critic_optimizer = optimizer_class(self.critic.parameters(), lr=cfg.critic_lr)
+        # which EquivariantLinear's cached projected weights rely on (graph replays are followed by
+        # an explicit cache reset instead).
+        self.actor_optimizer = optimizer_class(self.actor.parameters(), lr=cfg.actor_lr, capturable=self._graphed)
+        self.critic_optimizer = optimizer_class(self.critic.parameters(), lr=cfg.critic_lr, capturable=self._graphed)
         self.value_normalizer = EmpiricalNormalization(1).to(device) if cfg.normalize_value else None
         self.storage = storage
         self._transition = SubtaskRolloutStorage.Transition()
         group = spec.obs_rep.group
-        self._images = [(spec.obs_rep(g), spec.critic_obs_rep(g), spec.action_rep(g))
+        reps = (spec.obs_rep, spec.critic_obs_rep, spec.action_rep)
+        self._images = [tuple(_index_and_sign(rep(g), device) for rep in reps)
                         for g in group.elements if g != 0] if cfg.symmetry_augmentation else []
+        self._minibatch = _minibatch_buffers(storage, cfg.num_mini_batches, device)
+        self._sums = torch.zeros(4, device=device)  # surrogate, value, entropy, kl
+        self._kl = torch.zeros((), device=device)
+        self._guard = FiniteGuard()
+        self._graph: torch.cuda.CUDAGraph | None = None
+        self._warmup_left = self._WARMUP_STEPS
 
     def _normalize(self, values: torch.Tensor) -> torch.Tensor:
         return values if self.value_normalizer is None else self.value_normalizer(values)
@@ -228,54 +290,36 @@ class SubtaskPPO:
         self.storage.compute_returns(self.value(last_obs["critic"]), self.cfg.gamma, self.cfg.lam)
 
     def update(self) -> dict[str, float]:
-        """PPO epochs over the stored rollout; returns mean losses, the mean KL and learning rates."""
-        cfg = self.cfg
-        st = self.storage
+        """PPO epochs over the stored rollout; returns mean losses, the mean KL and learning rates.
+
+        A non-finite loss raises ``NonFiniteError`` after the epochs (checking every minibatch would
+        sync the host each time), with networks, optimisers and value statistics restored to what
+        they were before this update, and the rollout dropped.
+        """
+        cfg, st = self.cfg, self.storage
+        snapshot = self._snapshot()
         if self.value_normalizer is not None:
             self.value_normalizer.update(st.returns.flatten(0, 1))
-        sums = torch.zeros(4, device=self.device)  # surrogate, value, entropy, kl
-        for worlds, batch in st.mini_batches(cfg.num_mini_batches, cfg.num_learning_epochs):
-            adv = batch.advantages.squeeze(-1)  # type: ignore[union-attr]
-            adv = (adv - adv.mean()) / (adv.std() + 1e-8)
-            obs, critic_obs, actions = self._augmented(batch)
-            copies = 1 + len(self._images)
-            batch_size = adv.shape[0]
-            adv, worlds = adv.repeat(copies), worlds.repeat(copies)
-            dist = self.actor.distribution(obs)
-            log_prob = dist.log_prob(actions).sum(-1)
-            entropy = dist.entropy().sum(-1)
-            old_log_prob = batch.old_actions_log_prob.squeeze(-1).repeat(copies)  # type: ignore[union-attr]
-            ratio = torch.exp(log_prob - old_log_prob)
-            clipped_ratio = ratio.clamp(1.0 - cfg.clip_param, 1.0 + cfg.clip_param)
-            surrogate = torch.max(-adv * ratio, -adv * clipped_ratio)
-
-            values = self.critic(critic_obs)
-            old_values = self._normalize(batch.values).repeat(copies, 1)  # type: ignore[arg-type]
-            returns = self._normalize(batch.returns).repeat(copies, 1)  # type: ignore[arg-type]
-            clipped_values = old_values + (values - old_values).clamp(-cfg.value_clip_param, cfg.value_clip_param)
-            value_loss = torch.max((values - returns).square(), (clipped_values - returns).square()).squeeze(-1)
-            check_finite(self.name, {"surrogate loss": surrogate, "value loss": value_loss, "entropy": entropy}, worlds)
-
-            actor_loss = surrogate.mean() - cfg.entropy_coef * entropy.mean()
-            self.actor_optimizer.zero_grad()
-            self.critic_optimizer.zero_grad()
-            # The two networks share no parameters, so one backward fills both gradients.
-            (actor_loss + value_loss.mean()).backward()
-            nn.utils.clip_grad_norm_(self.actor.parameters(), cfg.max_grad_norm)
-            nn.utils.clip_grad_norm_(self.critic.parameters(), cfg.max_grad_norm)
-            self.actor_optimizer.step()
-            self.critic_optimizer.step()
-
-            with torch.no_grad():
-                old_dist = Normal(*batch.old_distribution_params)  # type: ignore[misc]
-                new_dist = Normal(dist.mean[:batch_size], dist.stddev[:batch_size])  # the samples actually taken
-                kl = kl_divergence(old_dist, new_dist).sum(-1).mean()
-                sums += torch.stack([surrogate.mean(), value_loss.mean(), entropy.mean(), kl])
+        rollout = self._flat_rollout()
+        self._sums.zero_()
+        for index in st.minibatch_indices(cfg.num_mini_batches, cfg.num_learning_epochs):
+            for key, source in rollout.items():
+                torch.index_select(source, 0, index, out=self._minibatch[key])
+            torch.remainder(index, st.num_envs, out=self._minibatch["worlds"])
+            self._run_minibatch_step()
             if cfg.schedule == "adaptive":
-                self._adapt_actor_lr(float(kl))
+                self._adapt_actor_lr(float(self._kl))
+        try:
+            self._guard.raise_if_any()
+        except NonFiniteError:
+            self._restore(snapshot)
+            st.clear()  # the rollout that produced it is dropped with the update
+            raise
+        if self._graph is not None:
+            _parameters_changed(self.actor, self.critic)
         self._update_normalizers()
         st.clear()
-        means = (sums / (cfg.num_learning_epochs * cfg.num_mini_batches)).tolist()
+        means = (self._sums / (cfg.num_learning_epochs * cfg.num_mini_batches)).tolist()
         return {
             "surrogate": means[0],
             "value": means[1],
@@ -285,14 +329,119 @@ class SubtaskPPO:
             "critic_lr": self.critic_optimizer.param_groups[0]["lr"],
         }
 
-    def _augmented(self, batch) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    def _flat_rollout(self) -> dict[str, torch.Tensor]:
+        """The rollout as (T * N, ...) tensors, time-major; values and returns in normalised units
+        (the statistics stay fixed for the whole update)."""
+        st = self.storage
+        mu, sigma = st.distribution_params  # type: ignore[misc]
+        flat = {
+            "obs": st.observations["policy"], "critic_obs": st.observations["critic"], "actions": st.actions,
+            "advantages": st.advantages.squeeze(-1), "old_log_prob": st.actions_log_prob.squeeze(-1),
+            "old_values": self._normalize(st.values), "returns": self._normalize(st.returns),
+            "old_mu": mu, "old_sigma": sigma,
+        }
+        return {key: value.flatten(0, 1) for key, value in flat.items()}
+
+    def _run_minibatch_step(self) -> None:
+        if not self._graphed:
+            self._minibatch_step()
+        elif self._graph is not None:
+            self._graph.replay()
+        elif self._warmup_left > 0:
+            self._warmup_left -= 1
+            side = torch.cuda.Stream(device=self.device)
+            side.wait_stream(torch.cuda.current_stream(self.device))
+            with torch.cuda.stream(side):
+                self._minibatch_step()
+            torch.cuda.current_stream(self.device).wait_stream(side)
+        else:
+            graph = torch.cuda.CUDAGraph()
+            try:
+                with torch.cuda.graph(graph):
+                    self._minibatch_step()
+            except RuntimeError as error:  # e.g. a custom network that syncs the host in its forward
+                warnings.warn(f"subtask {self.name!r}: CUDA graph capture of the PPO step failed ({error}); "
+                              "running it eagerly", RuntimeWarning, stacklevel=2)
+                self._graphed = False
+                self._minibatch_step()
+                return
+            self._graph = graph
+            graph.replay()  # capture records without running
+
+    def _minibatch_step(self) -> None:
+        """One PPO step on ``self._minibatch``; everything stays on the device (graph-capturable)."""
+        cfg, mb = self.cfg, self._minibatch
+        adv = mb["advantages"]
+        adv = (adv - adv.mean()) / (adv.std() + 1e-8)
+        obs, critic_obs, actions = self._augmented(mb["obs"], mb["critic_obs"], mb["actions"])
+        copies = 1 + len(self._images)
+        batch_size = adv.shape[0]
+        adv, worlds = adv.repeat(copies), mb["worlds"].repeat(copies)
+        dist = self.actor.distribution(obs)
+        log_prob = dist.log_prob(actions).sum(-1)
+        entropy = dist.entropy().sum(-1)
+        ratio = torch.exp(log_prob - mb["old_log_prob"].repeat(copies))
+        clipped_ratio = ratio.clamp(1.0 - cfg.clip_param, 1.0 + cfg.clip_param)
+        surrogate = torch.max(-adv * ratio, -adv * clipped_ratio)
+
+        values = self.critic(critic_obs)
+        old_values, returns = mb["old_values"].repeat(copies, 1), mb["returns"].repeat(copies, 1)
+        clipped_values = old_values + (values - old_values).clamp(-cfg.value_clip_param, cfg.value_clip_param)
+        value_loss = torch.max((values - returns).square(), (clipped_values - returns).square()).squeeze(-1)
+        self._guard.record(self.name, {"surrogate loss": surrogate, "value loss": value_loss, "entropy": entropy},
+                           worlds)
+
+        actor_loss = surrogate.mean() - cfg.entropy_coef * entropy.mean()
+        self.actor_optimizer.zero_grad(set_to_none=True)
+        self.critic_optimizer.zero_grad(set_to_none=True)
+        # The two networks share no parameters, so one backward fills both gradients.
+        (actor_loss + value_loss.mean()).backward()
+        nn.utils.clip_grad_norm_(self.actor.parameters(), cfg.max_grad_norm)
+        nn.utils.clip_grad_norm_(self.critic.parameters(), cfg.max_grad_norm)
+        self.actor_optimizer.step()
+        self.critic_optimizer.step()
+
+        with torch.no_grad():
+            old_dist = Normal(mb["old_mu"], mb["old_sigma"], validate_args=False)
+            new_dist = Normal(dist.mean[:batch_size], dist.stddev[:batch_size], validate_args=False)
+            torch.mean(kl_divergence(old_dist, new_dist).sum(-1), dim=0, out=self._kl)
+            self._sums += torch.stack([surrogate.mean(), value_loss.mean(), entropy.mean(), self._kl])
+
+    def _augmented(
+        self, obs: torch.Tensor, critic_obs: torch.Tensor, actions: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """The minibatch's policy/critic observations and actions, followed by their group images."""
-        obs, critic_obs, actions = batch.observations["policy"], batch.observations["critic"], batch.actions
         if not self._images:
             return obs, critic_obs, actions
-        return (torch.cat([obs] + [o.apply(obs) for o, _, _ in self._images]),
-                torch.cat([critic_obs] + [c.apply(critic_obs) for _, c, _ in self._images]),
-                torch.cat([actions] + [a.apply(actions) for _, _, a in self._images]))
+        images = [tuple(x[:, index] * sign for x, (index, sign) in zip((obs, critic_obs, actions), element))
+                  for element in self._images]
+        return (torch.cat([obs] + [o for o, _, _ in images]),
+                torch.cat([critic_obs] + [c for _, c, _ in images]),
+                torch.cat([actions] + [a for _, _, a in images]))
+
+    def _state_tensors(self) -> list[torch.Tensor]:
+        modules = [self.actor, self.critic] + ([] if self.value_normalizer is None else [self.value_normalizer])
+        tensors = [t for module in modules for t in module.state_dict(keep_vars=True).values()]
+        for optimizer in (self.actor_optimizer, self.critic_optimizer):
+            tensors += [v for state in optimizer.state.values() for v in state.values() if torch.is_tensor(v)]
+        return tensors
+
+    def _snapshot(self) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
+        with torch.no_grad():
+            tensors = self._state_tensors()
+            return tensors, [t.clone() for t in tensors]
+
+    def _restore(self, snapshot: tuple[list[torch.Tensor], list[torch.Tensor]]) -> None:
+        """Copy a snapshot back in place (a captured graph keeps pointing at the same tensors)."""
+        tensors, saved = snapshot
+        with torch.no_grad():
+            for tensor, value in zip(tensors, saved):
+                tensor.copy_(value)
+        if len(self._state_tensors()) != len(tensors):  # the optimisers' state was created in this update
+            self.actor_optimizer.state.clear()
+            self.critic_optimizer.state.clear()
+            self._graph, self._warmup_left = None, self._WARMUP_STEPS
+        _parameters_changed(self.actor, self.critic)
 
     def _update_normalizers(self) -> None:
         # After the epochs, as rsl_rl does: the statistics used during an update stay fixed.
@@ -326,9 +475,52 @@ class SubtaskPPO:
         """Strict load; a missing or mismatching entry raises (the runner names the subtask)."""
         self.actor.load_state_dict(state["actor"])
         self.critic.load_state_dict(state["critic"])
-        self.actor_optimizer.load_state_dict(state["actor_optimizer"])
-        self.critic_optimizer.load_state_dict(state["critic_optimizer"])
+        for optimizer, key in ((self.actor_optimizer, "actor_optimizer"), (self.critic_optimizer, "critic_optimizer")):
+            optimizer.load_state_dict(state[key])
+            _set_capturable(optimizer, self._graphed)
+        self._graph, self._warmup_left = None, self._WARMUP_STEPS  # the loaded optimiser state is new tensors
         if (self.value_normalizer is None) != (state["value_normalizer"] is None):
             raise ValueError("value normalisation is on in one of checkpoint and config but not the other")
         if self.value_normalizer is not None:
             self.value_normalizer.load_state_dict(state["value_normalizer"])
+
+
+def _index_and_sign(perm: SignedPerm, device: str) -> tuple[torch.Tensor, torch.Tensor]:
+    return (torch.tensor(perm.perm, dtype=torch.long, device=device),
+            torch.tensor(perm.sign, dtype=torch.float32, device=device))
+
+
+def _minibatch_buffers(storage: SubtaskRolloutStorage, num_mini_batches: int, device: str) -> dict[str, torch.Tensor]:
+    size = storage.num_envs * storage.num_transitions_per_env // num_mini_batches
+    obs, action_dim = storage.observations, storage.actions.shape[-1]
+
+    def empty(*shape: int, dtype: torch.dtype = torch.float32) -> torch.Tensor:
+        return torch.empty(size, *shape, dtype=dtype, device=device)
+
+    return {
+        "obs": empty(obs["policy"].shape[-1]), "critic_obs": empty(obs["critic"].shape[-1]),
+        "actions": empty(action_dim), "advantages": empty(), "old_log_prob": empty(), "old_values": empty(1),
+        "returns": empty(1), "old_mu": empty(action_dim), "old_sigma": empty(action_dim),
+        "worlds": empty(dtype=torch.long),
+    }
+
+
+def _parameters_changed(*modules: nn.Module) -> None:
+    """Tell modules that cache functions of their parameters that the parameters changed behind
+    autograd's back (a graph replay or an in-place restore bumps no version counter)."""
+    for module in modules:
+        for sub in module.modules():
+            if isinstance(sub, EquivariantLinear):
+                sub.parameters_changed()
+
+
+def _set_capturable(optimizer: torch.optim.Optimizer, capturable: bool) -> None:
+    """Match a loaded optimiser to this run: capturable Adam keeps its step count on the parameter's
+    device, the plain one on the CPU (a checkpoint may come from either)."""
+    for group in optimizer.param_groups:
+        group["capturable"] = capturable
+        for param in group["params"]:
+            state = optimizer.state.get(param, {})
+            if "step" in state:
+                device = param.device if capturable else torch.device("cpu")
+                state["step"] = state["step"].to(dtype=torch.float32, device=device)

@@ -37,7 +37,7 @@ from rsl_rl.utils.log_writer import LogWriter
 from tensordict import TensorDict
 
 from symdex.learning.curriculum import CurriculumConfig, CurriculumManager
-from symdex.learning.ppo import ModelFactory, PPOConfig, SubtaskPPO, check_finite
+from symdex.learning.ppo import NO_WORLD, FiniteGuard, ModelFactory, PPOConfig, SubtaskPPO
 from symdex.learning.storage import SubtaskRolloutStorage
 from symdex.learning.vec_env import StatefulEnv, SymmetricVecEnv
 
@@ -106,21 +106,22 @@ def scatter_subtask_actions(
 ) -> torch.Tensor:
     """Joint action (N, num_agents * D): subtask k's action (N, D) goes to arm ``subtask_agent[n, k]``.
 
-    Arms holding no subtask get zeros; two subtasks on one arm in any world raise.
+    Arms holding no subtask get zeros. A world that assigns two subtasks to one arm gets only one of
+    them: ``lowest_overloaded_world`` finds such worlds (the runner raises on them).
     """
     stacked = torch.stack(list(actions), dim=1)  # (N, K, D)
     n, k, d = stacked.shape
-    load = torch.zeros(n, num_agents, dtype=torch.long, device=stacked.device)
-    load.scatter_add_(1, subtask_agent, torch.ones_like(subtask_agent))
-    overloaded = (load > 1).any(dim=1)
-    if bool(overloaded.any()):
-        world = int(overloaded.nonzero()[0, 0])
-        raise ValueError(
-            f"subtask_agent assigns two subtasks to one arm in world {world}: {subtask_agent[world].tolist()}"
-        )
     joint = stacked.new_zeros(n, num_agents, d)
     joint.scatter_(1, subtask_agent.unsqueeze(-1).expand(n, k, d), stacked)
     return joint.reshape(n, num_agents * d)
+
+
+def lowest_overloaded_world(subtask_agent: torch.Tensor, num_agents: int) -> torch.Tensor:
+    """Device scalar: the lowest world whose ``subtask_agent`` row names an arm twice, else ``NO_WORLD``."""
+    load = torch.zeros(subtask_agent.shape[0], num_agents, dtype=torch.long, device=subtask_agent.device)
+    load.scatter_add_(1, subtask_agent, torch.ones_like(subtask_agent))
+    worlds = torch.arange(subtask_agent.shape[0], device=subtask_agent.device)
+    return torch.where((load > 1).any(dim=1), worlds, NO_WORLD).min()
 
 
 def seed_everything(seed: int) -> None:
@@ -169,6 +170,8 @@ class MultiTaskPPORunner:
         self.curriculum = CurriculumManager(cfg.curriculum)
         self.iteration = 0
         self._obs = obs
+        self._guard = FiniteGuard()
+        self._overloaded_world = torch.tensor(NO_WORLD, device=self.device)
 
     def _validate_env(self) -> None:
         env = self.env
@@ -198,15 +201,27 @@ class MultiTaskPPORunner:
     def _env_step(
         self, actions: Sequence[torch.Tensor]
     ) -> tuple[TensorDict, torch.Tensor, torch.Tensor, dict[str, Any]]:
-        joint = scatter_subtask_actions(actions, self.env.subtask_agent, self.env.num_agents)
+        """One env step; its checks are recorded on the device and raised by ``_raise_recorded_errors``."""
+        subtask_agent = self.env.subtask_agent
+        torch.minimum(self._overloaded_world, lowest_overloaded_world(subtask_agent, self.env.num_agents),
+                      out=self._overloaded_world)
+        joint = scatter_subtask_actions(actions, subtask_agent, self.env.num_agents)
         obs, rewards, dones, extras = self.env.step(joint)
         final = extras.get("final_observations")
         for k, name in enumerate(self.algorithms):
             terms = {"policy obs": obs[name]["policy"], "critic obs": obs[name]["critic"], "reward": rewards[:, k]}
             if final is not None:
                 terms["final critic obs"] = final[name]["critic"]
-            check_finite(name, terms)
+            self._guard.record(name, terms)
         return obs, rewards, dones, extras
+
+    def _raise_recorded_errors(self) -> None:
+        """Raise for what the steps since the last call recorded (before any of it reaches an update)."""
+        world = int(self._overloaded_world)
+        if world != NO_WORLD:
+            self._overloaded_world.fill_(NO_WORLD)
+            raise ValueError(f"subtask_agent assigns two subtasks to one arm in world {world}")
+        self._guard.raise_if_any()
 
     def _rollout(self) -> dict[str, Any]:
         env, steps = self.env, self.cfg.num_steps_per_env
@@ -226,6 +241,7 @@ class MultiTaskPPORunner:
                 flags[:, step] = torch.stack([dones, extras["success"] & dones, extras["mirrored"] & dones])
                 for key, value in extras["log"].items():
                     env_log[key] = env_log.get(key, 0.0) + value
+            self._raise_recorded_errors()
             for name, alg in self.algorithms.items():
                 alg.compute_returns(obs[name])
         self._obs = obs
@@ -322,6 +338,7 @@ class MultiTaskPPORunner:
                 success |= first & extras["success"]
                 mirrored |= first & extras["mirrored"]
                 finished |= dones
+            self._raise_recorded_errors()
         for alg in self.algorithms.values():
             alg.train_mode(True)
         self._obs = obs
