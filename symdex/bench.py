@@ -20,7 +20,6 @@ import time
 from pathlib import Path
 
 
-
 def _sync(device) -> None:
     import torch
     import warp as wp

@@ -14,13 +14,15 @@ import copy
 import dataclasses
 import json
 import os
+import re
 import signal
 import sys
 import time
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
+
+import tomllib
 
 from .config import CONFIG_ROOT, ConfigError, from_dict
 
@@ -176,6 +178,13 @@ class ProgressPrinter:
         self.bar.close()
 
 
+def newest_checkpoint(folder: Path) -> Path | None:
+    """The ``model_<iteration>.pt`` with the highest iteration in ``folder``, or None."""
+    found = [(int(match.group(1)), path) for path in folder.glob("model_*.pt")
+             if (match := re.fullmatch(r"model_(\d+)\.pt", path.name))]
+    return max(found)[1] if found else None
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(prog="python -m symdex.train", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -186,7 +195,9 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--device", help="cpu or cuda[:N]")
     parser.add_argument("--seed", type=int)
     parser.add_argument("--max-iterations", type=int, help="total iterations of the run (resumed runs included)")
-    parser.add_argument("--resume", help="checkpoint to continue from")
+    parser.add_argument("--resume", metavar="PATH|auto",
+                        help="checkpoint to continue from; 'auto': the newest in the run directory, if any "
+                             "(for jobs that are preempted and restarted with the same command)")
     parser.add_argument("--log-dir", help="run directory (default: <config log_dir>/<name>)")
     parser.add_argument("--dashboard", nargs="?", type=int, const=8080, metavar="PORT",
                         help="serve live training curves on 127.0.0.1:PORT (default 8080)")
@@ -218,12 +229,15 @@ def main(argv: list[str] | None = None) -> None:
         parser.exit(2, f"error: {error.args[0] if isinstance(error, KeyError) else error}\n")
     print(f"built {env.num_envs} worlds on {env.sim.device} in {time.perf_counter() - start:.1f} s; "
           f"subtasks {[s.name for s in env.subtasks]}, obs {env.obs_dim}, critic {env.critic_dim}; logs in {run_dir}")
-    if args.resume:
+    resume = newest_checkpoint(run_dir / "checkpoints") if args.resume == "auto" else args.resume
+    if args.resume == "auto" and resume is None:
+        print(f"no checkpoint in {run_dir / 'checkpoints'}: starting a new run")
+    if resume:
         try:
-            runner.load(args.resume)
+            runner.load(str(resume))
         except CheckpointError as error:
             parser.exit(2, f"error: cannot resume: {error}\n")
-        print(f"resumed from {args.resume} at iteration {runner.iteration}")
+        print(f"resumed from {resume} at iteration {runner.iteration}")
     writer = TensorBoardLogWriter(str(run_dir / "tensorboard"))
     runner.log_writers.append(writer)
     progress = ProgressPrinter(cfg.max_iterations, runner.iteration)

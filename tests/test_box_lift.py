@@ -3,7 +3,6 @@
 import numpy as np
 import pytest
 import torch
-import warp as wp
 
 from symdex.tasks import make_env
 from symdex.tasks.base import EnvConfig

@@ -15,11 +15,11 @@ import pytest
 import torch
 from tensordict import TensorDict
 
+from symdex.dashboard.__main__ import main
 from symdex.dashboard.app import Dashboard
 from symdex.dashboard.layout import layout_worlds
 from symdex.dashboard.recording import ReplaySource, load_recording
 from symdex.dashboard.rollout import SceneRollout, mirror_error
-from symdex.dashboard.__main__ import main
 from symdex.dashboard.task import TaskRollout, checkpoint_policy
 from symdex.dashboard.training import DashboardLogWriter
 from symdex.groups import C2, C4, quarter_turn_z, trivial

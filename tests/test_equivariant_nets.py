@@ -20,7 +20,6 @@ from symdex.groups import (
     direct_sum,
     mirror_xz,
     quarter_turn_z,
-    regular,
     rotation_rep,
     trivial,
 )

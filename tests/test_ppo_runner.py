@@ -20,10 +20,10 @@ from symdex.learning.equivariant import SymmetricNormalizer, equivariance_error
 from symdex.learning.ppo import (
     NO_WORLD,
     ActorCritic,
+    FiniteGuard,
     NonFiniteError,
     PPOConfig,
     SubtaskPPO,
-    check_finite,
     equivariant_actor_critic,
     mlp_actor_critic,
 )
@@ -225,6 +225,25 @@ def test_rollout_actions_follow_subtask_agent():
     assert both == {0, 1}  # both arms fetched at some point (mirrored and original worlds)
 
 
+def test_episode_lengths_start_spread_and_respread_after_evaluation():
+    """Worlds do not all time out on one step: lengths start uniform in [0, max), and again after
+    an evaluation (which resets every world)."""
+    env = ToyReachEnv(num_envs=64, max_episode_length=30)
+    runner = MultiTaskPPORunner(env, SMALL, small_config(num_steps_per_env=30, eval_interval=1, eval_steps=5))
+    lengths = env.episode_length_buf.clone()
+    assert 0 <= int(lengths.min()) and int(lengths.max()) < 30 and lengths.unique().numel() > 15
+    runner._rollout()
+    done_steps = runner.algorithms["fetch"].storage.dones.squeeze(-1).any(dim=1)
+    assert int(done_steps.sum()) > 15  # episodes end on many different steps of the rollout
+    for alg in runner.algorithms.values():
+        alg.storage.clear()
+    runner.learn(1)
+    assert env.episode_length_buf.unique().numel() > 15
+    synchronized = ToyReachEnv(num_envs=64, max_episode_length=30)
+    MultiTaskPPORunner(synchronized, SMALL, small_config(random_episode_lengths=False))
+    assert bool(synchronized.episode_length_buf.eq(0).all())
+
+
 class _StageRecorder:
     def __init__(self) -> None:
         self.stages: list[int] = []
@@ -382,12 +401,22 @@ def test_non_finite_input_names_subtask_term_and_world(target: str, message: str
         runner.learn(1)
 
 
-def test_non_finite_loss_names_world_of_the_sample():
-    # Mini-batch samples come shuffled; the error names the lowest world among the bad samples.
+def test_finite_guard_reports_the_first_bad_record_and_its_lowest_world():
+    # Mini-batch samples come shuffled: a record names the lowest world among its bad samples.
+    guard = FiniteGuard()
     worlds = torch.tensor([4, 11, 2, 9])
-    terms = {"surrogate loss": torch.zeros(4), "value loss": torch.tensor([0.0, math.nan, 1.0, math.inf])}
+    guard.record("fetch", {"surrogate loss": torch.zeros(4), "value loss": torch.zeros(4)}, worlds)
+    guard.raise_if_any()  # nothing bad yet
+    value_loss = torch.tensor([0.0, math.nan, 1.0, math.inf])
+    guard.record("fetch", {"surrogate loss": torch.zeros(4), "value loss": value_loss}, worlds)
+    # A later record is ignored: once a NaN reached the networks it is everywhere.
+    guard.record("home", {"reward": torch.full((4,), math.nan)})
     with pytest.raises(NonFiniteError, match="value loss for subtask 'fetch', first in world 9"):
-        check_finite("fetch", terms, worlds)
+        guard.raise_if_any()
+    guard.raise_if_any()  # raising forgets what was recorded
+    guard.record("home", {"reward": torch.tensor([0.0, 0.0, math.inf, math.nan])})
+    with pytest.raises(NonFiniteError, match="reward for subtask 'home', first in world 2"):
+        guard.raise_if_any()
 
 
 def _training_state(alg: SubtaskPPO) -> list[torch.Tensor]:

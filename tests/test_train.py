@@ -14,7 +14,7 @@ from symdex.learning.ppo import PPOConfig, equivariant_actor_critic
 from symdex.learning.runner import MultiTaskPPORunner, RunnerConfig
 from symdex.tasks.base import EnvConfig
 from symdex.tasks.box_lift import BoxLiftConfig, BoxLiftEnv
-from symdex.train import TrainConfig, load_train_config, main
+from symdex.train import TrainConfig, load_train_config, main, newest_checkpoint
 
 TINY_RUNNER = RunnerConfig(num_steps_per_env=6, eval_interval=0, save_interval=0,
                            ppo=PPOConfig(num_mini_batches=2, num_learning_epochs=2))
@@ -101,6 +101,12 @@ def test_train_cli_writes_checkpoints_and_matching_onnx_policies(tmp_path, capsy
     # Resuming past the end trains nothing more and still exports.
     main(["--config", str(config), "--log-dir", str(run), "--resume", str(checkpoint), "--seed", "3"])
     assert "resumed from" in capsys.readouterr().out
+    # "auto" takes the newest checkpoint by iteration (not by name or file time), or starts fresh.
+    (run / "checkpoints" / "model_0.pt").write_bytes(checkpoint.read_bytes())
+    assert newest_checkpoint(run / "checkpoints") == checkpoint
+    main(["--config", str(config), "--log-dir", str(run), "--resume", "auto", "--seed", "3"])
+    assert f"resumed from {checkpoint} at iteration 1" in capsys.readouterr().out
+    assert newest_checkpoint(tmp_path / "nowhere") is None
 
 
 def test_a_corrupt_checkpoint_stops_the_cli_with_a_clear_message(tmp_path):

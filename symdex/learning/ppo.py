@@ -97,13 +97,6 @@ class FiniteGuard:
             self._seen.fill_(False)
 
 
-def check_finite(subtask: str, terms: Mapping[str, torch.Tensor], worlds: torch.Tensor | None = None) -> None:
-    """Raise ``NonFiniteError`` now for the first term (in order) holding a NaN/Inf, naming its lowest bad world."""
-    guard = FiniteGuard()
-    guard.record(subtask, terms, worlds)
-    guard.raise_if_any()
-
-
 @dataclass(frozen=True)
 class ActorCritic:
     """One subtask's networks.

@@ -80,6 +80,11 @@ class RunnerConfig:
     eval_steps: int = 100
     save_interval: int = 100  # 0: only at the end of learn()
     seed: int = 0
+    # Start training (and resume after each evaluation, which resets every world) with episode
+    # lengths drawn uniformly from [0, max_episode_length), as rsl_rl's init_at_random_ep_len does
+    # in Isaac Lab: otherwise all worlds time out on the same step and every rollout is a
+    # different, correlated slice of the episode.
+    random_episode_lengths: bool = True
 
     def ppo_for(self, subtask: str) -> PPOConfig:
         return self.subtask_ppo.get(subtask, self.ppo)
@@ -172,6 +177,15 @@ class MultiTaskPPORunner:
         self._obs = obs
         self._guard = FiniteGuard()
         self._overloaded_world = torch.tensor(NO_WORLD, device=self.device)
+        self._desynchronize_episodes()
+
+    def _desynchronize_episodes(self) -> None:
+        if self.cfg.random_episode_lengths:
+            lengths = self.env.episode_length_buf
+            # In place (the buffer may be a view of the simulator's own array), under inference
+            # mode as it may have been made there by a reset.
+            with torch.inference_mode():
+                lengths.copy_(torch.randint_like(lengths, high=int(self.env.max_episode_length)))
 
     def _validate_env(self) -> None:
         env = self.env
@@ -269,6 +283,7 @@ class MultiTaskPPORunner:
             metrics = self._metrics(rollout, losses, collected - start, learned - start)
             if self.cfg.eval_interval and self.iteration % self.cfg.eval_interval == 0:
                 result = self.evaluate(self.cfg.eval_steps)
+                self._desynchronize_episodes()
                 metrics.update(
                     {
                         "eval/success": result.success_rate,
@@ -422,6 +437,7 @@ class MultiTaskPPORunner:
             else:
                 self.env.set_curriculum_stage(self.curriculum.stage)
                 self.env.reset()
+                self._desynchronize_episodes()
             self.iteration = int(state["iteration"])
             _set_rng_state(state["rng"])
         except (KeyError, TypeError, ValueError) as err:

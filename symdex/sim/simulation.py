@@ -11,10 +11,9 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import newton
 import numpy as np
 import warp as wp
-
-import newton
 from newton.solvers import SolverMuJoCo
 
 from ..kernels.actions import articulation_mask_from_worlds, relative_joint_targets, reset_robot_joints

@@ -13,10 +13,9 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import newton
 import numpy as np
 import warp as wp
-
-import newton
 
 from ..groups import CyclicGroup, Representation, SignedPerm, rotation_rep
 from .simulation import Simulation
