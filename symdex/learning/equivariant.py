@@ -269,6 +269,12 @@ class SymmetricNormalizer(nn.Module):
         self.register_buffer("count", torch.zeros((), dtype=torch.long))
         self.register_buffer("orbit_mean", torch.zeros(n_orbits))
         self.register_buffer("orbit_var", torch.ones(n_orbits))
+        # The full shift and scale, rebuilt in place whenever the statistics change: forward then
+        # costs two launches, and a captured CUDA graph keeps reading the current values.
+        self.register_buffer("_shift", torch.zeros(rep.dim), persistent=False)
+        self.register_buffer("_scale", torch.ones(rep.dim), persistent=False)
+        self._rebuild()
+        self.register_load_state_dict_post_hook(lambda module, _: module._rebuild())
 
     @property
     def mean(self) -> torch.Tensor:
@@ -279,8 +285,13 @@ class SymmetricNormalizer(nn.Module):
         return self.orbit_var[self._orbit].sqrt()
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        y = (x - self.mean) / (self.std + self.eps)
+        y = (x - self._shift) / self._scale
         return y if self.clip is None else y.clamp(-self.clip, self.clip)
+
+    @torch.no_grad()
+    def _rebuild(self) -> None:
+        self._shift.copy_(self.mean)
+        self._scale.copy_(self.std + self.eps)
 
     @torch.no_grad()
     def update(self, x: torch.Tensor) -> None:
@@ -295,6 +306,7 @@ class SymmetricNormalizer(nn.Module):
         delta = batch_mean - self.orbit_mean
         self.orbit_mean += rate * delta
         self.orbit_var += rate * (batch_var - self.orbit_var + delta * (batch_mean - self.orbit_mean))
+        self._rebuild()
 
     def to_plain(self) -> list[nn.Module]:
         modules: list[nn.Module] = [_Standardize(self.mean, self.std + self.eps)]

@@ -53,46 +53,68 @@ class NonFiniteError(FloatingPointError):
 NO_WORLD = torch.iinfo(torch.long).max  # "no bad world seen" in device-side minima
 
 
+@dataclass
+class _GuardSite:
+    """What one kind of ``record`` call (subtask, term names) keeps between calls."""
+
+    shape: tuple[int, ...]  # rows, then each term's width
+    segments: torch.Tensor  # (sum of widths, terms): column c belongs to term t
+    rows: torch.Tensor  # (rows,): default world of each row
+    lowest_bad_world: torch.Tensor  # (terms,)
+
+
 class FiniteGuard:
-    """Device-side NaN/Inf bookkeeping. ``record`` costs no host sync (and is CUDA-graph safe once
-    its terms have been seen); ``raise_if_any`` syncs once and raises ``NonFiniteError`` for the
-    first ``record`` call that saw a non-finite value: its first bad term and the lowest world
-    holding it. Later calls are ignored, since a NaN that reached the networks spreads everywhere."""
+    """Device-side NaN/Inf bookkeeping. ``record`` costs no host sync and a dozen launches however
+    many terms it gets (and is CUDA-graph safe once its kind of call has been seen);
+    ``raise_if_any`` syncs once and raises ``NonFiniteError`` for the first ``record`` call that saw
+    a non-finite value: its first bad term and the lowest world holding it. Later calls are ignored,
+    since a NaN that reached the networks spreads everywhere."""
 
     def __init__(self) -> None:
-        self._lowest_bad_world: dict[tuple[str, str], torch.Tensor] = {}
+        self._sites: dict[tuple[str, tuple[str, ...]], _GuardSite] = {}
         self._seen: torch.Tensor | None = None
 
     def record(self, subtask: str, terms: Mapping[str, torch.Tensor], worlds: torch.Tensor | None = None) -> None:
         """Row i of every term belongs to world ``worlds[i]`` (default: world i)."""
-        lowest = []
-        for values in terms.values():
-            rows = values.reshape(values.shape[0], -1)
-            world = torch.arange(rows.shape[0], device=rows.device) if worlds is None else worlds
-            lowest.append(torch.where(torch.isfinite(rows).all(dim=1), NO_WORLD, world).min())
-        found = torch.stack(lowest) != NO_WORLD
+        columns = [values.reshape(values.shape[0], -1) for values in terms.values()]
+        site = self._site(subtask, tuple(terms), columns)
+        # Non-finite entries per (row, term) in one matmul, instead of a reduction per term.
+        bad = (~torch.isfinite(torch.cat(columns, dim=1))).float() @ site.segments
+        world = site.rows if worlds is None else worlds
+        lowest = torch.where(bad > 0, world.unsqueeze(1), NO_WORLD).amin(dim=0)
+        found = (lowest != NO_WORLD).any()
+        first = found & ~self._seen
+        site.lowest_bad_world.copy_(torch.where(first, lowest, site.lowest_bad_world))
+        self._seen.logical_or_(found)
+
+    def _site(self, subtask: str, names: tuple[str, ...], columns: list[torch.Tensor]) -> _GuardSite:
+        shape = (columns[0].shape[0], *(c.shape[1] for c in columns))
+        site = self._sites.get((subtask, names))
+        if site is None or site.shape != shape:
+            device = columns[0].device
+            owner = torch.repeat_interleave(torch.arange(len(names)), torch.tensor(shape[1:]))
+            site = _GuardSite(shape, torch.nn.functional.one_hot(owner, len(names)).float().to(device),
+                              torch.arange(shape[0], device=device),
+                              torch.full((len(names),), NO_WORLD, dtype=torch.long, device=device))
+            self._sites[(subtask, names)] = site
         if self._seen is None:
-            self._seen = torch.zeros((), dtype=torch.bool, device=found.device)
-        first = found.any() & ~self._seen
-        for term, world in zip(terms, lowest):
-            slot = self._lowest_bad_world.setdefault((subtask, term), torch.full_like(world, NO_WORLD))
-            slot.copy_(torch.where(first, world, slot))
-        self._seen.logical_or_(found.any())
+            self._seen = torch.zeros((), dtype=torch.bool, device=columns[0].device)
+        return site
 
     def raise_if_any(self) -> None:
         """Raise for what was recorded, and forget it."""
-        if not self._lowest_bad_world:
+        if not self._sites:
             return
-        keys = list(self._lowest_bad_world)
-        worlds = torch.stack(list(self._lowest_bad_world.values())).tolist()
+        keys = [(subtask, term) for (subtask, names) in self._sites for term in names]
+        worlds = torch.cat([site.lowest_bad_world for site in self._sites.values()]).tolist()
         self.reset()
         for (subtask, term), world in zip(keys, worlds):
             if world != NO_WORLD:
                 raise NonFiniteError(subtask, term, world)
 
     def reset(self) -> None:
-        for slot in self._lowest_bad_world.values():
-            slot.fill_(NO_WORLD)
+        for site in self._sites.values():
+            site.lowest_bad_world.fill_(NO_WORLD)
         if self._seen is not None:
             self._seen.fill_(False)
 

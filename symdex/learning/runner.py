@@ -241,7 +241,7 @@ class MultiTaskPPORunner:
         env, steps = self.env, self.cfg.num_steps_per_env
         flags = torch.zeros(3, steps, env.num_envs, dtype=torch.bool, device=self.device)  # done, success, mirrored
         reward_sum = torch.zeros(len(self.algorithms), device=self.device)
-        env_log: dict[str, Any] = {}  # summed as given (device tensors stay on device: one sync per key at the end)
+        env_log: dict[tuple[str, ...], torch.Tensor] = {}  # per name set, stacked on the device: one sync at the end
         obs = self._obs
         with torch.inference_mode():
             for step in range(steps):
@@ -253,8 +253,11 @@ class MultiTaskPPORunner:
                     alg.process_env_step(rewards[:, k], dones, time_outs, None if final is None else final[name])
                 reward_sum += rewards.sum(dim=0)
                 flags[:, step] = torch.stack([dones, extras["success"] & dones, extras["mirrored"] & dones])
-                for key, value in extras["log"].items():
-                    env_log[key] = env_log.get(key, 0.0) + value
+                log = extras["log"]
+                names = tuple(log)  # normally the same every step; summed per name set otherwise
+                values = torch.stack([torch.as_tensor(v, dtype=torch.float32, device=self.device)
+                                      for v in log.values()]) if log else None
+                env_log[names] = values if names not in env_log else env_log[names] + values
             self._raise_recorded_errors()
             for name, alg in self.algorithms.items():
                 alg.compute_returns(obs[name])
@@ -267,7 +270,7 @@ class MultiTaskPPORunner:
             "counts": torch.stack(
                 [(done & ~mirrored).sum(), (success & ~mirrored).sum(), mirrored.sum(), (success & mirrored).sum()]
             ).tolist(),
-            "env_log": {key: float(value) / steps for key, value in env_log.items()},
+            "env_log": _per_name(env_log, steps),
         }
 
     def learn(self, num_iterations: int, checkpoint_dir: str | None = None) -> None:
@@ -443,6 +446,14 @@ class MultiTaskPPORunner:
         except (KeyError, TypeError, ValueError) as err:
             raise CheckpointError(f"{path}: incomplete or inconsistent checkpoint: {err!r}") from err
         self._obs = self.env.get_observations()
+
+
+def _per_name(sums: Mapping[tuple[str, ...], torch.Tensor | None], steps: int) -> dict[str, float]:
+    means: dict[str, float] = {}
+    for names, total in sums.items():
+        for name, value in zip(names, [] if total is None else total.tolist()):
+            means[name] = means.get(name, 0.0) + value / steps
+    return means
 
 
 def _ratio(numerator: int, denominator: int) -> float:

@@ -25,17 +25,23 @@ class SubtaskRolloutStorage(RolloutStorage):
     def __init__(self, num_envs: int, num_steps: int, obs: TensorDict, action_dim: int, device: str) -> None:
         super().__init__("rl", num_envs, num_steps, obs, [action_dim], device)
 
+    @torch.no_grad()
     def compute_returns(self, last_values: torch.Tensor, gamma: float, lam: float) -> None:
-        """GAE(gamma, lambda); ``last_values`` (N, 1) is V of the observation after the last step."""
-        advantage = torch.zeros_like(last_values)
-        next_values = last_values
-        for step in reversed(range(self.num_transitions_per_env)):
-            not_done = 1.0 - self.dones[step].float()
-            delta = self.rewards[step] + not_done * gamma * next_values - self.values[step]
-            advantage = delta + not_done * gamma * lam * advantage
-            self.returns[step] = advantage + self.values[step]
-            next_values = self.values[step]
-        self.advantages = self.returns - self.values
+        """GAE(gamma, lambda); ``last_values`` (N, 1) is V of the observation after the last step.
+
+        The TD errors and decay factors are computed for all steps at once; only the recursion
+        A_t = delta_t + gamma * lambda * (1 - done_t) * A_{t+1} runs per step (one fused launch).
+        """
+        not_done = 1.0 - self.dones.float()
+        next_values = torch.cat([self.values[1:], last_values.unsqueeze(0)])
+        delta = self.rewards + gamma * not_done * next_values - self.values
+        decay = (gamma * lam) * not_done
+        advantages = torch.empty_like(delta)
+        advantages[-1] = delta[-1]
+        for step in reversed(range(self.num_transitions_per_env - 1)):
+            torch.addcmul(delta[step], decay[step], advantages[step + 1], out=advantages[step])
+        self.advantages = advantages
+        self.returns = advantages + self.values
 
     def minibatch_indices(self, num_mini_batches: int, num_epochs: int) -> Iterator[torch.Tensor]:
         """Yield sample indices into the time-major flattened rollout (index t * N + n is world n's

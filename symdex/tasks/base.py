@@ -194,6 +194,7 @@ class TaskEnv(ABC):
         self._ended_mirrored_t = wp.to_torch(self.ended_mirrored)
         self._mirrored_t = wp.to_torch(self.mirrored)
         self._nonfinite_t = wp.to_torch(self.nonfinite)
+        self._stage_t = wp.to_torch(self.stage)
         self._actions_t = wp.to_torch(self.actions_in)
 
     def _group(self, obs: torch.Tensor, critic: torch.Tensor) -> TensorDict:
@@ -337,7 +338,7 @@ class TaskEnv(ABC):
         log = {f"reward/{s}/{t}": means[i, j] for i, s in enumerate(self.subtask_names)
                for j, t in enumerate(self.term_names)}
         log["sim/nonfinite_resets"] = self._nonfinite_t.float().sum()
-        log["curriculum/stage"] = torch.tensor(float(self._stage))
+        log["curriculum/stage"] = self._stage_t[0].float()
         return log
 
     # --- checkpointable state -----------------------------------------------------------------
