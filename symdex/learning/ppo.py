@@ -16,7 +16,9 @@ with those new statistics. PopArt would also rescale the critic's last layer, wh
 
 Non-finite values are never skipped: a NaN/Inf observation, reward or per-sample loss term raises
 ``NonFiniteError`` naming the subtask, the term and the first offending world, because a silent
-skip would corrupt the optimiser's moments and the value statistics for the rest of the run.
+skip would corrupt the optimiser's moments and the value statistics for the rest of the run. The
+checks are recorded on the device (``FiniteGuard``) and raised once per rollout and once per
+update; an update that met one is undone (networks, optimisers and value statistics restored).
 """
 
 from __future__ import annotations
