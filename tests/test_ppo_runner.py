@@ -24,6 +24,7 @@ from symdex.learning.ppo import (
     NonFiniteError,
     PPOConfig,
     SubtaskPPO,
+    adapted_lr,
     equivariant_actor_critic,
     mlp_actor_critic,
 )
@@ -445,13 +446,22 @@ def test_non_finite_loss_restores_the_models(previous_updates: int):
     assert all(torch.isfinite(p).all() for p in alg.actor.parameters())
 
 
+def test_adaptive_learning_rate_rule():
+    lr = torch.tensor([1e-3, 1e-3, 1e-3, 1e-3, 1.2e-5, 8e-3])
+    kl = torch.tensor([0.03, 0.004, 0.01, 0.0, 0.05, 0.001])
+    expected = [1e-3 / 1.5, 1.5e-3, 1e-3, 1e-3, 1e-5, 1e-2]  # down, up, hold, hold (no KL), floor, cap
+    torch.testing.assert_close(adapted_lr(lr, kl, desired_kl=0.01), torch.tensor(expected))
+
+
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
-def test_cuda_graph_update_matches_eager():
-    """Replaying the captured minibatch step gives the eager step's parameters and losses."""
+@pytest.mark.parametrize("schedule", ["fixed", "adaptive"])
+def test_cuda_graph_update_matches_eager(schedule: str):
+    """Replaying the captured minibatch step gives the eager step's parameters, losses and (adaptive)
+    learning rates."""
     results = []
     for graphed in (True, False):
-        config = small_config(ppo=PPOConfig(num_learning_epochs=2, num_mini_batches=4, cuda_graph=graphed))
-        runner = MultiTaskPPORunner(ToyReachEnv(num_envs=64, device="cuda"), SMALL_EQUIVARIANT, config)
+        ppo = PPOConfig(num_learning_epochs=2, num_mini_batches=4, cuda_graph=graphed, schedule=schedule)
+        runner = MultiTaskPPORunner(ToyReachEnv(num_envs=64, device="cuda"), SMALL_EQUIVARIANT, small_config(ppo=ppo))
         losses = []
         for _ in range(3):  # warm-up and capture in the first update, replays after
             runner._rollout()

@@ -211,22 +211,22 @@ class PPOConfig:
     normalize_value: bool = True
     # "adaptive" follows rsl_rl's KL rule (lr /1.5 above 2*desired_kl, *1.5 below desired_kl/2),
     # applied to the actor's learning rate only: the KL measures the policy's step, not the critic's.
+    # Under a CUDA graph the rule runs on the device, on a tensor learning rate.
     schedule: Literal["fixed", "adaptive"] = "fixed"
     desired_kl: float = 0.01
     # SYMDEX-aug: every minibatch also trains on its group images (g.o, g.a) with the original
     # advantages, returns and old log-probabilities (exact for the equivariant optimum, where
     # pi(g.a | g.o) = pi(a | o)). For non-equivariant networks; equivariant ones need no augmentation.
     symmetry_augmentation: bool = False
-    # Replay each minibatch step from a CUDA graph (CUDA devices with a fixed schedule only; the
-    # adaptive schedule reads the KL on the host every minibatch).
+    # Replay each minibatch step from a CUDA graph (CUDA devices only).
     cuda_graph: bool = True
 
 
 class SubtaskPPO:
     """Collects one subtask's transitions during a rollout and runs its PPO update.
 
-    On CUDA (``PPOConfig.cuda_graph``, fixed learning rates) one minibatch step (forward, backward,
-    clipping, both Adam steps, loss sums and NaN bookkeeping) is captured in a CUDA graph after a few
+    On CUDA (``PPOConfig.cuda_graph``) one minibatch step (forward, backward, clipping, both Adam
+    steps, the adaptive learning rate, loss sums and NaN bookkeeping) is captured in a CUDA graph after a few
     eager warm-up steps and replayed for every later minibatch: the update is otherwise bound by
     kernel launches, not by the GPU. Minibatches are gathered into fixed buffers the graph reads.
     """
@@ -241,12 +241,15 @@ class SubtaskPPO:
         self.device = device
         self.actor = models.actor.to(device)
         self.critic = models.critic.to(device)
-        self._graphed = cfg.cuda_graph and cfg.schedule == "fixed" and torch.device(device).type == "cuda"
+        self._graphed = cfg.cuda_graph and torch.device(device).type == "cuda"
+        # A graph bakes in a float learning rate; the adaptive one then lives in a device tensor.
+        self._lr_on_device = self._graphed and cfg.schedule == "adaptive"
         optimizer_class = resolve_optimizer(cfg.optimizer)
         # Not fused=True: the fused step updates parameters without bumping their version counter,
         # which EquivariantLinear's cached projected weights rely on (graph replays are followed by
         # an explicit cache reset instead).
-        self.actor_optimizer = optimizer_class(self.actor.parameters(), lr=cfg.actor_lr, capturable=self._graphed)
+        actor_lr = torch.tensor(cfg.actor_lr, device=device) if self._lr_on_device else cfg.actor_lr
+        self.actor_optimizer = optimizer_class(self.actor.parameters(), lr=actor_lr, capturable=self._graphed)
         self.critic_optimizer = optimizer_class(self.critic.parameters(), lr=cfg.critic_lr, capturable=self._graphed)
         self.value_normalizer = EmpiricalNormalization(1).to(device) if cfg.normalize_value else None
         self.storage = storage
@@ -324,8 +327,10 @@ class SubtaskPPO:
                 torch.index_select(source, 0, index, out=self._minibatch[key])
             torch.remainder(index, st.num_envs, out=self._minibatch["worlds"])
             self._run_minibatch_step()
-            if cfg.schedule == "adaptive":
-                self._adapt_actor_lr(float(self._kl))
+            if cfg.schedule == "adaptive" and not self._lr_on_device:
+                group = self.actor_optimizer.param_groups[0]
+                lr = torch.tensor(group["lr"], dtype=torch.float64)
+                group["lr"] = float(adapted_lr(lr, self._kl.double().cpu(), cfg.desired_kl))
         try:
             self._guard.raise_if_any()
         except NonFiniteError:
@@ -342,8 +347,8 @@ class SubtaskPPO:
             "value": means[1],
             "entropy": means[2],
             "kl": means[3],
-            "actor_lr": self.actor_optimizer.param_groups[0]["lr"],
-            "critic_lr": self.critic_optimizer.param_groups[0]["lr"],
+            "actor_lr": float(self.actor_optimizer.param_groups[0]["lr"]),
+            "critic_lr": float(self.critic_optimizer.param_groups[0]["lr"]),
         }
 
     def _flat_rollout(self) -> dict[str, torch.Tensor]:
@@ -423,6 +428,9 @@ class SubtaskPPO:
             new_dist = Normal(dist.mean[:batch_size], dist.stddev[:batch_size], validate_args=False)
             torch.mean(kl_divergence(old_dist, new_dist).sum(-1), dim=0, out=self._kl)
             self._sums += torch.stack([surrogate.mean(), value_loss.mean(), entropy.mean(), self._kl])
+            if self._lr_on_device:
+                lr = self.actor_optimizer.param_groups[0]["lr"]
+                lr.copy_(adapted_lr(lr, self._kl, cfg.desired_kl))
 
     def _augmented(
         self, obs: torch.Tensor, critic_obs: torch.Tensor, actions: torch.Tensor
@@ -441,6 +449,7 @@ class SubtaskPPO:
         tensors = [t for module in modules for t in module.state_dict(keep_vars=True).values()]
         for optimizer in (self.actor_optimizer, self.critic_optimizer):
             tensors += [v for state in optimizer.state.values() for v in state.values() if torch.is_tensor(v)]
+            tensors += [group["lr"] for group in optimizer.param_groups if torch.is_tensor(group["lr"])]
         return tensors
 
     def _snapshot(self) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
@@ -468,13 +477,6 @@ class SubtaskPPO:
             if callable(getattr(normalizer, "update", None)):
                 normalizer.update(obs[key])
 
-    def _adapt_actor_lr(self, kl: float) -> None:
-        group = self.actor_optimizer.param_groups[0]
-        if kl > 2.0 * self.cfg.desired_kl:
-            group["lr"] = max(1e-5, group["lr"] / 1.5)
-        elif 0.0 < kl < 0.5 * self.cfg.desired_kl:
-            group["lr"] = min(1e-2, group["lr"] * 1.5)
-
     def train_mode(self, training: bool = True) -> None:
         self.actor.train(training)
         self.critic.train(training)
@@ -492,9 +494,10 @@ class SubtaskPPO:
         """Strict load; a missing or mismatching entry raises (the runner names the subtask)."""
         self.actor.load_state_dict(state["actor"])
         self.critic.load_state_dict(state["critic"])
-        for optimizer, key in ((self.actor_optimizer, "actor_optimizer"), (self.critic_optimizer, "critic_optimizer")):
+        for optimizer, key, lr_on_device in ((self.actor_optimizer, "actor_optimizer", self._lr_on_device),
+                                             (self.critic_optimizer, "critic_optimizer", False)):
             optimizer.load_state_dict(state[key])
-            _set_capturable(optimizer, self._graphed)
+            _match_run(optimizer, self._graphed, lr_on_device)
         self._graph, self._warmup_left = None, self._WARMUP_STEPS  # the loaded optimiser state is new tensors
         if (self.value_normalizer is None) != (state["value_normalizer"] is None):
             raise ValueError("value normalisation is on in one of checkpoint and config but not the other")
@@ -531,11 +534,21 @@ def _parameters_changed(*modules: nn.Module) -> None:
                 sub.parameters_changed()
 
 
-def _set_capturable(optimizer: torch.optim.Optimizer, capturable: bool) -> None:
-    """Match a loaded optimiser to this run: capturable Adam keeps its step count on the parameter's
-    device, the plain one on the CPU (a checkpoint may come from either)."""
+def adapted_lr(lr: torch.Tensor, kl: torch.Tensor, desired_kl: float) -> torch.Tensor:
+    """rsl_rl's KL rule: divide by 1.5 (down to 1e-5) above twice the desired KL, multiply by 1.5
+    (up to 1e-2) below half of it; device ops only, so it can run inside a CUDA graph."""
+    lowered = torch.where(kl > 2.0 * desired_kl, (lr / 1.5).clamp(min=1e-5), lr)
+    return torch.where((kl > 0.0) & (kl < 0.5 * desired_kl), (lr * 1.5).clamp(max=1e-2), lowered)
+
+
+def _match_run(optimizer: torch.optim.Optimizer, capturable: bool, lr_on_device: bool) -> None:
+    """Match a loaded optimiser to this run (a checkpoint may come from a CPU or a CUDA-graph run):
+    capturable Adam keeps its step count on the parameter's device, the plain one on the CPU; the
+    learning rate is a device tensor exactly when a graph adapts it."""
     for group in optimizer.param_groups:
         group["capturable"] = capturable
+        lr = float(group["lr"])
+        group["lr"] = torch.tensor(lr, device=group["params"][0].device) if lr_on_device else lr
         for param in group["params"]:
             state = optimizer.state.get(param, {})
             if "step" in state:
