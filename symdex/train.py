@@ -18,11 +18,10 @@ import re
 import signal
 import sys
 import time
+import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
-
-import tomllib
 
 from .config import CONFIG_ROOT, ConfigError, from_dict
 

@@ -359,6 +359,18 @@ def test_bad_checkpoints_raise_clear_errors(tmp_path):
         with pytest.raises(CheckpointError, match=message):
             fresh.load(str(tmp_path / name))
 
+    # A checkpoint from before a setting existed loads, with a warning, and the run's value applies.
+    payload = runner_module.read_checkpoint(str(path))
+    del payload["config"]["random_episode_lengths"], payload["config"]["ppo"]["cuda_graph"]
+    buffer = io.BytesIO()
+    torch.save(payload, buffer)
+    data = buffer.getvalue()
+    (tmp_path / "older.pt").write_bytes(runner_module._MAGIC + hashlib.sha256(data).hexdigest().encode() + b"\n" + data)
+    with pytest.warns(UserWarning, match=r"settings \['ppo.cuda_graph', 'random_episode_lengths'\]|"
+                                         r"settings \['random_episode_lengths', 'ppo.cuda_graph'\]"):
+        fresh.load(str(tmp_path / "older.pt"))
+    assert fresh.iteration == 1
+
     other_config = MultiTaskPPORunner(ToyReachEnv(num_envs=8), SMALL, small_config(num_steps_per_env=4))
     with pytest.raises(CheckpointError, match="num_steps_per_env"):
         other_config.load(str(path))
@@ -400,6 +412,8 @@ def test_non_finite_input_names_subtask_term_and_world(target: str, message: str
     runner = MultiTaskPPORunner(_NaNEnv(target, num_envs=16), SMALL, small_config())
     with pytest.raises(NonFiniteError, match=message):
         runner.learn(1)
+    runner.learn(1)  # the bad rollout was dropped: a caller that handles the error can train on
+    assert runner.iteration == 1
 
 
 def test_finite_guard_reports_the_first_bad_record_and_its_lowest_world():
@@ -423,13 +437,18 @@ def test_finite_guard_reports_the_first_bad_record_and_its_lowest_world():
 def _training_state(alg: SubtaskPPO) -> list[torch.Tensor]:
     optimizer_state = [v for opt in (alg.actor_optimizer, alg.critic_optimizer) for s in opt.state.values()
                        for v in s.values() if torch.is_tensor(v)]
-    return [t.detach().clone() for t in (*alg.actor.parameters(), *alg.critic.parameters(), *optimizer_state)]
+    lrs = [torch.as_tensor(g["lr"]) for opt in (alg.actor_optimizer, alg.critic_optimizer) for g in opt.param_groups]
+    value_stats = [alg.value_normalizer._mean, alg.value_normalizer._var, alg.value_normalizer._std]
+    return [t.detach().clone() for t in (*alg.actor.parameters(), *alg.critic.parameters(), *optimizer_state, *lrs,
+                                         *value_stats)]
 
 
 @pytest.mark.parametrize("previous_updates", [0, 1])
 def test_non_finite_loss_restores_the_models(previous_updates: int):
-    """A NaN loss surfaces after the epochs; networks and optimisers are as before that update."""
-    runner = MultiTaskPPORunner(ToyReachEnv(num_envs=16), SMALL_EQUIVARIANT, small_config())
+    """A NaN loss surfaces after the epochs; networks, optimisers, the adapted learning rate and the
+    value statistics are as before that update."""
+    adaptive = PPOConfig(num_learning_epochs=2, num_mini_batches=4, schedule="adaptive")
+    runner = MultiTaskPPORunner(ToyReachEnv(num_envs=16), SMALL_EQUIVARIANT, small_config(ppo=adaptive))
     runner.learn(previous_updates)
     runner._rollout()
     alg = runner.algorithms["home"]

@@ -17,7 +17,7 @@ with those new statistics. PopArt would also rescale the critic's last layer, wh
 Non-finite values are never skipped: a NaN/Inf observation, reward or per-sample loss term raises
 ``NonFiniteError`` naming the subtask, the term and the first offending world, because a silent
 skip would corrupt the optimiser's moments and the value statistics for the rest of the run. The
-checks are recorded on the device (``FiniteGuard``) and raised once per rollout and once per
+checks are recorded on the device (``FiniteGuard``) and raised once per rollout, evaluation and
 update; an update that met one is undone (networks, optimisers and value statistics restored).
 """
 
@@ -57,9 +57,8 @@ NO_WORLD = torch.iinfo(torch.long).max  # "no bad world seen" in device-side min
 
 @dataclass
 class _GuardSite:
-    """What one kind of ``record`` call (subtask, term names) keeps between calls."""
+    """What one kind of ``record`` call (subtask, term names, shapes) keeps between calls."""
 
-    shape: tuple[int, ...]  # rows, then each term's width
     segments: torch.Tensor  # (sum of widths, terms): column c belongs to term t
     rows: torch.Tensor  # (rows,): default world of each row
     lowest_bad_world: torch.Tensor  # (terms,)
@@ -73,7 +72,7 @@ class FiniteGuard:
     since a NaN that reached the networks spreads everywhere."""
 
     def __init__(self) -> None:
-        self._sites: dict[tuple[str, tuple[str, ...]], _GuardSite] = {}
+        self._sites: dict[tuple[str, tuple[str, ...], tuple[int, ...]], _GuardSite] = {}
         self._seen: torch.Tensor | None = None
 
     def record(self, subtask: str, terms: Mapping[str, torch.Tensor], worlds: torch.Tensor | None = None) -> None:
@@ -91,14 +90,14 @@ class FiniteGuard:
 
     def _site(self, subtask: str, names: tuple[str, ...], columns: list[torch.Tensor]) -> _GuardSite:
         shape = (columns[0].shape[0], *(c.shape[1] for c in columns))
-        site = self._sites.get((subtask, names))
-        if site is None or site.shape != shape:
+        site = self._sites.get((subtask, names, shape))
+        if site is None:
             device = columns[0].device
             owner = torch.repeat_interleave(torch.arange(len(names)), torch.tensor(shape[1:]))
-            site = _GuardSite(shape, torch.nn.functional.one_hot(owner, len(names)).float().to(device),
+            site = _GuardSite(torch.nn.functional.one_hot(owner, len(names)).float().to(device),
                               torch.arange(shape[0], device=device),
                               torch.full((len(names),), NO_WORLD, dtype=torch.long, device=device))
-            self._sites[(subtask, names)] = site
+            self._sites[(subtask, names, shape)] = site
         if self._seen is None:
             self._seen = torch.zeros((), dtype=torch.bool, device=columns[0].device)
         return site
@@ -107,7 +106,7 @@ class FiniteGuard:
         """Raise for what was recorded, and forget it."""
         if not self._sites:
             return
-        keys = [(subtask, term) for (subtask, names) in self._sites for term in names]
+        keys = [(subtask, term) for (subtask, names, _) in self._sites for term in names]
         worlds = torch.cat([site.lowest_bad_world for site in self._sites.values()]).tolist()
         self.reset()
         for (subtask, term), world in zip(keys, worlds):
@@ -242,6 +241,8 @@ class SubtaskPPO:
         self.actor = models.actor.to(device)
         self.critic = models.critic.to(device)
         self._graphed = cfg.cuda_graph and torch.device(device).type == "cuda"
+        # Fixed for the optimisers' lifetime, also if capture later fails and the step runs eagerly.
+        self._capturable = self._graphed
         # A graph bakes in a float learning rate; the adaptive one then lives in a device tensor.
         self._lr_on_device = self._graphed and cfg.schedule == "adaptive"
         optimizer_class = resolve_optimizer(cfg.optimizer)
@@ -445,25 +446,34 @@ class SubtaskPPO:
                 torch.cat([actions] + [a for _, _, a in images]))
 
     def _state_tensors(self) -> list[torch.Tensor]:
-        modules = [self.actor, self.critic] + ([] if self.value_normalizer is None else [self.value_normalizer])
-        tensors = [t for module in modules for t in module.state_dict(keep_vars=True).values()]
+        """What a captured graph updates in place: networks, optimiser state, device learning rates."""
+        tensors = [t for module in (self.actor, self.critic) for t in module.state_dict(keep_vars=True).values()]
         for optimizer in (self.actor_optimizer, self.critic_optimizer):
             tensors += [v for state in optimizer.state.values() for v in state.values() if torch.is_tensor(v)]
             tensors += [group["lr"] for group in optimizer.param_groups if torch.is_tensor(group["lr"])]
         return tensors
 
-    def _snapshot(self) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
+    def _snapshot(self) -> _Snapshot:
         with torch.no_grad():
             tensors = self._state_tensors()
-            return tensors, [t.clone() for t in tensors]
+            value_stats = None if self.value_normalizer is None else {
+                k: v.clone() for k, v in self.value_normalizer.state_dict().items()}
+            host_lrs = [group["lr"] for opt in (self.actor_optimizer, self.critic_optimizer)
+                        for group in opt.param_groups]
+            return _Snapshot(tensors, [t.clone() for t in tensors], value_stats, host_lrs)
 
-    def _restore(self, snapshot: tuple[list[torch.Tensor], list[torch.Tensor]]) -> None:
-        """Copy a snapshot back in place (a captured graph keeps pointing at the same tensors)."""
-        tensors, saved = snapshot
+    def _restore(self, snapshot: _Snapshot) -> None:
+        """Put the state of ``snapshot`` back: in place where a captured graph points at the tensors."""
         with torch.no_grad():
-            for tensor, value in zip(tensors, saved):
+            for tensor, value in zip(snapshot.tensors, snapshot.values):
                 tensor.copy_(value)
-        if len(self._state_tensors()) != len(tensors):  # the optimisers' state was created in this update
+        if self.value_normalizer is not None:  # outside any graph; rsl_rl replaces its _std on update
+            self.value_normalizer.load_state_dict(snapshot.value_stats)
+        groups = [group for opt in (self.actor_optimizer, self.critic_optimizer) for group in opt.param_groups]
+        for group, lr in zip(groups, snapshot.host_lrs):
+            if not torch.is_tensor(lr):  # a float learning rate adapted on the host
+                group["lr"] = lr
+        if len(self._state_tensors()) != len(snapshot.tensors):  # the optimisers' state was created in this update
             self.actor_optimizer.state.clear()
             self.critic_optimizer.state.clear()
             self._graph, self._warmup_left = None, self._WARMUP_STEPS
@@ -497,12 +507,22 @@ class SubtaskPPO:
         for optimizer, key, lr_on_device in ((self.actor_optimizer, "actor_optimizer", self._lr_on_device),
                                              (self.critic_optimizer, "critic_optimizer", False)):
             optimizer.load_state_dict(state[key])
-            _match_run(optimizer, self._graphed, lr_on_device)
+            _match_run(optimizer, self._capturable, lr_on_device)
         self._graph, self._warmup_left = None, self._WARMUP_STEPS  # the loaded optimiser state is new tensors
         if (self.value_normalizer is None) != (state["value_normalizer"] is None):
             raise ValueError("value normalisation is on in one of checkpoint and config but not the other")
         if self.value_normalizer is not None:
             self.value_normalizer.load_state_dict(state["value_normalizer"])
+
+
+@dataclass
+class _Snapshot:
+    """SubtaskPPO's trainable state before an update, to undo it."""
+
+    tensors: list[torch.Tensor]  # restored in place
+    values: list[torch.Tensor]
+    value_stats: dict[str, torch.Tensor] | None
+    host_lrs: list[float | torch.Tensor]  # every param group's lr, actor's first
 
 
 def _index_and_sign(perm: SignedPerm, device: str) -> tuple[torch.Tensor, torch.Tensor]:

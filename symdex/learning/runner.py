@@ -27,6 +27,7 @@ import os
 import random
 import tempfile
 import time
+import warnings
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
@@ -37,7 +38,7 @@ from rsl_rl.utils.log_writer import LogWriter
 from tensordict import TensorDict
 
 from symdex.learning.curriculum import CurriculumConfig, CurriculumManager
-from symdex.learning.ppo import NO_WORLD, FiniteGuard, ModelFactory, PPOConfig, SubtaskPPO
+from symdex.learning.ppo import NO_WORLD, FiniteGuard, ModelFactory, NonFiniteError, PPOConfig, SubtaskPPO
 from symdex.learning.storage import SubtaskRolloutStorage
 from symdex.learning.vec_env import StatefulEnv, SymmetricVecEnv
 
@@ -183,7 +184,8 @@ class MultiTaskPPORunner:
         if self.cfg.random_episode_lengths:
             lengths = self.env.episode_length_buf
             # In place (the buffer may be a view of the simulator's own array), under inference
-            # mode as it may have been made there by a reset.
+            # mode as it may have been made there by a reset. An observation of elapsed time
+            # catches up at the next step.
             with torch.inference_mode():
                 lengths.copy_(torch.randint_like(lengths, high=int(self.env.max_episode_length)))
 
@@ -234,8 +236,14 @@ class MultiTaskPPORunner:
         world = int(self._overloaded_world)
         if world != NO_WORLD:
             self._overloaded_world.fill_(NO_WORLD)
+            self._guard.reset()
             raise ValueError(f"subtask_agent assigns two subtasks to one arm in world {world}")
         self._guard.raise_if_any()
+
+    def _discard_rollout(self) -> None:
+        for alg in self.algorithms.values():
+            alg.storage.clear()
+        self._obs = self.env.get_observations()
 
     def _rollout(self) -> dict[str, Any]:
         env, steps = self.env, self.cfg.num_steps_per_env
@@ -277,9 +285,15 @@ class MultiTaskPPORunner:
         """Run ``num_iterations`` more iterations; checkpoint every ``save_interval`` and at the end."""
         for _ in range(num_iterations):
             start = time.perf_counter()
-            rollout = self._rollout()
-            collected = time.perf_counter()
-            losses = {name: alg.update() for name, alg in self.algorithms.items()}
+            try:
+                rollout = self._rollout()
+                collected = time.perf_counter()
+                losses = {name: alg.update() for name, alg in self.algorithms.items()}
+            except (NonFiniteError, ValueError):
+                # The failed subtask's update was undone and earlier subtasks' stand; drop the
+                # rollout everywhere so that a caller who handles the error can train on.
+                self._discard_rollout()
+                raise
             learned = time.perf_counter()
             self.iteration += 1
             self.curriculum.on_iteration_end(self.iteration, self.env)
@@ -423,7 +437,13 @@ class MultiTaskPPORunner:
         try:
             if state["signature"] != self._signature():
                 raise CheckpointError(f"{path}: saved for {state['signature']}, this runner has {self._signature()}")
-            differences = _differences(state["config"], dataclasses.asdict(self.cfg))
+            current = dataclasses.asdict(self.cfg)
+            added = _added_settings(state["config"], current)
+            if added:
+                warnings.warn(f"{path} was saved before the settings {added} existed; they take this run's values",
+                              stacklevel=2)
+            differences = [d for d in _differences(state["config"], current)
+                           if not any(d.split(":")[0] == a or d.startswith(a + ".") for a in added)]
             if differences and not allow_config_change:
                 raise CheckpointError(f"{path}: config differs in {differences} (allow_config_change=True accepts)")
             for name, alg in self.algorithms.items():
@@ -458,6 +478,19 @@ def _per_name(sums: Mapping[tuple[str, ...], torch.Tensor | None], steps: int) -
 
 def _ratio(numerator: int, denominator: int) -> float:
     return numerator / denominator if denominator else float("nan")
+
+
+def _added_settings(saved: Any, current: Any, prefix: str = "") -> list[str]:
+    """Settings of ``current`` that a saved config does not have at all (added to the code since)."""
+    if not (isinstance(saved, dict) and isinstance(current, dict)):
+        return []
+    added = []
+    for key, value in current.items():
+        if key in saved:
+            added += _added_settings(saved[key], value, f"{prefix}{key}.")
+        else:
+            added.append(f"{prefix}{key}")
+    return added
 
 
 def _differences(saved: Any, current: Any, prefix: str = "") -> list[str]:
