@@ -465,6 +465,27 @@ def test_non_finite_loss_restores_the_models(previous_updates: int):
     assert all(torch.isfinite(p).all() for p in alg.actor.parameters())
 
 
+def test_bounds_loss_pulls_saturated_means_back():
+    """With the bounds loss, an update moves action means that sit far outside the clip towards it;
+    without it, the surrogate alone leaves them out there."""
+    means = {}
+    for coef in (0.0, 1.0):
+        # A large learning rate: Adam moves each parameter by about lr per step whatever the loss scale.
+        config = small_config(ppo=PPOConfig(num_learning_epochs=4, num_mini_batches=2, entropy_coef=0.0,
+                                            actor_lr=0.05, bounds_loss_coef=coef))
+        runner = MultiTaskPPORunner(ToyReachEnv(num_envs=16), SMALL, config)
+        actor = runner.algorithms["fetch"].actor
+        with torch.no_grad():
+            actor.mlp[-1].bias.fill_(5.0)  # every mean saturated at +5
+        runner._rollout()
+        obs = runner.algorithms["fetch"].storage.observations["policy"][0]
+        runner.algorithms["fetch"].update()
+        runner.algorithms["home"].storage.clear()
+        with torch.no_grad():
+            means[coef] = float(actor(obs).mean())
+    assert means[1.0] < 4.9 and means[1.0] < means[0.0] - 0.1, means
+
+
 def test_adaptive_learning_rate_rule():
     lr = torch.tensor([1e-3, 1e-3, 1e-3, 1e-3, 1.2e-5, 8e-3])
     kl = torch.tensor([0.03, 0.004, 0.01, 0.0, 0.05, 0.001])

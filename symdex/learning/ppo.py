@@ -53,6 +53,7 @@ class NonFiniteError(FloatingPointError):
 
 
 NO_WORLD = torch.iinfo(torch.long).max  # "no bad world seen" in device-side minima
+_SOFT_ACTION_BOUND = 1.1  # bounds loss: means beyond this are pulled back (actions are clipped at 1)
 
 
 @dataclass
@@ -204,6 +205,10 @@ class PPOConfig:
     gamma: float = 0.99
     lam: float = 0.95
     entropy_coef: float = 0.01
+    # rl_games' bounds loss: coef * sum((|mean| - 1.1)_+^2) keeps Gaussian means near the [-1, 1]
+    # action clip, where a mean far outside gets no gradient from the environment. 0 (off) is the
+    # paper's PPO; rl_games' dexterous-hand configs use 1e-4.
+    bounds_loss_coef: float = 0.0
     # Applied to actor and critic separately. There is no value-loss coefficient: with separate
     # optimisers it would only rescale the critic's gradient ahead of this clip.
     max_grad_norm: float = 0.5
@@ -415,6 +420,9 @@ class SubtaskPPO:
                            worlds)
 
         actor_loss = surrogate.mean() - cfg.entropy_coef * entropy.mean()
+        if cfg.bounds_loss_coef:
+            excess = (dist.mean.abs() - _SOFT_ACTION_BOUND).clamp(min=0.0)
+            actor_loss = actor_loss + cfg.bounds_loss_coef * excess.square().sum(-1).mean()
         self.actor_optimizer.zero_grad(set_to_none=True)
         self.critic_optimizer.zero_grad(set_to_none=True)
         # The two networks share no parameters, so one backward fills both gradients.
