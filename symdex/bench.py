@@ -4,6 +4,7 @@ For each world count it measures, in env-steps per second (policy steps x worlds
 (a) raw Newton physics on the task's scene (the decimation substeps only),
 (b) the full env step (physics + observation/reward/reset/randomisation kernels),
 (c) policy inference of every subtask's actor,
+the rollout (env steps with sampling, values and storage: what (e) spends collecting),
 (d) the PPO update (all subtasks, one rollout's worth of data),
 (e) end-to-end training iterations (rollout + update),
 plus peak device memory. Prints a table and writes JSON. Runs on CPU with small counts too.
@@ -38,6 +39,15 @@ def _timed(fn, repeats: int, device) -> float:
         fn()
     _sync(device)
     return (time.perf_counter() - start) / repeats
+
+
+def _timed_once(fn, device) -> float:
+    """Seconds for one call (for calls that consume their input, e.g. a rollout fills the storage)."""
+    _sync(device)
+    start = time.perf_counter()
+    fn()
+    _sync(device)
+    return time.perf_counter() - start
 
 
 def measure(task: str, num_envs: int, device: str, repeats: int, horizon: int, iterations: int) -> dict:
@@ -86,8 +96,15 @@ def measure(task: str, num_envs: int, device: str, repeats: int, horizon: int, i
     row["inference_ms"] = 1e3 * _timed(infer, repeats, dev)
     row["c_inference_env_steps_per_s"] = num_envs / (row["inference_ms"] / 1e3)
 
-    runner._rollout()  # fills every subtask's storage once; update() then reuses it
-    row["update_s"] = _timed(lambda: [alg.update() for alg in runner.algorithms.values()], 1, dev)
+    def update() -> None:
+        for alg in runner.algorithms.values():
+            alg.update()
+
+    runner._rollout()
+    update()  # warm-up: records the update's CUDA graphs
+    row["rollout_s"] = _timed_once(runner._rollout, dev)  # fills every subtask's storage again
+    row["rollout_env_steps_per_s"] = horizon * num_envs / row["rollout_s"]
+    row["update_s"] = _timed_once(update, dev)
     row["d_update_env_steps_per_s"] = horizon * num_envs / row["update_s"]
 
     runner.learn(1)
@@ -106,6 +123,7 @@ def measure(task: str, num_envs: int, device: str, repeats: int, horizon: int, i
 COLUMNS = (("num_envs", "worlds", "{:d}"), ("a_physics_env_steps_per_s", "(a) physics", "{:,.0f}"),
            ("b_env_env_steps_per_s", "(b) env step", "{:,.0f}"), ("b_over_a", "b/a", "{:.2f}"),
            ("c_inference_env_steps_per_s", "(c) inference", "{:,.0f}"),
+           ("rollout_env_steps_per_s", "rollout", "{:,.0f}"),
            ("d_update_env_steps_per_s", "(d) PPO update", "{:,.0f}"),
            ("e_train_env_steps_per_s", "(e) training", "{:,.0f}"),
            ("peak_torch_mem_gib", "torch GiB", "{:.2f}"), ("peak_warp_mempool_gib", "warp GiB", "{:.2f}"))

@@ -148,7 +148,7 @@ def test_benchmark_runs_on_cpu():
 
     row = measure("box_lift", 4, "cpu", repeats=1, horizon=4, iterations=1)
     for key in ("a_physics_env_steps_per_s", "b_env_env_steps_per_s", "c_inference_env_steps_per_s",
-                "d_update_env_steps_per_s", "e_train_env_steps_per_s"):
+                "rollout_env_steps_per_s", "d_update_env_steps_per_s", "e_train_env_steps_per_s"):
         assert row[key] > 0
     assert "(b) env step" in table([row])
 
