@@ -370,6 +370,11 @@ def test_bad_checkpoints_raise_clear_errors(tmp_path):
                                          r"settings \['random_episode_lengths', 'ppo.cuda_graph'\]"):
         fresh.load(str(tmp_path / "older.pt"))
     assert fresh.iteration == 1
+    # A per-subtask override is data, not a new setting: its absence from the checkpoint is a difference.
+    overriding = small_config(subtask_ppo={"fetch": PPOConfig(num_learning_epochs=2, num_mini_batches=4,
+                                                               clip_param=0.3)})
+    with pytest.raises(CheckpointError, match="subtask_ppo.fetch"):
+        MultiTaskPPORunner(ToyReachEnv(num_envs=8), SMALL, overriding).load(str(path))
 
     other_config = MultiTaskPPORunner(ToyReachEnv(num_envs=8), SMALL, small_config(num_steps_per_env=4))
     with pytest.raises(CheckpointError, match="num_steps_per_env"):
@@ -546,6 +551,24 @@ def test_evaluate_splits_first_episodes_by_mirroring():
     short = runner.evaluate(3)  # too short for most first episodes: those count as unfinished
     assert short.num_unfinished > 0
     assert short.num_original + short.num_mirrored + short.num_unfinished == 32
+
+
+class _ChangingLogEnv(ToyReachEnv):
+    """Logs nothing on some steps and a different set of names on others."""
+
+    steps = 0
+
+    def step(self, actions: torch.Tensor):
+        obs, rewards, dones, extras = super().step(actions)
+        self.steps += 1
+        extras["log"] = [{}, {"a": 1.0}, {"a": 3.0, "b": torch.tensor(4.0)}][self.steps % 3]
+        return obs, rewards, dones, extras
+
+
+def test_env_logs_are_averaged_per_name_over_the_rollout():
+    runner = MultiTaskPPORunner(_ChangingLogEnv(num_envs=4), SMALL, small_config(num_steps_per_env=6))
+    log = runner._rollout()["env_log"]
+    assert log == pytest.approx({"a": (1.0 + 3.0) * 2 / 6, "b": 4.0 * 2 / 6})
 
 
 def test_logging_writes_tensorboard_and_calls_back(tmp_path):

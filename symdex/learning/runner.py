@@ -262,10 +262,11 @@ class MultiTaskPPORunner:
                 reward_sum += rewards.sum(dim=0)
                 flags[:, step] = torch.stack([dones, extras["success"] & dones, extras["mirrored"] & dones])
                 log = extras["log"]
-                names = tuple(log)  # normally the same every step; summed per name set otherwise
-                values = torch.stack([torch.as_tensor(v, dtype=torch.float32, device=self.device)
-                                      for v in log.values()]) if log else None
-                env_log[names] = values if names not in env_log else env_log[names] + values
+                if log:
+                    names = tuple(log)  # normally the same every step; summed per name set otherwise
+                    values = torch.stack([torch.as_tensor(v, dtype=torch.float32, device=self.device)
+                                          for v in log.values()])
+                    env_log[names] = values if names not in env_log else env_log[names] + values
             self._raise_recorded_errors()
             for name, alg in self.algorithms.items():
                 alg.compute_returns(obs[name])
@@ -438,7 +439,7 @@ class MultiTaskPPORunner:
             if state["signature"] != self._signature():
                 raise CheckpointError(f"{path}: saved for {state['signature']}, this runner has {self._signature()}")
             current = dataclasses.asdict(self.cfg)
-            added = _added_settings(state["config"], current)
+            added = _added_settings(state["config"], self.cfg)
             if added:
                 warnings.warn(f"{path} was saved before the settings {added} existed; they take this run's values",
                               stacklevel=2)
@@ -468,10 +469,10 @@ class MultiTaskPPORunner:
         self._obs = self.env.get_observations()
 
 
-def _per_name(sums: Mapping[tuple[str, ...], torch.Tensor | None], steps: int) -> dict[str, float]:
+def _per_name(sums: Mapping[tuple[str, ...], torch.Tensor], steps: int) -> dict[str, float]:
     means: dict[str, float] = {}
     for names, total in sums.items():
-        for name, value in zip(names, [] if total is None else total.tolist()):
+        for name, value in zip(names, total.tolist()):
             means[name] = means.get(name, 0.0) + value / steps
     return means
 
@@ -480,16 +481,17 @@ def _ratio(numerator: int, denominator: int) -> float:
     return numerator / denominator if denominator else float("nan")
 
 
-def _added_settings(saved: Any, current: Any, prefix: str = "") -> list[str]:
-    """Settings of ``current`` that a saved config does not have at all (added to the code since)."""
-    if not (isinstance(saved, dict) and isinstance(current, dict)):
-        return []
+def _added_settings(saved: dict[str, Any], config: Any, prefix: str = "") -> list[str]:
+    """Fields of the ``config`` dataclass (nested ones included) that a saved config lacks: settings
+    added to the code since it was saved. Mapping-valued fields hold data, not settings: their keys
+    are compared as values."""
     added = []
-    for key, value in current.items():
-        if key in saved:
-            added += _added_settings(saved[key], value, f"{prefix}{key}.")
-        else:
-            added.append(f"{prefix}{key}")
+    for field_ in dataclasses.fields(config):
+        name, value = f"{prefix}{field_.name}", getattr(config, field_.name)
+        if field_.name not in saved:
+            added.append(name)
+        elif dataclasses.is_dataclass(value) and isinstance(saved[field_.name], dict):
+            added += _added_settings(saved[field_.name], value, f"{name}.")
     return added
 
 
