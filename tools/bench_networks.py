@@ -17,6 +17,7 @@ from pathlib import Path
 from typing import Callable
 
 import torch
+from rsl_rl.modules import MLP  # the plain network symdex-mlp trains
 from torch import nn
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the repo is used in place, not installed
@@ -53,14 +54,6 @@ def c4_reps() -> tuple[Representation, Representation]:
     obs = direct_sum([block_permutation(C4, agents, trivial(C4, 19)), q, rotation_rep(q), trivial(C4, 3)])
     action = direct_sum([block_permutation(C4, agents, trivial(C4, 5)), planar])
     return obs, action
-
-
-def plain_mlp(in_dim: int, out_dim: int) -> nn.Sequential:
-    dims = [in_dim, *HIDDEN]
-    layers: list[nn.Module] = []
-    for a, b in zip(dims[:-1], dims[1:]):
-        layers += [nn.Linear(a, b), nn.ELU()]
-    return nn.Sequential(*layers, nn.Linear(dims[-1], out_dim))
 
 
 def timed_ms(fn: Callable[[], None], device: torch.device) -> float:
@@ -107,7 +100,7 @@ def main() -> None:
         x = torch.randn(args.batch, obs_rep.dim, device=device)
         target = torch.randn(args.batch, action_rep.dim, device=device)
         if not models:
-            models.append(("plain MLP", "-", plain_mlp(obs_rep.dim, action_rep.dim).to(device), x, target))
+            models.append(("plain MLP", "-", MLP(obs_rep.dim, action_rep.dim, HIDDEN, "elu").to(device), x, target))
         actor = EquivariantGaussianActor(obs_rep, action_rep, HIDDEN).to(device)
         models.append(("equivariant actor", name, actor, x, target))
 

@@ -8,7 +8,7 @@ sensor directly. Subtask ``k`` of world ``w`` is observed and rewarded from the 
 import warp as wp
 
 from .geometry import body_position, body_rotation, normalized_joint, rotation_angle, write_mat33, write_vec3
-from .randomization import MAX_STAGE, world_rng
+from .randomization import stage_fraction, world_rng
 
 # Reward term columns, in the order of BOX_LIFT_TERMS in symdex.tasks.box_lift.
 TERM_PALM_DISTANCE = 0
@@ -84,7 +84,7 @@ def box_lift_observations(
     other = 1 - agent
     base = w * layout.bodies_per_world
     rng = world_rng(noise_seed, noise_counter, w, 3 + k, 0)
-    noise_scale = float(wp.min(stage[0], MAX_STAGE)) / float(MAX_STAGE)
+    noise_scale = stage_fraction(stage[0])
     object_noise = object_noise_max * noise_scale
     joint_noise = joint_noise_max * noise_scale
 

@@ -16,12 +16,18 @@ MAX_STAGE = 10
 
 
 @wp.func
+def stage_fraction(stage: int) -> float:
+    """How far the curriculum is, 0 at stage 0 to 1 from the last stage on."""
+    return float(wp.min(stage, MAX_STAGE)) / float(MAX_STAGE)
+
+
+@wp.func
 def curriculum_sample(state: wp.uint32, lo: float, hi: float, stage: int) -> float:
     mid = 0.5 * (lo + hi)
     half = 0.5 * (hi - lo)
     if stage >= MAX_STAGE:
         return lo + (hi - lo) * wp.randf(state)
-    sigma = half * float(stage) / float(MAX_STAGE)
+    sigma = half * stage_fraction(stage)
     return wp.clamp(mid + sigma * wp.randn(state), lo, hi)
 
 
@@ -177,7 +183,7 @@ def random_object_force(
     """A fresh random push on the object every policy step, written to both state buffers."""
     w = wp.tid()
     state = world_rng(seed, step_counter, w, 2, orbit)
-    scale = max_force * float(wp.min(stage[0], MAX_STAGE)) / float(MAX_STAGE)
+    scale = max_force * stage_fraction(stage[0])
     f = wp.vec3(wp.randf(state) * 2.0 - 1.0, wp.randf(state) * 2.0 - 1.0, wp.randf(state) * 2.0 - 1.0) * scale
     if orbit != 0 and w % 2 == 1:
         f = wp.vec3(f[0], -f[1], f[2])  # a force is a polar vector: mirrored like a position
