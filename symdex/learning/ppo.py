@@ -264,7 +264,7 @@ class SubtaskPPO:
         reps = (spec.obs_rep, spec.critic_obs_rep, spec.action_rep)
         self._images = [tuple(_index_and_sign(rep(g), device) for rep in reps)
                         for g in group.elements if g != 0] if cfg.symmetry_augmentation else []
-        self._minibatch = _minibatch_buffers(storage, cfg.num_mini_batches, device)
+        self._minibatch: dict[str, torch.Tensor] = {}  # fixed buffers a captured graph reads
         self._sums = torch.zeros(4, device=device)  # surrogate, value, entropy, kl
         self._kl = torch.zeros((), device=device)
         self._guard = FiniteGuard()
@@ -327,6 +327,11 @@ class SubtaskPPO:
         if self.value_normalizer is not None:
             self.value_normalizer.update(st.returns.flatten(0, 1))
         rollout = self._flat_rollout()
+        if not self._minibatch:
+            size = rollout["advantages"].shape[0] // cfg.num_mini_batches
+            self._minibatch = {key: torch.empty(size, *source.shape[1:], dtype=source.dtype, device=source.device)
+                               for key, source in rollout.items()}
+            self._minibatch["worlds"] = torch.empty(size, dtype=torch.long, device=self.device)
         self._sums.zero_()
         for index in st.minibatch_indices(cfg.num_mini_batches, cfg.num_learning_epochs):
             for key, source in rollout.items():
@@ -536,21 +541,6 @@ class _Snapshot:
 def _index_and_sign(perm: SignedPerm, device: str) -> tuple[torch.Tensor, torch.Tensor]:
     return (torch.tensor(perm.perm, dtype=torch.long, device=device),
             torch.tensor(perm.sign, dtype=torch.float32, device=device))
-
-
-def _minibatch_buffers(storage: SubtaskRolloutStorage, num_mini_batches: int, device: str) -> dict[str, torch.Tensor]:
-    size = storage.num_envs * storage.num_transitions_per_env // num_mini_batches
-    obs, action_dim = storage.observations, storage.actions.shape[-1]
-
-    def empty(*shape: int, dtype: torch.dtype = torch.float32) -> torch.Tensor:
-        return torch.empty(size, *shape, dtype=dtype, device=device)
-
-    return {
-        "obs": empty(obs["policy"].shape[-1]), "critic_obs": empty(obs["critic"].shape[-1]),
-        "actions": empty(action_dim), "advantages": empty(), "old_log_prob": empty(), "old_values": empty(1),
-        "returns": empty(1), "old_mu": empty(action_dim), "old_sigma": empty(action_dim),
-        "worlds": empty(dtype=torch.long),
-    }
 
 
 def _parameters_changed(*modules: nn.Module) -> None:

@@ -443,8 +443,7 @@ class MultiTaskPPORunner:
             if added:
                 warnings.warn(f"{path} was saved before the settings {added} existed; they take this run's values",
                               stacklevel=2)
-            differences = [d for d in _differences(state["config"], current)
-                           if not any(d.split(":")[0] == a or d.startswith(a + ".") for a in added)]
+            differences = _differences(state["config"], current, skip=frozenset(added))
             if differences and not allow_config_change:
                 raise CheckpointError(f"{path}: config differs in {differences} (allow_config_change=True accepts)")
             for name, alg in self.algorithms.items():
@@ -495,10 +494,13 @@ def _added_settings(saved: dict[str, Any], config: Any, prefix: str = "") -> lis
     return added
 
 
-def _differences(saved: Any, current: Any, prefix: str = "") -> list[str]:
+def _differences(saved: Any, current: Any, prefix: str = "", skip: frozenset[str] = frozenset()) -> list[str]:
+    """Settings that differ, as "path: saved ..., now ..."; paths in ``skip`` are not compared."""
+    if prefix[:-1] in skip:
+        return []
     if isinstance(saved, dict) and isinstance(current, dict):
         keys = sorted(set(saved) | set(current))
-        return [d for key in keys for d in _differences(saved.get(key), current.get(key), f"{prefix}{key}.")]
+        return [d for key in keys for d in _differences(saved.get(key), current.get(key), f"{prefix}{key}.", skip)]
     return [] if saved == current else [f"{prefix[:-1]}: saved {saved!r}, now {current!r}"]
 
 
