@@ -164,6 +164,9 @@ class ProgressPrinter:
         self.history.append((iteration, reward))
         text = (f"reward {reward:8.3f}  success {metrics.get('episode/success', float('nan')):.2f}  "
                 f"stage {int(metrics.get('curriculum/stage', 0))}  {metrics.get('perf/steps_per_s', 0):,.0f} steps/s")
+        kl = [f"{k.split('/')[1]} {v:.3f}" for k, v in metrics.items() if k.startswith("loss/") and k.endswith("/kl")]
+        if kl:
+            text += "  kl " + " ".join(kl)
         if "eval/success" in metrics:
             text += (f"  eval orig {metrics['eval/success_original']:.2f} "
                      f"mirr {metrics['eval/success_mirrored']:.2f}")
@@ -197,6 +200,9 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--resume", metavar="PATH|auto",
                         help="checkpoint to continue from; 'auto': the newest in the run directory, if any "
                              "(for jobs that are preempted and restarted with the same command)")
+    parser.add_argument("--allow-config-change", action="store_true",
+                        help="resume although the config differs from the checkpoint's (e.g. a new learning-rate "
+                             "schedule); the differences are printed")
     parser.add_argument("--log-dir", help="run directory (default: <config log_dir>/<name>)")
     parser.add_argument("--dashboard", nargs="?", type=int, const=8080, metavar="PORT",
                         help="serve live training curves on 127.0.0.1:PORT (default 8080)")
@@ -233,7 +239,7 @@ def main(argv: list[str] | None = None) -> None:
         print(f"no checkpoint in {run_dir / 'checkpoints'}: starting a new run")
     if resume:
         try:
-            runner.load(str(resume))
+            runner.load(str(resume), allow_config_change=args.allow_config_change)
         except CheckpointError as error:
             parser.exit(2, f"error: cannot resume: {error}\n")
         print(f"resumed from {resume} at iteration {runner.iteration}")

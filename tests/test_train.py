@@ -106,6 +106,16 @@ def test_train_cli_writes_checkpoints_and_matching_onnx_policies(tmp_path, capsy
     assert newest_checkpoint(run / "checkpoints") == checkpoint
     main(["--config", str(config), "--log-dir", str(run), "--resume", "auto", "--seed", "3"])
     assert f"resumed from {checkpoint} at iteration 1" in capsys.readouterr().out
+    # A changed config is refused unless asked for, and then named.
+    changed = tmp_path / "changed.toml"
+    changed.write_text(config.read_text().replace("num_mini_batches = 2", "num_mini_batches = 2\nschedule = \"adaptive\""))
+    with pytest.raises(SystemExit) as refused:
+        main(["--config", str(changed), "--log-dir", str(run), "--resume", "auto", "--seed", "3"])
+    assert refused.value.code == 2 and "ppo.schedule" in capsys.readouterr().err
+    with pytest.warns(UserWarning, match="ppo.schedule"):
+        main(["--config", str(changed), "--log-dir", str(run), "--resume", "auto", "--seed", "3",
+              "--allow-config-change"])
+    assert f"resumed from {checkpoint} at iteration 1" in capsys.readouterr().out
     assert newest_checkpoint(tmp_path / "nowhere") is None
 
 

@@ -446,6 +446,8 @@ class MultiTaskPPORunner:
             differences = _differences(state["config"], current, skip=frozenset(added))
             if differences and not allow_config_change:
                 raise CheckpointError(f"{path}: config differs in {differences} (allow_config_change=True accepts)")
+            if differences:
+                warnings.warn(f"{path}: resuming with this run's {differences}", stacklevel=2)
             for name, alg in self.algorithms.items():
                 try:
                     alg.load_state_dict(state["algorithms"][name])
