@@ -53,6 +53,38 @@ def test_runner_trains_box_lift_end_to_end_and_resumes(tmp_path):
     torch.testing.assert_close(r_a, r_b, rtol=1e-3, atol=1e-3)
 
 
+def test_the_rollout_stores_the_observation_each_action_was_drawn_from():
+    """The env's kernels rewrite its observation buffers every step; the storage must still pair each
+    action with the observation it was sampled from, so that the update's policy on the stored
+    observations is the rollout's policy (zero KL, equal log-probs and values before any step)."""
+    env = tiny_env()
+    runner = MultiTaskPPORunner(env, equivariant_actor_critic((32, 32), obs_normalization=True), TINY_RUNNER)
+    runner._rollout()
+    for name, alg in runner.algorithms.items():
+        st = alg.storage
+        with torch.no_grad():
+            dist = alg.actor.distribution(st.observations["policy"])
+            values = alg.value(st.observations["critic"])
+        torch.testing.assert_close(dist.mean, st.distribution_params[0], rtol=1e-5, atol=1e-5)
+        torch.testing.assert_close(dist.log_prob(st.actions).sum(-1, keepdim=True), st.actions_log_prob,
+                                   rtol=1e-5, atol=1e-5)
+        torch.testing.assert_close(values, st.values, rtol=1e-5, atol=1e-5)
+        assert not torch.equal(st.observations["policy"][0], st.observations["policy"][1])  # the obs did move
+
+
+def test_observations_handed_out_stay_valid_after_the_next_step():
+    env = tiny_env()
+    obs = env.get_observations()
+    kept = obs.clone()
+    _, _, _, extras = env.step(torch.rand(2, 44) * 2 - 1)
+    final = extras["final_observations"].clone()
+    env.step(torch.rand(2, 44) * 2 - 1)
+    for name in env.subtask_names:
+        for key in ("policy", "critic"):
+            torch.testing.assert_close(obs[name][key], kept[name][key], rtol=0, atol=0)
+            torch.testing.assert_close(extras["final_observations"][name][key], final[name][key], rtol=0, atol=0)
+
+
 def write_tiny_config(tmp_path):
     text = """
 name = "tiny"

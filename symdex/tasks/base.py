@@ -210,7 +210,9 @@ class TaskEnv(ABC):
         return self._subtask_agent_t.long()
 
     def get_observations(self) -> TensorDict:
-        return self._group(self._obs_t, self._critic_t)
+        """Copies: the kernels rewrite the buffers in place every step, and a learner keeps each
+        observation until after the step its action causes (rsl_rl stores it only then)."""
+        return self._group(self._obs_t.clone(), self._critic_t.clone())
 
     def transformed_observations(self, g: int = 1) -> TensorDict:
         """g . o for every subtask's current observations, computed on device (for augmentation
@@ -307,7 +309,7 @@ class TaskEnv(ABC):
             "time_outs": self._time_out_t.clone(),
             "success": self._success_t.clone(),
             "mirrored": self._ended_mirrored_t.clone(),
-            "final_observations": self._group(self._final_obs_t, self._final_critic_t),
+            "final_observations": self._group(self._final_obs_t.clone(), self._final_critic_t.clone()),
             "log": self._log(),
         }
         return self.get_observations(), self._rewards_t.clone(), self._done_t.clone(), extras
