@@ -6,7 +6,9 @@ by arm ``subtask_agent[n, k]`` for the current observation. That assignment is t
 action on agent-task pairs; it changes only at resets (a mirrored scene swaps the roles).
 
 ``step`` auto-resets finished worlds (as Isaac Lab does), so the observation it returns for a done
-world is the first one of its next episode. Extras the runner reads:
+world is the first one of its next episode. What ``step``, ``reset`` and ``get_observations`` return
+belongs to the caller: a later step must not change it (the runner stores an observation only after
+the step its action caused, as rsl_rl does). Extras the runner reads:
 
 - ``"time_outs"`` (N,) bool: the episode was truncated by the time limit, not by a terminal state;
   the runner bootstraps those rewards with the critic's value of the final observation.

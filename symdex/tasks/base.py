@@ -3,7 +3,8 @@
 A task subclass declares its scene, subtasks, observation layouts, reward terms and kernels; this
 base runs the step (actions -> PD targets -> physics -> task kernels -> resets) on device, keeps the
 per-world episode buffers, mirrors worlds at reset with the group action on agent-task pairs, and
-exposes everything as zero-copy torch tensors in the shape of ``symdex.learning.vec_env``.
+exposes its buffers as zero-copy torch tensors; what it hands a caller (observations, rewards, dones)
+is copied out of them, in the shape of ``symdex.learning.vec_env``.
 """
 
 from __future__ import annotations
