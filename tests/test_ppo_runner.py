@@ -201,6 +201,31 @@ def test_rollout_raises_on_two_subtasks_for_one_arm():
         runner.learn(1)
 
 
+class _ReusedBufferEnv(ToyReachEnv):
+    """Hands out one observation buffer and rewrites it in place each step (breaks the contract)."""
+
+    def get_observations(self) -> TensorDict:
+        fresh = super().get_observations()
+        if not hasattr(self, "_buffer"):
+            self._buffer = fresh
+        else:
+            self._buffer.update_(fresh)
+        return self._buffer
+
+
+@pytest.mark.parametrize("factory", [SMALL, SMALL_EQUIVARIANT], ids=["mlp", "equivariant"])
+def test_an_env_that_rewrites_handed_out_observations_is_refused(factory):
+    runner = MultiTaskPPORunner(_ReusedBufferEnv(num_envs=8, seed=0), factory, small_config())
+    before = [p.clone() for alg in runner.algorithms.values() for p in alg.actor.parameters()]
+    with pytest.raises(ValueError, match="observations changed after the actions were drawn"):
+        runner.learn(1)
+    after = [p for alg in runner.algorithms.values() for p in alg.actor.parameters()]
+    assert all(torch.equal(a, b) for a, b in zip(before, after)) and runner.iteration == 0
+    assert all(alg.storage.step == 0 for alg in runner.algorithms.values())
+    # The same env with copies trains.
+    MultiTaskPPORunner(ToyReachEnv(num_envs=8, seed=0), factory, small_config()).learn(1)
+
+
 class _RecordingEnv(ToyReachEnv):
     def __init__(self, **kwargs) -> None:
         self.calls: list[tuple[torch.Tensor, torch.Tensor]] = []

@@ -54,6 +54,8 @@ class NonFiniteError(FloatingPointError):
 
 NO_WORLD = torch.iinfo(torch.long).max  # "no bad world seen" in device-side minima
 _SOFT_ACTION_BOUND = 1.1  # bounds loss: means beyond this are pulled back (actions are clipped at 1)
+_REPLAY_SAMPLES = 512  # stored samples on which each update re-checks the rollout's action means
+_REPLAY_TOLERANCE = 1e-3  # far above float noise, far below what a one-step observation shift gives
 
 
 @dataclass
@@ -323,6 +325,7 @@ class SubtaskPPO:
         they were before this update, and the rollout dropped.
         """
         cfg, st = self.cfg, self.storage
+        self._check_rollout_replays()
         snapshot = self._snapshot()
         if self.value_normalizer is not None:
             self.value_normalizer.update(st.returns.flatten(0, 1))
@@ -361,6 +364,29 @@ class SubtaskPPO:
             "actor_lr": float(self.actor_optimizer.param_groups[0]["lr"]),
             "critic_lr": float(self.critic_optimizer.param_groups[0]["lr"]),
         }
+
+    def _check_rollout_replays(self) -> None:
+        """Raise ValueError (and drop the rollout) unless the unchanged policy gives, on the stored
+        observations, the action means recorded when the actions were drawn.
+
+        Any difference means PPO would compute its ratios on states the actions were not taken in;
+        the usual cause is an environment that hands out observation buffers and rewrites them in
+        the next step (the storage copies an observation after that step, as rsl_rl's does).
+        """
+        st = self.storage
+        total = st.num_transitions_per_env * st.num_envs
+        index = torch.arange(0, total, max(1, total // _REPLAY_SAMPLES), device=self.device)
+        with torch.no_grad():
+            now = self.actor(st.observations["policy"].flatten(0, 1)[index])
+            recorded = st.distribution_params[0].flatten(0, 1)[index]
+            gap = float((now - recorded).abs().max())
+        if not gap <= _REPLAY_TOLERANCE:
+            st.clear()
+            raise ValueError(
+                f"subtask {self.name!r}: the policy's action means on the stored observations differ from "
+                f"those recorded in the rollout by up to {gap:.3g} (tolerance {_REPLAY_TOLERANCE:g}): the "
+                "observations changed after the actions were drawn from them. An environment must hand out "
+                "observations that its later steps do not overwrite (see symdex.learning.vec_env).")
 
     def _flat_rollout(self) -> dict[str, torch.Tensor]:
         """The rollout as (T * N, ...) tensors, time-major; values and returns in normalised units
