@@ -189,19 +189,23 @@ def test_observations_are_equivariant_and_rewards_invariant(env):
 def test_reset_distribution_is_symmetric():
     env = BoxLiftEnv(BoxLiftConfig(env=EnvConfig(num_envs=64, seed=1, mirror_first_reset=False)))
     assert not env._mirrored_t.any(), "the first reset is not mirrored when the flag says so"
-    ys, yaws, mirrored = [], [], []
+    xs, ys, yaws, mirrored = [], [], [], []
     box_q = lambda: env.sim.state_0.joint_q.numpy().reshape(64, -1)[:, env.box_coord:env.box_coord + 7]
     for _ in range(6):
         env.reset()
         pose = box_q()
+        xs.append(pose[:, 0])
         ys.append(pose[:, 1])
         yaws.append(2 * np.arctan2(pose[:, 5], pose[:, 6]))
         mirrored.append(env._mirrored_t.numpy().copy())
         agent = env.subtask_agent.numpy()
         np.testing.assert_array_equal(agent[:, 0], mirrored[-1].astype(int))
         np.testing.assert_array_equal(agent[:, 1], 1 - mirrored[-1].astype(int))
-    ys, yaws, mirrored = np.concatenate(ys), np.concatenate(yaws), np.concatenate(mirrored)
+    xs, ys, yaws, mirrored = np.concatenate(xs), np.concatenate(ys), np.concatenate(yaws), np.concatenate(mirrored)
     assert 0.4 < mirrored.mean() < 0.6
+    # x and y are drawn independently: a shared draw once made |y| = |x - 0.1| in every world
+    # (squares, so that mirroring does not hide it; that correlation was 1.0).
+    assert abs(np.corrcoef((xs - 0.1) ** 2, ys ** 2)[0, 1]) < 0.5
     assert ys.min() >= -0.1 - 1e-6 and ys.max() <= 0.1 + 1e-6
     # A symmetric distribution: the empirical CDFs of y and -y (and of yaw and -yaw) agree.
     grid = np.linspace(-0.1, 0.1, 21)
@@ -331,6 +335,22 @@ def test_bad_input_is_rejected(env):
         make_env("box_lfit")
     with pytest.raises(ValueError, match="curriculum stage"):
         env.set_curriculum_stage(11)
+
+
+def test_observation_noise_is_independent_of_the_reset_draws():
+    """Every random purpose has its own stream: at the last stage, the noise on the observed box
+    position is uncorrelated with the box's sampled start (they once came from one stream)."""
+    n = 64
+    env = BoxLiftEnv(BoxLiftConfig(env=EnvConfig(num_envs=n, seed=2, episode_length=3, curriculum_stage=10)))
+    offset = env.obs_layout.offsets(env.agent_action_dim)["box_position"]
+    for step in range(1, 11):
+        obs, *_ = env.step(torch.zeros(n, env.num_actions))
+        if step % 3 == 1:  # an episode's second observation: the counters of its reset and its step agree
+            start = env.initial_box_p.numpy()[:, 0]
+            for name in env.subtask_names:
+                drawn = obs[name]["policy"][:, offset].numpy()[:, 0] - env.sim.body_poses()[:, env.layout.box_body, 0]
+                assert np.abs(drawn).max() <= env.task.randomization.object_position_noise + 1e-5
+                assert abs(np.corrcoef(drawn, start)[0, 1]) < 0.5, (step, name)
 
 
 def test_orbit_mode_keeps_mirror_pairs_under_full_randomisation():

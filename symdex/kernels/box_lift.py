@@ -8,7 +8,7 @@ sensor directly. Subtask ``k`` of world ``w`` is observed and rewarded from the 
 import warp as wp
 
 from .geometry import body_position, body_rotation, normalized_joint, rotation_angle, write_mat33, write_vec3
-from .randomization import stage_fraction, world_rng
+from .randomization import STREAM_OBSERVATION_NOISE, stage_fraction, world_rng
 
 # Reward term columns, in the order of BOX_LIFT_TERMS in symdex.tasks.box_lift.
 TERM_PALM_DISTANCE = 0
@@ -83,7 +83,7 @@ def box_lift_observations(
     agent = subtask_agent[w, k]
     other = 1 - agent
     base = w * layout.bodies_per_world
-    rng = world_rng(noise_seed, noise_counter, w, 3 + k, 0)
+    rng = world_rng(noise_seed, noise_counter, w, STREAM_OBSERVATION_NOISE + k, 0)
     noise_scale = stage_fraction(stage[0])
     object_noise = object_noise_max * noise_scale
     joint_noise = joint_noise_max * noise_scale

@@ -14,6 +14,16 @@ import warp as wp
 
 MAX_STAGE = 10
 
+# One random stream per purpose. The counters behind them (resets, steps, stage changes) take the
+# same values at times, so two purposes sharing a stream would draw the same numbers: observation
+# noise once repeated the box's reset pose that way.
+STREAM_MIRROR = wp.constant(0)
+STREAM_MASS = wp.constant(1)
+STREAM_OBJECT_FORCE = wp.constant(2)
+STREAM_OBJECT_POSE = wp.constant(4)
+STREAM_FRICTION = wp.constant(5)
+STREAM_OBSERVATION_NOISE = wp.constant(6)  # + subtask index: 6 .. 15
+
 
 @wp.func
 def stage_fraction(stage: int) -> float:
@@ -22,13 +32,15 @@ def stage_fraction(stage: int) -> float:
 
 
 @wp.func
-def curriculum_sample(state: wp.uint32, lo: float, hi: float, stage: int) -> float:
+def curriculum_sample(uniform: float, normal: float, lo: float, hi: float, stage: int) -> float:
+    """The curriculum's draw in [lo, hi] from a U(0, 1) and an N(0, 1) number drawn by the caller:
+    a wp.func gets the RNG state by value, so draws made in here would repeat call after call."""
     mid = 0.5 * (lo + hi)
     half = 0.5 * (hi - lo)
     if stage >= MAX_STAGE:
-        return lo + (hi - lo) * wp.randf(state)
+        return lo + (hi - lo) * uniform
     sigma = half * stage_fraction(stage)
-    return wp.clamp(mid + sigma * wp.randn(state), lo, hi)
+    return wp.clamp(mid + sigma * normal, lo, hi)
 
 
 @wp.func
@@ -66,7 +78,7 @@ def reset_episodes(
     w = wp.tid()
     if not reset_mask[w]:
         return
-    state = world_rng(seed, counter, w, 0, orbit)
+    state = world_rng(seed, counter, w, STREAM_MIRROR, orbit)
     m = allow_mirror[w] and wp.randf(state) < mirror_probability
     if orbit != 0:
         m = w % 2 == 1
@@ -141,8 +153,8 @@ def randomize_object_mass(
     orbit: int,
 ):
     w = wp.tid()
-    state = world_rng(seed, counter, w, 1, orbit)
-    mass = curriculum_sample(state, mass_range[0], mass_range[1], stage[0])
+    state = world_rng(seed, counter, w, STREAM_MASS, orbit)
+    mass = curriculum_sample(wp.randf(state), wp.randn(state), mass_range[0], mass_range[1], stage[0])
     set_object_mass(object_body[w], mass, nominal_inertia, nominal_mass, body_mass, body_inv_mass, body_inertia,
                     body_inv_inertia)
     sampled[w, 0] = mass
@@ -163,8 +175,8 @@ def randomize_friction(
     w = wp.tid()
     if not reset_mask[w]:
         return
-    state = world_rng(seed, counter, w, 5, orbit)
-    mu = curriculum_sample(state, friction_range[0], friction_range[1], stage[0])
+    state = world_rng(seed, counter, w, STREAM_FRICTION, orbit)
+    mu = curriculum_sample(wp.randf(state), wp.randn(state), friction_range[0], friction_range[1], stage[0])
     set_world_friction(w, mu, friction_shapes, shape_mu)
     sampled[w, 1] = mu
 
@@ -182,7 +194,7 @@ def random_object_force(
 ):
     """A fresh random push on the object every policy step, written to both state buffers."""
     w = wp.tid()
-    state = world_rng(seed, step_counter, w, 2, orbit)
+    state = world_rng(seed, step_counter, w, STREAM_OBJECT_FORCE, orbit)
     scale = max_force * stage_fraction(stage[0])
     f = wp.vec3(wp.randf(state) * 2.0 - 1.0, wp.randf(state) * 2.0 - 1.0, wp.randf(state) * 2.0 - 1.0) * scale
     if orbit != 0 and w % 2 == 1:

@@ -17,6 +17,7 @@ from ..kernels import box_lift as kernels
 from ..kernels.geometry import yaw_rotation
 from ..kernels.randomization import (
     MAX_STAGE,
+    STREAM_OBJECT_POSE,
     advance_counter,
     apply_object_params,
     curriculum_sample,
@@ -249,10 +250,10 @@ def _reset_box(
     w = wp.tid()
     if not reset_mask[w]:
         return
-    state = world_rng(seed, counter, w, 4, orbit)
-    x = curriculum_sample(state, x_range[0], x_range[1], stage[0])
-    y = curriculum_sample(state, y_range[0], y_range[1], stage[0])
-    yaw = curriculum_sample(state, yaw_range[0], yaw_range[1], stage[0])
+    state = world_rng(seed, counter, w, STREAM_OBJECT_POSE, orbit)
+    x = curriculum_sample(wp.randf(state), wp.randn(state), x_range[0], x_range[1], stage[0])
+    y = curriculum_sample(wp.randf(state), wp.randn(state), y_range[0], y_range[1], stage[0])
+    yaw = curriculum_sample(wp.randf(state), wp.randn(state), yaw_range[0], yaw_range[1], stage[0])
     if mirrored[w]:
         # The mirror image of the sampled state: y -> -y and a yaw turns the other way.
         y = -y
