@@ -97,3 +97,20 @@ def test_step_accepts_torch_and_rejects_bad_shapes(tabletop):
 def test_unknown_scene_has_a_clear_error():
     with pytest.raises(AssetError, match="scene 'no_such_scene' not found.*available scenes"):
         Simulation(SimConfig(scene="no_such_scene", num_worlds=1))
+
+
+def test_an_odd_decimation_ends_in_the_same_state_buffers_as_it_started():
+    """A captured env-step graph keeps the buffers it was recorded with, so ``simulate`` must leave
+    the state in the same ``state_0`` whatever the substep count; and 3 substeps = 3 x 1 substep."""
+    three = Simulation(SimConfig(scene="tabletop", num_worlds=2, decimation=3))
+    one = Simulation(SimConfig(scene="tabletop", num_worlds=2, decimation=1))
+    actions = np.random.default_rng(0).uniform(-1, 1, (2, three.robot_dofs)).astype(np.float32)
+    state, body_q, start = three.state_0, three.state_0.body_q.ptr, three.state_0.joint_q.numpy().copy()
+    three.apply_actions(wp.array(actions, dtype=float, device="cpu"))
+    one.apply_actions(wp.array(actions, dtype=float, device="cpu"))
+    three.simulate()
+    for _ in range(3):
+        one.simulate()
+    assert three.state_0 is state and three.state_0.body_q.ptr == body_q
+    assert np.abs(three.state_0.joint_q.numpy() - start).max() > 1e-4  # the arms did move
+    np.testing.assert_allclose(three.state_0.joint_q.numpy(), one.state_0.joint_q.numpy(), atol=1e-6)

@@ -249,11 +249,16 @@ class Simulation:
         return self.contact_sensor.total_force
 
     def simulate(self) -> None:
-        """``decimation`` physics substeps; the state ends in ``state_0``."""
-        for _ in range(self.config.decimation):
+        """``decimation`` physics substeps; the state ends in ``state_0``, the same buffers every call
+        (a captured CUDA graph keeps the buffers it was recorded with)."""
+        substeps = self.config.decimation
+        for i in range(substeps):
             self.solver.step(self.state_0, self.state_1, self.control, self.contacts, self.config.physics_dt,
                              observables=self.observables)
-            self.state_0, self.state_1 = self.state_1, self.state_0
+            if substeps % 2 == 1 and i == substeps - 1:
+                self.state_0.assign(self.state_1)  # an odd count would otherwise end in the other buffers
+            else:
+                self.state_0, self.state_1 = self.state_1, self.state_0
         if self.contact_sensor is not None:
             self.contact_sensor.update(self.state_0, self.contacts, observables=self.observables)
 
