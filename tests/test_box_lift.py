@@ -84,8 +84,7 @@ def reference_observation(env, w, k):
     twist = sim.state_0.body_qd.numpy()[base + env.layout.box_body]
     other = body_q[base + sim.robots[1 - agent].palm_body]
     params = env.object_params.numpy()[w]
-    critic = np.concatenate([obs, twist[:3], twist[3:], other[:3], quat_to_matrix(other[3:]).ravel(), params,
-                             [env.episode_length.numpy()[w] / env.max_episode_length]])
+    critic = np.concatenate([obs, twist[:3], twist[3:], other[:3], quat_to_matrix(other[3:]).ravel(), params])
     return np.clip(obs, -50, 50), np.clip(critic, -50, 50)
 
 

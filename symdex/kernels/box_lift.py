@@ -66,8 +66,6 @@ def box_lift_observations(
     subtask_agent: wp.array2d(dtype=int),
     last_actions: wp.array2d(dtype=float),
     object_params: wp.array2d(dtype=float),  # (worlds, 2): mass, friction
-    episode_length: wp.array(dtype=int),
-    max_episode_length: int,
     noise_seed: int,
     noise_counter: wp.array(dtype=int),
     stage: wp.array(dtype=int),  # observation noise widens with the curriculum, none at stage 0
@@ -116,7 +114,9 @@ def box_lift_observations(
         obs[row, i] = wp.clamp(obs[row, i], -clip, clip)
         critic[row, i] = obs[row, i]
 
-    # Privileged: the box's twist, the other palm, the sampled physics and the time left.
+    # Privileged: the box's twist, the other palm and the sampled physics. No elapsed time: time-outs
+    # are bootstrapped with V(final observation), which at a time no stored sample has would be
+    # the critic's guess.
     twist = body_qd[box]
     cc = write_vec3(critic, row, c, wp.spatial_top(twist))
     cc = write_vec3(critic, row, cc, wp.spatial_bottom(twist))
@@ -125,8 +125,7 @@ def box_lift_observations(
     cc = write_mat33(critic, row, cc, body_rotation(body_q, other_palm))
     critic[row, cc] = object_params[w, 0]
     critic[row, cc + 1] = object_params[w, 1]
-    critic[row, cc + 2] = float(episode_length[w]) / float(max_episode_length)
-    for i in range(c, cc + 3):
+    for i in range(c, cc + 2):
         critic[row, i] = wp.clamp(critic[row, i], -clip, clip)
 
 

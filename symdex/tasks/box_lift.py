@@ -39,7 +39,7 @@ POLICY_TERMS = (
 PRIVILEGED_TERMS = (
     ObsTerm("box_linear_velocity", "velocity"), ObsTerm("box_angular_velocity", "angular_velocity"),
     ObsTerm("other_palm_position", "position"), ObsTerm("other_palm_rotation", "rotation"),
-    ObsTerm("box_mass", "scalar"), ObsTerm("box_friction", "scalar"), ObsTerm("episode_progress", "scalar"),
+    ObsTerm("box_mass", "scalar"), ObsTerm("box_friction", "scalar"),
 )
 BOX_LIFT_TERMS = ("palm_distance", "palm_rotation", "progress", "box_rotation", "arm_contact", "energy", "success")
 
@@ -200,9 +200,9 @@ class BoxLiftEnv(TaskEnv):
         wp.launch(kernels.box_lift_observations, dim=(self.num_envs, self.num_subtasks), device=self.wp_device,
                   inputs=[self.layout, s.state_0.body_q, s.state_0.body_qd, s.state_0.joint_q, s.state_0.joint_qd,
                           s.coord_index, s.dof_index, s.joint_lower, s.joint_upper, self.subtask_agent_wp,
-                          self.last_actions, self.object_params, self.episode_length, self.max_episode_length,
-                          self.seed, self.step_counter, self.stage, noise * rnd.object_position_noise,
-                          noise * rnd.joint_position_noise, self.cfg.obs_clip, obs, critic])
+                          self.last_actions, self.object_params, self.seed, self.step_counter, self.stage,
+                          noise * rnd.object_position_noise, noise * rnd.joint_position_noise, self.cfg.obs_clip,
+                          obs, critic])
 
     def _task_evaluate(self) -> None:
         s, t = self.sim, self.task
