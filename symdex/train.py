@@ -1,7 +1,7 @@
 """Train SYMDEX subtask policies: ``python -m symdex.train [--config NAME] [overrides]``.
 
 A run reads a TOML config from configs/ (the default, ``cpu_default``, trains the approach phase of
-box-lift on 16 CPU worlds in a few minutes), builds the task env and one equivariant
+box-lift on 64 CPU worlds in a few minutes), builds the task env and one equivariant
 actor-critic per subtask, and runs the multi-critic PPO runner with TensorBoard logs, atomic
 checkpoints (``--resume`` continues exactly), periodic evaluation on original and mirrored starts,
 and ONNX export of every subtask policy at the end.

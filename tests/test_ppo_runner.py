@@ -24,6 +24,7 @@ from symdex.learning.ppo import (
     NonFiniteError,
     PPOConfig,
     SubtaskPPO,
+    _parameters_changed,
     adapted_lr,
     equivariant_actor_critic,
     mlp_actor_critic,
@@ -523,14 +524,88 @@ def test_adaptive_learning_rate_rule():
     torch.testing.assert_close(adapted_lr(lr, kl, desired_kl=0.01), torch.tensor(expected))
 
 
+def _device_learning_rate(alg: SubtaskPPO) -> None:
+    """Hold the actor's learning rate in a tensor adapted by the device rule, as a graphed adaptive run does."""
+    alg._lr_on_device = True
+    for group in alg.actor_optimizer.param_groups:
+        group["lr"] = torch.tensor(float(group["lr"]), device=alg.device)
+
+
+def test_adaptive_rule_on_a_device_tensor_follows_the_host_rule():
+    """A graphed run adapts the learning rate in a float32 device tensor, an eager one on the host in
+    float64: over updates whose KL crosses both thresholds they stay together."""
+    results = []
+    for on_device in (False, True):
+        torch.manual_seed(0)
+        ppo = PPOConfig(num_learning_epochs=2, num_mini_batches=4, schedule="adaptive")
+        runner = MultiTaskPPORunner(ToyReachEnv(num_envs=64), SMALL_EQUIVARIANT, small_config(ppo=ppo))
+        if on_device:
+            for alg in runner.algorithms.values():
+                _device_learning_rate(alg)
+        lrs = []
+        for _ in range(3):
+            runner._rollout()
+            torch.manual_seed(1)
+            lrs += [alg.update()["actor_lr"] for alg in runner.algorithms.values()]
+        params = [p.detach().clone() for alg in runner.algorithms.values() for p in alg.actor.parameters()]
+        results.append((lrs, params))
+    (host_lrs, host_params), (device_lrs, device_params) = results
+    assert len(set(host_lrs)) > 2, "the learning rate should have moved"
+    assert device_lrs == pytest.approx(host_lrs, rel=1e-5)
+    for a, b in zip(host_params, device_params):
+        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-6)
+
+
+def _state_names(alg: SubtaskPPO) -> list[str]:
+    """Names for ``SubtaskPPO._state_tensors()``, in its order."""
+    names = [f"{net}.{key}" for net, module in (("actor", alg.actor), ("critic", alg.critic))
+             for key in module.state_dict(keep_vars=True)]
+    for label, optimizer in (("actor_optimizer", alg.actor_optimizer), ("critic_optimizer", alg.critic_optimizer)):
+        names += [f"{label} state {i}.{key}" for i, state in enumerate(optimizer.state.values())
+                  for key, value in state.items() if torch.is_tensor(value)]
+        names += [f"{label} lr" for group in optimizer.param_groups if torch.is_tensor(group["lr"])]
+    return names
+
+
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
 @pytest.mark.parametrize("schedule", ["fixed", "adaptive"])
-def test_cuda_graph_update_matches_eager(schedule: str):
-    """Replaying the captured minibatch step gives the eager step's parameters, losses and (adaptive)
-    learning rates."""
+def test_cuda_graph_replay_repeats_the_eager_step(schedule: str):
+    """From the same state and minibatch, a replay of the captured step changes networks, Adam state,
+    (adaptive) learning rate and KL exactly as the eager step does, at every step of an update."""
+    ppo = PPOConfig(num_learning_epochs=2, num_mini_batches=4, schedule=schedule)
+    runner = MultiTaskPPORunner(ToyReachEnv(num_envs=64, device="cuda"), SMALL_EQUIVARIANT, small_config(ppo=ppo))
+    runner._rollout()
+    for alg in runner.algorithms.values():
+        alg.update()  # warm-up and capture
+    runner._rollout()
+    for alg in runner.algorithms.values():
+        assert alg._graph is not None
+        names = _state_names(alg)
+        rollout = alg._flat_rollout()
+        learning_rates = set()
+        for step, index in enumerate(alg.storage.minibatch_indices(ppo.num_mini_batches, ppo.num_learning_epochs)):
+            alg._load_minibatch(rollout, index)
+            before = alg._snapshot()
+            alg._minibatch_step()
+            eager = [t.detach().clone() for t in alg._state_tensors()] + [alg._kl.clone()]
+            alg._restore(before)
+            alg._graph.replay()
+            _parameters_changed(alg.actor, alg.critic)
+            replayed = alg._state_tensors() + [alg._kl]
+            learning_rates.add(float(alg.actor_optimizer.param_groups[0]["lr"]))
+            for name, a, b in zip(names + ["kl"], eager, replayed, strict=True):
+                torch.testing.assert_close(b, a, rtol=1e-5, atol=1e-7,
+                                           msg=lambda m, n=name, k=step, s=alg.name: f"{s}, step {k}, {n}: {m}")
+        assert (len(learning_rates) > 1) == (schedule == "adaptive"), learning_rates
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+def test_cuda_graph_update_matches_eager():
+    """Three graphed updates end where three eager ones do (fixed learning rate: the adaptive rule's
+    thresholds would turn float noise into different decisions)."""
     results = []
     for graphed in (True, False):
-        ppo = PPOConfig(num_learning_epochs=2, num_mini_batches=4, cuda_graph=graphed, schedule=schedule)
+        ppo = PPOConfig(num_learning_epochs=2, num_mini_batches=4, cuda_graph=graphed)
         runner = MultiTaskPPORunner(ToyReachEnv(num_envs=64, device="cuda"), SMALL_EQUIVARIANT, small_config(ppo=ppo))
         losses = []
         for _ in range(3):  # warm-up and capture in the first update, replays after

@@ -330,16 +330,9 @@ class SubtaskPPO:
         if self.value_normalizer is not None:
             self.value_normalizer.update(st.returns.flatten(0, 1))
         rollout = self._flat_rollout()
-        if not self._minibatch:
-            size = rollout["advantages"].shape[0] // cfg.num_mini_batches
-            self._minibatch = {key: torch.empty(size, *source.shape[1:], dtype=source.dtype, device=source.device)
-                               for key, source in rollout.items()}
-            self._minibatch["worlds"] = torch.empty(size, dtype=torch.long, device=self.device)
         self._sums.zero_()
         for index in st.minibatch_indices(cfg.num_mini_batches, cfg.num_learning_epochs):
-            for key, source in rollout.items():
-                torch.index_select(source, 0, index, out=self._minibatch[key])
-            torch.remainder(index, st.num_envs, out=self._minibatch["worlds"])
+            self._load_minibatch(rollout, index)
             self._run_minibatch_step()
             if cfg.schedule == "adaptive" and not self._lr_on_device:
                 group = self.actor_optimizer.param_groups[0]
@@ -400,6 +393,16 @@ class SubtaskPPO:
             "old_mu": mu, "old_sigma": sigma,
         }
         return {key: value.flatten(0, 1) for key, value in flat.items()}
+
+    def _load_minibatch(self, rollout: dict[str, torch.Tensor], index: torch.Tensor) -> None:
+        """Copy the samples at ``index`` into the fixed buffers that a captured step reads."""
+        if not self._minibatch:
+            self._minibatch = {key: torch.empty(index.shape[0], *source.shape[1:], dtype=source.dtype,
+                                                device=source.device) for key, source in rollout.items()}
+            self._minibatch["worlds"] = torch.empty(index.shape[0], dtype=torch.long, device=self.device)
+        for key, source in rollout.items():
+            torch.index_select(source, 0, index, out=self._minibatch[key])
+        torch.remainder(index, self.storage.num_envs, out=self._minibatch["worlds"])
 
     def _run_minibatch_step(self) -> None:
         if not self._graphed:
