@@ -1,5 +1,6 @@
 """Box-lift kernels against independent NumPy references, their symmetry, and scripted cases."""
 
+import newton
 import numpy as np
 import pytest
 import torch
@@ -237,6 +238,43 @@ def solve_palm_ik(env, target_p, target_r, iterations=200):
             jac[:, j] = (residual(q + dq) - e) / 1e-4
         q[:6] += np.clip(-np.linalg.lstsq(jac, e, rcond=None)[0], -0.2, 0.2)
     return q
+
+
+def _in_palm_frame(env, q, bodies):
+    """Positions of world 0's ``bodies`` in the right palm's frame, with the robots at joints ``q``."""
+    set_state(env, q, np.tile([0.1, 0.0, 0.3], (env.num_envs, 1)), np.zeros(env.num_envs))
+    body_q = env.sim.state_0.body_q.numpy().astype(np.float64)
+    palm = body_q[env.sim.robots[0].palm_body]
+    return [quat_to_matrix(palm[3:]).T @ (body_q[b, :3] - palm[:3]) for b in bodies]
+
+
+def test_target_palm_frame_is_a_grasp(env):
+    """The target frame on the right arm's side (-y) of the box: flexing the fingers moves them into
+    the box, the thumb is on the upper side (not pressed into the table), and the palm point is the
+    centre of the palm's grasping face."""
+    sim, robot = env.sim, env.sim.robots[0]
+    lower, upper = sim.joint_limits()
+    open_hand = np.tile(np.clip(sim.default_q, lower, upper), (env.num_envs, 1))
+    flexed = open_hand.copy()
+    for joint in ("jif2", "jif3", "jif4"):
+        d = robot.dof_offset + robot.joint_names.index(joint)
+        flexed[:, d] = np.clip(open_hand[:, d] + 1.0, lower[d], upper[d])
+    index_tip, thumb_tip = robot.fingertip_bodies[0], robot.fingertip_bodies[3]
+    (tip_open, thumb), (tip_flexed,) = _in_palm_frame(env, open_hand, (index_tip, thumb_tip)), \
+        _in_palm_frame(env, flexed, (index_tip,))
+    into_box = (RIGHT_APPROACH @ (tip_flexed - tip_open))[1]  # box frame: +y points from this side inwards
+    assert into_box > 0.05, into_box
+    assert (RIGHT_APPROACH @ thumb)[2] > 0.05, RIGHT_APPROACH @ thumb
+
+    model = sim.model
+    shapes = [s for s in np.flatnonzero(model.shape_body.numpy() == robot.palm_body)
+              if model.shape_type.numpy()[s] == int(newton.GeoType.BOX)]
+    assert len(shapes) == 1
+    transform = model.shape_transform.numpy()[shapes[0]].astype(np.float64)
+    half_x = model.shape_scale.numpy()[shapes[0]][0]
+    face = transform[:3] + quat_to_matrix(transform[3:]) @ [half_x, 0.0, 0.0]
+    assert (face - transform[:3])[0] > 0  # the face the fingers flex towards
+    np.testing.assert_allclose(PALM_SURFACE_POINT, face, atol=1e-4)
 
 
 def test_scripted_box_at_target_with_aligned_palms(env):

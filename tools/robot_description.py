@@ -214,7 +214,7 @@ def uf850_arm(prefix: str) -> tuple[list[Body], list[Joint]]:
     return bodies, joints
 
 
-# --- Allegro V4 (right hand), palm frame: fingers along +z, palm normal along -x ---------------
+# --- Allegro V4 (right hand), palm frame: fingers along +z, flexing towards +x (the grasping side)
 FINGERS = ("if", "mf", "pf")  # index, middle, ring ("pf" in the release's naming)
 FINGER_BASE = {
     "if": (np.array([0.0, 0.0435, -0.001542]), _quat_wxyz_to_matrix(0.999048, -0.0436194, 0.0, 0.0)),
@@ -297,9 +297,9 @@ def allegro_hand(prefix: str, palm_pose: tuple[np.ndarray, np.ndarray], parent: 
 
 
 def _palm_pose(flange: Body) -> tuple[np.ndarray, np.ndarray]:
-    """Palm on the flange: fingers continue the flange's z-axis and the palm normal (-x of the
-    palm) is the flange's +y, so that at the release's default pose the fingers point to the
-    robot's centre line and the palms face forward, over the table."""
+    """Palm on the flange: fingers continue the flange's z-axis and the palm's grasping side (+x of
+    the palm) is the flange's -y. At the release's default pose the fingers then point to the
+    robot's centre line, and the grasping sides face back towards the robots and down."""
     rot = flange.rot @ _rot_z(-math.pi / 2)
     depth = MOUNT_GAP + 2 * PALM_BOX[0][2]
     return flange.pos + flange.rot @ np.array([0, 0, depth]), rot

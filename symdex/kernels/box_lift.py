@@ -31,7 +31,7 @@ class BoxLiftLayout:
     palm_body: wp.array(dtype=int)  # (agents,)
     side_sign: wp.array(dtype=float)  # (agents,): -1 for the arm at y < 0, which faces the box's -y side
     approach: wp.array(dtype=wp.mat33)  # (agents,): target palm orientation in the box frame
-    palm_point: wp.vec3  # the palm's inner surface centre, in the palm frame
+    palm_point: wp.vec3  # centre of the palm's grasping face, in the palm frame
     half_length: float  # the box's half extent between the palms (box y)
     agent_dofs: int
     arm_dofs: int
@@ -159,7 +159,7 @@ def box_lift_success(
 
 @wp.func
 def palm_alignment(layout: BoxLiftLayout, body_q: wp.array(dtype=wp.transform), base: int, agent: int):
-    """Distance from the palm's inner face to its box side, and angle to the target palm frame."""
+    """Distance from the palm's grasping face to its box side, and angle to the target palm frame."""
     side_p, side_r = side_frame(layout, body_q, base, agent)
     distance = wp.length(palm_contact_point(layout, body_q, base, agent) - side_p)
     return distance, rotation_angle(body_rotation(body_q, base + layout.palm_body[agent]), side_r)

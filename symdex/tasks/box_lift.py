@@ -44,9 +44,10 @@ PRIVILEGED_TERMS = (
 BOX_LIFT_TERMS = ("palm_distance", "palm_rotation", "progress", "box_rotation", "arm_contact", "energy", "success")
 
 # The palm's target orientation on the box's -y side, in the box frame (columns: palm x, y, z):
-# palm normal (-x) pointing into the box, fingers (z) along the box's +x.
-RIGHT_APPROACH = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
-PALM_SURFACE_POINT = (-0.0297, 0.0, -0.0475)  # inner face of the Allegro palm, palm frame
+# the grasping side (+x, towards which the fingers flex) against the box, the thumb's side (+y) up,
+# the fingers (+z) along the box's +x. This is the release's approach frame.
+RIGHT_APPROACH = np.array([[0.0, 0.0, 1.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
+PALM_SURFACE_POINT = (0.0111, 0.0, -0.0475)  # centre of the palm's grasping face (its collision box's +x face)
 ARM_CONTACT_LINKS = 5  # arm links 1-5 (the release's collision set)
 
 
