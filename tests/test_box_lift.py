@@ -240,19 +240,22 @@ def solve_palm_ik(env, target_p, target_r, iterations=200):
     return q
 
 
-def _in_palm_frame(env, q, bodies):
-    """Positions of world 0's ``bodies`` in the right palm's frame, with the robots at joints ``q``."""
+def _in_palm_frame(env, q, agent, bodies):
+    """Positions of world 0's ``bodies`` in the frame of ``agent``'s palm, with the robots at joints ``q``."""
     set_state(env, q, np.tile([0.1, 0.0, 0.3], (env.num_envs, 1)), np.zeros(env.num_envs))
     body_q = env.sim.state_0.body_q.numpy().astype(np.float64)
-    palm = body_q[env.sim.robots[0].palm_body]
+    palm = body_q[env.sim.robots[agent].palm_body]
     return [quat_to_matrix(palm[3:]).T @ (body_q[b, :3] - palm[:3]) for b in bodies]
 
 
-def test_target_palm_frame_is_a_grasp(env):
-    """The target frame on the right arm's side (-y) of the box: flexing the fingers moves them into
-    the box, the thumb is on the upper side (not pressed into the table), and the palm point is the
-    centre of the palm's grasping face."""
-    sim, robot = env.sim, env.sim.robots[0]
+@pytest.mark.parametrize("agent", [0, 1])
+def test_target_palm_frame_is_a_grasp(env, agent):
+    """The target frame on each arm's side of the box: flexing the fingers moves them into the box,
+    the thumb is on the upper side (not pressed into the table), and the palm point is the centre of
+    the palm's grasping face."""
+    sim, robot = env.sim, env.sim.robots[agent]
+    approach = env.layout.approach.numpy()[agent].astype(np.float64)  # what the reward kernel reads
+    inwards = -env.layout.side_sign.numpy()[agent]  # box frame y from this arm's side to the centre
     lower, upper = sim.joint_limits()
     open_hand = np.tile(np.clip(sim.default_q, lower, upper), (env.num_envs, 1))
     flexed = open_hand.copy()
@@ -260,11 +263,11 @@ def test_target_palm_frame_is_a_grasp(env):
         d = robot.dof_offset + robot.joint_names.index(joint)
         flexed[:, d] = np.clip(open_hand[:, d] + 1.0, lower[d], upper[d])
     index_tip, thumb_tip = robot.fingertip_bodies[0], robot.fingertip_bodies[3]
-    (tip_open, thumb), (tip_flexed,) = _in_palm_frame(env, open_hand, (index_tip, thumb_tip)), \
-        _in_palm_frame(env, flexed, (index_tip,))
-    into_box = (RIGHT_APPROACH @ (tip_flexed - tip_open))[1]  # box frame: +y points from this side inwards
+    tip_open, thumb = _in_palm_frame(env, open_hand, agent, (index_tip, thumb_tip))
+    (tip_flexed,) = _in_palm_frame(env, flexed, agent, (index_tip,))
+    into_box = inwards * (approach @ (tip_flexed - tip_open))[1]
     assert into_box > 0.05, into_box
-    assert (RIGHT_APPROACH @ thumb)[2] > 0.05, RIGHT_APPROACH @ thumb
+    assert (approach @ thumb)[2] > 0.05, approach @ thumb
 
     model = sim.model
     shapes = [s for s in np.flatnonzero(model.shape_body.numpy() == robot.palm_body)
@@ -274,6 +277,7 @@ def test_target_palm_frame_is_a_grasp(env):
     half_x = model.shape_scale.numpy()[shapes[0]][0]
     face = transform[:3] + quat_to_matrix(transform[3:]) @ [half_x, 0.0, 0.0]
     assert (face - transform[:3])[0] > 0  # the face the fingers flex towards
+    np.testing.assert_allclose(np.array(env.layout.palm_point), face, atol=1e-4)
     np.testing.assert_allclose(PALM_SURFACE_POINT, face, atol=1e-4)
 
 
