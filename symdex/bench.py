@@ -30,17 +30,6 @@ def _sync(device) -> None:
         torch.cuda.synchronize()
 
 
-def _timed(fn, repeats: int, device) -> float:
-    """Seconds per call, after one warm-up call (which also records CUDA graphs)."""
-    fn()
-    _sync(device)
-    start = time.perf_counter()
-    for _ in range(repeats):
-        fn()
-    _sync(device)
-    return (time.perf_counter() - start) / repeats
-
-
 def _timed_once(fn, device) -> float:
     """Seconds for one call (for calls that consume their input, e.g. a rollout fills the storage)."""
     _sync(device)
@@ -48,6 +37,17 @@ def _timed_once(fn, device) -> float:
     fn()
     _sync(device)
     return time.perf_counter() - start
+
+
+def _timed(fn, repeats: int, device) -> float:
+    """Seconds per call, after one warm-up call (which also records CUDA graphs)."""
+    fn()
+
+    def calls() -> None:
+        for _ in range(repeats):
+            fn()
+
+    return _timed_once(calls, device) / repeats
 
 
 def measure(task: str, num_envs: int, device: str, repeats: int, horizon: int, iterations: int) -> dict:

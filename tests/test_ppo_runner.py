@@ -24,6 +24,7 @@ from symdex.learning.ppo import (
     NonFiniteError,
     PPOConfig,
     SubtaskPPO,
+    _match_run,
     _parameters_changed,
     adapted_lr,
     equivariant_actor_critic,
@@ -527,8 +528,7 @@ def test_adaptive_learning_rate_rule():
 def _device_learning_rate(alg: SubtaskPPO) -> None:
     """Hold the actor's learning rate in a tensor adapted by the device rule, as a graphed adaptive run does."""
     alg._lr_on_device = True
-    for group in alg.actor_optimizer.param_groups:
-        group["lr"] = torch.tensor(float(group["lr"]), device=alg.device)
+    _match_run(alg.actor_optimizer, alg._capturable, lr_on_device=True)
 
 
 def test_adaptive_rule_on_a_device_tensor_follows_the_host_rule():
@@ -556,17 +556,6 @@ def test_adaptive_rule_on_a_device_tensor_follows_the_host_rule():
         torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-6)
 
 
-def _state_names(alg: SubtaskPPO) -> list[str]:
-    """Names for ``SubtaskPPO._state_tensors()``, in its order."""
-    names = [f"{net}.{key}" for net, module in (("actor", alg.actor), ("critic", alg.critic))
-             for key in module.state_dict(keep_vars=True)]
-    for label, optimizer in (("actor_optimizer", alg.actor_optimizer), ("critic_optimizer", alg.critic_optimizer)):
-        names += [f"{label} state {i}.{key}" for i, state in enumerate(optimizer.state.values())
-                  for key, value in state.items() if torch.is_tensor(value)]
-        names += [f"{label} lr" for group in optimizer.param_groups if torch.is_tensor(group["lr"])]
-    return names
-
-
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
 @pytest.mark.parametrize("schedule", ["fixed", "adaptive"])
 def test_cuda_graph_replay_repeats_the_eager_step(schedule: str):
@@ -580,7 +569,7 @@ def test_cuda_graph_replay_repeats_the_eager_step(schedule: str):
     runner._rollout()
     for alg in runner.algorithms.values():
         assert alg._graph is not None
-        names = _state_names(alg)
+        names = [name for name, _ in alg._named_state_tensors()]
         rollout = alg._flat_rollout()
         learning_rates = set()
         for step, index in enumerate(alg.storage.minibatch_indices(ppo.num_mini_batches, ppo.num_learning_epochs)):

@@ -487,13 +487,19 @@ class SubtaskPPO:
                 torch.cat([critic_obs] + [c for _, c, _ in images]),
                 torch.cat([actions] + [a for _, _, a in images]))
 
-    def _state_tensors(self) -> list[torch.Tensor]:
+    def _named_state_tensors(self) -> list[tuple[str, torch.Tensor]]:
         """What a captured graph updates in place: networks, optimiser state, device learning rates."""
-        tensors = [t for module in (self.actor, self.critic) for t in module.state_dict(keep_vars=True).values()]
-        for optimizer in (self.actor_optimizer, self.critic_optimizer):
-            tensors += [v for state in optimizer.state.values() for v in state.values() if torch.is_tensor(v)]
-            tensors += [group["lr"] for group in optimizer.param_groups if torch.is_tensor(group["lr"])]
-        return tensors
+        named = [(f"{label}.{key}", t) for label, module in (("actor", self.actor), ("critic", self.critic))
+                 for key, t in module.state_dict(keep_vars=True).items()]
+        optimizers = (("actor_optimizer", self.actor_optimizer), ("critic_optimizer", self.critic_optimizer))
+        for label, optimizer in optimizers:
+            named += [(f"{label} state {i}.{key}", v) for i, state in enumerate(optimizer.state.values())
+                      for key, v in state.items() if torch.is_tensor(v)]
+            named += [(f"{label} lr", group["lr"]) for group in optimizer.param_groups if torch.is_tensor(group["lr"])]
+        return named
+
+    def _state_tensors(self) -> list[torch.Tensor]:
+        return [t for _, t in self._named_state_tensors()]
 
     def _snapshot(self) -> _Snapshot:
         with torch.no_grad():
