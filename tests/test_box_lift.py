@@ -7,7 +7,7 @@ import torch
 
 from symdex.tasks import make_env
 from symdex.tasks.base import EnvConfig
-from symdex.tasks.box_lift import PALM_SURFACE_POINT, RIGHT_APPROACH, BoxLiftConfig, BoxLiftEnv
+from symdex.tasks.box_lift import PALM_FACE_REAR_HALF, PALM_SURFACE_POINT, RIGHT_APPROACH, BoxLiftConfig, BoxLiftEnv
 
 H = np.diag([1.0, -1.0, 1.0])
 
@@ -53,6 +53,12 @@ def set_state(env, q, box_p, box_yaw, last_actions=None, mirrored=None):
     env.link_force.zero_()
 
 
+def grasp_point(env, box_p, box_r, agent):
+    """The target for an arm's palm point: on the side facing it, the face's wrist end at the rear edge."""
+    half_x, half_y, _ = env.box_half_extents
+    return box_p + box_r @ [PALM_FACE_REAR_HALF - half_x, (-1.0 if agent == 0 else 1.0) * half_y, 0.0]
+
+
 def random_state(env, seed):
     rng = np.random.default_rng(seed)
     lower, upper = env.sim.joint_limits()
@@ -72,7 +78,6 @@ def reference_observation(env, w, k):
     palm = body_q[base + sim.robots[agent].palm_body]
     box = body_q[base + env.layout.box_body]
     box_r = quat_to_matrix(box[3:])
-    side_sign = -1.0 if agent == 0 else 1.0
     approach = RIGHT_APPROACH if agent == 0 else H @ RIGHT_APPROACH @ H
     dofs = np.arange(agent * 22, agent * 22 + 22)
     q = sim.state_0.joint_q.numpy()[sim._robot_coords[w, dofs]]
@@ -80,7 +85,7 @@ def reference_observation(env, w, k):
     lower, upper = sim.joint_limits()
     qn = 2 * (q - lower[dofs]) / (upper[dofs] - lower[dofs]) - 1
     obs = np.concatenate([palm[:3], quat_to_matrix(palm[3:]).ravel(), qn, qd, box[:3], box_r.ravel(),
-                          box[:3] + box_r @ [0.0, side_sign * layout.half_length, 0.0], (box_r @ approach).ravel(),
+                          grasp_point(env, box[:3], box_r, agent), (box_r @ approach).ravel(),
                           [layout.half_length], env.last_actions.numpy()[w, dofs]])
     twist = sim.state_0.body_qd.numpy()[base + env.layout.box_body]
     other = body_q[base + sim.robots[1 - agent].palm_body]
@@ -96,7 +101,7 @@ def palm_terms(env, w, agent):
     palm = body_q[base + sim.robots[agent].palm_body]
     box = body_q[base + layout.box_body]
     box_r, palm_r = quat_to_matrix(box[3:]), quat_to_matrix(palm[3:])
-    side = box[:3] + box_r @ [0.0, (-1.0 if agent == 0 else 1.0) * layout.half_length, 0.0]
+    side = grasp_point(env, box[:3], box_r, agent)
     approach = RIGHT_APPROACH if agent == 0 else H @ RIGHT_APPROACH @ H
     return np.linalg.norm(palm[:3] + palm_r @ PALM_SURFACE_POINT - side), angle(palm_r, box_r @ approach)
 
@@ -215,11 +220,12 @@ def test_reset_distribution_is_symmetric():
         assert np.abs(cdf - cdf_neg).max() < 0.1
 
 
-def solve_palm_ik(env, target_p, target_r, iterations=200):
-    """Damped least squares on the right arm's six joints, with Newton's FK in the loop."""
+def solve_palm_ik(env, target_p, target_r, iterations=200, start=None):
+    """Damped least squares on the right arm's six joints (from ``start``, else the default pose),
+    with Newton's FK in the loop."""
     sim = env.sim
     palm = sim.robots[0].palm_body
-    q = np.clip(sim.default_q.copy(), *sim.joint_limits())
+    q = np.clip(sim.default_q.copy() if start is None else start.copy(), *sim.joint_limits())
 
     def residual(qv):
         sim.reset(np.ones(env.num_envs, bool), np.tile(qv, (env.num_envs, 1)))
@@ -281,11 +287,135 @@ def test_target_palm_frame_is_a_grasp(env, agent):
     np.testing.assert_allclose(PALM_SURFACE_POINT, face, atol=1e-4)
 
 
+def _box_clearance(env, body_q, shape):
+    """Distance from a capsule shape of world 0 to the box (negative: inside), sampled along its axis."""
+    model = env.sim.model
+    radius, half_height = model.shape_scale.numpy()[shape][:2]
+    local = model.shape_transform.numpy()[shape].astype(np.float64)
+    body = body_q[model.shape_body.numpy()[shape]]
+    body_r = quat_to_matrix(body[3:])
+    axis = body_r @ quat_to_matrix(local[3:])[:, 2]
+    centre = body[:3] + body_r @ local[:3]
+    box = body_q[env.layout.box_body]
+    half = np.asarray(env.box_half_extents)
+    points = (centre + np.outer(np.linspace(-half_height, half_height, 41), axis) - box[:3]) @ quat_to_matrix(box[3:])
+    excess = np.abs(points) - half
+    outside = np.linalg.norm(np.maximum(excess, 0.0), axis=1) + np.minimum(excess.max(axis=1), 0.0)
+    return float(outside.min() - radius)
+
+
+def test_palm_at_the_target_keeps_the_arm_out_of_the_box(env):
+    """With the palm's face on the target, the wrist and the rest of the arm stay clear of the box
+    (a palm centred on the side pushed the flange 2.9 cm into it)."""
+    half_z = env.box_half_extents[2]
+    box_p = np.array([0.1, 0.0, half_z])
+    target = grasp_point(env, box_p, np.eye(3), 0)
+    q = None
+    for height in (0.1, 0.05, 0.0):  # from above: straight from the default pose, the wrist runs into its limit
+        q = solve_palm_ik(env, target + [0.0, 0.0, height], RIGHT_APPROACH, start=q)
+    n = env.num_envs
+    set_state(env, np.tile(q, (n, 1)), np.tile(box_p, (n, 1)), np.zeros(n))
+    d, a = palm_terms(env, 0, 0)
+    assert d < 1e-4 and a < 1e-3
+    model = env.sim.model
+    body_q = env.sim.state_0.body_q.numpy().astype(np.float64)
+    arm = env.sim.robots[0].link_bodies[1:7]
+    capsules = [s for s in range(len(model.shape_body.numpy()) // n)
+                if model.shape_body.numpy()[s] in arm and model.shape_type.numpy()[s] == int(newton.GeoType.CAPSULE)]
+    assert len(capsules) == 6
+    clearance = {s: _box_clearance(env, body_q, s) for s in capsules}
+    assert min(clearance.values()) > 0.005, clearance
+
+
+def test_episodes_start_in_a_pre_grasp_that_touches_nothing():
+    """Each palm starts in its target orientation, 6 cm out from and 15 cm above its grasp point on
+    the nominal box; wherever the reset range puts the box, holding that pose moves nothing."""
+    env = BoxLiftEnv(BoxLiftConfig(env=EnvConfig(num_envs=8, seed=11, curriculum_stage=10)))
+    n = env.num_envs
+    ready = env._default_q.numpy().astype(np.float64)
+    box_p = np.array([0.1, 0.0, env.box_half_extents[2]])
+    set_state(env, np.tile(ready, (n, 1)), np.tile(box_p, (n, 1)), np.zeros(n))
+    body_q = env.sim.state_0.body_q.numpy().astype(np.float64)
+    for agent, outwards in ((0, -1.0), (1, 1.0)):
+        palm = body_q[env.sim.robots[agent].palm_body]
+        palm_r = quat_to_matrix(palm[3:])
+        offset = palm[:3] + palm_r @ PALM_SURFACE_POINT - grasp_point(env, box_p, np.eye(3), agent)
+        np.testing.assert_allclose(offset, [0.0, 0.06 * outwards, 0.15], atol=2e-3)
+        assert angle(palm_r, env.layout.approach.numpy()[agent]) < 0.01
+
+    env.reset()
+    start = env.sim.body_poses()[:, env.layout.box_body, :3].copy()
+    for _ in range(10):
+        env.step(torch.zeros(n, env.num_actions))
+    moved = np.linalg.norm(env.sim.body_poses()[:, env.layout.box_body, :3] - start, axis=1)
+    assert moved.max() < 2e-3, moved
+    assert not env.link_force.numpy().any()
+
+
+def _squeeze_and_lift_plan(env, box_p, box_yaw, start):
+    """Right-arm joint waypoints from the ready pose ``start``: over to the box's pose (the palm
+    kept 6 cm out from the side and above the box's top), down to 4 cm beside the grasp point,
+    2 cm into the box side, then on with the box to 4 cm above the goal (the arm sags that much)."""
+    def yawed(angle):
+        return np.array([[np.cos(angle), -np.sin(angle), 0.0], [np.sin(angle), np.cos(angle), 0.0], [0, 0, 1]])
+
+    box_r = yawed(box_yaw)
+    outwards = box_r @ [0.0, -1.0, 0.0]
+    nominal = np.array([0.1, 0.0, box_p[2]])
+    ready = grasp_point(env, nominal, np.eye(3), 0) + [0.0, -0.06, 0.15]
+    over = grasp_point(env, box_p, box_r, 0) + 0.06 * outwards + [0.0, 0.0, 0.15]
+    targets = [(ready + (over - ready) * t, yawed(box_yaw * t)) for t in np.linspace(0.2, 1.0, 5)]
+    beside = grasp_point(env, box_p, box_r, 0) + 0.04 * outwards
+    squeezed = grasp_point(env, box_p, box_r, 0) - 0.02 * outwards
+    lift = np.asarray(env.task.goal) + [0.0, 0.0, 0.04] - box_p
+    targets += [(p, box_r) for p in [beside, squeezed] + [squeezed + lift * t for t in (1 / 3, 2 / 3, 1.0)]]
+    plan, q = [], start
+    for target_p, target_r in targets:
+        q = solve_palm_ik(env, target_p, target_r @ RIGHT_APPROACH, start=q)
+        plan.append(q[:6])
+    return plan
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_a_scripted_squeeze_lifts_the_box_to_the_goal_within_an_episode(seed):
+    """The task is solvable in the simulation through the policy's own action interface: joint
+    waypoints from inverse kinematics, tracked at the action's rate limit, hold the box at the goal
+    for the 20 steps success needs, well inside the 100-step episode."""
+    env = BoxLiftEnv(BoxLiftConfig(env=EnvConfig(num_envs=1, seed=seed, mirror_probability=0.0)))
+    env.reset()
+    box = env.sim.state_0.body_q.numpy()[env.layout.box_body].astype(np.float64)
+    box_p, box_yaw = box[:3], 2 * np.arctan2(box[5], box[6])
+    ready = env._default_q.numpy().astype(np.float64)
+    mirror = env.symmetry.joints(1)
+    right = _squeeze_and_lift_plan(env, box_p, box_yaw, ready)
+    left = [mirror.apply(np.concatenate([q, ready[6:]]))[22:28]  # the mirrored arm on the mirrored box
+            for q in _squeeze_and_lift_plan(env, box_p * [1, -1, 1], -box_yaw, ready)]
+    set_state(env, ready[None], box_p[None], np.array([box_yaw]), np.zeros((1, 44)))
+    env.initial_box_p.assign(box_p[None].astype(np.float32))
+    env.episode_length.zero_()
+    env.success_steps.zero_()
+    scale = env.sim.action_scale.numpy().astype(np.float64)
+    arms = np.r_[0:6, 22:28]
+    plan = [np.concatenate(pair) for pair in zip(right, left)]
+    waypoint = 0
+    for step in range(1, env.max_episode_length + 1):
+        command = env.sim.command.numpy()[0, arms].astype(np.float64)
+        if np.abs(plan[waypoint] - command).max() < 1e-3 and waypoint < len(plan) - 1:
+            waypoint += 1  # both arms together, so neither pushes or lifts the box alone
+        action = np.zeros(44)
+        action[arms] = np.clip((plan[waypoint] - command) / scale[arms], -1.0, 1.0)
+        _, _, dones, extras = env.step(torch.as_tensor(action, dtype=torch.float32)[None])
+        if dones[0]:
+            break
+    assert bool(extras["success"][0]) and not extras["time_outs"][0], (step, env.sim.body_poses()[0, env.layout.box_body])
+    assert step <= 80, step
+
+
 def test_scripted_box_at_target_with_aligned_palms(env):
     """Box held at the goal, both palms on its sides: hand-computed reward, success on the 20th step."""
-    cfg, layout = env.task, env.layout
+    cfg = env.task
     goal = np.asarray(cfg.goal)
-    q = solve_palm_ik(env, goal + [0.0, -layout.half_length, 0.0], RIGHT_APPROACH)
+    q = solve_palm_ik(env, grasp_point(env, goal, np.eye(3), 0), RIGHT_APPROACH)
     q = np.concatenate([q[:22], env.symmetry.joints(1).apply(q)[22:]])  # the left arm mirrors the right
     n = env.num_envs
     set_state(env, np.tile(q, (n, 1)), np.tile(goal, (n, 1)), np.zeros(n), np.zeros((n, 44)), np.zeros(n, bool))
@@ -376,6 +506,8 @@ def test_bad_input_is_rejected(env):
         make_env("box_lfit")
     with pytest.raises(ValueError, match="curriculum stage"):
         env.set_curriculum_stage(11)
+    with pytest.raises(ValueError, match="outside the arm's joint limits"):  # joint 3 stops at 0.061 rad
+        BoxLiftEnv(BoxLiftConfig(env=EnvConfig(num_envs=1), ready_arm_q=(0.0, 0.0, 1.0, 0.0, 0.0, 0.0)))
 
 
 def test_observation_noise_is_independent_of_the_reset_draws():

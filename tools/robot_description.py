@@ -194,7 +194,9 @@ def uf850_arm(prefix: str) -> tuple[list[Body], list[Joint]]:
         3: (np.array([0.0, 0, 0]), np.array([0.15, 0, 0])),
         4: (np.array([0, 0, -0.40]), np.array([0, 0, -0.06])),
         5: (np.array([0, 0, -0.03]), np.array([0, 0, 0.03])),
-        6: (np.array([0, 0, -0.03]), np.array([0, 0, 0.0])),
+        # The flange is link 6's origin: the capsule's cap ends on its face instead of reaching 4 cm
+        # into the hand, where it stood 2.9 cm proud of the palm's grasping face.
+        6: (np.array([0, 0, -0.05]), np.array([0, 0, -0.04])),
     }
     bodies, joints = [base], []
     parent = base.name

@@ -33,6 +33,7 @@ class BoxLiftLayout:
     approach: wp.array(dtype=wp.mat33)  # (agents,): target palm orientation in the box frame
     palm_point: wp.vec3  # centre of the palm's grasping face, in the palm frame
     half_length: float  # the box's half extent between the palms (box y)
+    grasp_x: float  # where along the box's length (box x) the palm's grasping face is centred
     agent_dofs: int
     arm_dofs: int
     goal: wp.vec3
@@ -42,7 +43,7 @@ class BoxLiftLayout:
 def side_frame(layout: BoxLiftLayout, body_q: wp.array(dtype=wp.transform), base: int, agent: int):
     box_p = body_position(body_q, base + layout.box_body)
     box_r = body_rotation(body_q, base + layout.box_body)
-    point = box_p + box_r * wp.vec3(0.0, layout.side_sign[agent] * layout.half_length, 0.0)
+    point = box_p + box_r * wp.vec3(layout.grasp_x, layout.side_sign[agent] * layout.half_length, 0.0)
     return point, box_r * layout.approach[agent]
 
 

@@ -134,8 +134,7 @@ class TaskEnv(ABC):
         self._joint_sign = wp.array(np.asarray(gen.sign, dtype=np.float32), dtype=float, device=dev)
         self._agent_perm = wp.array(np.asarray(self.symmetry.agent_perm, dtype=np.int32), dtype=int, device=dev)
         self._orbit = int(env.orbit)
-        self._default_q = wp.array(np.clip(self.sim.default_q, *self.sim.joint_limits()).astype(np.float32),
-                                   dtype=float, device=dev)
+        self._default_q = wp.array(self._reset_pose().astype(np.float32), dtype=float, device=dev)
         self._task_setup()
         self._torch_views()
         self.set_curriculum_stage(env.curriculum_stage)
@@ -161,6 +160,10 @@ class TaskEnv(ABC):
     @abstractmethod
     def _task_weights(self, stage: int) -> np.ndarray:
         """Reward weights per term at a curriculum stage."""
+
+    def _reset_pose(self) -> np.ndarray:
+        """Joint positions an unmirrored world starts from (before noise): the robots' default pose."""
+        return np.clip(self.sim.default_q, *self.sim.joint_limits())
 
     def _task_pre_physics(self) -> None:
         """Per-step forces etc. before the physics substeps."""

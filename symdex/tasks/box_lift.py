@@ -2,7 +2,10 @@
 
 Two subtasks, mirror images of each other: the arm holding subtask k aligns its palm with the box
 side facing it and lifts with the other arm. Terms and weights follow the authors' release
-(weights per policy step); see BoxLiftRewards for the differences.
+(weights per policy step); see BoxLiftRewards for the differences. Two things are ours, as they
+depend on the hand and its mount, which the release does not publish: where on the side the palm
+goes (PALM_FACE_REAR_HALF: clear of the wrist) and the pose the arms start from (READY_ARM_Q).
+A scripted squeeze-and-lift through the action interface succeeds with them (tests/test_box_lift.py).
 """
 
 from __future__ import annotations
@@ -48,7 +51,16 @@ BOX_LIFT_TERMS = ("palm_distance", "palm_rotation", "progress", "box_rotation", 
 # the fingers (+z) along the box's +x. This is the release's approach frame.
 RIGHT_APPROACH = np.array([[0.0, 0.0, 1.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
 PALM_SURFACE_POINT = (0.0111, 0.0, -0.0475)  # centre of the palm's grasping face (its collision box's +x face)
+# From that centre to the face's wrist end. The arm's flange (radius 0.04) stands 2.9 cm proud of
+# the face from 1 cm behind that end, so a palm centred on the side would push it into the box:
+# the target puts the face's wrist end at the box's rear edge, with the fingers along the side.
+PALM_FACE_REAR_HALF = 0.0475
 ARM_CONTACT_LINKS = 5  # arm links 1-5 (the release's collision set)
+# The right arm's joints 1-6 at reset: the palm in the target orientation, its grasping face 6 cm
+# out from and 15 cm above the nominal box's grasp point. From the release's default pose (made for
+# its own hand mount, which is not public) our palms need 66-71 of the episode's 100 steps to reach
+# a grasp at the arm's 0.05 rad/step, which leaves too few for the lift and the 20-step hold.
+READY_ARM_Q = (0.97, -0.697, -0.486, 0.98, 1.69, 0.175)
 
 
 @dataclass
@@ -94,6 +106,7 @@ class BoxLiftConfig:
     align_angle: float = 0.5
     drop_height: float = -0.2  # below the table top: the box fell off
     contact_threshold: float = 0.1  # N
+    ready_arm_q: tuple[float, float, float, float, float, float] | None = READY_ARM_Q  # None: the robot's default
 
 
 class BoxLiftEnv(TaskEnv):
@@ -106,6 +119,17 @@ class BoxLiftEnv(TaskEnv):
     def __init__(self, config: BoxLiftConfig) -> None:
         self.task = config
         super().__init__(config.env)
+
+    def _reset_pose(self) -> np.ndarray:
+        q = super()._reset_pose()
+        if self.task.ready_arm_q is not None:
+            q[:len(self.task.ready_arm_q)] = self.task.ready_arm_q
+            left = slice(self.agent_action_dim, 2 * self.agent_action_dim)
+            q[left] = self.symmetry.joints(1).apply(q)[left]
+        lower, upper = self.sim.joint_limits()
+        if np.any(q < lower) or np.any(q > upper):
+            raise ValueError(f"box-lift ready_arm_q {self.task.ready_arm_q} is outside the arm's joint limits")
+        return q
 
     def _task_setup(self) -> None:
         sim, model, dev = self.sim, self.sim.model, self.wp_device
@@ -130,6 +154,7 @@ class BoxLiftEnv(TaskEnv):
         layout.approach = wp.array(np.stack(approach).astype(np.float32), dtype=wp.mat33, device=dev)
         layout.palm_point = wp.vec3(*PALM_SURFACE_POINT)
         layout.half_length = float(half[1])
+        layout.grasp_x = PALM_FACE_REAR_HALF - float(half[0])
         layout.agent_dofs = self.agent_action_dim
         layout.arm_dofs = 6
         layout.goal = wp.vec3(*self.task.goal)
