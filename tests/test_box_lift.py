@@ -243,6 +243,7 @@ def solve_palm_ik(env, target_p, target_r, iterations=200, start=None):
             dq[j] = 1e-4
             jac[:, j] = (residual(q + dq) - e) / 1e-4
         q[:6] += np.clip(-np.linalg.lstsq(jac, e, rcond=None)[0], -0.2, 0.2)
+    assert np.linalg.norm(residual(q)) < 1e-5, f"IK did not reach {target_p} (from {start})"
     return q
 
 
@@ -285,6 +286,7 @@ def test_target_palm_frame_is_a_grasp(env, agent):
     assert (face - transform[:3])[0] > 0  # the face the fingers flex towards
     np.testing.assert_allclose(np.array(env.layout.palm_point), face, atol=1e-4)
     np.testing.assert_allclose(PALM_SURFACE_POINT, face, atol=1e-4)
+    np.testing.assert_allclose(PALM_FACE_REAR_HALF, model.shape_scale.numpy()[shapes[0]][2], atol=1e-4)
 
 
 def _box_clearance(env, body_q, shape):
@@ -317,44 +319,50 @@ def test_palm_at_the_target_keeps_the_arm_out_of_the_box(env):
     set_state(env, np.tile(q, (n, 1)), np.tile(box_p, (n, 1)), np.zeros(n))
     d, a = palm_terms(env, 0, 0)
     assert d < 1e-4 and a < 1e-3
-    model = env.sim.model
+    shape_body, shape_type = env.sim.model.shape_body.numpy(), env.sim.model.shape_type.numpy()
     body_q = env.sim.state_0.body_q.numpy().astype(np.float64)
     arm = env.sim.robots[0].link_bodies[1:7]
-    capsules = [s for s in range(len(model.shape_body.numpy()) // n)
-                if model.shape_body.numpy()[s] in arm and model.shape_type.numpy()[s] == int(newton.GeoType.CAPSULE)]
+    capsules = [s for s in range(len(shape_body) // n)
+                if shape_body[s] in arm and shape_type[s] == int(newton.GeoType.CAPSULE)]
     assert len(capsules) == 6
     clearance = {s: _box_clearance(env, body_q, s) for s in capsules}
     assert min(clearance.values()) > 0.005, clearance
 
 
+READY_OUTWARDS, READY_ABOVE = 0.06, 0.15  # the ready pose's palm, from the nominal grasp point (m)
+
+
 def test_episodes_start_in_a_pre_grasp_that_touches_nothing():
-    """Each palm starts in its target orientation, 6 cm out from and 15 cm above its grasp point on
-    the nominal box; wherever the reset range puts the box, holding that pose moves nothing."""
-    env = BoxLiftEnv(BoxLiftConfig(env=EnvConfig(num_envs=8, seed=11, curriculum_stage=10)))
+    """Each palm starts in its target orientation, out from and above its grasp point on the nominal
+    box; with the box at any corner of the reset range (x, y, yaw), holding that pose touches nothing."""
+    env = BoxLiftEnv(BoxLiftConfig(env=EnvConfig(num_envs=8, seed=11)))
     n = env.num_envs
-    ready = env._default_q.numpy().astype(np.float64)
-    box_p = np.array([0.1, 0.0, env.box_half_extents[2]])
-    set_state(env, np.tile(ready, (n, 1)), np.tile(box_p, (n, 1)), np.zeros(n))
+    ready = np.tile(env.start_pose.numpy().astype(np.float64), (n, 1))
+    half_z = env.box_half_extents[2]
+    nominal = np.array([0.1, 0.0, half_z])
+    set_state(env, ready, np.tile(nominal, (n, 1)), np.zeros(n))
     body_q = env.sim.state_0.body_q.numpy().astype(np.float64)
     for agent, outwards in ((0, -1.0), (1, 1.0)):
         palm = body_q[env.sim.robots[agent].palm_body]
         palm_r = quat_to_matrix(palm[3:])
-        offset = palm[:3] + palm_r @ PALM_SURFACE_POINT - grasp_point(env, box_p, np.eye(3), agent)
-        np.testing.assert_allclose(offset, [0.0, 0.06 * outwards, 0.15], atol=2e-3)
+        offset = palm[:3] + palm_r @ PALM_SURFACE_POINT - grasp_point(env, nominal, np.eye(3), agent)
+        np.testing.assert_allclose(offset, [0.0, READY_OUTWARDS * outwards, READY_ABOVE], atol=2e-3)
         assert angle(palm_r, env.layout.approach.numpy()[agent]) < 0.01
 
-    env.reset()
-    start = env.sim.body_poses()[:, env.layout.box_body, :3].copy()
+    rnd = env.task.randomization
+    corners = np.array([(x, y, yaw) for x in rnd.box_x for y in rnd.box_y for yaw in rnd.box_yaw])
+    box_p = np.column_stack([corners[:, :2], np.full(n, half_z + 0.0005)])
+    set_state(env, ready, box_p, corners[:, 2], np.zeros((n, 44)), np.zeros(n, bool))
     for _ in range(10):
         env.step(torch.zeros(n, env.num_actions))
-    moved = np.linalg.norm(env.sim.body_poses()[:, env.layout.box_body, :3] - start, axis=1)
-    assert moved.max() < 2e-3, moved
-    assert not env.link_force.numpy().any()
+        assert not env.link_force.numpy().any()
+        moved = np.linalg.norm(env.sim.body_poses()[:, env.layout.box_body, :3] - box_p, axis=1)
+        assert moved.max() < 2e-3, moved
 
 
 def _squeeze_and_lift_plan(env, box_p, box_yaw, start):
     """Right-arm joint waypoints from the ready pose ``start``: over to the box's pose (the palm
-    kept 6 cm out from the side and above the box's top), down to 4 cm beside the grasp point,
+    kept out from the side and above the box's top), down to 4 cm beside the grasp point,
     2 cm into the box side, then on with the box to 4 cm above the goal (the arm sags that much)."""
     def yawed(angle):
         return np.array([[np.cos(angle), -np.sin(angle), 0.0], [np.sin(angle), np.cos(angle), 0.0], [0, 0, 1]])
@@ -362,8 +370,8 @@ def _squeeze_and_lift_plan(env, box_p, box_yaw, start):
     box_r = yawed(box_yaw)
     outwards = box_r @ [0.0, -1.0, 0.0]
     nominal = np.array([0.1, 0.0, box_p[2]])
-    ready = grasp_point(env, nominal, np.eye(3), 0) + [0.0, -0.06, 0.15]
-    over = grasp_point(env, box_p, box_r, 0) + 0.06 * outwards + [0.0, 0.0, 0.15]
+    ready = grasp_point(env, nominal, np.eye(3), 0) + [0.0, -READY_OUTWARDS, READY_ABOVE]
+    over = grasp_point(env, box_p, box_r, 0) + READY_OUTWARDS * outwards + [0.0, 0.0, READY_ABOVE]
     targets = [(ready + (over - ready) * t, yawed(box_yaw * t)) for t in np.linspace(0.2, 1.0, 5)]
     beside = grasp_point(env, box_p, box_r, 0) + 0.04 * outwards
     squeezed = grasp_point(env, box_p, box_r, 0) - 0.02 * outwards
@@ -376,16 +384,19 @@ def _squeeze_and_lift_plan(env, box_p, box_yaw, start):
     return plan
 
 
-@pytest.mark.parametrize("seed", [0, 1])
-def test_a_scripted_squeeze_lifts_the_box_to_the_goal_within_an_episode(seed):
+@pytest.mark.parametrize("seed, stage", [(0, 0), (1, 10)])
+def test_a_scripted_squeeze_lifts_the_box_to_the_goal_within_an_episode(seed, stage):
     """The task is solvable in the simulation through the policy's own action interface: joint
     waypoints from inverse kinematics, tracked at the action's rate limit, hold the box at the goal
-    for the 20 steps success needs, well inside the 100-step episode."""
-    env = BoxLiftEnv(BoxLiftConfig(env=EnvConfig(num_envs=1, seed=seed, mirror_probability=0.0)))
+    for the 20 steps success needs, well inside the 100-step episode, and no arm link touches
+    anything (the last curriculum stage penalises that with -1000 a step). Stage 10 draws mass,
+    friction and pushes from their full ranges."""
+    env = BoxLiftEnv(BoxLiftConfig(env=EnvConfig(num_envs=1, seed=seed, mirror_probability=0.0,
+                                                 curriculum_stage=stage)))
     env.reset()
     box = env.sim.state_0.body_q.numpy()[env.layout.box_body].astype(np.float64)
     box_p, box_yaw = box[:3], 2 * np.arctan2(box[5], box[6])
-    ready = env._default_q.numpy().astype(np.float64)
+    ready = env.start_pose.numpy().astype(np.float64)
     mirror = env.symmetry.joints(1)
     right = _squeeze_and_lift_plan(env, box_p, box_yaw, ready)
     left = [mirror.apply(np.concatenate([q, ready[6:]]))[22:28]  # the mirrored arm on the mirrored box
@@ -405,10 +416,12 @@ def test_a_scripted_squeeze_lifts_the_box_to_the_goal_within_an_episode(seed):
         action = np.zeros(44)
         action[arms] = np.clip((plan[waypoint] - command) / scale[arms], -1.0, 1.0)
         _, _, dones, extras = env.step(torch.as_tensor(action, dtype=torch.float32)[None])
+        assert not env.link_force.numpy().any(), f"an arm link touched something at step {step}"
         if dones[0]:
             break
-    assert bool(extras["success"][0]) and not extras["time_outs"][0], (step, env.sim.body_poses()[0, env.layout.box_body])
-    assert step <= 80, step
+    box_end = env.sim.body_poses()[0, env.layout.box_body]
+    assert bool(extras["success"][0]) and not extras["time_outs"][0], (step, box_end)
+    assert step <= 80, step  # 48-75 steps over seeds 0-11 at stage 0 and 0-9 at stage 10
 
 
 def test_scripted_box_at_target_with_aligned_palms(env):

@@ -197,6 +197,14 @@ class _OverloadingEnv(ToyReachEnv):
         return super().step(actions)
 
 
+def test_an_evaluation_shorter_than_an_episode_is_rejected():
+    """It would count only the episodes that end early, so its success rate would be biased upwards."""
+    env = ToyReachEnv(num_envs=8, max_episode_length=30)
+    with pytest.raises(ValueError, match=r"eval_steps \(29\) must cover an episode \(30 steps\)"):
+        MultiTaskPPORunner(env, SMALL, small_config(eval_interval=1, eval_steps=29))
+    MultiTaskPPORunner(env, SMALL, small_config(eval_interval=0, eval_steps=29))  # no evaluation in learn()
+
+
 def test_rollout_raises_on_two_subtasks_for_one_arm():
     runner = MultiTaskPPORunner(_OverloadingEnv(num_envs=8), SMALL, small_config())
     with pytest.raises(ValueError, match="two subtasks to one arm in world 6"):
@@ -257,7 +265,7 @@ def test_episode_lengths_start_spread_and_respread_after_evaluation():
     """Worlds do not all time out on one step: lengths start uniform in [0, max), and again after
     an evaluation (which resets every world)."""
     env = ToyReachEnv(num_envs=64, max_episode_length=30)
-    runner = MultiTaskPPORunner(env, SMALL, small_config(num_steps_per_env=30, eval_interval=1, eval_steps=5))
+    runner = MultiTaskPPORunner(env, SMALL, small_config(num_steps_per_env=30, eval_interval=1, eval_steps=30))
     lengths = env.episode_length_buf.clone()
     assert 0 <= int(lengths.min()) and int(lengths.max()) < 30 and lengths.unique().numel() > 15
     runner._rollout()

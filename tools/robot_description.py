@@ -195,7 +195,8 @@ def uf850_arm(prefix: str) -> tuple[list[Body], list[Joint]]:
         4: (np.array([0, 0, -0.40]), np.array([0, 0, -0.06])),
         5: (np.array([0, 0, -0.03]), np.array([0, 0, 0.03])),
         # The flange is link 6's origin: the capsule's cap ends on its face instead of reaching 4 cm
-        # into the hand, where it stood 2.9 cm proud of the palm's grasping face.
+        # past it, along the palm, where it stood 2.9 cm proud of the palm's grasping face. (The
+        # inertia, taken from the capsule, shrank by a quarter: negligible beside the hand's.)
         6: (np.array([0, 0, -0.05]), np.array([0, 0, -0.04])),
     }
     bodies, joints = [base], []

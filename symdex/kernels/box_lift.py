@@ -33,7 +33,7 @@ class BoxLiftLayout:
     approach: wp.array(dtype=wp.mat33)  # (agents,): target palm orientation in the box frame
     palm_point: wp.vec3  # centre of the palm's grasping face, in the palm frame
     half_length: float  # the box's half extent between the palms (box y)
-    grasp_x: float  # where along the box's length (box x) the palm's grasping face is centred
+    grasp_x: float  # box x of the grasp point (the grasping face's target centre; -x is towards the bases)
     agent_dofs: int
     arm_dofs: int
     goal: wp.vec3
@@ -160,7 +160,7 @@ def box_lift_success(
 
 @wp.func
 def palm_alignment(layout: BoxLiftLayout, body_q: wp.array(dtype=wp.transform), base: int, agent: int):
-    """Distance from the palm's grasping face to its box side, and angle to the target palm frame."""
+    """Distance from the palm's grasping face to its grasp point on the box, and angle to the target palm frame."""
     side_p, side_r = side_frame(layout, body_q, base, agent)
     distance = wp.length(palm_contact_point(layout, body_q, base, agent) - side_p)
     return distance, rotation_angle(body_rotation(body_q, base + layout.palm_body[agent]), side_r)

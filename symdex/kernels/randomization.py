@@ -65,7 +65,7 @@ def reset_episodes(
     allow_mirror: wp.array(dtype=bool),  # False in worlds whose first reset must not be mirrored
     joint_perm: wp.array(dtype=int),  # the generator's joint representation (signed permutation)
     joint_sign: wp.array(dtype=float),
-    default_q: wp.array(dtype=float),
+    start_pose: wp.array(dtype=float),
     agent_perm: wp.array(dtype=int),  # the generator's permutation of agents
     orbit: int,
     mirrored: wp.array(dtype=bool),
@@ -89,11 +89,11 @@ def reset_episodes(
             subtask_agent[w, k] = agent_perm[k]
         else:
             subtask_agent[w, k] = k
-    for j in range(default_q.shape[0]):
+    for j in range(start_pose.shape[0]):
         if m:
-            robot_reset_q[w, j] = joint_sign[j] * default_q[joint_perm[j]]
+            robot_reset_q[w, j] = joint_sign[j] * start_pose[joint_perm[j]]
         else:
-            robot_reset_q[w, j] = default_q[j]
+            robot_reset_q[w, j] = start_pose[j]
         last_actions[w, j] = 0.0
     episode_length[w] = 0
     success_steps[w] = 0

@@ -153,6 +153,11 @@ class MultiTaskPPORunner:
         self.log_writers = list(log_writers)
         self.callbacks = list(callbacks)
         self._validate_env()
+        if cfg.eval_interval and cfg.eval_steps < env.max_episode_length:
+            # Rates count finished first episodes: a shorter evaluation would miss every time-out
+            # and report the early endings (successes, drops) as if they were all the episodes.
+            raise ValueError(f"eval_steps ({cfg.eval_steps}) must cover an episode ({env.max_episode_length} "
+                             "steps) for the evaluation's success rate to count the episodes that time out")
         unknown = set(cfg.subtask_ppo) - {s.name for s in env.subtasks}
         if unknown:
             raise ValueError(f"subtask_ppo names unknown subtasks {sorted(unknown)}")

@@ -134,7 +134,7 @@ class TaskEnv(ABC):
         self._joint_sign = wp.array(np.asarray(gen.sign, dtype=np.float32), dtype=float, device=dev)
         self._agent_perm = wp.array(np.asarray(self.symmetry.agent_perm, dtype=np.int32), dtype=int, device=dev)
         self._orbit = int(env.orbit)
-        self._default_q = wp.array(self._reset_pose().astype(np.float32), dtype=float, device=dev)
+        self.start_pose = wp.array(self._reset_pose().astype(np.float32), dtype=float, device=dev)
         self._task_setup()
         self._torch_views()
         self.set_curriculum_stage(env.curriculum_stage)
@@ -162,7 +162,8 @@ class TaskEnv(ABC):
         """Reward weights per term at a curriculum stage."""
 
     def _reset_pose(self) -> np.ndarray:
-        """Joint positions an unmirrored world starts from (before noise): the robots' default pose."""
+        """Joint positions an unmirrored world starts from (a mirrored one from g . q), by default the
+        robots' default pose; called once, before ``_task_setup``."""
         return np.clip(self.sim.default_q, *self.sim.joint_limits())
 
     def _task_pre_physics(self) -> None:
@@ -278,7 +279,7 @@ class TaskEnv(ABC):
         sim = self.sim
         wp.launch(reset_episodes, dim=self.num_envs, device=self.wp_device, inputs=[
             self.done, self.seed, self.reset_counter, self.cfg.mirror_probability, self.allow_mirror,
-            self._joint_perm, self._joint_sign, self._default_q, self._agent_perm, self._orbit, self.mirrored,
+            self._joint_perm, self._joint_sign, self.start_pose, self._agent_perm, self._orbit, self.mirrored,
             self.subtask_agent_wp, sim._reset_q, self.episode_length, self.success_steps, self.last_actions])
         self._task_reset(self.done)
         wp.copy(sim._reset_mask, self.done, count=self.num_envs)

@@ -29,6 +29,7 @@ from ..kernels.randomization import (
     randomize_object_mass,
     world_rng,
 )
+from ..sim.simulation import ARM_JOINTS
 from .base import EnvConfig, Penalty, TaskEnv
 from .observations import ObsLayout, ObsTerm
 
@@ -53,13 +54,15 @@ RIGHT_APPROACH = np.array([[0.0, 0.0, 1.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
 PALM_SURFACE_POINT = (0.0111, 0.0, -0.0475)  # centre of the palm's grasping face (its collision box's +x face)
 # From that centre to the face's wrist end. The arm's flange (radius 0.04) stands 2.9 cm proud of
 # the face from 1 cm behind that end, so a palm centred on the side would push it into the box:
-# the target puts the face's wrist end at the box's rear edge, with the fingers along the side.
+# the target puts the face's wrist end at the box edge nearer the arms' bases (box -x), with the
+# fingers along the side.
 PALM_FACE_REAR_HALF = 0.0475
 ARM_CONTACT_LINKS = 5  # arm links 1-5 (the release's collision set)
 # The right arm's joints 1-6 at reset: the palm in the target orientation, its grasping face 6 cm
 # out from and 15 cm above the nominal box's grasp point. From the release's default pose (made for
 # its own hand mount, which is not public) our palms need 66-71 of the episode's 100 steps to reach
 # a grasp at the arm's 0.05 rad/step, which leaves too few for the lift and the 20-step hold.
+# (tests/test_box_lift.py's solve_palm_ik to that target reproduces it after a robot change.)
 READY_ARM_Q = (0.97, -0.697, -0.486, 0.98, 1.69, 0.175)
 
 
@@ -106,7 +109,8 @@ class BoxLiftConfig:
     align_angle: float = 0.5
     drop_height: float = -0.2  # below the table top: the box fell off
     contact_threshold: float = 0.1  # N
-    ready_arm_q: tuple[float, float, float, float, float, float] | None = READY_ARM_Q  # None: the robot's default
+    # None (from Python; TOML has no null): the robot's default pose.
+    ready_arm_q: tuple[float, float, float, float, float, float] | None = READY_ARM_Q
 
 
 class BoxLiftEnv(TaskEnv):
@@ -122,13 +126,19 @@ class BoxLiftEnv(TaskEnv):
 
     def _reset_pose(self) -> np.ndarray:
         q = super()._reset_pose()
-        if self.task.ready_arm_q is not None:
-            q[:len(self.task.ready_arm_q)] = self.task.ready_arm_q
-            left = slice(self.agent_action_dim, 2 * self.agent_action_dim)
-            q[left] = self.symmetry.joints(1).apply(q)[left]
+        ready = self.task.ready_arm_q
+        if ready is None:
+            return q
+        if len(ready) != ARM_JOINTS or self.num_agents != 2:
+            raise ValueError(f"box-lift ready_arm_q needs {ARM_JOINTS} values for one of two arms, got {ready}")
+        right = 0 if self.sim.body_poses()[0, self.sim.robots[0].link_bodies[0], 1] < 0 else 1
+        first, other = right * self.agent_action_dim, (1 - right) * self.agent_action_dim
+        q[first:first + ARM_JOINTS] = ready
+        arm = slice(other, other + self.agent_action_dim)
+        q[arm] = self.symmetry.joints(1).apply(q)[arm]
         lower, upper = self.sim.joint_limits()
         if np.any(q < lower) or np.any(q > upper):
-            raise ValueError(f"box-lift ready_arm_q {self.task.ready_arm_q} is outside the arm's joint limits")
+            raise ValueError(f"box-lift ready_arm_q {ready} is outside the arm's joint limits")
         return q
 
     def _task_setup(self) -> None:
@@ -156,7 +166,7 @@ class BoxLiftEnv(TaskEnv):
         layout.half_length = float(half[1])
         layout.grasp_x = PALM_FACE_REAR_HALF - float(half[0])
         layout.agent_dofs = self.agent_action_dim
-        layout.arm_dofs = 6
+        layout.arm_dofs = ARM_JOINTS
         layout.goal = wp.vec3(*self.task.goal)
         self.layout = layout
         self.box_half_extents = tuple(float(h) for h in half)
