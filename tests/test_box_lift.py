@@ -371,10 +371,11 @@ def _squeeze_and_lift_plan(env, box_p, box_yaw, start):
     outwards = box_r @ [0.0, -1.0, 0.0]
     nominal = np.array([0.1, 0.0, box_p[2]])
     ready = grasp_point(env, nominal, np.eye(3), 0) + [0.0, -READY_OUTWARDS, READY_ABOVE]
-    over = grasp_point(env, box_p, box_r, 0) + READY_OUTWARDS * outwards + [0.0, 0.0, READY_ABOVE]
+    grasp = grasp_point(env, box_p, box_r, 0)
+    over = grasp + READY_OUTWARDS * outwards + [0.0, 0.0, READY_ABOVE]
     targets = [(ready + (over - ready) * t, yawed(box_yaw * t)) for t in np.linspace(0.2, 1.0, 5)]
-    beside = grasp_point(env, box_p, box_r, 0) + 0.04 * outwards
-    squeezed = grasp_point(env, box_p, box_r, 0) - 0.02 * outwards
+    beside = grasp + 0.04 * outwards
+    squeezed = grasp - 0.02 * outwards
     lift = np.asarray(env.task.goal) + [0.0, 0.0, 0.04] - box_p
     targets += [(p, box_r) for p in [beside, squeezed] + [squeezed + lift * t for t in (1 / 3, 2 / 3, 1.0)]]
     plan, q = [], start
@@ -400,7 +401,7 @@ def test_a_scripted_squeeze_lifts_the_box_to_the_goal_within_an_episode(seed, st
     mirror = env.symmetry.joints(1)
     right = _squeeze_and_lift_plan(env, box_p, box_yaw, ready)
     left = [mirror.apply(np.concatenate([q, ready[6:]]))[22:28]  # the mirrored arm on the mirrored box
-            for q in _squeeze_and_lift_plan(env, box_p * [1, -1, 1], -box_yaw, ready)]
+            for q in _squeeze_and_lift_plan(env, *mirror_box(box_p, box_yaw), ready)]
     set_state(env, ready[None], box_p[None], np.array([box_yaw]), np.zeros((1, 44)))
     env.initial_box_p.assign(box_p[None].astype(np.float32))
     env.episode_length.zero_()

@@ -124,14 +124,20 @@ class BoxLiftEnv(TaskEnv):
         self.task = config
         super().__init__(config.env)
 
+    def _base_y(self) -> list[float]:
+        """Each arm's base y: the arm at y < 0 is the right one and faces the box's -y side."""
+        return [float(self.sim.body_poses()[0, r.link_bodies[0], 1]) for r in self.sim.robots]
+
     def _reset_pose(self) -> np.ndarray:
+        if self.num_agents != 2:  # checked here, as this runs first (before _task_setup)
+            raise ValueError(f"box-lift needs two arms, the scene has {self.num_agents}")
         q = super()._reset_pose()
         ready = self.task.ready_arm_q
         if ready is None:
             return q
-        if len(ready) != ARM_JOINTS or self.num_agents != 2:
-            raise ValueError(f"box-lift ready_arm_q needs {ARM_JOINTS} values for one of two arms, got {ready}")
-        right = 0 if self.sim.body_poses()[0, self.sim.robots[0].link_bodies[0], 1] < 0 else 1
+        if len(ready) != ARM_JOINTS:
+            raise ValueError(f"box-lift ready_arm_q needs {ARM_JOINTS} values (the right arm's), got {ready}")
+        right = 0 if self._base_y()[0] < 0 else 1
         first, other = right * self.agent_action_dim, (1 - right) * self.agent_action_dim
         q[first:first + ARM_JOINTS] = ready
         arm = slice(other, other + self.agent_action_dim)
@@ -143,8 +149,6 @@ class BoxLiftEnv(TaskEnv):
 
     def _task_setup(self) -> None:
         sim, model, dev = self.sim, self.sim.model, self.wp_device
-        if self.num_agents != 2:
-            raise ValueError(f"box-lift needs two arms, the scene has {self.num_agents}")
         labels = sim.world_body_labels
         if "/World/box" not in labels:
             raise ValueError(f"scene {sim.scene_file} has no /World/box body")
@@ -153,7 +157,7 @@ class BoxLiftEnv(TaskEnv):
         shape_body = model.shape_body.numpy()
         box_shape = int(np.flatnonzero(shape_body == box)[0])
         half = model.shape_scale.numpy()[box_shape]
-        base_y = [sim.body_poses()[0, r.link_bodies[0], 1] for r in sim.robots]
+        base_y = self._base_y()
         mirror = np.diag([1.0, -1.0, 1.0])
         approach = [RIGHT_APPROACH if y < 0 else mirror @ RIGHT_APPROACH @ mirror for y in base_y]
         layout = kernels.BoxLiftLayout()
