@@ -1,10 +1,13 @@
 """Box-lift kernels against independent NumPy references, their symmetry, and scripted cases."""
 
+import ctypes
+
 import newton
 import numpy as np
 import pytest
 import torch
 
+from symdex.sim.simulation import SimConfig, SolverConfig
 from symdex.tasks import make_env
 from symdex.tasks.base import EnvConfig
 from symdex.tasks.box_lift import PALM_FACE_REAR_HALF, PALM_SURFACE_POINT, RIGHT_APPROACH, BoxLiftConfig, BoxLiftEnv
@@ -511,6 +514,26 @@ def test_a_diverged_world_is_reset_and_reported(env):
     assert torch.isfinite(rewards).all()
     for name in env.subtask_names:
         assert torch.isfinite(obs[name]["policy"]).all() and torch.isfinite(extras["final_observations"][name]["policy"]).all()
+
+
+def test_solver_overflows_are_logged_and_only_capacity_overflows_printed(env, capfd):
+    """Dropped constraint rows make the physics wrong without an error: every step logs the share
+    of worlds whose solver ran out of rows (printed too) or hit its iteration limit (not printed: a
+    squeezing grasp does that now and then, and 4096 worlds flooded the log with it)."""
+    env.reset()
+    _, _, _, extras = env.step(torch.zeros(env.num_envs, 44))
+    assert {k: v.item() for k, v in extras["log"].items() if k.startswith("sim/overflow/")} == {
+        "sim/overflow/constraints": 0.0, "sim/overflow/contacts": 0.0, "sim/overflow/iterations": 0.0}
+    starved = BoxLiftEnv(BoxLiftConfig(env=EnvConfig(  # a resting box needs 16 rows
+        num_envs=2, sim=SimConfig(solver=SolverConfig(iterations=1, njmax=8)))))
+    starved.reset()
+    capfd.readouterr()
+    _, _, _, extras = starved.step(torch.zeros(2, 44))
+    ctypes.CDLL(None).fflush(None)  # kernels print through C's stdio
+    printed = capfd.readouterr().out
+    assert extras["log"]["sim/overflow/constraints"].item() == 1.0
+    assert extras["log"]["sim/overflow/iterations"].item() == 1.0
+    assert "nefc overflow" in printed and "iterations limit" not in printed
 
 
 def test_bad_input_is_rejected(env):

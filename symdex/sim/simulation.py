@@ -14,6 +14,7 @@ from pathlib import Path
 import newton
 import numpy as np
 import warp as wp
+from mujoco_warp import OverflowType
 from newton.solvers import SolverMuJoCo
 
 from ..kernels.actions import articulation_mask_from_worlds, relative_joint_targets, reset_robot_joints
@@ -24,8 +25,9 @@ from .assets import AssetError, RobotInfo, read_robots, scene_path
 class SolverConfig:
     """MuJoCo solver settings. Capacities are per world: two hands on a box and the table need far
     more constraint rows than the 64 Newton would allot, and an overflow drops contacts (MuJoCo
-    only prints a warning). ``cone="elliptic"`` is needed for exact C4 symmetry: pyramidal friction
-    cones are only mirror-, not quarter-turn-, symmetric."""
+    prints a warning; the env logs the share of worlds affected, see OVERFLOW_GROUPS).
+    ``cone="elliptic"`` is needed for exact C4 symmetry: pyramidal friction cones are only
+    mirror-, not quarter-turn-, symmetric."""
 
     iterations: int = 20
     ls_iterations: int = 10
@@ -63,6 +65,18 @@ class SimConfig:
 
 
 ARM_JOINTS = 6
+
+# The solver's per-world overflow bits, grouped by what they cost; TaskEnv logs the share of worlds
+# that hit each group in a step (sim/overflow/<group>). Capacity overflows drop constraint rows or
+# contacts, so the physics is wrong: MuJoCo still prints those. An iteration limit leaves one
+# substep less converged, which a squeezing grasp does now and then: counted, not printed (the
+# line search's limit alone printed 2,385 times in 192 iterations of 4096 worlds).
+OVERFLOW_GROUPS = {
+    "constraints": int(OverflowType.NEFC | OverflowType.NJMAX_NNZ),
+    "contacts": int(OverflowType.BROADPHASE | OverflowType.NARROWPHASE | OverflowType.CCD | OverflowType.EPA_HORIZON)
+    | int(SolverMuJoCo.OverflowBits.CONTACT_PIPELINE | SolverMuJoCo.OverflowBits.SOLVER_NCONMAX),
+    "iterations": int(OverflowType.ITERATIONS | OverflowType.LS_ITERATIONS),
+}
 
 
 @dataclass(frozen=True)
@@ -126,9 +140,13 @@ class Simulation:
             nconmax=config.solver.nconmax,
             njmax=config.solver.njmax,
         )
+        self.solver.mjw_model.opt.warn_overflow = int(OverflowType.ALL) & ~OVERFLOW_GROUPS["iterations"]
         self.contact_sensor = None
         self.contacts = None
-        self.observables = None
+        self._observable_kinds = {SolverMuJoCo.ObservableKind.OVERFLOW}
+        self.observables = self.solver.observables(kinds=self._observable_kinds)
+        # The OR of the overflow bits of the last policy step's substeps, per world.
+        self.step_overflow = wp.zeros(config.num_worlds, dtype=int, device=self.device)
         self.state_0 = self.model.state()
         self.state_1 = self.model.state()
         self.control = self.model.control()
@@ -244,17 +262,20 @@ class Simulation:
         pipeline = newton.CollisionPipeline(self.model, rigid_contact_max=self.solver.get_max_contact_count(),
                                             soft_contact_max=0)
         self.contacts = pipeline.contacts()
-        self.observables = self.solver.observables(kinds=self.contact_sensor.solver_observable_kinds,
-                                                   contacts=self.contacts)
+        self._observable_kinds |= set(self.contact_sensor.solver_observable_kinds)
+        self.observables = self.solver.observables(kinds=self._observable_kinds, contacts=self.contacts)
         return self.contact_sensor.total_force
 
     def simulate(self) -> None:
         """``decimation`` physics substeps; the state ends in ``state_0``, the same buffers every call
         (a captured CUDA graph keeps the buffers it was recorded with)."""
         substeps = self.config.decimation
+        self.step_overflow.zero_()
         for i in range(substeps):
             self.solver.step(self.state_0, self.state_1, self.control, self.contacts, self.config.physics_dt,
                              observables=self.observables)
+            wp.launch(_merge_overflow, dim=self.num_worlds, inputs=[self.observables.overflow, self.step_overflow],
+                      device=self.device)
             if substeps % 2 == 1 and i == substeps - 1:
                 self.state_0.assign(self.state_1)  # an odd count would otherwise end in the other buffers
             else:
@@ -320,3 +341,8 @@ class Simulation:
     def joint_limits(self) -> tuple[np.ndarray, np.ndarray]:
         return self.joint_lower.numpy(), self.joint_upper.numpy()
 
+
+@wp.kernel
+def _merge_overflow(substep: wp.array(dtype=int), step: wp.array(dtype=int)):
+    w = wp.tid()
+    step[w] = step[w] | substep[w]

@@ -24,7 +24,7 @@ from ..groups import C2, Representation, mirror_xz
 from ..kernels.geometry import signed_permutation_rows
 from ..kernels.randomization import MAX_STAGE, advance_counter, reset_episodes
 from ..learning.vec_env import SubtaskSpec
-from ..sim.simulation import SimConfig, Simulation
+from ..sim.simulation import OVERFLOW_GROUPS, SimConfig, Simulation
 from ..sim.symmetry import SceneSymmetry, agent_joint_representation, derive_symmetry
 from .observations import ObsLayout
 
@@ -193,6 +193,7 @@ class TaskEnv(ABC):
         self._final_critic_t = wp.to_torch(self.final_critic).view(k, n, self.critic_dim)
         self._rewards_t = wp.to_torch(self.rewards)
         self._terms_t = wp.to_torch(self.terms)
+        self._step_overflow_t = wp.to_torch(self.sim.step_overflow)
         self._done_t = wp.to_torch(self.done)
         self._time_out_t = wp.to_torch(self.time_out)
         self._success_t = wp.to_torch(self.success)
@@ -345,6 +346,8 @@ class TaskEnv(ABC):
         log = {f"reward/{s}/{t}": means[i, j] for i, s in enumerate(self.subtask_names)
                for j, t in enumerate(self.term_names)}
         log["sim/nonfinite_resets"] = self._nonfinite_t.float().sum()
+        for group, bits in OVERFLOW_GROUPS.items():
+            log[f"sim/overflow/{group}"] = ((self._step_overflow_t & bits) != 0).float().mean()
         log["curriculum/stage"] = self._stage_t[0].float()
         return log
 
