@@ -516,24 +516,32 @@ def test_a_diverged_world_is_reset_and_reported(env):
         assert torch.isfinite(obs[name]["policy"]).all() and torch.isfinite(extras["final_observations"][name]["policy"]).all()
 
 
+def _overflow_log(extras):
+    return {k.removeprefix("sim/overflow/"): v.item() for k, v in extras["log"].items() if k.startswith("sim/overflow/")}
+
+
 def test_solver_overflows_are_logged_and_only_capacity_overflows_printed(env, capfd):
     """Dropped constraint rows make the physics wrong without an error: every step logs the share
-    of worlds whose solver ran out of rows (printed too) or hit its iteration limit (not printed: a
+    of worlds whose solver ran out of rows (printed too) or hit an iteration limit (not printed: a
     squeezing grasp does that now and then, and 4096 worlds flooded the log with it)."""
     env.reset()
     _, _, _, extras = env.step(torch.zeros(env.num_envs, 44))
-    assert {k: v.item() for k, v in extras["log"].items() if k.startswith("sim/overflow/")} == {
-        "sim/overflow/constraints": 0.0, "sim/overflow/contacts": 0.0, "sim/overflow/iterations": 0.0}
-    starved = BoxLiftEnv(BoxLiftConfig(env=EnvConfig(  # a resting box needs 16 rows
-        num_envs=2, sim=SimConfig(solver=SolverConfig(iterations=1, njmax=8)))))
-    starved.reset()
-    capfd.readouterr()
-    _, _, _, extras = starved.step(torch.zeros(2, 44))
-    ctypes.CDLL(None).fflush(None)  # kernels print through C's stdio
-    printed = capfd.readouterr().out
-    assert extras["log"]["sim/overflow/constraints"].item() == 1.0
-    assert extras["log"]["sim/overflow/iterations"].item() == 1.0
-    assert "nefc overflow" in printed and "iterations limit" not in printed
+    assert _overflow_log(extras) == dict.fromkeys(["constraints", "contacts", "iterations", "line_search", "other"], 0.0)
+
+    def first_steps(solver, steps=2):
+        starved = BoxLiftEnv(BoxLiftConfig(env=EnvConfig(num_envs=2, sim=SimConfig(solver=solver))))
+        starved.reset()
+        ctypes.CDLL(None).fflush(None)  # kernels print through C's stdio
+        capfd.readouterr()
+        logs = [_overflow_log(starved.step(torch.zeros(2, 44))[3]) for _ in range(steps)]
+        ctypes.CDLL(None).fflush(None)
+        return logs, capfd.readouterr().out
+
+    logs, printed = first_steps(SolverConfig(njmax=8))  # a resting box needs 16 rows
+    assert [log["constraints"] for log in logs] == [1.0, 1.0] and "nefc overflow" in printed
+    # One line search of the first step's middle substeps runs out, in both worlds; none later.
+    logs, printed = first_steps(SolverConfig(ls_iterations=1))
+    assert [log["line_search"] for log in logs] == [1.0, 0.0] and "limit reached" not in printed
 
 
 def test_bad_input_is_rejected(env):

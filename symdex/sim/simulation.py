@@ -68,15 +68,21 @@ ARM_JOINTS = 6
 
 # The solver's per-world overflow bits, grouped by what they cost; TaskEnv logs the share of worlds
 # that hit each group in a step (sim/overflow/<group>). Capacity overflows drop constraint rows or
-# contacts, so the physics is wrong: MuJoCo still prints those. An iteration limit leaves one
-# substep less converged, which a squeezing grasp does now and then: counted, not printed (the
-# line search's limit alone printed 2,385 times in 192 iterations of 4096 worlds).
-OVERFLOW_GROUPS = {
+# contacts, so the physics is wrong: MuJoCo still prints those. The contact bits compare the count
+# over all worlds with the shared buffer, so they flag every world at once (0 or 1, not a share);
+# the two Newton bits only arise when Newton's collision pipeline feeds the solver, which ours does
+# not. Iteration limits leave a substep less converged, which a squeezing grasp does now and then:
+# counted, not printed (the line search's limit printed 2,385 times in 192 iterations of 4096 worlds).
+# "other" keeps any further bit visible.
+_CAPACITY_AND_LIMITS = {
     "constraints": int(OverflowType.NEFC | OverflowType.NJMAX_NNZ),
     "contacts": int(OverflowType.BROADPHASE | OverflowType.NARROWPHASE | OverflowType.CCD | OverflowType.EPA_HORIZON)
     | int(SolverMuJoCo.OverflowBits.CONTACT_PIPELINE | SolverMuJoCo.OverflowBits.SOLVER_NCONMAX),
-    "iterations": int(OverflowType.ITERATIONS | OverflowType.LS_ITERATIONS),
+    "iterations": int(OverflowType.ITERATIONS),
+    "line_search": int(OverflowType.LS_ITERATIONS),
 }
+OVERFLOW_GROUPS = {**_CAPACITY_AND_LIMITS, "other": ~int(np.bitwise_or.reduce(list(_CAPACITY_AND_LIMITS.values())))}
+UNPRINTED_OVERFLOWS = OVERFLOW_GROUPS["iterations"] | OVERFLOW_GROUPS["line_search"]
 
 
 @dataclass(frozen=True)
@@ -140,7 +146,7 @@ class Simulation:
             nconmax=config.solver.nconmax,
             njmax=config.solver.njmax,
         )
-        self.solver.mjw_model.opt.warn_overflow = int(OverflowType.ALL) & ~OVERFLOW_GROUPS["iterations"]
+        self.solver.mjw_model.opt.warn_overflow = int(OverflowType.ALL) & ~UNPRINTED_OVERFLOWS
         self.contact_sensor = None
         self.contacts = None
         self._observable_kinds = {SolverMuJoCo.ObservableKind.OVERFLOW}

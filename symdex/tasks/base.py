@@ -194,6 +194,8 @@ class TaskEnv(ABC):
         self._rewards_t = wp.to_torch(self.rewards)
         self._terms_t = wp.to_torch(self.terms)
         self._step_overflow_t = wp.to_torch(self.sim.step_overflow)
+        self._overflow_bits_t = torch.tensor(list(OVERFLOW_GROUPS.values()), dtype=torch.int32,
+                                             device=self._step_overflow_t.device)
         self._done_t = wp.to_torch(self.done)
         self._time_out_t = wp.to_torch(self.time_out)
         self._success_t = wp.to_torch(self.success)
@@ -346,8 +348,8 @@ class TaskEnv(ABC):
         log = {f"reward/{s}/{t}": means[i, j] for i, s in enumerate(self.subtask_names)
                for j, t in enumerate(self.term_names)}
         log["sim/nonfinite_resets"] = self._nonfinite_t.float().sum()
-        for group, bits in OVERFLOW_GROUPS.items():
-            log[f"sim/overflow/{group}"] = ((self._step_overflow_t & bits) != 0).float().mean()
+        shares = ((self._step_overflow_t[:, None] & self._overflow_bits_t) != 0).float().mean(dim=0)
+        log.update({f"sim/overflow/{group}": shares[i] for i, group in enumerate(OVERFLOW_GROUPS)})
         log["curriculum/stage"] = self._stage_t[0].float()
         return log
 
