@@ -1,5 +1,6 @@
 """Box-lift kernels against independent NumPy references, their symmetry, and scripted cases."""
 
+import contextlib
 import ctypes
 
 import newton
@@ -125,8 +126,11 @@ def reference_rewards(env, w, k):
     q, qd = sim.state_0.joint_q.numpy()[qi], sim.state_0.joint_qd.numpy()[vi]
     target = sim.control.joint_target_q.numpy()[qi]
     torque = sim.model.joint_target_ke.numpy()[vi] * (target - q) - sim.model.joint_target_kd.numpy()[vi] * qd
-    values = np.array([-distance, -rot, progress, 2.5 - angle(quat_to_matrix(box[3:]), np.eye(3)), touching,
-                       np.abs(torque * qd).sum(), float(env.success.numpy()[w])])
+    orientation = 2.5 - angle(quat_to_matrix(box[3:]), np.eye(3))
+    if cfg.rewards.gate_box_rotation and not aligned:
+        orientation = 0.0
+    values = np.array([-distance, -rot, progress, orientation, touching, np.abs(torque * qd).sum(),
+                       float(env.success.numpy()[w])])
     return env._task_weights(env.curriculum_stage) * values
 
 
@@ -142,21 +146,33 @@ def test_observations_match_the_numpy_reference(env):
                 np.testing.assert_allclose(critic[name]["critic"][w].numpy(), ref_critic, atol=2e-5)
 
 
-def test_rewards_match_the_numpy_reference(env):
+@contextlib.contextmanager
+def box_rotation_gated(env, gate):
+    env.task.rewards.gate_box_rotation = gate
+    try:
+        yield
+    finally:
+        env.task.rewards.gate_box_rotation = False
+
+
+@pytest.mark.parametrize("gate", [False, True])
+def test_rewards_match_the_numpy_reference(env, gate):
     rng = np.random.default_rng(11)
-    for seed in range(3):
-        q, box_p, yaw, actions, mirrored = random_state(env, 20 + seed)
-        set_state(env, q, box_p, yaw, actions, mirrored)
-        env.initial_box_p.assign(np.column_stack([rng.uniform(0, 0.2, 4), rng.uniform(-.1, .1, 4), np.full(4, .0755)]))
-        env.episode_length.zero_()
-        env.success_steps.zero_()
-        env.sim.step(torch.as_tensor(actions, dtype=torch.float32))  # physics, contacts and PD torques
-        env._task_evaluate()
-        terms = env._terms_t.numpy()
-        for w in range(env.num_envs):
-            for k in range(env.num_subtasks):
-                np.testing.assert_allclose(terms[w, k], reference_rewards(env, w, k), rtol=1e-4, atol=1e-4)
-                assert env._rewards_t[w, k].item() == pytest.approx(terms[w, k].sum(), rel=1e-5, abs=1e-4)
+    with box_rotation_gated(env, gate):
+        for seed in range(3):
+            q, box_p, yaw, actions, mirrored = random_state(env, 20 + seed)
+            set_state(env, q, box_p, yaw, actions, mirrored)
+            env.initial_box_p.assign(np.column_stack([rng.uniform(0, 0.2, 4), rng.uniform(-.1, .1, 4),
+                                                      np.full(4, .0755)]))
+            env.episode_length.zero_()
+            env.success_steps.zero_()
+            env.sim.step(torch.as_tensor(actions, dtype=torch.float32))  # physics, contacts and PD torques
+            env._task_evaluate()
+            terms = env._terms_t.numpy()
+            for w in range(env.num_envs):
+                for k in range(env.num_subtasks):
+                    np.testing.assert_allclose(terms[w, k], reference_rewards(env, w, k), rtol=1e-4, atol=1e-4)
+                    assert env._rewards_t[w, k].item() == pytest.approx(terms[w, k].sum(), rel=1e-5, abs=1e-4)
 
 
 def mirror_box(box_p, yaw):
@@ -428,7 +444,8 @@ def test_a_scripted_squeeze_lifts_the_box_to_the_goal_within_an_episode(seed, st
     assert step <= 80, step  # 48-75 steps over seeds 0-11 at stage 0 and 0-9 at stage 10
 
 
-def test_scripted_box_at_target_with_aligned_palms(env):
+@pytest.mark.parametrize("gate", [False, True])
+def test_scripted_box_at_target_with_aligned_palms(env, gate):
     """Box held at the goal, both palms on its sides: hand-computed reward, success on the 20th step."""
     cfg = env.task
     goal = np.asarray(cfg.goal)
@@ -446,7 +463,8 @@ def test_scripted_box_at_target_with_aligned_palms(env):
     w = cfg.rewards
     expected = w.progress * np.linalg.norm(goal - start) + w.box_rotation * 2.5  # alignment terms ~0
     for step in range(1, cfg.hold_steps + 1):
-        env._task_evaluate()
+        with box_rotation_gated(env, gate):  # the palms are aligned: the gate pays the same
+            env._task_evaluate()
         succeeded = bool(env.success.numpy()[0])
         assert succeeded == (step == cfg.hold_steps)
         assert bool(env.terminated.numpy()[0]) == succeeded and not env.time_out.numpy()[0]

@@ -185,6 +185,7 @@ def box_lift_rewards(
     success: wp.array(dtype=bool),
     align_distance: float,
     align_angle: float,
+    gate_box_rotation: bool,  # the box-orientation term only while both palms are aligned
     weights: wp.array(dtype=float),  # (NUM_TERMS,), curriculum-scaled penalties included
     terms: wp.array3d(dtype=float),  # (worlds, subtasks, NUM_TERMS), weighted
     rewards: wp.array2d(dtype=float),  # (worlds, subtasks)
@@ -203,7 +204,9 @@ def box_lift_rewards(
     if both_aligned:
         progress = wp.max(wp.length(layout.goal - initial_box_p[w]) - wp.length(layout.goal - box_p), 0.0)
 
-    box_angle = rotation_angle(body_rotation(body_q, box), wp.identity(n=3, dtype=float))
+    box_orientation = 2.5 - rotation_angle(body_rotation(body_q, box), wp.identity(n=3, dtype=float))
+    if gate_box_rotation and not both_aligned:
+        box_orientation = 0.0
 
     touching = float(0.0)
     first_link = (w * 2 + agent) * links_per_agent
@@ -222,7 +225,7 @@ def box_lift_rewards(
     bonus = float(0.0)
     if success[w]:
         bonus = 1.0
-    values = TermVector(-palm_distance, -palm_angle, progress, 2.5 - box_angle, touching, energy, bonus)
+    values = TermVector(-palm_distance, -palm_angle, progress, box_orientation, touching, energy, bonus)
     total = float(0.0)
     for t in range(NUM_TERMS):
         v = weights[t] * values[t]

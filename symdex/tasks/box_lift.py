@@ -79,6 +79,12 @@ class BoxLiftRewards:
     success: float = 2000.0
     arm_contact: Penalty = field(default_factory=lambda: Penalty(-10.0, -1000.0))
     energy: Penalty = field(default_factory=lambda: Penalty(-1e-6, -1e-3))
+    # Ours, off by default: pay the box-orientation term only while both palms are aligned (the
+    # progress term's gate). Ungated, as in the release, it pays ~8.6 a step for leaving the box
+    # alone, against ~0.05 for the palms being 15 cm closer: early policies back away from the box
+    # (on 64 CPU worlds, mean palm distance 0.40 and 0.46 m after 80 iterations over two seeds;
+    # gated 0.29 and 0.28 m). Not yet tried at GPU scale.
+    gate_box_rotation: bool = False
 
 
 @dataclass
@@ -252,8 +258,8 @@ class BoxLiftEnv(TaskEnv):
         wp.launch(kernels.box_lift_rewards, dim=(self.num_envs, self.num_subtasks), device=self.wp_device, inputs=[
             self.layout, s.state_0.body_q, s.state_0.joint_q, s.state_0.joint_qd, s.coord_index, s.dof_index,
             s.control.joint_target_q, self.ke, self.kd, self.link_force, ARM_CONTACT_LINKS, t.contact_threshold,
-            self.subtask_agent_wp, self.initial_box_p, self.success, t.align_distance, t.align_angle, self.weights,
-            self.terms, self.rewards])
+            self.subtask_agent_wp, self.initial_box_p, self.success, t.align_distance, t.align_angle,
+            t.rewards.gate_box_rotation, self.weights, self.terms, self.rewards])
 
     def _task_arrays(self) -> dict[str, wp.array]:
         return {"initial_box_p": self.initial_box_p, "object_params": self.object_params}
