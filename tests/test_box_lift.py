@@ -148,11 +148,11 @@ def test_observations_match_the_numpy_reference(env):
 
 @contextlib.contextmanager
 def box_rotation_gated(env, gate):
-    env.task.rewards.gate_box_rotation = gate
+    previous, env.task.rewards.gate_box_rotation = env.task.rewards.gate_box_rotation, gate
     try:
         yield
     finally:
-        env.task.rewards.gate_box_rotation = False
+        env.task.rewards.gate_box_rotation = previous
 
 
 @pytest.mark.parametrize("gate", [False, True])
@@ -471,6 +471,23 @@ def test_scripted_box_at_target_with_aligned_palms(env, gate):
         bonus = w.success if succeeded else 0.0
         np.testing.assert_allclose(env._rewards_t.numpy()[0], expected + bonus, atol=1e-3)
     assert env.success_steps.numpy()[0] == cfg.hold_steps
+
+
+def test_the_box_rotation_gate_needs_both_palms_aligned(env):
+    goal = np.asarray(env.task.goal)
+    q = solve_palm_ik(env, grasp_point(env, goal, np.eye(3), 0), RIGHT_APPROACH)
+    q = np.tile(np.concatenate([q[:22], env.symmetry.joints(1).apply(q)[22:]]), (env.num_envs, 1))
+    q[1, 22] += 0.3  # world 1: the left palm swings off its side
+    q[2, 0] += 0.3  # world 2, mirrored: the right palm does
+    n = env.num_envs
+    set_state(env, q, np.tile(goal, (n, 1)), np.zeros(n), np.zeros((n, 44)), np.array([False, False, True, True]))
+    aligned = [[palm_terms(env, w, a)[0] < env.task.align_distance for a in (0, 1)] for w in range(n)]
+    assert aligned == [[True, True], [True, False], [False, True], [True, True]]
+    with box_rotation_gated(env, True):
+        env._task_evaluate()
+    paid = env.task.rewards.box_rotation * 2.5  # the box sits upright at the goal
+    np.testing.assert_allclose(env._terms_t[:, :, 3].numpy(), [[paid] * 2, [0.0] * 2, [0.0] * 2, [paid] * 2],
+                               atol=1e-3)
 
 
 def test_arm_link_on_the_table_is_penalised(env):

@@ -11,17 +11,18 @@ from onnx.reference import ReferenceEvaluator
 
 from symdex.config import ConfigError, from_dict, load
 from symdex.learning.ppo import PPOConfig, equivariant_actor_critic
-from symdex.learning.runner import MultiTaskPPORunner, RunnerConfig
+from symdex.learning.runner import CheckpointError, MultiTaskPPORunner, RunnerConfig
 from symdex.tasks.base import EnvConfig
-from symdex.tasks.box_lift import BoxLiftConfig, BoxLiftEnv
+from symdex.tasks.box_lift import BoxLiftConfig, BoxLiftEnv, BoxLiftRewards
 from symdex.train import TrainConfig, load_train_config, main, newest_checkpoint
 
 TINY_RUNNER = RunnerConfig(num_steps_per_env=6, eval_interval=0, save_interval=0,
                            ppo=PPOConfig(num_mini_batches=2, num_learning_epochs=2))
 
 
-def tiny_env(seed: int = 0) -> BoxLiftEnv:
-    return BoxLiftEnv(BoxLiftConfig(env=EnvConfig(num_envs=2, seed=seed, episode_length=8)))
+def tiny_env(seed: int = 0, rewards: BoxLiftRewards | None = None) -> BoxLiftEnv:
+    return BoxLiftEnv(BoxLiftConfig(env=EnvConfig(num_envs=2, seed=seed, episode_length=8),
+                                    rewards=rewards or BoxLiftRewards()))
 
 
 def test_runner_trains_box_lift_end_to_end_and_resumes(tmp_path):
@@ -51,6 +52,20 @@ def test_runner_trains_box_lift_end_to_end_and_resumes(tmp_path):
     _, r_a, _, _ = env.step(actions)
     _, r_b, _, _ = fresh_env.step(actions)
     torch.testing.assert_close(r_a, r_b, rtol=1e-3, atol=1e-3)
+
+
+def test_resuming_with_other_task_settings_is_refused(tmp_path):
+    """A changed reward weight would silently change what a resumed run optimises; the seed may
+    differ (the checkpoint's env state restores it), as in the resume test above."""
+    factory = equivariant_actor_critic((32, 32), obs_normalization=True)
+    path = tmp_path / "ckpt.pt"
+    MultiTaskPPORunner(tiny_env(), factory, TINY_RUNNER).save(str(path))
+    changed = MultiTaskPPORunner(tiny_env(rewards=BoxLiftRewards(gate_box_rotation=True)), factory, TINY_RUNNER)
+    with pytest.raises(CheckpointError, match=r"env config differs in \['rewards.gate_box_rotation: saved False, now True'\]"):
+        changed.load(str(path))
+    with pytest.warns(UserWarning, match="resuming with this run's env config"):
+        changed.load(str(path), allow_config_change=True)
+    assert changed.env.config.rewards.gate_box_rotation
 
 
 def test_the_rollout_stores_the_observation_each_action_was_drawn_from():

@@ -14,7 +14,8 @@ config and the torch/numpy/python (and CUDA) RNG states, plus the environment's 
 its RNG) when the environment is a ``StatefulEnv``. With that, N iterations equal k iterations,
 save, load into a fresh runner and environment, and N - k more. An environment without state is
 reset on load (the resumed run is then statistically, not bitwise, the same). Episode statistics
-kept only for logging restart after a load.
+kept only for logging restart after a load. A load refuses a changed runner config, and a changed
+env config when the environment is a ``ConfiguredEnv``, unless told to accept them.
 """
 
 from __future__ import annotations
@@ -40,7 +41,7 @@ from tensordict import TensorDict
 from symdex.learning.curriculum import CurriculumConfig, CurriculumManager
 from symdex.learning.ppo import NO_WORLD, FiniteGuard, ModelFactory, NonFiniteError, PPOConfig, SubtaskPPO
 from symdex.learning.storage import SubtaskRolloutStorage
-from symdex.learning.vec_env import StatefulEnv, SymmetricVecEnv
+from symdex.learning.vec_env import ConfiguredEnv, StatefulEnv, SymmetricVecEnv
 
 MetricsCallback = Callable[[int, Mapping[str, float]], None]
 """Called after every iteration with (iteration, metrics); e.g. a live dashboard."""
@@ -411,6 +412,7 @@ class MultiTaskPPORunner:
             "algorithms": {name: alg.state_dict() for name, alg in self.algorithms.items()},
             "curriculum": self.curriculum.state_dict(),
             "env": self.env.state_dict() if isinstance(self.env, StatefulEnv) else None,
+            "env_config": dataclasses.asdict(self.env.config) if isinstance(self.env, ConfiguredEnv) else None,
             "rng": _rng_state(),
         }
         buffer = io.BytesIO()
@@ -443,16 +445,14 @@ class MultiTaskPPORunner:
         try:
             if state["signature"] != self._signature():
                 raise CheckpointError(f"{path}: saved for {state['signature']}, this runner has {self._signature()}")
-            current = dataclasses.asdict(self.cfg)
-            added = _added_settings(state["config"], self.cfg)
-            if added:
-                warnings.warn(f"{path} was saved before the settings {added} existed; they take this run's values",
-                              stacklevel=2)
-            differences = _differences(state["config"], current, skip=frozenset(added))
-            if differences and not allow_config_change:
-                raise CheckpointError(f"{path}: config differs in {differences} (allow_config_change=True accepts)")
-            if differences:
-                warnings.warn(f"{path}: resuming with this run's {differences}", stacklevel=2)
+            self._compare_config(path, "config", state["config"], self.cfg, frozenset(), allow_config_change)
+            if isinstance(self.env, ConfiguredEnv):
+                if state.get("env_config") is None:
+                    warnings.warn(f"{path} was saved without its env config: the env's settings are not compared",
+                                  stacklevel=2)
+                else:
+                    self._compare_config(path, "env config", state["env_config"], self.env.config,
+                                         self.env.resumable_settings, allow_config_change)
             for name, alg in self.algorithms.items():
                 try:
                     alg.load_state_dict(state["algorithms"][name])
@@ -473,6 +473,21 @@ class MultiTaskPPORunner:
         except (KeyError, TypeError, ValueError) as err:
             raise CheckpointError(f"{path}: incomplete or inconsistent checkpoint: {err!r}") from err
         self._obs = self.env.get_observations()
+
+
+
+    @staticmethod
+    def _compare_config(path: str, what: str, saved: dict[str, Any], config: Any, skip: frozenset[str],
+                        allow_change: bool) -> None:
+        added = _added_settings(saved, config)
+        if added:
+            warnings.warn(f"{path} was saved before the {what} settings {added} existed; they take this run's "
+                          "values", stacklevel=3)
+        differences = _differences(saved, dataclasses.asdict(config), skip=skip | frozenset(added))
+        if differences and not allow_change:
+            raise CheckpointError(f"{path}: {what} differs in {differences} (allow_config_change=True accepts)")
+        if differences:
+            warnings.warn(f"{path}: resuming with this run's {what} {differences}", stacklevel=3)
 
 
 def _per_name(sums: Mapping[tuple[str, ...], torch.Tensor], steps: int) -> dict[str, float]:

@@ -94,3 +94,15 @@ class StatefulEnv(Protocol):
     def state_dict(self) -> dict[str, Any]: ...
 
     def load_state_dict(self, state: dict[str, Any]) -> None: ...
+
+
+@runtime_checkable
+class ConfiguredEnv(Protocol):
+    """An environment built from a config dataclass. Runner checkpoints save it, and resuming with
+    other settings (a reward weight, say) is refused like a changed runner config, except for the
+    dotted paths in ``resumable_settings``: where the step runs, or what the saved env state restores."""
+
+    @property
+    def config(self) -> Any: ...
+
+    resumable_settings: frozenset[str]

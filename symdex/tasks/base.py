@@ -77,6 +77,8 @@ class TaskEnv(ABC):
     obs_layout: ObsLayout
     critic_layout: ObsLayout
     term_names: tuple[str, ...]
+    # Where and how the step runs, and the seed, which a checkpoint's env state restores.
+    resumable_settings = frozenset({"env.device", "env.cuda_graph", "env.seed"})
 
     def __init__(self, env: EnvConfig) -> None:
         self.cfg = env
@@ -341,6 +343,11 @@ class TaskEnv(ABC):
         self._reset_done_worlds()
         self._task_observations(self.obs, self.critic)
         wp.launch(advance_counter, dim=1, inputs=[self.step_counter], device=self.wp_device)
+
+    @property
+    @abstractmethod
+    def config(self) -> Any:
+        """The task's config dataclass, with this env's EnvConfig as ``env`` (saved in checkpoints)."""
 
     def _log(self) -> dict[str, torch.Tensor]:
         """Per-subtask means of each weighted reward term (device scalars: no host sync here)."""

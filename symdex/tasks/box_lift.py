@@ -81,9 +81,7 @@ class BoxLiftRewards:
     energy: Penalty = field(default_factory=lambda: Penalty(-1e-6, -1e-3))
     # Ours, off by default: pay the box-orientation term only while both palms are aligned (the
     # progress term's gate). Ungated, as in the release, it pays ~8.6 a step for leaving the box
-    # alone, against ~0.05 for the palms being 15 cm closer: early policies back away from the box
-    # (on 64 CPU worlds, mean palm distance 0.40 and 0.46 m after 80 iterations over two seeds;
-    # gated 0.29 and 0.28 m). Not yet tried at GPU scale.
+    # alone, against ~0.05 for the palms being 15 cm closer.
     gate_box_rotation: bool = False
 
 
@@ -129,6 +127,10 @@ class BoxLiftEnv(TaskEnv):
     def __init__(self, config: BoxLiftConfig) -> None:
         self.task = config
         super().__init__(config.env)
+
+    @property
+    def config(self) -> BoxLiftConfig:
+        return self.task
 
     def _base_y(self) -> list[float]:
         """Each arm's base y: the arm at y < 0 is the right one and faces the box's -y side."""
