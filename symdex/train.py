@@ -53,7 +53,8 @@ class TrainConfig:
     task_config: dict[str, Any] = field(default_factory=dict)  # the task's config dataclass fields
 
 
-def load_train_config(name_or_path: str) -> TrainConfig:
+def load_train_config(name_or_path: str, settings: list[str] | tuple[str, ...] = ()) -> TrainConfig:
+    """A config from configs/ (or a .toml path), with ``settings`` (``--set``) applied on top."""
     path = Path(name_or_path)
     if not path.suffix:
         path = CONFIG_ROOT / f"{name_or_path}.toml"
@@ -64,10 +65,32 @@ def load_train_config(name_or_path: str) -> TrainConfig:
         data = tomllib.loads(path.read_text())
     except tomllib.TOMLDecodeError as error:
         raise ConfigError(f"{path}: not valid TOML: {error}") from error
+    apply_settings(data, settings)
     for table in ("runner", "task_config"):
         if table in data and not isinstance(data[table], dict):
             raise ConfigError(f"{path}: [{table}] must be a table")
     return from_dict(TrainConfig, data, str(path))
+
+
+def apply_settings(data: dict[str, Any], settings: list[str] | tuple[str, ...]) -> None:
+    """Write ``dotted.key=value`` settings into a config's tables. A value is read as TOML (``true``,
+    ``3e-4``, ``[256, 256]``); one that is not TOML is kept as a string (``device=cuda``). Keys and
+    types are checked where the tables become dataclasses, as for the file's own settings."""
+    for setting in settings:
+        key, equals, text = setting.partition("=")
+        names = key.strip().split(".")
+        if not equals or not all(names):
+            raise ConfigError(f"--set {setting!r}: expected KEY=VALUE, e.g. task_config.rewards.box_rotation=2.0")
+        try:
+            value = tomllib.loads(f"value = {text}")["value"]
+        except tomllib.TOMLDecodeError:
+            value = text
+        table = data
+        for depth, name in enumerate(names[:-1]):
+            table = table.setdefault(name, {})
+            if not isinstance(table, dict):
+                raise ConfigError(f"--set {setting!r}: {'.'.join(names[:depth + 1])} is a value, not a table")
+        table[names[-1]] = value
 
 
 def build(cfg: TrainConfig, num_envs: int | None, device: str | None, seed: int | None, orbit: bool = False):
@@ -191,6 +214,9 @@ def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(prog="python -m symdex.train", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--config", default="cpu_default", help="a name under configs/ or a .toml path")
+    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", dest="settings",
+                        help="override one config setting, e.g. task_config.rewards.gate_box_rotation=true "
+                             "(repeatable; applied before the flags below)")
     parser.add_argument("--task", help="override the config's task")
     parser.add_argument("--algo", choices=ALGORITHMS)
     parser.add_argument("--num-envs", type=int)
@@ -209,7 +235,7 @@ def main(argv: list[str] | None = None) -> None:
     args = parser.parse_args(argv)
 
     try:
-        cfg = load_train_config(args.config)
+        cfg = load_train_config(args.config, args.settings)
     except ConfigError as error:
         parser.exit(2, f"error: {error}\n")
     overrides = {k: v for k, v in (("task", args.task), ("algo", args.algo), ("max_iterations", args.max_iterations))

@@ -14,7 +14,7 @@ from symdex.learning.ppo import PPOConfig, equivariant_actor_critic
 from symdex.learning.runner import CheckpointError, MultiTaskPPORunner, RunnerConfig
 from symdex.tasks.base import EnvConfig
 from symdex.tasks.box_lift import BoxLiftConfig, BoxLiftEnv, BoxLiftRewards
-from symdex.train import TrainConfig, load_train_config, main, newest_checkpoint
+from symdex.train import TrainConfig, build, load_train_config, main, newest_checkpoint
 
 TINY_RUNNER = RunnerConfig(num_steps_per_env=6, eval_interval=0, save_interval=0,
                            ppo=PPOConfig(num_mini_batches=2, num_learning_epochs=2))
@@ -173,6 +173,25 @@ def test_a_corrupt_checkpoint_stops_the_cli_with_a_clear_message(tmp_path):
     with pytest.raises(SystemExit) as stop:
         main(["--config", str(config), "--log-dir", str(tmp_path / "run"), "--resume", str(bad)])
     assert stop.value.code == 2
+
+
+def test_command_line_settings_override_the_config():
+    cfg = load_train_config("box_lift", ["task_config.rewards.gate_box_rotation=true", "runner.ppo.actor_lr=1e-4",
+                                         "model.hidden_dims=[32, 32]", "task_config.env.device=cpu"])
+    assert cfg.runner["ppo"]["actor_lr"] == 1e-4 and cfg.runner["ppo"]["critic_lr"] == 5e-4  # the rest stays
+    assert cfg.model.hidden_dims == (32, 32) and cfg.task_config["env"]["num_envs"] == 4096
+    env, runner = build(cfg, num_envs=2, device=None, seed=None)
+    assert env.config.rewards.gate_box_rotation and env.config.rewards.box_rotation == 4.0
+    assert str(env.sim.device) == "cpu" and runner.cfg.ppo.actor_lr == 1e-4
+    with pytest.raises(ConfigError, match="expected KEY=VALUE"):
+        load_train_config("box_lift", ["runner.ppo.actor_lr"])
+    with pytest.raises(ConfigError, match="max_iterations: expected int, got 'many'"):
+        load_train_config("box_lift", ["max_iterations=many"])
+    with pytest.raises(ConfigError, match="model.hidden_dims is a value, not a table"):
+        load_train_config("box_lift", ["model.hidden_dims.width=3"])
+    misspelt = load_train_config("box_lift", ["task_config.rewards.gate_box_rotaton=true"])
+    with pytest.raises(ConfigError, match="unknown key.*gate_box_rotaton"):
+        build(misspelt, num_envs=2, device="cpu", seed=None)
 
 
 def test_configs_are_loaded_strictly(tmp_path):
