@@ -68,23 +68,31 @@ def load_train_config(name_or_path: str, settings: list[str] | tuple[str, ...] =
     apply_settings(data, settings)
     for table in ("runner", "task_config"):
         if table in data and not isinstance(data[table], dict):
-            raise ConfigError(f"{path}: [{table}] must be a table")
+            raise ConfigError(f"{path}{' with --set' if settings else ''}: [{table}] must be a table")
     return from_dict(TrainConfig, data, str(path))
+
+
+BARE_WORD = re.compile(r"[A-Za-z_][\w.:/-]*")  # a string --set may give unquoted: cuda:0, runs/x
 
 
 def apply_settings(data: dict[str, Any], settings: list[str] | tuple[str, ...]) -> None:
     """Write ``dotted.key=value`` settings into a config's tables. A value is read as TOML (``true``,
-    ``3e-4``, ``[256, 256]``); one that is not TOML is kept as a string (``device=cuda``). Keys and
-    types are checked where the tables become dataclasses, as for the file's own settings."""
+    ``3e-4``, ``[256, 256]``); a bare word that is not TOML is kept as a string (``device=cuda``).
+    Keys and types are checked where the tables become dataclasses, as for the file's own settings."""
     for setting in settings:
         key, equals, text = setting.partition("=")
         names = key.strip().split(".")
         if not equals or not all(names):
             raise ConfigError(f"--set {setting!r}: expected KEY=VALUE, e.g. task_config.rewards.box_rotation=2.0")
+        text = text.strip()
         try:
             value = tomllib.loads(f"value = {text}")["value"]
-        except tomllib.TOMLDecodeError:
+        except tomllib.TOMLDecodeError as error:
+            if not BARE_WORD.fullmatch(text):
+                raise ConfigError(f"--set {setting!r}: the value is neither TOML nor a bare word ({error})") from error
             value = text
+        if isinstance(value, dict):
+            raise ConfigError(f"--set {setting!r}: a table would replace all of {key.strip()}; set its keys one by one")
         table = data
         for depth, name in enumerate(names[:-1]):
             table = table.setdefault(name, {})

@@ -586,6 +586,8 @@ def test_bad_input_is_rejected(env):
         make_env("box_lfit")
     with pytest.raises(ValueError, match="curriculum stage"):
         env.set_curriculum_stage(11)
+    with pytest.raises(ValueError, match="env.sim.device is set by env.device"):
+        BoxLiftEnv(BoxLiftConfig(env=EnvConfig(num_envs=1, sim=SimConfig(device="cuda"))))
     with pytest.raises(ValueError, match="outside the arm's joint limits"):  # joint 3 stops at 0.061 rad
         BoxLiftEnv(BoxLiftConfig(env=EnvConfig(num_envs=1), ready_arm_q=(0.0, 0.0, 1.0, 0.0, 0.0, 0.0)))
 

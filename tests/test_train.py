@@ -2,6 +2,7 @@
 
 import dataclasses
 import math
+import typing
 
 import numpy as np
 import onnx
@@ -10,6 +11,7 @@ import torch
 from onnx.reference import ReferenceEvaluator
 
 from symdex.config import ConfigError, from_dict, load
+from symdex.learning import runner as runner_module
 from symdex.learning.ppo import PPOConfig, equivariant_actor_critic
 from symdex.learning.runner import CheckpointError, MultiTaskPPORunner, RunnerConfig
 from symdex.tasks.base import EnvConfig
@@ -66,6 +68,22 @@ def test_resuming_with_other_task_settings_is_refused(tmp_path):
     with pytest.warns(UserWarning, match="resuming with this run's env config"):
         changed.load(str(path), allow_config_change=True)
     assert changed.env.config.rewards.gate_box_rotation
+
+
+def test_a_checkpoint_from_before_env_configs_were_saved_loads_with_a_warning(tmp_path, monkeypatch):
+    factory = equivariant_actor_critic((32, 32), obs_normalization=True)
+    path = tmp_path / "old.pt"
+
+    @typing.runtime_checkable
+    class Unconfigured(typing.Protocol):
+        never_present: int
+
+    with monkeypatch.context() as patch:  # what a runner before ConfiguredEnv wrote
+        patch.setattr(runner_module, "ConfiguredEnv", Unconfigured)
+        MultiTaskPPORunner(tiny_env(), factory, TINY_RUNNER).save(str(path))
+    gated = MultiTaskPPORunner(tiny_env(rewards=BoxLiftRewards(gate_box_rotation=True)), factory, TINY_RUNNER)
+    with pytest.warns(UserWarning, match="saved without its env config"):
+        gated.load(str(path))
 
 
 def test_the_rollout_stores_the_observation_each_action_was_drawn_from():
@@ -153,6 +171,13 @@ def test_train_cli_writes_checkpoints_and_matching_onnx_policies(tmp_path, capsy
     assert newest_checkpoint(run / "checkpoints") == checkpoint
     main(["--config", str(config), "--log-dir", str(run), "--resume", "auto", "--seed", "3"])
     assert f"resumed from {checkpoint} at iteration 1" in capsys.readouterr().out
+    # Another seed resumes (the checkpoint restores the RNG states); another setting is refused.
+    main(["--config", str(config), "--log-dir", str(run), "--resume", "auto", "--seed", "4"])
+    assert f"resumed from {checkpoint} at iteration 1" in capsys.readouterr().out
+    with pytest.raises(SystemExit) as refused:
+        main(["--config", str(config), "--log-dir", str(run), "--resume", "auto", "--seed", "3",
+              "--set", "task_config.rewards.gate_box_rotation=true"])
+    assert refused.value.code == 2 and "rewards.gate_box_rotation" in capsys.readouterr().err
     # A changed config is refused unless asked for, and then named.
     changed = tmp_path / "changed.toml"
     changed.write_text(config.read_text().replace("num_mini_batches = 2", "num_mini_batches = 2\nschedule = \"adaptive\""))
@@ -189,6 +214,10 @@ def test_command_line_settings_override_the_config():
         load_train_config("box_lift", ["max_iterations=many"])
     with pytest.raises(ConfigError, match="model.hidden_dims is a value, not a table"):
         load_train_config("box_lift", ["model.hidden_dims.width=3"])
+    with pytest.raises(ConfigError, match="neither TOML nor a bare word"):
+        load_train_config("box_lift", ["runner.ppo.actor_lr=.5"])
+    with pytest.raises(ConfigError, match="set its keys one by one"):
+        load_train_config("box_lift", ["task_config.rewards={box_rotation = 2.0}"])
     misspelt = load_train_config("box_lift", ["task_config.rewards.gate_box_rotaton=true"])
     with pytest.raises(ConfigError, match="unknown key.*gate_box_rotaton"):
         build(misspelt, num_envs=2, device="cpu", seed=None)

@@ -445,7 +445,8 @@ class MultiTaskPPORunner:
         try:
             if state["signature"] != self._signature():
                 raise CheckpointError(f"{path}: saved for {state['signature']}, this runner has {self._signature()}")
-            self._compare_config(path, "config", state["config"], self.cfg, frozenset(), allow_config_change)
+            # The seed only starts a run: a checkpoint restores every RNG state it fed.
+            self._compare_config(path, "config", state["config"], self.cfg, frozenset({"seed"}), allow_config_change)
             if isinstance(self.env, ConfiguredEnv):
                 if state.get("env_config") is None:
                     warnings.warn(f"{path} was saved without its env config: the env's settings are not compared",
@@ -473,8 +474,6 @@ class MultiTaskPPORunner:
         except (KeyError, TypeError, ValueError) as err:
             raise CheckpointError(f"{path}: incomplete or inconsistent checkpoint: {err!r}") from err
         self._obs = self.env.get_observations()
-
-
 
     @staticmethod
     def _compare_config(path: str, what: str, saved: dict[str, Any], config: Any, skip: frozenset[str],

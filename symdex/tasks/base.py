@@ -82,6 +82,10 @@ class TaskEnv(ABC):
 
     def __init__(self, env: EnvConfig) -> None:
         self.cfg = env
+        unset = SimConfig()
+        for name, owner in (("scene", "the task"), ("num_worlds", "env.num_envs"), ("device", "env.device")):
+            if getattr(env.sim, name) != getattr(unset, name):
+                raise ValueError(f"env.sim.{name} is set by {owner}: leave it out (got {getattr(env.sim, name)!r})")
         sim_cfg = SimConfig(**{**env.sim.__dict__, "scene": self.scene, "num_worlds": env.num_envs, "device": env.device})
         self.sim = Simulation(sim_cfg)
         self.wp_device = self.sim.device
