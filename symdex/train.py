@@ -235,8 +235,9 @@ def main(argv: list[str] | None = None) -> None:
                         help="checkpoint to continue from; 'auto': the newest in the run directory, if any "
                              "(for jobs that are preempted and restarted with the same command)")
     parser.add_argument("--allow-config-change", action="store_true",
-                        help="resume although the config differs from the checkpoint's (e.g. a new learning-rate "
-                             "schedule); the differences are printed")
+                        help="resume although runner or task settings differ from the checkpoint's (e.g. a new "
+                             "learning-rate schedule; the seed and device may differ anyway); the differences "
+                             "are printed")
     parser.add_argument("--log-dir", help="run directory (default: <config log_dir>/<name>)")
     parser.add_argument("--dashboard", nargs="?", type=int, const=8080, metavar="PORT",
                         help="serve live training curves on 127.0.0.1:PORT (default 8080)")

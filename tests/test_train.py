@@ -153,10 +153,8 @@ def test_train_cli_writes_checkpoints_and_matching_onnx_policies(tmp_path, capsy
     assert checkpoint.is_file() and any((run / "tensorboard").iterdir())
     env = tiny_env()
     runner = MultiTaskPPORunner(env, equivariant_actor_critic((16, 16), obs_normalization=True),
-                                dataclasses.replace(TINY_RUNNER, num_steps_per_env=4, eval_steps=8, save_interval=1,
-                                                    seed=3))
-    # The CLI's run config differs (e.g. its seed override): the weights are what is compared here.
-    runner.load(str(checkpoint), allow_config_change=True)
+                                dataclasses.replace(TINY_RUNNER, num_steps_per_env=4, eval_steps=8, save_interval=1))
+    runner.load(str(checkpoint))  # the tiny config's settings, built here by hand: nothing differs but the seed
     obs = env.get_observations()
     for name in env.subtask_names:
         session = ReferenceEvaluator(onnx.load(str(run / "export" / f"{name}.onnx")))

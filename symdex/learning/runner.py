@@ -15,7 +15,8 @@ its RNG) when the environment is a ``StatefulEnv``. With that, N iterations equa
 save, load into a fresh runner and environment, and N - k more. An environment without state is
 reset on load (the resumed run is then statistically, not bitwise, the same). Episode statistics
 kept only for logging restart after a load. A load refuses a changed runner config, and a changed
-env config when the environment is a ``ConfiguredEnv``, unless told to accept them.
+env config when the environment is a ``ConfiguredEnv``, unless told to accept them; seeds may differ,
+as the checkpoint restores the RNG states they fed.
 """
 
 from __future__ import annotations
@@ -434,9 +435,10 @@ class MultiTaskPPORunner:
     def load(self, path: str, allow_config_change: bool = False) -> None:
         """Restore a checkpoint written by ``save``; raise ``CheckpointError`` if it is corrupt or does not fit.
 
-        The configuration must equal the saved one unless ``allow_config_change`` (then this runner's
-        config applies, but optimiser learning rates still come from the checkpoint). After a failed
-        load the runner is in an undefined state: build a fresh one.
+        The runner config, and a ``ConfiguredEnv``'s config, must equal the saved ones unless
+        ``allow_config_change`` (then this run's configs apply, but optimiser learning rates still come
+        from the checkpoint). Exempt: the runner's seed and the env's ``resumable_settings``. After a
+        failed load the runner is in an undefined state: build a fresh one.
         """
         state = read_checkpoint(path)
         if state.get("format_version") != _FORMAT_VERSION:

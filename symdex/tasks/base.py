@@ -354,7 +354,8 @@ class TaskEnv(ABC):
         """The task's config dataclass, with this env's EnvConfig as ``env`` (saved in checkpoints)."""
 
     def _log(self) -> dict[str, torch.Tensor]:
-        """Per-subtask means of each weighted reward term (device scalars: no host sync here)."""
+        """Per-subtask means of each weighted reward term, the simulation's health (non-finite resets,
+        solver overflows) and the stage, as device scalars: no host sync here."""
         means = self._terms_t.mean(dim=0)
         log = {f"reward/{s}/{t}": means[i, j] for i, s in enumerate(self.subtask_names)
                for j, t in enumerate(self.term_names)}
