@@ -444,13 +444,18 @@ def test_a_scripted_squeeze_lifts_the_box_to_the_goal_within_an_episode(seed, st
     assert step <= 80, step  # 48-75 steps over seeds 0-11 at stage 0 and 0-9 at stage 10
 
 
+def palms_on_the_box_at(env, box_p):
+    """Both arms' joints with each palm on its grasp point of an unrotated box at ``box_p``."""
+    q = solve_palm_ik(env, grasp_point(env, box_p, np.eye(3), 0), RIGHT_APPROACH)
+    return np.concatenate([q[:22], env.symmetry.joints(1).apply(q)[22:]])  # the left arm mirrors the right
+
+
 @pytest.mark.parametrize("gate", [False, True])
 def test_scripted_box_at_target_with_aligned_palms(env, gate):
     """Box held at the goal, both palms on its sides: hand-computed reward, success on the 20th step."""
     cfg = env.task
     goal = np.asarray(cfg.goal)
-    q = solve_palm_ik(env, grasp_point(env, goal, np.eye(3), 0), RIGHT_APPROACH)
-    q = np.concatenate([q[:22], env.symmetry.joints(1).apply(q)[22:]])  # the left arm mirrors the right
+    q = palms_on_the_box_at(env, goal)
     n = env.num_envs
     set_state(env, np.tile(q, (n, 1)), np.tile(goal, (n, 1)), np.zeros(n), np.zeros((n, 44)), np.zeros(n, bool))
     start = np.array([0.1, 0.0, 0.0755])
@@ -475,8 +480,7 @@ def test_scripted_box_at_target_with_aligned_palms(env, gate):
 
 def test_the_box_rotation_gate_needs_both_palms_aligned(env):
     goal = np.asarray(env.task.goal)
-    q = solve_palm_ik(env, grasp_point(env, goal, np.eye(3), 0), RIGHT_APPROACH)
-    q = np.tile(np.concatenate([q[:22], env.symmetry.joints(1).apply(q)[22:]]), (env.num_envs, 1))
+    q = np.tile(palms_on_the_box_at(env, goal), (env.num_envs, 1))
     q[1, 22] += 0.3  # world 1: the left palm swings off its side
     q[2, 0] += 0.3  # world 2, mirrored: the right palm does
     n = env.num_envs

@@ -448,14 +448,14 @@ class MultiTaskPPORunner:
             if state["signature"] != self._signature():
                 raise CheckpointError(f"{path}: saved for {state['signature']}, this runner has {self._signature()}")
             # The seed only starts a run: a checkpoint restores every RNG state it fed.
-            self._compare_config(path, "config", state["config"], self.cfg, frozenset({"seed"}), allow_config_change)
+            _check_config(path, "config", state["config"], self.cfg, frozenset({"seed"}), allow_config_change)
             if isinstance(self.env, ConfiguredEnv):
                 if state.get("env_config") is None:
                     warnings.warn(f"{path} was saved without its env config: the env's settings are not compared",
                                   stacklevel=2)
                 else:
-                    self._compare_config(path, "env config", state["env_config"], self.env.config,
-                                         self.env.resumable_settings, allow_config_change)
+                    _check_config(path, "env config", state["env_config"], self.env.config,
+                                  self.env.resumable_settings, allow_config_change)
             for name, alg in self.algorithms.items():
                 try:
                     alg.load_state_dict(state["algorithms"][name])
@@ -477,19 +477,6 @@ class MultiTaskPPORunner:
             raise CheckpointError(f"{path}: incomplete or inconsistent checkpoint: {err!r}") from err
         self._obs = self.env.get_observations()
 
-    @staticmethod
-    def _compare_config(path: str, what: str, saved: dict[str, Any], config: Any, skip: frozenset[str],
-                        allow_change: bool) -> None:
-        added = _added_settings(saved, config)
-        if added:
-            warnings.warn(f"{path} was saved before the {what} settings {added} existed; they take this run's "
-                          "values", stacklevel=3)
-        differences = _differences(saved, dataclasses.asdict(config), skip=skip | frozenset(added))
-        if differences and not allow_change:
-            raise CheckpointError(f"{path}: {what} differs in {differences} (allow_config_change=True accepts)")
-        if differences:
-            warnings.warn(f"{path}: resuming with this run's {what} {differences}", stacklevel=3)
-
 
 def _per_name(sums: Mapping[tuple[str, ...], torch.Tensor], steps: int) -> dict[str, float]:
     means: dict[str, float] = {}
@@ -501,6 +488,20 @@ def _per_name(sums: Mapping[tuple[str, ...], torch.Tensor], steps: int) -> dict[
 
 def _ratio(numerator: int, denominator: int) -> float:
     return numerator / denominator if denominator else float("nan")
+
+
+def _check_config(path: str, what: str, saved: dict[str, Any], config: Any, skip: frozenset[str],
+                  allow_change: bool) -> None:
+    """Warn of settings added since ``saved``; refuse (or, allowed, warn of) other differences."""
+    added = _added_settings(saved, config)
+    if added:
+        warnings.warn(f"{path} was saved before the {what} settings {added} existed; they take this run's "
+                      "values", stacklevel=3)
+    differences = _differences(saved, dataclasses.asdict(config), skip=skip | frozenset(added))
+    if differences and not allow_change:
+        raise CheckpointError(f"{path}: {what} differs in {differences} (allow_config_change=True accepts)")
+    if differences:
+        warnings.warn(f"{path}: resuming with this run's {what} {differences}", stacklevel=3)
 
 
 def _added_settings(saved: dict[str, Any], config: Any, prefix: str = "") -> list[str]:

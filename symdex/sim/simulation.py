@@ -149,8 +149,7 @@ class Simulation:
         self.solver.mjw_model.opt.warn_overflow = int(OverflowType.ALL) & ~UNPRINTED_OVERFLOWS
         self.contact_sensor = None
         self.contacts = None
-        self._observable_kinds = {SolverMuJoCo.ObservableKind.OVERFLOW}
-        self.observables = self.solver.observables(kinds=self._observable_kinds)
+        self.observables = self.solver.observables(kinds={SolverMuJoCo.ObservableKind.OVERFLOW})
         # The OR of the overflow bits of the last policy step's substeps, per world.
         self.step_overflow = wp.zeros(config.num_worlds, dtype=int, device=self.device)
         self.state_0 = self.model.state()
@@ -268,8 +267,8 @@ class Simulation:
         pipeline = newton.CollisionPipeline(self.model, rigid_contact_max=self.solver.get_max_contact_count(),
                                             soft_contact_max=0)
         self.contacts = pipeline.contacts()
-        self._observable_kinds |= set(self.contact_sensor.solver_observable_kinds)
-        self.observables = self.solver.observables(kinds=self._observable_kinds, contacts=self.contacts)
+        kinds = {SolverMuJoCo.ObservableKind.OVERFLOW, *self.contact_sensor.solver_observable_kinds}
+        self.observables = self.solver.observables(kinds=kinds, contacts=self.contacts)
         return self.contact_sensor.total_force
 
     def simulate(self) -> None:
