@@ -526,6 +526,35 @@ def test_bounds_loss_pulls_saturated_means_back():
     assert means[1.0] < 4.9 and means[1.0] < means[0.0] - 0.1, means
 
 
+def test_update_reports_the_clipped_share_and_the_largest_minibatch_kl():
+    """clip_fraction is the mean over minibatches of the share of samples whose ratio left
+    [1 - clip, 1 + clip] before the step; kl_max is the largest minibatch KL, not the mean."""
+    ppo = PPOConfig(num_learning_epochs=4, num_mini_batches=2, schedule="fixed", actor_lr=0.02)
+    runner = MultiTaskPPORunner(ToyReachEnv(num_envs=16), SMALL, small_config(ppo=ppo))
+    alg = runner.algorithms["fetch"]
+    runner._rollout()
+    shares, kls = [], []
+    step = alg._minibatch_step
+
+    def observed_step():
+        mb = alg._minibatch
+        with torch.no_grad():
+            log_prob = alg.actor.distribution(mb["obs"]).log_prob(mb["actions"]).sum(-1)
+            ratio = torch.exp(log_prob - mb["old_log_prob"])
+            shares.append(float(((ratio - 1.0).abs() > ppo.clip_param).float().mean()))
+        step()
+        kls.append(float(alg._kl))
+
+    alg._minibatch_step = observed_step
+    result = alg.update()
+    runner.algorithms["home"].storage.clear()
+    assert len(shares) == 8 and shares[0] == 0.0, shares  # the first step sees the rollout's own policy
+    assert max(shares) > 0.0 and len(set(kls)) > 1, (shares, kls)
+    assert result["clip_fraction"] == pytest.approx(sum(shares) / len(shares), abs=1e-6)
+    assert result["kl_max"] == pytest.approx(max(kls), rel=1e-5)
+    assert result["kl_max"] > result["kl"] == pytest.approx(sum(kls) / len(kls), rel=1e-5)
+
+
 def test_adaptive_learning_rate_rule():
     lr = torch.tensor([1e-3, 1e-3, 1e-3, 1e-3, 1.2e-5, 8e-3])
     kl = torch.tensor([0.03, 0.004, 0.01, 0.0, 0.05, 0.001])

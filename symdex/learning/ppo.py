@@ -267,8 +267,10 @@ class SubtaskPPO:
         self._images = [tuple(_index_and_sign(rep(g), device) for rep in reps)
                         for g in group.elements if g != 0] if cfg.symmetry_augmentation else []
         self._minibatch: dict[str, torch.Tensor] = {}  # fixed buffers a captured graph reads
-        self._sums = torch.zeros(4, device=device)  # surrogate, value, entropy, kl
+        self._sums = torch.zeros(5, device=device)  # surrogate, value, entropy, kl, clip fraction
         self._kl = torch.zeros((), device=device)
+        # A mean over 64 minibatches hides one that jumps; the largest shows it.
+        self._kl_max = torch.zeros((), device=device)
         self._guard = FiniteGuard()
         self._graph: torch.cuda.CUDAGraph | None = None
         self._warmup_left = self._WARMUP_STEPS
@@ -318,7 +320,8 @@ class SubtaskPPO:
         self.storage.compute_returns(self.value(last_obs["critic"]), self.cfg.gamma, self.cfg.lam)
 
     def update(self) -> dict[str, float]:
-        """PPO epochs over the stored rollout; returns mean losses, the mean KL and learning rates.
+        """PPO epochs over the stored rollout; returns mean losses, the mean and largest minibatch KL,
+        the share of samples whose ratio was clipped, and the learning rates.
 
         A non-finite loss raises ``NonFiniteError`` after the epochs (checking every minibatch would
         sync the host each time), with networks, optimisers and value statistics restored to what
@@ -331,6 +334,7 @@ class SubtaskPPO:
             self.value_normalizer.update(st.returns.flatten(0, 1))
         rollout = self._flat_rollout()
         self._sums.zero_()
+        self._kl_max.zero_()
         for index in st.minibatch_indices(cfg.num_mini_batches, cfg.num_learning_epochs):
             self._load_minibatch(rollout, index)
             self._run_minibatch_step()
@@ -354,6 +358,8 @@ class SubtaskPPO:
             "value": means[1],
             "entropy": means[2],
             "kl": means[3],
+            "kl_max": float(self._kl_max),
+            "clip_fraction": means[4],
             "actor_lr": float(self.actor_optimizer.param_groups[0]["lr"]),
             "critic_lr": float(self.critic_optimizer.param_groups[0]["lr"]),
         }
@@ -470,7 +476,9 @@ class SubtaskPPO:
             old_dist = Normal(mb["old_mu"], mb["old_sigma"], validate_args=False)
             new_dist = Normal(dist.mean[:batch_size], dist.stddev[:batch_size], validate_args=False)
             torch.mean(kl_divergence(old_dist, new_dist).sum(-1), dim=0, out=self._kl)
-            self._sums += torch.stack([surrogate.mean(), value_loss.mean(), entropy.mean(), self._kl])
+            torch.maximum(self._kl_max, self._kl, out=self._kl_max)
+            clipped = ((ratio - 1.0).abs() > cfg.clip_param).float().mean()
+            self._sums += torch.stack([surrogate.mean(), value_loss.mean(), entropy.mean(), self._kl, clipped])
             if self._lr_on_device:
                 lr = self.actor_optimizer.param_groups[0]["lr"]
                 lr.copy_(adapted_lr(lr, self._kl, cfg.desired_kl))
