@@ -87,16 +87,22 @@ def from_dict(cls: type[T], data: dict[str, Any], where: str = "config") -> T:
         raise ConfigError(f"{where}: {error}") from error
 
 
-def load(cls: type[T], path: str | Path) -> T:
-    """Read ``path`` (a file, or a name under configs/ without the .toml) into ``cls``."""
-    file = Path(path)
+def read_toml(name_or_path: str | Path) -> tuple[Path, dict[str, Any]]:
+    """The file ``name_or_path`` names (a path, or a name under configs/ without the .toml) and its
+    tables."""
+    file = Path(name_or_path)
     if not file.suffix:
-        file = CONFIG_ROOT / f"{path}.toml"
+        file = CONFIG_ROOT / f"{name_or_path}.toml"
     if not file.is_file():
-        raise ConfigError(f"config file {file} not found")
+        available = sorted(p.stem for p in CONFIG_ROOT.glob("*.toml"))
+        raise ConfigError(f"config {str(name_or_path)!r} not found at {file}; available in configs/: {available}")
     try:
-        data = tomllib.loads(file.read_text())
+        return file, tomllib.loads(file.read_text())
     except tomllib.TOMLDecodeError as error:
         raise ConfigError(f"{file}: not valid TOML: {error}") from error
-    return from_dict(cls, data, str(file))
 
+
+def load(cls: type[T], name_or_path: str | Path) -> T:
+    """Read a config file (see ``read_toml``) into ``cls``."""
+    file, data = read_toml(name_or_path)
+    return from_dict(cls, data, str(file))

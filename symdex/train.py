@@ -23,7 +23,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
-from .config import CONFIG_ROOT, ConfigError, from_dict
+from .config import ConfigError, from_dict, read_toml
 
 # symdex: equivariant actor-critic per subtask (the paper's method). symdex-mlp: the same structure
 # with plain MLPs. symdex-aug: plain MLPs trained on every sample and its group images (SM-aug).
@@ -55,16 +55,7 @@ class TrainConfig:
 
 def load_train_config(name_or_path: str, settings: list[str] | tuple[str, ...] = ()) -> TrainConfig:
     """A config from configs/ (or a .toml path), with ``settings`` (``--set``) applied on top."""
-    path = Path(name_or_path)
-    if not path.suffix:
-        path = CONFIG_ROOT / f"{name_or_path}.toml"
-    if not path.is_file():
-        available = sorted(p.stem for p in CONFIG_ROOT.glob("*.toml"))
-        raise ConfigError(f"config {name_or_path!r} not found at {path}; available: {available}")
-    try:
-        data = tomllib.loads(path.read_text())
-    except tomllib.TOMLDecodeError as error:
-        raise ConfigError(f"{path}: not valid TOML: {error}") from error
+    path, data = read_toml(name_or_path)
     apply_settings(data, settings)
     for table in ("runner", "task_config"):
         if table in data and not isinstance(data[table], dict):

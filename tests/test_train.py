@@ -234,7 +234,7 @@ def test_configs_are_loaded_strictly(tmp_path):
     bad.write_text("task = [unclosed\n")
     with pytest.raises(ConfigError, match="not valid TOML"):
         load_train_config(str(bad))
-    with pytest.raises(ConfigError, match="not found"):
+    with pytest.raises(ConfigError, match=r"not found.*available in configs/: \[.*'box_lift'"):
         load_train_config("no_such_config")
     with pytest.raises(ConfigError, match="expected a number"):
         from_dict(BoxLiftConfig, {"goal_tolerance": "near"})
