@@ -269,7 +269,7 @@ class SubtaskPPO:
         self._minibatch: dict[str, torch.Tensor] = {}  # fixed buffers a captured graph reads
         self._sums = torch.zeros(5, device=device)  # surrogate, value, entropy, kl, clip fraction
         self._kl = torch.zeros((), device=device)
-        # A mean over 64 minibatches hides one that jumps; the largest shows it.
+        # A mean over an update's minibatches (64 in box-lift) hides one that jumps; the largest shows it.
         self._kl_max = torch.zeros((), device=device)
         self._guard = FiniteGuard()
         self._graph: torch.cuda.CUDAGraph | None = None
