@@ -7,6 +7,7 @@ import re
 import shutil
 import subprocess
 import sys
+import threading
 import time
 import urllib.request
 
@@ -201,13 +202,19 @@ def test_training_view_gets_live_curves_cheaply(dashboard, client):
     assert client.wait_for(lambda: chart("throughput [env steps/s]"), what="the throughput curve")
     assert client.wait_for(lambda: chart("curriculum stage"), what="the curriculum curve")
 
+    # Cheap for the training loop: a call never pushes to the browser itself; the publishing thread
+    # does, at most once per refresh, however many iterations arrived meanwhile.
+    pushes, push = [], writer.plots.push
+    writer.plots.push = lambda: (pushes.append(threading.current_thread()), push())
     metrics = {f"reward/{name}": 1.0 for name in ("fetch", "home")} | {"perf/steps_per_s": 1e5}
     started = time.perf_counter()
     for iteration in range(10_000):
         writer(iteration, metrics)
-    per_call = (time.perf_counter() - started) / 10_000
-    writer.close()
-    assert per_call < 50e-6, f"{per_call * 1e6:.1f} us per iteration"
+    elapsed = time.perf_counter() - started
+    writer.close()  # publishes the rest from this thread, once
+    in_loop = pushes[:-1]
+    assert all(thread is writer._thread for thread in in_loop)
+    assert len(in_loop) <= elapsed / writer.refresh_s + 2, (len(in_loop), elapsed)
 
 
 class OrbitReachEnv:
