@@ -179,27 +179,67 @@ class ProgressPrinter:
         self.bar = tqdm(total=total, initial=start, unit="it", dynamic_ncols=True, file=sys.stdout,
                         disable=None if sys.stdout.isatty() else True)
         self.interactive = not self.bar.disable
-        self.history: list[tuple[int, float]] = []
+        self.history: list[dict[str, float]] = []  # per iteration: the reward and the task's own measures
 
     def __call__(self, iteration: int, metrics: dict[str, float]) -> None:
         reward = sum(v for k, v in metrics.items() if k.startswith("reward/") and k.count("/") == 1)
-        self.history.append((iteration, reward))
-        text = (f"reward {reward:8.3f}  success {metrics.get('episode/success', float('nan')):.2f}  "
+        task = {k.removeprefix("env/task/"): v for k, v in metrics.items() if k.startswith("env/task/")}
+        self.history.append({"reward per step": reward, **task})
+        text = (f"reward {reward:8.3f}  success {metrics.get('episode/success', float('nan')):.3f}  "
                 f"stage {int(metrics.get('curriculum/stage', 0))}  {metrics.get('perf/steps_per_s', 0):,.0f} steps/s")
+        text += "".join(f"  {name} {value:.3f}" for name, value in task.items())
         kl = [f"{k.split('/')[1]} {v:.3f}" for k, v in metrics.items() if k.startswith("loss/") and k.endswith("/kl")]
         if kl:
             text += "  kl " + " ".join(kl)
         if "eval/success" in metrics:
-            text += (f"  eval orig {metrics['eval/success_original']:.2f} "
-                     f"mirr {metrics['eval/success_mirrored']:.2f}")
+            text += (f"  eval orig {metrics['eval/success_original']:.3f} "
+                     f"mirr {metrics['eval/success_mirrored']:.3f}")
         if self.interactive:
             self.bar.set_postfix_str(text)
             self.bar.update(1)
         else:
             print(f"iter {iteration:5d}  {text}", flush=True)
 
+    def summary(self) -> list[str]:
+        """First against last few iterations of the reward and each task measure (per-iteration
+        means are noisy: a few are averaged)."""
+        if len(self.history) < 2:
+            return []
+        span = max(1, min(5, len(self.history) // 2))
+        lines = []
+        for name in self.history[-1]:
+            first = [h[name] for h in self.history[:span] if name in h]
+            last = [h[name] for h in self.history[-span:] if name in h]
+            if first and last:
+                lines.append(f"{name}: first {span} iterations {sum(first) / len(first):.3f} -> "
+                             f"last {span} iterations {sum(last) / len(last):.3f}")
+        return lines
+
     def close(self) -> None:
         self.bar.close()
+
+
+def quiet_warp() -> None:
+    """Warp's per-module build lines off: a run prints its own progress."""
+    import warp as wp
+
+    wp.config.quiet = True
+    wp.config.log_level = wp.LOG_WARNING
+
+
+def git_commit() -> str:
+    """The checkout's commit (with ``+changes`` when the tree differs from it), or "unknown"."""
+    import subprocess
+
+    root = Path(__file__).resolve().parents[1]
+    try:
+        commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=root, capture_output=True,
+                                text=True, check=True).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=root,
+                               capture_output=True, text=True, check=True).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+    return commit + ("+changes" if dirty else "")
 
 
 def newest_checkpoint(folder: Path) -> Path | None:
@@ -214,7 +254,7 @@ def main(argv: list[str] | None = None) -> None:
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--config", default="cpu_default", help="a name under configs/ or a .toml path")
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", dest="settings",
-                        help="override one config setting, e.g. task_config.rewards.gate_box_rotation=true "
+                        help="override one config setting, e.g. task_config.rewards.progress=50.0 "
                              "(repeatable; applied before the flags below)")
     parser.add_argument("--task", help="override the config's task")
     parser.add_argument("--algo", choices=ALGORITHMS)
@@ -243,10 +283,8 @@ def main(argv: list[str] | None = None) -> None:
     cfg = dataclasses.replace(cfg, **overrides)
 
     import torch
-    import warp as wp
 
-    wp.config.quiet = True
-    wp.config.log_level = wp.LOG_WARNING
+    quiet_warp()
     if cfg.torch_threads:
         torch.set_num_threads(cfg.torch_threads)
     from .learning.runner import CheckpointError, TensorBoardLogWriter
@@ -269,6 +307,7 @@ def main(argv: list[str] | None = None) -> None:
         except CheckpointError as error:
             parser.exit(2, f"error: cannot resume: {error}\n")
         print(f"resumed from {resume} at iteration {runner.iteration}")
+    runner.metadata["train_config"] = dataclasses.asdict(cfg)
     writer = TensorBoardLogWriter(str(run_dir / "tensorboard"))
     runner.log_writers.append(writer)
     progress = ProgressPrinter(cfg.max_iterations, runner.iteration)
@@ -280,6 +319,10 @@ def main(argv: list[str] | None = None) -> None:
         dashboard = DashboardLogWriter(port=args.dashboard)
         runner.callbacks.append(dashboard)
         print(f"training dashboard: {dashboard.url}")
+    # Wall-clock over every call of a resumed run, for the policy's card; the checkpoints carry it.
+    wall_clock_before, learn_start = float(runner.metadata.get("wall_clock_s", 0.0)), time.perf_counter()
+    runner.callbacks.append(lambda iteration, metrics: runner.metadata.update(
+        wall_clock_s=wall_clock_before + time.perf_counter() - learn_start))
     stop = StopRequest()
     runner.callbacks.append(stop)
     remaining = max(cfg.max_iterations - runner.iteration, 0)
@@ -297,15 +340,23 @@ def main(argv: list[str] | None = None) -> None:
         if dashboard is not None:
             dashboard.close()
     result = runner.evaluate(runner.cfg.eval_steps)
-    print(f"evaluation: success {result.success_rate:.2f} (original {result.success_original:.2f} on "
-          f"{result.num_original}, mirrored {result.success_mirrored:.2f} on {result.num_mirrored})")
-    if len(progress.history) >= 2:
-        span = max(1, min(5, len(progress.history) // 2))  # per-iteration means are noisy: average a few
-        first = sum(r for _, r in progress.history[:span]) / span
-        last = sum(r for _, r in progress.history[-span:]) / span
-        print(f"mean reward per step: first {span} iterations {first:.3f} -> last {span} iterations {last:.3f}")
+    print(f"evaluation: success {result.success_rate:.3f} (original {result.success_original:.3f} on "
+          f"{result.num_original}, mirrored {result.success_mirrored:.3f} on {result.num_mirrored})")
+    for line in progress.summary():
+        print(line)
     for path in export_policies(runner, run_dir / "export"):
         print(f"exported {path}")
+    from .policy import save_policy
+
+    policy_path = run_dir / "export" / "policy.pt"
+    save_policy(str(policy_path), runner, cfg, {
+        "config": cfg.name, "commit": git_commit(), "iterations": runner.iteration,
+        "env_steps": runner.iteration * runner.cfg.num_steps_per_env * env.num_envs,
+        "wall_clock_s": round(float(runner.metadata.get("wall_clock_s", 0.0)), 1),
+        "device": str(env.sim.device), "num_envs": env.num_envs, "stage": runner.curriculum.stage,
+        "success_original": result.success_original, "success_mirrored": result.success_mirrored,
+        "evaluation_episodes": result.num_original + result.num_mirrored})
+    print(f"exported {policy_path} (python -m symdex.eval --checkpoint {policy_path})")
 
 
 if __name__ == "__main__":

@@ -1,6 +1,5 @@
 """Box-lift kernels against independent NumPy references, their symmetry, and scripted cases."""
 
-import contextlib
 import ctypes
 
 import newton
@@ -126,9 +125,7 @@ def reference_rewards(env, w, k):
     q, qd = sim.state_0.joint_q.numpy()[qi], sim.state_0.joint_qd.numpy()[vi]
     target = sim.control.joint_target_q.numpy()[qi]
     torque = sim.model.joint_target_ke.numpy()[vi] * (target - q) - sim.model.joint_target_kd.numpy()[vi] * qd
-    orientation = 2.5 - angle(quat_to_matrix(box[3:]), np.eye(3))
-    if cfg.rewards.gate_box_rotation and not aligned:
-        orientation = 0.0
+    orientation = 2.5 - angle(quat_to_matrix(box[3:]), np.eye(3)) if aligned else 0.0
     values = np.array([-distance, -rot, progress, orientation, touching, np.abs(torque * qd).sum(),
                        float(env.success.numpy()[w])])
     return env._task_weights(env.curriculum_stage) * values
@@ -146,33 +143,22 @@ def test_observations_match_the_numpy_reference(env):
                 np.testing.assert_allclose(critic[name]["critic"][w].numpy(), ref_critic, atol=2e-5)
 
 
-@contextlib.contextmanager
-def box_rotation_gated(env, gate):
-    previous, env.task.rewards.gate_box_rotation = env.task.rewards.gate_box_rotation, gate
-    try:
-        yield
-    finally:
-        env.task.rewards.gate_box_rotation = previous
-
-
-@pytest.mark.parametrize("gate", [False, True])
-def test_rewards_match_the_numpy_reference(env, gate):
+def test_rewards_match_the_numpy_reference(env):
     rng = np.random.default_rng(11)
-    with box_rotation_gated(env, gate):
-        for seed in range(3):
-            q, box_p, yaw, actions, mirrored = random_state(env, 20 + seed)
-            set_state(env, q, box_p, yaw, actions, mirrored)
-            env.initial_box_p.assign(np.column_stack([rng.uniform(0, 0.2, 4), rng.uniform(-.1, .1, 4),
-                                                      np.full(4, .0755)]))
-            env.episode_length.zero_()
-            env.success_steps.zero_()
-            env.sim.step(torch.as_tensor(actions, dtype=torch.float32))  # physics, contacts and PD torques
-            env._task_evaluate()
-            terms = env._terms_t.numpy()
-            for w in range(env.num_envs):
-                for k in range(env.num_subtasks):
-                    np.testing.assert_allclose(terms[w, k], reference_rewards(env, w, k), rtol=1e-4, atol=1e-4)
-                    assert env._rewards_t[w, k].item() == pytest.approx(terms[w, k].sum(), rel=1e-5, abs=1e-4)
+    for seed in range(3):
+        q, box_p, yaw, actions, mirrored = random_state(env, 20 + seed)
+        set_state(env, q, box_p, yaw, actions, mirrored)
+        env.initial_box_p.assign(np.column_stack([rng.uniform(0, 0.2, 4), rng.uniform(-.1, .1, 4),
+                                                  np.full(4, .0755)]))
+        env.episode_length.zero_()
+        env.success_steps.zero_()
+        env.sim.step(torch.as_tensor(actions, dtype=torch.float32))  # physics, contacts and PD torques
+        env._task_evaluate()
+        terms = env._terms_t.numpy()
+        for w in range(env.num_envs):
+            for k in range(env.num_subtasks):
+                np.testing.assert_allclose(terms[w, k], reference_rewards(env, w, k), rtol=1e-4, atol=1e-4)
+                assert env._rewards_t[w, k].item() == pytest.approx(terms[w, k].sum(), rel=1e-5, abs=1e-4)
 
 
 def mirror_box(box_p, yaw):
@@ -211,7 +197,8 @@ def test_observations_are_equivariant_and_rewards_invariant(env):
 
 
 def test_reset_distribution_is_symmetric():
-    env = BoxLiftEnv(BoxLiftConfig(env=EnvConfig(num_envs=64, seed=1, mirror_first_reset=False)))
+    """At the last stage, where the box pose spans its full reset ranges."""
+    env = BoxLiftEnv(BoxLiftConfig(env=EnvConfig(num_envs=64, seed=1, mirror_first_reset=False, curriculum_stage=10)))
     assert not env._mirrored_t.any(), "the first reset is not mirrored when the flag says so"
     xs, ys, yaws, mirrored = [], [], [], []
     box_q = lambda: env.sim.state_0.joint_q.numpy().reshape(64, -1)[:, env.box_coord:env.box_coord + 7]
@@ -379,12 +366,16 @@ def test_episodes_start_in_a_pre_grasp_that_touches_nothing():
         assert moved.max() < 2e-3, moved
 
 
-def _squeeze_and_lift_plan(env, box_p, box_yaw, start):
+def _squeeze_and_lift_plan(env, box_p, box_yaw, start, tilt=0.0):
     """Right-arm joint waypoints from the ready pose ``start``: over to the box's pose (the palm
     kept out from the side and above the box's top), down to 4 cm beside the grasp point,
-    2 cm into the box side, then on with the box to 4 cm above the goal (the arm sags that much)."""
+    2 cm into the box side, then on with the box to 4 cm above the goal (the arm sags that much).
+    ``tilt`` turns the palm about the side's normal (the alignment gate allows 0.5 rad)."""
     def yawed(angle):
         return np.array([[np.cos(angle), -np.sin(angle), 0.0], [np.sin(angle), np.cos(angle), 0.0], [0, 0, 1]])
+
+    def tilted(angle):  # about the box's y axis, the side's normal
+        return np.array([[np.cos(angle), 0.0, np.sin(angle)], [0.0, 1.0, 0.0], [-np.sin(angle), 0.0, np.cos(angle)]])
 
     box_r = yawed(box_yaw)
     outwards = box_r @ [0.0, -1.0, 0.0]
@@ -392,11 +383,11 @@ def _squeeze_and_lift_plan(env, box_p, box_yaw, start):
     ready = grasp_point(env, nominal, np.eye(3), 0) + [0.0, -READY_OUTWARDS, READY_ABOVE]
     grasp = grasp_point(env, box_p, box_r, 0)
     over = grasp + READY_OUTWARDS * outwards + [0.0, 0.0, READY_ABOVE]
-    targets = [(ready + (over - ready) * t, yawed(box_yaw * t)) for t in np.linspace(0.2, 1.0, 5)]
+    targets = [(ready + (over - ready) * t, yawed(box_yaw * t) @ tilted(tilt * t)) for t in np.linspace(0.2, 1.0, 5)]
     beside = grasp + 0.04 * outwards
     squeezed = grasp - 0.02 * outwards
     lift = np.asarray(env.task.goal) + [0.0, 0.0, 0.04] - box_p
-    targets += [(p, box_r) for p in [beside, squeezed] + [squeezed + lift * t for t in (1 / 3, 2 / 3, 1.0)]]
+    targets += [(p, box_r @ tilted(tilt)) for p in [beside, squeezed] + [squeezed + lift * t for t in (1 / 3, 2 / 3, 1.0)]]
     plan, q = [], start
     for target_p, target_r in targets:
         q = solve_palm_ik(env, target_p, target_r @ RIGHT_APPROACH, start=q)
@@ -404,13 +395,16 @@ def _squeeze_and_lift_plan(env, box_p, box_yaw, start):
     return plan
 
 
-@pytest.mark.parametrize("seed, stage", [(0, 0), (1, 10)])
-def test_a_scripted_squeeze_lifts_the_box_to_the_goal_within_an_episode(seed, stage):
+# At stage 0 the box sits at its nominal pose, where squeezing it with the palms upright brings the
+# two upper arms together above it (link 3 on link 3): there the palms turn 0.3 rad about the sides'
+# normals, which keeps the arms apart.
+@pytest.mark.parametrize("seed, stage, tilt", [(0, 0, 0.3), (1, 10, 0.0)])
+def test_a_scripted_squeeze_lifts_the_box_to_the_goal_within_an_episode(seed, stage, tilt):
     """The task is solvable in the simulation through the policy's own action interface: joint
     waypoints from inverse kinematics, tracked at the action's rate limit, hold the box at the goal
     for the 20 steps success needs, well inside the 100-step episode, and no arm link touches
-    anything (the last curriculum stage penalises that with -1000 a step). Stage 10 draws mass,
-    friction and pushes from their full ranges."""
+    anything (the last curriculum stage penalises that with -1000 a step). Stage 10 draws the box
+    pose, mass, friction and pushes from their full ranges."""
     env = BoxLiftEnv(BoxLiftConfig(env=EnvConfig(num_envs=1, seed=seed, mirror_probability=0.0,
                                                  curriculum_stage=stage)))
     env.reset()
@@ -418,9 +412,9 @@ def test_a_scripted_squeeze_lifts_the_box_to_the_goal_within_an_episode(seed, st
     box_p, box_yaw = box[:3], 2 * np.arctan2(box[5], box[6])
     ready = env.start_pose.numpy().astype(np.float64)
     mirror = env.symmetry.joints(1)
-    right = _squeeze_and_lift_plan(env, box_p, box_yaw, ready)
+    right = _squeeze_and_lift_plan(env, box_p, box_yaw, ready, tilt)
     left = [mirror.apply(np.concatenate([q, ready[6:]]))[22:28]  # the mirrored arm on the mirrored box
-            for q in _squeeze_and_lift_plan(env, *mirror_box(box_p, box_yaw), ready)]
+            for q in _squeeze_and_lift_plan(env, *mirror_box(box_p, box_yaw), ready, tilt)]
     set_state(env, ready[None], box_p[None], np.array([box_yaw]), np.zeros((1, 44)))
     env.initial_box_p.assign(box_p[None].astype(np.float32))
     env.episode_length.zero_()
@@ -441,7 +435,7 @@ def test_a_scripted_squeeze_lifts_the_box_to_the_goal_within_an_episode(seed, st
             break
     box_end = env.sim.body_poses()[0, env.layout.box_body]
     assert bool(extras["success"][0]) and not extras["time_outs"][0], (step, box_end)
-    assert step <= 80, step  # 48-75 steps over seeds 0-11 at stage 0 and 0-9 at stage 10
+    assert step <= 80, step  # 55 and 56 steps
 
 
 def palms_on_the_box_at(env, box_p):
@@ -450,8 +444,7 @@ def palms_on_the_box_at(env, box_p):
     return np.concatenate([q[:22], env.symmetry.joints(1).apply(q)[22:]])  # the left arm mirrors the right
 
 
-@pytest.mark.parametrize("gate", [False, True])
-def test_scripted_box_at_target_with_aligned_palms(env, gate):
+def test_scripted_box_at_target_with_aligned_palms(env):
     """Box held at the goal, both palms on its sides: hand-computed reward, success on the 20th step."""
     cfg = env.task
     goal = np.asarray(cfg.goal)
@@ -468,8 +461,7 @@ def test_scripted_box_at_target_with_aligned_palms(env, gate):
     w = cfg.rewards
     expected = w.progress * np.linalg.norm(goal - start) + w.box_rotation * 2.5  # alignment terms ~0
     for step in range(1, cfg.hold_steps + 1):
-        with box_rotation_gated(env, gate):  # the palms are aligned: the gate pays the same
-            env._task_evaluate()
+        env._task_evaluate()
         succeeded = bool(env.success.numpy()[0])
         assert succeeded == (step == cfg.hold_steps)
         assert bool(env.terminated.numpy()[0]) == succeeded and not env.time_out.numpy()[0]
@@ -487,8 +479,7 @@ def test_the_box_rotation_gate_needs_both_palms_aligned(env):
     set_state(env, q, np.tile(goal, (n, 1)), np.zeros(n), np.zeros((n, 44)), np.array([False, False, True, True]))
     aligned = [[palm_terms(env, w, a)[0] < env.task.align_distance for a in (0, 1)] for w in range(n)]
     assert aligned == [[True, True], [True, False], [False, True], [True, True]]
-    with box_rotation_gated(env, True):
-        env._task_evaluate()
+    env._task_evaluate()
     paid = env.task.rewards.box_rotation * 2.5  # the box sits upright at the goal
     np.testing.assert_allclose(env._terms_t[:, :, 3].numpy(), [[paid] * 2, [0.0] * 2, [0.0] * 2, [paid] * 2],
                                atol=1e-3)
@@ -537,9 +528,84 @@ def test_randomization_stage_zero_is_the_midpoint_and_stage_ten_spans_the_range(
         assert samples[:, col].min() >= lo - 1e-6 and samples[:, col].max() <= hi + 1e-6
         assert samples[:, col].min() < lo + 0.1 * (hi - lo) and samples[:, col].max() > hi - 0.1 * (hi - lo)
     np.testing.assert_allclose(env.sim.model.body_mass.numpy()[env.box_body.numpy()], samples[-32:, 0], rtol=1e-6)
-    weights0, weights10 = env._task_weights(0), env._task_weights(10)
-    assert weights0[4] == pytest.approx(-10.0) and weights10[4] == pytest.approx(-1000.0)
-    assert weights0[5] == pytest.approx(-1e-6) and weights10[5] == pytest.approx(-1e-3)
+    box_p = env.sim.body_poses()[:, env.layout.box_body, :3]  # stage 10's reset: the box's full ranges
+    for axis, (lo, hi) in enumerate((rnd.box_x, rnd.box_y)):
+        assert box_p[:, axis].min() >= lo - 1e-4 and box_p[:, axis].max() <= hi + 1e-4
+        assert box_p[:, axis].max() - box_p[:, axis].min() > 0.5 * (hi - lo)
+
+
+def test_the_box_starts_at_its_nominal_pose_at_stage_zero_and_spreads_with_the_curriculum():
+    """The start-state curriculum: every stage-0 episode starts with the box at the reset ranges'
+    midpoint (x 0.1, y 0, yaw 0), and its spread widens stage by stage."""
+    env = BoxLiftEnv(BoxLiftConfig(env=EnvConfig(num_envs=32, seed=5)))
+    rnd = env.task.randomization
+    spreads = []
+    for stage in (0, 3, 10):
+        env.set_curriculum_stage(stage)
+        env.reset()
+        box = env.sim.body_poses()[:, env.layout.box_body].astype(np.float64)
+        yaw = 2 * np.arctan2(box[:, 5], box[:, 6])
+        if stage == 0:
+            np.testing.assert_allclose(box[:, :2], np.tile([np.mean(rnd.box_x), 0.0], (32, 1)), atol=1e-5)
+            np.testing.assert_allclose(yaw, 0.0, atol=1e-5)
+        spreads.append(box[:, 1].std())
+    assert spreads[0] < 1e-5 < spreads[1] < spreads[2]
+
+
+def test_the_collision_penalty_starts_small_and_ramps_to_the_papers_value():
+    """-1 a step at stage 0 (the release's -10 outweighs the reach term under an untrained policy),
+    growing geometrically to the paper's -1000 at the last stage; energy likewise to -1e-3."""
+    env = BoxLiftEnv(BoxLiftConfig(env=EnvConfig(num_envs=2)))
+    contact = [env._task_weights(stage)[4] for stage in range(11)]
+    energy = [env._task_weights(stage)[5] for stage in range(11)]
+    assert contact[0] == pytest.approx(-1.0) and contact[10] == pytest.approx(-1000.0)
+    assert contact[5] == pytest.approx(-np.sqrt(1000.0))
+    assert all(later < earlier for earlier, later in zip(contact, contact[1:]))
+    assert energy[0] == pytest.approx(-1e-6) and energy[10] == pytest.approx(-1e-3)
+
+
+def test_an_untrained_policy_in_the_ready_pose_earns_only_its_distance_penalties():
+    """Zero actions from the ready pose at stage 0: the palms are 16 cm from their grasp points,
+    outside the gate, so progress and the box's orientation pay nothing (the ungated orientation
+    term paid ~+8.6 a step per subtask for this), and the reward is the palm terms' small negative."""
+    env = BoxLiftEnv(BoxLiftConfig(env=EnvConfig(num_envs=4, seed=2)))
+    weights = env._task_weights(0)
+    for _ in range(5):
+        _, rewards, _, _ = env.step(torch.zeros(env.num_envs, env.num_actions))
+        terms = env._terms_t.numpy()
+        np.testing.assert_array_equal(terms[:, :, 2:4], 0.0)  # progress, box orientation: gated off
+        distance = -terms[:, :, 0] / weights[0]
+        assert np.all((distance > 0.15) & (distance < 0.18)), distance
+        assert torch.all(rewards < 0) and torch.all(rewards > -0.1)
+    assert not env.both_aligned.numpy().any()
+
+
+def test_success_needs_the_box_upright_at_the_goal_and_held_by_both_palms(env):
+    """Position alone does not succeed: an upright box at the goal with a palm off its side, or a
+    box standing on its end within 5 cm of the goal, never completes the 20-step hold."""
+    goal = np.asarray(env.task.goal)
+    n = env.num_envs
+    held = palms_on_the_box_at(env, goal)
+    palm_off = held.copy()
+    palm_off[22] += 0.3  # the left palm swings off its side
+    on_end = goal - [0.0, 0.0, goal[2] - env.box_half_extents[1]]  # resting on a y face: 3 cm below the goal
+    upright, rolled = (0.0, 0.0, 0.0, 1.0), (np.sin(np.pi / 4), 0.0, 0.0, np.cos(np.pi / 4))
+    for q, box_p, box_quat in ((palm_off, goal, upright), (held, on_end, rolled)):
+        set_state(env, np.tile(q, (n, 1)), np.tile(box_p, (n, 1)), np.zeros(n), np.zeros((n, 44)), np.zeros(n, bool))
+        joint_q = env.sim.state_0.joint_q.numpy()
+        for w in range(n):
+            c = w * env.sim.coords_per_world + env.box_coord
+            joint_q[c + 3:c + 7] = box_quat
+        env.sim.state_0.joint_q.assign(joint_q)
+        newton.eval_fk(env.sim.model, env.sim.state_0.joint_q, env.sim.state_0.joint_qd, env.sim.state_0)
+        assert np.linalg.norm(env.sim.body_poses()[:, env.layout.box_body, :3] - goal, axis=1).max() < \
+            env.task.goal_tolerance
+        env.episode_length.zero_()
+        env.success_steps.zero_()
+        for _ in range(env.task.hold_steps + 5):
+            env._task_evaluate()
+            assert not env.success.numpy().any()
+        assert not env.success_steps.numpy().any()
 
 
 def test_a_diverged_world_is_reset_and_reported(env):

@@ -555,6 +555,21 @@ def test_update_reports_the_clipped_share_and_the_largest_minibatch_kl():
     assert result["kl_max"] > result["kl"] == pytest.approx(sum(kls) / len(kls), rel=1e-5)
 
 
+def test_update_reports_the_critics_explained_variance_and_the_policy_std():
+    """Both describe the rollout as collected: explained variance from its stored values and returns
+    (1 - Var(R - V) / Var(R)), the std as the mean of the Gaussians the actions were drawn from."""
+    runner = MultiTaskPPORunner(ToyReachEnv(num_envs=16), SMALL, small_config())
+    alg = runner.algorithms["fetch"]
+    runner._rollout()
+    returns, values = alg.storage.returns.flatten(), alg.storage.values.flatten()
+    expected = float(1.0 - (returns - values).var() / returns.var())
+    std = float(alg.actor.distribution(alg.storage.observations["policy"][0]).stddev.mean())
+    result = alg.update()
+    runner.algorithms["home"].storage.clear()
+    assert result["explained_variance"] == pytest.approx(expected, rel=1e-5, abs=1e-6)
+    assert result["policy_std"] == pytest.approx(std, rel=1e-5)
+
+
 def test_adaptive_learning_rate_rule():
     lr = torch.tensor([1e-3, 1e-3, 1e-3, 1e-3, 1.2e-5, 8e-3])
     kl = torch.tensor([0.03, 0.004, 0.01, 0.0, 0.05, 0.001])

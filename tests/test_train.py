@@ -49,11 +49,45 @@ def test_runner_trains_box_lift_end_to_end_and_resumes(tmp_path):
                                       env.get_observations()[name]["policy"].numpy())
         for a, b in zip(runner.algorithms[name].actor.parameters(), fresh.algorithms[name].actor.parameters()):
             torch.testing.assert_close(a, b, rtol=0, atol=0)
-    # The physics state and RNG counters came back; only MuJoCo's solver warm start did not.
+    # The physics state, the solver's warm start and the RNG counters came back: the same step.
     actions = torch.zeros(2, 44)
     _, r_a, _, _ = env.step(actions)
     _, r_b, _, _ = fresh_env.step(actions)
-    torch.testing.assert_close(r_a, r_b, rtol=1e-3, atol=1e-3)
+    torch.testing.assert_close(r_a, r_b, rtol=0, atol=0)
+
+
+def test_a_resumed_box_lift_run_equals_an_unbroken_one_bit_for_bit(tmp_path):
+    """2 iterations, save, load into a fresh runner and env, 2 more: every logged number and every
+    network and optimiser tensor equals those of 4 iterations straight (CPU)."""
+    def fresh():
+        factory = equivariant_actor_critic((32, 32), obs_normalization=True)
+        runner = MultiTaskPPORunner(tiny_env(seed=3), factory, TINY_RUNNER)
+        logged = []
+        runner.callbacks.append(lambda iteration, metrics: logged.append(
+            {k: v for k, v in metrics.items() if not k.startswith("perf/")}))
+        return runner, logged
+
+    straight, straight_log = fresh()
+    straight.learn(4)
+    first, _ = fresh()
+    first.learn(2)
+    first.save(str(tmp_path / "half.pt"))
+    resumed, resumed_log = fresh()
+    resumed.load(str(tmp_path / "half.pt"))
+    resumed.learn(2)
+    for expected, got in zip(straight_log[2:], resumed_log, strict=True):
+        assert expected.keys() == got.keys()
+        differing = [k for k in expected if expected[k] != got[k] and not (math.isnan(expected[k]) and math.isnan(got[k]))]
+        assert not differing, {k: (expected[k], got[k]) for k in differing}
+    for name in straight.algorithms:
+        a, b = straight.algorithms[name].state_dict(), resumed.algorithms[name].state_dict()
+        for part in ("actor", "critic"):
+            for key in a[part]:
+                assert torch.equal(a[part][key], b[part][key]), (name, part, key)
+        assert a["actor_optimizer"]["state"].keys() == b["actor_optimizer"]["state"].keys()
+        for index, values in a["actor_optimizer"]["state"].items():
+            for key, value in values.items():
+                assert torch.equal(value, b["actor_optimizer"]["state"][index][key]), (name, index, key)
 
 
 def test_resuming_with_other_task_settings_is_refused(tmp_path):
@@ -62,12 +96,12 @@ def test_resuming_with_other_task_settings_is_refused(tmp_path):
     factory = equivariant_actor_critic((32, 32), obs_normalization=True)
     path = tmp_path / "ckpt.pt"
     MultiTaskPPORunner(tiny_env(), factory, TINY_RUNNER).save(str(path))
-    changed = MultiTaskPPORunner(tiny_env(rewards=BoxLiftRewards(gate_box_rotation=True)), factory, TINY_RUNNER)
-    with pytest.raises(CheckpointError, match=r"env config differs in \['rewards.gate_box_rotation: saved False, now True'\]"):
+    changed = MultiTaskPPORunner(tiny_env(rewards=BoxLiftRewards(progress=50.0)), factory, TINY_RUNNER)
+    with pytest.raises(CheckpointError, match=r"env config differs in \['rewards.progress: saved 100.0, now 50.0'\]"):
         changed.load(str(path))
     with pytest.warns(UserWarning, match="resuming with this run's env config"):
         changed.load(str(path), allow_config_change=True)
-    assert changed.env.config.rewards.gate_box_rotation
+    assert changed.env.config.rewards.progress == 50.0
 
 
 def test_a_checkpoint_from_before_env_configs_were_saved_loads_with_a_warning(tmp_path, monkeypatch):
@@ -81,9 +115,9 @@ def test_a_checkpoint_from_before_env_configs_were_saved_loads_with_a_warning(tm
     with monkeypatch.context() as patch:  # what a runner before ConfiguredEnv wrote
         patch.setattr(runner_module, "ConfiguredEnv", Unconfigured)
         MultiTaskPPORunner(tiny_env(), factory, TINY_RUNNER).save(str(path))
-    gated = MultiTaskPPORunner(tiny_env(rewards=BoxLiftRewards(gate_box_rotation=True)), factory, TINY_RUNNER)
+    reweighted = MultiTaskPPORunner(tiny_env(rewards=BoxLiftRewards(progress=50.0)), factory, TINY_RUNNER)
     with pytest.warns(UserWarning, match="saved without its env config"):
-        gated.load(str(path))
+        reweighted.load(str(path))
 
 
 def test_the_rollout_stores_the_observation_each_action_was_drawn_from():
@@ -174,8 +208,8 @@ def test_train_cli_writes_checkpoints_and_matching_onnx_policies(tmp_path, capsy
     assert f"resumed from {checkpoint} at iteration 1" in capsys.readouterr().out
     with pytest.raises(SystemExit) as refused:
         main(["--config", str(config), "--log-dir", str(run), "--resume", "auto", "--seed", "3",
-              "--set", "task_config.rewards.gate_box_rotation=true"])
-    assert refused.value.code == 2 and "rewards.gate_box_rotation" in capsys.readouterr().err
+              "--set", "task_config.rewards.progress=50.0"])
+    assert refused.value.code == 2 and "rewards.progress" in capsys.readouterr().err
     # A changed config is refused unless asked for, and then named.
     changed = tmp_path / "changed.toml"
     changed.write_text(config.read_text().replace("num_mini_batches = 2", "num_mini_batches = 2\nschedule = \"adaptive\""))
@@ -199,12 +233,12 @@ def test_a_corrupt_checkpoint_stops_the_cli_with_a_clear_message(tmp_path):
 
 
 def test_command_line_settings_override_the_config():
-    cfg = load_train_config("box_lift", ["task_config.rewards.gate_box_rotation=true", "runner.ppo.actor_lr=1e-4",
+    cfg = load_train_config("box_lift", ["task_config.rewards.progress=50.0", "runner.ppo.actor_lr=1e-4",
                                          "model.hidden_dims=[32, 32]", "task_config.env.device=cpu"])
     assert cfg.runner["ppo"]["actor_lr"] == 1e-4 and cfg.runner["ppo"]["critic_lr"] == 5e-4  # the rest stays
     assert cfg.model.hidden_dims == (32, 32) and cfg.task_config["env"]["num_envs"] == 4096
     env, runner = build(cfg, num_envs=2, device=None, seed=None)
-    assert env.config.rewards.gate_box_rotation and env.config.rewards.box_rotation == 4.0
+    assert env.config.rewards.progress == 50.0 and env.config.rewards.box_rotation == 4.0
     assert str(env.sim.device) == "cpu" and runner.cfg.ppo.actor_lr == 1e-4
     with pytest.raises(ConfigError, match="expected KEY=VALUE"):
         load_train_config("box_lift", ["runner.ppo.actor_lr"])
@@ -216,8 +250,8 @@ def test_command_line_settings_override_the_config():
         load_train_config("box_lift", ["runner.ppo.actor_lr=.5"])
     with pytest.raises(ConfigError, match="set its keys one by one"):
         load_train_config("box_lift", ["task_config.rewards={box_rotation = 2.0}"])
-    misspelt = load_train_config("box_lift", ["task_config.rewards.gate_box_rotaton=true"])
-    with pytest.raises(ConfigError, match="unknown key.*gate_box_rotaton"):
+    misspelt = load_train_config("box_lift", ["task_config.rewards.progres=100.0"])
+    with pytest.raises(ConfigError, match="unknown key.*progres"):
         build(misspelt, num_envs=2, device="cpu", seed=None)
 
 
@@ -291,3 +325,33 @@ def test_algorithms_select_networks_and_augmentation(tmp_path):
         for alg in runner.algorithms.values():
             assert isinstance(alg.actor, EquivariantGaussianActor) == equivariant
             assert alg.cfg.symmetry_augmentation == augmented
+
+
+def test_fixed_length_tuples_are_read_from_toml_and_set():
+    """A goal, reset range or ready pose given in a config or with --set (a TOML list) becomes the
+    task's tuple, value by value in order; a list of the wrong length names the key."""
+    cfg = load_train_config("box_lift", ["task_config.goal=[0.1, 0.0, 0.2]",
+                                         "task_config.randomization.box_x=[0.05, 0.15]",
+                                         "task_config.ready_arm_q=[0.9, -0.7, -0.5, 1.0, 1.7, 0.2]"])
+    task = from_dict(BoxLiftConfig, cfg.task_config)
+    assert task.goal == (0.1, 0.0, 0.2) and task.randomization.box_x == (0.05, 0.15)
+    assert task.ready_arm_q == (0.9, -0.7, -0.5, 1.0, 1.7, 0.2)
+    with pytest.raises(ConfigError, match=r"task_config.goal: expected 3 values, got 2"):
+        from_dict(BoxLiftConfig, {"goal": [0.1, 0.2]}, "task_config")
+
+
+@pytest.mark.slow
+def test_the_cpu_default_visibly_learns(tmp_path, capsys):
+    """The README's first command, shortened to 30 of its 50 iterations (~3 minutes on 2 cores): the
+    palms close in on their grasp points and worlds with both palms in the reward's gate appear, as
+    its last lines report (seed 0: 0.19 -> 0.10 m, 0.00 -> 0.34 of worlds aligned)."""
+    main(["--seed", "0", "--max-iterations", "30", "--log-dir", str(tmp_path / "run")])
+    out = capsys.readouterr().out
+    measured = {}
+    for name in ("palm_distance", "both_aligned"):
+        line = next(line for line in out.splitlines() if line.startswith(f"{name}: first"))
+        first, last = (float(part.split()[-1]) for part in line.split("->"))
+        measured[name] = (first, last)
+    (distance_first, distance_last), (aligned_first, aligned_last) = measured.values()
+    assert distance_last < 0.7 * distance_first, measured
+    assert aligned_first < 0.05 and aligned_last > 0.15, measured

@@ -2,7 +2,7 @@
 
     python -m symdex.dashboard --task tabletop            # the bare scene, random mirrored actions
     python -m symdex.dashboard --task four_arm_table      # C4: four rotated copies
-    python -m symdex.dashboard --task box_lift --checkpoint model_1000.pt
+    python -m symdex.dashboard --task box_lift --checkpoint policies/box_lift/policy.pt
     python -m symdex.dashboard --replay rollout.npz
 """
 
@@ -23,9 +23,10 @@ def main(argv: list[str] | None = None) -> None:
     what = parser.add_mutually_exclusive_group(required=True)
     what.add_argument("--task", help="a task (box_lift) or a bare scene of usd/scenes (tabletop, four_arm_table)")
     what.add_argument("--replay", metavar="FILE", help="play back a recording saved from the dashboard")
-    parser.add_argument("--checkpoint", metavar="PATH", help="runner checkpoint whose policy drives a task")
-    parser.add_argument("--config", default="cpu_default",
-                        help="training config (configs/) the task env and the checkpoint's networks follow")
+    parser.add_argument("--checkpoint", metavar="PATH",
+                        help="policy file or training checkpoint whose policy drives a task")
+    parser.add_argument("--config", help="training config (configs/) the task env and networks follow (default: "
+                                         "the checkpoint's own, else cpu_default)")
     parser.add_argument("--host", default="127.0.0.1")
     parser.add_argument("--port", type=int, default=8080, help="0 picks a free port")
     parser.add_argument("--device", default="cpu")
@@ -39,20 +40,32 @@ def main(argv: list[str] | None = None) -> None:
     from symdex.dashboard.app import Dashboard, serve_forever
     from symdex.dashboard.recording import ReplaySource
     from symdex.dashboard.rollout import RolloutSource, SceneRollout
-    from symdex.dashboard.task import NotAnOrbitEnv, TaskRollout, checkpoint_policy
+    from symdex.dashboard.task import NotAnOrbitEnv, TaskRollout, subtask_actor_policy
     from symdex.tasks import TASKS
 
     source: RolloutSource
     if args.replay:
         source = ReplaySource(args.replay, device=args.device)
     elif args.task in TASKS:
+        from symdex.config import ConfigError
+        from symdex.learning.runner import CheckpointError
+        from symdex.policy import build_for_policy, load_policy
         from symdex.train import build, load_train_config
 
         # One world per element of the task's group (C2), built and networked as the config trains them.
-        cfg = dataclasses.replace(load_train_config(args.config), task=args.task)
-        env, runner = build(cfg, num_envs=C2.order, device=args.device, seed=args.seed, orbit=True)
-        actors = {name: algorithm.actor for name, algorithm in runner.algorithms.items()}
-        policy = checkpoint_policy(args.checkpoint, env, actors) if args.checkpoint else None
+        try:
+            cfg = load_train_config(args.config) if args.config else None
+            if args.checkpoint:
+                trained = load_policy(args.checkpoint)
+                cfg = dataclasses.replace(trained.train_config(cfg), task=args.task)
+                env, runner = build_for_policy(trained, C2.order, args.device, args.seed, orbit=True, train_config=cfg)
+                policy = subtask_actor_policy(env, {name: alg.actor for name, alg in runner.algorithms.items()})
+            else:
+                cfg = dataclasses.replace(cfg or load_train_config("cpu_default"), task=args.task)
+                env, _ = build(cfg, num_envs=C2.order, device=args.device, seed=args.seed, orbit=True)
+                policy = None
+        except (CheckpointError, ConfigError, KeyError, ValueError) as error:
+            parser.exit(2, f"error: {error.args[0] if isinstance(error, KeyError) else error}\n")
         try:
             source = TaskRollout(env, policy, task=args.task)
         except NotAnOrbitEnv as error:

@@ -17,7 +17,8 @@ from tensordict import TensorDict
 from torch import nn
 
 from symdex.dashboard.rollout import Frame, Policy, SourceInfo, action_modes, mirror_error, world_labels
-from symdex.learning.runner import CheckpointError, read_checkpoint, scatter_subtask_actions
+from symdex.learning.runner import scatter_subtask_actions
+from symdex.policy import load_actors, load_policy
 from symdex.learning.vec_env import SymmetricVecEnv
 from symdex.sim.simulation import Simulation
 from symdex.sim.symmetry import SceneSymmetry
@@ -42,21 +43,16 @@ class OrbitEnv(SymmetricVecEnv, Protocol):
 
 
 def checkpoint_policy(path: str, env: SymmetricVecEnv, actors: Mapping[str, nn.Module]) -> Policy:
-    """The deterministic joint policy of a runner checkpoint: the checkpoint's actor weights are loaded
-    into ``actors`` (subtask name -> network, built as for training), each subtask's mean action is
-    written into the arm that holds the subtask. Only the actors are read, so any number of worlds fits."""
-    state = read_checkpoint(path)
-    saved = [tuple(s) for s in state["signature"]["subtasks"]]
-    wanted = [(s.name, s.obs_dim, s.critic_obs_dim, s.action_dim) for s in env.subtasks]
-    if saved != wanted:
-        raise CheckpointError(f"{path}: saved for subtasks {saved}, the environment has {wanted}")
-    for spec in env.subtasks:
-        try:
-            actors[spec.name].load_state_dict(state["algorithms"][spec.name]["actor"])
-        except (KeyError, RuntimeError) as error:
-            raise CheckpointError(f"{path}: the actor of subtask {spec.name!r} does not load: {error}") from error
-        actors[spec.name].eval()
+    """The deterministic joint policy of a policy file or runner checkpoint: its actor weights are
+    loaded into ``actors`` (subtask name -> network, built as for training), each subtask's mean
+    action is written into the arm that holds the subtask. Only the actors are read, so any number
+    of worlds fits."""
+    load_actors(load_policy(path), env.subtasks, actors)
+    return subtask_actor_policy(env, actors)
 
+
+def subtask_actor_policy(env: SymmetricVecEnv, actors: Mapping[str, nn.Module]) -> Policy:
+    """Each subtask's actor (mean action) acting through the arm that holds the subtask."""
     def act(obs: TensorDict) -> torch.Tensor:
         with torch.inference_mode():
             means = [actors[s.name](obs[s.name]["policy"]) for s in env.subtasks]

@@ -130,25 +130,53 @@ def box_lift_observations(
         critic[row, i] = wp.clamp(critic[row, i], -clip, clip)
 
 
+@wp.func
+def palm_alignment(layout: BoxLiftLayout, body_q: wp.array(dtype=wp.transform), base: int, agent: int):
+    """Distance from the palm's grasping face to its grasp point on the box, and angle to the target palm frame."""
+    side_p, side_r = side_frame(layout, body_q, base, agent)
+    distance = wp.length(palm_contact_point(layout, body_q, base, agent) - side_p)
+    return distance, rotation_angle(body_rotation(body_q, base + layout.palm_body[agent]), side_r)
+
+
+@wp.func
+def palms_aligned(layout: BoxLiftLayout, body_q: wp.array(dtype=wp.transform), base: int, agent: int,
+                  align_distance: float, align_angle: float) -> bool:
+    distance, angle = palm_alignment(layout, body_q, base, agent)
+    return distance < align_distance and angle < align_angle
+
+
 @wp.kernel
 def box_lift_success(
     layout: BoxLiftLayout,
     body_q: wp.array(dtype=wp.transform),
     goal_tolerance: float,
+    goal_angle_tolerance: float,
+    align_distance: float,
+    align_angle: float,
     hold_steps: int,
     drop_height: float,
     episode_length: wp.array(dtype=int),
     max_episode_length: int,
     nonfinite: wp.array(dtype=bool),
+    both_aligned: wp.array(dtype=bool),
     success_steps: wp.array(dtype=int),
     success: wp.array(dtype=bool),
     terminated: wp.array(dtype=bool),
     time_out: wp.array(dtype=bool),
 ):
+    """A step counts towards success while the box is within the goal's position and orientation
+    tolerances and both palms are aligned on its sides: held at the goal by the hands, not standing
+    on its end there or resting on an arm."""
     w = wp.tid()
-    box_p = body_position(body_q, w * layout.bodies_per_world + layout.box_body)
+    base = w * layout.bodies_per_world
+    box = base + layout.box_body
+    box_p = body_position(body_q, box)
+    aligned = palms_aligned(layout, body_q, base, 0, align_distance, align_angle) and palms_aligned(
+        layout, body_q, base, 1, align_distance, align_angle)
+    both_aligned[w] = aligned
     episode_length[w] = episode_length[w] + 1
-    if wp.length(box_p - layout.goal) < goal_tolerance:
+    upright = rotation_angle(body_rotation(body_q, box), wp.identity(n=3, dtype=float)) < goal_angle_tolerance
+    if aligned and upright and wp.length(box_p - layout.goal) < goal_tolerance:
         success_steps[w] = success_steps[w] + 1
     else:
         success_steps[w] = 0
@@ -156,14 +184,6 @@ def box_lift_success(
     success[w] = done_ok
     terminated[w] = done_ok or box_p[2] < drop_height or nonfinite[w]
     time_out[w] = (not terminated[w]) and episode_length[w] >= max_episode_length
-
-
-@wp.func
-def palm_alignment(layout: BoxLiftLayout, body_q: wp.array(dtype=wp.transform), base: int, agent: int):
-    """Distance from the palm's grasping face to its grasp point on the box, and angle to the target palm frame."""
-    side_p, side_r = side_frame(layout, body_q, base, agent)
-    distance = wp.length(palm_contact_point(layout, body_q, base, agent) - side_p)
-    return distance, rotation_angle(body_rotation(body_q, base + layout.palm_body[agent]), side_r)
 
 
 @wp.kernel
@@ -183,12 +203,12 @@ def box_lift_rewards(
     subtask_agent: wp.array2d(dtype=int),
     initial_box_p: wp.array(dtype=wp.vec3),
     success: wp.array(dtype=bool),
-    align_distance: float,
-    align_angle: float,
-    gate_box_rotation: bool,  # the box-orientation term only while both palms are aligned
+    both_aligned: wp.array(dtype=bool),  # from box_lift_success, this step
     weights: wp.array(dtype=float),  # (NUM_TERMS,), curriculum-scaled penalties included
     terms: wp.array3d(dtype=float),  # (worlds, subtasks, NUM_TERMS), weighted
     rewards: wp.array2d(dtype=float),  # (worlds, subtasks)
+    palm_distances: wp.array2d(dtype=float),  # (worlds, subtasks), metres, for the task's log
+    box_rise: wp.array(dtype=float),  # (worlds,), box height above its start, metres, for the log
 ):
     w, k = wp.tid()
     agent = subtask_agent[w, k]
@@ -197,16 +217,16 @@ def box_lift_rewards(
     box_p = body_position(body_q, box)
 
     palm_distance, palm_angle = palm_alignment(layout, body_q, base, agent)
-    other_distance, other_angle = palm_alignment(layout, body_q, base, 1 - agent)
-    both_aligned = (palm_distance < align_distance and palm_angle < align_angle
-                    and other_distance < align_distance and other_angle < align_angle)
+    palm_distances[w, k] = palm_distance
+    if k == 0:
+        box_rise[w] = box_p[2] - initial_box_p[w][2]
+    # Progress and the box's orientation are paid only while both hands hold the box between them:
+    # ungated, the orientation term pays most of its value for leaving an upright box alone.
     progress = float(0.0)
-    if both_aligned:
+    box_orientation = float(0.0)
+    if both_aligned[w]:
         progress = wp.max(wp.length(layout.goal - initial_box_p[w]) - wp.length(layout.goal - box_p), 0.0)
-
-    box_orientation = 2.5 - rotation_angle(body_rotation(body_q, box), wp.identity(n=3, dtype=float))
-    if gate_box_rotation and not both_aligned:
-        box_orientation = 0.0
+        box_orientation = 2.5 - rotation_angle(body_rotation(body_q, box), wp.identity(n=3, dtype=float))
 
     touching = float(0.0)
     first_link = (w * 2 + agent) * links_per_agent

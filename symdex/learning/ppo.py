@@ -321,7 +321,8 @@ class SubtaskPPO:
 
     def update(self) -> dict[str, float]:
         """PPO epochs over the stored rollout; returns mean losses, the mean and largest minibatch KL,
-        the share of samples whose ratio was clipped, and the learning rates.
+        the share of samples whose ratio was clipped, the critic's explained variance and the policy's
+        mean standard deviation on the rollout, and the learning rates.
 
         A non-finite loss raises ``NonFiniteError`` after the epochs (checking every minibatch would
         sync the host each time), with networks, optimisers and value statistics restored to what
@@ -333,6 +334,11 @@ class SubtaskPPO:
         if self.value_normalizer is not None:
             self.value_normalizer.update(st.returns.flatten(0, 1))
         rollout = self._flat_rollout()
+        # Of the rollout as collected: how much of the return's variance the critic explained
+        # (1: all, 0: no better than the mean, < 0: worse) and the policy's mean standard deviation.
+        returns, values = st.returns.flatten(), st.values.flatten()
+        rollout_stats = torch.stack([1.0 - (returns - values).var() / returns.var().clamp_min(1e-8),
+                                     rollout["old_sigma"].mean()])
         self._sums.zero_()
         self._kl_max.zero_()
         for index in st.minibatch_indices(cfg.num_mini_batches, cfg.num_learning_epochs):
@@ -353,6 +359,7 @@ class SubtaskPPO:
         self._update_normalizers()
         st.clear()
         means = (self._sums / (cfg.num_learning_epochs * cfg.num_mini_batches)).tolist()
+        explained_variance, policy_std = rollout_stats.tolist()
         return {
             "surrogate": means[0],
             "value": means[1],
@@ -360,6 +367,8 @@ class SubtaskPPO:
             "kl": means[3],
             "kl_max": float(self._kl_max),
             "clip_fraction": means[4],
+            "explained_variance": explained_variance,
+            "policy_std": policy_std,
             "actor_lr": float(self.actor_optimizer.param_groups[0]["lr"]),
             "critic_lr": float(self.critic_optimizer.param_groups[0]["lr"]),
         }

@@ -182,6 +182,9 @@ class MultiTaskPPORunner:
             )
         self.curriculum = CurriculumManager(cfg.curriculum)
         self.iteration = 0
+        # What the caller wants kept with the checkpoints (the train CLI: its whole config, so a
+        # policy can be rebuilt from a checkpoint alone); saved and restored, never compared.
+        self.metadata: dict[str, Any] = {}
         self._obs = obs
         self._guard = FiniteGuard()
         self._overloaded_world = torch.tensor(NO_WORLD, device=self.device)
@@ -404,7 +407,7 @@ class MultiTaskPPORunner:
         }
 
     def save(self, path: str) -> None:
-        """Write a checkpoint atomically: a temporary file in the same folder, then ``os.replace``."""
+        """Write a checkpoint (see ``write_checksummed``)."""
         payload = {
             "format_version": _FORMAT_VERSION,
             "signature": self._signature(),
@@ -415,22 +418,9 @@ class MultiTaskPPORunner:
             "env": self.env.state_dict() if isinstance(self.env, StatefulEnv) else None,
             "env_config": dataclasses.asdict(self.env.config) if isinstance(self.env, ConfiguredEnv) else None,
             "rng": _rng_state(),
+            "metadata": self.metadata,
         }
-        buffer = io.BytesIO()
-        torch.save(payload, buffer)
-        data = buffer.getvalue()
-        folder = os.path.dirname(os.path.abspath(path))
-        os.makedirs(folder, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=folder, prefix=f".{os.path.basename(path)}.", suffix=".tmp")
-        try:
-            with os.fdopen(fd, "wb") as f:
-                f.write(_MAGIC + hashlib.sha256(data).hexdigest().encode() + b"\n" + data)
-                f.flush()
-                os.fsync(f.fileno())
-            os.replace(tmp, path)
-        except BaseException:
-            os.unlink(tmp)
-            raise
+        write_checksummed(path, payload)
 
     def load(self, path: str, allow_config_change: bool = False) -> None:
         """Restore a checkpoint written by ``save``; raise ``CheckpointError`` if it is corrupt or does not fit.
@@ -472,6 +462,7 @@ class MultiTaskPPORunner:
                 self.env.reset()
                 self._desynchronize_episodes()
             self.iteration = int(state["iteration"])
+            self.metadata = dict(state.get("metadata") or {})
             _set_rng_state(state["rng"])
         except (KeyError, TypeError, ValueError) as err:
             raise CheckpointError(f"{path}: incomplete or inconsistent checkpoint: {err!r}") from err
@@ -526,6 +517,26 @@ def _differences(saved: Any, current: Any, prefix: str = "", skip: frozenset[str
         keys = sorted(set(saved) | set(current))
         return [d for key in keys for d in _differences(saved.get(key), current.get(key), f"{prefix}{key}.", skip)]
     return [] if saved == current else [f"{prefix[:-1]}: saved {saved!r}, now {current!r}"]
+
+
+def write_checksummed(path: str, payload: dict[str, Any]) -> None:
+    """Write ``payload`` (torch-saved) behind a header with its sha256, atomically: a temporary
+    file in the same folder, then ``os.replace``, so a crash never leaves a half-written file."""
+    buffer = io.BytesIO()
+    torch.save(payload, buffer)
+    data = buffer.getvalue()
+    folder = os.path.dirname(os.path.abspath(path))
+    os.makedirs(folder, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=folder, prefix=f".{os.path.basename(path)}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(_MAGIC + hashlib.sha256(data).hexdigest().encode() + b"\n" + data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        os.unlink(tmp)
+        raise
 
 
 def read_checkpoint(path: str) -> dict[str, Any]:

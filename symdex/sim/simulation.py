@@ -332,6 +332,13 @@ class Simulation:
         # Clears MuJoCo's warm start for the reset worlds; flags=0 keeps the joint values just written.
         self.solver.reset(self.state_0, world_mask=self._reset_mask, flags=0)
 
+    def solver_state(self) -> dict[str, wp.array]:
+        """What MuJoCo carries from one substep to the next besides the joint state: the
+        acceleration warm start, (worlds, dofs). Its control and applied-force inputs are rewritten
+        from Newton's control and state at every substep, and the rest of its data is recomputed.
+        A checkpoint without it resumes from a cold warm start, which changes the first step."""
+        return {"qacc_warmstart": self.solver.mjw_data.qacc_warmstart}
+
     # --- numpy accessors for tests and tools ----------------------------------------------------
     def robot_q(self) -> np.ndarray:
         return self.state_0.joint_q.numpy()[self._robot_coords]

@@ -363,7 +363,12 @@ class TaskEnv(ABC):
         shares = ((self._step_overflow_t[:, None] & self._overflow_bits_t) != 0).float().mean(dim=0)
         log.update({f"sim/overflow/{group}": shares[i] for i, group in enumerate(OVERFLOW_GROUPS)})
         log["curriculum/stage"] = self._stage_t[0].float()
+        log.update(self._task_log())
         return log
+
+    def _task_log(self) -> dict[str, torch.Tensor]:
+        """The task's own progress measures, as device scalars (metres, shares of worlds)."""
+        return {}
 
     # --- checkpointable state -----------------------------------------------------------------
     # Observations are not saved: they are recomputed from the restored state, which keeps a
@@ -372,8 +377,8 @@ class TaskEnv(ABC):
                      "episode_length", "success_steps", "last_actions")
 
     def state_dict(self) -> dict[str, Any]:
-        """Episode buffers, RNG counters and the physics state (MuJoCo's warm start is not included),
-        as CPU tensors so that checkpoints load with ``torch.load(weights_only=True)``."""
+        """Episode buffers, RNG counters, the physics state and the solver's warm start, as CPU
+        tensors so that checkpoints load with ``torch.load(weights_only=True)``."""
         state: dict[str, Any] = {name: torch.from_numpy(a.numpy().copy())
                                  for name, a in self._checkpoint_arrays().items()}
         state.update(stage=self._stage, seed=self.seed)
@@ -383,18 +388,29 @@ class TaskEnv(ABC):
         sim = self.sim
         arrays = self._checkpoint_arrays()
         missing = sorted(set(arrays) - set(state))
+        cold = [name for name in missing if name.startswith("solver_")]
+        if cold:
+            warnings.warn(f"the environment state was saved without the solver's {cold}: resuming from a cold "
+                          "solver, so the first steps differ from the saved run's", stacklevel=2)
+        missing = sorted(set(missing) - set(cold))
         if missing:
             raise KeyError(f"environment state lacks {missing}")
+        # Clears the solver's buffers, before the saved warm start is written back.
+        sim._reset_mask.assign(np.append(np.ones(self.num_envs, bool), False))
+        sim.solver.reset(sim.state_0, world_mask=sim._reset_mask, flags=0)
         for name, array in arrays.items():
-            array.assign(np.asarray(state[name]))
+            if name in cold:
+                continue
+            saved, expected = np.asarray(state[name]), array.numpy().shape
+            if saved.shape != expected:
+                raise ValueError(f"environment state {name!r} has shape {saved.shape}, this env {expected}")
+            array.assign(saved)
         self.seed = int(state["seed"])
         # Also re-records the step graph, whose launches take the seed as an argument; the stage's
         # draws were restored with the arrays.
         self._apply_stage(int(state["stage"]))
         self._task_state_loaded()
-        sim._reset_mask.assign(np.append(np.ones(self.num_envs, bool), False))
         newton.eval_fk(sim.model, sim.state_0.joint_q, sim.state_0.joint_qd, sim.state_0)
-        sim.solver.reset(sim.state_0, world_mask=sim._reset_mask, flags=0)
         self._task_observations(self.obs, self.critic)
 
     def _checkpoint_arrays(self) -> dict[str, wp.array]:
@@ -402,7 +418,9 @@ class TaskEnv(ABC):
         sim = self.sim
         arrays = {name: getattr(self, name) for name in self._STATE_ARRAYS}
         arrays.update(joint_q=sim.state_0.joint_q, joint_qd=sim.state_0.joint_qd,
-                      joint_target_q=sim.control.joint_target_q, command=sim.command, **self._task_arrays())
+                      joint_target_q=sim.control.joint_target_q, command=sim.command,
+                      **{f"solver_{name}": array for name, array in sim.solver_state().items()},
+                      **self._task_arrays())
         return arrays
 
     def _task_arrays(self) -> dict[str, wp.array]:

@@ -14,6 +14,7 @@ from dataclasses import dataclass, field
 
 import newton
 import numpy as np
+import torch
 import warp as wp
 
 from ..kernels import box_lift as kernels
@@ -68,21 +69,27 @@ READY_ARM_Q = (0.97, -0.697, -0.486, 0.98, 1.69, 0.175)
 
 @dataclass
 class BoxLiftRewards:
-    """Weights per policy step. Palm distance/rotation, progress, box orientation and the bonus are
-    the release's; the safety penalties ramp with the curriculum from the release's starting values
-    to the paper's final ones (Table 5: collision -1000, energy -1e-3)."""
+    """Weights per policy step. Palm distance/rotation, the gated box orientation and the bonus are
+    the release's. Two are ours:
+
+    - progress 100 (the release: 20). Once both palms are aligned, the gated orientation term pays
+      ~10 a step for holding still, and at 20 the lift (0.116 m to the goal, 2.3 a step at most)
+      was not worth the risk of losing it: on the H200 at 4096 worlds, 76 iterations from the same
+      aligned policy ended at 0.00 success with 20, and at 1.00 (evaluation, stage 0) after 35 with
+      100 (BENCHMARKS.md, 2026-12-16).
+    - the collision penalty starts at -1 (the release: -10), which under an untrained policy (mostly
+      the wrist brushing the box) outweighs the reach term (0.3 per metre) and drives the palms away.
+
+    Both safety penalties ramp with the curriculum to the paper's final values (Table 5: collision
+    -1000, energy -1e-3)."""
 
     palm_distance: float = 0.3
     palm_rotation: float = 0.05
-    progress: float = 20.0
+    progress: float = 100.0
     box_rotation: float = 4.0
     success: float = 2000.0
-    arm_contact: Penalty = field(default_factory=lambda: Penalty(-10.0, -1000.0))
+    arm_contact: Penalty = field(default_factory=lambda: Penalty(-1.0, -1000.0))
     energy: Penalty = field(default_factory=lambda: Penalty(-1e-6, -1e-3))
-    # Ours, off by default: pay the box-orientation term only while both palms are aligned (the
-    # progress term's gate). Ungated, as in the release, it pays ~8.6 a step for leaving the box
-    # alone, against ~0.05 for the palms being 15 cm closer.
-    gate_box_rotation: bool = False
 
 
 @dataclass
@@ -92,8 +99,11 @@ class BoxLiftRandomization:
     box_x: tuple[float, float] = (0.0, 0.2)
     box_y: tuple[float, float] = (-0.1, 0.1)
     box_yaw: tuple[float, float] = (-0.7, 0.7)
-    # The paper introduces box-lift's pose randomisation from the start; set True to widen it with the curriculum.
-    pose_follows_curriculum: bool = False
+    # The box starts at the ranges' midpoint at stage 0 and its spread widens with the curriculum (the
+    # paper's "object poses are gradually introduced"): from the ready pose a fixed box is a short reach,
+    # while over the full ranges an untrained policy never has both palms in the reward's gate.
+    # False draws from the full ranges at every stage.
+    pose_follows_curriculum: bool = True
     mass: tuple[float, float] = (0.1, 0.5)
     friction: tuple[float, float] = (0.24, 1.6)
     object_force: float = 0.5  # N
@@ -107,7 +117,8 @@ class BoxLiftConfig:
     rewards: BoxLiftRewards = field(default_factory=BoxLiftRewards)
     randomization: BoxLiftRandomization = field(default_factory=BoxLiftRandomization)
     goal: tuple[float, float, float] = (0.15, 0.0, 0.18)
-    goal_tolerance: float = 0.05
+    goal_tolerance: float = 0.05  # m, box centre to goal
+    goal_angle_tolerance: float = 0.5  # rad, box orientation to the goal's (upright, unrotated)
     hold_steps: int = 20
     align_distance: float = 0.1
     align_angle: float = 0.5
@@ -194,12 +205,19 @@ class BoxLiftEnv(TaskEnv):
         self.friction_shapes = wp.array(np.arange(n)[:, None] * shapes_per_world + np.asarray(robot_or_box)[None],
                                         dtype=int, device=dev)
         self.initial_box_p = wp.zeros(n, dtype=wp.vec3, device=dev)
+        self.both_aligned = wp.zeros(n, dtype=bool, device=dev)
+        self.palm_distances = wp.zeros((n, self.num_subtasks), dtype=float, device=dev)
+        self.box_rise = wp.zeros(n, dtype=float, device=dev)
+        self._log_views = tuple(wp.to_torch(a) for a in (self.palm_distances, self.both_aligned, self.box_rise))
         mid_friction = float(np.mean(self.task.randomization.friction))
         self.object_params = wp.array(np.tile([self.nominal_mass, mid_friction], (n, 1)).astype(np.float32),
                                       dtype=float, device=dev)
         mu = model.shape_material_mu.numpy()
         mu[self.friction_shapes.numpy().ravel()] = mid_friction
         model.shape_material_mu.assign(mu)
+        # Without this the solver kept the scene's own friction (the hands' 1.0) at stage 0, where
+        # resets write no friction, and a restored checkpoint (which notifies) stepped differently.
+        sim.solver.notify_model_changed(newton.ModelFlags.SHAPE_PROPERTIES)
         links = [b for r in sim.robots for b in r.link_bodies[1:1 + ARM_CONTACT_LINKS]]
         self.link_force = sim.enable_contact_sensing(links)
         self._full_stage = wp.array([MAX_STAGE], dtype=int, device=dev)
@@ -255,13 +273,21 @@ class BoxLiftEnv(TaskEnv):
     def _task_evaluate(self) -> None:
         s, t = self.sim, self.task
         wp.launch(kernels.box_lift_success, dim=self.num_envs, device=self.wp_device, inputs=[
-            self.layout, s.state_0.body_q, t.goal_tolerance, t.hold_steps, t.drop_height, self.episode_length,
-            self.max_episode_length, self.nonfinite, self.success_steps, self.success, self.terminated, self.time_out])
+            self.layout, s.state_0.body_q, t.goal_tolerance, t.goal_angle_tolerance, t.align_distance, t.align_angle,
+            t.hold_steps, t.drop_height, self.episode_length, self.max_episode_length, self.nonfinite,
+            self.both_aligned, self.success_steps, self.success, self.terminated, self.time_out])
         wp.launch(kernels.box_lift_rewards, dim=(self.num_envs, self.num_subtasks), device=self.wp_device, inputs=[
             self.layout, s.state_0.body_q, s.state_0.joint_q, s.state_0.joint_qd, s.coord_index, s.dof_index,
             s.control.joint_target_q, self.ke, self.kd, self.link_force, ARM_CONTACT_LINKS, t.contact_threshold,
-            self.subtask_agent_wp, self.initial_box_p, self.success, t.align_distance, t.align_angle,
-            t.rewards.gate_box_rotation, self.weights, self.terms, self.rewards])
+            self.subtask_agent_wp, self.initial_box_p, self.success, self.both_aligned, self.weights, self.terms,
+            self.rewards, self.palm_distances, self.box_rise])
+
+    def _task_log(self) -> dict[str, torch.Tensor]:
+        """Progress in the task's own terms: palm distance to the grasp points (m), the share of
+        worlds with both palms aligned (the reward's gate), and how far the box was raised (m)."""
+        distance, aligned, rise = self._log_views
+        return {"task/palm_distance": distance.mean(), "task/both_aligned": aligned.float().mean(),
+                "task/box_rise": rise.mean()}
 
     def _task_arrays(self) -> dict[str, wp.array]:
         return {"initial_box_p": self.initial_box_p, "object_params": self.object_params}

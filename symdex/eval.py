@@ -1,0 +1,64 @@
+"""Evaluate a trained policy: ``python -m symdex.eval --checkpoint PATH [--num-envs N] [--device cpu]``.
+
+Rolls the policy's deterministic actions out for one episode in every world, from fresh resets of
+which about half start mirrored, and prints the success of those first episodes on original and
+mirrored starts. PATH is a policy file (``policies/``, a run's ``export/policy.pt``) or a training
+checkpoint; the env follows the config the policy was trained with, at the policy's curriculum
+stage unless ``--stage`` says otherwise.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(prog="python -m symdex.eval", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--checkpoint", required=True, metavar="PATH", help="policy file or training checkpoint")
+    parser.add_argument("--num-envs", type=int, default=64, help="worlds, one episode each (default 64)")
+    parser.add_argument("--device", default="cpu", help="cpu or cuda[:N] (default cpu)")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--stage", type=int, help="curriculum stage to evaluate at (default: the policy's)")
+    parser.add_argument("--config", help="training config, for a checkpoint saved without one (configs/ name or path)")
+    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", dest="settings",
+                        help="with --config: override one of its settings, as in symdex.train")
+    args = parser.parse_args(argv)
+    if args.num_envs < 1:
+        parser.exit(2, f"error: --num-envs must be positive, got {args.num_envs}\n")
+
+    from .config import ConfigError
+    from .train import load_train_config, quiet_warp
+
+    try:
+        train_config = load_train_config(args.config, args.settings) if args.config else None
+    except ConfigError as error:
+        parser.exit(2, f"error: {error}\n")
+    if args.settings and not args.config:
+        parser.exit(2, "error: --set needs --config (a policy file's own config is used as saved)\n")
+    quiet_warp()
+    from .learning.runner import CheckpointError
+    from .policy import build_for_policy, load_policy
+
+    start = time.perf_counter()
+    try:
+        policy = load_policy(args.checkpoint)
+        env, runner = build_for_policy(policy, args.num_envs, args.device, args.seed, stage=args.stage,
+                                       train_config=train_config)
+    except (CheckpointError, ConfigError, KeyError, ValueError) as error:
+        parser.exit(2, f"error: {error.args[0] if isinstance(error, KeyError) else error}\n")
+    cfg = policy.train_config(train_config)
+    print(f"symdex.eval: {args.checkpoint} ({cfg.task}, {cfg.algo}, trained config {cfg.name!r}); "
+          f"{env.num_envs} worlds on {env.sim.device}, stage {env.curriculum_stage}, "
+          f"{env.max_episode_length}-step episodes")
+    result = runner.evaluate(env.max_episode_length)
+    print(f"success {result.success_rate:.3f}: original {result.success_original:.3f} on {result.num_original} "
+          f"starts, mirrored {result.success_mirrored:.3f} on {result.num_mirrored} "
+          f"({time.perf_counter() - start:.0f} s)")
+    sys.stdout.flush()
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,71 @@
+"""Policy files, symdex.eval, and the shipped box-lift policy replayed to success on the CPU."""
+
+import dataclasses
+from pathlib import Path
+
+import pytest
+import torch
+
+from symdex.eval import main as eval_main
+from symdex.learning.runner import CheckpointError
+from symdex.policy import build_for_policy, load_policy, save_policy
+from symdex.train import build, load_train_config
+
+SHIPPED = Path(__file__).resolve().parents[1] / "policies" / "box_lift" / "policy.pt"
+
+
+def test_the_shipped_box_lift_policy_lifts_the_box_from_original_and_mirrored_starts():
+    """The GPU-trained policy, on the CPU's physics: two mirror pairs of worlds (orbit mode: world
+    2i + 1 starts as the mirror image of world 2i), one episode each, all four succeed."""
+    policy = load_policy(str(SHIPPED))
+    env, runner = build_for_policy(policy, num_envs=4, device="cpu", seed=1, orbit=True)
+    result = runner.evaluate(env.max_episode_length)
+    assert (result.num_original, result.num_mirrored, result.num_unfinished) == (2, 2, 0)
+    assert result.success_original == 1.0 and result.success_mirrored == 1.0, result
+
+
+def test_a_policy_file_round_trips_the_actors_and_the_training_config(tmp_path):
+    cfg = load_train_config("cpu_default", ["model.hidden_dims=[16, 16]"])
+    env, runner = build(cfg, num_envs=2, device="cpu", seed=0)
+    runner.curriculum.stage = 3
+    path = tmp_path / "policy.pt"
+    save_policy(str(path), runner, cfg, {"iterations": 0})
+    policy = load_policy(str(path))
+    assert policy.train_config() == cfg and policy.stage == 3 and policy.card == {"iterations": 0}
+    env2, runner2 = build_for_policy(policy, num_envs=2, device="cpu", seed=0)
+    assert env2.curriculum_stage == 3
+    obs = env2.get_observations()
+    for name in env.subtask_names:
+        with torch.inference_mode():
+            torch.testing.assert_close(runner2.algorithms[name].act_inference(obs[name]),
+                                       runner.algorithms[name].act_inference(obs[name]), rtol=0, atol=0)
+
+
+def test_a_training_checkpoint_loads_as_a_policy_and_names_a_missing_config(tmp_path):
+    cfg = load_train_config("cpu_default", ["model.hidden_dims=[16, 16]"])
+    env, runner = build(cfg, num_envs=2, device="cpu", seed=0)
+    bare = tmp_path / "bare.pt"
+    runner.save(str(bare))  # as the runner alone saves it: no training config
+    with pytest.raises(CheckpointError, match="holds no training config"):
+        load_policy(str(bare)).train_config()
+    assert load_policy(str(bare)).train_config(cfg) == cfg
+    runner.metadata["train_config"] = dataclasses.asdict(cfg)  # what the train CLI adds
+    full = tmp_path / "full.pt"
+    runner.save(str(full))
+    assert load_policy(str(full)).train_config() == cfg
+
+
+def test_eval_prints_success_on_both_starts_and_one_line_for_bad_input(tmp_path, capsys):
+    eval_main(["--checkpoint", str(SHIPPED), "--num-envs", "2", "--seed", "3"])
+    out = capsys.readouterr().out
+    assert "success 1.000: original 1.000 on" in out and "mirrored 1.000 on" in out
+    corrupt = tmp_path / "corrupt.pt"
+    corrupt.write_bytes(SHIPPED.read_bytes()[:-10])
+    for argv, message in ((["--checkpoint", str(tmp_path / "missing.pt")], "cannot read checkpoint"),
+                          (["--checkpoint", str(corrupt)], "checksum mismatch"),
+                          (["--checkpoint", str(SHIPPED), "--num-envs", "0"], "--num-envs must be positive"),
+                          (["--checkpoint", str(SHIPPED), "--stage", "11"], "curriculum stage must be in 0..10")):
+        with pytest.raises(SystemExit) as stop:
+            eval_main(argv)
+        err = capsys.readouterr().err
+        assert stop.value.code == 2 and message in err and len(err.strip().splitlines()) == 1, err

@@ -1,0 +1,41 @@
+#!/usr/bin/env bash
+# One GPU lease call of box-lift training: resume every named variant from the newest checkpoint
+# carried in under runs/gpu/<name>/, train for BUDGET seconds (SIGTERM then saves a checkpoint),
+# and leave each variant's log, newest checkpoint and newest TensorBoard events under $OUT/<name>/,
+# with Warp's kernel cache as $OUT/kernel-cache.tar.xz for the next fresh machine.
+#
+#   bash tools/gpu_call.sh BUDGET NAME[:ARGS] [NAME[:ARGS] ...]
+#   e.g. bash tools/gpu_call.sh 480 main "std05:--set model.init_std=0.5"
+#
+# MuJoCo-Warp's own overflow prints are left out of the logs (a few a step once the hands grasp;
+# the env logs the share of worlds hit as sim/overflow/*). ARGS are extra `python -m symdex.train` arguments after `--config box_lift`. Variants run as
+# separate processes on the one GPU, so each gets a share of it: compare their env-steps, not
+# their iterations per second against a single run's. Fetch with tools/gpu_fetch.sh.
+set -u
+budget=$1; shift
+out=${OUT:?set OUT to the output folder}
+cache_tar=runs/gpu/kernel-cache.tar.xz
+cache_dir=$(python3 -c "import warp as wp; wp.init(); print(wp.config.kernel_cache_dir)" | tail -n 1)
+if [ -f "$cache_tar" ]; then mkdir -p "$cache_dir" && tar -C "$cache_dir" -xJf "$cache_tar"; fi
+nvidia-smi --query-gpu=name,memory.used,memory.total --format=csv,noheader
+pids=()
+for variant in "$@"; do
+  name=${variant%%:*}
+  extra=""; [ "$variant" != "$name" ] && extra=${variant#*:}
+  mkdir -p "$out/$name" "runs/gpu/$name"
+  # shellcheck disable=SC2086  # ARGS are meant to split into words
+  PYTHONUNBUFFERED=1 timeout -s TERM -k 90 "$budget" python3 -m symdex.train --config box_lift \
+    --log-dir "runs/gpu/$name" --resume auto $extra 2>&1 |
+    grep --line-buffered -v -e "overflow - please increase" -e "To disable the print warning" >"$out/$name/train.log" &
+  pids+=($!)
+done
+for pid in "${pids[@]}"; do wait "$pid"; done
+for variant in "$@"; do
+  name=${variant%%:*}
+  newest=$(ls -v "runs/gpu/$name/checkpoints"/model_*.pt 2>/dev/null | tail -n 1)
+  [ -n "$newest" ] && cp "$newest" "$out/$name/"
+  events=$(ls -t "runs/gpu/$name/tensorboard"/events.* 2>/dev/null | head -n 1)
+  [ -n "$events" ] && cp "$events" "$out/$name/"
+  tail -n 4 "$out/$name/train.log"
+done
+tar -C "$cache_dir" -cJf "$out/kernel-cache.tar.xz" . && ls -la "$out/kernel-cache.tar.xz"
