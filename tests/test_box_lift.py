@@ -47,7 +47,7 @@ def set_state(env, q, box_p, box_yaw, last_actions=None, mirrored=None):
     if last_actions is not None:
         env.last_actions.assign(last_actions.astype(np.float32))
     if mirrored is not None:
-        env.mirrored.assign(mirrored)
+        env.element.assign(np.asarray(mirrored).astype(np.int32))
         env.subtask_agent_wp.assign(np.where(np.asarray(mirrored)[:, None], [[1, 0]], [[0, 1]]).astype(np.int32))
     sim._reset_q.assign(q.astype(np.float32))
     sim._reset_qd.zero_()
@@ -199,7 +199,7 @@ def test_observations_are_equivariant_and_rewards_invariant(env):
 def test_reset_distribution_is_symmetric():
     """At the last stage, where the box pose spans its full reset ranges."""
     env = BoxLiftEnv(BoxLiftConfig(env=EnvConfig(num_envs=64, seed=1, mirror_first_reset=False, curriculum_stage=10)))
-    assert not env._mirrored_t.any(), "the first reset is not mirrored when the flag says so"
+    assert not env._element_t.any(), "the first reset is not mirrored when the flag says so"
     xs, ys, yaws, mirrored = [], [], [], []
     box_q = lambda: env.sim.state_0.joint_q.numpy().reshape(64, -1)[:, env.box_coord:env.box_coord + 7]
     for _ in range(6):
@@ -208,7 +208,7 @@ def test_reset_distribution_is_symmetric():
         xs.append(pose[:, 0])
         ys.append(pose[:, 1])
         yaws.append(2 * np.arctan2(pose[:, 5], pose[:, 6]))
-        mirrored.append(env._mirrored_t.numpy().copy())
+        mirrored.append(env._element_t.numpy() == 1)
         agent = env.subtask_agent.numpy()
         np.testing.assert_array_equal(agent[:, 0], mirrored[-1].astype(int))
         np.testing.assert_array_equal(agent[:, 1], 1 - mirrored[-1].astype(int))
@@ -608,19 +608,6 @@ def test_success_needs_the_box_upright_at_the_goal_and_held_by_both_palms(env):
         assert not env.success_steps.numpy().any()
 
 
-def test_a_diverged_world_is_reset_and_reported(env):
-    env.reset()
-    q = env.sim.state_0.joint_q.numpy()
-    q[env.sim._robot_coords[1, 3]] = np.nan
-    env.sim.state_0.joint_q.assign(q)
-    obs, rewards, dones, extras = env.step(torch.zeros(env.num_envs, 44))
-    assert bool(dones[1]) and not bool(extras["time_outs"][1])
-    assert extras["log"]["sim/nonfinite_resets"].item() >= 1
-    assert torch.isfinite(rewards).all()
-    for name in env.subtask_names:
-        assert torch.isfinite(obs[name]["policy"]).all() and torch.isfinite(extras["final_observations"][name]["policy"]).all()
-
-
 def _overflow_log(extras):
     return {k.removeprefix("sim/overflow/"): v.item() for k, v in extras["log"].items() if k.startswith("sim/overflow/")}
 
@@ -650,12 +637,8 @@ def test_solver_overflows_are_logged_and_only_capacity_overflows_printed(env, ca
 
 
 def test_bad_input_is_rejected(env):
-    with pytest.raises(ValueError, match="actions must have shape"):
-        env.step(torch.zeros(env.num_envs, 22))
     with pytest.raises(KeyError, match="unknown task 'box_lfit'"):
         make_env("box_lfit")
-    with pytest.raises(ValueError, match="curriculum stage"):
-        env.set_curriculum_stage(11)
     with pytest.raises(ValueError, match="env.sim.device is set by env.device"):
         BoxLiftEnv(BoxLiftConfig(env=EnvConfig(num_envs=1, sim=SimConfig(device="cuda"))))
     with pytest.raises(ValueError, match="outside the arm's joint limits"):  # joint 3 stops at 0.061 rad
@@ -676,38 +659,3 @@ def test_observation_noise_is_independent_of_the_reset_draws():
                 drawn = obs[name]["policy"][:, offset].numpy()[:, 0] - env.sim.body_poses()[:, env.layout.box_body, 0]
                 assert np.abs(drawn).max() <= env.task.randomization.object_position_noise + 1e-5
                 assert abs(np.corrcoef(drawn, start)[0, 1]) < 0.5, (step, name)
-
-
-def test_orbit_mode_keeps_mirror_pairs_under_full_randomisation():
-    """World 1 starts as g . world 0 (random box pose, mass, friction, pushes at stage 10) and, with
-    mirrored actions, stays so: observation equivariance and reward invariance through contact."""
-    env = BoxLiftEnv(BoxLiftConfig(env=EnvConfig(num_envs=2, seed=5, orbit=True, curriculum_stage=10)))
-    obs_rep, critic_rep, rep = env.subtasks[0].obs_rep(1), env.subtasks[0].critic_obs_rep(1), env.symmetry.joints(1)
-    obs = env.reset_orbit(17)
-    assert env._mirrored_t.tolist() == [False, True]
-    assert env.object_params.numpy()[0].tolist() == env.object_params.numpy()[1].tolist()
-    rng = np.random.default_rng(0)
-    for step in range(8):
-        tol = 1e-5 if step == 0 else 5e-3
-        for name in env.subtask_names:
-            np.testing.assert_allclose(obs[name]["policy"][1].numpy(), obs_rep.apply(obs[name]["policy"][0].numpy()),
-                                       atol=tol)
-            np.testing.assert_allclose(obs[name]["critic"][1].numpy(),
-                                       critic_rep.apply(obs[name]["critic"][0].numpy()), atol=tol)
-        a = rng.uniform(-1, 1, (1, 44))
-        obs, rewards, _, _ = env.step(torch.as_tensor(np.concatenate([a, rep.apply(a)]), dtype=torch.float32))
-        np.testing.assert_allclose(rewards[1].numpy(), rewards[0].numpy(), rtol=1e-3, atol=5e-2)
-    with pytest.raises(RuntimeError, match="orbit"):
-        BoxLiftEnv(BoxLiftConfig(env=EnvConfig(num_envs=2))).reset_orbit(0)
-
-
-def test_transformed_observations_kernel_applies_the_representation(env):
-    set_state(env, *random_state(env, 42))
-    env._task_observations(env.obs, env.critic)
-    obs, image = env.get_observations(), env.transformed_observations(1)
-    for name, spec in zip(env.subtask_names, env.subtasks):
-        np.testing.assert_array_equal(image[name]["policy"].numpy(), spec.obs_rep.apply(1, obs[name]["policy"].numpy()))
-        np.testing.assert_array_equal(image[name]["critic"].numpy(),
-                                      spec.critic_obs_rep.apply(1, obs[name]["critic"].numpy()))
-    twice = env.transformed_observations(0)  # the identity leaves the observations as they are
-    np.testing.assert_array_equal(twice[env.subtask_names[0]]["policy"].numpy(), obs[env.subtask_names[0]]["policy"].numpy())

@@ -252,7 +252,7 @@ class OrbitReachEnv:
         self.episode_length_buf += 1
         rewards = -(self._arms() ** 2).sum(dim=2).float()
         dones = self.episode_length_buf >= self.max_episode_length
-        extras = {"time_outs": dones, "success": dones.clone(), "mirrored": torch.tensor([False, True]),
+        extras = {"time_outs": dones, "success": dones.clone(), "element": torch.tensor([0, 1]),
                   "log": {"reward/reach/still": float(rewards[:, 0].mean()), "steps": 1.0}}
         if bool(dones.any()):  # the contract's auto-reset: random starts, here both worlds mirrored
             self.reset_orbit(int(torch.randint(1000, (1,))))

@@ -563,7 +563,8 @@ def test_update_reports_the_critics_explained_variance_and_the_policy_std():
     runner._rollout()
     returns, values = alg.storage.returns.flatten(), alg.storage.values.flatten()
     expected = float(1.0 - (returns - values).var() / returns.var())
-    std = float(alg.actor.distribution(alg.storage.observations["policy"][0]).stddev.mean())
+    with torch.no_grad():
+        std = float(alg.actor.distribution(alg.storage.observations["policy"][0]).stddev.mean())
     result = alg.update()
     runner.algorithms["home"].storage.clear()
     assert result["explained_variance"] == pytest.approx(expected, rel=1e-5, abs=1e-6)
@@ -677,7 +678,7 @@ class _FirstEpisodeEnv(ToyReachEnv):
 
     def step(self, actions: torch.Tensor):
         obs, rewards, dones, extras = super().step(actions)
-        extras["success"] = dones & torch.where(self.episodes == 0, extras["mirrored"], True)
+        extras["success"] = dones & torch.where(self.episodes == 0, extras["element"] != 0, True)
         self.episodes += dones.long()
         return obs, rewards, dones, extras
 

@@ -119,7 +119,7 @@ class ToyReachEnv:
         extras: dict[str, Any] = {
             "time_outs": time_outs,
             "success": success,
-            "mirrored": self.mirrored.clone(),
+            "element": self.mirrored.long(),
             "final_observations": self.get_observations(),
             "log": {"fetch_distance": float(distances[:, 0].mean()), "home_distance": float(distances[:, 1].mean())},
         }

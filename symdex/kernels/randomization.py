@@ -17,7 +17,7 @@ MAX_STAGE = 10
 # One random stream per purpose. The counters behind them (resets, steps, stage changes) take the
 # same values at times, so two purposes sharing a stream would draw the same numbers: observation
 # noise once repeated the box's reset pose that way.
-STREAM_MIRROR = wp.constant(0)
+STREAM_ELEMENT = wp.constant(0)  # the group element a reset starts from
 STREAM_MASS = wp.constant(1)
 STREAM_OBJECT_FORCE = wp.constant(2)
 STREAM_OBJECT_POSE = wp.constant(4)
@@ -47,13 +47,29 @@ def curriculum_sample(uniform: float, normal: float, lo: float, hi: float, stage
 def world_rng(seed: int, counter: wp.array(dtype=int), world: int, stream: int, orbit: int) -> wp.uint32:
     """An independent stream per (reset round, world, purpose): reproducible from (seed, counter).
 
-    With ``orbit`` set, worlds 2i and 2i + 1 share their draws: world 2i + 1 is then the mirror
-    image of world 2i (the mirror flag is forced, mirrored quantities are transformed).
+    With ``orbit`` (the group's order, 0 when off) the worlds of one orbit, ``orbit * i`` to
+    ``orbit * i + orbit - 1``, share their draws: world ``orbit * i + e`` is then the image of world
+    ``orbit * i`` under group element ``e`` (the element is forced, transformed quantities follow).
     """
     source = world
     if orbit != 0:
-        source = world // 2
+        source = world // orbit
     return wp.rand_init(seed, ((counter[0] * 65536 + source) * 16 + stream))
+
+
+@wp.func
+def transform_position(rotation: wp.mat33, p: wp.vec3) -> wp.vec3:
+    """A point (or force) under a group element acting on space by the orthogonal ``rotation``."""
+    return rotation * p
+
+
+@wp.func
+def transform_quat(rotation: wp.mat33, det: float, q: wp.quat) -> wp.quat:
+    """The orientation Q R Q^T of a body whose orientation was R (quaternion q), for Q = ``rotation``
+    of determinant ``det``: the vector part turns with det(Q) Q, the scalar part stays. Exact for
+    the signed permutations our groups act by."""
+    v = det * (rotation * wp.vec3(q[0], q[1], q[2]))
+    return wp.quat(v[0], v[1], v[2], q[3])
 
 
 @wp.kernel
@@ -61,39 +77,38 @@ def reset_episodes(
     reset_mask: wp.array(dtype=bool),
     seed: int,
     counter: wp.array(dtype=int),
-    mirror_probability: float,
-    allow_mirror: wp.array(dtype=bool),  # False in worlds whose first reset must not be mirrored
-    joint_perm: wp.array(dtype=int),  # the generator's joint representation (signed permutation)
-    joint_sign: wp.array(dtype=float),
+    transform_probability: float,
+    allow_transform: wp.array(dtype=bool),  # False in worlds whose first reset must start untransformed
+    joint_perm: wp.array2d(dtype=int),  # (group order, robot dofs): each element's joint representation
+    joint_sign: wp.array2d(dtype=float),
     start_pose: wp.array(dtype=float),
-    agent_perm: wp.array(dtype=int),  # the generator's permutation of agents
+    agent_perm: wp.array2d(dtype=int),  # (group order, agents): each element's permutation of the agents
     orbit: int,
-    mirrored: wp.array(dtype=bool),
+    element: wp.array(dtype=int),
     subtask_agent: wp.array2d(dtype=int),
     robot_reset_q: wp.array2d(dtype=float),
     episode_length: wp.array(dtype=int),
     success_steps: wp.array(dtype=int),
     last_actions: wp.array2d(dtype=float),
 ):
+    """Draw each reset world's group element (the identity, or with ``transform_probability`` one of
+    the others, equally likely) and start it from that element's image of the start state."""
     w = wp.tid()
     if not reset_mask[w]:
         return
-    state = world_rng(seed, counter, w, STREAM_MIRROR, orbit)
-    m = allow_mirror[w] and wp.randf(state) < mirror_probability
+    order = joint_perm.shape[0]
+    state = world_rng(seed, counter, w, STREAM_ELEMENT, orbit)
+    g = int(0)
+    if allow_transform[w] and wp.randf(state) < transform_probability:
+        g = 1 + wp.min(int(wp.randf(state) * float(order - 1)), order - 2)
     if orbit != 0:
-        m = w % 2 == 1
-    mirrored[w] = m
-    # The group action on agent-task pairs: mirroring a two-arm scene swaps which arm holds which subtask.
-    for k in range(agent_perm.shape[0]):
-        if m:
-            subtask_agent[w, k] = agent_perm[k]
-        else:
-            subtask_agent[w, k] = k
+        g = w % orbit
+    element[w] = g
+    # The group acts on agent-task pairs: g hands subtask k to the arm that is g's image of arm k.
+    for k in range(agent_perm.shape[1]):
+        subtask_agent[w, k] = agent_perm[g, k]
     for j in range(start_pose.shape[0]):
-        if m:
-            robot_reset_q[w, j] = joint_sign[j] * start_pose[joint_perm[j]]
-        else:
-            robot_reset_q[w, j] = start_pose[j]
+        robot_reset_q[w, j] = joint_sign[g, j] * start_pose[joint_perm[g, j]]
         last_actions[w, j] = 0.0
     episode_length[w] = 0
     success_steps[w] = 0
@@ -188,17 +203,20 @@ def random_object_force(
     stage: wp.array(dtype=int),
     max_force: float,
     object_body: wp.array(dtype=int),
+    element: wp.array(dtype=int),
+    element_rotation: wp.array(dtype=wp.mat33),  # (group order,) how each element acts on space
     body_f_a: wp.array(dtype=wp.spatial_vector),
     body_f_b: wp.array(dtype=wp.spatial_vector),
     orbit: int,
 ):
-    """A fresh random push on the object every policy step, written to both state buffers."""
+    """A fresh random push on the object every policy step, written to both state buffers; drawn in
+    the world's untransformed frame and turned by its group element (a force is a polar vector), so
+    the worlds of an orbit are pushed alike."""
     w = wp.tid()
     state = world_rng(seed, step_counter, w, STREAM_OBJECT_FORCE, orbit)
     scale = max_force * stage_fraction(stage[0])
     f = wp.vec3(wp.randf(state) * 2.0 - 1.0, wp.randf(state) * 2.0 - 1.0, wp.randf(state) * 2.0 - 1.0) * scale
-    if orbit != 0 and w % 2 == 1:
-        f = wp.vec3(f[0], -f[1], f[2])  # a force is a polar vector: mirrored like a position
+    f = transform_position(element_rotation[element[w]], f)
     wrench = wp.spatial_vector(f, wp.vec3(0.0))
     b = object_body[w]
     body_f_a[b] = wrench

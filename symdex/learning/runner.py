@@ -95,7 +95,8 @@ class RunnerConfig:
 
 @dataclass(frozen=True)
 class EvalResult:
-    """Success of each world's first episode; split by whether that episode started mirrored.
+    """Success of each world's first episode; split by whether that episode started mirrored (for a
+    group larger than C2: from any non-identity element).
 
     Worlds whose first episode did not finish within the evaluated steps are left out of the rates
     (their start's mirror flag is only reported when an episode ends) and counted in ``num_unfinished``.
@@ -257,7 +258,8 @@ class MultiTaskPPORunner:
 
     def _rollout(self) -> dict[str, Any]:
         env, steps = self.env, self.cfg.num_steps_per_env
-        flags = torch.zeros(3, steps, env.num_envs, dtype=torch.bool, device=self.device)  # done, success, mirrored
+        # done, success, transformed (the episode started from a non-identity group element)
+        flags = torch.zeros(3, steps, env.num_envs, dtype=torch.bool, device=self.device)
         reward_sum = torch.zeros(len(self.algorithms), device=self.device)
         env_log: dict[tuple[str, ...], torch.Tensor] = {}  # per name set, stacked on the device: one sync at the end
         obs = self._obs
@@ -270,7 +272,7 @@ class MultiTaskPPORunner:
                 for k, (name, alg) in enumerate(self.algorithms.items()):
                     alg.process_env_step(rewards[:, k], dones, time_outs, None if final is None else final[name])
                 reward_sum += rewards.sum(dim=0)
-                flags[:, step] = torch.stack([dones, extras["success"] & dones, extras["mirrored"] & dones])
+                flags[:, step] = torch.stack([dones, extras["success"] & dones, (extras["element"] != 0) & dones])
                 log = extras["log"]
                 if log:
                     names = tuple(log)  # normally the same every step; summed per name set otherwise
@@ -379,7 +381,7 @@ class MultiTaskPPORunner:
                 obs, _, dones, extras = self._env_step(actions)
                 first = dones & ~finished
                 success |= first & extras["success"]
-                mirrored |= first & extras["mirrored"]
+                mirrored |= first & (extras["element"] != 0)
                 finished |= dones
             self._raise_recorded_errors()
         for alg in self.algorithms.values():

@@ -13,7 +13,8 @@ the step its action caused, as rsl_rl does). Extras the runner reads:
 - ``"time_outs"`` (N,) bool: the episode was truncated by the time limit, not by a terminal state;
   the runner bootstraps those rewards with the critic's value of the final observation.
 - ``"success"`` (N,) bool: the episode that ended this step succeeded.
-- ``"mirrored"`` (N,) bool: the episode that ended this step had started mirrored.
+- ``"element"`` (N,) long: the group element the episode that ended this step started from (0: the
+  identity; for C2, 1 is the mirror image).
 - ``"log"`` dict name -> float: scalars to log (reward terms, ...).
 - ``"final_observations"`` (optional) TensorDict shaped like ``get_observations()``: for done worlds
   the observation of the state reached *before* the reset, under the old subtask assignment (other

@@ -18,6 +18,7 @@ from mujoco_warp import OverflowType
 from newton.solvers import SolverMuJoCo
 
 from ..kernels.actions import articulation_mask_from_worlds, relative_joint_targets, reset_robot_joints
+from ..kernels.state import SimView
 from .assets import AssetError, RobotInfo, read_robots, scene_path
 
 
@@ -221,6 +222,20 @@ class Simulation:
         return np.asarray(scales, dtype=np.float32)
 
     # --- views ----------------------------------------------------------------------------------
+    def view(self) -> SimView:
+        """The arrays task kernels read (see symdex.kernels.state)."""
+        view = SimView()
+        view.body_q, view.body_qd = self.state_0.body_q, self.state_0.body_qd
+        view.joint_q, view.joint_qd = self.state_0.joint_q, self.state_0.joint_qd
+        view.joint_target_q = self.control.joint_target_q
+        view.joint_ke, view.joint_kd = self.model.joint_target_ke, self.model.joint_target_kd
+        view.coord_index, view.dof_index = self.coord_index, self.dof_index
+        view.joint_lower, view.joint_upper = self.joint_lower, self.joint_upper
+        view.bodies_per_world = self.bodies_per_world
+        view.agent_dofs = len(self.robots[0].joint_names)
+        view.arm_dofs = ARM_JOINTS
+        return view
+
     def robot_slice(self) -> slice:
         """The robots' coordinates within a world, which must be contiguous for zero-copy views."""
         first = int(self._robot_coords[0, 0])

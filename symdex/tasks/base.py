@@ -20,13 +20,14 @@ import torch
 import warp as wp
 from tensordict import TensorDict
 
-from ..groups import C2, Representation, mirror_xz
+from ..groups import Representation, mirror_xz
 from ..kernels.geometry import signed_permutation_rows
 from ..kernels.randomization import MAX_STAGE, advance_counter, reset_episodes
 from ..learning.vec_env import SubtaskSpec
 from ..sim.simulation import OVERFLOW_GROUPS, SimConfig, Simulation
 from ..sim.symmetry import SceneSymmetry, agent_joint_representation, derive_symmetry
 from .observations import ObsLayout
+from .rewards import RewardTable
 
 
 @dataclass
@@ -35,13 +36,16 @@ class EnvConfig:
     device: str = "cpu"
     seed: int = 0
     episode_length: int = 100  # policy steps (5 s at 20 Hz)
+    # The chance that a reset starts from a transformed state (for C2 the mirror image; for a larger
+    # group the non-identity elements are equally likely), and whether the first reset may.
     mirror_probability: float = 0.5
     mirror_first_reset: bool = True
     obs_clip: float = 50.0
     curriculum_stage: int = 0
     cuda_graph: bool = True  # capture the step on CUDA devices (ignored on CPU)
-    # Mirror pairs for viewing and symmetry checks: world 2i + 1 always starts (and is pushed) as the
-    # mirror image of world 2i; needs an even world count; observation noise is off.
+    # Group orbits for viewing and symmetry checks: world |G| i + e always starts (and is pushed) as
+    # the image of world |G| i under group element e; needs a multiple of |G| worlds; observation
+    # noise is off.
     orbit: bool = False
     sim: SimConfig = field(default_factory=SimConfig)
 
@@ -50,23 +54,8 @@ class EnvConfig:
             raise ValueError(f"mirror_probability must be in [0, 1], got {self.mirror_probability}")
         if self.episode_length < 1:
             raise ValueError(f"episode_length must be positive, got {self.episode_length}")
-        if self.orbit and self.num_envs % 2:
-            raise ValueError(f"orbit mode pairs worlds: num_envs must be even, got {self.num_envs}")
         if not 0 <= self.curriculum_stage <= MAX_STAGE:
             raise ValueError(f"curriculum_stage must be in 0..{MAX_STAGE}, got {self.curriculum_stage}")
-
-
-@dataclass(frozen=True)
-class Penalty:
-    """A penalty weight that grows geometrically from ``start`` (stage 0) to ``end`` (last stage)."""
-
-    start: float
-    end: float
-
-    def at(self, stage: int) -> float:
-        if self.start == 0.0 or self.end == 0.0 or (self.start > 0) != (self.end > 0):
-            return self.start + (self.end - self.start) * stage / MAX_STAGE
-        return self.start * (self.end / self.start) ** (stage / MAX_STAGE)
 
 
 class TaskEnv(ABC):
@@ -76,12 +65,18 @@ class TaskEnv(ABC):
     subtask_names: tuple[str, ...]
     obs_layout: ObsLayout
     critic_layout: ObsLayout
-    term_names: tuple[str, ...]
+    # How the scene's symmetry group acts on space: the xz mirror (C2) for the two-arm tasks.
+    space: Representation = mirror_xz()
+    reward_table: RewardTable  # its config must hold a ``rewards`` field made by reward_table.config_class
     # Where and how the step runs, and the seed, which a checkpoint's env state restores.
     resumable_settings = frozenset({"env.device", "env.cuda_graph", "env.seed"})
 
     def __init__(self, env: EnvConfig) -> None:
         self.cfg = env
+        order = self.space.group.order
+        if env.orbit and env.num_envs % order:
+            raise ValueError(f"orbit mode groups the worlds by {order}: num_envs must be a multiple of {order}, "
+                             f"got {env.num_envs}")
         unset = SimConfig()
         for name, owner in (("scene", "the task"), ("num_worlds", "env.num_envs"), ("device", "env.device")):
             if getattr(env.sim, name) != getattr(unset, name):
@@ -95,8 +90,8 @@ class TaskEnv(ABC):
         self.agent_action_dim = len(self.sim.robots[0].joint_names)
         self.num_actions = self.sim.robot_dofs
         self.max_episode_length = env.episode_length
-        self.group = C2
-        self.symmetry: SceneSymmetry = derive_symmetry(self.sim, C2, mirror_xz())
+        self.group = self.space.group
+        self.symmetry: SceneSymmetry = derive_symmetry(self.sim, self.group, self.space)
         self.agent_joint_rep: Representation = agent_joint_representation(self.symmetry, self.agent_action_dim)
         self.subtasks = self._subtask_specs()
         self.num_subtasks = len(self.subtasks)
@@ -113,7 +108,7 @@ class TaskEnv(ABC):
         self.step_counter = zeros(1, int)
         self.stage_counter = zeros(1, int)
         self.stage = zeros(1, int)
-        self.mirrored = zeros(n, bool)
+        self.element = zeros(n, int)  # the group element each world's episode started from
         self.allow_mirror = wp.array(np.full(n, env.mirror_first_reset), dtype=bool, device=dev)
         self.subtask_agent_wp = zeros((n, k), int)
         self.episode_length = zeros(n, int)
@@ -124,22 +119,31 @@ class TaskEnv(ABC):
         self.final_obs = zeros((k * n, self.obs_dim))
         self.final_critic = zeros((k * n, self.critic_dim))
         self.rewards = zeros((n, k))
+        self.term_names = self.reward_table.names
         self.terms = zeros((n, k, len(self.term_names)))
         self.success = zeros(n, bool)
         self.terminated = zeros(n, bool)
         self.time_out = zeros(n, bool)
         self.done = zeros(n, bool)
-        self.ended_mirrored = zeros(n, bool)
+        self.ended_element = zeros(n, int)
         self.nonfinite = zeros(n, bool)
         self.actions_in = zeros((n, self.num_actions))
         self._graph = None
         self._graph_failed = False
         self._transform_maps: dict[tuple[str, str, int], tuple[wp.array, wp.array]] = {}
-        gen = self.symmetry.joints(1)
-        self._joint_perm = wp.array(np.asarray(gen.perm, dtype=np.int32), dtype=int, device=dev)
-        self._joint_sign = wp.array(np.asarray(gen.sign, dtype=np.float32), dtype=float, device=dev)
-        self._agent_perm = wp.array(np.asarray(self.symmetry.agent_perm, dtype=np.int32), dtype=int, device=dev)
-        self._orbit = int(env.orbit)
+        # Each element's action on the robots' joints, on the agents and on space, for the kernels.
+        elements = range(self.group.order)
+        joints = [self.symmetry.joints(g) for g in elements]
+        self._element_joint_perm = wp.array(np.array([j.perm for j in joints], np.int32), dtype=int, device=dev)
+        self._element_joint_sign = wp.array(np.array([j.sign for j in joints], np.float32), dtype=float, device=dev)
+        agents = [tuple(range(self.num_agents))]
+        for _ in elements[1:]:
+            agents.append(tuple(self.symmetry.agent_perm[a] for a in agents[-1]))
+        self._element_agent_perm = wp.array(np.array(agents, np.int32), dtype=int, device=dev)
+        space = [self.space(g).matrix() for g in elements]
+        self._element_rotation = wp.array(np.array(space, np.float32), dtype=wp.mat33, device=dev)
+        self._element_det = wp.array(np.array([np.linalg.det(m) for m in space], np.float32), dtype=float, device=dev)
+        self._orbit = self.group.order if env.orbit else 0
         self.start_pose = wp.array(self._reset_pose().astype(np.float32), dtype=float, device=dev)
         self._task_setup()
         self._torch_views()
@@ -163,12 +167,12 @@ class TaskEnv(ABC):
     def _task_evaluate(self) -> None:
         """Update success/terminated/time_out, then rewards and terms."""
 
-    @abstractmethod
     def _task_weights(self, stage: int) -> np.ndarray:
-        """Reward weights per term at a curriculum stage."""
+        """Reward weights per term at a curriculum stage, in the kernel's column order."""
+        return self.reward_table.weights(self.config.rewards, stage)
 
     def _reset_pose(self) -> np.ndarray:
-        """Joint positions an unmirrored world starts from (a mirrored one from g . q), by default the
+        """Joint positions a world of the identity element starts from (one of element g from g . q), by default the
         robots' default pose; called once, before ``_task_setup``."""
         return np.clip(self.sim.default_q, *self.sim.joint_limits())
 
@@ -205,8 +209,8 @@ class TaskEnv(ABC):
         self._done_t = wp.to_torch(self.done)
         self._time_out_t = wp.to_torch(self.time_out)
         self._success_t = wp.to_torch(self.success)
-        self._ended_mirrored_t = wp.to_torch(self.ended_mirrored)
-        self._mirrored_t = wp.to_torch(self.mirrored)
+        self._ended_element_t = wp.to_torch(self.ended_element)
+        self._element_t = wp.to_torch(self.element)
         self._nonfinite_t = wp.to_torch(self.nonfinite)
         self._stage_t = wp.to_torch(self.stage)
         self._actions_t = wp.to_torch(self.actions_in)
@@ -277,7 +281,7 @@ class TaskEnv(ABC):
         return self.get_observations()
 
     def reset_orbit(self, seed: int) -> TensorDict:
-        """Restart every world on new draws from ``seed``; in orbit mode world 2i + 1 is g . world 2i."""
+        """Restart every world on new draws from ``seed``; in orbit mode world |G| i + g is g . world |G| i."""
         if not self.cfg.orbit:
             raise RuntimeError("reset_orbit needs EnvConfig(orbit=True): otherwise worlds draw independently")
         self.seed = int(seed)
@@ -288,7 +292,8 @@ class TaskEnv(ABC):
         sim = self.sim
         wp.launch(reset_episodes, dim=self.num_envs, device=self.wp_device, inputs=[
             self.done, self.seed, self.reset_counter, self.cfg.mirror_probability, self.allow_mirror,
-            self._joint_perm, self._joint_sign, self.start_pose, self._agent_perm, self._orbit, self.mirrored,
+            self._element_joint_perm, self._element_joint_sign, self.start_pose, self._element_agent_perm, self._orbit,
+            self.element,
             self.subtask_agent_wp, sim._reset_q, self.episode_length, self.success_steps, self.last_actions])
         self._task_reset(self.done)
         wp.copy(sim._reset_mask, self.done, count=self.num_envs)
@@ -322,7 +327,7 @@ class TaskEnv(ABC):
         extras = {
             "time_outs": self._time_out_t.clone(),
             "success": self._success_t.clone(),
-            "mirrored": self._ended_mirrored_t.clone(),
+            "element": self._ended_element_t.long(),
             "final_observations": self._group(self._final_obs_t.clone(), self._final_critic_t.clone()),
             "log": self._log(),
         }
@@ -330,6 +335,9 @@ class TaskEnv(ABC):
 
     def _step_on_device(self) -> None:
         """One policy step, kernels only, from the persistent action buffer."""
+        # First, so that the observations a step ends with are drawn (noise) with the counter a
+        # checkpoint saves: a restored env recomputes the very same ones.
+        wp.launch(advance_counter, dim=1, inputs=[self.step_counter], device=self.wp_device)
         wp.launch(_store_actions, dim=(self.num_envs, self.num_actions), device=self.wp_device,
                   inputs=[self.actions_in, self.sim.config.actions.clip, self.last_actions])
         self.sim.apply_actions(self.last_actions)
@@ -340,13 +348,12 @@ class TaskEnv(ABC):
             self.nonfinite])
         self._task_evaluate()
         wp.launch(_finish_step, dim=self.num_envs, device=self.wp_device, inputs=[
-            self.terminated, self.time_out, self.mirrored, self.done, self.ended_mirrored])
+            self.terminated, self.time_out, self.element, self.done, self.ended_element])
         self._task_observations(self.final_obs, self.final_critic)
         wp.launch(_discard_nonfinite_worlds, dim=(self.num_envs, self.num_subtasks), device=self.wp_device,
                   inputs=[self.nonfinite, self.rewards, self.terms, self.final_obs, self.final_critic])
         self._reset_done_worlds()
         self._task_observations(self.obs, self.critic)
-        wp.launch(advance_counter, dim=1, inputs=[self.step_counter], device=self.wp_device)
 
     @property
     @abstractmethod
@@ -373,7 +380,7 @@ class TaskEnv(ABC):
     # --- checkpointable state -----------------------------------------------------------------
     # Observations are not saved: they are recomputed from the restored state, which keeps a
     # 4096-world checkpoint a few MB.
-    _STATE_ARRAYS = ("reset_counter", "step_counter", "stage_counter", "mirrored", "allow_mirror", "subtask_agent_wp",
+    _STATE_ARRAYS = ("reset_counter", "step_counter", "stage_counter", "element", "allow_mirror", "subtask_agent_wp",
                      "episode_length", "success_steps", "last_actions")
 
     def state_dict(self) -> dict[str, Any]:
@@ -387,6 +394,8 @@ class TaskEnv(ABC):
     def load_state_dict(self, state: dict[str, Any]) -> None:
         sim = self.sim
         arrays = self._checkpoint_arrays()
+        if "element" not in state and "mirrored" in state:  # saved before the group element replaced the flag
+            state = {**state, "element": np.asarray(state["mirrored"]).astype(np.int32)}
         missing = sorted(set(arrays) - set(state))
         cold = [name for name in missing if name.startswith("solver_")]
         if cold:
@@ -452,11 +461,11 @@ def _flag_nonfinite(joint_q: wp.array(dtype=float), joint_qd: wp.array(dtype=flo
 
 
 @wp.kernel
-def _finish_step(terminated: wp.array(dtype=bool), time_out: wp.array(dtype=bool), mirrored: wp.array(dtype=bool),
-                 done: wp.array(dtype=bool), ended_mirrored: wp.array(dtype=bool)):
+def _finish_step(terminated: wp.array(dtype=bool), time_out: wp.array(dtype=bool), element: wp.array(dtype=int),
+                 done: wp.array(dtype=bool), ended_element: wp.array(dtype=int)):
     w = wp.tid()
     done[w] = terminated[w] or time_out[w]
-    ended_mirrored[w] = mirrored[w]
+    ended_element[w] = element[w]
 
 
 @wp.kernel

@@ -50,3 +50,12 @@ class ObsLayout:
         by_kind = {"position": r3, "velocity": r3, "angular_velocity": axial(r3), "rotation": rotation_rep(r3),
                    "scalar": trivial(r3.group), "joints": joints}
         return direct_sum([by_kind[t.kind] for t in self.terms], name="obs")
+
+
+# What symdex.kernels.terms.write_arm_block writes, first in every task's observation, and the
+# arm's last action (write_arm_actions).
+ARM_TERMS = (
+    ObsTerm("palm_position", "position"), ObsTerm("palm_rotation", "rotation"),
+    ObsTerm("joint_position", "joints"), ObsTerm("joint_velocity", "joints"),
+)
+LAST_ACTION = ObsTerm("last_action", "joints")

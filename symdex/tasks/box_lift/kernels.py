@@ -1,32 +1,54 @@
-"""Box-lift kernels: per-subtask observations, reward terms, success and termination.
+"""Box-lift kernels: per-subtask observations, success and termination, and the reward terms.
 
-Every kernel reads Newton's state arrays (body_q, body_qd, joint_q, joint_qd) and the contact
-sensor directly. Subtask ``k`` of world ``w`` is observed and rewarded from the arm that holds it,
-``subtask_agent[w, k]``; written that way, the same code is correct in mirrored worlds.
+Subtask ``k`` of world ``w`` is observed and rewarded from the arm that holds it,
+``subtask_agent[w, k]``; written that way, the same code is correct in mirrored worlds. The
+simulation is read through ``SimView``, the building blocks come from ``symdex.kernels.terms``.
 """
 
 import warp as wp
 
-from .geometry import body_position, body_rotation, normalized_joint, rotation_angle, write_mat33, write_vec3
-from .randomization import STREAM_OBSERVATION_NOISE, stage_fraction, world_rng
+from ...kernels.geometry import body_position, body_rotation, rotation_angle, write_mat33, write_vec3
+from ...kernels.randomization import STREAM_OBSERVATION_NOISE, stage_fraction, world_rng
+from ...kernels.state import SimView
+from ...kernels.terms import (
+    any_link_contact,
+    frame_alignment,
+    goal_progress,
+    hand_joint_power,
+    hold_count,
+    write_arm_actions,
+    write_arm_block,
+)
+from ..rewards import Penalty, RewardTable, RewardTerm
 
-# Reward term columns, in the order of BOX_LIFT_TERMS in symdex.tasks.box_lift.
-TERM_PALM_DISTANCE = 0
-TERM_PALM_ROTATION = 1
-TERM_PROGRESS = 2
-TERM_BOX_ROTATION = 3
-TERM_ARM_CONTACT = 4
-TERM_ENERGY = 5
-TERM_SUCCESS = 6
-NUM_TERMS = 7
-TermVector = wp.types.vector(length=NUM_TERMS, dtype=float)
+# Weights per policy step. Palm distance/rotation, the gated box orientation and the bonus are the
+# release's. Progress is 100 (the release: 20): once both palms are aligned, the gated orientation
+# term pays ~10 a step for holding still, and at 20 the lift (0.116 m to the goal, 2.3 a step at
+# most) was not worth the risk of losing it: on the H200 at 4096 worlds, 76 iterations from the same
+# aligned policy ended at 0.00 success with 20, and at 1.00 (evaluation, stage 0) after 35 with 100
+# (BENCHMARKS.md, 2026-12-16). The collision penalty starts at -1 (the release: -10), which under an
+# untrained policy (mostly the wrist brushing the box) outweighs the reach term (0.3 per metre) and
+# drives the palms away; both penalties ramp with the curriculum to the paper's final values (Table
+# 5: collision -1000, energy -1e-3).
+REWARDS = RewardTable(
+    RewardTerm("palm_distance", 0.3),  # x -(palm grasping face to its grasp point on the box side, m)
+    RewardTerm("palm_rotation", 0.05),  # x -(palm frame to its target frame, rad)
+    RewardTerm("progress", 100.0),  # x (nearer the goal than the box started, m), both palms aligned
+    RewardTerm("box_rotation", 4.0),  # x (2.5 - box frame to upright, rad), both palms aligned
+    RewardTerm("arm_contact", Penalty(-1.0, -1000.0)),  # x (1 if an arm link 1-5 touches anything)
+    RewardTerm("energy", Penalty(-1e-6, -1e-3)),  # x (hand joints' power, W)
+    RewardTerm("success", 2000.0),  # x (1 on the step the hold completes)
+)
+PALM_DISTANCE, PALM_ROTATION, PROGRESS, BOX_ROTATION, ARM_CONTACT, ENERGY, SUCCESS = REWARDS.columns(
+    "palm_distance", "palm_rotation", "progress", "box_rotation", "arm_contact", "energy", "success")
+TermValues = REWARDS.vector
+NUM_TERMS = wp.constant(len(REWARDS.names))
 
 
 @wp.struct
 class BoxLiftLayout:
-    """Indices and constants the kernels share (world-local body indices, per-agent frames)."""
+    """The task's constants (world-local body indices, per-agent frames)."""
 
-    bodies_per_world: int
     box_body: int
     palm_body: wp.array(dtype=int)  # (agents,)
     side_sign: wp.array(dtype=float)  # (agents,): -1 for the arm at y < 0, which faces the box's -y side
@@ -34,13 +56,12 @@ class BoxLiftLayout:
     palm_point: wp.vec3  # centre of the palm's grasping face, in the palm frame
     half_length: float  # the box's half extent between the palms (box y)
     grasp_x: float  # box x of the grasp point (the grasping face's target centre; -x is towards the bases)
-    agent_dofs: int
-    arm_dofs: int
     goal: wp.vec3
 
 
 @wp.func
 def side_frame(layout: BoxLiftLayout, body_q: wp.array(dtype=wp.transform), base: int, agent: int):
+    """The grasp point on the box side facing ``agent`` and the palm's target frame there."""
     box_p = body_position(body_q, base + layout.box_body)
     box_r = body_rotation(body_q, base + layout.box_body)
     point = box_p + box_r * wp.vec3(layout.grasp_x, layout.side_sign[agent] * layout.half_length, 0.0)
@@ -48,22 +69,25 @@ def side_frame(layout: BoxLiftLayout, body_q: wp.array(dtype=wp.transform), base
 
 
 @wp.func
-def palm_contact_point(layout: BoxLiftLayout, body_q: wp.array(dtype=wp.transform), base: int, agent: int) -> wp.vec3:
+def palm_alignment(layout: BoxLiftLayout, body_q: wp.array(dtype=wp.transform), base: int, agent: int):
+    """Distance from the palm's grasping face to its grasp point on the box, and angle to the target palm frame."""
+    side_p, side_r = side_frame(layout, body_q, base, agent)
     palm = base + layout.palm_body[agent]
-    return body_position(body_q, palm) + body_rotation(body_q, palm) * layout.palm_point
+    palm_r = body_rotation(body_q, palm)
+    return frame_alignment(body_position(body_q, palm) + palm_r * layout.palm_point, palm_r, side_p, side_r)
+
+
+@wp.func
+def palms_aligned(layout: BoxLiftLayout, body_q: wp.array(dtype=wp.transform), base: int, agent: int,
+                  align_distance: float, align_angle: float) -> bool:
+    distance, angle = palm_alignment(layout, body_q, base, agent)
+    return distance < align_distance and angle < align_angle
 
 
 @wp.kernel
 def box_lift_observations(
+    view: SimView,
     layout: BoxLiftLayout,
-    body_q: wp.array(dtype=wp.transform),
-    body_qd: wp.array(dtype=wp.spatial_vector),
-    joint_q: wp.array(dtype=float),
-    joint_qd: wp.array(dtype=float),
-    coord_index: wp.array2d(dtype=int),
-    dof_index: wp.array2d(dtype=int),
-    joint_lower: wp.array(dtype=float),
-    joint_upper: wp.array(dtype=float),
     subtask_agent: wp.array2d(dtype=int),
     last_actions: wp.array2d(dtype=float),
     object_params: wp.array2d(dtype=float),  # (worlds, 2): mass, friction
@@ -81,36 +105,23 @@ def box_lift_observations(
     row = k * num_worlds + w
     agent = subtask_agent[w, k]
     other = 1 - agent
-    base = w * layout.bodies_per_world
+    base = w * view.bodies_per_world
+    body_q = view.body_q
     rng = world_rng(noise_seed, noise_counter, w, STREAM_OBSERVATION_NOISE + k, 0)
     noise_scale = stage_fraction(stage[0])
-    object_noise = object_noise_max * noise_scale
-    joint_noise = joint_noise_max * noise_scale
-
-    palm = base + layout.palm_body[agent]
     box = base + layout.box_body
-    box_p = body_position(body_q, box) + object_noise * wp.vec3(
+    # The box's noise is drawn first, the joints' after it (write_arm_block takes the state by value).
+    box_p = body_position(body_q, box) + object_noise_max * noise_scale * wp.vec3(
         2.0 * wp.randf(rng) - 1.0, 2.0 * wp.randf(rng) - 1.0, 2.0 * wp.randf(rng) - 1.0)
     side_p, side_r = side_frame(layout, body_q, base, agent)
 
-    c = write_vec3(obs, row, 0, body_position(body_q, palm))
-    c = write_mat33(obs, row, c, body_rotation(body_q, palm))
-    first = agent * layout.agent_dofs
-    for j in range(layout.agent_dofs):
-        d = first + j
-        q = joint_q[coord_index[w, d]] + joint_noise * wp.randn(rng)
-        obs[row, c + j] = normalized_joint(q, joint_lower[d], joint_upper[d])
-        obs[row, c + layout.agent_dofs + j] = joint_qd[dof_index[w, d]]
-    c = c + 2 * layout.agent_dofs
+    c = write_arm_block(view, obs, row, 0, w, agent, layout.palm_body[agent], joint_noise_max * noise_scale, rng)
     c = write_vec3(obs, row, c, box_p)
     c = write_mat33(obs, row, c, body_rotation(body_q, box))
     c = write_vec3(obs, row, c, side_p)
     c = write_mat33(obs, row, c, side_r)
     obs[row, c] = layout.half_length
-    c = c + 1
-    for j in range(layout.agent_dofs):
-        obs[row, c + j] = last_actions[w, first + j]
-    c = c + layout.agent_dofs
+    c = write_arm_actions(last_actions, obs, row, c + 1, w, agent, view.agent_dofs)
     for i in range(c):
         obs[row, i] = wp.clamp(obs[row, i], -clip, clip)
         critic[row, i] = obs[row, i]
@@ -118,7 +129,7 @@ def box_lift_observations(
     # Privileged: the box's twist, the other palm and the sampled physics. No elapsed time: time-outs
     # are bootstrapped with V(final observation), which at a time no stored sample has would be
     # the critic's guess.
-    twist = body_qd[box]
+    twist = view.body_qd[box]
     cc = write_vec3(critic, row, c, wp.spatial_top(twist))
     cc = write_vec3(critic, row, cc, wp.spatial_bottom(twist))
     other_palm = base + layout.palm_body[other]
@@ -130,25 +141,10 @@ def box_lift_observations(
         critic[row, i] = wp.clamp(critic[row, i], -clip, clip)
 
 
-@wp.func
-def palm_alignment(layout: BoxLiftLayout, body_q: wp.array(dtype=wp.transform), base: int, agent: int):
-    """Distance from the palm's grasping face to its grasp point on the box, and angle to the target palm frame."""
-    side_p, side_r = side_frame(layout, body_q, base, agent)
-    distance = wp.length(palm_contact_point(layout, body_q, base, agent) - side_p)
-    return distance, rotation_angle(body_rotation(body_q, base + layout.palm_body[agent]), side_r)
-
-
-@wp.func
-def palms_aligned(layout: BoxLiftLayout, body_q: wp.array(dtype=wp.transform), base: int, agent: int,
-                  align_distance: float, align_angle: float) -> bool:
-    distance, angle = palm_alignment(layout, body_q, base, agent)
-    return distance < align_distance and angle < align_angle
-
-
 @wp.kernel
 def box_lift_success(
+    view: SimView,
     layout: BoxLiftLayout,
-    body_q: wp.array(dtype=wp.transform),
     goal_tolerance: float,
     goal_angle_tolerance: float,
     align_distance: float,
@@ -168,18 +164,15 @@ def box_lift_success(
     tolerances and both palms are aligned on its sides: held at the goal by the hands, not standing
     on its end there or resting on an arm."""
     w = wp.tid()
-    base = w * layout.bodies_per_world
+    base = w * view.bodies_per_world
     box = base + layout.box_body
-    box_p = body_position(body_q, box)
-    aligned = palms_aligned(layout, body_q, base, 0, align_distance, align_angle) and palms_aligned(
-        layout, body_q, base, 1, align_distance, align_angle)
+    box_p = body_position(view.body_q, box)
+    aligned = palms_aligned(layout, view.body_q, base, 0, align_distance, align_angle) and palms_aligned(
+        layout, view.body_q, base, 1, align_distance, align_angle)
     both_aligned[w] = aligned
     episode_length[w] = episode_length[w] + 1
-    upright = rotation_angle(body_rotation(body_q, box), wp.identity(n=3, dtype=float)) < goal_angle_tolerance
-    if aligned and upright and wp.length(box_p - layout.goal) < goal_tolerance:
-        success_steps[w] = success_steps[w] + 1
-    else:
-        success_steps[w] = 0
+    upright = rotation_angle(body_rotation(view.body_q, box), wp.identity(n=3, dtype=float)) < goal_angle_tolerance
+    success_steps[w] = hold_count(success_steps[w], aligned and upright and wp.length(box_p - layout.goal) < goal_tolerance)
     done_ok = success_steps[w] >= hold_steps
     success[w] = done_ok
     terminated[w] = done_ok or box_p[2] < drop_height or nonfinite[w]
@@ -188,15 +181,8 @@ def box_lift_success(
 
 @wp.kernel
 def box_lift_rewards(
+    view: SimView,
     layout: BoxLiftLayout,
-    body_q: wp.array(dtype=wp.transform),
-    joint_q: wp.array(dtype=float),
-    joint_qd: wp.array(dtype=float),
-    coord_index: wp.array2d(dtype=int),
-    dof_index: wp.array2d(dtype=int),
-    joint_target_q: wp.array(dtype=float),
-    joint_ke: wp.array(dtype=float),
-    joint_kd: wp.array(dtype=float),
     link_force: wp.array(dtype=wp.vec3),  # contact sensor: (worlds * agents * links,)
     links_per_agent: int,
     contact_threshold: float,
@@ -204,48 +190,35 @@ def box_lift_rewards(
     initial_box_p: wp.array(dtype=wp.vec3),
     success: wp.array(dtype=bool),
     both_aligned: wp.array(dtype=bool),  # from box_lift_success, this step
-    weights: wp.array(dtype=float),  # (NUM_TERMS,), curriculum-scaled penalties included
-    terms: wp.array3d(dtype=float),  # (worlds, subtasks, NUM_TERMS), weighted
+    weights: wp.array(dtype=float),  # (terms,), curriculum-scaled penalties included
+    terms: wp.array3d(dtype=float),  # (worlds, subtasks, terms), weighted
     rewards: wp.array2d(dtype=float),  # (worlds, subtasks)
     palm_distances: wp.array2d(dtype=float),  # (worlds, subtasks), metres, for the task's log
     box_rise: wp.array(dtype=float),  # (worlds,), box height above its start, metres, for the log
 ):
     w, k = wp.tid()
     agent = subtask_agent[w, k]
-    base = w * layout.bodies_per_world
+    base = w * view.bodies_per_world
     box = base + layout.box_body
-    box_p = body_position(body_q, box)
+    box_p = body_position(view.body_q, box)
 
-    palm_distance, palm_angle = palm_alignment(layout, body_q, base, agent)
+    palm_distance, palm_angle = palm_alignment(layout, view.body_q, base, agent)
     palm_distances[w, k] = palm_distance
     if k == 0:
         box_rise[w] = box_p[2] - initial_box_p[w][2]
+    values = TermValues()
+    values[PALM_DISTANCE] = -palm_distance
+    values[PALM_ROTATION] = -palm_angle
     # Progress and the box's orientation are paid only while both hands hold the box between them:
     # ungated, the orientation term pays most of its value for leaving an upright box alone.
-    progress = float(0.0)
-    box_orientation = float(0.0)
     if both_aligned[w]:
-        progress = wp.max(wp.length(layout.goal - initial_box_p[w]) - wp.length(layout.goal - box_p), 0.0)
-        box_orientation = 2.5 - rotation_angle(body_rotation(body_q, box), wp.identity(n=3, dtype=float))
-
-    touching = float(0.0)
-    first_link = (w * 2 + agent) * links_per_agent
-    for i in range(links_per_agent):
-        if wp.length(link_force[first_link + i]) > contact_threshold:
-            touching = 1.0
-
-    energy = float(0.0)
-    for j in range(layout.arm_dofs, layout.agent_dofs):
-        d = agent * layout.agent_dofs + j
-        qi = coord_index[w, d]
-        vi = dof_index[w, d]
-        torque = joint_ke[vi] * (joint_target_q[qi] - joint_q[qi]) - joint_kd[vi] * joint_qd[vi]
-        energy = energy + wp.abs(torque * joint_qd[vi])
-
-    bonus = float(0.0)
+        values[PROGRESS] = goal_progress(layout.goal, initial_box_p[w], box_p)
+        values[BOX_ROTATION] = 2.5 - rotation_angle(body_rotation(view.body_q, box), wp.identity(n=3, dtype=float))
+    values[ARM_CONTACT] = any_link_contact(link_force, (w * 2 + agent) * links_per_agent, links_per_agent,
+                                           contact_threshold)
+    values[ENERGY] = hand_joint_power(view, w, agent)
     if success[w]:
-        bonus = 1.0
-    values = TermVector(-palm_distance, -palm_angle, progress, box_orientation, touching, energy, bonus)
+        values[SUCCESS] = 1.0
     total = float(0.0)
     for t in range(NUM_TERMS):
         v = weights[t] * values[t]

@@ -2,7 +2,7 @@
 
 Two subtasks, mirror images of each other: the arm holding subtask k aligns its palm with the box
 side facing it and lifts with the other arm. Terms and weights follow the authors' release
-(weights per policy step); see BoxLiftRewards for the differences. Two things are ours, as they
+(weights per policy step); kernels.REWARDS says where they differ. Two things are ours, as they
 depend on the hand and its mount, which the release does not publish: where on the side the palm
 goes (PALM_FACE_REAR_HALF: clear of the wrist) and the pose the arms start from (READY_ARM_Q).
 A scripted squeeze-and-lift through the action interface succeeds with them (tests/test_box_lift.py).
@@ -17,9 +17,8 @@ import numpy as np
 import torch
 import warp as wp
 
-from ..kernels import box_lift as kernels
-from ..kernels.geometry import yaw_rotation
-from ..kernels.randomization import (
+from ...kernels.geometry import yaw_rotation
+from ...kernels.randomization import (
     MAX_STAGE,
     STREAM_OBJECT_POSE,
     advance_counter,
@@ -28,25 +27,27 @@ from ..kernels.randomization import (
     random_object_force,
     randomize_friction,
     randomize_object_mass,
+    transform_position,
+    transform_quat,
     world_rng,
 )
-from ..sim.simulation import ARM_JOINTS
-from .base import EnvConfig, Penalty, TaskEnv
-from .observations import ObsLayout, ObsTerm
+from ...sim.entities import RigidObject
+from ...sim.simulation import ARM_JOINTS
+from ..base import EnvConfig, TaskEnv
+from ..observations import ARM_TERMS, LAST_ACTION, ObsLayout, ObsTerm
+from . import kernels
+from .kernels import REWARDS
 
-POLICY_TERMS = (
-    ObsTerm("palm_position", "position"), ObsTerm("palm_rotation", "rotation"),
-    ObsTerm("joint_position", "joints"), ObsTerm("joint_velocity", "joints"),
+POLICY_TERMS = ARM_TERMS + (
     ObsTerm("box_position", "position"), ObsTerm("box_rotation", "rotation"),
     ObsTerm("side_position", "position"), ObsTerm("side_rotation", "rotation"),
-    ObsTerm("box_half_length", "scalar"), ObsTerm("last_action", "joints"),
+    ObsTerm("box_half_length", "scalar"), LAST_ACTION,
 )
 PRIVILEGED_TERMS = (
     ObsTerm("box_linear_velocity", "velocity"), ObsTerm("box_angular_velocity", "angular_velocity"),
     ObsTerm("other_palm_position", "position"), ObsTerm("other_palm_rotation", "rotation"),
     ObsTerm("box_mass", "scalar"), ObsTerm("box_friction", "scalar"),
 )
-BOX_LIFT_TERMS = ("palm_distance", "palm_rotation", "progress", "box_rotation", "arm_contact", "energy", "success")
 
 # The palm's target orientation on the box's -y side, in the box frame (columns: palm x, y, z):
 # the grasping side (+x, towards which the fingers flex) against the box, the thumb's side (+y) up,
@@ -67,29 +68,7 @@ ARM_CONTACT_LINKS = 5  # arm links 1-5 (the release's collision set)
 READY_ARM_Q = (0.97, -0.697, -0.486, 0.98, 1.69, 0.175)
 
 
-@dataclass
-class BoxLiftRewards:
-    """Weights per policy step. Palm distance/rotation, the gated box orientation and the bonus are
-    the release's. Two are ours:
-
-    - progress 100 (the release: 20). Once both palms are aligned, the gated orientation term pays
-      ~10 a step for holding still, and at 20 the lift (0.116 m to the goal, 2.3 a step at most)
-      was not worth the risk of losing it: on the H200 at 4096 worlds, 76 iterations from the same
-      aligned policy ended at 0.00 success with 20, and at 1.00 (evaluation, stage 0) after 35 with
-      100 (BENCHMARKS.md, 2026-12-16).
-    - the collision penalty starts at -1 (the release: -10), which under an untrained policy (mostly
-      the wrist brushing the box) outweighs the reach term (0.3 per metre) and drives the palms away.
-
-    Both safety penalties ramp with the curriculum to the paper's final values (Table 5: collision
-    -1000, energy -1e-3)."""
-
-    palm_distance: float = 0.3
-    palm_rotation: float = 0.05
-    progress: float = 100.0
-    box_rotation: float = 4.0
-    success: float = 2000.0
-    arm_contact: Penalty = field(default_factory=lambda: Penalty(-1.0, -1000.0))
-    energy: Penalty = field(default_factory=lambda: Penalty(-1e-6, -1e-3))
+BoxLiftRewards = REWARDS.config_class("BoxLiftRewards", "Box-lift's reward weights per policy step (kernels.REWARDS).")
 
 
 @dataclass
@@ -133,7 +112,7 @@ class BoxLiftEnv(TaskEnv):
     subtask_names = ("side_a", "side_b")  # side_a: the right arm's in an unmirrored world
     obs_layout = ObsLayout(POLICY_TERMS)
     critic_layout = ObsLayout(POLICY_TERMS + PRIVILEGED_TERMS)
-    term_names = BOX_LIFT_TERMS
+    reward_table = REWARDS
 
     def __init__(self, config: BoxLiftConfig) -> None:
         self.task = config
@@ -168,41 +147,33 @@ class BoxLiftEnv(TaskEnv):
 
     def _task_setup(self) -> None:
         sim, model, dev = self.sim, self.sim.model, self.wp_device
-        labels = sim.world_body_labels
-        if "/World/box" not in labels:
-            raise ValueError(f"scene {sim.scene_file} has no /World/box body")
-        box = labels.index("/World/box")
-        n, bodies = self.num_envs, sim.bodies_per_world
-        shape_body = model.shape_body.numpy()
-        box_shape = int(np.flatnonzero(shape_body == box)[0])
-        half = model.shape_scale.numpy()[box_shape]
+        self.box = RigidObject.find(sim, "/World/box")
+        n = self.num_envs
+        half = self.box.half_extents(sim)
         base_y = self._base_y()
         mirror = np.diag([1.0, -1.0, 1.0])
         approach = [RIGHT_APPROACH if y < 0 else mirror @ RIGHT_APPROACH @ mirror for y in base_y]
         layout = kernels.BoxLiftLayout()
-        layout.bodies_per_world = bodies
-        layout.box_body = box
+        layout.box_body = self.box.body
         layout.palm_body = wp.array([r.palm_body for r in sim.robots], dtype=int, device=dev)
         layout.side_sign = wp.array([-1.0 if y < 0 else 1.0 for y in base_y], dtype=float, device=dev)
         layout.approach = wp.array(np.stack(approach).astype(np.float32), dtype=wp.mat33, device=dev)
         layout.palm_point = wp.vec3(*PALM_SURFACE_POINT)
-        layout.half_length = float(half[1])
-        layout.grasp_x = PALM_FACE_REAR_HALF - float(half[0])
-        layout.agent_dofs = self.agent_action_dim
-        layout.arm_dofs = ARM_JOINTS
+        layout.half_length = half[1]
+        layout.grasp_x = PALM_FACE_REAR_HALF - half[0]
         layout.goal = wp.vec3(*self.task.goal)
         self.layout = layout
-        self.box_half_extents = tuple(float(h) for h in half)
-        self.box_body = wp.array(np.arange(n) * bodies + box, dtype=int, device=dev)
-        box_joint = int(np.flatnonzero(model.joint_child.numpy()[: len(sim.world_joint_labels)] == box)[0])
-        self.box_coord = int(model.joint_q_start.numpy()[box_joint])
-        self.box_dof = int(model.joint_qd_start.numpy()[box_joint])
-        self.nominal_mass = float(model.body_mass.numpy()[box])
-        self.nominal_inertia = wp.mat33(*model.body_inertia.numpy()[box].ravel().tolist())
+        self.view = sim.view()
+        self.box_half_extents = half
+        self.box_body = self.box.bodies(sim)
+        self.box_coord, self.box_dof = self.box.coord, self.box.dof
+        self.nominal_inertia = wp.mat33(*self.box.inertia.ravel().tolist())
+        shape_body = model.shape_body.numpy()
         shapes_per_world = len(shape_body) // n
-        robot_or_box = [i for i in range(shapes_per_world) if shape_body[i] == box or
-                        any(shape_body[i] in r.link_bodies for r in sim.robots)]
-        self.friction_shapes = wp.array(np.arange(n)[:, None] * shapes_per_world + np.asarray(robot_or_box)[None],
+        robot_bodies = {b for r in sim.robots for b in r.link_bodies}
+        # One friction per world for the box and the hands and arms (the release randomises both).
+        rubbing = sorted({i for i in range(shapes_per_world) if shape_body[i] in robot_bodies} | set(self.box.shapes))
+        self.friction_shapes = wp.array(np.arange(n)[:, None] * shapes_per_world + np.asarray(rubbing)[None],
                                         dtype=int, device=dev)
         self.initial_box_p = wp.zeros(n, dtype=wp.vec3, device=dev)
         self.both_aligned = wp.zeros(n, dtype=bool, device=dev)
@@ -210,7 +181,7 @@ class BoxLiftEnv(TaskEnv):
         self.box_rise = wp.zeros(n, dtype=float, device=dev)
         self._log_views = tuple(wp.to_torch(a) for a in (self.palm_distances, self.both_aligned, self.box_rise))
         mid_friction = float(np.mean(self.task.randomization.friction))
-        self.object_params = wp.array(np.tile([self.nominal_mass, mid_friction], (n, 1)).astype(np.float32),
+        self.object_params = wp.array(np.tile([self.box.mass, mid_friction], (n, 1)).astype(np.float32),
                                       dtype=float, device=dev)
         mu = model.shape_material_mu.numpy()
         mu[self.friction_shapes.numpy().ravel()] = mid_friction
@@ -221,22 +192,15 @@ class BoxLiftEnv(TaskEnv):
         links = [b for r in sim.robots for b in r.link_bodies[1:1 + ARM_CONTACT_LINKS]]
         self.link_force = sim.enable_contact_sensing(links)
         self._full_stage = wp.array([MAX_STAGE], dtype=int, device=dev)
-        self.ke = model.joint_target_ke
-        self.kd = model.joint_target_kd
-
-    def _task_weights(self, stage: int) -> np.ndarray:
-        r = self.task.rewards
-        return np.array([r.palm_distance, r.palm_rotation, r.progress, r.box_rotation, r.arm_contact.at(stage),
-                         r.energy.at(stage), r.success])
 
     def _task_reset(self, mask: wp.array) -> None:
         rnd, sim = self.task.randomization, self.sim
         pose_stage = self.stage if rnd.pose_follows_curriculum else self._full_stage
         wp.launch(_reset_box, dim=self.num_envs, device=self.wp_device, inputs=[
-            mask, self.seed, self.reset_counter, pose_stage, self.mirrored,
+            mask, self.seed, self.reset_counter, pose_stage, self.element, self._element_rotation, self._element_det,
             wp.vec2(*rnd.box_x), wp.vec2(*rnd.box_y), wp.vec2(*rnd.box_yaw), self.box_half_extents[2],
-            self.box_coord, self.box_dof, sim.coords_per_world, sim.dofs_per_world,
-            sim.state_0.joint_q, sim.state_0.joint_qd, self.initial_box_p, self._orbit])
+            self.box_coord, self.box_dof, sim.coords_per_world, sim.dofs_per_world, self._orbit],
+            outputs=[sim.state_0.joint_q, sim.state_0.joint_qd, self.initial_box_p])
         if self._stage == 0:
             return  # stage 0 keeps friction at the middle of its range: nothing to write or notify
         wp.launch(randomize_friction, dim=self.num_envs, device=self.wp_device, inputs=[
@@ -249,7 +213,7 @@ class BoxLiftEnv(TaskEnv):
         model, rnd = self.sim.model, self.task.randomization
         wp.launch(randomize_object_mass, dim=self.num_envs, device=self.wp_device, inputs=[
             self.seed, self.stage_counter, self.stage, self.box_body, wp.vec2(*rnd.mass), self.nominal_inertia,
-            self.nominal_mass, model.body_mass, model.body_inv_mass, model.body_inertia, model.body_inv_inertia,
+            self.box.mass, model.body_mass, model.body_inv_mass, model.body_inertia, model.body_inv_inertia,
             self.object_params, self._orbit])
         self.sim.solver.notify_model_changed(newton.ModelFlags.BODY_INERTIAL_PROPERTIES)
         wp.launch(advance_counter, dim=1, inputs=[self.stage_counter], device=self.wp_device)
@@ -258,29 +222,27 @@ class BoxLiftEnv(TaskEnv):
         s = self.sim
         wp.launch(random_object_force, dim=self.num_envs, device=self.wp_device, inputs=[
             self.seed, self.step_counter, self.stage, self.task.randomization.object_force, self.box_body,
-            s.state_0.body_f, s.state_1.body_f, self._orbit])
+            self.element, self._element_rotation, s.state_0.body_f, s.state_1.body_f, self._orbit])
 
     def _task_observations(self, obs: wp.array, critic: wp.array) -> None:
-        s, rnd = self.sim, self.task.randomization
-        noise = 0.0 if self.cfg.orbit else 1.0  # observation noise would break the exact mirror pairs
+        rnd = self.task.randomization
+        noise = 0.0 if self.cfg.orbit else 1.0  # observation noise would break the exact orbits
         wp.launch(kernels.box_lift_observations, dim=(self.num_envs, self.num_subtasks), device=self.wp_device,
-                  inputs=[self.layout, s.state_0.body_q, s.state_0.body_qd, s.state_0.joint_q, s.state_0.joint_qd,
-                          s.coord_index, s.dof_index, s.joint_lower, s.joint_upper, self.subtask_agent_wp,
-                          self.last_actions, self.object_params, self.seed, self.step_counter, self.stage,
-                          noise * rnd.object_position_noise, noise * rnd.joint_position_noise, self.cfg.obs_clip,
-                          obs, critic])
+                  inputs=[self.view, self.layout, self.subtask_agent_wp, self.last_actions, self.object_params,
+                          self.seed, self.step_counter, self.stage, noise * rnd.object_position_noise,
+                          noise * rnd.joint_position_noise, self.cfg.obs_clip],
+                  outputs=[obs, critic])
 
     def _task_evaluate(self) -> None:
-        s, t = self.sim, self.task
+        t = self.task
         wp.launch(kernels.box_lift_success, dim=self.num_envs, device=self.wp_device, inputs=[
-            self.layout, s.state_0.body_q, t.goal_tolerance, t.goal_angle_tolerance, t.align_distance, t.align_angle,
-            t.hold_steps, t.drop_height, self.episode_length, self.max_episode_length, self.nonfinite,
-            self.both_aligned, self.success_steps, self.success, self.terminated, self.time_out])
+            self.view, self.layout, t.goal_tolerance, t.goal_angle_tolerance, t.align_distance, t.align_angle,
+            t.hold_steps, t.drop_height, self.episode_length, self.max_episode_length, self.nonfinite],
+            outputs=[self.both_aligned, self.success_steps, self.success, self.terminated, self.time_out])
         wp.launch(kernels.box_lift_rewards, dim=(self.num_envs, self.num_subtasks), device=self.wp_device, inputs=[
-            self.layout, s.state_0.body_q, s.state_0.joint_q, s.state_0.joint_qd, s.coord_index, s.dof_index,
-            s.control.joint_target_q, self.ke, self.kd, self.link_force, ARM_CONTACT_LINKS, t.contact_threshold,
-            self.subtask_agent_wp, self.initial_box_p, self.success, self.both_aligned, self.weights, self.terms,
-            self.rewards, self.palm_distances, self.box_rise])
+            self.view, self.layout, self.link_force, ARM_CONTACT_LINKS, t.contact_threshold, self.subtask_agent_wp,
+            self.initial_box_p, self.success, self.both_aligned, self.weights],
+            outputs=[self.terms, self.rewards, self.palm_distances, self.box_rise])
 
     def _task_log(self) -> dict[str, torch.Tensor]:
         """Progress in the task's own terms: palm distance to the grasp points (m), the share of
@@ -295,7 +257,7 @@ class BoxLiftEnv(TaskEnv):
     def _task_state_loaded(self) -> None:
         model = self.sim.model
         wp.launch(apply_object_params, dim=self.num_envs, device=self.wp_device, inputs=[
-            self.object_params, self.box_body, self.nominal_inertia, self.nominal_mass, self.friction_shapes,
+            self.object_params, self.box_body, self.nominal_inertia, self.box.mass, self.friction_shapes,
             model.body_mass, model.body_inv_mass, model.body_inertia, model.body_inv_inertia, model.shape_material_mu])
         self.sim.solver.notify_model_changed(newton.ModelFlags.BODY_INERTIAL_PROPERTIES |
                                              newton.ModelFlags.SHAPE_PROPERTIES)
@@ -307,7 +269,9 @@ def _reset_box(
     seed: int,
     counter: wp.array(dtype=int),
     stage: wp.array(dtype=int),
-    mirrored: wp.array(dtype=bool),
+    element: wp.array(dtype=int),
+    element_rotation: wp.array(dtype=wp.mat33),
+    element_det: wp.array(dtype=float),
     x_range: wp.vec2,
     y_range: wp.vec2,
     yaw_range: wp.vec2,
@@ -316,11 +280,13 @@ def _reset_box(
     box_dof: int,
     coords_per_world: int,
     dofs_per_world: int,
+    orbit: int,
     joint_q: wp.array(dtype=float),
     joint_qd: wp.array(dtype=float),
     initial_box_p: wp.array(dtype=wp.vec3),
-    orbit: int,
 ):
+    """The box's start, drawn in the untransformed frame and moved by the world's group element
+    (for the mirror: y -> -y, and a yaw turns the other way)."""
     w = wp.tid()
     if not reset_mask[w]:
         return
@@ -328,12 +294,9 @@ def _reset_box(
     x = curriculum_sample(wp.randf(state), wp.randn(state), x_range[0], x_range[1], stage[0])
     y = curriculum_sample(wp.randf(state), wp.randn(state), y_range[0], y_range[1], stage[0])
     yaw = curriculum_sample(wp.randf(state), wp.randn(state), yaw_range[0], yaw_range[1], stage[0])
-    if mirrored[w]:
-        # The mirror image of the sampled state: y -> -y and a yaw turns the other way.
-        y = -y
-        yaw = -yaw
-    p = wp.vec3(x, y, half_height + 0.0005)
-    q = yaw_rotation(yaw)
+    g = element[w]
+    p = transform_position(element_rotation[g], wp.vec3(x, y, half_height + 0.0005))
+    q = transform_quat(element_rotation[g], element_det[g], yaw_rotation(yaw))
     c = w * coords_per_world + box_coord
     for i in range(3):
         joint_q[c + i] = p[i]

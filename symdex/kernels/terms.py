@@ -1,0 +1,138 @@
+"""The paper's reward and observation building blocks as ``wp.func``s, shared by the task kernels.
+
+Each task keeps one fused kernel per phase (observations, success, rewards) for speed and composes
+these inside it; each function is checked against a NumPy reference in tests/test_terms.py.
+Functions take world ``w`` and arm ``agent`` and read the simulation through ``SimView``; arm
+``agent``'s robot dofs are ``agent * view.agent_dofs ...``, its arm joints first, then its hand.
+"""
+
+import warp as wp
+
+from .geometry import body_position, body_rotation, normalized_joint, rotation_angle, write_mat33, write_vec3
+from .state import SimView
+
+
+# --- observations ---------------------------------------------------------------------------------
+@wp.func
+def write_arm_block(view: SimView, obs: wp.array2d(dtype=float), row: int, col: int, w: int, agent: int,
+                    palm_body: int, joint_noise: float, rng: wp.uint32) -> int:
+    """The arm's own block of every task's observation: palm position and rotation (world frame),
+    its joints normalised to [-1, 1] by their limits (plus N(0, joint_noise) on the positions),
+    and its joint velocities. Returns the column after it (12 + 2 * agent_dofs entries)."""
+    palm = w * view.bodies_per_world + palm_body
+    c = write_vec3(obs, row, col, body_position(view.body_q, palm))
+    c = write_mat33(obs, row, c, body_rotation(view.body_q, palm))
+    first = agent * view.agent_dofs
+    for j in range(view.agent_dofs):
+        d = first + j
+        q = view.joint_q[view.coord_index[w, d]] + joint_noise * wp.randn(rng)
+        obs[row, c + j] = normalized_joint(q, view.joint_lower[d], view.joint_upper[d])
+        obs[row, c + view.agent_dofs + j] = view.joint_qd[view.dof_index[w, d]]
+    return c + 2 * view.agent_dofs
+
+
+@wp.func
+def write_arm_actions(actions: wp.array2d(dtype=float), obs: wp.array2d(dtype=float), row: int, col: int, w: int,
+                      agent: int, agent_dofs: int) -> int:
+    """The arm's last (clipped) action."""
+    for j in range(agent_dofs):
+        obs[row, col + j] = actions[w, agent * agent_dofs + j]
+    return col + agent_dofs
+
+
+# --- rewards --------------------------------------------------------------------------------------
+@wp.func
+def frame_alignment(point: wp.vec3, rotation: wp.mat33, target_point: wp.vec3, target_rotation: wp.mat33):
+    """Distance from a point on a body to its target point, and the geodesic angle between the
+    body's frame and its target frame (the paper's palm-alignment terms, before their weights)."""
+    return wp.length(point - target_point), rotation_angle(rotation, target_rotation)
+
+
+@wp.func
+def goal_progress(goal: wp.vec3, start: wp.vec3, now: wp.vec3) -> float:
+    """How much nearer the goal an object is than where it started, never negative."""
+    return wp.max(wp.length(goal - start) - wp.length(goal - now), 0.0)
+
+
+@wp.func
+def any_link_contact(link_force: wp.array(dtype=wp.vec3), first: int, count: int, threshold: float) -> float:
+    """1 if any of ``count`` sensed bodies from row ``first`` feels more than ``threshold`` newtons."""
+    touching = float(0.0)
+    for i in range(count):
+        if wp.length(link_force[first + i]) > threshold:
+            touching = 1.0
+    return touching
+
+
+@wp.func
+def hand_joint_power(view: SimView, w: int, agent: int) -> float:
+    """Sum over the arm's hand joints of |tau * qdot|, with tau the PD torque (the energy term)."""
+    power = float(0.0)
+    for j in range(view.arm_dofs, view.agent_dofs):
+        d = agent * view.agent_dofs + j
+        qi = view.coord_index[w, d]
+        vi = view.dof_index[w, d]
+        qd = view.joint_qd[vi]
+        torque = view.joint_ke[vi] * (view.joint_target_q[qi] - view.joint_q[qi]) - view.joint_kd[vi] * qd
+        power = power + wp.abs(torque * qd)
+    return power
+
+
+@wp.func
+def weighted_fingertip_reach(view: SimView, w: int, tips: wp.array(dtype=int), first_tip: int, target: wp.vec3,
+                             thumb_weight: float) -> float:
+    """1 / mean_i(w_i * |target - tip_i|) over four fingertips (bodies ``tips[first_tip ...]``, the
+    thumb last, weighted ``thumb_weight``, the others 1): the release's dense reach reward."""
+    total = float(0.0)
+    for i in range(4):
+        weight = float(1.0)
+        if i == 3:
+            weight = thumb_weight
+        tip = body_position(view.body_q, w * view.bodies_per_world + tips[first_tip + i])
+        total = total + weight * wp.length(target - tip)
+    return 4.0 / wp.max(total, 1e-6)
+
+
+@wp.func
+def grasped(tip_force: wp.array(dtype=wp.vec3), first: int, threshold: float) -> bool:
+    """The release's grasp: the thumb (the fourth of four sensed fingertips from ``first``) and at
+    least one other fingertip press on the object with more than ``threshold`` newtons."""
+    finger = bool(False)
+    for i in range(3):
+        if wp.length(tip_force[first + i]) > threshold:
+            finger = True
+    return finger and wp.length(tip_force[first + 3]) > threshold
+
+
+@wp.func
+def released(tip_force: wp.array(dtype=wp.vec3), first: int, threshold: float) -> bool:
+    """No fingertip of the four from ``first`` presses on the object with more than ``threshold``."""
+    free = bool(True)
+    for i in range(4):
+        if wp.length(tip_force[first + i]) > threshold:
+            free = False
+    return free
+
+
+@wp.func
+def lift_fraction(height: float, start_height: float, goal_height: float, margin: float) -> float:
+    """How far an object has risen from ``start_height`` towards ``goal_height + margin``, in
+    [0, 1]: 0 at or above the top as well (the release stops paying the lift there)."""
+    top = goal_height + margin
+    if height >= top:
+        return 0.0
+    return wp.clamp((height - start_height) / (top - start_height), 0.0, 1.0)
+
+
+@wp.func
+def axis_alignment(axis: wp.vec3, goal_axis: wp.vec3) -> float:
+    """sqrt(2) * max(0, cos) of the angle between two unit axes (the release's axis term)."""
+    return 1.4142135 * wp.max(wp.dot(axis, goal_axis), 0.0)
+
+
+@wp.func
+def hold_count(count: int, holding: bool) -> int:
+    """Consecutive steps a success condition has held: +1 while it holds, 0 when it breaks."""
+    if holding:
+        return count + 1
+    return 0

@@ -1,0 +1,56 @@
+"""Scene objects by handle: a body's indices in every world's arrays, resolved once by prim path.
+
+Tasks name their objects (``/World/box``); ``RigidObject.find`` resolves the body, its free joint's
+coordinates and dofs, its shapes and its nominal mass and inertia from the model, and checks that
+the object is what the task expects. Per-world indices are ``w * per_world + local``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import newton
+import numpy as np
+import warp as wp
+
+from .assets import AssetError
+from .simulation import Simulation
+
+
+@dataclass(frozen=True)
+class RigidObject:
+    """A free rigid body of the scene (world-local indices)."""
+
+    path: str
+    body: int
+    coord: int  # first of its free joint's 7 coordinates (position, quaternion x y z w)
+    dof: int  # first of its free joint's 6 dofs
+    shapes: tuple[int, ...]  # its collision shapes
+    mass: float  # nominal, as authored
+    inertia: np.ndarray  # (3, 3) about the centre of mass, as authored
+
+    @staticmethod
+    def find(sim: Simulation, path: str) -> RigidObject:
+        labels = sim.world_body_labels
+        if path not in labels:
+            raise AssetError(f"scene {sim.scene_file.name} has no body {path}; its bodies outside the robots are "
+                             f"{[b for b in labels if not any(b.startswith(r.info.prim_path) for r in sim.robots)]}")
+        model, body = sim.model, labels.index(path)
+        joints = np.flatnonzero(model.joint_child.numpy()[: len(sim.world_joint_labels)] == body)
+        if len(joints) != 1 or model.joint_type.numpy()[joints[0]] != int(newton.JointType.FREE):
+            raise AssetError(f"{path} is not a free rigid body (its joint is not a free joint)")
+        shapes_per_world = len(model.shape_body.numpy()) // sim.num_worlds
+        shapes = tuple(int(s) for s in np.flatnonzero(model.shape_body.numpy()[:shapes_per_world] == body))
+        if not shapes:
+            raise AssetError(f"{path} has no collision shape")
+        return RigidObject(path, body, int(model.joint_q_start.numpy()[joints[0]]),
+                           int(model.joint_qd_start.numpy()[joints[0]]), shapes,
+                           float(model.body_mass.numpy()[body]), model.body_inertia.numpy()[body].astype(np.float64))
+
+    def half_extents(self, sim: Simulation) -> tuple[float, float, float]:
+        """Its first shape's half extents (a box's; a sphere or capsule has its radius first)."""
+        return tuple(float(h) for h in sim.model.shape_scale.numpy()[self.shapes[0]])
+
+    def bodies(self, sim: Simulation) -> wp.array:
+        """(worlds,) its body's index in every world's body arrays."""
+        return wp.array(np.arange(sim.num_worlds) * sim.bodies_per_world + self.body, dtype=int, device=sim.device)

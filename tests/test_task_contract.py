@@ -1,0 +1,159 @@
+"""What every registered task must satisfy, checked over ``symdex.tasks.TASKS``: a new task is
+covered by registering it. Task-specific references (NumPy rewards, scripted solutions) stay in
+``test_<task>.py``."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+import torch
+
+from symdex.config import ConfigError, from_dict
+from symdex.tasks import TASKS, task_classes
+from symdex.tasks.base import EnvConfig
+
+pytestmark = pytest.mark.parametrize("task", sorted(TASKS))
+
+
+def make(task, **env):
+    env_class, config_class = task_classes(task)
+    return env_class(config_class(env=EnvConfig(**env)))
+
+
+def group_actions(env, rng):
+    """One random action per orbit, and its image under each group element for the orbit's worlds."""
+    order = env.group.order
+    first = rng.uniform(-1, 1, (env.num_envs // order, env.num_actions))
+    per_world = np.empty((env.num_envs, env.num_actions))
+    for g in range(order):
+        per_world[g::order] = env.symmetry.joints(g).apply(first)
+    return torch.as_tensor(per_world, dtype=torch.float32)
+
+
+def test_an_orbit_stays_an_orbit_through_contact(task):
+    """World g starts as g . world 0 under full randomisation (pose, mass, friction, pushes at the last
+    stage) and, driven by g . a, stays so: observations equivariant, rewards invariant, per subtask."""
+    probe = task_classes(task)[0]
+    order = probe.space.group.order
+    env = make(task, num_envs=order, seed=5, orbit=True, curriculum_stage=10)
+    obs = env.reset_orbit(17)
+    assert env._element_t.tolist() == list(range(order))
+    rng = np.random.default_rng(0)
+    for step in range(8):
+        tol = 1e-5 if step == 0 else 5e-3  # after physics: float32 solver round-off, not bitwise symmetric
+        for spec in env.subtasks:
+            for g in range(1, order):
+                for kind, rep in (("policy", spec.obs_rep), ("critic", spec.critic_obs_rep)):
+                    np.testing.assert_allclose(obs[spec.name][kind][g].numpy(),
+                                               rep.apply(g, obs[spec.name][kind][0].numpy()), atol=tol)
+        obs, rewards, _, _ = env.step(group_actions(env, rng))
+        for g in range(1, order):
+            np.testing.assert_allclose(rewards[g].numpy(), rewards[0].numpy(), rtol=1e-3, atol=5e-2)
+
+
+def test_orbits_need_orbit_mode(task):
+    with pytest.raises(RuntimeError, match="orbit"):
+        make(task, num_envs=2).reset_orbit(0)
+
+
+def test_resets_are_distributed_symmetrically(task):
+    """Over many resets at the last stage: the transformed starts are as frequent as configured, each
+    hands the subtasks to the arms its element says, and the first observations of transformed
+    starts are distributed as the transformed observations of untransformed ones (means and
+    standard deviations agree within sampling error)."""
+    env = make(task, num_envs=64, seed=1, curriculum_stage=10)
+    order = env.group.order
+    elements, first = [], {spec.name: [] for spec in env.subtasks}
+    for _ in range(8):
+        obs = env.reset()
+        elements.append(env._element_t.numpy().copy())
+        agent = env.subtask_agent.numpy()
+        expected = env._element_agent_perm.numpy()[elements[-1]]
+        np.testing.assert_array_equal(agent, expected)
+        for spec in env.subtasks:
+            first[spec.name].append(obs[spec.name]["policy"].numpy())
+    elements = np.concatenate(elements)
+    assert abs((elements != 0).mean() - env.cfg.mirror_probability) < 0.1
+    for spec in env.subtasks:
+        rows = np.concatenate(first[spec.name])
+        plain = rows[elements == 0]
+        for g in range(1, order):
+            moved, image = rows[elements == g], spec.obs_rep.apply(g, plain)
+            scale = np.sqrt(image.var(axis=0) / len(image) + moved.var(axis=0) / len(moved)) + 1e-4
+            assert np.all(np.abs(moved.mean(axis=0) - image.mean(axis=0)) < 5 * scale), spec.name
+            np.testing.assert_allclose(moved.std(axis=0), image.std(axis=0), rtol=0.5, atol=1e-3)
+
+
+def test_a_diverged_world_is_reset_and_reported(task):
+    env = make(task, num_envs=4, seed=2)
+    q = env.sim.state_0.joint_q.numpy()
+    q[env.sim._robot_coords[1, 3]] = np.nan
+    env.sim.state_0.joint_q.assign(q)
+    obs, rewards, dones, extras = env.step(torch.zeros(env.num_envs, env.num_actions))
+    assert bool(dones[1]) and not bool(extras["time_outs"][1]) and not bool(extras["success"][1])
+    assert extras["log"]["sim/nonfinite_resets"].item() >= 1
+    assert torch.isfinite(rewards).all()
+    for name in env.subtask_names:
+        for kind in ("policy", "critic"):
+            assert torch.isfinite(obs[name][kind]).all()
+            assert torch.isfinite(extras["final_observations"][name][kind]).all()
+
+
+def test_transformed_observations_apply_the_representation(task):
+    env = make(task, num_envs=4, seed=3, curriculum_stage=10)
+    env.step(torch.as_tensor(np.random.default_rng(1).uniform(-1, 1, (4, env.num_actions)), dtype=torch.float32))
+    obs = env.get_observations()
+    for g in range(env.group.order):
+        image = env.transformed_observations(g)
+        for spec in env.subtasks:
+            np.testing.assert_array_equal(image[spec.name]["policy"].numpy(),
+                                          spec.obs_rep.apply(g, obs[spec.name]["policy"].numpy()))
+            np.testing.assert_array_equal(image[spec.name]["critic"].numpy(),
+                                          spec.critic_obs_rep.apply(g, obs[spec.name]["critic"].numpy()))
+
+
+def test_a_restored_state_steps_exactly_as_the_saved_one(task):
+    """state_dict into a fresh env of another seed: the same observations, then bit-identical steps."""
+    saved = make(task, num_envs=4, seed=6, curriculum_stage=3)
+    rng = np.random.default_rng(4)
+    actions = [torch.as_tensor(rng.uniform(-1, 1, (4, saved.num_actions)), dtype=torch.float32) for _ in range(8)]
+    for a in actions[:3]:
+        saved.step(a)
+    restored = make(task, num_envs=4, seed=9)
+    restored.load_state_dict(saved.state_dict())
+    assert restored.curriculum_stage == 3
+    for name in saved.subtask_names:
+        torch.testing.assert_close(restored.get_observations()[name], saved.get_observations()[name], rtol=0, atol=0)
+    for a in actions[3:]:
+        expected, got = saved.step(a), restored.step(a)
+        for x, y in zip(expected[:3], got[:3]):
+            torch.testing.assert_close(y, x, rtol=0, atol=0)
+
+
+def test_reward_terms_are_declared_once(task):
+    """The config's reward keys, the weights, the kernel's columns and the logged names all come
+    from the task's reward table."""
+    env = make(task, num_envs=2)
+    table = env.reward_table
+    rewards = env.config.rewards
+    assert tuple(f.name for f in dataclasses.fields(rewards)) == table.names == env.term_names
+    np.testing.assert_array_equal(env.weights.numpy(), table.weights(rewards, env.curriculum_stage))
+    _, _, _, extras = env.step(torch.zeros(2, env.num_actions))
+    logged = {key for key in extras["log"] if key.startswith("reward/")}
+    assert logged == {f"reward/{s}/{t}" for s in env.subtask_names for t in table.names}
+    terms = env._terms_t.sum(dim=2)
+    torch.testing.assert_close(terms, env._rewards_t, rtol=1e-5, atol=1e-4)  # the reward is the sum of its terms
+
+
+def test_bad_input_is_refused_with_its_name(task):
+    env_class, config_class = task_classes(task)
+    with pytest.raises(ConfigError, match=r"rewards: unknown key\(s\) \['no_such_term'\]"):
+        from_dict(config_class, {"rewards": {"no_such_term": 1.0}})
+    env = make(task, num_envs=2)
+    with pytest.raises(ValueError, match="actions must have shape"):
+        env.step(torch.zeros(2, env.num_actions - 1))
+    with pytest.raises(ValueError, match="curriculum stage"):
+        env.set_curriculum_stage(11)
+    order = env_class.space.group.order
+    with pytest.raises(ValueError, match=f"multiple of {order}"):
+        make(task, num_envs=order + 1, orbit=True)
