@@ -342,10 +342,10 @@ def test_fixed_length_tuples_are_read_from_toml_and_set():
 
 @pytest.mark.slow
 def test_the_cpu_default_visibly_learns(tmp_path, capsys):
-    """The README's first command, shortened to 30 of its 50 iterations (~3 minutes on 2 cores): the
-    palms close in on their grasp points and worlds with both palms in the reward's gate appear, as
-    its last lines report (seed 0: 0.19 -> 0.10 m, 0.00 -> 0.34 of worlds aligned)."""
-    main(["--seed", "0", "--max-iterations", "30", "--log-dir", str(tmp_path / "run")])
+    """The README's first command (~5 minutes on 2 cores): the palms close in on their grasp points
+    and worlds with both palms in the reward's gate appear, as its last lines report (seeds 0-2:
+    0.19-0.20 -> 0.11-0.14 m, 0.00 -> 0.31-0.51 of worlds aligned)."""
+    main(["--seed", "0", "--log-dir", str(tmp_path / "run")])
     out = capsys.readouterr().out
     measured = {}
     for name in ("palm_distance", "both_aligned"):
@@ -353,5 +353,25 @@ def test_the_cpu_default_visibly_learns(tmp_path, capsys):
         first, last = (float(part.split()[-1]) for part in line.split("->"))
         measured[name] = (first, last)
     (distance_first, distance_last), (aligned_first, aligned_last) = measured.values()
-    assert distance_last < 0.7 * distance_first, measured
-    assert aligned_first < 0.05 and aligned_last > 0.15, measured
+    assert distance_last < 0.85 * distance_first, measured
+    assert aligned_first < 0.02 and aligned_last > 0.25, measured
+
+
+def test_a_checkpoint_from_before_the_solver_state_and_the_group_element_resumes(tmp_path):
+    """The shipped GPU run's checkpoints keep a mirrored flag and no solver warm start: they load,
+    the flag as the group element, the solver cold (with a warning)."""
+    factory = equivariant_actor_critic((32, 32), obs_normalization=True)
+    saved = MultiTaskPPORunner(tiny_env(seed=3), factory, TINY_RUNNER)
+    saved.learn(1)
+    saved.save(str(tmp_path / "new.pt"))
+    state = runner_module.read_checkpoint(str(tmp_path / "new.pt"))
+    env_state = state["env"]
+    element = env_state.pop("element")
+    env_state.pop("solver_qacc_warmstart")
+    env_state["mirrored"] = element.bool()
+    runner_module.write_checksummed(str(tmp_path / "old.pt"), state)
+    resumed = MultiTaskPPORunner(tiny_env(seed=4), factory, TINY_RUNNER)
+    with pytest.warns(UserWarning, match="cold solver"):
+        resumed.load(str(tmp_path / "old.pt"))
+    np.testing.assert_array_equal(resumed.env.element.numpy(), element.numpy())
+    assert resumed.iteration == 1
