@@ -1,5 +1,6 @@
-"""What every registered task must satisfy, checked over ``symdex.tasks.TASKS``: a new task is
-covered by registering it. Task-specific references (NumPy rewards, scripted solutions) stay in
+"""What every registered task must satisfy, checked over ``symdex.tasks.TASKS`` (and the tests'
+own framework task, whose subtasks have different observation layouts): a new task is covered by
+registering it. Task-specific references (NumPy rewards, scripted solutions) stay in
 ``test_<task>.py``."""
 
 import dataclasses
@@ -8,11 +9,17 @@ import numpy as np
 import pytest
 import torch
 
+from framework_task import PalmGoalConfig, PalmGoalEnv
 from symdex.config import ConfigError, from_dict
-from symdex.tasks import TASKS, task_classes
+from symdex.tasks import TASKS
 from symdex.tasks.base import EnvConfig
 
-pytestmark = pytest.mark.parametrize("task", sorted(TASKS))
+REGISTRY = {**TASKS, "palm_goal (tests)": (PalmGoalEnv, PalmGoalConfig)}
+pytestmark = pytest.mark.parametrize("task", sorted(REGISTRY))
+
+
+def task_classes(task):
+    return REGISTRY[task]
 
 
 def make(task, **env):
@@ -128,6 +135,16 @@ def test_a_restored_state_steps_exactly_as_the_saved_one(task):
         expected, got = saved.step(a), restored.step(a)
         for x, y in zip(expected[:3], got[:3]):
             torch.testing.assert_close(y, x, rtol=0, atol=0)
+
+
+def test_each_subtask_sees_its_own_layout(task):
+    """A subtask's observations are exactly as wide as its layouts, whatever the others' widths."""
+    env = make(task, num_envs=2)
+    obs = env.get_observations()
+    for spec in env.subtasks:
+        policy, critic = env.layouts(spec.name)
+        assert obs[spec.name]["policy"].shape == (2, policy.dim(env.agent_action_dim)) == (2, spec.obs_dim)
+        assert obs[spec.name]["critic"].shape == (2, critic.dim(env.agent_action_dim)) == (2, spec.critic_obs_dim)
 
 
 def test_reward_terms_are_declared_once(task):

@@ -65,6 +65,9 @@ class TaskEnv(ABC):
     subtask_names: tuple[str, ...]
     obs_layout: ObsLayout
     critic_layout: ObsLayout
+    # Subtasks whose observations differ from (obs_layout, critic_layout): name -> (policy, critic).
+    # Every subtask's rows live in one buffer as wide as the widest; each subtask sees its own columns.
+    subtask_layouts: dict[str, tuple[ObsLayout, ObsLayout]] = {}
     # How the scene's symmetry group acts on space: the xz mirror (C2) for the two-arm tasks.
     space: Representation = mirror_xz()
     reward_table: RewardTable  # its config must hold a ``rewards`` field made by reward_table.config_class
@@ -96,8 +99,9 @@ class TaskEnv(ABC):
         self.subtasks = self._subtask_specs()
         self.num_subtasks = len(self.subtasks)
         n, k = self.num_envs, self.num_subtasks
-        self.obs_dim = self.subtasks[0].obs_dim
-        self.critic_dim = self.subtasks[0].critic_obs_dim
+        # Buffer widths: the widest subtask's (box-lift's subtasks all have the same).
+        self.obs_dim = max(spec.obs_dim for spec in self.subtasks)
+        self.critic_dim = max(spec.critic_obs_dim for spec in self.subtasks)
         dev = self.wp_device
 
         def zeros(shape, dtype=float):
@@ -155,9 +159,9 @@ class TaskEnv(ABC):
     def _task_setup(self) -> None:
         """Allocate the task's buffers and kernel constants (called once, before the first reset)."""
 
-    @abstractmethod
     def _task_reset(self, mask: wp.array) -> None:
-        """Write the task's objects and randomised physics for the masked worlds."""
+        """Write the task's objects and randomised physics for the masked worlds (a scene without
+        objects has none: the base resets the robots)."""
 
     @abstractmethod
     def _task_observations(self, obs: wp.array, critic: wp.array) -> None:
@@ -183,15 +187,22 @@ class TaskEnv(ABC):
         """Randomisation drawn once per curriculum stage (outside the step)."""
 
     # --- the contract -------------------------------------------------------------------------
+    def layouts(self, subtask: str) -> tuple[ObsLayout, ObsLayout]:
+        """The policy and critic observation layouts of ``subtask``."""
+        return self.subtask_layouts.get(subtask, (self.obs_layout, self.critic_layout))
+
     def _subtask_specs(self) -> tuple[SubtaskSpec, ...]:
+        unknown = sorted(set(self.subtask_layouts) - set(self.subtask_names))
+        if unknown:
+            raise ValueError(f"subtask_layouts names {unknown}, which are not subtasks of {self.subtask_names}")
         joints = self.agent_joint_rep
         d = self.agent_action_dim
-        obs_rep = self.obs_layout.representation(self.symmetry.r3, joints)
-        critic_rep = self.critic_layout.representation(self.symmetry.r3, joints)
-        return tuple(
-            SubtaskSpec(name, self.obs_layout.dim(d), self.critic_layout.dim(d), d, obs_rep, critic_rep, joints)
-            for name in self.subtask_names
-        )
+        specs = []
+        for name in self.subtask_names:
+            policy, critic = self.layouts(name)
+            specs.append(SubtaskSpec(name, policy.dim(d), critic.dim(d), d, policy.representation(self.symmetry.r3, joints),
+                                     critic.representation(self.symmetry.r3, joints), joints))
+        return tuple(specs)
 
     def _torch_views(self) -> None:
         n, k = self.num_envs, self.num_subtasks
@@ -216,9 +227,11 @@ class TaskEnv(ABC):
         self._actions_t = wp.to_torch(self.actions_in)
 
     def _group(self, obs: torch.Tensor, critic: torch.Tensor) -> TensorDict:
+        """Each subtask's (policy, critic) rows, cut to its own widths."""
         return TensorDict(
-            {name: TensorDict({"policy": obs[i], "critic": critic[i]}, batch_size=[self.num_envs])
-             for i, name in enumerate(self.subtask_names)},
+            {spec.name: TensorDict({"policy": obs[i, :, :spec.obs_dim], "critic": critic[i, :, :spec.critic_obs_dim]},
+                                   batch_size=[self.num_envs])
+             for i, spec in enumerate(self.subtasks)},
             batch_size=[self.num_envs],
         )
 
@@ -248,7 +261,7 @@ class TaskEnv(ABC):
                         wp.array(np.asarray(image.sign, dtype=np.float32), dtype=float, device=self.wp_device))
                 perm, sign = self._transform_maps[key]
                 rows = slice(k * n, (k + 1) * n)
-                wp.launch(signed_permutation_rows, dim=(n, src.shape[1]), device=self.wp_device,
+                wp.launch(signed_permutation_rows, dim=(n, rep.dim), device=self.wp_device,
                           inputs=[src[rows], perm, sign, out[name][rows]])
         return self._group(wp.to_torch(out["obs"]).view(self.num_subtasks, n, -1),
                            wp.to_torch(out["critic"]).view(self.num_subtasks, n, -1))
