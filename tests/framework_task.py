@@ -50,7 +50,7 @@ def _observe(view: SimView, palm_body: wp.array(dtype=int), goals: wp.array(dtyp
 @wp.kernel
 def _evaluate(view: SimView, palm_body: wp.array(dtype=int), goals: wp.array(dtype=wp.vec3), subtask_agent: wp.array2d(dtype=int),
               episode_length: wp.array(dtype=int), max_episode_length: int, nonfinite: wp.array(dtype=bool),
-              weights: wp.array(dtype=float), success: wp.array(dtype=bool), terminated: wp.array(dtype=bool),
+              weights: wp.array2d(dtype=float), success: wp.array(dtype=bool), terminated: wp.array(dtype=bool),
               time_out: wp.array(dtype=bool), terms: wp.array3d(dtype=float), rewards: wp.array2d(dtype=float)):
     w, k = wp.tid()
     agent = subtask_agent[w, k]
@@ -65,7 +65,7 @@ def _evaluate(view: SimView, palm_body: wp.array(dtype=int), goals: wp.array(dty
     values[ENERGY] = hand_joint_power(view, w, agent)
     total = float(0.0)
     for t in range(2):
-        terms[w, k, t] = weights[t] * values[t]
+        terms[w, k, t] = weights[k, t] * values[t]
         total = total + terms[w, k, t]
     rewards[w, k] = total
 

@@ -128,7 +128,7 @@ def reference_rewards(env, w, k):
     orientation = 2.5 - angle(quat_to_matrix(box[3:]), np.eye(3)) if aligned else 0.0
     values = np.array([-distance, -rot, progress, orientation, touching, np.abs(torque * qd).sum(),
                        float(env.success.numpy()[w])])
-    return env._task_weights(env.curriculum_stage) * values
+    return env._task_weights(env.curriculum_stage)[k] * values
 
 
 def test_observations_match_the_numpy_reference(env):
@@ -493,7 +493,7 @@ def test_arm_link_on_the_table_is_penalised(env):
     env.sim.step(torch.zeros(env.num_envs, 44))
     env._task_evaluate()
     contact = env._terms_t[:, :, 4].numpy()
-    weight = env._task_weights(env.curriculum_stage)[4]
+    weight = env._task_weights(env.curriculum_stage)[0, 4]
     assert contact[0, 0] == pytest.approx(weight)  # side_a is held by the right arm in world 0
     assert contact[0, 1] == 0.0 and np.all(contact[1:] == 0.0)
 
@@ -556,8 +556,8 @@ def test_the_collision_penalty_starts_small_and_ramps_to_the_papers_value():
     """-1 a step at stage 0 (the release's -10 outweighs the reach term under an untrained policy),
     growing geometrically to the paper's -1000 at the last stage; energy likewise to -1e-3."""
     env = BoxLiftEnv(BoxLiftConfig(env=EnvConfig(num_envs=2)))
-    contact = [env._task_weights(stage)[4] for stage in range(11)]
-    energy = [env._task_weights(stage)[5] for stage in range(11)]
+    contact = [env._task_weights(stage)[0, 4] for stage in range(11)]
+    energy = [env._task_weights(stage)[0, 5] for stage in range(11)]
     assert contact[0] == pytest.approx(-1.0) and contact[10] == pytest.approx(-1000.0)
     assert contact[5] == pytest.approx(-np.sqrt(1000.0))
     assert all(later < earlier for earlier, later in zip(contact, contact[1:]))
@@ -574,7 +574,7 @@ def test_an_untrained_policy_in_the_ready_pose_earns_only_its_distance_penalties
         _, rewards, _, _ = env.step(torch.zeros(env.num_envs, env.num_actions))
         terms = env._terms_t.numpy()
         np.testing.assert_array_equal(terms[:, :, 2:4], 0.0)  # progress, box orientation: gated off
-        distance = -terms[:, :, 0] / weights[0]
+        distance = -terms[:, :, 0] / weights[0, 0]
         assert np.all((distance > 0.15) & (distance < 0.18)), distance
         assert torch.all(rewards < 0) and torch.all(rewards > -0.1)
     assert not env.both_aligned.numpy().any()

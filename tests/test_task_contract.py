@@ -154,7 +154,7 @@ def test_reward_terms_are_declared_once(task):
     table = env.reward_table
     rewards = env.config.rewards
     assert tuple(f.name for f in dataclasses.fields(rewards)) == table.names == env.term_names
-    np.testing.assert_array_equal(env.weights.numpy(), table.weights(rewards, env.curriculum_stage))
+    np.testing.assert_array_equal(env.weights.numpy(), table.weights(rewards, env.curriculum_stage, env.subtask_names))
     _, _, _, extras = env.step(torch.zeros(2, env.num_actions))
     logged = {key for key in extras["log"] if key.startswith("reward/")}
     assert logged == {f"reward/{s}/{t}" for s in env.subtask_names for t in table.names}

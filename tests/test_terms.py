@@ -134,15 +134,19 @@ def test_terms_that_read_the_simulation_match_numpy(tabletop):
 
 
 def test_a_reward_table_makes_the_config_weights_and_columns():
-    table = RewardTable(RewardTerm("reach", 0.5), RewardTerm("collision", Penalty(-1.0, -100.0)))
+    table = RewardTable(RewardTerm("reach", 0.5), RewardTerm("collision", Penalty(-1.0, -100.0)),
+                        RewardTerm("wait", 3.0, subtasks=("second",)))
     config = table.config_class("ToyRewards", "toy")
     default, custom = config(), config(reach=2.0)
-    np.testing.assert_allclose(table.weights(default, 0), [0.5, -1.0])
-    np.testing.assert_allclose(table.weights(custom, 10), [2.0, -100.0])
-    np.testing.assert_allclose(table.weights(default, 5), [0.5, -10.0])
-    assert table.columns("reach", "collision") == (0, 1)
+    subtasks = ("first", "second")
+    np.testing.assert_allclose(table.weights(default, 0, subtasks), [[0.5, -1.0, 0.0], [0.5, -1.0, 3.0]])
+    np.testing.assert_allclose(table.weights(custom, 10, subtasks)[:, :2], [[2.0, -100.0]] * 2)
+    np.testing.assert_allclose(table.weights(default, 5, subtasks)[:, 1], [-10.0, -10.0])
+    assert table.columns("reach", "collision", "wait") == (0, 1, 2)
+    with pytest.raises(ValueError, match=r"name subtasks \['second'\]"):
+        table.weights(default, 0, ("first", "other"))
     with pytest.raises(ValueError, match="columns asked for"):
-        table.columns("collision", "reach")
+        table.columns("collision", "reach", "wait")
     with pytest.raises(ValueError, match="distinct names"):
         RewardTable(RewardTerm("reach", 1.0), RewardTerm("reach", 2.0))
 

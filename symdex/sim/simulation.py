@@ -148,7 +148,7 @@ class Simulation:
             njmax=config.solver.njmax,
         )
         self.solver.mjw_model.opt.warn_overflow = int(OverflowType.ALL) & ~UNPRINTED_OVERFLOWS
-        self.contact_sensor = None
+        self.contact_sensors: list = []  # newton.sensors.SensorContact, updated after every policy step
         self.contacts = None
         self.observables = self.solver.observables(kinds={SolverMuJoCo.ObservableKind.OVERFLOW})
         # The OR of the overflow bits of the last policy step's substeps, per world.
@@ -269,22 +269,34 @@ class Simulation:
             device=self.device,
         )
 
-    def enable_contact_sensing(self, local_bodies: list[int]) -> wp.array:
-        """Measure the total contact force on these bodies (world-local indices) in every world.
+    def add_contact_sensor(self, local_bodies: list[int], counterparts: list[int] | None = None):
+        """Measure contact forces on these bodies (world-local indices) in every world: a Newton
+        ``SensorContact`` refreshed after every policy step, with MuJoCo's own contact forces.
 
-        Returns the sensor's (worlds * len(local_bodies),) vec3 array, refreshed after every policy
-        step, rows ordered world by world. The forces are MuJoCo's own contact forces.
-        """
+        ``total_force`` is the (worlds * len(local_bodies),) vec3 total per body, rows world by
+        world; with ``counterparts`` (world-local bodies), ``force_matrix`` has one column per
+        counterpart, in the given order (the force from that body alone, e.g. a fingertip's on an
+        object)."""
         from newton.sensors import SensorContact
 
-        indices = [w * self.bodies_per_world + b for w in range(self.num_worlds) for b in local_bodies]
-        self.contact_sensor = SensorContact(self.model, sensing_bodies=indices, request_contact_attributes=False)
-        pipeline = newton.CollisionPipeline(self.model, rigid_contact_max=self.solver.get_max_contact_count(),
-                                            soft_contact_max=0)
-        self.contacts = pipeline.contacts()
-        kinds = {SolverMuJoCo.ObservableKind.OVERFLOW, *self.contact_sensor.solver_observable_kinds}
-        self.observables = self.solver.observables(kinds=kinds, contacts=self.contacts)
-        return self.contact_sensor.total_force
+        n, per = self.num_worlds, self.bodies_per_world
+        rows = [w * per + b for w in range(n) for b in local_bodies]
+        kwargs = {}
+        if counterparts is not None:
+            kwargs["counterpart_bodies"] = [w * per + b for w in range(n) for b in counterparts]
+        sensor = SensorContact(self.model, sensing_bodies=rows, request_contact_attributes=False, **kwargs)
+        if counterparts is not None:
+            columns = list(sensor.counterpart_indices[0]) if sensor.counterpart_indices else []
+            if columns != list(counterparts):
+                raise AssetError(f"contact sensor counterparts came out as {columns}, not {list(counterparts)}")
+        if self.contacts is None:
+            pipeline = newton.CollisionPipeline(self.model, rigid_contact_max=self.solver.get_max_contact_count(),
+                                                soft_contact_max=0)
+            self.contacts = pipeline.contacts()
+            kinds = {SolverMuJoCo.ObservableKind.OVERFLOW, *sensor.solver_observable_kinds}
+            self.observables = self.solver.observables(kinds=kinds, contacts=self.contacts)
+        self.contact_sensors.append(sensor)
+        return sensor
 
     def simulate(self) -> None:
         """``decimation`` physics substeps; the state ends in ``state_0``, the same buffers every call
@@ -300,8 +312,8 @@ class Simulation:
                 self.state_0.assign(self.state_1)  # an odd count would otherwise end in the other buffers
             else:
                 self.state_0, self.state_1 = self.state_1, self.state_0
-        if self.contact_sensor is not None:
-            self.contact_sensor.update(self.state_0, self.contacts, observables=self.observables)
+        for sensor in self.contact_sensors:
+            sensor.update(self.state_0, self.contacts, observables=self.observables)
 
     def step(self, actions) -> None:
         """One policy step: actions (worlds, robot dofs) as a warp array, torch tensor or array."""

@@ -172,8 +172,8 @@ class TaskEnv(ABC):
         """Update success/terminated/time_out, then rewards and terms."""
 
     def _task_weights(self, stage: int) -> np.ndarray:
-        """Reward weights per term at a curriculum stage, in the kernel's column order."""
-        return self.reward_table.weights(self.config.rewards, stage)
+        """(subtasks, terms) reward weights at a curriculum stage, in the kernel's column order."""
+        return self.reward_table.weights(self.config.rewards, stage, self.subtask_names)
 
     def _reset_pose(self) -> np.ndarray:
         """Joint positions a world of the identity element starts from (one of element g from g . q), by default the

@@ -32,10 +32,12 @@ class Penalty:
 
 @dataclass(frozen=True)
 class RewardTerm:
-    """One weighted term: ``weight`` per policy step, or a ``Penalty`` that follows the curriculum."""
+    """One weighted term: ``weight`` per policy step, or a ``Penalty`` that follows the curriculum;
+    paid to the subtasks named in ``subtasks`` only (None: to every subtask)."""
 
     name: str
     weight: float | Penalty
+    subtasks: tuple[str, ...] | None = None
 
 
 class RewardTable:
@@ -67,10 +69,17 @@ class RewardTable:
         cls.__doc__ = doc
         return cls
 
-    def weights(self, rewards, stage: int) -> np.ndarray:
-        """The weights at curriculum ``stage`` in column order, from a ``config_class`` instance."""
-        values = []
-        for term in self.terms:
+    def weights(self, rewards, stage: int, subtask_names: tuple[str, ...]) -> np.ndarray:
+        """(subtasks, terms): each subtask's weights at curriculum ``stage`` in column order, from a
+        ``config_class`` instance; 0 where a term is not paid to a subtask."""
+        unknown = sorted({s for t in self.terms for s in t.subtasks or ()} - set(subtask_names))
+        if unknown:
+            raise ValueError(f"reward terms name subtasks {unknown}; the task's are {subtask_names}")
+        out = np.zeros((len(subtask_names), len(self.terms)), dtype=np.float32)
+        for column, term in enumerate(self.terms):
             weight = getattr(rewards, term.name)
-            values.append(weight.at(stage) if isinstance(weight, Penalty) else float(weight))
-        return np.asarray(values, dtype=np.float32)
+            value = weight.at(stage) if isinstance(weight, Penalty) else float(weight)
+            for row, name in enumerate(subtask_names):
+                if term.subtasks is None or name in term.subtasks:
+                    out[row, column] = value
+        return out

@@ -190,7 +190,7 @@ class BoxLiftEnv(TaskEnv):
         # resets write no friction, and a restored checkpoint (which notifies) stepped differently.
         sim.solver.notify_model_changed(newton.ModelFlags.SHAPE_PROPERTIES)
         links = [b for r in sim.robots for b in r.link_bodies[1:1 + ARM_CONTACT_LINKS]]
-        self.link_force = sim.enable_contact_sensing(links)
+        self.link_force = sim.add_contact_sensor(links).total_force
         self._full_stage = wp.array([MAX_STAGE], dtype=int, device=dev)
 
     def _task_reset(self, mask: wp.array) -> None:

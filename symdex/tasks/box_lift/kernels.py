@@ -190,7 +190,7 @@ def box_lift_rewards(
     initial_box_p: wp.array(dtype=wp.vec3),
     success: wp.array(dtype=bool),
     both_aligned: wp.array(dtype=bool),  # from box_lift_success, this step
-    weights: wp.array(dtype=float),  # (terms,), curriculum-scaled penalties included
+    weights: wp.array2d(dtype=float),  # (subtasks, terms), curriculum-scaled penalties included
     terms: wp.array3d(dtype=float),  # (worlds, subtasks, terms), weighted
     rewards: wp.array2d(dtype=float),  # (worlds, subtasks)
     palm_distances: wp.array2d(dtype=float),  # (worlds, subtasks), metres, for the task's log
@@ -221,7 +221,7 @@ def box_lift_rewards(
         values[SUCCESS] = 1.0
     total = float(0.0)
     for t in range(NUM_TERMS):
-        v = weights[t] * values[t]
+        v = weights[k, t] * values[t]
         terms[w, k, t] = v
         total = total + v
     rewards[w, k] = total
