@@ -114,6 +114,30 @@ def reset_episodes(
     success_steps[w] = 0
 
 
+@wp.struct
+class ObjectArrays:
+    """A task's free rigid objects (symdex.sim.entities.ObjectSet), as the kernels read them."""
+
+    body: wp.array(dtype=int)  # (objects,) world-local body index
+    coord: wp.array(dtype=int)  # first of its free joint's 7 coordinates, world-local
+    dof: wp.array(dtype=int)  # first of its 6 dofs, world-local
+    mass: wp.array(dtype=float)  # nominal
+    inertia: wp.array(dtype=wp.mat33)  # nominal, about the centre of mass
+    bodies_per_world: int
+    coords_per_world: int
+    dofs_per_world: int
+
+
+@wp.struct
+class PoseRanges:
+    """Per object: the curriculum ranges of its start in the untransformed frame, and its rest height."""
+
+    x: wp.array(dtype=wp.vec2)
+    y: wp.array(dtype=wp.vec2)
+    yaw: wp.array(dtype=wp.vec2)
+    z: wp.array(dtype=float)
+
+
 @wp.func
 def set_object_mass(b: int, mass: float, nominal_inertia: wp.mat33, nominal_mass: float,
                     body_mass: wp.array(dtype=float), body_inv_mass: wp.array(dtype=float),
@@ -132,11 +156,50 @@ def set_world_friction(w: int, mu: float, friction_shapes: wp.array2d(dtype=int)
 
 
 @wp.kernel
+def reset_object_poses(
+    reset_mask: wp.array(dtype=bool),
+    seed: int,
+    counter: wp.array(dtype=int),
+    stage: wp.array(dtype=int),
+    element: wp.array(dtype=int),
+    element_rotation: wp.array(dtype=wp.mat33),
+    element_det: wp.array(dtype=float),
+    objects: ObjectArrays,
+    ranges: PoseRanges,
+    orbit: int,
+    joint_q: wp.array(dtype=float),
+    joint_qd: wp.array(dtype=float),
+    initial_p: wp.array2d(dtype=wp.vec3),  # (worlds, objects): where each object started
+):
+    """Every object's start, drawn (x, y, yaw, object after object, from one stream) in the
+    untransformed frame and moved by the world's group element (for the mirror: y -> -y, and a yaw
+    turns the other way), at rest."""
+    w = wp.tid()
+    if not reset_mask[w]:
+        return
+    state = world_rng(seed, counter, w, STREAM_OBJECT_POSE, orbit)
+    g = element[w]
+    for i in range(objects.coord.shape[0]):
+        x = curriculum_sample(wp.randf(state), wp.randn(state), ranges.x[i][0], ranges.x[i][1], stage[0])
+        y = curriculum_sample(wp.randf(state), wp.randn(state), ranges.y[i][0], ranges.y[i][1], stage[0])
+        yaw = curriculum_sample(wp.randf(state), wp.randn(state), ranges.yaw[i][0], ranges.yaw[i][1], stage[0])
+        p = transform_position(element_rotation[g], wp.vec3(x, y, ranges.z[i]))
+        q = transform_quat(element_rotation[g], element_det[g], wp.quat_from_axis_angle(wp.vec3(0.0, 0.0, 1.0), yaw))
+        c = w * objects.coords_per_world + objects.coord[i]
+        for j in range(3):
+            joint_q[c + j] = p[j]
+        for j in range(4):
+            joint_q[c + 3 + j] = q[j]
+        d = w * objects.dofs_per_world + objects.dof[i]
+        for j in range(6):
+            joint_qd[d + j] = 0.0
+        initial_p[w, i] = p
+
+
+@wp.kernel
 def apply_object_params(
-    params: wp.array2d(dtype=float),  # (worlds, 2): mass, friction
-    object_body: wp.array(dtype=int),
-    nominal_inertia: wp.mat33,
-    nominal_mass: float,
+    params: wp.array2d(dtype=float),  # (worlds, objects + 1): each object's mass, then the world's friction
+    objects: ObjectArrays,
     friction_shapes: wp.array2d(dtype=int),
     body_mass: wp.array(dtype=float),
     body_inv_mass: wp.array(dtype=float),
@@ -146,9 +209,11 @@ def apply_object_params(
 ):
     """Write saved per-world draws back into the model (checkpoints keep the draws, not the model)."""
     w = wp.tid()
-    set_object_mass(object_body[w], params[w, 0], nominal_inertia, nominal_mass, body_mass, body_inv_mass,
-                    body_inertia, body_inv_inertia)
-    set_world_friction(w, params[w, 1], friction_shapes, shape_mu)
+    count = objects.body.shape[0]
+    for i in range(count):
+        set_object_mass(w * objects.bodies_per_world + objects.body[i], params[w, i], objects.inertia[i],
+                        objects.mass[i], body_mass, body_inv_mass, body_inertia, body_inv_inertia)
+    set_world_friction(w, params[w, count], friction_shapes, shape_mu)
 
 
 @wp.kernel
@@ -156,23 +221,22 @@ def randomize_object_mass(
     seed: int,
     counter: wp.array(dtype=int),
     stage: wp.array(dtype=int),
-    object_body: wp.array(dtype=int),  # (worlds,) global body index of the randomised object
-    mass_range: wp.vec2,
-    nominal_inertia: wp.mat33,  # at nominal_mass; inertia scales with mass for a fixed shape
-    nominal_mass: float,
+    objects: ObjectArrays,
+    mass_range: wp.array(dtype=wp.vec2),  # (objects,)
     body_mass: wp.array(dtype=float),
     body_inv_mass: wp.array(dtype=float),
-    body_inertia: wp.array(dtype=wp.mat33),
+    body_inertia: wp.array(dtype=wp.mat33),  # scaled with the mass: a fixed shape of another density
     body_inv_inertia: wp.array(dtype=wp.mat33),
-    sampled: wp.array2d(dtype=float),  # (worlds, 2): mass, friction, for privileged observations
+    sampled: wp.array2d(dtype=float),  # (worlds, objects + 1), for privileged observations
     orbit: int,
 ):
     w = wp.tid()
     state = world_rng(seed, counter, w, STREAM_MASS, orbit)
-    mass = curriculum_sample(wp.randf(state), wp.randn(state), mass_range[0], mass_range[1], stage[0])
-    set_object_mass(object_body[w], mass, nominal_inertia, nominal_mass, body_mass, body_inv_mass, body_inertia,
-                    body_inv_inertia)
-    sampled[w, 0] = mass
+    for i in range(objects.body.shape[0]):
+        mass = curriculum_sample(wp.randf(state), wp.randn(state), mass_range[i][0], mass_range[i][1], stage[0])
+        set_object_mass(w * objects.bodies_per_world + objects.body[i], mass, objects.inertia[i], objects.mass[i],
+                        body_mass, body_inv_mass, body_inertia, body_inv_inertia)
+        sampled[w, i] = mass
 
 
 @wp.kernel
@@ -184,7 +248,7 @@ def randomize_friction(
     friction_range: wp.vec2,
     friction_shapes: wp.array2d(dtype=int),  # (worlds, shapes) that share the sampled friction
     shape_mu: wp.array(dtype=float),
-    sampled: wp.array2d(dtype=float),
+    sampled: wp.array2d(dtype=float),  # (worlds, objects + 1): the friction goes in the last column
     orbit: int,
 ):
     w = wp.tid()
@@ -193,7 +257,7 @@ def randomize_friction(
     state = world_rng(seed, counter, w, STREAM_FRICTION, orbit)
     mu = curriculum_sample(wp.randf(state), wp.randn(state), friction_range[0], friction_range[1], stage[0])
     set_world_friction(w, mu, friction_shapes, shape_mu)
-    sampled[w, 1] = mu
+    sampled[w, sampled.shape[1] - 1] = mu
 
 
 @wp.kernel
@@ -202,25 +266,25 @@ def random_object_force(
     step_counter: wp.array(dtype=int),
     stage: wp.array(dtype=int),
     max_force: float,
-    object_body: wp.array(dtype=int),
+    objects: ObjectArrays,
     element: wp.array(dtype=int),
     element_rotation: wp.array(dtype=wp.mat33),  # (group order,) how each element acts on space
     body_f_a: wp.array(dtype=wp.spatial_vector),
     body_f_b: wp.array(dtype=wp.spatial_vector),
     orbit: int,
 ):
-    """A fresh random push on the object every policy step, written to both state buffers; drawn in
-    the world's untransformed frame and turned by its group element (a force is a polar vector), so
-    the worlds of an orbit are pushed alike."""
+    """A fresh random push on every object every policy step, written to both state buffers; drawn
+    in the world's untransformed frame and turned by its group element (a force is a polar vector),
+    so the worlds of an orbit are pushed alike."""
     w = wp.tid()
     state = world_rng(seed, step_counter, w, STREAM_OBJECT_FORCE, orbit)
     scale = max_force * stage_fraction(stage[0])
-    f = wp.vec3(wp.randf(state) * 2.0 - 1.0, wp.randf(state) * 2.0 - 1.0, wp.randf(state) * 2.0 - 1.0) * scale
-    f = transform_position(element_rotation[element[w]], f)
-    wrench = wp.spatial_vector(f, wp.vec3(0.0))
-    b = object_body[w]
-    body_f_a[b] = wrench
-    body_f_b[b] = wrench
+    for i in range(objects.body.shape[0]):
+        f = wp.vec3(wp.randf(state) * 2.0 - 1.0, wp.randf(state) * 2.0 - 1.0, wp.randf(state) * 2.0 - 1.0) * scale
+        wrench = wp.spatial_vector(transform_position(element_rotation[element[w]], f), wp.vec3(0.0))
+        b = w * objects.bodies_per_world + objects.body[i]
+        body_f_a[b] = wrench
+        body_f_b[b] = wrench
 
 
 @wp.kernel

@@ -13,6 +13,7 @@ import newton
 import numpy as np
 import warp as wp
 
+from ..kernels.randomization import ObjectArrays, PoseRanges
 from .assets import AssetError
 from .simulation import Simulation
 
@@ -54,3 +55,55 @@ class RigidObject:
     def bodies(self, sim: Simulation) -> wp.array:
         """(worlds,) its body's index in every world's body arrays."""
         return wp.array(np.arange(sim.num_worlds) * sim.bodies_per_world + self.body, dtype=int, device=sim.device)
+
+
+class ObjectSet:
+    """A task's free rigid objects, in the order the task names them, with the device arrays the
+    reset, randomisation and push kernels read (symdex.kernels.randomization.ObjectArrays)."""
+
+    def __init__(self, sim: Simulation, paths: list[str]) -> None:
+        self.sim = sim
+        self.objects = [RigidObject.find(sim, path) for path in paths]
+        dev = sim.device
+        arrays = ObjectArrays()
+        arrays.body = wp.array([o.body for o in self.objects], dtype=int, device=dev)
+        arrays.coord = wp.array([o.coord for o in self.objects], dtype=int, device=dev)
+        arrays.dof = wp.array([o.dof for o in self.objects], dtype=int, device=dev)
+        arrays.mass = wp.array([o.mass for o in self.objects], dtype=float, device=dev)
+        arrays.inertia = wp.array(np.stack([o.inertia for o in self.objects]).astype(np.float32), dtype=wp.mat33,
+                                  device=dev)
+        arrays.bodies_per_world = sim.bodies_per_world
+        arrays.coords_per_world = sim.coords_per_world
+        arrays.dofs_per_world = sim.dofs_per_world
+        self.arrays = arrays
+
+    def __len__(self) -> int:
+        return len(self.objects)
+
+    def pose_ranges(self, ranges: list[tuple[tuple[float, float], tuple[float, float], tuple[float, float], float]]
+                    ) -> PoseRanges:
+        """Per object (x range, y range, yaw range, rest height of its centre), for reset_object_poses."""
+        if len(ranges) != len(self):
+            raise ValueError(f"{len(ranges)} pose ranges for {len(self)} objects")
+        dev = self.sim.device
+        out = PoseRanges()
+        out.x, out.y, out.yaw = (wp.array([r[k] for r in ranges], dtype=wp.vec2, device=dev) for k in range(3))
+        out.z = wp.array([r[3] for r in ranges], dtype=float, device=dev)
+        return out
+
+    def friction_shapes(self) -> wp.array:
+        """(worlds, shapes): the objects' and the robots' collision shapes in every world, the shapes
+        one friction draw per world applies to (the release randomises both)."""
+        sim = self.sim
+        shape_body = sim.model.shape_body.numpy()
+        per_world = len(shape_body) // sim.num_worlds
+        robot_bodies = {b for r in sim.robots for b in r.link_bodies}
+        rubbing = sorted({i for i in range(per_world) if shape_body[i] in robot_bodies}
+                         | {s for o in self.objects for s in o.shapes})
+        return wp.array(np.arange(sim.num_worlds)[:, None] * per_world + np.asarray(rubbing)[None], dtype=int,
+                        device=sim.device)
+
+    def nominal_params(self, friction: float) -> wp.array:
+        """(worlds, objects + 1): each object's authored mass, then ``friction``, in every world."""
+        row = [o.mass for o in self.objects] + [friction]
+        return wp.array(np.tile(row, (self.sim.num_worlds, 1)).astype(np.float32), dtype=float, device=self.sim.device)

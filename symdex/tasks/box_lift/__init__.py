@@ -17,21 +17,16 @@ import numpy as np
 import torch
 import warp as wp
 
-from ...kernels.geometry import yaw_rotation
 from ...kernels.randomization import (
     MAX_STAGE,
-    STREAM_OBJECT_POSE,
     advance_counter,
     apply_object_params,
-    curriculum_sample,
     random_object_force,
     randomize_friction,
     randomize_object_mass,
-    transform_position,
-    transform_quat,
-    world_rng,
+    reset_object_poses,
 )
-from ...sim.entities import RigidObject
+from ...sim.entities import ObjectSet
 from ...sim.simulation import ARM_JOINTS
 from ..base import EnvConfig, TaskEnv
 from ..observations import ARM_TERMS, LAST_ACTION, ObsLayout, ObsTerm
@@ -147,7 +142,8 @@ class BoxLiftEnv(TaskEnv):
 
     def _task_setup(self) -> None:
         sim, model, dev = self.sim, self.sim.model, self.wp_device
-        self.box = RigidObject.find(sim, "/World/box")
+        self.objects = ObjectSet(sim, ["/World/box"])
+        self.box = self.objects.objects[0]
         n = self.num_envs
         half = self.box.half_extents(sim)
         base_y = self._base_y()
@@ -165,24 +161,20 @@ class BoxLiftEnv(TaskEnv):
         self.layout = layout
         self.view = sim.view()
         self.box_half_extents = half
+        self.box_coord = self.box.coord
         self.box_body = self.box.bodies(sim)
-        self.box_coord, self.box_dof = self.box.coord, self.box.dof
-        self.nominal_inertia = wp.mat33(*self.box.inertia.ravel().tolist())
-        shape_body = model.shape_body.numpy()
-        shapes_per_world = len(shape_body) // n
-        robot_bodies = {b for r in sim.robots for b in r.link_bodies}
-        # One friction per world for the box and the hands and arms (the release randomises both).
-        rubbing = sorted({i for i in range(shapes_per_world) if shape_body[i] in robot_bodies} | set(self.box.shapes))
-        self.friction_shapes = wp.array(np.arange(n)[:, None] * shapes_per_world + np.asarray(rubbing)[None],
-                                        dtype=int, device=dev)
-        self.initial_box_p = wp.zeros(n, dtype=wp.vec3, device=dev)
+        self.friction_shapes = self.objects.friction_shapes()
+        rnd = self.task.randomization
+        self.pose_ranges = self.objects.pose_ranges([(rnd.box_x, rnd.box_y, rnd.box_yaw, half[2] + 0.0005)])
+        self.mass_ranges = wp.array([rnd.mass], dtype=wp.vec2, device=dev)
+        self.initial_p = wp.zeros((n, len(self.objects)), dtype=wp.vec3, device=dev)
+        self.initial_box_p = self.initial_p.reshape((n,))
         self.both_aligned = wp.zeros(n, dtype=bool, device=dev)
         self.palm_distances = wp.zeros((n, self.num_subtasks), dtype=float, device=dev)
         self.box_rise = wp.zeros(n, dtype=float, device=dev)
         self._log_views = tuple(wp.to_torch(a) for a in (self.palm_distances, self.both_aligned, self.box_rise))
         mid_friction = float(np.mean(self.task.randomization.friction))
-        self.object_params = wp.array(np.tile([self.box.mass, mid_friction], (n, 1)).astype(np.float32),
-                                      dtype=float, device=dev)
+        self.object_params = self.objects.nominal_params(mid_friction)
         mu = model.shape_material_mu.numpy()
         mu[self.friction_shapes.numpy().ravel()] = mid_friction
         model.shape_material_mu.assign(mu)
@@ -196,11 +188,10 @@ class BoxLiftEnv(TaskEnv):
     def _task_reset(self, mask: wp.array) -> None:
         rnd, sim = self.task.randomization, self.sim
         pose_stage = self.stage if rnd.pose_follows_curriculum else self._full_stage
-        wp.launch(_reset_box, dim=self.num_envs, device=self.wp_device, inputs=[
+        wp.launch(reset_object_poses, dim=self.num_envs, device=self.wp_device, inputs=[
             mask, self.seed, self.reset_counter, pose_stage, self.element, self._element_rotation, self._element_det,
-            wp.vec2(*rnd.box_x), wp.vec2(*rnd.box_y), wp.vec2(*rnd.box_yaw), self.box_half_extents[2],
-            self.box_coord, self.box_dof, sim.coords_per_world, sim.dofs_per_world, self._orbit],
-            outputs=[sim.state_0.joint_q, sim.state_0.joint_qd, self.initial_box_p])
+            self.objects.arrays, self.pose_ranges, self._orbit],
+            outputs=[sim.state_0.joint_q, sim.state_0.joint_qd, self.initial_p])
         if self._stage == 0:
             return  # stage 0 keeps friction at the middle of its range: nothing to write or notify
         wp.launch(randomize_friction, dim=self.num_envs, device=self.wp_device, inputs=[
@@ -210,18 +201,17 @@ class BoxLiftEnv(TaskEnv):
 
     def _task_stage_changed(self) -> None:
         """Draw every world's box mass for the new stage (see symdex.kernels.randomization)."""
-        model, rnd = self.sim.model, self.task.randomization
+        model = self.sim.model
         wp.launch(randomize_object_mass, dim=self.num_envs, device=self.wp_device, inputs=[
-            self.seed, self.stage_counter, self.stage, self.box_body, wp.vec2(*rnd.mass), self.nominal_inertia,
-            self.box.mass, model.body_mass, model.body_inv_mass, model.body_inertia, model.body_inv_inertia,
-            self.object_params, self._orbit])
+            self.seed, self.stage_counter, self.stage, self.objects.arrays, self.mass_ranges, model.body_mass,
+            model.body_inv_mass, model.body_inertia, model.body_inv_inertia, self.object_params, self._orbit])
         self.sim.solver.notify_model_changed(newton.ModelFlags.BODY_INERTIAL_PROPERTIES)
         wp.launch(advance_counter, dim=1, inputs=[self.stage_counter], device=self.wp_device)
 
     def _task_pre_physics(self) -> None:
         s = self.sim
         wp.launch(random_object_force, dim=self.num_envs, device=self.wp_device, inputs=[
-            self.seed, self.step_counter, self.stage, self.task.randomization.object_force, self.box_body,
+            self.seed, self.step_counter, self.stage, self.task.randomization.object_force, self.objects.arrays,
             self.element, self._element_rotation, s.state_0.body_f, s.state_1.body_f, self._orbit])
 
     def _task_observations(self, obs: wp.array, critic: wp.array) -> None:
@@ -257,54 +247,7 @@ class BoxLiftEnv(TaskEnv):
     def _task_state_loaded(self) -> None:
         model = self.sim.model
         wp.launch(apply_object_params, dim=self.num_envs, device=self.wp_device, inputs=[
-            self.object_params, self.box_body, self.nominal_inertia, self.box.mass, self.friction_shapes,
-            model.body_mass, model.body_inv_mass, model.body_inertia, model.body_inv_inertia, model.shape_material_mu])
+            self.object_params, self.objects.arrays, self.friction_shapes, model.body_mass, model.body_inv_mass,
+            model.body_inertia, model.body_inv_inertia, model.shape_material_mu])
         self.sim.solver.notify_model_changed(newton.ModelFlags.BODY_INERTIAL_PROPERTIES |
                                              newton.ModelFlags.SHAPE_PROPERTIES)
-
-
-@wp.kernel
-def _reset_box(
-    reset_mask: wp.array(dtype=bool),
-    seed: int,
-    counter: wp.array(dtype=int),
-    stage: wp.array(dtype=int),
-    element: wp.array(dtype=int),
-    element_rotation: wp.array(dtype=wp.mat33),
-    element_det: wp.array(dtype=float),
-    x_range: wp.vec2,
-    y_range: wp.vec2,
-    yaw_range: wp.vec2,
-    half_height: float,
-    box_coord: int,
-    box_dof: int,
-    coords_per_world: int,
-    dofs_per_world: int,
-    orbit: int,
-    joint_q: wp.array(dtype=float),
-    joint_qd: wp.array(dtype=float),
-    initial_box_p: wp.array(dtype=wp.vec3),
-):
-    """The box's start, drawn in the untransformed frame and moved by the world's group element
-    (for the mirror: y -> -y, and a yaw turns the other way)."""
-    w = wp.tid()
-    if not reset_mask[w]:
-        return
-    state = world_rng(seed, counter, w, STREAM_OBJECT_POSE, orbit)
-    x = curriculum_sample(wp.randf(state), wp.randn(state), x_range[0], x_range[1], stage[0])
-    y = curriculum_sample(wp.randf(state), wp.randn(state), y_range[0], y_range[1], stage[0])
-    yaw = curriculum_sample(wp.randf(state), wp.randn(state), yaw_range[0], yaw_range[1], stage[0])
-    g = element[w]
-    p = transform_position(element_rotation[g], wp.vec3(x, y, half_height + 0.0005))
-    q = transform_quat(element_rotation[g], element_det[g], yaw_rotation(yaw))
-    c = w * coords_per_world + box_coord
-    for i in range(3):
-        joint_q[c + i] = p[i]
-    joint_q[c + 3] = q[0]
-    joint_q[c + 4] = q[1]
-    joint_q[c + 5] = q[2]
-    joint_q[c + 6] = q[3]
-    d = w * dofs_per_world + box_dof
-    for i in range(6):
-        joint_qd[d + i] = 0.0
-    initial_box_p[w] = p
