@@ -516,7 +516,7 @@ def test_randomization_stage_zero_is_the_midpoint_and_stage_ten_spans_the_range(
     params = env.object_params.numpy()
     np.testing.assert_allclose(params[:, 0], np.mean(rnd.mass), rtol=1e-6)
     np.testing.assert_allclose(params[:, 1], np.mean(rnd.friction), rtol=1e-6)
-    mu = env.sim.model.shape_material_mu.numpy()[env.friction_shapes.numpy()]
+    mu = env.sim.model.shape_material_mu.numpy()[env.objects.friction_shapes.numpy()]
     np.testing.assert_allclose(mu, np.mean(rnd.friction), rtol=1e-6)
     samples = []
     for _ in range(4):  # mass is drawn per world at each stage change, friction per episode

@@ -55,28 +55,41 @@ def test_geometric_terms_match_numpy():
 
 
 @wp.kernel
-def _force_terms(forces: wp.array(dtype=wp.vec3), threshold: float, out: wp.array2d(dtype=float)):
+def _force_terms(total: wp.array(dtype=wp.vec3), matrix: wp.array2d(dtype=wp.vec3), threshold: float,
+                 out: wp.array2d(dtype=float)):
     i = wp.tid()
-    out[i, 0] = terms.any_link_contact(forces, 4 * i, 4, threshold)
-    out[i, 1] = float(terms.grasped(forces, 4 * i, threshold))
-    out[i, 2] = float(terms.released(forces, 4 * i, threshold))
-    out[i, 3] = float(terms.hold_count(i, forces[4 * i][0] > 0.0))
+    out[i, 0] = terms.any_link_contact(total, 4 * i, 4, threshold)
+    out[i, 1] = float(terms.grasped(matrix, 4 * i, 1, threshold))
+    out[i, 2] = float(terms.released(matrix, 4 * i, 1, threshold))
+    out[i, 3] = terms.touches_other_than(matrix, total, 4 * i, 1, threshold)
+    out[i, 4] = float(terms.hold_count(i, total[4 * i][0] > 0.0))
+
+
+def random_forces(n, rng):
+    magnitudes = rng.choice([0.0, 0.5, 2.0], size=(n, 4))
+    directions = rng.normal(size=(n, 4, 3))
+    return magnitudes[..., None] * directions / np.linalg.norm(directions, axis=-1, keepdims=True)
 
 
 def test_contact_terms_match_numpy():
-    n = 200
-    magnitudes = RNG.choice([0.0, 0.5, 2.0], size=(n, 4))
-    directions = RNG.normal(size=(n, 4, 3))
-    forces = magnitudes[..., None] * directions / np.linalg.norm(directions, axis=-1, keepdims=True)
-    out = wp.zeros((n, 4), dtype=float)
-    wp.launch(_force_terms, dim=n, inputs=[wp.array(forces.reshape(-1, 3), dtype=wp.vec3), 1.0], outputs=[out])
+    """Four fingertips per case: their total contact forces, and a sensor matrix whose column 1
+    holds the force from the object (column 0, another counterpart, must not count)."""
+    n = 300
+    total, on_object, on_other = (random_forces(n, RNG) for _ in range(3))
+    matrix = np.stack([on_other, on_object], axis=2).reshape(4 * n, 2, 3)
+    out = wp.zeros((n, 5), dtype=float)
+    wp.launch(_force_terms, dim=n, inputs=[wp.array(total.reshape(-1, 3), dtype=wp.vec3),
+                                           wp.array(matrix, dtype=wp.vec3), 1.0], outputs=[out])
     got = out.numpy()
-    pressing = np.linalg.norm(forces, axis=-1) > 1.0
-    np.testing.assert_array_equal(got[:, 0], pressing.any(axis=1))
+    pressing = np.linalg.norm(on_object, axis=-1) > 1.0
+    touched = np.linalg.norm(total, axis=-1) > 1.0
+    np.testing.assert_array_equal(got[:, 0], touched.any(axis=1))
     np.testing.assert_array_equal(got[:, 1], pressing[:, 3] & pressing[:, :3].any(axis=1))  # thumb + a finger
     np.testing.assert_array_equal(got[:, 2], ~pressing.any(axis=1))
-    np.testing.assert_array_equal(got[:, 3], np.where(forces[:, 0, 0] > 0, np.arange(n) + 1, 0))
-    assert 0 < got[:, 1].sum() < n and 0 < got[:, 2].sum() < n  # both outcomes occur
+    np.testing.assert_array_equal(got[:, 3], (touched & ~pressing).any(axis=1))
+    np.testing.assert_array_equal(got[:, 4], np.where(total[:, 0, 0] > 0, np.arange(n) + 1, 0))
+    for column in range(1, 4):
+        assert 0 < got[:, column].sum() < n  # both outcomes occur
 
 
 @wp.kernel

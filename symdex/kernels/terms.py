@@ -94,24 +94,38 @@ def weighted_fingertip_reach(view: SimView, w: int, tips: wp.array(dtype=int), f
 
 
 @wp.func
-def grasped(tip_force: wp.array(dtype=wp.vec3), first: int, threshold: float) -> bool:
-    """The release's grasp: the thumb (the fourth of four sensed fingertips from ``first``) and at
-    least one other fingertip press on the object with more than ``threshold`` newtons."""
+def grasped(tip_force: wp.array2d(dtype=wp.vec3), first: int, column: int, threshold: float) -> bool:
+    """The release's grasp: the thumb (the fourth of four fingertip rows from ``first`` of a contact
+    sensor's per-counterpart force matrix) and at least one other fingertip press on the object
+    (counterpart ``column``) with more than ``threshold`` newtons."""
     finger = bool(False)
     for i in range(3):
-        if wp.length(tip_force[first + i]) > threshold:
+        if wp.length(tip_force[first + i, column]) > threshold:
             finger = True
-    return finger and wp.length(tip_force[first + 3]) > threshold
+    return finger and wp.length(tip_force[first + 3, column]) > threshold
 
 
 @wp.func
-def released(tip_force: wp.array(dtype=wp.vec3), first: int, threshold: float) -> bool:
-    """No fingertip of the four from ``first`` presses on the object with more than ``threshold``."""
+def released(tip_force: wp.array2d(dtype=wp.vec3), first: int, column: int, threshold: float) -> bool:
+    """No fingertip of the four rows from ``first`` presses on the object (counterpart ``column``)
+    with more than ``threshold`` newtons."""
     free = bool(True)
     for i in range(4):
-        if wp.length(tip_force[first + i]) > threshold:
+        if wp.length(tip_force[first + i, column]) > threshold:
             free = False
     return free
+
+
+@wp.func
+def touches_other_than(tip_force: wp.array2d(dtype=wp.vec3), tip_total: wp.array(dtype=wp.vec3), first: int,
+                       column: int, threshold: float) -> float:
+    """1 if a fingertip of the four rows from ``first`` feels contact but not from the object
+    (counterpart ``column``): the release's fingertip collision (the table, the other hand, ...)."""
+    touching = float(0.0)
+    for i in range(4):
+        if wp.length(tip_total[first + i]) > threshold and wp.length(tip_force[first + i, column]) <= threshold:
+            touching = 1.0
+    return touching
 
 
 @wp.func

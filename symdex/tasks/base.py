@@ -175,6 +175,12 @@ class TaskEnv(ABC):
         """(subtasks, terms) reward weights at a curriculum stage, in the kernel's column order."""
         return self.reward_table.weights(self.config.rewards, stage, self.subtask_names)
 
+    def arm_sides(self) -> list[float]:
+        """Per arm, the sign of its base's y: -1 for the right arm (y < 0), +1 for the left. Two-arm
+        tasks place each arm's targets on its own side with it."""
+        poses = self.sim.body_poses()[0]
+        return [-1.0 if poses[r.link_bodies[0], 1] < 0 else 1.0 for r in self.sim.robots]
+
     def _reset_pose(self) -> np.ndarray:
         """Joint positions a world of the identity element starts from (one of element g from g . q), by default the
         robots' default pose; called once, before ``_task_setup``."""

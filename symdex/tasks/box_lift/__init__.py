@@ -12,23 +12,14 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-import newton
 import numpy as np
 import torch
 import warp as wp
 
-from ...kernels.randomization import (
-    MAX_STAGE,
-    advance_counter,
-    apply_object_params,
-    random_object_force,
-    randomize_friction,
-    randomize_object_mass,
-    reset_object_poses,
-)
-from ...sim.entities import ObjectSet
+from ...sim.entities import RigidObject
 from ...sim.simulation import ARM_JOINTS
 from ..base import EnvConfig, TaskEnv
+from ..objects import RandomizedObjects
 from ..observations import ARM_TERMS, LAST_ACTION, ObsLayout, ObsTerm
 from . import kernels
 from .kernels import REWARDS
@@ -117,10 +108,6 @@ class BoxLiftEnv(TaskEnv):
     def config(self) -> BoxLiftConfig:
         return self.task
 
-    def _base_y(self) -> list[float]:
-        """Each arm's base y: the arm at y < 0 is the right one and faces the box's -y side."""
-        return [float(self.sim.body_poses()[0, r.link_bodies[0], 1]) for r in self.sim.robots]
-
     def _reset_pose(self) -> np.ndarray:
         if self.num_agents != 2:  # checked here, as this runs first (before _task_setup)
             raise ValueError(f"box-lift needs two arms, the scene has {self.num_agents}")
@@ -130,7 +117,7 @@ class BoxLiftEnv(TaskEnv):
             return q
         if len(ready) != ARM_JOINTS:
             raise ValueError(f"box-lift ready_arm_q needs {ARM_JOINTS} values (the right arm's), got {ready}")
-        right = 0 if self._base_y()[0] < 0 else 1
+        right = self.arm_sides().index(-1.0)
         first, other = right * self.agent_action_dim, (1 - right) * self.agent_action_dim
         q[first:first + ARM_JOINTS] = ready
         arm = slice(other, other + self.agent_action_dim)
@@ -141,18 +128,20 @@ class BoxLiftEnv(TaskEnv):
         return q
 
     def _task_setup(self) -> None:
-        sim, model, dev = self.sim, self.sim.model, self.wp_device
-        self.objects = ObjectSet(sim, ["/World/box"])
-        self.box = self.objects.objects[0]
-        n = self.num_envs
+        sim, dev = self.sim, self.wp_device
+        rnd = self.task.randomization
+        self.box = RigidObject.find(sim, "/World/box")
         half = self.box.half_extents(sim)
-        base_y = self._base_y()
+        self.objects = RandomizedObjects(self, [self.box.path], [(rnd.box_x, rnd.box_y, rnd.box_yaw, half[2] + 0.0005)],
+                                         [rnd.mass], rnd.friction, rnd.object_force, rnd.pose_follows_curriculum)
+        n = self.num_envs
+        sides = self.arm_sides()  # the right arm faces the box's -y side
         mirror = np.diag([1.0, -1.0, 1.0])
-        approach = [RIGHT_APPROACH if y < 0 else mirror @ RIGHT_APPROACH @ mirror for y in base_y]
+        approach = [RIGHT_APPROACH if side < 0 else mirror @ RIGHT_APPROACH @ mirror for side in sides]
         layout = kernels.BoxLiftLayout()
         layout.box_body = self.box.body
         layout.palm_body = wp.array([r.palm_body for r in sim.robots], dtype=int, device=dev)
-        layout.side_sign = wp.array([-1.0 if y < 0 else 1.0 for y in base_y], dtype=float, device=dev)
+        layout.side_sign = wp.array(sides, dtype=float, device=dev)
         layout.approach = wp.array(np.stack(approach).astype(np.float32), dtype=wp.mat33, device=dev)
         layout.palm_point = wp.vec3(*PALM_SURFACE_POINT)
         layout.half_length = half[1]
@@ -163,56 +152,23 @@ class BoxLiftEnv(TaskEnv):
         self.box_half_extents = half
         self.box_coord = self.box.coord
         self.box_body = self.box.bodies(sim)
-        self.friction_shapes = self.objects.friction_shapes()
-        rnd = self.task.randomization
-        self.pose_ranges = self.objects.pose_ranges([(rnd.box_x, rnd.box_y, rnd.box_yaw, half[2] + 0.0005)])
-        self.mass_ranges = wp.array([rnd.mass], dtype=wp.vec2, device=dev)
-        self.initial_p = wp.zeros((n, len(self.objects)), dtype=wp.vec3, device=dev)
-        self.initial_box_p = self.initial_p.reshape((n,))
+        self.initial_box_p = self.objects.initial_p.reshape((n,))
+        self.object_params = self.objects.params
         self.both_aligned = wp.zeros(n, dtype=bool, device=dev)
         self.palm_distances = wp.zeros((n, self.num_subtasks), dtype=float, device=dev)
         self.box_rise = wp.zeros(n, dtype=float, device=dev)
         self._log_views = tuple(wp.to_torch(a) for a in (self.palm_distances, self.both_aligned, self.box_rise))
-        mid_friction = float(np.mean(self.task.randomization.friction))
-        self.object_params = self.objects.nominal_params(mid_friction)
-        mu = model.shape_material_mu.numpy()
-        mu[self.friction_shapes.numpy().ravel()] = mid_friction
-        model.shape_material_mu.assign(mu)
-        # Without this the solver kept the scene's own friction (the hands' 1.0) at stage 0, where
-        # resets write no friction, and a restored checkpoint (which notifies) stepped differently.
-        sim.solver.notify_model_changed(newton.ModelFlags.SHAPE_PROPERTIES)
         links = [b for r in sim.robots for b in r.link_bodies[1:1 + ARM_CONTACT_LINKS]]
         self.link_force = sim.add_contact_sensor(links).total_force
-        self._full_stage = wp.array([MAX_STAGE], dtype=int, device=dev)
 
     def _task_reset(self, mask: wp.array) -> None:
-        rnd, sim = self.task.randomization, self.sim
-        pose_stage = self.stage if rnd.pose_follows_curriculum else self._full_stage
-        wp.launch(reset_object_poses, dim=self.num_envs, device=self.wp_device, inputs=[
-            mask, self.seed, self.reset_counter, pose_stage, self.element, self._element_rotation, self._element_det,
-            self.objects.arrays, self.pose_ranges, self._orbit],
-            outputs=[sim.state_0.joint_q, sim.state_0.joint_qd, self.initial_p])
-        if self._stage == 0:
-            return  # stage 0 keeps friction at the middle of its range: nothing to write or notify
-        wp.launch(randomize_friction, dim=self.num_envs, device=self.wp_device, inputs=[
-            mask, self.seed, self.reset_counter, self.stage, wp.vec2(*rnd.friction), self.friction_shapes,
-            sim.model.shape_material_mu, self.object_params, self._orbit])
-        sim.solver.notify_model_changed(newton.ModelFlags.SHAPE_PROPERTIES)
+        self.objects.reset(mask)
 
     def _task_stage_changed(self) -> None:
-        """Draw every world's box mass for the new stage (see symdex.kernels.randomization)."""
-        model = self.sim.model
-        wp.launch(randomize_object_mass, dim=self.num_envs, device=self.wp_device, inputs=[
-            self.seed, self.stage_counter, self.stage, self.objects.arrays, self.mass_ranges, model.body_mass,
-            model.body_inv_mass, model.body_inertia, model.body_inv_inertia, self.object_params, self._orbit])
-        self.sim.solver.notify_model_changed(newton.ModelFlags.BODY_INERTIAL_PROPERTIES)
-        wp.launch(advance_counter, dim=1, inputs=[self.stage_counter], device=self.wp_device)
+        self.objects.stage_changed()
 
     def _task_pre_physics(self) -> None:
-        s = self.sim
-        wp.launch(random_object_force, dim=self.num_envs, device=self.wp_device, inputs=[
-            self.seed, self.step_counter, self.stage, self.task.randomization.object_force, self.objects.arrays,
-            self.element, self._element_rotation, s.state_0.body_f, s.state_1.body_f, self._orbit])
+        self.objects.pre_physics()
 
     def _task_observations(self, obs: wp.array, critic: wp.array) -> None:
         rnd = self.task.randomization
@@ -245,9 +201,4 @@ class BoxLiftEnv(TaskEnv):
         return {"initial_box_p": self.initial_box_p, "object_params": self.object_params}
 
     def _task_state_loaded(self) -> None:
-        model = self.sim.model
-        wp.launch(apply_object_params, dim=self.num_envs, device=self.wp_device, inputs=[
-            self.object_params, self.objects.arrays, self.friction_shapes, model.body_mass, model.body_inv_mass,
-            model.body_inertia, model.body_inv_inertia, model.shape_material_mu])
-        self.sim.solver.notify_model_changed(newton.ModelFlags.BODY_INERTIAL_PROPERTIES |
-                                             newton.ModelFlags.SHAPE_PROPERTIES)
+        self.objects.state_loaded()
