@@ -11,6 +11,8 @@ import pytest
 from pxr import Usd, UsdGeom, UsdPhysics
 
 ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "tools"))
+from scene_description import SCENES  # noqa: E402
 
 
 def author(out: Path) -> None:
@@ -22,8 +24,8 @@ def test_tool_is_deterministic_and_matches_the_committed_files(tmp_path):
     author(tmp_path / "a")
     author(tmp_path / "b")
     files = sorted(p.relative_to(tmp_path / "a") for p in (tmp_path / "a").rglob("*.usda"))
-    assert {str(f) for f in files} >= {"robots/uf850_allegro_right.usda", "robots/uf850_allegro_left.usda",
-                                        "scenes/tabletop.usda", "scenes/four_arm_table.usda"}
+    assert {str(f) for f in files} == {"robots/uf850_allegro_right.usda", "robots/uf850_allegro_left.usda",
+                                       *(f"scenes/{name}.usda" for name in SCENES)}
     for f in files:
         assert (tmp_path / "a" / f).read_bytes() == (tmp_path / "b" / f).read_bytes(), f
         assert filecmp.cmp(tmp_path / "a" / f, ROOT / "usd" / f, shallow=False), f"usd/{f} is stale: rerun the tool"

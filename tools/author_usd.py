@@ -1,11 +1,10 @@
-"""Author the robots and scenes under usd/ from the numbers in robot_description.py.
+"""Author the robots and scenes under usd/ from robot_description.py and scene_description.py.
 
     python tools/author_usd.py [--out usd]
 
-Writes usd/robots/uf850_allegro_{right,left}.usda and the scenes usd/scenes/tabletop.usda (the
-bimanual robot), usd/scenes/box_lift.usda (tabletop + box) and usd/scenes/four_arm_table.usda
-(four arms, C4). The output is a
-pure function of the description: running the tool twice gives byte-identical files.
+Writes usd/robots/uf850_allegro_{right,left}.usda and usd/scenes/<name>.usda for every scene of
+scene_description.SCENES. The output is a pure function of the descriptions: running the tool
+twice gives byte-identical files.
 """
 
 from __future__ import annotations
@@ -18,20 +17,19 @@ from pathlib import Path
 import numpy as np
 from pxr import Gf, Sdf, Usd, UsdGeom, UsdPhysics, UsdShade, Vt
 
+import coacd  # after pxr: imported before it, coacd makes USD write empty index arrays
+
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from robot_description import Body, Joint, Robot, Shape, box_inertia, left_robot, right_robot  # noqa: E402
+from robot_description import Body, Joint, Robot, Shape, left_robot, right_robot  # noqa: E402
+from scene_description import (SCENES, ArticulatedObject, Fixture, Link, MeshSpec, RigidObject,  # noqa: E402
+                               Scene)
+from scene_description import Joint as ObjectJoint  # noqa: E402
+from scene_description import Shape as ObjectShape  # noqa: E402
 
 ROBOT_FRICTION = (1.5, 1.0, 0.0)  # static, dynamic, restitution (release)
 TABLE_FRICTION = (1.0, 1.0, 0.0)
-TABLE_SIZE = (0.8, 1.2)  # x, y: the 1.2 x 0.8 m top, long side across the two arms
 TABLE_THICKNESS = 0.04
 TABLE_HEIGHT = 0.82  # the top is the env frame's z = 0, the floor lies at z = -0.82
-ROBOT_BASES = {"right": (-0.274, -0.475, 0.01), "left": (-0.274, 0.475, 0.01)}
-# A cardboard tote: 0.2 x 0.3 x 0.15 m, 0.3 kg (the middle of the release's [0.1, 0.5] kg mass
-# randomisation), long side between the hands; friction at the middle of the [0.24, 1.6] range.
-BOX_LIFT_BOX = {"half_extents": (0.1, 0.15, 0.075), "mass": 0.3, "x": 0.1, "friction": (0.92, 0.92, 0.0)}
-FOUR_ARM_TABLE = 1.2
-FOUR_ARM_BASE = (-0.55, 0.0, 0.01)  # arm 0; arm k is turned k quarter turns about the table's centre
 
 
 def _quat(rot: np.ndarray) -> Gf.Quatf:
@@ -42,6 +40,11 @@ def _quat(rot: np.ndarray) -> Gf.Quatf:
     if w < 0:
         w, x, y, z = -w, -x, -y, -z
     return Gf.Quatf(_clean(w), Gf.Vec3f(_clean(x), _clean(y), _clean(z)))
+
+
+def _matrix(q) -> np.ndarray:
+    """A (w, x, y, z) quaternion -> rotation matrix."""
+    return np.array(Gf.Matrix3d(Gf.Rotation(Gf.Quatd(q[0], *q[1:])))).T  # Gf is row-vector convention
 
 
 def _clean(v: float) -> float:
@@ -87,6 +90,12 @@ def _shape(stage: Usd.Stage, path: str, shape: Shape, material: UsdShade.Materia
         geom.CreateHeightAttr(_clean(shape.size[1]))
         geom.CreateAxisAttr(UsdGeom.Tokens.z)
         _set_pose(geom, shape.pos, shape.rot)
+    elif shape.kind == "cylinder":
+        geom = UsdGeom.Cylinder.Define(stage, path)
+        geom.CreateRadiusAttr(_clean(shape.size[0]))
+        geom.CreateHeightAttr(_clean(shape.size[1]))
+        geom.CreateAxisAttr(UsdGeom.Tokens.z)
+        _set_pose(geom, shape.pos, shape.rot)
     elif shape.kind == "sphere":
         geom = UsdGeom.Sphere.Define(stage, path)
         geom.CreateRadiusAttr(_clean(shape.size[0]))
@@ -126,17 +135,26 @@ def _joint_frame(axis: np.ndarray) -> np.ndarray:
     return np.column_stack([x, y, np.cross(x, y)])
 
 
+def _attach(joint: UsdPhysics.Joint, root: str, parent: tuple, child: tuple, anchor: np.ndarray, axis: np.ndarray
+            ) -> None:
+    """Connect two bodies, each (name, position, rotation) in the frame of ``root``, at ``anchor``
+    with the joint's x-axis along ``axis`` (both in that frame)."""
+    frame = _joint_frame(axis)
+    (parent_name, parent_pos, parent_rot), (child_name, child_pos, child_rot) = parent, child
+    joint.CreateBody0Rel().SetTargets([f"{root}/{parent_name}"])
+    joint.CreateBody1Rel().SetTargets([f"{root}/{child_name}"])
+    joint.CreateLocalPos0Attr(_vec(parent_rot.T @ (anchor - parent_pos)))
+    joint.CreateLocalRot0Attr(_quat(parent_rot.T @ frame))
+    joint.CreateLocalPos1Attr(_vec(child_rot.T @ (anchor - child_pos)))
+    joint.CreateLocalRot1Attr(_quat(child_rot.T @ frame))
+    joint.CreateAxisAttr(UsdPhysics.Tokens.x)
+
+
 def _revolute(stage: Usd.Stage, root: str, joint: Joint, bodies: dict[str, Body], default_q: float) -> None:
     prim_joint = UsdPhysics.RevoluteJoint.Define(stage, f"{root}/joints/{joint.name}")
     parent, child = bodies[joint.parent], bodies[joint.child]
-    frame = _joint_frame(joint.axis)
-    prim_joint.CreateBody0Rel().SetTargets([f"{root}/{parent.name}"])
-    prim_joint.CreateBody1Rel().SetTargets([f"{root}/{child.name}"])
-    prim_joint.CreateLocalPos0Attr(_vec(parent.rot.T @ (joint.anchor - parent.pos)))
-    prim_joint.CreateLocalRot0Attr(_quat(parent.rot.T @ frame))
-    prim_joint.CreateLocalPos1Attr(_vec(child.rot.T @ (joint.anchor - child.pos)))
-    prim_joint.CreateLocalRot1Attr(_quat(child.rot.T @ frame))
-    prim_joint.CreateAxisAttr(UsdPhysics.Tokens.x)
+    _attach(prim_joint, root, (parent.name, parent.pos, parent.rot), (child.name, child.pos, child.rot),
+            joint.anchor, joint.axis)
     prim_joint.CreateLowerLimitAttr(_clean(math.degrees(joint.lower)))
     prim_joint.CreateUpperLimitAttr(_clean(math.degrees(joint.upper)))
     drive = UsdPhysics.DriveAPI.Apply(prim_joint.GetPrim(), "angular")
@@ -161,13 +179,27 @@ def _hand_mount(stage: Usd.Stage, root: str, flange: Body, palm: Body) -> None:
     mount.CreateLocalRot1Attr(Gf.Quatf(1, 0, 0, 0))
 
 
+def _articulation_root(prim: Usd.Prim, role: str) -> None:
+    """Newton imports one articulation per root; the role tells a robot from an articulated object."""
+    UsdPhysics.ArticulationRootAPI.Apply(prim)
+    prim.CreateAttribute("symdex:role", Sdf.ValueTypeNames.String).Set(role)
+
+
+def _root_joint(stage: Usd.Stage, root: str, base: str) -> None:
+    fixed = UsdPhysics.FixedJoint.Define(stage, f"{root}/joints/root_joint")
+    # Anchored to the articulation's own root prim, not to the world, so the placement of the root
+    # in a scene carries over to the base (an empty body0 would pin the base to the world origin).
+    fixed.CreateBody0Rel().SetTargets([root])
+    fixed.CreateBody1Rel().SetTargets([f"{root}/{base}"])
+
+
 def write_robot(robot: Robot, path: Path) -> None:
     stage = _new_stage(path)
     _stage_metadata(stage)
     root = f"/{robot.name}"
     root_prim = UsdGeom.Xform.Define(stage, root).GetPrim()
     stage.SetDefaultPrim(root_prim)
-    UsdPhysics.ArticulationRootAPI.Apply(root_prim)
+    _articulation_root(root_prim, "robot")
     root_prim.CreateAttribute("physxArticulation:enabledSelfCollisions", Sdf.ValueTypeNames.Bool).Set(False)
     root_prim.CreateAttribute("symdex:palmBody", Sdf.ValueTypeNames.String).Set(robot.palm_body)
     root_prim.CreateAttribute("symdex:fingertipBodies", Sdf.ValueTypeNames.StringArray).Set(
@@ -177,12 +209,7 @@ def write_robot(robot: Robot, path: Path) -> None:
     for body in robot.bodies:
         _body(stage, root, body, material)
     UsdGeom.Scope.Define(stage, f"{root}/joints")
-    base = robot.bodies[0]
-    fixed = UsdPhysics.FixedJoint.Define(stage, f"{root}/joints/root_joint")
-    # Anchored to the robot's own root prim, not to the world, so the placement of the reference
-    # in a scene carries over to the base (an empty body0 would pin the base to the world origin).
-    fixed.CreateBody0Rel().SetTargets([root])
-    fixed.CreateBody1Rel().SetTargets([f"{root}/{base.name}"])
+    _root_joint(stage, root, robot.bodies[0].name)
     # The canonical joint order (arm, then the hand finger by finger) is the depth-first order in
     # which Newton's importer lays out the tree, so joint arrays need no reindexing.
     arm_count = sum(1 for j in robot.joints if bodies[j.child].part == "arm")
@@ -237,51 +264,132 @@ def _place_robot(stage: Usd.Stage, name: str, file: Path, position, yaw_deg: flo
         xform.AddRotateZOp().Set(float(yaw_deg))
 
 
-def write_tabletop(path: Path, robot_files: dict[str, Path]) -> None:
-    """The bimanual scene: both robots on the table, mirror images through the env xz-plane."""
-    stage = _scene_stage(path)
-    _table(stage, TABLE_SIZE)
-    for side, file in robot_files.items():
-        _place_robot(stage, f"{side}_robot", file, ROBOT_BASES[side])
-    stage.GetRootLayer().Save()
+def convex_hulls(spec: MeshSpec) -> list[tuple[np.ndarray, np.ndarray]]:
+    """The mesh of ``spec`` as convex hulls (vertices, triangles), as many as it states."""
+    mesh = spec.build()
+    coacd.set_log_level("error")
+    # merge enforces the hull count, decimate the vertex cap; the seed makes the cuts repeat.
+    parts = coacd.run_coacd(coacd.Mesh(mesh.vertices, mesh.faces), threshold=spec.threshold,
+                            max_convex_hull=spec.hulls // 2 if spec.mirror_y else spec.hulls, merge=True,
+                            decimate=True, max_ch_vertex=spec.max_hull_vertices, seed=spec.seed)
+    hulls = [(np.asarray(v, dtype=float), np.asarray(f, dtype=int)) for v, f in parts]
+    if spec.mirror_y:
+        hulls += [(v * (1.0, -1.0, 1.0), f[:, ::-1]) for v, f in hulls]  # a reflection flips the winding
+    most = max(len(v) for v, _ in hulls)
+    if len(hulls) != spec.hulls or most > spec.max_hull_vertices:
+        raise ValueError(f"coacd gave {len(hulls)} hulls of up to {most} vertices; the description states "
+                         f"{spec.hulls} of at most {spec.max_hull_vertices}")
+    return hulls
 
 
-def write_four_arm_table(path: Path, right_file: Path) -> None:
-    """Four right-handed robots around a square table, each a quarter turn of the previous (C4)."""
-    stage = _scene_stage(path)
-    _table(stage, (FOUR_ARM_TABLE, FOUR_ARM_TABLE))
-    for k in range(4):
-        angle = math.pi / 2 * k
-        x, y, z = FOUR_ARM_BASE
-        position = (x * math.cos(angle) - y * math.sin(angle), x * math.sin(angle) + y * math.cos(angle), z)
-        _place_robot(stage, f"arm{k}", right_file, position, 90.0 * k)
-    stage.GetRootLayer().Save()
+def _hulls(stage: Usd.Stage, path: str, shape: ObjectShape, material: UsdShade.Material) -> None:
+    """A mesh shape: one UsdGeom.Mesh collider per convex hull, each imported as its own convex hull."""
+    group = UsdGeom.Xform.Define(stage, path)
+    _set_pose(group, shape.pos, _matrix(shape.rot))
+    for i, (vertices, triangles) in enumerate(convex_hulls(shape.mesh)):
+        hull = UsdGeom.Mesh.Define(stage, f"{path}/hull{i:02d}")
+        hull.CreatePointsAttr(Vt.Vec3fArray([_vec(v) for v in vertices]))
+        hull.CreateFaceVertexCountsAttr(Vt.IntArray([3] * len(triangles)))
+        hull.CreateFaceVertexIndicesAttr(Vt.IntArray(triangles.ravel().tolist()))
+        hull.CreateSubdivisionSchemeAttr(UsdGeom.Tokens.none)  # a polyhedron, not a subdivision cage
+        hull.CreateDisplayColorAttr([Gf.Vec3f(*shape.color)])
+        prim = hull.GetPrim()
+        UsdPhysics.CollisionAPI.Apply(prim)
+        UsdPhysics.MeshCollisionAPI.Apply(prim).CreateApproximationAttr(UsdPhysics.Tokens.convexHull)
+        prim.CreateAttribute("newton:maxHullVertices", Sdf.ValueTypeNames.Int, variability=Sdf.VariabilityUniform
+                             ).Set(shape.mesh.max_hull_vertices)
+        _bind(prim, material)
 
 
-def _free_box(stage: Usd.Stage, path: str, center, half, mass: float, color, friction) -> None:
-    """A free rigid box with the inertia of a solid box of that mass, resting where it is placed."""
-    xform = UsdGeom.Xform.Define(stage, path)
-    _set_pose(xform, center, np.eye(3))
-    prim = xform.GetPrim()
+def _shapes(stage: Usd.Stage, path: str, shapes: tuple[ObjectShape, ...], material: UsdShade.Material) -> None:
+    for shape in shapes:
+        if shape.kind == "mesh":
+            _hulls(stage, f"{path}/{shape.name}", shape, material)
+        else:
+            _shape(stage, f"{path}/{shape.name}", Shape(shape.name, shape.kind, np.asarray(shape.pos, float),
+                                                         _matrix(shape.rot), shape.size, shape.color), material)
+
+
+def _rigid_body(prim: Usd.Prim, link: Link) -> None:
     UsdPhysics.RigidBodyAPI.Apply(prim)
-    mass_api = UsdPhysics.MassAPI.Apply(prim)
-    mass_api.CreateMassAttr(mass)
-    mass_api.CreateCenterOfMassAttr(Gf.Vec3f(0, 0, 0))
-    mass_api.CreateDiagonalInertiaAttr(_vec(np.diag(box_inertia(mass, half))))
-    mass_api.CreatePrincipalAxesAttr(Gf.Quatf(1, 0, 0, 0))
-    material = _physics_material(stage, f"{path}_material", friction)
-    _shape(stage, f"{path}/collision", Shape("collision", "box", np.zeros(3), np.eye(3), tuple(half), color), material)
+    mass = UsdPhysics.MassAPI.Apply(prim)
+    if link.density is not None:
+        mass.CreateDensityAttr(_clean(link.density))
+        return
+    mass.CreateMassAttr(_clean(link.mass))
+    if link.inertia is not None:
+        mass.CreateCenterOfMassAttr(Gf.Vec3f(0, 0, 0))
+        mass.CreateDiagonalInertiaAttr(_vec(link.inertia))
+        mass.CreatePrincipalAxesAttr(Gf.Quatf(1, 0, 0, 0))
 
 
-def write_box_lift(path: Path, tabletop: Path) -> None:
-    """Box-lift: the bimanual tabletop plus a free box between the hands, centred on the mirror plane."""
-    stage = _new_stage(path)
-    _stage_metadata(stage)
-    stage.GetRootLayer().defaultPrim = "World"
-    stage.GetRootLayer().subLayerPaths.append(f"./{tabletop.name}")
-    half = BOX_LIFT_BOX["half_extents"]
-    _free_box(stage, "/World/box", (BOX_LIFT_BOX["x"], 0.0, half[2]), half, BOX_LIFT_BOX["mass"],
-              (0.75, 0.55, 0.25), BOX_LIFT_BOX["friction"])
+def _object_joint(stage: Usd.Stage, root: str, joint: ObjectJoint, links: dict[str, tuple]) -> None:
+    revolute = joint.kind == "revolute"
+    prim_joint = (UsdPhysics.RevoluteJoint if revolute else UsdPhysics.PrismaticJoint).Define(
+        stage, f"{root}/joints/{joint.name}")
+    _attach(prim_joint, root, links[joint.parent], links[joint.child], np.asarray(joint.anchor, float),
+            np.asarray(joint.axis, float))
+    # USD angles are in degrees, and so are angular limits and Newton's angular damping.
+    to_usd = math.degrees if revolute else float
+    prim_joint.CreateLowerLimitAttr(_clean(to_usd(joint.limits[0])))
+    prim_joint.CreateUpperLimitAttr(_clean(to_usd(joint.limits[1])))
+    prim = prim_joint.GetPrim()
+    # Newton's joint schema has no passive spring; MuJoCo's joint stiffness (SI units, per radian)
+    # is read through the attributes SolverMuJoCo registers. No drive: an object is not actuated.
+    prim.CreateAttribute("mjc:stiffness", Sdf.ValueTypeNames.Float).Set(_clean(joint.stiffness))
+    prim.CreateAttribute("newton:damping", Sdf.ValueTypeNames.Float).Set(
+        _clean(joint.damping * (math.pi / 180.0 if revolute else 1.0)))
+    prim.CreateAttribute("newton:friction", Sdf.ValueTypeNames.Float).Set(_clean(joint.friction))
+    prim.CreateAttribute("newton:armature", Sdf.ValueTypeNames.Float).Set(_clean(joint.armature))
+
+
+def _articulation(stage: Usd.Stage, root: str, obj: ArticulatedObject, material: UsdShade.Material) -> None:
+    for link in obj.links:
+        body = UsdGeom.Xform.Define(stage, f"{root}/{link.name}")
+        _set_pose(body, link.pos, _matrix(link.rot))
+        _rigid_body(body.GetPrim(), link)
+        _shapes(stage, f"{root}/{link.name}", link.shapes, material)
+    UsdGeom.Scope.Define(stage, f"{root}/joints")
+    if obj.fixed:
+        _root_joint(stage, root, obj.links[0].name)
+    frames = {link.name: (link.name, np.asarray(link.pos, float), _matrix(link.rot)) for link in obj.links}
+    for joint in obj.joints:
+        _object_joint(stage, root, joint, frames)
+
+
+def _object(stage: Usd.Stage, obj: RigidObject | ArticulatedObject | Fixture) -> None:
+    """One object under /World, its material beside it. A rigid object or a fixture is told apart by
+    USD physics alone (a free body, colliders without one); an articulation root carries its role."""
+    root = f"/World/{obj.name}"
+    xform = UsdGeom.Xform.Define(stage, root)
+    _set_pose(xform, obj.pos, _matrix(obj.rot))
+    if isinstance(obj, RigidObject):
+        _rigid_body(xform.GetPrim(), obj)
+    elif isinstance(obj, ArticulatedObject):
+        _articulation_root(xform.GetPrim(), obj.role)
+    material = _physics_material(stage, f"{root}_material", obj.friction)
+    if isinstance(obj, ArticulatedObject):
+        _articulation(stage, root, obj, material)
+    else:
+        _shapes(stage, root, obj.shapes, material)
+
+
+def write_scene(scene: Scene, path: Path, robot_files: dict[str, Path]) -> None:
+    if scene.base is None:
+        stage = _scene_stage(path)
+    else:
+        stage = _new_stage(path)
+        _stage_metadata(stage)
+        stage.GetRootLayer().defaultPrim = "World"
+        stage.GetRootLayer().subLayerPaths.append(f"./{scene.base}.usda")
+    if scene.multiccd:
+        stage.OverridePrim("/World/physics").CreateAttribute("mjc:flag:multiccd", Sdf.ValueTypeNames.Bool).Set(True)
+    if scene.table is not None:
+        _table(stage, scene.table)
+    for robot in scene.robots:
+        _place_robot(stage, robot.name, robot_files[robot.robot], robot.pos, robot.yaw_deg)
+    for obj in scene.objects:
+        _object(stage, obj)
     stage.GetRootLayer().Save()
 
 
@@ -304,9 +412,8 @@ def main(argv: list[str] | None = None) -> None:
     for side, robot in robots.items():
         files[side] = args.out / "robots" / f"{robot.name}.usda"
         write_robot(robot, files[side])
-    write_tabletop(args.out / "scenes" / "tabletop.usda", files)
-    write_box_lift(args.out / "scenes" / "box_lift.usda", args.out / "scenes" / "tabletop.usda")
-    write_four_arm_table(args.out / "scenes" / "four_arm_table.usda", files["right"])
+    for scene in SCENES.values():
+        write_scene(scene, args.out / "scenes" / f"{scene.name}.usda", files)
     for f in sorted(args.out.rglob("*.usda")):
         print(f"wrote {f}")
 

@@ -43,8 +43,12 @@ class RobotInfo:
         return tuple(p.rsplit("/", 1)[-1] for p in self.joint_paths)
 
 
+ROLES = ("robot", "object", "fixture")
+
+
 def read_robots(path: Path) -> list[RobotInfo]:
-    """Every articulation root in the scene, in stage order."""
+    """Every prim whose ``symdex:role`` is "robot", in stage order. Articulated objects and fixtures
+    are articulation roots too; their role keeps them out."""
     from pxr import Usd, UsdPhysics
 
     stage = Usd.Stage.Open(str(path))
@@ -52,7 +56,10 @@ def read_robots(path: Path) -> list[RobotInfo]:
         raise AssetError(f"cannot open USD stage {path}")
     robots = []
     for prim in stage.Traverse():
-        if not prim.HasAPI(UsdPhysics.ArticulationRootAPI):
+        role = prim.GetAttribute("symdex:role").Get()
+        if prim.HasAPI(UsdPhysics.ArticulationRootAPI) and role not in ROLES:
+            raise AssetError(f"{path}: articulation {prim.GetPath()} has symdex:role {role!r}, not one of {ROLES}")
+        if role != "robot":
             continue
         palm = prim.GetAttribute("symdex:palmBody")
         tips = prim.GetAttribute("symdex:fingertipBodies")
@@ -66,5 +73,5 @@ def read_robots(path: Path) -> list[RobotInfo]:
                 defaults.append(math.radians(state.Get()) if state.IsValid() and state.Get() is not None else 0.0)
         robots.append(RobotInfo(str(prim.GetPath()), tuple(names), tuple(defaults), palm.Get(), tuple(tips.Get())))
     if not robots:
-        raise AssetError(f"{path}: no articulation root (UsdPhysics.ArticulationRootAPI) in the scene")
+        raise AssetError(f"{path}: no robot (a prim with symdex:role = \"robot\") in the scene")
     return robots

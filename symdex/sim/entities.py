@@ -40,7 +40,10 @@ class RigidObject:
         if len(joints) != 1 or model.joint_type.numpy()[joints[0]] != int(newton.JointType.FREE):
             raise AssetError(f"{path} is not a free rigid body (its joint is not a free joint)")
         shapes_per_world = len(model.shape_body.numpy()) // sim.num_worlds
-        shapes = tuple(int(s) for s in np.flatnonzero(model.shape_body.numpy()[:shapes_per_world] == body))
+        # Newton keeps a visual copy of each approximated mesh collider; it does not collide.
+        colliding = model.shape_flags.numpy()[:shapes_per_world] & int(newton.ShapeFlags.COLLIDE_SHAPES)
+        shapes = tuple(int(s) for s in np.flatnonzero((model.shape_body.numpy()[:shapes_per_world] == body)
+                                                      & (colliding != 0)))
         if not shapes:
             raise AssetError(f"{path} has no collision shape")
         return RigidObject(path, body, int(model.joint_q_start.numpy()[joints[0]]),

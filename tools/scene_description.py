@@ -1,0 +1,333 @@
+"""The scenes under usd/scenes as data: robots placed on a table, and objects with their roles,
+shapes, masses and joints. tools/author_usd.py writes every entry of SCENES.
+
+Roles: a robot; an object, which moves freely (RigidObject, a floating ArticulatedObject); a
+fixture, which is static (Fixture) or welded to the world (a fixed ArticulatedObject). USD carries
+the role as ``symdex:role`` on articulation roots, where physics alone cannot tell a robot from an
+articulated object; a free body and a collider without one say what they are.
+
+Units are SI (metres, kilograms, radians; rotations of robot placements in degrees, as USD's
+rotateZ). Poses are (x, y, z) positions and (w, x, y, z) unit quaternions. The env frame has the
+table top at z = 0 and the mirror plane y = 0: a scene is mirror-symmetric when every object is
+its own image under y -> -y or has a mirrored partner.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+from functools import partial
+
+import numpy as np
+import trimesh
+
+from robot_description import box_inertia
+
+Vec3 = tuple[float, float, float]
+Quat = tuple[float, float, float, float]
+Friction = tuple[float, float, float]  # static, dynamic, restitution
+IDENTITY: Quat = (1.0, 0.0, 0.0, 0.0)
+ORIGIN: Vec3 = (0.0, 0.0, 0.0)
+SHAPE_SIZES = {"box": 3, "capsule": 2, "cylinder": 2, "sphere": 1, "mesh": 0}
+
+
+@dataclass(frozen=True)
+class MeshSpec:
+    """A mesh built by ``build`` (trimesh) and split by coacd into convex hulls, one collider each.
+
+    ``hulls`` is the number of hulls the decomposition must give (authoring fails otherwise) and no
+    hull has more than ``max_hull_vertices`` vertices. With ``mirror_y`` the recipe builds the
+    y >= 0 half of a mesh symmetric under y -> -y, and its hulls are written with their mirror
+    images: coacd's cuts of the whole mesh would not be symmetric, and neither would its contacts.
+    """
+
+    build: Callable[[], trimesh.Trimesh]
+    hulls: int
+    max_hull_vertices: int
+    threshold: float = 0.05  # coacd's concavity bound
+    seed: int = 0
+    mirror_y: bool = False
+
+    def __post_init__(self) -> None:
+        if self.mirror_y and self.hulls % 2:
+            raise ValueError(f"a mirrored mesh has an even hull count, got {self.hulls}")
+
+
+@dataclass(frozen=True)
+class Shape:
+    """A collider in its body's frame. Sizes: box half extents; capsule and cylinder radius and the
+    length of the cylindrical part along the local z-axis; sphere radius; a mesh has none."""
+
+    name: str
+    kind: str  # one of SHAPE_SIZES
+    size: tuple[float, ...] = ()
+    pos: Vec3 = ORIGIN
+    rot: Quat = IDENTITY
+    color: Vec3 = (0.5, 0.5, 0.5)
+    mesh: MeshSpec | None = None
+
+    def __post_init__(self) -> None:
+        if self.kind not in SHAPE_SIZES or len(self.size) != SHAPE_SIZES[self.kind]:
+            raise ValueError(f"shape {self.name}: {self.kind!r} with size {self.size}")
+        if (self.mesh is None) != (self.kind != "mesh"):
+            raise ValueError(f"shape {self.name}: a mesh spec goes with kind 'mesh' only")
+
+
+@dataclass(frozen=True)
+class Link:
+    """A rigid body posed in its object's frame. Its mass is given as ``mass`` and ``inertia``
+    (principal moments about the body's origin, along its axes), as ``mass`` alone (USD then takes
+    the centre of mass and inertia from the colliders, scaled to the mass) or as ``density``."""
+
+    name: str
+    shapes: tuple[Shape, ...]
+    pos: Vec3 = ORIGIN
+    rot: Quat = IDENTITY
+    mass: float | None = None
+    inertia: Vec3 | None = None
+    density: float | None = None
+
+    def __post_init__(self) -> None:
+        if (self.mass is None) == (self.density is None) or (self.inertia is not None and self.mass is None):
+            raise ValueError(f"{self.name}: give mass (with or without inertia) or density")
+
+
+@dataclass(frozen=True)
+class RigidObject(Link):
+    """A free body of the scene, placed in the env frame."""
+
+    friction: Friction = (1.0, 1.0, 0.0)
+
+
+@dataclass(frozen=True)
+class Fixture:
+    """Static colliders: no body, nothing moves them."""
+
+    name: str
+    shapes: tuple[Shape, ...]
+    pos: Vec3 = ORIGIN
+    rot: Quat = IDENTITY
+    friction: Friction = (1.0, 1.0, 0.0)
+
+
+@dataclass(frozen=True)
+class Joint:
+    """A revolute or prismatic joint of an articulated object, at ``anchor`` along ``axis`` (both in
+    the object's frame, at q = 0). Its passive spring pulls towards q = 0; limits, stiffness,
+    damping and dry friction are per radian or per metre."""
+
+    name: str
+    kind: str  # "revolute" | "prismatic"
+    parent: str
+    child: str
+    axis: Vec3
+    limits: tuple[float, float]
+    anchor: Vec3 = ORIGIN
+    stiffness: float = 0.0
+    damping: float = 0.0
+    friction: float = 0.0
+    armature: float = 0.0
+
+    def __post_init__(self) -> None:
+        if self.kind not in ("revolute", "prismatic") or not self.limits[0] < self.limits[1]:
+            raise ValueError(f"joint {self.name}: {self.kind!r} with limits {self.limits}")
+
+
+@dataclass(frozen=True)
+class ArticulatedObject:
+    """Links connected by joints into a tree rooted at ``links[0]``, whose frame is the object's.
+    A ``fixed`` one is welded to the world (a fixture), else its root floats (an object)."""
+
+    name: str
+    links: tuple[Link, ...]
+    joints: tuple[Joint, ...]
+    pos: Vec3 = ORIGIN
+    rot: Quat = IDENTITY
+    fixed: bool = True
+    friction: Friction = (1.0, 1.0, 0.0)
+
+    @property
+    def role(self) -> str:
+        return "fixture" if self.fixed else "object"
+
+    def __post_init__(self) -> None:
+        if self.links[0].pos != ORIGIN or self.links[0].rot != IDENTITY:
+            raise ValueError(f"{self.name}: the root link's frame is the object's")
+        names = {link.name for link in self.links}
+        if any(j.parent not in names or j.child not in names for j in self.joints):
+            raise ValueError(f"{self.name}: a joint names a link the object does not have")
+
+
+@dataclass(frozen=True)
+class RobotPlacement:
+    """A robot of usd/robots ("right" or "left") referenced into the scene at ``pos``."""
+
+    name: str
+    robot: str
+    pos: Vec3
+    yaw_deg: float = 0.0
+
+
+@dataclass(frozen=True)
+class Scene:
+    """usd/scenes/<name>.usda: a table, robots and objects; or a ``base`` scene (a sublayer) and
+    objects added to it. ``multiccd`` turns on MuJoCo's multi-point convex contacts: a mesh hull or
+    a cylinder resting on a face otherwise touches it at one point and rocks."""
+
+    name: str
+    objects: tuple[RigidObject | ArticulatedObject | Fixture, ...] = ()
+    base: str | None = None
+    table: tuple[float, float] | None = None  # the top's x and y size
+    robots: tuple[RobotPlacement, ...] = ()
+    multiccd: bool = False
+
+    def __post_init__(self) -> None:
+        if self.base is not None and (self.table or self.robots):
+            raise ValueError(f"scene {self.name}: the table and robots come with its base {self.base}")
+
+
+def half_bowl(radius: float, height: float, floor: float, wall: float, sections: int = 16, rings: int = 6
+              ) -> trimesh.Trimesh:
+    """The y >= 0 half of a bowl, closed by its cut face: a flat floor of radius ``floor`` curving up
+    to the rim at ``radius``, ``height``; ``wall`` thick. Built as a revolved strip of (outer, inner)
+    profile point pairs, so the cut faces are quads and no polygon triangulation is needed."""
+    phis = np.linspace(0.0, math.pi / 2, rings + 1)
+    outer = [(0.0, 0.0)] + [(floor + (radius - floor) * math.sin(p), height * (1 - math.cos(p))) for p in phis]
+    inner = [(0.0, wall)] + [(floor + (radius - floor - wall) * math.sin(p), wall + (height - wall) * (1 - math.cos(p)))
+                             for p in phis]
+    angles = np.linspace(0.0, math.pi, sections + 1)
+    vertices, index = [], {}
+
+    def vertex(side: int, i: int, k: int) -> int:
+        key = (side, i, 0 if i == 0 else k)  # the profile's first points lie on the axis
+        if key not in index:
+            index[key] = len(vertices)
+            r, z = (outer, inner)[side][i]
+            vertices.append((r * math.cos(angles[key[2]]), r * math.sin(angles[key[2]]), z))
+        return index[key]
+
+    faces = []
+
+    def quad(a: int, b: int, c: int, d: int) -> None:
+        faces.extend(t for t in ((a, b, c), (a, c, d)) if len(set(t)) == 3)
+
+    last = len(outer) - 1
+    for k in range(sections):
+        for i in range(last):
+            quad(vertex(0, i, k), vertex(0, i + 1, k), vertex(0, i + 1, k + 1), vertex(0, i, k + 1))
+            quad(vertex(1, i, k), vertex(1, i, k + 1), vertex(1, i + 1, k + 1), vertex(1, i + 1, k))
+        quad(vertex(0, last, k), vertex(1, last, k), vertex(1, last, k + 1), vertex(0, last, k + 1))
+    for i in range(last):
+        quad(vertex(0, i, 0), vertex(1, i, 0), vertex(1, i + 1, 0), vertex(0, i + 1, 0))
+        quad(vertex(0, i, sections), vertex(0, i + 1, sections), vertex(1, i + 1, sections), vertex(1, i, sections))
+    mesh = trimesh.Trimesh(np.asarray(vertices), np.asarray(faces))
+    trimesh.repair.fix_normals(mesh)
+    if not mesh.is_volume:
+        raise ValueError("the half bowl is not a closed, consistently wound volume")
+    return mesh
+
+
+def _box(name: str, center: Vec3, half: Vec3, color: Vec3) -> Shape:
+    return Shape(name, "box", half, center, color=color)
+
+
+# --- the bimanual table and the four-arm table ----------------------------------------------------
+TABLE_SIZE = (0.8, 1.2)  # x, y: the 1.2 x 0.8 m top, long side across the two arms
+ROBOT_BASES = {"right": (-0.274, -0.475, 0.01), "left": (-0.274, 0.475, 0.01)}
+FOUR_ARM_TABLE = 1.2
+FOUR_ARM_BASE = (-0.55, 0.0, 0.01)  # arm 0; arm k is turned k quarter turns about the table's centre
+
+
+def _four_arms() -> tuple[RobotPlacement, ...]:
+    placements = []
+    for k in range(4):
+        angle = math.pi / 2 * k
+        x, y, z = FOUR_ARM_BASE
+        position = (x * math.cos(angle) - y * math.sin(angle), x * math.sin(angle) + y * math.cos(angle), z)
+        placements.append(RobotPlacement(f"arm{k}", "right", position, 90.0 * k))
+    return tuple(placements)
+
+
+TABLETOP = Scene("tabletop", table=TABLE_SIZE,
+                 robots=tuple(RobotPlacement(f"{side}_robot", side, pos) for side, pos in ROBOT_BASES.items()))
+FOUR_ARM = Scene("four_arm_table", table=(FOUR_ARM_TABLE, FOUR_ARM_TABLE), robots=_four_arms())
+
+# --- box-lift ------------------------------------------------------------------------------------
+# A cardboard tote: 0.2 x 0.3 x 0.15 m, 0.3 kg (the middle of the release's [0.1, 0.5] kg mass
+# randomisation), long side between the hands; friction at the middle of the [0.24, 1.6] range.
+BOX_HALF = (0.1, 0.15, 0.075)
+BOX_MASS = 0.3
+BOX_LIFT = Scene("box_lift", base="tabletop", objects=(
+    RigidObject("box", (_box("collision", ORIGIN, BOX_HALF, (0.75, 0.55, 0.25)),), pos=(0.1, 0.0, BOX_HALF[2]),
+                mass=BOX_MASS, inertia=tuple(np.diag(box_inertia(BOX_MASS, BOX_HALF))), friction=(0.92, 0.92, 0.0)),
+))
+
+# --- the framework demo: every kind of shape, a coacd mesh, an articulated fixture ----------------
+# A 14 cm plastic bowl (12 hulls of at most 32 vertices) with a ball in it, a cabinet on the
+# table's far side whose drawer slides out towards the robots, and a small static tote on the near
+# side; every object is centred on the mirror plane. The hulls fill the bowl's floor about 4 mm
+# higher than the mesh (coacd's concavity bound), hence the ball's drop. (A bottle standing on the
+# cabinet was tried and left out: MuJoCo's cylinder-box contacts are not mirror-symmetric, and it
+# drifted 1e-4 m from its mirror image within 20 steps.)
+BOWL_WALL = 0.006
+BOWL = MeshSpec(partial(half_bowl, radius=0.07, height=0.05, floor=0.035, wall=BOWL_WALL), hulls=12,
+                max_hull_vertices=32, mirror_y=True)
+CABINET_X = 0.27
+CABINET_HALF = (0.1, 0.13, 0.08)  # outer half extents; the opening faces -x
+PANEL = 0.01  # wall thickness
+DRAWER_TRAVEL = 0.12
+WOOD, TRAY, STEEL = (0.62, 0.45, 0.3), (0.72, 0.55, 0.38), (0.7, 0.7, 0.72)
+
+
+def _cabinet() -> ArticulatedObject:
+    hx, hy, hz = CABINET_HALF
+    t = PANEL / 2
+    carcass = Link("carcass", (
+        _box("bottom", (0.0, 0.0, t), (hx, hy, t), WOOD),
+        _box("top", (0.0, 0.0, 2 * hz - t), (hx, hy, t), WOOD),
+        _box("side_left", (0.0, hy - t, hz), (hx, t, hz - PANEL), WOOD),
+        _box("side_right", (0.0, -(hy - t), hz), (hx, t, hz - PANEL), WOOD),
+        _box("back", (hx - t, 0.0, hz), (t, hy - PANEL, hz - PANEL), WOOD),
+    ), density=600.0)
+    # The tray fits inside with 5 mm to spare; parent and child of a joint do not collide.
+    depth, width, wall_h = hx - PANEL - 0.005, hy - PANEL - 0.005, 0.03
+    floor_z = PANEL + 0.005 + t
+    drawer = Link("drawer", (
+        _box("floor", (-PANEL, 0.0, floor_z), (depth, width, t), TRAY),
+        _box("front", (-(hx - t), 0.0, hz), (t, width, hz - PANEL - 0.005), TRAY),
+        _box("back", (depth - PANEL - t, 0.0, floor_z + wall_h), (t, width, wall_h), TRAY),
+        _box("side_left", (-PANEL, width - t, floor_z + wall_h), (depth, t, wall_h), TRAY),
+        _box("side_right", (-PANEL, -(width - t), floor_z + wall_h), (depth, t, wall_h), TRAY),
+        # Two round posts along x (a cylinder's z-axis turned onto x) carry a bar along y.
+        Shape("post_left", "cylinder", (0.005, 0.025), (-hx - 0.0125, 0.035, hz + 0.01),
+              (math.sqrt(0.5), 0.0, math.sqrt(0.5), 0.0), STEEL),
+        Shape("post_right", "cylinder", (0.005, 0.025), (-hx - 0.0125, -0.035, hz + 0.01),
+              (math.sqrt(0.5), 0.0, math.sqrt(0.5), 0.0), STEEL),
+        Shape("handle", "capsule", (0.008, 0.08), (-hx - 0.025, 0.0, hz + 0.01),
+              (math.sqrt(0.5), -math.sqrt(0.5), 0.0, 0.0), STEEL),
+    ), density=500.0)
+    slide = Joint("slide", "prismatic", "carcass", "drawer", axis=(-1.0, 0.0, 0.0), limits=(0.0, DRAWER_TRAVEL),
+                  stiffness=5.0, damping=2.0, friction=0.2)
+    return ArticulatedObject("cabinet", (carcass, drawer), (slide,), pos=(CABINET_X, 0.0, 0.0))
+
+
+BOWL_X, BOWL_Z = -0.02, 0.0005
+BALL_RADIUS = 0.02
+TOTE = (0.35, 0.35, 0.38)
+FRAMEWORK_DEMO = Scene("framework_demo", base="tabletop", objects=(
+    RigidObject("bowl", (Shape("hulls", "mesh", color=(0.3, 0.55, 0.8), mesh=BOWL),), pos=(BOWL_X, 0.0, BOWL_Z),
+                mass=0.15, friction=(0.8, 0.8, 0.0)),
+    RigidObject("ball", (Shape("collision", "sphere", (BALL_RADIUS,), color=(0.85, 0.2, 0.2)),),
+                pos=(BOWL_X, 0.0, BOWL_Z + BOWL_WALL + BALL_RADIUS + 0.006), density=1100.0, friction=(0.9, 0.9, 0.0)),
+    _cabinet(),
+    Fixture("tote", (
+        _box("floor", (0.0, 0.0, 0.0025), (0.045, 0.08, 0.0025), TOTE),
+        _box("wall_left", (0.0, 0.0775, 0.025), (0.045, 0.0025, 0.025), TOTE),
+        _box("wall_right", (0.0, -0.0775, 0.025), (0.045, 0.0025, 0.025), TOTE),
+        _box("wall_far", (0.0425, 0.0, 0.025), (0.0025, 0.075, 0.025), TOTE),
+        _box("wall_near", (-0.0425, 0.0, 0.025), (0.0025, 0.075, 0.025), TOTE),
+    ), pos=(-0.2, 0.0, 0.0)),
+), multiccd=True)
+
+SCENES: dict[str, Scene] = {s.name: s for s in (TABLETOP, BOX_LIFT, FOUR_ARM, FRAMEWORK_DEMO)}
