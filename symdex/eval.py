@@ -30,6 +30,7 @@ def main(argv: list[str] | None = None) -> None:
         parser.exit(2, f"error: --num-envs must be positive, got {args.num_envs}\n")
 
     from .config import ConfigError
+    from .preflight import UsageError, announce_kernel_builds, check_device, check_networks
     from .train import load_train_config, quiet_warp
 
     try:
@@ -39,17 +40,27 @@ def main(argv: list[str] | None = None) -> None:
     if args.settings and not args.config:
         parser.exit(2, "error: --set needs --config (a policy file's own config is used as saved)\n")
     quiet_warp()
+    try:
+        check_device(args.device, "--device")
+    except UsageError as error:
+        parser.exit(2, f"error: {error}\n")
     from .learning.runner import CheckpointError
     from .policy import build_for_policy, load_policy
 
     start = time.perf_counter()
     try:
         policy = load_policy(args.checkpoint)
+        if train_config is not None:
+            check_networks(policy.saved_config, train_config, args.checkpoint, f"--config {args.config}")
+        cfg = policy.train_config(train_config)
+    except (CheckpointError, UsageError) as error:
+        parser.exit(2, f"error: {error}\n")
+    announce_kernel_builds()
+    try:
         env, runner = build_for_policy(policy, args.num_envs, args.device, args.seed, stage=args.stage,
                                        train_config=train_config)
     except (CheckpointError, ConfigError, KeyError, ValueError) as error:
         parser.exit(2, f"error: {error.args[0] if isinstance(error, KeyError) else error}\n")
-    cfg = policy.train_config(train_config)
     print(f"symdex.eval: {args.checkpoint} ({cfg.task}, {cfg.algo}, trained config {cfg.name!r}); "
           f"{env.num_envs} worlds on {env.sim.device}, stage {env.curriculum_stage}, "
           f"{env.max_episode_length}-step episodes")

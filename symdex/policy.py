@@ -12,12 +12,13 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import torch
 
 from .config import ConfigError, from_dict
-from .learning.runner import CheckpointError, read_checkpoint, write_checksummed
+from .learning.runner import CheckpointError, network_mismatch, read_checkpoint, write_checksummed
 
 POLICY_FORMAT = "symdex-policy-v1"
 
@@ -62,6 +63,9 @@ def save_policy(path: str, runner, train_config, card: dict[str, Any]) -> None:
 
 def load_policy(path: str) -> Policy:
     """A policy file, or the actors of a training checkpoint. Raises ``CheckpointError``."""
+    if Path(path).suffix == ".onnx":  # the export a run writes next to its policy file
+        raise CheckpointError(f"{path} is an ONNX export (a network alone, for other runtimes); give the run's "
+                              "export/policy.pt or a checkpoints/model_N.pt")
     state = read_checkpoint(path)
     try:
         if state.get("format") == POLICY_FORMAT:
@@ -84,6 +88,10 @@ def load_actors(policy: Policy, subtasks, actors) -> None:
     if policy.subtasks != wanted:
         raise CheckpointError(f"{policy.path}: trained for subtasks {policy.subtasks}, the env has {wanted}")
     for spec in subtasks:
+        difference = network_mismatch(policy.actors.get(spec.name, {}), actors[spec.name])
+        if difference:
+            raise CheckpointError(f"{policy.path}: the actor of subtask {spec.name!r} differs from this config's "
+                                  f"({difference}); trained with another --algo or model settings?")
         try:
             actors[spec.name].load_state_dict(policy.actors[spec.name])
         except (KeyError, RuntimeError) as error:

@@ -13,12 +13,14 @@ import argparse
 import copy
 import dataclasses
 import json
+import logging
 import os
 import re
 import signal
 import sys
 import time
 import tomllib
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
@@ -128,16 +130,27 @@ def export_policies(runner, out_dir: Path) -> list[Path]:
 
     out_dir.mkdir(parents=True, exist_ok=True)
     written = []
-    for spec in runner.env.subtasks:
-        actor = runner.algorithms[spec.name].actor
-        plain = actor.to_plain() if hasattr(actor, "to_plain") else copy.deepcopy(actor.mlp)
-        plain = plain.cpu().eval()
-        example = torch.zeros(2, spec.obs_dim)
-        onnx_path = out_dir / f"{spec.name}.onnx"
-        torch.onnx.export(plain, (example,), str(onnx_path), input_names=["obs"], output_names=["action"],
-                          dynamic_shapes=({0: torch.export.Dim("batch")},), verbose=False)
-        torch.jit.trace(plain, example).save(str(out_dir / f"{spec.name}.pt"))
-        written.append(onnx_path)
+    # The exporter logs, for every export, that torchvision (whose ops it would register) is not
+    # installed, and torch.export warns of its own deprecations: noise at the end of a run, about
+    # nothing the run can change. Only this export's are silenced; errors still show.
+    onnx_logger = logging.getLogger("torch.onnx")
+    level = onnx_logger.level
+    onnx_logger.setLevel(logging.ERROR)
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", FutureWarning)
+            for spec in runner.env.subtasks:
+                actor = runner.algorithms[spec.name].actor
+                plain = actor.to_plain() if hasattr(actor, "to_plain") else copy.deepcopy(actor.mlp)
+                plain = plain.cpu().eval()
+                example = torch.zeros(2, spec.obs_dim)
+                onnx_path = out_dir / f"{spec.name}.onnx"
+                torch.onnx.export(plain, (example,), str(onnx_path), input_names=["obs"], output_names=["action"],
+                                  dynamic_shapes=({0: torch.export.Dim("batch")},), verbose=False)
+                torch.jit.trace(plain, example).save(str(out_dir / f"{spec.name}.pt"))
+                written.append(onnx_path)
+    finally:
+        onnx_logger.setLevel(level)
     return written
 
 
@@ -242,6 +255,13 @@ def git_commit() -> str:
     return commit + ("+changes" if dirty else "")
 
 
+def config_device(cfg: TrainConfig) -> str | None:
+    """The device a config (or --set) names for its env, if any (the env's default is the CPU)."""
+    env = cfg.task_config.get("env")
+    device = env.get("device") if isinstance(env, dict) else None
+    return device if isinstance(device, str) else None
+
+
 def newest_checkpoint(folder: Path) -> Path | None:
     """The ``model_<iteration>.pt`` with the highest iteration in ``folder``, or None."""
     found = [(int(match.group(1)), path) for path in folder.glob("model_*.pt")
@@ -273,6 +293,8 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--dashboard", nargs="?", type=int, const=8080, metavar="PORT",
                         help="serve live training curves on 127.0.0.1:PORT (default 8080)")
     args = parser.parse_args(argv)
+    if args.num_envs is not None and args.num_envs < 1:
+        parser.exit(2, f"error: --num-envs must be positive, got {args.num_envs}\n")
 
     try:
         cfg = load_train_config(args.config, args.settings)
@@ -282,15 +304,44 @@ def main(argv: list[str] | None = None) -> None:
                  if v is not None}
     cfg = dataclasses.replace(cfg, **overrides)
 
-    import torch
+    from .preflight import UsageError, announce_kernel_builds, check_device, check_networks, check_writable_dir
 
     quiet_warp()
+    run_dir = Path(args.log_dir or os.path.join(cfg.log_dir, cfg.name))
+    checkpoints = run_dir / "checkpoints"
+    newest = newest_checkpoint(checkpoints)
+    resume = newest if args.resume == "auto" else args.resume
+    try:
+        check_writable_dir(run_dir, "--log-dir" if args.log_dir else "run directory")
+        if newest is not None and not args.resume:
+            # Its model_N.pt would be replaced one by one, and a later --resume auto pick from both runs.
+            raise UsageError(f"{run_dir} already holds a run ({newest.name}): --resume auto continues it, "
+                             "--log-dir DIR starts a new run elsewhere")
+        device = args.device or config_device(cfg)
+        if device:
+            check_device(device, "--device" if args.device else f"config {cfg.name!r} sets task_config.env.device =")
+    except UsageError as error:
+        parser.exit(2, f"error: {error}\n")
+
+    import torch
+
     if cfg.torch_threads:
         torch.set_num_threads(cfg.torch_threads)
-    from .learning.runner import CheckpointError, TensorBoardLogWriter
+    from .learning.runner import CheckpointError, TensorBoardLogWriter, read_checkpoint
+    from .policy import POLICY_FORMAT, save_policy
 
-    run_dir = Path(args.log_dir or os.path.join(cfg.log_dir, cfg.name))
+    if resume:
+        try:
+            state = read_checkpoint(str(resume))
+            if state.get("format") == POLICY_FORMAT:
+                raise UsageError(f"{resume} is a policy file (the actors alone); resume from a checkpoints/model_N.pt")
+            check_networks((state.get("metadata") or {}).get("train_config"), cfg, str(resume))
+        except (CheckpointError, UsageError) as error:
+            parser.exit(2, f"error: cannot resume: {error}\n")
     print(f"symdex: {cfg.name} ({cfg.task}, {cfg.algo}){': ' + cfg.description if cfg.description else ''}")
+    if args.resume == "auto" and resume is None:
+        print(f"no checkpoint in {checkpoints}: starting a new run")
+    announce_kernel_builds()
     start = time.perf_counter()
     try:
         env, runner = build(cfg, args.num_envs, args.device, args.seed)
@@ -298,9 +349,6 @@ def main(argv: list[str] | None = None) -> None:
         parser.exit(2, f"error: {error.args[0] if isinstance(error, KeyError) else error}\n")
     print(f"built {env.num_envs} worlds on {env.sim.device} in {time.perf_counter() - start:.1f} s; "
           f"subtasks {[s.name for s in env.subtasks]}, obs {env.obs_dim}, critic {env.critic_dim}; logs in {run_dir}")
-    resume = newest_checkpoint(run_dir / "checkpoints") if args.resume == "auto" else args.resume
-    if args.resume == "auto" and resume is None:
-        print(f"no checkpoint in {run_dir / 'checkpoints'}: starting a new run")
     if resume:
         try:
             runner.load(str(resume), allow_config_change=args.allow_config_change)
@@ -326,7 +374,6 @@ def main(argv: list[str] | None = None) -> None:
     stop = StopRequest()
     runner.callbacks.append(stop)
     remaining = max(cfg.max_iterations - runner.iteration, 0)
-    checkpoints = run_dir / "checkpoints"
     try:
         runner.learn(remaining, checkpoint_dir=str(checkpoints))
     except StopRequest.Stop:
@@ -346,8 +393,6 @@ def main(argv: list[str] | None = None) -> None:
         print(line)
     for path in export_policies(runner, run_dir / "export"):
         print(f"exported {path}")
-    from .policy import save_policy
-
     policy_path = run_dir / "export" / "policy.pt"
     save_policy(str(policy_path), runner, cfg, {
         "config": cfg.name, "commit": git_commit(), "iterations": runner.iteration,

@@ -3,6 +3,7 @@ scene with 2 worlds, and the C4 scene with 4)."""
 
 from __future__ import annotations
 
+import dataclasses
 import re
 import shutil
 import subprocess
@@ -26,10 +27,12 @@ from symdex.dashboard.training import DashboardLogWriter
 from symdex.groups import C2, C4, quarter_turn_z, trivial
 from symdex.learning.curriculum import CurriculumConfig
 from symdex.learning.ppo import PPOConfig, mlp_actor_critic
-from symdex.learning.runner import MultiTaskPPORunner, RunnerConfig, scatter_subtask_actions
+from symdex.learning.runner import MultiTaskPPORunner, RunnerConfig, scatter_subtask_actions, write_checksummed
 from symdex.learning.vec_env import SubtaskSpec
+from symdex.policy import POLICY_FORMAT
 from symdex.sim.simulation import SimConfig, Simulation, SolverConfig
 from symdex.sim.symmetry import derive_symmetry
+from symdex.train import load_train_config
 from tests.dashboard_client import ViserClient, screenshot
 from tests.toy_envs import ToyReachEnv
 
@@ -167,11 +170,13 @@ def test_recording_round_trips_and_replays(client, dashboard, tmp_path):
     assert replay.reset(0).step == frames[0].step
     np.testing.assert_array_equal(replay.step().body_q, frames[1].body_q)
 
-    # The CLI serves the replay: it prints the URL, the page loads, the recorded readout arrives.
+    # The CLI serves the replay: it prints the URL (its first line: not viser's own box of URLs too),
+    # the page loads, the recorded readout arrives.
     process = subprocess.Popen([sys.executable, "-m", "symdex.dashboard", "--replay", str(path), "--port", "0"],
                                stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
     try:
-        line = next(line for line in process.stdout if line.startswith("SYMDEX dashboard:"))
+        line = process.stdout.readline()
+        assert line.startswith("SYMDEX dashboard:"), line
         url = line.split()[-1]
         with urllib.request.urlopen(url) as response:
             assert response.status == 200
@@ -321,8 +326,38 @@ def test_checkpoint_policy_acts_like_the_trained_runner(tmp_path):
 def test_clear_errors_for_what_cannot_be_shown():
     with pytest.raises(TypeError, match=r"ToyReachEnv lacks \['reset_orbit', 'sim', 'symmetry'\]"):
         TaskRollout(ToyReachEnv(num_envs=2))
-    with pytest.raises(SystemExit):  # a checkpoint holds a task's policies; a bare scene has no task
-        main(["--task", "tabletop", "--checkpoint", "model.pt", "--port", "0"])
+
+
+def test_bad_input_stops_the_dashboard_before_the_build_in_one_line(tmp_path, capsys, monkeypatch):
+    import warp
+
+    def built(*args, **kwargs):
+        raise AssertionError("a simulation was built")
+
+    for builder in ("symdex.train.build", "symdex.policy.build_for_policy", "symdex.sim.simulation.Simulation",
+                    "symdex.dashboard.recording.build_model", "symdex.dashboard.app.serve_forever"):
+        monkeypatch.setattr(builder, built)
+    monkeypatch.setattr(warp, "is_cuda_available", lambda: False)  # as on a machine without a GPU
+    small = dataclasses.asdict(load_train_config("cpu_default", ["model.hidden_dims=[16, 16]"]))
+    write_checksummed(str(tmp_path / "small.pt"), {"format": POLICY_FORMAT, "train_config": small, "stage": 0,
+                                                   "subtasks": [], "actors": {}, "card": {}})
+    (tmp_path / "side_a.onnx").write_bytes(b"\x08\x08")
+    write_checksummed(str(tmp_path / "model_1.pt"), {"format_version": 1})
+    for argv, message in (
+            (["--task", "box_lift", "--checkpoint", str(tmp_path / "missing.pt")], "cannot read checkpoint"),
+            (["--task", "box_lift", "--checkpoint", str(tmp_path / "side_a.onnx")], "is an ONNX export"),
+            (["--task", "box_lift", "--checkpoint", str(tmp_path / "small.pt"), "--config", "cpu_default"],
+             "was trained with model.hidden_dims [16, 16], --config cpu_default has [128, 128]"),
+            (["--replay", str(tmp_path / "missing.npz")], "missing.npz: no such file"),
+            (["--replay", str(tmp_path / "model_1.pt")], "model_1.pt is not a rollout recording"),
+            (["--task", "box_lfit"], "'box_lfit' is neither a task ['box_lift'] nor a scene ['four_arm_table', "
+                                     "'tabletop']"),
+            (["--task", "tabletop", "--device", "cuda"], "Warp finds no CUDA device on this machine; use --device cpu"),
+            (["--task", "tabletop", "--checkpoint", "model.pt"], "--checkpoint needs a task (box_lift)")):
+        with pytest.raises(SystemExit) as stop:
+            main([*argv, "--port", "0"])
+        err = capsys.readouterr().err
+        assert stop.value.code == 2 and message in err and len(err.strip().splitlines()) == 1, (argv, err)
 
 
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")

@@ -55,14 +55,22 @@ def test_a_training_checkpoint_loads_as_a_policy_and_names_a_missing_config(tmp_
     assert load_policy(str(full)).train_config() == cfg
 
 
-def test_eval_prints_success_on_both_starts_and_one_line_for_bad_input(tmp_path, capsys):
+def test_eval_prints_success_on_both_starts_and_one_line_for_bad_input(tmp_path, capsys, monkeypatch):
+    import warp
+
     eval_main(["--checkpoint", str(SHIPPED), "--num-envs", "2", "--seed", "3"])
     out = capsys.readouterr().out
     assert "success 1.000: original 1.000 on" in out and "mirrored 1.000 on" in out
     corrupt = tmp_path / "corrupt.pt"
     corrupt.write_bytes(SHIPPED.read_bytes()[:-10])
+    (tmp_path / "side_a.onnx").write_bytes(b"\x08\x08")
+    monkeypatch.setattr(warp, "is_cuda_available", lambda: False)  # as on a machine without a GPU
     for argv, message in ((["--checkpoint", str(tmp_path / "missing.pt")], "cannot read checkpoint"),
                           (["--checkpoint", str(corrupt)], "checksum mismatch"),
+                          (["--checkpoint", str(tmp_path / "side_a.onnx")], "is an ONNX export"),
+                          (["--checkpoint", str(SHIPPED), "--config", "cpu_default"],
+                           "was trained with model.hidden_dims [256, 256, 256], --config cpu_default has [128, 128]"),
+                          (["--checkpoint", str(SHIPPED), "--device", "cuda"], "Warp finds no CUDA device"),
                           (["--checkpoint", str(SHIPPED), "--num-envs", "0"], "--num-envs must be positive"),
                           (["--checkpoint", str(SHIPPED), "--stage", "11"], "curriculum stage must be in 0..10")):
         with pytest.raises(SystemExit) as stop:

@@ -2,7 +2,10 @@
 
 import dataclasses
 import math
+import subprocess
+import sys
 import typing
+from pathlib import Path
 
 import numpy as np
 import onnx
@@ -12,11 +15,13 @@ from onnx.reference import ReferenceEvaluator
 
 from symdex.config import ConfigError, from_dict, load
 from symdex.learning import runner as runner_module
-from symdex.learning.ppo import PPOConfig, equivariant_actor_critic
-from symdex.learning.runner import CheckpointError, MultiTaskPPORunner, RunnerConfig
+from symdex.learning.ppo import PPOConfig, equivariant_actor_critic, mlp_actor_critic
+from symdex.learning.runner import CheckpointError, MultiTaskPPORunner, RunnerConfig, write_checksummed
+from symdex.policy import POLICY_FORMAT, load_actors, load_policy
 from symdex.tasks.base import EnvConfig
 from symdex.tasks.box_lift import BoxLiftConfig, BoxLiftEnv, BoxLiftRewards
 from symdex.train import TrainConfig, build, load_train_config, main, newest_checkpoint
+from tests.toy_envs import ToyReachEnv
 
 TINY_RUNNER = RunnerConfig(num_steps_per_env=6, eval_interval=0, save_interval=0,
                            ppo=PPOConfig(num_mini_batches=2, num_learning_epochs=2))
@@ -223,6 +228,102 @@ def test_train_cli_writes_checkpoints_and_matching_onnx_policies(tmp_path, capsy
     assert newest_checkpoint(tmp_path / "nowhere") is None
 
 
+def fake_checkpoint(path, train_config=None, **payload):
+    """A checksummed file with only what the checks before the build read: they must not need one."""
+    write_checksummed(str(path), {"format_version": 1, "metadata": {"train_config": train_config}, **payload})
+
+
+def test_bad_input_stops_the_train_cli_before_the_build_in_one_line(tmp_path, capsys, monkeypatch):
+    import warp
+
+    def build_called(*args, **kwargs):
+        raise AssertionError("the env was built")
+
+    monkeypatch.setattr("symdex.train.build", build_called)
+    monkeypatch.setattr(warp, "is_cuda_available", lambda: False)  # as on a machine without a GPU
+    config = write_tiny_config(tmp_path)
+    tiny = dataclasses.asdict(load_train_config(str(config)))
+    existing = tmp_path / "existing" / "checkpoints"
+    existing.mkdir(parents=True)
+    fake_checkpoint(existing / "model_5.pt", tiny)
+    kept = {path.name: path.read_bytes() for path in existing.iterdir()}
+    fake_checkpoint(tmp_path / "mlp.pt", {**tiny, "algo": "symdex-mlp"})
+    fake_checkpoint(tmp_path / "wide.pt", {**tiny, "model": {**tiny["model"], "hidden_dims": (64, 64)}})
+    write_checksummed(str(tmp_path / "policy.pt"), {"format": POLICY_FORMAT})
+    (tmp_path / "a_file").write_text("")
+    run = ["--config", str(config), "--log-dir", str(tmp_path / "run")]
+    for argv, message in (
+            (["--config", str(config), "--log-dir", str(tmp_path / "existing")],
+             "already holds a run (model_5.pt): --resume auto continues it, --log-dir DIR starts a new run"),
+            (run + ["--device", "cuda"],
+             "--device 'cuda', but Warp finds no CUDA device on this machine; use --device cpu"),
+            (["--config", "box_lift", "--log-dir", str(tmp_path / "run")],
+             "config 'box_lift' sets task_config.env.device = 'cuda', but Warp finds no CUDA device"),
+            (["--config", str(config), "--log-dir", str(tmp_path / "a_file" / "run")],
+             "a_file is a file, not a folder"),
+            (run + ["--resume", str(tmp_path / "missing.pt")], "cannot resume: cannot read checkpoint"),
+            (run + ["--resume", str(tmp_path / "policy.pt")], "is a policy file"),
+            (run + ["--resume", str(tmp_path / "mlp.pt")], "was trained with --algo symdex-mlp, this run is symdex"),
+            (run + ["--resume", str(tmp_path / "wide.pt")], "model.hidden_dims [64, 64], this run has [16, 16]"),
+            (run + ["--num-envs", "0"], "--num-envs must be positive, got 0")):
+        with pytest.raises(SystemExit) as stop:
+            main(argv)
+        err = capsys.readouterr().err
+        assert stop.value.code == 2 and message in err and len(err.strip().splitlines()) == 1, (argv, err)
+    assert {path.name: path.read_bytes() for path in existing.iterdir()} == kept
+    with pytest.raises(ConfigError, match=r"task_config.env: num_envs must be positive, got 0"):  # set in a config
+        build(load_train_config(str(config), ["task_config.env.num_envs=0"]), None, None, None)
+
+
+def test_a_checkpoint_of_other_networks_is_refused_in_one_line(tmp_path):
+    """A checkpoint without the train CLI's config (nothing to compare before the load): the load
+    says the networks differ and in what, not torch's list of every tensor."""
+    runner_config = RunnerConfig(num_steps_per_env=4, eval_interval=0, ppo=PPOConfig(num_mini_batches=2))
+    path = str(tmp_path / "model_0.pt")
+    MultiTaskPPORunner(ToyReachEnv(num_envs=4), mlp_actor_critic((16, 16)), runner_config).save(path)
+    other = MultiTaskPPORunner(ToyReachEnv(num_envs=4), mlp_actor_critic((32, 32, 32)), runner_config)
+    with pytest.raises(CheckpointError) as refused:
+        other.load(path)
+    with pytest.raises(CheckpointError) as actors_refused:
+        load_actors(load_policy(path), other.env.subtasks, {n: a.actor for n, a in other.algorithms.items()})
+    for error in (refused.value, actors_refused.value):
+        assert "\n" not in str(error) and "trained with another --algo or model settings?" in str(error)
+    assert "(actor: 6 tensors of other shapes (e.g. mlp.0.weight saved [16, 4], here [32, 4]) and 2 missing " \
+           "(e.g. mlp.6.weight); critic: " in str(refused.value), refused.value
+
+
+def test_the_export_prints_nothing(tmp_path):
+    """A newcomer's first run ends with the export: the ONNX exporter's progress, warnings and
+    logging would be its last lines (a fresh interpreter: some are printed once per process)."""
+    script = f"""
+import torch
+from symdex.learning.ppo import equivariant_actor_critic
+from symdex.learning.runner import MultiTaskPPORunner, RunnerConfig
+from symdex.train import export_policies
+from tests.toy_envs import ToyReachEnv
+runner = MultiTaskPPORunner(ToyReachEnv(num_envs=4), equivariant_actor_critic((16,)), RunnerConfig(eval_interval=0))
+export_policies(runner, __import__("pathlib").Path({str(tmp_path)!r}))
+"""
+    done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
+                          cwd=Path(__file__).resolve().parents[1], timeout=300)
+    assert done.returncode == 0 and done.stdout + done.stderr == "", done.stdout + done.stderr
+    assert all((tmp_path / name).is_file() for name in ("fetch.onnx", "fetch.pt", "home.onnx", "home.pt"))
+
+
+def test_a_first_run_says_that_it_compiles_kernels(tmp_path, capsys, monkeypatch):
+    import warp
+
+    from symdex.preflight import announce_kernel_builds
+
+    warp.init()  # it sets the cache folder
+    monkeypatch.setattr(warp.config, "kernel_cache_dir", str(tmp_path))
+    announce_kernel_builds()
+    assert "has none of symdex's kernels cached" in capsys.readouterr().out
+    (tmp_path / "wp_symdex.kernels.actions_00f1e05").mkdir()
+    announce_kernel_builds()
+    assert capsys.readouterr().out == ""
+
+
 def test_a_corrupt_checkpoint_stops_the_cli_with_a_clear_message(tmp_path):
     config = write_tiny_config(tmp_path)
     bad = tmp_path / "bad.pt"
@@ -293,8 +394,6 @@ def test_benchmark_runs_on_cpu():
 def test_sigterm_saves_a_checkpoint_and_exports(tmp_path):
     import os
     import signal
-    import subprocess
-    import sys
     import time
 
     config = write_tiny_config(tmp_path)

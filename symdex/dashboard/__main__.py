@@ -33,46 +33,76 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args(argv)
 
-    import warp as wp
+    # Everything the command line names is checked before the build, which takes seconds (minutes on
+    # an empty kernel cache); the device first, as the imports for the rest take seconds too.
+    from symdex.preflight import UsageError, announce_kernel_builds, check_device, check_networks
+    from symdex.train import quiet_warp
 
-    wp.config.quiet = True
-    wp.config.log_level = wp.LOG_WARNING
+    quiet_warp()
+    try:
+        check_device(args.device, "--device")
+    except UsageError as error:
+        parser.exit(2, f"error: {error}\n")
+    from symdex.config import ConfigError
+    from symdex.dashboard.recording import RecordingError, ReplaySource, load_recording
+    from symdex.learning.runner import CheckpointError
+    from symdex.sim.assets import AssetError, scene_names, scene_path
+    from symdex.tasks import TASKS
+
+    try:
+        if args.task and args.task not in TASKS:
+            try:
+                scene_path(args.task)
+            except AssetError:
+                scenes = [name for name in scene_names() if name not in TASKS]
+                raise UsageError(f"--task {args.task!r} is neither a task {sorted(TASKS)} nor a scene "
+                                 f"{scenes}") from None
+            if args.checkpoint:
+                raise UsageError(f"--checkpoint needs a task ({', '.join(sorted(TASKS))}); "
+                                 f"{args.task!r} is a bare scene")
+        if args.replay:
+            recording = load_recording(args.replay)
+        elif args.task in TASKS:
+            from symdex.policy import load_policy
+            from symdex.train import load_train_config
+
+            cfg = load_train_config(args.config) if args.config else None
+            trained = load_policy(args.checkpoint) if args.checkpoint else None
+            if trained is not None:
+                if cfg is not None:
+                    check_networks(trained.saved_config, cfg, args.checkpoint, f"--config {args.config}")
+                cfg = trained.train_config(cfg)
+            cfg = dataclasses.replace(cfg or load_train_config("cpu_default"), task=args.task)
+    except (CheckpointError, ConfigError, RecordingError, UsageError) as error:
+        parser.exit(2, f"error: {error}\n")
+
+    announce_kernel_builds()
     from symdex.dashboard.app import Dashboard, serve_forever
-    from symdex.dashboard.recording import ReplaySource
     from symdex.dashboard.rollout import RolloutSource, SceneRollout
     from symdex.dashboard.task import NotAnOrbitEnv, TaskRollout, subtask_actor_policy
-    from symdex.tasks import TASKS
 
     source: RolloutSource
     if args.replay:
-        source = ReplaySource(args.replay, device=args.device)
+        try:
+            source = ReplaySource(args.replay, recording, device=args.device)
+        except (AssetError, RecordingError) as error:
+            parser.exit(2, f"error: {error}\n")
     elif args.task in TASKS:
-        from symdex.config import ConfigError
-        from symdex.learning.runner import CheckpointError
-        from symdex.policy import build_for_policy, load_policy
-        from symdex.train import build, load_train_config
+        from symdex.policy import build_for_policy
+        from symdex.train import build
 
         # One world per element of the task's group (C2), built and networked as the config trains them.
         try:
-            cfg = load_train_config(args.config) if args.config else None
-            if args.checkpoint:
-                trained = load_policy(args.checkpoint)
-                cfg = dataclasses.replace(trained.train_config(cfg), task=args.task)
+            if trained is not None:
                 env, runner = build_for_policy(trained, C2.order, args.device, args.seed, orbit=True, train_config=cfg)
                 policy = subtask_actor_policy(env, {name: alg.actor for name, alg in runner.algorithms.items()})
             else:
-                cfg = dataclasses.replace(cfg or load_train_config("cpu_default"), task=args.task)
                 env, _ = build(cfg, num_envs=C2.order, device=args.device, seed=args.seed, orbit=True)
                 policy = None
-        except (CheckpointError, ConfigError, KeyError, ValueError) as error:
-            parser.exit(2, f"error: {error.args[0] if isinstance(error, KeyError) else error}\n")
-        try:
             source = TaskRollout(env, policy, task=args.task)
-        except NotAnOrbitEnv as error:
-            parser.exit(2, f"error: {error}\n")
+        except (CheckpointError, ConfigError, KeyError, ValueError, NotAnOrbitEnv) as error:
+            parser.exit(2, f"error: {error.args[0] if isinstance(error, KeyError) else error}\n")
     else:
-        if args.checkpoint:
-            parser.error(f"--checkpoint needs a task ({', '.join(sorted(TASKS))}); {args.task!r} is a bare scene")
         from symdex.sim.simulation import SimConfig, Simulation
         from symdex.sim.symmetry import derive_symmetry
 

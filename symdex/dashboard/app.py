@@ -9,6 +9,8 @@ through ViewerViser's event handling and this class's command queue.
 
 from __future__ import annotations
 
+import contextlib
+import io
 import queue
 import threading
 import time
@@ -40,7 +42,9 @@ class Dashboard:
     def __init__(self, source: RolloutSource, *, host: str = "127.0.0.1", port: int = 8080, seed: int = 0,
                  recording_path: str = "rollout.npz", verbose: bool = False) -> None:
         self.source = source
-        self.viewer = ViewerViser(host=host, port=port, paused=True, verbose=verbose, label="SYMDEX dashboard")
+        # viser prints its URLs in a box whatever ``verbose`` says; serve_forever prints the one to open.
+        with contextlib.redirect_stdout(io.StringIO()) if not verbose else contextlib.nullcontext():
+            self.viewer = ViewerViser(host=host, port=port, paused=True, verbose=verbose, label="SYMDEX dashboard")
         self.server: viser.ViserServer = self.viewer.server
         self.url = f"http://{self.server.get_host()}:{self.server.get_port()}"
         self.viewer.picking_enabled = False  # dragging a body would break the symmetry on show

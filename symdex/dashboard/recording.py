@@ -56,11 +56,15 @@ def save_recording(path: str | Path, info: SourceInfo, frames: Sequence[Frame]) 
 
 
 def load_recording(path: str | Path) -> tuple[SourceInfo, list[Frame]]:
+    if not Path(path).is_file():
+        raise RecordingError(f"{path}: no such file")
     try:
         data = np.load(path, allow_pickle=False)
         meta = json.loads(str(data["meta"]))
     except (OSError, ValueError, KeyError) as error:
-        raise RecordingError(f"{path} is not a rollout recording: {error}") from error
+        # numpy's reasons (pickled data, a missing key of an archive) advise on numpy, not on the file.
+        raise RecordingError(f"{path} is not a rollout recording (the .npz the dashboard's Save recording "
+                             "writes)") from error
     if meta.get("format") != FORMAT or meta.get("version") != VERSION:
         raise RecordingError(f"{path}: format {meta.get('format')!r} v{meta.get('version')}, "
                              f"this reader takes {FORMAT!r} v{VERSION}")
@@ -97,8 +101,10 @@ class Recorder:
 class ReplaySource:
     """Plays a recording's frames in order, from the first again after the last."""
 
-    def __init__(self, path: str | Path, device: str = "cpu") -> None:
-        self.info, self.frames = load_recording(path)
+    def __init__(self, path: str | Path, recording: tuple[SourceInfo, list[Frame]] | None = None,
+                 device: str = "cpu") -> None:
+        """``recording``: ``load_recording(path)``, if read already."""
+        self.info, self.frames = recording or load_recording(path)
         self.info = dataclasses.replace(self.info, title=f"Replay of `{path}`: {self.info.title}")
         worlds, bodies = self.frames[0].body_q.shape[:2]
         self.model, _ = build_model(self.info.scene, worlds, device)

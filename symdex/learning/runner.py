@@ -447,8 +447,15 @@ class MultiTaskPPORunner:
                     _check_config(path, "env config", state["env_config"], self.env.config,
                                   self.env.resumable_settings, allow_config_change)
             for name, alg in self.algorithms.items():
+                saved = state["algorithms"][name]
+                differences = [f"{part}: {d}" for part in ("actor", "critic")
+                               if (d := network_mismatch(saved[part], getattr(alg, part)))]
+                if differences:
+                    raise CheckpointError(f"{path}: subtask {name!r} does not load: the saved networks differ from "
+                                          f"this run's ({'; '.join(differences)}); trained with another --algo or "
+                                          "model settings?")
                 try:
-                    alg.load_state_dict(state["algorithms"][name])
+                    alg.load_state_dict(saved)
                 except (KeyError, RuntimeError, ValueError) as err:
                     raise CheckpointError(f"{path}: subtask {name!r} does not load: {err}") from err
             self.curriculum.load_state_dict(state["curriculum"])
@@ -467,6 +474,26 @@ class MultiTaskPPORunner:
         except (KeyError, TypeError, ValueError) as err:
             raise CheckpointError(f"{path}: incomplete or inconsistent checkpoint: {err!r}") from err
         self._obs = self.env.get_observations()
+
+
+def network_mismatch(saved: Mapping[str, Any], module: torch.nn.Module) -> str | None:
+    """How a saved state dict differs from ``module``'s, in one line (None: the keys and shapes fit);
+    torch's own error lists every tensor, dozens of lines for a network of another size."""
+    own = module.state_dict()
+    missing = [key for key in own if key not in saved]
+    unexpected = [key for key in saved if key not in own]
+    reshaped = [key for key in own if key in saved and isinstance(saved[key], torch.Tensor)
+                and saved[key].shape != own[key].shape]
+    parts = []
+    if reshaped:
+        key = reshaped[0]
+        parts.append(f"{len(reshaped)} tensors of other shapes (e.g. {key} saved {list(saved[key].shape)}, "
+                     f"here {list(own[key].shape)})")
+    if missing:
+        parts.append(f"{len(missing)} missing (e.g. {missing[0]})")
+    if unexpected:
+        parts.append(f"{len(unexpected)} unexpected (e.g. {unexpected[0]})")
+    return " and ".join(parts) or None
 
 
 def _per_name(sums: Mapping[tuple[str, ...], torch.Tensor], steps: int) -> dict[str, float]:

@@ -20,12 +20,16 @@ def scene_path(name: str) -> Path:
         return candidate.resolve()
     path = USD_ROOT / "scenes" / f"{name}.usda"
     if not path.is_file():
-        available = sorted(p.stem for p in (USD_ROOT / "scenes").glob("*.usda")) if USD_ROOT.is_dir() else []
-        raise AssetError(
-            f"scene {name!r} not found at {path}; available scenes: {available or 'none'}. "
-            "Regenerate the assets with `python tools/author_usd.py`."
-        )
+        available = scene_names()
+        # Regenerating helps a checkout without the authored files, not a misspelt name.
+        advice = "" if available else " Regenerate the assets with `python tools/author_usd.py`."
+        raise AssetError(f"scene {name!r} not found at {path}; available scenes: {available or 'none'}.{advice}")
     return path
+
+
+def scene_names() -> list[str]:
+    """The scenes of ``usd/scenes``, by name."""
+    return sorted(p.stem for p in (USD_ROOT / "scenes").glob("*.usda"))
 
 
 @dataclass(frozen=True)

@@ -46,6 +46,8 @@ class EnvConfig:
     sim: SimConfig = field(default_factory=SimConfig)
 
     def __post_init__(self) -> None:
+        if self.num_envs < 1:  # here, as the simulation's own check names num_worlds, which no setting is called
+            raise ValueError(f"num_envs must be positive, got {self.num_envs}")
         if not 0.0 <= self.mirror_probability <= 1.0:
             raise ValueError(f"mirror_probability must be in [0, 1], got {self.mirror_probability}")
         if self.episode_length < 1:
