@@ -351,7 +351,7 @@ def test_bad_input_stops_the_dashboard_before_the_build_in_one_line(tmp_path, ca
             (["--replay", str(tmp_path / "missing.npz")], "missing.npz: no such file"),
             (["--replay", str(tmp_path / "model_1.pt")], "model_1.pt is not a rollout recording"),
             (["--task", "box_lfit"], "'box_lfit' is neither a task ['box_lift'] nor a scene ['four_arm_table', "
-                                     "'tabletop']"),
+                                     "'framework_demo', 'tabletop']"),
             (["--task", "tabletop", "--device", "cuda"], "Warp finds no CUDA device on this machine; use --device cpu"),
             (["--task", "tabletop", "--checkpoint", "model.pt"], "--checkpoint needs a task (box_lift)")):
         with pytest.raises(SystemExit) as stop:
