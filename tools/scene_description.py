@@ -263,6 +263,39 @@ BOX_LIFT = Scene("box_lift", base="tabletop", objects=(
                 mass=BOX_MASS, inertia=tuple(np.diag(box_inertia(BOX_MASS, BOX_HALF))), friction=(0.92, 0.92, 0.0)),
 ))
 
+# --- table-clean ---------------------------------------------------------------------------------
+# The release's cubes (Isaac's 0.06 m DexCube at scale 1.2, 0.11 kg) on either side and a tote
+# between the hands: an open box of 0.14 x 0.20 x 0.12 m with 1 cm walls, its origin at the bottom
+# centre (tasks.md 1.1). The tote is a free 5 kg body rather than the release's kinematic one, so
+# that a reset can move it in every world.
+CUBE_HALF = 0.036
+CUBE_MASS = 0.11
+TOTE_OUTER = (0.07, 0.10, 0.06)  # half extents
+TOTE_WALL = 0.01
+TOTE_MASS = 5.0
+CUBE, TOTE_COLOR = (0.85, 0.3, 0.25), (0.35, 0.55, 0.4)
+
+
+def _tote() -> RigidObject:
+    hx, hy, hz = TOTE_OUTER
+    t = TOTE_WALL / 2
+    return RigidObject("tote", (
+        _box("floor", (0.0, 0.0, t), (hx, hy, t), TOTE_COLOR),
+        _box("wall_far", (hx - t, 0.0, hz), (t, hy, hz), TOTE_COLOR),
+        _box("wall_near", (-(hx - t), 0.0, hz), (t, hy, hz), TOTE_COLOR),
+        _box("wall_left", (0.0, hy - t, hz), (hx - TOTE_WALL, t, hz), TOTE_COLOR),
+        _box("wall_right", (0.0, -(hy - t), hz), (hx - TOTE_WALL, t, hz), TOTE_COLOR),
+    ), pos=(0.10, 0.0, 0.0005), mass=TOTE_MASS, friction=(1.0, 1.0, 0.0))
+
+
+def _cube(name: str, y: float) -> RigidObject:
+    half = (CUBE_HALF,) * 3
+    return RigidObject(name, (_box("collision", ORIGIN, half, CUBE),), pos=(0.125, y, CUBE_HALF + 0.0005),
+                       mass=CUBE_MASS, inertia=tuple(np.diag(box_inertia(CUBE_MASS, half))), friction=(1.0, 1.0, 0.0))
+
+
+TABLE_CLEAN = Scene("table_clean", base="tabletop", objects=(_cube("cube_a", -0.35), _cube("cube_b", 0.35), _tote()))
+
 # --- the framework demo: every kind of shape, a coacd mesh, an articulated fixture ----------------
 # A 14 cm plastic bowl (12 hulls of at most 32 vertices) with a ball in it, a cabinet on the
 # table's far side whose drawer slides out towards the robots, and a small static tote on the near
@@ -330,4 +363,4 @@ FRAMEWORK_DEMO = Scene("framework_demo", base="tabletop", objects=(
     ), pos=(-0.2, 0.0, 0.0)),
 ), multiccd=True)
 
-SCENES: dict[str, Scene] = {s.name: s for s in (TABLETOP, BOX_LIFT, FOUR_ARM, FRAMEWORK_DEMO)}
+SCENES: dict[str, Scene] = {s.name: s for s in (TABLETOP, BOX_LIFT, TABLE_CLEAN, FOUR_ARM, FRAMEWORK_DEMO)}

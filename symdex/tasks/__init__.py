@@ -4,8 +4,12 @@ from __future__ import annotations
 
 from .base import EnvConfig, TaskEnv
 from .box_lift import BoxLiftConfig, BoxLiftEnv
+from .table_clean import TableCleanConfig, TableCleanEnv
 
-TASKS: dict[str, tuple[type, type]] = {"box_lift": (BoxLiftEnv, BoxLiftConfig)}
+TASKS: dict[str, tuple[type, type]] = {
+    "box_lift": (BoxLiftEnv, BoxLiftConfig),
+    "table_clean": (TableCleanEnv, TableCleanConfig),
+}
 
 
 def task_classes(name: str) -> tuple[type, type]:

@@ -1,0 +1,179 @@
+"""Table-clean: both hands put their cube in the tote, the second only after the first.
+
+The release's ``pickObject`` (tasks.md section 1), with its bugs fixed rather than copied: the cubes
+rest on the table instead of starting half inside it, success is both cubes inside the tote and let
+go for 5 consecutive steps now (the release's counters were cumulative, so a cube knocked out later
+still succeeded), the collision penalty reaches its fingertip term in both slots. Ours too: the tote
+is a heavy free body (5 kg), so that a reset can place it in every world (the release's is kinematic),
+and cube masses are drawn per cube (the release gave every object one draw).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+import warp as wp
+
+from ..base import EnvConfig, TaskEnv
+from ..objects import RandomizedObjects
+from ..observations import ARM_TERMS, LAST_ACTION, ObsLayout, ObsTerm
+from . import kernels
+from .kernels import FIRST, REWARDS, SECOND
+
+OWN = (ObsTerm("cube_position", "position"), ObsTerm("tote_position", "position"))
+PRIVILEGED = (
+    ObsTerm("cube_rotation", "rotation"), ObsTerm("cube_linear_velocity", "velocity"),
+    ObsTerm("other_cube_position", "position"), ObsTerm("own_cube_placed", "scalar"),
+    ObsTerm("first_cube_placed", "scalar"), ObsTerm("cube_mass", "scalar"), ObsTerm("friction", "scalar"),
+)
+FIRST_POLICY = ObsLayout(ARM_TERMS + OWN + (LAST_ACTION,))  # 84, the release's
+SECOND_POLICY = ObsLayout(ARM_TERMS + OWN + (ObsTerm("goal_point", "position"), LAST_ACTION))  # 87
+CUBE_HALF = 0.036  # the release's DexCube at scale 1.2: a 0.072 m cube
+TOTE_INNER_HALF = (0.06, 0.09)  # the tote stand-in: 0.14 x 0.20 x 0.12 m outside, 0.01 m walls
+TOTE_RIM = 0.12
+
+TableCleanRewards = REWARDS.config_class("TableCleanRewards", "Table-clean's reward weights per policy step.")
+
+
+@dataclass
+class TableCleanRandomization:
+    """Ranges at the last curriculum stage; stage 0 is each range's midpoint. Cube_b's are cube_a's
+    mirrored (y negated), so the second cube starts on the other arm's side."""
+
+    cube_x: tuple[float, float] = (0.025, 0.225)  # the release's (0.10, 0.15) start +- the paper's 0.10
+    cube_y: tuple[float, float] = (-0.45, -0.25)
+    cube_yaw: tuple[float, float] = (-1.57, 1.57)  # the paper's orientation range (the release: +-pi)
+    tote_x: tuple[float, float] = (0.06, 0.14)  # the release's last stage
+    tote_y: tuple[float, float] = (-0.05, 0.0)  # towards the first arm, which stays the nearer one
+    cube_mass: tuple[float, float] = (0.02, 0.2)  # paper Table 5
+    friction: tuple[float, float] = (0.24, 1.6)
+    object_force: float = 0.5  # N
+    object_position_noise: float = 0.01  # m, uniform
+    joint_position_noise: float = 0.005  # rad, normal
+
+
+@dataclass
+class TableCleanConfig:
+    env: EnvConfig = field(default_factory=EnvConfig)
+    rewards: TableCleanRewards = field(default_factory=TableCleanRewards)
+    randomization: TableCleanRandomization = field(default_factory=TableCleanRandomization)
+    tote_point_height: float = 0.30  # T = tote + (0, 0, 0.30)
+    wait_offset: tuple[float, float, float] = (0.0, 0.20, 0.30)  # W = tote + this, over the second arm's side
+    place_radius: tuple[float, float] = (0.15, 0.20)  # the release's (first, second)
+    place_height: float = 0.2
+    visit_radius: float = 0.08
+    hold_steps: int = 5
+    drop_height: float = -0.2
+    contact_threshold: float = 1.0  # N (the release's)
+    # Where each arm's palm goes once its cube is placed (the right arm's; the left's is its mirror).
+    retreat_point: tuple[float, float, float] = (0.0462, -0.3045, 0.4468)
+    tote_mass: float = 5.0
+
+
+class TableCleanEnv(TaskEnv):
+    scene = "table_clean"
+    subtask_names = (FIRST, SECOND)  # first: the right arm's in an unmirrored world
+    obs_layout = FIRST_POLICY
+    critic_layout = ObsLayout(FIRST_POLICY.terms + PRIVILEGED)
+    subtask_layouts = {SECOND: (SECOND_POLICY, ObsLayout(SECOND_POLICY.terms + PRIVILEGED))}
+    reward_table = REWARDS
+
+    def __init__(self, config: TableCleanConfig) -> None:
+        self.task = config
+        super().__init__(config.env)
+
+    @property
+    def config(self) -> TableCleanConfig:
+        return self.task
+
+    def _task_setup(self) -> None:
+        sim, dev, t = self.sim, self.wp_device, self.task
+        if self.num_agents != 2:
+            raise ValueError(f"table-clean needs two arms, the scene has {self.num_agents}")
+        rnd = t.randomization
+        mirrored_y = (-rnd.cube_y[1], -rnd.cube_y[0])
+        self.objects = RandomizedObjects(
+            self, ["/World/cube_a", "/World/cube_b", "/World/tote"],
+            [(rnd.cube_x, rnd.cube_y, rnd.cube_yaw, CUBE_HALF + 0.0005),
+             (rnd.cube_x, mirrored_y, rnd.cube_yaw, CUBE_HALF + 0.0005),
+             (rnd.tote_x, rnd.tote_y, (0.0, 0.0), 0.0005)],
+            [rnd.cube_mass, rnd.cube_mass, (t.tote_mass, t.tote_mass)], rnd.friction, rnd.object_force)
+        cube_a, cube_b, tote = self.objects.objects
+        n = self.num_envs
+        mirror = np.array([1.0, -1.0, 1.0])
+        retreat = [np.asarray(t.retreat_point) * (1.0 if side < 0 else mirror) for side in self.arm_sides()]
+        layout = kernels.TableCleanLayout()
+        layout.cube_body = wp.array([cube_a.body, cube_b.body], dtype=int, device=dev)
+        layout.tote_body = tote.body
+        layout.palm_body = wp.array([r.palm_body for r in sim.robots], dtype=int, device=dev)
+        layout.retreat = wp.array(np.asarray(retreat, np.float32), dtype=wp.vec3, device=dev)
+        layout.tote_point_height = t.tote_point_height
+        layout.wait_offset = wp.vec3(*t.wait_offset)
+        layout.place_radius = wp.vec2(*t.place_radius)
+        layout.place_height = t.place_height
+        layout.visit_radius = t.visit_radius
+        layout.tote_inner_half = wp.vec2(*TOTE_INNER_HALF)
+        layout.tote_rim = TOTE_RIM
+        layout.contact_threshold = t.contact_threshold
+        self.layout = layout
+        self.view = sim.view()
+        self.initial_p = self.objects.initial_p
+        self.object_params = self.objects.params
+        self.tote_point = wp.zeros(n, dtype=wp.vec3, device=dev)
+        self.wait_point = wp.zeros(n, dtype=wp.vec3, device=dev)
+        self.visited = wp.zeros((n, 2), dtype=int, device=dev)
+        self.placed = wp.zeros((n, 2), dtype=int, device=dev)
+        self.newly_placed = wp.zeros((n, 2), dtype=int, device=dev)
+        tips = [b for r in sim.robots for b in r.fingertip_bodies]
+        self.tip_sensor = sim.add_contact_sensor(tips, counterparts=[cube_a.body, cube_b.body])
+        self.tips = wp.array(tips, dtype=int, device=dev)
+        self._placed_t = wp.to_torch(self.placed)
+
+    def _task_reset(self, mask: wp.array) -> None:
+        self.objects.reset(mask)
+        wp.launch(kernels.table_clean_goal_points, dim=self.num_envs, device=self.wp_device, inputs=[
+            mask, self.layout, self.element, self._element_rotation, self.initial_p],
+            outputs=[self.tote_point, self.wait_point, self.visited, self.placed])
+
+    def _task_stage_changed(self) -> None:
+        self.objects.stage_changed()
+
+    def _task_pre_physics(self) -> None:
+        self.objects.pre_physics()
+
+    def _task_observations(self, obs: wp.array, critic: wp.array) -> None:
+        rnd = self.task.randomization
+        noise = 0.0 if self.cfg.orbit else 1.0  # observation noise would break the exact orbits
+        wp.launch(kernels.table_clean_observations, dim=(self.num_envs, self.num_subtasks), device=self.wp_device,
+                  inputs=[self.view, self.layout, self.subtask_agent_wp, self.last_actions, self.tote_point,
+                          self.wait_point, self.placed, self.object_params, self.seed, self.step_counter, self.stage,
+                          noise * rnd.object_position_noise, noise * rnd.joint_position_noise, self.cfg.obs_clip],
+                  outputs=[obs, critic])
+
+    def _task_evaluate(self) -> None:
+        t = self.task
+        wp.launch(kernels.table_clean_success, dim=self.num_envs, device=self.wp_device, inputs=[
+            self.view, self.layout, self.subtask_agent_wp, self.tip_sensor.force_matrix, self.tote_point, t.hold_steps,
+            t.drop_height, self.episode_length, self.max_episode_length, self.nonfinite],
+            outputs=[self.visited, self.placed, self.newly_placed, self.success_steps, self.success, self.terminated,
+                     self.time_out])
+        wp.launch(kernels.table_clean_rewards, dim=(self.num_envs, self.num_subtasks), device=self.wp_device, inputs=[
+            self.view, self.layout, self.subtask_agent_wp, self.tips, self.tip_sensor.force_matrix,
+            self.tip_sensor.total_force, self.initial_p, self.tote_point, self.wait_point, self.placed,
+            self.newly_placed, self.weights],
+            outputs=[self.terms, self.rewards])
+
+    def _task_log(self) -> dict[str, torch.Tensor]:
+        """How far the task got: the share of worlds whose first and second cube count as placed."""
+        placed = (self._placed_t >= int(kernels.PLACED_STEPS)).float().mean(dim=0)
+        return {"task/first_placed": placed[0], "task/second_placed": placed[1]}
+
+    def _task_arrays(self) -> dict[str, wp.array]:
+        return {"initial_p": self.initial_p, "object_params": self.object_params, "tote_point": self.tote_point,
+                "wait_point": self.wait_point, "visited": self.visited, "placed": self.placed,
+                "newly_placed": self.newly_placed}
+
+    def _task_state_loaded(self) -> None:
+        self.objects.state_loaded()
