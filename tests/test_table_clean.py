@@ -186,7 +186,8 @@ def reference_rewards(env, w, k):
     cube = body_q[env.layout.cube_body.numpy()[k], :3]
     tips = env.tips.numpy()[4 * agent:4 * agent + 4]
     rows = slice((w * 2 + agent) * 4, (w * 2 + agent) * 4 + 4)
-    on_cube = np.linalg.norm(env.tip_sensor.force_matrix.numpy()[rows, k], axis=-1) > cfg.contact_threshold
+    column = env.layout.cube_column.numpy()[k]
+    on_cube = np.linalg.norm(env.tip_sensor.force_matrix.numpy()[rows, column], axis=-1) > cfg.contact_threshold
     touching = np.linalg.norm(env.tip_sensor.total_force.numpy()[rows], axis=-1) > cfg.contact_threshold
     holding = on_cube[3] and on_cube[:3].any()
     tote_point, wait_point = env.tote_point.numpy()[w], env.wait_point.numpy()[w]

@@ -296,6 +296,62 @@ def _cube(name: str, y: float) -> RigidObject:
 
 TABLE_CLEAN = Scene("table_clean", base="tabletop", objects=(_cube("cube_a", -0.35), _cube("cube_b", 0.35), _tote()))
 
+WOOD, TRAY, STEEL = (0.62, 0.45, 0.3), (0.72, 0.55, 0.38), (0.7, 0.7, 0.72)  # colours
+
+# --- drawer-insert -------------------------------------------------------------------------------
+# tasks.md 2.1's stand-ins (the release's toy dog and drawer are external assets): a toy of two boxes,
+# mirror-symmetric about its own xz-plane (0.11 kg), and a cabinet of 1 cm boards, open at its front
+# (local +x; the cabinet is turned 180 degrees to face the arms), its origin at its centre, with a
+# tray that slides out along local +x (0 closed to 0.25 m open) and a bar handle 3 cm proud of its
+# centred front panel. The slide has no spring: a drawer that closes itself (the release's 10 N/m
+# drive to 0) leaves nothing for the closing arm to do; 2 N of dry friction keeps it where a hand
+# leaves it.
+TOY = (0.9, 0.75, 0.2)
+DRAWER_CABINET = (0.40, 0.10, 0.10)  # the release's, for the right arm placing the toy
+DRAWER_TRAVEL_INSERT = 0.25
+CABINET_OUTER = (0.15, 0.15, 0.10)  # half extents: 0.30 x 0.30 x 0.20 m
+BOARD = 0.01
+HANDLE_PROUD = 0.03
+TRAY_MASS = 0.5
+
+
+def _toy() -> RigidObject:
+    return RigidObject("toy", (
+        _box("body", ORIGIN, (0.045, 0.0225, 0.02), TOY),
+        _box("head", (0.0325, 0.0, 0.0325), (0.0225, 0.0225, 0.0225), TOY),
+    ), pos=(0.05, -0.35, 0.0205), mass=0.11, friction=(1.0, 1.0, 0.0))
+
+
+def _drawer_cabinet() -> ArticulatedObject:
+    hx, hy, hz = CABINET_OUTER
+    t = BOARD / 2
+    carcass = Link("carcass", (
+        _box("bottom", (0.0, 0.0, -hz + t), (hx, hy, t), WOOD),
+        _box("top", (0.0, 0.0, hz - t), (hx, hy, t), WOOD),
+        _box("side_left", (0.0, hy - t, 0.0), (hx, t, hz - BOARD), WOOD),
+        _box("side_right", (0.0, -(hy - t), 0.0), (hx, t, hz - BOARD), WOOD),
+        _box("back", (-(hx - t), 0.0, 0.0), (t, hy - BOARD, hz - BOARD), WOOD),
+    ), density=600.0)
+    # The tray: 0.27 x 0.27 x 0.12 m inside the carcass with 5 mm to spare, its front panel 0.30 x 0.18.
+    depth, width, wall = 0.135, 0.135, 0.06
+    floor_z, centre_x = -hz + BOARD + 0.005 + t, hx - depth
+    tray = Link("tray", (
+        _box("floor", (centre_x, 0.0, floor_z), (depth, width, t), TRAY),
+        _box("back", (centre_x - depth + t, 0.0, floor_z + wall), (t, width, wall), TRAY),
+        _box("side_left", (centre_x, width - t, floor_z + wall), (depth, t, wall), TRAY),
+        _box("side_right", (centre_x, -(width - t), floor_z + wall), (depth, t, wall), TRAY),
+        _box("front", (hx - t, 0.0, 0.0), (t, hy, 0.09), TRAY),
+        _box("handle", (hx + HANDLE_PROUD, 0.0, 0.0), (0.01, 0.05, 0.01), STEEL),
+        _box("handle_left", (hx + HANDLE_PROUD / 2, 0.04, 0.0), (HANDLE_PROUD / 2, 0.01, 0.01), STEEL),
+        _box("handle_right", (hx + HANDLE_PROUD / 2, -0.04, 0.0), (HANDLE_PROUD / 2, 0.01, 0.01), STEEL),
+    ), mass=TRAY_MASS)
+    slide = Joint("slide", "prismatic", "carcass", "tray", axis=(1.0, 0.0, 0.0), limits=(0.0, DRAWER_TRAVEL_INSERT),
+                  damping=1.0, friction=2.0)
+    return ArticulatedObject("cabinet", (carcass, tray), (slide,), pos=DRAWER_CABINET, rot=(0.0, 0.0, 0.0, 1.0))
+
+
+DRAWER_INSERT = Scene("drawer_insert", base="tabletop", objects=(_toy(), _drawer_cabinet()))
+
 # --- the framework demo: every kind of shape, a coacd mesh, an articulated fixture ----------------
 # A 14 cm plastic bowl (12 hulls of at most 32 vertices) with a ball in it, a cabinet on the
 # table's far side whose drawer slides out towards the robots, and a small static tote on the near
@@ -310,7 +366,6 @@ CABINET_X = 0.27
 CABINET_HALF = (0.1, 0.13, 0.08)  # outer half extents; the opening faces -x
 PANEL = 0.01  # wall thickness
 DRAWER_TRAVEL = 0.12
-WOOD, TRAY, STEEL = (0.62, 0.45, 0.3), (0.72, 0.55, 0.38), (0.7, 0.7, 0.72)
 
 
 def _cabinet() -> ArticulatedObject:
@@ -363,4 +418,5 @@ FRAMEWORK_DEMO = Scene("framework_demo", base="tabletop", objects=(
     ), pos=(-0.2, 0.0, 0.0)),
 ), multiccd=True)
 
-SCENES: dict[str, Scene] = {s.name: s for s in (TABLETOP, BOX_LIFT, TABLE_CLEAN, FOUR_ARM, FRAMEWORK_DEMO)}
+SCENES: dict[str, Scene] = {s.name: s for s in (TABLETOP, BOX_LIFT, TABLE_CLEAN, DRAWER_INSERT, FOUR_ARM,
+                                                FRAMEWORK_DEMO)}

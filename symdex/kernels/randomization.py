@@ -20,6 +20,7 @@ MAX_STAGE = 10
 STREAM_ELEMENT = wp.constant(0)  # the group element a reset starts from
 STREAM_MASS = wp.constant(1)
 STREAM_OBJECT_FORCE = wp.constant(2)
+STREAM_FIXTURE_POSE = wp.constant(3)
 STREAM_OBJECT_POSE = wp.constant(4)
 STREAM_FRICTION = wp.constant(5)
 STREAM_OBSERVATION_NOISE = wp.constant(6)  # + subtask index: 6 .. 15
@@ -285,6 +286,67 @@ def random_object_force(
         b = w * objects.bodies_per_world + objects.body[i]
         body_f_a[b] = wrench
         body_f_b[b] = wrench
+
+
+@wp.kernel
+def place_fixture(
+    reset_mask: wp.array(dtype=bool),
+    seed: int,
+    counter: wp.array(dtype=int),
+    stage: wp.array(dtype=int),
+    element: wp.array(dtype=int),
+    element_rotation: wp.array(dtype=wp.mat33),
+    element_det: wp.array(dtype=float),
+    x_range: wp.vec2,
+    y_range: wp.vec2,
+    z: float,
+    rotation: wp.quat,  # the fixture's orientation in the untransformed frame (not randomised)
+    orbit: int,
+    pose: wp.array(dtype=wp.transform),  # (worlds,): where each world's fixture now stands
+):
+    """A fixture's place for the episode (an articulated object welded to the world), drawn in the
+    untransformed frame and moved by the world's group element; ``set_root_transforms`` writes it."""
+    w = wp.tid()
+    if not reset_mask[w]:
+        return
+    state = world_rng(seed, counter, w, STREAM_FIXTURE_POSE, orbit)
+    x = curriculum_sample(wp.randf(state), wp.randn(state), x_range[0], x_range[1], stage[0])
+    y = curriculum_sample(wp.randf(state), wp.randn(state), y_range[0], y_range[1], stage[0])
+    g = element[w]
+    pose[w] = wp.transform(transform_position(element_rotation[g], wp.vec3(x, y, z)),
+                           transform_quat(element_rotation[g], element_det[g], rotation))
+
+
+@wp.kernel
+def reset_object_joint(
+    reset_mask: wp.array(dtype=bool),
+    coord: int,
+    dof: int,
+    value: float,
+    coords_per_world: int,
+    dofs_per_world: int,
+    joint_q: wp.array(dtype=float),
+    joint_qd: wp.array(dtype=float),
+):
+    """One joint of an object back to ``value`` and at rest in the reset worlds (the base resets only
+    the robots)."""
+    w = wp.tid()
+    if not reset_mask[w]:
+        return
+    joint_q[w * coords_per_world + coord] = value
+    joint_qd[w * dofs_per_world + dof] = 0.0
+
+
+@wp.kernel
+def set_root_transforms(
+    pose: wp.array(dtype=wp.transform),
+    root_joint: int,
+    joints_per_world: int,
+    joint_X_p: wp.array(dtype=wp.transform),
+):
+    """Weld each world's articulated fixture where ``pose`` says (its root joint's parent frame)."""
+    w = wp.tid()
+    joint_X_p[w * joints_per_world + root_joint] = pose[w]
 
 
 @wp.kernel

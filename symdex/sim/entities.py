@@ -110,3 +110,45 @@ class ObjectSet:
         """(worlds, objects + 1): each object's authored mass, then ``friction``, in every world."""
         row = [o.mass for o in self.objects] + [friction]
         return wp.array(np.tile(row, (self.sim.num_worlds, 1)).astype(np.float32), dtype=float, device=self.sim.device)
+
+
+@dataclass(frozen=True)
+class ObjectJoint:
+    """One joint of an articulated object (world-local indices; limits in metres or radians)."""
+
+    index: int
+    coord: int
+    dof: int
+    lower: float
+    upper: float
+
+
+@dataclass(frozen=True)
+class Articulation:
+    """An articulated object of the scene: the joint of its root (fixed to the world, or free) and its
+    other joints by name, its bodies by link name (world-local indices)."""
+
+    path: str
+    root_joint: int
+    fixed: bool
+    bodies: dict[str, int]
+    joints: dict[str, ObjectJoint]
+
+    @staticmethod
+    def find(sim: Simulation, path: str) -> Articulation:
+        model, labels = sim.model, sim.world_joint_labels
+        mine = [j for j, label in enumerate(labels) if label.startswith(path + "/")]
+        if not mine:
+            raise AssetError(f"scene {sim.scene_file.name} has no articulated object {path}")
+        parent, kind = model.joint_parent.numpy(), model.joint_type.numpy()
+        roots = [j for j in mine if parent[j] < 0]
+        if len(roots) != 1 or kind[roots[0]] not in (int(newton.JointType.FIXED), int(newton.JointType.FREE)):
+            raise AssetError(f"{path}: expected one root joint, fixed to the world or free, found {roots}")
+        q_start, qd_start = model.joint_q_start.numpy(), model.joint_qd_start.numpy()
+        lower, upper = model.joint_limit_lower.numpy(), model.joint_limit_upper.numpy()
+        joints = {labels[j].rsplit("/", 1)[-1]: ObjectJoint(j, int(q_start[j]), int(qd_start[j]),
+                                                            float(lower[qd_start[j]]), float(upper[qd_start[j]]))
+                  for j in mine if j != roots[0]}
+        bodies = {label.rsplit("/", 1)[-1]: b for b, label in enumerate(sim.world_body_labels)
+                  if label.startswith(path + "/")}
+        return Articulation(path, roots[0], kind[roots[0]] == int(newton.JointType.FIXED), bodies, joints)

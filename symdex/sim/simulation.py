@@ -287,8 +287,8 @@ class Simulation:
         sensor = SensorContact(self.model, sensing_bodies=rows, request_contact_attributes=False, **kwargs)
         if counterparts is not None:
             columns = list(sensor.counterpart_indices[0]) if sensor.counterpart_indices else []
-            if columns != list(counterparts):
-                raise AssetError(f"contact sensor counterparts came out as {columns}, not {list(counterparts)}")
+            if columns != sorted(counterparts):
+                raise AssetError(f"contact sensor counterparts came out as {columns}, not {sorted(counterparts)}")
         if self.contacts is None:
             pipeline = newton.CollisionPipeline(self.model, rigid_contact_max=self.solver.get_max_contact_count(),
                                                 soft_contact_max=0)
@@ -297,6 +297,11 @@ class Simulation:
             self.observables = self.solver.observables(kinds=kinds, contacts=self.contacts)
         self.contact_sensors.append(sensor)
         return sensor
+
+    @staticmethod
+    def counterpart_columns(sensor, bodies: list[int]) -> list[int]:
+        """The force-matrix columns of ``bodies`` (world-local) in a sensor from ``add_contact_sensor``."""
+        return [list(sensor.counterpart_indices[0]).index(b) for b in bodies]
 
     def simulate(self) -> None:
         """``decimation`` physics substeps; the state ends in ``state_0``, the same buffers every call

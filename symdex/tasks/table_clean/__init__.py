@@ -128,6 +128,8 @@ class TableCleanEnv(TaskEnv):
         self.newly_placed = wp.zeros((n, 2), dtype=int, device=dev)
         tips = [b for r in sim.robots for b in r.fingertip_bodies]
         self.tip_sensor = sim.add_contact_sensor(tips, counterparts=[cube_a.body, cube_b.body])
+        layout.cube_column = wp.array(sim.counterpart_columns(self.tip_sensor, [cube_a.body, cube_b.body]), dtype=int,
+                                      device=dev)
         self.tips = wp.array(tips, dtype=int, device=dev)
         self._placed_t = wp.to_torch(self.placed)
 

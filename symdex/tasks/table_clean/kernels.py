@@ -52,6 +52,7 @@ class TableCleanLayout:
     """The task's constants: bodies (world-local), the tote's geometry, thresholds."""
 
     cube_body: wp.array(dtype=int)  # (2,): cube_a (subtask first), cube_b (subtask second)
+    cube_column: wp.array(dtype=int)  # (2,): their columns in the fingertip sensor's force matrix
     tote_body: int
     palm_body: wp.array(dtype=int)  # (agents,)
     retreat: wp.array(dtype=wp.vec3)  # (agents,): each arm's retreat point once its cube is placed
@@ -178,7 +179,7 @@ def table_clean_success(
     view: SimView,
     layout: TableCleanLayout,
     subtask_agent: wp.array2d(dtype=int),
-    tip_force: wp.array2d(dtype=wp.vec3),  # (worlds * agents * 4, 2): each fingertip's force from (cube_a, cube_b)
+    tip_force: wp.array2d(dtype=wp.vec3),  # (worlds * agents * 4, 2): each fingertip's force from each cube
     tote_point: wp.array(dtype=wp.vec3),
     hold_steps: int,
     drop_height: float,
@@ -207,7 +208,7 @@ def table_clean_success(
     for k in range(2):
         agent = subtask_agent[w, k]
         cube_p = body_position(view.body_q, base + layout.cube_body[k])
-        free = released(tip_force, tip_row(w, agent), k, layout.contact_threshold)
+        free = released(tip_force, tip_row(w, agent), layout.cube_column[k], layout.contact_threshold)
         if wp.length(cube_p - tote_point[w]) < layout.visit_radius:
             visited[w, k] = visited[w, k] + 1
         counts = free and wp.length(cube_p - tote_p) < layout.place_radius[k] and cube_p[2] < layout.place_height
@@ -231,7 +232,7 @@ def table_clean_rewards(
     layout: TableCleanLayout,
     subtask_agent: wp.array2d(dtype=int),
     tips: wp.array(dtype=int),  # (agents * 4,) world-local fingertip bodies, arm by arm (thumb last)
-    tip_force: wp.array2d(dtype=wp.vec3),  # (worlds * agents * 4, 2) from (cube_a, cube_b)
+    tip_force: wp.array2d(dtype=wp.vec3),  # (worlds * agents * 4, 2) from each cube
     tip_total: wp.array(dtype=wp.vec3),  # (worlds * agents * 4,) every contact on each fingertip
     initial_p: wp.array2d(dtype=wp.vec3),
     tote_point: wp.array(dtype=wp.vec3),
@@ -247,7 +248,8 @@ def table_clean_rewards(
     base = w * view.bodies_per_world
     cube_p = body_position(view.body_q, base + layout.cube_body[k])
     first_tip = tip_row(w, agent)
-    holding = grasped(tip_force, first_tip, k, layout.contact_threshold)
+    column = layout.cube_column[k]
+    holding = grasped(tip_force, first_tip, column, layout.contact_threshold)
     target = tote_point[w]
     values = TermValues()
     values[REACH] = weighted_fingertip_reach(view, w, tips, 4 * agent, cube_p, 1.5)
@@ -265,7 +267,7 @@ def table_clean_rewards(
         palm = body_position(view.body_q, base + layout.palm_body[agent])
         values[RETREAT] = wp.max(0.25 - wp.length(palm - layout.retreat[agent]), 0.0)
     values[ENERGY] = hand_joint_power(view, w, agent)
-    values[COLLISION] = touches_other_than(tip_force, tip_total, first_tip, k, layout.contact_threshold)
+    values[COLLISION] = touches_other_than(tip_force, tip_total, first_tip, column, layout.contact_threshold)
     total = float(0.0)
     for t in range(NUM_TERMS):
         v = weights[k, t] * values[t]

@@ -1,0 +1,187 @@
+"""Drawer-insert: one hand puts the toy in the drawer the other hand opens, then closes.
+
+The release's ``insertDrawer`` (tasks.md section 2), its bugs fixed rather than copied: the toy
+counts as let go by whichever arm holds the toy subtask (the release always read the right arm's
+fingertips, so mirrored worlds never had to let go), and the energy and collision penalties are
+paid (the release configured them for neither slot). Ours too: the drawer has no spring closing it
+(see tools/scene_description.py), and the cabinet, welded to the table, is placed per world at each
+reset (its x and y drawn from the release's ranges, mirrored with the world).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+import warp as wp
+
+from ...kernels.randomization import place_fixture, reset_object_joint, set_root_transforms
+from ...sim.entities import Articulation
+from ..base import EnvConfig, TaskEnv
+from ..objects import RandomizedObjects
+from ..observations import ARM_TERMS, LAST_ACTION, ObsLayout, ObsTerm
+from . import kernels
+from .kernels import DRAWER, REWARDS, TOY
+
+TOY_POLICY = ObsLayout(ARM_TERMS + (ObsTerm("toy_position", "position"), ObsTerm("drawer_opening", "scalar"),
+                                    LAST_ACTION))  # 82, the release's
+DRAWER_POLICY = ObsLayout(ARM_TERMS + (
+    ObsTerm("toy_position", "position"), ObsTerm("handle_position", "position"),
+    ObsTerm("handle_rotation", "rotation"), ObsTerm("drawer_opening", "scalar"), LAST_ACTION))  # 94, the release's
+PRIVILEGED = (
+    ObsTerm("toy_rotation", "rotation"), ObsTerm("toy_linear_velocity", "velocity"),
+    ObsTerm("cabinet_position", "position"), ObsTerm("drawer_speed", "scalar"), ObsTerm("toy_in_drawer", "scalar"),
+    ObsTerm("toy_mass", "scalar"), ObsTerm("friction", "scalar"),
+)
+TOY_REST = 0.0205  # the toy's centre above the table, at rest
+HANDLE_OFFSET = (0.18, 0.0, 0.0)  # the handle bar's centre in the tray's frame (tools/scene_description.py)
+CABINET_Z = 0.10  # its centre: on the table
+CABINET_ROTATION = (0.0, 0.0, 1.0, 0.0)  # x, y, z, w: turned 180 degrees, its opening towards the arms
+
+DrawerInsertRewards = REWARDS.config_class("DrawerInsertRewards", "Drawer-insert's reward weights per policy step.")
+
+
+@dataclass
+class DrawerInsertRandomization:
+    """Ranges at the last curriculum stage; stage 0 is each range's midpoint."""
+
+    toy_x: tuple[float, float] = (-0.10, 0.20)  # the release's first stage (its last: -0.20 .. 0.30)
+    toy_y: tuple[float, float] = (-0.50, -0.20)  # the release's last stage
+    toy_yaw: tuple[float, float] = (-1.57, 1.57)  # the paper's orientation range (the release: +-pi)
+    cabinet_x: tuple[float, float] = (0.36, 0.44)  # the release's, every stage
+    cabinet_y: tuple[float, float] = (0.06, 0.14)  # on the drawer arm's side
+    toy_mass: tuple[float, float] = (0.02, 0.2)  # paper Table 5
+    friction: tuple[float, float] = (0.24, 1.6)
+    object_force: float = 0.5  # N
+    object_position_noise: float = 0.01  # m, uniform
+    joint_position_noise: float = 0.005  # rad, normal
+
+
+@dataclass
+class DrawerInsertConfig:
+    env: EnvConfig = field(default_factory=EnvConfig)
+    rewards: DrawerInsertRewards = field(default_factory=DrawerInsertRewards)
+    randomization: DrawerInsertRandomization = field(default_factory=DrawerInsertRandomization)
+    goal_offset: tuple[float, float, float] = (-0.30, 0.0, 0.18)  # the toy's goal: cabinet + this
+    in_radius: float = 0.2
+    closed: float = 0.1  # m of opening
+    hold_steps: int = 20
+    drop_height: float = -0.2
+    contact_threshold: float = 1.0  # N
+    # The toy arm's retreat point once the toy is in (the right arm's; the release's, out of reach).
+    retreat_point: tuple[float, float, float] = (-0.1277, -0.3174, 1.2583)
+
+
+class DrawerInsertEnv(TaskEnv):
+    scene = "drawer_insert"
+    subtask_names = (TOY, DRAWER)  # toy: the right arm's in an unmirrored world
+    obs_layout = TOY_POLICY
+    critic_layout = ObsLayout(TOY_POLICY.terms + PRIVILEGED)
+    subtask_layouts = {DRAWER: (DRAWER_POLICY, ObsLayout(DRAWER_POLICY.terms + PRIVILEGED))}
+    reward_table = REWARDS
+
+    def __init__(self, config: DrawerInsertConfig) -> None:
+        self.task = config
+        super().__init__(config.env)
+
+    @property
+    def config(self) -> DrawerInsertConfig:
+        return self.task
+
+    def _task_setup(self) -> None:
+        sim, dev, t = self.sim, self.wp_device, self.task
+        if self.num_agents != 2:
+            raise ValueError(f"drawer-insert needs two arms, the scene has {self.num_agents}")
+        rnd = t.randomization
+        self.objects = RandomizedObjects(self, ["/World/toy"], [(rnd.toy_x, rnd.toy_y, rnd.toy_yaw, TOY_REST)],
+                                         [rnd.toy_mass], rnd.friction, rnd.object_force)
+        self.cabinet = Articulation.find(sim, "/World/cabinet")
+        if not self.cabinet.fixed or "slide" not in self.cabinet.joints:
+            raise ValueError("drawer-insert's cabinet must be welded to the world and have a joint 'slide'")
+        slide = self.cabinet.joints["slide"]
+        mirror = np.array([1.0, -1.0, 1.0])
+        retreat = [np.asarray(t.retreat_point) * (1.0 if side < 0 else mirror) for side in self.arm_sides()]
+        layout = kernels.DrawerLayout()
+        layout.toy_body = self.objects.objects[0].body
+        layout.tray_body = self.cabinet.bodies["tray"]
+        layout.palm_body = wp.array([r.palm_body for r in sim.robots], dtype=int, device=dev)
+        layout.retreat = wp.array(np.asarray(retreat, np.float32), dtype=wp.vec3, device=dev)
+        layout.handle_offset = wp.vec3(*HANDLE_OFFSET)
+        layout.drawer_coord, layout.drawer_dof = slide.coord, slide.dof
+        layout.drawer_max = slide.upper
+        layout.goal_offset = wp.vec3(*t.goal_offset)
+        layout.in_radius = t.in_radius
+        layout.closed = t.closed
+        layout.contact_threshold = t.contact_threshold
+        self.layout = layout
+        self.view = sim.view()
+        n = self.num_envs
+        self.initial_p = self.objects.initial_p
+        self.object_params = self.objects.params
+        self.cabinet_pose = wp.zeros(n, dtype=wp.transform, device=dev)
+        self.in_drawer = wp.zeros(n, dtype=bool, device=dev)
+        tips = [b for r in sim.robots for b in r.fingertip_bodies]
+        self.tip_sensor = sim.add_contact_sensor(tips, counterparts=[layout.toy_body, layout.tray_body])
+        layout.toy_column, layout.tray_column = sim.counterpart_columns(self.tip_sensor,
+                                                                        [layout.toy_body, layout.tray_body])
+        self.tips = wp.array(tips, dtype=int, device=dev)
+        self._in_drawer_t = wp.to_torch(self.in_drawer)
+
+    def _task_reset(self, mask: wp.array) -> None:
+        sim, rnd = self.sim, self.task.randomization
+        self.objects.reset(mask)
+        wp.launch(place_fixture, dim=self.num_envs, device=self.wp_device, inputs=[
+            mask, self.seed, self.reset_counter, self.stage, self.element, self._element_rotation, self._element_det,
+            wp.vec2(*rnd.cabinet_x), wp.vec2(*rnd.cabinet_y), CABINET_Z, wp.quat(*CABINET_ROTATION), self._orbit],
+            outputs=[self.cabinet_pose])
+        self._weld_cabinets()
+        slide = self.cabinet.joints["slide"]
+        wp.launch(reset_object_joint, dim=self.num_envs, device=self.wp_device, inputs=[
+            mask, slide.coord, slide.dof, 0.0, sim.coords_per_world, sim.dofs_per_world],
+            outputs=[sim.state_0.joint_q, sim.state_0.joint_qd])
+
+    def _weld_cabinets(self) -> None:
+        sim = self.sim
+        wp.launch(set_root_transforms, dim=self.num_envs, device=self.wp_device, inputs=[
+            self.cabinet_pose, self.cabinet.root_joint, len(sim.world_joint_labels)], outputs=[sim.model.joint_X_p])
+
+    def _task_stage_changed(self) -> None:
+        self.objects.stage_changed()
+
+    def _task_pre_physics(self) -> None:
+        self.objects.pre_physics()
+
+    def _task_observations(self, obs: wp.array, critic: wp.array) -> None:
+        rnd, sim = self.task.randomization, self.sim
+        noise = 0.0 if self.cfg.orbit else 1.0  # observation noise would break the exact orbits
+        wp.launch(kernels.drawer_observations, dim=(self.num_envs, self.num_subtasks), device=self.wp_device,
+                  inputs=[self.view, self.layout, sim.coords_per_world, sim.dofs_per_world, self.subtask_agent_wp,
+                          self.last_actions, self.cabinet_pose, self.in_drawer, self.object_params, self.seed,
+                          self.step_counter, self.stage, noise * rnd.object_position_noise,
+                          noise * rnd.joint_position_noise, self.cfg.obs_clip],
+                  outputs=[obs, critic])
+
+    def _task_evaluate(self) -> None:
+        t, sim = self.task, self.sim
+        wp.launch(kernels.drawer_success, dim=self.num_envs, device=self.wp_device, inputs=[
+            self.view, self.layout, sim.coords_per_world, self.subtask_agent_wp, self.tip_sensor.force_matrix,
+            t.hold_steps, t.drop_height, self.episode_length, self.max_episode_length, self.nonfinite],
+            outputs=[self.in_drawer, self.success_steps, self.success, self.terminated, self.time_out])
+        wp.launch(kernels.drawer_rewards, dim=(self.num_envs, self.num_subtasks), device=self.wp_device, inputs=[
+            self.view, self.layout, sim.coords_per_world, self.subtask_agent_wp, self.tips,
+            self.tip_sensor.force_matrix, self.tip_sensor.total_force, self.initial_p, self.cabinet_pose,
+            self.in_drawer, self.success, self.weights],
+            outputs=[self.terms, self.rewards])
+
+    def _task_log(self) -> dict[str, torch.Tensor]:
+        """The share of worlds with the toy let go in the drawer."""
+        return {"task/toy_in_drawer": self._in_drawer_t.float().mean()}
+
+    def _task_arrays(self) -> dict[str, wp.array]:
+        return {"initial_p": self.initial_p, "object_params": self.object_params, "cabinet_pose": self.cabinet_pose,
+                "in_drawer": self.in_drawer}
+
+    def _task_state_loaded(self) -> None:
+        self.objects.state_loaded()
+        self._weld_cabinets()

@@ -1,0 +1,241 @@
+"""Drawer-insert kernels: per-subtask observations, the in-drawer test and success, the reward terms.
+
+Subtask ``toy`` lifts the toy and puts it in the open drawer; subtask ``drawer`` pulls the drawer
+open by its handle, then pushes it closed once the toy is inside. Subtask ``k`` of world ``w`` is
+observed and rewarded from the arm that holds it, ``subtask_agent[w, k]``.
+"""
+
+import warp as wp
+
+from ...kernels.geometry import body_position, body_rotation, normalized_joint, write_mat33, write_vec3
+from ...kernels.randomization import STREAM_OBSERVATION_NOISE, stage_fraction, world_rng
+from ...kernels.state import SimView
+from ...kernels.terms import (
+    goal_progress,
+    grasped,
+    hand_joint_power,
+    hold_count,
+    lift_fraction,
+    released,
+    touches_other_than,
+    weighted_fingertip_reach,
+    write_arm_actions,
+    write_arm_block,
+)
+from ..rewards import Penalty, RewardTable, RewardTerm
+
+TOY, DRAWER = "toy", "drawer"
+# The release's terms and weights (per policy step). Its energy and collision terms never reached a
+# subtask (tasks.md 2.4); here both slots pay them, ramping with the curriculum to the paper's final
+# values (energy -1e-3, collision -1000).
+REWARDS = RewardTable(
+    RewardTerm("reach", 0.01, (TOY,)),  # x 1 / weighted mean fingertip distance to the toy (1/m)
+    RewardTerm("lift", 5.0, (TOY,)),  # x share of the way from the toy's start height to the goal + 5 cm, grasped
+    RewardTerm("to_goal", 50.0, (TOY,)),  # x nearer the goal over the drawer than the toy started, grasped, high
+    RewardTerm("in_drawer", 100.0, (TOY,)),  # x 1 while the toy lies let go in the drawer
+    RewardTerm("retreat", 1.0, (TOY,)),  # x 1 / distance of the palm to its (unreachable) retreat point, in drawer
+    RewardTerm("reach_handle", 0.01, (DRAWER,)),  # x 1 / mean distance of index and middle tips to the handle
+    RewardTerm("open", 10.0, (DRAWER,)),  # x drawer opening (m; held at the maximum once the toy is in), index on handle
+    RewardTerm("close", 10.0, (DRAWER,)),  # x 10 (maximum - opening), index on the handle, toy in the drawer
+    RewardTerm("success", 5000.0),  # x 1 on the step the task succeeds
+    RewardTerm("energy", Penalty(-1e-6, -1e-3)),  # x hand joints' power (W)
+    RewardTerm("collision", Penalty(-0.01, -1000.0)),  # x 1 if a fingertip touches anything but its object
+)
+(REACH, LIFT, TO_GOAL, IN_DRAWER, RETREAT, REACH_HANDLE, OPEN, CLOSE, SUCCESS, ENERGY,
+ COLLISION) = REWARDS.columns("reach", "lift", "to_goal", "in_drawer", "retreat", "reach_handle", "open", "close",
+                              "success", "energy", "collision")
+TermValues = REWARDS.vector
+NUM_TERMS = wp.constant(len(REWARDS.names))
+
+
+@wp.struct
+class DrawerLayout:
+    """The task's constants (world-local indices)."""
+
+    toy_body: int
+    tray_body: int
+    palm_body: wp.array(dtype=int)  # (agents,)
+    retreat: wp.array(dtype=wp.vec3)  # (agents,): the toy arm's retreat point, each arm on its side
+    handle_offset: wp.vec3  # the handle bar's centre in the tray's frame
+    drawer_coord: int  # the slide's coordinate (0 closed, growing as it opens)
+    drawer_dof: int
+    drawer_max: float  # its travel
+    goal_offset: wp.vec3  # the toy's goal over the open drawer: cabinet + this (env axes)
+    in_radius: float  # the toy counts as in the drawer within this of the tray's origin, let go
+    closed: float  # the drawer counts as closed below this opening
+    contact_threshold: float  # N
+    toy_column: int  # the toy's and the tray's columns in the fingertip sensor's force matrix
+    tray_column: int
+
+
+@wp.func
+def handle_pose(view: SimView, layout: DrawerLayout, base: int):
+    tray = base + layout.tray_body
+    rotation = body_rotation(view.body_q, tray)
+    return body_position(view.body_q, tray) + rotation * layout.handle_offset, rotation
+
+
+@wp.func
+def drawer_opening(view: SimView, layout: DrawerLayout, w: int, coords_per_world: int) -> float:
+    return view.joint_q[w * coords_per_world + layout.drawer_coord]
+
+
+@wp.kernel
+def drawer_observations(
+    view: SimView,
+    layout: DrawerLayout,
+    coords_per_world: int,
+    dofs_per_world: int,
+    subtask_agent: wp.array2d(dtype=int),
+    last_actions: wp.array2d(dtype=float),
+    cabinet: wp.array(dtype=wp.transform),  # (worlds,) the cabinet's pose this episode
+    in_drawer: wp.array(dtype=bool),
+    object_params: wp.array2d(dtype=float),  # (worlds, 1 + 1): the toy's mass, friction
+    noise_seed: int,
+    noise_counter: wp.array(dtype=int),
+    stage: wp.array(dtype=int),
+    object_noise_max: float,
+    joint_noise_max: float,
+    clip: float,
+    obs: wp.array2d(dtype=float),
+    critic: wp.array2d(dtype=float),
+):
+    w, k = wp.tid()
+    row = k * subtask_agent.shape[0] + w
+    agent = subtask_agent[w, k]
+    base = w * view.bodies_per_world
+    rng = world_rng(noise_seed, noise_counter, w, STREAM_OBSERVATION_NOISE + k, 0)
+    noise_scale = stage_fraction(stage[0])
+    toy = base + layout.toy_body
+    # Object noise first, the joints' after it (write_arm_block takes the state by value).
+    toy_p = body_position(view.body_q, toy) + object_noise_max * noise_scale * wp.vec3(
+        2.0 * wp.randf(rng) - 1.0, 2.0 * wp.randf(rng) - 1.0, 2.0 * wp.randf(rng) - 1.0)
+    opening = normalized_joint(drawer_opening(view, layout, w, coords_per_world), 0.0, layout.drawer_max)
+    c = write_arm_block(view, obs, row, 0, w, agent, layout.palm_body[agent], joint_noise_max * noise_scale, rng)
+    c = write_vec3(obs, row, c, toy_p)
+    if k == 1:
+        handle_p, handle_r = handle_pose(view, layout, base)
+        c = write_vec3(obs, row, c, handle_p)
+        c = write_mat33(obs, row, c, handle_r)
+    obs[row, c] = opening
+    c = write_arm_actions(last_actions, obs, row, c + 1, w, agent, view.agent_dofs)
+    for i in range(c):
+        obs[row, i] = wp.clamp(obs[row, i], -clip, clip)
+        critic[row, i] = obs[row, i]
+    # Privileged: the toy's orientation and velocity, where the cabinet stands (the toy arm does not
+    # observe it although it moves), the drawer's speed, whether the toy is in, the sampled physics.
+    cc = write_mat33(critic, row, c, body_rotation(view.body_q, toy))
+    cc = write_vec3(critic, row, cc, wp.spatial_top(view.body_qd[toy]))
+    cc = write_vec3(critic, row, cc, wp.transform_get_translation(cabinet[w]))
+    critic[row, cc] = view.joint_qd[w * dofs_per_world + layout.drawer_dof]
+    critic[row, cc + 1] = float(in_drawer[w])
+    critic[row, cc + 2] = object_params[w, 0]
+    critic[row, cc + 3] = object_params[w, 1]
+    for i in range(c, cc + 4):
+        critic[row, i] = wp.clamp(critic[row, i], -clip, clip)
+
+
+@wp.func
+def tip_row(w: int, agent: int) -> int:
+    """First fingertip row of an arm in the fingertip sensor (4 per arm: if, mf, pf, th)."""
+    return (w * 2 + agent) * 4
+
+
+@wp.kernel
+def drawer_success(
+    view: SimView,
+    layout: DrawerLayout,
+    coords_per_world: int,
+    subtask_agent: wp.array2d(dtype=int),
+    tip_force: wp.array2d(dtype=wp.vec3),  # (worlds * agents * 4, 2): fingertip forces from the toy and the tray
+    hold_steps: int,
+    drop_height: float,
+    episode_length: wp.array(dtype=int),
+    max_episode_length: int,
+    nonfinite: wp.array(dtype=bool),
+    in_drawer: wp.array(dtype=bool),
+    success_steps: wp.array(dtype=int),
+    success: wp.array(dtype=bool),
+    terminated: wp.array(dtype=bool),
+    time_out: wp.array(dtype=bool),
+):
+    """The toy is in the drawer while the toy arm (whichever it is: the release always read the
+    right arm's fingertips) has let go of it near the tray; success when that and a closed drawer
+    hold for ``hold_steps`` consecutive steps."""
+    w = wp.tid()
+    base = w * view.bodies_per_world
+    toy_p = body_position(view.body_q, base + layout.toy_body)
+    tray_p = body_position(view.body_q, base + layout.tray_body)
+    let_go = released(tip_force, tip_row(w, subtask_agent[w, 0]), layout.toy_column, layout.contact_threshold)
+    inside = let_go and wp.length(toy_p - tray_p) < layout.in_radius
+    in_drawer[w] = inside
+    episode_length[w] = episode_length[w] + 1
+    closed = drawer_opening(view, layout, w, coords_per_world) < layout.closed
+    success_steps[w] = hold_count(success_steps[w], inside and closed)
+    success[w] = success_steps[w] >= hold_steps
+    terminated[w] = success[w] or toy_p[2] < drop_height or nonfinite[w]
+    time_out[w] = (not terminated[w]) and episode_length[w] >= max_episode_length
+
+
+@wp.kernel
+def drawer_rewards(
+    view: SimView,
+    layout: DrawerLayout,
+    coords_per_world: int,
+    subtask_agent: wp.array2d(dtype=int),
+    tips: wp.array(dtype=int),  # (agents * 4,) world-local fingertip bodies, arm by arm (thumb last)
+    tip_force: wp.array2d(dtype=wp.vec3),  # (worlds * agents * 4, 2) from the toy and the tray
+    tip_total: wp.array(dtype=wp.vec3),
+    initial_p: wp.array2d(dtype=wp.vec3),  # (worlds, 1): the toy's start
+    cabinet: wp.array(dtype=wp.transform),
+    in_drawer: wp.array(dtype=bool),
+    success: wp.array(dtype=bool),
+    weights: wp.array2d(dtype=float),
+    terms: wp.array3d(dtype=float),
+    rewards: wp.array2d(dtype=float),
+):
+    w, k = wp.tid()
+    agent = subtask_agent[w, k]
+    base = w * view.bodies_per_world
+    first_tip = tip_row(w, agent)
+    toy_p = body_position(view.body_q, base + layout.toy_body)
+    goal = wp.transform_get_translation(cabinet[w]) + layout.goal_offset
+    inside = in_drawer[w]
+    values = TermValues()
+    if k == 0:
+        values[REACH] = weighted_fingertip_reach(view, w, tips, 4 * agent, toy_p, 1.5)
+        if grasped(tip_force, first_tip, layout.toy_column, layout.contact_threshold):
+            values[LIFT] = lift_fraction(toy_p[2], initial_p[w, 0][2], goal[2], 0.05)
+            if toy_p[2] > goal[2] - 0.05:
+                values[TO_GOAL] = goal_progress(goal, initial_p[w, 0], toy_p)
+        if inside:
+            values[IN_DRAWER] = 1.0
+            palm = body_position(view.body_q, base + layout.palm_body[agent])
+            values[RETREAT] = 1.0 / (wp.length(palm - layout.retreat[agent]) + 1e-6)
+        values[COLLISION] = touches_other_than(tip_force, tip_total, first_tip, layout.toy_column,
+                                               layout.contact_threshold)
+    else:
+        handle_p, handle_r = handle_pose(view, layout, base)
+        index = body_position(view.body_q, base + tips[4 * agent])
+        middle = body_position(view.body_q, base + tips[4 * agent + 1])
+        values[REACH_HANDLE] = 2.0 / wp.max(wp.length(handle_p - index) + wp.length(handle_p - middle), 1e-6)
+        # The release's contact gate: the index fingertip on the drawer (its handle is part of the tray).
+        on_handle = wp.length(tip_force[first_tip, layout.tray_column]) > layout.contact_threshold
+        opening = drawer_opening(view, layout, w, coords_per_world)
+        if on_handle:
+            if inside:
+                values[OPEN] = layout.drawer_max
+                values[CLOSE] = 10.0 * (layout.drawer_max - opening)
+            else:
+                values[OPEN] = opening
+        values[COLLISION] = touches_other_than(tip_force, tip_total, first_tip, layout.tray_column,
+                                               layout.contact_threshold)
+    if success[w]:
+        values[SUCCESS] = 1.0
+    values[ENERGY] = hand_joint_power(view, w, agent)
+    total = float(0.0)
+    for t in range(NUM_TERMS):
+        v = weights[k, t] * values[t]
+        terms[w, k, t] = v
+        total = total + v
+    rewards[w, k] = total
