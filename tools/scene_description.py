@@ -352,6 +352,44 @@ def _drawer_cabinet() -> ArticulatedObject:
 
 DRAWER_INSERT = Scene("drawer_insert", base="tabletop", objects=(_toy(), _drawer_cabinet()))
 
+# --- threading -----------------------------------------------------------------------------------
+# tasks.md 3.1's stand-ins (the release's meshes are external): a 0.09 m cube with a 0.03 m square
+# hole along its local z, of four boxes, 0.2 kg; and a drill of boxes with a pin on its chuck, its
+# frame x towards the back, the bit towards -x, z up, origin at the body's centre, 0.5 kg. Both are
+# mirror-symmetric about their local xz-planes (a real drill is only nearly so).
+HOLED_HALF = 0.045
+HOLE_HALF = 0.015
+PIN_RADIUS = 0.006
+METAL, PLASTIC = (0.55, 0.55, 0.6), (0.2, 0.45, 0.8)
+
+
+def _holed_cube() -> RigidObject:
+    a, b = HOLED_HALF, HOLE_HALF
+    slab, post = ((a - b) / 2, a, a), (b, (a - b) / 2, a)
+    centre = (a + b) / 2
+    return RigidObject("holed_cube", (
+        _box("wall_px", (centre, 0.0, 0.0), slab, PLASTIC),
+        _box("wall_nx", (-centre, 0.0, 0.0), slab, PLASTIC),
+        _box("wall_py", (0.0, centre, 0.0), post, PLASTIC),
+        _box("wall_ny", (0.0, -centre, 0.0), post, PLASTIC),
+    ), pos=(0.10, -0.30, HOLED_HALF + 0.0005), rot=(math.sqrt(0.5), -math.sqrt(0.5), 0.0, 0.0), mass=0.2,
+        friction=(1.0, 1.0, 0.0))
+
+
+def _drill() -> RigidObject:
+    return RigidObject("drill", (
+        _box("battery", (0.025, 0.0, -0.045), (0.055, 0.03, 0.015), PLASTIC),
+        _box("handle", (0.04, 0.0, 0.0), (0.0175, 0.015, 0.035), PLASTIC),
+        _box("housing", (-0.01, 0.0, 0.07), (0.08, 0.025, 0.03), PLASTIC),
+        _box("chuck", (-0.105, 0.0, 0.07), (0.015, 0.015, 0.015), METAL),
+        # The pin along -x from the chuck: a capsule's axis is its local z, turned onto x.
+        Shape("pin", "capsule", (PIN_RADIUS, 0.03 - 2 * PIN_RADIUS), (-0.135, 0.0, 0.07),
+              (math.sqrt(0.5), 0.0, math.sqrt(0.5), 0.0), METAL),
+    ), pos=(0.15, 0.20, 0.0605), rot=(math.sqrt(0.5), 0.0, 0.0, math.sqrt(0.5)), mass=0.5, friction=(1.0, 1.0, 0.0))
+
+
+THREADING = Scene("threading", base="tabletop", objects=(_holed_cube(), _drill()))
+
 # --- the framework demo: every kind of shape, a coacd mesh, an articulated fixture ----------------
 # A 14 cm plastic bowl (12 hulls of at most 32 vertices) with a ball in it, a cabinet on the
 # table's far side whose drawer slides out towards the robots, and a small static tote on the near
@@ -418,5 +456,5 @@ FRAMEWORK_DEMO = Scene("framework_demo", base="tabletop", objects=(
     ), pos=(-0.2, 0.0, 0.0)),
 ), multiccd=True)
 
-SCENES: dict[str, Scene] = {s.name: s for s in (TABLETOP, BOX_LIFT, TABLE_CLEAN, DRAWER_INSERT, FOUR_ARM,
+SCENES: dict[str, Scene] = {s.name: s for s in (TABLETOP, BOX_LIFT, TABLE_CLEAN, DRAWER_INSERT, THREADING, FOUR_ARM,
                                                 FRAMEWORK_DEMO)}

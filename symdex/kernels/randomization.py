@@ -137,6 +137,7 @@ class PoseRanges:
     y: wp.array(dtype=wp.vec2)
     yaw: wp.array(dtype=wp.vec2)
     z: wp.array(dtype=float)
+    rotation: wp.array(dtype=wp.quat)  # its orientation before the yaw (e.g. a cube rolled onto its side)
 
 
 @wp.func
@@ -185,7 +186,8 @@ def reset_object_poses(
         y = curriculum_sample(wp.randf(state), wp.randn(state), ranges.y[i][0], ranges.y[i][1], stage[0])
         yaw = curriculum_sample(wp.randf(state), wp.randn(state), ranges.yaw[i][0], ranges.yaw[i][1], stage[0])
         p = transform_position(element_rotation[g], wp.vec3(x, y, ranges.z[i]))
-        q = transform_quat(element_rotation[g], element_det[g], wp.quat_from_axis_angle(wp.vec3(0.0, 0.0, 1.0), yaw))
+        turned = wp.quat_from_axis_angle(wp.vec3(0.0, 0.0, 1.0), yaw) * ranges.rotation[i]
+        q = transform_quat(element_rotation[g], element_det[g], turned)
         c = w * objects.coords_per_world + objects.coord[i]
         for j in range(3):
             joint_q[c + j] = p[j]

@@ -83,15 +83,17 @@ class ObjectSet:
     def __len__(self) -> int:
         return len(self.objects)
 
-    def pose_ranges(self, ranges: list[tuple[tuple[float, float], tuple[float, float], tuple[float, float], float]]
-                    ) -> PoseRanges:
-        """Per object (x range, y range, yaw range, rest height of its centre), for reset_object_poses."""
+    def pose_ranges(self, ranges: list[tuple]) -> PoseRanges:
+        """Per object (x range, y range, yaw range, rest height of its centre[, its orientation before
+        the yaw as a quaternion x, y, z, w]), for reset_object_poses."""
         if len(ranges) != len(self):
             raise ValueError(f"{len(ranges)} pose ranges for {len(self)} objects")
         dev = self.sim.device
         out = PoseRanges()
         out.x, out.y, out.yaw = (wp.array([r[k] for r in ranges], dtype=wp.vec2, device=dev) for k in range(3))
         out.z = wp.array([r[3] for r in ranges], dtype=float, device=dev)
+        out.rotation = wp.array([r[4] if len(r) > 4 else (0.0, 0.0, 0.0, 1.0) for r in ranges], dtype=wp.quat,
+                                device=dev)
         return out
 
     def friction_shapes(self) -> wp.array:

@@ -6,11 +6,13 @@ from .base import EnvConfig, TaskEnv
 from .box_lift import BoxLiftConfig, BoxLiftEnv
 from .drawer_insert import DrawerInsertConfig, DrawerInsertEnv
 from .table_clean import TableCleanConfig, TableCleanEnv
+from .threading import ThreadingConfig, ThreadingEnv
 
 TASKS: dict[str, tuple[type, type]] = {
     "box_lift": (BoxLiftEnv, BoxLiftConfig),
     "table_clean": (TableCleanEnv, TableCleanConfig),
     "drawer_insert": (DrawerInsertEnv, DrawerInsertConfig),
+    "threading": (ThreadingEnv, ThreadingConfig),
 }
 
 

@@ -32,11 +32,12 @@ Range = tuple[float, float]
 
 
 class RandomizedObjects:
-    """``poses``: per object (x, y, yaw ranges at the last stage, rest height of its centre);
+    """``poses``: per object (x, y, yaw ranges at the last stage, rest height of its centre[, its
+    orientation before the yaw, x y z w]);
     ``masses``: per object; ``friction``: the world's; ``push``: the largest push (N) at the last stage.
     With ``poses_follow_curriculum`` off, poses are drawn from the full ranges at every stage."""
 
-    def __init__(self, env: TaskEnv, paths: list[str], poses: list[tuple[Range, Range, Range, float]],
+    def __init__(self, env: TaskEnv, paths: list[str], poses: list[tuple],
                  masses: list[Range], friction: Range, push: float, poses_follow_curriculum: bool = True) -> None:
         sim, dev = env.sim, env.wp_device
         self.env, self.friction, self.push = env, friction, push

@@ -52,6 +52,10 @@ class ObsLayout:
         return direct_sum([by_kind[t.kind] for t in self.terms], name="obs")
 
 
+# The centre of the palm's grasping face (its collision box's +x face), in the palm frame: where a
+# palm-to-frame alignment term measures the palm from. The hand's, so every task's.
+PALM_SURFACE_POINT = (0.0111, 0.0, -0.0475)
+
 # What symdex.kernels.terms.write_arm_block writes, first in every task's observation, and the
 # arm's last action (write_arm_actions).
 ARM_TERMS = (

@@ -20,7 +20,7 @@ from ...sim.entities import RigidObject
 from ...sim.simulation import ARM_JOINTS
 from ..base import EnvConfig, TaskEnv
 from ..objects import RandomizedObjects
-from ..observations import ARM_TERMS, LAST_ACTION, ObsLayout, ObsTerm
+from ..observations import ARM_TERMS, LAST_ACTION, PALM_SURFACE_POINT, ObsLayout, ObsTerm
 from . import kernels
 from .kernels import REWARDS
 
@@ -39,7 +39,6 @@ PRIVILEGED_TERMS = (
 # the grasping side (+x, towards which the fingers flex) against the box, the thumb's side (+y) up,
 # the fingers (+z) along the box's +x. This is the release's approach frame.
 RIGHT_APPROACH = np.array([[0.0, 0.0, 1.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
-PALM_SURFACE_POINT = (0.0111, 0.0, -0.0475)  # centre of the palm's grasping face (its collision box's +x face)
 # From that centre to the face's wrist end. The arm's flange (radius 0.04) stands 2.9 cm proud of
 # the face from 1 cm behind that end, so a palm centred on the side would push it into the box:
 # the target puts the face's wrist end at the box edge nearer the arms' bases (box -x), with the

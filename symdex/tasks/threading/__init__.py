@@ -1,0 +1,171 @@
+"""Threading: one hand holds up the holed cube, the other threads the drill's pin into its hole.
+
+The release's ``threading`` (tasks.md section 3) with its bugs fixed (the bounded drill orientation
+term and the drill progress gated on a grasp, see kernels.REWARDS) and the paper's penalties paid.
+Ours: the stand-in cube and drill of tools/scene_description.py, the drill arm's target palm frame
+on the handle (a pistol grip from behind, thumb up), the cube mass drawn from the paper's range
+(the drill's stays 0.5 kg).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+import warp as wp
+
+from ..base import EnvConfig, TaskEnv
+from ..objects import RandomizedObjects
+from ..observations import ARM_TERMS, LAST_ACTION, PALM_SURFACE_POINT, ObsLayout, ObsTerm
+from . import kernels
+from .kernels import CUBE, DRILL, REWARDS
+
+POLICY = ObsLayout(ARM_TERMS + (
+    ObsTerm("cube_position", "position"), ObsTerm("cube_rotation", "rotation"),
+    ObsTerm("drill_position", "position"), ObsTerm("drill_rotation", "rotation"), LAST_ACTION))  # 102, the release's
+CRITIC = ObsLayout(POLICY.terms + (
+    ObsTerm("cube_linear_velocity", "velocity"), ObsTerm("drill_linear_velocity", "velocity"),
+    ObsTerm("pin_tip", "position"), ObsTerm("cube_mass", "scalar"), ObsTerm("drill_mass", "scalar"),
+    ObsTerm("friction", "scalar")))
+CUBE_REST, DRILL_REST = 0.0455, 0.0605  # centre heights at rest
+ROLLED = (-math.sqrt(0.5), 0.0, 0.0, math.sqrt(0.5))  # x, y, z, w: the cube on its side, its hole along +y
+QUARTER = (0.0, 0.0, math.sqrt(0.5), math.sqrt(0.5))  # the drill turned to point its pin at -y
+PIN_TIP = (-0.15, 0.0, 0.07)  # in the drill frame (tools/scene_description.py)
+HANDLE_POINT = (0.062, 0.0, 0.0)  # behind the handle's back face, in the drill frame
+# The right palm's frame on the handle (columns: palm x, y, z in the drill frame): its grasping side
+# against the handle's back (-x), the thumb up (+z), the fingers round the handle's side (+y).
+RIGHT_HANDLE_FRAME = np.array([[-1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, 1.0, 0.0]])
+
+ThreadingRewards = REWARDS.config_class("ThreadingRewards", "Threading's reward weights per policy step.")
+
+
+@dataclass
+class ThreadingRandomization:
+    """Ranges at the last curriculum stage (the paper's final: position +-0.05, orientation +-0.75);
+    stage 0 is each range's midpoint, the release's start."""
+
+    cube_x: tuple[float, float] = (0.05, 0.15)
+    cube_y: tuple[float, float] = (-0.35, -0.25)
+    cube_yaw: tuple[float, float] = (-0.75, 0.75)
+    drill_x: tuple[float, float] = (0.10, 0.20)
+    drill_y: tuple[float, float] = (0.15, 0.25)
+    drill_yaw: tuple[float, float] = (-0.75, 0.75)  # about its start, the pin towards -y
+    cube_mass: tuple[float, float] = (0.1, 0.3)  # paper Table 5
+    friction: tuple[float, float] = (0.24, 1.6)
+    object_force: float = 0.5  # N
+    object_position_noise: float = 0.01  # m, uniform
+    joint_position_noise: float = 0.005  # rad, normal
+
+
+@dataclass
+class ThreadingConfig:
+    env: EnvConfig = field(default_factory=EnvConfig)
+    rewards: ThreadingRewards = field(default_factory=ThreadingRewards)
+    randomization: ThreadingRandomization = field(default_factory=ThreadingRandomization)
+    cube_goal: tuple[float, float, float] = (0.0, -0.15, 0.30)  # the cube on its side there (hole along +y)
+    drill_goal: tuple[float, float, float] = (0.0, 0.05, 0.23)  # the drill level there, pin towards -y
+    goal_gate: float = 0.1
+    threaded: float = 0.03  # m, pin tip to cube centre
+    threaded_height: float = 0.2  # m, the cube's centre above the table
+    lifted: tuple[float, float] = (0.25, 0.20)  # cube and drill heights for the pin-to-hole term
+    hold_steps: int = 20
+    drop_height: float = -0.2
+    contact_threshold: float = 1.0  # N
+    drill_mass: float = 0.5
+
+
+class ThreadingEnv(TaskEnv):
+    scene = "threading"
+    subtask_names = (CUBE, DRILL)  # cube: the right arm's in an unmirrored world
+    obs_layout = POLICY
+    critic_layout = CRITIC
+    reward_table = REWARDS
+
+    def __init__(self, config: ThreadingConfig) -> None:
+        self.task = config
+        super().__init__(config.env)
+
+    @property
+    def config(self) -> ThreadingConfig:
+        return self.task
+
+    def _task_setup(self) -> None:
+        sim, dev, t = self.sim, self.wp_device, self.task
+        if self.num_agents != 2:
+            raise ValueError(f"threading needs two arms, the scene has {self.num_agents}")
+        rnd = t.randomization
+        self.objects = RandomizedObjects(
+            self, ["/World/holed_cube", "/World/drill"],
+            [(rnd.cube_x, rnd.cube_y, rnd.cube_yaw, CUBE_REST, ROLLED),
+             (rnd.drill_x, rnd.drill_y, rnd.drill_yaw, DRILL_REST, QUARTER)],
+            [rnd.cube_mass, (t.drill_mass, t.drill_mass)], rnd.friction, rnd.object_force)
+        cube, drill = self.objects.objects
+        mirror = np.diag([1.0, -1.0, 1.0])
+        frames = [RIGHT_HANDLE_FRAME if side < 0 else mirror @ RIGHT_HANDLE_FRAME @ mirror for side in self.arm_sides()]
+        layout = kernels.ThreadingLayout()
+        layout.cube_body, layout.drill_body = cube.body, drill.body
+        layout.palm_body = wp.array([r.palm_body for r in sim.robots], dtype=int, device=dev)
+        layout.palm_point = wp.vec3(*PALM_SURFACE_POINT)
+        layout.handle_point = wp.vec3(*HANDLE_POINT)
+        layout.handle_frame = wp.array(np.stack(frames).astype(np.float32), dtype=wp.mat33, device=dev)
+        layout.pin_tip = wp.vec3(*PIN_TIP)
+        layout.lifted = wp.vec2(*t.lifted)
+        layout.goal_gate = t.goal_gate
+        layout.threaded = t.threaded
+        layout.threaded_height = t.threaded_height
+        layout.contact_threshold = t.contact_threshold
+        tips = [b for r in sim.robots for b in r.fingertip_bodies]
+        self.tip_sensor = sim.add_contact_sensor(tips, counterparts=[cube.body, drill.body])
+        layout.cube_column, layout.drill_column = sim.counterpart_columns(self.tip_sensor, [cube.body, drill.body])
+        self.layout = layout
+        self.view = sim.view()
+        self.tips = wp.array(tips, dtype=int, device=dev)
+        self.initial_p = self.objects.initial_p
+        self.object_params = self.objects.params
+        self.cube_goal = self._goal_per_element(t.cube_goal, ROLLED)
+        self.drill_goal = self._goal_per_element(t.drill_goal, QUARTER)
+
+    def _goal_per_element(self, position, rotation) -> wp.array:
+        """A goal pose as each group element moves it: Q p, and Q R Q^T (the quaternion's vector part
+        turned by det(Q) Q)."""
+        poses = []
+        for q_mat in self._element_rotation.numpy().astype(np.float64):
+            vector = np.linalg.det(q_mat) * (q_mat @ np.asarray(rotation[:3]))
+            poses.append([*(q_mat @ np.asarray(position)), *vector, rotation[3]])
+        return wp.array(np.asarray(poses, np.float32), dtype=wp.transform, device=self.wp_device)
+
+    def _task_reset(self, mask: wp.array) -> None:
+        self.objects.reset(mask)
+
+    def _task_stage_changed(self) -> None:
+        self.objects.stage_changed()
+
+    def _task_pre_physics(self) -> None:
+        self.objects.pre_physics()
+
+    def _task_observations(self, obs: wp.array, critic: wp.array) -> None:
+        rnd = self.task.randomization
+        noise = 0.0 if self.cfg.orbit else 1.0  # observation noise would break the exact orbits
+        wp.launch(kernels.threading_observations, dim=(self.num_envs, self.num_subtasks), device=self.wp_device,
+                  inputs=[self.view, self.layout, self.subtask_agent_wp, self.last_actions, self.object_params,
+                          self.seed, self.step_counter, self.stage, noise * rnd.object_position_noise,
+                          noise * rnd.joint_position_noise, self.cfg.obs_clip],
+                  outputs=[obs, critic])
+
+    def _task_evaluate(self) -> None:
+        t = self.task
+        wp.launch(kernels.threading_success, dim=self.num_envs, device=self.wp_device, inputs=[
+            self.view, self.layout, t.hold_steps, t.drop_height, self.episode_length, self.max_episode_length,
+            self.nonfinite], outputs=[self.success_steps, self.success, self.terminated, self.time_out])
+        wp.launch(kernels.threading_rewards, dim=(self.num_envs, self.num_subtasks), device=self.wp_device, inputs=[
+            self.view, self.layout, self.subtask_agent_wp, self.tips, self.tip_sensor.force_matrix,
+            self.tip_sensor.total_force, self.initial_p, self.element, self.cube_goal, self.drill_goal,
+            self.success, self.weights],
+            outputs=[self.terms, self.rewards])
+
+    def _task_arrays(self) -> dict[str, wp.array]:
+        return {"initial_p": self.initial_p, "object_params": self.object_params}
+
+    def _task_state_loaded(self) -> None:
+        self.objects.state_loaded()

@@ -1,0 +1,224 @@
+"""Threading kernels: observations, the pin-in-hole success, and the reward terms.
+
+Subtask ``cube`` picks the holed cube and turns its hole towards the drill at the cube goal;
+subtask ``drill`` grips the drill by its handle and brings its pin into the hole at the drill goal.
+Subtask ``k`` of world ``w`` is observed and rewarded from the arm that holds it,
+``subtask_agent[w, k]``; goals and frames are the world's, turned by its group element at reset.
+"""
+
+import warp as wp
+
+from ...kernels.geometry import body_position, body_rotation, rotation_angle, write_mat33, write_vec3
+from ...kernels.randomization import STREAM_OBSERVATION_NOISE, stage_fraction, world_rng
+from ...kernels.state import SimView
+from ...kernels.terms import (
+    axis_alignment,
+    frame_alignment,
+    goal_progress,
+    grasped,
+    hand_joint_power,
+    hold_count,
+    lift_fraction,
+    touches_other_than,
+    weighted_fingertip_reach,
+    write_arm_actions,
+    write_arm_block,
+)
+from ..rewards import Penalty, RewardTable, RewardTerm
+
+CUBE, DRILL = "cube", "drill"
+# The release's terms and weights (per policy step), two of them fixed: its drill orientation
+# term 1 / error is unbounded and largest where the drill starts (here 1 / max(error, 0.1), at most
+# 10), and its drill progress had no grasp gate (pushing the drill along the table paid). Energy and
+# collision were configured and never paid; here they are, ramping to the paper's final values.
+REWARDS = RewardTable(
+    RewardTerm("reach_cube", 0.02, (CUBE,)),  # x 1 / weighted mean fingertip distance to the cube
+    RewardTerm("lift_cube", 2.0, (CUBE,)),  # x share of the way up to the cube goal + 5 cm, grasped
+    RewardTerm("cube_to_goal", 10.0, (CUBE,)),  # x nearer the cube goal than it started, grasped, above 0.2 m
+    RewardTerm("cube_axis", 2.5, (CUBE,)),  # x sqrt2 max(0, cos) hole axis to the goal's, near it, grasped
+    RewardTerm("palm_to_drill", 1.0, (DRILL,)),  # x -(palm grasping face to the drill's handle frame, m)
+    RewardTerm("palm_to_drill_rotation", 0.25, (DRILL,)),  # x -(palm frame to the handle frame, rad)
+    RewardTerm("reach_drill", 0.01, (DRILL,)),  # x 1 / weighted mean fingertip distance to the drill
+    RewardTerm("drill_to_goal", 10.0, (DRILL,)),  # x nearer the drill goal than it started, grasped, upright-ish
+    RewardTerm("drill_orientation", 0.4, (DRILL,)),  # x 1 / max(orientation error to the goal's, 0.1), lifted
+    RewardTerm("pin_to_hole", 500.0),  # x max(0, 0.1 - pin tip to cube centre), both lifted
+    RewardTerm("success", 2000.0),  # x 1 on the step the threading succeeds
+    RewardTerm("energy", Penalty(-1e-6, -1e-3)),  # x hand joints' power (W)
+    RewardTerm("collision", Penalty(-0.01, -1000.0)),  # x 1 if a fingertip touches anything but its object
+)
+(REACH_CUBE, LIFT_CUBE, CUBE_TO_GOAL, CUBE_AXIS, PALM_TO_DRILL, PALM_TO_DRILL_ROTATION, REACH_DRILL, DRILL_TO_GOAL,
+ DRILL_ORIENTATION, PIN_TO_HOLE, SUCCESS, ENERGY, COLLISION) = REWARDS.columns(
+    "reach_cube", "lift_cube", "cube_to_goal", "cube_axis", "palm_to_drill", "palm_to_drill_rotation", "reach_drill",
+    "drill_to_goal", "drill_orientation", "pin_to_hole", "success", "energy", "collision")
+TermValues = REWARDS.vector
+NUM_TERMS = wp.constant(len(REWARDS.names))
+
+
+@wp.struct
+class ThreadingLayout:
+    cube_body: int
+    drill_body: int
+    palm_body: wp.array(dtype=int)  # (agents,)
+    palm_point: wp.vec3  # the palm's grasping face centre, in the palm frame
+    handle_point: wp.vec3  # where the drill arm's palm goes, in the drill frame
+    handle_frame: wp.array(dtype=wp.mat33)  # (agents,): the palm's target frame there, per arm
+    pin_tip: wp.vec3  # in the drill frame
+    cube_column: int  # in the fingertip sensor's force matrix
+    drill_column: int
+    lifted: wp.vec2  # cube and drill heights above which the pin-to-hole term pays
+    goal_gate: float  # the cube goal terms pay within this of the goal
+    threaded: float  # the pin tip within this of the cube centre counts as threaded
+    threaded_height: float  # ... with the cube above this height
+    contact_threshold: float
+
+
+@wp.kernel
+def threading_observations(
+    view: SimView,
+    layout: ThreadingLayout,
+    subtask_agent: wp.array2d(dtype=int),
+    last_actions: wp.array2d(dtype=float),
+    object_params: wp.array2d(dtype=float),  # (worlds, 2 + 1): cube mass, drill mass, friction
+    noise_seed: int,
+    noise_counter: wp.array(dtype=int),
+    stage: wp.array(dtype=int),
+    object_noise_max: float,
+    joint_noise_max: float,
+    clip: float,
+    obs: wp.array2d(dtype=float),
+    critic: wp.array2d(dtype=float),
+):
+    w, k = wp.tid()
+    row = k * subtask_agent.shape[0] + w
+    agent = subtask_agent[w, k]
+    base = w * view.bodies_per_world
+    rng = world_rng(noise_seed, noise_counter, w, STREAM_OBSERVATION_NOISE + k, 0)
+    noise = object_noise_max * stage_fraction(stage[0])
+    cube, drill = base + layout.cube_body, base + layout.drill_body
+    # Object noise first, the joints' after it (write_arm_block takes the state by value).
+    cube_p = body_position(view.body_q, cube) + noise * wp.vec3(
+        2.0 * wp.randf(rng) - 1.0, 2.0 * wp.randf(rng) - 1.0, 2.0 * wp.randf(rng) - 1.0)
+    drill_p = body_position(view.body_q, drill) + noise * wp.vec3(
+        2.0 * wp.randf(rng) - 1.0, 2.0 * wp.randf(rng) - 1.0, 2.0 * wp.randf(rng) - 1.0)
+    c = write_arm_block(view, obs, row, 0, w, agent, layout.palm_body[agent],
+                        joint_noise_max * stage_fraction(stage[0]), rng)
+    c = write_vec3(obs, row, c, cube_p)
+    c = write_mat33(obs, row, c, body_rotation(view.body_q, cube))
+    c = write_vec3(obs, row, c, drill_p)
+    c = write_mat33(obs, row, c, body_rotation(view.body_q, drill))
+    c = write_arm_actions(last_actions, obs, row, c, w, agent, view.agent_dofs)
+    for i in range(c):
+        obs[row, i] = wp.clamp(obs[row, i], -clip, clip)
+        critic[row, i] = obs[row, i]
+    # Privileged: both objects' velocities, the pin tip, the sampled physics.
+    cc = write_vec3(critic, row, c, wp.spatial_top(view.body_qd[cube]))
+    cc = write_vec3(critic, row, cc, wp.spatial_top(view.body_qd[drill]))
+    tip = body_position(view.body_q, drill) + body_rotation(view.body_q, drill) * layout.pin_tip
+    cc = write_vec3(critic, row, cc, tip)
+    for i in range(3):
+        critic[row, cc + i] = object_params[w, i]
+    for i in range(c, cc + 3):
+        critic[row, i] = wp.clamp(critic[row, i], -clip, clip)
+
+
+@wp.func
+def pin_tip(view: SimView, layout: ThreadingLayout, base: int) -> wp.vec3:
+    drill = base + layout.drill_body
+    return body_position(view.body_q, drill) + body_rotation(view.body_q, drill) * layout.pin_tip
+
+
+@wp.kernel
+def threading_success(
+    view: SimView,
+    layout: ThreadingLayout,
+    hold_steps: int,
+    drop_height: float,
+    episode_length: wp.array(dtype=int),
+    max_episode_length: int,
+    nonfinite: wp.array(dtype=bool),
+    success_steps: wp.array(dtype=int),
+    success: wp.array(dtype=bool),
+    terminated: wp.array(dtype=bool),
+    time_out: wp.array(dtype=bool),
+):
+    """Threaded: the pin tip within ``threaded`` of the cube's centre with the cube up in the air,
+    for ``hold_steps`` consecutive steps, which ends the episode."""
+    w = wp.tid()
+    base = w * view.bodies_per_world
+    cube_p = body_position(view.body_q, base + layout.cube_body)
+    drill_p = body_position(view.body_q, base + layout.drill_body)
+    episode_length[w] = episode_length[w] + 1
+    threaded = wp.length(pin_tip(view, layout, base) - cube_p) < layout.threaded and cube_p[2] > layout.threaded_height
+    success_steps[w] = hold_count(success_steps[w], threaded)
+    success[w] = success_steps[w] >= hold_steps
+    fell = cube_p[2] < drop_height or drill_p[2] < drop_height
+    terminated[w] = success[w] or fell or nonfinite[w]
+    time_out[w] = (not terminated[w]) and episode_length[w] >= max_episode_length
+
+
+@wp.kernel
+def threading_rewards(
+    view: SimView,
+    layout: ThreadingLayout,
+    subtask_agent: wp.array2d(dtype=int),
+    tips: wp.array(dtype=int),  # (agents * 4,) world-local fingertip bodies, arm by arm (thumb last)
+    tip_force: wp.array2d(dtype=wp.vec3),  # (worlds * agents * 4, 2): fingertip forces from the cube and the drill
+    tip_total: wp.array(dtype=wp.vec3),
+    initial_p: wp.array2d(dtype=wp.vec3),  # (worlds, 2): the cube's and the drill's starts
+    element: wp.array(dtype=int),
+    cube_goal: wp.array(dtype=wp.transform),  # (group order,): the goal as each group element moves it
+    drill_goal: wp.array(dtype=wp.transform),
+    success: wp.array(dtype=bool),
+    weights: wp.array2d(dtype=float),
+    terms: wp.array3d(dtype=float),
+    rewards: wp.array2d(dtype=float),
+):
+    w, k = wp.tid()
+    agent = subtask_agent[w, k]
+    base = w * view.bodies_per_world
+    first_tip = (w * 2 + agent) * 4
+    cube, drill = base + layout.cube_body, base + layout.drill_body
+    cube_p, drill_p = body_position(view.body_q, cube), body_position(view.body_q, drill)
+    cube_r, drill_r = body_rotation(view.body_q, cube), body_rotation(view.body_q, drill)
+    values = TermValues()
+    if k == 0:
+        goal = wp.transform_get_translation(cube_goal[element[w]])
+        goal_axis = wp.quat_rotate(wp.transform_get_rotation(cube_goal[element[w]]), wp.vec3(0.0, 0.0, 1.0))
+        values[REACH_CUBE] = weighted_fingertip_reach(view, w, tips, 4 * agent, cube_p, 1.5)
+        if grasped(tip_force, first_tip, layout.cube_column, layout.contact_threshold):
+            values[LIFT_CUBE] = lift_fraction(cube_p[2], initial_p[w, 0][2], goal[2], 0.05)
+            if cube_p[2] > layout.lifted[0] - 0.05:
+                values[CUBE_TO_GOAL] = goal_progress(goal, initial_p[w, 0], cube_p)
+            if wp.length(cube_p - goal) < layout.goal_gate:
+                values[CUBE_AXIS] = axis_alignment(cube_r * wp.vec3(0.0, 0.0, 1.0), goal_axis)
+        values[COLLISION] = touches_other_than(tip_force, tip_total, first_tip, layout.cube_column,
+                                               layout.contact_threshold)
+    else:
+        goal = wp.transform_get_translation(drill_goal[element[w]])
+        goal_r = wp.quat_to_matrix(wp.transform_get_rotation(drill_goal[element[w]]))
+        palm = base + layout.palm_body[agent]
+        palm_r = body_rotation(view.body_q, palm)
+        distance, angle = frame_alignment(body_position(view.body_q, palm) + palm_r * layout.palm_point, palm_r,
+                                          drill_p + drill_r * layout.handle_point, drill_r * layout.handle_frame[agent])
+        values[PALM_TO_DRILL] = -distance
+        values[PALM_TO_DRILL_ROTATION] = -angle
+        values[REACH_DRILL] = weighted_fingertip_reach(view, w, tips, 4 * agent, drill_p, 1.5)
+        error = rotation_angle(drill_r, goal_r)
+        if grasped(tip_force, first_tip, layout.drill_column, layout.contact_threshold):
+            if wp.dot(drill_r * wp.vec3(0.0, 0.0, 1.0), goal_r * wp.vec3(0.0, 0.0, 1.0)) > 0.75:
+                values[DRILL_TO_GOAL] = goal_progress(goal, initial_p[w, 1], drill_p)
+        if drill_p[2] > 0.13:
+            values[DRILL_ORIENTATION] = 1.0 / wp.max(error, 0.1)
+        values[COLLISION] = touches_other_than(tip_force, tip_total, first_tip, layout.drill_column,
+                                               layout.contact_threshold)
+    if cube_p[2] > layout.lifted[0] and drill_p[2] > layout.lifted[1]:
+        values[PIN_TO_HOLE] = wp.max(0.1 - wp.length(pin_tip(view, layout, base) - cube_p), 0.0)
+    if success[w]:
+        values[SUCCESS] = 1.0
+    values[ENERGY] = hand_joint_power(view, w, agent)
+    total = float(0.0)
+    for t in range(NUM_TERMS):
+        v = weights[k, t] * values[t]
+        terms[w, k, t] = v
+        total = total + v
+    rewards[w, k] = total

@@ -1,0 +1,218 @@
+"""Threading's kernels against NumPy references, its goals under the group element, and its success rule."""
+
+import numpy as np
+import pytest
+import torch
+
+from symdex.tasks.base import EnvConfig
+from symdex.tasks.observations import PALM_SURFACE_POINT
+from symdex.tasks.threading import HANDLE_POINT, PIN_TIP, ThreadingConfig, ThreadingEnv
+
+H = np.diag([1.0, -1.0, 1.0])
+
+
+def quat_to_matrix(q):
+    x, y, z, w = np.asarray(q, dtype=np.float64) / np.linalg.norm(q)
+    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+                     [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+                     [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
+
+
+def angle(a, b):
+    return np.arccos(np.clip((np.trace(a.T @ b) - 1) / 2, -1, 1))
+
+
+def random_quat(rng):
+    q = rng.normal(size=4)
+    return q / np.linalg.norm(q)
+
+
+@pytest.fixture(scope="module")
+def env() -> ThreadingEnv:
+    return ThreadingEnv(ThreadingConfig(env=EnvConfig(num_envs=4, seed=3)))
+
+
+def set_state(env, q, poses, element, actions):
+    """Robot joints, the cube's and the drill's poses (position, quaternion x y z w), elements."""
+    sim, n = env.sim, env.num_envs
+    joint_q = sim.state_0.joint_q.numpy()
+    joint_q[sim._robot_coords] = q
+    for w in range(n):
+        for i, obj in enumerate(env.objects.objects):
+            c = w * sim.coords_per_world + obj.coord
+            joint_q[c:c + 7] = poses[w, i]
+    sim.state_0.joint_q.assign(joint_q)
+    sim.state_0.joint_qd.zero_()
+    sim.control.joint_target_q.assign(joint_q)
+    sim.command.assign(q.astype(np.float32))
+    env.element.assign(np.asarray(element, np.int32))
+    env.subtask_agent_wp.assign(np.where(np.asarray(element)[:, None] == 1, [[1, 0]], [[0, 1]]).astype(np.int32))
+    env.last_actions.assign(actions.astype(np.float32))
+    sim._reset_q.assign(q.astype(np.float32))
+    sim._reset_qd.zero_()
+    sim._reset_mask.assign(np.append(np.ones(n, bool), False))
+    sim.reset_device()
+
+
+def random_state(env, seed, near=False):
+    """Random robots and object poses; ``near`` puts the cube at its goal height and the drill's pin
+    tip within a few centimetres of the cube, so that the pin-to-hole and success terms pay."""
+    rng = np.random.default_rng(seed)
+    n = env.num_envs
+    lower, upper = env.sim.joint_limits()
+    q = rng.uniform(np.maximum(lower, -np.pi), np.minimum(upper, np.pi), (n, env.num_actions))
+    poses = np.zeros((n, 2, 7))
+    for w in range(n):
+        cube = rng.uniform([-0.1, -0.3, 0.05], [0.2, 0.3, 0.4])
+        drill_q = random_quat(rng)
+        drill = rng.uniform([-0.1, -0.3, 0.05], [0.2, 0.3, 0.4])
+        if near:
+            cube[2] = rng.uniform(0.26, 0.35)
+            drill = cube - quat_to_matrix(drill_q) @ PIN_TIP + rng.uniform(-0.04, 0.04, 3)
+        poses[w, 0] = [*cube, *random_quat(rng)]
+        poses[w, 1] = [*drill, *drill_q]
+    return q, poses, np.array([0, 1, 1, 0]), rng.uniform(-1, 1, (n, env.num_actions))
+
+
+def test_observations_match_the_numpy_reference(env):
+    d, sim = env.agent_action_dim, env.sim
+    q, poses, element, actions = random_state(env, 1)
+    set_state(env, q, poses, element, actions)
+    env._task_observations(env.obs, env.critic)
+    obs = env.get_observations()
+    body_q = sim.body_poses().astype(np.float64)
+    lower, upper = sim.joint_limits()
+    joint_q, joint_qd = sim.state_0.joint_q.numpy(), sim.state_0.joint_qd.numpy()
+    for w in range(env.num_envs):
+        for k, name in enumerate(env.subtask_names):
+            agent = int(env.subtask_agent[w, k])
+            own = np.arange(agent * d, agent * d + d)
+            palm = body_q[w, sim.robots[agent].palm_body]
+            cube, drill = body_q[w, env.layout.cube_body], body_q[w, env.layout.drill_body]
+            expected = np.concatenate([
+                palm[:3], quat_to_matrix(palm[3:]).ravel(),
+                2 * (joint_q[sim._robot_coords[w, own]] - lower[own]) / (upper[own] - lower[own]) - 1,
+                joint_qd[sim._robot_dofs[w, own]], cube[:3], quat_to_matrix(cube[3:]).ravel(), drill[:3],
+                quat_to_matrix(drill[3:]).ravel(), actions[w, own]])
+            np.testing.assert_allclose(obs[name]["policy"][w].numpy(), expected, atol=3e-5)
+
+
+def test_goals_are_moved_by_the_group_element(env):
+    """The untransformed goals are the release's; the mirror moves them to y -> -y and conjugates
+    their orientations (the cube's hole axis +y -> -y, the drill's pin -y -> +y)."""
+    for goals, position, axis in ((env.cube_goal.numpy(), (0.0, -0.15, 0.30), 2), (env.drill_goal.numpy(),
+                                                                                   (0.0, 0.05, 0.23), 0)):
+        np.testing.assert_allclose(goals[0, :3], position, atol=1e-6)
+        np.testing.assert_allclose(goals[1, :3], H @ position, atol=1e-6)
+        plain, mirrored = quat_to_matrix(goals[0, 3:]), quat_to_matrix(goals[1, 3:])
+        np.testing.assert_allclose(mirrored, H @ plain @ H, atol=1e-6)
+    np.testing.assert_allclose(quat_to_matrix(env.cube_goal.numpy()[0, 3:])[:, 2], [0, 1, 0], atol=1e-6)
+    np.testing.assert_allclose(quat_to_matrix(env.drill_goal.numpy()[0, 3:]) @ [-1, 0, 0], [0, -1, 0], atol=1e-6)
+
+
+def reference_rewards(env, w, k):
+    sim, cfg, layout = env.sim, env.task, env.layout
+    agent = int(env.subtask_agent[w, k])
+    body_q = sim.body_poses().astype(np.float64)[w]
+    cube, drill = body_q[layout.cube_body], body_q[layout.drill_body]
+    cube_r, drill_r = quat_to_matrix(cube[3:]), quat_to_matrix(drill[3:])
+    rows = slice((w * 2 + agent) * 4, (w * 2 + agent) * 4 + 4)
+    forces = np.linalg.norm(env.tip_sensor.force_matrix.numpy()[rows], axis=-1) > cfg.contact_threshold
+    touching = np.linalg.norm(env.tip_sensor.total_force.numpy()[rows], axis=-1) > cfg.contact_threshold
+    g = int(env.element.numpy()[w])
+    tips = env.tips.numpy()[4 * agent:4 * agent + 4]
+    values = dict.fromkeys(env.term_names, 0.0)
+    start = env.initial_p.numpy()[w]
+
+    def reach(p):
+        return 1.0 / np.mean([1, 1, 1, 1.5] * np.linalg.norm(p - body_q[tips, :3], axis=1))
+
+    def progress(goal, start, p):
+        return max(np.linalg.norm(goal - start) - np.linalg.norm(goal - p), 0.0)
+
+    if k == 0:
+        goal = env.cube_goal.numpy()[g]
+        on = forces[:, layout.cube_column]
+        values["reach_cube"] = reach(cube[:3])
+        if on[3] and on[:3].any():
+            top = goal[2] + 0.05
+            values["lift_cube"] = 0.0 if cube[2] >= top else float(np.clip((cube[2] - start[0, 2]) / (top - start[0, 2]),
+                                                                           0, 1))
+            if cube[2] > cfg.lifted[0] - 0.05:
+                values["cube_to_goal"] = progress(goal[:3], start[0], cube[:3])
+            if np.linalg.norm(cube[:3] - goal[:3]) < cfg.goal_gate:
+                values["cube_axis"] = np.sqrt(2) * max(cube_r[:, 2] @ quat_to_matrix(goal[3:])[:, 2], 0.0)
+        values["collision"] = float((touching & ~on).any())
+    else:
+        goal = env.drill_goal.numpy()[g]
+        goal_r = quat_to_matrix(goal[3:])
+        on = forces[:, layout.drill_column]
+        palm = body_q[sim.robots[agent].palm_body]
+        palm_r = quat_to_matrix(palm[3:])
+        frame = drill_r @ env.layout.handle_frame.numpy()[agent]
+        values["palm_to_drill"] = -np.linalg.norm(palm[:3] + palm_r @ PALM_SURFACE_POINT
+                                                  - (drill[:3] + drill_r @ HANDLE_POINT))
+        values["palm_to_drill_rotation"] = -angle(palm_r, frame)
+        values["reach_drill"] = reach(drill[:3])
+        if on[3] and on[:3].any() and drill_r[:, 2] @ goal_r[:, 2] > 0.75:
+            values["drill_to_goal"] = progress(goal[:3], start[1], drill[:3])
+        if drill[2] > 0.13:
+            values["drill_orientation"] = 1.0 / max(angle(drill_r, goal_r), 0.1)
+        values["collision"] = float((touching & ~on).any())
+    if cube[2] > cfg.lifted[0] and drill[2] > cfg.lifted[1]:
+        values["pin_to_hole"] = max(0.1 - np.linalg.norm(drill[:3] + drill_r @ PIN_TIP - cube[:3]), 0.0)
+    values["success"] = float(env.success.numpy()[w])
+    hand = np.arange(agent * 22 + 6, agent * 22 + 22)
+    qi, vi = sim._robot_coords[w, hand], sim._robot_dofs[w, hand]
+    qv, qd = sim.state_0.joint_q.numpy()[qi], sim.state_0.joint_qd.numpy()[vi]
+    torque = sim.model.joint_target_ke.numpy()[vi] * (sim.control.joint_target_q.numpy()[qi] - qv) - \
+        sim.model.joint_target_kd.numpy()[vi] * qd
+    values["energy"] = np.abs(torque * qd).sum()
+    return env._task_weights(env.curriculum_stage)[k] * np.array([values[t] for t in env.term_names])
+
+
+@pytest.mark.parametrize("near", [False, True])
+def test_rewards_match_the_numpy_reference(env, near):
+    rng = np.random.default_rng(9)
+    n = env.num_envs
+    for seed in range(2):
+        q, poses, element, actions = random_state(env, 30 + seed, near)
+        set_state(env, q, poses, element, actions)
+        env.initial_p.assign(poses[:, :, :3].astype(np.float32))
+        env.sim.step(torch.as_tensor(actions, dtype=torch.float32))
+        matrix = rng.choice([0.0, 2.0], size=(4 * n * 2, 2, 1)) * np.array([0.0, 0.0, 1.0])
+        env.tip_sensor.force_matrix.assign(matrix.astype(np.float32))
+        env.tip_sensor.total_force.assign((matrix.sum(axis=1) + rng.choice([0.0, 2.0], size=(4 * n * 2, 1))
+                                           * [1.0, 0.0, 0.0]).astype(np.float32))
+        env.success_steps.zero_()
+        env._task_evaluate()
+        terms = env._terms_t.numpy()
+        for w in range(n):
+            for k in range(env.num_subtasks):
+                np.testing.assert_allclose(terms[w, k], reference_rewards(env, w, k), rtol=1e-4, atol=1e-4)
+
+
+def test_success_needs_the_pin_in_the_hole_up_in_the_air_for_twenty_steps(env):
+    n = env.num_envs
+    q = np.tile(np.clip(env.sim.default_q, *env.sim.joint_limits()), (n, 1))
+    level = np.array([0.0, 0.0, np.sqrt(0.5), np.sqrt(0.5)])  # pin towards -y
+    for cube_z, offset, succeeds in ((0.3, 0.0, True), (0.15, 0.0, False), (0.3, 0.05, False)):
+        cube = np.array([0.0, -0.15, cube_z])
+        drill = cube - quat_to_matrix(level) @ PIN_TIP + [0.0, offset, 0.0]
+        poses = np.tile(np.concatenate([[*cube, 0, 0, 0, 1], [*drill, *level]]).reshape(2, 7), (n, 1, 1))
+        set_state(env, q, poses, np.zeros(n, int), np.zeros((n, 44)))
+        env.episode_length.zero_()
+        env.success_steps.zero_()
+        for step in range(1, env.task.hold_steps + 1):
+            env._task_evaluate()
+            assert bool(env.success.numpy().all()) == (succeeds and step == env.task.hold_steps)
+        assert bool(env.terminated.numpy().all()) == succeeds
+
+
+def test_the_cube_and_the_drill_rest_where_they_start():
+    env = ThreadingEnv(ThreadingConfig(env=EnvConfig(num_envs=4, seed=6, curriculum_stage=10)))
+    start = env.sim.body_poses()[:, [env.layout.cube_body, env.layout.drill_body]].copy()
+    for _ in range(20):
+        env.step(torch.zeros(4, env.num_actions))
+    now = env.sim.body_poses()[:, [env.layout.cube_body, env.layout.drill_body]]
+    assert np.abs(now[..., :3] - start[..., :3]).max() < 5e-3  # pushes of 0.5 N at most
