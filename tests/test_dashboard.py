@@ -31,7 +31,9 @@ from symdex.learning.runner import MultiTaskPPORunner, RunnerConfig, scatter_sub
 from symdex.learning.vec_env import SubtaskSpec
 from symdex.policy import POLICY_FORMAT
 from symdex.sim.simulation import SimConfig, Simulation, SolverConfig
+from symdex.sim.assets import scene_names
 from symdex.sim.symmetry import derive_symmetry
+from symdex.tasks import TASKS
 from symdex.train import load_train_config
 from tests.dashboard_client import ViserClient, screenshot
 from tests.toy_envs import ToyReachEnv
@@ -350,10 +352,10 @@ def test_bad_input_stops_the_dashboard_before_the_build_in_one_line(tmp_path, ca
              "was trained with model.hidden_dims [16, 16], --config cpu_default has [128, 128]"),
             (["--replay", str(tmp_path / "missing.npz")], "missing.npz: no such file"),
             (["--replay", str(tmp_path / "model_1.pt")], "model_1.pt is not a rollout recording"),
-            (["--task", "box_lfit"], "'box_lfit' is neither a task ['box_lift'] nor a scene ['four_arm_table', "
-                                     "'framework_demo', 'tabletop']"),
+            (["--task", "box_lfit"], f"'box_lfit' is neither a task {sorted(TASKS)} nor a scene "
+                                     f"{[name for name in scene_names() if name not in TASKS]}"),
             (["--task", "tabletop", "--device", "cuda"], "Warp finds no CUDA device on this machine; use --device cpu"),
-            (["--task", "tabletop", "--checkpoint", "model.pt"], "--checkpoint needs a task (box_lift)")):
+            (["--task", "tabletop", "--checkpoint", "model.pt"], f"--checkpoint needs a task ({', '.join(sorted(TASKS))})")):
         with pytest.raises(SystemExit) as stop:
             main([*argv, "--port", "0"])
         err = capsys.readouterr().err

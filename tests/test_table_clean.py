@@ -5,7 +5,8 @@ import pytest
 import torch
 
 from symdex.tasks.base import EnvConfig
-from symdex.tasks.table_clean import CUBE_HALF, TableCleanConfig, TableCleanEnv
+from kinematics import solve_palm_ik
+from symdex.tasks.table_clean import CUBE_HALF, READY_Q, TableCleanConfig, TableCleanEnv
 from symdex.tasks.table_clean.kernels import PLACED_STEPS
 
 H = np.diag([1.0, -1.0, 1.0])
@@ -242,3 +243,98 @@ def test_rewards_match_the_numpy_reference(env):
         for w in range(n):
             for k in range(env.num_subtasks):
                 np.testing.assert_allclose(terms[w, k], reference_rewards(env, w, k), rtol=1e-4, atol=1e-4)
+
+
+# --- a scripted solution: both hands pick their cube top-down and drop it in the tote ------------
+CUBE_IN_PALM = np.array([0.11, 0.015, 0.0])  # the grasped cube's centre in the palm frame
+HAND_OPEN = np.array(READY_Q[6:])
+HAND_CLOSED = np.array([-0.12, 1.22, 0.30, 0.0, 0.03, 1.16, 0.43, 0.0, 0.0, 0.7, 0.3, 0.0, 1.396, 0.63, 0.08, 0.85])
+HAND_RELEASE = np.concatenate([HAND_OPEN[:12], [1.396, 0.63, 0.08, 0.2]])
+CARRY_HEIGHT = 0.22  # the cube's centre while carried (it hangs a few cm lower): over the rim
+CARRY_SETTLE = 8  # steps over the drop point before the hand opens
+FALL_STEPS = 6  # steps from the first hand's opening until its cube is out of the second's way
+
+
+def palm_down(fingers_yaw):
+    """Palm rotation: grasping face down, fingers horizontal along ``fingers_yaw``."""
+    x, z = np.array([0.0, 0.0, -1.0]), np.array([np.cos(fingers_yaw), np.sin(fingers_yaw), 0.0])
+    return np.column_stack([x, np.cross(z, x), z])
+
+
+def pick_and_drop(env, cube_p, cube_yaw, drop_p, start, wait=False):
+    """The right arm's waypoints (joints 0-21, hand included) on a cube at ``cube_p``: over it (the
+    ready pose's 7 cm above the grasp), down round it, close, up to CARRY_HEIGHT, over ``drop_p``
+    (with ``wait``, hovering there until told), open. The fingers point along the cube face normal
+    nearest 120 degrees, which keeps joint 6 in reach."""
+    yaw = cube_yaw + np.round((np.radians(120) - cube_yaw) / (np.pi / 2)) * np.pi / 2
+    rot = palm_down(yaw)
+
+    def palm_for(cube_at, q_from):
+        return solve_palm_ik(env.sim, np.asarray(cube_at) - rot @ CUBE_IN_PALM, rot, q_from)
+
+    q_over = palm_for(np.asarray(cube_p) + [0.0, 0.0, 0.07], start)
+    q_grasp = palm_for(cube_p, q_over)
+    q_up = palm_for([cube_p[0], cube_p[1], CARRY_HEIGHT], q_grasp)
+    stops = [(q_over, HAND_OPEN, "over"), (q_grasp, HAND_OPEN, "descend"), (q_grasp, HAND_CLOSED, "close"),
+             (q_up, HAND_CLOSED, "lift")]
+    q_drop = palm_for([*drop_p[:2], CARRY_HEIGHT], q_up)
+    stops.append((q_drop, HAND_CLOSED, "carry"))
+    if wait:
+        stops.append((q_drop, HAND_CLOSED, "wait"))
+    stops.append((q_drop, HAND_RELEASE, "release"))
+    return [(np.concatenate([arm[:6], hand]), phase) for arm, hand, phase in stops]
+
+
+def clean_the_table(seed, stage):
+    """Run the scripted solution in one unmirrored world; returns the step it succeeded at (None if
+    it did not) and, per step, both arms' phases and both cubes' positions."""
+    env = TableCleanEnv(TableCleanConfig(env=EnvConfig(num_envs=1, seed=seed, mirror_probability=0.0,
+                                                       curriculum_stage=stage)))
+    env.reset()
+    episode = env.state_dict()
+    start = env.start_pose.numpy().astype(np.float64)
+    poses = env.sim.body_poses()[0].astype(np.float64)
+    cubes = [poses[b] for b in env.layout.cube_body.numpy()]
+    tote = env.initial_p.numpy()[0, 2].astype(np.float64)
+    yaw = [2 * np.arctan2(c[5], c[6]) for c in cubes]
+    mirror = env.symmetry.joints(1)
+    first = pick_and_drop(env, cubes[0][:3], yaw[0], tote + [0.0, -0.03, 0.0], start)
+    # The left arm's plan is the mirror image of the right arm's on the mirrored cube and tote half.
+    second = [(mirror.apply(np.concatenate([q, start[22:]]))[22:], phase) for q, phase in pick_and_drop(
+        env, H @ cubes[1][:3], -yaw[1], H @ (tote + [0.0, 0.03, 0.0]), start, wait=True)]
+    env.load_state_dict(episode)  # planning moved the robots: back to the episode's start
+    scale = env.sim.action_scale.numpy().astype(np.float64)
+    stops, there, released_since, trace = [0, 0], [0, 0], None, []
+    for step in range(1, env.max_episode_length + 1):
+        command = env.sim.command.numpy()[0].astype(np.float64)
+        action = np.zeros(44)
+        for arm, plan in enumerate((first, second)):
+            joints = slice(22 * arm, 22 * arm + 22)
+            target, phase = plan[stops[arm]]
+            there[arm] = there[arm] + 1 if np.abs(target - command[joints]).max() < 1e-3 else 0
+            # The arm lags its command (the EMA, the PD): over the tote it settles before letting go.
+            settled = there[arm] > (CARRY_SETTLE if phase == "carry" else 0)
+            waiting = phase == "wait" and (released_since is None or step - released_since < FALL_STEPS)
+            if settled and stops[arm] < len(plan) - 1 and not waiting:
+                stops[arm], there[arm] = stops[arm] + 1, 0
+                target, phase = plan[stops[arm]]
+            if arm == 0 and phase == "release" and released_since is None:
+                released_since = step
+            action[joints] = np.clip((target - command[joints]) / scale[joints], -1.0, 1.0)
+        _, _, dones, extras = env.step(torch.as_tensor(action, dtype=torch.float32)[None])
+        trace.append((first[stops[0]][1], second[stops[1]][1], env.sim.body_poses()[0, env.layout.cube_body.numpy(), :3]))
+        if bool(extras["success"][0]):
+            return step, trace
+        if bool(dones[0]):
+            break
+    return None, trace
+
+
+@pytest.mark.parametrize("seed, stage", [(0, 0), (0, 10)])
+def test_a_scripted_pick_and_place_cleans_the_table_within_an_episode(seed, stage):
+    """The task is solvable through the policy's own action interface: from the ready pose each hand
+    grasps its cube and carries it over its half of the tote, the second waits there until the first
+    cube has dropped in, and both cubes lie let go in the tote for the 5 steps success needs, inside
+    the 100-step episode (stage 10: cube poses, masses, friction and pushes from their full ranges)."""
+    succeeded, trace = clean_the_table(seed, stage)
+    assert succeeded is not None, trace[-1]

@@ -265,12 +265,13 @@ BOX_LIFT = Scene("box_lift", base="tabletop", objects=(
 
 # --- table-clean ---------------------------------------------------------------------------------
 # The release's cubes (Isaac's 0.06 m DexCube at scale 1.2, 0.11 kg) on either side and a tote
-# between the hands: an open box of 0.14 x 0.20 x 0.12 m with 1 cm walls, its origin at the bottom
-# centre (tasks.md 1.1). The tote is a free 5 kg body rather than the release's kinematic one, so
-# that a reset can move it in every world.
+# between the hands: an open box of 0.16 x 0.24 x 0.12 m with 1 cm walls, its origin at the bottom
+# centre (tasks.md 1.1 estimates 0.14 x 0.20, weakly: two 0.072 m cubes then have 2 cm to spare
+# across it, less than a hand places a cube to). The tote is a free 5 kg body rather than the
+# release's kinematic one, so that a reset can move it in every world.
 CUBE_HALF = 0.036
 CUBE_MASS = 0.11
-TOTE_OUTER = (0.07, 0.10, 0.06)  # half extents
+TOTE_OUTER = (0.08, 0.12, 0.06)  # half extents
 TOTE_WALL = 0.01
 TOTE_MASS = 5.0
 CUBE, TOTE_COLOR = (0.85, 0.3, 0.25), (0.35, 0.55, 0.4)

@@ -270,6 +270,7 @@ def random_object_force(
     stage: wp.array(dtype=int),
     max_force: float,
     objects: ObjectArrays,
+    body_mass: wp.array(dtype=float),
     element: wp.array(dtype=int),
     element_rotation: wp.array(dtype=wp.mat33),  # (group order,) how each element acts on space
     body_f_a: wp.array(dtype=wp.spatial_vector),
@@ -278,14 +279,17 @@ def random_object_force(
 ):
     """A fresh random push on every object every policy step, written to both state buffers; drawn
     in the world's untransformed frame and turned by its group element (a force is a polar vector),
-    so the worlds of an orbit are pushed alike."""
+    so the worlds of an orbit are pushed alike. ``max_force`` is for an object of its nominal mass,
+    and scales with its drawn mass: the same push on a cube drawn 5x lighter would slide it off the
+    table within the episode."""
     w = wp.tid()
     state = world_rng(seed, step_counter, w, STREAM_OBJECT_FORCE, orbit)
     scale = max_force * stage_fraction(stage[0])
     for i in range(objects.body.shape[0]):
-        f = wp.vec3(wp.randf(state) * 2.0 - 1.0, wp.randf(state) * 2.0 - 1.0, wp.randf(state) * 2.0 - 1.0) * scale
-        wrench = wp.spatial_vector(transform_position(element_rotation[element[w]], f), wp.vec3(0.0))
         b = w * objects.bodies_per_world + objects.body[i]
+        f = wp.vec3(wp.randf(state) * 2.0 - 1.0, wp.randf(state) * 2.0 - 1.0, wp.randf(state) * 2.0 - 1.0) * (
+            scale * body_mass[b] / objects.mass[i])
+        wrench = wp.spatial_vector(transform_position(element_rotation[element[w]], f), wp.vec3(0.0))
         body_f_a[b] = wrench
         body_f_b[b] = wrench
 

@@ -183,6 +183,26 @@ class TaskEnv(ABC):
         poses = self.sim.body_poses()[0]
         return [-1.0 if poses[r.link_bodies[0], 1] < 0 else 1.0 for r in self.sim.robots]
 
+    def _symmetric_start(self, right: tuple[float, ...] | None, what: str) -> np.ndarray:
+        """The robots' default pose with the right arm's first ``len(right)`` joints set to
+        ``right`` and the left arm's the mirror image (``right`` None: the default pose); ``what``
+        names the setting in errors."""
+        q = TaskEnv._reset_pose(self)
+        if right is None:
+            return q
+        if self.num_agents != 2 or not 0 < len(right) <= self.agent_action_dim:
+            raise ValueError(f"{what} needs at most {self.agent_action_dim} values of the right arm of two, "
+                             f"got {len(right)} for {self.num_agents} arms")
+        first = self.arm_sides().index(-1.0) * self.agent_action_dim
+        other = (self.agent_action_dim - first) if first == 0 else 0
+        q[first:first + len(right)] = right
+        arm = slice(other, other + self.agent_action_dim)
+        q[arm] = self.symmetry.joints(1).apply(q)[arm]
+        lower, upper = self.sim.joint_limits()
+        if np.any(q < lower) or np.any(q > upper):
+            raise ValueError(f"{what} {right} is outside the arm's joint limits")
+        return q
+
     def _reset_pose(self) -> np.ndarray:
         """Joint positions a world of the identity element starts from (one of element g from g . q), by default the
         robots' default pose; called once, before ``_task_setup``."""

@@ -88,8 +88,8 @@ class RandomizedObjects:
     def pre_physics(self) -> None:
         env, s = self.env, self.env.sim
         wp.launch(random_object_force, dim=env.num_envs, device=env.wp_device, inputs=[
-            env.seed, env.step_counter, env.stage, self.push, self.set.arrays, env.element, env._element_rotation,
-            s.state_0.body_f, s.state_1.body_f, env._orbit])
+            env.seed, env.step_counter, env.stage, self.push, self.set.arrays, s.model.body_mass, env.element,
+            env._element_rotation, s.state_0.body_f, s.state_1.body_f, env._orbit])
 
     def state_loaded(self) -> None:
         """After a checkpoint's draws are back: write them into the model again."""

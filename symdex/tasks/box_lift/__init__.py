@@ -110,21 +110,10 @@ class BoxLiftEnv(TaskEnv):
     def _reset_pose(self) -> np.ndarray:
         if self.num_agents != 2:  # checked here, as this runs first (before _task_setup)
             raise ValueError(f"box-lift needs two arms, the scene has {self.num_agents}")
-        q = super()._reset_pose()
         ready = self.task.ready_arm_q
-        if ready is None:
-            return q
-        if len(ready) != ARM_JOINTS:
+        if ready is not None and len(ready) != ARM_JOINTS:
             raise ValueError(f"box-lift ready_arm_q needs {ARM_JOINTS} values (the right arm's), got {ready}")
-        right = self.arm_sides().index(-1.0)
-        first, other = right * self.agent_action_dim, (1 - right) * self.agent_action_dim
-        q[first:first + ARM_JOINTS] = ready
-        arm = slice(other, other + self.agent_action_dim)
-        q[arm] = self.symmetry.joints(1).apply(q)[arm]
-        lower, upper = self.sim.joint_limits()
-        if np.any(q < lower) or np.any(q > upper):
-            raise ValueError(f"box-lift ready_arm_q {ready} is outside the arm's joint limits")
-        return q
+        return self._symmetric_start(ready, "box-lift ready_arm_q")
 
     def _task_setup(self) -> None:
         sim, dev = self.sim, self.wp_device

@@ -31,8 +31,14 @@ PRIVILEGED = (
 FIRST_POLICY = ObsLayout(ARM_TERMS + OWN + (LAST_ACTION,))  # 84, the release's
 SECOND_POLICY = ObsLayout(ARM_TERMS + OWN + (ObsTerm("goal_point", "position"), LAST_ACTION))  # 87
 CUBE_HALF = 0.036  # the release's DexCube at scale 1.2: a 0.072 m cube
-TOTE_INNER_HALF = (0.06, 0.09)  # the tote stand-in: 0.14 x 0.20 x 0.12 m outside, 0.01 m walls
+TOTE_INNER_HALF = (0.07, 0.11)  # the tote stand-in: 0.16 x 0.24 x 0.12 m outside, 0.01 m walls
 TOTE_RIM = 0.12
+# The right arm's start: its palm face down 7 cm above its grasp of the nominal cube (fingers along
+# +y), the hand pre-shaped open round it (index, middle, ring, thumb). The release's start is made for
+# its own hand mount; from the default pose the thumb's swing alone takes 38 of the episode's 100
+# steps. With the cube anywhere in its reset range the fingertips stay 4 cm above its top.
+READY_Q = (-0.1675, -0.7996, -0.7767, 1.4033, -1.567, -4.735,
+           -0.12, 1.05, 0.15, 0.0, 0.03, 1.0, 0.27, 0.0, 0.0, 0.7, 0.3, 0.0, 1.396, 0.63, 0.08, 0.55)
 
 TableCleanRewards = REWARDS.config_class("TableCleanRewards", "Table-clean's reward weights per policy step.")
 
@@ -70,6 +76,8 @@ class TableCleanConfig:
     # Where each arm's palm goes once its cube is placed (the right arm's; the left's is its mirror).
     retreat_point: tuple[float, float, float] = (0.0462, -0.3045, 0.4468)
     tote_mass: float = 5.0
+    # The right arm's 22 joints at reset (the left's mirror them); None (from Python): the default pose.
+    ready_q: tuple[float, ...] | None = READY_Q
 
 
 class TableCleanEnv(TaskEnv):
@@ -88,10 +96,13 @@ class TableCleanEnv(TaskEnv):
     def config(self) -> TableCleanConfig:
         return self.task
 
+    def _reset_pose(self) -> np.ndarray:
+        if self.num_agents != 2:  # checked here, as this runs first (before _task_setup)
+            raise ValueError(f"table-clean needs two arms, the scene has {self.num_agents}")
+        return self._symmetric_start(self.task.ready_q, "table-clean ready_q")
+
     def _task_setup(self) -> None:
         sim, dev, t = self.sim, self.wp_device, self.task
-        if self.num_agents != 2:
-            raise ValueError(f"table-clean needs two arms, the scene has {self.num_agents}")
         rnd = t.randomization
         mirrored_y = (-rnd.cube_y[1], -rnd.cube_y[0])
         self.objects = RandomizedObjects(
