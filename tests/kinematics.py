@@ -1,6 +1,13 @@
-"""Inverse kinematics for scripted solutions in the tests: a palm pose from the right arm's six joints."""
+"""Scripted solutions in the tests: inverse kinematics of a palm pose from the right arm's six
+joints, hand shapes, and a follower that drives the arms through the policy's action interface."""
 
 import numpy as np
+import torch
+
+from symdex.tasks.base import READY_Q
+
+HAND_OPEN = np.array(READY_Q[6:])  # pre-shaped open round a 7 cm cube (index, middle, ring, thumb)
+HAND_CLOSED = np.array([-0.12, 1.22, 0.30, 0.0, 0.03, 1.16, 0.43, 0.0, 0.0, 0.7, 0.3, 0.0, 1.396, 0.63, 0.08, 0.85])
 
 
 def quat_to_matrix(q):
@@ -37,3 +44,49 @@ def solve_palm_ik(sim, target_p, target_r, start, point=(0.0, 0.0, 0.0), iterati
         q[:6] = np.clip(q[:6] + np.clip(step, -0.2, 0.2), lower[:6], upper[:6])
     assert np.linalg.norm(residual(q)) < 1e-4, f"IK did not reach {target_p} (from {start[:6]})"
     return q
+
+
+def palm_down(fingers_yaw):
+    """Palm rotation: grasping face down, fingers horizontal along ``fingers_yaw``."""
+    return palm_rotation([0.0, 0.0, -1.0], [np.cos(fingers_yaw), np.sin(fingers_yaw), 0.0])
+
+
+def palm_rotation(normal, fingers):
+    """The palm frame's rotation from where its grasping face points (its x) and its fingers (its z)."""
+    x, z = np.asarray(normal, dtype=np.float64), np.asarray(fingers, dtype=np.float64)
+    return np.column_stack([x, np.cross(z, x), z])
+
+
+def follow_plans(env, plans, may_leave, speeds=None, on_step=None):
+    """Drive world 0 through the policy's action interface along one plan per arm: a list of
+    (22 joint targets, phase name) stops. ``may_leave(arm, phase, there, steps, phases)`` says when an
+    arm moves on from a stop: ``there`` counts the steps since its command reached the stop (0 until
+    then), ``steps`` those since it left the last one, ``phases`` holds every arm's current phase.
+    ``speeds`` caps the action (the share of the joint's full rate) in the named phases. Returns the
+    step success came at (None if the episode ended first) and per step the phases and ``on_step``."""
+    scale = env.sim.action_scale.numpy().astype(np.float64)
+    lower, upper = env.sim.joint_limits()
+    plans = [[(np.clip(q, lower[:22], upper[:22]), phase) for q, phase in plan] for plan in plans]
+    speeds = speeds or {}
+    stops, there, steps, trace = [0] * len(plans), [0] * len(plans), [0] * len(plans), []
+    for step in range(1, env.max_episode_length + 1):
+        command = env.sim.command.numpy()[0].astype(np.float64)
+        action = np.zeros(env.num_actions)
+        for arm, plan in enumerate(plans):
+            joints = slice(22 * arm, 22 * arm + 22)
+            target, phase = plan[stops[arm]]
+            there[arm] = there[arm] + 1 if np.abs(target - command[joints]).max() < 1e-3 else 0
+            steps[arm] += 1
+            phases = [p[s][1] for p, s in zip(plans, stops)]
+            if stops[arm] < len(plan) - 1 and may_leave(arm, phase, there[arm], steps[arm], phases):
+                stops[arm], there[arm], steps[arm] = stops[arm] + 1, 0, 0
+                target, phase = plan[stops[arm]]
+            limit = speeds.get(phase, 1.0)
+            action[joints] = np.clip((target - command[joints]) / scale[joints], -limit, limit)
+        _, _, dones, extras = env.step(torch.as_tensor(action, dtype=torch.float32)[None])
+        trace.append(([p[s][1] for p, s in zip(plans, stops)], on_step(env) if on_step else None))
+        if bool(extras["success"][0]):
+            return step, trace
+        if bool(dones[0]):
+            break
+    return None, trace

@@ -5,8 +5,8 @@ import pytest
 import torch
 
 from symdex.tasks.base import EnvConfig
-from kinematics import solve_palm_ik
-from symdex.tasks.table_clean import CUBE_HALF, READY_Q, TableCleanConfig, TableCleanEnv
+from kinematics import HAND_CLOSED, HAND_OPEN, palm_down, solve_palm_ik
+from symdex.tasks.table_clean import CUBE_HALF, TableCleanConfig, TableCleanEnv
 from symdex.tasks.table_clean.kernels import PLACED_STEPS
 
 H = np.diag([1.0, -1.0, 1.0])
@@ -247,18 +247,10 @@ def test_rewards_match_the_numpy_reference(env):
 
 # --- a scripted solution: both hands pick their cube top-down and drop it in the tote ------------
 CUBE_IN_PALM = np.array([0.11, 0.015, 0.0])  # the grasped cube's centre in the palm frame
-HAND_OPEN = np.array(READY_Q[6:])
-HAND_CLOSED = np.array([-0.12, 1.22, 0.30, 0.0, 0.03, 1.16, 0.43, 0.0, 0.0, 0.7, 0.3, 0.0, 1.396, 0.63, 0.08, 0.85])
 HAND_RELEASE = np.concatenate([HAND_OPEN[:12], [1.396, 0.63, 0.08, 0.2]])
 CARRY_HEIGHT = 0.22  # the cube's centre while carried (it hangs a few cm lower): over the rim
 CARRY_SETTLE = 8  # steps over the drop point before the hand opens
 FALL_STEPS = 6  # steps from the first hand's opening until its cube is out of the second's way
-
-
-def palm_down(fingers_yaw):
-    """Palm rotation: grasping face down, fingers horizontal along ``fingers_yaw``."""
-    x, z = np.array([0.0, 0.0, -1.0]), np.array([np.cos(fingers_yaw), np.sin(fingers_yaw), 0.0])
-    return np.column_stack([x, np.cross(z, x), z])
 
 
 def pick_and_drop(env, cube_p, cube_yaw, drop_p, start, wait=False):

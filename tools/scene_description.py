@@ -303,8 +303,10 @@ WOOD, TRAY, STEEL = (0.62, 0.45, 0.3), (0.72, 0.55, 0.38), (0.7, 0.7, 0.72)  # c
 # tasks.md 2.1's stand-ins (the release's toy dog and drawer are external assets): a toy of two boxes,
 # mirror-symmetric about its own xz-plane (0.11 kg), and a cabinet of 1 cm boards, open at its front
 # (local +x; the cabinet is turned 180 degrees to face the arms), its origin at its centre, with a
-# tray that slides out along local +x (0 closed to 0.25 m open) and a bar handle 3 cm proud of its
-# centred front panel. The slide has no spring: a drawer that closes itself (the release's 10 N/m
+# tray that slides out along local +x (0 closed to 0.25 m open) and a bar handle 5 cm proud of its
+# centred front panel, 0.16 m wide: the 4 cm behind the bar and 0.12 m between its posts take an
+# Allegro hand's curled fingertips (2.4 cm across, the index to ring span 9 cm), which the reference's
+# 0.10 m bar 3 cm proud would not. The slide has no spring: a drawer that closes itself (the release's 10 N/m
 # drive to 0) leaves nothing for the closing arm to do; 2 N of dry friction keeps it where a hand
 # leaves it.
 TOY = (0.9, 0.75, 0.2)
@@ -312,7 +314,8 @@ DRAWER_CABINET = (0.40, 0.10, 0.10)  # the release's, for the right arm placing 
 DRAWER_TRAVEL_INSERT = 0.25
 CABINET_OUTER = (0.15, 0.15, 0.10)  # half extents: 0.30 x 0.30 x 0.20 m
 BOARD = 0.01
-HANDLE_PROUD = 0.03
+HANDLE_PROUD = 0.05
+HANDLE_HALF_WIDTH = 0.08
 TRAY_MASS = 0.5
 
 
@@ -342,9 +345,11 @@ def _drawer_cabinet() -> ArticulatedObject:
         _box("side_left", (centre_x, width - t, floor_z + wall), (depth, t, wall), TRAY),
         _box("side_right", (centre_x, -(width - t), floor_z + wall), (depth, t, wall), TRAY),
         _box("front", (hx - t, 0.0, 0.0), (t, hy, 0.09), TRAY),
-        _box("handle", (hx + HANDLE_PROUD, 0.0, 0.0), (0.01, 0.05, 0.01), STEEL),
-        _box("handle_left", (hx + HANDLE_PROUD / 2, 0.04, 0.0), (HANDLE_PROUD / 2, 0.01, 0.01), STEEL),
-        _box("handle_right", (hx + HANDLE_PROUD / 2, -0.04, 0.0), (HANDLE_PROUD / 2, 0.01, 0.01), STEEL),
+        _box("handle", (hx + HANDLE_PROUD, 0.0, 0.0), (0.01, HANDLE_HALF_WIDTH, 0.01), STEEL),
+        _box("handle_left", (hx + HANDLE_PROUD / 2, HANDLE_HALF_WIDTH - 0.01, 0.0), (HANDLE_PROUD / 2, 0.01, 0.01),
+             STEEL),
+        _box("handle_right", (hx + HANDLE_PROUD / 2, -(HANDLE_HALF_WIDTH - 0.01), 0.0),
+             (HANDLE_PROUD / 2, 0.01, 0.01), STEEL),
     ), mass=TRAY_MASS)
     slide = Joint("slide", "prismatic", "carcass", "tray", axis=(1.0, 0.0, 0.0), limits=(0.0, DRAWER_TRAVEL_INSERT),
                   damping=1.0, friction=2.0)

@@ -30,6 +30,15 @@ from .observations import ObsLayout
 from .rewards import RewardTable
 
 
+# The right arm's ready pose for the tasks that pick from the table: its palm face down 7 cm above
+# its grasp of table-clean's 7.2 cm cube at its nominal place (fingers along +y), the hand pre-shaped
+# open round it (index, middle, ring, thumb). The release's starts are
+# made for its own hand mount; from our default pose the thumb's swing alone takes 38 of an
+# episode's 100 steps.
+READY_Q = (-0.1675, -0.7996, -0.7767, 1.4033, -1.567, -4.735,
+           -0.12, 1.05, 0.15, 0.0, 0.03, 1.0, 0.27, 0.0, 0.0, 0.7, 0.3, 0.0, 1.396, 0.63, 0.08, 0.55)
+
+
 @dataclass
 class EnvConfig:
     num_envs: int = 16

@@ -18,7 +18,7 @@ import warp as wp
 
 from ...kernels.randomization import place_fixture, reset_object_joint, set_root_transforms
 from ...sim.entities import Articulation
-from ..base import EnvConfig, TaskEnv
+from ..base import READY_Q, EnvConfig, TaskEnv
 from ..objects import RandomizedObjects
 from ..observations import ARM_TERMS, LAST_ACTION, ObsLayout, ObsTerm
 from . import kernels
@@ -35,7 +35,14 @@ PRIVILEGED = (
     ObsTerm("toy_mass", "scalar"), ObsTerm("friction", "scalar"),
 )
 TOY_REST = 0.0205  # the toy's centre above the table, at rest
-HANDLE_OFFSET = (0.18, 0.0, 0.0)  # the handle bar's centre in the tray's frame (tools/scene_description.py)
+HANDLE_OFFSET = (0.20, 0.0, 0.0)  # the handle bar's centre in the tray's frame (tools/scene_description.py)
+# The tray's inside, from its floor to its rim and wall to wall, in its frame (centre, half extents).
+TRAY_INSIDE = ((0.015, 0.0, -0.0175), (0.125, 0.125, 0.0575))
+# The right arm's start: the pick-and-place ready pose's open hand, its palm 7 cm above its grasp of
+# the toy's nominal place with the fingers 45 degrees off the x-axis: half-way between grasping the
+# toy across its width and hooking the handle from above (fingers along x), so whichever arm holds
+# which subtask turns its wrist by 45 degrees; clear of the opening drawer.
+READY_ARM_Q = (-0.1189, -0.8044, -0.2814, 2.169, -1.8848, -5.1379)
 CABINET_Z = 0.10  # its centre: on the table
 CABINET_ROTATION = (0.0, 0.0, 1.0, 0.0)  # x, y, z, w: turned 180 degrees, its opening towards the arms
 
@@ -64,13 +71,13 @@ class DrawerInsertConfig:
     rewards: DrawerInsertRewards = field(default_factory=DrawerInsertRewards)
     randomization: DrawerInsertRandomization = field(default_factory=DrawerInsertRandomization)
     goal_offset: tuple[float, float, float] = (-0.30, 0.0, 0.18)  # the toy's goal: cabinet + this
-    in_radius: float = 0.2
     closed: float = 0.1  # m of opening
     hold_steps: int = 20
     drop_height: float = -0.2
     contact_threshold: float = 1.0  # N
     # The toy arm's retreat point once the toy is in (the right arm's; the release's, out of reach).
     retreat_point: tuple[float, float, float] = (-0.1277, -0.3174, 1.2583)
+    ready_q: tuple[float, ...] | None = READY_ARM_Q + READY_Q[6:]  # the right arm's start (None: the default pose)
 
 
 class DrawerInsertEnv(TaskEnv):
@@ -89,10 +96,13 @@ class DrawerInsertEnv(TaskEnv):
     def config(self) -> DrawerInsertConfig:
         return self.task
 
+    def _reset_pose(self) -> np.ndarray:
+        if self.num_agents != 2:  # checked here, as this runs first (before _task_setup)
+            raise ValueError(f"drawer-insert needs two arms, the scene has {self.num_agents}")
+        return self._symmetric_start(self.task.ready_q, "drawer-insert ready_q")
+
     def _task_setup(self) -> None:
         sim, dev, t = self.sim, self.wp_device, self.task
-        if self.num_agents != 2:
-            raise ValueError(f"drawer-insert needs two arms, the scene has {self.num_agents}")
         rnd = t.randomization
         self.objects = RandomizedObjects(self, ["/World/toy"], [(rnd.toy_x, rnd.toy_y, rnd.toy_yaw, TOY_REST)],
                                          [rnd.toy_mass], rnd.friction, rnd.object_force)
@@ -111,7 +121,7 @@ class DrawerInsertEnv(TaskEnv):
         layout.drawer_coord, layout.drawer_dof = slide.coord, slide.dof
         layout.drawer_max = slide.upper
         layout.goal_offset = wp.vec3(*t.goal_offset)
-        layout.in_radius = t.in_radius
+        layout.tray_inside_center, layout.tray_inside_half = (wp.vec3(*v) for v in TRAY_INSIDE)
         layout.closed = t.closed
         layout.contact_threshold = t.contact_threshold
         self.layout = layout

@@ -61,7 +61,8 @@ class DrawerLayout:
     drawer_dof: int
     drawer_max: float  # its travel
     goal_offset: wp.vec3  # the toy's goal over the open drawer: cabinet + this (env axes)
-    in_radius: float  # the toy counts as in the drawer within this of the tray's origin, let go
+    tray_inside_center: wp.vec3  # the tray's inside below its rim, in its frame: the toy counts as in
+    tray_inside_half: wp.vec3  # the drawer with its centre there, let go
     closed: float  # the drawer counts as closed below this opening
     contact_threshold: float  # N
     toy_column: int  # the toy's and the tray's columns in the fingertip sensor's force matrix
@@ -160,14 +161,17 @@ def drawer_success(
     time_out: wp.array(dtype=bool),
 ):
     """The toy is in the drawer while the toy arm (whichever it is: the release always read the
-    right arm's fingertips) has let go of it near the tray; success when that and a closed drawer
-    hold for ``hold_steps`` consecutive steps."""
+    right arm's fingertips) has let go of it inside the tray, below its rim (the release's 0.2 m of
+    the tray's origin also held for a toy left on top of the closed cabinet); success when that and a
+    closed drawer hold for ``hold_steps`` consecutive steps."""
     w = wp.tid()
     base = w * view.bodies_per_world
     toy_p = body_position(view.body_q, base + layout.toy_body)
-    tray_p = body_position(view.body_q, base + layout.tray_body)
     let_go = released(tip_force, tip_row(w, subtask_agent[w, 0]), layout.toy_column, layout.contact_threshold)
-    inside = let_go and wp.length(toy_p - tray_p) < layout.in_radius
+    in_tray = wp.transform_point(wp.transform_inverse(view.body_q[base + layout.tray_body]), toy_p) - \
+        layout.tray_inside_center
+    inside = let_go and wp.abs(in_tray[0]) < layout.tray_inside_half[0] and \
+        wp.abs(in_tray[1]) < layout.tray_inside_half[1] and wp.abs(in_tray[2]) < layout.tray_inside_half[2]
     in_drawer[w] = inside
     episode_length[w] = episode_length[w] + 1
     closed = drawer_opening(view, layout, w, coords_per_world) < layout.closed

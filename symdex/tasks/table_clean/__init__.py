@@ -16,7 +16,7 @@ import numpy as np
 import torch
 import warp as wp
 
-from ..base import EnvConfig, TaskEnv
+from ..base import READY_Q, EnvConfig, TaskEnv
 from ..objects import RandomizedObjects
 from ..observations import ARM_TERMS, LAST_ACTION, ObsLayout, ObsTerm
 from . import kernels
@@ -33,13 +33,6 @@ SECOND_POLICY = ObsLayout(ARM_TERMS + OWN + (ObsTerm("goal_point", "position"), 
 CUBE_HALF = 0.036  # the release's DexCube at scale 1.2: a 0.072 m cube
 TOTE_INNER_HALF = (0.07, 0.11)  # the tote stand-in: 0.16 x 0.24 x 0.12 m outside, 0.01 m walls
 TOTE_RIM = 0.12
-# The right arm's start: its palm face down 7 cm above its grasp of the nominal cube (fingers along
-# +y), the hand pre-shaped open round it (index, middle, ring, thumb). The release's start is made for
-# its own hand mount; from the default pose the thumb's swing alone takes 38 of the episode's 100
-# steps. With the cube anywhere in its reset range the fingertips stay 4 cm above its top.
-READY_Q = (-0.1675, -0.7996, -0.7767, 1.4033, -1.567, -4.735,
-           -0.12, 1.05, 0.15, 0.0, 0.03, 1.0, 0.27, 0.0, 0.0, 0.7, 0.3, 0.0, 1.396, 0.63, 0.08, 0.55)
-
 TableCleanRewards = REWARDS.config_class("TableCleanRewards", "Table-clean's reward weights per policy step.")
 
 
