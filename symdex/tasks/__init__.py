@@ -5,12 +5,14 @@ from __future__ import annotations
 from .base import EnvConfig, TaskEnv
 from .box_lift import BoxLiftConfig, BoxLiftEnv
 from .drawer_insert import DrawerInsertConfig, DrawerInsertEnv
+from .handover import HandoverConfig, HandoverEnv
 from .table_clean import TableCleanConfig, TableCleanEnv
 
 TASKS: dict[str, tuple[type, type]] = {
     "box_lift": (BoxLiftEnv, BoxLiftConfig),
     "table_clean": (TableCleanEnv, TableCleanConfig),
     "drawer_insert": (DrawerInsertEnv, DrawerInsertConfig),
+    "handover": (HandoverEnv, HandoverConfig),
 }
 
 

@@ -1,0 +1,224 @@
+"""Handover: the hand beside the bottle picks it up and hands it to the other, which holds it at H.
+
+The release's ``handover`` (tasks.md section 5), its bugs fixed rather than copied: the receiver's
+"fingers at rest" target is its own start hand in every world (the release read the configured
+default of whichever arm was the receiver, the giver's hand in mirrored worlds), and success needs
+the paper's 20 consecutive steps (the release's 10), ending the episode. The energy and collision
+penalties are paid to both slots (the release configures none for this task), and the bottle's
+randomisation is the paper's final one (mass, position, yaw) on the project's curriculum (the
+release has no curriculum and draws only a mass scale at start-up). Ours too: an episode ends
+when the bottle falls off the table, and the start poses (GIVER_ARM_Q, RECEIVER_ARM_Q), which
+depend on the arm and hand mount (the release's are for its own mount and are not mirror images).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+import warp as wp
+
+from ...sim.simulation import ARM_JOINTS
+from ..base import EnvConfig, TaskEnv
+from ..objects import RandomizedObjects
+from ..observations import ARM_TERMS, LAST_ACTION, ObsLayout, ObsTerm
+from . import kernels
+from .kernels import GIVER, RECEIVER, REWARDS
+
+POLICY = ObsLayout(ARM_TERMS + (
+    ObsTerm("bottle_position", "position"), ObsTerm("bottle_rotation", "rotation"),
+    ObsTerm("handover_position", "position"), ObsTerm("handover_rotation", "rotation"), LAST_ACTION))  # 102
+PRIVILEGED = (
+    ObsTerm("bottle_linear_velocity", "velocity"), ObsTerm("bottle_angular_velocity", "angular_velocity"),
+    ObsTerm("other_palm_position", "position"), ObsTerm("at_handover_steps", "scalar"),
+    ObsTerm("reach_middle", "scalar"), ObsTerm("success_steps", "scalar"), ObsTerm("bottle_mass", "scalar"),
+    ObsTerm("friction", "scalar"),
+)
+BOTTLE_REST = 0.1205  # the bottle's centre at its start: 0.12 m over its base, 0.5 mm over the table
+# Frames of the untransformed world (rotations as matrices, columns the frame's axes). H: the
+# bottle's axis along +y, towards the receiver (the release's roll -pi/2). K: the receiver's palm
+# facing down (its grasping side, palm x, along -z), the fingers (palm z) along +x (the release's
+# pitch +pi/2, which with this hand's palm frame is that pose).
+HANDOVER_POINT = (0.15, 0.0, 0.25)
+HANDOVER_ROTATION = ((1.0, 0.0, 0.0), (0.0, 0.0, 1.0), (0.0, -1.0, 0.0))
+PREGRASP_POINT = (0.15, 0.07, 0.37)
+PREGRASP_ROTATION = ((0.0, 0.0, 1.0), (0.0, 1.0, 0.0), (-1.0, 0.0, 0.0))
+BOTTOM, TOP = (0.0, 0.0, -0.08), (0.0, 0.0, 0.07)  # the giver's and the receiver's targets on the bottle
+# The right arm's joints 1-6 at reset as the giver and, in a mirrored world, as the receiver (the
+# left arm starts from their mirror images). Giver: the palm's grasping side (palm x) towards the
+# mirror plane (+y), the thumb's side (palm y) up, the fingers (palm z) along +x; the palm's origin
+# (the knuckles) over the nominal bottle's axis in x, its grasping face 1.5 cm out from the bottle's
+# side, 0.33 m up: every part of the hand 3 cm over the top of a bottle anywhere in its range.
+# Descending 0.255 m puts the bottle between the palm and the thumb, for a wrap grasp of its lower
+# half. Receiver: the palm in K's orientation 5 cm over K. tests/test_handover.py's palm IK
+# reproduces both after a robot change.
+GIVER_ARM_Q = (0.5311, -0.3518, -0.4455, -2.6085, -1.4901, 3.0941)
+RECEIVER_ARM_Q = (1.0562, -0.3762, -0.8313, -2.0407, -1.3527, 1.1681)
+# Both hands start shaped for that grasp (the right hand's joints, if mf pf th, four each): the
+# fingers curled at levels 2-4, the thumb turned across the palm (jth1 just inside its upper limit)
+# at the wrist end, so that the bottle fits between thumb and fingers. Closing a hand from flat at
+# the action's 0.03 rad a step would take 40 of the 100 steps.
+HAND_Q = (0.0, 0.4, 0.6, 0.6) * 3 + (1.39, 0.0, 0.0, 0.0)
+
+HandoverRewards = REWARDS.config_class("HandoverRewards", "Handover's reward weights per policy step.")
+
+
+@dataclass
+class HandoverRandomization:
+    """Ranges at the last curriculum stage (the paper's final values, Table 5); stage 0 is each
+    range's midpoint, the release's pose."""
+
+    bottle_x: tuple[float, float] = (0.10, 0.30)  # the release's (0.20, -0.25) start +- 0.10
+    bottle_y: tuple[float, float] = (-0.35, -0.15)
+    bottle_yaw: tuple[float, float] = (-1.57, 1.57)
+    bottle_mass: tuple[float, float] = (0.1, 0.4)
+    friction: tuple[float, float] = (0.24, 1.6)
+    object_force: float = 0.5  # N
+    object_position_noise: float = 0.01  # m, uniform
+    joint_position_noise: float = 0.005  # rad, normal
+
+
+@dataclass
+class HandoverConfig:
+    env: EnvConfig = field(default_factory=EnvConfig)
+    rewards: HandoverRewards = field(default_factory=HandoverRewards)
+    randomization: HandoverRandomization = field(default_factory=HandoverRandomization)
+    goal_tolerance: float = 0.05  # m: the bottle counts as at H (the release's goal threshold) ...
+    goal_cos: float = 0.95  # ... with its axis this close to H's
+    success_radius: float = 0.08  # m
+    hold_steps: int = 20
+    grasp_gate: float = 0.15  # m, the giver's palm to the bottle's bottom
+    raised_height: float = 0.17  # m, the bottle's centre for the giver's axis term
+    drop_height: float = -0.2
+    contact_threshold: float = 1.0  # N
+    # Where the giver's palm goes once it has let go (the right arm's; the release's).
+    retreat_point: tuple[float, float, float] = (0.0462, -0.5045, 0.4468)
+    giver_arm_q: tuple[float, float, float, float, float, float] = GIVER_ARM_Q
+    receiver_arm_q: tuple[float, float, float, float, float, float] = RECEIVER_ARM_Q
+    hand_q: tuple[float, ...] = HAND_Q
+
+
+class HandoverEnv(TaskEnv):
+    scene = "handover"
+    subtask_names = (GIVER, RECEIVER)  # giver: the right arm's in an unmirrored world
+    obs_layout = POLICY
+    critic_layout = ObsLayout(POLICY.terms + PRIVILEGED)
+    reward_table = REWARDS
+
+    def __init__(self, config: HandoverConfig) -> None:
+        self.task = config
+        super().__init__(config.env)
+
+    @property
+    def config(self) -> HandoverConfig:
+        return self.task
+
+    def _reset_pose(self) -> np.ndarray:
+        """The giver's arm pose on the right arm, the receiver's on the left (the mirror image of
+        the right arm's receiver pose); both hands in HAND_Q (the left mirrored)."""
+        if self.num_agents != 2:  # checked here, as this runs first (before _task_setup)
+            raise ValueError(f"handover needs two arms, the scene has {self.num_agents}")
+        t = self.task
+        d = self.agent_action_dim
+        for name, size in (("giver_arm_q", ARM_JOINTS), ("receiver_arm_q", ARM_JOINTS), ("hand_q", d - ARM_JOINTS)):
+            if len(getattr(t, name)) != size:
+                raise ValueError(f"handover {name} needs {size} values (the right arm's), got {getattr(t, name)}")
+        q = super()._reset_pose()
+        right = self.arm_sides().index(-1.0)
+        first, other = right * d, (1 - right) * d
+        q[first + ARM_JOINTS:first + d] = t.hand_q
+        as_receiver = q.copy()
+        as_receiver[first:first + ARM_JOINTS] = t.receiver_arm_q
+        q[first:first + ARM_JOINTS] = t.giver_arm_q
+        q[other:other + d] = self.symmetry.joints(1).apply(as_receiver)[other:other + d]
+        lower, upper = self.sim.joint_limits()
+        if np.any(q < lower) or np.any(q > upper):
+            raise ValueError("handover giver_arm_q, receiver_arm_q or hand_q is outside the joint limits")
+        return q
+
+    def _task_setup(self) -> None:
+        sim, dev, t = self.sim, self.wp_device, self.task
+        rnd = t.randomization
+        self.objects = RandomizedObjects(self, ["/World/bottle"],
+                                         [(rnd.bottle_x, rnd.bottle_y, rnd.bottle_yaw, BOTTLE_REST)],
+                                         [rnd.bottle_mass], rnd.friction, rnd.object_force)
+        bottle = self.objects.objects[0]
+        mirror = np.array([1.0, -1.0, 1.0])
+        retreat = [np.asarray(t.retreat_point) * (1.0 if side < 0 else mirror) for side in self.arm_sides()]
+        layout = kernels.HandoverLayout()
+        layout.bottle_body = bottle.body
+        layout.palm_body = wp.array([r.palm_body for r in sim.robots], dtype=int, device=dev)
+        layout.retreat = wp.array(np.asarray(retreat, np.float32), dtype=wp.vec3, device=dev)
+        layout.handover_point = wp.vec3(*HANDOVER_POINT)
+        layout.handover_rotation = wp.mat33(*np.ravel(HANDOVER_ROTATION))
+        layout.pregrasp_point = wp.vec3(*PREGRASP_POINT)
+        layout.pregrasp_rotation = wp.mat33(*np.ravel(PREGRASP_ROTATION))
+        layout.bottom, layout.top = wp.vec3(*BOTTOM), wp.vec3(*TOP)
+        layout.goal_tolerance = t.goal_tolerance
+        layout.goal_cos = t.goal_cos
+        layout.success_radius = t.success_radius
+        layout.grasp_gate = t.grasp_gate
+        layout.raised_height = t.raised_height
+        layout.contact_threshold = t.contact_threshold
+        tips = [b for r in sim.robots for b in r.fingertip_bodies]
+        self.tip_sensor = sim.add_contact_sensor(tips, counterparts=[bottle.body])
+        (layout.bottle_column,) = sim.counterpart_columns(self.tip_sensor, [bottle.body])
+        self.tips = wp.array(tips, dtype=int, device=dev)
+        self.layout = layout
+        self.view = sim.view()
+        n = self.num_envs
+        self.initial_p = self.objects.initial_p
+        self.object_params = self.objects.params
+        self.at_handover_steps = wp.zeros(n, dtype=int, device=dev)
+        self.reach_middle = wp.zeros(n, dtype=int, device=dev)
+        self._log_views = tuple(wp.to_torch(a) for a in (self.reach_middle, self.success_steps))
+
+    def _task_reset(self, mask: wp.array) -> None:
+        self.objects.reset(mask)
+        wp.launch(kernels.handover_reset, dim=self.num_envs, device=self.wp_device, inputs=[mask],
+                  outputs=[self.at_handover_steps, self.reach_middle])
+
+    def _task_stage_changed(self) -> None:
+        self.objects.stage_changed()
+
+    def _task_pre_physics(self) -> None:
+        self.objects.pre_physics()
+
+    def _task_observations(self, obs: wp.array, critic: wp.array) -> None:
+        rnd = self.task.randomization
+        noise = 0.0 if self.cfg.orbit else 1.0  # observation noise would break the exact orbits
+        wp.launch(kernels.handover_observations, dim=(self.num_envs, self.num_subtasks), device=self.wp_device,
+                  inputs=[self.view, self.layout, self.subtask_agent_wp, self.element, self._element_rotation,
+                          self.last_actions, self.at_handover_steps, self.reach_middle, self.success_steps,
+                          self.object_params, self.seed, self.step_counter, self.stage,
+                          noise * rnd.object_position_noise, noise * rnd.joint_position_noise, self.cfg.obs_clip],
+                  outputs=[obs, critic])
+
+    def _task_evaluate(self) -> None:
+        t = self.task
+        wp.launch(kernels.handover_success, dim=self.num_envs, device=self.wp_device, inputs=[
+            self.view, self.layout, self.subtask_agent_wp, self.element, self._element_rotation,
+            self.tip_sensor.force_matrix, t.hold_steps, t.drop_height, self.episode_length, self.max_episode_length,
+            self.nonfinite],
+            outputs=[self.at_handover_steps, self.reach_middle, self.success_steps, self.success, self.terminated,
+                     self.time_out])
+        wp.launch(kernels.handover_rewards, dim=(self.num_envs, self.num_subtasks), device=self.wp_device, inputs=[
+            self.view, self.layout, self.subtask_agent_wp, self.element, self._element_rotation,
+            self._element_joint_perm, self._element_joint_sign, self.start_pose, self.tips,
+            self.tip_sensor.force_matrix, self.tip_sensor.total_force, self.initial_p, self.at_handover_steps,
+            self.reach_middle, self.success, self.weights],
+            outputs=[self.terms, self.rewards])
+
+    def _task_log(self) -> dict[str, torch.Tensor]:
+        """How far the task got: the share of worlds whose bottle has been held at H for 5 steps
+        (reach_middle > 0), and of those counting towards success."""
+        reach_middle, success_steps = self._log_views
+        return {"task/passed": (reach_middle > 0).float().mean(), "task/held": (success_steps > 0).float().mean()}
+
+    def _task_arrays(self) -> dict[str, wp.array]:
+        return {"initial_p": self.initial_p, "object_params": self.object_params,
+                "at_handover_steps": self.at_handover_steps, "reach_middle": self.reach_middle}
+
+    def _task_state_loaded(self) -> None:
+        self.objects.state_loaded()
