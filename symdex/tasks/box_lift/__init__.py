@@ -20,7 +20,7 @@ from ...sim.entities import RigidObject
 from ...sim.simulation import ARM_JOINTS
 from ..base import EnvConfig, TaskEnv
 from ..objects import RandomizedObjects
-from ..observations import ARM_TERMS, LAST_ACTION, ObsLayout, ObsTerm
+from ..observations import ARM_TERMS, LAST_ACTION, PALM_SURFACE_POINT, ObsLayout, ObsTerm
 from . import kernels
 from .kernels import REWARDS
 
@@ -39,7 +39,6 @@ PRIVILEGED_TERMS = (
 # the grasping side (+x, towards which the fingers flex) against the box, the thumb's side (+y) up,
 # the fingers (+z) along the box's +x. This is the release's approach frame.
 RIGHT_APPROACH = np.array([[0.0, 0.0, 1.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
-PALM_SURFACE_POINT = (0.0111, 0.0, -0.0475)  # centre of the palm's grasping face (its collision box's +x face)
 # From that centre to the face's wrist end. The arm's flange (radius 0.04) stands 2.9 cm proud of
 # the face from 1 cm behind that end, so a palm centred on the side would push it into the box:
 # the target puts the face's wrist end at the box edge nearer the arms' bases (box -x), with the
@@ -111,21 +110,10 @@ class BoxLiftEnv(TaskEnv):
     def _reset_pose(self) -> np.ndarray:
         if self.num_agents != 2:  # checked here, as this runs first (before _task_setup)
             raise ValueError(f"box-lift needs two arms, the scene has {self.num_agents}")
-        q = super()._reset_pose()
         ready = self.task.ready_arm_q
-        if ready is None:
-            return q
-        if len(ready) != ARM_JOINTS:
+        if ready is not None and len(ready) != ARM_JOINTS:
             raise ValueError(f"box-lift ready_arm_q needs {ARM_JOINTS} values (the right arm's), got {ready}")
-        right = self.arm_sides().index(-1.0)
-        first, other = right * self.agent_action_dim, (1 - right) * self.agent_action_dim
-        q[first:first + ARM_JOINTS] = ready
-        arm = slice(other, other + self.agent_action_dim)
-        q[arm] = self.symmetry.joints(1).apply(q)[arm]
-        lower, upper = self.sim.joint_limits()
-        if np.any(q < lower) or np.any(q > upper):
-            raise ValueError(f"box-lift ready_arm_q {ready} is outside the arm's joint limits")
-        return q
+        return self._symmetric_start(ready, "box-lift ready_arm_q")
 
     def _task_setup(self) -> None:
         sim, dev = self.sim, self.wp_device
