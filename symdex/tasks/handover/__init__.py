@@ -19,7 +19,6 @@ import numpy as np
 import torch
 import warp as wp
 
-from ...sim.simulation import ARM_JOINTS
 from ..base import EnvConfig, TaskEnv
 from ..objects import RandomizedObjects
 from ..observations import ARM_TERMS, LAST_ACTION, ObsLayout, ObsTerm
@@ -60,6 +59,8 @@ RECEIVER_ARM_Q = (1.0562, -0.3762, -0.8313, -2.0407, -1.3527, 1.1681)
 # at the wrist end, so that the bottle fits between thumb and fingers. Closing a hand from flat at
 # the action's 0.03 rad a step would take 40 of the 100 steps.
 HAND_Q = (0.0, 0.4, 0.6, 0.6) * 3 + (1.39, 0.0, 0.0, 0.0)
+GIVER_Q = GIVER_ARM_Q + HAND_Q
+RECEIVER_Q = RECEIVER_ARM_Q + HAND_Q
 
 HandoverRewards = REWARDS.config_class("HandoverRewards", "Handover's reward weights per policy step.")
 
@@ -94,9 +95,10 @@ class HandoverConfig:
     contact_threshold: float = 1.0  # N
     # Where the giver's palm goes once it has let go (the right arm's; the release's).
     retreat_point: tuple[float, float, float] = (0.0462, -0.5045, 0.4468)
-    giver_arm_q: tuple[float, float, float, float, float, float] = GIVER_ARM_Q
-    receiver_arm_q: tuple[float, float, float, float, float, float] = RECEIVER_ARM_Q
-    hand_q: tuple[float, ...] = HAND_Q
+    # The right arm's 22 joints at reset as the giver and, in a mirrored world, as the receiver (the
+    # left arm's mirror them).
+    giver_q: tuple[float, ...] = GIVER_Q
+    receiver_q: tuple[float, ...] = RECEIVER_Q
 
 
 class HandoverEnv(TaskEnv):
@@ -115,27 +117,16 @@ class HandoverEnv(TaskEnv):
         return self.task
 
     def _reset_pose(self) -> np.ndarray:
-        """The giver's arm pose on the right arm, the receiver's on the left (the mirror image of
-        the right arm's receiver pose); both hands in HAND_Q (the left mirrored)."""
+        """The giver's pose on the right arm, the receiver's on the left (the mirror image of the
+        right arm's receiver pose)."""
         if self.num_agents != 2:  # checked here, as this runs first (before _task_setup)
             raise ValueError(f"handover needs two arms, the scene has {self.num_agents}")
-        t = self.task
+        giver = self._symmetric_start(self.task.giver_q, "handover giver_q")
+        receiver = self._symmetric_start(self.task.receiver_q, "handover receiver_q")
         d = self.agent_action_dim
-        for name, size in (("giver_arm_q", ARM_JOINTS), ("receiver_arm_q", ARM_JOINTS), ("hand_q", d - ARM_JOINTS)):
-            if len(getattr(t, name)) != size:
-                raise ValueError(f"handover {name} needs {size} values (the right arm's), got {getattr(t, name)}")
-        q = super()._reset_pose()
-        right = self.arm_sides().index(-1.0)
-        first, other = right * d, (1 - right) * d
-        q[first + ARM_JOINTS:first + d] = t.hand_q
-        as_receiver = q.copy()
-        as_receiver[first:first + ARM_JOINTS] = t.receiver_arm_q
-        q[first:first + ARM_JOINTS] = t.giver_arm_q
-        q[other:other + d] = self.symmetry.joints(1).apply(as_receiver)[other:other + d]
-        lower, upper = self.sim.joint_limits()
-        if np.any(q < lower) or np.any(q > upper):
-            raise ValueError("handover giver_arm_q, receiver_arm_q or hand_q is outside the joint limits")
-        return q
+        left = self.arm_sides().index(1.0) * d
+        giver[left:left + d] = receiver[left:left + d]
+        return giver
 
     def _task_setup(self) -> None:
         sim, dev, t = self.sim, self.wp_device, self.task

@@ -1,0 +1,322 @@
+"""Handover's kernels against NumPy references, its frames under the group element, its success
+rule, and a scripted handover through the policy's action interface."""
+
+import numpy as np
+import pytest
+import torch
+
+from kinematics import quat_to_matrix
+from symdex.tasks.base import EnvConfig
+from symdex.tasks.handover import (
+    BOTTOM,
+    HANDOVER_POINT,
+    HANDOVER_ROTATION,
+    PREGRASP_POINT,
+    PREGRASP_ROTATION,
+    TOP,
+    HandoverConfig,
+    HandoverEnv,
+)
+from symdex.tasks.handover.kernels import AT_H_STEPS, LET_GO_STEPS
+
+H = np.diag([1.0, -1.0, 1.0])
+ELEMENT_SPACE = (np.eye(3), H)  # how each group element acts on space
+
+
+def angle(a, b):
+    return np.arccos(np.clip((np.trace(a.T @ b) - 1) / 2, -1, 1))
+
+
+def matrix_to_quat(r):
+    """x, y, z, w of a proper rotation matrix (w > 0 branch is enough for the tests' near-goal poses)."""
+    w = np.sqrt(max(1e-12, 1 + np.trace(r))) / 2
+    return np.array([(r[2, 1] - r[1, 2]) / (4 * w), (r[0, 2] - r[2, 0]) / (4 * w), (r[1, 0] - r[0, 1]) / (4 * w), w])
+
+
+def random_quat(rng):
+    q = rng.normal(size=4)
+    return q / np.linalg.norm(q)
+
+
+@pytest.fixture(scope="module")
+def env() -> HandoverEnv:
+    return HandoverEnv(HandoverConfig(env=EnvConfig(num_envs=4, seed=3)))
+
+
+def set_state(env, q, bottle, element, actions):
+    """Robot joints, the bottle's pose (position, quaternion x y z w) per world, group elements."""
+    sim, n = env.sim, env.num_envs
+    joint_q = sim.state_0.joint_q.numpy()
+    joint_q[sim._robot_coords] = q
+    coord = env.objects.objects[0].coord
+    for w in range(n):
+        c = w * sim.coords_per_world + coord
+        joint_q[c:c + 7] = bottle[w]
+    sim.state_0.joint_q.assign(joint_q)
+    sim.state_0.joint_qd.zero_()
+    sim.control.joint_target_q.assign(joint_q)
+    sim.command.assign(q.astype(np.float32))
+    env.element.assign(np.asarray(element, np.int32))
+    env.subtask_agent_wp.assign(np.where(np.asarray(element)[:, None] == 1, [[1, 0]], [[0, 1]]).astype(np.int32))
+    env.last_actions.assign(actions.astype(np.float32))
+    sim._reset_q.assign(q.astype(np.float32))
+    sim._reset_qd.zero_()
+    sim._reset_mask.assign(np.append(np.ones(n, bool), False))
+    sim.reset_device()
+
+
+def handover_frame(element):
+    q = ELEMENT_SPACE[element]
+    return q @ HANDOVER_POINT, q @ np.asarray(HANDOVER_ROTATION) @ q.T
+
+
+def random_state(env, seed, near=False):
+    """Random robots and bottle poses in plain and mirrored worlds; ``near`` puts the bottle within
+    a few centimetres of H and nearly in its orientation, so that the counters and the hold terms
+    pay."""
+    rng = np.random.default_rng(seed)
+    n = env.num_envs
+    lower, upper = env.sim.joint_limits()
+    q = rng.uniform(np.maximum(lower, -np.pi), np.minimum(upper, np.pi), (n, env.num_actions))
+    element = np.array([0, 1, 1, 0])
+    bottle = np.zeros((n, 7))
+    for w in range(n):
+        if near:
+            p, r = handover_frame(element[w])
+            tilt = rng.normal(size=3) * 0.1
+            turn = quat_to_matrix([*np.sin(np.linalg.norm(tilt) / 2) * tilt / np.linalg.norm(tilt),
+                                   np.cos(np.linalg.norm(tilt) / 2)])
+            bottle[w] = [*(p + rng.uniform(-0.04, 0.04, 3)), *matrix_to_quat(turn @ r)]
+        else:
+            bottle[w] = [*rng.uniform([-0.1, -0.35, 0.05], [0.3, 0.35, 0.4]), *random_quat(rng)]
+    return q, bottle, element, rng.uniform(-1, 1, (n, env.num_actions))
+
+
+def test_observations_match_the_numpy_reference(env):
+    """102 entries per subtask (the release's): the arm block, the bottle's pose, H's pose as the
+    world's group element moves it, the own last action; the critic adds the bottle's twist, the
+    other palm, the counters and the sampled physics."""
+    d, sim = env.agent_action_dim, env.sim
+    q, bottle, element, actions = random_state(env, 1)
+    set_state(env, q, bottle, element, actions)
+    counters = np.array([[0, 0, 0], [3, 0, 0], [16, 12, 4], [25, 30, 40]], np.int32)
+    for array, column in ((env.at_handover_steps, 0), (env.reach_middle, 1), (env.success_steps, 2)):
+        array.assign(counters[:, column])
+    env._task_observations(env.obs, env.critic)
+    obs = env.get_observations()
+    body_q = sim.body_poses().astype(np.float64)
+    body_qd = sim.state_0.body_qd.numpy().reshape(env.num_envs, -1, 6)
+    lower, upper = sim.joint_limits()
+    joint_q, joint_qd = sim.state_0.joint_q.numpy(), sim.state_0.joint_qd.numpy()
+    params = env.object_params.numpy()
+    b = env.layout.bottle_body
+    for w in range(env.num_envs):
+        goal_p, goal_r = handover_frame(element[w])
+        for k, name in enumerate(env.subtask_names):
+            agent = int(env.subtask_agent[w, k])
+            assert agent == (k if element[w] == 0 else 1 - k)
+            own = np.arange(agent * d, agent * d + d)
+            palm = body_q[w, sim.robots[agent].palm_body]
+            policy = np.concatenate([
+                palm[:3], quat_to_matrix(palm[3:]).ravel(),
+                2 * (joint_q[sim._robot_coords[w, own]] - lower[own]) / (upper[own] - lower[own]) - 1,
+                joint_qd[sim._robot_dofs[w, own]], body_q[w, b, :3], quat_to_matrix(body_q[w, b, 3:]).ravel(),
+                goal_p, goal_r.ravel(), actions[w, own]])
+            assert policy.shape == (102,)
+            np.testing.assert_allclose(obs[name]["policy"][w].numpy(), policy, atol=3e-5)
+            privileged = np.concatenate([
+                body_qd[w, b, :3], body_qd[w, b, 3:], body_q[w, sim.robots[1 - agent].palm_body, :3],
+                np.minimum(counters[w] / 20.0, 1.0), params[w]])
+            np.testing.assert_allclose(obs[name]["critic"][w].numpy(), np.concatenate([policy, privileged]), atol=3e-5)
+
+
+def test_frames_are_moved_by_the_group_element(env):
+    """H's axis points to the receiver (+y unmirrored, -y mirrored) in the observations; each arm's
+    retreat point is on its own side, the right arm's the release's."""
+    q, bottle, element, actions = random_state(env, 2)
+    set_state(env, q, bottle, element, actions)
+    env._task_observations(env.obs, env.critic)
+    columns = env.obs_layout.offsets(env.agent_action_dim)
+    for name in env.subtask_names:
+        policy = env.get_observations()[name]["policy"].numpy()
+        for w in range(env.num_envs):
+            np.testing.assert_allclose(policy[w, columns["handover_position"]], HANDOVER_POINT, atol=1e-6)
+            axis = policy[w, columns["handover_rotation"]].reshape(3, 3)[:, 2]
+            np.testing.assert_allclose(axis, [0.0, 1.0 if element[w] == 0 else -1.0, 0.0], atol=1e-6)
+    retreat = env.layout.retreat.numpy()
+    right = env.arm_sides().index(-1.0)
+    np.testing.assert_allclose(retreat[right], env.task.retreat_point, atol=1e-6)
+    np.testing.assert_allclose(retreat[1 - right], H @ env.task.retreat_point, atol=1e-6)
+
+
+def reference_rewards(env, w, k):
+    """The handover terms of subtask k in world w, from NumPy copies of the kernel's inputs (the
+    counters as the success kernel left them)."""
+    sim, cfg = env.sim, env.task
+    agent = int(env.subtask_agent[w, k])
+    g = int(env.element.numpy()[w])
+    space = ELEMENT_SPACE[g]
+    body_q = sim.body_poses().astype(np.float64)[w]
+    bottle = body_q[env.layout.bottle_body]
+    p, r = bottle[:3], quat_to_matrix(bottle[3:])
+    goal_p, goal_r = handover_frame(g)
+    palm = body_q[sim.robots[agent].palm_body]
+    palm_p, palm_r = palm[:3], quat_to_matrix(palm[3:])
+    tips = body_q[env.tips.numpy()[4 * agent:4 * agent + 4], :3]
+    rows = slice((w * 2 + agent) * 4, (w * 2 + agent) * 4 + 4)
+    force = env.tip_sensor.force_matrix.numpy()[rows, 0].astype(np.float64)
+    on = np.linalg.norm(force, axis=-1) > cfg.contact_threshold
+    touching = np.linalg.norm(env.tip_sensor.total_force.numpy()[rows], axis=-1) > cfg.contact_threshold
+    holding = on[3] and on[:3].any()
+    at_h, passed = int(env.at_handover_steps.numpy()[w]), int(env.reach_middle.numpy()[w])
+    axis = np.sqrt(2) * max(r[:, 2] @ goal_r[:, 2], 0.0)
+    values = dict.fromkeys(env.term_names, 0.0)
+    if k == 0:
+        bottom = p + r @ BOTTOM
+        links = np.vstack([tips, palm_p])
+        values["reach"] = 1.0 / np.mean([1, 1, 1, 1.5, 2] * np.linalg.norm(bottom - links, axis=1))
+        if holding and np.linalg.norm(palm_p - bottom) < cfg.grasp_gate:
+            start = env.initial_p.numpy()[w, 0]
+            values["to_handover"] = max(np.linalg.norm(goal_p - start) - np.linalg.norm(goal_p - p), 0.0)
+        if holding and p[2] > cfg.raised_height:
+            values["bottle_axis"] = axis
+        values["at_handover"] = float(1 <= at_h <= AT_H_STEPS)
+        if passed > LET_GO_STEPS:
+            if not on.any():
+                values["let_go"] = 20.0
+                side = 1.0 if env.arm_sides()[agent] < 0 else -1.0
+                retreat = np.array(cfg.retreat_point) * [1.0, side, 1.0]
+                values["retreat"] = max(0.5 - np.linalg.norm(palm_p - retreat), 0.0)
+            else:
+                values["let_go"] = -np.abs(force).mean()
+    else:
+        if passed == 0:
+            k_p, k_r = space @ PREGRASP_POINT, space @ np.asarray(PREGRASP_ROTATION) @ space.T
+            values["pre_align"] = -(angle(palm_r, k_r) + 2 * np.linalg.norm(palm_p - k_p))
+            # The receiver's own start hand: the right arm's receiver_q, mirrored on the left arm.
+            start = np.asarray(cfg.receiver_q[6:], np.float64)
+            if env.arm_sides()[agent] > 0:
+                start = env.agent_joint_rep.apply(1, np.asarray(cfg.receiver_q, np.float64))[6:]
+            hand = sim._robot_coords[w, agent * 22 + 6:agent * 22 + 22]
+            values["fingers_at_rest"] = -np.linalg.norm(sim.state_0.joint_q.numpy()[hand] - start)
+        else:
+            top = p + r @ TOP
+            values["reach_top"] = max(0.6 - np.sum([1.5, 1, 1, 2] * np.linalg.norm(top - tips, axis=1)), 0.0)
+            if holding:
+                values["hold_at_handover"] = max(0.33 - np.linalg.norm(goal_p - p), 0.0)
+                values["axis_at_handover"] = axis
+        values["grasp_at_handover"] = float(holding and at_h >= 1)
+    values["success"] = float(env.success.numpy()[w])
+    hand = np.arange(agent * 22 + 6, agent * 22 + 22)
+    qi, vi = sim._robot_coords[w, hand], sim._robot_dofs[w, hand]
+    qv, qd = sim.state_0.joint_q.numpy()[qi], sim.state_0.joint_qd.numpy()[vi]
+    torque = sim.model.joint_target_ke.numpy()[vi] * (sim.control.joint_target_q.numpy()[qi] - qv) - \
+        sim.model.joint_target_kd.numpy()[vi] * qd
+    values["energy"] = np.abs(torque * qd).sum()
+    values["collision"] = float((touching & ~on).any())
+    return env._task_weights(env.curriculum_stage)[k] * np.array([values[t] for t in env.term_names])
+
+
+def in_hand(env, q, bottle, element, actions, rng):
+    """Each world's bottle moved (orientation kept) to where a hand's gated terms pay: its bottom
+    near the giver's palm or its top amid the receiver's fingertips."""
+    set_state(env, q, bottle, element, actions)
+    body_q = env.sim.body_poses().astype(np.float64)
+    for w in range(env.num_envs):
+        r = quat_to_matrix(bottle[w, 3:])
+        giver, receiver = (0, 1) if element[w] == 0 else (1, 0)
+        if w % 2:
+            palm = body_q[w, env.sim.robots[giver].palm_body, :3]
+            bottle[w, :3] = palm + rng.uniform(-0.06, 0.06, 3) - r @ BOTTOM
+        else:
+            tips = body_q[w, env.tips.numpy()[4 * receiver:4 * receiver + 4], :3]
+            bottle[w, :3] = tips.mean(axis=0) + rng.uniform(-0.02, 0.02, 3) - r @ TOP
+    set_state(env, q, bottle, element, actions)
+
+
+@pytest.mark.parametrize("where", ["anywhere", "near_h", "in_hand"])
+def test_rewards_match_the_numpy_reference(env, where):
+    """Random states, the bottle anywhere, near H or in a hand's reach, counters before and after
+    every gate (H held, passed on, let-go time), fingertip forces injected (grasping, touching the
+    table, nothing), plain and mirrored worlds."""
+    rng = np.random.default_rng(9)
+    n = env.num_envs
+    for seed in range(2):
+        q, bottle, element, actions = random_state(env, 30 + seed, where == "near_h")
+        if where == "in_hand":
+            in_hand(env, q, bottle, element, actions, rng)
+        else:
+            set_state(env, q, bottle, element, actions)
+        env.initial_p.assign(bottle[:, None, :3].astype(np.float32) - rng.uniform(0.0, 0.2, (n, 1, 3)))
+        env.sim.step(torch.as_tensor(actions, dtype=torch.float32))  # PD torques and velocities for the energy
+        matrix = rng.choice([0.0, 2.0], size=(4 * n * 2, 1, 1)) * rng.normal(size=(4 * n * 2, 1, 3))
+        env.tip_sensor.force_matrix.assign(matrix.astype(np.float32))
+        env.tip_sensor.total_force.assign((matrix[:, 0] + rng.choice([0.0, 2.0], size=(4 * n * 2, 1))
+                                           * [1.0, 0.0, 0.0]).astype(np.float32))
+        env.at_handover_steps.assign(rng.choice([0, 4, 15, 16], n).astype(np.int32))
+        env.reach_middle.assign(rng.choice([0, 5, 10, 11], n).astype(np.int32))
+        env.success_steps.zero_()
+        env._task_evaluate()
+        terms = env._terms_t.numpy()
+        for w in range(n):
+            for k in range(env.num_subtasks):
+                np.testing.assert_allclose(terms[w, k], reference_rewards(env, w, k), rtol=1e-4, atol=1e-4)
+
+
+def test_the_receivers_fingers_are_at_rest_at_the_start_in_every_world():
+    """The release's receiver target is the giver's hand in mirrored worlds; here each world's
+    receiver starts where its target is, so the term is nought at every start."""
+    env = HandoverEnv(HandoverConfig(env=EnvConfig(num_envs=8, seed=4)))
+    assert 0 < env._element_t.sum() < 8
+    env.tip_sensor.force_matrix.zero_()
+    env._task_evaluate()
+    column = env.term_names.index("fingers_at_rest")
+    np.testing.assert_allclose(env._terms_t.numpy()[:, 1, column], 0.0, atol=1e-5)
+
+
+def place_at_handover(env, offset, giver_force, receiver_force):
+    """The bottle at H (+ offset) in its orientation, the arms at their starts, and the fingertip
+    forces on the bottle: ``giver_force``/``receiver_force`` newtons on each of the arm's tips."""
+    n = env.num_envs
+    q = np.tile(env.start_pose.numpy(), (n, 1))
+    p, r = handover_frame(0)
+    set_state(env, q, np.tile([*(p + offset), *matrix_to_quat(r)], (n, 1)), np.zeros(n, int), np.zeros((n, 44)))
+    forces = np.zeros((n, 2, 4, 1, 3))
+    forces[:, 0, :, 0, 2] = giver_force
+    forces[:, 1, :, 0, 2] = receiver_force
+    env.tip_sensor.force_matrix.assign(forces.reshape(-1, 1, 3).astype(np.float32))
+    for array in (env.episode_length, env.success_steps, env.at_handover_steps, env.reach_middle):
+        array.zero_()
+
+
+def test_success_needs_the_receiver_holding_the_bottle_near_h_let_go_by_the_giver_for_twenty_steps(env):
+    """The paper's 20 steps (the release's 10), then the episode ends; a giver still touching, a
+    receiver not grasping or the bottle 9 cm off H count nothing. Success counts within 8 cm of H,
+    H's own counter within 5 cm, and it passes the bottle on (reach_middle) from its 5th step."""
+    tolerance = env.task.goal_tolerance
+    for offset, giver, receiver, succeeds in (((0.0, 0.03, 0.0), 0.0, 2.0, True), ((0.0, 0.06, 0.0), 0.0, 2.0, True),
+                                              ((0.0, 0.0, 0.0), 2.0, 2.0, False), ((0.0, 0.0, 0.0), 0.0, 0.0, False),
+                                              ((0.0, 0.0, 0.09), 0.0, 2.0, False)):
+        place_at_handover(env, offset, giver, receiver)
+        for step in range(1, env.task.hold_steps + 1):
+            env._task_evaluate()
+            assert bool(env.success.numpy().all()) == (succeeds and step == env.task.hold_steps)
+            at_h = step if np.linalg.norm(offset) < tolerance else 0
+            np.testing.assert_array_equal(env.at_handover_steps.numpy(), at_h)
+            np.testing.assert_array_equal(env.reach_middle.numpy(), max(at_h - 4, 0))
+        assert bool(env.terminated.numpy().all()) == succeeds
+        assert not env.time_out.numpy().any()
+    success = env.term_names.index("success")
+    np.testing.assert_allclose(env._terms_t.numpy()[:, :, success], 0.0)  # the last case: nothing paid
+
+
+def test_the_bottle_rests_upright_where_it_starts():
+    env = HandoverEnv(HandoverConfig(env=EnvConfig(num_envs=4, seed=6, curriculum_stage=10)))
+    b = env.layout.bottle_body
+    start = env.sim.body_poses()[:, b].copy()
+    for _ in range(20):
+        env.step(torch.zeros(4, env.num_actions))
+    now = env.sim.body_poses()[:, b]
+    assert np.abs(now[:, :3] - start[:, :3]).max() < 5e-3  # pushes of 0.5 N at most
+    axis = np.array([quat_to_matrix(x[3:])[:, 2] for x in now])
+    assert axis[:, 2].min() > 0.999
