@@ -228,19 +228,6 @@ def half_bowl(radius: float, height: float, floor: float, wall: float, sections:
     return mesh
 
 
-def half_prism(radius: float, bottom: float, top: float, sides: int = 16) -> trimesh.Trimesh:
-    """The y >= 0 half of an upright regular prism of ``sides`` sides (a multiple of 4) between the
-    heights ``bottom`` and ``top``, a vertex on the x-axis: convex, and with its mirror image the whole
-    prism, exactly symmetric about its xz-plane. The axes' vertices are written exactly (no sin/cos
-    round-off off the plane)."""
-    if sides % 4:
-        raise ValueError(f"a half prism needs a multiple of 4 sides, got {sides}")
-    half = sides // 2
-    ring = [(radius * math.cos(math.pi * k / half), radius * math.sin(math.pi * k / half)) for k in range(half + 1)]
-    ring[0], ring[half // 2], ring[half] = (radius, 0.0), (0.0, radius), (-radius, 0.0)
-    return trimesh.convex.convex_hull(np.array([(x, y, z) for z in (bottom, top) for x, y in ring]))
-
-
 def _box(name: str, center: Vec3, half: Vec3, color: Vec3) -> Shape:
     return Shape(name, "box", half, center, color=color)
 
@@ -407,34 +394,33 @@ THREADING = Scene("threading", base="tabletop", objects=(_holed_cube(), _drill()
 # --- handover ------------------------------------------------------------------------------------
 # tasks.md 5.1's stand-in for the release's orange bottle (an external asset): 0.24 m tall, a body
 # of radius 0.035 m up to 0.19 m and a neck of radius 0.015 m above, its origin at the centre and
-# local z towards the cap. Both are 16-sided prisms rather than cylinders, which MuJoCo Warp gives a
-# single contact on the table (a standing cylinder drifted from its mirror image); each is written as
-# its y >= 0 half and that half's mirror image, so the bottle is exactly its own image under its
-# local y -> -y and a yawed bottle's mirror image is the bottle yawed the other way. 0.25 kg (the
-# middle of the paper's [0.1, 0.4] kg range) with a solid cylinder's inertia about the origin.
+# local z towards the cap. It stands on a thin square base plate, whose box-box contacts with the
+# table are exactly mirror-symmetric (a cylinder gets one contact on a box in MuJoCo Warp, and a
+# standing prism mesh, collided by GJK, rocked differently from its mirror image); the body's
+# cylinder ends a millimetre above the plate's underside. 0.25 kg (the middle of the paper's
+# [0.1, 0.4] kg range) with a solid cylinder's inertia about the origin.
 BOTTLE_HEIGHT = 0.24
 BOTTLE_RADIUS, BOTTLE_NECK_RADIUS, BOTTLE_SHOULDER = 0.035, 0.015, 0.19  # the shoulder above the base
+BOTTLE_BASE_HALF = (0.032, 0.032, 0.003)
 BOTTLE_MASS = 0.25
-BOTTLE_SIDES = 16
 BOTTLE_COLOR = (0.95, 0.55, 0.15)
 
 
 def _bottle() -> RigidObject:
     h, r = BOTTLE_HEIGHT / 2, BOTTLE_RADIUS
     shoulder = BOTTLE_SHOULDER - h
-
-    def prism(radius: float, bottom: float, top: float) -> MeshSpec:
-        return MeshSpec(partial(half_prism, radius, bottom, top, BOTTLE_SIDES), hulls=2, max_hull_vertices=2 * (
-            BOTTLE_SIDES // 2 + 1), mirror_y=True)
-
+    body_bottom = -h + 0.001
     inertia = (BOTTLE_MASS * (3 * r * r + BOTTLE_HEIGHT ** 2) / 12,) * 2 + (BOTTLE_MASS * r * r / 2,)
     return RigidObject("bottle", (
-        Shape("body", "mesh", color=BOTTLE_COLOR, mesh=prism(r, -h, shoulder)),
-        Shape("neck", "mesh", color=BOTTLE_COLOR, mesh=prism(BOTTLE_NECK_RADIUS, shoulder, h)),
+        _box("base", (0.0, 0.0, -h + BOTTLE_BASE_HALF[2]), BOTTLE_BASE_HALF, BOTTLE_COLOR),
+        Shape("body", "cylinder", (r, shoulder - body_bottom), (0.0, 0.0, (shoulder + body_bottom) / 2),
+              color=BOTTLE_COLOR),
+        Shape("neck", "cylinder", (BOTTLE_NECK_RADIUS, h - shoulder), (0.0, 0.0, (h + shoulder) / 2),
+              color=BOTTLE_COLOR),
     ), pos=(0.20, -0.25, h + 0.0005), mass=BOTTLE_MASS, inertia=inertia, friction=(1.0, 1.0, 0.0))
 
 
-HANDOVER = Scene("handover", base="tabletop", objects=(_bottle(),), multiccd=True)
+HANDOVER = Scene("handover", base="tabletop", objects=(_bottle(),))
 
 # --- the framework demo: every kind of shape, a coacd mesh, an articulated fixture ----------------
 # A 14 cm plastic bowl (12 hulls of at most 32 vertices) with a ball in it, a cabinet on the
