@@ -320,3 +320,27 @@ def test_the_bottle_rests_upright_where_it_starts():
     assert np.abs(now[:, :3] - start[:, :3]).max() < 5e-3  # pushes of 0.5 N at most
     axis = np.array([quat_to_matrix(x[3:])[:, 2] for x in now])
     assert axis[:, 2].min() > 0.999
+
+
+def test_the_arms_start_where_their_subtasks_begin_in_every_world():
+    """The giver's palm over the nominal bottle, its grasping face (palm x) 1.5 cm out from the
+    bottle's side and towards the mirror plane, fingers (palm z) along +x, thumb's side up; the
+    receiver's palm 5 cm over K in K's orientation. Each world's giver is its subtask's arm, both
+    hands clear of a bottle anywhere in its range."""
+    env = HandoverEnv(HandoverConfig(env=EnvConfig(num_envs=8, seed=5, curriculum_stage=10)))
+    element = env._element_t.numpy()
+    assert 0 < element.sum() < 8
+    body_q = env.sim.body_poses().astype(np.float64)
+    giver_r = np.column_stack([[0.0, 1.0, 0.0], [0.0, 0.0, 1.0], [1.0, 0.0, 0.0]])
+    face = 0.0111  # the palm's grasping face along palm x (PALM_SURFACE_POINT)
+    for w in range(env.num_envs):
+        q = ELEMENT_SPACE[element[w]]
+        giver, receiver = (int(a) for a in env.subtask_agent[w])
+        palm = body_q[w, env.sim.robots[giver].palm_body]
+        np.testing.assert_allclose(palm[:3], q @ [0.20, -0.25 - 0.035 - 0.015 - face, 0.33], atol=2e-3)
+        assert angle(quat_to_matrix(palm[3:]), q @ giver_r @ q.T) < 0.01
+        palm = body_q[w, env.sim.robots[receiver].palm_body]
+        np.testing.assert_allclose(palm[:3], q @ (np.asarray(PREGRASP_POINT) + [0.0, 0.0, 0.05]), atol=2e-3)
+        assert angle(quat_to_matrix(palm[3:]), q @ np.asarray(PREGRASP_ROTATION) @ q.T) < 0.01
+        hands = [b for r in env.sim.robots for b in (r.palm_body, *r.fingertip_bodies)]
+        assert body_q[w, hands, 2].min() > 0.24 + 0.03  # over the bottle's top, wherever it stands

@@ -3,12 +3,16 @@
 The release's ``handover`` (tasks.md section 5), its bugs fixed rather than copied: the receiver's
 "fingers at rest" target is its own start hand in every world (the release read the configured
 default of whichever arm was the receiver, the giver's hand in mirrored worlds), and success needs
-the paper's 20 consecutive steps (the release's 10), ending the episode. The energy and collision
-penalties are paid to both slots (the release configures none for this task), and the bottle's
-randomisation is the paper's final one (mass, position, yaw) on the project's curriculum (the
-release has no curriculum and draws only a mass scale at start-up). Ours too: an episode ends
-when the bottle falls off the table, and the start poses (GIVER_ARM_Q, RECEIVER_ARM_Q), which
-depend on the arm and hand mount (the release's are for its own mount and are not mirror images).
+the paper's 20 consecutive steps (the release's 10), ending the episode. Other deviations, each for
+its reason: the energy and collision penalties are paid to both slots, ramping to the paper's final
+values (the release configures none for this task, the paper lists them for all); the bottle's
+randomisation is the paper's final one (mass, position, yaw, friction, pushes, observation noise)
+on the project's curriculum (the release has no curriculum and only scales the mass once at
+start-up); an episode also ends when the bottle falls off the table; the start poses are this
+project's (GIVER_Q, RECEIVER_Q: the release's are for its own arm and hand mount); the bottle is
+tools/scene_description.py's stand-in (the release's mesh is external), 0.25 kg nominal; the
+release's tip and distal links are one body here (see kernels). The release's +-1 "mirrored" flag
+at the end of its observation, read by no SYMDEX slice, is left out (102 entries, as its slices).
 """
 
 from __future__ import annotations
@@ -50,8 +54,7 @@ BOTTOM, TOP = (0.0, 0.0, -0.08), (0.0, 0.0, 0.07)  # the giver's and the receive
 # (the knuckles) over the nominal bottle's axis in x, its grasping face 1.5 cm out from the bottle's
 # side, 0.33 m up: every part of the hand 3 cm over the top of a bottle anywhere in its range.
 # Descending 0.255 m puts the bottle between the palm and the thumb, for a wrap grasp of its lower
-# half. Receiver: the palm in K's orientation 5 cm over K. tests/test_handover.py's palm IK
-# reproduces both after a robot change.
+# half. Receiver: the palm in K's orientation 5 cm over K (tests/test_handover.py checks both).
 GIVER_ARM_Q = (0.5311, -0.3518, -0.4455, -2.6085, -1.4901, 3.0941)
 RECEIVER_ARM_Q = (1.0562, -0.3762, -0.8313, -2.0407, -1.3527, 1.1681)
 # Both hands start shaped for that grasp (the right hand's joints, if mf pf th, four each): the
