@@ -263,11 +263,20 @@ def test_rewards_match_the_numpy_reference(env, where):
                 np.testing.assert_allclose(terms[w, k], reference_rewards(env, w, k), rtol=1e-4, atol=1e-4)
 
 
-def test_the_receivers_fingers_are_at_rest_at_the_start_in_every_world():
-    """The release's receiver target is the giver's hand in mirrored worlds; here each world's
-    receiver starts where its target is, so the term is nought at every start."""
-    env = HandoverEnv(HandoverConfig(env=EnvConfig(num_envs=8, seed=4)))
+@pytest.fixture(scope="module")
+def started() -> HandoverEnv:
+    """Plain and mirrored worlds just reset at the last stage."""
+    env = HandoverEnv(HandoverConfig(env=EnvConfig(num_envs=8, seed=5, curriculum_stage=10)))
     assert 0 < env._element_t.sum() < 8
+    return env
+
+
+def test_the_receivers_fingers_are_at_rest_at_the_start_in_every_world(started):
+    """The release's receiver target is the giver's hand in mirrored worlds; here each world's
+    receiver starts where its target is, so the term is nought at every start (and the hands
+    start apart, so the giver's hand as target would not be)."""
+    env = started
+    assert np.abs(np.subtract(env.task.giver_q[6:], env.task.receiver_q[6:])).max() > 0.1
     env.tip_sensor.force_matrix.zero_()
     env._task_evaluate()
     column = env.term_names.index("fingers_at_rest")
@@ -322,14 +331,13 @@ def test_the_bottle_rests_upright_where_it_starts():
     assert axis[:, 2].min() > 0.999
 
 
-def test_the_arms_start_where_their_subtasks_begin_in_every_world():
+def test_the_arms_start_where_their_subtasks_begin_in_every_world(started):
     """The giver's palm over the nominal bottle, its grasping face (palm x) 1.5 cm out from the
     bottle's side and towards the mirror plane, fingers (palm z) along +x, thumb's side up; the
     receiver's palm 5 cm over K in K's orientation. Each world's giver is its subtask's arm, both
     hands clear of a bottle anywhere in its range."""
-    env = HandoverEnv(HandoverConfig(env=EnvConfig(num_envs=8, seed=5, curriculum_stage=10)))
+    env = started
     element = env._element_t.numpy()
-    assert 0 < element.sum() < 8
     body_q = env.sim.body_poses().astype(np.float64)
     giver_r = np.column_stack([[0.0, 1.0, 0.0], [0.0, 0.0, 1.0], [1.0, 0.0, 0.0]])
     face = 0.0111  # the palm's grasping face along palm x (PALM_SURFACE_POINT)

@@ -57,13 +57,15 @@ BOTTOM, TOP = (0.0, 0.0, -0.08), (0.0, 0.0, 0.07)  # the giver's and the receive
 # half. Receiver: the palm in K's orientation 5 cm over K (tests/test_handover.py checks both).
 GIVER_ARM_Q = (0.5311, -0.3518, -0.4455, -2.6085, -1.4901, 3.0941)
 RECEIVER_ARM_Q = (1.0562, -0.3762, -0.8313, -2.0407, -1.3527, 1.1681)
-# Both hands start shaped for that grasp (the right hand's joints, if mf pf th, four each): the
-# fingers curled at levels 2-4, the thumb turned across the palm (jth1 just inside its upper limit)
-# at the wrist end, so that the bottle fits between thumb and fingers. Closing a hand from flat at
-# the action's 0.03 rad a step would take 40 of the 100 steps.
-HAND_Q = (0.0, 0.4, 0.6, 0.6) * 3 + (1.39, 0.0, 0.0, 0.0)
-GIVER_Q = GIVER_ARM_Q + HAND_Q
-RECEIVER_Q = RECEIVER_ARM_Q + HAND_Q
+# The hands' joints at reset (the right hand's, if mf pf th, four each). The giver's is shaped for
+# that grasp: the fingers curled at levels 2-4, the thumb turned across the palm (jth1 just inside
+# its upper limit) at the wrist end, so that the bottle fits between thumb and fingers. The
+# receiver's is opened wider to take the bottle, its thumb back (jth3 -0.1, as the release's
+# receiver). They differ, as the release's do, so that each arm's finger target is its own.
+GIVER_HAND_Q = (0.0, 0.4, 0.6, 0.6) * 3 + (1.39, 0.0, 0.0, 0.0)
+RECEIVER_HAND_Q = (0.0, 0.2, 0.3, 0.3) * 3 + (1.39, 0.0, -0.1, 0.0)
+GIVER_Q = GIVER_ARM_Q + GIVER_HAND_Q
+RECEIVER_Q = RECEIVER_ARM_Q + RECEIVER_HAND_Q
 
 HandoverRewards = REWARDS.config_class("HandoverRewards", "Handover's reward weights per policy step.")
 
