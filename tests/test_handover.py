@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 import torch
 
-from kinematics import quat_to_matrix
+from kinematics import quat_to_matrix, solve_palm_ik
 from symdex.tasks.base import EnvConfig
 from symdex.tasks.handover import (
     BOTTOM,
@@ -352,3 +352,92 @@ def test_the_arms_start_where_their_subtasks_begin_in_every_world(started):
         assert angle(quat_to_matrix(palm[3:]), q @ np.asarray(PREGRASP_ROTATION) @ q.T) < 0.01
         hands = [b for r in env.sim.robots for b in (r.palm_body, *r.fingertip_bodies)]
         assert body_q[w, hands, 2].min() > 0.24 + 0.03  # over the bottle's top, wherever it stands
+
+
+# --- a scripted giver: grasp the bottle, bring it to H ---------------------------------------------
+GIVER_GRASP = np.column_stack([[0.0, 1.0, 0.0], [0.0, 0.0, 1.0], [1.0, 0.0, 0.0]])  # the start pose's palm frame
+GRASP_REACH = 0.09  # the palm's origin this far from the bottle's axis, on the giver's side (-y)
+GRASP_HEIGHT = 0.075  # the palm's origin over the table: the hand round the bottle's lower half
+CLOSED = np.array([0.0, 1.0, 1.0, 0.9] * 3 + [1.39, 1.0, 0.0, 0.6])
+TO_HANDOVER = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]])  # -90 degrees about x: up -> +y
+
+
+def line_of_poses(env, start_q, waypoints, rotation):
+    """The right arm's joints along straight palm paths through ``waypoints`` (5 cm apart at most)."""
+    q, plan = start_q, []
+    for a, b in zip(waypoints[:-1], waypoints[1:]):
+        for t in np.linspace(0, 1, int(np.ceil(np.linalg.norm(b - a) / 0.05)) + 1)[1:]:
+            q = solve_palm_ik(env.sim, (1 - t) * a + t * b, rotation, q)
+            plan.append(q[:6])
+    return plan
+
+
+def bring_the_bottle_to_h(seed, stage, element):
+    """The giver's half of the task in one world of group element ``element``, scripted through the
+    action interface: planned as the right arm in the untransformed frame (the left arm's actions
+    are the mirror image), over the bottle, down round it, close until the thumb and a finger press,
+    then, from the grasp as it came out, turn the bottle onto H's axis and carry it there. Returns
+    the step at which H's counter passed the bottle on (reach_middle > 0), None if it did not."""
+    env = HandoverEnv(HandoverConfig(env=EnvConfig(num_envs=1, seed=seed, mirror_probability=float(element),
+                                                   curriculum_stage=stage)))
+    assert int(env.element.numpy()[0]) == element
+    episode = env.state_dict()
+    space, mirror = ELEMENT_SPACE[element], env.symmetry.joints(1)
+
+    def untransformed(x):  # joints, actions and commands of this world as the untransformed world's
+        return x if element == 0 else mirror.apply(x)
+
+    start = env.start_pose.numpy().astype(np.float64)
+    body_q = env.sim.body_poses()[0].astype(np.float64)
+    bottle_body, palm_body = env.layout.bottle_body, env.sim.robots[int(env.subtask_agent[0, 0])].palm_body
+    bottle = space @ body_q[bottle_body, :3]
+    palm = space @ body_q[palm_body, :3]
+    grasp = np.array([bottle[0], bottle[1] - GRASP_REACH, GRASP_HEIGHT])
+    over = np.array([grasp[0], grasp[1], palm[2]])
+    descent = line_of_poses(env, start, [palm, over, grasp], GIVER_GRASP)
+    env.load_state_dict(episode)  # planning moved the robots: back to the episode's start
+    scale = env.sim.action_scale.numpy().astype(np.float64)[:22]
+    rows = slice(4 * int(env.subtask_agent[0, 0]), 4 * int(env.subtask_agent[0, 0]) + 4)
+    hand, waypoint, carry = start[6:22], 0, None
+    for step in range(1, env.max_episode_length + 1):
+        command = untransformed(env.sim.command.numpy()[0].astype(np.float64))
+        force = np.linalg.norm(env.tip_sensor.force_matrix.numpy()[rows, 0], axis=-1)
+        if carry is None and waypoint < len(descent):
+            target = np.concatenate([descent[waypoint], hand])
+            if np.abs(target - command[:22]).max() < (0.02 if waypoint < len(descent) - 1 else 1e-3):
+                waypoint += 1
+        elif carry is None and not (force[3] > 1.0 and force[:3].max() > 1.0):
+            target = np.concatenate([descent[-1], CLOSED])
+        elif carry is None:
+            # Grasped: from the bottle's pose in the palm as it came out, the palm pose that puts the
+            # bottle on H turned -90 degrees about x (its axis up -> +y), the hand a little tighter.
+            saved = env.state_dict()
+            poses = env.sim.body_poses()[0].astype(np.float64)
+            palm_p, palm_r = space @ poses[palm_body, :3], space @ quat_to_matrix(poses[palm_body, 3:]) @ space
+            bottle_p, bottle_r = space @ poses[bottle_body, :3], space @ quat_to_matrix(poses[bottle_body, 3:]) @ space
+            in_palm_p, in_palm_r = palm_r.T @ (bottle_p - palm_p), palm_r.T @ bottle_r
+            palm_at_h = TO_HANDOVER @ bottle_r @ in_palm_r.T
+            arm = solve_palm_ik(env.sim, np.asarray(HANDOVER_POINT) - palm_at_h @ in_palm_p, palm_at_h, command)[:6]
+            env.load_state_dict(saved)
+            carry = target = np.concatenate([arm, command[6:22] + np.clip(CLOSED - command[6:22], -0.1, 0.1)])
+        else:
+            target = carry
+        # Every arm joint arrives at once (the palm moves along the planned path, not joint by joint).
+        delta = (target - command[:22]) / scale
+        action = np.zeros(env.num_actions)
+        action[:22] = np.clip(delta / max(1.0, np.abs(delta[:6]).max()), -1.0, 1.0)
+        _, _, dones, _ = env.step(torch.as_tensor(untransformed(action), dtype=torch.float32)[None])
+        if env.reach_middle.numpy()[0] > 0:
+            return step
+        if bool(dones[0]):
+            return None
+    return None
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("element", [0, 1])
+def test_a_scripted_giver_brings_the_bottle_to_h_within_an_episode(element):
+    """The giver's subtask is solvable through the policy's action interface, on plain and mirrored
+    starts: the bottle is grasped, turned onto H's axis and held at H until H's counter passes it
+    on to the receiver, inside the 100-step episode."""
+    assert bring_the_bottle_to_h(0, 0, element) is not None
