@@ -359,6 +359,7 @@ GIVER_GRASP = np.column_stack([[0.0, 1.0, 0.0], [0.0, 0.0, 1.0], [1.0, 0.0, 0.0]
 GRASP_REACH = 0.09  # the palm's origin this far from the bottle's axis, on the giver's side (-y)
 GRASP_HEIGHT = 0.075  # the palm's origin over the table: the hand round the bottle's lower half
 CLOSED = np.array([0.0, 1.0, 1.0, 0.9] * 3 + [1.39, 1.0, 0.0, 0.6])
+SQUEEZE = 0.1  # rad a hand joint closes further once grasped, to hold on through the carry
 TO_HANDOVER = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]])  # -90 degrees about x: up -> +y
 
 
@@ -377,7 +378,8 @@ def bring_the_bottle_to_h(seed, stage, element):
     action interface: planned as the right arm in the untransformed frame (the left arm's actions
     are the mirror image), over the bottle, down round it, close until the thumb and a finger press,
     then, from the grasp as it came out, turn the bottle onto H's axis and carry it there. Returns
-    the step at which H's counter passed the bottle on (reach_middle > 0), None if it did not."""
+    the step at which H's counter passed the bottle on (reach_middle > 0), None if it did not, and
+    per step the phase, the bottle's position and its axis."""
     env = HandoverEnv(HandoverConfig(env=EnvConfig(num_envs=1, seed=seed, mirror_probability=float(element),
                                                    curriculum_stage=stage)))
     assert int(env.element.numpy()[0]) == element
@@ -398,7 +400,7 @@ def bring_the_bottle_to_h(seed, stage, element):
     env.load_state_dict(episode)  # planning moved the robots: back to the episode's start
     scale = env.sim.action_scale.numpy().astype(np.float64)[:22]
     rows = slice(4 * int(env.subtask_agent[0, 0]), 4 * int(env.subtask_agent[0, 0]) + 4)
-    hand, waypoint, carry = start[6:22], 0, None
+    hand, waypoint, carry, trace = start[6:22], 0, None, []
     for step in range(1, env.max_episode_length + 1):
         command = untransformed(env.sim.command.numpy()[0].astype(np.float64))
         force = np.linalg.norm(env.tip_sensor.force_matrix.numpy()[rows, 0], axis=-1)
@@ -419,7 +421,7 @@ def bring_the_bottle_to_h(seed, stage, element):
             palm_at_h = TO_HANDOVER @ bottle_r @ in_palm_r.T
             arm = solve_palm_ik(env.sim, np.asarray(HANDOVER_POINT) - palm_at_h @ in_palm_p, palm_at_h, command)[:6]
             env.load_state_dict(saved)
-            carry = target = np.concatenate([arm, command[6:22] + np.clip(CLOSED - command[6:22], -0.1, 0.1)])
+            carry = target = np.concatenate([arm, command[6:22] + np.clip(CLOSED - command[6:22], -SQUEEZE, SQUEEZE)])
         else:
             target = carry
         # Every arm joint arrives at once (the palm moves along the planned path, not joint by joint).
@@ -427,17 +429,25 @@ def bring_the_bottle_to_h(seed, stage, element):
         action = np.zeros(env.num_actions)
         action[:22] = np.clip(delta / max(1.0, np.abs(delta[:6]).max()), -1.0, 1.0)
         _, _, dones, _ = env.step(torch.as_tensor(untransformed(action), dtype=torch.float32)[None])
+        pose = env.sim.body_poses()[0, bottle_body].astype(np.float64)
+        phase = "carry" if carry is not None else "descend" if waypoint < len(descent) else "close"
+        trace.append((step, phase, pose[:3].round(3), quat_to_matrix(pose[3:])[:, 2].round(2)))
         if env.reach_middle.numpy()[0] > 0:
-            return step
+            return step, trace
         if bool(dones[0]):
-            return None
-    return None
+            break
+    return None, trace
 
 
-@pytest.mark.slow
-@pytest.mark.parametrize("element", [0, 1])
+@pytest.mark.parametrize("element", [0, pytest.param(1, marks=pytest.mark.slow)])  # mirrored: the same step
 def test_a_scripted_giver_brings_the_bottle_to_h_within_an_episode(element):
     """The giver's subtask is solvable through the policy's action interface, on plain and mirrored
     starts: the bottle is grasped, turned onto H's axis and held at H until H's counter passes it
-    on to the receiver, inside the 100-step episode."""
-    assert bring_the_bottle_to_h(0, 0, element) is not None
+    on to the receiver, inside the 100-step episode (at step 91 of 100 at stage 0).
+
+    The receiver's half is not scripted: at the release's action rates (0.05 rad a step for the arm)
+    turning the bottle onto H's axis alone takes joint 6 about 1.6-2 rad, 35-40 steps, after a
+    0.255 m descent and a closing of some 20 steps, which leaves too few of the 100 for the
+    receiver's grasp, the giver's release and the 20 steps that success needs."""
+    step, trace = bring_the_bottle_to_h(0, 0, element)
+    assert step is not None, trace[-1]
