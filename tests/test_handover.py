@@ -358,6 +358,9 @@ def test_the_arms_start_where_their_subtasks_begin_in_every_world(started):
 GIVER_GRASP = np.column_stack([[0.0, 1.0, 0.0], [0.0, 0.0, 1.0], [1.0, 0.0, 0.0]])  # the start pose's palm frame
 GRASP_REACH = 0.09  # the palm's origin this far from the bottle's axis, on the giver's side (-y)
 GRASP_HEIGHT = 0.075  # the palm's origin over the table: the hand round the bottle's lower half
+# ... and this far past the bottle's axis along the fingers (+x): the bottle nearer the thumb, which
+# closes on it as the fingers do (centred, the fingers pushed a light or slippery bottle away first).
+GRASP_ALONG = 0.012
 CLOSED = np.array([0.0, 1.0, 1.0, 0.9] * 3 + [1.39, 1.0, 0.0, 0.6])
 SQUEEZE = 0.1  # rad a hand joint closes further once grasped, to hold on through the carry
 TO_HANDOVER = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]])  # -90 degrees about x: up -> +y
@@ -394,7 +397,7 @@ def bring_the_bottle_to_h(seed, stage, element):
     bottle_body, palm_body = env.layout.bottle_body, env.sim.robots[int(env.subtask_agent[0, 0])].palm_body
     bottle = space @ body_q[bottle_body, :3]
     palm = space @ body_q[palm_body, :3]
-    grasp = np.array([bottle[0], bottle[1] - GRASP_REACH, GRASP_HEIGHT])
+    grasp = np.array([bottle[0] + GRASP_ALONG, bottle[1] - GRASP_REACH, GRASP_HEIGHT])
     over = np.array([grasp[0], grasp[1], palm[2]])
     descent = line_of_poses(env, start, [palm, over, grasp], GIVER_GRASP)
     env.load_state_dict(episode)  # planning moved the robots: back to the episode's start
@@ -443,7 +446,7 @@ def bring_the_bottle_to_h(seed, stage, element):
 def test_a_scripted_giver_brings_the_bottle_to_h_within_an_episode(element):
     """The giver's subtask is solvable through the policy's action interface, on plain and mirrored
     starts: the bottle is grasped, turned onto H's axis and held at H until H's counter passes it
-    on to the receiver, inside the 100-step episode (at step 91 of 100 at stage 0).
+    on to the receiver, inside the 100-step episode (at step 90 of 100 at stage 0).
 
     The receiver's half is not scripted: at the release's action rates (0.05 rad a step for the arm)
     turning the bottle onto H's axis alone takes joint 6 about 1.6-2 rad, 35-40 steps, after a
