@@ -396,6 +396,37 @@ def _drill() -> RigidObject:
 
 THREADING = Scene("threading", base="tabletop", objects=(_holed_cube(), _drill()))
 
+# --- handover ------------------------------------------------------------------------------------
+# tasks.md 5.1's stand-in for the release's orange bottle (an external asset): 0.24 m tall, a body
+# of radius 0.035 m up to 0.19 m and a neck of radius 0.015 m above, its origin at the centre and
+# local z towards the cap. It stands on a thin square base plate, whose box-box contacts with the
+# table are exactly mirror-symmetric (a cylinder gets one contact on a box in MuJoCo Warp, and a
+# standing prism mesh, collided by GJK, rocked differently from its mirror image); the body's
+# cylinder ends a millimetre above the plate's underside. 0.25 kg (the middle of the paper's
+# [0.1, 0.4] kg range) with a solid cylinder's inertia about the origin.
+BOTTLE_HEIGHT = 0.24
+BOTTLE_RADIUS, BOTTLE_NECK_RADIUS, BOTTLE_SHOULDER = 0.035, 0.015, 0.19  # the shoulder above the base
+BOTTLE_BASE_HALF = (0.032, 0.032, 0.003)
+BOTTLE_MASS = 0.25
+BOTTLE_COLOR = (0.95, 0.55, 0.15)
+
+
+def _bottle() -> RigidObject:
+    h, r = BOTTLE_HEIGHT / 2, BOTTLE_RADIUS
+    shoulder = BOTTLE_SHOULDER - h
+    body_bottom = -h + 0.001
+    inertia = (BOTTLE_MASS * (3 * r * r + BOTTLE_HEIGHT ** 2) / 12,) * 2 + (BOTTLE_MASS * r * r / 2,)
+    return RigidObject("bottle", (
+        _box("base", (0.0, 0.0, -h + BOTTLE_BASE_HALF[2]), BOTTLE_BASE_HALF, BOTTLE_COLOR),
+        Shape("body", "cylinder", (r, shoulder - body_bottom), (0.0, 0.0, (shoulder + body_bottom) / 2),
+              color=BOTTLE_COLOR),
+        Shape("neck", "cylinder", (BOTTLE_NECK_RADIUS, h - shoulder), (0.0, 0.0, (h + shoulder) / 2),
+              color=BOTTLE_COLOR),
+    ), pos=(0.20, -0.25, h + 0.0005), mass=BOTTLE_MASS, inertia=inertia, friction=(1.0, 1.0, 0.0))
+
+
+HANDOVER = Scene("handover", base="tabletop", objects=(_bottle(),))
+
 # --- the framework demo: every kind of shape, a coacd mesh, an articulated fixture ----------------
 # A 14 cm plastic bowl (12 hulls of at most 32 vertices) with a ball in it, a cabinet on the
 # table's far side whose drawer slides out towards the robots, and a small static tote on the near
@@ -462,5 +493,5 @@ FRAMEWORK_DEMO = Scene("framework_demo", base="tabletop", objects=(
     ), pos=(-0.2, 0.0, 0.0)),
 ), multiccd=True)
 
-SCENES: dict[str, Scene] = {s.name: s for s in (TABLETOP, BOX_LIFT, TABLE_CLEAN, DRAWER_INSERT, THREADING, FOUR_ARM,
-                                                FRAMEWORK_DEMO)}
+SCENES: dict[str, Scene] = {s.name: s for s in (TABLETOP, BOX_LIFT, TABLE_CLEAN, DRAWER_INSERT, THREADING, HANDOVER,
+                                                FOUR_ARM, FRAMEWORK_DEMO)}
