@@ -5,7 +5,7 @@ import pytest
 import torch
 
 from symdex.tasks.base import EnvConfig
-from kinematics import HAND_CLOSED, HAND_OPEN, palm_down, solve_palm_ik
+from kinematics import HAND_CLOSED, HAND_OPEN, follow_plans, palm_down, solve_palm_ik
 from symdex.tasks.table_clean import CUBE_HALF, TableCleanConfig, TableCleanEnv
 from symdex.tasks.table_clean.kernels import PLACED_STEPS
 
@@ -295,31 +295,20 @@ def clean_the_table(seed, stage):
     second = [(mirror.apply(np.concatenate([q, start[22:]]))[22:], phase) for q, phase in pick_and_drop(
         env, H @ cubes[1][:3], -yaw[1], H @ (tote + [0.0, 0.03, 0.0]), start, wait=True)]
     env.load_state_dict(episode)  # planning moved the robots: back to the episode's start
-    scale = env.sim.action_scale.numpy().astype(np.float64)
-    stops, there, released_since, trace = [0, 0], [0, 0], None, []
-    for step in range(1, env.max_episode_length + 1):
-        command = env.sim.command.numpy()[0].astype(np.float64)
-        action = np.zeros(44)
-        for arm, plan in enumerate((first, second)):
-            joints = slice(22 * arm, 22 * arm + 22)
-            target, phase = plan[stops[arm]]
-            there[arm] = there[arm] + 1 if np.abs(target - command[joints]).max() < 1e-3 else 0
-            # The arm lags its command (the EMA, the PD): over the tote it settles before letting go.
-            settled = there[arm] > (CARRY_SETTLE if phase == "carry" else 0)
-            waiting = phase == "wait" and (released_since is None or step - released_since < FALL_STEPS)
-            if settled and stops[arm] < len(plan) - 1 and not waiting:
-                stops[arm], there[arm] = stops[arm] + 1, 0
-                target, phase = plan[stops[arm]]
-            if arm == 0 and phase == "release" and released_since is None:
-                released_since = step
-            action[joints] = np.clip((target - command[joints]) / scale[joints], -1.0, 1.0)
-        _, _, dones, extras = env.step(torch.as_tensor(action, dtype=torch.float32)[None])
-        trace.append((first[stops[0]][1], second[stops[1]][1], env.sim.body_poses()[0, env.layout.cube_body.numpy(), :3]))
-        if bool(extras["success"][0]):
-            return step, trace
-        if bool(dones[0]):
-            break
-    return None, trace
+    first_released = [0]  # steps since the first hand began to open
+
+    def may_leave(arm, phase, there, steps, phases):
+        if arm == 1:  # asked every step until it lets go itself
+            first_released[0] += phases[0] == "release"
+        # The arm lags its command (the EMA, the PD): over the tote it settles before letting go.
+        if phase == "carry":
+            return there > CARRY_SETTLE
+        if phase == "wait":
+            return there > 0 and first_released[0] > FALL_STEPS
+        return there > 0
+
+    return follow_plans(env, [first, second], may_leave,
+                        on_step=lambda e: e.sim.body_poses()[0, e.layout.cube_body.numpy(), :3].round(3).tolist())
 
 
 @pytest.mark.parametrize("seed, stage", [(0, 0), (0, 10)])
