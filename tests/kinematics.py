@@ -46,6 +46,19 @@ def solve_palm_ik(sim, target_p, target_r, start, point=(0.0, 0.0, 0.0), iterati
     return q
 
 
+MIRROR = np.diag([1.0, -1.0, 1.0])
+
+
+def plan_for_arm(env, arm, start, plan):
+    """One arm's stops from ``plan(view)``, which plans for the right arm on the scene seen through
+    ``view`` (points are mapped by it and yaws scaled by its [1, 1]): the right arm plans on the scene
+    itself, the left on its mirror image, and takes the mirror image of those joints."""
+    if env.arm_sides()[arm] < 0:
+        return plan(np.eye(3))
+    mirror = env.symmetry.joints(1)
+    return [(mirror.apply(np.concatenate([q, start[22:]]))[22:], phase) for q, phase in plan(MIRROR)]
+
+
 def palm_down(fingers_yaw):
     """Palm rotation: grasping face down, fingers horizontal along ``fingers_yaw``."""
     return palm_rotation([0.0, 0.0, -1.0], [np.cos(fingers_yaw), np.sin(fingers_yaw), 0.0])

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 import torch
 
-from kinematics import HAND_CLOSED, HAND_OPEN, follow_plans, palm_down, palm_rotation, solve_palm_ik
+from kinematics import HAND_CLOSED, HAND_OPEN, follow_plans, palm_down, palm_rotation, plan_for_arm, solve_palm_ik
 from symdex.tasks.base import EnvConfig
 from symdex.tasks.drawer_insert import HANDLE_OFFSET, DrawerInsertConfig, DrawerInsertEnv
 
@@ -205,7 +205,6 @@ def test_success_needs_the_toy_let_go_in_the_closed_drawer_for_twenty_steps(env)
 
 
 # --- a scripted solution: one hand hooks the handle and pulls, the other drops the toy in ----------
-H = np.diag([1.0, -1.0, 1.0])
 HOOK = np.array([0.0, 1.5, 0.5, 0.5] * 3 + [0.4, 0.3, 0.0, 0.0])  # fingers at right angles to the palm
 CURL = HOOK + np.array([0.0, 0.0, 0.2, 0.2] * 3 + [0.0] * 4)  # their tips under the bar
 TOY_GRASP = HAND_CLOSED + np.array([0.0, 0.25, 0.0, 0.0] * 3 + [0.0] * 4)  # the toy is narrower than a cube
@@ -229,8 +228,7 @@ def hook_point(env, start):
 
 
 def open_and_close(env, cabinet, start):
-    """The drawer arm's stops, planned as the right arm's on the mirror image of the scene (the left
-    arm takes their mirror image; ``cabinet`` is the mirrored cabinet's position): up clear of the cabinet's corner, over the 4 cm behind the handle bar with the
+    """The drawer arm's stops, as the right arm's, for a cabinet at ``cabinet``: up clear of the cabinet's corner, over the 4 cm behind the handle bar with the
     palm down and the fingers bent down into it, down, curled under the bar, pulled out, pushed shut."""
     point, rotation = hook_point(env, start), palm_rotation([0.0, 0.0, -1.0], [1.0, 0.0, 0.0])
     gap_x, y = cabinet[0] - 0.17, cabinet[1]  # between the front panel (0.15 from the centre) and the bar
@@ -250,10 +248,11 @@ def open_and_close(env, cabinet, start):
     return [(np.concatenate([arm[:6], hand]), phase) for arm, hand, phase in stops]
 
 
-def pick_and_drop(env, toy, cabinet, start):
-    """The toy arm's stops: over the toy, down round it (fingers across its width), close, up, over
-    the opening tray in three legs, let go there (the hand opens on the last leg), up and away."""
-    yaw = 2 * np.arctan2(toy[5], toy[6]) + np.pi / 2
+def pick_and_drop(env, toy, toy_yaw, cabinet, start):
+    """The toy arm's stops, as the right arm's, for a toy at ``toy`` turned ``toy_yaw`` and a cabinet
+    at ``cabinet``: over the toy, down round it (fingers across its width), close, up, over the opening
+    tray in three legs, let go there (the hand opens on the last leg), up and away."""
+    yaw = toy_yaw + np.pi / 2
     yaw += np.round((np.radians(120) - yaw) / np.pi) * np.pi  # the face pair nearest 120 degrees
     rotation = palm_down(yaw)
 
@@ -262,8 +261,8 @@ def pick_and_drop(env, toy, cabinet, start):
 
     lifted = np.array([toy[0], toy[1], TOY_DROP_HEIGHT + 0.03])
     drop = np.array([cabinet[0] - 0.17 - OPEN_TO + 0.11, cabinet[1] - 0.05, TOY_DROP_HEIGHT])
-    q_over = palm_for(toy[:3] + [0.0, 0.0, 0.07], start)
-    q_grasp = palm_for(toy[:3], q_over)
+    q_over = palm_for(toy + [0.0, 0.0, 0.07], start)
+    q_grasp = palm_for(toy, q_over)
     q_up = palm_for(lifted, q_grasp)
     q_first = palm_for(lifted + (drop - lifted) / 3, q_up)
     q_second = palm_for(lifted + 2 * (drop - lifted) / 3, q_first)
@@ -275,20 +274,25 @@ def pick_and_drop(env, toy, cabinet, start):
     return [(np.concatenate([arm[:6], hand]), phase) for arm, hand, phase in stops]
 
 
-def insert_the_toy(seed, stage, episode_length):
-    """The scripted solution in one unmirrored world; returns the step it succeeded at (None if it did
-    not) and, per step, both arms' phases, the toy's position and the drawer's opening."""
-    env = DrawerInsertEnv(DrawerInsertConfig(env=EnvConfig(num_envs=1, seed=seed, mirror_probability=0.0,
-                                                           curriculum_stage=stage, episode_length=episode_length)))
+def insert_the_toy(seed, stage, mirrored, episode_length):
+    """The scripted solution in one world (``mirrored``: of the mirror element, the left arm placing
+    the toy); returns the step it succeeded at (None if it did not) and, per step, both arms' phases,
+    the toy's position and the drawer's opening."""
+    env = DrawerInsertEnv(DrawerInsertConfig(env=EnvConfig(
+        num_envs=1, seed=seed, mirror_probability=float(mirrored), curriculum_stage=stage,
+        episode_length=episode_length)))
     env.reset()
     episode = env.state_dict()
     start = env.start_pose.numpy().astype(np.float64)
     toy = env.sim.body_poses()[0, env.layout.toy_body].astype(np.float64)
+    toy_yaw = 2 * np.arctan2(toy[5], toy[6])
     cabinet = env.cabinet_pose.numpy()[0, :3].astype(np.float64)
-    mirror = env.symmetry.joints(1)
-    drawer = [(mirror.apply(np.concatenate([q, start[22:]]))[22:], phase)
-              for q, phase in open_and_close(env, H @ cabinet, start)]
-    toy_plan = pick_and_drop(env, toy, cabinet, start)
+    toy_arm = int(env.subtask_agent_wp.numpy()[0, 0])
+    plans = [None, None]
+    plans[toy_arm] = plan_for_arm(env, toy_arm, start, lambda view: pick_and_drop(
+        env, view @ toy[:3], view[1, 1] * toy_yaw, view @ cabinet, start))
+    plans[1 - toy_arm] = plan_for_arm(env, 1 - toy_arm, start, lambda view: open_and_close(
+        env, view @ cabinet, start))
     env.load_state_dict(episode)  # planning moved the robots: back to the episode's start
     slide = env.cabinet.joints["slide"].coord
 
@@ -296,21 +300,23 @@ def insert_the_toy(seed, stage, episode_length):
         return float(env.sim.state_0.joint_q.numpy()[slide])
 
     def may_leave(arm, phase, there, steps, phases):
-        if arm == 0:  # the fingers close on the toy before their commands get where they aim
+        if arm == toy_arm:  # the fingers close on the toy before their commands get where they aim
             return steps > 12 if phase == "close" else there > 0 and {
                 "near_tray": opening() > DROP_AT, "release": steps > 4}.get(phase, True)
         # Curled under the bar, then hold the drawer open until the toy lies let go in the tray.
         return {"curl": steps > 3, "opened": bool(env.in_drawer.numpy()[0])}.get(phase, there > 0)
 
-    return follow_plans(env, [toy_plan, drawer], may_leave, {"pull": PULL_SPEED},
+    return follow_plans(env, plans, may_leave, {"pull": PULL_SPEED},
                         lambda e: (e.sim.body_poses()[0, e.layout.toy_body, :3].round(3).tolist(), round(opening(), 3)))
 
 
-def test_a_scripted_hook_pull_drop_and_push_puts_the_toy_in_the_closed_drawer():
+@pytest.mark.parametrize("mirrored", [False, True])
+def test_a_scripted_hook_pull_drop_and_push_puts_the_toy_in_the_closed_drawer(mirrored):
     """Solvable through the policy's action interface: one hand hooks its fingers behind the handle
     bar and pulls the drawer 0.15 m open, the other carries the toy over it and lets go, and once
     the toy lies in the tray the first pushes the drawer shut; the toy then stays let go in the closed
     drawer for the 20 steps success needs. Done one motion at a time (a policy overlaps them), it
     succeeds at step 99 of the episode's 100."""
-    succeeded, trace = insert_the_toy(seed=0, stage=0, episode_length=DrawerInsertConfig().env.episode_length)
+    succeeded, trace = insert_the_toy(seed=0, stage=0, mirrored=mirrored,
+                                      episode_length=DrawerInsertConfig().env.episode_length)
     assert succeeded is not None, trace[-1]

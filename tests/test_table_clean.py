@@ -5,11 +5,9 @@ import pytest
 import torch
 
 from symdex.tasks.base import EnvConfig
-from kinematics import HAND_CLOSED, HAND_OPEN, follow_plans, palm_down, solve_palm_ik
+from kinematics import HAND_CLOSED, HAND_OPEN, follow_plans, palm_down, plan_for_arm, solve_palm_ik
 from symdex.tasks.table_clean import CUBE_HALF, TableCleanConfig, TableCleanEnv
 from symdex.tasks.table_clean.kernels import PLACED_STEPS
-
-H = np.diag([1.0, -1.0, 1.0])
 
 
 def quat_to_matrix(q):
@@ -277,29 +275,32 @@ def pick_and_drop(env, cube_p, cube_yaw, drop_p, start, wait=False):
     return [(np.concatenate([arm[:6], hand]), phase) for arm, hand, phase in stops]
 
 
-def clean_the_table(seed, stage):
-    """Run the scripted solution in one unmirrored world; returns the step it succeeded at (None if
-    it did not) and, per step, both arms' phases and both cubes' positions."""
-    env = TableCleanEnv(TableCleanConfig(env=EnvConfig(num_envs=1, seed=seed, mirror_probability=0.0,
+def clean_the_table(seed, stage, mirrored=False):
+    """Run the scripted solution in one world (``mirrored``: of the mirror element, the left arm
+    placing first); returns the step it succeeded at (None if it did not) and, per step, both arms'
+    phases and both cubes' positions."""
+    env = TableCleanEnv(TableCleanConfig(env=EnvConfig(num_envs=1, seed=seed, mirror_probability=float(mirrored),
                                                        curriculum_stage=stage)))
     env.reset()
     episode = env.state_dict()
     start = env.start_pose.numpy().astype(np.float64)
     poses = env.sim.body_poses()[0].astype(np.float64)
-    cubes = [poses[b] for b in env.layout.cube_body.numpy()]
+    cubes = [poses[b] for b in env.layout.cube_body.numpy()]  # subtask first's, then second's
     tote = env.initial_p.numpy()[0, 2].astype(np.float64)
-    yaw = [2 * np.arctan2(c[5], c[6]) for c in cubes]
-    mirror = env.symmetry.joints(1)
-    first = pick_and_drop(env, cubes[0][:3], yaw[0], tote + [0.0, -0.03, 0.0], start)
-    # The left arm's plan is the mirror image of the right arm's on the mirrored cube and tote half.
-    second = [(mirror.apply(np.concatenate([q, start[22:]]))[22:], phase) for q, phase in pick_and_drop(
-        env, H @ cubes[1][:3], -yaw[1], H @ (tote + [0.0, 0.03, 0.0]), start, wait=True)]
+    agents = env.subtask_agent_wp.numpy()[0]
+    plans = [None, None]
+    for k, cube in enumerate(cubes):
+        yaw = 2 * np.arctan2(cube[5], cube[6])
+        # Each drops on its own arm's half of the tote.
+        plans[agents[k]] = plan_for_arm(env, agents[k], start, lambda view, cube=cube, yaw=yaw, k=k: pick_and_drop(
+            env, view @ cube[:3], view[1, 1] * yaw, view @ tote + [0.0, -0.03, 0.0], start, wait=k == 1))
+    first_arm = agents[0]
     env.load_state_dict(episode)  # planning moved the robots: back to the episode's start
     first_released = [0]  # steps since the first hand began to open
 
     def may_leave(arm, phase, there, steps, phases):
-        if arm == 1:  # asked every step until it lets go itself
-            first_released[0] += phases[0] == "release"
+        if arm != first_arm:  # asked every step until it lets go itself
+            first_released[0] += phases[first_arm] == "release"
         # The arm lags its command (the EMA, the PD): over the tote it settles before letting go.
         if phase == "carry":
             return there > CARRY_SETTLE
@@ -307,15 +308,15 @@ def clean_the_table(seed, stage):
             return there > 0 and first_released[0] > FALL_STEPS
         return there > 0
 
-    return follow_plans(env, [first, second], may_leave,
+    return follow_plans(env, plans, may_leave,
                         on_step=lambda e: e.sim.body_poses()[0, e.layout.cube_body.numpy(), :3].round(3).tolist())
 
 
-@pytest.mark.parametrize("seed, stage", [(0, 0), (0, 10)])
-def test_a_scripted_pick_and_place_cleans_the_table_within_an_episode(seed, stage):
+@pytest.mark.parametrize("seed, stage, mirrored", [(0, 0, False), (0, 0, True), (0, 10, False)])
+def test_a_scripted_pick_and_place_cleans_the_table_within_an_episode(seed, stage, mirrored):
     """The task is solvable through the policy's own action interface: from the ready pose each hand
     grasps its cube and carries it over its half of the tote, the second waits there until the first
     cube has dropped in, and both cubes lie let go in the tote for the 5 steps success needs, inside
     the 100-step episode (stage 10: cube poses, masses, friction and pushes from their full ranges)."""
-    succeeded, trace = clean_the_table(seed, stage)
+    succeeded, trace = clean_the_table(seed, stage, mirrored)
     assert succeeded is not None, trace[-1]
