@@ -26,6 +26,7 @@ from ..kernels.randomization import MAX_STAGE, advance_counter, reset_episodes
 from ..learning.vec_env import SubtaskSpec
 from ..sim.simulation import OVERFLOW_GROUPS, SimConfig, Simulation
 from ..sim.symmetry import SceneSymmetry, agent_joint_representation, derive_symmetry
+from .global_view import StudentLayout
 from .observations import ObsLayout
 from .rewards import RewardTable
 
@@ -70,6 +71,9 @@ class TaskEnv(ABC):
     # Subtasks whose observations differ from (obs_layout, critic_layout): name -> (policy, critic).
     # Every subtask's rows live in one buffer as wide as the widest; each subtask sees its own columns.
     subtask_layouts: dict[str, tuple[ObsLayout, ObsLayout]] = {}
+    # What a global policy (a distilled student) reads of the policy observations, per arm and once
+    # (tasks/global_view.py); None: the task offers no global view.
+    student_layout: StudentLayout | None = None
     # How the scene's symmetry group acts on space: the xz mirror (C2) for the two-arm tasks.
     space: Representation = mirror_xz()
     reward_table: RewardTable  # its config must hold a ``rewards`` field made by reward_table.config_class

@@ -20,6 +20,7 @@ from ...sim.entities import RigidObject
 from ...sim.simulation import ARM_JOINTS
 from ..base import EnvConfig, TaskEnv
 from ..objects import RandomizedObjects
+from ..global_view import ARM_BLOCK, StudentLayout
 from ..observations import ARM_TERMS, LAST_ACTION, PALM_SURFACE_POINT, ObsLayout, ObsTerm
 from . import kernels
 from .kernels import REWARDS
@@ -97,6 +98,9 @@ class BoxLiftEnv(TaskEnv):
     subtask_names = ("side_a", "side_b")  # side_a: the right arm's in an unmirrored world
     obs_layout = ObsLayout(POLICY_TERMS)
     critic_layout = ObsLayout(POLICY_TERMS + PRIVILEGED_TERMS)
+    # The side facing an arm is that arm's: a global policy reads it per arm.
+    student_layout = StudentLayout(ARM_BLOCK[:-1] + ("side_position", "side_rotation", ARM_BLOCK[-1]),
+                                   ("box_position", "box_rotation", "box_half_length"))
     reward_table = REWARDS
 
     def __init__(self, config: BoxLiftConfig) -> None:

@@ -20,6 +20,7 @@ from ...kernels.randomization import place_fixture, reset_object_joint, set_root
 from ...sim.entities import Articulation
 from ..base import EnvConfig, TaskEnv
 from ..objects import RandomizedObjects
+from ..global_view import ARM_BLOCK, StudentLayout
 from ..observations import ARM_TERMS, LAST_ACTION, ObsLayout, ObsTerm
 from . import kernels
 from .kernels import DRAWER, REWARDS, TOY
@@ -79,6 +80,7 @@ class DrawerInsertEnv(TaskEnv):
     obs_layout = TOY_POLICY
     critic_layout = ObsLayout(TOY_POLICY.terms + PRIVILEGED)
     subtask_layouts = {DRAWER: (DRAWER_POLICY, ObsLayout(DRAWER_POLICY.terms + PRIVILEGED))}
+    student_layout = StudentLayout(ARM_BLOCK, ("toy_position", "drawer_opening", "handle_position", "handle_rotation"))
     reward_table = REWARDS
 
     def __init__(self, config: DrawerInsertConfig) -> None:

@@ -18,6 +18,7 @@ import warp as wp
 
 from ..base import EnvConfig, TaskEnv
 from ..objects import RandomizedObjects
+from ..global_view import ARM_BLOCK, StudentLayout
 from ..observations import ARM_TERMS, LAST_ACTION, ObsLayout, ObsTerm
 from . import kernels
 from .kernels import FIRST, REWARDS, SECOND
@@ -86,6 +87,8 @@ class TableCleanEnv(TaskEnv):
     obs_layout = FIRST_POLICY
     critic_layout = ObsLayout(FIRST_POLICY.terms + PRIVILEGED)
     subtask_layouts = {SECOND: (SECOND_POLICY, ObsLayout(SECOND_POLICY.terms + PRIVILEGED))}
+    # Each arm's cube is the one on its side, whichever slot the arm holds.
+    student_layout = StudentLayout(ARM_BLOCK + ("cube_position",), ("tote_position", "goal_point"))
     reward_table = REWARDS
 
     def __init__(self, config: TableCleanConfig) -> None:

@@ -17,6 +17,7 @@ import warp as wp
 
 from ..base import EnvConfig, TaskEnv
 from ..objects import RandomizedObjects
+from ..global_view import ARM_BLOCK, StudentLayout
 from ..observations import ARM_TERMS, LAST_ACTION, PALM_SURFACE_POINT, ObsLayout, ObsTerm
 from . import kernels
 from .kernels import CUBE, DRILL, REWARDS
@@ -80,6 +81,7 @@ class ThreadingEnv(TaskEnv):
     subtask_names = (CUBE, DRILL)  # cube: the right arm's in an unmirrored world
     obs_layout = POLICY
     critic_layout = CRITIC
+    student_layout = StudentLayout(ARM_BLOCK, ("cube_position", "cube_rotation", "drill_position", "drill_rotation"))
     reward_table = REWARDS
 
     def __init__(self, config: ThreadingConfig) -> None:
