@@ -126,6 +126,9 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--stage", type=int, help="curriculum stage to distil at (default: the teacher's)")
     parser.add_argument("--log-dir", help="run directory (default runs/distill/<task>_<student>)")
     parser.add_argument("--resume", metavar="PATH|auto", help="checkpoint to continue from; 'auto': the newest")
+    parser.add_argument("--dataset", metavar="DIR",
+                        help="train on the teacher shards another run of this teacher collected (its dataset/ "
+                             "folder or run directory): students compared on the same data, collected once")
     args = parser.parse_args(argv)
     if args.num_envs < 1:
         parser.exit(2, f"error: --num-envs must be positive, got {args.num_envs}\n")
@@ -137,7 +140,8 @@ def main(argv: list[str] | None = None) -> None:
     except (ConfigError, ValueError) as error:
         parser.exit(2, f"error: {error}\n")
 
-    from .learning.runner import CheckpointError
+    from .learning.distillation import CHECKPOINT_FORMAT
+    from .learning.runner import CheckpointError, read_checkpoint
     from .policy import load_policy
     from .preflight import UsageError, announce_kernel_builds, check_device, check_writable_dir
     from .train import newest_checkpoint, quiet_warp
@@ -160,6 +164,10 @@ def main(argv: list[str] | None = None) -> None:
                              "--log-dir DIR starts a new one elsewhere")
         if args.resume == "auto" and resume is None and (dataset_dir / "manifest.json").exists():
             raise UsageError(f"{run_dir} holds a dataset but no checkpoint to resume from; --log-dir DIR starts anew")
+        if resume and read_checkpoint(str(resume)).get("format") != CHECKPOINT_FORMAT:
+            raise UsageError(f"{resume} is not a distillation checkpoint; resume from a run's checkpoints/model_N.pt")
+    except CheckpointError as error:
+        parser.exit(2, f"error: cannot resume: {error}\n")
     except UsageError as error:
         parser.exit(2, f"error: {error}\n")
 
@@ -191,6 +199,14 @@ def main(argv: list[str] | None = None) -> None:
             parser.exit(2, f"error: cannot resume: {error}\n")
         print(f"resumed from {resume} at iteration {runner.iteration}")
     else:
+        if args.dataset:
+            source = Path(args.dataset)
+            source = source / "dataset" if (source / "dataset" / "manifest.json").exists() else source
+            try:
+                runner.adopt_teacher_shards(source)
+            except (CheckpointError, OSError) as error:
+                parser.exit(2, f"error: --dataset: {error}\n")
+            print(f"training on {runner.dataset.num_samples} samples of {source}")
         result = runner.evaluate("teacher")
         runner.metadata["teacher_success"] = [result.success_original, result.success_mirrored]
         print(f"teacher: success original {result.success_original:.3f} on {result.num_original}, mirrored "

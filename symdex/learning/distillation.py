@@ -20,6 +20,7 @@ import dataclasses
 import json
 import math
 import os
+import shutil
 from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -267,20 +268,27 @@ class DistillationRunner:
         (ended_o, won_o), (ended_m, won_m) = counts.tolist()
         self.dataset.append(*(torch.stack(rows[k]) for k in ("obs", "mean", "std", "done")),
                             {"source": "teacher" if source == "collect" else "student",
+                             "teacher": self.metadata.get("teacher", {}).get("sha256"),
                              "episodes_original": ended_o, "episodes_mirrored": ended_m,
                              "successes_original": won_o, "successes_mirrored": won_m})
         return {"collect/success_original": _ratio(won_o, ended_o), "collect/success_mirrored": _ratio(won_m, ended_m),
                 "collect/episodes": float(ended_o + ended_m), "dataset/samples": float(self.dataset.num_samples)}
 
-    def _fit_normalizer(self) -> None:
-        """Observation statistics of the teacher's shards (then frozen: the student's input scale
-        stays put while DAgger adds data)."""
+    def _fit_to_teacher_shards(self) -> None:
+        """Observation statistics of the teacher's shards, then frozen (the student's input scale
+        stays put while DAgger adds data); a Gaussian student's std starts at the teacher's."""
+        std_sum, count = 0.0, 0
         for index in range(len(self.dataset.shards)):
-            self.student.normalizer.update(self.dataset.load(index)["obs"].to(self.device).flatten(0, 1))
+            shard = self.dataset.load(index)
+            self.student.normalizer.update(shard["obs"].to(self.device).flatten(0, 1))
+            std_sum = std_sum + shard["std"].to(self.device).flatten(0, 1).sum(0)
+            count += shard["std"].shape[0] * shard["std"].shape[1]
+        if hasattr(self.student, "start_std_at"):
+            self.student.start_std_at(std_sum / count)
 
     def _train_epoch(self) -> dict[str, float]:
         if int(self.student.normalizer.count) == 0:
-            self._fit_normalizer()
+            self._fit_to_teacher_shards()
         self.student.train()
         generator = torch.Generator().manual_seed(self.cfg.seed * 1_000_003 + self.iteration)
         total, count = 0.0, 0
@@ -327,6 +335,31 @@ class DistillationRunner:
         done_o, won_o, done_m, won_m = counts
         return EvalResult(_ratio(won_o + won_m, done_o + done_m), _ratio(won_o, done_o), _ratio(won_m, done_m),
                           done_o, done_m, n - done_o - done_m)
+
+    def adopt_teacher_shards(self, source: str | Path) -> None:
+        """Start a new run from another run's first ``collect_shards`` teacher shards (hard links where
+        the file system allows): students compared on the same data, collected once."""
+        if self.iteration or self.dataset.shards:
+            raise CheckpointError("only a new run can start from another run's dataset")
+        other = RolloutDataset(source)
+        teacher = self.metadata.get("teacher", {}).get("sha256")
+        shards = [s for s in other.shards if s.get("source") == "teacher" and s.get("teacher") == teacher]
+        if len(shards) < self.cfg.collect_shards:
+            raise CheckpointError(f"{source} holds {len(shards)} shards of this teacher's rollouts, this run collects "
+                                  f"{self.cfg.collect_shards}")
+        width = other.load(other.shards.index(shards[0]))["obs"].shape[-1]
+        if width != self.view.dim:
+            raise CheckpointError(f"{source}: its observations have {width} entries, this run's {self.view.dim}")
+        self.dataset.folder.mkdir(parents=True, exist_ok=True)
+        for shard in shards[:self.cfg.collect_shards]:
+            target = self.dataset.folder / f"shard_{len(self.dataset.shards):05d}.pt"
+            try:
+                os.link(other.folder / shard["file"], target)
+            except OSError:
+                shutil.copyfile(other.folder / shard["file"], target)
+            self.dataset.shards.append({**shard, "file": target.name})
+        self.dataset._write_manifest()
+        self.iteration = self.cfg.collect_shards
 
     # ------------------------------------------------------------------ the run
 

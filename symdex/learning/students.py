@@ -71,6 +71,15 @@ class GaussianStudent(nn.Module):
     def normalizer(self) -> SymmetricNormalizer:
         return self.actor.normalizer
 
+    @torch.no_grad()
+    def start_std_at(self, teacher_std: torch.Tensor) -> None:
+        """Set the std to the teacher's mean std (A,), averaged over each tied orbit: from the unit
+        std of a fresh actor, the loss would spend its first epochs on the std alone."""
+        orbit = self.actor._std_orbit
+        total = torch.zeros_like(self.actor.log_std).index_add_(0, orbit, teacher_std)
+        count = torch.zeros_like(self.actor.log_std).index_add_(0, orbit, torch.ones_like(teacher_std))
+        self.actor.log_std.copy_((total / count).log())
+
     def loss(self, obs: torch.Tensor, teacher_mean: torch.Tensor, teacher_std: torch.Tensor) -> torch.Tensor:
         """KL(teacher || student), summed over the action, averaged over the batch; ``teacher_*``
         (B, 1, A) (the chunk of one action)."""
@@ -118,7 +127,8 @@ class Denoiser(nn.Module):
         self.net = EquivariantMLP(direct_sum([obs_rep, chunk_rep, time_rep]), chunk_rep, hidden_dims, activation)
 
     def forward(self, obs: torch.Tensor, x: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
-        return self.net(torch.cat([self.normalizer(obs), x, timestep_embedding(t, self.timestep_features)], dim=1))
+        time = timestep_embedding(t, self.timestep_features).to(x.dtype)
+        return self.net(torch.cat([self.normalizer(obs), x, time], dim=1))
 
 
 class DiffusionStudent(nn.Module):
@@ -190,7 +200,8 @@ class ExportedSampler(nn.Module):
         self.timesteps = [int(t) for t in student.sample_timesteps]
 
     def _denoise(self, obs: torch.Tensor, x: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
-        return self.net(torch.cat([self.normalize(obs), x, timestep_embedding(t, self.timestep_features)], dim=1))
+        time = timestep_embedding(t, self.timestep_features).to(x.dtype)
+        return self.net(torch.cat([self.normalize(obs), x, time], dim=1))
 
     def forward(self, obs: torch.Tensor, noise: torch.Tensor) -> torch.Tensor:
         x = ddim_sample(self._denoise, self.alpha_bars, self.timesteps, obs, noise)

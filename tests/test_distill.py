@@ -1,0 +1,299 @@
+"""Distillation: the global view, the students' equivariance, the streaming dataset, exact resume,
+a toy teacher distilled into a student that succeeds like it, and box-lift's shipped teacher
+through the CLI."""
+
+import dataclasses
+from pathlib import Path
+
+import pytest
+import torch
+from torch import nn
+from torch.distributions import Normal
+
+from symdex.distill import main as distill_main
+from symdex.groups import C4, Representation, SignedPerm, direct_sum, quarter_turn_z, trivial
+from symdex.learning.distillation import DistillConfig, DistillationRunner, RolloutDataset, Teacher
+from symdex.learning.runner import read_checkpoint
+from symdex.learning.students import DiffusionConfig, build_student
+from symdex.policy import build_for_policy, load_policy
+from symdex.tasks import TASKS
+from symdex.tasks.global_view import GlobalView, action_representation, global_view
+from toy_envs import STEP, ToyReachEnv, _mirror_rep
+
+SHIPPED = Path(__file__).resolve().parents[1] / "policies" / "box_lift" / "policy.pt"
+
+
+class ScriptedToyActor(nn.Module):
+    """The toy's solution: a unit action towards the point the subtask observes at ``columns``
+    (fetch: the object, home: the base), as a Gaussian of std 0.1."""
+
+    def __init__(self, columns):
+        super().__init__()
+        self.columns = columns
+
+    def forward(self, obs):
+        return (obs[:, self.columns] / STEP).clamp(-1.0, 1.0)
+
+    def distribution(self, obs):
+        mean = self(obs)
+        return Normal(mean, torch.full_like(mean, 0.1))
+
+
+def toy_view() -> GlobalView:
+    """Per arm: its point and the vector to the point its subtask goes to (fetch's columns 0-3,
+    home's 0-1 and 4-5: the object, so that the student must tell from the scene who fetches)."""
+    arm = _mirror_rep(2)
+    return GlobalView(["fetch", "home"], [[0, 1, 2, 3], [0, 1, 4, 5]], arm, [], None, (1, 0),
+                      action_representation(_mirror_rep(1), (1, 0)))
+
+
+def toy_runner(folder, num_envs=16, seed=0, **settings) -> DistillationRunner:
+    env = ToyReachEnv(num_envs=num_envs, max_episode_length=30, seed=seed)
+    teacher = Teacher({"fetch": ScriptedToyActor([2, 3]), "home": ScriptedToyActor([2, 3])}, env.num_agents)
+    cfg = DistillConfig(**{"hidden_dims": (32, 32), "steps_per_shard": 30, "collect_shards": 2, "epochs": 2,
+                           "batch_size": 128, "eval_interval": 0, "save_interval": 0, **settings})
+    return DistillationRunner(env, teacher, toy_view(), cfg, folder)
+
+
+@pytest.mark.parametrize("task", sorted(TASKS))
+def test_every_tasks_global_view_moves_with_the_mirrored_world(task):
+    """Orbit mode: world 1 is world 0's mirror image, driven by the mirrored actions; its global
+    observation must be the derived representation applied to world 0's, step after step, and read
+    no privileged term."""
+    env_class, config_class = TASKS[task]
+    config = config_class()
+    # Stage 10: objects off the mirror plane (at stage 0 a box-lift world is its own mirror image).
+    config.env.num_envs, config.env.orbit, config.env.seed, config.env.curriculum_stage = 2, True, 3, 10
+    env = env_class(config)
+    view = global_view(env)
+    assert view.action_rep.images == env.symmetry.joints.images  # the arm-swap formula is the model's
+    policy_terms = {t.name for s in env.subtasks for t in env.layouts(s.name)[0].terms}
+    assert {name.split("/")[-1] for name in view.names} <= policy_terms
+    generator = torch.Generator().manual_seed(0)
+    for _ in range(3):
+        g_obs = view(env.get_observations(), env.subtask_agent)
+        assert (g_obs[0] - g_obs[1]).abs().max() > 1e-3  # the two worlds differ: the check is not trivial
+        assert (g_obs[1] - view.obs_rep.apply(1, g_obs[0])).abs().max() < 1e-4
+        action = torch.rand(env.num_actions, generator=generator) * 2 - 1
+        env.step(torch.stack([action, env.symmetry.joints.apply(1, action)]))
+
+
+def c4_view() -> GlobalView:
+    """Four arms a quarter turn apart (positions turn, a trivial scalar, 3 joints with signs), and a
+    scene point: the C4 path of the same code."""
+    arm = direct_sum([quarter_turn_z(), trivial(C4, 1)])
+    joints = Representation(C4, SignedPerm((0, 1, 2), (1.0, 1.0, 1.0)), "joints")
+    return GlobalView(["a", "b", "c", "d"], [[0, 1, 2, 3]] * 4, arm, [(0, 4), (0, 5), (0, 6)], quarter_turn_z(),
+                      (1, 2, 3, 0), action_representation(joints, (1, 2, 3, 0)))
+
+
+@pytest.mark.parametrize("make_view", [toy_view, c4_view], ids=["C2", "C4"])
+@pytest.mark.parametrize("kind", ["equi-gaussian", "equi-diffusion", "gaussian"])
+def test_students_are_equivariant_under_the_global_group_action(kind, make_view):
+    """pi(g.o) = g.pi(o); for the diffusion student its DDIM sample from g.noise is g times the
+    sample from the noise. In float64, where DDIM's division by sqrt(alpha_bar) (~1e-3 at the first
+    step) does not magnify rounding to 1e-4 as in float32. The plain Gaussian student is not (the
+    check can fail)."""
+    torch.manual_seed(0)
+    view = make_view()
+    student = build_student(kind, view.obs_rep, view.action_rep, (16, 16), "elu", DiffusionConfig(horizon=3), 1.0)
+    student = student.to(torch.float64)
+    # Statistics that are not the identity's.
+    student.normalizer.update(torch.randn(64, view.dim, dtype=torch.float64) * 3 + 1)
+    with torch.no_grad():  # a trained-looking network: random weights everywhere, biases included
+        for p in student.parameters():
+            p.copy_(torch.randn_like(p) * 0.5)
+    obs = torch.randn(8, view.dim, dtype=torch.float64)
+    chunk = direct_sum([view.action_rep] * student.horizon)
+    noise = torch.randn(8, chunk.dim, dtype=torch.float64)
+    errors = []
+    with torch.no_grad():
+        for g in view.obs_rep.group.elements:
+            moved = student.act(view.obs_rep.apply(g, obs), chunk.apply(g, noise)).flatten(1)
+            errors.append(float((moved - chunk.apply(g, student.act(obs, noise).flatten(1))).abs().max()))
+    if kind == "gaussian":
+        assert max(errors) > 1e-3
+    else:
+        assert max(errors) < 1e-10, errors
+    if kind == "equi-gaussian":
+        std = student.actor.std  # a std the group permutes: equal on coordinates it swaps
+        assert all(torch.equal(std[list(view.action_rep(g).perm)], std) for g in view.obs_rep.group.elements)
+
+
+def test_the_diffusion_sampler_is_deterministic_in_its_noise_and_exports_to_the_same_chunks():
+    torch.manual_seed(1)
+    view = toy_view()
+    cfg = DiffusionConfig(horizon=4, sample_steps=5, train_steps=50)
+    student = build_student("equi-diffusion", view.obs_rep, view.action_rep, (16,), "elu", cfg, 0.5)
+    obs, noise = torch.randn(5, view.dim), torch.randn(5, 4 * view.action_dim)
+    first = student.act(obs, noise)
+    assert first.shape == (5, 4, view.action_dim)
+    assert torch.equal(first, student.act(obs, noise))
+    assert not torch.allclose(first, student.act(obs, torch.randn_like(noise)))
+    assert first.abs().max() <= 0.5 + 1e-6  # the clean chunk is clipped, then scaled to the action clip
+    assert student.sample_timesteps.tolist() == [49, 37, 24, 12, 0]
+    assert torch.allclose(student.export_module()(obs, noise), first, atol=1e-6)
+    # The training loss reaches the denoiser: one step of gradient lowers it on a fixed draw.
+    labels = torch.rand(5, 4, view.action_dim) - 0.5
+    optimizer = torch.optim.SGD(student.parameters(), lr=1e-2)
+    losses = []
+    for _ in range(2):
+        torch.manual_seed(2)
+        loss = student.loss(obs, labels, None)
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+        losses.append(float(loss.detach()))
+    assert losses[1] < losses[0]
+
+
+def test_the_dataset_round_trips_chunks_within_episodes_and_streams_a_few_shards_at_a_time(tmp_path):
+    dataset = RolloutDataset(tmp_path / "data")
+    steps, worlds = 5, 2
+    shards = []
+    for s in range(3):
+        obs = torch.arange(steps * worlds * 3, dtype=torch.float32).view(steps, worlds, 3) + 1000 * s
+        mean = obs[..., :2] / 100
+        done = torch.zeros(steps, worlds, dtype=torch.bool)
+        done[1, 0] = True  # world 0's episode ends at step 1
+        dataset.append(obs, mean, mean + 1, done, {"source": "teacher"})
+        shards.append((obs, mean))
+    reread = RolloutDataset(tmp_path / "data")
+    assert [s["file"] for s in reread.shards] == ["shard_00000.pt", "shard_00001.pt", "shard_00002.pt"]
+    assert reread.num_samples == 30
+    assert torch.equal(reread.load(1)["obs"], shards[1][0])
+    obs, mean_chunks, std_chunks = reread.samples(0, horizon=3)
+    assert torch.equal(obs, shards[0][0].reshape(-1, 3))
+    world0 = mean_chunks.view(steps, worlds, 3, 2)[:, 0]
+    source = shards[0][1][:, 0]
+    # From step 0: steps 0, 1, then 1 again (its episode ended); from step 3: 3, 4, 4 (the shard ends).
+    assert torch.equal(world0[0], source[[0, 1, 1]]) and torch.equal(world0[2], source[[2, 3, 4]])
+    assert torch.equal(world0[3], source[[3, 4, 4]])
+    assert torch.equal(std_chunks, mean_chunks + 1)
+
+    loaded = []
+    original_load = reread.load
+    reread.load = lambda index: loaded.append(index) or original_load(index)
+    stream = reread.batches(batch_size=4, horizon=1, generator=torch.Generator().manual_seed(0), shuffle_shards=1)
+    first = next(stream)
+    assert len(loaded) == 1 and first[0].shape == (4, 3)  # one shard in memory for the first batch
+    seen = torch.cat([first[0]] + [batch[0] for batch in stream])
+    everything = torch.cat([o.reshape(-1, 3) for o, _ in shards])
+    assert seen.shape == everything.shape and torch.equal(seen[seen[:, 0].argsort()], everything)
+    assert sorted(loaded) == [0, 1, 2]
+    (tmp_path / "data" / "shard_00001.pt").write_bytes(b"junk")
+    with pytest.raises(Exception, match="not a SYMDEX checkpoint"):
+        reread.samples(1, 1)
+
+
+def test_a_resumed_run_equals_an_unbroken_one(tmp_path):
+    """Collect, train, a DAgger round (the diffusion student acting, so its action plans are
+    state too); stopped between the DAgger shards, with the run going on past the checkpoint (the
+    shard it writes is dropped on resume), resumed in a fresh env and runner."""
+    settings = {"student": "equi-diffusion", "dagger_rounds": 1, "dagger_shards": 2, "dagger_epochs": 1,
+                "diffusion": DiffusionConfig(horizon=3, action_steps=2, sample_steps=3, train_steps=20)}
+    unbroken = toy_runner(tmp_path / "a", num_envs=8, **settings)
+    unbroken.run()
+    assert unbroken.schedule == ["collect", "collect", "train", "train", "dagger", "dagger", "train"]
+
+    broken = toy_runner(tmp_path / "b", num_envs=8, **settings)
+    broken.run(until=5)
+    broken.save(str(tmp_path / "model_5.pt"))
+    broken.run()  # past the checkpoint: a later crash loses this
+    resumed = toy_runner(tmp_path / "b", num_envs=8, **settings)
+    resumed.load(str(tmp_path / "model_5.pt"))
+    assert resumed.iteration == 5 and len(resumed.dataset.shards) == 3
+    resumed.run()
+    for name, value in unbroken.student.state_dict().items():
+        assert torch.equal(value, resumed.student.state_dict()[name]), name
+    assert unbroken.dataset.shards == resumed.dataset.shards and len(resumed.dataset.shards) == 4
+    for index in range(4):
+        a, b = unbroken.dataset.load(index), resumed.dataset.load(index)
+        assert all(torch.equal(a[key], b[key]) for key in a), index
+
+    other = toy_runner(tmp_path / "c", num_envs=8, **{**settings, "epochs": 3})
+    with pytest.raises(Exception, match="epochs"):
+        other.load(str(tmp_path / "model_5.pt"))
+    stale = toy_runner(tmp_path / "a", num_envs=8, **settings)
+    with pytest.raises(Exception, match="holds 4 shards, iteration 0 of this run expects 0"):
+        stale.run()
+
+
+def test_the_toy_teacher_distils_into_an_equivariant_student_that_succeeds_like_it(tmp_path):
+    runner = toy_runner(tmp_path / "toy", num_envs=32, collect_shards=4, epochs=8, learning_rate=3e-3,
+                        hidden_dims=(64, 64))
+    losses = []
+    runner.callbacks.append(lambda i, m: losses.append(m["loss/train"]) if "loss/train" in m else None)
+    runner.run()
+    shards = runner.dataset.shards
+    assert sum(s["episodes_original"] for s in shards) > 10 and sum(s["episodes_mirrored"] for s in shards) > 10
+    assert losses[-1] < 0.5 * losses[0]
+    teacher = runner.evaluate("teacher")
+    student = runner.evaluate()
+    assert teacher.success_original == teacher.success_mirrored == 1.0
+    assert student.num_original >= 8 and student.num_mirrored >= 8
+    assert student.success_original >= 0.9 and student.success_mirrored >= 0.9, student
+
+
+def test_box_lift_teacher_data_from_mirrored_worlds_is_the_mirror_of_the_original(tmp_path):
+    """A real collection: the shipped teacher on an orbit pair of worlds (world 1 the mirror of
+    world 0, deterministic teacher actions); the stored global observations and labels of world 1
+    are the group images of world 0's."""
+    env, ppo = build_for_policy(load_policy(str(SHIPPED)), num_envs=2, device="cpu", seed=0, orbit=True)
+    teacher = Teacher({name: alg.actor for name, alg in ppo.algorithms.items()}, env.num_agents)
+    view = global_view(env)
+    cfg = DistillConfig(hidden_dims=(16,), steps_per_shard=12, collect_shards=1, epochs=1, executed="mean",
+                        eval_interval=0, save_interval=0)
+    runner = DistillationRunner(env, teacher, view, cfg, tmp_path / "data", env.sim.config.actions.clip)
+    runner.run(until=1)
+    shard = runner.dataset.load(0)
+    assert shard["obs"].shape == (12, 2, view.dim) and shard["mean"].shape == (12, 2, 44)
+    assert (shard["obs"][:, 1] - view.obs_rep.apply(1, shard["obs"][:, 0])).abs().max() < 1e-3
+    assert (shard["mean"][:, 1] - view.action_rep.apply(1, shard["mean"][:, 0])).abs().max() < 1e-3
+    assert torch.equal(shard["std"][:, 1], view.action_rep.apply(1, shard["std"][:, 0]).abs())
+
+
+def test_distill_cli_on_box_lift_reports_both_starts_exports_and_refuses_bad_input(tmp_path, capsys):
+    run = tmp_path / "run"
+    args = ["--teacher", str(SHIPPED), "--num-envs", "2", "--log-dir", str(run), "--seed", "1",
+            "--set", "steps_per_shard=8", "--set", "collect_shards=2", "--set", "epochs=2", "--set", "eval_interval=0",
+            "--set", "hidden_dims=[16, 16]"]
+    distill_main(args)
+    out = capsys.readouterr().out
+    assert "global observation 193 (no privileged terms), action 44" in out
+    assert "teacher: success original" in out and "student: success original" in out and "mirrored" in out
+    assert (run / "export" / "student.onnx").is_file()
+    card = read_checkpoint(str(run / "export" / "student.pt"))
+    assert card["format"] == "symdex-student-v1" and card["card"]["samples"] == 32
+    assert [p.name for p in sorted((run / "checkpoints").glob("model_*.pt"))] == ["model_4.pt"]
+
+    bad = [
+        (args, "already holds a distillation run"),
+        (["--teacher", str(tmp_path / "missing.pt")], "error: teacher: cannot read checkpoint"),
+        (args[:2] + ["--set", "epoch=3"], "unknown key(s) ['epoch']"),
+        (args[:2] + ["--num-envs", "0"], "--num-envs must be positive"),
+        (args[:6] + ["--resume", str(SHIPPED)], "not a distillation checkpoint"),
+        (args[:6] + ["--resume", str(run / "export" / "student.onnx")], "is not a SYMDEX checkpoint"),
+    ]
+    for argv, message in bad:
+        with pytest.raises(SystemExit) as exit_info:
+            distill_main(argv)
+        err = capsys.readouterr().err
+        assert exit_info.value.code == 2 and message in err and len(err.strip().splitlines()) == 1, err
+
+
+def test_a_new_run_trains_on_another_runs_teacher_shards_of_the_same_teacher(tmp_path):
+    first = toy_runner(tmp_path / "a")
+    first.metadata["teacher"] = {"sha256": "toy"}
+    first.run(until=2)
+    second = toy_runner(tmp_path / "b", student="gaussian")
+    second.metadata["teacher"] = {"sha256": "toy"}
+    second.adopt_teacher_shards(tmp_path / "a")
+    assert second.iteration == 2 and [s["file"] for s in second.dataset.shards] == ["shard_00000.pt", "shard_00001.pt"]
+    assert torch.equal(second.dataset.load(1)["obs"], first.dataset.load(1)["obs"])
+    second.run()
+    assert second.epochs_trained == 2
+    other = toy_runner(tmp_path / "c")
+    other.metadata["teacher"] = {"sha256": "another"}
+    with pytest.raises(Exception, match="holds 0 shards of this teacher's rollouts, this run collects 2"):
+        other.adopt_teacher_shards(tmp_path / "a")
