@@ -253,7 +253,7 @@ def test_box_lift_teacher_data_from_mirrored_worlds_is_the_mirror_of_the_origina
     assert torch.equal(shard["std"][:, 1], view.action_rep.apply(1, shard["std"][:, 0]).abs())
 
 
-@pytest.mark.slow  # three 100-step box-lift episodes (teacher and student evaluations, a resume's build)
+@pytest.mark.slow  # two 100-step box-lift episodes (the teacher's and the student's evaluations)
 def test_distill_cli_on_box_lift_reports_both_starts_exports_and_refuses_bad_input(tmp_path, capsys):
     run = tmp_path / "run"
     args = ["--teacher", str(SHIPPED), "--num-envs", "2", "--log-dir", str(run), "--seed", "1",
