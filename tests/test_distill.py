@@ -2,7 +2,6 @@
 a toy teacher distilled into a student that succeeds like it, and box-lift's shipped teacher
 through the CLI."""
 
-import dataclasses
 from pathlib import Path
 
 import pytest

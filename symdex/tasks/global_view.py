@@ -79,7 +79,8 @@ class GlobalView:
             reps.append(world_rep)
         self.obs_rep = direct_sum(reps, name="global_obs")
         if action_rep.group != arm_rep.group:
-            raise ValueError(f"the action representation is of {action_rep.group}, the observation's of {arm_rep.group}")
+            raise ValueError(f"the action representation is of {action_rep.group}, "
+                             f"the observation's of {arm_rep.group}")
         self.action_rep = action_rep
         self.dim = self.obs_rep.dim
         self.action_dim = self.action_rep.dim
