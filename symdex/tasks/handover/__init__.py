@@ -25,6 +25,7 @@ import warp as wp
 
 from ..base import EnvConfig, TaskEnv
 from ..objects import RandomizedObjects
+from ..global_view import ARM_BLOCK, StudentLayout
 from ..observations import ARM_TERMS, LAST_ACTION, ObsLayout, ObsTerm
 from . import kernels
 from .kernels import GIVER, RECEIVER, REWARDS
@@ -111,6 +112,8 @@ class HandoverEnv(TaskEnv):
     subtask_names = (GIVER, RECEIVER)  # giver: the right arm's in an unmirrored world
     obs_layout = POLICY
     critic_layout = ObsLayout(POLICY.terms + PRIVILEGED)
+    student_layout = StudentLayout(ARM_BLOCK, ("bottle_position", "bottle_rotation", "handover_position",
+                                               "handover_rotation"))
     reward_table = REWARDS
 
     def __init__(self, config: HandoverConfig) -> None:
