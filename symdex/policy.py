@@ -102,12 +102,12 @@ def load_actors(policy: Policy, subtasks, actors) -> None:
 def build_for_policy(policy: Policy, num_envs: int, device: str, seed: int = 0, orbit: bool = False,
                      stage: int | None = None, train_config=None):
     """The env and runner the policy's config (or ``train_config``) describes, at ``num_envs``
-    worlds on ``device``, with the policy's actors loaded and the env at ``stage`` (default: the
-    policy's own)."""
+    worlds on ``device``, with the policy's actors (one per stream of the algorithm's adapter,
+    ``runner.env``) loaded and the env at ``stage`` (default: the policy's own)."""
     from .train import build
 
     env, runner = build(policy.train_config(train_config), num_envs=num_envs, device=device, seed=seed, orbit=orbit)
-    load_actors(policy, env.subtasks, {name: alg.actor for name, alg in runner.algorithms.items()})
+    load_actors(policy, runner.env.subtasks, {name: alg.actor for name, alg in runner.algorithms.items()})
     stage = policy.stage if stage is None else stage
     runner.curriculum.stage = stage
     env.set_curriculum_stage(stage)

@@ -1,10 +1,11 @@
 """Train SYMDEX subtask policies: ``python -m symdex.train [--config NAME] [overrides]``.
 
 A run reads a TOML config from configs/ (the default, ``cpu_default``, trains the approach phase of
-box-lift on 64 CPU worlds in a few minutes), builds the task env and one equivariant
-actor-critic per subtask, and runs the multi-critic PPO runner with TensorBoard logs, atomic
-checkpoints (``--resume`` continues exactly), periodic evaluation on original and mirrored starts,
-and ONNX export of every subtask policy at the end.
+box-lift on 64 CPU worlds in a few minutes), builds the task env and the ``--algo``'s networks
+(default SYMDEX's: one equivariant actor-critic per subtask; the baselines: symdex.algorithms), and
+runs the multi-critic PPO runner with TensorBoard logs, atomic checkpoints (``--resume`` continues
+exactly), periodic evaluation on original and mirrored starts, and ONNX export of every policy
+at the end.
 """
 
 from __future__ import annotations
@@ -25,11 +26,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
+from .algorithms import ALGOS
 from .config import ConfigError, from_dict, read_toml
 
-# symdex: equivariant actor-critic per subtask (the paper's method). symdex-mlp: the same structure
-# with plain MLPs. symdex-aug: plain MLPs trained on every sample and its group images (SM-aug).
-ALGORITHMS = ("symdex", "symdex-mlp", "symdex-aug")
+ALGORITHMS = tuple(ALGOS)
 
 
 @dataclass(frozen=True)
@@ -46,7 +46,7 @@ class TrainConfig:
     name: str = "box_lift"
     description: str = ""
     task: str = "box_lift"
-    algo: Literal["symdex", "symdex-mlp", "symdex-aug"] = "symdex"
+    algo: Literal[ALGORITHMS] = "symdex"  # see symdex.algorithms
     max_iterations: int = 1500
     log_dir: str = "runs"
     torch_threads: int = 0  # 0: leave torch's default
@@ -95,10 +95,11 @@ def apply_settings(data: dict[str, Any], settings: list[str] | tuple[str, ...]) 
 
 
 def build(cfg: TrainConfig, num_envs: int | None, device: str | None, seed: int | None, orbit: bool = False):
-    """The env and runner a config describes, with the command line's overrides applied; ``orbit``
-    pairs the worlds as mirror images (for viewing a policy, see EnvConfig.orbit)."""
-    from .learning.ppo import equivariant_actor_critic, mlp_actor_critic
-    from .learning.runner import MultiTaskPPORunner, RunnerConfig
+    """The task env and the runner a config describes, with the command line's overrides applied;
+    the runner drives the env through the algorithm's adapter (``runner.env``, whose streams the
+    runner's algorithms are). ``orbit`` pairs the worlds as mirror images (for viewing a policy,
+    see EnvConfig.orbit)."""
+    from .learning.runner import RunnerConfig
     from .tasks import task_classes
 
     env_class, task_config_class = task_classes(cfg.task)
@@ -112,20 +113,32 @@ def build(cfg: TrainConfig, num_envs: int | None, device: str | None, seed: int 
     if seed is not None:
         runner_data["seed"] = seed
     runner_config = from_dict(RunnerConfig, runner_data, f"{cfg.name}.runner")
-    if cfg.algo == "symdex-aug":
-        augmented = lambda ppo: dataclasses.replace(ppo, symmetry_augmentation=True)  # noqa: E731
-        runner_config = dataclasses.replace(
-            runner_config, ppo=augmented(runner_config.ppo),
-            subtask_ppo={name: augmented(ppo) for name, ppo in runner_config.subtask_ppo.items()})
     env = env_class(task_config)
-    m = cfg.model
-    factory = (equivariant_actor_critic(m.hidden_dims, m.activation, m.obs_normalization, m.init_std)
-               if cfg.algo == "symdex" else mlp_actor_critic(m.hidden_dims, m.activation, m.init_std))
-    return env, MultiTaskPPORunner(env, factory, runner_config)
+    return env, algorithm_runner(cfg.algo, env, cfg.model, runner_config)
+
+
+def algorithm_runner(name: str, env, model: ModelConfig, runner_config):
+    """The runner of algorithm ``name`` (``symdex.algorithms.ALGOS``) on a task env: its adapter
+    over the env, its networks, its PPO overrides on top of ``runner_config``'s."""
+    from .learning import adapters
+    from .learning.ppo import equivariant_actor_critic, mlp_actor_critic
+    from .learning.runner import MultiTaskPPORunner
+
+    algo = ALGOS[name]
+    if algo.ppo:
+        runner_config = dataclasses.replace(
+            runner_config, ppo=dataclasses.replace(runner_config.ppo, **algo.ppo),
+            subtask_ppo={key: dataclasses.replace(ppo, **algo.ppo) for key, ppo in runner_config.subtask_ppo.items()})
+    if algo.networks == "equivariant":
+        factory = equivariant_actor_critic(model.hidden_dims, model.activation, model.obs_normalization, model.init_std)
+    else:
+        factory = mlp_actor_critic(model.hidden_dims, model.activation, model.init_std)
+    return MultiTaskPPORunner(getattr(adapters, algo.adapter)(env), factory, runner_config)
 
 
 def export_policies(runner, out_dir: Path) -> list[Path]:
-    """Each subtask's deterministic policy as ONNX (and TorchScript), from its plain network."""
+    """Each stream's deterministic policy (a subtask's, or a baseline's, see symdex.learning.adapters)
+    as ONNX (and TorchScript), from its plain network."""
     import torch
 
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -349,6 +362,9 @@ def main(argv: list[str] | None = None) -> None:
         parser.exit(2, f"error: {error.args[0] if isinstance(error, KeyError) else error}\n")
     print(f"built {env.num_envs} worlds on {env.sim.device} in {time.perf_counter() - start:.1f} s; "
           f"subtasks {[s.name for s in env.subtasks]}, obs {env.obs_dim}, critic {env.critic_dim}; logs in {run_dir}")
+    if ALGOS[cfg.algo].adapter != "SubtaskStreams":
+        print(f"{cfg.algo} trains the streams " + ", ".join(f"{s.name} (obs {s.obs_dim}, critic {s.critic_obs_dim}, "
+                                                           f"action {s.action_dim})" for s in runner.env.subtasks))
     if resume:
         try:
             runner.load(str(resume), allow_config_change=args.allow_config_change)
@@ -356,6 +372,13 @@ def main(argv: list[str] | None = None) -> None:
             parser.exit(2, f"error: cannot resume: {error}\n")
         print(f"resumed from {resume} at iteration {runner.iteration}")
     runner.metadata["train_config"] = dataclasses.asdict(cfg)
+    if not resume:
+        # What symdex.compare groups runs by; the command line's overrides are not in the config.
+        run_dir.mkdir(parents=True, exist_ok=True)
+        (run_dir / "run.json").write_text(json.dumps({
+            "task": cfg.task, "algo": cfg.algo, "seed": runner.cfg.seed, "num_envs": env.num_envs,
+            "device": str(env.sim.device), "commit": git_commit(), "train_config": runner.metadata["train_config"],
+        }, indent=1) + "\n")
     writer = TensorBoardLogWriter(str(run_dir / "tensorboard"))
     runner.log_writers.append(writer)
     progress = ProgressPrinter(cfg.max_iterations, runner.iteration)

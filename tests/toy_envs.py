@@ -13,6 +13,7 @@ Fully vectorised; randomness comes from the environment's own seeded generator, 
 
 from __future__ import annotations
 
+from types import SimpleNamespace
 from typing import Any
 
 import torch
@@ -46,6 +47,9 @@ class ToyReachEnv:
             SubtaskSpec("fetch", 4, 5, 2, _mirror_rep(2), _mirror_rep(2, 1), _mirror_rep(1)),
             SubtaskSpec("home", 6, 7, 2, _mirror_rep(3), _mirror_rep(3, 1), _mirror_rep(1)),
         )
+        # The joint action (both arms' steps) under the mirror: the arms swap, y flips (E-PPO's action space).
+        self.symmetry = SimpleNamespace(joints=Representation(C2, SignedPerm((2, 3, 0, 1), (1.0, -1.0, 1.0, -1.0)),
+                                                              "toy joints"))
         self.base = torch.tensor([[0.0, -0.5], [0.0, 0.5]], device=device)
         self.generator = torch.Generator(device=device).manual_seed(seed)
         self.points = torch.zeros(num_envs, 2, 2, device=device)

@@ -79,7 +79,7 @@ def main(argv: list[str] | None = None) -> None:
     announce_kernel_builds()
     from symdex.dashboard.app import Dashboard, serve_forever
     from symdex.dashboard.rollout import RolloutSource, SceneRollout
-    from symdex.dashboard.task import NotAnOrbitEnv, TaskRollout, subtask_actor_policy
+    from symdex.dashboard.task import NotAnOrbitEnv, TaskRollout
 
     source: RolloutSource
     if args.replay:
@@ -95,7 +95,7 @@ def main(argv: list[str] | None = None) -> None:
         try:
             if trained is not None:
                 env, runner = build_for_policy(trained, C2.order, args.device, args.seed, orbit=True, train_config=cfg)
-                policy = subtask_actor_policy(env, {name: alg.actor for name, alg in runner.algorithms.items()})
+                policy = runner.env.policy({name: alg.actor for name, alg in runner.algorithms.items()})
             else:
                 env, _ = build(cfg, num_envs=C2.order, device=args.device, seed=args.seed, orbit=True)
                 policy = None

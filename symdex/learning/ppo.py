@@ -240,13 +240,24 @@ class SubtaskPPO:
     _WARMUP_STEPS = 3  # eager steps on a side stream before capture (lazy optimiser state, cuBLAS handles)
 
     def __init__(
-        self, spec: SubtaskSpec, models: ActorCritic, cfg: PPOConfig, storage: SubtaskRolloutStorage, device: str
+        self, spec: SubtaskSpec, models: ActorCritic, cfg: PPOConfig, storage: SubtaskRolloutStorage, device: str,
+        value_source: SubtaskPPO | None = None,
     ) -> None:
+        """``value_source``: an earlier stream's PPO whose critic ``models.critic`` is. That stream trains the
+        critic and its value normaliser, this one only reads them: one value function for several policies
+        (SM-c's centralised critic), valid when the streams see the same critic observations and rewards."""
         self.name = spec.name
         self.cfg = cfg
         self.device = device
         self.actor = models.actor.to(device)
         self.critic = models.critic.to(device)
+        if value_source is not None and value_source.critic is not self.critic:
+            raise ValueError(f"subtask {spec.name!r}: value_source must hold the same critic module")
+        self.trains_critic = value_source is None
+        # What this PPO's update changes (with their observation keys), and its optimisers.
+        self._trained = {"actor": (self.actor, "policy")}
+        if self.trains_critic:
+            self._trained["critic"] = (self.critic, "critic")
         self._graphed = cfg.cuda_graph and torch.device(device).type == "cuda"
         # Fixed for the optimisers' lifetime, also if capture later fails and the step runs eagerly.
         self._capturable = self._graphed
@@ -258,8 +269,14 @@ class SubtaskPPO:
         # an explicit cache reset instead).
         actor_lr = torch.tensor(cfg.actor_lr, device=device) if self._lr_on_device else cfg.actor_lr
         self.actor_optimizer = optimizer_class(self.actor.parameters(), lr=actor_lr, capturable=self._graphed)
-        self.critic_optimizer = optimizer_class(self.critic.parameters(), lr=cfg.critic_lr, capturable=self._graphed)
-        self.value_normalizer = EmpiricalNormalization(1).to(device) if cfg.normalize_value else None
+        self.critic_optimizer = (optimizer_class(self.critic.parameters(), lr=cfg.critic_lr, capturable=self._graphed)
+                                 if self.trains_critic else None)
+        self._optimizers = {f"{label}_optimizer": opt for label, opt in (
+            ("actor", self.actor_optimizer), ("critic", self.critic_optimizer)) if opt is not None}
+        if value_source is not None:
+            self.value_normalizer = value_source.value_normalizer
+        else:
+            self.value_normalizer = EmpiricalNormalization(1).to(device) if cfg.normalize_value else None
         self.storage = storage
         self._transition = SubtaskRolloutStorage.Transition()
         group = spec.obs_rep.group
@@ -331,7 +348,7 @@ class SubtaskPPO:
         cfg, st = self.cfg, self.storage
         self._check_rollout_replays()
         snapshot = self._snapshot()
-        if self.value_normalizer is not None:
+        if self.value_normalizer is not None and self.trains_critic:
             self.value_normalizer.update(st.returns.flatten(0, 1))
         rollout = self._flat_rollout()
         # Of the rollout as collected: how much of the return's variance the critic explained
@@ -360,7 +377,7 @@ class SubtaskPPO:
         st.clear()
         means = (self._sums / (cfg.num_learning_epochs * cfg.num_mini_batches)).tolist()
         explained_variance, policy_std = rollout_stats.tolist()
-        return {
+        losses = {
             "surrogate": means[0],
             "value": means[1],
             "entropy": means[2],
@@ -369,9 +386,12 @@ class SubtaskPPO:
             "clip_fraction": means[4],
             "explained_variance": explained_variance,
             "policy_std": policy_std,
-            "actor_lr": float(self.actor_optimizer.param_groups[0]["lr"]),
-            "critic_lr": float(self.critic_optimizer.param_groups[0]["lr"]),
+            **{f"{name.removesuffix('_optimizer')}_lr": float(opt.param_groups[0]["lr"])
+               for name, opt in self._optimizers.items()},
         }
+        if not self.trains_critic:  # its source reports the critic's loss
+            del losses["value"]
+        return losses
 
     def _check_rollout_replays(self) -> None:
         """Raise ValueError (and drop the rollout) unless the unchanged policy gives, on the stored
@@ -461,10 +481,13 @@ class SubtaskPPO:
         clipped_ratio = ratio.clamp(1.0 - cfg.clip_param, 1.0 + cfg.clip_param)
         surrogate = torch.max(-adv * ratio, -adv * clipped_ratio)
 
-        values = self.critic(critic_obs)
-        old_values, returns = mb["old_values"].repeat(copies, 1), mb["returns"].repeat(copies, 1)
-        clipped_values = old_values + (values - old_values).clamp(-cfg.value_clip_param, cfg.value_clip_param)
-        value_loss = torch.max((values - returns).square(), (clipped_values - returns).square()).squeeze(-1)
+        if self.trains_critic:
+            values = self.critic(critic_obs)
+            old_values, returns = mb["old_values"].repeat(copies, 1), mb["returns"].repeat(copies, 1)
+            clipped_values = old_values + (values - old_values).clamp(-cfg.value_clip_param, cfg.value_clip_param)
+            value_loss = torch.max((values - returns).square(), (clipped_values - returns).square()).squeeze(-1)
+        else:
+            value_loss = torch.zeros_like(surrogate)
         self._guard.record(self.name, {"surrogate loss": surrogate, "value loss": value_loss, "entropy": entropy},
                            worlds)
 
@@ -472,14 +495,14 @@ class SubtaskPPO:
         if cfg.bounds_loss_coef:
             excess = (dist.mean.abs() - _SOFT_ACTION_BOUND).clamp(min=0.0)
             actor_loss = actor_loss + cfg.bounds_loss_coef * excess.square().sum(-1).mean()
-        self.actor_optimizer.zero_grad(set_to_none=True)
-        self.critic_optimizer.zero_grad(set_to_none=True)
+        for optimizer in self._optimizers.values():
+            optimizer.zero_grad(set_to_none=True)
         # The two networks share no parameters, so one backward fills both gradients.
         (actor_loss + value_loss.mean()).backward()
-        nn.utils.clip_grad_norm_(self.actor.parameters(), cfg.max_grad_norm)
-        nn.utils.clip_grad_norm_(self.critic.parameters(), cfg.max_grad_norm)
-        self.actor_optimizer.step()
-        self.critic_optimizer.step()
+        for module, _ in self._trained.values():
+            nn.utils.clip_grad_norm_(module.parameters(), cfg.max_grad_norm)
+        for optimizer in self._optimizers.values():
+            optimizer.step()
 
         with torch.no_grad():
             old_dist = Normal(mb["old_mu"], mb["old_sigma"], validate_args=False)
@@ -506,10 +529,9 @@ class SubtaskPPO:
 
     def _named_state_tensors(self) -> list[tuple[str, torch.Tensor]]:
         """What a captured graph updates in place: networks, optimiser state, device learning rates."""
-        named = [(f"{label}.{key}", t) for label, module in (("actor", self.actor), ("critic", self.critic))
+        named = [(f"{label}.{key}", t) for label, (module, _) in self._trained.items()
                  for key, t in module.state_dict(keep_vars=True).items()]
-        optimizers = (("actor_optimizer", self.actor_optimizer), ("critic_optimizer", self.critic_optimizer))
-        for label, optimizer in optimizers:
+        for label, optimizer in self._optimizers.items():
             named += [(f"{label} state {i}.{key}", v) for i, state in enumerate(optimizer.state.values())
                       for key, v in state.items() if torch.is_tensor(v)]
             named += [(f"{label} lr", group["lr"]) for group in optimizer.param_groups if torch.is_tensor(group["lr"])]
@@ -521,10 +543,9 @@ class SubtaskPPO:
     def _snapshot(self) -> _Snapshot:
         with torch.no_grad():
             tensors = self._state_tensors()
-            value_stats = None if self.value_normalizer is None else {
+            value_stats = None if self.value_normalizer is None or not self.trains_critic else {
                 k: v.clone() for k, v in self.value_normalizer.state_dict().items()}
-            host_lrs = [group["lr"] for opt in (self.actor_optimizer, self.critic_optimizer)
-                        for group in opt.param_groups]
+            host_lrs = [group["lr"] for opt in self._optimizers.values() for group in opt.param_groups]
             return _Snapshot(tensors, [t.clone() for t in tensors], value_stats, host_lrs)
 
     def _restore(self, snapshot: _Snapshot) -> None:
@@ -532,22 +553,22 @@ class SubtaskPPO:
         with torch.no_grad():
             for tensor, value in zip(snapshot.tensors, snapshot.values):
                 tensor.copy_(value)
-        if self.value_normalizer is not None:  # outside any graph; rsl_rl replaces its _std on update
+        if snapshot.value_stats is not None:  # outside any graph; rsl_rl replaces its _std on update
             self.value_normalizer.load_state_dict(snapshot.value_stats)
-        groups = [group for opt in (self.actor_optimizer, self.critic_optimizer) for group in opt.param_groups]
+        groups = [group for opt in self._optimizers.values() for group in opt.param_groups]
         for group, lr in zip(groups, snapshot.host_lrs):
             if not torch.is_tensor(lr):  # a float learning rate adapted on the host
                 group["lr"] = lr
         if len(self._state_tensors()) != len(snapshot.tensors):  # the optimisers' state was created in this update
-            self.actor_optimizer.state.clear()
-            self.critic_optimizer.state.clear()
+            for optimizer in self._optimizers.values():
+                optimizer.state.clear()
             self._graph, self._warmup_left = None, self._WARMUP_STEPS
         _parameters_changed(self.actor, self.critic)
 
     def _update_normalizers(self) -> None:
         # After the epochs, as rsl_rl does: the statistics used during an update stay fixed.
         obs = self.storage.observations.flatten(0, 1)
-        for net, key in ((self.actor, "policy"), (self.critic, "critic")):
+        for net, key in self._trained.values():
             normalizer = getattr(net, "normalizer", None)
             if callable(getattr(normalizer, "update", None)):
                 normalizer.update(obs[key])
@@ -557,23 +578,23 @@ class SubtaskPPO:
         self.critic.train(training)
 
     def state_dict(self) -> dict[str, Any]:
-        return {
-            "actor": self.actor.state_dict(),
-            "critic": self.critic.state_dict(),
-            "actor_optimizer": self.actor_optimizer.state_dict(),
-            "critic_optimizer": self.critic_optimizer.state_dict(),
-            "value_normalizer": None if self.value_normalizer is None else self.value_normalizer.state_dict(),
-        }
+        """What this PPO trains: a stream reading another's critic leaves it (and its statistics) to that one."""
+        state = {label: module.state_dict() for label, (module, _) in self._trained.items()}
+        state.update({label: opt.state_dict() for label, opt in self._optimizers.items()})
+        if self.trains_critic:
+            state["value_normalizer"] = None if self.value_normalizer is None else self.value_normalizer.state_dict()
+        return state
 
     def load_state_dict(self, state: Mapping[str, Any]) -> None:
         """Strict load; a missing or mismatching entry raises (the runner names the subtask)."""
-        self.actor.load_state_dict(state["actor"])
-        self.critic.load_state_dict(state["critic"])
-        for optimizer, key, lr_on_device in ((self.actor_optimizer, "actor_optimizer", self._lr_on_device),
-                                             (self.critic_optimizer, "critic_optimizer", False)):
-            optimizer.load_state_dict(state[key])
-            _match_run(optimizer, self._capturable, lr_on_device)
+        for label, (module, _) in self._trained.items():
+            module.load_state_dict(state[label])
+        for label, optimizer in self._optimizers.items():
+            optimizer.load_state_dict(state[label])
+            _match_run(optimizer, self._capturable, self._lr_on_device and optimizer is self.actor_optimizer)
         self._graph, self._warmup_left = None, self._WARMUP_STEPS  # the loaded optimiser state is new tensors
+        if not self.trains_critic:
+            return
         if (self.value_normalizer is None) != (state["value_normalizer"] is None):
             raise ValueError("value normalisation is on in one of checkpoint and config but not the other")
         if self.value_normalizer is not None:

@@ -5,6 +5,11 @@ written into the slice of the arm that holds ``k`` there (``env.subtask_agent``)
 PPO stores that (observation, action, reward ``rewards[:, k]``) stream, so whichever arm did the
 subtask, its own critic, GAE, value normaliser and optimisers see it. Dones are shared.
 
+The paper's baselines run on this runner unchanged: an env adapter (``symdex.learning.adapters``)
+presents other streams than the task's subtasks (one global stream, one per arm, the arms as rows
+of one stream, streams that share one critic), and the registry ``symdex.algorithms.ALGOS`` pairs
+each with its networks.
+
 rsl_rl's ``OnPolicyRunner`` and ``Logger`` are not used: they drive one PPO over one reward, and
 their logger is tied to rsl_rl's config dict. Reused: ``LogWriter`` (the writer interface, so
 rsl_rl's W&B/Neptune writers or a dashboard plug in) and the rollout-under-inference-mode pattern.
@@ -40,7 +45,9 @@ from rsl_rl.utils.log_writer import LogWriter
 from tensordict import TensorDict
 
 from symdex.learning.curriculum import CurriculumConfig, CurriculumManager
-from symdex.learning.ppo import NO_WORLD, FiniteGuard, ModelFactory, NonFiniteError, PPOConfig, SubtaskPPO
+from symdex.learning.ppo import (
+    NO_WORLD, ActorCritic, FiniteGuard, ModelFactory, NonFiniteError, PPOConfig, SubtaskPPO,
+)
 from symdex.learning.storage import SubtaskRolloutStorage
 from symdex.learning.vec_env import ConfiguredEnv, StatefulEnv, SymmetricVecEnv
 
@@ -155,6 +162,9 @@ class MultiTaskPPORunner:
         self.device = str(env.device)
         self.log_writers = list(log_writers)
         self.callbacks = list(callbacks)
+        # An adapter may present several rows per world (E-IPPO: one per arm); episodes, success and
+        # throughput are counted on the first num_worlds rows, one per world (see vec_env).
+        self.num_worlds = getattr(env, "num_worlds", env.num_envs)
         self._validate_env()
         if cfg.eval_interval and cfg.eval_steps < env.max_episode_length:
             # Rates count finished first episodes: a shorter evaluation would miss every time-out
@@ -178,8 +188,16 @@ class MultiTaskPPORunner:
             storage = SubtaskRolloutStorage(
                 env.num_envs, cfg.num_steps_per_env, obs[spec.name], spec.action_dim, self.device
             )
+            models = model_factory(spec)
+            if self.algorithms and getattr(env, "shared_critic", False):
+                # One value function for all streams (their critic input and reward are the same): the
+                # first stream's critic, which that stream trains.
+                source = next(iter(self.algorithms.values()))
+                models = ActorCritic(models.actor, source.critic)
+            else:
+                source = None
             self.algorithms[spec.name] = SubtaskPPO(
-                spec, model_factory(spec), cfg.ppo_for(spec.name), storage, self.device
+                spec, models, cfg.ppo_for(spec.name), storage, self.device, value_source=source
             )
         self.curriculum = CurriculumManager(cfg.curriculum)
         self.iteration = 0
@@ -257,9 +275,9 @@ class MultiTaskPPORunner:
         self._obs = self.env.get_observations()
 
     def _rollout(self) -> dict[str, Any]:
-        env, steps = self.env, self.cfg.num_steps_per_env
-        # done, success, transformed (the episode started from a non-identity group element)
-        flags = torch.zeros(3, steps, env.num_envs, dtype=torch.bool, device=self.device)
+        env, steps, w = self.env, self.cfg.num_steps_per_env, self.num_worlds
+        # done, success, transformed (the episode started from a non-identity group element), per world
+        flags = torch.zeros(3, steps, w, dtype=torch.bool, device=self.device)
         reward_sum = torch.zeros(len(self.algorithms), device=self.device)
         env_log: dict[tuple[str, ...], torch.Tensor] = {}  # per name set, stacked on the device: one sync at the end
         obs = self._obs
@@ -272,7 +290,8 @@ class MultiTaskPPORunner:
                 for k, (name, alg) in enumerate(self.algorithms.items()):
                     alg.process_env_step(rewards[:, k], dones, time_outs, None if final is None else final[name])
                 reward_sum += rewards.sum(dim=0)
-                flags[:, step] = torch.stack([dones, extras["success"] & dones, (extras["element"] != 0) & dones])
+                flags[:, step] = torch.stack([dones[:w], (extras["success"] & dones)[:w],
+                                              ((extras["element"] != 0) & dones)[:w]])
                 log = extras["log"]
                 if log:
                     names = tuple(log)  # normally the same every step; summed per name set otherwise
@@ -333,12 +352,13 @@ class MultiTaskPPORunner:
     def _metrics(
         self, rollout: dict[str, Any], losses: dict[str, dict[str, float]], collect_s: float, total_s: float
     ) -> dict[str, float]:
-        steps = self.cfg.num_steps_per_env * self.env.num_envs
+        steps = self.cfg.num_steps_per_env * self.num_worlds
         metrics: dict[str, float] = {
             "curriculum/stage": float(self.curriculum.stage),
             "episode/success_window": self.curriculum.success_rate,
             "perf/steps_per_s": steps / total_s,
             "perf/collect_steps_per_s": steps / collect_s,
+            "perf/env_steps": float(self.iteration * steps),  # the x-axis of success curves (symdex.compare)
         }
         for name, mean in zip(self.algorithms, rollout["reward_mean"]):
             metrics[f"reward/{name}"] = mean
@@ -372,16 +392,17 @@ class MultiTaskPPORunner:
         """
         for alg in self.algorithms.values():
             alg.train_mode(False)
-        n = self.env.num_envs
+        n = self.num_worlds
         finished, success, mirrored = (torch.zeros(n, dtype=torch.bool, device=self.device) for _ in range(3))
         with torch.inference_mode():
             obs = self.env.reset()
             for _ in range(num_steps):
                 actions = [alg.act_inference(obs[name]) for name, alg in self.algorithms.items()]
                 obs, _, dones, extras = self._env_step(actions)
+                dones = dones[:n]
                 first = dones & ~finished
-                success |= first & extras["success"]
-                mirrored |= first & (extras["element"] != 0)
+                success |= first & extras["success"][:n]
+                mirrored |= first & (extras["element"][:n] != 0)
                 finished |= dones
             self._raise_recorded_errors()
         for alg in self.algorithms.values():
@@ -450,7 +471,8 @@ class MultiTaskPPORunner:
                                   self.env.resumable_settings, allow_config_change)
             for name, alg in self.algorithms.items():
                 saved = state["algorithms"][name]
-                differences = [f"{part}: {d}" for part in ("actor", "critic")
+                parts = ("actor", "critic") if alg.trains_critic else ("actor",)
+                differences = [f"{part}: {d}" for part in parts
                                if (d := network_mismatch(saved[part], getattr(alg, part)))]
                 if differences:
                     raise CheckpointError(f"{path}: subtask {name!r} does not load: the saved networks differ from "

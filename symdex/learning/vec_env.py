@@ -22,6 +22,13 @@ the step its action caused, as rsl_rl does). Extras the runner reads:
   bootstrapping a timeout with the value of the observation the last action was taken from.
 
 Agent ``a``'s slice of the joint action is ``actions[:, a * agent_action_dim:(a + 1) * agent_action_dim]``.
+
+Optional attributes, which env adapters (``symdex.learning.adapters``) set:
+
+- ``num_worlds`` (default ``num_envs``): rows ``0..num_worlds-1`` are one per world, later rows
+  repeat worlds (E-IPPO's second arm); episodes, success and env-steps are counted on the first.
+- ``shared_critic`` (default False): every stream sees the same critic observation and reward,
+  so the runner gives them one critic (SM-c's centralised value function).
 """
 
 from __future__ import annotations

@@ -1,0 +1,152 @@
+"""Success curves of several runs by algorithm: ``python -m symdex.compare RUN_DIR... --out PNG``.
+
+A RUN_DIR is a ``symdex.train`` run directory, or any folder holding some (found by their
+``run.json``, which names the run's task, algorithm and seed). Each run's TensorBoard events give
+evaluation success on original and mirrored starts (``eval/success_original``,
+``eval/success_mirrored``; a run evaluates every ``runner.eval_interval`` iterations) against
+``perf/env_steps``. Runs of one task and algorithm (the seeds) are averaged at each evaluation, with
+a band of one standard deviation over them, one panel per task, as the paper's Fig. 4; the CSV next
+to the PNG holds the numbers. Needs matplotlib (``pip install -e ".[plot]"``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+
+from .algorithms import ALGOS
+
+METRICS = {  # what a curve shows, from a run's two evaluation rates
+    "mean": "success (mean of original and mirrored starts)",
+    "original": "success on original starts",
+    "mirrored": "success on mirrored starts",
+}
+
+
+def find_runs(paths: list[str]) -> list[Path]:
+    """The run directories at or under ``paths`` (those holding a run.json), in order, once each."""
+    runs: list[Path] = []
+    for path in map(Path, paths):
+        found = [path] if (path / "run.json").is_file() else sorted(p.parent for p in path.rglob("run.json"))
+        if not found:
+            raise SystemExit(f"error: {path} holds no symdex.train run (no run.json at or under it)")
+        runs += [run for run in found if run not in runs]
+    return runs
+
+
+def read_scalars(folder: Path) -> dict[str, dict[int, float]]:
+    """Every scalar of the event files in ``folder`` by tag and iteration; a later file (a resumed
+    call) replaces an earlier one's iterations."""
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    scalars: dict[str, dict[int, float]] = {}
+    for path in sorted(folder.glob("events.out.tfevents.*"), key=lambda p: p.stat().st_mtime):
+        events = EventAccumulator(str(path), size_guidance={"scalars": 0})
+        events.Reload()
+        for tag in events.Tags()["scalars"]:
+            scalars.setdefault(tag, {}).update({e.step: e.value for e in events.Scalars(tag)})
+    return scalars
+
+
+def run_curve(run: Path) -> tuple[dict, list[tuple[float, float, float]]]:
+    """A run's run.json and its evaluations as (env-steps, original, mirrored); NaN where an
+    evaluation had no episode of that kind."""
+    info = json.loads((run / "run.json").read_text())
+    scalars = read_scalars(run / "tensorboard")
+    steps, original, mirrored = (scalars.get(tag, {}) for tag in
+                                 ("perf/env_steps", "eval/success_original", "eval/success_mirrored"))
+    points = [(steps[i], original.get(i, np.nan), mirrored.get(i, np.nan))
+              for i in sorted(set(original) | set(mirrored)) if i in steps]
+    return info, points
+
+
+def aggregate(runs: list[Path], metric: str) -> list[dict]:
+    """One row per (task, algorithm, env-steps): the metric's mean, std, min and max over the runs
+    evaluated there, and the means of the two rates."""
+    curves: dict[tuple[str, str], dict[float, list[tuple[float, float]]]] = defaultdict(lambda: defaultdict(list))
+    for run in runs:
+        info, points = run_curve(run)
+        for env_steps, original, mirrored in points:
+            curves[info["task"], info["algo"]][env_steps].append((original, mirrored))
+    order = list(ALGOS)
+    rows = []
+    for (task, algo), by_steps in sorted(curves.items(), key=lambda kv: (kv[0][0], order.index(kv[0][1]))):
+        for env_steps, rates in sorted(by_steps.items()):
+            original, mirrored = np.asarray(rates).T
+            value = {"mean": (original + mirrored) / 2, "original": original, "mirrored": mirrored}[metric]
+            value = value[~np.isnan(value)]  # "mean" needs both kinds of start in an evaluation
+            if value.size:
+                rows.append({"task": task, "algo": algo, "env_steps": int(env_steps), "seeds": int(value.size),
+                             "success_mean": float(value.mean()), "success_std": float(value.std()),
+                             "success_min": float(value.min()), "success_max": float(value.max()),
+                             "original_mean": _finite_mean(original), "mirrored_mean": _finite_mean(mirrored)})
+    return rows
+
+
+def _finite_mean(values: np.ndarray) -> float | str:
+    finite = values[~np.isnan(values)]
+    return float(finite.mean()) if finite.size else ""
+
+
+def plot(rows: list[dict], metric: str, out: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    tasks = sorted({row["task"] for row in rows})
+    colours = dict(zip(ALGOS, plt.get_cmap("tab10").colors))
+    fig, axes = plt.subplots(1, len(tasks), figsize=(5 * len(tasks), 4), squeeze=False, sharey=True)
+    for ax, task in zip(axes[0], tasks):
+        for algo in ALGOS:
+            curve = [row for row in rows if row["task"] == task and row["algo"] == algo]
+            if not curve:
+                continue
+            x = np.array([row["env_steps"] for row in curve]) / 1e6
+            mean = np.array([row["success_mean"] for row in curve])
+            std = np.array([row["success_std"] for row in curve])
+            seeds = max(row["seeds"] for row in curve)
+            ax.plot(x, mean, "-o", markersize=3, color=colours[algo], label=f"{algo} ({seeds} seeds)")
+            ax.fill_between(x, np.clip(mean - std, 0, 1), np.clip(mean + std, 0, 1), color=colours[algo], alpha=0.2)
+        ax.set_title(task)
+        ax.set_xlabel("env-steps (millions)")
+        ax.set_ylim(-0.02, 1.02)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+    axes[0][0].set_ylabel(f"{METRICS[metric]}\nmean ± std over seeds")
+    fig.tight_layout()
+    fig.savefig(out, dpi=120)
+    plt.close(fig)
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(prog="python -m symdex.compare", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("runs", nargs="+", metavar="RUN_DIR")
+    parser.add_argument("--out", default="compare.png", help="the PNG to write (the CSV goes beside it)")
+    parser.add_argument("--metric", choices=METRICS, default="mean")
+    args = parser.parse_args(argv)
+    rows = aggregate(find_runs(args.runs), args.metric)
+    if not rows:
+        parser.exit(2, "error: no evaluations in these runs (they evaluate every runner.eval_interval iterations)\n")
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    with open(out.with_suffix(".csv"), "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=list(rows[0]))
+        writer.writeheader()
+        writer.writerows(rows)
+    plot(rows, args.metric, out)
+    for task, algo in dict.fromkeys((row["task"], row["algo"]) for row in rows):
+        last = [row for row in rows if row["task"] == task and row["algo"] == algo][-1]
+        print(f"{task:12s} {algo:11s} {METRICS[args.metric]} {last['success_mean']:.3f} ± {last['success_std']:.3f} "
+              f"over {last['seeds']} seeds at {last['env_steps']:,} env-steps")
+    print(f"wrote {out} and {out.with_suffix('.csv')}")
+
+
+if __name__ == "__main__":
+    main()

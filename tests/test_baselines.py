@@ -1,0 +1,353 @@
+"""The paper's baselines as env adapters on the one runner (symdex.learning.adapters, symdex.algorithms):
+their streams, equivariance on real env orbits, learning the toy problem, box-lift on the CPU with
+checkpoints, resume, evaluation and export, and the comparison tool."""
+
+import csv
+import dataclasses
+import json
+import math
+import typing
+
+import numpy as np
+import onnx
+import pytest
+import torch
+from onnx.reference import ReferenceEvaluator
+
+from symdex import compare
+from symdex.algorithms import ALGOS
+from symdex.config import ConfigError, from_dict
+from symdex.learning.curriculum import CurriculumConfig
+from symdex.learning.equivariant import equivariance_error
+from symdex.learning.ppo import PPOConfig
+from symdex.learning.runner import RunnerConfig, TensorBoardLogWriter
+from symdex.policy import build_for_policy, load_policy
+from symdex.tasks import TASKS
+from symdex.tasks.base import EnvConfig
+from symdex.train import ModelConfig, TrainConfig, algorithm_runner, build, load_train_config, main
+from tests.toy_envs import ToyReachEnv
+
+BASELINES = ("e-ppo", "ippo", "e-ippo", "sm-c")
+EQUIVARIANT = ("symdex", "e-ppo", "e-ippo", "sm-c")
+TINY_MODEL = ModelConfig(hidden_dims=(16, 16))
+TINY_RUNNER = RunnerConfig(num_steps_per_env=4, eval_interval=1, eval_steps=8, save_interval=0,
+                           ppo=PPOConfig(num_mini_batches=2, num_learning_epochs=2),
+                           curriculum=CurriculumConfig(enabled=False))
+TOY_RUNNER = dataclasses.replace(TINY_RUNNER, eval_interval=0)  # toy episodes are longer than 8 steps
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _one_thread():
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # tiny networks: threads only add overhead, and keep CPU results reproducible
+    yield
+    torch.set_num_threads(threads)
+
+
+def tiny_task(task: str, **env) -> object:
+    env_class, config_class = TASKS[task]
+    return env_class(config_class(env=EnvConfig(**{"num_envs": 2, "episode_length": 8, **env})))
+
+
+def test_algo_lists_the_seven_choices():
+    names = ("symdex", "symdex-mlp", "symdex-aug", "e-ppo", "ippo", "e-ippo", "sm-c")
+    assert tuple(ALGOS) == names
+    assert typing.get_args(typing.get_type_hints(TrainConfig)["algo"]) == names
+    with pytest.raises(ConfigError, match="expected one of"):
+        from_dict(TrainConfig, {"algo": "mappo"})
+
+
+def test_the_streams_each_algorithm_presents():
+    """Names, widths, rows and critics (toy env: fetch obs 4 / critic 5, home 6 / 7, 2-D arms)."""
+    expected = {  # streams (name, obs, critic, action), rows per world, distinct critics
+        "symdex": ([("fetch", 4, 5, 2), ("home", 6, 7, 2)], 1, 2),
+        "e-ppo": ([("global", 10, 12, 4)], 1, 1),
+        "ippo": ([("arm_0", 12, 14, 2), ("arm_1", 12, 14, 2)], 1, 2),
+        "e-ippo": ([("arms", 12, 14, 2)], 2, 1),
+        "sm-c": ([("fetch", 4, 12, 2), ("home", 6, 12, 2)], 1, 1),
+    }
+    for name, (streams, rows, critics) in expected.items():
+        runner = algorithm_runner(name, ToyReachEnv(num_envs=8), TINY_MODEL, TOY_RUNNER)
+        env = runner.env
+        assert [(s.name, s.obs_dim, s.critic_obs_dim, s.action_dim) for s in env.subtasks] == streams, name
+        assert (env.num_envs, env.num_worlds, runner.num_worlds) == (8 * rows, 8, 8), name
+        assert len({id(alg.critic) for alg in runner.algorithms.values()}) == critics, name
+
+
+def test_arm_streams_observe_and_are_rewarded_by_the_subtask_their_arm_holds():
+    """IPPO and E-IPPO: arm a's row is its subtask's observation in that subtask's block, the one-hot
+    code, its subtask's reward; E-IPPO's row a N + w acts on arm a of world w."""
+    env = ToyReachEnv(num_envs=16, seed=3)
+    mirrored = env.mirrored.clone()
+    assert mirrored.any() and (~mirrored).any()
+    held = env.subtask_agent
+    obs = env.get_observations()
+    ippo = algorithm_runner("ippo", env, TINY_MODEL, TOY_RUNNER).env
+    shared = algorithm_runner("e-ippo", env, TINY_MODEL, TOY_RUNNER).env
+    arms, rows = ippo.observe(obs, held), shared.observe(obs, held)["arms"]["policy"]
+    for w in range(16):
+        fetcher = int(mirrored[w])  # the fetching arm
+        expected = {fetcher: torch.cat([obs["fetch"]["policy"][w], torch.zeros(6), torch.tensor([1.0, 0.0])]),
+                    1 - fetcher: torch.cat([torch.zeros(4), obs["home"]["policy"][w], torch.tensor([0.0, 1.0])])}
+        for a in range(2):
+            torch.testing.assert_close(arms[f"arm_{a}"]["policy"][w], expected[a])
+            torch.testing.assert_close(rows[a * 16 + w], expected[a])
+    rewards = torch.randn(16, 2)
+    by_arm = torch.where(mirrored[:, None], rewards.flip(1), rewards)
+    torch.testing.assert_close(ippo.stream_rewards(rewards, held), by_arm)
+    torch.testing.assert_close(shared.stream_rewards(rewards, held), by_arm.T.reshape(-1, 1))
+    row_actions = torch.arange(64.0).view(32, 2)
+    joint = shared.task_actions(row_actions, held).view(16, 2, 2)
+    torch.testing.assert_close(joint[5, 1], row_actions[16 + 5])
+
+
+def test_a_rows_adapter_ends_every_row_of_a_world_with_it_and_counts_worlds_once():
+    env = ToyReachEnv(num_envs=8, max_episode_length=3)
+    runner = algorithm_runner("e-ippo", env, TINY_MODEL, TINY_RUNNER)
+    runner.env.reset()
+    ended = torch.zeros(8, dtype=torch.bool)
+    for _ in range(3):
+        _, rewards, dones, extras = runner.env.step(torch.zeros(16, 2))
+        assert rewards.shape == (16, 1) and dones.shape == (16,)
+        for rows in (dones, extras["time_outs"], extras["success"], extras["element"]):
+            assert torch.equal(rows[:8], rows[8:])
+        ended |= dones[:8]
+    assert ended.all()  # every world's first episode ended within its 3 steps
+    result = runner.evaluate(3)
+    assert result.num_original + result.num_mirrored == 8 and result.num_unfinished == 0
+
+
+def test_sm_c_trains_one_critic_on_the_total_reward():
+    env = ToyReachEnv(num_envs=16)
+    runner = algorithm_runner("sm-c", env, TINY_MODEL, TOY_RUNNER)
+    first, second = runner.algorithms.values()
+    assert first.critic is second.critic and first.value_normalizer is second.value_normalizer
+    assert first.trains_critic and not second.trains_critic
+    obs = runner.env.get_observations()
+    torch.testing.assert_close(obs["fetch"]["critic"], obs["home"]["critic"])
+    _, rewards, _, _ = runner.env.step(torch.zeros(16, 4))
+    torch.testing.assert_close(rewards[:, 0], rewards[:, 1])
+    runner._rollout()
+    first.update()
+    critic = [p.detach().clone() for p in first.critic.parameters()]
+    losses = second.update()  # the second policy's update leaves the critic to the first
+    assert all(torch.equal(a, b) for a, b in zip(critic, first.critic.parameters()))
+    assert "value" not in losses and "critic_lr" not in losses
+    assert set(second.state_dict()) == {"actor", "actor_optimizer"}
+
+
+@pytest.mark.parametrize("algo", BASELINES)
+def test_each_baseline_learns_the_toy_problem_from_both_sides(algo):
+    """The paper's PPO settings (boxLift's entropy 0) on 64 worlds, as the SYMDEX runner test: success
+    on original and mirrored starts within 30 iterations."""
+    config = RunnerConfig(num_steps_per_env=16, ppo=PPOConfig(entropy_coef=0.0),
+                          curriculum=CurriculumConfig(enabled=False), eval_interval=0)
+    runner = algorithm_runner(algo, ToyReachEnv(num_envs=64, seed=0), ModelConfig(hidden_dims=(64, 64)), config)
+    assert runner.evaluate(30).success_rate < 0.3
+    for _ in range(6):
+        runner.learn(5)
+        result = runner.evaluate(30)
+        if result.success_original >= 0.9 and result.success_mirrored >= 0.9:
+            break
+    assert result.success_original >= 0.9 and result.success_mirrored >= 0.9, (runner.iteration, result)
+    assert result.num_original + result.num_mirrored + result.num_unfinished == 64
+
+
+@pytest.mark.parametrize("task", sorted(TASKS))
+def test_equivariant_policies_map_an_env_orbit_to_its_mirrored_actions(task):
+    """World 1 starts (and, driven by the policy, stays) the mirror image of world 0. Each policy that
+    claims equivariance gives world 1 the mirror image (the scene's joint representation) of world
+    0's joint action; each stream's observation of world 1 is its representation applied to world
+    0's. The plain-network baselines do not (so the check can fail)."""
+    env = tiny_task(task, orbit=True, curriculum_stage=10)
+    joints = env.symmetry.joints
+    for algo in EQUIVARIANT + ("ippo", "symdex-mlp"):
+        runner = algorithm_runner(algo, env, ModelConfig(hidden_dims=(32, 32)), TINY_RUNNER)
+        adapter = runner.env
+        policy = adapter.policy({name: alg.actor for name, alg in runner.algorithms.items()})
+        obs = env.reset_orbit(17)
+        for step in range(3):
+            obs_tol = 1e-5 if step == 0 else 5e-3  # after physics: float32 solver round-off
+            actions = policy(obs)
+            error = float((actions[1] - joints.apply(1, actions[0])).abs().max() / actions[0].abs().max())
+            if algo not in EQUIVARIANT:
+                assert error > 0.1, (algo, error)
+                break
+            assert error < 1e-4, (algo, step, error)
+            streams = adapter.observe(obs, env.subtask_agent)
+            for spec in adapter.subtasks:
+                for key, rep in (("policy", spec.obs_rep), ("critic", spec.critic_obs_rep)):
+                    x = streams[spec.name][key]
+                    if adapter.num_envs == 2:
+                        pairs = [(x[0], x[1])]
+                    else:  # E-IPPO's rows: the arm holding subtask k in world 0, and in world 1
+                        held = env.subtask_agent
+                        pairs = [(x[held[0, k] * 2], x[held[1, k] * 2 + 1]) for k in range(env.num_subtasks)]
+                    for original, image in pairs:
+                        np.testing.assert_allclose(image.numpy(), rep.apply(1, original).numpy(), atol=obs_tol)
+            obs, _, _, _ = env.step(torch.stack([actions[0], joints.apply(1, actions[0])]))  # keep the orbit exact
+        if algo in EQUIVARIANT:
+            for spec in adapter.subtasks:
+                x = torch.randn(64, spec.obs_dim)
+                assert equivariance_error(runner.algorithms[spec.name].actor, spec.obs_rep, spec.action_rep, x) < 1e-5
+
+
+@pytest.mark.parametrize("algo", tuple(ALGOS))
+def test_each_algorithm_trains_box_lift_saves_and_loads(algo, tmp_path):
+    """Two iterations with an evaluation each on 2 CPU worlds; a checkpoint restores the networks
+    and the env into a fresh build, which then steps as the saved one does."""
+    cfg = dataclasses.replace(load_train_config("cpu_default"), algo=algo, model=TINY_MODEL,
+                              runner=dataclasses.asdict(TINY_RUNNER), task_config={"env": {"episode_length": 8}})
+    env, runner = build(cfg, num_envs=2, device="cpu", seed=0)
+    seen = []
+    runner.callbacks.append(lambda iteration, metrics: seen.append(metrics))
+    runner.learn(2)
+    assert [m["perf/env_steps"] for m in seen] == [8.0, 16.0]
+    for metrics in seen:
+        assert "eval/success_original" in metrics and all(math.isfinite(v) or math.isnan(v) for v in metrics.values())
+        assert all(math.isfinite(metrics[f"reward/{s.name}"]) for s in runner.env.subtasks)
+    runner.save(str(tmp_path / "model_2.pt"))
+    fresh_env, fresh = build(cfg, num_envs=2, device="cpu", seed=5)
+    fresh.load(str(tmp_path / "model_2.pt"))
+    for name, alg in runner.algorithms.items():
+        for a, b in zip(alg.actor.state_dict().values(), fresh.algorithms[name].actor.state_dict().values()):
+            assert torch.equal(a, b), name
+    actions = torch.rand(2, env.num_actions) * 2 - 1
+    torch.testing.assert_close(env.step(actions)[1], fresh_env.step(actions)[1], rtol=0, atol=0)
+
+
+@pytest.mark.parametrize("algo", ["e-ippo", "sm-c"])
+def test_a_resumed_baseline_run_equals_an_unbroken_one(algo, tmp_path):
+    """The rows adapter and the shared critic keep the runner's bitwise resume (CPU): 2 + 2 iterations
+    across a checkpoint log what 4 straight ones do and end with the same networks."""
+    cfg = dataclasses.replace(load_train_config("cpu_default"), algo=algo, model=TINY_MODEL,
+                              runner=dataclasses.asdict(dataclasses.replace(TINY_RUNNER, eval_interval=0)),
+                              task_config={"env": {"episode_length": 8}})
+
+    def fresh():
+        _, runner = build(cfg, num_envs=2, device="cpu", seed=3)
+        logged = []
+        runner.callbacks.append(lambda iteration, metrics: logged.append(
+            {k: v for k, v in metrics.items() if not k.startswith("perf/") or k == "perf/env_steps"}))
+        return runner, logged
+
+    straight, straight_log = fresh()
+    straight.learn(4)
+    first, _ = fresh()
+    first.learn(2)
+    first.save(str(tmp_path / "half.pt"))
+    resumed, resumed_log = fresh()
+    resumed.load(str(tmp_path / "half.pt"))
+    resumed.learn(2)
+    for expected, got in zip(straight_log[2:], resumed_log, strict=True):
+        assert expected.keys() == got.keys()
+        assert all(expected[k] == got[k] or (math.isnan(expected[k]) and math.isnan(got[k])) for k in expected)
+    for name, alg in straight.algorithms.items():
+        for part in ("actor", "critic"):
+            a, b = getattr(alg, part).state_dict(), getattr(resumed.algorithms[name], part).state_dict()
+            assert all(torch.equal(a[key], b[key]) for key in a), (name, part)
+
+
+def write_tiny_config(tmp_path):
+    path = tmp_path / "tiny.toml"
+    path.write_text("""
+name = "tiny"
+task = "box_lift"
+max_iterations = 2
+[model]
+hidden_dims = [16, 16]
+[runner]
+num_steps_per_env = 4
+eval_interval = 1
+eval_steps = 8
+save_interval = 1
+[runner.ppo]
+num_mini_batches = 2
+num_learning_epochs = 2
+[task_config.env]
+num_envs = 4
+episode_length = 8
+""")
+    return path
+
+
+def test_baseline_runs_from_the_cli_export_evaluate_and_compare(tmp_path, capsys):
+    """Two tiny CLI runs (E-PPO's 44-D stream, E-IPPO's rows; the second resumed): checkpoints, ONNX
+    exports that compute the stream's actor, a policy file symdex.eval's build replays, and the
+    comparison tool's PNG and CSV of both."""
+    config = write_tiny_config(tmp_path)
+    runs = {algo: tmp_path / algo for algo in ("e-ppo", "e-ippo")}
+    main(["--config", str(config), "--algo", "e-ppo", "--log-dir", str(runs["e-ppo"]), "--seed", "1"])
+    main(["--config", str(config), "--algo", "e-ippo", "--log-dir", str(runs["e-ippo"]), "--max-iterations", "1"])
+    main(["--config", str(config), "--algo", "e-ippo", "--log-dir", str(runs["e-ippo"]), "--resume", "auto"])
+    out = capsys.readouterr().out
+    assert "e-ppo trains the streams global (obs 206, critic 246, action 44)" in out
+    assert "resumed from" in out
+    for algo, run in runs.items():
+        assert json.loads((run / "run.json").read_text())["algo"] == algo
+        assert (run / "checkpoints" / "model_2.pt").is_file()
+        env, runner = build_for_policy(load_policy(str(run / "export" / "policy.pt")), 4, "cpu")
+        obs = runner.env.get_observations()
+        for spec in runner.env.subtasks:
+            session = ReferenceEvaluator(onnx.load(str(run / "export" / f"{spec.name}.onnx")))
+            x = obs[spec.name]["policy"].numpy()
+            expected = runner.algorithms[spec.name].actor(torch.as_tensor(x)).detach().numpy()
+            np.testing.assert_allclose(session.run(None, {"obs": x})[0], expected, atol=1e-5)
+        result = runner.evaluate(env.max_episode_length)
+        assert result.num_original + result.num_mirrored + result.num_unfinished == 4
+
+    compare.main([str(tmp_path), "--out", str(tmp_path / "grid" / "compare.png")])
+    png, table = tmp_path / "grid" / "compare.png", tmp_path / "grid" / "compare.csv"
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    rows = list(csv.DictReader(table.open()))
+    assert {(row["task"], row["algo"]) for row in rows} <= {("box_lift", "e-ppo"), ("box_lift", "e-ippo")}
+    assert rows and all(row["env_steps"] in ("16", "32") for row in rows)
+
+
+def test_compare_averages_seeds_per_algorithm_and_task(tmp_path):
+    """Synthetic runs: two seeds of one algorithm are averaged (mean, std over seeds) at each
+    evaluation, other algorithms and tasks stay apart, an evaluation without mirrored starts has no
+    mean."""
+    def run(name, task, algo, seed, evals):
+        folder = tmp_path / name
+        folder.mkdir()
+        (folder / "run.json").write_text(json.dumps({"task": task, "algo": algo, "seed": seed}))
+        writer = TensorBoardLogWriter(str(folder / "tensorboard"))
+        for iteration, (original, mirrored) in evals.items():
+            writer.add_scalar("perf/env_steps", 100.0 * iteration, iteration)
+            writer.add_scalar("eval/success_original", original, iteration)
+            if mirrored is not None:
+                writer.add_scalar("eval/success_mirrored", mirrored, iteration)
+        writer.stop()
+
+    run("a", "box_lift", "symdex", 0, {10: (0.2, 0.4), 20: (0.8, 1.0)})
+    run("b", "box_lift", "symdex", 1, {10: (0.4, 0.6), 20: (0.6, None)})
+    run("c", "box_lift", "e-ppo", 0, {10: (0.0, 0.0)})
+    run("d", "table_clean", "symdex", 0, {10: (1.0, 1.0)})
+    compare.main([str(tmp_path), "--out", str(tmp_path / "out.png")])
+    rows = {(r["task"], r["algo"], r["env_steps"]): r for r in csv.DictReader((tmp_path / "out.csv").open())}
+    assert set(rows) == {("box_lift", "symdex", "1000"), ("box_lift", "symdex", "2000"),
+                         ("box_lift", "e-ppo", "1000"), ("table_clean", "symdex", "1000")}
+    first = rows["box_lift", "symdex", "1000"]
+    assert (first["seeds"], float(first["success_mean"]), float(first["success_std"])) == ("2", pytest.approx(0.4),
+                                                                                          pytest.approx(0.1))
+    assert rows["box_lift", "symdex", "2000"]["seeds"] == "1"  # seed 1 had no mirrored start there
+    assert float(rows["box_lift", "symdex", "2000"]["original_mean"]) == pytest.approx(0.7)
+    assert (tmp_path / "out.png").stat().st_size > 0
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+@pytest.mark.parametrize("algo", tuple(ALGOS))
+def test_each_algorithm_trains_box_lift_on_cuda_graphs(algo, tmp_path):
+    """On the GPU the env step and every stream's PPO step replay CUDA graphs (a stream that reads
+    another's critic captures its actor's step alone); a checkpoint loads and trains on."""
+    cfg = dataclasses.replace(load_train_config("cpu_default"), algo=algo, model=TINY_MODEL,
+                              runner=dataclasses.asdict(TINY_RUNNER), task_config={"env": {"episode_length": 8}})
+    env, runner = build(cfg, num_envs=64, device="cuda", seed=0)
+    runner.learn(3)  # the first update warms up and captures
+    assert env._graph is not None and all(alg._graph is not None for alg in runner.algorithms.values())
+    runner.save(str(tmp_path / "model_3.pt"))
+    _, fresh = build(cfg, num_envs=64, device="cuda", seed=1)
+    fresh.load(str(tmp_path / "model_3.pt"))
+    fresh.learn(2)
+    assert fresh.iteration == 5 and all(alg._graph is not None for alg in fresh.algorithms.values())
