@@ -265,12 +265,13 @@ BOX_LIFT = Scene("box_lift", base="tabletop", objects=(
 
 # --- table-clean ---------------------------------------------------------------------------------
 # The release's cubes (Isaac's 0.06 m DexCube at scale 1.2, 0.11 kg) on either side and a tote
-# between the hands: an open box of 0.14 x 0.20 x 0.12 m with 1 cm walls, its origin at the bottom
-# centre (tasks.md 1.1). The tote is a free 5 kg body rather than the release's kinematic one, so
-# that a reset can move it in every world.
+# between the hands: an open box of 0.16 x 0.24 x 0.12 m with 1 cm walls, its origin at the bottom
+# centre (tasks.md 1.1 estimates 0.14 x 0.20, weakly: two 0.072 m cubes then have 2 cm to spare
+# across it, less than a hand places a cube to). The tote is a free 5 kg body rather than the
+# release's kinematic one, so that a reset can move it in every world.
 CUBE_HALF = 0.036
 CUBE_MASS = 0.11
-TOTE_OUTER = (0.07, 0.10, 0.06)  # half extents
+TOTE_OUTER = (0.08, 0.12, 0.06)  # half extents
 TOTE_WALL = 0.01
 TOTE_MASS = 5.0
 CUBE, TOTE_COLOR = (0.85, 0.3, 0.25), (0.35, 0.55, 0.4)
@@ -296,6 +297,100 @@ def _cube(name: str, y: float) -> RigidObject:
 
 TABLE_CLEAN = Scene("table_clean", base="tabletop", objects=(_cube("cube_a", -0.35), _cube("cube_b", 0.35), _tote()))
 
+WOOD, TRAY, STEEL = (0.62, 0.45, 0.3), (0.72, 0.55, 0.38), (0.7, 0.7, 0.72)  # colours
+
+# --- drawer-insert -------------------------------------------------------------------------------
+# tasks.md 2.1's stand-ins (the release's toy dog and drawer are external assets): a toy of two boxes,
+# mirror-symmetric about its own xz-plane (0.11 kg), and a cabinet of 1 cm boards, open at its front
+# (local +x; the cabinet is turned 180 degrees to face the arms), its origin at its centre, with a
+# tray that slides out along local +x (0 closed to 0.25 m open) and a bar handle 3 cm proud of its
+# centred front panel. The slide has no spring: a drawer that closes itself (the release's 10 N/m
+# drive to 0) leaves nothing for the closing arm to do; 2 N of dry friction keeps it where a hand
+# leaves it.
+TOY = (0.9, 0.75, 0.2)
+DRAWER_CABINET = (0.40, 0.10, 0.10)  # the release's, for the right arm placing the toy
+DRAWER_TRAVEL_INSERT = 0.25
+CABINET_OUTER = (0.15, 0.15, 0.10)  # half extents: 0.30 x 0.30 x 0.20 m
+BOARD = 0.01
+HANDLE_PROUD = 0.03
+TRAY_MASS = 0.5
+
+
+def _toy() -> RigidObject:
+    return RigidObject("toy", (
+        _box("body", ORIGIN, (0.045, 0.0225, 0.02), TOY),
+        _box("head", (0.0325, 0.0, 0.0325), (0.0225, 0.0225, 0.0225), TOY),
+    ), pos=(0.05, -0.35, 0.0205), mass=0.11, friction=(1.0, 1.0, 0.0))
+
+
+def _drawer_cabinet() -> ArticulatedObject:
+    hx, hy, hz = CABINET_OUTER
+    t = BOARD / 2
+    carcass = Link("carcass", (
+        _box("bottom", (0.0, 0.0, -hz + t), (hx, hy, t), WOOD),
+        _box("top", (0.0, 0.0, hz - t), (hx, hy, t), WOOD),
+        _box("side_left", (0.0, hy - t, 0.0), (hx, t, hz - BOARD), WOOD),
+        _box("side_right", (0.0, -(hy - t), 0.0), (hx, t, hz - BOARD), WOOD),
+        _box("back", (-(hx - t), 0.0, 0.0), (t, hy - BOARD, hz - BOARD), WOOD),
+    ), density=600.0)
+    # The tray: 0.27 x 0.27 x 0.12 m inside the carcass with 5 mm to spare, its front panel 0.30 x 0.18.
+    depth, width, wall = 0.135, 0.135, 0.06
+    floor_z, centre_x = -hz + BOARD + 0.005 + t, hx - depth
+    tray = Link("tray", (
+        _box("floor", (centre_x, 0.0, floor_z), (depth, width, t), TRAY),
+        _box("back", (centre_x - depth + t, 0.0, floor_z + wall), (t, width, wall), TRAY),
+        _box("side_left", (centre_x, width - t, floor_z + wall), (depth, t, wall), TRAY),
+        _box("side_right", (centre_x, -(width - t), floor_z + wall), (depth, t, wall), TRAY),
+        _box("front", (hx - t, 0.0, 0.0), (t, hy, 0.09), TRAY),
+        _box("handle", (hx + HANDLE_PROUD, 0.0, 0.0), (0.01, 0.05, 0.01), STEEL),
+        _box("handle_left", (hx + HANDLE_PROUD / 2, 0.04, 0.0), (HANDLE_PROUD / 2, 0.01, 0.01), STEEL),
+        _box("handle_right", (hx + HANDLE_PROUD / 2, -0.04, 0.0), (HANDLE_PROUD / 2, 0.01, 0.01), STEEL),
+    ), mass=TRAY_MASS)
+    slide = Joint("slide", "prismatic", "carcass", "tray", axis=(1.0, 0.0, 0.0), limits=(0.0, DRAWER_TRAVEL_INSERT),
+                  damping=1.0, friction=2.0)
+    return ArticulatedObject("cabinet", (carcass, tray), (slide,), pos=DRAWER_CABINET, rot=(0.0, 0.0, 0.0, 1.0))
+
+
+DRAWER_INSERT = Scene("drawer_insert", base="tabletop", objects=(_toy(), _drawer_cabinet()))
+
+# --- threading -----------------------------------------------------------------------------------
+# tasks.md 3.1's stand-ins (the release's meshes are external): a 0.09 m cube with a 0.03 m square
+# hole along its local z, of four boxes, 0.2 kg; and a drill of boxes with a pin on its chuck, its
+# frame x towards the back, the bit towards -x, z up, origin at the body's centre, 0.5 kg. Both are
+# mirror-symmetric about their local xz-planes (a real drill is only nearly so).
+HOLED_HALF = 0.045
+HOLE_HALF = 0.015
+PIN_RADIUS = 0.006
+METAL, PLASTIC = (0.55, 0.55, 0.6), (0.2, 0.45, 0.8)
+
+
+def _holed_cube() -> RigidObject:
+    a, b = HOLED_HALF, HOLE_HALF
+    slab, post = ((a - b) / 2, a, a), (b, (a - b) / 2, a)
+    centre = (a + b) / 2
+    return RigidObject("holed_cube", (
+        _box("wall_px", (centre, 0.0, 0.0), slab, PLASTIC),
+        _box("wall_nx", (-centre, 0.0, 0.0), slab, PLASTIC),
+        _box("wall_py", (0.0, centre, 0.0), post, PLASTIC),
+        _box("wall_ny", (0.0, -centre, 0.0), post, PLASTIC),
+    ), pos=(0.10, -0.30, HOLED_HALF + 0.0005), rot=(math.sqrt(0.5), -math.sqrt(0.5), 0.0, 0.0), mass=0.2,
+        friction=(1.0, 1.0, 0.0))
+
+
+def _drill() -> RigidObject:
+    return RigidObject("drill", (
+        _box("battery", (0.025, 0.0, -0.045), (0.055, 0.03, 0.015), PLASTIC),
+        _box("handle", (0.04, 0.0, 0.0), (0.0175, 0.015, 0.035), PLASTIC),
+        _box("housing", (-0.01, 0.0, 0.07), (0.08, 0.025, 0.03), PLASTIC),
+        _box("chuck", (-0.105, 0.0, 0.07), (0.015, 0.015, 0.015), METAL),
+        # The pin along -x from the chuck: a capsule's axis is its local z, turned onto x.
+        Shape("pin", "capsule", (PIN_RADIUS, 0.03 - 2 * PIN_RADIUS), (-0.135, 0.0, 0.07),
+              (math.sqrt(0.5), 0.0, math.sqrt(0.5), 0.0), METAL),
+    ), pos=(0.15, 0.20, 0.0605), rot=(math.sqrt(0.5), 0.0, 0.0, math.sqrt(0.5)), mass=0.5, friction=(1.0, 1.0, 0.0))
+
+
+THREADING = Scene("threading", base="tabletop", objects=(_holed_cube(), _drill()))
+
 # --- the framework demo: every kind of shape, a coacd mesh, an articulated fixture ----------------
 # A 14 cm plastic bowl (12 hulls of at most 32 vertices) with a ball in it, a cabinet on the
 # table's far side whose drawer slides out towards the robots, and a small static tote on the near
@@ -310,7 +405,6 @@ CABINET_X = 0.27
 CABINET_HALF = (0.1, 0.13, 0.08)  # outer half extents; the opening faces -x
 PANEL = 0.01  # wall thickness
 DRAWER_TRAVEL = 0.12
-WOOD, TRAY, STEEL = (0.62, 0.45, 0.3), (0.72, 0.55, 0.38), (0.7, 0.7, 0.72)
 
 
 def _cabinet() -> ArticulatedObject:
@@ -363,4 +457,5 @@ FRAMEWORK_DEMO = Scene("framework_demo", base="tabletop", objects=(
     ), pos=(-0.2, 0.0, 0.0)),
 ), multiccd=True)
 
-SCENES: dict[str, Scene] = {s.name: s for s in (TABLETOP, BOX_LIFT, TABLE_CLEAN, FOUR_ARM, FRAMEWORK_DEMO)}
+SCENES: dict[str, Scene] = {s.name: s for s in (TABLETOP, BOX_LIFT, TABLE_CLEAN, DRAWER_INSERT, THREADING, FOUR_ARM,
+                                                FRAMEWORK_DEMO)}

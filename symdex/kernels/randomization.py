@@ -20,6 +20,7 @@ MAX_STAGE = 10
 STREAM_ELEMENT = wp.constant(0)  # the group element a reset starts from
 STREAM_MASS = wp.constant(1)
 STREAM_OBJECT_FORCE = wp.constant(2)
+STREAM_FIXTURE_POSE = wp.constant(3)
 STREAM_OBJECT_POSE = wp.constant(4)
 STREAM_FRICTION = wp.constant(5)
 STREAM_OBSERVATION_NOISE = wp.constant(6)  # + subtask index: 6 .. 15
@@ -136,6 +137,7 @@ class PoseRanges:
     y: wp.array(dtype=wp.vec2)
     yaw: wp.array(dtype=wp.vec2)
     z: wp.array(dtype=float)
+    rotation: wp.array(dtype=wp.quat)  # its orientation before the yaw (e.g. a cube rolled onto its side)
 
 
 @wp.func
@@ -184,7 +186,8 @@ def reset_object_poses(
         y = curriculum_sample(wp.randf(state), wp.randn(state), ranges.y[i][0], ranges.y[i][1], stage[0])
         yaw = curriculum_sample(wp.randf(state), wp.randn(state), ranges.yaw[i][0], ranges.yaw[i][1], stage[0])
         p = transform_position(element_rotation[g], wp.vec3(x, y, ranges.z[i]))
-        q = transform_quat(element_rotation[g], element_det[g], wp.quat_from_axis_angle(wp.vec3(0.0, 0.0, 1.0), yaw))
+        turned = wp.quat_from_axis_angle(wp.vec3(0.0, 0.0, 1.0), yaw) * ranges.rotation[i]
+        q = transform_quat(element_rotation[g], element_det[g], turned)
         c = w * objects.coords_per_world + objects.coord[i]
         for j in range(3):
             joint_q[c + j] = p[j]
@@ -267,6 +270,7 @@ def random_object_force(
     stage: wp.array(dtype=int),
     max_force: float,
     objects: ObjectArrays,
+    body_mass: wp.array(dtype=float),
     element: wp.array(dtype=int),
     element_rotation: wp.array(dtype=wp.mat33),  # (group order,) how each element acts on space
     body_f_a: wp.array(dtype=wp.spatial_vector),
@@ -275,16 +279,80 @@ def random_object_force(
 ):
     """A fresh random push on every object every policy step, written to both state buffers; drawn
     in the world's untransformed frame and turned by its group element (a force is a polar vector),
-    so the worlds of an orbit are pushed alike."""
+    so the worlds of an orbit are pushed alike. ``max_force`` is for an object of its nominal mass,
+    and scales with its drawn mass: the same push on a cube drawn 5x lighter would slide it off the
+    table within the episode."""
     w = wp.tid()
     state = world_rng(seed, step_counter, w, STREAM_OBJECT_FORCE, orbit)
     scale = max_force * stage_fraction(stage[0])
     for i in range(objects.body.shape[0]):
-        f = wp.vec3(wp.randf(state) * 2.0 - 1.0, wp.randf(state) * 2.0 - 1.0, wp.randf(state) * 2.0 - 1.0) * scale
-        wrench = wp.spatial_vector(transform_position(element_rotation[element[w]], f), wp.vec3(0.0))
         b = w * objects.bodies_per_world + objects.body[i]
+        f = wp.vec3(wp.randf(state) * 2.0 - 1.0, wp.randf(state) * 2.0 - 1.0, wp.randf(state) * 2.0 - 1.0) * (
+            scale * body_mass[b] / objects.mass[i])
+        wrench = wp.spatial_vector(transform_position(element_rotation[element[w]], f), wp.vec3(0.0))
         body_f_a[b] = wrench
         body_f_b[b] = wrench
+
+
+@wp.kernel
+def place_fixture(
+    reset_mask: wp.array(dtype=bool),
+    seed: int,
+    counter: wp.array(dtype=int),
+    stage: wp.array(dtype=int),
+    element: wp.array(dtype=int),
+    element_rotation: wp.array(dtype=wp.mat33),
+    element_det: wp.array(dtype=float),
+    x_range: wp.vec2,
+    y_range: wp.vec2,
+    z: float,
+    rotation: wp.quat,  # the fixture's orientation in the untransformed frame (not randomised)
+    orbit: int,
+    pose: wp.array(dtype=wp.transform),  # (worlds,): where each world's fixture now stands
+):
+    """A fixture's place for the episode (an articulated object welded to the world), drawn in the
+    untransformed frame and moved by the world's group element; ``set_root_transforms`` writes it."""
+    w = wp.tid()
+    if not reset_mask[w]:
+        return
+    state = world_rng(seed, counter, w, STREAM_FIXTURE_POSE, orbit)
+    x = curriculum_sample(wp.randf(state), wp.randn(state), x_range[0], x_range[1], stage[0])
+    y = curriculum_sample(wp.randf(state), wp.randn(state), y_range[0], y_range[1], stage[0])
+    g = element[w]
+    pose[w] = wp.transform(transform_position(element_rotation[g], wp.vec3(x, y, z)),
+                           transform_quat(element_rotation[g], element_det[g], rotation))
+
+
+@wp.kernel
+def reset_object_joint(
+    reset_mask: wp.array(dtype=bool),
+    coord: int,
+    dof: int,
+    value: float,
+    coords_per_world: int,
+    dofs_per_world: int,
+    joint_q: wp.array(dtype=float),
+    joint_qd: wp.array(dtype=float),
+):
+    """One joint of an object back to ``value`` and at rest in the reset worlds (the base resets only
+    the robots)."""
+    w = wp.tid()
+    if not reset_mask[w]:
+        return
+    joint_q[w * coords_per_world + coord] = value
+    joint_qd[w * dofs_per_world + dof] = 0.0
+
+
+@wp.kernel
+def set_root_transforms(
+    pose: wp.array(dtype=wp.transform),
+    root_joint: int,
+    joints_per_world: int,
+    joint_X_p: wp.array(dtype=wp.transform),
+):
+    """Weld each world's articulated fixture where ``pose`` says (its root joint's parent frame)."""
+    w = wp.tid()
+    joint_X_p[w * joints_per_world + root_joint] = pose[w]
 
 
 @wp.kernel
