@@ -13,10 +13,12 @@ import onnx
 import pytest
 import torch
 from onnx.reference import ReferenceEvaluator
+from tensordict import TensorDict
 
 from symdex import compare
 from symdex.algorithms import ALGOS
 from symdex.config import ConfigError, from_dict
+from symdex.groups import trivial
 from symdex.learning.curriculum import CurriculumConfig
 from symdex.learning.equivariant import equivariance_error
 from symdex.learning.ppo import PPOConfig
@@ -24,7 +26,9 @@ from symdex.learning.runner import RunnerConfig, TensorBoardLogWriter
 from symdex.policy import build_for_policy, load_policy
 from symdex.tasks import TASKS
 from symdex.tasks.base import EnvConfig
-from symdex.train import ModelConfig, TrainConfig, algorithm_runner, build, load_train_config, main
+from symdex.train import (
+    ModelConfig, TrainConfig, algorithm_runner, build, export_policies, load_train_config, main,
+)
 from tests.toy_envs import ToyReachEnv
 
 BASELINES = ("e-ppo", "ippo", "e-ippo", "sm-c")
@@ -153,43 +157,70 @@ def test_each_baseline_learns_the_toy_problem_from_both_sides(algo):
     assert result.num_original + result.num_mirrored + result.num_unfinished == 64
 
 
+def world_zero_orbit(env, obs: TensorDict) -> TensorDict:
+    """The task observations world g would have if it were exactly g . world 0 (each subtask's
+    representation applied to world 0's rows): the simulator keeps an orbit only to float32
+    round-off through contact, and a policy's action amplifies that; this isolates the adapters
+    and networks from it."""
+    return TensorDict({s.name: {key: torch.stack([rep.apply(g, obs[s.name][key][0]) for g in env.group.elements])
+                                for key, rep in (("policy", s.obs_rep), ("critic", s.critic_obs_rep))}
+                       for s in env.subtasks}, batch_size=[env.num_envs])
+
+
 @pytest.mark.parametrize("task", sorted(TASKS))
 def test_equivariant_policies_map_an_env_orbit_to_its_mirrored_actions(task):
-    """World 1 starts (and, driven by the policy, stays) the mirror image of world 0. Each policy that
-    claims equivariance gives world 1 the mirror image (the scene's joint representation) of world
-    0's joint action; each stream's observation of world 1 is its representation applied to world
-    0's. The plain-network baselines do not (so the check can fail)."""
+    """Worlds g . s for the states s a few steps of an orbit visit (its assignment swapped, its
+    layouts and previous actions filled): each policy that claims equivariance gives world g the
+    scene's joint representation of g applied to world 0's joint action, each stream's observation
+    of world g is its representation applied to world 0's, and each critic's value is the same.
+    The plain-network baselines do not (so the check can fail)."""
     env = tiny_task(task, orbit=True, curriculum_stage=10)
+    assert env.num_envs == env.group.order
     joints = env.symmetry.joints
-    for algo in EQUIVARIANT + ("ippo", "symdex-mlp"):
-        runner = algorithm_runner(algo, env, ModelConfig(hidden_dims=(32, 32)), TINY_RUNNER)
-        adapter = runner.env
-        policy = adapter.policy({name: alg.actor for name, alg in runner.algorithms.items()})
-        obs = env.reset_orbit(17)
-        for step in range(3):
-            obs_tol = 1e-5 if step == 0 else 5e-3  # after physics: float32 solver round-off
-            actions = policy(obs)
-            error = float((actions[1] - joints.apply(1, actions[0])).abs().max() / actions[0].abs().max())
+    runners = {algo: algorithm_runner(algo, env, ModelConfig(hidden_dims=(32, 32)), TINY_RUNNER)
+               for algo in EQUIVARIANT + ("ippo", "symdex-mlp")}
+    policies = {algo: r.env.policy({name: alg.actor for name, alg in r.algorithms.items()})
+                for algo, r in runners.items()}
+    obs = env.reset_orbit(17)
+    held = env.subtask_agent
+    assert all(held[0, k] != held[1, k] for k in range(env.num_subtasks))  # the mirror swaps the arms
+    for step in range(3):
+        orbit = world_zero_orbit(env, obs)
+        for algo, runner in runners.items():
+            actions = policies[algo](orbit)
+            error = max(float((actions[g] - joints.apply(g, actions[0])).abs().max() / actions[0].abs().max())
+                        for g in env.group.elements)
             if algo not in EQUIVARIANT:
                 assert error > 0.1, (algo, error)
-                break
+                continue
             assert error < 1e-4, (algo, step, error)
-            streams = adapter.observe(obs, env.subtask_agent)
+            adapter = runner.env
+            streams = adapter.observe(orbit, held)
             for spec in adapter.subtasks:
+                alg = runner.algorithms[spec.name]
                 for key, rep in (("policy", spec.obs_rep), ("critic", spec.critic_obs_rep)):
                     x = streams[spec.name][key]
-                    if adapter.num_envs == 2:
-                        pairs = [(x[0], x[1])]
-                    else:  # E-IPPO's rows: the arm holding subtask k in world 0, and in world 1
-                        held = env.subtask_agent
-                        pairs = [(x[held[0, k] * 2], x[held[1, k] * 2 + 1]) for k in range(env.num_subtasks)]
-                    for original, image in pairs:
-                        np.testing.assert_allclose(image.numpy(), rep.apply(1, original).numpy(), atol=obs_tol)
-            obs, _, _, _ = env.step(torch.stack([actions[0], joints.apply(1, actions[0])]))  # keep the orbit exact
-        if algo in EQUIVARIANT:
-            for spec in adapter.subtasks:
-                x = torch.randn(64, spec.obs_dim)
-                assert equivariance_error(runner.algorithms[spec.name].actor, spec.obs_rep, spec.action_rep, x) < 1e-5
+                    if adapter.num_envs == env.num_envs:
+                        pairs = [(g, x[0], x[g]) for g in env.group.elements]
+                    else:  # E-IPPO's rows: the arm holding subtask k in world 0, and in world g
+                        n = env.num_envs
+                        pairs = [(g, x[held[0, k] * n], x[held[g, k] * n + g])
+                                 for g in env.group.elements for k in range(env.num_subtasks)]
+                    for g, original, image in pairs:
+                        torch.testing.assert_close(image, rep.apply(g, original), atol=1e-6, rtol=0)
+                        if key == "critic":
+                            values = alg.value(torch.stack([original, image]))
+                            torch.testing.assert_close(values[1], values[0], atol=1e-5, rtol=1e-5)
+        # Driven on by SYMDEX's action for world 0 and its images, so the next states are an orbit's.
+        first = policies["symdex"](orbit)[0]
+        obs, _, _, _ = env.step(torch.stack([joints.apply(g, first) for g in env.group.elements]))
+    for algo in EQUIVARIANT:
+        runner = runners[algo]
+        for spec in runner.env.subtasks:
+            x = torch.randn(64, spec.obs_dim)
+            assert equivariance_error(runner.algorithms[spec.name].actor, spec.obs_rep, spec.action_rep, x) < 1e-5
+            assert equivariance_error(runner.algorithms[spec.name].critic, spec.critic_obs_rep,
+                                      trivial(env.group, 1), torch.randn(64, spec.critic_obs_dim)) < 1e-5
 
 
 @pytest.mark.parametrize("algo", tuple(ALGOS))
@@ -214,6 +245,49 @@ def test_each_algorithm_trains_box_lift_saves_and_loads(algo, tmp_path):
             assert torch.equal(a, b), name
     actions = torch.rand(2, env.num_actions) * 2 - 1
     torch.testing.assert_close(env.step(actions)[1], fresh_env.step(actions)[1], rtol=0, atol=0)
+
+
+# Every task's own layouts through every adapter by default (box-lift's two iterations are the test
+# above); resuming on and exporting every (task, algorithm) is the slow run's.
+EVERY_TASK = [pytest.param(task, False, id=task) for task in sorted(TASKS) if task != "box_lift"] + [
+    pytest.param(task, True, id=f"{task}-resume-export", marks=pytest.mark.slow) for task in sorted(TASKS)]
+
+
+@pytest.mark.parametrize(("task", "full"), EVERY_TASK)
+def test_every_algorithm_runs_on_every_task(task, full, tmp_path):
+    """On 2 CPU worlds of each task, every algorithm trains an iteration with an evaluation on
+    original and mirrored starts and checkpoints into a fresh runner with the same networks; the
+    full run also trains that one on and exports ONNX policies that compute its actors."""
+    env = tiny_task(task)
+    for algo in ALGOS:
+        runner = algorithm_runner(algo, env, TINY_MODEL, TINY_RUNNER)
+        seen = []
+        runner.callbacks.append(lambda iteration, metrics: seen.append(metrics))
+        runner.learn(1)
+        (metrics,) = seen
+        assert metrics["perf/env_steps"] == 8.0, algo
+        assert {"eval/success_original", "eval/success_mirrored"} <= set(metrics), algo
+        assert all(math.isfinite(metrics[f"reward/{s.name}"]) for s in runner.env.subtasks), algo
+        path = tmp_path / f"{algo}.pt"
+        runner.save(str(path))
+        resumed = algorithm_runner(algo, env, TINY_MODEL, TINY_RUNNER)
+        resumed.load(str(path))
+        for name, alg in runner.algorithms.items():
+            for part in ("actor", "critic"):
+                saved, loaded = getattr(alg, part).state_dict(), getattr(resumed.algorithms[name], part).state_dict()
+                assert all(torch.equal(saved[key], loaded[key]) for key in saved), (algo, name, part)
+        if not full:
+            continue
+        resumed.learn(1)
+        assert resumed.iteration == 2, algo
+        result = resumed.evaluate(env.max_episode_length)
+        assert result.num_original + result.num_mirrored + result.num_unfinished == 2, algo
+        obs = resumed.env.get_observations()
+        for spec, onnx_path in zip(resumed.env.subtasks, export_policies(resumed, tmp_path / algo), strict=True):
+            x = obs[spec.name]["policy"]
+            expected = resumed.algorithms[spec.name].actor(x).detach().numpy()
+            got = ReferenceEvaluator(onnx.load(str(onnx_path))).run(None, {"obs": x.numpy()})[0]
+            np.testing.assert_allclose(got, expected, atol=1e-5, err_msg=f"{algo} {spec.name}")
 
 
 @pytest.mark.parametrize("algo", ["e-ippo", "sm-c"])
