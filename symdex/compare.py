@@ -56,7 +56,11 @@ def read_scalars(folder: Path) -> dict[str, dict[int, float]]:
 def run_curve(run: Path) -> tuple[dict, list[tuple[float, float, float]]]:
     """A run's run.json and its evaluations as (env-steps, original, mirrored); NaN where an
     evaluation had no episode of that kind."""
-    info = json.loads((run / "run.json").read_text())
+    try:
+        info = json.loads((run / "run.json").read_text())
+        info = {"task": str(info["task"]), "algo": str(info["algo"])}
+    except (json.JSONDecodeError, KeyError, TypeError) as error:
+        raise SystemExit(f"error: {run / 'run.json'} does not name the run's task and algo ({error!r})") from None
     scalars = read_scalars(run / "tensorboard")
     steps, original, mirrored = (scalars.get(tag, {}) for tag in
                                  ("perf/env_steps", "eval/success_original", "eval/success_mirrored"))
@@ -73,9 +77,8 @@ def aggregate(runs: list[Path], metric: str) -> list[dict]:
         info, points = run_curve(run)
         for env_steps, original, mirrored in points:
             curves[info["task"], info["algo"]][env_steps].append((original, mirrored))
-    order = list(ALGOS)
     rows = []
-    for (task, algo), by_steps in sorted(curves.items(), key=lambda kv: (kv[0][0], order.index(kv[0][1]))):
+    for (task, algo), by_steps in sorted(curves.items(), key=lambda kv: (kv[0][0], _algo_order(kv[0][1]))):
         for env_steps, rates in sorted(by_steps.items()):
             original, mirrored = np.asarray(rates).T
             value = {"mean": (original + mirrored) / 2, "original": original, "mirrored": mirrored}[metric]
@@ -86,6 +89,12 @@ def aggregate(runs: list[Path], metric: str) -> list[dict]:
                              "success_min": float(value.min()), "success_max": float(value.max()),
                              "original_mean": _finite_mean(original), "mirrored_mean": _finite_mean(mirrored)})
     return rows
+
+
+def _algo_order(algo: str) -> tuple[int, str]:
+    """The registry's order (the paper's method first); algorithms it no longer has after them."""
+    names = list(ALGOS)
+    return (names.index(algo), "") if algo in names else (len(names), algo)
 
 
 def _finite_mean(values: np.ndarray) -> float | str:
@@ -100,10 +109,11 @@ def plot(rows: list[dict], metric: str, out: Path) -> None:
     import matplotlib.pyplot as plt
 
     tasks = sorted({row["task"] for row in rows})
-    colours = dict(zip(ALGOS, plt.get_cmap("tab10").colors))
+    algos = sorted({row["algo"] for row in rows}, key=_algo_order)
+    colours = dict(zip(algos, plt.get_cmap("tab10").colors))
     fig, axes = plt.subplots(1, len(tasks), figsize=(5 * len(tasks), 4), squeeze=False, sharey=True)
     for ax, task in zip(axes[0], tasks):
-        for algo in ALGOS:
+        for algo in algos:
             curve = [row for row in rows if row["task"] == task and row["algo"] == algo]
             if not curve:
                 continue
@@ -131,6 +141,8 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--out", default="compare.png", help="the PNG to write (the CSV goes beside it)")
     parser.add_argument("--metric", choices=METRICS, default="mean")
     args = parser.parse_args(argv)
+    if not args.out.endswith(".png"):
+        parser.error(f"--out names the PNG to write (the CSV goes beside it), got {args.out!r}")
     rows = aggregate(find_runs(args.runs), args.metric)
     if not rows:
         parser.exit(2, "error: no evaluations in these runs (they evaluate every runner.eval_interval iterations)\n")

@@ -79,8 +79,9 @@ def test_the_streams_each_algorithm_presents():
 
 
 def test_arm_streams_observe_and_are_rewarded_by_the_subtask_their_arm_holds():
-    """IPPO and E-IPPO: arm a's row is its subtask's observation in that subtask's block, the one-hot
-    code, its subtask's reward; E-IPPO's row a N + w acts on arm a of world w."""
+    """IPPO and E-IPPO on subtasks of different layouts: arm a's row is its subtask's observation in
+    that subtask's block, the one-hot code, its subtask's reward; E-IPPO's row a N + w acts on arm
+    a of world w."""
     env = ToyReachEnv(num_envs=16, seed=3)
     mirrored = env.mirrored.clone()
     assert mirrored.any() and (~mirrored).any()
@@ -103,6 +104,23 @@ def test_arm_streams_observe_and_are_rewarded_by_the_subtask_their_arm_holds():
     row_actions = torch.arange(64.0).view(32, 2)
     joint = shared.task_actions(row_actions, held).view(16, 2, 2)
     torch.testing.assert_close(joint[5, 1], row_actions[16 + 5])
+
+
+def test_arms_doing_subtasks_of_one_layout_share_their_columns():
+    """Box-lift's sides share a layout and representation: an arm's row is its subtask's observation
+    in the same columns for either subtask, then the code, so the one policy tells them apart by it."""
+    env = tiny_task("box_lift", num_envs=4)
+    obs, held = env.get_observations(), env.subtask_agent
+    for algo in ("ippo", "e-ippo"):
+        adapter = algorithm_runner(algo, env, TINY_MODEL, TINY_RUNNER).env
+        spec = adapter.subtasks[0]
+        assert (spec.obs_dim, spec.critic_obs_dim) == (103 + 2, 123 + 2)
+        rows = adapter.observe(obs, held)
+        for w in range(4):
+            for k, subtask in enumerate(env.subtasks):
+                arm = int(held[w, k])
+                row = rows["arms"]["policy"][arm * 4 + w] if algo == "e-ippo" else rows[f"arm_{arm}"]["policy"][w]
+                torch.testing.assert_close(row, torch.cat([obs[subtask.name]["policy"][w], torch.eye(2)[k]]))
 
 
 def test_a_rows_adapter_ends_every_row_of_a_world_with_it_and_counts_worlds_once():
@@ -408,6 +426,17 @@ def test_compare_averages_seeds_per_algorithm_and_task(tmp_path):
     assert rows["box_lift", "symdex", "2000"]["seeds"] == "1"  # seed 1 had no mirrored start there
     assert float(rows["box_lift", "symdex", "2000"]["original_mean"]) == pytest.approx(0.7)
     assert (tmp_path / "out.png").stat().st_size > 0
+
+
+def test_compare_refuses_bad_input_in_one_line(tmp_path, capsys):
+    with pytest.raises(SystemExit, match="holds no symdex.train run"):
+        compare.main([str(tmp_path)])
+    (tmp_path / "run.json").write_text(json.dumps({"task": "box_lift", "seed": 0}))
+    with pytest.raises(SystemExit, match="does not name the run's task and algo"):
+        compare.main([str(tmp_path)])
+    with pytest.raises(SystemExit):
+        compare.main([str(tmp_path), "--out", str(tmp_path / "curves.pdf")])
+    assert "--out names the PNG to write" in capsys.readouterr().err
 
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")

@@ -23,6 +23,9 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from symdex.algorithms import ALGOS  # noqa: E402  (light: no torch)
 
 
 def main() -> None:
@@ -31,10 +34,17 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--out", required=True, type=lambda path: Path(path).resolve(), help="the grid's folder")
     parser.add_argument("--tasks", nargs="+", default=["box_lift"])
-    parser.add_argument("--algos", nargs="+", default=["symdex", "symdex-aug", "e-ppo"])
+    parser.add_argument("--algos", nargs="+", default=["symdex", "symdex-aug", "e-ppo"], choices=list(ALGOS))
     parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1])
     parser.add_argument("--parallel", type=int, default=1, help="runs at once")
     args = parser.parse_args(argv[:split])
+    if args.parallel < 1:
+        parser.error(f"--parallel must be at least 1, got {args.parallel}")
+    from symdex.tasks import TASKS
+
+    unknown = [task for task in args.tasks if task not in TASKS]
+    if unknown:
+        parser.error(f"unknown tasks {unknown}; available tasks: {sorted(TASKS)}")
     train_args = argv[split + 1:]
 
     queue = [(task, algo, seed, args.out / task / algo / f"seed_{seed}")
@@ -50,7 +60,7 @@ def main() -> None:
 
     signal.signal(signal.SIGTERM, stop)
     while queue or running:
-        while queue and len(running) < max(args.parallel, 1):
+        while queue and len(running) < args.parallel:
             task, algo, seed, run_dir = queue.pop(0)
             run_dir.mkdir(parents=True, exist_ok=True)
             command = [sys.executable, "-m", "symdex.train", "--task", task, "--algo", algo, "--seed", str(seed),

@@ -169,12 +169,14 @@ class GlobalStream(SubtaskStreams):
 
 
 class _ArmView(SubtaskStreams):
-    """What an arm observes: the observation of the subtask it holds in its world, in that subtask's
-    own block of a vector with one block per subtask (zeros in the others), followed by a one-hot
-    code of the subtask. Blocks rather than zero-padding to the widest: subtasks' layouts differ
-    (table-clean's 84 and 87), and only disjoint blocks give one linear group action on the vector,
-    the direct sum of the subtasks' representations and a trivial one on the code (g does not change
-    which subtask a row does, only which arm). Rewards: each arm's subtask's."""
+    """What an arm observes: the observation of the subtask it holds in its world, followed by a
+    one-hot code of that subtask (g acts trivially on the code: it changes which arm does a
+    subtask, not which subtask a row does). Where the subtasks share one observation layout and
+    representation (box-lift's two sides), every subtask's observation fills the same columns, and
+    the code alone tells them apart, as one policy doing both subtasks needs. Where they differ
+    (table-clean's 84 and 87), each subtask has its own block of columns, zeros in the others:
+    zero-padding to the widest would give no linear group action, while disjoint blocks give the
+    direct sum of the subtasks' representations. Rewards: each arm's subtask's."""
 
     def __init__(self, env: SymmetricVecEnv) -> None:
         super().__init__(env)
@@ -182,21 +184,27 @@ class _ArmView(SubtaskStreams):
             raise ValueError(f"{type(self).__name__} needs one subtask per arm: {len(env.subtasks)} subtasks for "
                              f"{env.num_agents} arms")
         code = trivial(env.group, len(env.subtasks))
-        self.arm_obs_rep = direct_sum([s.obs_rep for s in env.subtasks] + [code], name="subtask blocks + code")
-        self.arm_critic_rep = direct_sum([s.critic_obs_rep for s in env.subtasks] + [code],
-                                         name="subtask critic blocks + code")
+        self._columns: dict[str, list[int]] = {}
+        reps = {}
+        for key, rep_name in (("policy", "obs_rep"), ("critic", "critic_obs_rep")):
+            own = [getattr(s, rep_name) for s in env.subtasks]
+            shared = len({rep.images for rep in own}) == 1
+            widths = [0 if shared else rep.dim for rep in own]
+            self._columns[key] = [sum(widths[:k]) for k in range(len(own))] + [own[0].dim if shared else sum(widths)]
+            reps[key] = direct_sum((own[:1] if shared else own) + [code],
+                                   name=f"{'shared' if shared else 'per-subtask'} {key} columns + subtask code")
+        self.arm_obs_rep, self.arm_critic_rep = reps["policy"], reps["critic"]
 
     def _arm_rows(self, obs: TensorDict, held: torch.Tensor, key: str) -> torch.Tensor:
         """(arms, worlds, width): row [a, w] is what arm a of world w observes."""
         specs, n = self.env.subtasks, self.env.num_envs
-        widths = [obs[s.name][key].shape[1] for s in specs]
-        rows = torch.zeros(self.env.num_agents, n, sum(widths) + len(specs), device=self.device)
+        *starts, code = self._columns[key]
+        rows = torch.zeros(self.env.num_agents, n, code + len(specs), device=self.device)
         worlds = torch.arange(n, device=self.device)
-        start = 0
-        for k, (spec, width) in enumerate(zip(specs, widths)):
-            rows[held[:, k], worlds, start:start + width] = obs[spec.name][key]
-            rows[held[:, k], worlds, sum(widths) + k] = 1.0
-            start += width
+        for k, (spec, start) in enumerate(zip(specs, starts)):
+            x = obs[spec.name][key]
+            rows[held[:, k], worlds, start:start + x.shape[1]] = x
+            rows[held[:, k], worlds, code + k] = 1.0
         return rows
 
     def _arm_rewards(self, rewards: torch.Tensor, held: torch.Tensor) -> torch.Tensor:
