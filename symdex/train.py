@@ -202,13 +202,16 @@ class ProgressPrinter:
     def __init__(self, total: int, start: int) -> None:
         from tqdm import tqdm
 
+        from .learning.runner import TASK_REWARD
+
+        self.reward_key = TASK_REWARD
         self.bar = tqdm(total=total, initial=start, unit="it", dynamic_ncols=True, file=sys.stdout,
                         disable=None if sys.stdout.isatty() else True)
         self.interactive = not self.bar.disable
         self.history: list[dict[str, float]] = []  # per iteration: the reward and the task's own measures
 
     def __call__(self, iteration: int, metrics: dict[str, float]) -> None:
-        reward = sum(v for k, v in metrics.items() if k.startswith("reward/") and k.count("/") == 1)
+        reward = metrics[self.reward_key]
         task = {k.removeprefix("env/task/"): v for k, v in metrics.items() if k.startswith("env/task/")}
         self.history.append({"reward per step": reward, **task})
         text = (f"reward {reward:8.3f}  success {metrics.get('episode/success', float('nan')):.3f}  "

@@ -22,7 +22,7 @@ from symdex.groups import trivial
 from symdex.learning.curriculum import CurriculumConfig
 from symdex.learning.equivariant import equivariance_error
 from symdex.learning.ppo import PPOConfig
-from symdex.learning.runner import RunnerConfig, TensorBoardLogWriter
+from symdex.learning.runner import TASK_REWARD, RunnerConfig, TensorBoardLogWriter
 from symdex.policy import build_for_policy, load_policy
 from symdex.tasks import TASKS
 from symdex.tasks.base import EnvConfig
@@ -156,6 +156,31 @@ def test_sm_c_trains_one_critic_on_the_total_reward():
     assert all(torch.equal(a, b) for a, b in zip(critic, first.critic.parameters()))
     assert "value" not in losses and "critic_lr" not in losses
     assert set(second.state_dict()) == {"actor", "actor_optimizer"}
+
+
+class RecordingToyEnv(ToyReachEnv):
+    """The toy env, keeping the sum of its rewards over subtasks and worlds at every step."""
+
+    def __init__(self, **kwargs) -> None:
+        super().__init__(**kwargs)
+        self.reward_sums: list[float] = []
+
+    def step(self, actions):
+        obs, rewards, dones, extras = super().step(actions)
+        self.reward_sums.append(float(rewards.sum()))
+        return obs, rewards, dones, extras
+
+
+@pytest.mark.parametrize("algo", tuple(ALGOS))
+def test_the_task_reward_is_logged_alike_for_every_algorithm(algo):
+    """reward/all_subtasks is the task's reward per world and step summed over subtasks, however
+    the streams split it (E-IPPO's rows, SM-c's two copies of the total), so runs compare."""
+    env = RecordingToyEnv(num_envs=8)
+    runner = algorithm_runner(algo, env, TINY_MODEL, TOY_RUNNER)
+    seen = []
+    runner.callbacks.append(lambda iteration, metrics: seen.append(metrics))
+    runner.learn(1)
+    assert seen[0][TASK_REWARD] == pytest.approx(sum(env.reward_sums) / (len(env.reward_sums) * 8), rel=1e-5)
 
 
 @pytest.mark.parametrize("algo", BASELINES)

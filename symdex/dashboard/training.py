@@ -24,7 +24,7 @@ TRAINING_PLOTS: tuple[tuple[str, re.Pattern[str]], ...] = (
     ("success, training episodes", re.compile(r"episode/success_(original|mirrored)")),
     ("success, evaluation", re.compile(r"eval/success_(original|mirrored)")),
     ("curriculum stage", re.compile(r"curriculum/stage")),
-    ("throughput [env steps/s]", re.compile(r"perf/.+")),
+    ("throughput [env steps/s]", re.compile(r"perf/.+_per_s")),
 )
 
 

@@ -94,7 +94,8 @@ class SubtaskStreams:
         held = self.env.subtask_agent.clone()
         obs, rewards, dones, extras = self.env.step(self.task_actions(actions, held))
         rows = self.num_envs // self.num_worlds  # every row of a world ends its episode with it
-        extras = {**extras, **{key: extras[key].repeat(rows) for key in ("time_outs", "success", "element")}}
+        extras = {**extras, **{key: extras[key].repeat(rows) for key in ("time_outs", "success", "element")},
+                  "task_reward": rewards.sum(dim=1)}
         if extras.get("final_observations") is not None:  # the state before the reset: the old assignment
             extras["final_observations"] = self.observe(extras["final_observations"], held)
         return self.observe(obs, self.env.subtask_agent), self.stream_rewards(rewards, held), dones.repeat(rows), extras

@@ -100,6 +100,11 @@ class RunnerConfig:
         return self.subtask_ppo.get(subtask, self.ppo)
 
 
+# The task's reward per world and step, summed over its subtasks: comparable across algorithms,
+# whose per-stream rewards (reward/<stream>) are not.
+TASK_REWARD = "reward/all_subtasks"
+
+
 @dataclass(frozen=True)
 class EvalResult:
     """Success of each world's first episode; split by whether that episode started mirrored (for a
@@ -279,6 +284,9 @@ class MultiTaskPPORunner:
         # done, success, transformed (the episode started from a non-identity group element), per world
         flags = torch.zeros(3, steps, w, dtype=torch.bool, device=self.device)
         reward_sum = torch.zeros(len(self.algorithms), device=self.device)
+        # The task's reward summed over its subtasks, per world: what every algorithm's streams split
+        # or share differently (SM-c's two streams both get it, E-IPPO's rows each get one arm's).
+        task_reward_sum = torch.zeros((), device=self.device)
         env_log: dict[tuple[str, ...], torch.Tensor] = {}  # per name set, stacked on the device: one sync at the end
         obs = self._obs
         with torch.inference_mode():
@@ -290,6 +298,7 @@ class MultiTaskPPORunner:
                 for k, (name, alg) in enumerate(self.algorithms.items()):
                     alg.process_env_step(rewards[:, k], dones, time_outs, None if final is None else final[name])
                 reward_sum += rewards.sum(dim=0)
+                task_reward_sum += extras.get("task_reward", rewards).sum()
                 flags[:, step] = torch.stack([dones[:w], (extras["success"] & dones)[:w],
                                               ((extras["element"] != 0) & dones)[:w]])
                 log = extras["log"]
@@ -307,6 +316,7 @@ class MultiTaskPPORunner:
         self.curriculum.record(success[done])
         return {
             "reward_mean": (reward_sum / (steps * env.num_envs)).tolist(),
+            "task_reward_mean": float(task_reward_sum / (steps * w)),
             "counts": torch.stack(
                 [(done & ~mirrored).sum(), (success & ~mirrored).sum(), mirrored.sum(), (success & mirrored).sum()]
             ).tolist(),
@@ -362,6 +372,7 @@ class MultiTaskPPORunner:
         }
         for name, mean in zip(self.algorithms, rollout["reward_mean"]):
             metrics[f"reward/{name}"] = mean
+        metrics[TASK_REWARD] = rollout["task_reward_mean"]
         for name, loss in losses.items():
             for key, value in loss.items():
                 tag = f"lr/{name}/{key.removesuffix('_lr')}" if key.endswith("_lr") else f"loss/{name}/{key}"
