@@ -107,6 +107,7 @@ def plot(rows: list[dict], metric: str, out: Path) -> None:
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.ticker import EngFormatter
 
     tasks = sorted({row["task"] for row in rows})
     algos = sorted({row["algo"] for row in rows}, key=_algo_order)
@@ -117,14 +118,16 @@ def plot(rows: list[dict], metric: str, out: Path) -> None:
             curve = [row for row in rows if row["task"] == task and row["algo"] == algo]
             if not curve:
                 continue
-            x = np.array([row["env_steps"] for row in curve]) / 1e6
+            x = np.array([row["env_steps"] for row in curve])
             mean = np.array([row["success_mean"] for row in curve])
             std = np.array([row["success_std"] for row in curve])
             seeds = max(row["seeds"] for row in curve)
-            ax.plot(x, mean, "-o", markersize=3, color=colours[algo], label=f"{algo} ({seeds} seeds)")
+            ax.plot(x, mean, "-o", markersize=3, color=colours[algo],
+                    label=f"{algo} ({seeds} seed{'s' if seeds > 1 else ''})")
             ax.fill_between(x, np.clip(mean - std, 0, 1), np.clip(mean + std, 0, 1), color=colours[algo], alpha=0.2)
         ax.set_title(task)
-        ax.set_xlabel("env-steps (millions)")
+        ax.set_xlabel("env-steps")
+        ax.xaxis.set_major_formatter(EngFormatter())  # 2 k on a CPU smoke run, 500 M on the paper's scale
         ax.set_ylim(-0.02, 1.02)
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8)
