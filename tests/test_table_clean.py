@@ -5,8 +5,8 @@ import pytest
 import torch
 
 from symdex.tasks.base import EnvConfig
-from kinematics import solve_palm_ik
-from symdex.tasks.table_clean import CUBE_HALF, READY_Q, TableCleanConfig, TableCleanEnv
+from kinematics import HAND_CLOSED, HAND_OPEN, follow_plans, palm_down, solve_palm_ik
+from symdex.tasks.table_clean import CUBE_HALF, TableCleanConfig, TableCleanEnv
 from symdex.tasks.table_clean.kernels import PLACED_STEPS
 
 H = np.diag([1.0, -1.0, 1.0])
@@ -247,18 +247,10 @@ def test_rewards_match_the_numpy_reference(env):
 
 # --- a scripted solution: both hands pick their cube top-down and drop it in the tote ------------
 CUBE_IN_PALM = np.array([0.11, 0.015, 0.0])  # the grasped cube's centre in the palm frame
-HAND_OPEN = np.array(READY_Q[6:])
-HAND_CLOSED = np.array([-0.12, 1.22, 0.30, 0.0, 0.03, 1.16, 0.43, 0.0, 0.0, 0.7, 0.3, 0.0, 1.396, 0.63, 0.08, 0.85])
 HAND_RELEASE = np.concatenate([HAND_OPEN[:12], [1.396, 0.63, 0.08, 0.2]])
 CARRY_HEIGHT = 0.22  # the cube's centre while carried (it hangs a few cm lower): over the rim
 CARRY_SETTLE = 8  # steps over the drop point before the hand opens
 FALL_STEPS = 6  # steps from the first hand's opening until its cube is out of the second's way
-
-
-def palm_down(fingers_yaw):
-    """Palm rotation: grasping face down, fingers horizontal along ``fingers_yaw``."""
-    x, z = np.array([0.0, 0.0, -1.0]), np.array([np.cos(fingers_yaw), np.sin(fingers_yaw), 0.0])
-    return np.column_stack([x, np.cross(z, x), z])
 
 
 def pick_and_drop(env, cube_p, cube_yaw, drop_p, start, wait=False):
@@ -303,31 +295,20 @@ def clean_the_table(seed, stage):
     second = [(mirror.apply(np.concatenate([q, start[22:]]))[22:], phase) for q, phase in pick_and_drop(
         env, H @ cubes[1][:3], -yaw[1], H @ (tote + [0.0, 0.03, 0.0]), start, wait=True)]
     env.load_state_dict(episode)  # planning moved the robots: back to the episode's start
-    scale = env.sim.action_scale.numpy().astype(np.float64)
-    stops, there, released_since, trace = [0, 0], [0, 0], None, []
-    for step in range(1, env.max_episode_length + 1):
-        command = env.sim.command.numpy()[0].astype(np.float64)
-        action = np.zeros(44)
-        for arm, plan in enumerate((first, second)):
-            joints = slice(22 * arm, 22 * arm + 22)
-            target, phase = plan[stops[arm]]
-            there[arm] = there[arm] + 1 if np.abs(target - command[joints]).max() < 1e-3 else 0
-            # The arm lags its command (the EMA, the PD): over the tote it settles before letting go.
-            settled = there[arm] > (CARRY_SETTLE if phase == "carry" else 0)
-            waiting = phase == "wait" and (released_since is None or step - released_since < FALL_STEPS)
-            if settled and stops[arm] < len(plan) - 1 and not waiting:
-                stops[arm], there[arm] = stops[arm] + 1, 0
-                target, phase = plan[stops[arm]]
-            if arm == 0 and phase == "release" and released_since is None:
-                released_since = step
-            action[joints] = np.clip((target - command[joints]) / scale[joints], -1.0, 1.0)
-        _, _, dones, extras = env.step(torch.as_tensor(action, dtype=torch.float32)[None])
-        trace.append((first[stops[0]][1], second[stops[1]][1], env.sim.body_poses()[0, env.layout.cube_body.numpy(), :3]))
-        if bool(extras["success"][0]):
-            return step, trace
-        if bool(dones[0]):
-            break
-    return None, trace
+    first_released = [0]  # steps since the first hand began to open
+
+    def may_leave(arm, phase, there, steps, phases):
+        if arm == 1:  # asked every step until it lets go itself
+            first_released[0] += phases[0] == "release"
+        # The arm lags its command (the EMA, the PD): over the tote it settles before letting go.
+        if phase == "carry":
+            return there > CARRY_SETTLE
+        if phase == "wait":
+            return there > 0 and first_released[0] > FALL_STEPS
+        return there > 0
+
+    return follow_plans(env, [first, second], may_leave,
+                        on_step=lambda e: e.sim.body_poses()[0, e.layout.cube_body.numpy(), :3].round(3).tolist())
 
 
 @pytest.mark.parametrize("seed, stage", [(0, 0), (0, 10)])

@@ -303,8 +303,10 @@ WOOD, TRAY, STEEL = (0.62, 0.45, 0.3), (0.72, 0.55, 0.38), (0.7, 0.7, 0.72)  # c
 # tasks.md 2.1's stand-ins (the release's toy dog and drawer are external assets): a toy of two boxes,
 # mirror-symmetric about its own xz-plane (0.11 kg), and a cabinet of 1 cm boards, open at its front
 # (local +x; the cabinet is turned 180 degrees to face the arms), its origin at its centre, with a
-# tray that slides out along local +x (0 closed to 0.25 m open) and a bar handle 3 cm proud of its
-# centred front panel. The slide has no spring: a drawer that closes itself (the release's 10 N/m
+# tray that slides out along local +x (0 closed to 0.25 m open) and a bar handle 5 cm proud of its
+# centred front panel, 0.16 m wide: the 4 cm behind the bar and 0.12 m between its posts take an
+# Allegro hand's curled fingertips (2.4 cm across, the index to ring span 9 cm), which the reference's
+# 0.10 m bar 3 cm proud would not. The slide has no spring: a drawer that closes itself (the release's 10 N/m
 # drive to 0) leaves nothing for the closing arm to do; 2 N of dry friction keeps it where a hand
 # leaves it.
 TOY = (0.9, 0.75, 0.2)
@@ -312,7 +314,8 @@ DRAWER_CABINET = (0.40, 0.10, 0.10)  # the release's, for the right arm placing 
 DRAWER_TRAVEL_INSERT = 0.25
 CABINET_OUTER = (0.15, 0.15, 0.10)  # half extents: 0.30 x 0.30 x 0.20 m
 BOARD = 0.01
-HANDLE_PROUD = 0.03
+HANDLE_PROUD = 0.05
+HANDLE_HALF_WIDTH = 0.08
 TRAY_MASS = 0.5
 
 
@@ -342,9 +345,11 @@ def _drawer_cabinet() -> ArticulatedObject:
         _box("side_left", (centre_x, width - t, floor_z + wall), (depth, t, wall), TRAY),
         _box("side_right", (centre_x, -(width - t), floor_z + wall), (depth, t, wall), TRAY),
         _box("front", (hx - t, 0.0, 0.0), (t, hy, 0.09), TRAY),
-        _box("handle", (hx + HANDLE_PROUD, 0.0, 0.0), (0.01, 0.05, 0.01), STEEL),
-        _box("handle_left", (hx + HANDLE_PROUD / 2, 0.04, 0.0), (HANDLE_PROUD / 2, 0.01, 0.01), STEEL),
-        _box("handle_right", (hx + HANDLE_PROUD / 2, -0.04, 0.0), (HANDLE_PROUD / 2, 0.01, 0.01), STEEL),
+        _box("handle", (hx + HANDLE_PROUD, 0.0, 0.0), (0.01, HANDLE_HALF_WIDTH, 0.01), STEEL),
+        _box("handle_left", (hx + HANDLE_PROUD / 2, HANDLE_HALF_WIDTH - 0.01, 0.0), (HANDLE_PROUD / 2, 0.01, 0.01),
+             STEEL),
+        _box("handle_right", (hx + HANDLE_PROUD / 2, -(HANDLE_HALF_WIDTH - 0.01), 0.0),
+             (HANDLE_PROUD / 2, 0.01, 0.01), STEEL),
     ), mass=TRAY_MASS)
     slide = Joint("slide", "prismatic", "carcass", "tray", axis=(1.0, 0.0, 0.0), limits=(0.0, DRAWER_TRAVEL_INSERT),
                   damping=1.0, friction=2.0)
@@ -390,6 +395,37 @@ def _drill() -> RigidObject:
 
 
 THREADING = Scene("threading", base="tabletop", objects=(_holed_cube(), _drill()))
+
+# --- handover ------------------------------------------------------------------------------------
+# tasks.md 5.1's stand-in for the release's orange bottle (an external asset): 0.24 m tall, a body
+# of radius 0.035 m up to 0.19 m and a neck of radius 0.015 m above, its origin at the centre and
+# local z towards the cap. It stands on a thin square base plate, whose box-box contacts with the
+# table are exactly mirror-symmetric (a cylinder gets one contact on a box in MuJoCo Warp, and a
+# standing prism mesh, collided by GJK, rocked differently from its mirror image); the body's
+# cylinder ends a millimetre above the plate's underside. 0.25 kg (the middle of the paper's
+# [0.1, 0.4] kg range) with a solid cylinder's inertia about the origin.
+BOTTLE_HEIGHT = 0.24
+BOTTLE_RADIUS, BOTTLE_NECK_RADIUS, BOTTLE_SHOULDER = 0.035, 0.015, 0.19  # the shoulder above the base
+BOTTLE_BASE_HALF = (0.032, 0.032, 0.003)
+BOTTLE_MASS = 0.25
+BOTTLE_COLOR = (0.95, 0.55, 0.15)
+
+
+def _bottle() -> RigidObject:
+    h, r = BOTTLE_HEIGHT / 2, BOTTLE_RADIUS
+    shoulder = BOTTLE_SHOULDER - h
+    body_bottom = -h + 0.001
+    inertia = (BOTTLE_MASS * (3 * r * r + BOTTLE_HEIGHT ** 2) / 12,) * 2 + (BOTTLE_MASS * r * r / 2,)
+    return RigidObject("bottle", (
+        _box("base", (0.0, 0.0, -h + BOTTLE_BASE_HALF[2]), BOTTLE_BASE_HALF, BOTTLE_COLOR),
+        Shape("body", "cylinder", (r, shoulder - body_bottom), (0.0, 0.0, (shoulder + body_bottom) / 2),
+              color=BOTTLE_COLOR),
+        Shape("neck", "cylinder", (BOTTLE_NECK_RADIUS, h - shoulder), (0.0, 0.0, (h + shoulder) / 2),
+              color=BOTTLE_COLOR),
+    ), pos=(0.20, -0.25, h + 0.0005), mass=BOTTLE_MASS, inertia=inertia, friction=(1.0, 1.0, 0.0))
+
+
+HANDOVER = Scene("handover", base="tabletop", objects=(_bottle(),))
 
 # --- the framework demo: every kind of shape, a coacd mesh, an articulated fixture ----------------
 # A 14 cm plastic bowl (12 hulls of at most 32 vertices) with a ball in it, a cabinet on the
@@ -457,5 +493,5 @@ FRAMEWORK_DEMO = Scene("framework_demo", base="tabletop", objects=(
     ), pos=(-0.2, 0.0, 0.0)),
 ), multiccd=True)
 
-SCENES: dict[str, Scene] = {s.name: s for s in (TABLETOP, BOX_LIFT, TABLE_CLEAN, DRAWER_INSERT, THREADING, FOUR_ARM,
-                                                FRAMEWORK_DEMO)}
+SCENES: dict[str, Scene] = {s.name: s for s in (TABLETOP, BOX_LIFT, TABLE_CLEAN, DRAWER_INSERT, THREADING, HANDOVER,
+                                                FOUR_ARM, FRAMEWORK_DEMO)}
