@@ -204,7 +204,7 @@ def test_training_view_gets_live_curves_cheaply(dashboard, client):
                      and m["props"]["title"] == title and len(m["props"]["data"][0]) == 3), None)
 
     rewards = client.wait_for(lambda: chart("mean reward per subtask"), what="the reward curves")
-    assert [s["label"] for s in rewards["props"]["series"]] == ["iteration", "fetch", "home"]
+    assert [s["label"] for s in rewards["props"]["series"]] == ["iteration", "fetch", "home", "all_subtasks"]
     assert list(rewards["props"]["data"][0]) == [1.0, 2.0, 3.0]
     assert client.wait_for(lambda: chart("throughput [env steps/s]"), what="the throughput curve")
     assert client.wait_for(lambda: chart("curriculum stage"), what="the curriculum curve")
