@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from .base import EnvConfig, TaskEnv
+from .bowl_stir import BowlStirConfig, BowlStirEnv
 from .box_lift import BoxLiftConfig, BoxLiftEnv
 from .drawer_insert import DrawerInsertConfig, DrawerInsertEnv
 from .table_clean import TableCleanConfig, TableCleanEnv
@@ -13,6 +14,7 @@ TASKS: dict[str, tuple[type, type]] = {
     "table_clean": (TableCleanEnv, TableCleanConfig),
     "drawer_insert": (DrawerInsertEnv, DrawerInsertConfig),
     "threading": (ThreadingEnv, ThreadingConfig),
+    "bowl_stir": (BowlStirEnv, BowlStirConfig),
 }
 
 

@@ -203,6 +203,16 @@ class TaskEnv(ABC):
             raise ValueError(f"{what} {right} is outside the arm's joint limits")
         return q
 
+    def goal_per_element(self, position, rotation) -> wp.array:
+        """(group order,) transforms: a goal pose (position, quaternion x y z w) of the untransformed
+        frame as each group element moves it: Q p, and Q R Q^T (the quaternion's vector part turned
+        by det(Q) Q)."""
+        poses = []
+        for q_mat in self._element_rotation.numpy().astype(np.float64):
+            vector = np.linalg.det(q_mat) * (q_mat @ np.asarray(rotation[:3]))
+            poses.append([*(q_mat @ np.asarray(position)), *vector, rotation[3]])
+        return wp.array(np.asarray(poses, np.float32), dtype=wp.transform, device=self.wp_device)
+
     def _reset_pose(self) -> np.ndarray:
         """Joint positions a world of the identity element starts from (one of element g from g . q), by default the
         robots' default pose; called once, before ``_task_setup``."""

@@ -123,17 +123,8 @@ class ThreadingEnv(TaskEnv):
         self.tips = wp.array(tips, dtype=int, device=dev)
         self.initial_p = self.objects.initial_p
         self.object_params = self.objects.params
-        self.cube_goal = self._goal_per_element(t.cube_goal, ROLLED)
-        self.drill_goal = self._goal_per_element(t.drill_goal, QUARTER)
-
-    def _goal_per_element(self, position, rotation) -> wp.array:
-        """A goal pose as each group element moves it: Q p, and Q R Q^T (the quaternion's vector part
-        turned by det(Q) Q)."""
-        poses = []
-        for q_mat in self._element_rotation.numpy().astype(np.float64):
-            vector = np.linalg.det(q_mat) * (q_mat @ np.asarray(rotation[:3]))
-            poses.append([*(q_mat @ np.asarray(position)), *vector, rotation[3]])
-        return wp.array(np.asarray(poses, np.float32), dtype=wp.transform, device=self.wp_device)
+        self.cube_goal = self.goal_per_element(t.cube_goal, ROLLED)
+        self.drill_goal = self.goal_per_element(t.drill_goal, QUARTER)
 
     def _task_reset(self, mask: wp.array) -> None:
         self.objects.reset(mask)

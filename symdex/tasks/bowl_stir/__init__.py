@@ -1,0 +1,236 @@
+"""Bowl-stir: one hand pushes the bowl of balls to the middle and holds it, the other stirs them with a whisk.
+
+The release's ``stirBowl`` (tasks.md section 4) with its bugs fixed rather than copied: the three
+balls start apart on the bowl's floor (the release's overlapped, and burst apart at every reset);
+success ends the episode and its bonus is paid once (see kernels.REWARDS), and it needs the stirring
+position held for ``hold_steps`` steps with every ball still in the bowl (the release counted any
+single step); the stir term pays for the balls' motion relative to the bowl, balls in it only.
+Added as the paper lists (the release has none): the curriculum's randomisation of the start poses
+(+-0.10 m in x, +-0.075 m in y so that the whisk's head and the bowl never overlap, the whisk's yaw
++-0.6 rad), the balls' masses (the paper's [0.02, 0.2] kg; it does not say which object, and the
+bowl and whisk, 1.0 and 0.25 kg, lie outside that range), friction, pushes on the bowl and the whisk
+(not the 0.1 kg balls, which a 0.5 N push would throw out), observation noise and the penalties.
+Ours too: the stand-in bowl, whisk and balls of tools/scene_description.py; the bowl's yaw is not
+drawn (it is round); the bowl arm's palm target is against the bowl's outer wall on its own side.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+import warp as wp
+
+from ...sim.simulation import SimConfig, SolverConfig
+from ..base import EnvConfig, TaskEnv
+from ..objects import RandomizedObjects
+from ..observations import ARM_TERMS, LAST_ACTION, PALM_SURFACE_POINT, ObsLayout, ObsTerm
+from . import kernels
+from .kernels import BEATER, BOWL, REWARDS
+
+BALL_TERMS = tuple(term for i in range(3) for term in (ObsTerm(f"ball{i}_position", "position"),
+                                                         ObsTerm(f"ball{i}_linear_velocity", "velocity")))
+BEATER_POLICY = ObsLayout(ARM_TERMS + (
+    ObsTerm("whisk_position", "position"), ObsTerm("whisk_rotation", "rotation"), *BALL_TERMS,
+    ObsTerm("whisk_goal_position", "position"), ObsTerm("whisk_goal_rotation", "rotation"), LAST_ACTION))  # 120
+BOWL_POLICY = ObsLayout(ARM_TERMS + (
+    ObsTerm("bowl_position", "position"), ObsTerm("bowl_rotation", "rotation"),
+    ObsTerm("bowl_linear_velocity", "velocity"), ObsTerm("bowl_goal_position", "position"),
+    ObsTerm("bowl_goal_rotation", "rotation"), LAST_ACTION))  # 105, the release's
+BEATER_CRITIC = ObsLayout(BEATER_POLICY.terms + (
+    ObsTerm("bowl_position", "position"), ObsTerm("whisk_linear_velocity", "velocity"),
+    ObsTerm("whisk_angular_velocity", "angular_velocity"), ObsTerm("bowl_held", "scalar"),
+    ObsTerm("ball_mass", "scalar"), ObsTerm("friction", "scalar")))
+BOWL_CRITIC = ObsLayout(BOWL_POLICY.terms + (
+    ObsTerm("whisk_position", "position"), ObsTerm("bowl_angular_velocity", "angular_velocity"),
+    ObsTerm("bowl_held", "scalar"), ObsTerm("friction", "scalar")))
+
+BOWL_REST = 0.0005  # the bowl's origin (its bottom) above the table
+BALL_REST = 0.048  # a ball's centre on the bowl's 18 mm floor
+BALL_RING = 0.042  # the balls start this far from the bowl's axis, 120 degrees apart
+BOWL_INNER = (0.115, 0.08)  # the bowl's inner radius at its rim, and the rim's height
+WHISK_REST = 0.0192  # the whisk's origin above the table, lying
+# Lying, its handle towards the right arm (-y) and its head towards the middle: turned onto its side
+# (+90 degrees about x, its head-to-handle axis then along -y) with its blade cross at 45 degrees
+# (so it rests on two blades), and tipped 8.29 degrees more by its handle end resting on the table.
+_TILT = math.radians(98.29) / 2
+WHISK_LYING = (math.sin(_TILT) * math.cos(math.pi / 8), -math.sin(_TILT) * math.sin(math.pi / 8),
+               math.cos(_TILT) * math.sin(math.pi / 8), math.cos(_TILT) * math.cos(math.pi / 8))  # x, y, z, w
+# The bowl arm's palm target, for the left arm (the right arm's is its mirror): the grasping face
+# against the bowl's outer wall on the arm's side (+y) at mid height, facing the bowl (palm x along
+# -y), fingers down (palm z along -z).
+LEFT_BOWL_POINT = (0.0, 0.115, 0.045)
+LEFT_BOWL_FRAME = np.array([[0.0, 1.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])  # columns: palm x, y, z
+# The right arm's start: its palm face down over the lying whisk's handle (fingers along +x), the
+# hand open; the left arm's mirrors it, over the bowl's rim on its side. From the robots' default
+# pose the hands would sweep through the objects.
+READY_Q = (-0.1675, -0.7996, -0.7767, 1.4033, -1.567, -4.735,
+           -0.12, 1.05, 0.15, 0.0, 0.03, 1.0, 0.27, 0.0, 0.0, 0.7, 0.3, 0.0, 1.396, 0.63, 0.08, 0.55)
+
+BowlStirRewards = REWARDS.config_class("BowlStirRewards", "Bowl-stir's reward weights per policy step.")
+
+
+def _env() -> EnvConfig:
+    # Measured in the busy states (a hand on the whisk, the whisk among the balls, a hand on the
+    # bowl): see the capacities' test in tests/test_bowl_stir.py.
+    return EnvConfig(sim=SimConfig(solver=SolverConfig(nconmax=80, njmax=300)))
+
+
+@dataclass
+class BowlStirRandomization:
+    """Ranges at the last curriculum stage; stage 0 is each range's midpoint, the release's start."""
+
+    whisk_x: tuple[float, float] = (0.0, 0.20)
+    whisk_y: tuple[float, float] = (-0.40, -0.25)
+    whisk_yaw: tuple[float, float] = (-0.6, 0.6)
+    bowl_x: tuple[float, float] = (0.0, 0.20)
+    bowl_y: tuple[float, float] = (0.125, 0.275)
+    ball_mass: tuple[float, float] = (0.02, 0.2)  # paper Table 5
+    friction: tuple[float, float] = (0.24, 1.6)
+    object_force: float = 0.5  # N, on the bowl and the whisk
+    object_position_noise: float = 0.01  # m, uniform
+    joint_position_noise: float = 0.005  # rad, normal
+
+
+@dataclass
+class BowlStirConfig:
+    env: EnvConfig = field(default_factory=_env)
+    rewards: BowlStirRewards = field(default_factory=BowlStirRewards)
+    randomization: BowlStirRandomization = field(default_factory=BowlStirRandomization)
+    whisk_goal: tuple[float, float, float] = (-0.10, 0.0, 0.28)  # head down (its handle axis up) there
+    bowl_goal: tuple[float, float, float] = (-0.10, 0.0, BOWL_REST)  # the release's, on the table
+    whisk_gate: float = 0.1
+    whisk_upright: tuple[float, float] = (0.8, 0.7)  # axis cos for the stir term, and for success
+    bowl_gate: tuple[float, float] = (0.05, 0.1)  # at its goal, and near enough for success
+    bowl_upright: float = 0.97
+    bowl_hold_steps: int = 5  # at its goal before stirring pays
+    hold_steps: int = 10  # stirring position held before success
+    drop_height: float = -0.2
+    contact_threshold: float = 1.0  # N
+    whisk_mass: float = 0.25
+    bowl_mass: float = 1.0
+    # The right arm's 22 joints at reset (the left's mirror them); None (from Python): the default pose.
+    ready_q: tuple[float, ...] | None = READY_Q
+
+
+class BowlStirEnv(TaskEnv):
+    scene = "bowl_stir"
+    subtask_names = (BEATER, BOWL)  # beater: the right arm's in an unmirrored world
+    obs_layout = BEATER_POLICY
+    critic_layout = BEATER_CRITIC
+    subtask_layouts = {BOWL: (BOWL_POLICY, BOWL_CRITIC)}
+    reward_table = REWARDS
+
+    def __init__(self, config: BowlStirConfig) -> None:
+        self.task = config
+        super().__init__(config.env)
+
+    @property
+    def config(self) -> BowlStirConfig:
+        return self.task
+
+    def _reset_pose(self) -> np.ndarray:
+        if self.num_agents != 2:  # checked here, as this runs first (before _task_setup)
+            raise ValueError(f"bowl-stir needs two arms, the scene has {self.num_agents}")
+        return self._symmetric_start(self.task.ready_q, "bowl-stir ready_q")
+
+    def _task_setup(self) -> None:
+        sim, dev, t = self.sim, self.wp_device, self.task
+        rnd = t.randomization
+        self.objects = RandomizedObjects(
+            self, ["/World/whisk", "/World/bowl"],
+            [(rnd.whisk_x, rnd.whisk_y, rnd.whisk_yaw, WHISK_REST, WHISK_LYING),
+             (rnd.bowl_x, rnd.bowl_y, (0.0, 0.0), BOWL_REST)],
+            [(t.whisk_mass, t.whisk_mass), (t.bowl_mass, t.bowl_mass)], rnd.friction, rnd.object_force)
+        # The balls draw their masses and the world's friction (the same draw: one stream per purpose)
+        # and are never pushed; place_balls puts them in the bowl.
+        self.balls = RandomizedObjects(self, [f"/World/ball{i}" for i in range(3)], [((0.0, 0.0),) * 3 + (BALL_REST,)] * 3,
+                                       [rnd.ball_mass] * 3, rnd.friction, 0.0)
+        whisk, bowl = self.objects.objects
+        mirror = np.diag([1.0, -1.0, 1.0])
+        sides = self.arm_sides()
+        layout = kernels.BowlStirLayout()
+        layout.whisk_body, layout.bowl_body = whisk.body, bowl.body
+        layout.ball_body = wp.array([b.body for b in self.balls.objects], dtype=int, device=dev)
+        layout.palm_body = wp.array([r.palm_body for r in sim.robots], dtype=int, device=dev)
+        layout.palm_point = wp.vec3(*PALM_SURFACE_POINT)
+        layout.bowl_point = wp.array([np.asarray(LEFT_BOWL_POINT) * (1.0 if s > 0 else np.diag(mirror)) for s in sides],
+                                     dtype=wp.vec3, device=dev)
+        frames = [LEFT_BOWL_FRAME if s > 0 else mirror @ LEFT_BOWL_FRAME @ mirror for s in sides]
+        layout.bowl_frame = wp.array(np.stack(frames).astype(np.float32), dtype=wp.mat33, device=dev)
+        layout.whisk_gate = t.whisk_gate
+        layout.whisk_upright = wp.vec2(*t.whisk_upright)
+        layout.bowl_gate = wp.vec2(*t.bowl_gate)
+        layout.bowl_upright = t.bowl_upright
+        layout.bowl_hold_steps = t.bowl_hold_steps
+        layout.bowl_inner = wp.vec2(*BOWL_INNER)
+        layout.contact_threshold = t.contact_threshold
+        tips = [b for r in sim.robots for b in r.fingertip_bodies]
+        self.tip_sensor = sim.add_contact_sensor(tips, counterparts=[whisk.body, bowl.body])
+        layout.whisk_column, layout.bowl_column = sim.counterpart_columns(self.tip_sensor, [whisk.body, bowl.body])
+        self.layout = layout
+        self.view = sim.view()
+        self.tips = wp.array(tips, dtype=int, device=dev)
+        self.initial_p = self.objects.initial_p
+        self.whisk_goal = self.goal_per_element(t.whisk_goal, (0.0, 0.0, 0.0, 1.0))
+        self.bowl_goal = self.goal_per_element(t.bowl_goal, (0.0, 0.0, 0.0, 1.0))
+        self.bowl_hold = wp.zeros(self.num_envs, dtype=int, device=dev)
+        ring = [(BALL_RING * math.cos(a), BALL_RING * math.sin(a), BALL_REST - BOWL_REST)
+                for a in np.radians([0.0, 120.0, 240.0])]
+        self.ball_offsets = wp.array(np.asarray(ring, np.float32), dtype=wp.vec3, device=dev)
+        self._bowl_hold_t = wp.to_torch(self.bowl_hold)
+        self._success_steps_t = wp.to_torch(self.success_steps)
+
+    def _task_reset(self, mask: wp.array) -> None:
+        self.objects.reset(mask)
+        self.balls.reset(mask)
+        arrays = self.balls.set.arrays
+        wp.launch(kernels.place_balls, dim=self.num_envs, device=self.wp_device, inputs=[
+            mask, self.element, self._element_rotation, self.initial_p, self.ball_offsets, arrays.coord, arrays.dof,
+            arrays.coords_per_world, arrays.dofs_per_world],
+            outputs=[self.sim.state_0.joint_q, self.sim.state_0.joint_qd, self.balls.initial_p, self.bowl_hold])
+
+    def _task_stage_changed(self) -> None:
+        self.objects.stage_changed()
+        self.balls.stage_changed()
+
+    def _task_pre_physics(self) -> None:
+        self.objects.pre_physics()
+
+    def _task_observations(self, obs: wp.array, critic: wp.array) -> None:
+        rnd = self.task.randomization
+        noise = 0.0 if self.cfg.orbit else 1.0  # observation noise would break the exact orbits
+        wp.launch(kernels.bowl_stir_observations, dim=(self.num_envs, self.num_subtasks), device=self.wp_device,
+                  inputs=[self.view, self.layout, self.subtask_agent_wp, self.last_actions, self.element,
+                          self.whisk_goal, self.bowl_goal, self.bowl_hold, self.balls.params, self.seed,
+                          self.step_counter, self.stage, noise * rnd.object_position_noise,
+                          noise * rnd.joint_position_noise, self.cfg.obs_clip],
+                  outputs=[obs, critic])
+
+    def _task_evaluate(self) -> None:
+        t = self.task
+        wp.launch(kernels.bowl_stir_success, dim=self.num_envs, device=self.wp_device, inputs=[
+            self.view, self.layout, self.element, self.whisk_goal, self.bowl_goal, t.hold_steps, t.drop_height,
+            self.episode_length, self.max_episode_length, self.nonfinite],
+            outputs=[self.bowl_hold, self.success_steps, self.success, self.terminated, self.time_out])
+        wp.launch(kernels.bowl_stir_rewards, dim=(self.num_envs, self.num_subtasks), device=self.wp_device, inputs=[
+            self.view, self.layout, self.subtask_agent_wp, self.tips, self.tip_sensor.force_matrix,
+            self.tip_sensor.total_force, self.initial_p, self.element, self.whisk_goal, self.bowl_goal,
+            self.bowl_hold, self.success, self.weights],
+            outputs=[self.terms, self.rewards])
+
+    def _task_log(self) -> dict[str, torch.Tensor]:
+        """How far the task got: the share of worlds whose bowl is held at its goal, and whose
+        stirring position holds."""
+        return {"task/bowl_held": (self._bowl_hold_t >= self.task.bowl_hold_steps).float().mean(),
+                "task/stirring": (self._success_steps_t > 0).float().mean()}
+
+    def _task_arrays(self) -> dict[str, wp.array]:
+        return {"initial_p": self.initial_p, "object_params": self.objects.params, "ball_start": self.balls.initial_p,
+                "ball_params": self.balls.params, "bowl_hold": self.bowl_hold}
+
+    def _task_state_loaded(self) -> None:
+        self.objects.state_loaded()
+        self.balls.state_loaded()

@@ -1,0 +1,339 @@
+"""Bowl-stir kernels: observations, the bowl's hold counter and the stirring success, the reward terms.
+
+Subtask ``beater`` picks the whisk, turns it head down over the bowl's goal and stirs the balls;
+subtask ``bowl`` pushes the bowl to its goal in front of the robots and holds it there. Subtask
+``k`` of world ``w`` is observed and rewarded from the arm that holds it, ``subtask_agent[w, k]``;
+goals and the bowl arm's palm frame are the world's, turned by its group element.
+"""
+
+import warp as wp
+
+from ...kernels.geometry import body_position, body_rotation, write_mat33, write_vec3
+from ...kernels.randomization import STREAM_OBSERVATION_NOISE, stage_fraction, world_rng
+from ...kernels.state import SimView
+from ...kernels.terms import (
+    axis_alignment,
+    frame_alignment,
+    goal_progress,
+    grasped,
+    hand_joint_power,
+    hold_count,
+    lift_fraction,
+    touches_other_than,
+    weighted_fingertip_reach,
+    write_arm_actions,
+    write_arm_block,
+)
+from ..rewards import Penalty, RewardTable, RewardTerm
+
+BEATER, BOWL = "beater", "bowl"
+# The release's terms and weights (per policy step), with its bugs fixed: the success bonus is paid
+# once, on the step the stirring succeeds, which ends the episode (the release paid 100 every step
+# the condition held and never ended it; 2000 once is threading's bonus), and the stir term pays for
+# the balls' motion in the bowl relative to it (the release's absolute ball speeds paid for carrying
+# the bowl, and for balls thrown out of it). Energy and collision, configured and never paid in the
+# release, ramp to the paper's final values.
+REWARDS = RewardTable(
+    RewardTerm("reach", 0.01, (BEATER,)),  # x 1 / weighted mean fingertip distance to the whisk (1/m)
+    RewardTerm("lift", 5.0, (BEATER,)),  # x share of the way up to the whisk goal + 5 cm, grasped
+    RewardTerm("to_goal", 50.0, (BEATER,)),  # x nearer the whisk goal than it started, grasped, high enough
+    RewardTerm("face_down", 20.0, (BEATER,)),  # x sqrt2 max(0, cos) handle-up axis to the goal's, near it, grasped
+    RewardTerm("stir", 1000.0, (BEATER,)),  # x |sum over balls in the bowl of |v - v_bowl|_xy| (m/s), stirring
+    RewardTerm("palm_to_bowl", 2.0, (BOWL,)),  # x -(palm grasping face to its frame on the bowl, m)
+    RewardTerm("palm_to_bowl_rotation", 0.5, (BOWL,)),  # x -(palm frame to its frame on the bowl, rad)
+    RewardTerm("bowl_to_goal", 10.0, (BOWL,)),  # x nearer the bowl goal than it started, upright
+    RewardTerm("bowl_at_goal", 5.0, (BOWL,)),  # x 1 while the bowl is at its goal, upright
+    RewardTerm("success", 2000.0),  # x 1 on the step the stirring succeeds
+    RewardTerm("energy", Penalty(-1e-6, -1e-3)),  # x hand joints' power (W)
+    RewardTerm("collision", Penalty(-0.01, -1000.0)),  # x 1 if a fingertip touches anything but its object
+)
+(REACH, LIFT, TO_GOAL, FACE_DOWN, STIR, PALM_TO_BOWL, PALM_TO_BOWL_ROTATION, BOWL_TO_GOAL, BOWL_AT_GOAL, SUCCESS,
+ ENERGY, COLLISION) = REWARDS.columns(
+    "reach", "lift", "to_goal", "face_down", "stir", "palm_to_bowl", "palm_to_bowl_rotation", "bowl_to_goal",
+    "bowl_at_goal", "success", "energy", "collision")
+TermValues = REWARDS.vector
+NUM_TERMS = wp.constant(len(REWARDS.names))
+NUM_BALLS = wp.constant(3)
+
+
+@wp.struct
+class BowlStirLayout:
+    whisk_body: int
+    bowl_body: int
+    ball_body: wp.array(dtype=int)  # (3,)
+    palm_body: wp.array(dtype=int)  # (agents,)
+    palm_point: wp.vec3  # the palm's grasping face centre, in the palm frame
+    bowl_point: wp.array(dtype=wp.vec3)  # (agents,): where the bowl arm's palm goes, in the bowl frame
+    bowl_frame: wp.array(dtype=wp.mat33)  # (agents,): the palm's target frame there
+    whisk_column: int  # in the fingertip sensor's force matrix
+    bowl_column: int
+    whisk_gate: float  # the whisk counts as at its goal within this
+    whisk_upright: wp.vec2  # its axis' cos to the goal's for stirring, and for success
+    bowl_gate: wp.vec2  # the bowl counts as at its goal within this, and within this for success
+    bowl_upright: float  # ... with its axis' cos to the vertical above this
+    bowl_hold_steps: int  # steps at its goal before the bowl counts as held
+    bowl_inner: wp.vec2  # the bowl's inner radius at its rim and its rim height: a ball inside it is in
+    contact_threshold: float
+
+
+@wp.func
+def in_bowl(layout: BowlStirLayout, ball: wp.vec3, bowl: wp.vec3, bowl_r: wp.mat33) -> bool:
+    """A ball's centre inside the bowl's rim cylinder, in the bowl's frame."""
+    local = wp.transpose(bowl_r) * (ball - bowl)
+    return wp.length(wp.vec2(local[0], local[1])) < layout.bowl_inner[0] and local[2] > 0.0 and \
+        local[2] < layout.bowl_inner[1]
+
+
+@wp.func
+def noisy(p: wp.vec3, scale: float, rng: wp.uint32) -> wp.vec3:
+    return p + scale * wp.vec3(2.0 * wp.randf(rng) - 1.0, 2.0 * wp.randf(rng) - 1.0, 2.0 * wp.randf(rng) - 1.0)
+
+
+@wp.kernel
+def bowl_stir_observations(
+    view: SimView,
+    layout: BowlStirLayout,
+    subtask_agent: wp.array2d(dtype=int),
+    last_actions: wp.array2d(dtype=float),
+    element: wp.array(dtype=int),
+    whisk_goal: wp.array(dtype=wp.transform),  # (group order,): the goal as each group element moves it
+    bowl_goal: wp.array(dtype=wp.transform),
+    bowl_hold: wp.array(dtype=int),
+    ball_params: wp.array2d(dtype=float),  # (worlds, 3 + 1): the balls' masses, then the friction
+    noise_seed: int,
+    noise_counter: wp.array(dtype=int),
+    stage: wp.array(dtype=int),
+    object_noise_max: float,
+    joint_noise_max: float,
+    clip: float,
+    obs: wp.array2d(dtype=float),
+    critic: wp.array2d(dtype=float),
+):
+    w, k = wp.tid()
+    row = k * subtask_agent.shape[0] + w
+    agent = subtask_agent[w, k]
+    base = w * view.bodies_per_world
+    rng = world_rng(noise_seed, noise_counter, w, STREAM_OBSERVATION_NOISE + k, 0)
+    noise = object_noise_max * stage_fraction(stage[0])
+    whisk, bowl = base + layout.whisk_body, base + layout.bowl_body
+    g = element[w]
+    held = float(0.0)
+    if bowl_hold[w] >= layout.bowl_hold_steps:
+        held = 1.0
+    # Object noise first, the joints' after it (write_arm_block takes the state by value).
+    if k == 0:
+        whisk_p = noisy(body_position(view.body_q, whisk), noise, rng)
+        ball_0 = noisy(body_position(view.body_q, base + layout.ball_body[0]), noise, rng)
+        ball_1 = noisy(body_position(view.body_q, base + layout.ball_body[1]), noise, rng)
+        ball_2 = noisy(body_position(view.body_q, base + layout.ball_body[2]), noise, rng)
+        c = write_arm_block(view, obs, row, 0, w, agent, layout.palm_body[agent],
+                            joint_noise_max * stage_fraction(stage[0]), rng)
+        c = write_vec3(obs, row, c, whisk_p)
+        c = write_mat33(obs, row, c, body_rotation(view.body_q, whisk))
+        c = write_vec3(obs, row, c, ball_0)
+        c = write_vec3(obs, row, c, wp.spatial_top(view.body_qd[base + layout.ball_body[0]]))
+        c = write_vec3(obs, row, c, ball_1)
+        c = write_vec3(obs, row, c, wp.spatial_top(view.body_qd[base + layout.ball_body[1]]))
+        c = write_vec3(obs, row, c, ball_2)
+        c = write_vec3(obs, row, c, wp.spatial_top(view.body_qd[base + layout.ball_body[2]]))
+        c = write_vec3(obs, row, c, wp.transform_get_translation(whisk_goal[g]))
+        c = write_mat33(obs, row, c, wp.quat_to_matrix(wp.transform_get_rotation(whisk_goal[g])))
+        c = write_arm_actions(last_actions, obs, row, c, w, agent, view.agent_dofs)
+        for i in range(c):
+            obs[row, i] = wp.clamp(obs[row, i], -clip, clip)
+            critic[row, i] = obs[row, i]
+        # Privileged: the bowl, the whisk's motion, whether the bowl is held, the sampled physics.
+        cc = write_vec3(critic, row, c, body_position(view.body_q, bowl))
+        cc = write_vec3(critic, row, cc, wp.spatial_top(view.body_qd[whisk]))
+        cc = write_vec3(critic, row, cc, wp.spatial_bottom(view.body_qd[whisk]))
+        critic[row, cc] = held
+        critic[row, cc + 1] = ball_params[w, 0]
+        critic[row, cc + 2] = ball_params[w, ball_params.shape[1] - 1]
+        for i in range(c, cc + 3):
+            critic[row, i] = wp.clamp(critic[row, i], -clip, clip)
+    else:
+        bowl_p = noisy(body_position(view.body_q, bowl), noise, rng)
+        c = write_arm_block(view, obs, row, 0, w, agent, layout.palm_body[agent],
+                            joint_noise_max * stage_fraction(stage[0]), rng)
+        c = write_vec3(obs, row, c, bowl_p)
+        c = write_mat33(obs, row, c, body_rotation(view.body_q, bowl))
+        c = write_vec3(obs, row, c, wp.spatial_top(view.body_qd[bowl]))
+        c = write_vec3(obs, row, c, wp.transform_get_translation(bowl_goal[g]))
+        c = write_mat33(obs, row, c, wp.quat_to_matrix(wp.transform_get_rotation(bowl_goal[g])))
+        c = write_arm_actions(last_actions, obs, row, c, w, agent, view.agent_dofs)
+        for i in range(c):
+            obs[row, i] = wp.clamp(obs[row, i], -clip, clip)
+            critic[row, i] = obs[row, i]
+        # Privileged: the whisk, the bowl's spin, whether it is held, the sampled friction.
+        cc = write_vec3(critic, row, c, body_position(view.body_q, whisk))
+        cc = write_vec3(critic, row, cc, wp.spatial_bottom(view.body_qd[bowl]))
+        critic[row, cc] = held
+        critic[row, cc + 1] = ball_params[w, ball_params.shape[1] - 1]
+        for i in range(c, cc + 2):
+            critic[row, i] = wp.clamp(critic[row, i], -clip, clip)
+
+
+@wp.func
+def bowl_at(layout: BowlStirLayout, bowl_p: wp.vec3, bowl_r: wp.mat33, goal: wp.vec3, gate: float) -> bool:
+    return wp.length(bowl_p - goal) < gate and bowl_r[2, 2] > layout.bowl_upright
+
+
+@wp.kernel
+def bowl_stir_success(
+    view: SimView,
+    layout: BowlStirLayout,
+    element: wp.array(dtype=int),
+    whisk_goal: wp.array(dtype=wp.transform),
+    bowl_goal: wp.array(dtype=wp.transform),
+    hold_steps: int,
+    drop_height: float,
+    episode_length: wp.array(dtype=int),
+    max_episode_length: int,
+    nonfinite: wp.array(dtype=bool),
+    bowl_hold: wp.array(dtype=int),
+    success_steps: wp.array(dtype=int),
+    success: wp.array(dtype=bool),
+    terminated: wp.array(dtype=bool),
+    time_out: wp.array(dtype=bool),
+):
+    """The bowl's hold counter (steps in a row at its goal, upright), and success: the bowl near its
+    goal, the whisk over it head down, and every ball still in the bowl, for ``hold_steps``
+    consecutive steps, which ends the episode."""
+    w = wp.tid()
+    base = w * view.bodies_per_world
+    g = element[w]
+    bowl_p, bowl_r = body_position(view.body_q, base + layout.bowl_body), body_rotation(view.body_q,
+                                                                                         base + layout.bowl_body)
+    whisk_p, whisk_r = body_position(view.body_q, base + layout.whisk_body), body_rotation(
+        view.body_q, base + layout.whisk_body)
+    bowl_target = wp.transform_get_translation(bowl_goal[g])
+    whisk_target = wp.transform_get_translation(whisk_goal[g])
+    whisk_axis = wp.quat_rotate(wp.transform_get_rotation(whisk_goal[g]), wp.vec3(0.0, 0.0, 1.0))
+    episode_length[w] = episode_length[w] + 1
+    bowl_hold[w] = hold_count(bowl_hold[w], bowl_at(layout, bowl_p, bowl_r, bowl_target, layout.bowl_gate[0]))
+    balls_in = bool(True)
+    fell = bowl_p[2] < drop_height or whisk_p[2] < drop_height
+    for i in range(NUM_BALLS):
+        ball = body_position(view.body_q, base + layout.ball_body[i])
+        balls_in = balls_in and in_bowl(layout, ball, bowl_p, bowl_r)
+        fell = fell or ball[2] < drop_height
+    stirring = bowl_at(layout, bowl_p, bowl_r, bowl_target, layout.bowl_gate[1]) and \
+        wp.length(whisk_p - whisk_target) < layout.whisk_gate and \
+        wp.dot(whisk_r * wp.vec3(0.0, 0.0, 1.0), whisk_axis) > layout.whisk_upright[1] and balls_in
+    success_steps[w] = hold_count(success_steps[w], stirring)
+    success[w] = success_steps[w] >= hold_steps
+    terminated[w] = success[w] or fell or nonfinite[w]
+    time_out[w] = (not terminated[w]) and episode_length[w] >= max_episode_length
+
+
+@wp.kernel
+def bowl_stir_rewards(
+    view: SimView,
+    layout: BowlStirLayout,
+    subtask_agent: wp.array2d(dtype=int),
+    tips: wp.array(dtype=int),  # (agents * 4,) world-local fingertip bodies, arm by arm (thumb last)
+    tip_force: wp.array2d(dtype=wp.vec3),  # (worlds * agents * 4, 2): fingertip forces from the whisk and the bowl
+    tip_total: wp.array(dtype=wp.vec3),
+    initial_p: wp.array2d(dtype=wp.vec3),  # (worlds, 2): the whisk's and the bowl's starts
+    element: wp.array(dtype=int),
+    whisk_goal: wp.array(dtype=wp.transform),
+    bowl_goal: wp.array(dtype=wp.transform),
+    bowl_hold: wp.array(dtype=int),
+    success: wp.array(dtype=bool),
+    weights: wp.array2d(dtype=float),
+    terms: wp.array3d(dtype=float),
+    rewards: wp.array2d(dtype=float),
+):
+    w, k = wp.tid()
+    agent = subtask_agent[w, k]
+    base = w * view.bodies_per_world
+    first_tip = (w * 2 + agent) * 4
+    g = element[w]
+    whisk, bowl = base + layout.whisk_body, base + layout.bowl_body
+    whisk_p, bowl_p = body_position(view.body_q, whisk), body_position(view.body_q, bowl)
+    whisk_r, bowl_r = body_rotation(view.body_q, whisk), body_rotation(view.body_q, bowl)
+    values = TermValues()
+    if k == 0:
+        goal = wp.transform_get_translation(whisk_goal[g])
+        goal_axis = wp.quat_rotate(wp.transform_get_rotation(whisk_goal[g]), wp.vec3(0.0, 0.0, 1.0))
+        axis = whisk_r * wp.vec3(0.0, 0.0, 1.0)
+        near = wp.length(whisk_p - goal) < layout.whisk_gate
+        values[REACH] = weighted_fingertip_reach(view, w, tips, 4 * agent, whisk_p, 1.5)
+        if grasped(tip_force, first_tip, layout.whisk_column, layout.contact_threshold):
+            values[LIFT] = lift_fraction(whisk_p[2], initial_p[w, 0][2], goal[2], 0.05)
+            if whisk_p[2] > goal[2] - 0.05:
+                values[TO_GOAL] = goal_progress(goal, initial_p[w, 0], whisk_p)
+            if near:
+                values[FACE_DOWN] = axis_alignment(axis, goal_axis)
+            if near and wp.dot(axis, goal_axis) > layout.whisk_upright[0] and bowl_hold[w] >= layout.bowl_hold_steps:
+                bowl_v = wp.spatial_top(view.body_qd[bowl])
+                speed = wp.vec2(0.0, 0.0)
+                for i in range(NUM_BALLS):
+                    b = base + layout.ball_body[i]
+                    if in_bowl(layout, body_position(view.body_q, b), bowl_p, bowl_r):
+                        relative = wp.spatial_top(view.body_qd[b]) - bowl_v
+                        speed = speed + wp.vec2(wp.abs(relative[0]), wp.abs(relative[1]))
+                values[STIR] = wp.length(speed)
+        values[COLLISION] = touches_other_than(tip_force, tip_total, first_tip, layout.whisk_column,
+                                               layout.contact_threshold)
+    else:
+        goal = wp.transform_get_translation(bowl_goal[g])
+        palm = base + layout.palm_body[agent]
+        palm_r = body_rotation(view.body_q, palm)
+        distance, angle = frame_alignment(body_position(view.body_q, palm) + palm_r * layout.palm_point, palm_r,
+                                          bowl_p + bowl_r * layout.bowl_point[agent], bowl_r * layout.bowl_frame[agent])
+        values[PALM_TO_BOWL] = -distance
+        values[PALM_TO_BOWL_ROTATION] = -angle
+        if bowl_r[2, 2] > layout.bowl_upright:
+            values[BOWL_TO_GOAL] = goal_progress(goal, initial_p[w, 1], bowl_p)
+        if bowl_at(layout, bowl_p, bowl_r, goal, layout.bowl_gate[0]):
+            values[BOWL_AT_GOAL] = 1.0
+        values[COLLISION] = touches_other_than(tip_force, tip_total, first_tip, layout.bowl_column,
+                                               layout.contact_threshold)
+    if success[w]:
+        values[SUCCESS] = 1.0
+    values[ENERGY] = hand_joint_power(view, w, agent)
+    total = float(0.0)
+    for t in range(NUM_TERMS):
+        v = weights[k, t] * values[t]
+        terms[w, k, t] = v
+        total = total + v
+    rewards[w, k] = total
+
+
+@wp.kernel
+def place_balls(
+    reset_mask: wp.array(dtype=bool),
+    element: wp.array(dtype=int),
+    element_rotation: wp.array(dtype=wp.mat33),
+    bowl_start: wp.array2d(dtype=wp.vec3),  # (worlds, 2): the whisk's and the bowl's starts, just drawn
+    offsets: wp.array(dtype=wp.vec3),  # (3,): each ball's start from the bowl's origin, untransformed
+    ball_coord: wp.array(dtype=int),  # (3,): first coordinate of each ball's free joint, world-local
+    ball_dof: wp.array(dtype=int),
+    coords_per_world: int,
+    dofs_per_world: int,
+    joint_q: wp.array(dtype=float),
+    joint_qd: wp.array(dtype=float),
+    ball_start: wp.array2d(dtype=wp.vec3),  # (worlds, 3)
+    bowl_hold: wp.array(dtype=int),
+):
+    """The balls at rest on the bowl's floor, apart, where the bowl was put (each ball's offset is
+    turned by the world's group element, so ball i of a transformed world is the image of ball i),
+    and the bowl's hold counter cleared."""
+    w = wp.tid()
+    if not reset_mask[w]:
+        return
+    bowl_hold[w] = 0
+    for i in range(NUM_BALLS):
+        p = bowl_start[w, 1] + element_rotation[element[w]] * offsets[i]
+        c = w * coords_per_world + ball_coord[i]
+        for j in range(3):
+            joint_q[c + j] = p[j]
+        joint_q[c + 3] = 0.0
+        joint_q[c + 4] = 0.0
+        joint_q[c + 5] = 0.0
+        joint_q[c + 6] = 1.0
+        d = w * dofs_per_world + ball_dof[i]
+        for j in range(6):
+            joint_qd[d + j] = 0.0
+        ball_start[w, i] = p
