@@ -400,8 +400,8 @@ THREADING = Scene("threading", base="tabletop", objects=(_holed_cube(), _drill()
 # with spheres and boxes on MuJoCo's cheap primitive paths and keep the three 0.03 m balls in (a
 # 44-hull mesh bowl cost twice as much per step and held ~34 contacts at rest, tasks.md 9.3). The
 # whisk's frame has +z from its head to its handle, its origin on the axis 0.24 m above the head's tip:
-# a 0.18 m handle capsule of radius 0.012 and a head of four 0.12 m blades in its local xz- and
-# yz-planes (so it is its own image under either mirror), 0.25 kg.
+# a 0.18 m handle capsule of radius 0.012 and a head of four 0.05 x 0.12 m blades through its axis,
+# 45 degrees apart (so it is its own image under either mirror), 0.25 kg.
 BOWL_RIM = 0.115  # inner radius at the rim
 BOWL_FOOT = 0.08  # inner radius at the floor
 BOWL_DEPTH = 0.08  # rim height above the table
@@ -459,12 +459,9 @@ def _stir_ball(name: str, angle: float) -> RigidObject:
 def _whisk() -> RigidObject:
     radius, handle = WHISK_HANDLE
     head_z = -WHISK_TIP + WHISK_BLADE[2]
-    blades = []
-    for i, (dx, dy) in enumerate(((1, 0), (-1, 0), (0, 1), (0, -1))):
-        # A blade is wide along its local y: the yz-plane pair as authored, the xz-plane pair a quarter turn.
-        rot = IDENTITY if dx == 0 else (math.sqrt(0.5), 0.0, 0.0, math.sqrt(0.5))
-        offset = WHISK_BLADE[1]  # the blades meet on the axis
-        blades.append(Shape(f"blade{i}", "box", WHISK_BLADE, (dx * offset, dy * offset, head_z), rot, STEEL))
+    # Four blades through the axis, 45 degrees apart (a blade is wide along its local y).
+    blades = [Shape(f"blade{i}", "box", WHISK_BLADE, (0.0, 0.0, head_z),
+                    (math.cos(math.pi * i / 8), 0.0, 0.0, math.sin(math.pi * i / 8)), STEEL) for i in range(4)]
     # The handle's capsule (its axis is its local z) from the head's top up.
     handle_z = -WHISK_TIP + 2 * WHISK_BLADE[2] + handle / 2
     return RigidObject("whisk", (

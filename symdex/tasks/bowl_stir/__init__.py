@@ -6,8 +6,7 @@ success ends the episode and its bonus is paid once (see kernels.REWARDS), and i
 position held for ``hold_steps`` steps with every ball still in the bowl (the release counted any
 single step); the stir term pays for the balls' motion relative to the bowl, balls in it only.
 Added as the paper lists (the release has none): the curriculum's randomisation of the start poses
-(+-0.10 m in x, +-0.075 m in y so that the whisk's head and the bowl never overlap, the whisk's yaw
-+-0.6 rad), the balls' masses (the paper's [0.02, 0.2] kg; it does not say which object, and the
+(+-0.10 m, the whisk's +-0.075 m in y so that its head stays on the table, the whisk's yaw +-0.6 rad), the balls' masses (the paper's [0.02, 0.2] kg; it does not say which object, and the
 bowl and whisk, 1.0 and 0.25 kg, lie outside that range), friction, pushes on the bowl and the whisk
 (not the 0.1 kg balls, which a 0.5 N push would throw out), observation noise and the penalties.
 Ours too: the stand-in bowl, whisk and balls of tools/scene_description.py; the bowl's yaw is not
@@ -51,13 +50,16 @@ BOWL_REST = 0.0005  # the bowl's origin (its bottom) above the table
 BALL_REST = 0.048  # a ball's centre on the bowl's 18 mm floor
 BALL_RING = 0.042  # the balls start this far from the bowl's axis, 120 degrees apart
 BOWL_INNER = (0.115, 0.08)  # the bowl's inner radius at its rim, and the rim's height
-WHISK_REST = 0.0192  # the whisk's origin above the table, lying
-# Lying, its handle towards the right arm (-y) and its head towards the middle: turned onto its side
-# (+90 degrees about x, its head-to-handle axis then along -y) with its blade cross at 45 degrees
-# (so it rests on two blades), and tipped 8.29 degrees more by its handle end resting on the table.
-_TILT = math.radians(98.29) / 2
-WHISK_LYING = (math.sin(_TILT) * math.cos(math.pi / 8), -math.sin(_TILT) * math.sin(math.pi / 8),
-               math.cos(_TILT) * math.sin(math.pi / 8), math.cos(_TILT) * math.cos(math.pi / 8))  # x, y, z, w
+WHISK_REST = 0.0156  # the whisk's origin above the table, lying
+# Lying, its head towards the right arm (-y) and its handle towards the middle: turned onto its side
+# (-90 degrees about x, its head-to-handle axis then along +y) with its blades turned -22.5 degrees
+# about that axis (so it rests on two of them), and tipped 3.97 degrees more by its handle end
+# resting on the table. Picked by the handle, it stands up head down by a quarter turn of the hand
+# about x (the release's +90 degrees lay the head towards the middle, and the quarter turn had the
+# hand reach round behind the handle).
+_TILT, _SPIN = math.radians(93.97) / 2, math.pi / 16
+WHISK_LYING = (-math.sin(_TILT) * math.cos(_SPIN), -math.sin(_TILT) * math.sin(_SPIN),
+               -math.cos(_TILT) * math.sin(_SPIN), math.cos(_TILT) * math.cos(_SPIN))  # x, y, z, w
 # The bowl arm's palm target, for the left arm (the right arm's is its mirror): the grasping face
 # against the bowl's outer wall on the arm's side (+y) at mid height, facing the bowl (palm x along
 # -y), fingers down (palm z along -z).
@@ -66,7 +68,7 @@ LEFT_BOWL_FRAME = np.array([[0.0, 1.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 0.0, -1.0]]
 # The right arm's start: its palm face down over the lying whisk's handle (fingers along +x), the
 # hand open; the left arm's mirrors it, over the bowl's rim on its side. From the robots' default
 # pose the hands would sweep through the objects.
-READY_Q = (-0.1675, -0.7996, -0.7767, 1.4033, -1.567, -4.735,
+READY_Q = (0.7752, -0.9, -0.5019, 3.9575, -1.8514, -4.4261,
            -0.12, 1.05, 0.15, 0.0, 0.03, 1.0, 0.27, 0.0, 0.0, 0.7, 0.3, 0.0, 1.396, 0.63, 0.08, 0.55)
 
 BowlStirRewards = REWARDS.config_class("BowlStirRewards", "Bowl-stir's reward weights per policy step.")
@@ -83,10 +85,10 @@ class BowlStirRandomization:
     """Ranges at the last curriculum stage; stage 0 is each range's midpoint, the release's start."""
 
     whisk_x: tuple[float, float] = (0.0, 0.20)
-    whisk_y: tuple[float, float] = (-0.40, -0.25)
+    whisk_y: tuple[float, float] = (-0.345, -0.195)  # its head's tip stays on the table
     whisk_yaw: tuple[float, float] = (-0.6, 0.6)
     bowl_x: tuple[float, float] = (0.0, 0.20)
-    bowl_y: tuple[float, float] = (0.125, 0.275)
+    bowl_y: tuple[float, float] = (0.10, 0.30)
     ball_mass: tuple[float, float] = (0.02, 0.2)  # paper Table 5
     friction: tuple[float, float] = (0.24, 1.6)
     object_force: float = 0.5  # N, on the bowl and the whisk

@@ -1,0 +1,318 @@
+"""Bowl-stir's kernels against NumPy references, its goals and ball starts under the group element,
+its success rule, the balls resting in the bowl, and a scripted solution through the action interface."""
+
+import numpy as np
+import pytest
+import torch
+
+from symdex.tasks.base import EnvConfig
+from symdex.tasks.bowl_stir import (BALL_REST, BALL_RING, BOWL_INNER, BOWL_REST, BowlStirConfig, BowlStirEnv)
+from symdex.tasks.observations import PALM_SURFACE_POINT
+
+H = np.diag([1.0, -1.0, 1.0])
+
+
+def quat_to_matrix(q):
+    x, y, z, w = np.asarray(q, dtype=np.float64) / np.linalg.norm(q)
+    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+                     [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+                     [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
+
+
+def angle(a, b):
+    return np.arccos(np.clip((np.trace(a.T @ b) - 1) / 2, -1, 1))
+
+
+def random_quat(rng):
+    q = rng.normal(size=4)
+    return q / np.linalg.norm(q)
+
+
+@pytest.fixture(scope="module")
+def env() -> BowlStirEnv:
+    return BowlStirEnv(BowlStirConfig(env=EnvConfig(num_envs=4, seed=3)))
+
+
+def bodies(env):
+    """World-local bodies in state order: whisk, bowl, ball 0-2."""
+    return [env.layout.whisk_body, env.layout.bowl_body, *env.layout.ball_body.numpy()]
+
+
+def set_state(env, q, poses, velocities, element, actions):
+    """Robot joints, the five objects' poses (position, quaternion x y z w) and linear velocities,
+    group elements; then FK."""
+    sim, n = env.sim, env.num_envs
+    joint_q, joint_qd = sim.state_0.joint_q.numpy(), sim.state_0.joint_qd.numpy()
+    joint_q[sim._robot_coords] = q
+    objects = [*env.objects.objects, *env.balls.objects]
+    for w in range(n):
+        for i, obj in enumerate(objects):
+            c, d = w * sim.coords_per_world + obj.coord, w * sim.dofs_per_world + obj.dof
+            joint_q[c:c + 7] = poses[w, i]
+            joint_qd[d:d + 6] = [*velocities[w, i], 0.0, 0.0, 0.0]
+    sim.state_0.joint_q.assign(joint_q)
+    sim.state_0.joint_qd.assign(joint_qd)
+    sim.control.joint_target_q.assign(joint_q)
+    sim.command.assign(q.astype(np.float32))
+    env.element.assign(np.asarray(element, np.int32))
+    env.subtask_agent_wp.assign(np.where(np.asarray(element)[:, None] == 1, [[1, 0]], [[0, 1]]).astype(np.int32))
+    env.last_actions.assign(actions.astype(np.float32))
+    robot_qd = joint_qd[sim._robot_dofs]
+    sim._reset_q.assign(q.astype(np.float32))
+    sim._reset_qd.assign(robot_qd.astype(np.float32))
+    sim._reset_mask.assign(np.append(np.ones(n, bool), False))
+    import newton
+    newton.eval_fk(sim.model, sim.state_0.joint_q, sim.state_0.joint_qd, sim.state_0)
+
+
+def random_state(env, seed, stirring=False):
+    """Random robots, objects and velocities in plain and mirrored worlds; ``stirring`` puts the bowl
+    near its goal, upright, with the balls in it (or one thrown out), and the whisk over it head
+    down, so that the gated terms pay."""
+    rng = np.random.default_rng(seed)
+    n = env.num_envs
+    lower, upper = env.sim.joint_limits()
+    q = rng.uniform(np.maximum(lower, -np.pi), np.minimum(upper, np.pi), (n, env.num_actions))
+    poses = np.zeros((n, 5, 7))
+    velocities = rng.uniform(-0.5, 0.5, (n, 5, 3))
+    element = np.array([0, 1, 1, 0])
+    for w in range(n):
+        for i in range(5):
+            poses[w, i] = [*rng.uniform([-0.2, -0.3, 0.0], [0.2, 0.3, 0.4]), *random_quat(rng)]
+        if stirring:
+            goal = H @ env.task.bowl_goal if element[w] else np.asarray(env.task.bowl_goal)
+            bowl = goal + [*rng.uniform(-0.04, 0.04, 2), 0.0]
+            tilt = rng.uniform(-0.1, 0.1, 2)
+            poses[w, 1] = [*bowl, tilt[0] / 2, tilt[1] / 2, 0.0, 1.0]
+            poses[w, 1, 3:] /= np.linalg.norm(poses[w, 1, 3:])
+            whisk_tilt = rng.uniform(-0.4, 0.4, 2)
+            whisk = np.array([0.0, 0.0, 0.28]) + bowl * [1, 1, 0] + rng.uniform(-0.06, 0.06, 3)
+            poses[w, 0] = [*whisk, whisk_tilt[0] / 2, whisk_tilt[1] / 2, 0.0, 1.0]
+            poses[w, 0, 3:] /= np.linalg.norm(poses[w, 0, 3:])
+            for b in range(3):
+                a = 2 * np.pi * b / 3
+                poses[w, 2 + b, :3] = bowl + [0.06 * np.cos(a), 0.06 * np.sin(a), 0.05]
+            if w == 3:
+                poses[w, 4, :3] = bowl + [0.2, 0.0, 0.05]  # out of the bowl: pays no stir, no success
+    return q, poses, velocities, element, rng.uniform(-1, 1, (n, env.num_actions))
+
+
+def test_observations_match_the_numpy_reference(env):
+    """Both subtasks' policy rows (120 and 105) and the privileged critic terms, in plain and
+    mirrored worlds, with the bowl held in some worlds."""
+    d, sim = env.agent_action_dim, env.sim
+    q, poses, velocities, element, actions = random_state(env, 1)
+    set_state(env, q, poses, velocities, element, actions)
+    hold = np.array([0, 5, 2, 9], np.int32)
+    env.bowl_hold.assign(hold)
+    env._task_observations(env.obs, env.critic)
+    obs = env.get_observations()
+    body_q = sim.body_poses().astype(np.float64)
+    body_qd = sim.state_0.body_qd.numpy().reshape(env.num_envs, -1, 6).astype(np.float64)
+    lower, upper = sim.joint_limits()
+    joint_q, joint_qd = sim.state_0.joint_q.numpy(), sim.state_0.joint_qd.numpy()
+    whisk_b, bowl_b, *balls = bodies(env)
+    for w in range(env.num_envs):
+        g = element[w]
+        held = float(hold[w] >= env.task.bowl_hold_steps)
+        friction = env.balls.params.numpy()[w, -1]
+        for k, name in enumerate(env.subtask_names):
+            agent = int(env.subtask_agent[w, k])
+            own = np.arange(agent * d, agent * d + d)
+            palm = body_q[w, sim.robots[agent].palm_body]
+            arm = [palm[:3], quat_to_matrix(palm[3:]).ravel(),
+                   2 * (joint_q[sim._robot_coords[w, own]] - lower[own]) / (upper[own] - lower[own]) - 1,
+                   joint_qd[sim._robot_dofs[w, own]]]
+            whisk, bowl = body_q[w, whisk_b], body_q[w, bowl_b]
+            if name == "beater":
+                goal = (H if g else np.eye(3)) @ env.task.whisk_goal
+                expected = arm + [whisk[:3], quat_to_matrix(whisk[3:]).ravel()]
+                for b in balls:
+                    expected += [body_q[w, b, :3], body_qd[w, b, :3]]
+                expected += [goal, np.eye(3).ravel(), actions[w, own]]
+                privileged = [bowl[:3], body_qd[w, whisk_b, :3], body_qd[w, whisk_b, 3:],
+                              [held, env.balls.params.numpy()[w, 0], friction]]
+            else:
+                goal = (H if g else np.eye(3)) @ env.task.bowl_goal
+                expected = arm + [bowl[:3], quat_to_matrix(bowl[3:]).ravel(), body_qd[w, bowl_b, :3], goal,
+                                  np.eye(3).ravel(), actions[w, own]]
+                privileged = [whisk[:3], body_qd[w, bowl_b, 3:], [held, friction]]
+            policy = np.concatenate(expected)
+            np.testing.assert_allclose(obs[name]["policy"][w].numpy(), policy, atol=3e-5)
+            np.testing.assert_allclose(obs[name]["critic"][w].numpy(), np.concatenate([policy, *privileged]),
+                                       atol=3e-5)
+
+
+def test_goals_lie_on_the_mirror_plane_and_the_palm_frames_are_mirrored(env):
+    for goals, position in ((env.whisk_goal.numpy(), env.task.whisk_goal), (env.bowl_goal.numpy(), env.task.bowl_goal)):
+        np.testing.assert_allclose(goals[0, :3], position, atol=1e-6)
+        np.testing.assert_allclose(goals[1, :3], H @ position, atol=1e-6)
+        np.testing.assert_allclose(goals[:, 3:], [[0, 0, 0, 1]] * 2, atol=1e-6)
+    right, left = (env.arm_sides().index(s) for s in (-1.0, 1.0))
+    points, frames = env.layout.bowl_point.numpy(), env.layout.bowl_frame.numpy()
+    np.testing.assert_allclose(points[right], H @ points[left], atol=1e-7)
+    np.testing.assert_allclose(frames[right], H @ frames[left] @ H, atol=1e-7)
+    assert points[left][1] > 0  # the left arm's target faces it
+
+
+def in_bowl(ball, bowl_p, bowl_r):
+    local = bowl_r.T @ (ball - bowl_p)
+    return np.hypot(local[0], local[1]) < BOWL_INNER[0] and 0.0 < local[2] < BOWL_INNER[1]
+
+
+def reference_rewards(env, w, k):
+    sim, cfg, layout = env.sim, env.task, env.layout
+    agent = int(env.subtask_agent[w, k])
+    body_q = sim.body_poses().astype(np.float64)[w]
+    body_qd = sim.state_0.body_qd.numpy().reshape(env.num_envs, -1, 6).astype(np.float64)[w]
+    whisk_b, bowl_b, *balls = bodies(env)
+    whisk, bowl = body_q[whisk_b], body_q[bowl_b]
+    whisk_r, bowl_r = quat_to_matrix(whisk[3:]), quat_to_matrix(bowl[3:])
+    rows = slice((w * 2 + agent) * 4, (w * 2 + agent) * 4 + 4)
+    forces = np.linalg.norm(env.tip_sensor.force_matrix.numpy()[rows], axis=-1) > cfg.contact_threshold
+    touching = np.linalg.norm(env.tip_sensor.total_force.numpy()[rows], axis=-1) > cfg.contact_threshold
+    g = int(env.element.numpy()[w])
+    tips = env.tips.numpy()[4 * agent:4 * agent + 4]
+    start = env.initial_p.numpy()[w]
+    values = dict.fromkeys(env.term_names, 0.0)
+
+    def progress(goal, begin, p):
+        return max(np.linalg.norm(goal - begin) - np.linalg.norm(goal - p), 0.0)
+
+    if k == 0:
+        goal = (H if g else np.eye(3)) @ cfg.whisk_goal
+        on = forces[:, layout.whisk_column]
+        values["reach"] = 1.0 / np.mean([1, 1, 1, 1.5] * np.linalg.norm(whisk[:3] - body_q[tips, :3], axis=1))
+        near = np.linalg.norm(whisk[:3] - goal) < cfg.whisk_gate
+        if on[3] and on[:3].any():
+            top = goal[2] + 0.05
+            values["lift"] = 0.0 if whisk[2] >= top else float(np.clip((whisk[2] - start[0, 2]) / (top - start[0, 2]),
+                                                                        0, 1))
+            if whisk[2] > goal[2] - 0.05:
+                values["to_goal"] = progress(goal, start[0], whisk[:3])
+            if near:
+                values["face_down"] = np.sqrt(2) * max(whisk_r[2, 2], 0.0)
+            if near and whisk_r[2, 2] > cfg.whisk_upright[0] and env.bowl_hold.numpy()[w] >= cfg.bowl_hold_steps:
+                speed = np.zeros(2)
+                for b in balls:
+                    if in_bowl(body_q[b, :3], bowl[:3], bowl_r):
+                        speed += np.abs(body_qd[b, :2] - body_qd[bowl_b, :2])
+                values["stir"] = np.linalg.norm(speed)
+        values["collision"] = float((touching & ~on).any())
+    else:
+        goal = (H if g else np.eye(3)) @ cfg.bowl_goal
+        palm = body_q[sim.robots[agent].palm_body]
+        palm_r = quat_to_matrix(palm[3:])
+        point, frame = env.layout.bowl_point.numpy()[agent], env.layout.bowl_frame.numpy()[agent]
+        values["palm_to_bowl"] = -np.linalg.norm(palm[:3] + palm_r @ PALM_SURFACE_POINT - (bowl[:3] + bowl_r @ point))
+        values["palm_to_bowl_rotation"] = -angle(palm_r, bowl_r @ frame)
+        if bowl_r[2, 2] > cfg.bowl_upright:
+            values["bowl_to_goal"] = progress(goal, start[1], bowl[:3])
+            values["bowl_at_goal"] = float(np.linalg.norm(bowl[:3] - goal) < cfg.bowl_gate[0])
+        values["collision"] = float((touching & ~forces[:, layout.bowl_column]).any())
+    values["success"] = float(env.success.numpy()[w])
+    hand = np.arange(agent * 22 + 6, agent * 22 + 22)
+    qi, vi = sim._robot_coords[w, hand], sim._robot_dofs[w, hand]
+    qv, qd = sim.state_0.joint_q.numpy()[qi], sim.state_0.joint_qd.numpy()[vi]
+    torque = sim.model.joint_target_ke.numpy()[vi] * (sim.control.joint_target_q.numpy()[qi] - qv) - \
+        sim.model.joint_target_kd.numpy()[vi] * qd
+    values["energy"] = np.abs(torque * qd).sum()
+    return env._task_weights(env.curriculum_stage)[k] * np.array([values[t] for t in env.term_names])
+
+
+@pytest.mark.parametrize("stirring", [False, True])
+def test_rewards_match_the_numpy_reference(env, stirring):
+    """Random and stirring states (the bowl held or not, a ball thrown out), fingertip forces
+    injected (grasping, touching something else, nothing), plain and mirrored worlds."""
+    rng = np.random.default_rng(9)
+    n = env.num_envs
+    for seed in range(2):
+        q, poses, velocities, element, actions = random_state(env, 30 + seed, stirring)
+        set_state(env, q, poses, velocities, element, actions)
+        env.initial_p.assign(poses[:, :2, :3].astype(np.float32) - [0.0, 0.0, 0.1])
+        env.sim.control.joint_target_q.assign(env.sim.state_0.joint_q.numpy() + rng.uniform(-0.1, 0.1, len(
+            env.sim.state_0.joint_q.numpy())).astype(np.float32))  # PD torques for the energy
+        env.bowl_hold.assign(np.array([9, 9, 0, 9], np.int32) - 1)  # the success kernel counts this step
+        matrix = rng.choice([0.0, 2.0], size=(4 * n * 2, 2, 1)) * np.array([0.0, 0.0, 1.0])
+        column = env.layout.whisk_column
+        matrix[3::4, column] = [0.0, 0.0, 2.0]  # every thumb and index tip on the whisk: those arms grasp it
+        matrix[::4, column] = [0.0, 0.0, 2.0]
+        env.tip_sensor.force_matrix.assign(matrix.astype(np.float32))
+        env.tip_sensor.total_force.assign((matrix.sum(axis=1) + rng.choice([0.0, 2.0], size=(4 * n * 2, 1))
+                                           * [1.0, 0.0, 0.0]).astype(np.float32))
+        env.success_steps.zero_()
+        env._task_evaluate()
+        terms = env._terms_t.numpy()
+        paid = set()
+        for w in range(n):
+            for k in range(env.num_subtasks):
+                reference = reference_rewards(env, w, k)
+                np.testing.assert_allclose(terms[w, k], reference, rtol=1e-4, atol=1e-4)
+                paid |= {t for t, v in zip(env.term_names, reference) if v != 0.0}
+        if stirring:
+            assert {"stir", "face_down", "bowl_at_goal", "to_goal"} <= paid, paid
+
+
+def place_for_stirring(env, ball_out=False, whisk_offset=0.0):
+    n = env.num_envs
+    q = np.tile(env.start_pose.numpy(), (n, 1)).astype(np.float64)
+    bowl = np.array(env.task.bowl_goal)
+    poses = np.zeros((n, 5, 7))
+    poses[:, :, 6] = 1.0
+    poses[:, 0, :3] = np.asarray(env.task.whisk_goal) + [whisk_offset, 0.0, 0.0]
+    poses[:, 1, :3] = bowl
+    for b in range(3):
+        a = 2 * np.pi * b / 3
+        poses[:, 2 + b, :3] = bowl + [BALL_RING * np.cos(a), BALL_RING * np.sin(a), BALL_REST - BOWL_REST]
+    if ball_out:
+        poses[:, 4, :3] = bowl + [0.2, 0.0, BALL_REST]
+    set_state(env, q, poses, np.zeros((n, 5, 3)), np.zeros(n, int), np.zeros((n, 44)))
+    env.episode_length.zero_()
+    env.success_steps.zero_()
+    env.bowl_hold.zero_()
+
+
+@pytest.mark.parametrize("ball_out, whisk_offset, succeeds", [(False, 0.0, True), (True, 0.0, False),
+                                                              (False, 0.12, False)])
+def test_success_needs_the_whisk_over_the_held_bowl_with_every_ball_in_it(env, ball_out, whisk_offset, succeeds):
+    """The whisk head down within 0.1 m of its goal over the bowl near its own, every ball inside,
+    for hold_steps consecutive steps: then success ends the episode and its bonus is paid once."""
+    place_for_stirring(env, ball_out, whisk_offset)
+    paid = []
+    for step in range(1, env.task.hold_steps + 1):
+        env._task_evaluate()
+        assert bool(env.success.numpy().all()) == (succeeds and step == env.task.hold_steps)
+        assert bool(env.terminated.numpy().all()) == (succeeds and step == env.task.hold_steps)
+        paid.append(env._terms_t[:, 0, env.term_names.index("success")].numpy().copy())
+    np.testing.assert_array_equal(env.bowl_hold.numpy(), env.task.hold_steps)  # at its goal all along
+    np.testing.assert_allclose(np.sum(paid, axis=0), env.task.rewards.success if succeeds else 0.0)
+
+
+def test_the_balls_start_apart_in_the_bowl_and_stay_in_it():
+    """At the last stage (bowl and whisk moved, masses and friction drawn, pushes on): the balls
+    start on the bowl's floor 120 degrees apart, ball i of a mirrored world where the mirror puts
+    ball i of a plain one, and with the arms still the balls stay in the bowl for 30 steps; the
+    contacts fit the capacities (no overflow, every step logged)."""
+    env = BowlStirEnv(BowlStirConfig(env=EnvConfig(num_envs=4, seed=6, curriculum_stage=10)))
+    element = env._element_t.numpy()
+    assert 0 < element.sum() < 4
+    bowl = env.initial_p.numpy()[:, 1].astype(np.float64)
+    balls = env.balls.initial_p.numpy().astype(np.float64)
+    ring = np.array([[BALL_RING * np.cos(a), BALL_RING * np.sin(a), BALL_REST - BOWL_REST]
+                     for a in np.radians([0.0, 120.0, 240.0])])
+    for w in range(4):
+        np.testing.assert_allclose(balls[w], bowl[w] + ring @ (H if element[w] else np.eye(3)), atol=1e-6)
+        gaps = np.linalg.norm(balls[w][:, None] - balls[w][None], axis=-1)[np.triu_indices(3, 1)]
+        assert gaps.min() > 2 * 0.03  # the release's overlapped
+    contacts = []
+    for _ in range(30):
+        _, _, dones, extras = env.step(torch.zeros(4, env.num_actions))
+        log = extras["log"]
+        assert log["sim/overflow/contacts"].item() == 0 and log["sim/overflow/constraints"].item() == 0
+        contacts.append(int(env.sim.solver.mjw_data.nacon.numpy()[0]) / 4)
+        assert not dones.any()
+    poses = env.sim.body_poses().astype(np.float64)
+    for w in range(4):
+        bowl_p, bowl_r = poses[w, env.layout.bowl_body, :3], quat_to_matrix(poses[w, env.layout.bowl_body, 3:])
+        assert all(in_bowl(poses[w, b, :3], bowl_p, bowl_r) for b in env.layout.ball_body.numpy())
+    assert max(contacts) <= 16  # at rest: balls on the floor, the floor's corners, the whisk on two blades
