@@ -315,4 +315,4 @@ def test_the_balls_start_apart_in_the_bowl_and_stay_in_it():
     for w in range(4):
         bowl_p, bowl_r = poses[w, env.layout.bowl_body, :3], quat_to_matrix(poses[w, env.layout.bowl_body, 3:])
         assert all(in_bowl(poses[w, b, :3], bowl_p, bowl_r) for b in env.layout.ball_body.numpy())
-    assert max(contacts) <= 16  # at rest: balls on the floor, the floor's corners, the whisk on two blades
+    assert max(contacts) <= 12  # at rest: balls on the floor, the floor's corners, the whisk on two blades

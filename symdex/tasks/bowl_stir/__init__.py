@@ -65,10 +65,10 @@ WHISK_LYING = (-math.sin(_TILT) * math.cos(_SPIN), -math.sin(_TILT) * math.sin(_
 # -y), fingers down (palm z along -z).
 LEFT_BOWL_POINT = (0.0, 0.115, 0.045)
 LEFT_BOWL_FRAME = np.array([[0.0, 1.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])  # columns: palm x, y, z
-# The right arm's start: its palm face down over the lying whisk's handle (fingers along +x), the
-# hand open; the left arm's mirrors it, over the bowl's rim on its side. From the robots' default
-# pose the hands would sweep through the objects.
-READY_Q = (0.7752, -0.9, -0.5019, 3.9575, -1.8514, -4.4261,
+# The right arm's start: its palm face down 15 cm over the lying whisk's handle (fingers along +x),
+# the hand open; the left arm's mirrors it, its fingertips over the bowl's rim and balls wherever the
+# curriculum puts the bowl. From the robots' default pose the hands would sweep through the objects.
+READY_Q = (0.7752, -0.6093, -0.3938, 3.9285, -1.7241, -4.5603,
            -0.12, 1.05, 0.15, 0.0, 0.03, 1.0, 0.27, 0.0, 0.0, 0.7, 0.3, 0.0, 1.396, 0.63, 0.08, 0.55)
 
 BowlStirRewards = REWARDS.config_class("BowlStirRewards", "Bowl-stir's reward weights per policy step.")
