@@ -316,3 +316,23 @@ def test_the_balls_start_apart_in_the_bowl_and_stay_in_it():
         bowl_p, bowl_r = poses[w, env.layout.bowl_body, :3], quat_to_matrix(poses[w, env.layout.bowl_body, 3:])
         assert all(in_bowl(poses[w, b, :3], bowl_p, bowl_r) for b in env.layout.ball_body.numpy())
     assert max(contacts) <= 12  # at rest: balls on the floor, the floor's corners, the whisk on two blades
+
+
+@pytest.mark.parametrize("offset", [(0.0, 0.0), (0.03, -0.02), (0.06, -0.02)])
+def test_the_whisk_among_the_balls_fits_the_solver_capacities(env, offset):
+    """The busiest contact state without hands: the whisk's four blades in the bowl among the three
+    balls (up to 36 contacts and 92 constraint rows per world measured, against 100 and 400)."""
+    place_for_stirring(env)
+    q = env.sim.state_0.joint_q.numpy()
+    whisk = env.objects.objects[0]
+    for w in range(env.num_envs):
+        c = w * env.sim.coords_per_world + whisk.coord
+        q[c:c + 3] = np.asarray(env.task.whisk_goal) + [offset[0], 0.0, offset[1]]
+    env.sim.state_0.joint_q.assign(q)
+    solver = env.task.env.sim.solver
+    for _ in range(3):
+        _, _, _, extras = env.step(torch.zeros(env.num_envs, env.num_actions))
+        data = env.sim.solver.mjw_data
+        assert extras["log"]["sim/overflow/contacts"].item() == 0 and extras["log"]["sim/overflow/constraints"] == 0
+        assert int(data.nacon.numpy()[0]) / env.num_envs < 0.5 * solver.nconmax
+        assert data.nefc.numpy().max() < 0.5 * solver.njmax

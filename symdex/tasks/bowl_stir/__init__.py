@@ -22,7 +22,6 @@ import numpy as np
 import torch
 import warp as wp
 
-from ...sim.simulation import SimConfig, SolverConfig
 from ..base import EnvConfig, TaskEnv
 from ..objects import RandomizedObjects
 from ..observations import ARM_TERMS, LAST_ACTION, PALM_SURFACE_POINT, ObsLayout, ObsTerm
@@ -66,18 +65,12 @@ WHISK_LYING = (-math.sin(_TILT) * math.cos(_SPIN), -math.sin(_TILT) * math.sin(_
 LEFT_BOWL_POINT = (0.0, 0.115, 0.045)
 LEFT_BOWL_FRAME = np.array([[0.0, 1.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])  # columns: palm x, y, z
 # The right arm's start: its palm face down 15 cm over the lying whisk's handle (fingers along +x),
-# the hand open; the left arm's mirrors it, its fingertips over the bowl's rim and balls wherever the
+# the fingers open and the thumb across under the palm; the left arm's mirrors it, its fingertips over the bowl's rim and balls wherever the
 # curriculum puts the bowl. From the robots' default pose the hands would sweep through the objects.
 READY_Q = (0.7752, -0.6093, -0.3938, 3.9285, -1.7241, -4.5603,
-           -0.12, 1.05, 0.15, 0.0, 0.03, 1.0, 0.27, 0.0, 0.0, 0.7, 0.3, 0.0, 1.396, 0.63, 0.08, 0.55)
+           0.0, 0.9, 0.6, 0.3, 0.0, 0.9, 0.6, 0.3, 0.0, 0.9, 0.6, 0.3, 1.396, 0.5, 0.8, 0.5)
 
 BowlStirRewards = REWARDS.config_class("BowlStirRewards", "Bowl-stir's reward weights per policy step.")
-
-
-def _env() -> EnvConfig:
-    # Measured in the busy states (a hand on the whisk, the whisk among the balls, a hand on the
-    # bowl): see the capacities' test in tests/test_bowl_stir.py.
-    return EnvConfig(sim=SimConfig(solver=SolverConfig(nconmax=80, njmax=300)))
 
 
 @dataclass
@@ -98,7 +91,10 @@ class BowlStirRandomization:
 
 @dataclass
 class BowlStirConfig:
-    env: EnvConfig = field(default_factory=_env)
+    # The solver's default capacities (100 contacts, 400 constraint rows per world) hold the busiest
+    # states measured on CPU: 10 contacts at rest, 36 contacts and 92 rows with the whisk among the
+    # balls, 52 and 89 with one hand pushing the bowl and the other closing on the whisk.
+    env: EnvConfig = field(default_factory=EnvConfig)
     rewards: BowlStirRewards = field(default_factory=BowlStirRewards)
     randomization: BowlStirRandomization = field(default_factory=BowlStirRandomization)
     whisk_goal: tuple[float, float, float] = (-0.10, 0.0, 0.28)  # head down (its handle axis up) there
