@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from symdex.tasks.base import EnvConfig
-from symdex.tasks.bowl_stir import (BALL_REST, BALL_RING, BOWL_INNER, BOWL_REST, BowlStirConfig, BowlStirEnv)
+from symdex.tasks.bowl_stir import BALL_REST, BALL_RING, BOWL_INNER, BOWL_REST, BowlStirConfig, BowlStirEnv
 from symdex.tasks.observations import PALM_SURFACE_POINT
 
 H = np.diag([1.0, -1.0, 1.0])
@@ -336,3 +336,122 @@ def test_the_whisk_among_the_balls_fits_the_solver_capacities(env, offset):
         assert extras["log"]["sim/overflow/contacts"].item() == 0 and extras["log"]["sim/overflow/constraints"] == 0
         assert int(data.nacon.numpy()[0]) / env.num_envs < 0.5 * solver.nconmax
         assert data.nefc.numpy().max() < 0.5 * solver.njmax
+
+
+# --- a scripted solution: one hand pinches the whisk and stands it up over the bowl the other pushes --
+# Fingertip and thumb-tip collision centres of the pinch in the palm frame (x the grasping face's
+# normal, z along the fingers) were read off the hand's forward kinematics.
+HANDLE_IN_PALM = np.array([0.103, 0.012, 0.004])  # the pinched handle's axis, between fingers and thumb
+PUSH_IN_PALM = np.array([0.12, 0.0, 0.04])  # the middle fingertip's front
+HAND_PINCH = np.array([0, 1.6, 0.9, 0.6, 0, 1.6, 0.9, 0.6, 0, 1.6, 0.9, 0.6, 1.396, 0.2, 0.45, 0.9])
+BOWL_OUTER = 0.113  # the bowl's outer radius 6 cm above the table, where the fingertips push
+GRASP_BELOW = 0.06  # the pinch on the handle, below the whisk's origin: near its centre of mass
+SETTLE = {"descend": 4, "close": 3, "carry": 2}  # steps a stop is held after its command is reached
+ARM_STARTS = [None, (-0.1675, -0.7996, -0.7767, 1.4033, -1.567, -4.735), (0.0, -0.5, -1.0, 0.0, -1.0, 0.0)]
+
+
+def reach(env, point, rotation, q_from):
+    """Palm IK from the previous pose, or else from one of a few arm starts (a push faces sideways)."""
+    from kinematics import solve_palm_ik
+    for start in ARM_STARTS:
+        q0 = np.array(q_from, dtype=np.float64)
+        if start is not None:
+            q0[:6] = start
+        try:
+            return solve_palm_ik(env.sim, point, rotation, q0)
+        except AssertionError:
+            continue
+    raise AssertionError(f"no IK solution reaches {point}")
+
+
+def palm_down(yaw):
+    x, z = np.array([0.0, 0.0, -1.0]), np.array([np.cos(yaw), np.sin(yaw), 0.0])
+    return np.column_stack([x, np.cross(z, x), z])
+
+
+def stand_the_whisk(env, handle, yaw, goal, start):
+    """The right arm's stops: down round the handle (fingers across it), pinch, lift, then turn a
+    quarter about x on the way to the goal (the handle up), and lower."""
+    rot, ready_hand = palm_down(yaw), start[6:22]
+    up = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]]) @ rot
+    q_over = reach(env, handle + [0.0, 0.0, 0.07] - rot @ HANDLE_IN_PALM, rot, start)  # the IK's start
+    q_grasp = reach(env, handle - rot @ HANDLE_IN_PALM, rot, q_over)
+    q_lift = reach(env, [handle[0], handle[1], 0.10] - rot @ HANDLE_IN_PALM, rot, q_grasp)
+    target = np.asarray(goal) - [0.0, 0.0, GRASP_BELOW]
+    q_above = reach(env, target + [0.0, 0.0, 0.04] - up @ HANDLE_IN_PALM, up, q_lift)
+    q_in = reach(env, target - up @ HANDLE_IN_PALM, up, q_above)
+    stops = [(q_grasp, ready_hand, "descend"), (q_grasp, HAND_PINCH, "close"), (q_lift, HAND_PINCH, "lift"),
+             (q_above, HAND_PINCH, "carry"), (q_in, HAND_PINCH, "lower")]
+    return [(np.concatenate([arm[:6], hand]), phase) for arm, hand, phase in stops]
+
+
+def push_the_bowl(env, bowl, goal, start, legs=6):
+    """The right arm's stops on a bowl at ``bowl``: the hand upright behind it (fingers down), down
+    to 6 cm over the table, then along the line to ``goal`` in ``legs`` pieces, 1 cm past it."""
+    d = np.append((np.asarray(goal[:2]) - bowl[:2]) / np.linalg.norm(np.asarray(goal[:2]) - bowl[:2]), 0.0)
+    rot = np.column_stack([d, np.cross([0.0, 0.0, -1.0], d), [0.0, 0.0, -1.0]])
+
+    def contact(centre):
+        return np.array([centre[0], centre[1], 0.06]) - d * BOWL_OUTER - rot @ PUSH_IN_PALM
+
+    q = reach(env, contact(bowl) - 0.02 * d + [0.0, 0.0, 0.10], rot, start)
+    stops = [(q, "over")]
+    q = reach(env, contact(bowl) - 0.02 * d, rot, q)
+    stops.append((q, "descend"))
+    for i in range(1, legs + 1):
+        q = reach(env, contact(bowl + (np.asarray(goal) - bowl) * i / legs) + 0.01 * d * i / legs, rot, q)
+        stops.append((q, "push"))
+    return [(np.concatenate([arm[:6], start[6:22]]), phase) for arm, phase in stops]
+
+
+def stir_the_bowl(seed, stage):
+    """Run the scripted solution in one unmirrored world; returns the step it succeeded at (None if
+    it did not), the largest contact count and constraint rows seen, and the last step's state."""
+    env = BowlStirEnv(BowlStirConfig(env=EnvConfig(num_envs=1, seed=seed, mirror_probability=0.0,
+                                                   curriculum_stage=stage)))
+    env.reset()
+    episode = env.state_dict()
+    start = env.start_pose.numpy().astype(np.float64)
+    poses = env.sim.body_poses()[0].astype(np.float64)
+    whisk, bowl = poses[env.layout.whisk_body], poses[env.layout.bowl_body]
+    axis = quat_to_matrix(whisk[3:])[:, 2]  # head to handle
+    yaw = np.arctan2(axis[1], axis[0]) - np.pi / 2  # fingers across the handle
+    first = stand_the_whisk(env, whisk[:3] - axis * GRASP_BELOW, yaw, env.task.whisk_goal, start)
+    # The left arm's plan is the mirror image of the right arm's on the mirrored bowl.
+    mirror = env.symmetry.joints(1)
+    second = [(mirror.apply(np.concatenate([q, start[22:]]))[22:], phase) for q, phase in push_the_bowl(
+        env, H @ bowl[:3], H @ np.asarray(env.task.bowl_goal), start)]
+    env.load_state_dict(episode)  # planning moved the robots: back to the episode's start
+    scale = env.sim.action_scale.numpy().astype(np.float64)
+    stops, there, busiest = [0, 0], [0, 0], np.zeros(2)
+    for step in range(1, env.max_episode_length + 1):
+        command = env.sim.command.numpy()[0].astype(np.float64)
+        action = np.zeros(44)
+        for arm, plan in enumerate((first, second)):
+            joints = slice(22 * arm, 22 * arm + 22)
+            target, phase = plan[stops[arm]]
+            there[arm] = there[arm] + 1 if np.abs(target - command[joints]).max() < 1e-3 else 0
+            if there[arm] > SETTLE.get(phase, 0) and stops[arm] < len(plan) - 1:
+                stops[arm], there[arm] = stops[arm] + 1, 0
+                target, phase = plan[stops[arm]]
+            action[joints] = np.clip((target - command[joints]) / scale[joints], -1.0, 1.0)
+        _, _, dones, extras = env.step(torch.as_tensor(action, dtype=torch.float32)[None])
+        data = env.sim.solver.mjw_data
+        busiest = np.maximum(busiest, [int(data.nacon.numpy()[0]), int(data.nefc.numpy().max())])
+        assert extras["log"]["sim/overflow/contacts"].item() == 0 and extras["log"]["sim/overflow/constraints"] == 0
+        if bool(extras["success"][0]):
+            return step, busiest, None
+        if bool(dones[0]):
+            break
+    return None, busiest, (first[stops[0]][1], second[stops[1]][1], env.sim.body_poses()[0, bodies(env), :3])
+
+
+@pytest.mark.slow
+def test_a_scripted_pinch_and_push_stirs_within_an_episode():
+    """The task is solvable through the policy's own action interface: from the ready pose one hand
+    pinches the lying whisk's handle, lifts it and stands it head down over the bowl's goal while the
+    other pushes the bowl there with its fingertips, and the stirring position holds for the steps
+    success needs inside the 100-step episode, within the solver's capacities (stage 0)."""
+    succeeded, busiest, last = stir_the_bowl(0, 0)
+    assert succeeded is not None, last
+    assert busiest[0] < 100 and busiest[1] < 400

@@ -400,8 +400,8 @@ THREADING = Scene("threading", base="tabletop", objects=(_holed_cube(), _drill()
 # with spheres and boxes on MuJoCo's cheap primitive paths and keep the three 0.03 m balls in (a
 # 44-hull mesh bowl cost twice as much per step and held ~34 contacts at rest, tasks.md 9.3). The
 # whisk's frame has +z from its head to its handle, its origin on the axis 0.24 m above the head's tip:
-# a 0.18 m handle capsule of radius 0.012 and a head of four 0.05 x 0.12 m blades through its axis,
-# 45 degrees apart (so it is its own image under either mirror), 0.25 kg.
+# a 0.18 m handle capsule of radius 0.012 ending in a 0.024 m knob, and a head of four 0.05 x 0.12 m
+# blades through its axis, 45 degrees apart (so it is its own image under either mirror), 0.25 kg.
 BOWL_RIM = 0.115  # inner radius at the rim
 BOWL_FOOT = 0.08  # inner radius at the floor
 BOWL_DEPTH = 0.08  # rim height above the table
@@ -416,6 +416,7 @@ WHISK_TIP = 0.24  # the head's tip below the whisk's origin
 WHISK_HANDLE = (0.012, 0.18)  # radius, length
 WHISK_BLADE = (0.002, 0.025, 0.06)  # half extents of one blade (thickness, width, length)
 WHISK_MASS = 0.25
+WHISK_KNOB = 0.024  # radius
 CERAMIC, RUBBER = (0.85, 0.85, 0.8), (0.9, 0.45, 0.15)
 BOWL_STIR_X = 0.15  # the authored bowl, on the mirror plane
 
@@ -466,6 +467,8 @@ def _whisk() -> RigidObject:
     handle_z = -WHISK_TIP + 2 * WHISK_BLADE[2] + handle / 2
     return RigidObject("whisk", (
         *blades, Shape("handle", "capsule", (radius, handle - 2 * radius), (0.0, 0.0, handle_z), color=RUBBER),
+        # A knob as wide as the head at the handle's end: lying, the handle clears the table for a pinch.
+        Shape("knob", "sphere", (WHISK_KNOB,), (0.0, 0.0, handle_z + handle / 2 - WHISK_KNOB), color=RUBBER),
     # Lying along x on the mirror plane in front of the bowl, its head towards the robots (a task
     # resets it where it wants it).
     ), pos=(-0.06, 0.0, 0.06), rot=(math.sqrt(0.5), 0.0, math.sqrt(0.5), 0.0), mass=WHISK_MASS,

@@ -49,14 +49,13 @@ BOWL_REST = 0.0005  # the bowl's origin (its bottom) above the table
 BALL_REST = 0.048  # a ball's centre on the bowl's 18 mm floor
 BALL_RING = 0.042  # the balls start this far from the bowl's axis, 120 degrees apart
 BOWL_INNER = (0.115, 0.08)  # the bowl's inner radius at its rim, and the rim's height
-WHISK_REST = 0.0156  # the whisk's origin above the table, lying
+WHISK_REST = 0.0240  # the whisk's origin above the table, lying on its knob and its blades
 # Lying, its head towards the right arm (-y) and its handle towards the middle: turned onto its side
 # (-90 degrees about x, its head-to-handle axis then along +y) with its blades turned -22.5 degrees
-# about that axis (so it rests on two of them), and tipped 3.97 degrees more by its handle end
-# resting on the table. Picked by the handle, it stands up head down by a quarter turn of the hand
-# about x (the release's +90 degrees lay the head towards the middle, and the quarter turn had the
-# hand reach round behind the handle).
-_TILT, _SPIN = math.radians(93.97) / 2, math.pi / 16
+# about that axis, so that it rests on two of them and on its knob. Picked by the handle, it stands
+# up head down by a quarter turn of the hand about x (the release's +90 degrees lay the head towards
+# the middle, and the quarter turn had the hand reach round behind the handle).
+_TILT, _SPIN = math.pi / 4, math.pi / 16
 WHISK_LYING = (-math.sin(_TILT) * math.cos(_SPIN), -math.sin(_TILT) * math.sin(_SPIN),
                -math.cos(_TILT) * math.sin(_SPIN), math.cos(_TILT) * math.cos(_SPIN))  # x, y, z, w
 # The bowl arm's palm target, for the left arm (the right arm's is its mirror): the grasping face
@@ -65,10 +64,10 @@ WHISK_LYING = (-math.sin(_TILT) * math.cos(_SPIN), -math.sin(_TILT) * math.sin(_
 LEFT_BOWL_POINT = (0.0, 0.115, 0.045)
 LEFT_BOWL_FRAME = np.array([[0.0, 1.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])  # columns: palm x, y, z
 # The right arm's start: its palm face down 15 cm over the lying whisk's handle (fingers along +x),
-# the fingers open and the thumb across under the palm; the left arm's mirrors it, its fingertips over the bowl's rim and balls wherever the
+# the fingertips and the thumb's tip 6 cm apart for a pinch; the left arm's mirrors it, its fingertips over the bowl's rim and balls wherever the
 # curriculum puts the bowl. From the robots' default pose the hands would sweep through the objects.
-READY_Q = (0.7752, -0.6093, -0.3938, 3.9285, -1.7241, -4.5603,
-           0.0, 0.9, 0.6, 0.3, 0.0, 0.9, 0.6, 0.3, 0.0, 0.9, 0.6, 0.3, 1.396, 0.5, 0.8, 0.5)
+READY_Q = (0.8343, -0.4739, -0.3191, 3.9818, -1.6745, -4.5974,
+           0.0, 1.0, 0.3, 0.2, 0.0, 1.0, 0.3, 0.2, 0.0, 1.0, 0.3, 0.2, 1.396, 0.2, 0.2, 0.9)
 
 BowlStirRewards = REWARDS.config_class("BowlStirRewards", "Bowl-stir's reward weights per policy step.")
 
