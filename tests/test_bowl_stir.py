@@ -152,6 +152,7 @@ def test_goals_lie_on_the_mirror_plane_and_the_palm_frames_are_mirrored(env):
     points, frames = env.layout.bowl_point.numpy(), env.layout.bowl_frame.numpy()
     np.testing.assert_allclose(points[right], H @ points[left], atol=1e-7)
     np.testing.assert_allclose(frames[right], H @ frames[left] @ H, atol=1e-7)
+    np.testing.assert_allclose(np.linalg.det(frames), 1.0, atol=1e-6)  # palm frames: rotations
     assert points[left][1] > 0  # the left arm's target faces it
 
 

@@ -6,11 +6,14 @@ success ends the episode and its bonus is paid once (see kernels.REWARDS), and i
 position held for ``hold_steps`` steps with every ball still in the bowl (the release counted any
 single step); the stir term pays for the balls' motion relative to the bowl, balls in it only.
 Added as the paper lists (the release has none): the curriculum's randomisation of the start poses
-(+-0.10 m, the whisk's +-0.075 m in y so that its head stays on the table, the whisk's yaw +-0.6 rad), the balls' masses (the paper's [0.02, 0.2] kg; it does not say which object, and the
-bowl and whisk, 1.0 and 0.25 kg, lie outside that range), friction, pushes on the bowl and the whisk
-(not the 0.1 kg balls, which a 0.5 N push would throw out), observation noise and the penalties.
-Ours too: the stand-in bowl, whisk and balls of tools/scene_description.py; the bowl's yaw is not
-drawn (it is round); the bowl arm's palm target is against the bowl's outer wall on its own side.
+(+-0.10 m; the whisk's +-0.075 m in y, so that its head stays on the table; its yaw +-0.6 rad), the
+balls' masses (the paper's [0.02, 0.2] kg: it does not say which object, and the bowl and whisk, 1.0
+and 0.25 kg, lie outside that range), friction, pushes on the bowl and the whisk (not on the 0.1 kg
+balls, which a 0.5 N push would throw out), observation noise and the penalties.
+Ours too: the stand-in bowl, whisk and balls of tools/scene_description.py; the whisk lies with its
+head towards the right arm, 5.5 cm nearer the middle than the release's (see WHISK_LYING); the
+bowl's yaw is not drawn (it is round); the bowl arm's palm target is against the bowl's outer wall
+on its own side; the arms start from a ready pose over the objects (READY_Q).
 """
 
 from __future__ import annotations
@@ -62,10 +65,11 @@ WHISK_LYING = (-math.sin(_TILT) * math.cos(_SPIN), -math.sin(_TILT) * math.sin(_
 # against the bowl's outer wall on the arm's side (+y) at mid height, facing the bowl (palm x along
 # -y), fingers down (palm z along -z).
 LEFT_BOWL_POINT = (0.0, 0.115, 0.045)
-LEFT_BOWL_FRAME = np.array([[0.0, 1.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])  # columns: palm x, y, z
-# The right arm's start: its palm face down 15 cm over the lying whisk's handle (fingers along +x),
-# the fingertips and the thumb's tip 6 cm apart for a pinch; the left arm's mirrors it, its fingertips over the bowl's rim and balls wherever the
-# curriculum puts the bowl. From the robots' default pose the hands would sweep through the objects.
+LEFT_BOWL_FRAME = np.array([[0.0, -1.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])  # columns: palm x, y, z
+# The right arm's start: its palm face down 15 cm over the lying whisk's handle (fingers across it),
+# the fingertips and the thumb's tip 6 cm apart for a pinch; the left arm's mirrors it, its
+# fingertips over the bowl's rim and balls wherever the curriculum puts the bowl. From the robots'
+# default pose the hands would sweep through the objects.
 READY_Q = (0.8343, -0.4739, -0.3191, 3.9818, -1.6745, -4.5974,
            0.0, 1.0, 0.3, 0.2, 0.0, 1.0, 0.3, 0.2, 0.0, 1.0, 0.3, 0.2, 1.396, 0.2, 0.2, 0.9)
 
@@ -143,8 +147,8 @@ class BowlStirEnv(TaskEnv):
             [(t.whisk_mass, t.whisk_mass), (t.bowl_mass, t.bowl_mass)], rnd.friction, rnd.object_force)
         # The balls draw their masses and the world's friction (the same draw: one stream per purpose)
         # and are never pushed; place_balls puts them in the bowl.
-        self.balls = RandomizedObjects(self, [f"/World/ball{i}" for i in range(3)], [((0.0, 0.0),) * 3 + (BALL_REST,)] * 3,
-                                       [rnd.ball_mass] * 3, rnd.friction, 0.0)
+        self.balls = RandomizedObjects(self, [f"/World/ball{i}" for i in range(3)],
+                                       [((0.0, 0.0),) * 3 + (BALL_REST,)] * 3, [rnd.ball_mass] * 3, rnd.friction, 0.0)
         whisk, bowl = self.objects.objects
         mirror = np.diag([1.0, -1.0, 1.0])
         sides = self.arm_sides()
