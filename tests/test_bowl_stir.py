@@ -1,10 +1,12 @@
 """Bowl-stir's kernels against NumPy references, its goals and ball starts under the group element,
 its success rule, the balls resting in the bowl, and a scripted solution through the action interface."""
 
+import newton
 import numpy as np
 import pytest
 import torch
 
+from kinematics import solve_palm_ik
 from symdex.tasks.base import EnvConfig
 from symdex.tasks.bowl_stir import BALL_REST, BALL_RING, BOWL_INNER, BOWL_REST, BowlStirConfig, BowlStirEnv
 from symdex.tasks.observations import PALM_SURFACE_POINT
@@ -61,7 +63,6 @@ def set_state(env, q, poses, velocities, element, actions):
     sim._reset_q.assign(q.astype(np.float32))
     sim._reset_qd.assign(robot_qd.astype(np.float32))
     sim._reset_mask.assign(np.append(np.ones(n, bool), False))
-    import newton
     newton.eval_fk(sim.model, sim.state_0.joint_q, sim.state_0.joint_qd, sim.state_0)
 
 
@@ -353,7 +354,6 @@ ARM_STARTS = [None, (-0.1675, -0.7996, -0.7767, 1.4033, -1.567, -4.735), (0.0, -
 
 def reach(env, point, rotation, q_from):
     """Palm IK from the previous pose, or else from one of a few arm starts (a push faces sideways)."""
-    from kinematics import solve_palm_ik
     for start in ARM_STARTS:
         q0 = np.array(q_from, dtype=np.float64)
         if start is not None:
@@ -405,23 +405,28 @@ def push_the_bowl(env, bowl, goal, start, legs=6):
     return [(np.concatenate([arm[:6], start[6:22]]), phase) for arm, phase in stops]
 
 
-def stir_the_bowl(seed, stage):
-    """Run the scripted solution in one unmirrored world; returns the step it succeeded at (None if
-    it did not), the largest contact count and constraint rows seen, and the last step's state."""
-    env = BowlStirEnv(BowlStirConfig(env=EnvConfig(num_envs=1, seed=seed, mirror_probability=0.0,
+def stir_the_bowl(seed, stage, mirrored):
+    """Run the scripted solution in one world, plain or mirrored; returns the step it succeeded at
+    (None if it did not), the largest contact count and constraint rows seen, and the last state."""
+    env = BowlStirEnv(BowlStirConfig(env=EnvConfig(num_envs=1, seed=seed, mirror_probability=float(mirrored),
                                                    curriculum_stage=stage)))
     env.reset()
+    assert env._element_t.tolist() == [int(mirrored)]
     episode = env.state_dict()
     start = env.start_pose.numpy().astype(np.float64)
     poses = env.sim.body_poses()[0].astype(np.float64)
     whisk, bowl = poses[env.layout.whisk_body], poses[env.layout.bowl_body]
-    axis = quat_to_matrix(whisk[3:])[:, 2]  # head to handle
+    # Both plans are the right arm's, on objects on its side: the whisk as it lies in a plain world
+    # and the bowl as it stands in a mirrored one; the other arm runs the mirror image of its plan.
+    to_right = H if mirrored else np.eye(3)
+    axis = to_right @ quat_to_matrix(whisk[3:])[:, 2]  # head to handle
     yaw = np.arctan2(axis[1], axis[0]) - np.pi / 2  # fingers across the handle
-    first = stand_the_whisk(env, whisk[:3] - axis * GRASP_BELOW, yaw, env.task.whisk_goal, start)
-    # The left arm's plan is the mirror image of the right arm's on the mirrored bowl.
+    beater = stand_the_whisk(env, to_right @ whisk[:3] - axis * GRASP_BELOW, yaw, env.task.whisk_goal, start)
+    bowl_plan = push_the_bowl(env, (np.eye(3) if mirrored else H) @ bowl[:3], H @ np.asarray(env.task.bowl_goal), start)
     mirror = env.symmetry.joints(1)
-    second = [(mirror.apply(np.concatenate([q, start[22:]]))[22:], phase) for q, phase in push_the_bowl(
-        env, H @ bowl[:3], H @ np.asarray(env.task.bowl_goal), start)]
+    reflected = [(mirror.apply(np.concatenate([q, start[22:]]))[22:], phase) for q, phase in
+                 (beater if mirrored else bowl_plan)]
+    first, second = (bowl_plan, reflected) if mirrored else (beater, reflected)
     env.load_state_dict(episode)  # planning moved the robots: back to the episode's start
     scale = env.sim.action_scale.numpy().astype(np.float64)
     stops, there, busiest = [0, 0], [0, 0], np.zeros(2)
@@ -448,11 +453,13 @@ def stir_the_bowl(seed, stage):
 
 
 @pytest.mark.slow
-def test_a_scripted_pinch_and_push_stirs_within_an_episode():
+@pytest.mark.parametrize("mirrored", [False, True])
+def test_a_scripted_pinch_and_push_stirs_within_an_episode(mirrored):
     """The task is solvable through the policy's own action interface: from the ready pose one hand
     pinches the lying whisk's handle, lifts it and stands it head down over the bowl's goal while the
     other pushes the bowl there with its fingertips, and the stirring position holds for the steps
-    success needs inside the 100-step episode, within the solver's capacities (stage 0)."""
-    succeeded, busiest, last = stir_the_bowl(0, 0)
+    success needs inside the 100-step episode, within the solver's capacities (stage 0), on the
+    plain start and on its mirror image (the arms' roles swapped)."""
+    succeeded, busiest, last = stir_the_bowl(0, 0, mirrored)
     assert succeeded is not None, last
     assert busiest[0] < 100 and busiest[1] < 400
