@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 import torch
 
-from kinematics import solve_palm_ik
+from kinematics import follow_plans, palm_down, palm_rotation, plan_for_arm, solve_palm_ik
+from symdex.sim.simulation import OVERFLOW_GROUPS
 from symdex.tasks.base import EnvConfig
 from symdex.tasks.bowl_stir import BALL_REST, BALL_RING, BOWL_INNER, BOWL_REST, BowlStirConfig, BowlStirEnv
 from symdex.tasks.observations import PALM_SURFACE_POINT
@@ -365,11 +366,6 @@ def reach(env, point, rotation, q_from):
     raise AssertionError(f"no IK solution reaches {point}")
 
 
-def palm_down(yaw):
-    x, z = np.array([0.0, 0.0, -1.0]), np.array([np.cos(yaw), np.sin(yaw), 0.0])
-    return np.column_stack([x, np.cross(z, x), z])
-
-
 def stand_the_whisk(env, handle, yaw, goal, start):
     """The right arm's stops: down round the handle (fingers across it), pinch, lift, then turn a
     quarter about x on the way to the goal (the handle up), and lower."""
@@ -390,7 +386,7 @@ def push_the_bowl(env, bowl, goal, start, legs=6):
     """The right arm's stops on a bowl at ``bowl``: the hand upright behind it (fingers down), down
     to 6 cm over the table, then along the line to ``goal`` in ``legs`` pieces, 1 cm past it."""
     d = np.append((np.asarray(goal[:2]) - bowl[:2]) / np.linalg.norm(np.asarray(goal[:2]) - bowl[:2]), 0.0)
-    rot = np.column_stack([d, np.cross([0.0, 0.0, -1.0], d), [0.0, 0.0, -1.0]])
+    rot = palm_rotation(d, [0.0, 0.0, -1.0])
 
     def contact(centre):
         return np.array([centre[0], centre[1], 0.06]) - d * BOWL_OUTER - rot @ PUSH_IN_PALM
@@ -407,7 +403,7 @@ def push_the_bowl(env, bowl, goal, start, legs=6):
 
 def stir_the_bowl(seed, stage, mirrored):
     """Run the scripted solution in one world, plain or mirrored; returns the step it succeeded at
-    (None if it did not), the largest contact count and constraint rows seen, and the last state."""
+    (None if it did not), the largest contact count and constraint rows seen, and the last phases."""
     env = BowlStirEnv(BowlStirConfig(env=EnvConfig(num_envs=1, seed=seed, mirror_probability=float(mirrored),
                                                    curriculum_stage=stage)))
     env.reset()
@@ -416,40 +412,31 @@ def stir_the_bowl(seed, stage, mirrored):
     start = env.start_pose.numpy().astype(np.float64)
     poses = env.sim.body_poses()[0].astype(np.float64)
     whisk, bowl = poses[env.layout.whisk_body], poses[env.layout.bowl_body]
-    # Both plans are the right arm's, on objects on its side: the whisk as it lies in a plain world
-    # and the bowl as it stands in a mirrored one; the other arm runs the mirror image of its plan.
-    to_right = H if mirrored else np.eye(3)
-    axis = to_right @ quat_to_matrix(whisk[3:])[:, 2]  # head to handle
-    yaw = np.arctan2(axis[1], axis[0]) - np.pi / 2  # fingers across the handle
-    beater = stand_the_whisk(env, to_right @ whisk[:3] - axis * GRASP_BELOW, yaw, env.task.whisk_goal, start)
-    bowl_plan = push_the_bowl(env, (np.eye(3) if mirrored else H) @ bowl[:3], H @ np.asarray(env.task.bowl_goal), start)
-    mirror = env.symmetry.joints(1)
-    reflected = [(mirror.apply(np.concatenate([q, start[22:]]))[22:], phase) for q, phase in
-                 (beater if mirrored else bowl_plan)]
-    first, second = (bowl_plan, reflected) if mirrored else (beater, reflected)
+    agents = env.subtask_agent.numpy()[0]  # the arms holding the beater and the bowl subtask
+
+    def beater(view):
+        axis = view @ quat_to_matrix(whisk[3:])[:, 2]  # head to handle, as the right arm sees it
+        yaw = np.arctan2(axis[1], axis[0]) - np.pi / 2  # fingers across the handle
+        return stand_the_whisk(env, view @ whisk[:3] - axis * GRASP_BELOW, yaw, env.task.whisk_goal, start)
+
+    def bowl_plan(view):
+        return push_the_bowl(env, view @ bowl[:3], view @ np.asarray(env.task.bowl_goal), start)
+
+    plans = [None, None]
+    plans[agents[0]] = plan_for_arm(env, agents[0], start, beater)
+    plans[agents[1]] = plan_for_arm(env, agents[1], start, bowl_plan)
     env.load_state_dict(episode)  # planning moved the robots: back to the episode's start
-    scale = env.sim.action_scale.numpy().astype(np.float64)
-    stops, there, busiest = [0, 0], [0, 0], np.zeros(2)
-    for step in range(1, env.max_episode_length + 1):
-        command = env.sim.command.numpy()[0].astype(np.float64)
-        action = np.zeros(44)
-        for arm, plan in enumerate((first, second)):
-            joints = slice(22 * arm, 22 * arm + 22)
-            target, phase = plan[stops[arm]]
-            there[arm] = there[arm] + 1 if np.abs(target - command[joints]).max() < 1e-3 else 0
-            if there[arm] > SETTLE.get(phase, 0) and stops[arm] < len(plan) - 1:
-                stops[arm], there[arm] = stops[arm] + 1, 0
-                target, phase = plan[stops[arm]]
-            action[joints] = np.clip((target - command[joints]) / scale[joints], -1.0, 1.0)
-        _, _, dones, extras = env.step(torch.as_tensor(action, dtype=torch.float32)[None])
+
+    def capacities(env):
         data = env.sim.solver.mjw_data
-        busiest = np.maximum(busiest, [int(data.nacon.numpy()[0]), int(data.nefc.numpy().max())])
-        assert extras["log"]["sim/overflow/contacts"].item() == 0 and extras["log"]["sim/overflow/constraints"] == 0
-        if bool(extras["success"][0]):
-            return step, busiest, None
-        if bool(dones[0]):
-            break
-    return None, busiest, (first[stops[0]][1], second[stops[1]][1], env.sim.body_poses()[0, bodies(env), :3])
+        return int(data.nacon.numpy()[0]), int(data.nefc.numpy().max()), int(env.sim.step_overflow.numpy()[0])
+
+    succeeded, trace = follow_plans(env, plans, lambda arm, phase, there, steps, phases: there > SETTLE.get(phase, 0),
+                                    on_step=capacities)
+    seen = np.array([t[1] for t in trace])
+    capacity = OVERFLOW_GROUPS["contacts"] | OVERFLOW_GROUPS["constraints"]
+    assert not np.any(seen[:, 2] & capacity), "contacts or constraint rows overflowed"
+    return succeeded, seen[:, :2].max(axis=0), trace[-1][0]
 
 
 @pytest.mark.slow
