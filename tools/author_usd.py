@@ -341,6 +341,8 @@ def _object_joint(stage: Usd.Stage, root: str, joint: ObjectJoint, links: dict[s
         _clean(joint.damping * (math.pi / 180.0 if revolute else 1.0)))
     prim.CreateAttribute("newton:friction", Sdf.ValueTypeNames.Float).Set(_clean(joint.friction))
     prim.CreateAttribute("newton:armature", Sdf.ValueTypeNames.Float).Set(_clean(joint.armature))
+    if joint.limit_timeconst is not None:
+        prim.CreateAttribute("mjc:solreflimit", Sdf.ValueTypeNames.Float2).Set(Gf.Vec2f(joint.limit_timeconst, 1.0))
 
 
 def _articulation(stage: Usd.Stage, root: str, obj: ArticulatedObject, material: UsdShade.Material) -> None:

@@ -128,6 +128,9 @@ class Joint:
     damping: float = 0.0
     friction: float = 0.0
     armature: float = 0.0
+    # MuJoCo's time constant (s) of a critically damped limit; None keeps Newton's stiff, underdamped
+    # default, on which a light flap driven into its stop chatters.
+    limit_timeconst: float | None = None
 
     def __post_init__(self) -> None:
         if self.kind not in ("revolute", "prismatic") or not self.limits[0] < self.limits[1]:
@@ -391,6 +394,65 @@ def _drill() -> RigidObject:
 
 THREADING = Scene("threading", base="tabletop", objects=(_holed_cube(), _drill()))
 
+# --- four-arm box -----------------------------------------------------------------------------------
+# tasks.md section 6 gives no sizes; ours: a cardboard box of 0.24 x 0.24 x 0.14 m (1 cm walls, open
+# top, 4 kg: heavy enough that the flap arms' pushes do not slide it) at the table's centre, with two
+# 6 mm flaps of 0.235 x 0.118 m hinged along x at the top of its -y and +y walls. Closed (q = 0)
+# they lie on the rim and meet over the middle with 4 mm to spare; they open outward up to 1.9 rad
+# (109 degrees, leaning over their wall towards the flap arm), where a constant opening torque (the
+# task's) holds them. Flap b is flap a turned half a turn about the box's z-axis, so the box is its own
+# image under two quarter turns and a quarter turn hands the flaps to the other pair of arms. Two of
+# table-clean's 0.072 m cubes start on the -y half of the picking arms' sides, each the other's image
+# under the half turn. Everything starts centred; the task places it per world.
+CARDBOARD = (0.76, 0.6, 0.4)
+FOUR_ARM_BOX_OUTER = (0.12, 0.12, 0.14)  # half x, half y, full height
+FOUR_ARM_BOX_WALL = 0.01
+FOUR_ARM_BOX_MASS = 4.0
+FLAP_LENGTH = 0.118  # from its hinge to its free edge
+FLAP_HALF_WIDTH = 0.1175
+FLAP_THICKNESS = 0.006
+FLAP_MASS = 0.05
+FLAP_OPEN = 1.9  # rad, its upper limit
+FOUR_ARM_CUBE = (-0.24, -0.22)  # cube_a's start (x, y); cube_b's is its half-turn image
+
+
+def _flap(name: str, side: float) -> Link:
+    """A flap hinged at the top of the box's wall on the ``side`` (-1: -y, +1: +y) of y, its frame at
+    the hinge with local +y across the box (turned half a turn for +y) and its shape lying towards it."""
+    hx, hy, h = FOUR_ARM_BOX_OUTER
+    return Link(name, (_box("board", (0.0, FLAP_LENGTH / 2, FLAP_THICKNESS / 2),
+                            (FLAP_HALF_WIDTH, FLAP_LENGTH / 2, FLAP_THICKNESS / 2), CARDBOARD),),
+                pos=(0.0, side * hy, h), rot=IDENTITY if side < 0 else (0.0, 0.0, 0.0, 1.0), mass=FLAP_MASS)
+
+
+def _flap_box() -> ArticulatedObject:
+    hx, hy, h = FOUR_ARM_BOX_OUTER
+    t = FOUR_ARM_BOX_WALL / 2
+    carcass = Link("carcass", (
+        _box("floor", (0.0, 0.0, t), (hx, hy, t), CARDBOARD),
+        _box("wall_nx", (-(hx - t), 0.0, h / 2), (t, hy - FOUR_ARM_BOX_WALL, h / 2), CARDBOARD),
+        _box("wall_px", (hx - t, 0.0, h / 2), (t, hy - FOUR_ARM_BOX_WALL, h / 2), CARDBOARD),
+        _box("wall_ny", (0.0, -(hy - t), h / 2), (hx, t, h / 2), CARDBOARD),
+        _box("wall_py", (0.0, hy - t, h / 2), (hx, t, h / 2), CARDBOARD),
+    ), mass=FOUR_ARM_BOX_MASS)
+    hinges = tuple(Joint(f"hinge_{name}", "revolute", "carcass", f"flap_{name}", axis=(-side, 0.0, 0.0),
+                         limits=(0.0, FLAP_OPEN), anchor=(0.0, side * hy, h), damping=0.02, armature=0.001,
+                         limit_timeconst=0.02)
+                   for name, side in (("a", -1.0), ("b", 1.0)))
+    return ArticulatedObject("box", (carcass, _flap("flap_a", -1.0), _flap("flap_b", 1.0)), hinges,
+                             pos=(0.0, 0.0, 0.0005), fixed=False, friction=(1.0, 1.0, 0.0))
+
+
+def _four_arm_cube(name: str, turn: float) -> RigidObject:
+    half = (CUBE_HALF,) * 3
+    x, y = FOUR_ARM_CUBE
+    return RigidObject(name, (_box("collision", ORIGIN, half, CUBE),), pos=(turn * x, turn * y, CUBE_HALF + 0.0005),
+                       mass=CUBE_MASS, inertia=tuple(np.diag(box_inertia(CUBE_MASS, half))), friction=(1.0, 1.0, 0.0))
+
+
+FOUR_ARM_BOX = Scene("four_arm_box", base="four_arm_table",
+                     objects=(_four_arm_cube("cube_a", 1.0), _four_arm_cube("cube_b", -1.0), _flap_box()))
+
 # --- the framework demo: every kind of shape, a coacd mesh, an articulated fixture ----------------
 # A 14 cm plastic bowl (12 hulls of at most 32 vertices) with a ball in it, a cabinet on the
 # table's far side whose drawer slides out towards the robots, and a small static tote on the near
@@ -458,4 +520,4 @@ FRAMEWORK_DEMO = Scene("framework_demo", base="tabletop", objects=(
 ), multiccd=True)
 
 SCENES: dict[str, Scene] = {s.name: s for s in (TABLETOP, BOX_LIFT, TABLE_CLEAN, DRAWER_INSERT, THREADING, FOUR_ARM,
-                                                FRAMEWORK_DEMO)}
+                                                FOUR_ARM_BOX, FRAMEWORK_DEMO)}

@@ -139,10 +139,14 @@ class Articulation:
     @staticmethod
     def find(sim: Simulation, path: str) -> Articulation:
         model, labels = sim.model, sim.world_joint_labels
-        mine = [j for j, label in enumerate(labels) if label.startswith(path + "/")]
+        bodies = {label.rsplit("/", 1)[-1]: b for b, label in enumerate(sim.world_body_labels)
+                  if label.startswith(path + "/")}
+        parent, child, kind = model.joint_parent.numpy(), model.joint_child.numpy(), model.joint_type.numpy()
+        # A floating root's free joint is Newton's own, labelled outside the object: found by its child.
+        mine = [j for j, label in enumerate(labels)
+                if label.startswith(path + "/") or (parent[j] < 0 and child[j] in bodies.values())]
         if not mine:
             raise AssetError(f"scene {sim.scene_file.name} has no articulated object {path}")
-        parent, kind = model.joint_parent.numpy(), model.joint_type.numpy()
         roots = [j for j in mine if parent[j] < 0]
         if len(roots) != 1 or kind[roots[0]] not in (int(newton.JointType.FIXED), int(newton.JointType.FREE)):
             raise AssetError(f"{path}: expected one root joint, fixed to the world or free, found {roots}")
@@ -151,6 +155,4 @@ class Articulation:
         joints = {labels[j].rsplit("/", 1)[-1]: ObjectJoint(j, int(q_start[j]), int(qd_start[j]),
                                                             float(lower[qd_start[j]]), float(upper[qd_start[j]]))
                   for j in mine if j != roots[0]}
-        bodies = {label.rsplit("/", 1)[-1]: b for b, label in enumerate(sim.world_body_labels)
-                  if label.startswith(path + "/")}
         return Articulation(path, roots[0], kind[roots[0]] == int(newton.JointType.FIXED), bodies, joints)
