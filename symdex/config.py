@@ -23,14 +23,14 @@ class ConfigError(ValueError):
     """A configuration file or value is malformed."""
 
 
-def _convert(value: Any, annotation: Any, where: str) -> Any:
+def _convert(value: Any, annotation: Any, where: str, default: Any = None) -> Any:
     if annotation is Any:  # checked later against the dataclass it is meant for
         return value
     origin = typing.get_origin(annotation)
     if dataclasses.is_dataclass(annotation):
         if not isinstance(value, dict):
             raise ConfigError(f"{where}: expected a table, got {type(value).__name__}")
-        return from_dict(annotation, value, where)
+        return from_dict(annotation, value, where, default if isinstance(default, annotation) else None)
     if origin in (typing.Union, types.UnionType):
         options = typing.get_args(annotation)
         if value is None and type(None) in options:
@@ -74,13 +74,25 @@ def _convert(value: Any, annotation: Any, where: str) -> Any:
     raise ConfigError(f"{where}: unsupported type {annotation!r}")
 
 
-def from_dict(cls: type[T], data: dict[str, Any], where: str = "config") -> T:
+def _field_default(field: dataclasses.Field) -> Any:
+    if field.default_factory is not dataclasses.MISSING:
+        return field.default_factory()
+    return None if field.default is dataclasses.MISSING else field.default
+
+
+def from_dict(cls: type[T], data: dict[str, Any], where: str = "config", base: T | None = None) -> T:
+    """``cls`` from a table: keys it leaves out keep ``base``'s values, or else the field defaults. A
+    nested table starts from its field's default, so a task whose config defaults its ``env``
+    differently (the four-arm task's friction cone) keeps those defaults under a partial [env] table."""
     hints = typing.get_type_hints(cls)
-    fields = {f.name for f in dataclasses.fields(cls) if f.init}
-    unknown = sorted(set(data) - fields)
+    fields = {f.name: f for f in dataclasses.fields(cls) if f.init}
+    unknown = sorted(set(data) - set(fields))
     if unknown:
-        raise ConfigError(f"{where}: unknown key(s) {unknown}; valid keys are {sorted(fields)}")
-    values = {name: _convert(value, hints[name], f"{where}.{name}") for name, value in data.items()}
+        raise ConfigError(f"{where}: unknown key(s) {sorted(unknown)}; valid keys are {sorted(fields)}")
+    values = {} if base is None else {name: getattr(base, name) for name in fields}
+    for name, value in data.items():
+        default = getattr(base, name) if base is not None else _field_default(fields[name])
+        values[name] = _convert(value, hints[name], f"{where}.{name}", default)
     try:
         return cls(**values)
     except (TypeError, ValueError) as error:

@@ -214,8 +214,14 @@ def quarter_turn_z(group: CyclicGroup = C4) -> Representation:
 
 
 def rotation_rep(r3: Representation) -> Representation:
-    """The action R -> Q R Q^T on row-major flattened 3x3 rotation matrices (9-D)."""
-    return r3.kron(r3, name=f"SO3({r3.name})")
+    """How a body's orientation (a row-major flattened 3x3 rotation, 9-D) transforms when space is
+    moved by Q. A turn carries the body along, R -> Q R (a quarter-turned arm's palm is Q R_palm); a
+    reflection would make Q R improper, so the image of a body is also mirrored in its own frame,
+    R -> Q R Q^T (the authored mirrored arm's palm, and every mirror-symmetric object)."""
+    generator = r3(1)
+    if round(float(np.linalg.det(generator.matrix()))) < 0:
+        return r3.kron(r3, name=f"SO3({r3.name})")
+    return Representation(r3.group, generator.kron(SignedPerm.identity(3)), f"SO3({r3.name})")
 
 
 def block_permutation(group: CyclicGroup, block_perm: Sequence[int], block: Representation) -> Representation:

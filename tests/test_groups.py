@@ -61,14 +61,18 @@ def test_signed_perm_matches_its_matrix_for_numpy_and_torch():
     assert SignedPerm.from_matrix(p.matrix()) == p
 
 
-def test_rotation_representation_is_conjugation():
+def test_rotation_representation_carries_turned_bodies_and_conjugates_mirrored_ones():
+    """A quarter turn carries a body along (Q R, what the turned arms' forward kinematics give); the
+    mirror conjugates (Q R Q^T: Q R alone would be improper)."""
     rng = np.random.default_rng(1)
     a = np.linalg.qr(rng.normal(size=(3, 3)))[0]
-    for r3 in (mirror_xz(), quarter_turn_z()):
+    a *= np.linalg.det(a)
+    for r3, image in ((mirror_xz(), lambda q: q @ a @ q.T), (quarter_turn_z(), lambda q: q @ a)):
         rep = rotation_rep(r3)
         for g in r3.group.elements:
-            q = r3(g).matrix()
-            np.testing.assert_allclose(rep(g).apply(a.reshape(-1)).reshape(3, 3), q @ a @ q.T, atol=1e-12)
+            moved = rep(g).apply(a.reshape(-1)).reshape(3, 3)
+            np.testing.assert_allclose(moved, image(r3(g).matrix()), atol=1e-12)
+            assert np.isclose(np.linalg.det(moved), 1.0)
 
 
 def test_quarter_turn_and_mirror_are_the_expected_matrices():

@@ -12,7 +12,6 @@ import torch
 from framework_task import PalmGoalConfig, PalmGoalEnv
 from symdex.config import ConfigError, from_dict
 from symdex.tasks import TASKS
-from symdex.tasks.base import EnvConfig
 
 REGISTRY = {**TASKS, "palm_goal (tests)": (PalmGoalEnv, PalmGoalConfig)}
 pytestmark = pytest.mark.parametrize("task", sorted(REGISTRY))
@@ -23,8 +22,9 @@ def task_classes(task):
 
 
 def make(task, **env):
+    """The task with its own episode settings (its config's default ``env``), ``env`` changed."""
     env_class, config_class = task_classes(task)
-    return env_class(config_class(env=EnvConfig(**env)))
+    return env_class(config_class(env=dataclasses.replace(config_class().env, **env)))
 
 
 def group_actions(env, rng):
@@ -81,6 +81,8 @@ def test_resets_are_distributed_symmetrically(task):
             first[spec.name].append(obs[spec.name]["policy"].numpy())
     elements = np.concatenate(elements)
     assert abs((elements != 0).mean() - env.cfg.mirror_probability) < 0.1
+    for g in range(1, order):  # the transformed starts are spread evenly over the other elements
+        assert abs((elements == g).mean() - env.cfg.mirror_probability / (order - 1)) < 0.08, g
     for spec in env.subtasks:
         rows = np.concatenate(first[spec.name])
         plain = rows[elements == 0]

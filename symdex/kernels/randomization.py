@@ -66,9 +66,12 @@ def transform_position(rotation: wp.mat33, p: wp.vec3) -> wp.vec3:
 
 @wp.func
 def transform_quat(rotation: wp.mat33, det: float, q: wp.quat) -> wp.quat:
-    """The orientation Q R Q^T of a body whose orientation was R (quaternion q), for Q = ``rotation``
-    of determinant ``det``: the vector part turns with det(Q) Q, the scalar part stays. Exact for
-    the signed permutations our groups act by."""
+    """The orientation of the image of a body whose orientation was R (quaternion q) under Q =
+    ``rotation`` of determinant ``det`` (symdex.groups.rotation_rep): Q R for a turn, the body
+    carried along; Q R Q^T for a reflection, whose quaternion has the vector part turned with
+    det(Q) Q and the scalar part kept, exactly for the signed permutations our groups act by."""
+    if det > 0.0:
+        return wp.normalize(wp.quat_from_matrix(rotation) * q)
     v = det * (rotation * wp.vec3(q[0], q[1], q[2]))
     return wp.quat(v[0], v[1], v[2], q[3])
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 from .base import EnvConfig, TaskEnv
 from .box_lift import BoxLiftConfig, BoxLiftEnv
 from .drawer_insert import DrawerInsertConfig, DrawerInsertEnv
+from .four_arm_box import FourArmBoxConfig, FourArmBoxEnv
 from .table_clean import TableCleanConfig, TableCleanEnv
 from .threading import ThreadingConfig, ThreadingEnv
 
@@ -13,6 +14,7 @@ TASKS: dict[str, tuple[type, type]] = {
     "table_clean": (TableCleanEnv, TableCleanConfig),
     "drawer_insert": (DrawerInsertEnv, DrawerInsertConfig),
     "threading": (ThreadingEnv, ThreadingConfig),
+    "four_arm_box": (FourArmBoxEnv, FourArmBoxConfig),
 }
 
 

@@ -82,6 +82,9 @@ class TaskEnv(ABC):
         if env.orbit and env.num_envs % order:
             raise ValueError(f"orbit mode groups the worlds by {order}: num_envs must be a multiple of {order}, "
                              f"got {env.num_envs}")
+        if env.sim.solver.cone == "pyramidal" and self._space_permutes_axes():
+            raise ValueError(f"{type(self).__name__}'s {self.space.group} turns the axes into each other: it needs "
+                             "env.sim.solver.cone = \"elliptic\" (pyramidal friction cones are only mirror-symmetric)")
         unset = SimConfig()
         for name, owner in (("scene", "the task"), ("num_worlds", "env.num_envs"), ("device", "env.device")):
             if getattr(env.sim, name) != getattr(unset, name):
@@ -156,6 +159,10 @@ class TaskEnv(ABC):
         self.set_curriculum_stage(env.curriculum_stage)
         self.reset()
 
+    @classmethod
+    def _space_permutes_axes(cls) -> bool:
+        return any(cls.space(g).perm != tuple(range(cls.space.dim)) for g in cls.space.group.elements)
+
     # --- declared by tasks --------------------------------------------------------------------
     @abstractmethod
     def _task_setup(self) -> None:
@@ -179,28 +186,54 @@ class TaskEnv(ABC):
 
     def arm_sides(self) -> list[float]:
         """Per arm, the sign of its base's y: -1 for the right arm (y < 0), +1 for the left. Two-arm
-        tasks place each arm's targets on its own side with it."""
+        tasks place each arm's targets on its own side with it; a larger group uses ``arm_elements``."""
+        if self.group.order != 2:
+            raise ValueError(f"arm_sides is the mirror's; {self.group} places arms by arm_elements()")
         poses = self.sim.body_poses()[0]
         return [-1.0 if poses[r.link_bodies[0], 1] < 0 else 1.0 for r in self.sim.robots]
+
+    def arm_elements(self) -> list[int]:
+        """Per arm, the group element that takes arm 0 onto it (arm 0's targets, moved by it, are the
+        arm's); every arm must lie in arm 0's orbit."""
+        elements, arm = {}, 0
+        for g in self.group.elements:
+            elements.setdefault(arm, g)
+            arm = self.symmetry.agent_perm[arm]
+        if len(elements) != self.num_agents:
+            raise ValueError(f"the arms {sorted(set(range(self.num_agents)) - set(elements))} are no image of arm 0 "
+                             f"under {self.group}")
+        return [elements[a] for a in range(self.num_agents)]
 
     def _symmetric_start(self, right: tuple[float, ...] | None, what: str) -> np.ndarray:
         """The robots' default pose with the right arm's first ``len(right)`` joints set to
         ``right`` and the left arm's the mirror image (``right`` None: the default pose); ``what``
         names the setting in errors."""
-        q = TaskEnv._reset_pose(self)
         if right is None:
-            return q
-        if self.num_agents != 2 or not 0 < len(right) <= self.agent_action_dim:
-            raise ValueError(f"{what} needs at most {self.agent_action_dim} values of the right arm of two, "
-                             f"got {len(right)} for {self.num_agents} arms")
-        first = self.arm_sides().index(-1.0) * self.agent_action_dim
-        other = (self.agent_action_dim - first) if first == 0 else 0
-        q[first:first + len(right)] = right
-        arm = slice(other, other + self.agent_action_dim)
-        q[arm] = self.symmetry.joints(1).apply(q)[arm]
+            return TaskEnv._reset_pose(self)
+        if self.num_agents != 2:
+            raise ValueError(f"{what} gives the right arm of two, the scene has {self.num_agents} arms")
+        return self._start_pose({self.arm_sides().index(-1.0): right}, (1,), what)
+
+    def _start_pose(self, arms: dict[int, tuple[float, ...]], elements: tuple[int, ...], what: str) -> np.ndarray:
+        """The robots' default pose with the first joints of each arm ``a`` in ``arms`` set to
+        ``arms[a]``, and for each group element g of ``elements`` the arms g takes them onto set to
+        their image (g . q); ``what`` names the setting in errors."""
+        q = TaskEnv._reset_pose(self)
+        d = self.agent_action_dim
+        for arm, joints in arms.items():
+            if not 0 < len(joints) <= d:
+                raise ValueError(f"{what} needs 1 to {d} joint values per arm, got {len(joints)}")
+            q[arm * d:arm * d + len(joints)] = joints
+        for g in elements:
+            image = self.symmetry.joints(g).apply(q)
+            for arm in arms:
+                target = arm
+                for _ in range(g):
+                    target = self.symmetry.agent_perm[target]
+                q[target * d:(target + 1) * d] = image[target * d:(target + 1) * d]
         lower, upper = self.sim.joint_limits()
         if np.any(q < lower) or np.any(q > upper):
-            raise ValueError(f"{what} {right} is outside the arm's joint limits")
+            raise ValueError(f"{what} {tuple(arms.values())} is outside the arms' joint limits")
         return q
 
     def _reset_pose(self) -> np.ndarray:

@@ -1,0 +1,344 @@
+"""Four-arm box kernels: per-subtask observations, the placing counters and success, the reward terms.
+
+Two roles, each taken by two subtasks: a picker (``place_first``, ``place_second``) carries its cube
+into the box, the second only after the first is in; a flap arm (``flap_a``, ``flap_b``) stands by
+its open flap while the cubes go in, then pushes it shut against the opening torque and holds it.
+Subtask ``k`` of world ``w`` is observed and rewarded from the arm that holds it,
+``subtask_agent[w, k]``; its cube or flap is ``layout.item[k]``, whichever arm that is.
+"""
+
+import warp as wp
+
+from ...kernels.geometry import body_position, body_rotation, normalized_joint, write_mat33, write_vec3
+from ...kernels.randomization import STREAM_OBSERVATION_NOISE, stage_fraction, world_rng
+from ...kernels.state import SimView
+from ...kernels.terms import (
+    grasped,
+    hand_joint_power,
+    hold_count,
+    lift_fraction,
+    released,
+    touches_other_than,
+    weighted_fingertip_reach,
+    write_arm_actions,
+    write_arm_block,
+)
+from ..rewards import Penalty, RewardTable, RewardTerm
+
+PLACE_FIRST, FLAP_A, PLACE_SECOND, FLAP_B = "place_first", "flap_a", "place_second", "flap_b"
+PICKERS, FLAPS = (PLACE_FIRST, PLACE_SECOND), (FLAP_A, FLAP_B)
+# Ours (the paper gives none): table-clean's picking terms and weights, a flap arm's bounded reach
+# to its flap's push point, a small share for keeping its flap open while the cubes go in, then the
+# share of the way shut and a bonus per step shut; the penalties ramp to the paper's final values.
+REWARDS = RewardTable(
+    RewardTerm("reach", 0.01, PICKERS),  # x 1 / weighted mean fingertip distance to the own cube (1/m)
+    RewardTerm("lift", 1.0, PICKERS),  # x share of the way from the cube's start height to its goal + 5 cm, grasped
+    RewardTerm("to_goal", 10.0, PICKERS),  # x max(0, 0.3 - distance to the current goal point), grasped, high
+    RewardTerm("placed", 2000.0, PICKERS),  # x 1 on the step the own cube counts as placed
+    RewardTerm("retreat", 200.0, PICKERS),  # x max(0, 0.25 - palm distance to its retreat point), once placed
+    RewardTerm("flap_reach", 5.0, FLAPS),  # x max(0, 0.3 - palm face distance to the flap's push point)
+    RewardTerm("flap_open", 1.0, FLAPS),  # x flap angle / its open limit, until both cubes are placed
+    RewardTerm("flap_close", 10.0, FLAPS),  # x share of the way shut, once both cubes are placed
+    RewardTerm("flap_shut", 20.0, FLAPS),  # x 1 while shut, once both cubes are placed
+    RewardTerm("success", 2000.0),  # x 1 on the step the task succeeds
+    RewardTerm("energy", Penalty(-1e-6, -1e-3)),  # x hand joints' power (W)
+    RewardTerm("collision", Penalty(-0.01, -1000.0)),  # x 1 if a fingertip touches anything but its cube or flap
+)
+(REACH, LIFT, TO_GOAL, PLACED, RETREAT, FLAP_REACH, FLAP_OPEN, FLAP_CLOSE, FLAP_SHUT, SUCCESS, ENERGY,
+ COLLISION) = REWARDS.columns("reach", "lift", "to_goal", "placed", "retreat", "flap_reach", "flap_open",
+                              "flap_close", "flap_shut", "success", "energy", "collision")
+TermValues = REWARDS.vector
+NUM_TERMS = wp.constant(len(REWARDS.names))
+PLACED_STEPS = wp.constant(3)  # steps a cube must count as placed before it is "placed" (table-clean's)
+PICK = wp.constant(0)  # a subtask's role
+FLAP = wp.constant(1)
+
+
+@wp.struct
+class FourArmLayout:
+    """The task's constants: bodies and joints (world-local), each subtask's role and item, the box's
+    geometry, the goal offsets (untransformed frame) and thresholds."""
+
+    role: wp.array(dtype=int)  # (subtasks,): PICK or FLAP
+    item: wp.array(dtype=int)  # (subtasks,): the picker's cube (0 first, 1 second) or the flap arm's flap
+    picker: wp.array(dtype=int)  # (2,): the subtask of the first and of the second cube
+    cube_body: wp.array(dtype=int)  # (2,)
+    flap_body: wp.array(dtype=int)  # (2,)
+    flap_coord: wp.array(dtype=int)  # (2,) the hinges' coordinates (0 shut, growing as the flap opens)
+    flap_dof: wp.array(dtype=int)
+    item_column: wp.array(dtype=int)  # (subtasks,): its cube's or flap's column in the fingertip sensor
+    box_body: int
+    palm_body: wp.array(dtype=int)  # (agents,)
+    retreat: wp.array(dtype=wp.vec3)  # (subtasks,): a placed picker's palm goes to box start + this (untransformed)
+    drop_offset: wp.array(dtype=wp.vec3)  # (2,): each cube's goal point = box start + this (untransformed)
+    wait_offset: wp.vec3  # the second cube waits at box start + this until the first is placed
+    flap_point: wp.vec3  # the push point on a flap's outer face, in the flap frame
+    palm_point: wp.vec3  # the palm's grasping-face centre, in the palm frame
+    flap_open: float  # the hinges' upper limit (rad)
+    flap_shut: float  # a flap counts as shut below this angle (rad)
+    box_inner_half: float  # half the inside's x and y extent
+    box_rim: float  # the rim's height above the box's base
+    place_radius: float  # a cube counts as placed this near its goal's (x, y), in the box, let go
+    contact_threshold: float  # N
+
+
+@wp.func
+def flap_angle(view: SimView, layout: FourArmLayout, w: int, coords_per_world: int, flap: int) -> float:
+    return view.joint_q[w * coords_per_world + layout.flap_coord[flap]]
+
+
+@wp.func
+def flap_push_point(view: SimView, layout: FourArmLayout, base: int, flap: int) -> wp.vec3:
+    b = base + layout.flap_body[flap]
+    return body_position(view.body_q, b) + body_rotation(view.body_q, b) * layout.flap_point
+
+
+@wp.func
+def placed_flag(placed: wp.array2d(dtype=int), w: int, cube: int) -> float:
+    if placed[w, cube] >= PLACED_STEPS:
+        return 1.0
+    return 0.0
+
+
+@wp.func
+def cube_goal(layout: FourArmLayout, w: int, cube: int, placed: wp.array2d(dtype=int),
+              goal_point: wp.array2d(dtype=wp.vec3), wait_point: wp.array(dtype=wp.vec3)) -> wp.vec3:
+    """A picker's current goal: its drop point, for the second cube the waiting point until the first
+    is placed."""
+    if cube == 1 and placed[w, 0] < PLACED_STEPS:
+        return wait_point[w]
+    return goal_point[w, cube]
+
+
+@wp.kernel
+def four_arm_goal_points(
+    reset_mask: wp.array(dtype=bool),
+    layout: FourArmLayout,
+    element: wp.array(dtype=int),
+    element_rotation: wp.array(dtype=wp.mat33),
+    initial_p: wp.array2d(dtype=wp.vec3),  # (worlds, objects): cube_a, cube_b, the box
+    goal_point: wp.array2d(dtype=wp.vec3),
+    wait_point: wp.array(dtype=wp.vec3),
+    placed: wp.array2d(dtype=int),
+):
+    """At reset: each cube's drop point and the second cube's waiting point from the box's start,
+    turned by the world's group element, and the counters cleared."""
+    w = wp.tid()
+    if not reset_mask[w]:
+        return
+    box = initial_p[w, 2]
+    rotation = element_rotation[element[w]]
+    for c in range(2):
+        goal_point[w, c] = box + rotation * layout.drop_offset[c]
+        placed[w, c] = 0
+    wait_point[w] = box + rotation * layout.wait_offset
+
+
+@wp.kernel
+def four_arm_observations(
+    view: SimView,
+    layout: FourArmLayout,
+    coords_per_world: int,
+    subtask_agent: wp.array2d(dtype=int),
+    last_actions: wp.array2d(dtype=float),
+    goal_point: wp.array2d(dtype=wp.vec3),
+    wait_point: wp.array(dtype=wp.vec3),
+    placed: wp.array2d(dtype=int),
+    object_params: wp.array2d(dtype=float),  # (worlds, 3 + 1): cube masses, the box's, friction
+    noise_seed: int,
+    noise_counter: wp.array(dtype=int),
+    stage: wp.array(dtype=int),
+    object_noise_max: float,
+    joint_noise_max: float,
+    clip: float,
+    obs: wp.array2d(dtype=float),
+    critic: wp.array2d(dtype=float),
+):
+    w, k = wp.tid()
+    row = k * subtask_agent.shape[0] + w
+    agent = subtask_agent[w, k]
+    base = w * view.bodies_per_world
+    body_q = view.body_q
+    rng = world_rng(noise_seed, noise_counter, w, STREAM_OBSERVATION_NOISE + k, 0)
+    noise_scale = stage_fraction(stage[0])
+    noise = object_noise_max * noise_scale
+    item = layout.item[k]
+    box_p = body_position(body_q, base + layout.box_body) + noise * wp.vec3(
+        2.0 * wp.randf(rng) - 1.0, 2.0 * wp.randf(rng) - 1.0, 0.0)
+    # Object noise first, the joints' after it (write_arm_block takes the state by value).
+    if layout.role[k] == PICK:
+        seen = body_position(body_q, base + layout.cube_body[item])
+    else:
+        seen = flap_push_point(view, layout, base, item)
+    seen = seen + noise * wp.vec3(2.0 * wp.randf(rng) - 1.0, 2.0 * wp.randf(rng) - 1.0, 2.0 * wp.randf(rng) - 1.0)
+    c = write_arm_block(view, obs, row, 0, w, agent, layout.palm_body[agent], joint_noise_max * noise_scale, rng)
+    c = write_vec3(obs, row, c, seen)
+    if layout.role[k] == PICK:
+        c = write_vec3(obs, row, c, box_p)
+        c = write_vec3(obs, row, c, cube_goal(layout, w, item, placed, goal_point, wait_point))
+    else:
+        obs[row, c] = normalized_joint(flap_angle(view, layout, w, coords_per_world, item), 0.0, layout.flap_open)
+        c = write_vec3(obs, row, c + 1, box_p)
+        obs[row, c] = placed_flag(placed, w, 0) * placed_flag(placed, w, 1)
+        c = c + 1
+    c = write_arm_actions(last_actions, obs, row, c, w, agent, view.agent_dofs)
+    for i in range(c):
+        obs[row, i] = wp.clamp(obs[row, i], -clip, clip)
+        critic[row, i] = obs[row, i]
+    # Privileged, the same for every subtask: both cubes, the box's orientation, both flaps, the
+    # counters' state, the sampled physics.
+    cc = write_vec3(critic, row, c, body_position(body_q, base + layout.cube_body[0]))
+    cc = write_vec3(critic, row, cc, body_position(body_q, base + layout.cube_body[1]))
+    cc = write_mat33(critic, row, cc, body_rotation(body_q, base + layout.box_body))
+    for f in range(2):
+        critic[row, cc + f] = normalized_joint(flap_angle(view, layout, w, coords_per_world, f), 0.0, layout.flap_open)
+        critic[row, cc + 2 + f] = placed_flag(placed, w, f)
+        critic[row, cc + 4 + f] = object_params[w, f]
+    critic[row, cc + 6] = object_params[w, object_params.shape[1] - 1]
+    for i in range(c, cc + 7):
+        critic[row, i] = wp.clamp(critic[row, i], -clip, clip)
+
+
+@wp.func
+def tip_row(w: int, agent: int, agents: int) -> int:
+    """First fingertip row of an arm in the fingertip sensor: 4 tips (if, mf, pf, th) per arm, arms
+    in order, world by world."""
+    return (w * agents + agent) * 4
+
+
+@wp.func
+def in_box(view: SimView, layout: FourArmLayout, base: int, cube_p: wp.vec3) -> bool:
+    """The cube's centre inside the box, below its rim (in the box's own frame)."""
+    box = base + layout.box_body
+    d = wp.transpose(body_rotation(view.body_q, box)) * (cube_p - body_position(view.body_q, box))
+    return wp.abs(d[0]) < layout.box_inner_half and wp.abs(d[1]) < layout.box_inner_half and d[2] > 0.0 and \
+        d[2] < layout.box_rim
+
+
+@wp.kernel
+def four_arm_success(
+    view: SimView,
+    layout: FourArmLayout,
+    coords_per_world: int,
+    subtask_agent: wp.array2d(dtype=int),
+    tip_force: wp.array2d(dtype=wp.vec3),  # (worlds * agents * 4, subtasks): each fingertip's force from each item
+    goal_point: wp.array2d(dtype=wp.vec3),
+    hold_steps: int,
+    drop_height: float,
+    episode_length: wp.array(dtype=int),
+    max_episode_length: int,
+    nonfinite: wp.array(dtype=bool),
+    placed: wp.array2d(dtype=int),
+    newly_placed: wp.array2d(dtype=int),
+    success_steps: wp.array(dtype=int),
+    success: wp.array(dtype=bool),
+    terminated: wp.array(dtype=bool),
+    time_out: wp.array(dtype=bool),
+):
+    """A cube counts as placed while it lies let go in the box near its drop point (the second only
+    after the first is placed). Success: both cubes placed and both flaps shut for ``hold_steps``
+    consecutive steps; it ends the episode, as a cube falling off the table does."""
+    w = wp.tid()
+    base = w * view.bodies_per_world
+    agents = subtask_agent.shape[1]
+    episode_length[w] = episode_length[w] + 1
+    done_so_far = bool(True)
+    fell = bool(False)
+    for c in range(2):
+        k = layout.picker[c]
+        cube_p = body_position(view.body_q, base + layout.cube_body[c])
+        free = released(tip_force, tip_row(w, subtask_agent[w, k], agents), layout.item_column[k],
+                        layout.contact_threshold)
+        goal = goal_point[w, c]
+        near = wp.length(wp.vec2(cube_p[0] - goal[0], cube_p[1] - goal[1])) < layout.place_radius
+        counts = free and near and in_box(view, layout, base, cube_p) and (c == 0 or placed[w, 0] >= PLACED_STEPS)
+        newly_placed[w, c] = 0
+        if counts:
+            placed[w, c] = placed[w, c] + 1
+            if placed[w, c] == PLACED_STEPS:
+                newly_placed[w, c] = 1
+        done_so_far = done_so_far and placed[w, c] >= PLACED_STEPS and free and in_box(view, layout, base, cube_p)
+        done_so_far = done_so_far and flap_angle(view, layout, w, coords_per_world, c) < layout.flap_shut
+        fell = fell or cube_p[2] < drop_height
+    success_steps[w] = hold_count(success_steps[w], done_so_far)
+    success[w] = success_steps[w] >= hold_steps
+    terminated[w] = success[w] or fell or nonfinite[w]
+    time_out[w] = (not terminated[w]) and episode_length[w] >= max_episode_length
+
+
+@wp.kernel
+def four_arm_rewards(
+    view: SimView,
+    layout: FourArmLayout,
+    coords_per_world: int,
+    subtask_agent: wp.array2d(dtype=int),
+    element: wp.array(dtype=int),
+    element_rotation: wp.array(dtype=wp.mat33),
+    tips: wp.array(dtype=int),  # (agents * 4,) world-local fingertip bodies, arm by arm (thumb last)
+    tip_force: wp.array2d(dtype=wp.vec3),
+    tip_total: wp.array(dtype=wp.vec3),  # (worlds * agents * 4,) every contact on each fingertip
+    initial_p: wp.array2d(dtype=wp.vec3),
+    goal_point: wp.array2d(dtype=wp.vec3),
+    wait_point: wp.array(dtype=wp.vec3),
+    placed: wp.array2d(dtype=int),
+    newly_placed: wp.array2d(dtype=int),
+    success: wp.array(dtype=bool),
+    weights: wp.array2d(dtype=float),  # (subtasks, terms)
+    terms: wp.array3d(dtype=float),
+    rewards: wp.array2d(dtype=float),
+):
+    w, k = wp.tid()
+    agent = subtask_agent[w, k]
+    agents = subtask_agent.shape[1]
+    base = w * view.bodies_per_world
+    item = layout.item[k]
+    first_tip = tip_row(w, agent, agents)
+    column = layout.item_column[k]
+    palm = base + layout.palm_body[agent]
+    values = TermValues()
+    if layout.role[k] == PICK:
+        cube_p = body_position(view.body_q, base + layout.cube_body[item])
+        goal = cube_goal(layout, w, item, placed, goal_point, wait_point)
+        values[REACH] = weighted_fingertip_reach(view, w, tips, 4 * agent, cube_p, 1.5)
+        if grasped(tip_force, first_tip, column, layout.contact_threshold):
+            values[LIFT] = lift_fraction(cube_p[2], initial_p[w, item][2], goal[2], 0.05)
+            if cube_p[2] > goal[2] - 0.05:
+                values[TO_GOAL] = wp.max(0.3 - wp.length(cube_p - goal), 0.0)
+        values[PLACED] = float(newly_placed[w, item])
+        if placed[w, item] >= PLACED_STEPS:
+            retreat = initial_p[w, 2] + element_rotation[element[w]] * layout.retreat[k]
+            values[RETREAT] = wp.max(0.25 - wp.length(body_position(view.body_q, palm) - retreat), 0.0)
+    else:
+        face = body_position(view.body_q, palm) + body_rotation(view.body_q, palm) * layout.palm_point
+        values[FLAP_REACH] = wp.max(0.3 - wp.length(face - flap_push_point(view, layout, base, item)), 0.0)
+        angle = wp.clamp(flap_angle(view, layout, w, coords_per_world, item), 0.0, layout.flap_open)
+        if placed[w, 0] >= PLACED_STEPS and placed[w, 1] >= PLACED_STEPS:
+            values[FLAP_CLOSE] = 1.0 - angle / layout.flap_open
+            if angle < layout.flap_shut:
+                values[FLAP_SHUT] = 1.0
+        else:
+            values[FLAP_OPEN] = angle / layout.flap_open
+    values[SUCCESS] = float(success[w])
+    values[ENERGY] = hand_joint_power(view, w, agent)
+    values[COLLISION] = touches_other_than(tip_force, tip_total, first_tip, column, layout.contact_threshold)
+    total = float(0.0)
+    for t in range(NUM_TERMS):
+        v = weights[k, t] * values[t]
+        terms[w, k, t] = v
+        total = total + v
+    rewards[w, k] = total
+
+
+@wp.kernel
+def flap_torques(
+    layout: FourArmLayout,
+    stage: wp.array(dtype=int),
+    torque: wp.vec2,  # N m at stage 0 and at the last stage
+    dofs_per_world: int,
+    joint_f: wp.array(dtype=float),
+):
+    """The constant opening torque on both flaps, growing with the curriculum."""
+    w = wp.tid()
+    tau = torque[0] + (torque[1] - torque[0]) * stage_fraction(stage[0])
+    for f in range(2):
+        joint_f[w * dofs_per_world + layout.flap_dof[f]] = tau
