@@ -402,8 +402,9 @@ THREADING = Scene("threading", base="tabletop", objects=(_holed_cube(), _drill()
 # (109 degrees, leaning over their wall towards the flap arm), where a constant opening torque (the
 # task's) holds them. Flap b is flap a turned half a turn about the box's z-axis, so the box is its own
 # image under two quarter turns and a quarter turn hands the flaps to the other pair of arms. Two of
-# table-clean's 0.072 m cubes start on the -y half of the picking arms' sides, each the other's image
-# under the half turn. Everything starts centred; the task places it per world.
+# table-clean's 0.072 m cubes start between the box and the picking arms, each the other's image under
+# the half turn: carried straight in, they pass between the open flaps. The task places everything
+# per world.
 CARDBOARD = (0.76, 0.6, 0.4)
 FOUR_ARM_BOX_OUTER = (0.12, 0.12, 0.14)  # half x, half y, full height
 FOUR_ARM_BOX_WALL = 0.01
@@ -413,7 +414,7 @@ FLAP_HALF_WIDTH = 0.1175
 FLAP_THICKNESS = 0.006
 FLAP_MASS = 0.05
 FLAP_OPEN = 1.9  # rad, its upper limit
-FOUR_ARM_CUBE = (-0.24, -0.22)  # cube_a's start (x, y); cube_b's is its half-turn image
+FOUR_ARM_CUBE = (-0.27, 0.0)  # cube_a's start (x, y); cube_b's is its half-turn image
 
 
 def _flap(name: str, side: float) -> Link:

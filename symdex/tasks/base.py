@@ -233,7 +233,7 @@ class TaskEnv(ABC):
                 q[target * d:(target + 1) * d] = image[target * d:(target + 1) * d]
         lower, upper = self.sim.joint_limits()
         if np.any(q < lower) or np.any(q > upper):
-            raise ValueError(f"{what} {tuple(arms.values())} is outside the arms' joint limits")
+            raise ValueError(f"{what} {', '.join(map(str, arms.values()))} is outside the arm's joint limits")
         return q
 
     def _reset_pose(self) -> np.ndarray:

@@ -6,7 +6,8 @@ rule; ours, with reasons:
 - Scene (tools/scene_description.py ``four_arm_box``): four right-handed arms at the sides of a 1.2 m
   square table, a 4 kg cardboard box of 0.24 x 0.24 x 0.14 m at its centre (heavy, so that a flap
   arm's push does not slide it) with two 0.235 x 0.118 m flaps hinged on the tops of two opposite
-  walls, and two 0.072 m cubes (table-clean's, so its grasp carries over) beside the picking arms.
+  walls, and two 0.072 m cubes (table-clean's, so its grasp carries over) in front of the picking arms,
+  carried straight in between the open flaps.
 - Force: a constant opening torque on each hinge, 0.1 N m at stage 0 growing to 0.25 N m (the
   flap's own weight gives at most 0.03 N m): it holds a flap open at its 1.9 rad stop, and shutting
   it takes about 3 N at the push point, 8 cm out on the flap.
@@ -64,7 +65,7 @@ SUBTASKS = (PLACE_FIRST, FLAP_A, PLACE_SECOND, FLAP_B)  # subtask k is arm k's i
 # (table-clean's hand pre-shape); as a flap arm (its flap at -x, a quarter turn back from flap_a):
 # palm face 9 cm off the open flap's push point, facing it. The arms' starts in an untransformed
 # world are these, on arms 0 and 1, and their half-turn images on arms 2 and 3.
-PICK_READY_Q = (-0.9064, -0.9145, -1.08, 0.6711, -1.7009, -4.6098,
+PICK_READY_Q = (-0.5841, -0.7495, -0.6069, 0.9914, -1.4923, -4.8316,
                 -0.12, 1.05, 0.15, 0.0, 0.03, 1.0, 0.27, 0.0, 0.0, 0.7, 0.3, 0.0, 1.396, 0.63, 0.08, 0.55)
 # The flap arm's hand flat (its default), fingers along the hinge: the palm pushes the flap like a door.
 FLAP_READY_Q = (0.4533, -0.8525, -0.6097, 5.1541, -1.4653, -2.5932,
@@ -85,8 +86,8 @@ class FourArmBoxRandomization:
     """Ranges at the last curriculum stage (untransformed frame); stage 0 is each range's midpoint.
     Cube_b's are cube_a's turned half a turn."""
 
-    cube_x: tuple[float, float] = (-0.28, -0.20)
-    cube_y: tuple[float, float] = (-0.27, -0.17)
+    cube_x: tuple[float, float] = (-0.30, -0.24)  # between the box (its side at -0.12) and arm 0
+    cube_y: tuple[float, float] = (-0.05, 0.05)
     cube_yaw: tuple[float, float] = (-1.57, 1.57)
     box_x: tuple[float, float] = (-0.02, 0.02)
     box_y: tuple[float, float] = (-0.02, 0.02)
