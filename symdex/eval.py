@@ -68,6 +68,8 @@ def main(argv: list[str] | None = None) -> None:
     print(f"success {result.success_rate:.3f}: original {result.success_original:.3f} on {result.num_original} "
           f"starts, mirrored {result.success_mirrored:.3f} on {result.num_mirrored} "
           f"({time.perf_counter() - start:.0f} s)")
+    print("per group element: " + ", ".join(f"{g} {rate:.3f} on {count}" for g, (rate, count) in
+                                             enumerate(zip(result.success_by_element, result.num_by_element))))
     sys.stdout.flush()
 
 

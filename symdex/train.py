@@ -388,7 +388,8 @@ def main(argv: list[str] | None = None) -> None:
             dashboard.close()
     result = runner.evaluate(runner.cfg.eval_steps)
     print(f"evaluation: success {result.success_rate:.3f} (original {result.success_original:.3f} on "
-          f"{result.num_original}, mirrored {result.success_mirrored:.3f} on {result.num_mirrored})")
+          f"{result.num_original}, mirrored {result.success_mirrored:.3f} on {result.num_mirrored}; per group "
+          f"element {', '.join(f'{rate:.3f}' for rate in result.success_by_element)})")
     for line in progress.summary():
         print(line)
     for path in export_policies(runner, run_dir / "export"):
@@ -400,7 +401,7 @@ def main(argv: list[str] | None = None) -> None:
         "wall_clock_s": round(float(runner.metadata.get("wall_clock_s", 0.0)), 1),
         "device": str(env.sim.device), "num_envs": env.num_envs, "stage": runner.curriculum.stage,
         "success_original": result.success_original, "success_mirrored": result.success_mirrored,
-        "evaluation_episodes": result.num_original + result.num_mirrored})
+        "success_by_element": list(result.success_by_element), "evaluation_episodes": result.num_original + result.num_mirrored})
     print(f"exported {policy_path} (python -m symdex.eval --checkpoint {policy_path})")
 
 

@@ -100,6 +100,8 @@ class EvalResult:
 
     Worlds whose first episode did not finish within the evaluated steps are left out of the rates
     (their start's mirror flag is only reported when an episode ends) and counted in ``num_unfinished``.
+    ``success_by_element[g]`` is the success of the first episodes that started from element g (NaN
+    where none did), ``num_by_element[g]`` their count: four numbers for C4.
     """
 
     success_rate: float
@@ -108,6 +110,8 @@ class EvalResult:
     num_original: int
     num_mirrored: int
     num_unfinished: int
+    success_by_element: tuple[float, ...] = ()
+    num_by_element: tuple[int, ...] = ()
 
 
 def scatter_subtask_actions(
@@ -319,6 +323,7 @@ class MultiTaskPPORunner:
                         "eval/success": result.success_rate,
                         "eval/success_original": result.success_original,
                         "eval/success_mirrored": result.success_mirrored,
+                        **{f"eval/success_element_{g}": rate for g, rate in enumerate(result.success_by_element)},
                     }
                 )
             self._publish(metrics)
@@ -374,6 +379,7 @@ class MultiTaskPPORunner:
             alg.train_mode(False)
         n = self.env.num_envs
         finished, success, mirrored = (torch.zeros(n, dtype=torch.bool, device=self.device) for _ in range(3))
+        element = torch.zeros(n, dtype=torch.long, device=self.device)
         with torch.inference_mode():
             obs = self.env.reset()
             for _ in range(num_steps):
@@ -382,6 +388,7 @@ class MultiTaskPPORunner:
                 first = dones & ~finished
                 success |= first & extras["success"]
                 mirrored |= first & (extras["element"] != 0)
+                element = torch.where(first, extras["element"].long(), element)
                 finished |= dones
             self._raise_recorded_errors()
         for alg in self.algorithms.values():
@@ -391,6 +398,9 @@ class MultiTaskPPORunner:
             [(finished & ~mirrored).sum(), (success & ~mirrored).sum(), mirrored.sum(), (success & mirrored).sum()]
         ).tolist()
         done_orig, success_orig, done_mirr, success_mirr = counts
+        order = self.env.group.order
+        by_element = torch.stack([torch.stack([(finished & (element == g)).sum(), (success & (element == g)).sum()])
+                                  for g in range(order)]).tolist()
         return EvalResult(
             success_rate=_ratio(success_orig + success_mirr, done_orig + done_mirr),
             success_original=_ratio(success_orig, done_orig),
@@ -398,6 +408,8 @@ class MultiTaskPPORunner:
             num_original=done_orig,
             num_mirrored=done_mirr,
             num_unfinished=n - done_orig - done_mirr,
+            success_by_element=tuple(_ratio(won, done) for done, won in by_element),
+            num_by_element=tuple(done for done, _ in by_element),
         )
 
     # ------------------------------------------------------------------ checkpoints

@@ -63,12 +63,13 @@ FLAP_POINT = (0.0, 0.08, 0.006)  # the push point on a flap's outer face, 8 cm f
 SUBTASKS = (PLACE_FIRST, FLAP_A, PLACE_SECOND, FLAP_B)  # subtask k is arm k's in an untransformed world
 # Arm 0 as a picker: palm face down 7 cm above its grasp of the nominal cube_a, fingers along +y
 # (table-clean's hand pre-shape); as a flap arm (its flap at -x, a quarter turn back from flap_a):
-# palm face 9 cm off the open flap's push point, facing it. The arms' starts in an untransformed
+# palm face 6 cm off the open flap's push point, facing it. The arms' starts in an untransformed
 # world are these, on arms 0 and 1, and their half-turn images on arms 2 and 3.
 PICK_READY_Q = (-0.5841, -0.7495, -0.6069, 0.9914, -1.4923, -4.8316,
                 -0.12, 1.05, 0.15, 0.0, 0.03, 1.0, 0.27, 0.0, 0.0, 0.7, 0.3, 0.0, 1.396, 0.63, 0.08, 0.55)
-# The flap arm's hand flat (its default), fingers along the hinge: the palm pushes the flap like a door.
-FLAP_READY_Q = (0.4533, -0.8525, -0.6097, 5.1541, -1.4653, -2.5932,
+# The flap arm's hand flat (its default), fingers down towards the hinge and the wrist clear above the
+# flap's free edge (beside the flap the wrist's capsule would knock it shut): the palm pushes it round.
+FLAP_READY_Q = (0.0, -0.289, -0.342, 0.0, 0.2763, -4.7124,
                 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.27, 0.0, 0.0, 0.0)
 
 FourArmBoxRewards = REWARDS.config_class("FourArmBoxRewards", "The four-arm box task's reward weights per step.")
