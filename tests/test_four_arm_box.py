@@ -323,3 +323,18 @@ def shut_the_flaps_from_every_rotation(stage, seed):
         if all(s is not None for s in shut):
             break
     return shut, worst
+
+
+def test_a_partial_env_table_keeps_the_tasks_episode_settings_and_pyramidal_cones_are_refused():
+    """[task_config.env] num_envs = 8 keeps the task's elliptic cones, its resets spread over the
+    four rotations and its episode length; a pyramidal cone, which breaks the quarter turn's
+    symmetry, is refused by name before anything is built."""
+    from symdex.config import from_dict
+
+    cfg = from_dict(FourArmBoxConfig, {"env": {"num_envs": 8, "sim": {"decimation": 4}}})
+    assert cfg.env.num_envs == 8 and cfg.env.sim.decimation == 4
+    assert cfg.env.sim.solver.cone == "elliptic" and cfg.env.mirror_probability == 0.75
+    assert cfg.env.episode_length == 200
+    pyramidal = from_dict(FourArmBoxConfig, {"env": {"sim": {"solver": {"cone": "pyramidal"}}}})
+    with pytest.raises(ValueError, match=r"needs env.sim.solver.cone = \"elliptic\""):
+        FourArmBoxEnv(pyramidal)

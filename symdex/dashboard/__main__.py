@@ -91,13 +91,15 @@ def main(argv: list[str] | None = None) -> None:
         from symdex.policy import build_for_policy
         from symdex.train import build
 
-        # One world per element of the task's group (C2), built and networked as the config trains them.
+        # One world per element of the task's group (C2: two, C4: four), built and networked as the
+        # config trains them.
+        order = TASKS[args.task][0].space.group.order
         try:
             if trained is not None:
-                env, runner = build_for_policy(trained, C2.order, args.device, args.seed, orbit=True, train_config=cfg)
+                env, runner = build_for_policy(trained, order, args.device, args.seed, orbit=True, train_config=cfg)
                 policy = subtask_actor_policy(env, {name: alg.actor for name, alg in runner.algorithms.items()})
             else:
-                env, _ = build(cfg, num_envs=C2.order, device=args.device, seed=args.seed, orbit=True)
+                env, _ = build(cfg, num_envs=order, device=args.device, seed=args.seed, orbit=True)
                 policy = None
             source = TaskRollout(env, policy, task=args.task)
         except (CheckpointError, ConfigError, KeyError, ValueError, NotAnOrbitEnv) as error:
