@@ -107,10 +107,11 @@ class FourArmBoxConfig:
     rewards: FourArmBoxRewards = field(default_factory=FourArmBoxRewards)
     randomization: FourArmBoxRandomization = field(default_factory=FourArmBoxRandomization)
     # Goal points from the box's start (untransformed): each cube's drop point over its half of the
-    # box, high enough to clear the rim; the second cube's waiting point over its side, outside.
-    drop_offsets: tuple[tuple[float, float, float], tuple[float, float, float]] = ((-0.055, 0.0, 0.25),
-                                                                                    (0.055, 0.0, 0.25))
-    wait_offset: tuple[float, float, float] = (0.22, 0.0, 0.30)
+    # box, high enough that the hand carrying it clears the open flaps' edges (0.25 m); the second
+    # cube's waiting point over its side, outside.
+    drop_offsets: tuple[tuple[float, float, float], tuple[float, float, float]] = ((-0.055, 0.0, 0.33),
+                                                                                    (0.055, 0.0, 0.33))
+    wait_offset: tuple[float, float, float] = (0.22, 0.0, 0.38)
     # A placed picker's palm goes here (box start + this, the first picker's; the second's is its
     # half-turn image), out of the flaps' way.
     retreat_offset: tuple[float, float, float] = (-0.30, 0.0, 0.35)
