@@ -278,14 +278,15 @@ def test_scripted_flap_arms_shut_their_flaps_from_every_rotation(stage):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("stage, seed", [(0, 0)])
+@pytest.mark.parametrize("stage, seed", [(0, 0), (10, 0)])
 def test_a_scripted_solution_succeeds_from_every_rotation(stage, seed):
     """The task is solvable from each of C4's four rotations through the policy's own action
     interface: the pickers carry their cubes over the open flaps into the box (the second waits over
     its side until the first has dropped), step out of the way, and the flap arms push their flaps
     shut against the opening torque, for the 10 steps success needs, inside the 200-step episode
-    (steps 150-151 from the four rotations). Each world plans from its own state; the dropped cubes'
-    bounces are chaotic, so the worlds are not held to one another here (the flap arms' test is)."""
+    (steps 153-154 from the four rotations, at stage 0 and at stage 10: poses, masses, friction,
+    pushes and the torque from their full ranges). Each world plans from its own state; the dropped
+    cubes' bounces are chaotic, so the worlds are not held to one another here (the flap arms' are)."""
     succeeded, _, trace, _ = solve_from_every_rotation(stage, seed)
     assert all(s is not None for s in succeeded), (succeeded, trace[-1])
 

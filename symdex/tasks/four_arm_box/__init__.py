@@ -20,8 +20,14 @@ rule; ours, with reasons:
   flap's push point, the flap kept open until both cubes are placed, then the share of the way shut
   and a bonus per step shut; a success bonus; energy and fingertip collision penalties ramping to the
   paper's final values.
-- Success: both cubes let go in the box (each placed near its drop point) and both flaps below 0.15
-  rad, for 10 consecutive steps; it ends the episode. A cube below the table ends it too.
+- Goals: each cube's drop point 0.33 m over the box, 3 cm from its centre towards its picker (the
+  carrying hand clears the open flaps' edges at 0.25 m, and a cube released a few cm short of it,
+  as a lagging arm does, still lands inside); the second cube waits 0.22 m out over its own side
+  until the first is in.
+  A cube counts as placed after 3 steps let go in the box within 8 cm (x, y) of its drop point.
+- Success: both cubes placed and still let go in the box, and both flaps below 0.15 rad, for 10
+  consecutive steps; it ends the episode. A cube below the table ends it too. A scripted solution
+  (tests/test_four_arm_box.py) succeeds from all four rotations after about 155 steps.
 - Episodes: 200 policy steps (10 s); resets uniform over the four rotations.
 - Curriculum: the cube and box poses, the cube masses, friction, pushes and the observation noise
   widen to their ranges at the last stage, as in the two-arm tasks, and so does the opening torque.
@@ -106,11 +112,11 @@ class FourArmBoxConfig:
     env: EnvConfig = field(default_factory=four_arm_env)
     rewards: FourArmBoxRewards = field(default_factory=FourArmBoxRewards)
     randomization: FourArmBoxRandomization = field(default_factory=FourArmBoxRandomization)
-    # Goal points from the box's start (untransformed): each cube's drop point over its half of the
-    # box, high enough that the hand carrying it clears the open flaps' edges (0.25 m); the second
-    # cube's waiting point over its side, outside.
-    drop_offsets: tuple[tuple[float, float, float], tuple[float, float, float]] = ((-0.055, 0.0, 0.33),
-                                                                                    (0.055, 0.0, 0.33))
+    # Goal points from the box's start (untransformed): each cube's drop point over the box, on its
+    # picker's side of the centre, high enough that the hand carrying it clears the open flaps' edges
+    # (0.25 m); the second cube's waiting point over its side, outside.
+    drop_offsets: tuple[tuple[float, float, float], tuple[float, float, float]] = ((-0.03, 0.0, 0.33),
+                                                                                    (0.03, 0.0, 0.33))
     wait_offset: tuple[float, float, float] = (0.22, 0.0, 0.38)
     # A placed picker's palm goes here (box start + this, the first picker's; the second's is its
     # half-turn image), out of the flaps' way.
