@@ -339,3 +339,16 @@ def test_a_partial_env_table_keeps_the_tasks_episode_settings_and_pyramidal_cone
     pyramidal = from_dict(FourArmBoxConfig, {"env": {"sim": {"solver": {"cone": "pyramidal"}}}})
     with pytest.raises(ValueError, match=r"needs env.sim.solver.cone = \"elliptic\""):
         FourArmBoxEnv(pyramidal)
+
+
+def test_the_dashboard_shows_the_task_as_four_turned_worlds_with_their_rotation_error():
+    """The dashboard's task view of this task: one world per rotation, subtasks handed on arm by arm,
+    and under turned random actions a rotation error of round-off size."""
+    from symdex.dashboard.task import TaskRollout
+
+    rollout = TaskRollout(make(num_envs=4, orbit=True), task="four_arm_box")
+    rollout.set_action_mode("random, mirrored")
+    frames = [rollout.reset(3)] + [rollout.step() for _ in range(2)]
+    assert frames[0].body_q.shape[0] == 4
+    assert all(f.mirror.joints < 1e-3 and f.mirror.bodies < 1e-3 for f in frames), [f.mirror for f in frames]
+    assert "| s0 | arm0 | arm1 | arm2 | arm3 |" in frames[0].assignment, frames[0].assignment

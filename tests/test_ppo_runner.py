@@ -690,6 +690,7 @@ def test_evaluate_splits_first_episodes_by_mirroring():
     assert result.success_original == 0.0 and result.success_mirrored == 1.0
     assert result.num_original + result.num_mirrored == 32 and result.num_unfinished == 0
     assert result.success_rate == result.num_mirrored / 32
+    assert result.success_by_element == (0.0, 1.0) and result.num_by_element == (result.num_original, result.num_mirrored)
     short = runner.evaluate(3)  # too short for most first episodes: those count as unfinished
     assert short.num_unfinished > 0
     assert short.num_original + short.num_mirrored + short.num_unfinished == 32
