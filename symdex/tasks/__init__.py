@@ -6,6 +6,7 @@ from .base import EnvConfig, TaskEnv
 from .box_lift import BoxLiftConfig, BoxLiftEnv
 from .drawer_insert import DrawerInsertConfig, DrawerInsertEnv
 from .four_arm_box import FourArmBoxConfig, FourArmBoxEnv
+from .handover import HandoverConfig, HandoverEnv
 from .table_clean import TableCleanConfig, TableCleanEnv
 from .threading import ThreadingConfig, ThreadingEnv
 
@@ -15,6 +16,7 @@ TASKS: dict[str, tuple[type, type]] = {
     "drawer_insert": (DrawerInsertEnv, DrawerInsertConfig),
     "threading": (ThreadingEnv, ThreadingConfig),
     "four_arm_box": (FourArmBoxEnv, FourArmBoxConfig),
+    "handover": (HandoverEnv, HandoverConfig),
 }
 
 
