@@ -6,6 +6,7 @@ from .base import EnvConfig, TaskEnv
 from .bowl_stir import BowlStirConfig, BowlStirEnv
 from .box_lift import BoxLiftConfig, BoxLiftEnv
 from .drawer_insert import DrawerInsertConfig, DrawerInsertEnv
+from .four_arm_box import FourArmBoxConfig, FourArmBoxEnv
 from .handover import HandoverConfig, HandoverEnv
 from .table_clean import TableCleanConfig, TableCleanEnv
 from .threading import ThreadingConfig, ThreadingEnv
@@ -17,6 +18,7 @@ TASKS: dict[str, tuple[type, type]] = {
     "threading": (ThreadingEnv, ThreadingConfig),
     "bowl_stir": (BowlStirEnv, BowlStirConfig),
     "handover": (HandoverEnv, HandoverConfig),
+    "four_arm_box": (FourArmBoxEnv, FourArmBoxConfig),
 }
 
 
