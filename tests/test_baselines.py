@@ -25,7 +25,6 @@ from symdex.learning.ppo import PPOConfig
 from symdex.learning.runner import TASK_REWARD, RunnerConfig, TensorBoardLogWriter
 from symdex.policy import build_for_policy, load_policy
 from symdex.tasks import TASKS
-from symdex.tasks.base import EnvConfig
 from symdex.train import (
     ModelConfig, TrainConfig, algorithm_runner, build, export_policies, load_train_config, main,
 )
@@ -49,8 +48,13 @@ def _one_thread():
 
 
 def tiny_task(task: str, **env) -> object:
+    """One world per group element (unless told), short episodes, the task's own env defaults
+    otherwise (the four-arm task's elliptic friction cones)."""
     env_class, config_class = TASKS[task]
-    return env_class(config_class(env=EnvConfig(**{"num_envs": 2, "episode_length": 8, **env})))
+    config = config_class()
+    config.env = dataclasses.replace(config.env, **{"num_envs": env_class.space.group.order, "episode_length": 8,
+                                                    **env})
+    return env_class(config)
 
 
 def test_algo_lists_the_seven_choices():
@@ -298,7 +302,7 @@ EVERY_TASK = [pytest.param(task, False, id=task) for task in sorted(TASKS) if ta
 
 @pytest.mark.parametrize(("task", "full"), EVERY_TASK)
 def test_every_algorithm_runs_on_every_task(task, full, tmp_path):
-    """On 2 CPU worlds of each task, every algorithm trains an iteration with an evaluation on
+    """On one CPU world per group element of each task, every algorithm trains an iteration with an evaluation on
     original and mirrored starts and checkpoints into a fresh runner with the same networks; the
     full run also trains that one on and exports ONNX policies that compute its actors."""
     env = tiny_task(task)
@@ -308,7 +312,7 @@ def test_every_algorithm_runs_on_every_task(task, full, tmp_path):
         runner.callbacks.append(lambda iteration, metrics: seen.append(metrics))
         runner.learn(1)
         (metrics,) = seen
-        assert metrics["perf/env_steps"] == 8.0, algo
+        assert metrics["perf/env_steps"] == TINY_RUNNER.num_steps_per_env * env.num_envs, algo
         assert {"eval/success_original", "eval/success_mirrored"} <= set(metrics), algo
         assert all(math.isfinite(metrics[f"reward/{s.name}"]) for s in runner.env.subtasks), algo
         path = tmp_path / f"{algo}.pt"

@@ -326,7 +326,7 @@ def test_checkpoint_policy_acts_like_the_trained_runner(tmp_path):
 
 
 def test_clear_errors_for_what_cannot_be_shown():
-    with pytest.raises(TypeError, match=r"ToyReachEnv lacks \['reset_orbit', 'sim', 'symmetry'\]"):
+    with pytest.raises(TypeError, match=r"ToyReachEnv lacks \['reset_orbit', 'sim'\]"):
         TaskRollout(ToyReachEnv(num_envs=2))
 
 

@@ -27,6 +27,7 @@ import warp as wp
 
 from ..base import EnvConfig, TaskEnv
 from ..objects import RandomizedObjects
+from ..global_view import ARM_BLOCK, StudentLayout
 from ..observations import ARM_TERMS, LAST_ACTION, PALM_SURFACE_POINT, ObsLayout, ObsTerm
 from . import kernels
 from .kernels import BEATER, BOWL, REWARDS
@@ -122,6 +123,10 @@ class BowlStirEnv(TaskEnv):
     obs_layout = BEATER_POLICY
     critic_layout = BEATER_CRITIC
     subtask_layouts = {BOWL: (BOWL_POLICY, BOWL_CRITIC)}
+    # The student sees the poses a camera would give, not the objects' velocities.
+    student_layout = StudentLayout(ARM_BLOCK, (
+        "whisk_position", "whisk_rotation", *(f"ball{i}_position" for i in range(3)), "bowl_position",
+        "bowl_rotation", "whisk_goal_position", "whisk_goal_rotation", "bowl_goal_position", "bowl_goal_rotation"))
     reward_table = REWARDS
 
     def __init__(self, config: BowlStirConfig) -> None:
