@@ -6,20 +6,13 @@ import numpy as np
 import pytest
 import torch
 
-from kinematics import follow_plans, palm_down, palm_rotation, plan_for_arm, solve_palm_ik
+from kinematics import follow_plans, palm_down, palm_rotation, plan_for_arm, quat_to_matrix, solve_palm_ik
 from symdex.sim.simulation import OVERFLOW_GROUPS
 from symdex.tasks.base import EnvConfig
 from symdex.tasks.bowl_stir import BALL_REST, BALL_RING, BOWL_INNER, BOWL_REST, BowlStirConfig, BowlStirEnv
 from symdex.tasks.observations import PALM_SURFACE_POINT
 
 H = np.diag([1.0, -1.0, 1.0])
-
-
-def quat_to_matrix(q):
-    x, y, z, w = np.asarray(q, dtype=np.float64) / np.linalg.norm(q)
-    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-                     [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-                     [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
 
 
 def angle(a, b):

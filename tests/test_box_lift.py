@@ -7,19 +7,13 @@ import numpy as np
 import pytest
 import torch
 
+from kinematics import quat_to_matrix
 from symdex.sim.simulation import SimConfig, SolverConfig
 from symdex.tasks import make_env
 from symdex.tasks.base import EnvConfig
 from symdex.tasks.box_lift import PALM_FACE_REAR_HALF, PALM_SURFACE_POINT, RIGHT_APPROACH, BoxLiftConfig, BoxLiftEnv
 
 H = np.diag([1.0, -1.0, 1.0])
-
-
-def quat_to_matrix(q):
-    x, y, z, w = np.asarray(q, dtype=np.float64) / np.linalg.norm(q)
-    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-                     [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-                     [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
 
 
 def angle(a, b):

@@ -5,16 +5,9 @@ import pytest
 import torch
 
 from symdex.tasks.base import EnvConfig
-from kinematics import HAND_CLOSED, HAND_OPEN, follow_plans, palm_down, plan_for_arm, solve_palm_ik
+from kinematics import HAND_CLOSED, HAND_OPEN, follow_plans, palm_down, plan_for_arm, quat_to_matrix, solve_palm_ik
 from symdex.tasks.table_clean import CUBE_HALF, TableCleanConfig, TableCleanEnv
 from symdex.tasks.table_clean.kernels import PLACED_STEPS
-
-
-def quat_to_matrix(q):
-    x, y, z, w = np.asarray(q, dtype=np.float64) / np.linalg.norm(q)
-    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-                     [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-                     [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
 
 
 @pytest.fixture(scope="module")

@@ -4,18 +4,12 @@ import numpy as np
 import pytest
 import torch
 
+from kinematics import quat_to_matrix
 from symdex.tasks.base import EnvConfig
 from symdex.tasks.observations import PALM_SURFACE_POINT
 from symdex.tasks.threading import HANDLE_POINT, PIN_TIP, ThreadingConfig, ThreadingEnv
 
 H = np.diag([1.0, -1.0, 1.0])
-
-
-def quat_to_matrix(q):
-    x, y, z, w = np.asarray(q, dtype=np.float64) / np.linalg.norm(q)
-    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-                     [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-                     [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
 
 
 def angle(a, b):
