@@ -8,6 +8,8 @@ from symdex.tasks.base import READY_Q
 
 HAND_OPEN = np.array(READY_Q[6:])  # pre-shaped open round a 7 cm cube (index, middle, ring, thumb)
 HAND_CLOSED = np.array([-0.12, 1.22, 0.30, 0.0, 0.03, 1.16, 0.43, 0.0, 0.0, 0.7, 0.3, 0.0, 1.396, 0.63, 0.08, 0.85])
+HAND_RELEASE = np.concatenate([HAND_OPEN[:12], [1.396, 0.63, 0.08, 0.2]])
+CUBE_IN_PALM = np.array([0.11, 0.015, 0.0])  # the grasped cube's centre in the palm frame
 
 
 def quat_to_matrix(q):

@@ -5,11 +5,10 @@ import numpy as np
 import pytest
 import torch
 
-from kinematics import HAND_CLOSED, HAND_OPEN, palm_down, quat_to_matrix, solve_palm_ik
+from kinematics import CUBE_IN_PALM, HAND_CLOSED, HAND_OPEN, HAND_RELEASE, palm_down, quat_to_matrix, solve_palm_ik
 from symdex.sim.simulation import SimConfig, Simulation, SolverConfig
 from symdex.tasks.four_arm_box import FLAP_POINT, FourArmBoxConfig, FourArmBoxEnv, four_arm_env
 from symdex.tasks.observations import PALM_SURFACE_POINT
-from test_table_clean import CUBE_IN_PALM, HAND_RELEASE
 
 CARRY_SETTLE = 8  # steps over the drop point before the hand opens
 FALL_STEPS = 6  # steps from the first picker's opening until its cube is out of the second's way

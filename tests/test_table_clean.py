@@ -5,7 +5,8 @@ import pytest
 import torch
 
 from symdex.tasks.base import EnvConfig
-from kinematics import HAND_CLOSED, HAND_OPEN, follow_plans, palm_down, plan_for_arm, quat_to_matrix, solve_palm_ik
+from kinematics import (CUBE_IN_PALM, HAND_CLOSED, HAND_OPEN, HAND_RELEASE, follow_plans, palm_down, plan_for_arm,
+                        quat_to_matrix, solve_palm_ik)
 from symdex.tasks.table_clean import CUBE_HALF, TableCleanConfig, TableCleanEnv
 from symdex.tasks.table_clean.kernels import PLACED_STEPS
 
@@ -237,8 +238,6 @@ def test_rewards_match_the_numpy_reference(env):
 
 
 # --- a scripted solution: both hands pick their cube top-down and drop it in the tote ------------
-CUBE_IN_PALM = np.array([0.11, 0.015, 0.0])  # the grasped cube's centre in the palm frame
-HAND_RELEASE = np.concatenate([HAND_OPEN[:12], [1.396, 0.63, 0.08, 0.2]])
 CARRY_HEIGHT = 0.22  # the cube's centre while carried (it hangs a few cm lower): over the rim
 CARRY_SETTLE = 8  # steps over the drop point before the hand opens
 FALL_STEPS = 6  # steps from the first hand's opening until its cube is out of the second's way
