@@ -12,7 +12,7 @@ from __future__ import annotations
 import warnings
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import newton
 import numpy as np
@@ -29,6 +29,9 @@ from ..sim.symmetry import SceneSymmetry, agent_joint_representation, derive_sym
 from .global_view import StudentLayout
 from .observations import ObsLayout
 from .rewards import RewardTable
+
+if TYPE_CHECKING:
+    from .objects import RandomizedObjects
 
 
 # The right arm's ready pose for the tasks that pick from the table: its palm face down 7 cm above
@@ -83,6 +86,9 @@ class TaskEnv(ABC):
     # What a global policy (a distilled student) reads of the policy observations, per arm and once
     # (tasks/global_view.py); None: the task offers no global view.
     student_layout: StudentLayout | None = None
+    # The task's free objects, if it has them (set in _task_setup): the base resets, re-draws,
+    # pushes and restores them before each of the task's own hooks.
+    objects: RandomizedObjects | None = None
     # How the scene's symmetry group acts on space: the xz mirror (C2) for the two-arm tasks.
     space: Representation = mirror_xz()
     reward_table: RewardTable  # its config must hold a ``rewards`` field made by reward_table.config_class
@@ -182,8 +188,8 @@ class TaskEnv(ABC):
         """Allocate the task's buffers and kernel constants (called once, before the first reset)."""
 
     def _task_reset(self, mask: wp.array) -> None:
-        """Write the task's objects and randomised physics for the masked worlds (a scene without
-        objects has none: the base resets the robots)."""
+        """Write the task's own state for the masked worlds, after the base has reset the robots
+        and ``objects``: fixtures, object joints, goals, counters."""
 
     @abstractmethod
     def _task_observations(self, obs: wp.array, critic: wp.array) -> None:
@@ -356,6 +362,8 @@ class TaskEnv(ABC):
 
     def set_curriculum_stage(self, stage: int) -> None:
         self._apply_stage(stage)
+        if self.objects is not None:
+            self.objects.stage_changed()
         self._task_stage_changed()
 
     def _apply_stage(self, stage: int) -> None:
@@ -392,6 +400,8 @@ class TaskEnv(ABC):
             self._element_joint_perm, self._element_joint_sign, self.start_pose, self._element_agent_perm, self._orbit,
             self.element,
             self.subtask_agent_wp, sim._reset_q, self.episode_length, self.success_steps, self.last_actions])
+        if self.objects is not None:
+            self.objects.reset(self.done)
         self._task_reset(self.done)
         wp.copy(sim._reset_mask, self.done, count=self.num_envs)
         sim._reset_qd.zero_()
@@ -438,6 +448,8 @@ class TaskEnv(ABC):
         wp.launch(_store_actions, dim=(self.num_envs, self.num_actions), device=self.wp_device,
                   inputs=[self.actions_in, self.sim.config.actions.clip, self.last_actions])
         self.sim.apply_actions(self.last_actions)
+        if self.objects is not None:
+            self.objects.pre_physics()
         self._task_pre_physics()
         self.sim.simulate()
         wp.launch(_flag_nonfinite, dim=self.num_envs, device=self.wp_device, inputs=[
@@ -515,6 +527,8 @@ class TaskEnv(ABC):
         # Also re-records the step graph, whose launches take the seed as an argument; the stage's
         # draws were restored with the arrays.
         self._apply_stage(int(state["stage"]))
+        if self.objects is not None:
+            self.objects.state_loaded()
         self._task_state_loaded()
         newton.eval_fk(sim.model, sim.state_0.joint_q, sim.state_0.joint_qd, sim.state_0)
         self._task_observations(self.obs, self.critic)

@@ -190,7 +190,6 @@ class BowlStirEnv(TaskEnv):
         self._success_steps_t = wp.to_torch(self.success_steps)
 
     def _task_reset(self, mask: wp.array) -> None:
-        self.objects.reset(mask)
         self.balls.reset(mask)
         arrays = self.balls.set.arrays
         wp.launch(kernels.place_balls, dim=self.num_envs, device=self.wp_device, inputs=[
@@ -199,11 +198,7 @@ class BowlStirEnv(TaskEnv):
             outputs=[self.sim.state_0.joint_q, self.sim.state_0.joint_qd, self.balls.initial_p, self.bowl_hold])
 
     def _task_stage_changed(self) -> None:
-        self.objects.stage_changed()
         self.balls.stage_changed()
-
-    def _task_pre_physics(self) -> None:
-        self.objects.pre_physics()
 
     def _task_observations(self, obs: wp.array, critic: wp.array) -> None:
         rnd = self.task.randomization
@@ -238,5 +233,4 @@ class BowlStirEnv(TaskEnv):
                 "ball_params": self.balls.params, "bowl_hold": self.bowl_hold}
 
     def _task_state_loaded(self) -> None:
-        self.objects.state_loaded()
         self.balls.state_loaded()

@@ -153,15 +153,6 @@ class BoxLiftEnv(TaskEnv):
         links = [b for r in sim.robots for b in r.link_bodies[1:1 + ARM_CONTACT_LINKS]]
         self.link_force = sim.add_contact_sensor(links).total_force
 
-    def _task_reset(self, mask: wp.array) -> None:
-        self.objects.reset(mask)
-
-    def _task_stage_changed(self) -> None:
-        self.objects.stage_changed()
-
-    def _task_pre_physics(self) -> None:
-        self.objects.pre_physics()
-
     def _task_observations(self, obs: wp.array, critic: wp.array) -> None:
         rnd = self.task.randomization
         noise = 0.0 if self.cfg.orbit else 1.0  # observation noise would break the exact orbits
@@ -191,6 +182,3 @@ class BoxLiftEnv(TaskEnv):
 
     def _task_arrays(self) -> dict[str, wp.array]:
         return {"initial_box_p": self.initial_box_p, "object_params": self.object_params}
-
-    def _task_state_loaded(self) -> None:
-        self.objects.state_loaded()

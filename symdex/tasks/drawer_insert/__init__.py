@@ -142,7 +142,6 @@ class DrawerInsertEnv(TaskEnv):
 
     def _task_reset(self, mask: wp.array) -> None:
         sim, rnd = self.sim, self.task.randomization
-        self.objects.reset(mask)
         wp.launch(place_fixture, dim=self.num_envs, device=self.wp_device, inputs=[
             mask, self.seed, self.reset_counter, self.stage, self.element, self._element_rotation, self._element_det,
             wp.vec2(*rnd.cabinet_x), wp.vec2(*rnd.cabinet_y), CABINET_Z, wp.quat(*CABINET_ROTATION), self._orbit],
@@ -157,12 +156,6 @@ class DrawerInsertEnv(TaskEnv):
         sim = self.sim
         wp.launch(set_root_transforms, dim=self.num_envs, device=self.wp_device, inputs=[
             self.cabinet_pose, self.cabinet.root_joint, len(sim.world_joint_labels)], outputs=[sim.model.joint_X_p])
-
-    def _task_stage_changed(self) -> None:
-        self.objects.stage_changed()
-
-    def _task_pre_physics(self) -> None:
-        self.objects.pre_physics()
 
     def _task_observations(self, obs: wp.array, critic: wp.array) -> None:
         rnd, sim = self.task.randomization, self.sim
@@ -195,5 +188,4 @@ class DrawerInsertEnv(TaskEnv):
                 "in_drawer": self.in_drawer}
 
     def _task_state_loaded(self) -> None:
-        self.objects.state_loaded()
         self._weld_cabinets()

@@ -217,7 +217,6 @@ class FourArmBoxEnv(TaskEnv):
 
     def _task_reset(self, mask: wp.array) -> None:
         sim = self.sim
-        self.objects.reset(mask)
         for hinge in self.hinges:  # open, at rest against the stop
             wp.launch(reset_object_joint, dim=self.num_envs, device=self.wp_device, inputs=[
                 mask, hinge.coord, hinge.dof, hinge.upper, sim.coords_per_world, sim.dofs_per_world],
@@ -226,11 +225,7 @@ class FourArmBoxEnv(TaskEnv):
             mask, self.layout, self.element, self._element_rotation, self.initial_p],
             outputs=[self.goal_point, self.wait_point, self.placed])
 
-    def _task_stage_changed(self) -> None:
-        self.objects.stage_changed()
-
     def _task_pre_physics(self) -> None:
-        self.objects.pre_physics()
         wp.launch(kernels.flap_torques, dim=self.num_envs, device=self.wp_device, inputs=[
             self.layout, self.stage, wp.vec2(*self.task.randomization.flap_torque), self.sim.dofs_per_world],
             outputs=[self.sim.control.joint_f])
@@ -267,6 +262,3 @@ class FourArmBoxEnv(TaskEnv):
     def _task_arrays(self) -> dict[str, wp.array]:
         return {"initial_p": self.initial_p, "object_params": self.object_params, "goal_point": self.goal_point,
                 "wait_point": self.wait_point, "placed": self.placed, "newly_placed": self.newly_placed}
-
-    def _task_state_loaded(self) -> None:
-        self.objects.state_loaded()

@@ -174,15 +174,8 @@ class HandoverEnv(TaskEnv):
         self._log_views = tuple(wp.to_torch(a) for a in (self.reach_middle, self.success_steps))
 
     def _task_reset(self, mask: wp.array) -> None:
-        self.objects.reset(mask)
         wp.launch(kernels.handover_reset, dim=self.num_envs, device=self.wp_device, inputs=[mask],
                   outputs=[self.at_handover_steps, self.reach_middle])
-
-    def _task_stage_changed(self) -> None:
-        self.objects.stage_changed()
-
-    def _task_pre_physics(self) -> None:
-        self.objects.pre_physics()
 
     def _task_observations(self, obs: wp.array, critic: wp.array) -> None:
         rnd = self.task.randomization
@@ -218,6 +211,3 @@ class HandoverEnv(TaskEnv):
     def _task_arrays(self) -> dict[str, wp.array]:
         return {"initial_p": self.initial_p, "object_params": self.object_params,
                 "at_handover_steps": self.at_handover_steps, "reach_middle": self.reach_middle}
-
-    def _task_state_loaded(self) -> None:
-        self.objects.state_loaded()

@@ -141,16 +141,9 @@ class TableCleanEnv(TaskEnv):
         self._placed_t = wp.to_torch(self.placed)
 
     def _task_reset(self, mask: wp.array) -> None:
-        self.objects.reset(mask)
         wp.launch(kernels.table_clean_goal_points, dim=self.num_envs, device=self.wp_device, inputs=[
             mask, self.layout, self.element, self._element_rotation, self.initial_p],
             outputs=[self.tote_point, self.wait_point, self.visited, self.placed])
-
-    def _task_stage_changed(self) -> None:
-        self.objects.stage_changed()
-
-    def _task_pre_physics(self) -> None:
-        self.objects.pre_physics()
 
     def _task_observations(self, obs: wp.array, critic: wp.array) -> None:
         rnd = self.task.randomization
@@ -183,6 +176,3 @@ class TableCleanEnv(TaskEnv):
         return {"initial_p": self.initial_p, "object_params": self.object_params, "tote_point": self.tote_point,
                 "wait_point": self.wait_point, "visited": self.visited, "placed": self.placed,
                 "newly_placed": self.newly_placed}
-
-    def _task_state_loaded(self) -> None:
-        self.objects.state_loaded()

@@ -128,15 +128,6 @@ class ThreadingEnv(TaskEnv):
         self.cube_goal = self.goal_per_element(t.cube_goal, ROLLED)
         self.drill_goal = self.goal_per_element(t.drill_goal, QUARTER)
 
-    def _task_reset(self, mask: wp.array) -> None:
-        self.objects.reset(mask)
-
-    def _task_stage_changed(self) -> None:
-        self.objects.stage_changed()
-
-    def _task_pre_physics(self) -> None:
-        self.objects.pre_physics()
-
     def _task_observations(self, obs: wp.array, critic: wp.array) -> None:
         rnd = self.task.randomization
         noise = 0.0 if self.cfg.orbit else 1.0  # observation noise would break the exact orbits
@@ -159,6 +150,3 @@ class ThreadingEnv(TaskEnv):
 
     def _task_arrays(self) -> dict[str, wp.array]:
         return {"initial_p": self.initial_p, "object_params": self.object_params}
-
-    def _task_state_loaded(self) -> None:
-        self.objects.state_loaded()
