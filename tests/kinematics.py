@@ -74,28 +74,34 @@ def palm_rotation(normal, fingers):
 
 def follow_plans(env, plans, may_leave, speeds=None, on_step=None):
     """Drive world 0 through the policy's action interface along one plan per arm: a list of
-    (22 joint targets, phase name) stops. ``may_leave(arm, phase, there, steps, phases)`` says when an
-    arm moves on from a stop: ``there`` counts the steps since its command reached the stop (0 until
+    (22 joint targets, phase name) stops; a stop's targets may instead be a function of the arm's
+    current command, asked every step (a servo on what the arm sees). ``may_leave(arm, phase,
+    there, steps, phases)`` says when an arm moves on from a stop: ``there`` counts the steps since its command reached the stop (0 until
     then), ``steps`` those since it left the last one, ``phases`` holds every arm's current phase.
     ``speeds`` caps the action (the share of the joint's full rate) in the named phases. Returns the
     step success came at (None if the episode ended first) and per step the phases and ``on_step``."""
     scale = env.sim.action_scale.numpy().astype(np.float64)
     lower, upper = env.sim.joint_limits()
-    plans = [[(np.clip(q, lower[:22], upper[:22]), phase) for q, phase in plan] for plan in plans]
+    plans = [[(q if callable(q) else np.clip(q, lower[:22], upper[:22]), phase) for q, phase in plan] for plan in plans]
     speeds = speeds or {}
+
+    def resolve(stop, command, joints):
+        target, phase = stop
+        return (np.clip(target(command), lower[joints], upper[joints]) if callable(target) else target), phase
+
     stops, there, steps, trace = [0] * len(plans), [0] * len(plans), [0] * len(plans), []
     for step in range(1, env.max_episode_length + 1):
         command = env.sim.command.numpy()[0].astype(np.float64)
         action = np.zeros(env.num_actions)
         for arm, plan in enumerate(plans):
             joints = slice(22 * arm, 22 * arm + 22)
-            target, phase = plan[stops[arm]]
+            target, phase = resolve(plan[stops[arm]], command[joints], joints)
             there[arm] = there[arm] + 1 if np.abs(target - command[joints]).max() < 1e-3 else 0
             steps[arm] += 1
             phases = [p[s][1] for p, s in zip(plans, stops)]
             if stops[arm] < len(plan) - 1 and may_leave(arm, phase, there[arm], steps[arm], phases):
                 stops[arm], there[arm], steps[arm] = stops[arm] + 1, 0, 0
-                target, phase = plan[stops[arm]]
+                target, phase = resolve(plan[stops[arm]], command[joints], joints)
             limit = speeds.get(phase, 1.0)
             action[joints] = np.clip((target - command[joints]) / scale[joints], -limit, limit)
         _, _, dones, extras = env.step(torch.as_tensor(action, dtype=torch.float32)[None])
@@ -105,3 +111,26 @@ def follow_plans(env, plans, may_leave, speeds=None, on_step=None):
         if bool(dones[0]):
             break
     return None, trace
+
+
+def palm_jacobian(sim, q, arm, step=1e-4):
+    """(6, 6): how arm ``arm``'s palm origin (rows 0-2, m) and rotation (rows 3-5, the angular
+    velocity's axis-angle, rad) move per radian of each of its six arm joints at ``q`` (44 joints),
+    by finite differences through Newton's FK (``sim.reset``: compute it before a run)."""
+    palm = sim.robots[arm].palm_body
+
+    def pose(qv):
+        sim.reset(np.ones(sim.num_worlds, bool), np.tile(qv, (sim.num_worlds, 1)))
+        b = sim.body_poses()[0, palm].astype(np.float64)
+        return b[:3], quat_to_matrix(b[3:])
+
+    p0, r0 = pose(q)
+    jac = np.zeros((6, 6))
+    for j in range(6):
+        dq = np.zeros_like(q)
+        dq[22 * arm + j] = step
+        p, r = pose(q + dq)
+        turn = r @ r0.T
+        jac[:3, j] = (p - p0) / step
+        jac[3:, j] = np.array([turn[2, 1] - turn[1, 2], turn[0, 2] - turn[2, 0], turn[1, 0] - turn[0, 1]]) / (2 * step)
+    return jac

@@ -4,7 +4,9 @@ The release's ``threading`` (tasks.md section 3) with its bugs fixed (the bounde
 term and the drill progress gated on a grasp, see kernels.REWARDS) and the paper's penalties paid.
 Ours: the stand-in cube and drill of tools/scene_description.py, the drill arm's target palm frame
 on the handle (a pistol grip from behind, thumb up), the cube mass drawn from the paper's range
-(the drill's stays 0.5 kg).
+(the drill's stays 0.5 kg), and the start poses (CUBE_Q, DRILL_Q: each hand pre-shaped over a top
+grasp of its object; the release's are for its own arm and hand mount and leave the thumb's
+slow swing to the policy, 75 of the episode's 100 steps from our default pose).
 """
 
 from __future__ import annotations
@@ -15,7 +17,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import warp as wp
 
-from ..base import EnvConfig, TaskEnv
+from ..base import READY_Q, EnvConfig, TaskEnv
 from ..objects import RandomizedObjects
 from ..global_view import ARM_BLOCK, StudentLayout
 from ..observations import ARM_TERMS, LAST_ACTION, PALM_SURFACE_POINT, ObsLayout, ObsTerm
@@ -37,6 +39,15 @@ HANDLE_POINT = (0.062, 0.0, 0.0)  # behind the handle's back face, in the drill 
 # The right palm's frame on the handle (columns: palm x, y, z in the drill frame): its grasping side
 # against the handle's back (-x), the thumb up (+z), the fingers round the handle's side (+y).
 RIGHT_HANDLE_FRAME = np.array([[-1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, 1.0, 0.0]])
+# The right arm's joints at reset as the cube arm and, in a mirrored world, as the drill arm (the
+# left arm starts from their mirror images): the palm face down, its fingers along -x, over a top
+# grasp of the nominal cube (across its solid x faces, clear of the hole; 8.5 cm over it and 1.5 cm
+# back) and of the nominal drill's housing (7 cm over it), the hand pre-shaped open as
+# table-clean's (tests/test_threading.py checks both).
+CUBE_ARM_Q = (0.3171, -0.9916, -1.3302, 0.3348, -1.8919, -4.603)
+DRILL_ARM_Q = (0.4513, -1.0018, -1.5832, 0.5255, -2.0877, -4.4333)
+CUBE_Q = CUBE_ARM_Q + READY_Q[6:]
+DRILL_Q = DRILL_ARM_Q + READY_Q[6:]
 
 ThreadingRewards = REWARDS.config_class("ThreadingRewards", "Threading's reward weights per policy step.")
 
@@ -74,6 +85,8 @@ class ThreadingConfig:
     drop_height: float = -0.2
     contact_threshold: float = 1.0  # N
     drill_mass: float = 0.5
+    cube_q: tuple[float, ...] = CUBE_Q
+    drill_q: tuple[float, ...] = DRILL_Q
 
 
 class ThreadingEnv(TaskEnv):
@@ -92,10 +105,20 @@ class ThreadingEnv(TaskEnv):
     def config(self) -> ThreadingConfig:
         return self.task
 
+    def _reset_pose(self) -> np.ndarray:
+        """The cube arm's pose on the right arm, the drill arm's on the left (the mirror image of the
+        right arm's drill pose)."""
+        if self.num_agents != 2:  # checked here, as this runs first (before _task_setup)
+            raise ValueError(f"threading needs two arms, the scene has {self.num_agents}")
+        cube = self._symmetric_start(self.task.cube_q, "threading cube_q")
+        drill = self._symmetric_start(self.task.drill_q, "threading drill_q")
+        d = self.agent_action_dim
+        left = self.arm_sides().index(1.0) * d
+        cube[left:left + d] = drill[left:left + d]
+        return cube
+
     def _task_setup(self) -> None:
         sim, dev, t = self.sim, self.wp_device, self.task
-        if self.num_agents != 2:
-            raise ValueError(f"threading needs two arms, the scene has {self.num_agents}")
         rnd = t.randomization
         self.objects = RandomizedObjects(
             self, ["/World/holed_cube", "/World/drill"],
