@@ -57,6 +57,7 @@ class ViserClient:
         self.gui: dict[str, dict[str, Any]] = {}
         self.scene: dict[str, dict[str, Any]] = {}
         self.message_types: set[str] = set()
+        self.downloads: dict[str, dict[str, Any]] = {}  # transfer uuid -> filename and parts
         self.lock = threading.Condition()  # held while messages are applied; notified after
         self._thread = threading.Thread(target=self._receive, daemon=True)
         self._thread.start()
@@ -91,6 +92,10 @@ class ViserClient:
                 node["props"].update(message["updates"])
         elif kind == "RemoveSceneNodeMessage":
             self.scene.pop(message["name"], None)
+        elif kind == "FileTransferStartDownload":
+            self.downloads[message["transfer_uuid"]] = {**message, "parts": {}}
+        elif kind == "FileTransferPart" and message["transfer_uuid"] in self.downloads:
+            self.downloads[message["transfer_uuid"]]["parts"][message["part_index"]] = message["content"]
         elif kind.startswith("Gui") and "uuid" in message and "props" in message:
             self.gui[message["uuid"]] = message
         elif "name" in message and "props" in message:
@@ -114,6 +119,13 @@ class ViserClient:
     def element(self, kind: str, label: str) -> dict[str, Any] | None:
         """The GUI element of message type ``kind`` (e.g. "GuiButtonMessage") with this label."""
         return next((m for m in self.gui.values() if m["type"] == kind and m["props"].get("label") == label), None)
+
+    def download(self, filename: str) -> bytes | None:
+        """The content of a file the server sent for download, once all of it has arrived."""
+        for transfer in self.downloads.values():
+            if transfer["filename"] == filename and len(transfer["parts"]) == transfer["part_count"]:
+                return b"".join(transfer["parts"][i] for i in range(transfer["part_count"]))
+        return None
 
     def markdowns(self) -> list[str]:
         return [m["props"]["_markdown"] for m in self.gui.values() if m["type"] == "GuiMarkdownMessage"]

@@ -21,7 +21,7 @@ from symdex.dashboard.__main__ import main
 from symdex.dashboard.app import Dashboard
 from symdex.dashboard.layout import layout_worlds
 from symdex.dashboard.recording import ReplaySource, load_recording
-from symdex.dashboard.rollout import SceneRollout, mirror_error
+from symdex.dashboard.rollout import MirrorMeter, SceneRollout
 from symdex.dashboard.task import TaskRollout, checkpoint_policy
 from symdex.dashboard.training import DashboardLogWriter
 from symdex.groups import C2, C4, quarter_turn_z, trivial
@@ -39,8 +39,8 @@ from tests.dashboard_client import ViserClient, screenshot
 from tests.toy_envs import ToyReachEnv
 
 SYMMETRIC_TOL = 1e-4  # float32 FK and MuJoCo round-off stay near 1e-6; the tolerance leaves 100x
-READOUT = re.compile(r"\*\*step\*\* (\d+).*\| joints \[rad\] \| (\S+) \| (\S+) \|\n"
-                     r"\| bodies \[m\] \| (\S+) \| (\S+) \|", re.S)
+READOUT = re.compile(r"\*\*step\*\* (\d+).*\| joints \[rad\] \| (\S+) \| ([^|]+) \| (\S+) at step \d+ \|\n"
+                     r"\| bodies \[m\] \| (\S+) \| ([^|]+) \| (\S+) at step \d+ \|", re.S)
 H = np.diag([1.0, -1.0, 1.0])
 
 
@@ -65,7 +65,7 @@ def readout(client: ViserClient) -> tuple[int, float, float] | None:
     for text in client.markdowns():
         found = READOUT.search(text)
         if found:
-            return int(found[1]), float(found[2]), float(found[4])
+            return int(found[1]), float(found[2]), float(found[5])
     return None
 
 
@@ -79,6 +79,11 @@ def press(client: ViserClient, label: str) -> None:
 
 def choose(client: ViserClient, kind: str, label: str, value) -> None:
     client.set_value(client.element(kind, label)["uuid"], value)
+
+
+def chart(client: ViserClient, title: str) -> dict | None:
+    return next((m for m in client.gui.values() if m["type"] == "GuiUplotMessage" and m["props"]["title"] == title),
+                None)
 
 
 def instance_positions(client: ViserClient) -> np.ndarray:
@@ -99,8 +104,7 @@ def test_scene_controls_and_plots_arrive(client, tabletop):
                         ("GuiNumberMessage", "Seed"), ("GuiDropdownMessage", "Actions"),
                         ("GuiTextMessage", "Recording file"), ("GuiButtonMessage", "Save recording")]:
         assert client.element(kind, label) is not None, f"{label} is missing"
-    plot = client.wait_for(lambda: next((m for m in client.gui.values() if m["type"] == "GuiUplotMessage"), None))
-    assert plot["props"]["title"] == "joint tracking error [rad]"
+    plot = client.wait_for(lambda: chart(client, "joint tracking error [rad]"), what="the tracking plot")
     assert [s["label"] for s in plot["props"]["series"]] == ["step", "s0", "g·s0"]
     assert any("No task is wired" in text for text in client.markdowns())
 
@@ -161,13 +165,15 @@ def test_recording_round_trips_and_replays(client, dashboard, tmp_path):
     client.wait_for(lambda: dashboard.recording_file.value == str(path), what="the file name to arrive")
     press(client, "Save recording")
     client.wait_for(lambda: any(t.startswith("saved") for t in client.markdowns()), what="the save")
-    recorded = list(dashboard._recorder.frames)
-    info, frames = load_recording(path)
+    recorded = list(dashboard.timeline.frames)
+    info, frames, mode = load_recording(path)
+    assert mode == "random, mirrored"
     assert info.scene == "tabletop" and info.r3.name == dashboard.source.info.r3.name and len(frames) == len(recorded)
     for mine, theirs in zip(recorded, frames):
         np.testing.assert_array_equal(mine.body_q, theirs.body_q)
-        assert (mine.step, mine.mirror, mine.curves, mine.assignment) == \
-               (theirs.step, theirs.mirror, theirs.curves, theirs.assignment)
+        np.testing.assert_array_equal(mine.mirror.body_errors, theirs.mirror.body_errors)
+        assert (mine.step, mine.mirror.joints, mine.mirror.worst_body, mine.curves, mine.assignment) == \
+               (theirs.step, theirs.mirror.joints, theirs.mirror.worst_body, theirs.curves, theirs.assignment)
     replay = ReplaySource(path)
     assert replay.reset(0).step == frames[0].step
     np.testing.assert_array_equal(replay.step().body_q, frames[1].body_q)
@@ -192,27 +198,32 @@ def test_recording_round_trips_and_replays(client, dashboard, tmp_path):
         process.wait(timeout=30)
 
 
-def test_training_view_gets_live_curves_cheaply(dashboard, client):
+def test_training_view_gets_every_scalar_live_and_cheaply(dashboard, client):
     writer = DashboardLogWriter(dashboard.server, refresh_s=0.05)
+    logged: set[str] = set()
     cfg = RunnerConfig(num_steps_per_env=8, ppo=PPOConfig(num_learning_epochs=1, num_mini_batches=2),
                        curriculum=CurriculumConfig(enabled=False), eval_interval=0, save_interval=0)
-    runner = MultiTaskPPORunner(ToyReachEnv(num_envs=16), mlp_actor_critic((16,)), cfg, callbacks=[writer])
+    runner = MultiTaskPPORunner(ToyReachEnv(num_envs=16), mlp_actor_critic((16,)), cfg,
+                                callbacks=[writer, lambda iteration, metrics: logged.update(metrics)])
     runner.learn(3)
 
-    def chart(title: str):
-        return next((m for m in client.gui.values() if m["type"] == "GuiUplotMessage"
-                     and m["props"]["title"] == title and len(m["props"]["data"][0]) == 3), None)
+    def full(title: str):
+        found = chart(client, title)
+        return found if found is not None and len(found["props"]["data"][0]) == 3 else None
 
-    rewards = client.wait_for(lambda: chart("mean reward per subtask"), what="the reward curves")
-    assert [s["label"] for s in rewards["props"]["series"]] == ["iteration", "fetch", "home", "all_subtasks"]
+    # Every logged scalar is a chart (losses, KL, entropy, learning rates, ...), not a chosen few.
+    assert {"loss/fetch/kl", "loss/fetch/entropy", "lr/fetch/actor", "reward/fetch"} <= logged
+    for tag in logged:
+        client.wait_for(lambda: full(tag), what=f"the chart of {tag}")
+    rewards = full("reward/fetch")
+    assert [s["label"] for s in rewards["props"]["series"]] == ["step", "this run (raw)", "this run"]
     assert list(rewards["props"]["data"][0]) == [1.0, 2.0, 3.0]
-    assert client.wait_for(lambda: chart("throughput [env steps/s]"), what="the throughput curve")
-    assert client.wait_for(lambda: chart("curriculum stage"), what="the curriculum curve")
+    assert {m["props"]["label"] for m in client.gui.values() if m["type"] == "GuiFolderMessage"} >= {"loss", "lr"}
 
     # Cheap for the training loop: a call never pushes to the browser itself; the publishing thread
     # does, at most once per refresh, however many iterations arrived meanwhile.
-    pushes, push = [], writer.plots.push
-    writer.plots.push = lambda: (pushes.append(threading.current_thread()), push())
+    pushes, push = [], writer.board.push
+    writer.board.push = lambda: (pushes.append(threading.current_thread()), push())
     metrics = {f"reward/{name}": 1.0 for name in ("fetch", "home")} | {"perf/steps_per_s": 1e5}
     started = time.perf_counter()
     for iteration in range(10_000):
@@ -222,6 +233,58 @@ def test_training_view_gets_live_curves_cheaply(dashboard, client):
     in_loop = pushes[:-1]
     assert all(thread is writer._thread for thread in in_loop)
     assert len(in_loop) <= elapsed / writer.refresh_s + 2, (len(in_loop), elapsed)
+
+
+def write_events(directory, kl_spike_at: int, wall_start: float) -> None:
+    from torch.utils.tensorboard import SummaryWriter
+
+    writer = SummaryWriter(str(directory))
+    for step in range(1, 21):
+        writer.add_scalar("loss/side_a/kl", 1.04 if step == kl_spike_at else 0.01, step, walltime=wall_start + step)
+        writer.add_scalar("reward/side_a", float(step), step, walltime=wall_start + step)
+    writer.close()
+
+
+def test_a_finished_run_is_served_from_its_tensorboard_logs(tmp_path):
+    import viser
+
+    from symdex.dashboard.training import RunWatcher, ScalarBoard, smooth
+
+    write_events(tmp_path / "lift" / "tensorboard", kl_spike_at=7, wall_start=1e9)
+    write_events(tmp_path / "lift_b", kl_spike_at=12, wall_start=2e9)  # events directly in the run folder
+    server = viser.ViserServer(port=0, verbose=False)
+    board = ScalarBoard(server.gui)
+    watcher = RunWatcher(board, [tmp_path / "lift", tmp_path / "lift_b"])
+    viewer = ViserClient(server.get_port())
+    try:
+        watcher.read()
+        kl = viewer.wait_for(lambda: chart(viewer, "loss/side_a/kl"), what="the KL chart")
+        assert [s["label"] for s in kl["props"]["series"]] == \
+               ["step", "lift (raw)", "lift", "lift_b (raw)", "lift_b"]
+        raw = np.asarray(kl["props"]["data"][1])
+        assert raw.max() == pytest.approx(1.04) and int(np.asarray(kl["props"]["data"][0])[raw.argmax()]) == 7
+        np.testing.assert_allclose(kl["props"]["data"][2], smooth(raw, 0.6), rtol=1e-6)
+        folders = {m["props"]["label"] for m in viewer.gui.values() if m["type"] == "GuiFolderMessage"}
+        assert {"loss", "reward"} <= folders
+
+        choose(viewer, "GuiSliderMessage", "Smoothing", 0.0)
+        viewer.wait_for(lambda: len(chart(viewer, "loss/side_a/kl")["props"]["series"]) == 3, what="no smoothing")
+        choose(viewer, "GuiCheckboxMessage", "Log scale", True)
+        viewer.wait_for(lambda: chart(viewer, "reward/side_a")["props"]["scales"]["y"].get("distr") == 3,
+                        what="a log scale")
+        choose(viewer, "GuiDropdownMessage", "X axis", "wall clock")
+        wall = viewer.wait_for(lambda: (c := chart(viewer, "reward/side_a")) and c["props"]["scales"]["x"]["time"]
+                               and c, what="a wall-clock axis")
+        assert np.asarray(wall["props"]["data"][0]).min() == pytest.approx(1e9 + 1)
+
+        press(viewer, "Download CSV")
+        rows = viewer.wait_for(lambda: viewer.download("scalars.csv"), what="the CSV").decode().splitlines()
+        assert rows[0] == "run,tag,step,wall_time,value" and len(rows) == 1 + 2 * 2 * 20
+        spike = next(r for r in rows if r.startswith("lift_b,loss/side_a/kl,12,"))
+        assert spike.split(",")[3] == "2000000012.000" and float(spike.split(",")[4]) == pytest.approx(1.04)
+    finally:
+        viewer.close()
+        server.stop()
 
 
 class OrbitReachEnv:
@@ -260,7 +323,7 @@ class OrbitReachEnv:
         rewards = -(self._arms() ** 2).sum(dim=2).float()
         dones = self.episode_length_buf >= self.max_episode_length
         extras = {"time_outs": dones, "success": dones.clone(), "element": torch.tensor([0, 1]),
-                  "log": {"reward/reach/still": float(rewards[:, 0].mean()), "steps": 1.0}}
+                  "log": {"reward/reach/still": float(rewards[:, 0].mean()), "steps": 1.0, "idle": 0.0}}
         if bool(dones.any()):  # the contract's auto-reset: random starts, here both worlds mirrored
             self.reset_orbit(int(torch.randint(1000, (1,))))
             self.subtask_agent = self.subtask_agent.flip(0)
@@ -282,15 +345,19 @@ def test_task_rollout_follows_the_env_contract(tabletop, tabletop_symmetry):
     assert "| g·s0 | left_robot | right_robot |" in frame.assignment
     frames = [rollout.step() for _ in range(4)]
     first = frames[0].curves
-    assert set(first) == {"reward: reach", "reward: rest", "terms: reach", "terms", "successful episodes"}
-    assert first["reward: reach"]["s0"] == pytest.approx(first["reward: reach"]["g·s0"], rel=1e-4)
-    assert first["terms"] == {"steps": 1.0} and set(first["terms: reach"]) == {"reward/still"}
+    # A term that is zero throughout ("idle") stays out of the charts; each other term is a chart.
+    assert set(first) == {"reward", "reward/still", "steps", "successful episodes"}
+    assert first["reward"]["reach, s0"] == pytest.approx(first["reward"]["reach, g·s0"], rel=1e-4)
+    assert first["steps"] == {"all worlds": 1.0} and set(first["reward/still"]) == {"reach"}
     ended = frames[2]  # the episode ended at its third step: a new orbit starts
     assert ended.episode == 1 and ended.curves["successful episodes"] == {"s0": 1.0, "g·s0": 1.0}
+    assert ended.ended == "s0: success · g·s0: success" and not frames[1].ended
+    assert ended.holders.tolist() == [[0, 1], [1, 0]]
     assert "| s0 | right_robot | left_robot |" in ended.assignment
     assert all(f.mirror.joints < SYMMETRIC_TOL and f.mirror.bodies < SYMMETRIC_TOL for f in frames)
     np.testing.assert_allclose(
-        mirror_error(tabletop_symmetry, tabletop.robot_q(), tabletop.body_poses()).joints, frames[-1].mirror.joints)
+        MirrorMeter(tabletop, tabletop_symmetry)(tabletop.robot_q(), tabletop.body_poses()).joints,
+        frames[-1].mirror.joints)
 
 
 def test_c4_scene_shows_four_turned_copies():
@@ -351,6 +418,8 @@ def test_bad_input_stops_the_dashboard_before_the_build_in_one_line(tmp_path, ca
             (["--task", "box_lift", "--checkpoint", str(tmp_path / "small.pt"), "--config", "cpu_default"],
              "was trained with model.hidden_dims [16, 16], --config cpu_default has [128, 128]"),
             (["--replay", str(tmp_path / "missing.npz")], "missing.npz: no such file"),
+            (["--run", str(tmp_path / "no_run")], "no_run: no such directory"),
+            (["--run", str(tmp_path)], "holds no TensorBoard event files"),
             (["--replay", str(tmp_path / "model_1.pt")], "model_1.pt is not a rollout recording"),
             (["--task", "box_lfit"], f"'box_lfit' is neither a task {sorted(TASKS)} nor a scene "
                                      f"{[name for name in scene_names() if name not in TASKS]}"),
@@ -360,6 +429,116 @@ def test_bad_input_stops_the_dashboard_before_the_build_in_one_line(tmp_path, ca
             main([*argv, "--port", "0"])
         err = capsys.readouterr().err
         assert stop.value.code == 2 and message in err and len(err.strip().splitlines()) == 1, (argv, err)
+
+
+def test_timeline_steps_back_seeks_and_plays_at_a_speed(client, dashboard):
+    choose(client, "GuiNumberMessage", "Seed", 21)
+    wait_step(client, 0)
+    drawn = {0: instance_positions(client)}
+    for step in range(1, 5):
+        press(client, "Step")
+        wait_step(client, step)
+        drawn[step] = client.wait_for(
+            lambda: [p] if not np.array_equal(p := instance_positions(client), drawn[step - 1]) else None,
+            what=f"the shapes of step {step}")[0]
+    go = client.element("GuiButtonGroupMessage", "Go")["uuid"]
+    for step in (3, 2):  # back through the history: the very poses shown then
+        client.set_value(go, "◀")
+        wait_step(client, step)
+        client.wait_for(lambda: np.array_equal(instance_positions(client), drawn[step]), what=f"step {step}'s poses")
+    choose(client, "GuiSliderMessage", "Timeline", 1)
+    wait_step(client, 1)
+    client.wait_for(lambda: np.array_equal(instance_positions(client), drawn[1]), what="step 1's poses")
+    assert len(dashboard.timeline) == 5  # seeking simulated nothing
+    client.set_value(go, "▶")  # forward through the history, no simulation either
+    wait_step(client, 2)
+    client.set_value(go, "▶|")
+    wait_step(client, 4)
+    choose(client, "GuiNumberMessage", "Go to step", 9)  # past the newest step: simulated to it
+    wait_step(client, 9)
+    assert len(dashboard.timeline) == 10 and client.element("GuiSliderMessage", "Timeline")["props"]["max"] == 9
+
+    # Playing at a quarter of real time advances at most a quarter of the simulated seconds.
+    choose(client, "GuiDropdownMessage", "Speed", "0.25×")
+    pause = client.element("GuiCheckboxMessage", "Pause")["uuid"]
+    started = time.perf_counter()
+    client.set_value(pause, False)
+    time.sleep(1.0)
+    client.set_value(pause, True)
+    elapsed = time.perf_counter() - started
+    step = client.wait_for(lambda: dashboard.viewer.is_paused() and readout(client), what="the pause")[0]
+    assert 9 < step <= 9 + elapsed * 0.25 / dashboard.source.info.dt + 2
+    assert any("real-time factor" in text for text in client.markdowns())
+    choose(client, "GuiDropdownMessage", "Speed", "1×")
+
+
+class PlantedAsymmetry(SceneRollout):
+    """Mirrored random actions, but at step ``at`` one joint of world g·s0 is turned by ``angle`` more."""
+
+    def __init__(self, sim, symmetry, at: int, joint: int, angle: float = 0.05) -> None:
+        super().__init__(sim, symmetry)
+        self.at, self.joint, self.angle = at, joint, angle
+
+    def step(self):
+        if self._step + 1 == self.at:
+            q = self.sim.robot_q().copy()
+            q[1, self.joint] += self.angle
+            self.sim.reset(np.array([False, True]), q)
+        return super().step()
+
+
+def red_instances(client: ViserClient) -> np.ndarray:
+    """Positions of the shape instances drawn in the diverging-body colour."""
+    with client.lock:
+        batches = [(np.asarray(n["props"]["batched_positions"], dtype=np.float64).reshape(-1, 3),
+                    np.asarray(n["props"]["batched_colors"]).reshape(-1, 3))
+                   for n in client.scene.values() if n["type"] == "BatchedMeshesMessage"]
+    red = [p[(c[:, 0] > 200) & (c[:, 1] < 60)] for p, c in batches if len(c) == len(p)]
+    return np.concatenate(red or [np.zeros((0, 3))])
+
+
+def test_mirror_error_forensics_find_a_planted_asymmetry(tabletop_symmetry):
+    sim = Simulation(SimConfig(scene="tabletop", num_worlds=2))
+    joint = sim.robots[0].joint_names.index("joint4") + len(sim.robots[0].joint_names)  # left_robot/joint4
+    board = Dashboard(PlantedAsymmetry(sim, tabletop_symmetry, at=6, joint=joint), port=0)
+    board.start()
+    viewer = ViserClient(board.server.get_port())
+    try:
+        viewer.wait_for(lambda: viewer.element("GuiButtonMessage", "First step above threshold"), what="the GUI")
+        choose(viewer, "GuiDropdownMessage", "Measure", "joints [rad]")
+        choose(viewer, "GuiNumberMessage", "Threshold", 1e-3)
+        viewer.wait_for(lambda: board.threshold.value == 1e-3 and board.measure.value == "joints [rad]",
+                        what="the threshold")
+        # Nothing stored is above it: the live rollout is simulated until a step is.
+        press(viewer, "First step above threshold")
+        step, joints, bodies = wait_step(viewer, 6)
+        assert joints > 1e-2 and bodies > 1e-4
+        assert board.frame.mirror.worst_joint == "left_robot/joint4 in g·s0"
+        assert board.frame.mirror.worst_body.startswith("left_") and board.frame.mirror.worst_body.endswith(" in g·s0")
+        viewer.wait_for(lambda: any("**6**, at left_robot/joint4 in g·s0" in t for t in viewer.markdowns()),
+                        what="the first crossing named")
+        # The diverging bodies are drawn red: world g·s0's left arm (drawn at +y) and their partners in s0.
+        red = viewer.wait_for(lambda: [r] if len(r := red_instances(viewer)) else None, what="red bodies")[0]
+        assert (red[:, 1] > 0).any() and (red[:, 1] < 0).any()
+
+        # The error plot: log scale, every stored step, the jump at step 6.
+        plot = viewer.wait_for(lambda: (p := chart(viewer, "mirror error (log)")) and len(p["props"]["data"][0]) == 7
+                               and p, what="the error plot")
+        assert plot["props"]["scales"]["y"]["distr"] == 3
+        joint_errors = np.asarray(plot["props"]["data"][1])
+        assert joint_errors[:6].max() < 1e-4 < 1e-2 < joint_errors[6]
+
+        # From another step, the stored history answers at once; before step 6 nothing is red.
+        go = viewer.element("GuiButtonGroupMessage", "Go")["uuid"]
+        viewer.set_value(go, "|◀")
+        wait_step(viewer, 0)
+        viewer.wait_for(lambda: len(red_instances(viewer)) == 0, what="no red bodies at step 0")
+        press(viewer, "First step above threshold")
+        wait_step(viewer, 6)
+        assert len(board.timeline) == 7
+    finally:
+        viewer.close()
+        board.close()
 
 
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")

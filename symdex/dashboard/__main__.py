@@ -4,6 +4,8 @@
     python -m symdex.dashboard --task four_arm_table      # C4: four rotated copies
     python -m symdex.dashboard --task box_lift --checkpoint policies/box_lift/policy.pt
     python -m symdex.dashboard --replay rollout.npz
+    python -m symdex.dashboard --run runs/lift --run runs/lift_b   # every logged scalar of two runs
+    python -m symdex.dashboard --task box_lift --checkpoint runs/lift/export/policy.pt --run runs/lift
 """
 
 from __future__ import annotations
@@ -20,9 +22,12 @@ SCENE_GROUPS: dict[str, tuple[CyclicGroup, Representation]] = {"four_arm_table":
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(prog="python -m symdex.dashboard", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
-    what = parser.add_mutually_exclusive_group(required=True)
+    what = parser.add_mutually_exclusive_group()
     what.add_argument("--task", help="a task (box_lift) or a bare scene of usd/scenes (tabletop, four_arm_table)")
     what.add_argument("--replay", metavar="FILE", help="play back a recording saved from the dashboard")
+    parser.add_argument("--run", metavar="DIR", action="append", default=[],
+                        help="a training run (its directory or its tensorboard/): its logged scalars, re-read while "
+                             "it trains; repeat to compare runs")
     parser.add_argument("--checkpoint", metavar="PATH",
                         help="policy file or training checkpoint whose policy drives a task")
     parser.add_argument("--config", help="training config (configs/) the task env and networks follow (default: "
@@ -32,6 +37,8 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args(argv)
+    if not (args.task or args.replay or args.run):
+        parser.error("one of the arguments --task --replay --run is required")
 
     # Everything the command line names is checked before the build, which takes seconds (minutes on
     # an empty kernel cache); the device first, as the imports for the rest take seconds too.
@@ -45,11 +52,14 @@ def main(argv: list[str] | None = None) -> None:
         parser.exit(2, f"error: {error}\n")
     from symdex.config import ConfigError
     from symdex.dashboard.recording import RecordingError, ReplaySource, load_recording
+    from symdex.dashboard.training import RunError, event_directory
     from symdex.learning.runner import CheckpointError
     from symdex.sim.assets import AssetError, scene_names, scene_path
     from symdex.tasks import TASKS
 
     try:
+        for run in args.run:
+            event_directory(run)
         if args.task and args.task not in TASKS:
             try:
                 scene_path(args.task)
@@ -73,8 +83,13 @@ def main(argv: list[str] | None = None) -> None:
                     check_networks(trained.saved_config, cfg, args.checkpoint, f"--config {args.config}")
                 cfg = trained.train_config(cfg)
             cfg = dataclasses.replace(cfg or load_train_config("cpu_default"), task=args.task)
-    except (CheckpointError, ConfigError, RecordingError, UsageError) as error:
+    except (CheckpointError, ConfigError, RecordingError, RunError, UsageError) as error:
         parser.exit(2, f"error: {error}\n")
+    if not (args.task or args.replay):
+        from symdex.dashboard.training import serve_runs
+
+        serve_runs(args.run, host=args.host, port=args.port)
+        return
 
     announce_kernel_builds()
     from symdex.dashboard.app import Dashboard, serve_forever
@@ -101,7 +116,7 @@ def main(argv: list[str] | None = None) -> None:
             else:
                 env, _ = build(cfg, num_envs=order, device=args.device, seed=args.seed, orbit=True)
                 policy = None
-            source = TaskRollout(env, policy, task=args.task)
+            source = TaskRollout(env, policy, task=args.task, policy_name=args.checkpoint or "")
         except (CheckpointError, ConfigError, KeyError, ValueError, NotAnOrbitEnv) as error:
             parser.exit(2, f"error: {error.args[0] if isinstance(error, KeyError) else error}\n")
     else:
@@ -111,7 +126,10 @@ def main(argv: list[str] | None = None) -> None:
         group, r3 = SCENE_GROUPS.get(args.task, (C2, mirror_xz()))
         sim = Simulation(SimConfig(scene=args.task, num_worlds=group.order, device=args.device))
         source = SceneRollout(sim, derive_symmetry(sim, group, r3))
-    serve_forever(Dashboard(source, host=args.host, port=args.port, seed=args.seed))
+    dashboard = Dashboard(source, host=args.host, port=args.port, seed=args.seed)
+    if args.run:
+        dashboard.watch_runs(args.run)
+    serve_forever(dashboard)
 
 
 if __name__ == "__main__":

@@ -1,39 +1,63 @@
 """The dashboard: a viser server (through Newton's ViewerViser) showing a ``RolloutSource``.
 
-ViewerViser draws the model's shapes for all worlds and provides the Pause / Step / Reset controls
-(play is unticking Pause). On top of it: the seed and action controls, the live mirror-error
-readout, the per-subtask plots, and saving the rollout to a file. Browser callbacks run on viser's
-threads; everything that touches the source (a simulation) runs on the thread that calls ``run``,
-through ViewerViser's event handling and this class's command queue.
+ViewerViser draws the model's shapes for all worlds and provides Pause / Step / Reset (play is
+unticking Pause). On top of it: a timeline over every frame since the reset (seek, step back,
+speed), the mirror-error forensics (a per-step log plot, the worst joint and body, the diverging
+bodies coloured, a jump to the first step over a threshold), camera presets, the seed and action
+controls, the per-subtask plots, and saving the rollout to a file. Browser callbacks run on
+viser's threads; everything that touches the source (a simulation) runs on the thread that calls
+``run``, through ViewerViser's event handling and this class's command queue.
 """
 
 from __future__ import annotations
 
 import contextlib
 import io
+import math
 import queue
 import threading
 import time
+from collections import deque
+from collections.abc import Callable
 
 import numpy as np
 import viser
 import warp as wp
 from newton.viewer import ViewerViser
 
-from symdex.dashboard.layout import add_markers, layout_worlds
-from symdex.dashboard.plots import PlotGroup
-from symdex.dashboard.recording import Recorder, save_recording
-from symdex.dashboard.rollout import Frame, LiveRollout, RolloutSource
+from symdex.dashboard.layout import WorldLayout, add_markers, layout_worlds
+from symdex.dashboard.plots import PALETTE, PlotGroup, SeriesPlot
+from symdex.dashboard.recording import save_recording
+from symdex.dashboard.rollout import Frame, LiveRollout, RecordedRollout, RolloutSource, world_labels
+from symdex.dashboard.timeline import MEASURES, Timeline
+from symdex.dashboard.training import RunWatcher, ScalarBoard, port_moved
 
 IDLE_S = 1.0 / 15.0  # redraw period while paused, so display options still apply
-CAMERA_PITCH_DEG, CAMERA_YAW_DEG = -30.0, 15.0
+FRAME_S = 1.0 / 30.0  # at most this many redraws a second while playing
+STEP_BUDGET_S = 0.25  # simulation time per loop when running ahead, so the page stays responsive
+CHART_S = 0.25  # the error plot and the subtask plots are sent at most this often while playing
+SEARCH_LIMIT = 2000  # steps a live search for a threshold crossing simulates before it gives up
+ERROR_FLOOR = 1e-9  # the log plot's floor: an exact zero has no logarithm
+SPEEDS = {"0.1×": 0.1, "0.25×": 0.25, "0.5×": 0.5, "1×": 1.0, "2×": 2.0, "4×": 4.0,
+          "as fast as possible": math.inf}
+CAMERAS = ("front", "top", "behind")
+NEWTON_OPTIONS_UNUSED = ("show_contacts", "show_contact_normals", "show_contact_disks", "show_contact_forces",
+                         "show_particles", "show_springs", "show_triangles", "picking_enabled")
+"""ViewerViser's display toggles that show nothing here: contacts are not logged to the viewer,
+there are no particles, springs or cloth, and picking is disabled (dragging a body would break the
+symmetry on show)."""
+DIVERGING = np.array([1.0, 0.05, 0.35])  # the colour of a body whose mirror error is over the threshold
 
 
-def _readout(frame: Frame, worst: tuple[float, float]) -> str:
-    return (f"**step** {frame.step} · **episode** {frame.episode}\n\n"
-            "| mirror error | now | max since reset |\n|---|---|---|\n"
-            f"| joints [rad] | {frame.mirror.joints:.2e} | {worst[0]:.2e} |\n"
-            f"| bodies [m] | {frame.mirror.bodies:.2e} | {worst[1]:.2e} |")
+def _fmt(value: float) -> str:
+    return f"{value:.2e}"
+
+
+class _Command:
+    """Work queued from a browser callback for the loop's thread."""
+
+    def __init__(self, name: str, value: object = None) -> None:
+        self.name, self.value = name, value
 
 
 class Dashboard:
@@ -46,114 +70,419 @@ class Dashboard:
         with contextlib.redirect_stdout(io.StringIO()) if not verbose else contextlib.nullcontext():
             self.viewer = ViewerViser(host=host, port=port, paused=True, verbose=verbose, label="SYMDEX dashboard")
         self.server: viser.ViserServer = self.viewer.server
+        self.requested_port = port
         self.url = f"http://{self.server.get_host()}:{self.server.get_port()}"
-        self.viewer.picking_enabled = False  # dragging a body would break the symmetry on show
+        self.viewer.picking_enabled = False
+        for option in NEWTON_OPTIONS_UNUSED:
+            # ViewerViser keeps its toggles private; hiding them is all that is asked of them.
+            handle = self.viewer._viewer_option_handles.get(option)
+            if handle is not None:
+                handle.visible = False
         self.viewer.set_model(source.model)
         self._state = source.model.state()
-        self._commands: queue.SimpleQueue[tuple[str, object]] = queue.SimpleQueue()
+        self._base_colours = source.model.shape_color.numpy().copy()
+        self._shape_body = source.model.shape_body.numpy()
+        self._shown_colours = self._base_colours.copy()
+        self._commands: queue.SimpleQueue[_Command] = queue.SimpleQueue()
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
-        self._recorder = Recorder()
         self._seed = seed
+        self._timeline = Timeline()
+        self._labels = world_labels(source.info.r3.group.order)
+        self._run_ahead: tuple[Callable[[Frame], bool], int, str] | None = None  # stop when true, step limit, why
+        self._due = 0.0  # steps owed to the playing speed
+        self._shown_at: deque[tuple[float, int]] = deque(maxlen=90)  # (time, step) of recent redraws
+        self._charts_sent = 0.0
+        self._watcher: RunWatcher | None = None
+        self._follow: int | None = None  # the world the camera follows
+        self._followed: np.ndarray | None = None
 
         first = source.reset(seed)
-        layout = layout_worlds(source.info.r3, first.body_q[0, :, :3].astype(np.float64))
-        self.viewer.world_offsets = wp.array(layout.offsets, dtype=wp.vec3, device=source.model.device)
-        add_markers(self.server.scene, source.info.r3, layout)
-        self._aim_camera(layout.centres, layout.radius)
+        self.layout = layout_worlds(source.info.r3, first.body_q[0, :, :3].astype(np.float64))
+        self.viewer.world_offsets = wp.array(self.layout.offsets, dtype=wp.vec3, device=source.model.device)
+        self.labels, self.plane = add_markers(self.server.scene, source.info.r3, self.layout)
         self._build_gui(recording_path)
         self.viewer.set_reset_callback(lambda: self._reset(self._seed))
-        self._show(first)
+        self._set_camera("front")
+        self._restart(source.frames if isinstance(source, RecordedRollout) else [first])
 
-    def _aim_camera(self, centres: np.ndarray, radius: float) -> None:
-        """From behind the robots (-x), a little to the side so a mirror plane shows as a sheet."""
-        pitch, yaw = np.deg2rad(CAMERA_PITCH_DEG), np.deg2rad(CAMERA_YAW_DEG)
-        front = np.array([np.cos(yaw) * np.cos(pitch), np.sin(yaw) * np.cos(pitch), np.sin(pitch)])
-        span = float(np.linalg.norm(centres.max(axis=0) - centres.min(axis=0)))
-        position = centres.mean(axis=0) - front * (1.6 * span + 4.0 * radius)
-        self.viewer.set_camera(wp.vec3(*position), pitch=CAMERA_PITCH_DEG, yaw=CAMERA_YAW_DEG)
+    # --- camera ---------------------------------------------------------------------------------
+    def _set_camera(self, preset: str) -> None:
+        """``CAMERAS`` look at all worlds; ``follow <world>`` at one world, from the front, moving with it."""
+        layout: WorldLayout = self.layout
+        low, high = layout.z_range
+        span = float(np.linalg.norm(layout.centres.max(axis=0) - layout.centres.min(axis=0)))
+        distance = 1.1 * span + 3.0 * layout.radius
+        look_at = layout.centres.mean(axis=0)
+        look_at[2] = low + 0.6 * (high - low)
+        self._follow = None
+        if preset.startswith("follow "):
+            self._follow = self._labels.index(preset.removeprefix("follow "))
+            self._followed = self._world_centre(self._follow)
+            look_at, distance = self._followed.copy(), 2.5 * layout.radius
+        # The robots' bases are at -x, their hands reach towards +x: the front view looks back at the
+        # palms and the object between them, the old view from behind has the forearms in the way.
+        direction = {"front": (1.0, 0.0, 0.45), "top": (0.08, 0.0, 1.0), "behind": (-1.0, 0.25, 0.55)}
+        offset = np.array(direction.get(preset, direction["front"]))
+        position = look_at + distance * offset / np.linalg.norm(offset)
+        # ViewerViser keeps the camera new browsers get; its public set_camera takes no target point.
+        self.viewer._set_camera_request(position, look_at, np.array([0.0, 0.0, 1.0]))
+
+    def _world_centre(self, world: int) -> np.ndarray:
+        """Where world ``world``'s bodies are drawn, on average, in the frame on show."""
+        positions = self._timeline.frame.body_q[world, :, :3].astype(np.float64)
+        return positions.mean(axis=0) + self.layout.offsets[world]
+
+    def _follow_world(self) -> None:
+        if self._follow is None or self._followed is None:
+            return
+        centre = self._world_centre(self._follow)
+        shift = centre - self._followed
+        if np.linalg.norm(shift) < 0.01:
+            return
+        self._followed = centre
+        for client in self.server.get_clients().values():
+            with client.atomic():
+                client.camera.look_at = np.asarray(client.camera.look_at) + shift
+                client.camera.position = np.asarray(client.camera.position) + shift
 
     # --- GUI ------------------------------------------------------------------------------------
     def _build_gui(self, recording_path: str) -> None:
         gui, source = self.server.gui, self.source
         gui.configure_theme(control_width="large")  # room for the readout table and the plots
+        put = self._commands.put
+
+        with gui.add_folder("Timeline", order=0.5):
+            self.timeline_slider = gui.add_slider("Timeline", min=0, max=1, step=1, initial_value=0)
+            self.transport = gui.add_button_group("Go", ("|◀", "◀", "▶", "▶|"))
+            self.goto = gui.add_number("Go to step", initial_value=0, min=0, step=1,
+                                       hint="Seek; on a live rollout a step not simulated yet is simulated to")
+            self.speed = gui.add_dropdown("Speed", tuple(SPEEDS), initial_value="1×")
+            self.status = gui.add_markdown("")
+        self.timeline_slider.on_update(lambda e: e.client_id is not None and put(_Command("seek", int(e.target.value))))
+        self.goto.on_update(lambda e: e.client_id is not None and put(_Command("seek", int(e.target.value))))
+        self.transport.on_click(lambda e: put(_Command("transport", str(e.target.value))))
+
+        with gui.add_folder("Mirror error", order=0.8) as errors:
+            self.readout = gui.add_markdown("")
+            self.threshold = gui.add_number("Threshold", initial_value=1e-3, min=0.0, step=1e-6)
+            self.measure = gui.add_dropdown("Measure", tuple(MEASURES), initial_value="bodies [m]")
+            self.first_above = gui.add_button("First step above threshold")
+            self.worst_step = gui.add_button("Worst step")
+            self.colour_diverging = gui.add_checkbox("Colour diverging bodies", initial_value=True,
+                                                     hint="Bodies whose mirror error is over the threshold")
+            self.forensics = gui.add_markdown("")
+        self.first_above.on_click(lambda _: put(_Command("first_above")))
+        self.worst_step.on_click(lambda _: put(_Command("worst")))
+        for control in (self.threshold, self.measure):
+            control.on_update(lambda _: put(_Command("charts")))
+        self.error_plot = SeriesPlot(gui, "mirror error (log)", ("joints [rad]", "bodies [m]", "threshold"),
+                                     "step", history=self._timeline.capacity, log=True)
+        self._error_folder = errors
+
+        with gui.add_folder("View", order=0.9, expand_by_default=False):
+            camera = gui.add_button_group("Camera", CAMERAS)
+            follow = gui.add_button_group("Follow", self._labels)
+            show_plane = gui.add_checkbox("Mirror plane", initial_value=True, disabled=self.plane is None)
+            show_labels = gui.add_checkbox("World labels", initial_value=True)
+            self.colour_subtasks = gui.add_checkbox("Colour arms by subtask", initial_value=bool(source.info.subtasks),
+                                                    disabled=not source.info.subtasks)
+        camera.on_click(lambda e: put(_Command("camera", str(e.target.value))))
+        follow.on_click(lambda e: put(_Command("camera", f"follow {e.target.value}")))
+        show_plane.on_update(lambda e: self.plane is not None and setattr(self.plane, "visible", e.target.value))
+        show_labels.on_update(lambda e: [setattr(label, "visible", e.target.value) for label in self.labels])
+
         with gui.add_folder("Symmetric rollout", order=1.0):
             gui.add_markdown(source.info.title)
             if isinstance(source, LiveRollout):
                 seed = gui.add_number("Seed", initial_value=self._seed, min=0, step=1)
                 actions = gui.add_dropdown("Actions", source.action_modes, initial_value=source.action_modes[0])
-                seed.on_update(lambda event: self._commands.put(("seed", int(event.target.value))))
-                actions.on_update(lambda event: self._commands.put(("actions", str(event.target.value))))
-            self.readout = gui.add_markdown("")
+                seed.on_update(lambda event: put(_Command("seed", int(event.target.value))))
+                actions.on_update(lambda event: put(_Command("actions", str(event.target.value))))
+                self._action_mode = source.action_modes[0]
+            else:
+                self._action_mode = getattr(source, "action_mode", "")
+            self.driver = gui.add_markdown("")
             self.recording_file = gui.add_text("Recording file", initial_value=recording_path)
             save = gui.add_button("Save recording")
-            save.on_click(lambda _: self._commands.put(("save", self.recording_file.value)))
+            save.on_click(lambda _: put(_Command("save", self.recording_file.value)))
             self.recording_status = gui.add_markdown("")
         with gui.add_folder("Subtasks", order=2.0) as folder:
             self.assignment = gui.add_markdown("")
-        self.plots = PlotGroup(gui, folder, x_label="step")
+            self.episode_end = gui.add_markdown("")
+        self.plots = PlotGroup(gui, folder, x_label="step", history=self._timeline.capacity)
+        self._show_driver()
+
+    def _show_driver(self) -> None:
+        policy = self.source.info.policy
+        self.driver.content = (f"**actions** {self._action_mode or 'recorded'}"
+                               + (f" · **checkpoint** `{policy}`" if policy else ""))
 
     def _apply_commands(self) -> None:
         while True:
             try:
-                command, value = self._commands.get_nowait()
+                command = self._commands.get_nowait()
             except queue.Empty:
                 return
-            if command == "seed":
+            name, value = command.name, command.value
+            if name == "seed":
                 self._seed = int(value)
                 self._reset(self._seed)
-            elif command == "actions":
+            elif name == "actions":
                 self.source.set_action_mode(str(value))
+                self._action_mode = str(value)
+                self._show_driver()
                 self._reset(self._seed)
-            elif command == "save":
+            elif name == "save":
                 self._save(str(value))
+            elif name == "seek":
+                self._seek(int(value))
+            elif name == "transport":
+                self._transport(str(value))
+            elif name == "first_above":
+                self._find_first_above()
+            elif name == "worst":
+                self._show(self._timeline.worst(MEASURES[self.measure.value]).step)
+            elif name == "camera":
+                self._set_camera(str(value))
+            elif name == "charts":
+                self._push_charts(force=True)
+                self._show(self._timeline.frame.step)
 
     def _save(self, path: str) -> None:
+        frames = self._timeline.frames
         try:
-            written = save_recording(path, self.source.info, list(self._recorder.frames))
+            written = save_recording(path, self.source.info, frames, self._action_mode)
         except (OSError, ValueError) as error:
             self.recording_status.content = f"not saved: {error}"
             return
-        self.recording_status.content = (f"saved {len(self._recorder.frames)} frames of "
+        self.recording_status.content = (f"saved {len(frames)} frames of "
                                          f"{self.source.model.world_count} worlds to `{written.resolve()}`")
 
-    # --- frames ---------------------------------------------------------------------------------
+    # --- the timeline ---------------------------------------------------------------------------
     def _reset(self, seed: int) -> None:
-        self._show(self.source.reset(seed))
+        self._run_ahead = None
+        self._restart(self.source.frames if isinstance(self.source, RecordedRollout) else [self.source.reset(seed)])
 
-    def _show(self, frame: Frame) -> None:
-        self._frame = frame
-        if frame.step == 0:  # a reset, or a replay starting over
-            self._recorder.restart()
-            self.plots.clear()
-            self._worst = (0.0, 0.0)
-        self._worst = (max(self._worst[0], frame.mirror.joints), max(self._worst[1], frame.mirror.bodies))
+    def _restart(self, frames: list[Frame]) -> None:
+        self._timeline.restart(frames)
+        self.plots.clear()
+        for frame in self._timeline.frames:
+            self.plots.add(frame.step, frame.curves)
+        self._push_charts(force=True)
+        self._show(self._timeline.first_step)
+
+    def _advance(self) -> None:
+        """One step forward: through the stored frames, then by simulating (a recording: from its start)."""
+        timeline = self._timeline
+        if not timeline.at_newest:
+            timeline.index += 1
+        elif isinstance(self.source, RecordedRollout):
+            timeline.index = 0  # a recording plays on from its start
+        else:
+            frame = self.source.step()
+            if frame.step <= timeline.last_step:  # the source started over by itself
+                self._restart([frame])
+                return
+            timeline.append(frame)
+            self.plots.add(frame.step, frame.curves)
+
+    def _seek(self, step: int) -> None:
+        timeline = self._timeline
+        if step > timeline.last_step and not isinstance(self.source, RecordedRollout):
+            self._run_ahead = (lambda frame: frame.step >= step, step - timeline.last_step,
+                               f"simulating to step {step}")
+            timeline.index = len(timeline) - 1
+            return
+        self._show(step)
+
+    def _transport(self, button: str) -> None:
+        timeline = self._timeline
+        if button == "|◀":
+            self._show(timeline.first_step)
+        elif button == "◀":
+            self._show(timeline.frame.step - 1)
+        elif button == "▶":
+            self._advance()
+            self._show(timeline.frame.step)
+        elif button == "▶|":
+            self._show(timeline.last_step)
+
+    def _find_first_above(self) -> None:
+        threshold, measure = float(self.threshold.value), MEASURES[self.measure.value]
+        found = self._timeline.first_above(threshold, measure)
+        if found is not None:
+            self._show(found.step)
+        elif isinstance(self.source, RecordedRollout):
+            self.forensics.content = f"no step of the recording has a {self.measure.value} error above {threshold:.2e}"
+        else:
+            self._timeline.index = len(self._timeline) - 1
+            self._run_ahead = (lambda frame: getattr(frame.mirror, measure) > threshold, SEARCH_LIMIT,
+                               f"searching for a {self.measure.value} error above {threshold:.2e}")
+
+    def _continue_run_ahead(self) -> None:
+        """Simulate towards the pending seek or search for a while, then show where it got."""
+        stop, left, why = self._run_ahead
+        started = time.perf_counter()
+        while left > 0 and time.perf_counter() - started < STEP_BUDGET_S:
+            self._advance()
+            left -= 1
+            if stop(self._timeline.frame):
+                self._run_ahead = None
+                self._push_charts(force=True)
+                self._show(self._timeline.frame.step)
+                return
+        if left == 0:
+            self._run_ahead = None
+            self.forensics.content = f"stopped {why} after {SEARCH_LIMIT} steps: not found"
+        else:
+            self._run_ahead = (stop, left, why)
+            self.status.content = f"{why}: at step {self._timeline.last_step}"
+        self._push_charts(force=self._run_ahead is None)
+        self._show(self._timeline.frame.step)
+
+    # --- showing a frame ------------------------------------------------------------------------
+    def _show(self, step: int) -> None:
+        frame = self._timeline.seek(step)
         self._state.body_q.assign(frame.body_q.reshape(-1, 7))
-        self._recorder.append(frame)
+        self._colour_bodies(frame)
+        timeline = self._timeline
         with self.server.atomic():
-            self.readout.content = _readout(frame, self._worst)
+            self.timeline_slider.max = max(timeline.last_step, timeline.first_step + 1)
+            self.timeline_slider.min = timeline.first_step
+            self.timeline_slider.value = frame.step
+            self.goto.value = frame.step
+            self.readout.content = self._readout(frame)
+            self.status.content = self._status(frame)
             if self.assignment.content != frame.assignment:
                 self.assignment.content = frame.assignment
-            self.plots.add(frame.step, frame.curves)
+            ended = next((f for f in reversed(timeline.frames[: timeline.index + 1]) if f.ended), None)
+            self.episode_end.content = (f"**last episode end** step {ended.step}: {ended.ended}"
+                                        if ended is not None else "")
+        self._follow_world()
+
+    def _readout(self, frame: Frame) -> str:
+        worst_joints = self._timeline.worst("joints")
+        worst_bodies = self._timeline.worst("bodies")
+        mirror = frame.mirror
+        return (f"**step** {frame.step} · **episode** {frame.episode}\n\n"
+                "| mirror error | now | where | worst on the timeline |\n|---|---|---|---|\n"
+                f"| joints [rad] | {_fmt(mirror.joints)} | {mirror.worst_joint or '-'} | "
+                f"{_fmt(worst_joints.mirror.joints)} at step {worst_joints.step} |\n"
+                f"| bodies [m] | {_fmt(mirror.bodies)} | {mirror.worst_body or '-'} | "
+                f"{_fmt(worst_bodies.mirror.bodies)} at step {worst_bodies.step} |")
+
+    def _status(self, frame: Frame) -> str:
+        now = time.perf_counter()
+        self._shown_at.append((now, frame.step))
+        recent = [(t, s) for t, s in self._shown_at if now - t < 2.0]
+        fps = rtf = 0.0
+        if len(recent) > 1 and recent[-1][0] > recent[0][0]:
+            elapsed = recent[-1][0] - recent[0][0]
+            fps = (len(recent) - 1) / elapsed
+            rtf = (recent[-1][1] - recent[0][1]) * self.source.info.dt / elapsed
+        timeline = self._timeline
+        where = "newest" if timeline.at_newest else f"of {timeline.last_step}"
+        return (f"**sim time** {frame.step * self.source.info.dt:.2f} s · step {frame.step} ({where}) · "
+                f"**real-time factor** {rtf:.2f} · **{fps:.0f} FPS**")
+
+    def _colour_bodies(self, frame: Frame) -> None:
+        """Arms in their subtask's colour; bodies whose mirror error is over the threshold in ``DIVERGING``."""
+        colours = self._base_colours.copy()
+        shape_body = self._shape_body
+        bodies = frame.body_q.shape[1]
+        moving = shape_body >= 0
+        world, local = np.where(moving, shape_body // bodies, 0), np.where(moving, shape_body % bodies, 0)
+        if self.colour_subtasks.value and frame.holders is not None:
+            robot_of = np.full(bodies, -1)
+            for robot, robot_bodies in enumerate(self.source.info.robot_bodies):
+                robot_of[list(robot_bodies)] = robot
+            for subtask in range(frame.holders.shape[1]):
+                tint = np.array([int(PALETTE[subtask][i:i + 2], 16) / 255.0 for i in (1, 3, 5)])
+                holder = frame.holders[world, subtask]
+                mask = moving & (robot_of[local] == holder) & (robot_of[local] >= 0)
+                colours[mask] = 0.35 * colours[mask] + 0.65 * tint
+        if self.colour_diverging.value:
+            threshold = float(self.threshold.value)
+            measure_errors = frame.mirror.body_errors[world, local]
+            mask = moving & (measure_errors > threshold)
+            colours[mask] = DIVERGING
+        if not np.array_equal(colours, self._shown_colours):
+            self._shown_colours = colours
+            self.source.model.shape_color.assign(colours.astype(np.float32))
+
+    def _push_charts(self, force: bool = False) -> None:
+        now = time.perf_counter()
+        if not force and now - self._charts_sent < CHART_S:
+            return
+        self._charts_sent = now
+        timeline = self._timeline
+        steps = np.array([f.step for f in timeline.frames], dtype=np.float64)
+        threshold = max(float(self.threshold.value), ERROR_FLOOR)
+        rows = np.maximum(np.stack([timeline.errors("joints"), timeline.errors("bodies"),
+                                    np.full(len(steps), threshold)], axis=1), ERROR_FLOOR)
+        self.error_plot.replace(steps, rows)
+        measure = MEASURES[self.measure.value]
+        first = timeline.first_above(threshold, measure)
+        with self.server.atomic():
+            with self._error_folder:
+                self.error_plot.push()
+            if self._run_ahead is None:
+                self.forensics.content = (
+                    f"first step above {threshold:.2e} ({self.measure.value}): **{first.step}**, at "
+                    f"{first.mirror.worst_body if measure == 'bodies' else first.mirror.worst_joint}"
+                    if first is not None else f"no stored step is above {threshold:.2e} ({self.measure.value})")
             self.plots.push()
 
     def _draw(self) -> None:
-        self.viewer.begin_frame(self._frame.step * self.source.info.dt)
+        self.viewer.begin_frame(self._timeline.frame.step * self.source.info.dt)
         self.viewer.log_state(self._state)
         self.viewer.end_frame()
 
     # --- loop -----------------------------------------------------------------------------------
     def run(self) -> None:
-        """Step while playing (at most in real time), redraw, until ``close``."""
+        """Play (at the chosen speed, simulating where the timeline ends), redraw, until ``close``."""
+        last = time.perf_counter()
         while not self._stop.is_set():
             started = time.perf_counter()
             self._apply_commands()
-            stepped = self.viewer.should_step()  # also applies Pause / Step / Reset from the browser
-            if stepped:
-                self._show(self.source.step())
+            playing = not self.viewer.is_paused()
+            step = self.viewer.should_step()  # also applies Pause / Step / Reset from the browser
+            if self._run_ahead is not None:
+                self._continue_run_ahead()
+            elif step:
+                self._play(started - last if playing else None)
+            else:
+                self._due = 0.0
+            last = started
             self._draw()
-            period = self.source.info.dt if stepped else IDLE_S
+            period = FRAME_S if step or self._run_ahead is not None else IDLE_S
             self._stop.wait(max(0.0, period - (time.perf_counter() - started)))
+
+    def _play(self, elapsed: float | None) -> None:
+        """Advance one step (a Step press, ``elapsed`` None) or as many as ``elapsed`` seconds of play owe."""
+        speed = SPEEDS[self.speed.value]
+        if elapsed is None:
+            count = 1
+        elif math.isinf(speed):
+            count = SEARCH_LIMIT
+        else:
+            self._due = min(self._due + elapsed * speed / self.source.info.dt, 10.0 * speed / FRAME_S + 1.0)
+            count = int(self._due)
+            self._due -= count
+        started = time.perf_counter()
+        for _ in range(count):
+            self._advance()
+            if time.perf_counter() - started > STEP_BUDGET_S:
+                self._due = 0.0  # slower than asked: play on from here instead of catching up
+                break
+        self._push_charts(force=elapsed is None)
+        self._show(self._timeline.frame.step)
+
+    def watch_runs(self, runs: list[str]) -> None:
+        """Add the logged scalars of training runs (directories), re-read while they train."""
+        self._watcher = RunWatcher(ScalarBoard(self.server.gui, order=3.0, title="Training runs"), runs)
+        self._watcher.start()
 
     def start(self) -> None:
         """Run in a background thread (for tests and notebooks)."""
@@ -164,16 +493,25 @@ class Dashboard:
         self._stop.set()
         if self._thread is not None:
             self._thread.join()
+        if self._watcher is not None:
+            self._watcher.close()
         self.viewer.close()
 
     @property
     def frame(self) -> Frame:
         """The frame on show."""
-        return self._frame
+        return self._timeline.frame
+
+    @property
+    def timeline(self) -> Timeline:
+        return self._timeline
 
 
 def serve_forever(dashboard: Dashboard) -> None:
     """Run until Ctrl-C."""
+    moved = port_moved(dashboard.requested_port, dashboard.server)
+    if moved:
+        print(moved, flush=True)
     print(f"SYMDEX dashboard: {dashboard.url}", flush=True)
     try:
         dashboard.run()
@@ -181,4 +519,3 @@ def serve_forever(dashboard: Dashboard) -> None:
         pass
     finally:
         dashboard.close()
-

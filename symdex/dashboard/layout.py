@@ -49,25 +49,27 @@ def layout_worlds(r3: Representation, positions: np.ndarray) -> WorldLayout:
     return WorldLayout(offsets, centres, radius, (float(z.min()), float(z.max())))
 
 
-def add_markers(scene: viser.SceneApi, r3: Representation, layout: WorldLayout) -> None:
-    """A label over each world and, for a reflection, a translucent mirror plane through the origin."""
+def add_markers(scene: viser.SceneApi, r3: Representation, layout: WorldLayout
+                ) -> tuple[list[viser.LabelHandle], viser.BoxHandle | None]:
+    """A label over each world and, for a reflection, a translucent mirror plane through the origin
+    (None for a rotation). Returns their handles, for showing and hiding them."""
     top = layout.z_range[1] + 0.3
-    for label, centre in zip(world_labels(r3.group.order), layout.centres):
-        scene.add_label(f"/symmetry/label_{label}", label, position=(centre[0], centre[1], top))
+    labels = [scene.add_label(f"/symmetry/label_{label}", label, position=(centre[0], centre[1], top))
+              for label, centre in zip(world_labels(r3.group.order), layout.centres)]
     generator = r3(1).matrix()
     if np.linalg.det(generator) > 0:
-        return
+        return labels, None
     values, vectors = np.linalg.eig(generator)
     normal = np.real(vectors[:, np.argmin(np.real(values))])
     along = np.cross([0.0, 0.0, 1.0], normal)
     if np.linalg.norm(along) < 1e-6:  # a horizontal mirror plane would hide the worlds; leave it out
-        return
+        return labels, None
     along /= np.linalg.norm(along)
     frame = np.stack([along, normal, np.cross(along, normal)], axis=1)
     low, high = layout.z_range
     centre = layout.centres.mean(axis=0)
     centre = centre - normal * float(centre @ normal)
-    scene.add_box("/symmetry/mirror_plane", color=(120, 170, 255),
+    return labels, scene.add_box("/symmetry/mirror_plane", color=(120, 170, 255),
                   dimensions=(2.0 * layout.radius + 0.6, 0.004, high - low + 0.6),
                   opacity=0.25, side="double", cast_shadow=False, receive_shadow=False,
                   wxyz=tf.SO3.from_matrix(frame).wxyz, position=(centre[0], centre[1], (low + high) / 2))

@@ -1,4 +1,9 @@
-"""uPlot charts of named series over a step axis, made on first sight of each chart's title."""
+"""uPlot charts of named series over a step axis, made on first sight of each chart's title.
+
+A series labelled ``"<name>, <world>"`` or just ``"<world>"`` (a world label, ``s0``, ``g·s0``, ...)
+is coloured by its name and drawn solid for s0, dashed for the other worlds: the worlds of a
+symmetric rollout should overlap, and a dashed line over a solid one shows both.
+"""
 
 from __future__ import annotations
 
@@ -10,15 +15,36 @@ import numpy as np
 import viser
 from viser import uplot
 
+from symdex.dashboard.rollout import world_labels
+
 PALETTE = ("#2563eb", "#dc2626", "#16a34a", "#9333ea", "#ea580c", "#0891b2", "#ca8a04", "#db2777")
+DASHES = ((), (7.0, 4.0), (2.0, 3.0), (9.0, 3.0, 2.0, 3.0))  # world g's dash pattern
+_WORLDS = {label: g for g, label in enumerate(world_labels(len(DASHES)))}
+
+
+def series_styles(labels: Sequence[str]) -> list[uplot.Series]:
+    """uPlot series for ``labels``: a colour per name (in order of first sight), a dash per world."""
+    names: dict[str, int] = {}
+    styles = []
+    for label in labels:
+        name, _, world = label.rpartition(", ") if ", " in label else ("", "", label)
+        if world not in _WORLDS:
+            name, world = label, "s0"
+        colour = PALETTE[names.setdefault(name, len(names)) % len(PALETTE)]
+        dash = DASHES[_WORLDS[world]]
+        styles.append(uplot.Series(label=label, stroke=colour, width=2, **({"dash": list(dash)} if dash else {})))
+    return styles
 
 
 class SeriesPlot:
     """One chart. A series missing or NaN at a step holds its last value (uPlot's Float64Array data
     cannot carry gaps); steps before every series has had a value are left out."""
 
-    def __init__(self, gui: viser.GuiApi, title: str, labels: Sequence[str], x_label: str, history: int) -> None:
+    def __init__(self, gui: viser.GuiApi, title: str, labels: Sequence[str], x_label: str, history: int,
+                 log: bool = False) -> None:
+        """``log``: a logarithmic value axis (values must be positive)."""
         self.title = title
+        self.log = log
         self.labels = tuple(labels)
         self._gui = gui
         self._x_label = x_label
@@ -45,6 +71,12 @@ class SeriesPlot:
         self._rows.append(tuple(self._last))
         self._dirty = True
 
+    def replace(self, x: Sequence[float], rows: np.ndarray) -> None:
+        """Show these values (rows: one per x, a column per series) instead."""
+        self.clear()
+        self._x.extend(x)
+        self._rows.extend(map(tuple, rows))
+
     def data(self) -> tuple[np.ndarray, ...]:
         rows = np.asarray(self._rows, dtype=np.float64).reshape(len(self._rows), len(self.labels))
         return (np.asarray(self._x, dtype=np.float64), *rows.T)
@@ -52,12 +84,12 @@ class SeriesPlot:
     def push(self) -> None:
         """Create the chart (possibly still empty) or send its data if it changed."""
         if self._handle is None:
-            series = (uplot.Series(label=self._x_label),
-                      *(uplot.Series(label=label, stroke=PALETTE[i % len(PALETTE)], width=2)
-                        for i, label in enumerate(self.labels)))
+            series = (uplot.Series(label=self._x_label), *series_styles(self.labels))
+            scales = {"x": uplot.Scale(time=False)}
+            if self.log:
+                scales["y"] = uplot.Scale(distr=3, log=10)
             # A wide value axis: throughput and rewards have long tick labels.
-            self._handle = self._gui.add_uplot(self.data(), series, title=self.title, aspect=1.6,
-                                               scales={"x": uplot.Scale(time=False)},
+            self._handle = self._gui.add_uplot(self.data(), series, title=self.title, aspect=1.6, scales=scales,
                                                axes=(uplot.Axis(), uplot.Axis(size=64)))
         elif self._dirty:
             self._handle.data = self.data()

@@ -1,18 +1,20 @@
 """Rollouts saved to ``.npz`` and played back without a simulation.
 
 A file holds, per frame, the body poses of every shown world and the readouts (step, episode,
-mirror errors, plotted values, subtask assignment), plus what is needed to draw them again: the
-scene (its geometry is rebuilt from the USD, no solver is made), the group's action on positions,
-the time step and the title. Arrays: ``body_q`` (T, worlds, bodies, 7) float32, ``step`` and
-``episode`` (T,), ``mirror`` (T, 2) (joints rad, bodies m), ``curves`` (T, series) with NaN where a
-frame has no value, ``assignment`` (T,) str; ``meta`` is JSON naming the format and the series.
+mirror errors and where they are worst, plotted values, subtask assignment, episode ends), plus
+what is needed to draw them again: the scene (its geometry is rebuilt from the USD, no solver is
+made), the group's action on positions, the time step, the title, what drove the worlds (action
+mode, checkpoint) and the subtasks' robots. Arrays: ``body_q`` (T, worlds, bodies, 7) float32,
+``step`` and ``episode`` (T,), ``mirror`` (T, 2) (joints rad, bodies m), ``body_errors`` (T,
+worlds, bodies) float32, ``worst`` (T, 2) str (joint, body), ``curves`` (T, series) with NaN where a
+frame has no value, ``assignment`` and ``ended`` (T,) str, ``holders`` (T, worlds, subtasks) int
+(-1 without a task); ``meta`` is JSON naming the format and the series.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import json
-from collections import deque
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -23,14 +25,14 @@ from symdex.groups import CyclicGroup, Representation, SignedPerm
 from symdex.sim.simulation import build_model
 
 FORMAT = "symdex-rollout"
-VERSION = 1
+VERSION = 2
 
 
 class RecordingError(ValueError):
     """A file is not a rollout recording this version can read."""
 
 
-def save_recording(path: str | Path, info: SourceInfo, frames: Sequence[Frame]) -> Path:
+def save_recording(path: str | Path, info: SourceInfo, frames: Sequence[Frame], action_mode: str = "") -> Path:
     if not frames:
         raise ValueError("nothing to save: the recording holds no frames")
     series = list(dict.fromkeys((plot, label) for f in frames for plot, values in f.curves.items() for label in values))
@@ -43,7 +45,11 @@ def save_recording(path: str | Path, info: SourceInfo, frames: Sequence[Frame]) 
     generator = info.r3(1)
     meta = {"format": FORMAT, "version": VERSION, "scene": info.scene, "dt": info.dt, "title": info.title,
             "group_order": info.r3.group.order, "r3": [list(generator.perm), list(generator.sign)],
-            "r3_name": info.r3.name, "series": series}
+            "r3_name": info.r3.name, "series": series, "subtasks": list(info.subtasks),
+            "robot_bodies": [list(bodies) for bodies in info.robot_bodies], "policy": info.policy,
+            "action_mode": action_mode}
+    worlds = frames[0].body_q.shape[0]
+    no_holders = np.full((worlds, len(info.subtasks)), -1)
     path = Path(path)
     with path.open("wb") as out:  # a file object, so numpy does not append its own suffix
         np.savez_compressed(
@@ -51,11 +57,16 @@ def save_recording(path: str | Path, info: SourceInfo, frames: Sequence[Frame]) 
             body_q=np.stack([f.body_q for f in frames]).astype(np.float32),
             step=np.array([f.step for f in frames]), episode=np.array([f.episode for f in frames]),
             mirror=np.array([[f.mirror.joints, f.mirror.bodies] for f in frames]),
-            curves=curves, assignment=np.array([f.assignment for f in frames]))
+            body_errors=np.stack([f.mirror.body_errors for f in frames]).astype(np.float32),
+            worst=np.array([[f.mirror.worst_joint, f.mirror.worst_body] for f in frames]).reshape(len(frames), 2),
+            curves=curves, assignment=np.array([f.assignment for f in frames]),
+            ended=np.array([f.ended for f in frames]),
+            holders=np.stack([no_holders if f.holders is None else f.holders for f in frames]))
     return path
 
 
-def load_recording(path: str | Path) -> tuple[SourceInfo, list[Frame]]:
+def load_recording(path: str | Path) -> tuple[SourceInfo, list[Frame], str]:
+    """The recording's source description, its frames and the action mode it was made with."""
     if not Path(path).is_file():
         raise RecordingError(f"{path}: no such file")
     try:
@@ -70,41 +81,40 @@ def load_recording(path: str | Path) -> tuple[SourceInfo, list[Frame]]:
                              f"this reader takes {FORMAT!r} v{VERSION}")
     perm, sign = meta["r3"]
     r3 = Representation(CyclicGroup(meta["group_order"]), SignedPerm(tuple(perm), tuple(sign)), meta["r3_name"])
-    info = SourceInfo(scene=meta["scene"], r3=r3, dt=meta["dt"], title=meta["title"])
+    info = SourceInfo(scene=meta["scene"], r3=r3, dt=meta["dt"], title=meta["title"],
+                      subtasks=tuple(meta["subtasks"]), robot_bodies=tuple(map(tuple, meta["robot_bodies"])),
+                      policy=meta["policy"])
     series = [tuple(key) for key in meta["series"]]
+    try:
+        arrays = {name: data[name] for name in ("step", "episode", "body_q", "mirror", "body_errors", "worst",
+                                                "curves", "assignment", "ended", "holders")}
+    except (OSError, ValueError, KeyError) as error:
+        raise RecordingError(f"{path}: a damaged recording ({error.args[0]})") from error
     frames = []
-    for t in range(len(data["step"])):
+    for t in range(len(arrays["step"])):
         curves: dict[str, dict[str, float]] = {}
-        for (plot, label), value in zip(series, data["curves"][t]):
+        for (plot, label), value in zip(series, arrays["curves"][t]):
             if not np.isnan(value):
                 curves.setdefault(plot, {})[label] = float(value)
-        joints, bodies = data["mirror"][t]
-        frames.append(Frame(step=int(data["step"][t]), episode=int(data["episode"][t]), body_q=data["body_q"][t],
-                            mirror=MirrorError(float(joints), float(bodies)), curves=curves,
-                            assignment=str(data["assignment"][t])))
-    return info, frames
-
-
-class Recorder:
-    """The frames since the last reset, at most ``capacity`` (the oldest are dropped)."""
-
-    def __init__(self, capacity: int = 5000) -> None:
-        self.frames: deque[Frame] = deque(maxlen=capacity)
-
-    def restart(self) -> None:
-        self.frames.clear()
-
-    def append(self, frame: Frame) -> None:
-        self.frames.append(frame)
+        joints, bodies = arrays["mirror"][t]
+        worst_joint, worst_body = arrays["worst"][t]
+        holders = arrays["holders"][t]
+        frames.append(Frame(
+            step=int(arrays["step"][t]), episode=int(arrays["episode"][t]), body_q=arrays["body_q"][t],
+            mirror=MirrorError(float(joints), float(bodies), str(worst_joint), str(worst_body),
+                               arrays["body_errors"][t]),
+            curves=curves, assignment=str(arrays["assignment"][t]),
+            holders=holders if holders.size and holders.min() >= 0 else None, ended=str(arrays["ended"][t])))
+    return info, frames, str(meta["action_mode"])
 
 
 class ReplaySource:
     """Plays a recording's frames in order, from the first again after the last."""
 
-    def __init__(self, path: str | Path, recording: tuple[SourceInfo, list[Frame]] | None = None,
+    def __init__(self, path: str | Path, recording: tuple[SourceInfo, list[Frame], str] | None = None,
                  device: str = "cpu") -> None:
         """``recording``: ``load_recording(path)``, if read already."""
-        self.info, self.frames = recording or load_recording(path)
+        self.info, self.frames, self.action_mode = recording or load_recording(path)
         self.info = dataclasses.replace(self.info, title=f"Replay of `{path}`: {self.info.title}")
         worlds, bodies = self.frames[0].body_q.shape[:2]
         self.model, _ = build_model(self.info.scene, worlds, device)

@@ -41,12 +41,16 @@ def world_labels(order: int) -> tuple[str, ...]:
     return tuple(f"{_POWERS.get(g, f'g^{g}·')}s0" for g in range(order))
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class MirrorError:
-    """How far world g is from g applied to world 0, maximised over g > 0."""
+    """How far world g is from g applied to world 0, maximised over g > 0, and where."""
 
     joints: float  # rad: max |q_g - rho(g) q_0| over joints
     bodies: float  # m: max |p_{g, image^g(b)} - Q^g p_{0, b}| over bodies and coordinates
+    worst_joint: str  # the joint where ``joints`` is attained, and its world ("" where no joint differs)
+    worst_body: str  # the body where ``bodies`` is attained, and its world
+    body_errors: np.ndarray  # (worlds, bodies) float32: each body's distance (max over coordinates) from its
+    # place predicted from world 0; a body of world 0 gets the largest over its images
 
 
 @dataclass(frozen=True)
@@ -59,6 +63,8 @@ class Frame:
     mirror: MirrorError
     curves: Mapping[str, Mapping[str, float]]  # plot title -> series label -> value at this step
     assignment: str  # markdown: which arm holds which subtask (or why there are none)
+    holders: np.ndarray | None = None  # (worlds, subtasks) int: the robot holding each subtask; None without a task
+    ended: str = ""  # why the episode ended at this step, per world ("" while it runs)
 
 
 @dataclass(frozen=True)
@@ -67,6 +73,9 @@ class SourceInfo:
     r3: Representation  # the group acting on positions; world g is shown rotated/mirrored by r3(g)
     dt: float  # seconds of simulated time per step
     title: str  # markdown describing what is shown
+    subtasks: tuple[str, ...] = ()  # the task's subtask names ("" for a bare scene)
+    robot_bodies: tuple[tuple[int, ...], ...] = ()  # per robot, its bodies' indices within a world
+    policy: str = ""  # what drives the worlds beyond the action mode (the checkpoint's path), if anything
 
 
 class RolloutSource(Protocol):
@@ -81,6 +90,13 @@ class RolloutSource(Protocol):
 
 
 @runtime_checkable
+class RecordedRollout(RolloutSource, Protocol):
+    """A source whose every frame is known up front (a recording), so the timeline holds them all."""
+
+    frames: list[Frame]
+
+
+@runtime_checkable
 class LiveRollout(RolloutSource, Protocol):
     """A simulated source: the seed picks s0, and the actions can be switched."""
 
@@ -91,20 +107,38 @@ class LiveRollout(RolloutSource, Protocol):
         ...
 
 
-def mirror_error(symmetry: SceneSymmetry, q: np.ndarray, body_q: np.ndarray) -> MirrorError:
-    """Compare world g (row g of ``q`` (worlds, dofs) and ``body_q`` (worlds, bodies, 7)) with g.(world 0)."""
-    order = symmetry.group.order
-    if q.shape[0] != order or body_q.shape[0] != order:
-        raise ValueError(f"expected one world per element of {symmetry.group}, got {q.shape[0]} and {body_q.shape[0]}")
-    q, p = q.astype(np.float64), body_q[..., :3].astype(np.float64)
-    image = np.arange(p.shape[1])
-    joints = bodies = 0.0
-    for g in range(1, order):
-        image = symmetry.body_image[image]
-        joints = max(joints, float(np.abs(q[g] - symmetry.joints.apply(g, q[0])).max()))
-        predicted = p[0] @ symmetry.r3(g).matrix().T
-        bodies = max(bodies, float(np.abs(p[g, image] - predicted).max()))
-    return MirrorError(joints, bodies)
+class MirrorMeter:
+    """Measures the mirror error of a simulation's worlds (one per element of ``symmetry.group``)."""
+
+    def __init__(self, sim: Simulation, symmetry: SceneSymmetry) -> None:
+        self.symmetry = symmetry
+        self.joint_names = [f"{robot.name}/{joint}" for robot in sim.robots for joint in robot.joint_names]
+        self.body_names = [label.rsplit("/", 1)[-1] for label in sim.world_body_labels]
+        self.labels = world_labels(symmetry.group.order)
+
+    def __call__(self, q: np.ndarray, body_q: np.ndarray) -> MirrorError:
+        """Compare world g (row g of ``q`` (worlds, dofs) and ``body_q`` (worlds, bodies, 7)) with g.(world 0)."""
+        symmetry, order = self.symmetry, self.symmetry.group.order
+        if q.shape[0] != order or body_q.shape[0] != order:
+            raise ValueError(f"expected one world per element of {symmetry.group}, got {q.shape[0]} and "
+                             f"{body_q.shape[0]}")
+        q, p = q.astype(np.float64), body_q[..., :3].astype(np.float64)
+        image = np.arange(p.shape[1])
+        body_errors = np.zeros(p.shape[:2])
+        joints = bodies = 0.0
+        worst_joint = worst_body = ""
+        for g in range(1, order):
+            image = symmetry.body_image[image]
+            joint_errors = np.abs(q[g] - symmetry.joints.apply(g, q[0]))
+            errors = np.abs(p[g, image] - p[0] @ symmetry.r3(g).matrix().T).max(axis=1)
+            body_errors[g, image] = errors
+            body_errors[0] = np.maximum(body_errors[0], errors)
+            j, b = int(joint_errors.argmax()), int(errors.argmax())
+            if joint_errors[j] > joints:
+                joints, worst_joint = float(joint_errors[j]), f"{self.joint_names[j]} in {self.labels[g]}"
+            if errors[b] > bodies:
+                bodies, worst_body = float(errors[b]), f"{self.body_names[image[b]]} in {self.labels[g]}"
+        return MirrorError(joints, bodies, worst_joint, worst_body, body_errors.astype(np.float32))
 
 
 class RandomActions:
@@ -148,6 +182,7 @@ class SceneRollout:
         self.symmetry = symmetry
         self.model = sim.model
         self.start_noise = start_noise
+        self._meter = MirrorMeter(sim, symmetry)
         self._modes = action_modes(symmetry.joints, policy)
         self.action_modes = tuple(self._modes)
         self._mode = self.action_modes[0]
@@ -158,7 +193,8 @@ class SceneRollout:
         self.info = SourceInfo(
             scene=sim.config.scene, r3=symmetry.r3, dt=sim.config.policy_dt,
             title=f"**{sim.config.scene}**: the bare robot scene under {symmetry.group} "
-                  f"({sim.num_worlds} worlds: {', '.join(self._labels)})")
+                  f"({sim.num_worlds} worlds: {', '.join(self._labels)})",
+            robot_bodies=tuple(tuple(r.link_bodies) for r in sim.robots))
 
     def set_action_mode(self, mode: str) -> None:
         if mode not in self._modes:
@@ -188,7 +224,7 @@ class SceneRollout:
         body_q = self.sim.body_poses().copy()  # on CPU a view of the state, which later steps overwrite
         return Frame(
             step=self._step, episode=0, body_q=body_q,
-            mirror=mirror_error(self.symmetry, self.sim.robot_q(), body_q),
+            mirror=self._meter(self.sim.robot_q(), body_q),
             curves={"joint tracking error [rad]": dict(zip(self._labels, map(float, tracking)))},
             assignment=(f"No task is wired into `{self.sim.config.scene}` (the bare robot scene): no subtasks or "
                         "rewards. The plot shows each world's joint-tracking error max_j |q_j − q_target,j|."),

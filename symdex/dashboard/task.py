@@ -16,7 +16,7 @@ import torch
 from tensordict import TensorDict
 from torch import nn
 
-from symdex.dashboard.rollout import Frame, Policy, SourceInfo, action_modes, mirror_error, world_labels
+from symdex.dashboard.rollout import Frame, MirrorMeter, Policy, SourceInfo, action_modes, world_labels
 from symdex.learning.runner import scatter_subtask_actions
 from symdex.policy import load_actors, load_policy
 from symdex.learning.vec_env import SymmetricVecEnv
@@ -62,24 +62,29 @@ def subtask_actor_policy(env: SymmetricVecEnv, actors: Mapping[str, nn.Module]) 
 
 
 def _plot_of(term: str, names: tuple[str, ...]) -> tuple[str, str]:
-    """(chart, series label) of a logged term: a term whose key has a subtask's name as one of its
-    ``/``-separated parts (``reward/side_a/progress``) goes to that subtask's chart, without that part."""
+    """(chart, series label) of a logged term. A term whose key has a subtask's name as one of its
+    ``/``-separated parts (``reward/side_a/progress``) is charted with the same term of the other
+    subtasks (``reward/progress``, one series per subtask): terms differ in scale by orders of
+    magnitude, so each has its own chart. Any other term is its own chart."""
     parts = term.split("/")
     owner = next((name for name in names if name in parts), None)
     if owner is None:
-        return "terms", term
-    return f"terms: {owner}", "/".join(p for p in parts if p != owner)
+        return term, "all worlds"
+    return "/".join(p for p in parts if p != owner), owner
 
 
 class TaskRollout:
     """A task environment with one world per group element, restarted on an orbit after every episode.
 
     Episode e after ``reset(seed)`` starts from the orbit of ``seed + e``. Plots: each subtask's
-    reward per world, the logged reward terms (grouped by subtask where their key names one), and
-    the successful episodes per world so far.
+    reward per world (series ``"<subtask>, <world>"``), one chart per logged term (a series per
+    subtask where the term is a subtask's), and the successful episodes per world so far. A logged
+    term that has been zero at every step since the reset (a health flag that never fired) is left
+    out until it is not. ``policy_name`` (the checkpoint's path) is shown and recorded.
     """
 
-    def __init__(self, env: OrbitEnv, policy: Policy | None = None, task: str = "task") -> None:
+    def __init__(self, env: OrbitEnv, policy: Policy | None = None, task: str = "task",
+                 policy_name: str = "") -> None:
         missing = [name for name in ("reset_orbit", "sim", "symmetry") if not hasattr(env, name)]
         if missing:
             raise NotAnOrbitEnv(f"{type(env).__name__} lacks {missing}: a symmetric rollout needs an environment "
@@ -95,10 +100,13 @@ class TaskRollout:
         self._mode = self.action_modes[0]
         self._labels = world_labels(order)
         self._names = tuple(s.name for s in env.subtasks)
+        self._meter = MirrorMeter(env.sim, env.symmetry)
         self.info = SourceInfo(
             scene=env.sim.config.scene, r3=env.symmetry.r3, dt=env.sim.config.policy_dt,
             title=f"**{task}** (subtasks {', '.join(self._names)}) under {env.symmetry.group}: "
-                  f"{order} worlds, {', '.join(self._labels)}")
+                  f"{order} worlds, {', '.join(self._labels)}",
+            subtasks=self._names, robot_bodies=tuple(tuple(r.link_bodies) for r in env.sim.robots),
+            policy=policy_name)
         self._start(0, 0)
 
     def set_action_mode(self, mode: str) -> None:
@@ -114,6 +122,7 @@ class TaskRollout:
             self._step = 0
             self._policy = self._modes[self._mode](seed)
             self._successes = np.zeros(self.env.num_envs)
+            self._fired: set[str] = set()
 
     def reset(self, seed: int) -> Frame:
         self._start(seed, 0)
@@ -125,18 +134,26 @@ class TaskRollout:
         self._step += 1
         ended = dones.cpu().numpy()
         self._successes += (extras["success"].cpu().numpy() & ended)
-        curves: dict[str, dict[str, float]] = {}
         reward = rewards.cpu().numpy()
-        for k, name in enumerate(self._names):
-            curves[f"reward: {name}"] = dict(zip(self._labels, map(float, reward[:, k])))
+        curves: dict[str, dict[str, float]] = {"reward": {
+            f"{name}, {label}": float(reward[n, k]) for k, name in enumerate(self._names)
+            for n, label in enumerate(self._labels)}}
         for term, value in extras["log"].items():
-            chart, label = _plot_of(term, self._names)
-            curves.setdefault(chart, {})[label] = float(value)
+            value = float(value)
+            if value != 0.0:
+                self._fired.add(term)
+            if term in self._fired:
+                chart, label = _plot_of(term, self._names)
+                curves.setdefault(chart, {})[label] = value
         curves["successful episodes"] = dict(zip(self._labels, map(float, self._successes)))
+        why = ""
         if ended.any():
+            success, time_out = extras["success"].cpu().numpy(), extras["time_outs"].cpu().numpy()
+            why = " · ".join(f"{label}: {'success' if success[n] else 'time out' if time_out[n] else 'terminated'}"
+                             for n, label in enumerate(self._labels) if ended[n])
             # The env auto-reset the finished worlds at random; put all of them back on an orbit.
             self._start(self._seed, self._episode + 1)
-        return self._frame(curves)
+        return self._frame(curves, why)
 
     def _assignment(self) -> str:
         agents = self.env.subtask_agent.cpu().numpy()
@@ -145,9 +162,9 @@ class TaskRollout:
                 for n, label in enumerate(self._labels)]
         return "\n".join([f"| world | {' | '.join(self._names)} |", "|---" * (len(self._names) + 1) + "|", *rows])
 
-    def _frame(self, curves: Mapping[str, Mapping[str, float]]) -> Frame:
+    def _frame(self, curves: Mapping[str, Mapping[str, float]], ended: str = "") -> Frame:
         sim = self.env.sim
         body_q = sim.body_poses().copy()  # on CPU a view of the state, which later steps overwrite
-        return Frame(step=self._step, episode=self._episode, body_q=body_q,
-                     mirror=mirror_error(self.env.symmetry, sim.robot_q(), body_q),
-                     curves=curves, assignment=self._assignment())
+        return Frame(step=self._step, episode=self._episode, body_q=body_q, mirror=self._meter(sim.robot_q(), body_q),
+                     curves=curves, assignment=self._assignment(), holders=self.env.subtask_agent.cpu().numpy(),
+                     ended=ended)
