@@ -11,9 +11,15 @@ state of every GUI element and scene node.
 
 from __future__ import annotations
 
+import base64
+import contextlib
+import json
+import re
+import subprocess
 import threading
 import time
-from collections.abc import Callable
+import urllib.request
+from collections.abc import Callable, Iterator
 from typing import Any, TypeVar
 
 import msgspec
@@ -146,17 +152,13 @@ CHROMIUM_FLAGS = ("--headless", "--no-sandbox", "--disable-gpu", "--disable-quic
                   "--disable-background-networking", "--disable-component-update", "--disable-sync")
 
 
-def screenshot(url: str, path: str, user_data_dir: str, chromium: str = "/usr/bin/chromium",
-               ready_js: str = "document.body.innerText.includes('mirror error')", settle_s: float = 5.0,
-               timeout: float = 90.0, size: tuple[int, int] = (1600, 1000)) -> None:
-    """Open ``url`` in headless Chromium, wait until ``ready_js`` is true (the GUI has arrived; a plain
-    ``--screenshot`` fires before it does), let the 3-D view settle, and save a PNG to ``path``."""
-    import base64
-    import json
-    import re
-    import subprocess
-    import urllib.request
-
+@contextlib.contextmanager
+def chromium_page(url: str, user_data_dir: str, chromium: str = "/usr/bin/chromium",
+                  ready_js: str = "document.body.innerText.includes('mirror error')", timeout: float = 90.0,
+                  size: tuple[int, int] = (1600, 1000)) -> Iterator[Callable[..., dict[str, Any]]]:
+    """Open ``url`` in headless Chromium and wait until ``ready_js`` is true (the GUI has arrived; a
+    plain ``--screenshot`` fires before it does). Yields ``call(method, **params)``, a DevTools
+    protocol call on the page; the browser is closed on exit."""
     process = subprocess.Popen(
         [chromium, *CHROMIUM_FLAGS, f"--user-data-dir={user_data_dir}", "--remote-debugging-port=0",
          f"--window-size={size[0]},{size[1]}", "about:blank"],
@@ -195,10 +197,22 @@ def screenshot(url: str, path: str, user_data_dir: str, chromium: str = "/usr/bi
                 if time.monotonic() > deadline:
                     raise TimeoutError(f"the page never satisfied {ready_js}")
                 time.sleep(0.5)
-            time.sleep(settle_s)
-            image = call("Page.captureScreenshot", format="png")["data"]
-        with open(path, "wb") as f:
-            f.write(base64.b64decode(image))
+            deadline = time.monotonic() + timeout  # the caller's calls get their own time
+            yield call
     finally:
         process.kill()
         process.wait()
+
+
+def screenshot(url: str, path: str, user_data_dir: str, chromium: str = "/usr/bin/chromium",
+               ready_js: str = "document.body.innerText.includes('mirror error')", settle_s: float = 5.0,
+               timeout: float = 90.0, size: tuple[int, int] = (1600, 1000), prepare_js: str = "") -> None:
+    """Open ``url`` (see ``chromium_page``), run ``prepare_js`` (e.g. to close a notification), let the
+    3-D view settle, and save a PNG to ``path``."""
+    with chromium_page(url, user_data_dir, chromium, ready_js, timeout, size) as call:
+        if prepare_js:
+            call("Runtime.evaluate", expression=prepare_js)
+        time.sleep(settle_s)
+        image = call("Page.captureScreenshot", format="png")["data"]
+    with open(path, "wb") as f:
+        f.write(base64.b64decode(image))

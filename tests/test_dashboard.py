@@ -3,7 +3,9 @@ scene with 2 worlds, and the C4 scene with 4)."""
 
 from __future__ import annotations
 
+import base64
 import dataclasses
+import io
 import re
 import shutil
 import subprocess
@@ -35,12 +37,12 @@ from symdex.sim.assets import scene_names
 from symdex.sim.symmetry import derive_symmetry
 from symdex.tasks import TASKS
 from symdex.train import load_train_config
-from tests.dashboard_client import ViserClient, screenshot
+from tests.dashboard_client import ViserClient, chromium_page
 from tests.toy_envs import ToyReachEnv
 
 SYMMETRIC_TOL = 1e-4  # float32 FK and MuJoCo round-off stay near 1e-6; the tolerance leaves 100x
-READOUT = re.compile(r"\*\*step\*\* (\d+).*\| joints \[rad\] \| (\S+) \| ([^|]+) \| (\S+) at step \d+ \|\n"
-                     r"\| bodies \[m\] \| (\S+) \| ([^|]+) \| (\S+) at step \d+ \|", re.S)
+READOUT = re.compile(r"\*\*step\*\* (\d+).*\| joints \[rad\] \| (\S+) \| (\S+) at step \d+ \|\n"
+                     r"\| bodies \[m\] \| (\S+) \| (\S+) at step \d+ \|", re.S)
 H = np.diag([1.0, -1.0, 1.0])
 
 
@@ -65,7 +67,7 @@ def readout(client: ViserClient) -> tuple[int, float, float] | None:
     for text in client.markdowns():
         found = READOUT.search(text)
         if found:
-            return int(found[1]), float(found[2]), float(found[5])
+            return int(found[1]), float(found[2]), float(found[4])
     return None
 
 
@@ -192,6 +194,10 @@ def test_recording_round_trips_and_replays(client, dashboard, tmp_path):
         assert wait_step(viewer, frames[0].step)[1] == pytest.approx(frames[0].mirror.joints, rel=1e-2, abs=1e-12)
         press(viewer, "Step")
         wait_step(viewer, frames[1].step)
+        # Every recorded frame is on the timeline at once: seek to the last.
+        assert viewer.element("GuiSliderMessage", "Timeline")["props"]["max"] == frames[-1].step
+        choose(viewer, "GuiSliderMessage", "Timeline", frames[-1].step)
+        wait_step(viewer, frames[-1].step)
         viewer.close()
     finally:
         process.terminate()
@@ -487,13 +493,13 @@ class PlantedAsymmetry(SceneRollout):
         return super().step()
 
 
-def red_instances(client: ViserClient) -> np.ndarray:
-    """Positions of the shape instances drawn in the diverging-body colour."""
+def diverging_instances(client: ViserClient) -> np.ndarray:
+    """Positions of the shape instances drawn in the diverging-body colour (yellow)."""
     with client.lock:
         batches = [(np.asarray(n["props"]["batched_positions"], dtype=np.float64).reshape(-1, 3),
                     np.asarray(n["props"]["batched_colors"]).reshape(-1, 3))
                    for n in client.scene.values() if n["type"] == "BatchedMeshesMessage"]
-    red = [p[(c[:, 0] > 200) & (c[:, 1] < 60)] for p, c in batches if len(c) == len(p)]
+    red = [p[(c[:, 0] > 230) & (c[:, 1] > 200) & (c[:, 2] < 40)] for p, c in batches if len(c) == len(p)]
     return np.concatenate(red or [np.zeros((0, 3))])
 
 
@@ -517,9 +523,9 @@ def test_mirror_error_forensics_find_a_planted_asymmetry(tabletop_symmetry):
         assert board.frame.mirror.worst_body.startswith("left_") and board.frame.mirror.worst_body.endswith(" in g·s0")
         viewer.wait_for(lambda: any("**6**, at left_robot/joint4 in g·s0" in t for t in viewer.markdowns()),
                         what="the first crossing named")
-        # The diverging bodies are drawn red: world g·s0's left arm (drawn at +y) and their partners in s0.
-        red = viewer.wait_for(lambda: [r] if len(r := red_instances(viewer)) else None, what="red bodies")[0]
-        assert (red[:, 1] > 0).any() and (red[:, 1] < 0).any()
+        # The diverging bodies are drawn yellow: world g·s0's left arm (drawn at +y) and their partners in s0.
+        highlighted = viewer.wait_for(lambda: [r] if len(r := diverging_instances(viewer)) else None, what="highlighted bodies")[0]
+        assert (highlighted[:, 1] > 0).any() and (highlighted[:, 1] < 0).any()
 
         # The error plot: log scale, every stored step, the jump at step 6.
         plot = viewer.wait_for(lambda: (p := chart(viewer, "mirror error (log)")) and len(p["props"]["data"][0]) == 7
@@ -528,11 +534,11 @@ def test_mirror_error_forensics_find_a_planted_asymmetry(tabletop_symmetry):
         joint_errors = np.asarray(plot["props"]["data"][1])
         assert joint_errors[:6].max() < 1e-4 < 1e-2 < joint_errors[6]
 
-        # From another step, the stored history answers at once; before step 6 nothing is red.
+        # From another step, the stored history answers at once; before step 6 nothing is highlighted.
         go = viewer.element("GuiButtonGroupMessage", "Go")["uuid"]
         viewer.set_value(go, "|◀")
         wait_step(viewer, 0)
-        viewer.wait_for(lambda: len(red_instances(viewer)) == 0, what="no red bodies at step 0")
+        viewer.wait_for(lambda: len(diverging_instances(viewer)) == 0, what="no highlighted bodies at step 0")
         press(viewer, "First step above threshold")
         wait_step(viewer, 6)
         assert len(board.timeline) == 7
@@ -546,15 +552,33 @@ CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
 
 @pytest.mark.skipif(CHROMIUM is None, reason="headless Chromium is not installed (Debian: apt-get install -y "
                                               "--no-install-recommends chromium); .ci/run installs it")
-def test_screenshot_in_headless_chromium(dashboard, client, tmp_path):
-    path = tmp_path / "dashboard.png"
-    # Ready when the readout and both canvases (the 3-D view and the uPlot chart) are on the page.
-    ready = "document.body.innerText.includes('mirror error') && document.querySelectorAll('canvas').length > 1"
-    screenshot(dashboard.url, str(path), str(tmp_path / "profile"), chromium=CHROMIUM, ready_js=ready)
+@pytest.mark.skipif(CHROMIUM is None, reason="headless Chromium is not installed (Debian: apt-get install -y "
+                                              "--no-install-recommends chromium); .ci/run installs it")
+def test_in_headless_chromium_the_page_draws_and_exports_every_step(dashboard, client, tmp_path):
+    choose(client, "GuiNumberMessage", "Seed", 4)
+    wait_step(client, 0)
+    choose(client, "GuiNumberMessage", "Go to step", 2)
+    wait_step(client, 2)
+    folder = tmp_path / "frames"
+    choose(client, "GuiTextMessage", "Export folder", str(folder))
+    client.wait_for(lambda: dashboard.export_folder.value == str(folder), what="the folder name to arrive")
     from PIL import Image  # installed with tensorboard
 
-    image = np.asarray(Image.open(path).convert("RGB"))
-    assert image.shape[0] > 500 and image.shape[1] > 800
-    # The 3-D view (left half) shows the scene, not a blank canvas: many distinct colours.
-    view = image[:, : image.shape[1] // 2]
-    assert view.std() > 10 and len(np.unique(view.reshape(-1, 3), axis=0)) > 100
+    # Ready when the readout and both canvases (the 3-D view and a uPlot chart) are on the page.
+    ready = "document.body.innerText.includes('mirror error') && document.querySelectorAll('canvas').length > 1"
+    with chromium_page(dashboard.url, str(tmp_path / "profile"), chromium=CHROMIUM, ready_js=ready) as call:
+        # The browser that asks renders the frames: the button is pressed in Chromium, not by the test client.
+        time.sleep(5.0)  # the 3-D view settles
+        shot = np.asarray(Image.open(io.BytesIO(base64.b64decode(
+            call("Page.captureScreenshot", format="png")["data"]))).convert("RGB"))
+        assert shot.shape[0] > 500 and shot.shape[1] > 800
+        # The 3-D view (left half) shows the scene, not a blank canvas: many distinct colours.
+        view = shot[:, : shot.shape[1] // 2]
+        assert view.std() > 10 and len(np.unique(view.reshape(-1, 3), axis=0)) > 100
+        call("Runtime.evaluate", expression="[...document.querySelectorAll('button')]"
+                                            ".find(b => b.innerText.includes('Export frames')).click()")
+        client.wait_for(lambda: any(t.startswith("exported 3 frames") for t in client.markdowns()), timeout=90,
+                        what="the export")
+    images = [np.asarray(Image.open(folder / f"frame_{step:05d}.png").convert("RGB")) for step in range(3)]
+    assert all(image.shape[0] > 300 and image.std() > 10 for image in images)
+    assert np.abs(images[2].astype(int) - images[0].astype(int)).max() > 0  # the arms moved

@@ -19,7 +19,9 @@ import threading
 import time
 from collections import deque
 from collections.abc import Callable
+from pathlib import Path
 
+import imageio.v3 as iio  # viser's own dependency
 import numpy as np
 import viser
 import warp as wp
@@ -46,7 +48,7 @@ NEWTON_OPTIONS_UNUSED = ("show_contacts", "show_contact_normals", "show_contact_
 """ViewerViser's display toggles that show nothing here: contacts are not logged to the viewer,
 there are no particles, springs or cloth, and picking is disabled (dragging a body would break the
 symmetry on show)."""
-DIVERGING = np.array([1.0, 0.05, 0.35])  # the colour of a body whose mirror error is over the threshold
+DIVERGING = np.array([1.0, 0.9, 0.0])  # a body whose mirror error is over the threshold: no subtask's colour
 
 
 def _fmt(value: float) -> str:
@@ -91,7 +93,9 @@ class Dashboard:
         self._labels = world_labels(source.info.r3.group.order)
         self._run_ahead: tuple[Callable[[Frame], bool], int, str] | None = None  # stop when true, step limit, why
         self._due = 0.0  # steps owed to the playing speed
-        self._shown_at: deque[tuple[float, int]] = deque(maxlen=90)  # (time, step) of recent redraws
+        self._shown_at: deque[tuple[float, int]] = deque(maxlen=120)  # (time, step) of the recent frames shown
+        self._drawn_at: deque[float] = deque(maxlen=120)
+        self._status_sent = 0.0
         self._charts_sent = 0.0
         self._watcher: RunWatcher | None = None
         self._follow: int | None = None  # the world the camera follows
@@ -112,7 +116,7 @@ class Dashboard:
         layout: WorldLayout = self.layout
         low, high = layout.z_range
         span = float(np.linalg.norm(layout.centres.max(axis=0) - layout.centres.min(axis=0)))
-        distance = 1.1 * span + 3.0 * layout.radius
+        distance = 0.95 * span + 2.0 * layout.radius
         look_at = layout.centres.mean(axis=0)
         look_at[2] = low + 0.6 * (high - low)
         self._follow = None
@@ -122,7 +126,7 @@ class Dashboard:
             look_at, distance = self._followed.copy(), 2.5 * layout.radius
         # The robots' bases are at -x, their hands reach towards +x: the front view looks back at the
         # palms and the object between them, the old view from behind has the forearms in the way.
-        direction = {"front": (1.0, 0.0, 0.45), "top": (0.08, 0.0, 1.0), "behind": (-1.0, 0.25, 0.55)}
+        direction = {"front": (1.0, 0.0, 0.6), "top": (0.08, 0.0, 1.0), "behind": (-1.0, 0.25, 0.55)}
         offset = np.array(direction.get(preset, direction["front"]))
         position = look_at + distance * offset / np.linalg.norm(offset)
         # ViewerViser keeps the camera new browsers get; its public set_camera takes no target point.
@@ -206,6 +210,12 @@ class Dashboard:
             self.recording_file = gui.add_text("Recording file", initial_value=recording_path)
             save = gui.add_button("Save recording")
             save.on_click(lambda _: put(_Command("save", self.recording_file.value)))
+            self.export_folder = gui.add_text("Export folder", initial_value="rollout_frames")
+            export = gui.add_button("Export frames (PNG)",
+                                    hint="Every step of the timeline as this browser's view draws it, one PNG a step; "
+                                         "ffmpeg -i frame_%05d.png rollout.mp4 makes a video of them")
+            export.on_click(lambda event: event.client is not None and put(
+                _Command("export", (event.client, self.export_folder.value))))
             self.recording_status = gui.add_markdown("")
         with gui.add_folder("Subtasks", order=2.0) as folder:
             self.assignment = gui.add_markdown("")
@@ -235,6 +245,8 @@ class Dashboard:
                 self._reset(self._seed)
             elif name == "save":
                 self._save(str(value))
+            elif name == "export":
+                self._export(*value)
             elif name == "seek":
                 self._seek(int(value))
             elif name == "transport":
@@ -258,6 +270,25 @@ class Dashboard:
             return
         self.recording_status.content = (f"saved {len(frames)} frames of "
                                          f"{self.source.model.world_count} worlds to `{written.resolve()}`")
+
+    def _export(self, client: viser.ClientHandle, folder: str) -> None:
+        """Each stored step, shown and drawn, then rendered by ``client``'s browser from its camera."""
+        shown = self._timeline.frame.step
+        try:
+            path = Path(folder)
+            path.mkdir(parents=True, exist_ok=True)
+            width, height = client.camera.image_width, client.camera.image_height
+            for count, frame in enumerate(list(self._timeline.frames), start=1):
+                self._show(frame.step)
+                self._draw()  # sent before the render request, which the browser answers after drawing it
+                image = client.get_render(height=height, width=width, timeout=30.0)
+                iio.imwrite(path / f"frame_{frame.step:05d}.png", image)
+                self.recording_status.content = f"exporting: {count} of {len(self._timeline)} frames"
+        except (OSError, TimeoutError, RuntimeError) as error:
+            self.recording_status.content = f"export stopped: {error}"
+        else:
+            self.recording_status.content = f"exported {len(self._timeline)} frames to `{path.resolve()}`"
+        self._show(shown)
 
     # --- the timeline ---------------------------------------------------------------------------
     def _reset(self, seed: int) -> None:
@@ -344,6 +375,7 @@ class Dashboard:
     # --- showing a frame ------------------------------------------------------------------------
     def _show(self, step: int) -> None:
         frame = self._timeline.seek(step)
+        self._shown_at.append((time.perf_counter(), frame.step))
         self._state.body_q.assign(frame.body_q.reshape(-1, 7))
         self._colour_bodies(frame)
         timeline = self._timeline
@@ -366,21 +398,22 @@ class Dashboard:
         worst_bodies = self._timeline.worst("bodies")
         mirror = frame.mirror
         return (f"**step** {frame.step} · **episode** {frame.episode}\n\n"
-                "| mirror error | now | where | worst on the timeline |\n|---|---|---|---|\n"
-                f"| joints [rad] | {_fmt(mirror.joints)} | {mirror.worst_joint or '-'} | "
-                f"{_fmt(worst_joints.mirror.joints)} at step {worst_joints.step} |\n"
-                f"| bodies [m] | {_fmt(mirror.bodies)} | {mirror.worst_body or '-'} | "
-                f"{_fmt(worst_bodies.mirror.bodies)} at step {worst_bodies.step} |")
+                "| mirror error | now | worst on the timeline |\n|---|---|---|\n"
+                f"| joints [rad] | {_fmt(mirror.joints)} | {_fmt(worst_joints.mirror.joints)} at step "
+                f"{worst_joints.step} |\n"
+                f"| bodies [m] | {_fmt(mirror.bodies)} | {_fmt(worst_bodies.mirror.bodies)} at step "
+                f"{worst_bodies.step} |\n\n"
+                f"worst now: joint {mirror.worst_joint or '-'}, body {mirror.worst_body or '-'}")
 
     def _status(self, frame: Frame) -> str:
+        """Sim time, and over the last two seconds the simulated seconds per second and the redraws."""
         now = time.perf_counter()
-        self._shown_at.append((now, frame.step))
         recent = [(t, s) for t, s in self._shown_at if now - t < 2.0]
-        fps = rtf = 0.0
-        if len(recent) > 1 and recent[-1][0] > recent[0][0]:
-            elapsed = recent[-1][0] - recent[0][0]
-            fps = (len(recent) - 1) / elapsed
-            rtf = (recent[-1][1] - recent[0][1]) * self.source.info.dt / elapsed
+        rtf = 0.0
+        if len(recent) > 1:
+            rtf = max(0.0, (recent[-1][1] - recent[0][1]) * self.source.info.dt / (now - recent[0][0]))
+        fps = sum(now - t < 2.0 for t in self._drawn_at) / 2.0
+        self._status_sent = now
         timeline = self._timeline
         where = "newest" if timeline.at_newest else f"of {timeline.last_step}"
         return (f"**sim time** {frame.step * self.source.info.dt:.2f} s · step {frame.step} ({where}) · "
@@ -438,6 +471,7 @@ class Dashboard:
         self.viewer.begin_frame(self._timeline.frame.step * self.source.info.dt)
         self.viewer.log_state(self._state)
         self.viewer.end_frame()
+        self._drawn_at.append(time.perf_counter())
 
     # --- loop -----------------------------------------------------------------------------------
     def run(self) -> None:
@@ -456,6 +490,8 @@ class Dashboard:
                 self._due = 0.0
             last = started
             self._draw()
+            if self._run_ahead is None and started - self._status_sent > 0.5:
+                self.status.content = self._status(self._timeline.frame)
             period = FRAME_S if step or self._run_ahead is not None else IDLE_S
             self._stop.wait(max(0.0, period - (time.perf_counter() - started)))
 
