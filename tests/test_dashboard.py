@@ -489,7 +489,7 @@ class PlantedAsymmetry(SceneRollout):
         if self._step + 1 == self.at:
             q = self.sim.robot_q().copy()
             q[1, self.joint] += self.angle
-            self.sim.reset(np.array([False, True]), q)
+            self.sim.reset(np.array([False, True]), q, self.sim.robot_qd())
         return super().step()
 
 
@@ -527,12 +527,12 @@ def test_mirror_error_forensics_find_a_planted_asymmetry(tabletop_symmetry):
         highlighted = viewer.wait_for(lambda: [r] if len(r := diverging_instances(viewer)) else None, what="highlighted bodies")[0]
         assert (highlighted[:, 1] > 0).any() and (highlighted[:, 1] < 0).any()
 
-        # The error plot: log scale, every stored step, the jump at step 6.
-        plot = viewer.wait_for(lambda: (p := chart(viewer, "mirror error (log)")) and len(p["props"]["data"][0]) == 7
+        # The error plot: log10 of the errors at every stored step, the jump at step 6.
+        plot = viewer.wait_for(lambda: (p := chart(viewer, "mirror error, log10")) and len(p["props"]["data"][0]) == 7
                                and p, what="the error plot")
-        assert plot["props"]["scales"]["y"]["distr"] == 3
         joint_errors = np.asarray(plot["props"]["data"][1])
-        assert joint_errors[:6].max() < 1e-4 < 1e-2 < joint_errors[6]
+        assert joint_errors[:6].max() < -4 < -2 < joint_errors[6]
+        assert np.asarray(plot["props"]["data"][3]) == pytest.approx(-3)  # the threshold
 
         # From another step, the stored history answers at once; before step 6 nothing is highlighted.
         go = viewer.element("GuiButtonGroupMessage", "Go")["uuid"]

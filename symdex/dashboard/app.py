@@ -39,7 +39,7 @@ FRAME_S = 1.0 / 30.0  # at most this many redraws a second while playing
 STEP_BUDGET_S = 0.25  # simulation time per loop when running ahead, so the page stays responsive
 CHART_S = 0.25  # the error plot and the subtask plots are sent at most this often while playing
 SEARCH_LIMIT = 2000  # steps a live search for a threshold crossing simulates before it gives up
-ERROR_FLOOR = 1e-9  # the log plot's floor: an exact zero has no logarithm
+ERROR_FLOOR = 1e-9  # the error plot's floor: an exact zero has no logarithm
 SPEEDS = {"0.1×": 0.1, "0.25×": 0.25, "0.5×": 0.5, "1×": 1.0, "2×": 2.0, "4×": 4.0,
           "as fast as possible": math.inf}
 CAMERAS = ("front", "top", "behind")
@@ -128,6 +128,10 @@ class Dashboard:
         # palms and the object between them, the old view from behind has the forearms in the way.
         direction = {"front": (1.0, 0.0, 0.6), "top": (0.08, 0.0, 1.0), "behind": (-1.0, 0.25, 0.55)}
         offset = np.array(direction.get(preset, direction["front"]))
+        if preset == "front":
+            # The GUI panel covers the page's right quarter: aim right of the middle (+y is right from
+            # the front) so the worlds sit in the uncovered part.
+            look_at = look_at + np.array([0.0, 0.12 * span, 0.0])
         position = look_at + distance * offset / np.linalg.norm(offset)
         # ViewerViser keeps the camera new browsers get; its public set_camera takes no target point.
         self.viewer._set_camera_request(position, look_at, np.array([0.0, 0.0, 1.0]))
@@ -180,8 +184,10 @@ class Dashboard:
         self.worst_step.on_click(lambda _: put(_Command("worst")))
         for control in (self.threshold, self.measure):
             control.on_update(lambda _: put(_Command("charts")))
-        self.error_plot = SeriesPlot(gui, "mirror error (log)", ("joints [rad]", "bodies [m]", "threshold"),
-                                     "step", history=self._timeline.capacity, log=True)
+        # log10 of the errors on a linear axis: uPlot's own log axis labels 1e-5 as "0" (viser can pass
+        # it no tick formatter), and the errors span 1e-7 (round-off) to 1e-1.
+        self.error_plot = SeriesPlot(gui, "mirror error, log10", ("joints [rad]", "bodies [m]", "threshold"),
+                                     "step", history=self._timeline.capacity)
         self._error_folder = errors
 
         with gui.add_folder("View", order=0.9, expand_by_default=False):
@@ -454,7 +460,7 @@ class Dashboard:
         threshold = max(float(self.threshold.value), ERROR_FLOOR)
         rows = np.maximum(np.stack([timeline.errors("joints"), timeline.errors("bodies"),
                                     np.full(len(steps), threshold)], axis=1), ERROR_FLOOR)
-        self.error_plot.replace(steps, rows)
+        self.error_plot.replace(steps, np.log10(rows))
         measure = MEASURES[self.measure.value]
         first = timeline.first_above(threshold, measure)
         with self.server.atomic():

@@ -40,11 +40,8 @@ class SeriesPlot:
     """One chart. A series missing or NaN at a step holds its last value (uPlot's Float64Array data
     cannot carry gaps); steps before every series has had a value are left out."""
 
-    def __init__(self, gui: viser.GuiApi, title: str, labels: Sequence[str], x_label: str, history: int,
-                 log: bool = False) -> None:
-        """``log``: a logarithmic value axis (values must be positive)."""
+    def __init__(self, gui: viser.GuiApi, title: str, labels: Sequence[str], x_label: str, history: int) -> None:
         self.title = title
-        self.log = log
         self.labels = tuple(labels)
         self._gui = gui
         self._x_label = x_label
@@ -85,11 +82,9 @@ class SeriesPlot:
         """Create the chart (possibly still empty) or send its data if it changed."""
         if self._handle is None:
             series = (uplot.Series(label=self._x_label), *series_styles(self.labels))
-            scales = {"x": uplot.Scale(time=False)}
-            if self.log:
-                scales["y"] = uplot.Scale(distr=3, log=10)
             # A wide value axis: throughput and rewards have long tick labels.
-            self._handle = self._gui.add_uplot(self.data(), series, title=self.title, aspect=1.6, scales=scales,
+            self._handle = self._gui.add_uplot(self.data(), series, title=self.title, aspect=1.6,
+                                               scales={"x": uplot.Scale(time=False)},
                                                axes=(uplot.Axis(), uplot.Axis(size=64)))
         elif self._dirty:
             self._handle.data = self.data()

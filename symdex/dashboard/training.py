@@ -205,6 +205,9 @@ class ScalarBoard:
                 self._charts[tag] = self._gui.add_uplot(
                     data, tuple(series), title=tag, aspect=1.6, scales=scales,
                     axes=(uplot.Axis(), uplot.Axis(size=64)), order=float(self.tags().index(tag)))
+        shown_groups = {tag_group(tag) for tag in self._charts}
+        for group, folder in self._folders.items():
+            folder.visible = group in shown_groups  # a filter that leaves a group empty hides it
         self.status.content = f"{count} scalars of {len(self.runs)} run{'s' * (len(self.runs) != 1)}: " + \
             ", ".join(f"`{name}`" for name in self.runs) + f" · updated {time.strftime('%H:%M:%S')}"
 
