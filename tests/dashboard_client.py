@@ -64,6 +64,7 @@ class ViserClient:
         self.scene: dict[str, dict[str, Any]] = {}
         self.message_types: set[str] = set()
         self.downloads: dict[str, dict[str, Any]] = {}  # transfer uuid -> filename and parts
+        self.camera: dict[str, np.ndarray] = {}  # what the server set: "position", "look_at"
         self.lock = threading.Condition()  # held while messages are applied; notified after
         self._thread = threading.Thread(target=self._receive, daemon=True)
         self._thread.start()
@@ -98,6 +99,12 @@ class ViserClient:
                 node["props"].update(message["updates"])
         elif kind == "RemoveSceneNodeMessage":
             self.scene.pop(message["name"], None)
+        elif kind == "SetCameraPositionMessage":
+            self.camera["position"] = np.asarray(message["position"], dtype=np.float64)
+        elif kind == "SetCameraLookAtMessage":
+            self.camera["look_at"] = np.asarray(message["look_at"], dtype=np.float64)
+        elif kind == "SetSceneNodeVisibilityMessage" and message["name"] in self.scene:
+            self.scene[message["name"]]["visible"] = message["visible"]
         elif kind == "FileTransferStartDownload":
             self.downloads[message["transfer_uuid"]] = {**message, "parts": {}}
         elif kind == "FileTransferPart" and message["transfer_uuid"] in self.downloads:

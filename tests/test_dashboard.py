@@ -478,6 +478,29 @@ def test_timeline_steps_back_seeks_and_plays_at_a_speed(client, dashboard):
     choose(client, "GuiDropdownMessage", "Speed", "1×")
 
 
+def test_camera_presets_and_marker_toggles(client, dashboard):
+    def view(preset: str, looks_right, group: str = "Camera") -> None:
+        client.set_value(client.element("GuiButtonGroupMessage", group)["uuid"], preset)
+        # The server sets a camera twice (the initial one for new browsers, then each browser's):
+        # wait for the preset's, not for any.
+        client.wait_for(lambda: len(client.camera) == 2 and looks_right(client.camera["position"],
+                                                                         client.camera["look_at"]),
+                        what=f"the {preset} view")
+
+    # From +x, where the hands reach: the palms face the camera.
+    view("front", lambda p, at: p[0] - at[0] > abs(p[1] - at[1]) and p[2] > at[2])
+    view("top", lambda p, at: p[2] - at[2] > 5 * np.linalg.norm((p - at)[:2]))
+    # World g·s0 is drawn at +y.
+    view("g·s0", lambda p, at: np.linalg.norm(at[:2] - dashboard.layout.centres[1][:2]) < dashboard.layout.radius,
+         group="Follow")
+    view("front", lambda p, at: p[0] - at[0] > abs(p[1] - at[1]))
+    for label, node in (("Mirror plane", "/symmetry/mirror_plane"), ("World labels", "/symmetry/label_s0")):
+        choose(client, "GuiCheckboxMessage", label, False)
+        client.wait_for(lambda: client.scene[node].get("visible") is False, what=f"{label} hidden")
+        choose(client, "GuiCheckboxMessage", label, True)
+        client.wait_for(lambda: client.scene[node].get("visible") is True, what=f"{label} shown")
+
+
 class PlantedAsymmetry(SceneRollout):
     """Mirrored random actions, but at step ``at`` one joint of world g·s0 is turned by ``angle`` more."""
 
