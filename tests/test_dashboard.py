@@ -546,8 +546,9 @@ def test_mirror_error_forensics_find_a_planted_asymmetry(tabletop_symmetry):
         assert board.frame.mirror.worst_body.startswith("left_") and board.frame.mirror.worst_body.endswith(" in g·s0")
         viewer.wait_for(lambda: any("**6**, at left_robot/joint4 in g·s0" in t for t in viewer.markdowns()),
                         what="the first crossing named")
-        # The diverging bodies are drawn yellow: world g·s0's left arm (drawn at +y) and their partners in s0.
-        highlighted = viewer.wait_for(lambda: [r] if len(r := diverging_instances(viewer)) else None, what="highlighted bodies")[0]
+        # The diverging bodies are drawn yellow: world g·s0's left arm (drawn at +y) and its partner in s0.
+        highlighted = viewer.wait_for(lambda: [r] if len(r := diverging_instances(viewer)) else None,
+                                      what="highlighted bodies")[0]
         assert (highlighted[:, 1] > 0).any() and (highlighted[:, 1] < 0).any()
 
         # The error plot: log10 of the errors at every stored step, the jump at step 6.
