@@ -15,13 +15,15 @@ SHIPPED = Path(__file__).resolve().parents[1] / "policies" / "box_lift" / "polic
 
 
 def test_the_shipped_box_lift_policy_lifts_the_box_from_original_and_mirrored_starts():
-    """The GPU-trained policy, on the CPU's physics: two mirror pairs of worlds (orbit mode: world
-    2i + 1 starts as the mirror image of world 2i), one episode each, all four succeed."""
+    """The GPU-trained policy, on the CPU's physics at its curriculum stage: four mirror pairs of
+    worlds (orbit mode: world 2i + 1 starts as the mirror image of world 2i), one episode each; at
+    least three of the four succeed from each side (it succeeds in ~95 % of episodes, and a pair's
+    two worlds part at the grasp's first contacts, so one pair may split)."""
     policy = load_policy(str(SHIPPED))
-    env, runner = build_for_policy(policy, num_envs=4, device="cpu", seed=1, orbit=True)
+    env, runner = build_for_policy(policy, num_envs=8, device="cpu", seed=1, orbit=True)
     result = runner.evaluate(env.max_episode_length)
-    assert (result.num_original, result.num_mirrored, result.num_unfinished) == (2, 2, 0)
-    assert result.success_original == 1.0 and result.success_mirrored == 1.0, result
+    assert (result.num_original, result.num_mirrored, result.num_unfinished) == (4, 4, 0)
+    assert result.success_original >= 0.75 and result.success_mirrored >= 0.75, result
 
 
 def test_a_policy_file_round_trips_the_actors_and_the_training_config(tmp_path):

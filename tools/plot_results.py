@@ -18,7 +18,9 @@ from tensorboard.backend.event_processing.event_accumulator import EventAccumula
 
 CURVES = (("eval/success_original", "evaluation, original starts", "-o"),
           ("eval/success_mirrored", "evaluation, mirrored starts", "--s"),
-          ("episode/success", "training episodes (stochastic policy)", ":"))
+          ("episode/success", "training episodes (stochastic policy)", ":"),
+          ("curriculum/stage", "curriculum stage / 10", "-"))
+SCALE = {"curriculum/stage": 0.1}  # drawn on the success axis
 
 
 def read_scalars(files: list[str]) -> dict[str, dict[int, float]]:
@@ -52,7 +54,7 @@ def main() -> None:
     for tag, label, style in CURVES:
         points = sorted(scalars.get(tag, {}).items())
         x = np.array([i for i, _ in points])
-        y = np.array([v for _, v in points])
+        y = np.array([v for _, v in points]) * SCALE.get(tag, 1.0)
         axes[0].plot(x * args.steps_per_iteration / 1e6, y, style, label=label)
         axes[1].plot([clock[i] / 60 for i in x], y, style, label=label)
     axes[0].set_xlabel("env-steps (millions)")
