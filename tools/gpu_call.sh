@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # One GPU lease call of box-lift training: resume every named variant from the newest checkpoint
 # carried in under runs/gpu/<name>/, train for BUDGET seconds (SIGTERM then saves a checkpoint),
-# and leave each variant's log, newest checkpoint and newest TensorBoard events under $OUT/<name>/,
+# and leave each variant's log, newest checkpoint, policy file and newest TensorBoard events under $OUT/<name>/,
 # with Warp's kernel cache as $OUT/kernel-cache.tar.xz for the next fresh machine.
 #
 #   bash tools/gpu_call.sh BUDGET NAME[:ARGS] [NAME[:ARGS] ...]
@@ -36,6 +36,7 @@ for variant in "$@"; do
   [ -n "$newest" ] && cp "$newest" "$out/$name/"
   events=$(ls -t "runs/gpu/$name/tensorboard"/events.* 2>/dev/null | head -n 1)
   [ -n "$events" ] && cp "$events" "$out/$name/"
+  [ -f "runs/gpu/$name/export/policy.pt" ] && cp "runs/gpu/$name/export/policy.pt" "$out/$name/"
   tail -n 4 "$out/$name/train.log"
 done
 tar -C "$cache_dir" -cJf "$out/kernel-cache.tar.xz" . && ls -la "$out/kernel-cache.tar.xz"
