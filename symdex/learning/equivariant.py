@@ -49,6 +49,7 @@ from torch.distributions import Normal, kl_divergence
 from torch.nn import functional as F
 
 from symdex.groups import CyclicGroup, Representation, direct_sum, regular, trivial
+from symdex.learning import distributed
 
 if TYPE_CHECKING:
     from tensordict import TensorDict
@@ -298,9 +299,12 @@ class SymmetricNormalizer(nn.Module):
         x = x.reshape(-1, self.rep.dim)
         # Coordinate r of the stacked batch [g.x for g in G] is s_g[r] x[:, p_g[r]]; the leaders suffice.
         stacked = (x[:, self._leader_index] * self._leader_sign).reshape(-1, self.orbit_mean.numel())
-        n = stacked.shape[0]
-        batch_mean = stacked.mean(0)
-        batch_var = stacked.var(0, unbiased=False)
+        if distributed.world_size() > 1:
+            n, batch_mean, batch_var = _moments_over_ranks(stacked)
+        else:
+            n = stacked.shape[0]
+            batch_mean = stacked.mean(0)
+            batch_var = stacked.var(0, unbiased=False)
         self.count += n
         rate = n / float(self.count)
         delta = batch_mean - self.orbit_mean
@@ -313,6 +317,17 @@ class SymmetricNormalizer(nn.Module):
         if self.clip is not None:
             modules.append(nn.Hardtanh(-self.clip, self.clip))
         return modules
+
+
+def _moments_over_ranks(x: torch.Tensor) -> tuple[int, torch.Tensor, torch.Tensor]:
+    """Count, mean and (biased) variance of every rank's rows of ``x`` together: the global mean
+    first, then every rank's squared distances from it."""
+    # In double: the count, millions of rows over the ranks, stays exact.
+    sums = distributed.all_reduce_(torch.cat([x.sum(0).double(), x.new_tensor([x.shape[0]], dtype=torch.float64)]))
+    n = int(sums[-1])
+    mean = (sums[:-1] / n).to(x.dtype)
+    spread = distributed.all_reduce_((x - mean).square().sum(0))
+    return n, mean, spread / n
 
 
 def _make_normalizer(rep: Representation, obs_normalization: bool, obs_clip: float | None) -> nn.Module:

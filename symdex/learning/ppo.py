@@ -34,9 +34,12 @@ from rsl_rl.modules import MLP, EmpiricalNormalization
 from rsl_rl.utils import resolve_optimizer
 from tensordict import TensorDict
 from torch import nn
+from torch.distributed import ReduceOp
 from torch.distributions import Normal, kl_divergence
 
 from symdex.groups import SignedPerm
+from symdex.learning import distributed
+from symdex.learning.distributed import NO_WORLD
 from symdex.learning.equivariant import EquivariantGaussianActor, EquivariantLinear, InvariantValue
 from symdex.learning.storage import SubtaskRolloutStorage
 from symdex.learning.vec_env import SubtaskSpec
@@ -52,7 +55,6 @@ class NonFiniteError(FloatingPointError):
         self.world = world
 
 
-NO_WORLD = torch.iinfo(torch.long).max  # "no bad world seen" in device-side minima
 _SOFT_ACTION_BOUND = 1.1  # bounds loss: means beyond this are pulled back (actions are clipped at 1)
 _REPLAY_SAMPLES = 512  # stored samples on which each update re-checks the rollout's action means
 _REPLAY_TOLERANCE = 1e-3  # far above float noise, far below what a one-step observation shift gives
@@ -105,12 +107,16 @@ class FiniteGuard:
             self._seen = torch.zeros((), dtype=torch.bool, device=columns[0].device)
         return site
 
-    def raise_if_any(self) -> None:
-        """Raise for what was recorded, and forget it."""
+    def raise_if_any(self, rows_per_rank: int | None = None) -> None:
+        """Raise for what was recorded, and forget it. With ``rows_per_rank`` (the rows of a record
+        call on each rank), for what any rank recorded, naming the world across the ranks."""
         if not self._sites:
             return
         keys = [(subtask, term) for (subtask, names, _) in self._sites for term in names]
-        worlds = torch.cat([site.lowest_bad_world for site in self._sites.values()]).tolist()
+        worlds = torch.cat([site.lowest_bad_world for site in self._sites.values()])
+        if rows_per_rank is not None:
+            worlds = distributed.lowest_world(worlds, rows_per_rank)
+        worlds = worlds.tolist()
         self.reset()
         for (subtask, term), world in zip(keys, worlds):
             if world != NO_WORLD:
@@ -258,7 +264,10 @@ class SubtaskPPO:
         self._trained = {"actor": (self.actor, "policy")}
         if self.trains_critic:
             self._trained["critic"] = (self.critic, "critic")
-        self._graphed = cfg.cuda_graph and torch.device(device).type == "cuda"
+        self._world_size = distributed.world_size()
+        # Not with several ranks: the step's all-reduce would be captured too, which this project
+        # has not run on a multi-GPU machine; eager steps are slower, not wrong.
+        self._graphed = cfg.cuda_graph and torch.device(device).type == "cuda" and self._world_size == 1
         # Fixed for the optimisers' lifetime, also if capture later fails and the step runs eagerly.
         self._capturable = self._graphed
         # A graph bakes in a float learning rate; the adaptive one then lives in a device tensor.
@@ -358,15 +367,17 @@ class SubtaskPPO:
                                      rollout["old_sigma"].mean()])
         self._sums.zero_()
         self._kl_max.zero_()
-        for index in st.minibatch_indices(cfg.num_mini_batches, cfg.num_learning_epochs):
-            self._load_minibatch(rollout, index)
+        batches = list(st.minibatch_indices(cfg.num_mini_batches, cfg.num_learning_epochs))
+        moments = self._advantage_moments(rollout["advantages"], batches) if self._world_size > 1 else None
+        for i, index in enumerate(batches):
+            self._load_minibatch(rollout, index, None if moments is None else moments[i])
             self._run_minibatch_step()
             if cfg.schedule == "adaptive" and not self._lr_on_device:
                 group = self.actor_optimizer.param_groups[0]
                 lr = torch.tensor(group["lr"], dtype=torch.float64)
                 group["lr"] = float(adapted_lr(lr, self._kl.double().cpu(), cfg.desired_kl))
         try:
-            self._guard.raise_if_any()
+            self._guard.raise_if_any(st.num_envs if self._world_size > 1 else None)
         except NonFiniteError:
             self._restore(snapshot)
             st.clear()  # the rollout that produced it is dropped with the update
@@ -375,8 +386,10 @@ class SubtaskPPO:
             _parameters_changed(self.actor, self.critic)
         self._update_normalizers()
         st.clear()
-        means = (self._sums / (cfg.num_learning_epochs * cfg.num_mini_batches)).tolist()
-        explained_variance, policy_std = rollout_stats.tolist()
+        logged = torch.cat([self._sums, rollout_stats])
+        distributed.average_([logged])  # the ranks' means: what is logged describes all their samples
+        means = (logged[:5] / (cfg.num_learning_epochs * cfg.num_mini_batches)).tolist()
+        explained_variance, policy_std = logged[5:].tolist()
         losses = {
             "surrogate": means[0],
             "value": means[1],
@@ -407,7 +420,7 @@ class SubtaskPPO:
         with torch.no_grad():
             now = self.actor(st.observations["policy"].flatten(0, 1)[index])
             recorded = st.distribution_params[0].flatten(0, 1)[index]
-            gap = float((now - recorded).abs().max())
+            gap = float(distributed.all_reduce_((now - recorded).abs().max(), ReduceOp.MAX))
         if not gap <= _REPLAY_TOLERANCE:
             st.clear()
             raise ValueError(
@@ -429,15 +442,29 @@ class SubtaskPPO:
         }
         return {key: value.flatten(0, 1) for key, value in flat.items()}
 
-    def _load_minibatch(self, rollout: dict[str, torch.Tensor], index: torch.Tensor) -> None:
-        """Copy the samples at ``index`` into the fixed buffers that a captured step reads."""
+    def _advantage_moments(self, advantages: torch.Tensor, batches: list[torch.Tensor]) -> torch.Tensor:
+        """(minibatches, 2): the mean and std of each minibatch's advantages over every rank's share
+        of it, in two all-reduces for the whole update (advantages do not change during it)."""
+        samples = advantages[torch.stack(batches)]  # (minibatches, this rank's share)
+        count = samples.shape[1] * self._world_size
+        mean = distributed.all_reduce_(samples.sum(dim=1)) / count
+        squares = distributed.all_reduce_((samples - mean.unsqueeze(1)).square().sum(dim=1))
+        return torch.stack([mean, (squares / (count - 1)).sqrt()], dim=1)
+
+    def _load_minibatch(self, rollout: dict[str, torch.Tensor], index: torch.Tensor,
+                        moments: torch.Tensor | None) -> None:
+        """Copy the samples at ``index`` (and, over several ranks, the minibatch's advantage mean and
+        std) into the fixed buffers that a captured step reads."""
         if not self._minibatch:
             self._minibatch = {key: torch.empty(index.shape[0], *source.shape[1:], dtype=source.dtype,
                                                 device=source.device) for key, source in rollout.items()}
             self._minibatch["worlds"] = torch.empty(index.shape[0], dtype=torch.long, device=self.device)
+            self._minibatch["advantage_moments"] = torch.empty(2, device=self.device)
         for key, source in rollout.items():
             torch.index_select(source, 0, index, out=self._minibatch[key])
         torch.remainder(index, self.storage.num_envs, out=self._minibatch["worlds"])
+        if moments is not None:
+            self._minibatch["advantage_moments"].copy_(moments)
 
     def _run_minibatch_step(self) -> None:
         if not self._graphed:
@@ -469,7 +496,8 @@ class SubtaskPPO:
         """One PPO step on ``self._minibatch``; everything stays on the device (graph-capturable)."""
         cfg, mb = self.cfg, self._minibatch
         adv = mb["advantages"]
-        adv = (adv - adv.mean()) / (adv.std() + 1e-8)
+        mean, std = mb["advantage_moments"] if self._world_size > 1 else (adv.mean(), adv.std())
+        adv = (adv - mean) / (std + 1e-8)
         obs, critic_obs, actions = self._augmented(mb["obs"], mb["critic_obs"], mb["actions"])
         copies = 1 + len(self._images)
         batch_size = adv.shape[0]
@@ -495,19 +523,23 @@ class SubtaskPPO:
         if cfg.bounds_loss_coef:
             excess = (dist.mean.abs() - _SOFT_ACTION_BOUND).clamp(min=0.0)
             actor_loss = actor_loss + cfg.bounds_loss_coef * excess.square().sum(-1).mean()
+        with torch.no_grad():
+            old_dist = Normal(mb["old_mu"], mb["old_sigma"], validate_args=False)
+            new_dist = Normal(dist.mean[:batch_size], dist.stddev[:batch_size], validate_args=False)
+            torch.mean(kl_divergence(old_dist, new_dist).sum(-1), dim=0, out=self._kl)
         for optimizer in self._optimizers.values():
             optimizer.zero_grad(set_to_none=True)
         # The two networks share no parameters, so one backward fills both gradients.
         (actor_loss + value_loss.mean()).backward()
+        # Equal shares on every rank: the mean of the ranks' mean gradients is the minibatch's.
+        distributed.average_([p.grad for module in self.trained_modules() for p in module.parameters()
+                              if p.grad is not None] + [self._kl])
         for module, _ in self._trained.values():
             nn.utils.clip_grad_norm_(module.parameters(), cfg.max_grad_norm)
         for optimizer in self._optimizers.values():
             optimizer.step()
 
         with torch.no_grad():
-            old_dist = Normal(mb["old_mu"], mb["old_sigma"], validate_args=False)
-            new_dist = Normal(dist.mean[:batch_size], dist.stddev[:batch_size], validate_args=False)
-            torch.mean(kl_divergence(old_dist, new_dist).sum(-1), dim=0, out=self._kl)
             torch.maximum(self._kl_max, self._kl, out=self._kl_max)
             clipped = ((ratio - 1.0).abs() > cfg.clip_param).float().mean()
             self._sums += torch.stack([surrogate.mean(), value_loss.mean(), entropy.mean(), self._kl, clipped])
@@ -572,6 +604,10 @@ class SubtaskPPO:
             normalizer = getattr(net, "normalizer", None)
             if callable(getattr(normalizer, "update", None)):
                 normalizer.update(obs[key])
+
+    def trained_modules(self) -> list[nn.Module]:
+        """The networks this PPO's update changes: a stream reading another's critic leaves it out."""
+        return [module for module, _ in self._trained.values()]
 
     def train_mode(self, training: bool = True) -> None:
         self.actor.train(training)

@@ -44,6 +44,7 @@ import torch
 from rsl_rl.utils.log_writer import LogWriter
 from tensordict import TensorDict
 
+from symdex.learning import distributed
 from symdex.learning.curriculum import CurriculumConfig, CurriculumManager
 from symdex.learning.ppo import (
     NO_WORLD, ActorCritic, FiniteGuard, ModelFactory, NonFiniteError, PPOConfig, SubtaskPPO,
@@ -174,6 +175,8 @@ class MultiTaskPPORunner:
         # An adapter may present several rows per world (E-IPPO: one per arm); episodes, success and
         # throughput are counted on the first num_worlds rows, one per world (see vec_env).
         self.num_worlds = getattr(env, "num_worlds", env.num_envs)
+        # Under torch.distributed each rank holds num_worlds of the run's worlds (distributed.py).
+        self.rank, self.world_size = distributed.rank(), distributed.world_size()
         self._validate_env()
         if cfg.eval_interval and cfg.eval_steps < env.max_episode_length:
             # Rates count finished first episodes: a shorter evaluation would miss every time-out
@@ -189,7 +192,7 @@ class MultiTaskPPORunner:
             if batch // minibatches < 2:  # advantage normalisation needs two samples per minibatch
                 raise ValueError(f"{env.num_envs} worlds x {cfg.num_steps_per_env} steps cannot be split into "
                                  f"{minibatches} minibatches of at least 2 samples (subtask {spec.name!r})")
-        seed_everything(cfg.seed)
+        seed_everything(distributed.rank_seed(cfg.seed, self.rank))
         obs = env.get_observations()
         self._check_obs_shapes(obs)
         self.algorithms: dict[str, SubtaskPPO] = {}
@@ -208,6 +211,7 @@ class MultiTaskPPORunner:
             self.algorithms[spec.name] = SubtaskPPO(
                 spec, models, cfg.ppo_for(spec.name), storage, self.device, value_source=source
             )
+        distributed.broadcast_modules(module for alg in self.algorithms.values() for module in alg.trained_modules())
         self.curriculum = CurriculumManager(cfg.curriculum)
         self.iteration = 0
         # What the caller wants kept with the checkpoints (the train CLI: its whole config, so a
@@ -269,14 +273,16 @@ class MultiTaskPPORunner:
             self._guard.record(name, terms)
         return obs, rewards, dones, extras
 
-    def _raise_recorded_errors(self) -> None:
-        """Raise for what the steps since the last call recorded (before any of it reaches an update)."""
-        world = int(self._overloaded_world)
+    def _raise_recorded_errors(self, across_ranks: bool = True) -> None:
+        """Raise for what the steps since the last call recorded (before any of it reaches an update);
+        ``across_ranks``: for what any rank recorded, on every rank (all of them must call)."""
+        rows = self.env.num_envs if across_ranks and self.world_size > 1 else None
+        world = int(self._overloaded_world if rows is None else distributed.lowest_world(self._overloaded_world, rows))
         if world != NO_WORLD:
             self._overloaded_world.fill_(NO_WORLD)
             self._guard.reset()
             raise ValueError(f"subtask_agent assigns two subtasks to one arm in world {world}")
-        self._guard.raise_if_any()
+        self._guard.raise_if_any(rows)
 
     def _discard_rollout(self) -> None:
         for alg in self.algorithms.values():
@@ -314,17 +320,20 @@ class MultiTaskPPORunner:
             self._raise_recorded_errors()
             for name, alg in self.algorithms.items():
                 alg.compute_returns(obs[name])
+            # From here on of all ranks' worlds, laid end to end: the curriculum and the logs see the whole run.
+            done, success, mirrored = distributed.gather_worlds(flags, dim=2)
+            totals = distributed.all_reduce_(torch.cat([reward_sum, task_reward_sum.reshape(1)]))
         self._obs = obs
-        done, success, mirrored = flags
         # Time-major boolean indexing keeps the order in which the episodes finished.
         self.curriculum.record(success[done])
+        ranks = self.world_size
         return {
-            "reward_mean": (reward_sum / (steps * env.num_envs)).tolist(),
-            "task_reward_mean": float(task_reward_sum / (steps * w)),
+            "reward_mean": (totals[:-1] / (steps * env.num_envs * ranks)).tolist(),
+            "task_reward_mean": float(totals[-1] / (steps * w * ranks)),
             "counts": torch.stack(
                 [(done & ~mirrored).sum(), (success & ~mirrored).sum(), mirrored.sum(), (success & mirrored).sum()]
             ).tolist(),
-            "env_log": _per_name(env_log, steps),
+            "env_log": _mean_per_name(distributed.all_gather_objects(_per_name(env_log, steps))),
         }
 
     def learn(self, num_iterations: int, checkpoint_dir: str | None = None) -> None:
@@ -344,7 +353,8 @@ class MultiTaskPPORunner:
             self.iteration += 1
             self.curriculum.on_iteration_end(self.iteration, self.env)
             metrics = self._metrics(rollout, losses, collected - start, learned - start)
-            if self.cfg.eval_interval and self.iteration % self.cfg.eval_interval == 0:
+            # Rank 0's worlds alone: the others wait for it at the next rollout's first collective.
+            if self.cfg.eval_interval and self.iteration % self.cfg.eval_interval == 0 and self.rank == 0:
                 result = self.evaluate(self.cfg.eval_steps)
                 self._desynchronize_episodes()
                 metrics.update(
@@ -367,7 +377,7 @@ class MultiTaskPPORunner:
     def _metrics(
         self, rollout: dict[str, Any], losses: dict[str, dict[str, float]], collect_s: float, total_s: float
     ) -> dict[str, float]:
-        steps = self.cfg.num_steps_per_env * self.num_worlds
+        steps = self.cfg.num_steps_per_env * self.num_worlds * self.world_size
         metrics: dict[str, float] = {
             "curriculum/stage": float(self.curriculum.stage),
             "episode/success_window": self.curriculum.success_rate,
@@ -391,7 +401,8 @@ class MultiTaskPPORunner:
         return metrics
 
     def _publish(self, metrics: dict[str, float]) -> None:
-        for writer in self.log_writers:
+        """Log writers write on rank 0 only; callbacks run on every rank (all must agree on a stop)."""
+        for writer in self.log_writers if self.rank == 0 else ():
             for tag, value in metrics.items():
                 if not math.isnan(value):  # NaN marks "no episodes to measure this time": nothing to plot
                     writer.add_scalar(tag, value, self.iteration)
@@ -404,7 +415,8 @@ class MultiTaskPPORunner:
         """Deterministic actions on all worlds from fresh resets; success of each world's first episode.
 
         Training continues from the state evaluation leaves the worlds in (each world's episodes
-        remain valid; no rollout is in flight between iterations).
+        remain valid; no rollout is in flight between iterations). Of this rank's worlds only: no
+        collective, so rank 0 may evaluate alone.
         """
         for alg in self.algorithms.values():
             alg.train_mode(False)
@@ -422,7 +434,7 @@ class MultiTaskPPORunner:
                 mirrored |= first & (extras["element"][:n] != 0)
                 element = torch.where(first, extras["element"][:n].long(), element)
                 finished |= dones
-            self._raise_recorded_errors()
+            self._raise_recorded_errors(across_ranks=False)
         for alg in self.algorithms.values():
             alg.train_mode(True)
         self._obs = obs
@@ -453,7 +465,15 @@ class MultiTaskPPORunner:
         }
 
     def save(self, path: str) -> None:
-        """Write a checkpoint (see ``write_checksummed``)."""
+        """Write a checkpoint (see ``write_checksummed``). Under torch.distributed every rank calls
+        this: rank 0 writes it, with every rank's env and RNG states, and all return once it is written."""
+        own = {"env": self.env.state_dict() if isinstance(self.env, StatefulEnv) else None, "rng": _rng_state()}
+        ranks = distributed.gather_objects(own)
+        if ranks is not None:
+            self._write(path, own, ranks[1:])
+        distributed.barrier()
+
+    def _write(self, path: str, own: dict[str, Any], others: list[dict[str, Any]]) -> None:
         payload = {
             "format_version": _FORMAT_VERSION,
             "signature": self._signature(),
@@ -461,9 +481,11 @@ class MultiTaskPPORunner:
             "iteration": self.iteration,
             "algorithms": {name: alg.state_dict() for name, alg in self.algorithms.items()},
             "curriculum": self.curriculum.state_dict(),
-            "env": self.env.state_dict() if isinstance(self.env, StatefulEnv) else None,
+            "env": own["env"],
             "env_config": dataclasses.asdict(self.env.config) if isinstance(self.env, ConfiguredEnv) else None,
-            "rng": _rng_state(),
+            "rng": own["rng"],
+            "world_size": self.world_size,
+            "other_ranks": others,  # ranks 1, 2, ...: {"env", "rng"} as above for rank 0
             "metadata": self.metadata,
         }
         write_checksummed(path, payload)
@@ -481,6 +503,12 @@ class MultiTaskPPORunner:
             version = state.get("format_version")
             raise CheckpointError(f"{path}: format version {version!r}, expected {_FORMAT_VERSION}")
         try:
+            saved_ranks = int(state.get("world_size", 1))
+            if saved_ranks != self.world_size:
+                raise CheckpointError(f"{path} was saved by {saved_ranks} processes, this run has {self.world_size}: "
+                                      "each process resumes its own worlds and RNG streams, so resume with "
+                                      f"torchrun --nproc-per-node {saved_ranks} (and --distributed)")
+            own = state if self.rank == 0 else state["other_ranks"][self.rank - 1]
             if state["signature"] != self._signature():
                 raise CheckpointError(f"{path}: saved for {state['signature']}, this runner has {self._signature()}")
             # The seed only starts a run: a checkpoint restores every RNG state it fed.
@@ -506,8 +534,8 @@ class MultiTaskPPORunner:
                 except (KeyError, RuntimeError, ValueError) as err:
                     raise CheckpointError(f"{path}: subtask {name!r} does not load: {err}") from err
             self.curriculum.load_state_dict(state["curriculum"])
-            if state["env"] is not None and isinstance(self.env, StatefulEnv):
-                self.env.load_state_dict(state["env"])
+            if own["env"] is not None and isinstance(self.env, StatefulEnv):
+                self.env.load_state_dict(own["env"])
                 env_stage, stage = self.env.curriculum_stage, self.curriculum.stage
                 if env_stage != stage:
                     raise CheckpointError(f"{path}: environment stage {env_stage} != curriculum stage {stage}")
@@ -517,7 +545,7 @@ class MultiTaskPPORunner:
                 self._desynchronize_episodes()
             self.iteration = int(state["iteration"])
             self.metadata = dict(state.get("metadata") or {})
-            _set_rng_state(state["rng"])
+            _set_rng_state(own["rng"])
         except (KeyError, TypeError, ValueError) as err:
             raise CheckpointError(f"{path}: incomplete or inconsistent checkpoint: {err!r}") from err
         self._obs = self.env.get_observations()
@@ -549,6 +577,14 @@ def _per_name(sums: Mapping[tuple[str, ...], torch.Tensor], steps: int) -> dict[
         for name, value in zip(names, total.tolist()):
             means[name] = means.get(name, 0.0) + value / steps
     return means
+
+
+def _mean_per_name(logs: Sequence[Mapping[str, float]]) -> dict[str, float]:
+    """Each name's mean over the logs that hold it (one a rank, in rank order)."""
+    if len(logs) == 1:
+        return dict(logs[0])
+    names = {name: None for log in logs for name in log}
+    return {name: sum(log[name] for log in logs if name in log) / sum(name in log for log in logs) for name in names}
 
 
 def _ratio(numerator: int, denominator: int) -> float:
