@@ -143,7 +143,7 @@ def main(argv: list[str] | None = None) -> None:
     from .learning.distillation import CHECKPOINT_FORMAT
     from .learning.runner import CheckpointError, read_checkpoint
     from .policy import load_policy
-    from .preflight import UsageError, announce_kernel_builds, check_device, check_writable_dir
+    from .preflight import UsageError, announce_kernel_builds, check_device, check_launch, check_writable_dir
     from .train import newest_checkpoint, quiet_warp
 
     quiet_warp()
@@ -157,6 +157,7 @@ def main(argv: list[str] | None = None) -> None:
     newest = newest_checkpoint(checkpoints)
     resume = newest if args.resume == "auto" else args.resume
     try:
+        check_launch(False, os.environ, "symdex.distill")
         check_writable_dir(run_dir, "--log-dir" if args.log_dir else "run directory")
         check_device(args.device, "--device")
         if not args.resume and (newest is not None or (dataset_dir / "manifest.json").exists()):

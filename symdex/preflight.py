@@ -12,6 +12,8 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+from collections.abc import Mapping
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -31,6 +33,78 @@ def check_device(device: str, origin: str) -> None:
     except ValueError as error:
         devices = [str(d) for d in wp.get_devices()]
         raise UsageError(f"{origin} {device!r}: {error}; this machine has {devices}") from error
+
+
+TORCHRUN_VARIABLES = ("RANK", "LOCAL_RANK", "WORLD_SIZE", "MASTER_ADDR", "MASTER_PORT")
+
+
+@dataclass(frozen=True)
+class Launch:
+    """This process's place among torchrun's: rank ``rank`` of ``world_size``, GPU ``local_rank`` of its host."""
+
+    rank: int
+    local_rank: int
+    world_size: int
+
+
+def check_launch(distributed: bool, environ: Mapping[str, str], program: str = "symdex.train") -> Launch | None:
+    """The launch ``--distributed`` asks for, from torchrun's variables in ``environ``; None for one
+    process. ``program`` names a CLI without ``--distributed`` in the message for a torchrun launch."""
+    world = environ.get("WORLD_SIZE", "1")
+    if not distributed:
+        if world != "1":
+            fix = "add --distributed" if program == "symdex.train" else f"{program} runs in one process"
+            raise UsageError(f"started as one of WORLD_SIZE={world} processes (torchrun?) without --distributed: "
+                             f"each would run alone into the same run directory; {fix}")
+        return None
+    missing = [name for name in TORCHRUN_VARIABLES if name not in environ]
+    if missing:
+        raise UsageError(f"--distributed needs the variables torchrun sets for each process ({', '.join(missing)} "
+                         f"unset): launch it as torchrun --nproc-per-node N -m {program} --distributed ...")
+    try:
+        return Launch(int(environ["RANK"]), int(environ["LOCAL_RANK"]), int(environ["WORLD_SIZE"]))
+    except ValueError:
+        values = ", ".join(f"{name}={environ[name]!r}" for name in TORCHRUN_VARIABLES[:3])
+        raise UsageError(f"--distributed: RANK, LOCAL_RANK and WORLD_SIZE must be integers, got {values}") from None
+
+
+def launch_device(device: str | None, origin: str, launch: Launch) -> str:
+    """The device of this process of a distributed launch: the CPU, or the GPU of its LOCAL_RANK."""
+    if device is None or device == "cpu":
+        return "cpu"
+    if device != "cuda":
+        raise UsageError(f"{origin} {device!r}: with --distributed each process takes the GPU of its LOCAL_RANK; "
+                         "give cuda (or cpu)")
+    import torch.distributed
+    import warp as wp
+
+    if not wp.is_cuda_available():
+        raise UsageError(f"{origin} {device!r}, but Warp finds no CUDA device on this machine; use --device cpu")
+    count = wp.get_cuda_device_count()
+    if launch.local_rank >= count:
+        raise UsageError(f"LOCAL_RANK {launch.local_rank} has no GPU of its own: this machine has {count} CUDA "
+                         f"devices, so torchrun --nproc-per-node {count} at most")
+    if not torch.distributed.is_nccl_available():
+        raise UsageError("--distributed on CUDA needs NCCL, which this torch was built without; on the CPU it uses "
+                         "gloo")
+    return f"cuda:{launch.local_rank}"
+
+
+def check_worlds_split(num_envs: int, launch: Launch, origin: str) -> None:
+    """The run's worlds (``num_envs`` in all) split evenly over the launch's processes."""
+    if num_envs % launch.world_size:
+        raise UsageError(f"{num_envs} worlds ({origin}) do not split evenly over {launch.world_size} processes: "
+                         "with --distributed num_envs counts the worlds of all of them; give a multiple of "
+                         f"{launch.world_size}")
+
+
+def check_checkpoint_world_size(state: Mapping[str, Any], launch: Launch | None, path: str) -> None:
+    """A checkpoint resumes only in as many processes as saved it: each resumes its own worlds and RNG streams."""
+    saved, here = int(state.get("world_size", 1)), 1 if launch is None else launch.world_size
+    if saved != here:
+        how = "one process (no --distributed)" if saved == 1 else f"torchrun --nproc-per-node {saved} ... --distributed"
+        raise UsageError(f"{path} was saved by {saved} process{'es' if saved > 1 else ''}, this run has {here}: "
+                         f"each process resumes its own worlds and RNG streams; resume it with {how}")
 
 
 def check_writable_dir(path: Path, flag: str) -> None:

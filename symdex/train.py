@@ -6,6 +6,13 @@ box-lift on 64 CPU worlds in a few minutes), builds the task env and the ``--alg
 runs the multi-critic PPO runner with TensorBoard logs, atomic checkpoints (``--resume`` continues
 exactly), periodic evaluation on original and mirrored starts, and ONNX export of every policy
 at the end.
+
+Several GPUs: ``torchrun --nproc-per-node N -m symdex.train --distributed --device cuda ...`` runs
+one process a GPU (NCCL; ``--device cpu`` runs N CPU processes over gloo). num_envs (``--num-envs``
+or the config's) counts the worlds of all processes and must split evenly: each simulates its
+share from its own seed, every PPO step averages the gradients of all, and rank 0 alone logs,
+evaluates, exports and writes the checkpoints, which hold every process's state; a run resumes
+with as many processes as it had (symdex.learning.distributed says what is shared).
 """
 
 from __future__ import annotations
@@ -94,11 +101,36 @@ def apply_settings(data: dict[str, Any], settings: list[str] | tuple[str, ...]) 
         table[names[-1]] = value
 
 
-def build(cfg: TrainConfig, num_envs: int | None, device: str | None, seed: int | None, orbit: bool = False):
+def build(cfg: TrainConfig, num_envs: int | None, device: str | None, seed: int | None, orbit: bool = False,
+          launch=None):
     """The task env and the runner a config describes, with the command line's overrides applied;
     the runner drives the env through the algorithm's adapter (``runner.env``, whose streams the
     runner's algorithms are). ``orbit`` pairs the worlds as mirror images (for viewing a policy,
-    see EnvConfig.orbit)."""
+    see EnvConfig.orbit). With a ``preflight.Launch`` (under torch.distributed), this process's
+    share of the worlds, from its own seed (``distributed.rank_seed``)."""
+    env_class, task_config, runner_config = resolve_configs(cfg, num_envs, device, seed, orbit)
+    if launch is not None:
+        task_config = rank_task_config(task_config, launch)
+    env = env_class(task_config)
+    return env, algorithm_runner(cfg.algo, env, cfg.model, runner_config)
+
+
+def rank_task_config(task_config, launch, origin: str = "task_config.env.num_envs"):
+    """The task config of one process of ``launch``: num_envs / world size worlds (num_envs counts
+    all processes' worlds, so a config trains alike on any number of them) and the rank's seed.
+    ``origin`` names where num_envs came from, for the ``UsageError`` if it does not split."""
+    from .learning.distributed import rank_seed
+    from .preflight import check_worlds_split
+
+    env = task_config.env
+    check_worlds_split(env.num_envs, launch, origin)
+    return dataclasses.replace(task_config, env=dataclasses.replace(
+        env, num_envs=env.num_envs // launch.world_size, seed=rank_seed(env.seed, launch.rank)))
+
+
+def resolve_configs(cfg: TrainConfig, num_envs: int | None, device: str | None, seed: int | None,
+                    orbit: bool = False):
+    """The env class, task config and runner config ``build`` builds from (no simulation yet)."""
     from .learning.runner import RunnerConfig
     from .tasks import task_classes
 
@@ -113,8 +145,7 @@ def build(cfg: TrainConfig, num_envs: int | None, device: str | None, seed: int 
     if seed is not None:
         runner_data["seed"] = seed
     runner_config = from_dict(RunnerConfig, runner_data, f"{cfg.name}.runner")
-    env = env_class(task_config)
-    return env, algorithm_runner(cfg.algo, env, cfg.model, runner_config)
+    return env_class, task_config, runner_config
 
 
 def algorithm_runner(name: str, env, model: ModelConfig, runner_config):
@@ -188,7 +219,10 @@ class StopRequest:
         print(f"\nsymdex: {signal.Signals(signum).name} received, stopping after this iteration", flush=True)
 
     def __call__(self, iteration: int, metrics: dict[str, float]) -> None:
-        if self.requested:
+        from .learning.distributed import any_rank
+
+        # Under torch.distributed the processes stop together, after the same iteration, whichever got the signal.
+        if any_rank(self.requested):
             raise StopRequest.Stop
 
     def restore(self) -> None:
@@ -294,8 +328,8 @@ def main(argv: list[str] | None = None) -> None:
                              "(repeatable; applied before the flags below)")
     parser.add_argument("--task", help="override the config's task")
     parser.add_argument("--algo", choices=ALGORITHMS)
-    parser.add_argument("--num-envs", type=int)
-    parser.add_argument("--device", help="cpu or cuda[:N]")
+    parser.add_argument("--num-envs", type=int, help="worlds in all (with --distributed: of all processes)")
+    parser.add_argument("--device", help="cpu or cuda[:N] (with --distributed: cpu or cuda)")
     parser.add_argument("--seed", type=int)
     parser.add_argument("--max-iterations", type=int, help="total iterations of the run (resumed runs included)")
     parser.add_argument("--resume", metavar="PATH|auto",
@@ -308,6 +342,8 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--log-dir", help="run directory (default: <config log_dir>/<name>)")
     parser.add_argument("--dashboard", nargs="?", type=int, const=8080, metavar="PORT",
                         help="serve live training curves on 127.0.0.1:PORT (default 8080)")
+    parser.add_argument("--distributed", action="store_true",
+                        help="one of several processes started by torchrun, each on its own device (see above)")
     args = parser.parse_args(argv)
     if args.num_envs is not None and args.num_envs < 1:
         parser.exit(2, f"error: --num-envs must be positive, got {args.num_envs}\n")
@@ -320,7 +356,8 @@ def main(argv: list[str] | None = None) -> None:
                  if v is not None}
     cfg = dataclasses.replace(cfg, **overrides)
 
-    from .preflight import UsageError, announce_kernel_builds, check_device, check_networks, check_writable_dir
+    from .preflight import (UsageError, check_checkpoint_world_size, check_device, check_launch, check_networks,
+                            check_writable_dir, launch_device)
 
     quiet_warp()
     run_dir = Path(args.log_dir or os.path.join(cfg.log_dir, cfg.name))
@@ -328,14 +365,18 @@ def main(argv: list[str] | None = None) -> None:
     newest = newest_checkpoint(checkpoints)
     resume = newest if args.resume == "auto" else args.resume
     try:
+        launch = check_launch(args.distributed, os.environ)
         check_writable_dir(run_dir, "--log-dir" if args.log_dir else "run directory")
         if newest is not None and not args.resume:
             # Its model_N.pt would be replaced one by one, and a later --resume auto pick from both runs.
             raise UsageError(f"{run_dir} already holds a run ({newest.name}): --resume auto continues it, "
                              "--log-dir DIR starts a new run elsewhere")
         device = args.device or config_device(cfg)
+        origin = "--device" if args.device else f"config {cfg.name!r} sets task_config.env.device ="
+        if launch is not None:
+            device = launch_device(device, origin, launch)
         if device:
-            check_device(device, "--device" if args.device else f"config {cfg.name!r} sets task_config.env.device =")
+            check_device(device, origin)
     except UsageError as error:
         parser.exit(2, f"error: {error}\n")
 
@@ -343,8 +384,9 @@ def main(argv: list[str] | None = None) -> None:
 
     if cfg.torch_threads:
         torch.set_num_threads(cfg.torch_threads)
-    from .learning.runner import CheckpointError, TensorBoardLogWriter, read_checkpoint
-    from .policy import POLICY_FORMAT, save_policy
+    from .learning import distributed
+    from .learning.runner import CheckpointError, read_checkpoint
+    from .policy import POLICY_FORMAT
 
     if resume:
         try:
@@ -352,47 +394,77 @@ def main(argv: list[str] | None = None) -> None:
             if state.get("format") == POLICY_FORMAT:
                 raise UsageError(f"{resume} is a policy file (the actors alone); resume from a checkpoints/model_N.pt")
             check_networks((state.get("metadata") or {}).get("train_config"), cfg, str(resume))
+            check_checkpoint_world_size(state, launch, str(resume))
         except (CheckpointError, UsageError) as error:
             parser.exit(2, f"error: cannot resume: {error}\n")
-    print(f"symdex: {cfg.name} ({cfg.task}, {cfg.algo}){': ' + cfg.description if cfg.description else ''}")
+    if launch is not None:
+        try:
+            _, task_config, _ = resolve_configs(cfg, args.num_envs, device, args.seed)
+            rank_task_config(task_config, launch, "--num-envs" if args.num_envs else "task_config.env.num_envs")
+        except (ConfigError, UsageError) as error:
+            parser.exit(2, f"error: {error}\n")
+        distributed.init("nccl" if device.startswith("cuda") else "gloo", launch.rank, launch.world_size, device)
+    try:
+        train(args, cfg, launch, device, run_dir, resume, parser)
+    finally:
+        distributed.shutdown()
+
+
+def train(args, cfg: TrainConfig, launch, device: str | None, run_dir: Path, resume, parser) -> None:
+    """The run ``main`` checked the command line for; under torch.distributed, one process's part
+    (rank 0 alone prints, logs, evaluates and exports; checkpoints are written by rank 0 for all)."""
+    from .learning.runner import CheckpointError, TensorBoardLogWriter
+    from .policy import save_policy
+    from .preflight import announce_kernel_builds
+
+    lead = launch is None or launch.rank == 0
+    say = print if lead else (lambda *args, **kwargs: None)
+    world_size = 1 if launch is None else launch.world_size
+    checkpoints = run_dir / "checkpoints"
+    say(f"symdex: {cfg.name} ({cfg.task}, {cfg.algo}){': ' + cfg.description if cfg.description else ''}")
     if args.resume == "auto" and resume is None:
-        print(f"no checkpoint in {checkpoints}: starting a new run")
-    announce_kernel_builds()
+        say(f"no checkpoint in {checkpoints}: starting a new run")
+    if lead:
+        announce_kernel_builds()
     start = time.perf_counter()
     try:
-        env, runner = build(cfg, args.num_envs, args.device, args.seed)
+        env, runner = build(cfg, args.num_envs, device, args.seed, launch=launch)
     except (ConfigError, KeyError, ValueError) as error:
         parser.exit(2, f"error: {error.args[0] if isinstance(error, KeyError) else error}\n")
-    print(f"built {env.num_envs} worlds on {env.sim.device} in {time.perf_counter() - start:.1f} s; "
-          f"subtasks {[s.name for s in env.subtasks]}, obs {env.obs_dim}, critic {env.critic_dim}; logs in {run_dir}")
+    where = str(env.sim.device) if launch is None else f"each of {world_size} processes ({device.split(':')[0]})"
+    say(f"built {env.num_envs} worlds on {where} in {time.perf_counter() - start:.1f} s; "
+        f"subtasks {[s.name for s in env.subtasks]}, obs {env.obs_dim}, critic {env.critic_dim}; logs in {run_dir}")
     if ALGOS[cfg.algo].adapter != "SubtaskStreams":
-        print(f"{cfg.algo} trains the streams " + ", ".join(f"{s.name} (obs {s.obs_dim}, critic {s.critic_obs_dim}, "
-                                                           f"action {s.action_dim})" for s in runner.env.subtasks))
+        say(f"{cfg.algo} trains the streams " + ", ".join(f"{s.name} (obs {s.obs_dim}, critic {s.critic_obs_dim}, "
+                                                         f"action {s.action_dim})" for s in runner.env.subtasks))
     if resume:
         try:
             runner.load(str(resume), allow_config_change=args.allow_config_change)
         except CheckpointError as error:
             parser.exit(2, f"error: cannot resume: {error}\n")
-        print(f"resumed from {resume} at iteration {runner.iteration}")
+        say(f"resumed from {resume} at iteration {runner.iteration}")
     runner.metadata["train_config"] = dataclasses.asdict(cfg)
-    if not resume:
+    total_envs = env.num_envs * world_size
+    if not resume and lead:
         # What symdex.compare groups runs by; the command line's overrides are not in the config.
         run_dir.mkdir(parents=True, exist_ok=True)
         (run_dir / "run.json").write_text(json.dumps({
-            "task": cfg.task, "algo": cfg.algo, "seed": runner.cfg.seed, "num_envs": env.num_envs,
-            "device": str(env.sim.device), "commit": git_commit(), "train_config": runner.metadata["train_config"],
+            "task": cfg.task, "algo": cfg.algo, "seed": runner.cfg.seed, "num_envs": total_envs,
+            "device": str(env.sim.device), "processes": world_size, "commit": git_commit(),
+            "train_config": runner.metadata["train_config"],
         }, indent=1) + "\n")
-    writer = TensorBoardLogWriter(str(run_dir / "tensorboard"))
-    runner.log_writers.append(writer)
-    progress = ProgressPrinter(cfg.max_iterations, runner.iteration)
-    runner.callbacks.append(progress)
-    dashboard = None
-    if args.dashboard is not None:
-        from .dashboard.training import DashboardLogWriter
+    writer = progress = dashboard = None
+    if lead:
+        writer = TensorBoardLogWriter(str(run_dir / "tensorboard"))
+        runner.log_writers.append(writer)
+        progress = ProgressPrinter(cfg.max_iterations, runner.iteration)
+        runner.callbacks.append(progress)
+        if args.dashboard is not None:
+            from .dashboard.training import DashboardLogWriter
 
-        dashboard = DashboardLogWriter(port=args.dashboard)
-        runner.callbacks.append(dashboard)
-        print(f"training dashboard: {dashboard.url}")
+            dashboard = DashboardLogWriter(port=args.dashboard)
+            runner.callbacks.append(dashboard)
+            say(f"training dashboard: {dashboard.url}")
     # Wall-clock over every call of a resumed run, for the policy's card; the checkpoints carry it.
     wall_clock_before, learn_start = float(runner.metadata.get("wall_clock_s", 0.0)), time.perf_counter()
     runner.callbacks.append(lambda iteration, metrics: runner.metadata.update(
@@ -405,13 +477,16 @@ def main(argv: list[str] | None = None) -> None:
     except StopRequest.Stop:
         path = checkpoints / f"model_{runner.iteration}.pt"
         runner.save(str(path))
-        print(f"stopped at iteration {runner.iteration}; saved {path}")
+        say(f"stopped at iteration {runner.iteration}; saved {path}")
     finally:
         stop.restore()
-        progress.close()
-        writer.stop()
-        if dashboard is not None:
-            dashboard.close()
+        for closing in (progress, dashboard):
+            if closing is not None:
+                closing.close()
+        if writer is not None:
+            writer.stop()
+    if not lead:
+        return
     result = runner.evaluate(runner.cfg.eval_steps)
     print(f"evaluation: success {result.success_rate:.3f} (original {result.success_original:.3f} on "
           f"{result.num_original}, mirrored {result.success_mirrored:.3f} on {result.num_mirrored}; per group "
@@ -423,11 +498,12 @@ def main(argv: list[str] | None = None) -> None:
     policy_path = run_dir / "export" / "policy.pt"
     save_policy(str(policy_path), runner, cfg, {
         "config": cfg.name, "commit": git_commit(), "iterations": runner.iteration,
-        "env_steps": runner.iteration * runner.cfg.num_steps_per_env * env.num_envs,
+        "env_steps": runner.iteration * runner.cfg.num_steps_per_env * total_envs,
         "wall_clock_s": round(float(runner.metadata.get("wall_clock_s", 0.0)), 1),
-        "device": str(env.sim.device), "num_envs": env.num_envs, "stage": runner.curriculum.stage,
-        "success_original": result.success_original, "success_mirrored": result.success_mirrored,
-        "success_by_element": list(result.success_by_element), "evaluation_episodes": result.num_original + result.num_mirrored})
+        "device": str(env.sim.device), "num_envs": total_envs, "processes": world_size,
+        "stage": runner.curriculum.stage, "success_original": result.success_original,
+        "success_mirrored": result.success_mirrored, "success_by_element": list(result.success_by_element),
+        "evaluation_episodes": result.num_original + result.num_mirrored})
     print(f"exported {policy_path} (python -m symdex.eval --checkpoint {policy_path})")
 
 

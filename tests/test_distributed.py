@@ -8,6 +8,7 @@ update must equal the ranks' (which must equal each other's) to float rounding.
 from __future__ import annotations
 
 import copy
+import dataclasses
 import datetime
 import math
 import time
@@ -247,3 +248,91 @@ def test_two_gloo_ranks_update_as_one_process_on_their_worlds_and_resume(tmp_pat
     single = MultiTaskPPORunner(toy_env(TOY_WORLDS // WORLD_SIZE, 3), toy_factory(), TOY_RUNNER)
     with pytest.raises(CheckpointError, match="saved by 2 processes, this run has 1: .* torchrun --nproc-per-node 2"):
         single.load(str(tmp_path / "checkpoints" / "model_2.pt"))
+
+
+TINY_CONFIG = """
+name = "tiny"
+task = "box_lift"
+max_iterations = 1
+[model]
+hidden_dims = [16, 16]
+[runner]
+num_steps_per_env = 4
+eval_interval = 0
+eval_steps = 8
+[runner.ppo]
+num_mini_batches = 2
+num_learning_epochs = 2
+[task_config.env]
+num_envs = 4
+episode_length = 8
+"""
+TORCHRUN_RANK_1_OF_2 = {"RANK": "1", "LOCAL_RANK": "1", "WORLD_SIZE": "2", "MASTER_ADDR": "127.0.0.1",
+                        "MASTER_PORT": "29500"}
+
+
+def test_bad_distributed_launches_stop_the_train_cli_in_one_line(tmp_path, capsys, monkeypatch):
+    import warp
+
+    from symdex import distill, train
+    from symdex.learning.runner import write_checksummed
+
+    def build_called(*args, **kwargs):
+        raise AssertionError("the env was built")
+
+    monkeypatch.setattr(train, "build", build_called)
+    monkeypatch.setattr(dist, "init_process_group", build_called)
+    config = tmp_path / "tiny.toml"
+    config.write_text(TINY_CONFIG)
+    tiny = train.load_train_config(str(config))
+    for world_size in (1, 2):
+        write_checksummed(str(tmp_path / f"ranks{world_size}.pt"), {
+            "format_version": 1, "metadata": {"train_config": dataclasses.asdict(tiny)}, "world_size": world_size})
+    run = ["--config", str(config), "--log-dir", str(tmp_path / "run")]
+    torchrun, alone = TORCHRUN_RANK_1_OF_2, {}
+    for environ, argv, message in (
+            (alone, run + ["--distributed"],
+             "--distributed needs the variables torchrun sets for each process (RANK, LOCAL_RANK, WORLD_SIZE, "
+             "MASTER_ADDR, MASTER_PORT unset): launch it as torchrun --nproc-per-node N -m symdex.train --distributed"),
+            ({"WORLD_SIZE": "2"}, run,
+             "started as one of WORLD_SIZE=2 processes (torchrun?) without --distributed: each would run alone into "
+             "the same run directory; add --distributed"),
+            ({**torchrun, "RANK": "one"}, run + ["--distributed"], "RANK, LOCAL_RANK and WORLD_SIZE must be integers"),
+            (torchrun, run + ["--distributed", "--num-envs", "5"],
+             "5 worlds (--num-envs) do not split evenly over 2 processes: with --distributed num_envs counts the "
+             "worlds of all of them; give a multiple of 2"),
+            (torchrun, run + ["--distributed", "--set", "task_config.env.num_envs=3"],
+             "3 worlds (task_config.env.num_envs) do not split evenly over 2 processes"),
+            (torchrun, run + ["--distributed", "--device", "cuda:1"],
+             "--device 'cuda:1': with --distributed each process takes the GPU of its LOCAL_RANK; give cuda (or cpu)"),
+            (torchrun, run + ["--distributed", "--device", "cuda"],
+             "--device 'cuda', but Warp finds no CUDA device on this machine; use --device cpu"),
+            (alone, run + ["--resume", str(tmp_path / "ranks2.pt")],
+             "ranks2.pt was saved by 2 processes, this run has 1: each process resumes its own worlds and RNG "
+             "streams; resume it with torchrun --nproc-per-node 2 ... --distributed"),
+            (torchrun, run + ["--distributed", "--resume", str(tmp_path / "ranks1.pt")],
+             "ranks1.pt was saved by 1 process, this run has 2: each process resumes its own worlds and RNG streams; "
+             "resume it with one process (no --distributed)")):
+        for name in (*TORCHRUN_RANK_1_OF_2, "RANK"):
+            monkeypatch.delenv(name, raising=False)
+        for name, value in environ.items():
+            monkeypatch.setenv(name, value)
+        monkeypatch.setattr(warp, "is_cuda_available", lambda: False)
+        with pytest.raises(SystemExit) as stop:
+            train.main(argv)
+        err = capsys.readouterr().err
+        assert stop.value.code == 2 and message in err and len(err.strip().splitlines()) == 1, (argv, err)
+
+    # One GPU a process: rank 1 of a host with one GPU has none.
+    monkeypatch.setattr(warp, "is_cuda_available", lambda: True)
+    monkeypatch.setattr(warp, "get_cuda_device_count", lambda: 1)
+    with pytest.raises(SystemExit):
+        train.main(run + ["--distributed", "--device", "cuda"])
+    assert "LOCAL_RANK 1 has no GPU of its own: this machine has 1 CUDA devices, so torchrun --nproc-per-node 1 at " \
+           "most" in capsys.readouterr().err
+    # Distillation runs in one process: under torchrun each would write the same dataset.
+    with pytest.raises(SystemExit):
+        teacher = Path(__file__).parents[1] / "policies" / "box_lift" / "policy.pt"
+        distill.main(["--teacher", str(teacher), "--log-dir", str(tmp_path / "distill")])
+    assert "WORLD_SIZE=2 processes (torchrun?) without --distributed: each would run alone into the same run " \
+           "directory; symdex.distill runs in one process" in capsys.readouterr().err
