@@ -10,7 +10,13 @@ from __future__ import annotations
 import copy
 import dataclasses
 import datetime
+import json
 import math
+import os
+import re
+import signal
+import subprocess
+import sys
 import time
 from pathlib import Path
 
@@ -21,16 +27,22 @@ import torch.multiprocessing as mp
 from rsl_rl.utils.log_writer import LogWriter
 from tensordict import TensorDict
 
+from symdex.learning import adapters
 from symdex.learning.curriculum import CurriculumConfig
 from symdex.learning.distributed import rank_seed
 from symdex.learning.ppo import PPOConfig, equivariant_actor_critic
-from symdex.learning.runner import CheckpointError, MultiTaskPPORunner, RunnerConfig
+from symdex.learning.runner import CheckpointError, MultiTaskPPORunner, RunnerConfig, read_checkpoint
 from tests.toy_envs import ToyReachEnv
 
 WORLD_SIZE = 2
+# The baselines' streams that differ from SYMDEX's in what ranks share: SM-c's two policies train
+# one critic, E-IPPO's one stream holds both arms of every world as rows.
+BASELINE_ADAPTERS = ("CentralCritic", "SharedArmStream")
+# Gloo otherwise talks over the interface of the host's name, which a container may not route.
+LOOPBACK = "lo"
 TOY_WORLDS = 16  # in all, 8 a rank
 # Float rounding only: the ranks sum their halves of every mean apart. Far below what one missing
-# synchronisation gives (a rank normalising its advantages alone moves parameters by ~1e-3).
+# synchronisation gives (ranks normalising their advantages alone end one update 1e-2 apart).
 TOLERANCE = 1e-5
 
 TOY_RUNNER = RunnerConfig(
@@ -44,6 +56,15 @@ TOY_RUNNER = RunnerConfig(
     save_interval=2,
     seed=7,
 )
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _one_thread():
+    # As in each rank: the networks' initialisation then rounds alike in the reference.
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
 
 
 def toy_factory():
@@ -82,6 +103,7 @@ def run_ranks(worker, tmp_path: Path, *args, timeout: float = 120.0) -> list[dic
 
 def _join_group(rank: int, worker, folder: str, *args) -> None:
     torch.set_num_threads(1)  # two ranks on a shared 2-core machine; also reproducible
+    os.environ.setdefault("GLOO_SOCKET_IFNAME", LOOPBACK)
     dist.init_process_group("gloo", init_method=f"file://{folder}/rendezvous", rank=rank, world_size=WORLD_SIZE,
                             timeout=datetime.timedelta(seconds=60))
     try:
@@ -153,8 +175,15 @@ def toy_worker(rank: int, folder: Path) -> dict:
     resumed_state = snapshot(resumed)
     straight = MultiTaskPPORunner(toy_env(TOY_WORLDS // WORLD_SIZE, seed), toy_factory(), TOY_RUNNER)
     straight.learn(3)
+    straight_state = snapshot(straight)
+    baselines = {}
+    for adapter in BASELINE_ADAPTERS:
+        baseline = MultiTaskPPORunner(getattr(adapters, adapter)(toy_env(TOY_WORLDS // WORLD_SIZE, seed)),
+                                      toy_factory(), TOY_RUNNER)
+        baselines[adapter] = record_updates(baseline)
+        baseline.learn(1)
     return {"updates": updates, "episodes": episodes, "written": writer.scalars, "metrics": metrics,
-            "windows": windows, "resumed": resumed_state, "straight": snapshot(straight)}
+            "windows": windows, "resumed": resumed_state, "straight": straight_state, "baselines": baselines}
 
 
 def difference(a, b, where: str = "") -> float:
@@ -215,6 +244,9 @@ def test_two_gloo_ranks_update_as_one_process_on_their_worlds_and_resume(tmp_pat
     differences = replay_updates(reference, [r["updates"] for r in ranks])
     assert len(differences) == 2 * len(reference.algorithms)  # two iterations of both subtasks
     assert max(differences) < TOLERANCE, differences
+    for adapter in BASELINE_ADAPTERS:
+        baseline = MultiTaskPPORunner(getattr(adapters, adapter)(toy_env(TOY_WORLDS, 3)), toy_factory(), TOY_RUNNER)
+        assert max(replay_updates(baseline, [r["baselines"][adapter] for r in ranks])) < TOLERANCE, adapter
     # Each subtask's networks moved (a non-update would also "agree").
     for records in ranks[0]["updates"]:
         before, after = records["before"]["actor"], records["after"]["actor"]
@@ -248,6 +280,33 @@ def test_two_gloo_ranks_update_as_one_process_on_their_worlds_and_resume(tmp_pat
     single = MultiTaskPPORunner(toy_env(TOY_WORLDS // WORLD_SIZE, 3), toy_factory(), TOY_RUNNER)
     with pytest.raises(CheckpointError, match="saved by 2 processes, this run has 1: .* torchrun --nproc-per-node 2"):
         single.load(str(tmp_path / "checkpoints" / "model_2.pt"))
+
+
+BOX_LIFT_WORLDS = 4  # in all, 2 a rank
+BOX_LIFT_RUNNER = RunnerConfig(num_steps_per_env=6, eval_interval=0, save_interval=0,
+                               ppo=PPOConfig(num_mini_batches=2, num_learning_epochs=2, schedule="adaptive"))
+
+
+def box_lift_runner(num_envs: int, seed: int) -> MultiTaskPPORunner:
+    from symdex.tasks.base import EnvConfig
+    from symdex.tasks.box_lift import BoxLiftConfig, BoxLiftEnv
+
+    env = BoxLiftEnv(BoxLiftConfig(env=EnvConfig(num_envs=num_envs, seed=seed, episode_length=8)))
+    return MultiTaskPPORunner(env, equivariant_actor_critic((32, 32), obs_normalization=True), BOX_LIFT_RUNNER)
+
+
+def box_lift_worker(rank: int, folder: Path) -> dict:
+    runner = box_lift_runner(BOX_LIFT_WORLDS // WORLD_SIZE, rank_seed(3, rank))
+    updates = record_updates(runner)
+    runner.learn(2)
+    return {"updates": updates}
+
+
+@pytest.mark.slow
+def test_two_box_lift_iterations_of_two_gloo_ranks_update_as_one_process(tmp_path):
+    ranks = run_ranks(box_lift_worker, tmp_path, timeout=600.0)
+    differences = replay_updates(box_lift_runner(BOX_LIFT_WORLDS, 3), [r["updates"] for r in ranks])
+    assert len(differences) == 4 and max(differences) < TOLERANCE, differences
 
 
 TINY_CONFIG = """
@@ -336,3 +395,46 @@ def test_bad_distributed_launches_stop_the_train_cli_in_one_line(tmp_path, capsy
         distill.main(["--teacher", str(teacher), "--log-dir", str(tmp_path / "distill")])
     assert "WORLD_SIZE=2 processes (torchrun?) without --distributed: each would run alone into the same run " \
            "directory; symdex.distill runs in one process" in capsys.readouterr().err
+
+
+def torchrun(*args: str) -> subprocess.Popen:
+    """The train CLI in two CPU processes, on a free port."""
+    command = [sys.executable, "-m", "torch.distributed.run", "--standalone", f"--nproc-per-node={WORLD_SIZE}",
+               "-m", "symdex.train", "--distributed", "--device", "cpu", *args]
+    return subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                            env={"GLOO_SOCKET_IFNAME": LOOPBACK, **os.environ})
+
+
+@pytest.mark.slow
+def test_the_train_cli_runs_resumes_and_stops_under_torchrun(tmp_path):
+    config = tmp_path / "tiny.toml"
+    config.write_text(TINY_CONFIG.replace("max_iterations = 1", "max_iterations = 2")
+                      .replace("eval_steps = 8", "eval_steps = 8\nsave_interval = 1"))
+    run = tmp_path / "run"
+    out, _ = torchrun("--config", str(config), "--log-dir", str(run)).communicate(timeout=600)
+    assert out.count("symdex: tiny (box_lift, symdex)") == 1, out  # rank 0 alone prints
+    assert "built 2 worlds on each of 2 processes (cpu)" in out and out.count("evaluation: success") == 1, out
+    assert json.loads((run / "run.json").read_text())["num_envs"] == BOX_LIFT_WORLDS
+    assert len(list((run / "tensorboard").iterdir())) == 1
+    saved = read_checkpoint(str(run / "checkpoints" / "model_2.pt"))
+    assert saved["world_size"] == WORLD_SIZE and len(saved["other_ranks"]) == WORLD_SIZE - 1
+    assert not torch.equal(saved["env"]["joint_q"], saved["other_ranks"][0]["env"]["joint_q"])  # their own worlds
+
+    out, _ = torchrun("--config", str(config), "--log-dir", str(run), "--resume", "auto",
+                      "--max-iterations", "3").communicate(timeout=600)
+    assert f"resumed from {run / 'checkpoints' / 'model_2.pt'} at iteration 2" in out, out
+    assert (run / "checkpoints" / "model_3.pt").is_file()
+
+    # SIGTERM to torchrun reaches both processes, which stop after the same iteration and save.
+    process = torchrun("--config", str(config), "--log-dir", str(run), "--resume", "auto", "--max-iterations", "10000")
+    lines = []
+    deadline = time.time() + 300
+    for line in process.stdout:
+        lines.append(line)
+        if line.startswith("iter ") or time.time() > deadline:
+            break
+    os.kill(process.pid, signal.SIGTERM)
+    out = "".join(lines) + process.communicate(timeout=300)[0]
+    stopped = re.search(r"stopped at iteration (\d+); saved (\S+)", out)
+    assert stopped, out
+    assert read_checkpoint(stopped.group(2))["iteration"] == int(stopped.group(1)) > 3

@@ -22,12 +22,16 @@ What is shared, and when:
   are combined, so every rank raises the same error, naming the world as an index into the ranks'
   worlds laid end to end (rank r holds worlds r * N .. (r + 1) * N - 1 for N worlds a rank);
 - a checkpoint is written by rank 0 with every rank's env and RNG states; each rank resumes
-  from its own.
+  from its own;
+- what is not shared: periodic evaluation runs on rank 0's worlds alone, and an update's logged
+  explained variance is the mean of the ranks' own (its losses, over equal shares, are the means
+  over all samples).
 
 With the same total data, an update of R ranks equals one process's update on the ranks' worlds
 laid end to end, to float rounding, when the one process forms the same minibatches (the union of
-the ranks'). A single process draws one permutation of all its samples instead, so distributed
-and single-process runs are equal in distribution, not in numbers.
+the ranks'). A single process draws one permutation of all its samples instead, and the ranks'
+worlds and action noise come from other seeds than one process's, so distributed and
+single-process runs are equal in distribution, not in numbers.
 """
 
 from __future__ import annotations
@@ -44,9 +48,10 @@ NO_WORLD = torch.iinfo(torch.long).max  # "no bad world seen" in device-side min
 # Rank r's seeds are seed + r * stride: far enough apart that the ranks of runs with neighbouring
 # seeds (a seed sweep) never share a stream.
 RANK_SEED_STRIDE = 1_000_003
-# NCCL's default of ten minutes would leave ranks waiting that long on one that failed; a
-# checkpoint save or rank 0's evaluation takes seconds.
-TIMEOUT = datetime.timedelta(minutes=5)
+# How long a rank waits for the others at a collective: past a cold Warp kernel build (minutes,
+# each rank building before its first collective) and rank 0's evaluations. A rank that fails
+# ends the others through torchrun, not through this.
+TIMEOUT = datetime.timedelta(minutes=30)
 
 
 def world_size() -> int:

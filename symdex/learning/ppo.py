@@ -19,6 +19,10 @@ Non-finite values are never skipped: a NaN/Inf observation, reward or per-sample
 skip would corrupt the optimiser's moments and the value statistics for the rest of the run. The
 checks are recorded on the device (``FiniteGuard``) and raised once per rollout, evaluation and
 update; an update that met one is undone (networks, optimisers and value statistics restored).
+
+Under torch.distributed an update averages every minibatch step's gradients over the ranks and
+normalises advantages and statistics over all their samples (``symdex.learning.distributed``);
+its step then runs without a CUDA graph.
 """
 
 from __future__ import annotations

@@ -22,6 +22,13 @@ reset on load (the resumed run is then statistically, not bitwise, the same). Ep
 kept only for logging restart after a load. A load refuses a changed runner config, and a changed
 env config when the environment is a ``ConfiguredEnv``, unless told to accept them; seeds may differ,
 as the checkpoint restores the RNG states they fed.
+
+Under torch.distributed (a process group of R ranks, e.g. from torchrun) each rank runs this runner
+on its own environment, which the caller seeds apart (``distributed.rank_seed``; the runner does so
+for its own RNG): rollouts stay local, updates and the curriculum are shared as
+``symdex.learning.distributed`` describes, log writers write and periodic evaluation runs on rank
+0 only, and ``save`` (called by all ranks) writes one checkpoint with every rank's environment and
+RNG state, which ``load`` gives back to each rank; a checkpoint loads only into as many ranks.
 """
 
 from __future__ import annotations
@@ -495,7 +502,8 @@ class MultiTaskPPORunner:
 
         The runner config, and a ``ConfiguredEnv``'s config, must equal the saved ones unless
         ``allow_config_change`` (then this run's configs apply, but optimiser learning rates still come
-        from the checkpoint). Exempt: the runner's seed and the env's ``resumable_settings``. After a
+        from the checkpoint). Exempt: the runner's seed and the env's ``resumable_settings``. A
+        checkpoint of R ranks loads into R ranks only, each taking its own env and RNG state. After a
         failed load the runner is in an undefined state: build a fresh one.
         """
         state = read_checkpoint(path)
