@@ -401,8 +401,8 @@ def main(argv: list[str] | None = None) -> None:
         try:
             _, task_config, _ = resolve_configs(cfg, args.num_envs, device, args.seed)
             rank_task_config(task_config, launch, "--num-envs" if args.num_envs else "task_config.env.num_envs")
-        except (ConfigError, UsageError) as error:
-            parser.exit(2, f"error: {error}\n")
+        except (ConfigError, KeyError, ValueError) as error:
+            parser.exit(2, f"error: {error.args[0] if isinstance(error, KeyError) else error}\n")
         distributed.init("nccl" if device.startswith("cuda") else "gloo", launch.rank, launch.world_size, device)
     try:
         train(args, cfg, launch, device, run_dir, resume, parser)

@@ -112,7 +112,11 @@ def broadcast_modules(modules: Iterable[nn.Module]) -> None:
     with torch.no_grad():
         for module in modules:
             for tensor in list(module.parameters()) + list(module.buffers()):
-                dist.broadcast(tensor.data, src=0)
+                received = tensor.detach().clone()
+                dist.broadcast(received, src=0)
+                # copy_ bumps the version counter that cached functions of parameters key on
+                # (EquivariantLinear's projected weights).
+                tensor.copy_(received)
 
 
 def gather_worlds(tensor: torch.Tensor, dim: int) -> torch.Tensor:

@@ -327,7 +327,7 @@ class MultiTaskPPORunner:
             self._raise_recorded_errors()
             for name, alg in self.algorithms.items():
                 alg.compute_returns(obs[name])
-            # From here on of all ranks' worlds, laid end to end: the curriculum and the logs see the whole run.
+            # Over the ranks (their worlds end to end): the curriculum and the logs count the whole run's episodes.
             done, success, mirrored = distributed.gather_worlds(flags, dim=2)
             totals = distributed.all_reduce_(torch.cat([reward_sum, task_reward_sum.reshape(1)]))
         self._obs = obs
@@ -513,9 +513,10 @@ class MultiTaskPPORunner:
         try:
             saved_ranks = int(state.get("world_size", 1))
             if saved_ranks != self.world_size:
-                raise CheckpointError(f"{path} was saved by {saved_ranks} processes, this run has {self.world_size}: "
-                                      "each process resumes its own worlds and RNG streams, so resume with "
-                                      f"torchrun --nproc-per-node {saved_ranks} (and --distributed)")
+                how = "one process" if saved_ranks == 1 else f"torchrun --nproc-per-node {saved_ranks} (--distributed)"
+                raise CheckpointError(f"{path} was saved by {saved_ranks} process{'es' if saved_ranks > 1 else ''}, "
+                                      f"this run has {self.world_size}: each process resumes its own worlds and RNG "
+                                      f"streams, so resume it with {how}")
             own = state if self.rank == 0 else state["other_ranks"][self.rank - 1]
             if state["signature"] != self._signature():
                 raise CheckpointError(f"{path}: saved for {state['signature']}, this runner has {self._signature()}")
