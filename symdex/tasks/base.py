@@ -233,6 +233,20 @@ class TaskEnv(ABC):
             raise ValueError(f"{what} gives the right arm of two, the scene has {self.num_agents} arms")
         return self._start_pose({self.arm_sides().index(-1.0): right}, (1,), what)
 
+    def _two_role_start(self, right: tuple[float, ...], left: tuple[float, ...], what: str) -> np.ndarray:
+        """The start of a task whose subtasks start differently: the right arm's first joints at
+        ``right`` (its first subtask's pose), the left arm's at the mirror image of ``left`` (the
+        right arm's pose for the second subtask, which the left arm holds in an unmirrored world);
+        ``what`` names the task in errors."""
+        if self.num_agents != 2:  # checked here, as this runs first (before _task_setup)
+            raise ValueError(f"{what} needs two arms, the scene has {self.num_agents}")
+        first = self._symmetric_start(right, f"{what} {self.subtask_names[0]}_q")
+        second = self._symmetric_start(left, f"{what} {self.subtask_names[1]}_q")
+        d = self.agent_action_dim
+        arm = self.arm_sides().index(1.0) * d
+        first[arm:arm + d] = second[arm:arm + d]
+        return first
+
     def _start_pose(self, arms: dict[int, tuple[float, ...]], elements: tuple[int, ...], what: str) -> np.ndarray:
         """The robots' default pose with the first joints of each arm ``a`` in ``arms`` set to
         ``arms[a]``, and for each group element g of ``elements`` the arms g takes them onto set to

@@ -125,16 +125,7 @@ class HandoverEnv(TaskEnv):
         return self.task
 
     def _reset_pose(self) -> np.ndarray:
-        """The giver's pose on the right arm, the receiver's on the left (the mirror image of the
-        right arm's receiver pose)."""
-        if self.num_agents != 2:  # checked here, as this runs first (before _task_setup)
-            raise ValueError(f"handover needs two arms, the scene has {self.num_agents}")
-        giver = self._symmetric_start(self.task.giver_q, "handover giver_q")
-        receiver = self._symmetric_start(self.task.receiver_q, "handover receiver_q")
-        d = self.agent_action_dim
-        left = self.arm_sides().index(1.0) * d
-        giver[left:left + d] = receiver[left:left + d]
-        return giver
+        return self._two_role_start(self.task.giver_q, self.task.receiver_q, "handover")
 
     def _task_setup(self) -> None:
         sim, dev, t = self.sim, self.wp_device, self.task

@@ -106,16 +106,7 @@ class ThreadingEnv(TaskEnv):
         return self.task
 
     def _reset_pose(self) -> np.ndarray:
-        """The cube arm's pose on the right arm, the drill arm's on the left (the mirror image of the
-        right arm's drill pose)."""
-        if self.num_agents != 2:  # checked here, as this runs first (before _task_setup)
-            raise ValueError(f"threading needs two arms, the scene has {self.num_agents}")
-        cube = self._symmetric_start(self.task.cube_q, "threading cube_q")
-        drill = self._symmetric_start(self.task.drill_q, "threading drill_q")
-        d = self.agent_action_dim
-        left = self.arm_sides().index(1.0) * d
-        cube[left:left + d] = drill[left:left + d]
-        return cube
+        return self._two_role_start(self.task.cube_q, self.task.drill_q, "threading")
 
     def _task_setup(self) -> None:
         sim, dev, t = self.sim, self.wp_device, self.task
