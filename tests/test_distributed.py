@@ -30,7 +30,7 @@ from tensordict import TensorDict
 from symdex.learning import adapters
 from symdex.learning.curriculum import CurriculumConfig
 from symdex.learning.distributed import rank_seed
-from symdex.learning.ppo import PPOConfig, equivariant_actor_critic
+from symdex.learning.ppo import NonFiniteError, PPOConfig, equivariant_actor_critic
 from symdex.learning.runner import CheckpointError, MultiTaskPPORunner, RunnerConfig, read_checkpoint
 from tests.toy_envs import ToyReachEnv
 
@@ -183,7 +183,25 @@ def toy_worker(rank: int, folder: Path) -> dict:
         baselines[adapter] = record_updates(baseline)
         baseline.learn(1)
     return {"updates": updates, "episodes": episodes, "written": writer.scalars, "metrics": metrics,
-            "windows": windows, "resumed": resumed_state, "straight": straight_state, "baselines": baselines}
+            "windows": windows, "resumed": resumed_state, "straight": straight_state, "baselines": baselines,
+            "error": non_finite_error(rank, seed)}
+
+
+def non_finite_error(rank: int, seed: int) -> str:
+    """What each rank raises when rank 1's world 3 reports a NaN reward."""
+    runner = MultiTaskPPORunner(toy_env(TOY_WORLDS // WORLD_SIZE, seed), toy_factory(), TOY_RUNNER)
+    step = runner.env.step
+
+    def poisoned_step(actions):
+        obs, rewards, dones, extras = step(actions)
+        if rank == 1:
+            rewards[3, 0] = float("nan")
+        return obs, rewards, dones, extras
+
+    runner.env.step = poisoned_step
+    with pytest.raises(NonFiniteError) as raised:
+        runner.learn(1)
+    return str(raised.value)
 
 
 def difference(a, b, where: str = "") -> float:
@@ -275,6 +293,9 @@ def test_two_gloo_ranks_update_as_one_process_on_their_worlds_and_resume(tmp_pat
     for r in ranks:
         assert difference(r["resumed"], r["straight"]) == 0.0
     assert ranks[0]["resumed"]["env"]["points"].ne(ranks[1]["resumed"]["env"]["points"]).any()
+
+    # A NaN on one rank stops both, with the same error, naming the world among all ranks' worlds.
+    assert [r["error"] for r in ranks] == ["non-finite reward for subtask 'fetch', first in world 11"] * WORLD_SIZE
 
     # A checkpoint of two ranks is refused by one process, in one line.
     single = MultiTaskPPORunner(toy_env(TOY_WORLDS // WORLD_SIZE, 3), toy_factory(), TOY_RUNNER)

@@ -463,7 +463,8 @@ class SubtaskPPO:
             self._minibatch = {key: torch.empty(index.shape[0], *source.shape[1:], dtype=source.dtype,
                                                 device=source.device) for key, source in rollout.items()}
             self._minibatch["worlds"] = torch.empty(index.shape[0], dtype=torch.long, device=self.device)
-            self._minibatch["advantage_moments"] = torch.empty(2, device=self.device)
+            if self._world_size > 1:
+                self._minibatch["advantage_moments"] = torch.empty(2, device=self.device)
         for key, source in rollout.items():
             torch.index_select(source, 0, index, out=self._minibatch[key])
         torch.remainder(index, self.storage.num_envs, out=self._minibatch["worlds"])
