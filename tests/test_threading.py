@@ -227,8 +227,9 @@ LIFT_HEIGHT = 0.2  # m: the grasped part's centre at least this high before it i
 CARRY_SPEED = 0.75  # of the arm's full rate while carrying: faster, the pinched objects slip
 IN_FRONT = 0.08  # m from the cube goal along the hole's axis: where the drill carries the pin tip
 SERVO_GAIN = 0.5  # of the least-squares step, each policy step (the arm lags its command)
-ALIGN_AT = 0.07  # the servo's first aim: the pin tip this far from the cube's centre, in line with the hole
-ALIGNED = 0.075  # the pin tip this near the cube's centre, the servo aims into the hole
+STANDOFF = 0.07  # m: the pin tip this far out from the cube's centre (2.5 cm out of the hole) until lined up
+LINED_UP = 0.01  # m: the pin tip this near the hole's axis goes in (the pin has 9 mm to the hole's walls)
+CUBE_HALF = 0.045  # m: a tip nearer the cube's centre along the axis is in the hole, and stays in
 INSERTED = 0.015  # the servo's aim: the pin tip this far from the cube's centre, 3 cm into the hole
 
 
@@ -267,11 +268,12 @@ def pick_plan(env, at, grasp, hand, carry_to, start, last):
     return [(np.concatenate([arm[:6], joints]), phase) for arm, joints, phase in stops]
 
 
-def pin_servo(env, drill_arm, jacobian, depth):
-    """Targets for the drill arm's joints that move the pin tip towards ``depth`` from the cube's
-    centre along the hole's axis with the pin along it, from where both objects are now: a damped
-    least-squares step of the palm's Jacobian (taken at the carry pose; the drill moves with the
-    palm), added to the arm's command. Along the axis it moves at most 1 cm a step, and only in line."""
+def pin_servo(env, drill_arm, jacobian):
+    """Targets for the drill arm's joints that move the pin tip onto the hole's axis with the pin
+    along it, and then in along the axis to INSERTED from the cube's centre, from where both
+    objects are now: a damped least-squares step of the palm's Jacobian (taken at the carry pose;
+    the drill moves with the palm), added to the arm's command. Until the tip is within LINED_UP
+    of the axis (or in the hole) it keeps STANDOFF out; along the axis it moves at most 1 cm a step."""
     layout, palm_body = env.layout, env.sim.robots[drill_arm].palm_body
 
     def targets(command):
@@ -280,12 +282,10 @@ def pin_servo(env, drill_arm, jacobian, depth):
         cube_r, drill_r = quat_to_matrix(cube[3:]), quat_to_matrix(drill[3:])
         hole = cube_r[:, 2] * np.sign(cube_r[:, 2] @ (drill[:3] - cube[:3]))  # towards the drill
         tip = drill[:3] + drill_r @ np.asarray(PIN_TIP)
-        offset = cube[:3] + depth * hole - tip
-        along = offset @ hole
-        across = offset - along * hole
-        # In line with the hole first: the pin advances only while its tip is within 1 cm of the axis.
-        advance = np.clip(along, -0.01, 0.01) if np.linalg.norm(across) < 0.01 else 0.0
-        error = np.concatenate([across + advance * hole, np.cross(drill_r[:, 0], hole)])
+        out = (tip - cube[:3]) @ hole
+        across = cube[:3] + out * hole - tip
+        aim = INSERTED if np.linalg.norm(across) < LINED_UP or out < CUBE_HALF else STANDOFF
+        error = np.concatenate([across + np.clip(aim - out, -0.01, 0.01) * hole, np.cross(drill_r[:, 0], hole)])
         lever = tip - palm[:3]
         cross = np.array([[0.0, -lever[2], lever[1]], [lever[2], 0.0, -lever[0]], [-lever[1], lever[0], 0.0]])
         tip_jacobian = np.vstack([jacobian[:3] - cross @ jacobian[3:], jacobian[3:]])
@@ -322,8 +322,7 @@ def thread_the_pin(mirrored):
     carried[22 * drill_arm:22 * drill_arm + 22] = plans[drill_arm][-1][0]
     jacobian = palm_jacobian(env.sim, carried, drill_arm)
     env.load_state_dict(episode)  # planning moved the robots: back to the episode's start
-    plans[drill_arm] += [(pin_servo(env, drill_arm, jacobian, ALIGN_AT), "align"),
-                         (pin_servo(env, drill_arm, jacobian, INSERTED), "insert")]
+    plans[drill_arm].append((pin_servo(env, drill_arm, jacobian), "insert"))
 
     def pin_distance(e):
         poses = e.sim.body_poses()[0].astype(np.float64)
@@ -335,8 +334,6 @@ def thread_the_pin(mirrored):
             return steps > 12
         if phase == "wait":  # the pin comes in once the cube is held at its goal
             return there > 0 and phases[cube_arm] == "hold"
-        if phase == "align":
-            return pin_distance(env) < ALIGNED
         return there > 0
 
     return follow_plans(env, plans, may_leave, {"lift": CARRY_SPEED, "carry": CARRY_SPEED},
@@ -345,12 +342,10 @@ def thread_the_pin(mirrored):
 
 @pytest.mark.parametrize("mirrored", [False, pytest.param(True, marks=pytest.mark.slow)])
 def test_a_scripted_pick_and_servo_threads_the_pin_into_the_hole(mirrored):
-    """Through the policy's action interface: each hand pinches its object from above (index finger
-    and thumb), the cube's carries it to the cube goal, the drill's brings the pin tip in front of
-    the hole and then, servoing on both objects' poses, 3 cm into it, the cube up in the air. The
-    env counts it threaded for the last 10-plus steps of the episode, from both starts; the 20
-    steps success needs are not reached: lining the pin up takes this servo ~30 steps."""
+    """Solvable through the policy's action interface: each hand pinches its object from above
+    (index finger and thumb), the cube's carries it to the cube goal, the drill's brings the pin
+    tip in front of the hole and then, servoing on both objects' poses, lines it up with the hole
+    and pushes it 3 cm in, where it stays the 20 steps success needs, the cube up in the air
+    (success at step 85 of 100 from the original start, 86 from the mirrored one)."""
     succeeded, trace = thread_the_pin(mirrored)
-    threaded = max(count for _, (_, count) in trace)
-    assert threaded >= 10, trace[-25:]
-    assert min(distance for _, (distance, _) in trace) < ThreadingConfig().threaded
+    assert succeeded is not None, trace[-25:]
