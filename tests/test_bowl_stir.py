@@ -92,6 +92,24 @@ def random_state(env, seed, stirring=False):
     return q, poses, velocities, element, rng.uniform(-1, 1, (n, env.num_actions))
 
 
+def test_observation_noise_is_drawn_apart_for_each_object():
+    """At the last stage each object's observed position carries its own noise (a kernel once gave
+    the whisk and all three balls the same offset), of at most the configured half-width."""
+    env = BowlStirEnv(BowlStirConfig(env=EnvConfig(num_envs=2, seed=5, curriculum_stage=10)))
+    env.reset()
+    env._task_observations(env.obs, env.critic)
+    row = env.get_observations()[env.subtask_names[0]]["policy"].numpy().astype(np.float64)
+    offsets = env.layouts(env.subtask_names[0])[0].offsets(env.agent_action_dim)
+    body_q = env.sim.body_poses().astype(np.float64)
+    bodies = [env.layout.whisk_body, *env.layout.ball_body.numpy()]
+    names = ["whisk_position", "ball0_position", "ball1_position", "ball2_position"]
+    limit = env.task.randomization.object_position_noise
+    for w in range(env.num_envs):
+        noise = np.array([row[w, offsets[n]] - body_q[w, b, :3] for n, b in zip(names, bodies)])
+        assert np.abs(noise).max() <= limit + 1e-6 and np.abs(noise).max() > 0.1 * limit
+        assert min(np.abs(noise[i] - noise[j]).max() for i in range(4) for j in range(i)) > 1e-4, noise
+
+
 def test_observations_match_the_numpy_reference(env):
     """Both subtasks' policy rows (120 and 105) and the privileged critic terms, in plain and
     mirrored worlds, with the bowl held in some worlds."""

@@ -85,8 +85,11 @@ def in_bowl(layout: BowlStirLayout, ball: wp.vec3, bowl: wp.vec3, bowl_r: wp.mat
 
 
 @wp.func
-def noisy(p: wp.vec3, scale: float, rng: wp.uint32) -> wp.vec3:
-    return p + scale * wp.vec3(2.0 * wp.randf(rng) - 1.0, 2.0 * wp.randf(rng) - 1.0, 2.0 * wp.randf(rng) - 1.0)
+def noisy(p: wp.vec3, scale: float, rng: wp.uint32, draw: int) -> wp.vec3:
+    """``p`` plus uniform noise of half-width ``scale``, from draw ``draw`` of the row's state: a
+    wp.func takes the state by value, so each object (and the joints, draw 0) needs its own."""
+    state = wp.rand_init(wp.int32(rng), draw)
+    return p + scale * wp.vec3(2.0 * wp.randf(state) - 1.0, 2.0 * wp.randf(state) - 1.0, 2.0 * wp.randf(state) - 1.0)
 
 
 @wp.kernel
@@ -120,12 +123,12 @@ def bowl_stir_observations(
     held = float(0.0)
     if bowl_hold[w] >= layout.bowl_hold_steps:
         held = 1.0
-    # Object noise first, the joints' after it (write_arm_block takes the state by value).
+    # Each object's noise from its own draw of the row's state, the joints' from the state itself.
     if k == 0:
-        whisk_p = noisy(body_position(view.body_q, whisk), noise, rng)
-        ball_0 = noisy(body_position(view.body_q, base + layout.ball_body[0]), noise, rng)
-        ball_1 = noisy(body_position(view.body_q, base + layout.ball_body[1]), noise, rng)
-        ball_2 = noisy(body_position(view.body_q, base + layout.ball_body[2]), noise, rng)
+        whisk_p = noisy(body_position(view.body_q, whisk), noise, rng, 1)
+        ball_0 = noisy(body_position(view.body_q, base + layout.ball_body[0]), noise, rng, 2)
+        ball_1 = noisy(body_position(view.body_q, base + layout.ball_body[1]), noise, rng, 3)
+        ball_2 = noisy(body_position(view.body_q, base + layout.ball_body[2]), noise, rng, 4)
         c = write_arm_block(view, obs, row, 0, w, agent, layout.palm_body[agent],
                             joint_noise_max * stage_fraction(stage[0]), rng)
         c = write_vec3(obs, row, c, whisk_p)
@@ -152,7 +155,7 @@ def bowl_stir_observations(
         for i in range(c, cc + 3):
             critic[row, i] = wp.clamp(critic[row, i], -clip, clip)
     else:
-        bowl_p = noisy(body_position(view.body_q, bowl), noise, rng)
+        bowl_p = noisy(body_position(view.body_q, bowl), noise, rng, 1)
         c = write_arm_block(view, obs, row, 0, w, agent, layout.palm_body[agent],
                             joint_noise_max * stage_fraction(stage[0]), rng)
         c = write_vec3(obs, row, c, bowl_p)
