@@ -465,6 +465,10 @@ def train(args, cfg: TrainConfig, launch, device: str | None, run_dir: Path, res
             dashboard = DashboardLogWriter(port=args.dashboard)
             runner.callbacks.append(dashboard)
             say(f"training dashboard: {dashboard.url}")
+            # The policy playing is a second process: in this one its simulation would share the
+            # training's device and threads (and its CUDA stream, which a captured step graph owns).
+            say(f"the newest checkpoint playing next to these curves: python -m symdex.dashboard --task {cfg.task} "
+                f"--run {run_dir}")
     # Wall-clock over every call of a resumed run, for the policy's card; the checkpoints carry it.
     wall_clock_before, learn_start = float(runner.metadata.get("wall_clock_s", 0.0)), time.perf_counter()
     runner.callbacks.append(lambda iteration, metrics: runner.metadata.update(

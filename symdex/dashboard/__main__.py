@@ -6,17 +6,44 @@
     python -m symdex.dashboard --replay rollout.npz
     python -m symdex.dashboard --run runs/lift --run runs/lift_b   # every logged scalar of two runs
     python -m symdex.dashboard --task box_lift --checkpoint runs/lift/export/policy.pt --run runs/lift
+    python -m symdex.dashboard --task box_lift --run runs/lift   # its newest checkpoint, swapped in as it trains
+
+With --task and --run but no --checkpoint, the policy is the newest checkpoints/model_N.pt of the
+first --run, looked for every few seconds and swapped in at an episode boundary.
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import json
+from pathlib import Path
 
 from symdex.groups import C2, C4, CyclicGroup, Representation, mirror_xz, quarter_turn_z
 
 # Bare scenes whose symmetry is not the bimanual xz mirror.
 SCENE_GROUPS: dict[str, tuple[CyclicGroup, Representation]] = {"four_arm_table": (C4, quarter_turn_z())}
+
+
+def run_config(run: str, task: str):
+    """The training config a run was started with (its run.json, which the train CLI writes), for
+    following its checkpoints; None where the run has no run.json. Raises UsageError where the run
+    trains another task than ``task``."""
+    from symdex.config import ConfigError, from_dict
+    from symdex.preflight import UsageError
+    from symdex.train import TrainConfig
+
+    path = Path(run) / "run.json"
+    if not path.is_file():
+        return None
+    try:
+        saved = json.loads(path.read_text())
+        cfg = from_dict(TrainConfig, saved["train_config"], str(path))
+    except (OSError, ValueError, KeyError, TypeError, ConfigError) as error:
+        raise UsageError(f"{path} does not describe a run's config ({error}); name it with --config") from None
+    if cfg.task != task:
+        raise UsageError(f"--task {task}, but {run} trains {cfg.task}: its checkpoints cannot play {task}")
+    return cfg
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -29,7 +56,8 @@ def main(argv: list[str] | None = None) -> None:
                         help="a training run (its directory or its tensorboard/): its logged scalars, re-read while "
                              "it trains; repeat to compare runs")
     parser.add_argument("--checkpoint", metavar="PATH",
-                        help="policy file or training checkpoint whose policy drives a task")
+                        help="policy file or training checkpoint whose policy drives a task (default with --run: "
+                             "the run's newest checkpoint, followed while it trains)")
     parser.add_argument("--config", help="training config (configs/) the task env and networks follow (default: "
                                          "the checkpoint's own, else cpu_default)")
     parser.add_argument("--host", default="127.0.0.1")
@@ -78,6 +106,8 @@ def main(argv: list[str] | None = None) -> None:
 
             cfg = load_train_config(args.config) if args.config else None
             trained = load_policy(args.checkpoint) if args.checkpoint else None
+            if trained is None and args.run and cfg is None:
+                cfg = run_config(args.run[0], args.task)
             if trained is not None:
                 if cfg is not None:
                     check_networks(trained.saved_config, cfg, args.checkpoint, f"--config {args.config}")
@@ -110,13 +140,21 @@ def main(argv: list[str] | None = None) -> None:
         # config trains them.
         order = TASKS[args.task][0].space.group.order
         try:
+            follower = None
             if trained is not None:
                 env, runner = build_for_policy(trained, order, args.device, args.seed, orbit=True, train_config=cfg)
                 policy = runner.env.policy({name: alg.actor for name, alg in runner.algorithms.items()})
+            elif args.run:
+                from symdex.dashboard.follow import CheckpointFollower
+
+                env, runner = build(cfg, num_envs=order, device=args.device, seed=args.seed, orbit=True)
+                actors = {name: alg.actor for name, alg in runner.algorithms.items()}
+                policy = runner.env.policy(actors)
+                follower = CheckpointFollower(Path(args.run[0]) / "checkpoints", runner.env.subtasks, actors)
             else:
                 env, _ = build(cfg, num_envs=order, device=args.device, seed=args.seed, orbit=True)
                 policy = None
-            source = TaskRollout(env, policy, task=args.task, policy_name=args.checkpoint or "")
+            source = TaskRollout(env, policy, task=args.task, policy_name=args.checkpoint or "", follower=follower)
         except (CheckpointError, ConfigError, KeyError, ValueError, NotAnOrbitEnv) as error:
             parser.exit(2, f"error: {error.args[0] if isinstance(error, KeyError) else error}\n")
     else:

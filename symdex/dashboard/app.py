@@ -49,6 +49,8 @@ NEWTON_OPTIONS_UNUSED = ("show_contacts", "show_contact_normals", "show_contact_
 there are no particles, springs or cloth, and picking is disabled (dragging a body would break the
 symmetry on show)."""
 DIVERGING = np.array([1.0, 0.9, 0.0])  # a body whose mirror error is over the threshold: no subtask's colour
+SHARED_TARGET = (235, 235, 235)  # a target no one subtask owns (box-lift's box goal): no subtask's colour either
+TARGET_RADIUS = 0.012  # m: visible next to a palm, small enough not to hide the fingers
 
 
 def _fmt(value: float) -> str:
@@ -105,10 +107,29 @@ class Dashboard:
         self.layout = layout_worlds(source.info.r3, first.body_q[0, :, :3].astype(np.float64))
         self.viewer.world_offsets = wp.array(self.layout.offsets, dtype=wp.vec3, device=source.model.device)
         self.labels, self.plane = add_markers(self.server.scene, source.info.r3, self.layout)
+        self.targets = self._add_targets(first)
         self._build_gui(recording_path)
         self.viewer.set_reset_callback(lambda: self._reset(self._seed))
         self._set_camera("front")
         self._restart(source.frames if isinstance(source, RecordedRollout) else [first])
+
+    def _add_targets(self, frame: Frame) -> list[list[viser.IcosphereHandle]]:
+        """A sphere per target point and world, in the colour of the subtask that owns the point (the
+        arm holding it is tinted alike); ``[world][point]``."""
+        info = self.source.info
+        handles = []
+        for world, label in enumerate(self._labels):
+            row = []
+            for point, name in enumerate(info.targets):
+                owner = next((k for k, subtask in enumerate(info.subtasks) if subtask in name.split("/")), None)
+                colour = SHARED_TARGET if owner is None else tuple(
+                    int(PALETTE[owner % len(PALETTE)][i:i + 2], 16) for i in (1, 3, 5))
+                position = (frame.targets[world, point] if frame.targets is not None else np.zeros(3))
+                row.append(self.server.scene.add_icosphere(
+                    f"/targets/{label}/{name}", radius=TARGET_RADIUS, color=colour, subdivisions=2,
+                    position=position + self.layout.offsets[world], cast_shadow=False, receive_shadow=False))
+            handles.append(row)
+        return handles
 
     # --- camera ---------------------------------------------------------------------------------
     def _set_camera(self, preset: str) -> None:
@@ -195,12 +216,17 @@ class Dashboard:
             follow = gui.add_button_group("Follow", self._labels)
             show_plane = gui.add_checkbox("Mirror plane", initial_value=True, disabled=self.plane is None)
             show_labels = gui.add_checkbox("World labels", initial_value=True)
+            show_targets = gui.add_checkbox("Task targets", initial_value=bool(source.info.targets),
+                                            disabled=not source.info.targets,
+                                            hint="Spheres where the task wants things: " +
+                                                 (", ".join(source.info.targets) or "this source has none"))
             self.colour_subtasks = gui.add_checkbox("Colour arms by subtask", initial_value=bool(source.info.subtasks),
                                                     disabled=not source.info.subtasks)
         camera.on_click(lambda e: put(_Command("camera", str(e.target.value))))
         follow.on_click(lambda e: put(_Command("camera", f"follow {e.target.value}")))
         show_plane.on_update(lambda e: self.plane is not None and setattr(self.plane, "visible", e.target.value))
         show_labels.on_update(lambda e: [setattr(label, "visible", e.target.value) for label in self.labels])
+        show_targets.on_update(lambda e: [setattr(h, "visible", e.target.value) for row in self.targets for h in row])
 
         with gui.add_folder("Symmetric rollout", order=1.0):
             gui.add_markdown(source.info.title)
@@ -213,6 +239,7 @@ class Dashboard:
             else:
                 self._action_mode = getattr(source, "action_mode", "")
             self.driver = gui.add_markdown("")
+            self.checkpoint_status = gui.add_markdown("")
             self.recording_file = gui.add_text("Recording file", initial_value=recording_path)
             save = gui.add_button("Save recording")
             save.on_click(lambda _: put(_Command("save", self.recording_file.value)))
@@ -229,10 +256,17 @@ class Dashboard:
         self.plots = PlotGroup(gui, folder, x_label="step", history=self._timeline.capacity)
         self._show_driver()
 
-    def _show_driver(self) -> None:
-        policy = self.source.info.policy
-        self.driver.content = (f"**actions** {self._action_mode or 'recorded'}"
-                               + (f" · **checkpoint** `{policy}`" if policy else ""))
+    def _show_driver(self, frame: Frame | None = None) -> None:
+        """The action mode and the checkpoint that acted at ``frame`` (which may change during a
+        rollout that follows a training run), else the source's."""
+        policy = (frame.policy if frame is not None else "") or self.source.info.policy
+        content = (f"**actions** {self._action_mode or 'recorded'}"
+                   + (f" · **checkpoint** `{policy}`" if policy else ""))
+        if self.driver.content != content:
+            self.driver.content = content
+        status = getattr(self.source, "checkpoint_status", "")
+        if self.checkpoint_status.content != status:
+            self.checkpoint_status.content = status
 
     def _apply_commands(self) -> None:
         while True:
@@ -397,6 +431,11 @@ class Dashboard:
             ended = next((f for f in reversed(timeline.frames[: timeline.index + 1]) if f.ended), None)
             self.episode_end.content = (f"**last episode end** step {ended.step}: {ended.ended}"
                                         if ended is not None else "")
+            self._show_driver(frame)
+            if frame.targets is not None:
+                for world, row in enumerate(self.targets):
+                    for point, handle in enumerate(row):
+                        handle.position = frame.targets[world, point] + self.layout.offsets[world]
         self._follow_world()
 
     def _readout(self, frame: Frame) -> str:

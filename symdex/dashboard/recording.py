@@ -8,7 +8,10 @@ mode, checkpoint) and the subtasks' robots. Arrays: ``body_q`` (T, worlds, bodie
 ``step`` and ``episode`` (T,), ``mirror`` (T, 2) (joints rad, bodies m), ``body_errors`` (T,
 worlds, bodies) float32, ``worst`` (T, 2) str (joint, body), ``curves`` (T, series) with NaN where a
 frame has no value, ``assignment`` and ``ended`` (T,) str, ``holders`` (T, worlds, subtasks) int
-(-1 without a task); ``meta`` is JSON naming the format and the series.
+(-1 without a task), ``policy`` (T,) str (the checkpoint that acted, for a rollout following a
+training run), ``targets`` (T, worlds, targets, 3) float32 (the task's target points, named in
+``meta``); ``meta`` is JSON naming the format and the series. Version 2 files (without the last
+two) still load.
 """
 
 from __future__ import annotations
@@ -25,7 +28,8 @@ from symdex.groups import CyclicGroup, Representation, SignedPerm
 from symdex.sim.simulation import build_model
 
 FORMAT = "symdex-rollout"
-VERSION = 2
+VERSION = 3
+READABLE = (2, VERSION)
 
 
 class RecordingError(ValueError):
@@ -47,7 +51,7 @@ def save_recording(path: str | Path, info: SourceInfo, frames: Sequence[Frame], 
             "group_order": info.r3.group.order, "r3": [list(generator.perm), list(generator.sign)],
             "r3_name": info.r3.name, "series": series, "subtasks": list(info.subtasks),
             "robot_bodies": [list(bodies) for bodies in info.robot_bodies], "policy": info.policy,
-            "action_mode": action_mode}
+            "action_mode": action_mode, "targets": list(info.targets)}
     worlds = frames[0].body_q.shape[0]
     no_holders = np.full((worlds, len(info.subtasks)), -1)
     path = Path(path)
@@ -61,7 +65,10 @@ def save_recording(path: str | Path, info: SourceInfo, frames: Sequence[Frame], 
             worst=np.array([[f.mirror.worst_joint, f.mirror.worst_body] for f in frames]).reshape(len(frames), 2),
             curves=curves, assignment=np.array([f.assignment for f in frames]),
             ended=np.array([f.ended for f in frames]),
-            holders=np.stack([no_holders if f.holders is None else f.holders for f in frames]))
+            holders=np.stack([no_holders if f.holders is None else f.holders for f in frames]),
+            policy=np.array([f.policy for f in frames]),
+            targets=np.stack([np.zeros((worlds, len(info.targets), 3)) if f.targets is None else f.targets
+                              for f in frames]).astype(np.float32))
     return path
 
 
@@ -76,18 +83,21 @@ def load_recording(path: str | Path) -> tuple[SourceInfo, list[Frame], str]:
         # numpy's reasons (pickled data, a missing key of an archive) advise on numpy, not on the file.
         raise RecordingError(f"{path} is not a rollout recording (the .npz the dashboard's Save recording "
                              "writes)") from error
-    if meta.get("format") != FORMAT or meta.get("version") != VERSION:
+    if meta.get("format") != FORMAT or meta.get("version") not in READABLE:
         raise RecordingError(f"{path}: format {meta.get('format')!r} v{meta.get('version')}, "
-                             f"this reader takes {FORMAT!r} v{VERSION}")
+                             f"this reader takes {FORMAT!r} v{' and v'.join(map(str, READABLE))}")
     perm, sign = meta["r3"]
     r3 = Representation(CyclicGroup(meta["group_order"]), SignedPerm(tuple(perm), tuple(sign)), meta["r3_name"])
     info = SourceInfo(scene=meta["scene"], r3=r3, dt=meta["dt"], title=meta["title"],
                       subtasks=tuple(meta["subtasks"]), robot_bodies=tuple(map(tuple, meta["robot_bodies"])),
-                      policy=meta["policy"])
+                      policy=meta["policy"], targets=tuple(meta.get("targets", ())))
     series = [tuple(key) for key in meta["series"]]
     try:
         arrays = {name: data[name] for name in ("step", "episode", "body_q", "mirror", "body_errors", "worst",
                                                 "curves", "assignment", "ended", "holders")}
+        steps = len(arrays["step"])
+        arrays["policy"] = data["policy"] if meta["version"] >= 3 else np.full(steps, "")
+        arrays["targets"] = data["targets"] if meta["version"] >= 3 else np.zeros((steps, 0, 0, 3), np.float32)
     except (OSError, ValueError, KeyError) as error:
         raise RecordingError(f"{path}: a damaged recording ({error.args[0]})") from error
     frames = []
@@ -104,7 +114,8 @@ def load_recording(path: str | Path) -> tuple[SourceInfo, list[Frame], str]:
             mirror=MirrorError(float(joints), float(bodies), str(worst_joint), str(worst_body),
                                arrays["body_errors"][t]),
             curves=curves, assignment=str(arrays["assignment"][t]),
-            holders=holders if holders.size and holders.min() >= 0 else None, ended=str(arrays["ended"][t])))
+            holders=holders if holders.size and holders.min() >= 0 else None, ended=str(arrays["ended"][t]),
+            policy=str(arrays["policy"][t]), targets=arrays["targets"][t] if info.targets else None))
     return info, frames, str(meta["action_mode"])
 
 

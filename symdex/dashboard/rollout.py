@@ -65,6 +65,8 @@ class Frame:
     assignment: str  # markdown: which arm holds which subtask (or why there are none)
     holders: np.ndarray | None = None  # (worlds, subtasks) int: the robot holding each subtask; None without a task
     ended: str = ""  # why the episode ended at this step, per world ("" while it runs)
+    policy: str = ""  # the checkpoint whose policy chose this step's action, where it changes during a rollout
+    targets: np.ndarray | None = None  # (worlds, len(SourceInfo.targets), 3) float: the task's target points
 
 
 @dataclass(frozen=True)
@@ -76,6 +78,7 @@ class SourceInfo:
     subtasks: tuple[str, ...] = ()  # the task's subtask names ("" for a bare scene)
     robot_bodies: tuple[tuple[int, ...], ...] = ()  # per robot, its bodies' indices within a world
     policy: str = ""  # what drives the worlds beyond the action mode (the checkpoint's path), if anything
+    targets: tuple[str, ...] = ()  # the task's target points' names (symdex.tasks.base.Targets), "<subtask>/..."
 
 
 class RolloutSource(Protocol):

@@ -16,7 +16,8 @@ import torch
 from tensordict import TensorDict
 from torch import nn
 
-from symdex.dashboard.rollout import Frame, MirrorMeter, Policy, SourceInfo, action_modes, world_labels
+from symdex.dashboard.follow import CheckpointFollower
+from symdex.dashboard.rollout import Frame, MirrorMeter, Policy, RandomActions, SourceInfo, action_modes, world_labels
 from symdex.learning.runner import scatter_subtask_actions
 from symdex.policy import load_actors, load_policy
 from symdex.learning.vec_env import SymmetricVecEnv
@@ -40,6 +41,8 @@ class OrbitEnv(SymmetricVecEnv, Protocol):
         Until the next reset, world n's random pushes and observation noise are g applied to those of
         world n - (n mod |G|), so that a g-equivariant policy keeps the worlds g-related."""
         ...
+
+    # Optional: ``targets()``, the task's target points (symdex.tasks.base.TaskEnv.targets), drawn as markers.
 
 
 def checkpoint_policy(path: str, env: SymmetricVecEnv, actors: Mapping[str, nn.Module]) -> Policy:
@@ -81,10 +84,15 @@ class TaskRollout:
     subtask where the term is a subtask's), and the successful episodes per world so far. A logged
     term that has been zero at every step since the reset (a health flag that never fired) is left
     out until it is not. ``policy_name`` (the checkpoint's path) is shown and recorded.
+
+    With a ``follower``, ``policy`` acts through the actors the follower loads the newest checkpoint
+    into; it looks for one between steps and swaps at episode boundaries (the curriculum stage
+    follows the checkpoint's). Until the first has loaded, the policy mode plays mirrored random
+    actions.
     """
 
     def __init__(self, env: OrbitEnv, policy: Policy | None = None, task: str = "task",
-                 policy_name: str = "") -> None:
+                 policy_name: str = "", follower: CheckpointFollower | None = None) -> None:
         missing = [name for name in ("reset_orbit", "sim", "symmetry") if not hasattr(env, name)]
         if missing:
             raise NotAnOrbitEnv(f"{type(env).__name__} lacks {missing}: a symmetric rollout needs an environment "
@@ -93,9 +101,16 @@ class TaskRollout:
         if env.num_envs != order:
             raise ValueError(f"a symmetric rollout under {env.symmetry.group} needs {order} worlds, "
                              f"the environment has {env.num_envs}")
+        if follower is not None and policy is None:
+            raise ValueError("following checkpoints needs the policy of the actors the follower loads into")
         self.env = env
         self.model = env.sim.model
+        self.follower = follower
         self._modes = action_modes(env.symmetry.joints, policy)
+        if follower is not None:
+            self._modes["policy"] = lambda seed: self._followed(policy, RandomActions(env.symmetry.joints, seed))
+        self._policy_name = policy_name
+        self._targets = env.targets if hasattr(env, "targets") else None
         self.action_modes = tuple(self._modes)
         self._mode = self.action_modes[0]
         self._labels = world_labels(order)
@@ -106,8 +121,24 @@ class TaskRollout:
             title=f"**{task}** (subtasks {', '.join(self._names)}) under {env.symmetry.group}: "
                   f"{order} worlds, {', '.join(self._labels)}",
             subtasks=self._names, robot_bodies=tuple(tuple(r.link_bodies) for r in env.sim.robots),
-            policy=policy_name)
+            policy=policy_name, targets=self._targets().names if self._targets is not None else ())
         self._start(0, 0)
+
+    def _followed(self, policy: Policy, meanwhile: Policy) -> Policy:
+        # Decided per call: the follower swaps only between episodes, so an episode has one of them.
+        return lambda obs: policy(obs) if self.follower.iteration is not None else meanwhile(obs)
+
+    @property
+    def checkpoint_status(self) -> str:
+        """One line on the checkpoint being followed ("" without a follower)."""
+        return self.follower.status if self.follower is not None else ""
+
+    def _playing(self) -> str:
+        if self._mode != "policy":
+            return ""
+        if self.follower is None:
+            return self._policy_name
+        return self.follower.playing or "none yet: random, mirrored actions"
 
     def set_action_mode(self, mode: str) -> None:
         if mode not in self._modes:
@@ -115,6 +146,8 @@ class TaskRollout:
         self._mode = mode
 
     def _start(self, seed: int, episode: int) -> None:
+        if self.follower is not None and self.follower.swap() and self.follower.stage != self.env.curriculum_stage:
+            self.env.set_curriculum_stage(self.follower.stage)
         self._obs = self.env.reset_orbit(seed + episode)
         self._episode = episode
         if episode == 0:
@@ -125,10 +158,15 @@ class TaskRollout:
             self._fired: set[str] = set()
 
     def reset(self, seed: int) -> Frame:
+        if self.follower is not None:
+            self.follower.poll()
         self._start(seed, 0)
-        return self._frame({})
+        return self._frame({}, playing=self._playing())
 
     def step(self) -> Frame:
+        if self.follower is not None:
+            self.follower.poll()
+        playing = self._playing()  # before an episode's end, where a newer checkpoint may take over
         obs, rewards, dones, extras = self.env.step(self._policy(self._obs).to(self.env.device))
         self._obs = obs
         self._step += 1
@@ -153,7 +191,7 @@ class TaskRollout:
                              for n, label in enumerate(self._labels) if ended[n])
             # The env auto-reset the finished worlds at random; put all of them back on an orbit.
             self._start(self._seed, self._episode + 1)
-        return self._frame(curves, why)
+        return self._frame(curves, why, playing)
 
     def _assignment(self) -> str:
         agents = self.env.subtask_agent.cpu().numpy()
@@ -162,9 +200,10 @@ class TaskRollout:
                 for n, label in enumerate(self._labels)]
         return "\n".join([f"| world | {' | '.join(self._names)} |", "|---" * (len(self._names) + 1) + "|", *rows])
 
-    def _frame(self, curves: Mapping[str, Mapping[str, float]], ended: str = "") -> Frame:
+    def _frame(self, curves: Mapping[str, Mapping[str, float]], ended: str = "", playing: str = "") -> Frame:
         sim = self.env.sim
         body_q = sim.body_poses().copy()  # on CPU a view of the state, which later steps overwrite
         return Frame(step=self._step, episode=self._episode, body_q=body_q, mirror=self._meter(sim.robot_q(), body_q),
                      curves=curves, assignment=self._assignment(), holders=self.env.subtask_agent.cpu().numpy(),
-                     ended=ended)
+                     ended=ended, policy=playing,
+                     targets=self._targets().points.astype(np.float32) if self._targets is not None else None)

@@ -12,7 +12,7 @@ from __future__ import annotations
 import warnings
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, NamedTuple
 
 import newton
 import numpy as np
@@ -41,6 +41,23 @@ if TYPE_CHECKING:
 # episode's 100 steps.
 READY_Q = (-0.1675, -0.7996, -0.7767, 1.4033, -1.567, -4.735,
            -0.12, 1.05, 0.15, 0.0, 0.03, 1.0, 0.27, 0.0, 0.0, 0.7, 0.3, 0.0, 1.396, 0.63, 0.08, 0.55)
+
+
+class Targets(NamedTuple):
+    """Where a task wants things to go, in every world (the dashboard's markers, and checks of them)."""
+
+    names: tuple[str, ...]  # one per point: "<subtask>/<what>" for a subtask's own target, else "<what>"
+    points: np.ndarray  # (worlds, points, 3) float64: world-frame positions (every world simulated at the origin)
+
+
+def rotation_matrices(quaternions: np.ndarray) -> np.ndarray:
+    """(..., 3, 3) rotations of (..., 4) quaternions (x, y, z, w)."""
+    x, y, z, w = np.moveaxis(quaternions / np.linalg.norm(quaternions, axis=-1, keepdims=True), -1, 0)
+    return np.stack([
+        np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], axis=-1),
+        np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], axis=-1),
+        np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], axis=-1),
+    ], axis=-2)
 
 
 @dataclass
@@ -278,6 +295,15 @@ class TaskEnv(ABC):
             vector = np.linalg.det(q_mat) * (q_mat @ np.asarray(rotation[:3]))
             poses.append([*(q_mat @ np.asarray(position)), *vector, rotation[3]])
         return wp.array(np.asarray(poses, np.float32), dtype=wp.transform, device=self.wp_device)
+
+    def targets(self) -> Targets:
+        """The task's target points now, as its kernels use them (goals, grasp points, waiting points),
+        each world's as that world's group element places them; none unless the task says."""
+        return Targets((), np.zeros((self.num_envs, 0, 3)))
+
+    def _element_goal(self, goal: wp.array) -> np.ndarray:
+        """(worlds, 3): each world's position of a ``goal_per_element`` goal, by its episode's group element."""
+        return goal.numpy()[self.element.numpy(), :3].astype(np.float64)
 
     def _reset_pose(self) -> np.ndarray:
         """Joint positions a world of the identity element starts from (one of element g from g . q), by default the

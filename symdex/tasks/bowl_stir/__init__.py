@@ -25,7 +25,7 @@ import numpy as np
 import torch
 import warp as wp
 
-from ..base import EnvConfig, TaskEnv
+from ..base import EnvConfig, Targets, TaskEnv
 from ..objects import RandomizedObjects
 from ..global_view import ARM_BLOCK, StudentLayout
 from ..observations import ARM_TERMS, LAST_ACTION, PALM_SURFACE_POINT, ObsLayout, ObsTerm
@@ -227,6 +227,11 @@ class BowlStirEnv(TaskEnv):
         stirring position holds."""
         return {"task/bowl_held": (self._bowl_hold_t >= self.task.bowl_hold_steps).float().mean(),
                 "task/stirring": (self._success_steps_t > 0).float().mean()}
+
+    def targets(self) -> Targets:
+        """Where the whisk's head and the bowl go, as this world's group element moves the goals."""
+        return Targets((f"{BEATER}/whisk goal", f"{BOWL}/bowl goal"),
+                       np.stack([self._element_goal(self.whisk_goal), self._element_goal(self.bowl_goal)], axis=1))
 
     def _task_arrays(self) -> dict[str, wp.array]:
         return {"initial_p": self.initial_p, "object_params": self.objects.params, "ball_start": self.balls.initial_p,

@@ -18,7 +18,7 @@ import warp as wp
 
 from ...sim.entities import RigidObject
 from ...sim.simulation import ARM_JOINTS
-from ..base import EnvConfig, TaskEnv
+from ..base import EnvConfig, Targets, TaskEnv, rotation_matrices
 from ..objects import RandomizedObjects
 from ..global_view import ARM_BLOCK, StudentLayout
 from ..observations import ARM_TERMS, LAST_ACTION, PALM_SURFACE_POINT, ObsLayout, ObsTerm
@@ -182,3 +182,14 @@ class BoxLiftEnv(TaskEnv):
 
     def _task_arrays(self) -> dict[str, wp.array]:
         return {"initial_box_p": self.initial_box_p, "object_params": self.object_params}
+
+    def targets(self) -> Targets:
+        """Each subtask's grasp point on the box side facing its arm (kernels.side_frame), and the box's goal."""
+        box = self.sim.body_poses()[:, self.box.body].astype(np.float64)
+        sides = self.layout.side_sign.numpy()[self.subtask_agent.cpu().numpy()]  # (worlds, subtasks)
+        local = np.stack([np.full_like(sides, self.layout.grasp_x), sides * self.layout.half_length,
+                          np.zeros_like(sides)], axis=-1)
+        grasp = box[:, None, :3] + np.einsum("wij,wkj->wki", rotation_matrices(box[:, 3:]), local)
+        goal = np.broadcast_to(np.asarray(self.task.goal, np.float64), (self.num_envs, 1, 3))
+        return Targets((*(f"{name}/grasp point" for name in self.subtask_names), "box goal"),
+                       np.concatenate([grasp, goal], axis=1))

@@ -18,7 +18,7 @@ import warp as wp
 
 from ...kernels.randomization import place_fixture, reset_object_joint, set_root_transforms
 from ...sim.entities import Articulation
-from ..base import READY_Q, EnvConfig, TaskEnv
+from ..base import READY_Q, EnvConfig, Targets, TaskEnv
 from ..objects import RandomizedObjects
 from ..global_view import ARM_BLOCK, StudentLayout
 from ..observations import ARM_TERMS, LAST_ACTION, ObsLayout, ObsTerm
@@ -182,6 +182,11 @@ class DrawerInsertEnv(TaskEnv):
     def _task_log(self) -> dict[str, torch.Tensor]:
         """The share of worlds with the toy let go in the drawer."""
         return {"task/toy_in_drawer": self._in_drawer_t.float().mean()}
+
+    def targets(self) -> Targets:
+        """The toy's goal over the open drawer: the cabinet's place plus the goal offset."""
+        cabinet = self.cabinet_pose.numpy()[:, :3].astype(np.float64)
+        return Targets((f"{TOY}/goal",), (cabinet + np.asarray(self.task.goal_offset))[:, None])
 
     def _task_arrays(self) -> dict[str, wp.array]:
         return {"initial_p": self.initial_p, "object_params": self.object_params, "cabinet_pose": self.cabinet_pose,

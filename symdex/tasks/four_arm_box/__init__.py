@@ -45,7 +45,7 @@ from ...groups import quarter_turn_z
 from ...kernels.randomization import reset_object_joint
 from ...sim.entities import Articulation
 from ...sim.simulation import SimConfig, SolverConfig
-from ..base import EnvConfig, TaskEnv
+from ..base import EnvConfig, Targets, TaskEnv
 from ..objects import RandomizedObjects
 from ..observations import ARM_TERMS, LAST_ACTION, PALM_SURFACE_POINT, ObsLayout, ObsTerm
 from . import kernels
@@ -258,6 +258,12 @@ class FourArmBoxEnv(TaskEnv):
         """How far the task got: the share of worlds whose first and second cube count as placed."""
         placed = (self._placed_t >= int(kernels.PLACED_STEPS)).float().mean(dim=0)
         return {"task/first_placed": placed[0], "task/second_placed": placed[1]}
+
+    def targets(self) -> Targets:
+        """Each picker's drop point in the box, and the second picker's waiting point until the first is placed."""
+        drops = self.goal_point.numpy().astype(np.float64)
+        return Targets((f"{PLACE_FIRST}/drop point", f"{PLACE_SECOND}/drop point", f"{PLACE_SECOND}/wait point"),
+                       np.concatenate([drops, self.wait_point.numpy()[:, None].astype(np.float64)], axis=1))
 
     def _task_arrays(self) -> dict[str, wp.array]:
         return {"initial_p": self.initial_p, "object_params": self.object_params, "goal_point": self.goal_point,

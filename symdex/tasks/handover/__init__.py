@@ -23,7 +23,7 @@ import numpy as np
 import torch
 import warp as wp
 
-from ..base import EnvConfig, TaskEnv
+from ..base import EnvConfig, Targets, TaskEnv
 from ..objects import RandomizedObjects
 from ..global_view import ARM_BLOCK, StudentLayout
 from ..observations import ARM_TERMS, LAST_ACTION, ObsLayout, ObsTerm
@@ -198,6 +198,11 @@ class HandoverEnv(TaskEnv):
         (reach_middle > 0), and of those counting towards success."""
         reach_middle, success_steps = self._log_views
         return {"task/passed": (reach_middle > 0).float().mean(), "task/held": (success_steps > 0).float().mean()}
+
+    def targets(self) -> Targets:
+        """The handover point H, where both hands bring the bottle, as this world's group element moves it."""
+        rotations = self._element_rotation.numpy().astype(np.float64)[self.element.numpy()]
+        return Targets(("handover point",), (rotations @ np.asarray(HANDOVER_POINT))[:, None])
 
     def _task_arrays(self) -> dict[str, wp.array]:
         return {"initial_p": self.initial_p, "object_params": self.object_params,

@@ -16,7 +16,7 @@ import numpy as np
 import torch
 import warp as wp
 
-from ..base import READY_Q, EnvConfig, TaskEnv
+from ..base import READY_Q, EnvConfig, Targets, TaskEnv
 from ..objects import RandomizedObjects
 from ..global_view import ARM_BLOCK, StudentLayout
 from ..observations import ARM_TERMS, LAST_ACTION, ObsLayout, ObsTerm
@@ -171,6 +171,11 @@ class TableCleanEnv(TaskEnv):
         """How far the task got: the share of worlds whose first and second cube count as placed."""
         placed = (self._placed_t >= int(kernels.PLACED_STEPS)).float().mean(dim=0)
         return {"task/first_placed": placed[0], "task/second_placed": placed[1]}
+
+    def targets(self) -> Targets:
+        """The tote point both cubes go to, and the point the second arm waits at until the first is placed."""
+        return Targets(("tote point", f"{SECOND}/wait point"),
+                       np.stack([self.tote_point.numpy(), self.wait_point.numpy()], axis=1).astype(np.float64))
 
     def _task_arrays(self) -> dict[str, wp.array]:
         return {"initial_p": self.initial_p, "object_params": self.object_params, "tote_point": self.tote_point,

@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import warp as wp
 
-from ..base import READY_Q, EnvConfig, TaskEnv
+from ..base import READY_Q, EnvConfig, Targets, TaskEnv
 from ..objects import RandomizedObjects
 from ..global_view import ARM_BLOCK, StudentLayout
 from ..observations import ARM_TERMS, LAST_ACTION, PALM_SURFACE_POINT, ObsLayout, ObsTerm
@@ -161,6 +161,11 @@ class ThreadingEnv(TaskEnv):
             self.tip_sensor.total_force, self.initial_p, self.element, self.cube_goal, self.drill_goal,
             self.success, self.weights],
             outputs=[self.terms, self.rewards])
+
+    def targets(self) -> Targets:
+        """Where the cube and the drill go, as this world's group element moves the goals."""
+        return Targets((f"{CUBE}/goal", f"{DRILL}/goal"),
+                       np.stack([self._element_goal(self.cube_goal), self._element_goal(self.drill_goal)], axis=1))
 
     def _task_arrays(self) -> dict[str, wp.array]:
         return {"initial_p": self.initial_p, "object_params": self.object_params}
