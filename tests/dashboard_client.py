@@ -105,6 +105,8 @@ class ViserClient:
             self.camera["look_at"] = np.asarray(message["look_at"], dtype=np.float64)
         elif kind == "SetSceneNodeVisibilityMessage" and message["name"] in self.scene:
             self.scene[message["name"]]["visible"] = message["visible"]
+        elif kind == "SetPositionMessage" and message["name"] in self.scene:
+            self.scene[message["name"]]["position"] = np.asarray(message["position"], dtype=np.float64)
         elif kind == "FileTransferStartDownload":
             self.downloads[message["transfer_uuid"]] = {**message, "parts": {}}
         elif kind == "FileTransferPart" and message["transfer_uuid"] in self.downloads:

@@ -155,6 +155,25 @@ def test_rewards_match_the_numpy_reference(env):
                 assert env._rewards_t[w, k].item() == pytest.approx(terms[w, k].sum(), rel=1e-5, abs=1e-4)
 
 
+def test_targets_are_the_reward_kernels_grasp_points_and_goal(env):
+    # Random arms, boxes (yawed) and assignments: the distance the kernel rewards each subtask's palm
+    # for is its grasping face's distance to that subtask's target point.
+    for seed in range(3):
+        q, box_p, yaw, actions, mirrored = random_state(env, 40 + seed)
+        set_state(env, q, box_p, yaw, actions, mirrored)
+        env._task_evaluate()
+        targets = env.targets()
+        body_q = env.sim.body_poses().astype(np.float64)
+        for w in range(env.num_envs):
+            for k in range(env.num_subtasks):
+                palm = body_q[w, env.sim.robots[int(env.subtask_agent[w, k])].palm_body]
+                face = palm[:3] + quat_to_matrix(palm[3:]) @ PALM_SURFACE_POINT
+                assert np.linalg.norm(face - targets.points[w, k]) == pytest.approx(
+                    env.palm_distances.numpy()[w, k], rel=1e-4, abs=1e-5)
+        assert targets.names[2] == "box goal"
+        np.testing.assert_allclose(targets.points[:, 2], np.tile(np.array(env.layout.goal), (env.num_envs, 1)))
+
+
 def mirror_box(box_p, yaw):
     return box_p * [1, -1, 1], -yaw
 

@@ -606,3 +606,122 @@ def test_in_headless_chromium_the_page_draws_and_exports_every_step(dashboard, c
     images = [np.asarray(Image.open(folder / f"frame_{step:05d}.png").convert("RGB")) for step in range(3)]
     assert all(image.shape[0] > 300 and image.std() > 10 for image in images)
     assert np.abs(images[2].astype(int) - images[0].astype(int)).max() > 0  # the arms moved
+
+
+def write_policy_file(path, subtasks, actors, scale: float) -> dict[str, torch.Tensor]:
+    """A policy file (symdex.policy's format) of ``actors`` with every weight set to ``scale``; returns
+    the first subtask's weights."""
+    state = {name: {k: torch.full_like(v, scale) for k, v in actor.state_dict().items()} for name, actor in actors.items()}
+    write_checksummed(str(path), {"format": POLICY_FORMAT, "train_config": None, "stage": 0, "card": {},
+                                  "subtasks": [[s.name, s.obs_dim, s.critic_obs_dim, s.action_dim] for s in subtasks],
+                                  "actors": state})
+    return state[subtasks[0].name]
+
+
+def test_the_newest_checkpoint_of_a_run_plays_from_an_episode_boundary(tabletop, tabletop_symmetry, tmp_path):
+    from symdex.dashboard.follow import CheckpointFollower
+    from symdex.dashboard.task import subtask_actor_policy
+
+    env = OrbitReachEnv(tabletop, tabletop_symmetry)
+    factory = mlp_actor_critic((16,))
+    actors = {s.name: factory(s).actor for s in env.subtasks}
+    folder = tmp_path / "run" / "checkpoints"
+    follower = CheckpointFollower(folder, env.subtasks, actors, poll_s=0.0)
+    rollout = TaskRollout(env, subtask_actor_policy(env, actors), task="reach", follower=follower)
+    board = Dashboard(rollout, port=0, recording_path=str(tmp_path / "rollout.npz"))
+    board.start()
+    viewer = ViserClient(board.server.get_port())
+
+    def says(text: str) -> str:
+        return viewer.wait_for(lambda: next((t for t in viewer.markdowns() if text in t), None), what=repr(text))
+
+    def step_to(step: int) -> None:
+        press(viewer, "Step")
+        wait_step(viewer, step)
+
+    try:
+        # No checkpoint yet: the policy mode plays mirrored random actions, and says so.
+        wait_step(viewer, 0)
+        says("waiting for the first checkpoint")
+        says("none yet: random, mirrored actions")
+        step_to(1)
+        first = write_policy_file(folder / "model_1.pt", env.subtasks, actors, 0.01)
+        step_to(2)  # found mid-episode, played from the next one (episodes end every third step)
+        says("`model_1.pt` read; it plays from the next episode")
+        assert board.frame.policy == "none yet: random, mirrored actions"
+        step_to(3)
+        step_to(4)
+        says("(iteration 1)")
+        says("playing the newest checkpoint, iteration 1")
+        torch.testing.assert_close(actors["reach"].state_dict(), first)
+
+        # A newer file that is half written is skipped in one line; the newest that reads plays next.
+        write_policy_file(folder / "model_2.pt", env.subtasks, actors, 0.02)
+        write_policy_file(folder / "model_3.pt", env.subtasks, actors, 0.03)
+        (folder / "model_3.pt").write_bytes((folder / "model_3.pt").read_bytes()[:-100])
+        step_to(5)
+        status = says("skipped `model_3.pt`")
+        assert "corrupt: checksum mismatch" in status and "`model_2.pt` read" in status and "\n" not in status
+        step_to(6)
+        step_to(7)
+        says("(iteration 2)")
+        assert float(next(iter(actors["reach"].state_dict().values())).flatten()[0]) == pytest.approx(0.02)
+
+        # Every change of policy falls on an episode's end: the step before it is the last of an episode.
+        frames = board.timeline.frames
+        changes = [(a, b) for a, b in zip(frames, frames[1:]) if a.policy != b.policy]
+        assert [b.policy for _, b in changes] == [f"{folder / 'model_1.pt'} (iteration 1)",
+                                                  f"{folder / 'model_2.pt'} (iteration 2)"]
+        assert all(a.ended for a, _ in changes)
+        # Recordings keep which checkpoint acted at each step.
+        press(viewer, "Save recording")
+        viewer.wait_for(lambda: any(t.startswith("saved") for t in viewer.markdowns()), what="the save")
+        assert [f.policy for f in load_recording(tmp_path / "rollout.npz")[1]] == [f.policy for f in frames]
+    finally:
+        viewer.close()
+        board.close()
+
+
+@pytest.fixture(scope="module")
+def box_lift_board():
+    from symdex.tasks.base import EnvConfig
+    from symdex.tasks.box_lift import BoxLiftConfig, BoxLiftEnv
+
+    env = BoxLiftEnv(BoxLiftConfig(env=EnvConfig(num_envs=2, orbit=True)))
+    rollout = TaskRollout(env, task="box_lift")
+    rollout.set_action_mode("random, mirrored")
+    board = Dashboard(rollout, port=0, seed=2)
+    board.start()
+    viewer = ViserClient(board.server.get_port())
+    yield env, board, viewer
+    viewer.close()
+    board.close()
+
+
+def test_box_lift_targets_are_drawn_where_the_env_puts_them_mirrored_in_g_s0(box_lift_board):
+    from symdex.dashboard.plots import PALETTE
+
+    env, board, viewer = box_lift_board
+    wait_step(viewer, 0)
+    press(viewer, "Step")
+    wait_step(viewer, 1)
+    targets = env.targets()
+    assert targets.names == ("side_a/grasp point", "side_b/grasp point", "box goal")
+    np.testing.assert_allclose(targets.points[0, 2], env.task.goal)
+    # The env's g·s0 is the mirror image of s0 (subtask k held by the mirrored arm): so are its targets.
+    np.testing.assert_allclose(targets.points[1], targets.points[0] @ H, atol=1e-5)
+    box = env.sim.body_poses()[:, env.box.body, :3]
+    assert np.all(np.linalg.norm(targets.points[:, :2] - box[:, None], axis=2) < 0.2)  # on the box's sides
+    for world, label in enumerate(("s0", "g·s0")):
+        for point, name in enumerate(targets.names):
+            node = f"/targets/{label}/{name}"
+            viewer.wait_for(lambda: node in viewer.scene and "position" in viewer.scene[node] and np.allclose(
+                viewer.scene[node]["position"], targets.points[world, point] + board.layout.offsets[world],
+                atol=1e-5), what=f"{node} at its target")
+    colour = lambda k: [int(PALETTE[k][i:i + 2], 16) for i in (1, 3, 5)]  # noqa: E731
+    assert list(viewer.scene["/targets/g·s0/side_a/grasp point"]["props"]["color"]) == colour(0)
+    assert list(viewer.scene["/targets/s0/side_b/grasp point"]["props"]["color"]) == colour(1)
+    choose(viewer, "GuiCheckboxMessage", "Task targets", False)
+    viewer.wait_for(lambda: viewer.scene["/targets/s0/box goal"].get("visible") is False, what="the targets hidden")
+    choose(viewer, "GuiCheckboxMessage", "Task targets", True)
+    viewer.wait_for(lambda: viewer.scene["/targets/s0/box goal"].get("visible") is True, what="the targets shown")

@@ -61,10 +61,11 @@ class CheckpointFollower:
         if now - self._polled < self.poll_s:
             return
         self._polled = now
-        newest_known = max(self.iteration or -1, self._pending[0] if self._pending else -1)
+        newest_known = max(-1 if self.iteration is None else self.iteration, self._pending[0] if self._pending else -1)
+        skipped: list[str] = []
         for iteration, path in checkpoints(self.folder):
             if iteration <= newest_known:
-                return
+                break
             try:
                 stat = path.stat()
             except OSError:  # removed since the listing (a run's cleanup)
@@ -75,15 +76,13 @@ class CheckpointFollower:
                 policy = load_policy(str(path))
             except CheckpointError as error:
                 self._skipped[path] = (stat.st_size, stat.st_mtime_ns)
-                self._skip(path.name, error)
+                skipped.append(f"skipped `{path.name}`: {error}")
                 continue
             self._pending = (iteration, policy)
-            self.status = f"`{path.name}` read; it plays from the next episode"
+            self.status = "; ".join([*skipped, f"`{path.name}` read; it plays from the next episode"])
             return
-
-    def _skip(self, name: str, error: CheckpointError) -> None:
-        waiting = "; waiting for the first checkpoint" if self.iteration is None else ""
-        self.status = f"skipped `{name}`: {error}{waiting}"
+        if skipped:
+            self.status = "; ".join(skipped) + ("; waiting for the first checkpoint" if self.iteration is None else "")
 
     def swap(self) -> bool:
         """At an episode boundary: put the waiting checkpoint into the actors. True if it did."""
@@ -96,7 +95,7 @@ class CheckpointFollower:
         except CheckpointError as error:
             if self._current is not None:  # a subtask's actor may have loaded before another's failed
                 load_actors(self._current, self.subtasks, self.actors)
-            self._skip(f"model_{iteration}.pt", error)
+            self.status = f"skipped `model_{iteration}.pt`: {error}"
             return False
         self._current = policy
         self.iteration, self.stage = iteration, policy.stage
