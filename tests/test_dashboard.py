@@ -6,6 +6,7 @@ from __future__ import annotations
 import base64
 import dataclasses
 import io
+import json
 import re
 import shutil
 import subprocess
@@ -418,6 +419,9 @@ def test_bad_input_stops_the_dashboard_before_the_build_in_one_line(tmp_path, ca
                                                    "subtasks": [], "actors": {}, "card": {}})
     (tmp_path / "side_a.onnx").write_bytes(b"\x08\x08")
     write_checksummed(str(tmp_path / "model_1.pt"), {"format_version": 1})
+    write_events(tmp_path / "clean", kl_spike_at=1, wall_start=1e9)
+    (tmp_path / "clean" / "run.json").write_text(json.dumps({"train_config": dataclasses.asdict(
+        load_train_config("cpu_default", ["task='table_clean'"]))}))
     for argv, message in (
             (["--task", "box_lift", "--checkpoint", str(tmp_path / "missing.pt")], "cannot read checkpoint"),
             (["--task", "box_lift", "--checkpoint", str(tmp_path / "side_a.onnx")], "is an ONNX export"),
@@ -426,6 +430,8 @@ def test_bad_input_stops_the_dashboard_before_the_build_in_one_line(tmp_path, ca
             (["--replay", str(tmp_path / "missing.npz")], "missing.npz: no such file"),
             (["--run", str(tmp_path / "no_run")], "no_run: no such directory"),
             (["--run", str(tmp_path)], "holds no TensorBoard event files"),
+            (["--task", "box_lift", "--run", str(tmp_path / "clean")],
+             f"--task box_lift, but {tmp_path / 'clean'} trains table_clean: its checkpoints cannot play box_lift"),
             (["--replay", str(tmp_path / "model_1.pt")], "model_1.pt is not a rollout recording"),
             (["--task", "box_lfit"], f"'box_lfit' is neither a task {sorted(TASKS)} nor a scene "
                                      f"{[name for name in scene_names() if name not in TASKS]}"),

@@ -4,5 +4,6 @@ live training curves and rollout recordings. ``python -m symdex.dashboard --help
 Plug-in points: a ``rollout.RolloutSource`` is what is shown (``rollout.SceneRollout`` for a bare
 scene, ``task.TaskRollout`` for a task environment, ``recording.ReplaySource`` for a file); a
 policy is any callable from observations to actions (``task.checkpoint_policy`` loads a runner
-checkpoint); ``training.DashboardLogWriter`` is a runner callback for live training curves.
+checkpoint; ``follow.CheckpointFollower`` swaps in a training run's newest one between episodes);
+``training.DashboardLogWriter`` is a runner callback for live training curves.
 """
