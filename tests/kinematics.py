@@ -4,19 +4,13 @@ joints, hand shapes, and a follower that drives the arms through the policy's ac
 import numpy as np
 import torch
 
+from symdex.sim.symmetry import rotation_matrices as quat_to_matrix
 from symdex.tasks.base import READY_Q
 
 HAND_OPEN = np.array(READY_Q[6:])  # pre-shaped open round a 7 cm cube (index, middle, ring, thumb)
 HAND_CLOSED = np.array([-0.12, 1.22, 0.30, 0.0, 0.03, 1.16, 0.43, 0.0, 0.0, 0.7, 0.3, 0.0, 1.396, 0.63, 0.08, 0.85])
 HAND_RELEASE = np.concatenate([HAND_OPEN[:12], [1.396, 0.63, 0.08, 0.2]])
 CUBE_IN_PALM = np.array([0.11, 0.015, 0.0])  # the grasped cube's centre in the palm frame
-
-
-def quat_to_matrix(q):
-    x, y, z, w = np.asarray(q, dtype=np.float64) / np.linalg.norm(q)
-    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-                     [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-                     [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
 
 
 def solve_palm_ik(sim, target_p, target_r, start, point=(0.0, 0.0, 0.0), iterations=200):

@@ -5,6 +5,7 @@ import dataclasses
 import numpy as np
 import pytest
 from conftest import random_joint_vectors
+from kinematics import quat_to_matrix
 
 from symdex.groups import C4, Representation, SignedPerm, quarter_turn_z
 from symdex.sim.symmetry import SymmetryError, derive_symmetry
@@ -13,16 +14,6 @@ from symdex.sim.symmetry import SymmetryError, derive_symmetry
 # flip), written in our per-finger joint order: joint1..6, if1..4, mf1..4, pf1..4, th1..4.
 RELEASE_ARM_SIGNS = [-1, 1, 1, -1, 1, -1]
 RELEASE_HAND_SIGNS = [-1, 1, 1, 1] * 3 + [1, 1, 1, 1]
-
-
-def quat_to_matrix(q):
-    q = np.asarray(q, dtype=np.float64)
-    x, y, z, w = np.moveaxis(q / np.linalg.norm(q, axis=-1, keepdims=True), -1, 0)
-    return np.stack([
-        np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
-        np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
-        np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1),
-    ], -2)
 
 
 def test_derived_c2_joint_representation_matches_the_release(tabletop_symmetry):

@@ -38,13 +38,15 @@ class SceneSymmetry:
     body_local: np.ndarray  # (bodies per world, 3, 3) m_b with R_{image}(g.q) = Q R_b(q) m_b
 
 
-def _quat_to_matrix(q: np.ndarray) -> np.ndarray:
-    x, y, z, w = q / np.linalg.norm(q)
-    return np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-    ])
+def rotation_matrices(quaternions: np.ndarray) -> np.ndarray:
+    """(..., 3, 3) float64 rotations of (..., 4) quaternions (x, y, z, w), normalised first."""
+    q = np.asarray(quaternions, dtype=np.float64)
+    x, y, z, w = np.moveaxis(q / np.linalg.norm(q, axis=-1, keepdims=True), -1, 0)
+    return np.stack([
+        np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], axis=-1),
+        np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], axis=-1),
+        np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], axis=-1),
+    ], axis=-2)
 
 
 def zero_configuration_frames(sim: Simulation) -> tuple[np.ndarray, np.ndarray]:
@@ -59,7 +61,7 @@ def zero_configuration_frames(sim: Simulation) -> tuple[np.ndarray, np.ndarray]:
     q.assign(np.where(free, q_np, 0.0))
     newton.eval_fk(model, q, model.joint_qd, state)
     body_q = state.body_q.numpy()[: sim.bodies_per_world]
-    return body_q[:, :3].astype(np.float64), np.stack([_quat_to_matrix(b[3:]) for b in body_q.astype(np.float64)])
+    return body_q[:, :3].astype(np.float64), rotation_matrices(body_q[:, 3:])
 
 
 def _joint_frames(sim: Simulation, positions: np.ndarray, rotations: np.ndarray):
@@ -77,7 +79,7 @@ def _joint_frames(sim: Simulation, positions: np.ndarray, rotations: np.ndarray)
         pp = positions[parent[j]] if parent[j] >= 0 else np.zeros(3)
         anchors.append(pp + rp @ x_p[j, :3])
         if joint_type[j] == int(newton.JointType.REVOLUTE):
-            world_axes.append(rp @ _quat_to_matrix(x_p[j, 3:]) @ axes[qd_start[j]])
+            world_axes.append(rp @ rotation_matrices(x_p[j, 3:]) @ axes[qd_start[j]])
         else:
             world_axes.append(None)
     return np.asarray(anchors), world_axes, child, joint_type

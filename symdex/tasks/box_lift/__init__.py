@@ -18,7 +18,8 @@ import warp as wp
 
 from ...sim.entities import RigidObject
 from ...sim.simulation import ARM_JOINTS
-from ..base import EnvConfig, Targets, TaskEnv, rotation_matrices
+from ...sim.symmetry import rotation_matrices
+from ..base import EnvConfig, Targets, TaskEnv
 from ..objects import RandomizedObjects
 from ..global_view import ARM_BLOCK, StudentLayout
 from ..observations import ARM_TERMS, LAST_ACTION, PALM_SURFACE_POINT, ObsLayout, ObsTerm
