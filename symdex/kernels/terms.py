@@ -9,10 +9,56 @@ Functions take world ``w`` and arm ``agent`` and read the simulation through ``S
 import warp as wp
 
 from .geometry import body_position, body_rotation, normalized_joint, rotation_angle, write_mat33, write_vec3
+from .randomization import STREAM_OBSERVATION_NOISE, stage_fraction, world_rng
 from .state import SimView
 
 
 # --- observations ---------------------------------------------------------------------------------
+@wp.struct
+class ObservationNoise:
+    """What every observation kernel needs to add its noise and clip (``TaskEnv.observation_noise``):
+    the noise widens with the curriculum, none at stage 0, to these half-widths at the last."""
+
+    seed: int
+    counter: wp.array(dtype=int)  # the env's step counter: fresh draws every step
+    stage: wp.array(dtype=int)
+    object_position: float  # uniform half-width on object positions at the last stage [m]
+    joint_position: float  # standard deviation on joint positions at the last stage [rad]
+    clip: float
+
+
+@wp.func
+def noise_rng(observation: ObservationNoise, w: int, k: int) -> wp.uint32:
+    """Subtask ``k``'s observation-noise stream in world ``w``."""
+    return world_rng(observation.seed, observation.counter, w, STREAM_OBSERVATION_NOISE + k, 0)
+
+
+@wp.func
+def object_noise(observation: ObservationNoise) -> float:
+    return observation.object_position * stage_fraction(observation.stage[0])
+
+
+@wp.func
+def joint_noise(observation: ObservationNoise) -> float:
+    return observation.joint_position * stage_fraction(observation.stage[0])
+
+
+@wp.func
+def clip_policy_columns(obs: wp.array2d(dtype=float), critic: wp.array2d(dtype=float), row: int, end: int,
+                        clip: float):
+    """Clip the policy's columns 0 .. end - 1 and copy them into the critic's row (whose first
+    columns are the policy's)."""
+    for i in range(end):
+        obs[row, i] = wp.clamp(obs[row, i], -clip, clip)
+        critic[row, i] = obs[row, i]
+
+
+@wp.func
+def clip_columns(values: wp.array2d(dtype=float), row: int, start: int, end: int, clip: float):
+    for i in range(start, end):
+        values[row, i] = wp.clamp(values[row, i], -clip, clip)
+
+
 @wp.func
 def write_arm_block(view: SimView, obs: wp.array2d(dtype=float), row: int, col: int, w: int, agent: int,
                     palm_body: int, joint_noise: float, rng: wp.uint32) -> int:

@@ -23,6 +23,7 @@ from tensordict import TensorDict
 from ..groups import Representation, mirror_xz
 from ..kernels.geometry import signed_permutation_rows
 from ..kernels.randomization import MAX_STAGE, advance_counter, reset_episodes
+from ..kernels.terms import ObservationNoise
 from ..learning.vec_env import SubtaskSpec
 from ..sim.simulation import OVERFLOW_GROUPS, SimConfig, Simulation
 from ..sim.symmetry import SceneSymmetry, agent_joint_representation, derive_symmetry
@@ -285,6 +286,16 @@ class TaskEnv(ABC):
             vector = np.linalg.det(q_mat) * (q_mat @ np.asarray(rotation[:3]))
             poses.append([*(q_mat @ np.asarray(position)), *vector, rotation[3]])
         return wp.array(np.asarray(poses, np.float32), dtype=wp.transform, device=self.wp_device)
+
+    def observation_noise(self) -> ObservationNoise:
+        """The observation kernels' noise and clip: the task randomization's position noises at the
+        last stage (none in orbit mode, whose worlds must stay exact images), drawn afresh each step."""
+        rnd, on = self.config.randomization, 0.0 if self.cfg.orbit else 1.0
+        noise = ObservationNoise()
+        noise.seed, noise.counter, noise.stage = self.seed, self.step_counter, self.stage
+        noise.object_position, noise.joint_position = on * rnd.object_position_noise, on * rnd.joint_position_noise
+        noise.clip = self.cfg.obs_clip
+        return noise
 
     def targets(self) -> Targets:
         """The task's target points now, as its kernels use them (goals, grasp points, waiting points),

@@ -201,13 +201,9 @@ class BowlStirEnv(TaskEnv):
         self.balls.stage_changed()
 
     def _task_observations(self, obs: wp.array, critic: wp.array) -> None:
-        rnd = self.task.randomization
-        noise = 0.0 if self.cfg.orbit else 1.0  # observation noise would break the exact orbits
         wp.launch(kernels.bowl_stir_observations, dim=(self.num_envs, self.num_subtasks), device=self.wp_device,
                   inputs=[self.view, self.layout, self.subtask_agent_wp, self.last_actions, self.element,
-                          self.whisk_goal, self.bowl_goal, self.bowl_hold, self.balls.params, self.seed,
-                          self.step_counter, self.stage, noise * rnd.object_position_noise,
-                          noise * rnd.joint_position_noise, self.cfg.obs_clip],
+                          self.whisk_goal, self.bowl_goal, self.bowl_hold, self.balls.params, self.observation_noise()],
                   outputs=[obs, critic])
 
     def _task_evaluate(self) -> None:

@@ -9,16 +9,21 @@ goals and the bowl arm's palm frame are the world's, turned by its group element
 import warp as wp
 
 from ...kernels.geometry import body_position, body_rotation, write_mat33, write_vec3
-from ...kernels.randomization import STREAM_OBSERVATION_NOISE, stage_fraction, world_rng
 from ...kernels.state import SimView
 from ...kernels.terms import (
+    ObservationNoise,
     axis_alignment,
+    clip_columns,
+    clip_policy_columns,
     frame_alignment,
     goal_progress,
     grasped,
     hand_joint_power,
     hold_count,
+    joint_noise,
     lift_fraction,
+    noise_rng,
+    object_noise,
     touches_other_than,
     weighted_fingertip_reach,
     write_arm_actions,
@@ -103,12 +108,7 @@ def bowl_stir_observations(
     bowl_goal: wp.array(dtype=wp.transform),
     bowl_hold: wp.array(dtype=int),
     ball_params: wp.array2d(dtype=float),  # (worlds, 3 + 1): the balls' masses, then the friction
-    noise_seed: int,
-    noise_counter: wp.array(dtype=int),
-    stage: wp.array(dtype=int),
-    object_noise_max: float,
-    joint_noise_max: float,
-    clip: float,
+    observation: ObservationNoise,
     obs: wp.array2d(dtype=float),
     critic: wp.array2d(dtype=float),
 ):
@@ -116,8 +116,8 @@ def bowl_stir_observations(
     row = k * subtask_agent.shape[0] + w
     agent = subtask_agent[w, k]
     base = w * view.bodies_per_world
-    rng = world_rng(noise_seed, noise_counter, w, STREAM_OBSERVATION_NOISE + k, 0)
-    noise = object_noise_max * stage_fraction(stage[0])
+    rng = noise_rng(observation, w, k)
+    noise = object_noise(observation)
     whisk, bowl = base + layout.whisk_body, base + layout.bowl_body
     g = element[w]
     held = float(0.0)
@@ -130,7 +130,7 @@ def bowl_stir_observations(
         ball_1 = noisy(body_position(view.body_q, base + layout.ball_body[1]), noise, rng, 3)
         ball_2 = noisy(body_position(view.body_q, base + layout.ball_body[2]), noise, rng, 4)
         c = write_arm_block(view, obs, row, 0, w, agent, layout.palm_body[agent],
-                            joint_noise_max * stage_fraction(stage[0]), rng)
+                            joint_noise(observation), rng)
         c = write_vec3(obs, row, c, whisk_p)
         c = write_mat33(obs, row, c, body_rotation(view.body_q, whisk))
         c = write_vec3(obs, row, c, ball_0)
@@ -142,9 +142,7 @@ def bowl_stir_observations(
         c = write_vec3(obs, row, c, wp.transform_get_translation(whisk_goal[g]))
         c = write_mat33(obs, row, c, wp.quat_to_matrix(wp.transform_get_rotation(whisk_goal[g])))
         c = write_arm_actions(last_actions, obs, row, c, w, agent, view.agent_dofs)
-        for i in range(c):
-            obs[row, i] = wp.clamp(obs[row, i], -clip, clip)
-            critic[row, i] = obs[row, i]
+        clip_policy_columns(obs, critic, row, c, observation.clip)
         # Privileged: the bowl, the whisk's motion, whether the bowl is held, the sampled physics.
         cc = write_vec3(critic, row, c, body_position(view.body_q, bowl))
         cc = write_vec3(critic, row, cc, wp.spatial_top(view.body_qd[whisk]))
@@ -152,28 +150,24 @@ def bowl_stir_observations(
         critic[row, cc] = held
         critic[row, cc + 1] = ball_params[w, 0]
         critic[row, cc + 2] = ball_params[w, ball_params.shape[1] - 1]
-        for i in range(c, cc + 3):
-            critic[row, i] = wp.clamp(critic[row, i], -clip, clip)
+        clip_columns(critic, row, c, cc + 3, observation.clip)
     else:
         bowl_p = noisy(body_position(view.body_q, bowl), noise, rng, 1)
         c = write_arm_block(view, obs, row, 0, w, agent, layout.palm_body[agent],
-                            joint_noise_max * stage_fraction(stage[0]), rng)
+                            joint_noise(observation), rng)
         c = write_vec3(obs, row, c, bowl_p)
         c = write_mat33(obs, row, c, body_rotation(view.body_q, bowl))
         c = write_vec3(obs, row, c, wp.spatial_top(view.body_qd[bowl]))
         c = write_vec3(obs, row, c, wp.transform_get_translation(bowl_goal[g]))
         c = write_mat33(obs, row, c, wp.quat_to_matrix(wp.transform_get_rotation(bowl_goal[g])))
         c = write_arm_actions(last_actions, obs, row, c, w, agent, view.agent_dofs)
-        for i in range(c):
-            obs[row, i] = wp.clamp(obs[row, i], -clip, clip)
-            critic[row, i] = obs[row, i]
+        clip_policy_columns(obs, critic, row, c, observation.clip)
         # Privileged: the whisk, the bowl's spin, whether it is held, the sampled friction.
         cc = write_vec3(critic, row, c, body_position(view.body_q, whisk))
         cc = write_vec3(critic, row, cc, wp.spatial_bottom(view.body_qd[bowl]))
         critic[row, cc] = held
         critic[row, cc + 1] = ball_params[w, ball_params.shape[1] - 1]
-        for i in range(c, cc + 2):
-            critic[row, i] = wp.clamp(critic[row, i], -clip, clip)
+        clip_columns(critic, row, c, cc + 2, observation.clip)
 
 
 @wp.func

@@ -8,14 +8,19 @@ simulation is read through ``SimView``, the building blocks come from ``symdex.k
 import warp as wp
 
 from ...kernels.geometry import body_position, body_rotation, rotation_angle, write_mat33, write_vec3
-from ...kernels.randomization import STREAM_OBSERVATION_NOISE, stage_fraction, world_rng
 from ...kernels.state import SimView
 from ...kernels.terms import (
+    ObservationNoise,
     any_link_contact,
+    clip_columns,
+    clip_policy_columns,
     frame_alignment,
     goal_progress,
     hand_joint_power,
     hold_count,
+    joint_noise,
+    noise_rng,
+    object_noise,
     write_arm_actions,
     write_arm_block,
 )
@@ -91,12 +96,7 @@ def box_lift_observations(
     subtask_agent: wp.array2d(dtype=int),
     last_actions: wp.array2d(dtype=float),
     object_params: wp.array2d(dtype=float),  # (worlds, 2): mass, friction
-    noise_seed: int,
-    noise_counter: wp.array(dtype=int),
-    stage: wp.array(dtype=int),  # observation noise widens with the curriculum, none at stage 0
-    object_noise_max: float,  # uniform half-width on the box position at the last stage [m]
-    joint_noise_max: float,  # standard deviation on joint positions at the last stage [rad]
-    clip: float,
+    observation: ObservationNoise,
     obs: wp.array2d(dtype=float),  # (subtasks * worlds, obs dim), row k * worlds + w
     critic: wp.array2d(dtype=float),  # (subtasks * worlds, critic dim)
 ):
@@ -107,24 +107,21 @@ def box_lift_observations(
     other = 1 - agent
     base = w * view.bodies_per_world
     body_q = view.body_q
-    rng = world_rng(noise_seed, noise_counter, w, STREAM_OBSERVATION_NOISE + k, 0)
-    noise_scale = stage_fraction(stage[0])
+    rng = noise_rng(observation, w, k)
     box = base + layout.box_body
     # The box's noise is drawn first, the joints' after it (write_arm_block takes the state by value).
-    box_p = body_position(body_q, box) + object_noise_max * noise_scale * wp.vec3(
+    box_p = body_position(body_q, box) + object_noise(observation) * wp.vec3(
         2.0 * wp.randf(rng) - 1.0, 2.0 * wp.randf(rng) - 1.0, 2.0 * wp.randf(rng) - 1.0)
     side_p, side_r = side_frame(layout, body_q, base, agent)
 
-    c = write_arm_block(view, obs, row, 0, w, agent, layout.palm_body[agent], joint_noise_max * noise_scale, rng)
+    c = write_arm_block(view, obs, row, 0, w, agent, layout.palm_body[agent], joint_noise(observation), rng)
     c = write_vec3(obs, row, c, box_p)
     c = write_mat33(obs, row, c, body_rotation(body_q, box))
     c = write_vec3(obs, row, c, side_p)
     c = write_mat33(obs, row, c, side_r)
     obs[row, c] = layout.half_length
     c = write_arm_actions(last_actions, obs, row, c + 1, w, agent, view.agent_dofs)
-    for i in range(c):
-        obs[row, i] = wp.clamp(obs[row, i], -clip, clip)
-        critic[row, i] = obs[row, i]
+    clip_policy_columns(obs, critic, row, c, observation.clip)
 
     # Privileged: the box's twist, the other palm and the sampled physics. No elapsed time: time-outs
     # are bootstrapped with V(final observation), which at a time no stored sample has would be
@@ -137,8 +134,7 @@ def box_lift_observations(
     cc = write_mat33(critic, row, cc, body_rotation(body_q, other_palm))
     critic[row, cc] = object_params[w, 0]
     critic[row, cc + 1] = object_params[w, 1]
-    for i in range(c, cc + 2):
-        critic[row, i] = wp.clamp(critic[row, i], -clip, clip)
+    clip_columns(critic, row, c, cc + 2, observation.clip)
 
 
 @wp.kernel

@@ -158,13 +158,11 @@ class DrawerInsertEnv(TaskEnv):
             self.cabinet_pose, self.cabinet.root_joint, len(sim.world_joint_labels)], outputs=[sim.model.joint_X_p])
 
     def _task_observations(self, obs: wp.array, critic: wp.array) -> None:
-        rnd, sim = self.task.randomization, self.sim
-        noise = 0.0 if self.cfg.orbit else 1.0  # observation noise would break the exact orbits
+        sim = self.sim
         wp.launch(kernels.drawer_observations, dim=(self.num_envs, self.num_subtasks), device=self.wp_device,
                   inputs=[self.view, self.layout, sim.coords_per_world, sim.dofs_per_world, self.subtask_agent_wp,
-                          self.last_actions, self.cabinet_pose, self.in_drawer, self.object_params, self.seed,
-                          self.step_counter, self.stage, noise * rnd.object_position_noise,
-                          noise * rnd.joint_position_noise, self.cfg.obs_clip],
+                          self.last_actions, self.cabinet_pose, self.in_drawer, self.object_params,
+                          self.observation_noise()],
                   outputs=[obs, critic])
 
     def _task_evaluate(self) -> None:

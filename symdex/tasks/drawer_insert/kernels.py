@@ -8,14 +8,19 @@ observed and rewarded from the arm that holds it, ``subtask_agent[w, k]``.
 import warp as wp
 
 from ...kernels.geometry import body_position, body_rotation, normalized_joint, write_mat33, write_vec3
-from ...kernels.randomization import STREAM_OBSERVATION_NOISE, stage_fraction, world_rng
 from ...kernels.state import SimView
 from ...kernels.terms import (
+    ObservationNoise,
+    clip_columns,
+    clip_policy_columns,
     goal_progress,
     grasped,
     hand_joint_power,
     hold_count,
+    joint_noise,
     lift_fraction,
+    noise_rng,
+    object_noise,
     released,
     touches_other_than,
     weighted_fingertip_reach,
@@ -92,12 +97,7 @@ def drawer_observations(
     cabinet: wp.array(dtype=wp.transform),  # (worlds,) the cabinet's pose this episode
     in_drawer: wp.array(dtype=bool),
     object_params: wp.array2d(dtype=float),  # (worlds, 1 + 1): the toy's mass, friction
-    noise_seed: int,
-    noise_counter: wp.array(dtype=int),
-    stage: wp.array(dtype=int),
-    object_noise_max: float,
-    joint_noise_max: float,
-    clip: float,
+    observation: ObservationNoise,
     obs: wp.array2d(dtype=float),
     critic: wp.array2d(dtype=float),
 ):
@@ -105,14 +105,13 @@ def drawer_observations(
     row = k * subtask_agent.shape[0] + w
     agent = subtask_agent[w, k]
     base = w * view.bodies_per_world
-    rng = world_rng(noise_seed, noise_counter, w, STREAM_OBSERVATION_NOISE + k, 0)
-    noise_scale = stage_fraction(stage[0])
+    rng = noise_rng(observation, w, k)
     toy = base + layout.toy_body
     # Object noise first, the joints' after it (write_arm_block takes the state by value).
-    toy_p = body_position(view.body_q, toy) + object_noise_max * noise_scale * wp.vec3(
+    toy_p = body_position(view.body_q, toy) + object_noise(observation) * wp.vec3(
         2.0 * wp.randf(rng) - 1.0, 2.0 * wp.randf(rng) - 1.0, 2.0 * wp.randf(rng) - 1.0)
     opening = normalized_joint(drawer_opening(view, layout, w, coords_per_world), 0.0, layout.drawer_max)
-    c = write_arm_block(view, obs, row, 0, w, agent, layout.palm_body[agent], joint_noise_max * noise_scale, rng)
+    c = write_arm_block(view, obs, row, 0, w, agent, layout.palm_body[agent], joint_noise(observation), rng)
     c = write_vec3(obs, row, c, toy_p)
     if k == 1:
         handle_p, handle_r = handle_pose(view, layout, base)
@@ -120,9 +119,7 @@ def drawer_observations(
         c = write_mat33(obs, row, c, handle_r)
     obs[row, c] = opening
     c = write_arm_actions(last_actions, obs, row, c + 1, w, agent, view.agent_dofs)
-    for i in range(c):
-        obs[row, i] = wp.clamp(obs[row, i], -clip, clip)
-        critic[row, i] = obs[row, i]
+    clip_policy_columns(obs, critic, row, c, observation.clip)
     # Privileged: the toy's orientation and velocity, where the cabinet stands (the toy arm does not
     # observe it although it moves), the drawer's speed, whether the toy is in, the sampled physics.
     cc = write_mat33(critic, row, c, body_rotation(view.body_q, toy))
@@ -132,8 +129,7 @@ def drawer_observations(
     critic[row, cc + 1] = float(in_drawer[w])
     critic[row, cc + 2] = object_params[w, 0]
     critic[row, cc + 3] = object_params[w, 1]
-    for i in range(c, cc + 4):
-        critic[row, i] = wp.clamp(critic[row, i], -clip, clip)
+    clip_columns(critic, row, c, cc + 4, observation.clip)
 
 
 @wp.func

@@ -10,13 +10,19 @@ Subtask ``k`` of world ``w`` is observed and rewarded from the arm that holds it
 import warp as wp
 
 from ...kernels.geometry import body_position, body_rotation, normalized_joint, write_mat33, write_vec3
-from ...kernels.randomization import STREAM_OBSERVATION_NOISE, stage_fraction, world_rng
+from ...kernels.randomization import stage_fraction
 from ...kernels.state import SimView
 from ...kernels.terms import (
+    ObservationNoise,
+    clip_columns,
+    clip_policy_columns,
     grasped,
     hand_joint_power,
     hold_count,
+    joint_noise,
     lift_fraction,
+    noise_rng,
+    object_noise,
     released,
     touches_other_than,
     weighted_fingertip_reach,
@@ -145,12 +151,7 @@ def four_arm_observations(
     wait_point: wp.array(dtype=wp.vec3),
     placed: wp.array2d(dtype=int),
     object_params: wp.array2d(dtype=float),  # (worlds, 3 + 1): cube masses, the box's, friction
-    noise_seed: int,
-    noise_counter: wp.array(dtype=int),
-    stage: wp.array(dtype=int),
-    object_noise_max: float,
-    joint_noise_max: float,
-    clip: float,
+    observation: ObservationNoise,
     obs: wp.array2d(dtype=float),
     critic: wp.array2d(dtype=float),
 ):
@@ -159,9 +160,8 @@ def four_arm_observations(
     agent = subtask_agent[w, k]
     base = w * view.bodies_per_world
     body_q = view.body_q
-    rng = world_rng(noise_seed, noise_counter, w, STREAM_OBSERVATION_NOISE + k, 0)
-    noise_scale = stage_fraction(stage[0])
-    noise = object_noise_max * noise_scale
+    rng = noise_rng(observation, w, k)
+    noise = object_noise(observation)
     item = layout.item[k]
     box_p = body_position(body_q, base + layout.box_body) + noise * wp.vec3(
         2.0 * wp.randf(rng) - 1.0, 2.0 * wp.randf(rng) - 1.0, 0.0)
@@ -171,7 +171,7 @@ def four_arm_observations(
     else:
         seen = flap_push_point(view, layout, base, item)
     seen = seen + noise * wp.vec3(2.0 * wp.randf(rng) - 1.0, 2.0 * wp.randf(rng) - 1.0, 2.0 * wp.randf(rng) - 1.0)
-    c = write_arm_block(view, obs, row, 0, w, agent, layout.palm_body[agent], joint_noise_max * noise_scale, rng)
+    c = write_arm_block(view, obs, row, 0, w, agent, layout.palm_body[agent], joint_noise(observation), rng)
     c = write_vec3(obs, row, c, seen)
     if layout.role[k] == PICK:
         c = write_vec3(obs, row, c, box_p)
@@ -182,9 +182,7 @@ def four_arm_observations(
         obs[row, c] = placed_flag(placed, w, 0) * placed_flag(placed, w, 1)
         c = c + 1
     c = write_arm_actions(last_actions, obs, row, c, w, agent, view.agent_dofs)
-    for i in range(c):
-        obs[row, i] = wp.clamp(obs[row, i], -clip, clip)
-        critic[row, i] = obs[row, i]
+    clip_policy_columns(obs, critic, row, c, observation.clip)
     # Privileged, the same for every subtask: both cubes, the box's orientation, both flaps, the
     # counters' state, the sampled physics.
     cc = write_vec3(critic, row, c, body_position(body_q, base + layout.cube_body[0]))
@@ -195,8 +193,7 @@ def four_arm_observations(
         critic[row, cc + 2 + f] = placed_flag(placed, w, f)
         critic[row, cc + 4 + f] = object_params[w, f]
     critic[row, cc + 6] = object_params[w, object_params.shape[1] - 1]
-    for i in range(c, cc + 7):
-        critic[row, i] = wp.clamp(critic[row, i], -clip, clip)
+    clip_columns(critic, row, c, cc + 7, observation.clip)
 
 
 @wp.func

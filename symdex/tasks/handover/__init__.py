@@ -169,13 +169,10 @@ class HandoverEnv(TaskEnv):
                   outputs=[self.at_handover_steps, self.reach_middle])
 
     def _task_observations(self, obs: wp.array, critic: wp.array) -> None:
-        rnd = self.task.randomization
-        noise = 0.0 if self.cfg.orbit else 1.0  # observation noise would break the exact orbits
         wp.launch(kernels.handover_observations, dim=(self.num_envs, self.num_subtasks), device=self.wp_device,
                   inputs=[self.view, self.layout, self.subtask_agent_wp, self.element, self._element_rotation,
                           self.last_actions, self.at_handover_steps, self.reach_middle, self.success_steps,
-                          self.object_params, self.seed, self.step_counter, self.stage,
-                          noise * rnd.object_position_noise, noise * rnd.joint_position_noise, self.cfg.obs_clip],
+                          self.object_params, self.observation_noise()],
                   outputs=[obs, critic])
 
     def _task_evaluate(self) -> None:

@@ -16,15 +16,20 @@ their four.
 import warp as wp
 
 from ...kernels.geometry import body_position, body_rotation, write_mat33, write_vec3
-from ...kernels.randomization import STREAM_OBSERVATION_NOISE, stage_fraction, world_rng
 from ...kernels.state import SimView
 from ...kernels.terms import (
+    ObservationNoise,
     axis_alignment,
+    clip_columns,
+    clip_policy_columns,
     frame_alignment,
     goal_progress,
     grasped,
     hand_joint_power,
     hold_count,
+    joint_noise,
+    noise_rng,
+    object_noise,
     released,
     touches_other_than,
     write_arm_actions,
@@ -135,12 +140,7 @@ def handover_observations(
     reach_middle: wp.array(dtype=int),
     success_steps: wp.array(dtype=int),
     object_params: wp.array2d(dtype=float),  # (worlds, 1 + 1): the bottle's mass, friction
-    noise_seed: int,
-    noise_counter: wp.array(dtype=int),
-    stage: wp.array(dtype=int),
-    object_noise_max: float,
-    joint_noise_max: float,
-    clip: float,
+    observation: ObservationNoise,
     obs: wp.array2d(dtype=float),
     critic: wp.array2d(dtype=float),
 ):
@@ -151,21 +151,18 @@ def handover_observations(
     agent = subtask_agent[w, k]
     base = w * view.bodies_per_world
     bottle = base + layout.bottle_body
-    rng = world_rng(noise_seed, noise_counter, w, STREAM_OBSERVATION_NOISE + k, 0)
-    noise_scale = stage_fraction(stage[0])
+    rng = noise_rng(observation, w, k)
     # Object noise first, the joints' after it (write_arm_block takes the state by value).
-    bottle_p = body_position(view.body_q, bottle) + object_noise_max * noise_scale * wp.vec3(
+    bottle_p = body_position(view.body_q, bottle) + object_noise(observation) * wp.vec3(
         2.0 * wp.randf(rng) - 1.0, 2.0 * wp.randf(rng) - 1.0, 2.0 * wp.randf(rng) - 1.0)
     goal_p, goal_r = world_frame(element_rotation, element[w], layout.handover_point, layout.handover_rotation)
-    c = write_arm_block(view, obs, row, 0, w, agent, layout.palm_body[agent], joint_noise_max * noise_scale, rng)
+    c = write_arm_block(view, obs, row, 0, w, agent, layout.palm_body[agent], joint_noise(observation), rng)
     c = write_vec3(obs, row, c, bottle_p)
     c = write_mat33(obs, row, c, body_rotation(view.body_q, bottle))
     c = write_vec3(obs, row, c, goal_p)
     c = write_mat33(obs, row, c, goal_r)
     c = write_arm_actions(last_actions, obs, row, c, w, agent, view.agent_dofs)
-    for i in range(c):
-        obs[row, i] = wp.clamp(obs[row, i], -clip, clip)
-        critic[row, i] = obs[row, i]
+    clip_policy_columns(obs, critic, row, c, observation.clip)
     # Privileged: the bottle's twist, the other palm, the counters the rewards are gated on, the
     # sampled physics.
     twist = view.body_qd[bottle]
@@ -177,8 +174,7 @@ def handover_observations(
     critic[row, cc + 2] = scaled_count(success_steps[w])
     critic[row, cc + 3] = object_params[w, 0]
     critic[row, cc + 4] = object_params[w, 1]
-    for i in range(c, cc + 5):
-        critic[row, i] = wp.clamp(critic[row, i], -clip, clip)
+    clip_columns(critic, row, c, cc + 5, observation.clip)
 
 
 @wp.kernel

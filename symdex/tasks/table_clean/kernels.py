@@ -9,13 +9,18 @@ places it too. Subtask ``k`` of world ``w`` is observed and rewarded from the ar
 import warp as wp
 
 from ...kernels.geometry import body_position, body_rotation, write_mat33, write_vec3
-from ...kernels.randomization import STREAM_OBSERVATION_NOISE, stage_fraction, world_rng
 from ...kernels.state import SimView
 from ...kernels.terms import (
+    ObservationNoise,
+    clip_columns,
+    clip_policy_columns,
     grasped,
     hand_joint_power,
     hold_count,
+    joint_noise,
     lift_fraction,
+    noise_rng,
+    object_noise,
     released,
     touches_other_than,
     weighted_fingertip_reach,
@@ -109,12 +114,7 @@ def table_clean_observations(
     wait_point: wp.array(dtype=wp.vec3),
     placed: wp.array2d(dtype=int),
     object_params: wp.array2d(dtype=float),  # (worlds, 3 + 1): masses, then friction
-    noise_seed: int,
-    noise_counter: wp.array(dtype=int),
-    stage: wp.array(dtype=int),
-    object_noise_max: float,
-    joint_noise_max: float,
-    clip: float,
+    observation: ObservationNoise,
     obs: wp.array2d(dtype=float),
     critic: wp.array2d(dtype=float),
 ):
@@ -123,24 +123,21 @@ def table_clean_observations(
     agent = subtask_agent[w, k]
     base = w * view.bodies_per_world
     body_q = view.body_q
-    rng = world_rng(noise_seed, noise_counter, w, STREAM_OBSERVATION_NOISE + k, 0)
-    noise_scale = stage_fraction(stage[0])
-    noise = object_noise_max * noise_scale
+    rng = noise_rng(observation, w, k)
+    noise = object_noise(observation)
     cube = base + layout.cube_body[k]
     # Object noise first, the joints' after it (write_arm_block takes the state by value).
     cube_p = body_position(body_q, cube) + noise * wp.vec3(
         2.0 * wp.randf(rng) - 1.0, 2.0 * wp.randf(rng) - 1.0, 2.0 * wp.randf(rng) - 1.0)
     tote_p = body_position(body_q, base + layout.tote_body) + noise * wp.vec3(
         2.0 * wp.randf(rng) - 1.0, 2.0 * wp.randf(rng) - 1.0, 0.0)
-    c = write_arm_block(view, obs, row, 0, w, agent, layout.palm_body[agent], joint_noise_max * noise_scale, rng)
+    c = write_arm_block(view, obs, row, 0, w, agent, layout.palm_body[agent], joint_noise(observation), rng)
     c = write_vec3(obs, row, c, cube_p)
     c = write_vec3(obs, row, c, tote_p)
     if k == 1:
         c = write_vec3(obs, row, c, goal_point(placed[w, 0], tote_point[w], wait_point[w]))
     c = write_arm_actions(last_actions, obs, row, c, w, agent, view.agent_dofs)
-    for i in range(c):
-        obs[row, i] = wp.clamp(obs[row, i], -clip, clip)
-        critic[row, i] = obs[row, i]
+    clip_policy_columns(obs, critic, row, c, observation.clip)
     # Privileged: the own cube's orientation and velocity, the other cube, the counters' state, the
     # sampled physics.
     cc = write_mat33(critic, row, c, body_rotation(body_q, cube))
@@ -156,8 +153,7 @@ def table_clean_observations(
     critic[row, cc + 1] = first_placed
     critic[row, cc + 2] = object_params[w, k]
     critic[row, cc + 3] = object_params[w, object_params.shape[1] - 1]
-    for i in range(c, cc + 4):
-        critic[row, i] = wp.clamp(critic[row, i], -clip, clip)
+    clip_columns(critic, row, c, cc + 4, observation.clip)
 
 
 @wp.func

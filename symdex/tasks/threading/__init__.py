@@ -143,12 +143,9 @@ class ThreadingEnv(TaskEnv):
         self.drill_goal = self.goal_per_element(t.drill_goal, QUARTER)
 
     def _task_observations(self, obs: wp.array, critic: wp.array) -> None:
-        rnd = self.task.randomization
-        noise = 0.0 if self.cfg.orbit else 1.0  # observation noise would break the exact orbits
         wp.launch(kernels.threading_observations, dim=(self.num_envs, self.num_subtasks), device=self.wp_device,
                   inputs=[self.view, self.layout, self.subtask_agent_wp, self.last_actions, self.object_params,
-                          self.seed, self.step_counter, self.stage, noise * rnd.object_position_noise,
-                          noise * rnd.joint_position_noise, self.cfg.obs_clip],
+                          self.observation_noise()],
                   outputs=[obs, critic])
 
     def _task_evaluate(self) -> None:

@@ -9,16 +9,21 @@ Subtask ``k`` of world ``w`` is observed and rewarded from the arm that holds it
 import warp as wp
 
 from ...kernels.geometry import body_position, body_rotation, rotation_angle, write_mat33, write_vec3
-from ...kernels.randomization import STREAM_OBSERVATION_NOISE, stage_fraction, world_rng
 from ...kernels.state import SimView
 from ...kernels.terms import (
+    ObservationNoise,
     axis_alignment,
+    clip_columns,
+    clip_policy_columns,
     frame_alignment,
     goal_progress,
     grasped,
     hand_joint_power,
     hold_count,
+    joint_noise,
     lift_fraction,
+    noise_rng,
+    object_noise,
     touches_other_than,
     weighted_fingertip_reach,
     write_arm_actions,
@@ -79,12 +84,7 @@ def threading_observations(
     subtask_agent: wp.array2d(dtype=int),
     last_actions: wp.array2d(dtype=float),
     object_params: wp.array2d(dtype=float),  # (worlds, 2 + 1): cube mass, drill mass, friction
-    noise_seed: int,
-    noise_counter: wp.array(dtype=int),
-    stage: wp.array(dtype=int),
-    object_noise_max: float,
-    joint_noise_max: float,
-    clip: float,
+    observation: ObservationNoise,
     obs: wp.array2d(dtype=float),
     critic: wp.array2d(dtype=float),
 ):
@@ -92,8 +92,8 @@ def threading_observations(
     row = k * subtask_agent.shape[0] + w
     agent = subtask_agent[w, k]
     base = w * view.bodies_per_world
-    rng = world_rng(noise_seed, noise_counter, w, STREAM_OBSERVATION_NOISE + k, 0)
-    noise = object_noise_max * stage_fraction(stage[0])
+    rng = noise_rng(observation, w, k)
+    noise = object_noise(observation)
     cube, drill = base + layout.cube_body, base + layout.drill_body
     # Object noise first, the joints' after it (write_arm_block takes the state by value).
     cube_p = body_position(view.body_q, cube) + noise * wp.vec3(
@@ -101,15 +101,13 @@ def threading_observations(
     drill_p = body_position(view.body_q, drill) + noise * wp.vec3(
         2.0 * wp.randf(rng) - 1.0, 2.0 * wp.randf(rng) - 1.0, 2.0 * wp.randf(rng) - 1.0)
     c = write_arm_block(view, obs, row, 0, w, agent, layout.palm_body[agent],
-                        joint_noise_max * stage_fraction(stage[0]), rng)
+                        joint_noise(observation), rng)
     c = write_vec3(obs, row, c, cube_p)
     c = write_mat33(obs, row, c, body_rotation(view.body_q, cube))
     c = write_vec3(obs, row, c, drill_p)
     c = write_mat33(obs, row, c, body_rotation(view.body_q, drill))
     c = write_arm_actions(last_actions, obs, row, c, w, agent, view.agent_dofs)
-    for i in range(c):
-        obs[row, i] = wp.clamp(obs[row, i], -clip, clip)
-        critic[row, i] = obs[row, i]
+    clip_policy_columns(obs, critic, row, c, observation.clip)
     # Privileged: both objects' velocities, the pin tip, the sampled physics.
     cc = write_vec3(critic, row, c, wp.spatial_top(view.body_qd[cube]))
     cc = write_vec3(critic, row, cc, wp.spatial_top(view.body_qd[drill]))
@@ -117,8 +115,7 @@ def threading_observations(
     cc = write_vec3(critic, row, cc, tip)
     for i in range(3):
         critic[row, cc + i] = object_params[w, i]
-    for i in range(c, cc + 3):
-        critic[row, i] = wp.clamp(critic[row, i], -clip, clip)
+    clip_columns(critic, row, c, cc + 3, observation.clip)
 
 
 @wp.func
