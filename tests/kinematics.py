@@ -54,11 +54,16 @@ MIRROR = np.diag([1.0, -1.0, 1.0])
 def plan_for_arm(env, arm, start, plan):
     """One arm's stops from ``plan(view)``, which plans for the right arm on the scene seen through
     ``view`` (points are mapped by it and yaws scaled by its [1, 1]): the right arm plans on the scene
-    itself, the left on its mirror image, and takes the mirror image of those joints."""
+    itself, the left on its mirror image, and takes the mirror image of those joints (of a stop
+    planned on the way, see follow_plans, once it is)."""
     if env.arm_sides()[arm] < 0:
         return plan(np.eye(3))
     mirror = env.symmetry.joints(1)
-    return [(mirror.apply(np.concatenate([q, start[22:]]))[22:], phase) for q, phase in plan(MIRROR)]
+
+    def mirrored(q):
+        return mirror.apply(np.concatenate([q, start[22:]]))[22:]
+
+    return [((lambda e, q=q: mirrored(q(e))) if callable(q) else mirrored(q), phase) for q, phase in plan(MIRROR)]
 
 
 def palm_down(fingers_yaw):
@@ -72,32 +77,50 @@ def palm_rotation(normal, fingers):
     return np.column_stack([x, np.cross(z, x), z])
 
 
-def follow_plans(env, plans, may_leave, speeds=None, on_step=None):
+def follow_plans(env, plans, may_leave, speeds=None, on_step=None, synchronised=False, passing=()):
     """Drive world 0 through the policy's action interface along one plan per arm: a list of
-    (22 joint targets, phase name) stops. ``may_leave(arm, phase, there, steps, phases)`` says when an
-    arm moves on from a stop: ``there`` counts the steps since its command reached the stop (0 until
-    then), ``steps`` those since it left the last one, ``phases`` holds every arm's current phase.
-    ``speeds`` caps the action (the share of the joint's full rate) in the named phases. Returns the
-    step success came at (None if the episode ended first) and per step the phases and ``on_step``."""
+    (22 joint targets, phase name) stops; a stop's targets may instead be a function of the env,
+    planned when the arm moves on to it (from where things are by then). ``may_leave(arm, phase,
+    there, steps, phases)`` says when an arm moves on from a stop: ``there`` counts the steps since its
+    command reached the stop (0 until then), ``steps`` those since it left the last one, ``phases``
+    holds every arm's current phase. ``speeds`` caps the action (the share of the joint's full rate)
+    in the named phases. ``synchronised``: each arm's six arm joints reach a stop together (a straight
+    line in joint space, the path its waypoints were planned on) instead of each at its full rate.
+    Stops of the ``passing`` phases are waypoints: the arm moves on once its arm joints' command is
+    within a step of one, at full pace (a waypoint reached exactly would cost a partial step), the
+    hand shaping on the way. Returns the step success came at (None if the episode ended first) and
+    per step the phases and ``on_step``."""
     scale = env.sim.action_scale.numpy().astype(np.float64)
     lower, upper = env.sim.joint_limits()
-    plans = [[(np.clip(q, lower[:22], upper[:22]), phase) for q, phase in plan] for plan in plans]
     speeds = speeds or {}
     stops, there, steps, trace = [0] * len(plans), [0] * len(plans), [0] * len(plans), []
+    targets = [None] * len(plans)
+
+    def enter(arm, stop):
+        stops[arm], there[arm], steps[arm] = stop, 0, 0
+        q = plans[arm][stop][0]
+        targets[arm] = np.clip(q(env) if callable(q) else q, lower[:22], upper[:22])
+
+    for arm in range(len(plans)):
+        enter(arm, 0)
     for step in range(1, env.max_episode_length + 1):
         command = env.sim.command.numpy()[0].astype(np.float64)
         action = np.zeros(env.num_actions)
         for arm, plan in enumerate(plans):
-            joints = slice(22 * arm, 22 * arm + 22)
-            target, phase = plan[stops[arm]]
-            there[arm] = there[arm] + 1 if np.abs(target - command[joints]).max() < 1e-3 else 0
+            arm_joints = slice(22 * arm, 22 * arm + 22)
+            while (plan[stops[arm]][1] in passing and stops[arm] < len(plan) - 1
+                   and np.all(np.abs(targets[arm] - command[arm_joints])[:6] <= scale[arm_joints][:6])):
+                enter(arm, stops[arm] + 1)
+            there[arm] = there[arm] + 1 if np.abs(targets[arm] - command[arm_joints]).max() < 1e-3 else 0
             steps[arm] += 1
             phases = [p[s][1] for p, s in zip(plans, stops)]
-            if stops[arm] < len(plan) - 1 and may_leave(arm, phase, there[arm], steps[arm], phases):
-                stops[arm], there[arm], steps[arm] = stops[arm] + 1, 0, 0
-                target, phase = plan[stops[arm]]
-            limit = speeds.get(phase, 1.0)
-            action[joints] = np.clip((target - command[joints]) / scale[joints], -limit, limit)
+            if stops[arm] < len(plan) - 1 and may_leave(arm, plan[stops[arm]][1], there[arm], steps[arm], phases):
+                enter(arm, stops[arm] + 1)
+            limit = speeds.get(plan[stops[arm]][1], 1.0)
+            delta = (targets[arm] - command[arm_joints]) / scale[arm_joints]
+            if synchronised:
+                delta[:6] /= max(1.0, np.abs(delta[:6]).max())
+            action[arm_joints] = np.clip(delta, -limit, limit)
         _, _, dones, extras = env.step(torch.as_tensor(action, dtype=torch.float32)[None])
         trace.append(([p[s][1] for p, s in zip(plans, stops)], on_step(env) if on_step else None))
         if bool(extras["success"][0]):
