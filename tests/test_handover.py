@@ -5,14 +5,17 @@ import numpy as np
 import pytest
 import torch
 
-from kinematics import quat_to_matrix, solve_palm_ik
+from kinematics import follow_plans, palm_rotation, plan_for_arm, quat_to_matrix, solve_palm_ik
+from symdex.sim.simulation import SimConfig, Simulation
 from symdex.tasks.base import EnvConfig
 from symdex.tasks.handover import (
     BOTTOM,
+    GIVER_Q,
     HANDOVER_POINT,
     HANDOVER_ROTATION,
     PREGRASP_POINT,
     PREGRASP_ROTATION,
+    RECEIVER_Q,
     TOP,
     HandoverConfig,
     HandoverEnv,
@@ -354,103 +357,200 @@ def test_the_arms_start_where_their_subtasks_begin_in_every_world(started):
         assert body_q[w, hands, 2].min() > 0.24 + 0.03  # over the bottle's top, wherever it stands
 
 
-# --- a scripted giver: grasp the bottle, bring it to H ---------------------------------------------
+# --- a scripted handover: the giver brings the bottle to H, the receiver takes it ------------------
 GIVER_GRASP = np.column_stack([[0.0, 1.0, 0.0], [0.0, 0.0, 1.0], [1.0, 0.0, 0.0]])  # the start pose's palm frame
-GRASP_REACH = 0.09  # the palm's origin this far from the bottle's axis, on the giver's side (-y)
-GRASP_HEIGHT = 0.075  # the palm's origin over the table: the hand round the bottle's lower half
-# ... and this far past the bottle's axis along the fingers (+x): the bottle nearer the thumb, which
-# closes on it as the fingers do (centred, the fingers pushed a light or slippery bottle away first).
-GRASP_ALONG = 0.012
+# The bottle's centre in the palm frame at the grasp: 9 cm out along the palm's normal (the thumb's
+# tip reaches it there), 6 cm towards the thumb's side (the palm's origin as low as the ring finger
+# clears the table: the hand round the bottle's lowest part, leaving its top half to the receiver)
+# and 12 mm behind the knuckles (nearer the thumb, which closes on it as the fingers do).
+GRASP_IN_PALM = np.array([0.09, 0.06, -0.012])
+# The hand shape at which thumb and fingers first press the bottle in that grasp (measured; the
+# receiver's pinch is the same). Both hands close on the way in: the giver's to 60 % of the way from
+# its start shape while it slides down round the bottle, the receiver's to half of it while it
+# comes down onto it, across the bottle's axis.
+CONTACT = np.array([0.0, 0.77, 0.94, 0.87] * 3 + [1.39, 0.38, 0.0, 0.38])
 CLOSED = np.array([0.0, 1.0, 1.0, 0.9] * 3 + [1.39, 1.0, 0.0, 0.6])
 SQUEEZE = 0.1  # rad a hand joint closes further once grasped, to hold on through the carry
-TO_HANDOVER = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]])  # -90 degrees about x: up -> +y
+# Lifted, the bottle slides onto the palm's face (the thumb sweeps it there) and settles with its
+# axis along the palm's y: its centre's place in the palm from then on.
+SETTLED_IN_PALM = np.array([0.049, 0.045, -0.024])
+# The giver's palm at handover: facing down and forward, the fingers 34 degrees up along +x. Of the
+# poses that put the settled bottle within 3 cm of H with its axis within 12 degrees of H's (z-cos
+# 0.98, H's counter and success need 0.95), the one the arm reaches from the grasp with the least
+# travel of its busiest joint (joint 6's 1.5 rad, 31 steps at the action rate; turned exactly onto
+# H's axis it is 2 rad): found by minimising that travel over the arm's joints offline.
+CARRY_NORMAL, CARRY_FINGERS = np.array([0.56, 0.19, -0.80]), np.array([0.82, -0.07, 0.56])
+CARRY_OFFSET = np.array([-0.012, -0.019, -0.018])  # the bottle's centre from H
+# The receiver's pinch on the bottle at H: the point of the bottle's axis 6.5 cm from its centre
+# towards the cap sits 9 cm out along the palm's normal and 12 mm behind the knuckles (as in the
+# giver's grasp), its thumb's side towards the giver; the palm is turned 45 degrees about the axis
+# from facing down, which keeps its wrist clear of the giver's forearm. It waits 5 cm above that
+# while the giver comes.
+RECEIVER_ALONG, RECEIVER_TURN, RECEIVER_BACK = 0.065, np.radians(-45.0), 0.05
+PINCH_IN_PALM = np.array([0.09, 0.0, -0.012])
 
 
-def line_of_poses(env, start_q, waypoints, rotation):
+def part_closed(share):
+    """The hand ``share`` of the way from the giver's start shape to CONTACT."""
+    return np.asarray(GIVER_Q[6:]) + share * (CONTACT - np.asarray(GIVER_Q[6:]))
+
+
+def turn_about(axis, angle):
+    """Rotation matrix by ``angle`` about ``axis`` (Rodrigues)."""
+    k = np.asarray(axis, dtype=np.float64) / np.linalg.norm(axis)
+    cross = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
+    return np.eye(3) + np.sin(angle) * cross + (1 - np.cos(angle)) * cross @ cross
+
+
+def carry_palm():
+    """CARRY_NORMAL and CARRY_FINGERS as a rotation (the fingers made orthogonal to the normal)."""
+    x = CARRY_NORMAL / np.linalg.norm(CARRY_NORMAL)
+    z = CARRY_FINGERS - CARRY_FINGERS @ x * x
+    return palm_rotation(x, z / np.linalg.norm(z))
+
+
+def line_of_poses(sim, start_q, waypoints, rotation):
     """The right arm's joints along straight palm paths through ``waypoints`` (5 cm apart at most)."""
     q, plan = start_q, []
     for a, b in zip(waypoints[:-1], waypoints[1:]):
         for t in np.linspace(0, 1, int(np.ceil(np.linalg.norm(b - a) / 0.05)) + 1)[1:]:
-            q = solve_palm_ik(env.sim, (1 - t) * a + t * b, rotation, q)
+            q = solve_palm_ik(sim, (1 - t) * a + t * b, rotation, q)
             plan.append(q[:6])
     return plan
 
 
-def bring_the_bottle_to_h(seed, stage, element):
-    """The giver's half of the task in one world of group element ``element``, scripted through the
-    action interface: planned as the right arm in the untransformed frame (the left arm's actions
-    are the mirror image), over the bottle, down round it, close until the thumb and a finger press,
-    then, from the grasp as it came out, turn the bottle onto H's axis and carry it there. Returns
-    the step at which H's counter passed the bottle on (reach_middle > 0), None if it did not, and
-    per step the phase, the bottle's position and its axis."""
+def receiver_pinch(sim, at, axis, q_from, back=0.0):
+    """The receiver's arm joints (as the right arm's) for its pinch on a bottle centred at ``at``
+    with its axis along ``axis`` (towards the cap), raised ``back`` off it."""
+    y = -axis / np.linalg.norm(axis)
+    down = np.array([0.0, 0.0, -1.0]) + y[2] * y  # straight down, square to the axis
+    down /= np.linalg.norm(down)
+    rotation = turn_about(axis, RECEIVER_TURN) @ palm_rotation(down, np.cross(down, y))
+    palm = at + RECEIVER_ALONG * axis - rotation @ PINCH_IN_PALM
+    q = solve_palm_ik(sim, palm, rotation, q_from)
+    return (solve_palm_ik(sim, palm - back * down, rotation, q) if back else q)[:6]
+
+
+def hand_over(seed, stage, element):
+    """The scripted handover in one world of group element ``element``, through the action
+    interface, each arm planned as the right arm on the scene seen through its view (the left arm's
+    joints are the mirror image). The giver goes down round the bottle (closing on the way), closes
+    until its thumb and a finger press, carries it to its handover pose and opens once the receiver
+    holds it. The receiver waits until the giver has grasped, comes over the bottle's handover pose,
+    and once the giver's command has arrived comes down onto the bottle where it then is and closes.
+    Returns the step of success (None if none) and per step the phases, the bottle's position and
+    axis in this world, and the env's success counter."""
     env = HandoverEnv(HandoverConfig(env=EnvConfig(num_envs=1, seed=seed, mirror_probability=float(element),
                                                    curriculum_stage=stage)))
     assert int(env.element.numpy()[0]) == element
-    episode = env.state_dict()
-    space, mirror = ELEMENT_SPACE[element], env.symmetry.joints(1)
-
-    def untransformed(x):  # joints, actions and commands of this world as the untransformed world's
-        return x if element == 0 else mirror.apply(x)
-
+    sim, space, mirror = env.sim, ELEMENT_SPACE[element], env.symmetry.joints(1)
+    planner = Simulation(SimConfig(scene="handover", num_worlds=1))  # IK on the way leaves the env alone
     start = env.start_pose.numpy().astype(np.float64)
-    body_q = env.sim.body_poses()[0].astype(np.float64)
-    bottle_body, palm_body = env.layout.bottle_body, env.sim.robots[int(env.subtask_agent[0, 0])].palm_body
-    bottle = space @ body_q[bottle_body, :3]
-    palm = space @ body_q[palm_body, :3]
-    grasp = np.array([bottle[0] + GRASP_ALONG, bottle[1] - GRASP_REACH, GRASP_HEIGHT])
-    over = np.array([grasp[0], grasp[1], palm[2]])
-    descent = line_of_poses(env, start, [palm, over, grasp], GIVER_GRASP)
-    env.load_state_dict(episode)  # planning moved the robots: back to the episode's start
-    scale = env.sim.action_scale.numpy().astype(np.float64)[:22]
-    rows = slice(4 * int(env.subtask_agent[0, 0]), 4 * int(env.subtask_agent[0, 0]) + 4)
-    hand, waypoint, carry, trace = start[6:22], 0, None, []
-    for step in range(1, env.max_episode_length + 1):
-        command = untransformed(env.sim.command.numpy()[0].astype(np.float64))
-        force = np.linalg.norm(env.tip_sensor.force_matrix.numpy()[rows, 0], axis=-1)
-        if carry is None and waypoint < len(descent):
-            target = np.concatenate([descent[waypoint], hand])
-            if np.abs(target - command[:22]).max() < (0.02 if waypoint < len(descent) - 1 else 1e-3):
-                waypoint += 1
-        elif carry is None and not (force[3] > 1.0 and force[:3].max() > 1.0):
-            target = np.concatenate([descent[-1], CLOSED])
-        elif carry is None:
-            # Grasped: from the bottle's pose in the palm as it came out, the palm pose that puts the
-            # bottle on H turned -90 degrees about x (its axis up -> +y), the hand a little tighter.
-            saved = env.state_dict()
-            poses = env.sim.body_poses()[0].astype(np.float64)
-            palm_p, palm_r = space @ poses[palm_body, :3], space @ quat_to_matrix(poses[palm_body, 3:]) @ space
-            bottle_p, bottle_r = space @ poses[bottle_body, :3], space @ quat_to_matrix(poses[bottle_body, 3:]) @ space
-            in_palm_p, in_palm_r = palm_r.T @ (bottle_p - palm_p), palm_r.T @ bottle_r
-            palm_at_h = TO_HANDOVER @ bottle_r @ in_palm_r.T
-            arm = solve_palm_ik(env.sim, np.asarray(HANDOVER_POINT) - palm_at_h @ in_palm_p, palm_at_h, command)[:6]
-            env.load_state_dict(saved)
-            carry = target = np.concatenate([arm, command[6:22] + np.clip(CLOSED - command[6:22], -SQUEEZE, SQUEEZE)])
-        else:
-            target = carry
-        # Every arm joint arrives at once (the palm moves along the planned path, not joint by joint).
-        delta = (target - command[:22]) / scale
-        action = np.zeros(env.num_actions)
-        action[:22] = np.clip(delta / max(1.0, np.abs(delta[:6]).max()), -1.0, 1.0)
-        _, _, dones, _ = env.step(torch.as_tensor(untransformed(action), dtype=torch.float32)[None])
-        pose = env.sim.body_poses()[0, bottle_body].astype(np.float64)
-        phase = "carry" if carry is not None else "descend" if waypoint < len(descent) else "close"
-        trace.append((step, phase, pose[:3].round(3), quat_to_matrix(pose[3:])[:, 2].round(2)))
-        if env.reach_middle.numpy()[0] > 0:
-            return step, trace
-        if bool(dones[0]):
-            break
-    return None, trace
+    giver, receiver = (int(a) for a in env.subtask_agent[0])
+    bottle_body = env.layout.bottle_body
+    tip_rows = [slice(4 * a, 4 * a + 4) for a in (giver, receiver)]
+    carried = {}
+
+    def pressing(k):
+        """Whether subtask k's arm has its thumb and a finger on the bottle (the env's grasp test)."""
+        force = np.linalg.norm(env.tip_sensor.force_matrix.numpy()[tip_rows[k], 0], axis=-1)
+        return bool(force[3] > 1.0 and force[:3].max() > 1.0)
+
+    def seen(view, body):
+        """A body's pose in world 0 seen through ``view``: position and rotation."""
+        pose = sim.body_poses()[0, body].astype(np.float64)
+        return view @ pose[:3], view @ quat_to_matrix(pose[3:]) @ view
+
+    def command_of(arm):
+        """An arm's 22 joint commands as the right arm's (robot 0)."""
+        command = sim.command.numpy()[0].astype(np.float64)
+        return command[:22] if arm == 0 else mirror.apply(command)[:22]
+
+    def giver_plan(view):
+        bottle, _ = seen(view, bottle_body)
+        palm, _ = seen(view, sim.robots[giver].palm_body)
+        grasp = bottle - GIVER_GRASP @ GRASP_IN_PALM
+        descent = line_of_poses(planner, start, [palm, np.array([grasp[0], grasp[1], palm[2]]), grasp], GIVER_GRASP)
+
+        def carry(_):
+            # From the palm as it grasped: the bottle, settled in it, within reach of H.
+            command = command_of(giver)
+            palm_rotation_now = seen(view, sim.robots[giver].palm_body)[1]
+            palm_at_h = carry_palm() @ GIVER_GRASP.T @ palm_rotation_now
+            at = np.asarray(HANDOVER_POINT) + CARRY_OFFSET - palm_at_h @ SETTLED_IN_PALM
+            arm = solve_palm_ik(planner, at, palm_at_h, np.concatenate([command, start[22:]]))[:6]
+            carried["target"] = np.concatenate([arm, command[6:] + np.clip(CLOSED - command[6:], -SQUEEZE, SQUEEZE)])
+            return carried["target"]
+
+        return ([(np.concatenate([q, part_closed(0.6)]), "descend") for q in descent[:-1]]
+                + [(np.concatenate([descent[-1], CLOSED]), "close"), (carry, "carry"),
+                   (lambda _: np.concatenate([carried["target"][:6], GIVER_Q[6:]]), "release")])
+
+    def receiver_plan(view):
+        handover = view @ space @ (np.asarray(HANDOVER_POINT) + CARRY_OFFSET), view @ space @ carry_palm()[:, 1]
+        over = receiver_pinch(planner, *handover, np.concatenate([RECEIVER_Q, start[22:]]), RECEIVER_BACK)
+        pinch = {}
+
+        def down(_):
+            at, rotation = seen(view, bottle_body)
+            seed = np.concatenate([command_of(receiver), start[22:]])
+            pinch["arm"] = receiver_pinch(planner, at, rotation[:, 2], seed)
+            return np.concatenate([pinch["arm"], part_closed(0.5)])
+
+        return [(np.asarray(RECEIVER_Q), "wait"), (np.concatenate([over, part_closed(0.5)]), "over"), (down, "down"),
+                (lambda _: np.concatenate([pinch["arm"], CLOSED]), "take")]
+
+    plans = [None, None]
+    plans[giver] = plan_for_arm(env, giver, start, giver_plan)
+    plans[receiver] = plan_for_arm(env, receiver, start, receiver_plan)
+
+    def may_leave(arm, phase, there, steps, phases):
+        # Every test reads the env's state at the step's start, so neither arm's decision waits on
+        # the other's (the mirrored world steps its arms in the other order).
+        if phase in ("close", "wait"):
+            return pressing(0)
+        if phase == "carry":
+            return pressing(1)
+        if phase == "over":
+            return "target" in carried and np.abs(command_of(giver) - carried["target"]).max() < 1e-3
+        return there > 0
+
+    def on_step(e):
+        pose = e.sim.body_poses()[0, bottle_body].astype(np.float64)
+        return pose[:3], quat_to_matrix(pose[3:])[:, 2], int(e.success_steps.numpy()[0])
+
+    return follow_plans(env, plans, may_leave, on_step=on_step, synchronised=True, passing=("descend",))
 
 
-@pytest.mark.parametrize("element", [0, pytest.param(1, marks=pytest.mark.slow)])  # mirrored: the same step
-def test_a_scripted_giver_brings_the_bottle_to_h_within_an_episode(element):
-    """The giver's subtask is solvable through the policy's action interface, on plain and mirrored
-    starts: the bottle is grasped, turned onto H's axis and held at H until H's counter passes it
-    on to the receiver, inside the 100-step episode (at step 90 of 100 at stage 0).
+@pytest.fixture(scope="module")
+def plain_handover():
+    return hand_over(0, 0, 0)
 
-    The receiver's half is not scripted: at the release's action rates (0.05 rad a step for the arm)
-    turning the bottle onto H's axis alone takes joint 6 about 1.6-2 rad, 35-40 steps, after a
-    0.255 m descent and a closing of some 20 steps, which leaves too few of the 100 for the
-    receiver's grasp, the giver's release and the 20 steps that success needs."""
-    step, trace = bring_the_bottle_to_h(0, 0, element)
-    assert step is not None, trace[-1]
+
+def test_a_scripted_handover_succeeds_within_an_episode(plain_handover):
+    """The task is solvable through the policy's action interface: the giver grasps the bottle,
+    turns it and brings it near H (about 6 cm off it, its axis within 10 degrees of H's: inside
+    success's 8 cm, outside the 5 cm of H's own counter, which success does not read); the receiver
+    pinches it there, the giver opens, and the receiver holds it for the 20 steps success needs:
+    success at step 95 of the 100-step episode (stage 0). The margin is small: the receiver's pinch on
+    the bottle's top half (the giver's hand takes the lower half) leaves the bottle's centre outside
+    it, and within about 20 steps of the giver letting go the bottle tilts or slips out of the thumb;
+    a pinch 5 mm nearer the bottle's centre, or waiting 1 cm lower, fails."""
+    step, trace = plain_handover
+    assert step is not None, [(phases, position.round(3), axis.round(2), counted) for phases, (position, axis, counted)
+                              in trace[-25:]]
+
+
+def test_the_scripted_handover_from_the_mirrored_start_is_the_mirror_image(plain_handover):
+    """From the mirrored start (the left arm the giver) the same script succeeds at the same step;
+    each subtask passes through the same phases at the same steps, and the bottle's path is the
+    mirror image of the plain run's until the giver lets go (within 2 mm: the solver's floating-point
+    differences, which the receiver's pinch then amplifies)."""
+    step, trace = plain_handover
+    mirrored_step, mirrored = hand_over(0, 0, 1)
+    assert mirrored_step == step
+    assert [phases for phases, _ in trace] == [phases[::-1] for phases, _ in mirrored]
+    let_go = [phases[0] for phases, _ in trace].index("release")
+    for (_, (position, axis, _)), (_, (image, image_axis, _)) in zip(trace[:let_go], mirrored[:let_go]):
+        np.testing.assert_allclose(image, H @ position, atol=2e-3)
+        np.testing.assert_allclose(image_axis, H @ axis, atol=0.02)
