@@ -433,13 +433,20 @@ def stir_the_bowl(seed, stage, mirrored):
 
 
 @pytest.mark.slow
+@pytest.mark.parametrize("stage, seed", [(0, 0), (10, 2)])
 @pytest.mark.parametrize("mirrored", [False, True])
-def test_a_scripted_pinch_and_push_stirs_within_an_episode(mirrored):
-    """The task is solvable through the policy's own action interface: from the ready pose one hand
-    pinches the lying whisk's handle, lifts it and stands it head down over the bowl's goal while the
-    other pushes the bowl there with its fingertips, and the stirring position holds for the steps
-    success needs inside the 100-step episode, within the solver's capacities (stage 0), on the
-    plain start and on its mirror image (the arms' roles swapped)."""
-    succeeded, busiest, last = stir_the_bowl(0, 0, mirrored)
+def test_a_scripted_pinch_and_push_succeeds_within_an_episode(stage, seed, mirrored):
+    """The task's success is reached through the policy's own action interface: from the ready pose
+    one hand pinches the lying whisk's handle, lifts it and turns it head down towards the bowl's
+    goal while the other pushes the bowl there with its fingertips, and the success condition holds
+    for the steps it needs inside the 100-step episode, within the solver's capacities, on the plain
+    start and on its mirror image (the arms' roles swapped): at stage 0 (steps 77 and 74) and at the
+    last stage (seed 2 of 0-7, whisk and bowl moved and turned, masses, friction and pushes drawn:
+    step 82 both). It does not stir: the success rule (the release's, held for hold_steps) asks for
+    the whisk's origin, 0.24 m above its head's tip, within 0.1 m of its goal with its axis within
+    45 degrees of upright, and the pinch lets the whisk swing about the pinch line while the hand
+    turns it, so at success its head hangs beside the bowl (its blades' middle 0.15 m from the bowl's
+    axis, the rim's inner radius 0.115 m) and the stir term has paid nothing."""
+    succeeded, busiest, last = stir_the_bowl(seed, stage, mirrored)
     assert succeeded is not None, last
     assert busiest[0] < 100 and busiest[1] < 400
