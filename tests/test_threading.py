@@ -5,8 +5,8 @@ import numpy as np
 import pytest
 import torch
 
-from kinematics import (HAND_CLOSED, HAND_OPEN, follow_plans, palm_down, palm_jacobian, plan_for_arm, quat_to_matrix,
-                        solve_palm_ik)
+from kinematics import (HAND_CLOSED, HAND_OPEN, Servo, follow_plans, palm_down, palm_jacobian, plan_for_arm,
+                        quat_to_matrix, solve_palm_ik)
 from symdex.tasks.base import EnvConfig
 from symdex.tasks.observations import PALM_SURFACE_POINT
 from symdex.tasks.threading import HANDLE_POINT, PIN_TIP, ThreadingConfig, ThreadingEnv
@@ -322,7 +322,7 @@ def thread_the_pin(mirrored):
     carried[22 * drill_arm:22 * drill_arm + 22] = plans[drill_arm][-1][0]
     jacobian = palm_jacobian(env.sim, carried, drill_arm)
     env.load_state_dict(episode)  # planning moved the robots: back to the episode's start
-    plans[drill_arm].append((pin_servo(env, drill_arm, jacobian), "insert"))
+    plans[drill_arm].append((Servo(pin_servo(env, drill_arm, jacobian)), "insert"))
 
     def pin_distance(e):
         poses = e.sim.body_poses()[0].astype(np.float64)
