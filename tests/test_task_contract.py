@@ -39,7 +39,8 @@ def group_actions(env, rng):
 
 def test_an_orbit_stays_an_orbit_through_contact(task):
     """World g starts as g . world 0 under full randomisation (pose, mass, friction, pushes at the last
-    stage) and, driven by g . a, stays so: observations equivariant, rewards invariant, per subtask."""
+    stage) and, driven by g . a, stays so: observations equivariant, rewards invariant, per subtask,
+    and the task's target points moved by g."""
     probe = task_classes(task)[0]
     order = probe.space.group.order
     env = make(task, num_envs=order, seed=5, orbit=True, curriculum_stage=10)
@@ -53,6 +54,10 @@ def test_an_orbit_stays_an_orbit_through_contact(task):
                 for kind, rep in (("policy", spec.obs_rep), ("critic", spec.critic_obs_rep)):
                     np.testing.assert_allclose(obs[spec.name][kind][g].numpy(),
                                                rep.apply(g, obs[spec.name][kind][0].numpy()), atol=tol)
+        targets = env.targets()  # what the dashboard draws, where the kernels aim
+        assert targets.points.shape == (order, len(targets.names), 3) and (targets.names or task not in TASKS)
+        for g in range(1, order):
+            np.testing.assert_allclose(targets.points[g], env.symmetry.r3.apply(g, targets.points[0]), atol=tol)
         obs, rewards, _, _ = env.step(group_actions(env, rng))
         for g in range(1, order):
             np.testing.assert_allclose(rewards[g].numpy(), rewards[0].numpy(), rtol=1e-3, atol=5e-2)
