@@ -12,12 +12,9 @@ from symdex.sim.simulation import SimConfig, SolverConfig
 from symdex.tasks import make_env
 from symdex.tasks.base import EnvConfig
 from symdex.tasks.box_lift import PALM_FACE_REAR_HALF, PALM_SURFACE_POINT, RIGHT_APPROACH, BoxLiftConfig, BoxLiftEnv
+from world_state import angle, write_worlds, yaw_quat
 
 H = np.diag([1.0, -1.0, 1.0])
-
-
-def angle(a, b):
-    return np.arccos(np.clip((np.trace(a.T @ b) - 1) / 2, -1, 1))
 
 
 @pytest.fixture(scope="module")
@@ -29,24 +26,10 @@ def set_state(env, q, box_p, box_yaw, last_actions=None, mirrored=None):
     """Write robot joints, box pose, subtask assignment and last actions for every world, then FK."""
     sim = env.sim
     joint_q = sim.state_0.joint_q.numpy()
-    joint_q[sim._robot_coords] = q
     for w in range(env.num_envs):
         c = w * sim.coords_per_world + env.box_coord
-        half = box_yaw[w] / 2
-        joint_q[c:c + 7] = [*box_p[w], 0.0, 0.0, np.sin(half), np.cos(half)]
-    sim.state_0.joint_q.assign(joint_q)
-    sim.state_0.joint_qd.zero_()
-    sim.control.joint_target_q.assign(joint_q)
-    sim.command.assign(q.astype(np.float32))
-    if last_actions is not None:
-        env.last_actions.assign(last_actions.astype(np.float32))
-    if mirrored is not None:
-        env.element.assign(np.asarray(mirrored).astype(np.int32))
-        env.subtask_agent_wp.assign(np.where(np.asarray(mirrored)[:, None], [[1, 0]], [[0, 1]]).astype(np.int32))
-    sim._reset_q.assign(q.astype(np.float32))
-    sim._reset_qd.zero_()
-    sim._reset_mask.assign(np.append(np.ones(env.num_envs, bool), False))
-    sim.reset_device()
+        joint_q[c:c + 7] = [*box_p[w], *yaw_quat(box_yaw[w])]
+    write_worlds(env, q, joint_q, None if mirrored is None else np.asarray(mirrored).astype(int), last_actions)
     env.link_force.zero_()
 
 

@@ -9,6 +9,7 @@ from kinematics import (HAND_CLOSED, HAND_OPEN, follow_plans, palm_down, palm_ro
                         solve_palm_ik)
 from symdex.tasks.base import EnvConfig
 from symdex.tasks.drawer_insert import HANDLE_OFFSET, DrawerInsertConfig, DrawerInsertEnv
+from world_state import write_worlds
 
 RNG = np.random.default_rng(8)
 
@@ -21,24 +22,13 @@ def env() -> DrawerInsertEnv:
 def set_state(env, q, toy_p, opening, element, actions):
     sim, n = env.sim, env.num_envs
     joint_q = sim.state_0.joint_q.numpy()
-    joint_q[sim._robot_coords] = q
     slide = env.cabinet.joints["slide"]
     toy = env.objects.objects[0]
     for w in range(n):
         c = w * sim.coords_per_world
         joint_q[c + toy.coord:c + toy.coord + 7] = [*toy_p[w], 0.0, 0.0, 0.0, 1.0]
         joint_q[c + slide.coord] = opening[w]
-    sim.state_0.joint_q.assign(joint_q)
-    sim.state_0.joint_qd.zero_()
-    sim.control.joint_target_q.assign(joint_q)
-    sim.command.assign(q.astype(np.float32))
-    env.element.assign(np.asarray(element, np.int32))
-    env.subtask_agent_wp.assign(np.where(np.asarray(element)[:, None] == 1, [[1, 0]], [[0, 1]]).astype(np.int32))
-    env.last_actions.assign(actions.astype(np.float32))
-    sim._reset_q.assign(q.astype(np.float32))
-    sim._reset_qd.zero_()
-    sim._reset_mask.assign(np.append(np.ones(n, bool), False))
-    sim.reset_device()
+    write_worlds(env, q, joint_q, element, actions)
 
 
 def random_state(env, seed):

@@ -21,24 +21,16 @@ from symdex.tasks.handover import (
     HandoverEnv,
 )
 from symdex.tasks.handover.kernels import AT_H_STEPS, LET_GO_STEPS
+from world_state import angle, random_quat, write_worlds
 
 H = np.diag([1.0, -1.0, 1.0])
 ELEMENT_SPACE = (np.eye(3), H)  # how each group element acts on space
-
-
-def angle(a, b):
-    return np.arccos(np.clip((np.trace(a.T @ b) - 1) / 2, -1, 1))
 
 
 def matrix_to_quat(r):
     """x, y, z, w of a proper rotation matrix (w > 0 branch is enough for the tests' near-goal poses)."""
     w = np.sqrt(max(1e-12, 1 + np.trace(r))) / 2
     return np.array([(r[2, 1] - r[1, 2]) / (4 * w), (r[0, 2] - r[2, 0]) / (4 * w), (r[1, 0] - r[0, 1]) / (4 * w), w])
-
-
-def random_quat(rng):
-    q = rng.normal(size=4)
-    return q / np.linalg.norm(q)
 
 
 @pytest.fixture(scope="module")
@@ -50,22 +42,11 @@ def set_state(env, q, bottle, element, actions):
     """Robot joints, the bottle's pose (position, quaternion x y z w) per world, group elements."""
     sim, n = env.sim, env.num_envs
     joint_q = sim.state_0.joint_q.numpy()
-    joint_q[sim._robot_coords] = q
     coord = env.objects.objects[0].coord
     for w in range(n):
         c = w * sim.coords_per_world + coord
         joint_q[c:c + 7] = bottle[w]
-    sim.state_0.joint_q.assign(joint_q)
-    sim.state_0.joint_qd.zero_()
-    sim.control.joint_target_q.assign(joint_q)
-    sim.command.assign(q.astype(np.float32))
-    env.element.assign(np.asarray(element, np.int32))
-    env.subtask_agent_wp.assign(np.where(np.asarray(element)[:, None] == 1, [[1, 0]], [[0, 1]]).astype(np.int32))
-    env.last_actions.assign(actions.astype(np.float32))
-    sim._reset_q.assign(q.astype(np.float32))
-    sim._reset_qd.zero_()
-    sim._reset_mask.assign(np.append(np.ones(n, bool), False))
-    sim.reset_device()
+    write_worlds(env, q, joint_q, element, actions)
 
 
 def handover_frame(element):

@@ -9,6 +9,7 @@ from kinematics import (CUBE_IN_PALM, HAND_CLOSED, HAND_OPEN, HAND_RELEASE, foll
                         quat_to_matrix, solve_palm_ik)
 from symdex.tasks.table_clean import CUBE_HALF, TableCleanConfig, TableCleanEnv
 from symdex.tasks.table_clean.kernels import PLACED_STEPS
+from world_state import write_worlds, yaw_quat
 
 
 @pytest.fixture(scope="module")
@@ -18,26 +19,13 @@ def env() -> TableCleanEnv:
 
 def set_state(env, q, object_p, object_yaw, element, last_actions=None):
     """Robot joints, the three objects' poses (cube_a, cube_b, tote), group elements; then FK."""
-    sim, n = env.sim, env.num_envs
+    sim = env.sim
     joint_q = sim.state_0.joint_q.numpy()
-    joint_q[sim._robot_coords] = q
-    for w in range(n):
+    for w in range(env.num_envs):
         for i, obj in enumerate(env.objects.objects):
             c = w * sim.coords_per_world + obj.coord
-            half = object_yaw[w, i] / 2
-            joint_q[c:c + 7] = [*object_p[w, i], 0.0, 0.0, np.sin(half), np.cos(half)]
-    sim.state_0.joint_q.assign(joint_q)
-    sim.state_0.joint_qd.zero_()
-    sim.control.joint_target_q.assign(joint_q)
-    sim.command.assign(q.astype(np.float32))
-    env.element.assign(np.asarray(element, np.int32))
-    env.subtask_agent_wp.assign(np.where(np.asarray(element)[:, None] == 1, [[1, 0]], [[0, 1]]).astype(np.int32))
-    if last_actions is not None:
-        env.last_actions.assign(last_actions.astype(np.float32))
-    sim._reset_q.assign(q.astype(np.float32))
-    sim._reset_qd.zero_()
-    sim._reset_mask.assign(np.append(np.ones(n, bool), False))
-    sim.reset_device()
+            joint_q[c:c + 7] = [*object_p[w, i], *yaw_quat(object_yaw[w, i])]
+    write_worlds(env, q, joint_q, element, last_actions)
 
 
 def random_state(env, seed):

@@ -10,17 +10,9 @@ from kinematics import (HAND_CLOSED, HAND_OPEN, Servo, follow_plans, palm_down, 
 from symdex.tasks.base import EnvConfig
 from symdex.tasks.observations import PALM_SURFACE_POINT
 from symdex.tasks.threading import HANDLE_POINT, PIN_TIP, ThreadingConfig, ThreadingEnv
+from world_state import angle, random_quat, write_worlds
 
 H = np.diag([1.0, -1.0, 1.0])
-
-
-def angle(a, b):
-    return np.arccos(np.clip((np.trace(a.T @ b) - 1) / 2, -1, 1))
-
-
-def random_quat(rng):
-    q = rng.normal(size=4)
-    return q / np.linalg.norm(q)
 
 
 @pytest.fixture(scope="module")
@@ -32,22 +24,11 @@ def set_state(env, q, poses, element, actions):
     """Robot joints, the cube's and the drill's poses (position, quaternion x y z w), elements."""
     sim, n = env.sim, env.num_envs
     joint_q = sim.state_0.joint_q.numpy()
-    joint_q[sim._robot_coords] = q
     for w in range(n):
         for i, obj in enumerate(env.objects.objects):
             c = w * sim.coords_per_world + obj.coord
             joint_q[c:c + 7] = poses[w, i]
-    sim.state_0.joint_q.assign(joint_q)
-    sim.state_0.joint_qd.zero_()
-    sim.control.joint_target_q.assign(joint_q)
-    sim.command.assign(q.astype(np.float32))
-    env.element.assign(np.asarray(element, np.int32))
-    env.subtask_agent_wp.assign(np.where(np.asarray(element)[:, None] == 1, [[1, 0]], [[0, 1]]).astype(np.int32))
-    env.last_actions.assign(actions.astype(np.float32))
-    sim._reset_q.assign(q.astype(np.float32))
-    sim._reset_qd.zero_()
-    sim._reset_mask.assign(np.append(np.ones(n, bool), False))
-    sim.reset_device()
+    write_worlds(env, q, joint_q, element, actions)
 
 
 def random_state(env, seed, near=False):
