@@ -15,10 +15,10 @@ SHIPPED = Path(__file__).resolve().parents[1] / "policies" / "box_lift" / "polic
 
 
 def test_the_shipped_box_lift_policy_lifts_the_box_from_original_and_mirrored_starts():
-    """The GPU-trained policy, on the CPU's physics at its curriculum stage: four mirror pairs of
-    worlds (orbit mode: world 2i + 1 starts as the mirror image of world 2i), one episode each; at
-    least three of the four succeed from each side (it succeeds in ~95 % of episodes, and a pair's
-    two worlds part at the grasp's first contacts, so one pair may split)."""
+    """The GPU-trained policy, on the CPU's physics at its curriculum stage (the last): four mirror
+    pairs of worlds (orbit mode: world 2i + 1 starts as the mirror image of world 2i), one episode
+    each; at least three of the four succeed from each side (it succeeds in ~98 % of episodes, and a
+    pair's two worlds part at the grasp's first contacts, so one pair may split)."""
     policy = load_policy(str(SHIPPED))
     env, runner = build_for_policy(policy, num_envs=8, device="cpu", seed=1, orbit=True)
     result = runner.evaluate(env.max_episode_length)

@@ -63,7 +63,7 @@ def main() -> None:
     for ax in axes:
         ax.set_ylim(-0.03, 1.03)
         ax.grid(alpha=0.3)
-    axes[0].legend(loc="upper left")
+    axes[0].legend(loc="center right")
     fig.suptitle(args.title)
     fig.tight_layout()
     fig.savefig(args.out, dpi=110)
