@@ -11,7 +11,7 @@ import warp as wp
 
 from symdex.kernels.geometry import body_position, write_vec3
 from symdex.kernels.state import SimView
-from symdex.kernels.terms import hand_joint_power, write_arm_actions, write_arm_block
+from symdex.kernels.terms import EpisodeEnd, end_step, hand_joint_power, write_arm_actions, write_arm_block
 from symdex.tasks.base import EnvConfig, TaskEnv
 from symdex.tasks.observations import ARM_TERMS, LAST_ACTION, ObsLayout, ObsTerm
 from symdex.tasks.rewards import Penalty, RewardTable, RewardTerm
@@ -49,16 +49,12 @@ def _observe(view: SimView, palm_body: wp.array(dtype=int), goals: wp.array(dtyp
 
 @wp.kernel
 def _evaluate(view: SimView, palm_body: wp.array(dtype=int), goals: wp.array(dtype=wp.vec3), subtask_agent: wp.array2d(dtype=int),
-              episode_length: wp.array(dtype=int), max_episode_length: int, nonfinite: wp.array(dtype=bool),
-              weights: wp.array2d(dtype=float), success: wp.array(dtype=bool), terminated: wp.array(dtype=bool),
-              time_out: wp.array(dtype=bool), terms: wp.array3d(dtype=float), rewards: wp.array2d(dtype=float)):
+              episode: EpisodeEnd, weights: wp.array2d(dtype=float), terms: wp.array3d(dtype=float),
+              rewards: wp.array2d(dtype=float)):
     w, k = wp.tid()
     agent = subtask_agent[w, k]
-    if k == 0:
-        episode_length[w] = episode_length[w] + 1
-        success[w] = False
-        terminated[w] = nonfinite[w]
-        time_out[w] = (not nonfinite[w]) and episode_length[w] >= max_episode_length
+    if k == 0:  # no success and nothing to drop: the episode runs to its time-out
+        end_step(episode, w, False, False)
     palm = body_position(view.body_q, w * view.bodies_per_world + palm_body[agent])
     values = TermValues()
     values[PALM_TO_GOAL] = -wp.length(palm - goals[agent])
@@ -102,6 +98,6 @@ class PalmGoalEnv(TaskEnv):
 
     def _task_evaluate(self) -> None:
         wp.launch(_evaluate, dim=(self.num_envs, self.num_subtasks), device=self.wp_device,
-                  inputs=[self.view, self.palm_body, self.goals, self.subtask_agent_wp, self.episode_length,
-                          self.max_episode_length, self.nonfinite, self.weights],
-                  outputs=[self.success, self.terminated, self.time_out, self.terms, self.rewards])
+                  inputs=[self.view, self.palm_body, self.goals, self.subtask_agent_wp,
+                          self.episode_end(1, 0.0), self.weights],
+                  outputs=[self.terms, self.rewards])

@@ -196,3 +196,33 @@ def hold_count(count: int, holding: bool) -> int:
     if holding:
         return count + 1
     return 0
+
+
+@wp.struct
+class EpisodeEnd:
+    """How a task's episodes end, and the per-world flags its success kernel leaves for the env
+    (TaskEnv.episode_end builds it): success once the task's condition has held ``hold_steps``
+    steps in a row, termination on success (unless ``ends_on_success`` is off), on an object below
+    ``drop_height`` or on a diverged simulation, and a time-out at ``max_length`` steps otherwise."""
+
+    length: wp.array(dtype=int)  # policy steps of the episode so far
+    max_length: int
+    nonfinite: wp.array(dtype=bool)  # the world's simulation diverged this step
+    hold_steps: int
+    drop_height: float  # m: an object below it has fallen off the table
+    ends_on_success: bool
+    success_steps: wp.array(dtype=int)  # consecutive steps the condition has held
+    success: wp.array(dtype=bool)
+    terminated: wp.array(dtype=bool)
+    time_out: wp.array(dtype=bool)
+
+
+@wp.func
+def end_step(episode: EpisodeEnd, w: int, holding: bool, fell: bool):
+    """World ``w``'s step is over: count it, and whether the success condition ``holding`` held;
+    settle success, termination (``fell``: an object dropped) and time-out."""
+    episode.length[w] = episode.length[w] + 1
+    episode.success_steps[w] = hold_count(episode.success_steps[w], holding)
+    episode.success[w] = episode.success_steps[w] >= episode.hold_steps
+    episode.terminated[w] = (episode.success[w] and episode.ends_on_success) or fell or episode.nonfinite[w]
+    episode.time_out[w] = (not episode.terminated[w]) and episode.length[w] >= episode.max_length

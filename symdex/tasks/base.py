@@ -23,7 +23,7 @@ from tensordict import TensorDict
 from ..groups import Representation, mirror_xz
 from ..kernels.geometry import signed_permutation_rows
 from ..kernels.randomization import MAX_STAGE, advance_counter, reset_episodes
-from ..kernels.terms import ObservationNoise
+from ..kernels.terms import EpisodeEnd, ObservationNoise
 from ..learning.vec_env import SubtaskSpec
 from ..sim.simulation import OVERFLOW_GROUPS, SimConfig, Simulation
 from ..sim.symmetry import SceneSymmetry, agent_joint_representation, derive_symmetry
@@ -296,6 +296,16 @@ class TaskEnv(ABC):
         noise.object_position, noise.joint_position = on * rnd.object_position_noise, on * rnd.joint_position_noise
         noise.clip = self.cfg.obs_clip
         return noise
+
+    def episode_end(self, hold_steps: int, drop_height: float, ends_on_success: bool = True) -> EpisodeEnd:
+        """The success kernel's episode settings and the flags it writes (see kernels.terms.end_step)."""
+        episode = EpisodeEnd()
+        episode.length, episode.max_length = self.episode_length, self.max_episode_length
+        episode.nonfinite = self.nonfinite
+        episode.hold_steps, episode.drop_height, episode.ends_on_success = hold_steps, drop_height, ends_on_success
+        episode.success_steps, episode.success = self.success_steps, self.success
+        episode.terminated, episode.time_out = self.terminated, self.time_out
+        return episode
 
     def targets(self) -> Targets:
         """The task's target points now, as its kernels use them (goals, grasp points, waiting points),

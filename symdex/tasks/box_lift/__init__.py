@@ -164,8 +164,7 @@ class BoxLiftEnv(TaskEnv):
         t = self.task
         wp.launch(kernels.box_lift_success, dim=self.num_envs, device=self.wp_device, inputs=[
             self.view, self.layout, t.goal_tolerance, t.goal_angle_tolerance, t.align_distance, t.align_angle,
-            t.hold_steps, t.drop_height, self.episode_length, self.max_episode_length, self.nonfinite],
-            outputs=[self.both_aligned, self.success_steps, self.success, self.terminated, self.time_out])
+            self.episode_end(t.hold_steps, t.drop_height)], outputs=[self.both_aligned])
         wp.launch(kernels.box_lift_rewards, dim=(self.num_envs, self.num_subtasks), device=self.wp_device, inputs=[
             self.view, self.layout, self.link_force, ARM_CONTACT_LINKS, t.contact_threshold, self.subtask_agent_wp,
             self.initial_box_p, self.success, self.both_aligned, self.weights],

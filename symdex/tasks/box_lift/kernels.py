@@ -10,14 +10,15 @@ import warp as wp
 from ...kernels.geometry import body_position, body_rotation, rotation_angle, write_mat33, write_vec3
 from ...kernels.state import SimView
 from ...kernels.terms import (
+    EpisodeEnd,
     ObservationNoise,
     any_link_contact,
     clip_columns,
     clip_policy_columns,
+    end_step,
     frame_alignment,
     goal_progress,
     hand_joint_power,
-    hold_count,
     joint_noise,
     noise_rng,
     object_noise,
@@ -145,16 +146,8 @@ def box_lift_success(
     goal_angle_tolerance: float,
     align_distance: float,
     align_angle: float,
-    hold_steps: int,
-    drop_height: float,
-    episode_length: wp.array(dtype=int),
-    max_episode_length: int,
-    nonfinite: wp.array(dtype=bool),
+    episode: EpisodeEnd,
     both_aligned: wp.array(dtype=bool),
-    success_steps: wp.array(dtype=int),
-    success: wp.array(dtype=bool),
-    terminated: wp.array(dtype=bool),
-    time_out: wp.array(dtype=bool),
 ):
     """A step counts towards success while the box is within the goal's position and orientation
     tolerances and both palms are aligned on its sides: held at the goal by the hands, not standing
@@ -166,13 +159,9 @@ def box_lift_success(
     aligned = palms_aligned(layout, view.body_q, base, 0, align_distance, align_angle) and palms_aligned(
         layout, view.body_q, base, 1, align_distance, align_angle)
     both_aligned[w] = aligned
-    episode_length[w] = episode_length[w] + 1
     upright = rotation_angle(body_rotation(view.body_q, box), wp.identity(n=3, dtype=float)) < goal_angle_tolerance
-    success_steps[w] = hold_count(success_steps[w], aligned and upright and wp.length(box_p - layout.goal) < goal_tolerance)
-    done_ok = success_steps[w] >= hold_steps
-    success[w] = done_ok
-    terminated[w] = done_ok or box_p[2] < drop_height or nonfinite[w]
-    time_out[w] = (not terminated[w]) and episode_length[w] >= max_episode_length
+    end_step(episode, w, aligned and upright and wp.length(box_p - layout.goal) < goal_tolerance,
+             box_p[2] < episode.drop_height)
 
 
 @wp.kernel

@@ -169,8 +169,7 @@ class DrawerInsertEnv(TaskEnv):
         t, sim = self.task, self.sim
         wp.launch(kernels.drawer_success, dim=self.num_envs, device=self.wp_device, inputs=[
             self.view, self.layout, sim.coords_per_world, self.subtask_agent_wp, self.tip_sensor.force_matrix,
-            t.hold_steps, t.drop_height, self.episode_length, self.max_episode_length, self.nonfinite],
-            outputs=[self.in_drawer, self.success_steps, self.success, self.terminated, self.time_out])
+            self.episode_end(t.hold_steps, t.drop_height)], outputs=[self.in_drawer])
         wp.launch(kernels.drawer_rewards, dim=(self.num_envs, self.num_subtasks), device=self.wp_device, inputs=[
             self.view, self.layout, sim.coords_per_world, self.subtask_agent_wp, self.tips,
             self.tip_sensor.force_matrix, self.tip_sensor.total_force, self.initial_p, self.cabinet_pose,

@@ -10,13 +10,14 @@ import warp as wp
 from ...kernels.geometry import body_position, body_rotation, normalized_joint, write_mat33, write_vec3
 from ...kernels.state import SimView
 from ...kernels.terms import (
+    EpisodeEnd,
     ObservationNoise,
     clip_columns,
     clip_policy_columns,
+    end_step,
     goal_progress,
     grasped,
     hand_joint_power,
-    hold_count,
     joint_noise,
     lift_fraction,
     noise_rng,
@@ -145,16 +146,8 @@ def drawer_success(
     coords_per_world: int,
     subtask_agent: wp.array2d(dtype=int),
     tip_force: wp.array2d(dtype=wp.vec3),  # (worlds * agents * 4, 2): fingertip forces from the toy and the tray
-    hold_steps: int,
-    drop_height: float,
-    episode_length: wp.array(dtype=int),
-    max_episode_length: int,
-    nonfinite: wp.array(dtype=bool),
+    episode: EpisodeEnd,
     in_drawer: wp.array(dtype=bool),
-    success_steps: wp.array(dtype=int),
-    success: wp.array(dtype=bool),
-    terminated: wp.array(dtype=bool),
-    time_out: wp.array(dtype=bool),
 ):
     """The toy is in the drawer while the toy arm (whichever it is: the release always read the
     right arm's fingertips) has let go of it inside the tray, below its rim (the release's 0.2 m of
@@ -169,12 +162,8 @@ def drawer_success(
     inside = let_go and wp.abs(in_tray[0]) < layout.tray_inside_half[0] and \
         wp.abs(in_tray[1]) < layout.tray_inside_half[1] and wp.abs(in_tray[2]) < layout.tray_inside_half[2]
     in_drawer[w] = inside
-    episode_length[w] = episode_length[w] + 1
     closed = drawer_opening(view, layout, w, coords_per_world) < layout.closed
-    success_steps[w] = hold_count(success_steps[w], inside and closed)
-    success[w] = success_steps[w] >= hold_steps
-    terminated[w] = success[w] or toy_p[2] < drop_height or nonfinite[w]
-    time_out[w] = (not terminated[w]) and episode_length[w] >= max_episode_length
+    end_step(episode, w, inside and closed, toy_p[2] < episode.drop_height)
 
 
 @wp.kernel

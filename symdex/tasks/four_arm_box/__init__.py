@@ -240,10 +240,7 @@ class FourArmBoxEnv(TaskEnv):
         t, sim = self.task, self.sim
         wp.launch(kernels.four_arm_success, dim=self.num_envs, device=self.wp_device, inputs=[
             self.view, self.layout, sim.coords_per_world, self.subtask_agent_wp, self.tip_sensor.force_matrix,
-            self.goal_point, t.hold_steps, t.drop_height, self.episode_length, self.max_episode_length,
-            self.nonfinite],
-            outputs=[self.placed, self.newly_placed, self.success_steps, self.success, self.terminated,
-                     self.time_out])
+            self.goal_point, self.episode_end(t.hold_steps, t.drop_height)], outputs=[self.placed, self.newly_placed])
         wp.launch(kernels.four_arm_rewards, dim=(self.num_envs, self.num_subtasks), device=self.wp_device, inputs=[
             self.view, self.layout, sim.coords_per_world, self.subtask_agent_wp, self.element, self._element_rotation,
             self.tips, self.tip_sensor.force_matrix, self.tip_sensor.total_force, self.initial_p, self.goal_point,

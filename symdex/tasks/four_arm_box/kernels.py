@@ -13,12 +13,13 @@ from ...kernels.geometry import body_position, body_rotation, normalized_joint, 
 from ...kernels.randomization import stage_fraction
 from ...kernels.state import SimView
 from ...kernels.terms import (
+    EpisodeEnd,
     ObservationNoise,
     clip_columns,
     clip_policy_columns,
+    end_step,
     grasped,
     hand_joint_power,
-    hold_count,
     joint_noise,
     lift_fraction,
     noise_rng,
@@ -220,17 +221,9 @@ def four_arm_success(
     subtask_agent: wp.array2d(dtype=int),
     tip_force: wp.array2d(dtype=wp.vec3),  # (worlds * agents * 4, subtasks): each fingertip's force from each item
     goal_point: wp.array2d(dtype=wp.vec3),
-    hold_steps: int,
-    drop_height: float,
-    episode_length: wp.array(dtype=int),
-    max_episode_length: int,
-    nonfinite: wp.array(dtype=bool),
+    episode: EpisodeEnd,
     placed: wp.array2d(dtype=int),
     newly_placed: wp.array2d(dtype=int),
-    success_steps: wp.array(dtype=int),
-    success: wp.array(dtype=bool),
-    terminated: wp.array(dtype=bool),
-    time_out: wp.array(dtype=bool),
 ):
     """A cube counts as placed while it lies let go in the box near its drop point (the second only
     after the first is placed). Success: both cubes placed and both flaps shut for ``hold_steps``
@@ -238,7 +231,6 @@ def four_arm_success(
     w = wp.tid()
     base = w * view.bodies_per_world
     agents = subtask_agent.shape[1]
-    episode_length[w] = episode_length[w] + 1
     done_so_far = bool(True)
     fell = bool(False)
     for c in range(2):
@@ -256,11 +248,8 @@ def four_arm_success(
                 newly_placed[w, c] = 1
         done_so_far = done_so_far and placed[w, c] >= PLACED_STEPS and free and in_box(view, layout, base, cube_p)
         done_so_far = done_so_far and flap_angle(view, layout, w, coords_per_world, c) < layout.flap_shut
-        fell = fell or cube_p[2] < drop_height
-    success_steps[w] = hold_count(success_steps[w], done_so_far)
-    success[w] = success_steps[w] >= hold_steps
-    terminated[w] = success[w] or fell or nonfinite[w]
-    time_out[w] = (not terminated[w]) and episode_length[w] >= max_episode_length
+        fell = fell or cube_p[2] < episode.drop_height
+    end_step(episode, w, done_so_far, fell)
 
 
 @wp.kernel

@@ -179,10 +179,8 @@ class HandoverEnv(TaskEnv):
         t = self.task
         wp.launch(kernels.handover_success, dim=self.num_envs, device=self.wp_device, inputs=[
             self.view, self.layout, self.subtask_agent_wp, self.element, self._element_rotation,
-            self.tip_sensor.force_matrix, t.hold_steps, t.drop_height, self.episode_length, self.max_episode_length,
-            self.nonfinite],
-            outputs=[self.at_handover_steps, self.reach_middle, self.success_steps, self.success, self.terminated,
-                     self.time_out])
+            self.tip_sensor.force_matrix, self.episode_end(t.hold_steps, t.drop_height)],
+            outputs=[self.at_handover_steps, self.reach_middle])
         wp.launch(kernels.handover_rewards, dim=(self.num_envs, self.num_subtasks), device=self.wp_device, inputs=[
             self.view, self.layout, self.subtask_agent_wp, self.element, self._element_rotation,
             self._element_joint_perm, self._element_joint_sign, self.start_pose, self.tips,

@@ -18,10 +18,12 @@ import warp as wp
 from ...kernels.geometry import body_position, body_rotation, write_mat33, write_vec3
 from ...kernels.state import SimView
 from ...kernels.terms import (
+    EpisodeEnd,
     ObservationNoise,
     axis_alignment,
     clip_columns,
     clip_policy_columns,
+    end_step,
     frame_alignment,
     goal_progress,
     grasped,
@@ -185,17 +187,9 @@ def handover_success(
     element: wp.array(dtype=int),
     element_rotation: wp.array(dtype=wp.mat33),
     tip_force: wp.array2d(dtype=wp.vec3),  # (worlds * agents * 4, 1): each fingertip's force from the bottle
-    hold_steps: int,
-    drop_height: float,
-    episode_length: wp.array(dtype=int),
-    max_episode_length: int,
-    nonfinite: wp.array(dtype=bool),
+    episode: EpisodeEnd,
     at_handover_steps: wp.array(dtype=int),
     reach_middle: wp.array(dtype=int),
-    success_steps: wp.array(dtype=int),
-    success: wp.array(dtype=bool),
-    terminated: wp.array(dtype=bool),
-    time_out: wp.array(dtype=bool),
 ):
     """The release's goal counter (consecutive steps at H) and reach_middle (steps at which H has
     been held for PASS_STEPS); success after ``hold_steps`` consecutive steps with the bottle near
@@ -213,11 +207,8 @@ def handover_success(
     column, threshold = layout.bottle_column, layout.contact_threshold
     let_go = released(tip_force, tip_row(w, subtask_agent[w, 0]), column, threshold)
     taken = grasped(tip_force, tip_row(w, subtask_agent[w, 1]), column, threshold)
-    episode_length[w] = episode_length[w] + 1
-    success_steps[w] = hold_count(success_steps[w], aligned and distance < layout.success_radius and let_go and taken)
-    success[w] = success_steps[w] >= hold_steps
-    terminated[w] = success[w] or bottle_p[2] < drop_height or nonfinite[w]
-    time_out[w] = (not terminated[w]) and episode_length[w] >= max_episode_length
+    end_step(episode, w, aligned and distance < layout.success_radius and let_go and taken,
+             bottle_p[2] < episode.drop_height)
 
 
 @wp.func

@@ -154,10 +154,9 @@ class TableCleanEnv(TaskEnv):
     def _task_evaluate(self) -> None:
         t = self.task
         wp.launch(kernels.table_clean_success, dim=self.num_envs, device=self.wp_device, inputs=[
-            self.view, self.layout, self.subtask_agent_wp, self.tip_sensor.force_matrix, self.tote_point, t.hold_steps,
-            t.drop_height, self.episode_length, self.max_episode_length, self.nonfinite],
-            outputs=[self.visited, self.placed, self.newly_placed, self.success_steps, self.success, self.terminated,
-                     self.time_out])
+            self.view, self.layout, self.subtask_agent_wp, self.tip_sensor.force_matrix, self.tote_point,
+            self.episode_end(t.hold_steps, t.drop_height, ends_on_success=False)],
+            outputs=[self.visited, self.placed, self.newly_placed])
         wp.launch(kernels.table_clean_rewards, dim=(self.num_envs, self.num_subtasks), device=self.wp_device, inputs=[
             self.view, self.layout, self.subtask_agent_wp, self.tips, self.tip_sensor.force_matrix,
             self.tip_sensor.total_force, self.initial_p, self.tote_point, self.wait_point, self.placed,

@@ -11,12 +11,13 @@ import warp as wp
 from ...kernels.geometry import body_position, body_rotation, write_mat33, write_vec3
 from ...kernels.state import SimView
 from ...kernels.terms import (
+    EpisodeEnd,
     ObservationNoise,
     clip_columns,
     clip_policy_columns,
+    end_step,
     grasped,
     hand_joint_power,
-    hold_count,
     joint_noise,
     lift_fraction,
     noise_rng,
@@ -177,18 +178,10 @@ def table_clean_success(
     subtask_agent: wp.array2d(dtype=int),
     tip_force: wp.array2d(dtype=wp.vec3),  # (worlds * agents * 4, 2): each fingertip's force from each cube
     tote_point: wp.array(dtype=wp.vec3),
-    hold_steps: int,
-    drop_height: float,
-    episode_length: wp.array(dtype=int),
-    max_episode_length: int,
-    nonfinite: wp.array(dtype=bool),
+    episode: EpisodeEnd,
     visited: wp.array2d(dtype=int),
     placed: wp.array2d(dtype=int),
     newly_placed: wp.array2d(dtype=int),
-    success_steps: wp.array(dtype=int),
-    success: wp.array(dtype=bool),
-    terminated: wp.array(dtype=bool),
-    time_out: wp.array(dtype=bool),
 ):
     """The release's counters (a cube is visited once near the tote point, and counts as placed
     while released near the tote, low, visited; the second only after the first is placed) and a
@@ -198,7 +191,6 @@ def table_clean_success(
     w = wp.tid()
     base = w * view.bodies_per_world
     tote_p = body_position(view.body_q, base + layout.tote_body)
-    episode_length[w] = episode_length[w] + 1
     both_in = bool(True)
     fell = bool(False)
     for k in range(2):
@@ -215,11 +207,8 @@ def table_clean_success(
             if placed[w, k] == PLACED_STEPS:
                 newly_placed[w, k] = 1
         both_in = both_in and free and in_tote(layout, cube_p, tote_p)
-        fell = fell or cube_p[2] < drop_height
-    success_steps[w] = hold_count(success_steps[w], both_in)
-    success[w] = success_steps[w] >= hold_steps
-    terminated[w] = fell or nonfinite[w]
-    time_out[w] = (not terminated[w]) and episode_length[w] >= max_episode_length
+        fell = fell or cube_p[2] < episode.drop_height
+    end_step(episode, w, both_in, fell)
 
 
 @wp.kernel

@@ -151,8 +151,7 @@ class ThreadingEnv(TaskEnv):
     def _task_evaluate(self) -> None:
         t = self.task
         wp.launch(kernels.threading_success, dim=self.num_envs, device=self.wp_device, inputs=[
-            self.view, self.layout, t.hold_steps, t.drop_height, self.episode_length, self.max_episode_length,
-            self.nonfinite], outputs=[self.success_steps, self.success, self.terminated, self.time_out])
+            self.view, self.layout, self.episode_end(t.hold_steps, t.drop_height)])
         wp.launch(kernels.threading_rewards, dim=(self.num_envs, self.num_subtasks), device=self.wp_device, inputs=[
             self.view, self.layout, self.subtask_agent_wp, self.tips, self.tip_sensor.force_matrix,
             self.tip_sensor.total_force, self.initial_p, self.element, self.cube_goal, self.drill_goal,

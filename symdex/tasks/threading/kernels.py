@@ -11,15 +11,16 @@ import warp as wp
 from ...kernels.geometry import body_position, body_rotation, rotation_angle, write_mat33, write_vec3
 from ...kernels.state import SimView
 from ...kernels.terms import (
+    EpisodeEnd,
     ObservationNoise,
     axis_alignment,
     clip_columns,
     clip_policy_columns,
+    end_step,
     frame_alignment,
     goal_progress,
     grasped,
     hand_joint_power,
-    hold_count,
     joint_noise,
     lift_fraction,
     noise_rng,
@@ -128,15 +129,7 @@ def pin_tip(view: SimView, layout: ThreadingLayout, base: int) -> wp.vec3:
 def threading_success(
     view: SimView,
     layout: ThreadingLayout,
-    hold_steps: int,
-    drop_height: float,
-    episode_length: wp.array(dtype=int),
-    max_episode_length: int,
-    nonfinite: wp.array(dtype=bool),
-    success_steps: wp.array(dtype=int),
-    success: wp.array(dtype=bool),
-    terminated: wp.array(dtype=bool),
-    time_out: wp.array(dtype=bool),
+    episode: EpisodeEnd,
 ):
     """Threaded: the pin tip within ``threaded`` of the cube's centre with the cube up in the air,
     for ``hold_steps`` consecutive steps, which ends the episode."""
@@ -144,13 +137,8 @@ def threading_success(
     base = w * view.bodies_per_world
     cube_p = body_position(view.body_q, base + layout.cube_body)
     drill_p = body_position(view.body_q, base + layout.drill_body)
-    episode_length[w] = episode_length[w] + 1
     threaded = wp.length(pin_tip(view, layout, base) - cube_p) < layout.threaded and cube_p[2] > layout.threaded_height
-    success_steps[w] = hold_count(success_steps[w], threaded)
-    success[w] = success_steps[w] >= hold_steps
-    fell = cube_p[2] < drop_height or drill_p[2] < drop_height
-    terminated[w] = success[w] or fell or nonfinite[w]
-    time_out[w] = (not terminated[w]) and episode_length[w] >= max_episode_length
+    end_step(episode, w, threaded, cube_p[2] < episode.drop_height or drill_p[2] < episode.drop_height)
 
 
 @wp.kernel
