@@ -71,6 +71,13 @@ def palm_rotation(normal, fingers):
     return np.column_stack([x, np.cross(z, x), z])
 
 
+def turn_about(axis, angle):
+    """Rotation matrix by ``angle`` about ``axis`` (Rodrigues)."""
+    k = np.asarray(axis, dtype=np.float64) / np.linalg.norm(axis)
+    cross = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
+    return np.eye(3) + np.sin(angle) * cross + (1 - np.cos(angle)) * cross @ cross
+
+
 class Servo:
     """A stop whose targets follow what the arm sees: ``targets(command)`` (the arm's 22 joint
     commands) is asked every step while the arm is at it."""

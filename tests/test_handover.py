@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 import torch
 
-from kinematics import follow_plans, palm_rotation, plan_for_arm, quat_to_matrix, solve_palm_ik
+from kinematics import follow_plans, palm_rotation, plan_for_arm, quat_to_matrix, solve_palm_ik, turn_about
 from symdex.sim.simulation import SimConfig, Simulation
 from symdex.tasks.base import EnvConfig
 from symdex.tasks.handover import (
@@ -393,13 +393,6 @@ PINCH_IN_PALM = np.array([0.09, 0.0, -0.012])
 def part_closed(share):
     """The hand ``share`` of the way from the giver's start shape to CONTACT."""
     return np.asarray(GIVER_Q[6:]) + share * (CONTACT - np.asarray(GIVER_Q[6:]))
-
-
-def turn_about(axis, angle):
-    """Rotation matrix by ``angle`` about ``axis`` (Rodrigues)."""
-    k = np.asarray(axis, dtype=np.float64) / np.linalg.norm(axis)
-    cross = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
-    return np.eye(3) + np.sin(angle) * cross + (1 - np.cos(angle)) * cross @ cross
 
 
 def carry_palm():
