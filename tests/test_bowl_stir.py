@@ -6,10 +6,11 @@ import numpy as np
 import pytest
 import torch
 
-from kinematics import follow_plans, palm_down, palm_rotation, plan_for_arm, quat_to_matrix, solve_palm_ik
-from symdex.sim.simulation import OVERFLOW_GROUPS
+from kinematics import follow_plans, palm_down, palm_rotation, plan_for_arm, quat_to_matrix, solve_palm_ik, turn_about
+from symdex.sim.simulation import OVERFLOW_GROUPS, SimConfig, Simulation
 from symdex.tasks.base import EnvConfig
-from symdex.tasks.bowl_stir import BALL_REST, BALL_RING, BOWL_INNER, BOWL_REST, BowlStirConfig, BowlStirEnv
+from symdex.tasks.bowl_stir import (BALL_REST, BALL_RING, BOWL_INNER, BOWL_REST, WHISK_HEAD, BowlStirConfig,
+                                   BowlStirEnv)
 from symdex.tasks.observations import PALM_SURFACE_POINT
 
 H = np.diag([1.0, -1.0, 1.0])
@@ -63,7 +64,7 @@ def set_state(env, q, poses, velocities, element, actions):
 def random_state(env, seed, stirring=False):
     """Random robots, objects and velocities in plain and mirrored worlds; ``stirring`` puts the bowl
     near its goal, upright, with the balls in it (or one thrown out), and the whisk over it head
-    down, so that the gated terms pay."""
+    down with its head in it (in world 1 hanging beside it), so that the gated terms pay."""
     rng = np.random.default_rng(seed)
     n = env.num_envs
     lower, upper = env.sim.joint_limits()
@@ -80,8 +81,10 @@ def random_state(env, seed, stirring=False):
             tilt = rng.uniform(-0.1, 0.1, 2)
             poses[w, 1] = [*bowl, tilt[0] / 2, tilt[1] / 2, 0.0, 1.0]
             poses[w, 1, 3:] /= np.linalg.norm(poses[w, 1, 3:])
-            whisk_tilt = rng.uniform(-0.4, 0.4, 2)
-            whisk = np.array([0.0, 0.0, 0.28]) + bowl * [1, 1, 0] + rng.uniform(-0.06, 0.06, 3)
+            whisk_tilt = rng.uniform(-0.2, 0.2, 2)
+            whisk = np.array([0.0, 0.0, 0.28]) + bowl * [1, 1, 0] + rng.uniform(-0.02, 0.02, 3)
+            if w == 1:  # near its goal, upright, the bowl held, but its head beside the bowl: no stir
+                whisk, whisk_tilt = goal + [0.0, 0.07, 0.23], np.array([0.45, 0.0])
             poses[w, 0] = [*whisk, whisk_tilt[0] / 2, whisk_tilt[1] / 2, 0.0, 1.0]
             poses[w, 0, 3:] /= np.linalg.norm(poses[w, 0, 3:])
             for b in range(3):
@@ -174,6 +177,11 @@ def in_bowl(ball, bowl_p, bowl_r):
     return np.hypot(local[0], local[1]) < BOWL_INNER[0] and 0.0 < local[2] < BOWL_INNER[1]
 
 
+def head_in_bowl(cfg, whisk_p, whisk_r, bowl_p, bowl_r):
+    local = bowl_r.T @ (whisk_p - cfg.head_tip * whisk_r[:, 2] - bowl_p)
+    return np.hypot(local[0], local[1]) < cfg.head_in_bowl[0] and local[2] < cfg.head_in_bowl[1]
+
+
 def reference_rewards(env, w, k):
     sim, cfg, layout = env.sim, env.task, env.layout
     agent = int(env.subtask_agent[w, k])
@@ -206,7 +214,8 @@ def reference_rewards(env, w, k):
                 values["to_goal"] = progress(goal, start[0], whisk[:3])
             if near:
                 values["face_down"] = np.sqrt(2) * max(whisk_r[2, 2], 0.0)
-            if near and whisk_r[2, 2] > cfg.whisk_upright[0] and env.bowl_hold.numpy()[w] >= cfg.bowl_hold_steps:
+            if near and whisk_r[2, 2] > cfg.whisk_upright[0] and env.bowl_hold.numpy()[w] >= cfg.bowl_hold_steps \
+                    and head_in_bowl(cfg, whisk[:3], whisk_r, bowl[:3], bowl_r):
                 speed = np.zeros(2)
                 for b in balls:
                     if in_bowl(body_q[b, :3], bowl[:3], bowl_r):
@@ -236,8 +245,9 @@ def reference_rewards(env, w, k):
 
 @pytest.mark.parametrize("stirring", [False, True])
 def test_rewards_match_the_numpy_reference(env, stirring):
-    """Random and stirring states (the bowl held or not, a ball thrown out), fingertip forces
-    injected (grasping, touching something else, nothing), plain and mirrored worlds."""
+    """Random and stirring states (the bowl held or not, a ball thrown out, the whisk's head in the
+    bowl or beside it), fingertip forces injected (grasping, touching something else, nothing), plain
+    and mirrored worlds."""
     rng = np.random.default_rng(9)
     n = env.num_envs
     for seed in range(2):
@@ -265,15 +275,20 @@ def test_rewards_match_the_numpy_reference(env, stirring):
                 paid |= {t for t, v in zip(env.term_names, reference) if v != 0.0}
         if stirring:
             assert {"stir", "face_down", "bowl_at_goal", "to_goal"} <= paid, paid
+            assert terms[1, 0, env.term_names.index("face_down")] > 0.0  # near, upright, grasped ...
+            assert terms[1, 0, env.term_names.index("stir")] == 0.0  # ... but its head beside the bowl
 
 
-def place_for_stirring(env, ball_out=False, whisk_offset=0.0):
+def place_for_stirring(env, ball_out=False, whisk_offset=(0.0, 0.0, 0.0), tilt=0.0):
+    """The bowl at its goal with the balls on its floor, the whisk at its goal moved by
+    ``whisk_offset``, turned by ``tilt`` about x (its head towards -y for a negative tilt)."""
     n = env.num_envs
     q = np.tile(env.start_pose.numpy(), (n, 1)).astype(np.float64)
     bowl = np.array(env.task.bowl_goal)
     poses = np.zeros((n, 5, 7))
     poses[:, :, 6] = 1.0
-    poses[:, 0, :3] = np.asarray(env.task.whisk_goal) + [whisk_offset, 0.0, 0.0]
+    poses[:, 0, :3] = np.asarray(env.task.whisk_goal) + whisk_offset
+    poses[:, 0, 3:] = [np.sin(tilt / 2), 0.0, 0.0, np.cos(tilt / 2)]
     poses[:, 1, :3] = bowl
     for b in range(3):
         a = 2 * np.pi * b / 3
@@ -286,12 +301,29 @@ def place_for_stirring(env, ball_out=False, whisk_offset=0.0):
     env.bowl_hold.zero_()
 
 
-@pytest.mark.parametrize("ball_out, whisk_offset, succeeds", [(False, 0.0, True), (True, 0.0, False),
-                                                              (False, 0.12, False)])
-def test_success_needs_the_whisk_over_the_held_bowl_with_every_ball_in_it(env, ball_out, whisk_offset, succeeds):
-    """The whisk head down within 0.1 m of its goal over the bowl near its own, every ball inside,
-    for hold_steps consecutive steps: then success ends the episode and its bonus is paid once."""
-    place_for_stirring(env, ball_out, whisk_offset)
+# Each case's whisk origin (from its goal) and tilt, and where that puts the head's tip (0.24 m below
+# the origin along the whisk's axis) from the bowl at its goal, against the rule's 0.09 m from the
+# bowl's axis and 0.08 m above its bottom. The cases after the first three meet the release's whole
+# rule (the whisk within its 0.1 m gate and 45 degrees of upright, every ball in).
+STIRRING_CASES = {
+    "at its goal": (False, (0.0, 0.0, 0.0), 0.0, True),  # tip on the axis, 3.95 cm up
+    "a ball out": (True, (0.0, 0.0, 0.0), 0.0, False),
+    "off its goal": (False, (0.12, 0.0, 0.0), 0.0, False),
+    "near the rim": (False, (0.08, 0.0, 0.0), 0.0, True),  # tip 0.08 m out, 3.95 cm up
+    "over the rim": (False, (0.095, 0.0, 0.0), 0.0, False),  # tip 0.095 m out: a blade on the rim
+    "above the rim": (False, (0.0, 0.0, 0.06), 0.0, False),  # tip on the axis, 9.95 cm up
+    # an earlier scripted solution's end: the head hanging beside the bowl, tip 0.171 m out, 2 mm up
+    "beside the bowl": (False, (0.0, -0.07, -0.06), np.radians(-25.0), False),
+}
+
+
+@pytest.mark.parametrize("ball_out, whisk_offset, tilt, succeeds", STIRRING_CASES.values(), ids=STIRRING_CASES)
+def test_success_needs_the_whisks_head_in_the_held_bowl_with_every_ball_in_it(env, ball_out, whisk_offset, tilt,
+                                                                               succeeds):
+    """The whisk head down within 0.1 m of its goal, its head's tip inside the rim (less the blades'
+    half-width) and below it, over the bowl near its own goal, every ball inside, for hold_steps
+    consecutive steps: then success ends the episode and its bonus is paid once."""
+    place_for_stirring(env, ball_out, whisk_offset, tilt)
     paid = []
     for step in range(1, env.task.hold_steps + 1):
         env._task_evaluate()
@@ -352,119 +384,227 @@ def test_the_whisk_among_the_balls_fits_the_solver_capacities(env, offset):
         assert data.nefc.numpy().max() < 0.5 * solver.njmax
 
 
-# --- a scripted solution: one hand pinches the whisk and stands it up over the bowl the other pushes --
-# Fingertip and thumb-tip collision centres of the pinch in the palm frame (x the grasping face's
-# normal, z along the fingers) were read off the hand's forward kinematics.
-HANDLE_IN_PALM = np.array([0.103, 0.012, 0.004])  # the pinched handle's axis, between fingers and thumb
+# --- a scripted solution: one hand wraps the whisk's handle and stands its head among the balls in the
+# bowl that the other pushes, and stirs them -------------------------------------------------------
+# The beater's palm comes down face down over the lying handle, the fingers across it (the index
+# finger's side towards the knob) and the handle's axis, GRASP_BELOW the whisk's origin, between the
+# open fingers and the thumb (HANDLE_IN_PALM, in the palm frame: x the grasping face's normal, z along
+# the fingers). A pinch of the round handle between fingertips and thumb holds it by friction alone,
+# and it slid and swung out of every pinch tried as the hand lifted and turned it, so the fingers
+# curl round it instead (WRAP), sweep it off the table and hold it against the palm; the thumb's tip
+# then closes on the knob and the handle beside the index finger (LOCK), where the stir term's grasp
+# test wants a thumb. The hand moves on once the whisk's origin is WRAPPED from the palm's face with a
+# finger pressing on it (5 N).
+HANDLE_IN_PALM = np.array([0.103, 0.012, 0.004])
+GRASP_BELOW = 0.03
+WRAP = np.array([0.0, 1.6, 1.3, 1.0] * 3 + [1.396, 0.2, 0.45, 0.9])
+LOCK = np.concatenate([WRAP[:12], [0.65, -0.1, 0.57, 1.72]])
+WRAPPED = 0.035
+# From the wrap the hand turns the whisk upright about a horizontal axis across it, head down, while
+# it carries it towards the whisk's goal, along RISE_POINTS waypoints planned from where the whisk
+# then sits in the hand: the first TURN_SHARE of them turn it (its head's lowest corner HEAD_CLEAR
+# over the table), the rest hold it upright with its tip TIP_CLEAR over the table, above the bowl's
+# 8 cm rim. There it waits for the bowl, then lowers its tip to 4 cm over the table (the whisk's
+# origin at its goal height, over the bowl wherever that is) and circles it about the bowl's axis.
+RISE_POINTS, TURN_SHARE, HEAD_CLEAR, TIP_CLEAR = 8, 0.7, 0.015, 0.11
+STIR_RADIUS, STIR_POINTS, STIR_TURNS = 0.02, 8, 2
+BOWL_THERE = 0.03  # m from its goal: the bowl is there for the whisk to come down into
 PUSH_IN_PALM = np.array([0.12, 0.0, 0.04])  # the middle fingertip's front
-HAND_PINCH = np.array([0, 1.6, 0.9, 0.6, 0, 1.6, 0.9, 0.6, 0, 1.6, 0.9, 0.6, 1.396, 0.2, 0.45, 0.9])
 BOWL_OUTER = 0.113  # the bowl's outer radius 6 cm above the table, where the fingertips push
-GRASP_BELOW = 0.06  # the pinch on the handle, below the whisk's origin: near its centre of mass
-SETTLE = {"descend": 4, "close": 3, "carry": 2}  # steps a stop is held after its command is reached
+# The bowl arm lifts its hand off the ready pose before it turns it upright behind the bowl: turning
+# from the ready pose, its fingers swept through the bowl and, at the last stage, knocked it away.
+RAISE = 0.08
+SETTLE = {"descend": 3, "lower": 1}  # steps a stop is held after its command is reached
+PASSING = ("reach", "raise", "rise", "stir")  # waypoints, moved on from within a step
 ARM_STARTS = [None, (-0.1675, -0.7996, -0.7767, 1.4033, -1.567, -4.735), (0.0, -0.5, -1.0, 0.0, -1.0, 0.0)]
 
 
-def reach(env, point, rotation, q_from):
+def reach(sim, point, rotation, q_from):
     """Palm IK from the previous pose, or else from one of a few arm starts (a push faces sideways)."""
     for start in ARM_STARTS:
         q0 = np.array(q_from, dtype=np.float64)
         if start is not None:
             q0[:6] = start
         try:
-            return solve_palm_ik(env.sim, point, rotation, q0)
+            return solve_palm_ik(sim, point, rotation, q0)
         except AssertionError:
             continue
     raise AssertionError(f"no IK solution reaches {point}")
 
 
-def stand_the_whisk(env, handle, yaw, goal, start):
-    """The right arm's stops: down round the handle (fingers across it), pinch, lift, then turn a
-    quarter about x on the way to the goal (the handle up), and lower."""
-    rot, ready_hand = palm_down(yaw), start[6:22]
-    up = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]]) @ rot
-    q_over = reach(env, handle + [0.0, 0.0, 0.07] - rot @ HANDLE_IN_PALM, rot, start)  # the IK's start
-    q_grasp = reach(env, handle - rot @ HANDLE_IN_PALM, rot, q_over)
-    q_lift = reach(env, [handle[0], handle[1], 0.10] - rot @ HANDLE_IN_PALM, rot, q_grasp)
-    target = np.asarray(goal) - [0.0, 0.0, GRASP_BELOW]
-    q_above = reach(env, target + [0.0, 0.0, 0.04] - up @ HANDLE_IN_PALM, up, q_lift)
-    q_in = reach(env, target - up @ HANDLE_IN_PALM, up, q_above)
-    stops = [(q_grasp, ready_hand, "descend"), (q_grasp, HAND_PINCH, "close"), (q_lift, HAND_PINCH, "lift"),
-             (q_above, HAND_PINCH, "carry"), (q_in, HAND_PINCH, "lower")]
-    return [(np.concatenate([arm[:6], hand]), phase) for arm, hand, phase in stops]
+def upright(rotation, axis_in_palm):
+    """The palm's ``rotation`` turned (the least) so that the whisk's axis, held at ``axis_in_palm``,
+    points up."""
+    axis = rotation @ axis_in_palm
+    if axis[2] > 1 - 1e-9:
+        return rotation
+    return turn_about(np.cross(axis, [0.0, 0.0, 1.0]), np.arccos(np.clip(axis[2], -1.0, 1.0))) @ rotation
 
 
-def push_the_bowl(env, bowl, goal, start, legs=6):
-    """The right arm's stops on a bowl at ``bowl``: the hand upright behind it (fingers down), down
-    to 6 cm over the table, then along the line to ``goal`` in ``legs`` pieces, 1 cm past it."""
+def planner_palm(planner, q):
+    """The right arm's palm (position, rotation) at joints ``q`` (44), by the planner's FK."""
+    planner.reset(np.ones(1, bool), q[None])
+    p = planner.body_poses()[0, planner.robots[0].palm_body].astype(np.float64)
+    return p[:3], quat_to_matrix(p[3:])
+
+
+def push_the_bowl(planner, bowl, goal, start, legs=6):
+    """The right arm's stops on a bowl at ``bowl``: the hand raised RAISE off the start, upright
+    behind the bowl (fingers down), down to 6 cm over the table, then along the line to ``goal`` in
+    ``legs`` pieces, 1 cm past it."""
     d = np.append((np.asarray(goal[:2]) - bowl[:2]) / np.linalg.norm(np.asarray(goal[:2]) - bowl[:2]), 0.0)
     rot = palm_rotation(d, [0.0, 0.0, -1.0])
 
     def contact(centre):
         return np.array([centre[0], centre[1], 0.06]) - d * BOWL_OUTER - rot @ PUSH_IN_PALM
 
-    q = reach(env, contact(bowl) - 0.02 * d + [0.0, 0.0, 0.10], rot, start)
-    stops = [(q, "over")]
-    q = reach(env, contact(bowl) - 0.02 * d, rot, q)
+    palm = planner_palm(planner, start)
+    q = reach(planner, palm[0] + [0.0, 0.0, RAISE], palm[1], start)
+    stops = [(q, "raise")]
+    q = reach(planner, contact(bowl) - 0.02 * d + [0.0, 0.0, 0.10], rot, q)
+    stops.append((q, "over"))
+    q = reach(planner, contact(bowl) - 0.02 * d, rot, q)
     stops.append((q, "descend"))
     for i in range(1, legs + 1):
-        q = reach(env, contact(bowl + (np.asarray(goal) - bowl) * i / legs) + 0.01 * d * i / legs, rot, q)
+        q = reach(planner, contact(bowl + (np.asarray(goal) - bowl) * i / legs) + 0.01 * d * i / legs, rot, q)
         stops.append((q, "push"))
     return [(np.concatenate([arm[:6], start[6:22]]), phase) for arm, phase in stops]
 
 
 def stir_the_bowl(seed, stage, mirrored):
-    """Run the scripted solution in one world, plain or mirrored; returns the step it succeeded at
-    (None if it did not), the largest contact count and constraint rows seen, and the last phases."""
+    """Run the scripted solution in one world, plain or mirrored, each arm planned as the right arm
+    on the scene seen through its view (the left arm's joints are the mirror image), the stops after
+    the grasp planned on arrival from where the whisk then sits in the hand, the bowl then lies
+    (IK on a planner simulation, which leaves the env alone). Returns the step it succeeded at (None
+    if it did not), the largest contact count and constraint rows seen, the stir term paid over the
+    episode and the last phases."""
     env = BowlStirEnv(BowlStirConfig(env=EnvConfig(num_envs=1, seed=seed, mirror_probability=float(mirrored),
                                                    curriculum_stage=stage)))
     env.reset()
     assert env._element_t.tolist() == [int(mirrored)]
-    episode = env.state_dict()
+    sim, layout, tip = env.sim, env.layout, env.task.head_tip
+    planner = Simulation(SimConfig(scene="bowl_stir", num_worlds=1))
+    mirror = env.symmetry.joints(1)
     start = env.start_pose.numpy().astype(np.float64)
-    poses = env.sim.body_poses()[0].astype(np.float64)
-    whisk, bowl = poses[env.layout.whisk_body], poses[env.layout.bowl_body]
-    agents = env.subtask_agent.numpy()[0]  # the arms holding the beater and the bowl subtask
+    beater_arm, bowl_arm = (int(a) for a in env.subtask_agent.numpy()[0])
+    beater_palm = sim.robots[beater_arm].palm_body
+    bowl_goal = env.targets().points[0, 1]
+    held = {}
+
+    def pose(view, body):
+        """A body's pose in world 0 seen through ``view``: position and rotation."""
+        p = sim.body_poses()[0, body].astype(np.float64)
+        return view @ p[:3], view @ quat_to_matrix(p[3:]) @ view
+
+    def command_of(arm):
+        """An arm's 22 joint commands as the right arm's (robot 0), with the other arm's start."""
+        command = sim.command.numpy()[0].astype(np.float64)
+        return np.concatenate([command[:22] if env.arm_sides()[arm] < 0 else mirror.apply(command)[:22], start[22:]])
+
+    def whisk_in_palm(view):
+        """The beater's palm (position, rotation) and the whisk's origin and axis in the palm frame."""
+        palm, palm_r = pose(view, beater_palm)
+        whisk, whisk_r = pose(view, layout.whisk_body)
+        return palm, palm_r, palm_r.T @ (whisk - palm), palm_r.T @ whisk_r[:, 2]
 
     def beater(view):
-        axis = view @ quat_to_matrix(whisk[3:])[:, 2]  # head to handle, as the right arm sees it
-        yaw = np.arctan2(axis[1], axis[0]) - np.pi / 2  # fingers across the handle
-        return stand_the_whisk(env, view @ whisk[:3] - axis * GRASP_BELOW, yaw, env.task.whisk_goal, start)
+        whisk, whisk_r = pose(view, layout.whisk_body)
+        axis = whisk_r[:, 2]  # head to handle
+        rot = palm_down(np.arctan2(axis[1], axis[0]) - np.pi / 2)  # fingers across the handle
+        handle = whisk - axis * GRASP_BELOW
+        q_over = reach(planner, handle + [0.0, 0.0, 0.05] - rot @ HANDLE_IN_PALM, rot, start)
+        q_grasp = reach(planner, handle - rot @ HANDLE_IN_PALM, rot, q_over)
+        goal = view @ np.asarray(env.task.whisk_goal)
+
+        def rise(k):
+            def plan(_):
+                if k == 0:
+                    palm, palm_r, origin_in, axis_in = whisk_in_palm(view)
+                    axis, origin = palm_r @ axis_in, palm + palm_r @ origin_in
+                    across = np.cross(axis * [1.0, 1.0, 0.0], [0.0, 0.0, 1.0])
+                    q, held["rise"] = command_of(beater_arm), []
+                    for i in range(1, RISE_POINTS + 1):
+                        share = i / RISE_POINTS
+                        up = np.pi / 2 * min(1.0, share / TURN_SHARE)
+                        r = turn_about(across, up - np.arcsin(np.clip(axis[2], -1.0, 1.0))) @ palm_r
+                        height = max(origin[2], HEAD_CLEAR + tip * np.sin(up) + WHISK_HEAD[1] * np.cos(up))
+                        if share >= TURN_SHARE:
+                            r, height = upright(r, axis_in), max(height, TIP_CLEAR + tip)
+                        to = origin[:2] + share * (goal[:2] - origin[:2])
+                        q = reach(planner, np.array([to[0], to[1], height]) - r @ origin_in, r, q)
+                        held["rise"].append(q)
+                return np.concatenate([held["rise"][k][:6], LOCK])
+            return plan
+
+        def lower(_):
+            _, palm_r, held["origin"], axis_in = whisk_in_palm(view)
+            held["r"] = upright(palm_r, axis_in)
+            bowl, _ = pose(view, layout.bowl_body)
+            held["centre"] = np.array([bowl[0], bowl[1], goal[2]])
+            held["q"] = reach(planner, held["centre"] - held["r"] @ held["origin"], held["r"], command_of(beater_arm))
+            return np.concatenate([held["q"][:6], LOCK])
+
+        def stir(k):
+            def plan(_):
+                a = 2 * np.pi * k / STIR_POINTS
+                at = held["centre"] + STIR_RADIUS * np.array([np.cos(a), np.sin(a), 0.0])
+                return np.concatenate([reach(planner, at - held["r"] @ held["origin"], held["r"], held["q"])[:6], LOCK])
+            return plan
+
+        return ([(np.concatenate([q_over[:6], start[6:22]]), "reach"),
+                 (np.concatenate([q_grasp[:6], start[6:22]]), "descend"),
+                 (np.concatenate([q_grasp[:6], WRAP]), "close")]
+                + [(rise(k), "rise" if k < RISE_POINTS - 1 else "above") for k in range(RISE_POINTS)]
+                + [(lower, "lower")] + [(stir(k % STIR_POINTS), "stir") for k in range(STIR_TURNS * STIR_POINTS + 1)])
 
     def bowl_plan(view):
-        return push_the_bowl(env, view @ bowl[:3], view @ np.asarray(env.task.bowl_goal), start)
+        bowl, _ = pose(view, layout.bowl_body)
+        return push_the_bowl(planner, bowl, view @ np.asarray(env.task.bowl_goal), start)
 
     plans = [None, None]
-    plans[agents[0]] = plan_for_arm(env, agents[0], start, beater)
-    plans[agents[1]] = plan_for_arm(env, agents[1], start, bowl_plan)
-    env.load_state_dict(episode)  # planning moved the robots: back to the episode's start
+    plans[beater_arm] = plan_for_arm(env, beater_arm, start, beater)
+    plans[bowl_arm] = plan_for_arm(env, bowl_arm, start, bowl_plan)
 
-    def capacities(env):
+    def may_leave(arm, phase, there, steps, phases):
+        if phase == "close":
+            _, _, origin_in, _ = whisk_in_palm(np.eye(3))
+            rows = slice(4 * beater_arm, 4 * beater_arm + 3)
+            pressing = np.linalg.norm(env.tip_sensor.force_matrix.numpy()[rows, layout.whisk_column], axis=-1)
+            return origin_in[0] < WRAPPED and pressing.max() > 5.0
+        if phase == "above":
+            return there > 0 and np.linalg.norm(pose(np.eye(3), layout.bowl_body)[0] - bowl_goal) < BOWL_THERE
+        return there > SETTLE.get(phase, 0)
+
+    stir = env.term_names.index("stir")
+
+    def on_step(env):
         data = env.sim.solver.mjw_data
-        return int(data.nacon.numpy()[0]), int(data.nefc.numpy().max()), int(env.sim.step_overflow.numpy()[0])
+        return (int(data.nacon.numpy()[0]), int(data.nefc.numpy().max()), int(env.sim.step_overflow.numpy()[0]),
+                float(env._terms_t[0, 0, stir]))
 
-    succeeded, trace = follow_plans(env, plans, lambda arm, phase, there, steps, phases: there > SETTLE.get(phase, 0),
-                                    on_step=capacities)
+    succeeded, trace = follow_plans(env, plans, may_leave, on_step=on_step, passing=PASSING, synchronised=True)
     seen = np.array([t[1] for t in trace])
     capacity = OVERFLOW_GROUPS["contacts"] | OVERFLOW_GROUPS["constraints"]
-    assert not np.any(seen[:, 2] & capacity), "contacts or constraint rows overflowed"
-    return succeeded, seen[:, :2].max(axis=0), trace[-1][0]
+    assert not np.any(seen[:, 2].astype(int) & capacity), "contacts or constraint rows overflowed"
+    return succeeded, seen[:, :2].max(axis=0), seen[:, 3].sum(), trace[-1][0]
 
 
-@pytest.mark.slow
-@pytest.mark.parametrize("stage, seed", [(0, 0), (10, 2)])
-@pytest.mark.parametrize("mirrored", [False, True])
-def test_a_scripted_pinch_and_push_succeeds_within_an_episode(stage, seed, mirrored):
-    """The task's success is reached through the policy's own action interface: from the ready pose
-    one hand pinches the lying whisk's handle, lifts it and turns it head down towards the bowl's
-    goal while the other pushes the bowl there with its fingertips, and the success condition holds
-    for the steps it needs inside the 100-step episode, within the solver's capacities, on the plain
-    start and on its mirror image (the arms' roles swapped): at stage 0 (steps 77 and 74) and at the
-    last stage (seed 2 of 0-7, whisk and bowl moved and turned, masses, friction and pushes drawn:
-    step 82 both). It does not stir: the success rule (the release's, held for hold_steps) asks for
-    the whisk's origin, 0.24 m above its head's tip, within 0.1 m of its goal with its axis within
-    45 degrees of upright, and the pinch lets the whisk swing about the pinch line while the hand
-    turns it, so at success its head hangs beside the bowl (its blades' middle 0.15 m from the bowl's
-    axis, the rim's inner radius 0.115 m) and the stir term has paid nothing."""
-    succeeded, busiest, last = stir_the_bowl(seed, stage, mirrored)
+@pytest.mark.parametrize("stage, seed, mirrored", [
+    (0, 0, False), pytest.param(0, 0, True, marks=pytest.mark.slow),
+    pytest.param(10, 4, False, marks=pytest.mark.slow), pytest.param(10, 4, True, marks=pytest.mark.slow)])
+def test_a_scripted_wrap_and_push_stirs_the_balls_and_succeeds_within_an_episode(stage, seed, mirrored):
+    """The task's success is reached through the policy's own action interface, by stirring: from
+    the ready pose one hand wraps its fingers round the lying whisk's handle, turns it head down while
+    it carries it over the bowl's goal, lowers its head among the balls and circles it there, while
+    the other hand pushes the bowl to its goal with its fingertips; the stir term pays, and the success
+    condition (the whisk's head in the bowl) holds for the steps it needs inside the 100-step episode,
+    within the solver's capacities, on the plain start and on its mirror image (the arms' roles
+    swapped): at stage 0 (step 89 both) and at the last stage (seed 4, whisk and bowl moved and
+    turned, masses, friction and pushes drawn: step 87 both). Of the last stage's seeds 0-7, 6
+    succeed from the plain start and 5 from the mirrored one, three of each after step 95; seeds 5
+    and 6 put the whisk where the palm cannot come down over its handle with its fingers that way
+    round."""
+    succeeded, busiest, stirred, last = stir_the_bowl(seed, stage, mirrored)
     assert succeeded is not None, last
+    assert stirred > 0.0
     assert busiest[0] < 100 and busiest[1] < 400

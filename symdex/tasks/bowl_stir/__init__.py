@@ -5,6 +5,11 @@ balls start apart on the bowl's floor (the release's overlapped, and burst apart
 success ends the episode and its bonus is paid once (see kernels.REWARDS), and it needs the stirring
 position held for ``hold_steps`` steps with every ball still in the bowl (the release counted any
 single step); the stir term pays for the balls' motion relative to the bowl, balls in it only.
+Success and the stir term also need the whisk's head down in the bowl (BowlStirConfig.head_in_bowl),
+the paper's "beater aligned above the bowl and positioned for stirring": the release's success asked
+only for the whisk's origin, 0.24 m above its head's tip, within 0.1 m of its goal with its axis
+within 45 degrees of upright, which a head hanging beside the bowl or over its rim meets, and its
+stir term paid for the balls that the bowl arm's push sets rolling.
 Added as the paper lists (the release has none): the curriculum's randomisation of the start poses
 (+-0.10 m; the whisk's +-0.075 m in y, so that its head stays on the table; its yaw +-0.6 rad), the
 balls' masses (the paper's [0.02, 0.2] kg: it does not say which object, and the bowl and whisk, 1.0
@@ -54,6 +59,7 @@ BALL_REST = 0.048  # a ball's centre on the bowl's 18 mm floor
 BALL_RING = 0.042  # the balls start this far from the bowl's axis, 120 degrees apart
 BOWL_INNER = (0.115, 0.08)  # the bowl's inner radius at its rim, and the rim's height
 WHISK_REST = 0.0240  # the whisk's origin above the table, lying on its knob and its blades
+WHISK_HEAD = (0.24, 0.025)  # the head's tip below the whisk's origin along its axis, the blades' half-width
 # Lying, its head towards the right arm (-y) and its handle towards the middle: turned onto its side
 # (-90 degrees about x, its head-to-handle axis then along +y) with its blades turned -22.5 degrees
 # about that axis, so that it rests on two of them and on its knob. Picked by the handle, it stands
@@ -97,7 +103,8 @@ class BowlStirRandomization:
 class BowlStirConfig:
     # The solver's default capacities (100 contacts, 400 constraint rows per world) hold the busiest
     # states measured on CPU: 10 contacts at rest, 36 contacts and 92 rows with the whisk among the
-    # balls, 52 and 89 with one hand pushing the bowl and the other closing on the whisk.
+    # balls, 52 and 89 with one hand pushing the bowl and the other closing on the whisk, at most 53
+    # and 101 in the scripted solution's episodes (tests/test_bowl_stir.py).
     env: EnvConfig = field(default_factory=EnvConfig)
     rewards: BowlStirRewards = field(default_factory=BowlStirRewards)
     randomization: BowlStirRandomization = field(default_factory=BowlStirRandomization)
@@ -105,6 +112,15 @@ class BowlStirConfig:
     bowl_goal: tuple[float, float, float] = (-0.10, 0.0, BOWL_REST)  # the release's, on the table
     whisk_gate: float = 0.1
     whisk_upright: tuple[float, float] = (0.8, 0.7)  # axis cos for the stir term, and for success
+    # Stirring (the stir term, success) needs the whisk's head down in the bowl: its tip, head_tip
+    # below the whisk's origin along its axis, nearer the bowl's axis than the rim's inner radius less
+    # the blades' half-width (the head clear of the rim, not straddling it) and below the rim's
+    # height, in the bowl's frame, among the balls (their tops 2.5 mm below the rim). The tip, not the
+    # blades' middle 6 cm above it: with the whisk at its goal the tip is 2 cm above the bowl's floor
+    # and the blades' middle 2 cm above the rim, and the middle below the rim would leave the tip 2 mm
+    # to spare over the floor.
+    head_tip: float = WHISK_HEAD[0]
+    head_in_bowl: tuple[float, float] = (BOWL_INNER[0] - WHISK_HEAD[1], BOWL_INNER[1])  # m: radius, height
     bowl_gate: tuple[float, float] = (0.05, 0.1)  # at its goal, and near enough for success
     bowl_upright: float = 0.97
     bowl_hold_steps: int = 5  # at its goal before stirring pays
@@ -172,6 +188,8 @@ class BowlStirEnv(TaskEnv):
         layout.bowl_upright = t.bowl_upright
         layout.bowl_hold_steps = t.bowl_hold_steps
         layout.bowl_inner = wp.vec2(*BOWL_INNER)
+        layout.head_tip = t.head_tip
+        layout.head_in_bowl = wp.vec2(*t.head_in_bowl)
         layout.contact_threshold = t.contact_threshold
         tips = [b for r in sim.robots for b in r.fingertip_bodies]
         self.tip_sensor = sim.add_contact_sensor(tips, counterparts=[whisk.body, bowl.body])

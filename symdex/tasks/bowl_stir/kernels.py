@@ -36,14 +36,16 @@ BEATER, BOWL = "beater", "bowl"
 # once, on the step the stirring succeeds, which ends the episode (the release paid 100 every step
 # the condition held and never ended it; 2000 once is threading's bonus), and the stir term pays for
 # the balls' motion in the bowl relative to it (the release's absolute ball speeds paid for carrying
-# the bowl, and for balls thrown out of it). Energy and collision, configured and never paid in the
-# release, ramp to the paper's final values.
+# the bowl, and for balls thrown out of it), only while the whisk's head is in the bowl (the bowl
+# arm's push sets the balls rolling: with the head over the bowl that paid the beater for the other
+# arm's work). Energy and collision, configured and never paid in the release, ramp to the paper's
+# final values.
 REWARDS = RewardTable(
     RewardTerm("reach", 0.01, (BEATER,)),  # x 1 / weighted mean fingertip distance to the whisk (1/m)
     RewardTerm("lift", 5.0, (BEATER,)),  # x share of the way up to the whisk goal + 5 cm, grasped
     RewardTerm("to_goal", 50.0, (BEATER,)),  # x nearer the whisk goal than it started, grasped, high enough
     RewardTerm("face_down", 20.0, (BEATER,)),  # x sqrt2 max(0, cos) handle-up axis to the goal's, near it, grasped
-    RewardTerm("stir", 1000.0, (BEATER,)),  # x |sum over balls in the bowl of |v - v_bowl|_xy| (m/s), stirring
+    RewardTerm("stir", 1000.0, (BEATER,)),  # x |sum over balls in the bowl of |v - v_bowl|_xy| (m/s), head in it
     RewardTerm("palm_to_bowl", 2.0, (BOWL,)),  # x -(palm grasping face to its frame on the bowl, m)
     RewardTerm("palm_to_bowl_rotation", 0.5, (BOWL,)),  # x -(palm frame to its frame on the bowl, rad)
     RewardTerm("bowl_to_goal", 10.0, (BOWL,)),  # x nearer the bowl goal than it started, upright
@@ -78,6 +80,8 @@ class BowlStirLayout:
     bowl_upright: float  # ... with its axis' cos to the vertical above this
     bowl_hold_steps: int  # steps at its goal before the bowl counts as held
     bowl_inner: wp.vec2  # the bowl's inner radius at its rim and its rim height: a ball inside it is in
+    head_tip: float  # the whisk's head's tip below its origin, along its axis
+    head_in_bowl: wp.vec2  # the tip's greatest distance from the bowl's axis and height in the bowl's frame
     contact_threshold: float
 
 
@@ -87,6 +91,15 @@ def in_bowl(layout: BowlStirLayout, ball: wp.vec3, bowl: wp.vec3, bowl_r: wp.mat
     local = wp.transpose(bowl_r) * (ball - bowl)
     return wp.length(wp.vec2(local[0], local[1])) < layout.bowl_inner[0] and local[2] > 0.0 and \
         local[2] < layout.bowl_inner[1]
+
+
+@wp.func
+def head_in_bowl(layout: BowlStirLayout, whisk_p: wp.vec3, whisk_r: wp.mat33, bowl_p: wp.vec3,
+                 bowl_r: wp.mat33) -> bool:
+    """The whisk's head down in the bowl: its tip near the bowl's axis and below the rim, in the
+    bowl's frame."""
+    local = wp.transpose(bowl_r) * (whisk_p - layout.head_tip * (whisk_r * wp.vec3(0.0, 0.0, 1.0)) - bowl_p)
+    return wp.length(wp.vec2(local[0], local[1])) < layout.head_in_bowl[0] and local[2] < layout.head_in_bowl[1]
 
 
 @wp.func
@@ -194,8 +207,8 @@ def bowl_stir_success(
     time_out: wp.array(dtype=bool),
 ):
     """The bowl's hold counter (steps in a row at its goal, upright), and success: the bowl near its
-    goal, the whisk over it head down, and every ball still in the bowl, for ``hold_steps``
-    consecutive steps, which ends the episode."""
+    goal, the whisk near its own head down with its head in the bowl, and every ball still in the
+    bowl, for ``hold_steps`` consecutive steps, which ends the episode."""
     w = wp.tid()
     base = w * view.bodies_per_world
     g = element[w]
@@ -216,7 +229,8 @@ def bowl_stir_success(
         fell = fell or ball[2] < drop_height
     stirring = bowl_at(layout, bowl_p, bowl_r, bowl_target, layout.bowl_gate[1]) and \
         wp.length(whisk_p - whisk_target) < layout.whisk_gate and \
-        wp.dot(whisk_r * wp.vec3(0.0, 0.0, 1.0), whisk_axis) > layout.whisk_upright[1] and balls_in
+        wp.dot(whisk_r * wp.vec3(0.0, 0.0, 1.0), whisk_axis) > layout.whisk_upright[1] and balls_in and \
+        head_in_bowl(layout, whisk_p, whisk_r, bowl_p, bowl_r)
     success_steps[w] = hold_count(success_steps[w], stirring)
     success[w] = success_steps[w] >= hold_steps
     terminated[w] = success[w] or fell or nonfinite[w]
@@ -262,7 +276,8 @@ def bowl_stir_rewards(
                 values[TO_GOAL] = goal_progress(goal, initial_p[w, 0], whisk_p)
             if near:
                 values[FACE_DOWN] = axis_alignment(axis, goal_axis)
-            if near and wp.dot(axis, goal_axis) > layout.whisk_upright[0] and bowl_hold[w] >= layout.bowl_hold_steps:
+            if near and wp.dot(axis, goal_axis) > layout.whisk_upright[0] and bowl_hold[w] >= layout.bowl_hold_steps \
+                    and head_in_bowl(layout, whisk_p, whisk_r, bowl_p, bowl_r):
                 bowl_v = wp.spatial_top(view.body_qd[bowl])
                 speed = wp.vec2(0.0, 0.0)
                 for i in range(NUM_BALLS):
