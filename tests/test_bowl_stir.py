@@ -12,17 +12,9 @@ from symdex.tasks.base import EnvConfig
 from symdex.tasks.bowl_stir import (BALL_REST, BALL_RING, BOWL_INNER, BOWL_REST, WHISK_HEAD, BowlStirConfig,
                                    BowlStirEnv)
 from symdex.tasks.observations import PALM_SURFACE_POINT
+from world_state import angle, random_quat
 
 H = np.diag([1.0, -1.0, 1.0])
-
-
-def angle(a, b):
-    return np.arccos(np.clip((np.trace(a.T @ b) - 1) / 2, -1, 1))
-
-
-def random_quat(rng):
-    q = rng.normal(size=4)
-    return q / np.linalg.norm(q)
 
 
 @pytest.fixture(scope="module")

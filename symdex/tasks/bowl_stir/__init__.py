@@ -227,9 +227,8 @@ class BowlStirEnv(TaskEnv):
     def _task_evaluate(self) -> None:
         t = self.task
         wp.launch(kernels.bowl_stir_success, dim=self.num_envs, device=self.wp_device, inputs=[
-            self.view, self.layout, self.element, self.whisk_goal, self.bowl_goal, t.hold_steps, t.drop_height,
-            self.episode_length, self.max_episode_length, self.nonfinite],
-            outputs=[self.bowl_hold, self.success_steps, self.success, self.terminated, self.time_out])
+            self.view, self.layout, self.element, self.whisk_goal, self.bowl_goal,
+            self.episode_end(t.hold_steps, t.drop_height)], outputs=[self.bowl_hold])
         wp.launch(kernels.bowl_stir_rewards, dim=(self.num_envs, self.num_subtasks), device=self.wp_device, inputs=[
             self.view, self.layout, self.subtask_agent_wp, self.tips, self.tip_sensor.force_matrix,
             self.tip_sensor.total_force, self.initial_p, self.element, self.whisk_goal, self.bowl_goal,

@@ -11,10 +11,12 @@ import warp as wp
 from ...kernels.geometry import body_position, body_rotation, write_mat33, write_vec3
 from ...kernels.state import SimView
 from ...kernels.terms import (
+    EpisodeEnd,
     ObservationNoise,
     axis_alignment,
     clip_columns,
     clip_policy_columns,
+    end_step,
     frame_alignment,
     goal_progress,
     grasped,
@@ -195,16 +197,8 @@ def bowl_stir_success(
     element: wp.array(dtype=int),
     whisk_goal: wp.array(dtype=wp.transform),
     bowl_goal: wp.array(dtype=wp.transform),
-    hold_steps: int,
-    drop_height: float,
-    episode_length: wp.array(dtype=int),
-    max_episode_length: int,
-    nonfinite: wp.array(dtype=bool),
+    episode: EpisodeEnd,
     bowl_hold: wp.array(dtype=int),
-    success_steps: wp.array(dtype=int),
-    success: wp.array(dtype=bool),
-    terminated: wp.array(dtype=bool),
-    time_out: wp.array(dtype=bool),
 ):
     """The bowl's hold counter (steps in a row at its goal, upright), and success: the bowl near its
     goal, the whisk near its own head down with its head in the bowl, and every ball still in the
@@ -219,22 +213,18 @@ def bowl_stir_success(
     bowl_target = wp.transform_get_translation(bowl_goal[g])
     whisk_target = wp.transform_get_translation(whisk_goal[g])
     whisk_axis = wp.quat_rotate(wp.transform_get_rotation(whisk_goal[g]), wp.vec3(0.0, 0.0, 1.0))
-    episode_length[w] = episode_length[w] + 1
     bowl_hold[w] = hold_count(bowl_hold[w], bowl_at(layout, bowl_p, bowl_r, bowl_target, layout.bowl_gate[0]))
     balls_in = bool(True)
-    fell = bowl_p[2] < drop_height or whisk_p[2] < drop_height
+    fell = bowl_p[2] < episode.drop_height or whisk_p[2] < episode.drop_height
     for i in range(NUM_BALLS):
         ball = body_position(view.body_q, base + layout.ball_body[i])
         balls_in = balls_in and in_bowl(layout, ball, bowl_p, bowl_r)
-        fell = fell or ball[2] < drop_height
+        fell = fell or ball[2] < episode.drop_height
     stirring = bowl_at(layout, bowl_p, bowl_r, bowl_target, layout.bowl_gate[1]) and \
         wp.length(whisk_p - whisk_target) < layout.whisk_gate and \
         wp.dot(whisk_r * wp.vec3(0.0, 0.0, 1.0), whisk_axis) > layout.whisk_upright[1] and balls_in and \
         head_in_bowl(layout, whisk_p, whisk_r, bowl_p, bowl_r)
-    success_steps[w] = hold_count(success_steps[w], stirring)
-    success[w] = success_steps[w] >= hold_steps
-    terminated[w] = success[w] or fell or nonfinite[w]
-    time_out[w] = (not terminated[w]) and episode_length[w] >= max_episode_length
+    end_step(episode, w, stirring, fell)
 
 
 @wp.kernel
