@@ -2,6 +2,7 @@
 
 import numpy as np
 import pytest
+import torch
 import warp as wp
 
 from symdex.groups import C2, C4, mirror_xz, quarter_turn_z
@@ -10,6 +11,17 @@ from symdex.sim.symmetry import derive_symmetry
 
 wp.config.quiet = True
 wp.config.log_level = wp.LOG_WARNING
+
+
+@pytest.fixture(scope="module")
+def one_torch_thread():
+    """One intra-op thread through a module: its networks and batches are tiny (threads only add
+    overhead, 10x on a busy 2-core machine), results are reproducible run to run, and a single
+    process's initialisation and reductions round as each rank's of a distributed run do."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
 
 
 @pytest.fixture(scope="session")

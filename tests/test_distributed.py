@@ -58,13 +58,7 @@ TOY_RUNNER = RunnerConfig(
 )
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    # As in each rank: the networks' initialisation then rounds alike in the reference.
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")  # as in each rank: the reference rounds alike
 
 
 def toy_factory():

@@ -46,14 +46,7 @@ SMALL = mlp_actor_critic((32, 32))
 SMALL_EQUIVARIANT = equivariant_actor_critic((32, 32), obs_normalization=True)
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    # The networks and batches here are tiny: intra-op threads only add overhead (10x on a busy
-    # 2-core machine), and one thread keeps CPU results reproducible run to run.
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def small_config(**overrides) -> RunnerConfig:
