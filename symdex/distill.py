@@ -100,6 +100,50 @@ def export_student(runner, out_dir: Path) -> Path:
     return path
 
 
+def build_for_student(path: str, num_envs: int, device: str, seed: int = 0, stage: int | None = None):
+    """The env a student file's teacher was trained in (at the student's curriculum stage unless
+    ``stage``), an evaluation-only DistillationRunner holding the student, and what it is. Raises
+    ``CheckpointError`` for a file that is no student or does not fit the rebuilt env."""
+    from .learning.distillation import DistillationRunner, DistillConfig
+    from .learning.runner import CheckpointError, read_checkpoint
+    from .tasks.global_view import global_view
+    from .train import TrainConfig, build
+
+    state = read_checkpoint(path)
+    if state.get("format") != STUDENT_FORMAT:
+        raise CheckpointError(f"{path}: not a student file (a distillation run's export/student.pt)")
+    try:
+        cfg = from_dict(DistillConfig, state["distill_config"], f"{path} (distillation settings)")
+        train_config = from_dict(TrainConfig, state["teacher_train_config"], f"{path} (the teacher's config)")
+    except (ConfigError, KeyError) as error:
+        raise CheckpointError(str(error)) from error
+    env, _ = build(train_config, num_envs=num_envs, device=device, seed=seed)
+    env.set_curriculum_stage(int(state["stage"]) if stage is None else stage)
+    view = global_view(env)
+    saved, built = list(state["observation"]), list(view.names)
+    if saved != built:
+        first = next(i for i in range(min(len(saved), len(built)) + 1) if saved[i:i + 1] != built[i:i + 1])
+        raise CheckpointError(f"{path}: the student reads other global observation terms than this code's "
+                              f"{train_config.task} gives (term {first}: {saved[first:first + 1]} against "
+                              f"{built[first:first + 1]}): made by another version?")
+    runner = DistillationRunner(env, None, view, cfg, None, action_clip=env.sim.config.actions.clip)
+    try:
+        runner.student.load_state_dict(state["student"])
+    except RuntimeError as error:
+        raise CheckpointError(f"{path}: the student's weights do not fit its settings: {error}") from error
+    runner.student.eval()
+    return env, runner, f"{cfg.student} student of a {train_config.task} teacher"
+
+
+def is_student_file(path: str) -> bool:
+    from .learning.runner import CheckpointError, read_checkpoint
+
+    try:
+        return read_checkpoint(path).get("format") == STUDENT_FORMAT
+    except CheckpointError:
+        return False
+
+
 def save_student(path: Path, runner, teacher_policy, card: dict) -> None:
     from .learning.runner import write_checksummed
 

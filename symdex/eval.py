@@ -2,9 +2,10 @@
 
 Rolls the policy's deterministic actions out for one episode in every world, from fresh resets of
 which about half start mirrored, and prints the success of those first episodes on original and
-mirrored starts. PATH is a policy file (``policies/``, a run's ``export/policy.pt``) or a training
-checkpoint; the env follows the config the policy was trained with, at the policy's curriculum
-stage unless ``--stage`` says otherwise.
+mirrored starts. PATH is a policy file (``policies/``, a run's ``export/policy.pt``), a training
+checkpoint, or a distilled student (a ``symdex.distill`` run's ``export/student.pt``, acting on the
+global observation); the env follows the config the policy (the student's teacher) was trained
+with, at the policy's curriculum stage unless ``--stage`` says otherwise.
 """
 
 from __future__ import annotations
@@ -17,7 +18,8 @@ import time
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(prog="python -m symdex.eval", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--checkpoint", required=True, metavar="PATH", help="policy file or training checkpoint")
+    parser.add_argument("--checkpoint", required=True, metavar="PATH",
+                        help="policy file, training checkpoint or student file")
     parser.add_argument("--num-envs", type=int, default=64, help="worlds, one episode each (default 64)")
     parser.add_argument("--device", default="cpu", help="cpu or cuda[:N] (default cpu)")
     parser.add_argument("--seed", type=int, default=0)
@@ -44,10 +46,17 @@ def main(argv: list[str] | None = None) -> None:
         check_device(args.device, "--device")
     except UsageError as error:
         parser.exit(2, f"error: {error}\n")
+    from .distill import is_student_file
     from .learning.runner import CheckpointError
     from .policy import build_for_policy, load_policy
 
     start = time.perf_counter()
+    if is_student_file(args.checkpoint):
+        if args.config:
+            parser.exit(2, "error: --config is for checkpoints saved without one; a student file rebuilds its "
+                           "teacher's env\n")
+        evaluate_student(args, parser, start)
+        return
     try:
         policy = load_policy(args.checkpoint)
         if train_config is not None:
@@ -70,6 +79,26 @@ def main(argv: list[str] | None = None) -> None:
           f"({time.perf_counter() - start:.0f} s)")
     print("per group element: " + ", ".join(f"{g} {rate:.3f} on {count}" for g, (rate, count) in
                                              enumerate(zip(result.success_by_element, result.num_by_element))))
+    sys.stdout.flush()
+
+
+def evaluate_student(args, parser, start: float) -> None:
+    from .config import ConfigError
+    from .distill import build_for_student
+    from .learning.runner import CheckpointError
+    from .preflight import announce_kernel_builds
+
+    announce_kernel_builds()
+    try:
+        env, runner, what = build_for_student(args.checkpoint, args.num_envs, args.device, args.seed, args.stage)
+    except (CheckpointError, ConfigError, KeyError, ValueError) as error:
+        parser.exit(2, f"error: {error.args[0] if isinstance(error, KeyError) else error}\n")
+    print(f"symdex.eval: {args.checkpoint} ({what}); {env.num_envs} worlds on {env.sim.device}, "
+          f"stage {env.curriculum_stage}, {env.max_episode_length}-step episodes")
+    result = runner.evaluate()
+    print(f"success {result.success_rate:.3f}: original {result.success_original:.3f} on {result.num_original} "
+          f"starts, mirrored {result.success_mirrored:.3f} on {result.num_mirrored} "
+          f"({time.perf_counter() - start:.0f} s)")
     sys.stdout.flush()
 
 

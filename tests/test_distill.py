@@ -9,10 +9,12 @@ import torch
 from torch import nn
 from torch.distributions import Normal
 
+from symdex.distill import build_for_student, save_student
 from symdex.distill import main as distill_main
+from symdex.eval import main as eval_main
 from symdex.groups import C4, Representation, SignedPerm, direct_sum, quarter_turn_z, trivial
 from symdex.learning.distillation import DistillConfig, DistillationRunner, RolloutDataset, Teacher
-from symdex.learning.runner import read_checkpoint
+from symdex.learning.runner import CheckpointError, read_checkpoint, write_checksummed
 from symdex.learning.students import DiffusionConfig, build_student
 from symdex.policy import build_for_policy, load_policy
 from symdex.tasks import TASKS
@@ -254,6 +256,44 @@ def test_box_lift_teacher_data_from_mirrored_worlds_is_the_mirror_of_the_origina
     assert torch.equal(shard["std"][:, 1], view.action_rep.apply(1, shard["std"][:, 0]).abs())
 
 
+@pytest.mark.parametrize("kind", ["equi-gaussian", "equi-diffusion"])
+def test_a_student_file_rebuilds_its_teachers_env_and_acts_as_the_student_it_saved(kind, tmp_path):
+    """symdex.eval's way to a student: the teacher's env at the student's stage, the student's
+    weights, its action plans (a diffusion student's chunks) as in the run; a file that does not
+    fit the rebuilt env is refused by name."""
+    policy = load_policy(str(SHIPPED))
+    env, ppo = build_for_policy(policy, num_envs=2, device="cpu", seed=0, stage=3)
+    teacher = Teacher({name: alg.actor for name, alg in ppo.algorithms.items()}, env.num_agents)
+    cfg = DistillConfig(student=kind, hidden_dims=(16,), eval_interval=0, save_interval=0)
+    trained = DistillationRunner(env, teacher, global_view(env), cfg, tmp_path / "data", env.sim.config.actions.clip)
+    with torch.no_grad():  # weights no fresh student of the same seed starts from
+        for parameter in trained.student.parameters():
+            parameter.add_(0.1 * torch.randn_like(parameter))
+    path = tmp_path / "student.pt"
+    save_student(path, trained, policy, {"samples": 0})
+    loaded_env, loaded, what = build_for_student(str(path), num_envs=2, device="cpu", seed=0)
+    assert what == f"{kind} student of a box_lift teacher" and loaded_env.curriculum_stage == 3
+    obs = trained.view(env.reset(), env.subtask_agent)
+    loaded_obs = loaded.view(loaded_env.reset(), loaded_env.subtask_agent)
+    torch.testing.assert_close(loaded_obs, obs, rtol=0, atol=0)
+    torch.manual_seed(4)
+    expected = [trained.student_actions(obs) for _ in range(3)]
+    torch.manual_seed(4)
+    torch.testing.assert_close(torch.stack([loaded.student_actions(loaded_obs) for _ in range(3)]),
+                               torch.stack(expected), rtol=0, atol=0)
+    with pytest.raises(ValueError, match="evaluates its student only"):
+        loaded.run()
+
+    state = read_checkpoint(str(path))
+    last = len(state["observation"]) - 1
+    write_checksummed(str(tmp_path / "other.pt"), {**state, "observation": state["observation"][:-1]})
+    with pytest.raises(CheckpointError, match=rf"other global observation terms than this code's box_lift gives "
+                                              rf"\(term {last}: \[\] against \['{state['observation'][-1]}'\]\)"):
+        build_for_student(str(tmp_path / "other.pt"), num_envs=2, device="cpu")
+    with pytest.raises(CheckpointError, match="not a student file"):
+        build_for_student(str(SHIPPED), num_envs=2, device="cpu")
+
+
 @pytest.mark.slow  # two 100-step box-lift episodes (the teacher's and the student's evaluations)
 def test_distill_cli_on_box_lift_reports_both_starts_exports_and_refuses_bad_input(tmp_path, capsys):
     run = tmp_path / "run"
@@ -268,6 +308,15 @@ def test_distill_cli_on_box_lift_reports_both_starts_exports_and_refuses_bad_inp
     card = read_checkpoint(str(run / "export" / "student.pt"))
     assert card["format"] == "symdex-student-v1" and card["card"]["samples"] == 32
     assert [p.name for p in sorted((run / "checkpoints").glob("model_*.pt"))] == ["model_4.pt"]
+    eval_main(["--checkpoint", str(run / "export" / "student.pt"), "--num-envs", "2", "--stage", "2"])
+    out = capsys.readouterr().out
+    assert "(equi-gaussian student of a box_lift teacher); 2 worlds on cpu, stage 2" in out
+    assert "success" in out and "original" in out and "mirrored" in out
+    with pytest.raises(SystemExit) as exit_info:
+        eval_main(["--checkpoint", str(run / "export" / "student.pt"), "--config", "box_lift"])
+    err = capsys.readouterr().err
+    assert exit_info.value.code == 2 and "a student file rebuilds its teacher's env" in err
+    assert len(err.splitlines()) == 1
 
     bad = [
         (args, "already holds a distillation run"),

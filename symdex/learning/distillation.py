@@ -188,10 +188,11 @@ class DistillationRunner:
 
     ``view`` maps ``env.get_observations()`` and ``env.subtask_agent`` to the global observation
     and carries its representations (``obs_rep``, ``action_rep``); ``action_clip`` is the env's
-    action clip (labels are clipped to it, the diffusion student's chunks scaled by it).
+    action clip (labels are clipped to it, the diffusion student's chunks scaled by it). Without a
+    teacher and a dataset it only evaluates its student (a student file's, see symdex.distill).
     """
 
-    def __init__(self, env, teacher: Teacher, view, cfg: DistillConfig, dataset_dir: str | Path,
+    def __init__(self, env, teacher: Teacher | None, view, cfg: DistillConfig, dataset_dir: str | Path | None,
                  action_clip: float = 1.0, log_writers: list[LogWriter] | None = None,
                  callbacks: list[MetricsCallback] | None = None) -> None:
         self.env, self.teacher, self.view, self.cfg = env, teacher, view, cfg
@@ -206,7 +207,7 @@ class DistillationRunner:
         self.horizon = self.student.horizon
         self.action_steps = cfg.diffusion.action_steps if cfg.student == "equi-diffusion" else 1
         self.optimizer = torch.optim.Adam(self.student.parameters(), lr=cfg.learning_rate)
-        self.dataset = RolloutDataset(dataset_dir)
+        self.dataset = RolloutDataset(dataset_dir) if dataset_dir is not None else None
         self.schedule = cfg.schedule()
         self.iteration = 0
         self.epochs_trained = 0
@@ -366,6 +367,8 @@ class DistillationRunner:
     def run(self, checkpoint_dir: str | Path | None = None, until: int | None = None) -> None:
         """Run the schedule's remaining iterations (up to ``until``), checkpointing every
         ``save_interval`` iterations and at the end."""
+        if self.teacher is None or self.dataset is None:
+            raise ValueError("this runner has no teacher or dataset: it evaluates its student only")
         last = len(self.schedule) if until is None else min(until, len(self.schedule))
         expected = sum(unit != "train" for unit in self.schedule[:self.iteration])
         if len(self.dataset.shards) != expected:
