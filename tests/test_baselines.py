@@ -29,6 +29,7 @@ from symdex.train import (
     ModelConfig, TrainConfig, algorithm_runner, build, export_policies, load_train_config, main,
 )
 from tests.toy_envs import ToyReachEnv
+from tiny_train import write_tiny_config
 
 BASELINES = ("e-ppo", "ippo", "e-ippo", "sm-c")
 EQUIVARIANT = ("symdex", "e-ppo", "e-ippo", "sm-c")
@@ -328,7 +329,7 @@ def test_every_algorithm_runs_on_every_task(task, full, tmp_path):
         resumed.learn(1)
         assert resumed.iteration == 2, algo
         result = resumed.evaluate(env.max_episode_length)
-        assert result.num_original + result.num_mirrored + result.num_unfinished == 2, algo
+        assert result.num_original + result.num_mirrored + result.num_unfinished == env.num_envs, algo
         obs = resumed.env.get_observations()
         for spec, onnx_path in zip(resumed.env.subtasks, export_policies(resumed, tmp_path / algo), strict=True):
             x = obs[spec.name]["policy"]
@@ -369,34 +370,13 @@ def test_a_resumed_baseline_run_equals_an_unbroken_one(algo, tmp_path):
             assert all(torch.equal(a[key], b[key]) for key in a), (name, part)
 
 
-def write_tiny_config(tmp_path):
-    path = tmp_path / "tiny.toml"
-    path.write_text("""
-name = "tiny"
-task = "box_lift"
-max_iterations = 2
-[model]
-hidden_dims = [16, 16]
-[runner]
-num_steps_per_env = 4
-eval_interval = 1
-eval_steps = 8
-save_interval = 1
-[runner.ppo]
-num_mini_batches = 2
-num_learning_epochs = 2
-[task_config.env]
-num_envs = 4
-episode_length = 8
-""")
-    return path
 
 
 def test_baseline_runs_from_the_cli_export_evaluate_and_compare(tmp_path, capsys):
     """Two tiny CLI runs (E-PPO's 44-D stream, E-IPPO's rows; the second resumed): checkpoints, ONNX
     exports that compute the stream's actor, a policy file symdex.eval's build replays, and the
     comparison tool's PNG and CSV of both."""
-    config = write_tiny_config(tmp_path)
+    config = write_tiny_config(tmp_path, max_iterations=2, eval_interval=1, num_envs=4)
     runs = {algo: tmp_path / algo for algo in ("e-ppo", "e-ippo")}
     main(["--config", str(config), "--algo", "e-ppo", "--log-dir", str(runs["e-ppo"]), "--seed", "1"])
     main(["--config", str(config), "--algo", "e-ippo", "--log-dir", str(runs["e-ippo"]), "--max-iterations", "1"])

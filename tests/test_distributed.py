@@ -33,6 +33,7 @@ from symdex.learning.distributed import rank_seed
 from symdex.learning.ppo import NonFiniteError, PPOConfig, equivariant_actor_critic
 from symdex.learning.runner import CheckpointError, MultiTaskPPORunner, RunnerConfig, read_checkpoint
 from tests.toy_envs import ToyReachEnv
+from tiny_train import write_tiny_config
 
 WORLD_SIZE = 2
 # The baselines' streams that differ from SYMDEX's in what ranks share: SM-c's two policies train
@@ -324,23 +325,6 @@ def test_two_box_lift_iterations_of_two_gloo_ranks_update_as_one_process(tmp_pat
     assert len(differences) == 4 and max(differences) < TOLERANCE, differences
 
 
-TINY_CONFIG = """
-name = "tiny"
-task = "box_lift"
-max_iterations = 1
-[model]
-hidden_dims = [16, 16]
-[runner]
-num_steps_per_env = 4
-eval_interval = 0
-eval_steps = 8
-[runner.ppo]
-num_mini_batches = 2
-num_learning_epochs = 2
-[task_config.env]
-num_envs = 4
-episode_length = 8
-"""
 TORCHRUN_RANK_1_OF_2 = {"RANK": "1", "LOCAL_RANK": "1", "WORLD_SIZE": "2", "MASTER_ADDR": "127.0.0.1",
                         "MASTER_PORT": "29500"}
 
@@ -356,8 +340,7 @@ def test_bad_distributed_launches_stop_the_train_cli_in_one_line(tmp_path, capsy
 
     monkeypatch.setattr(train, "build", build_called)
     monkeypatch.setattr(dist, "init_process_group", build_called)
-    config = tmp_path / "tiny.toml"
-    config.write_text(TINY_CONFIG)
+    config = write_tiny_config(tmp_path, num_envs=4)
     tiny = train.load_train_config(str(config))
     for world_size in (1, 2):
         write_checksummed(str(tmp_path / f"ranks{world_size}.pt"), {
@@ -422,9 +405,7 @@ def torchrun(*args: str) -> subprocess.Popen:
 
 @pytest.mark.slow
 def test_the_train_cli_runs_resumes_and_stops_under_torchrun(tmp_path):
-    config = tmp_path / "tiny.toml"
-    config.write_text(TINY_CONFIG.replace("max_iterations = 1", "max_iterations = 2")
-                      .replace("eval_steps = 8", "eval_steps = 8\nsave_interval = 1"))
+    config = write_tiny_config(tmp_path, max_iterations=2, num_envs=4)
     run = tmp_path / "run"
     out, _ = torchrun("--config", str(config), "--log-dir", str(run)).communicate(timeout=600)
     assert out.count("symdex: tiny (box_lift, symdex)") == 1, out  # rank 0 alone prints

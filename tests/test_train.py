@@ -22,6 +22,7 @@ from symdex.tasks.base import EnvConfig
 from symdex.tasks.box_lift import BoxLiftConfig, BoxLiftEnv, BoxLiftRewards
 from symdex.train import TrainConfig, build, load_train_config, main, newest_checkpoint
 from tests.toy_envs import ToyReachEnv
+from tiny_train import write_tiny_config
 
 TINY_RUNNER = RunnerConfig(num_steps_per_env=6, eval_interval=0, save_interval=0,
                            ppo=PPOConfig(num_mini_batches=2, num_learning_epochs=2))
@@ -155,30 +156,6 @@ def test_observations_handed_out_stay_valid_after_the_next_step():
         for key in ("policy", "critic"):
             torch.testing.assert_close(obs[name][key], kept[name][key], rtol=0, atol=0)
             torch.testing.assert_close(extras["final_observations"][name][key], final[name][key], rtol=0, atol=0)
-
-
-def write_tiny_config(tmp_path):
-    text = """
-name = "tiny"
-task = "box_lift"
-max_iterations = 1
-[model]
-hidden_dims = [16, 16]
-[runner]
-num_steps_per_env = 4
-eval_interval = 0
-eval_steps = 8
-save_interval = 1
-[runner.ppo]
-num_mini_batches = 2
-num_learning_epochs = 2
-[task_config.env]
-num_envs = 2
-episode_length = 8
-"""
-    path = tmp_path / "tiny.toml"
-    path.write_text(text)
-    return path
 
 
 def test_train_cli_writes_checkpoints_and_matching_onnx_policies(tmp_path, capsys):
