@@ -100,16 +100,18 @@ def export_student(runner, out_dir: Path) -> Path:
     return path
 
 
-def build_for_student(path: str, num_envs: int, device: str, seed: int = 0, stage: int | None = None):
+def build_for_student(path: str, num_envs: int, device: str, seed: int = 0, stage: int | None = None,
+                      state: dict | None = None):
     """The env a student file's teacher was trained in (at the student's curriculum stage unless
-    ``stage``), an evaluation-only DistillationRunner holding the student, and what it is. Raises
-    ``CheckpointError`` for a file that is no student or does not fit the rebuilt env."""
+    ``stage``), an evaluation-only DistillationRunner holding the student, and what it is; ``state``:
+    the file's contents, if already read. Raises ``CheckpointError`` for a file that is no student or
+    does not fit the rebuilt env."""
     from .learning.distillation import DistillationRunner, DistillConfig
     from .learning.runner import CheckpointError, read_checkpoint
     from .tasks.global_view import global_view
     from .train import TrainConfig, build
 
-    state = read_checkpoint(path)
+    state = read_checkpoint(path) if state is None else state
     if state.get("format") != STUDENT_FORMAT:
         raise CheckpointError(f"{path}: not a student file (a distillation run's export/student.pt)")
     try:
@@ -133,15 +135,6 @@ def build_for_student(path: str, num_envs: int, device: str, seed: int = 0, stag
         raise CheckpointError(f"{path}: the student's weights do not fit its settings: {error}") from error
     runner.student.eval()
     return env, runner, f"{cfg.student} student of a {train_config.task} teacher"
-
-
-def is_student_file(path: str) -> bool:
-    from .learning.runner import CheckpointError, read_checkpoint
-
-    try:
-        return read_checkpoint(path).get("format") == STUDENT_FORMAT
-    except CheckpointError:
-        return False
 
 
 def save_student(path: Path, runner, teacher_policy, card: dict) -> None:

@@ -46,19 +46,23 @@ def main(argv: list[str] | None = None) -> None:
         check_device(args.device, "--device")
     except UsageError as error:
         parser.exit(2, f"error: {error}\n")
-    from .distill import is_student_file
+    from .distill import STUDENT_FORMAT
     from .learning.runner import CheckpointError
-    from .policy import build_for_policy, load_policy
+    from .policy import build_for_policy, policy_from_state, read_policy_file
 
     start = time.perf_counter()
-    if is_student_file(args.checkpoint):
+    try:
+        state = read_policy_file(args.checkpoint)
+    except CheckpointError as error:
+        parser.exit(2, f"error: {error}\n")
+    if state.get("format") == STUDENT_FORMAT:
         if args.config:
             parser.exit(2, "error: --config is for checkpoints saved without one; a student file rebuilds its "
                            "teacher's env\n")
-        evaluate_student(args, parser, start)
+        evaluate_student(args, parser, start, state)
         return
     try:
-        policy = load_policy(args.checkpoint)
+        policy = policy_from_state(state, args.checkpoint)
         if train_config is not None:
             check_networks(policy.saved_config, train_config, args.checkpoint, f"--config {args.config}")
         cfg = policy.train_config(train_config)
@@ -74,15 +78,19 @@ def main(argv: list[str] | None = None) -> None:
           f"{env.num_envs} worlds on {env.sim.device}, stage {env.curriculum_stage}, "
           f"{env.max_episode_length}-step episodes")
     result = runner.evaluate(env.max_episode_length)
-    print(f"success {result.success_rate:.3f}: original {result.success_original:.3f} on {result.num_original} "
-          f"starts, mirrored {result.success_mirrored:.3f} on {result.num_mirrored} "
-          f"({time.perf_counter() - start:.0f} s)")
+    print_success(result, start)
     print("per group element: " + ", ".join(f"{g} {rate:.3f} on {count}" for g, (rate, count) in
                                              enumerate(zip(result.success_by_element, result.num_by_element))))
     sys.stdout.flush()
 
 
-def evaluate_student(args, parser, start: float) -> None:
+def print_success(result, start: float) -> None:
+    print(f"success {result.success_rate:.3f}: original {result.success_original:.3f} on {result.num_original} "
+          f"starts, mirrored {result.success_mirrored:.3f} on {result.num_mirrored} "
+          f"({time.perf_counter() - start:.0f} s)")
+
+
+def evaluate_student(args, parser, start: float, state: dict) -> None:
     from .config import ConfigError
     from .distill import build_for_student
     from .learning.runner import CheckpointError
@@ -90,15 +98,13 @@ def evaluate_student(args, parser, start: float) -> None:
 
     announce_kernel_builds()
     try:
-        env, runner, what = build_for_student(args.checkpoint, args.num_envs, args.device, args.seed, args.stage)
+        env, runner, what = build_for_student(args.checkpoint, args.num_envs, args.device, args.seed, args.stage,
+                                              state)
     except (CheckpointError, ConfigError, KeyError, ValueError) as error:
         parser.exit(2, f"error: {error.args[0] if isinstance(error, KeyError) else error}\n")
     print(f"symdex.eval: {args.checkpoint} ({what}); {env.num_envs} worlds on {env.sim.device}, "
           f"stage {env.curriculum_stage}, {env.max_episode_length}-step episodes")
-    result = runner.evaluate()
-    print(f"success {result.success_rate:.3f}: original {result.success_original:.3f} on {result.num_original} "
-          f"starts, mirrored {result.success_mirrored:.3f} on {result.num_mirrored} "
-          f"({time.perf_counter() - start:.0f} s)")
+    print_success(runner.evaluate(), start)
     sys.stdout.flush()
 
 

@@ -63,10 +63,19 @@ def save_policy(path: str, runner, train_config, card: dict[str, Any]) -> None:
 
 def load_policy(path: str) -> Policy:
     """A policy file, or the actors of a training checkpoint. Raises ``CheckpointError``."""
+    return policy_from_state(read_policy_file(path), path)
+
+
+def read_policy_file(path: str) -> dict:
+    """The checksummed contents of what a ``--checkpoint`` names. Raises ``CheckpointError``."""
     if Path(path).suffix == ".onnx":  # the export a run writes next to its policy file
         raise CheckpointError(f"{path} is an ONNX export (a network alone, for other runtimes); give the run's "
                               "export/policy.pt or a checkpoints/model_N.pt")
-    state = read_checkpoint(path)
+    return read_checkpoint(path)
+
+
+def policy_from_state(state: dict, path: str) -> Policy:
+    """The policy in a policy file's or a training checkpoint's contents (read from ``path``)."""
     try:
         if state.get("format") == POLICY_FORMAT:
             return Policy(state["train_config"], int(state["stage"]), [list(s) for s in state["subtasks"]],
