@@ -1,24 +1,40 @@
 """Throughput benchmark with a cost breakdown: ``python -m symdex.bench``.
 
-For each world count it measures, in env-steps per second (policy steps x worlds):
-(a) raw Newton physics on the task's scene (the decimation substeps only),
-(b) the full env step (physics + observation/reward/reset/randomisation kernels),
-(c) policy inference of every subtask's actor,
-the rollout (env steps with sampling, values and storage: what (e) spends collecting),
-(d) the PPO update (all subtasks, one rollout's worth of data),
-(e) end-to-end training iterations (rollout + update),
-plus peak device memory. Prints a table and writes JSON. Runs on CPU with small counts too.
+Two states of the env, each measured in env-steps per second (policy steps x worlds):
+
+* **random** (default): uniform random actions from the task's start, hands mostly in the air;
+* **policy** (``--policy [FILE]``, default the shipped box-lift policy): the policy acts for
+  ``--warm-steps`` steps first, so the hands hold the object, as during most of training.
+
+Each row gives (a) the physics phase of the env step (the decimation substeps), (b) the whole
+env step as training calls it (physics, the task's kernels, resets and randomisation, the copies
+out to torch and the runner's checks), their ratio, (c) policy inference of every subtask's
+actor, the rollout (env steps with sampling, values and storage: what (e) spends collecting),
+(d) the PPO update (all subtasks, one rollout's worth of data), (e) end-to-end training
+iterations (rollout + update), peak device memory, the contacts and constraint rows per world,
+the share of worlds that hit a solver limit or capacity, and each phase of the step on its own
+(a graph each on CUDA).
+
+``--variant NAME:KEY=VALUE,KEY=VALUE`` adds a row with those settings on top of the policy's
+config (keys as ``symdex.train --set``), built and measured in the same process after the
+policy's own, so rows of one call compare on one card. ``--evaluate`` adds each row's success
+from original and mirrored starts (one episode in every world); ``--profile`` each row's GPU time
+per kernel of an eager env step (Warp's CUDA activity timing), grouped by where the kernel lives.
 """
 
 from __future__ import annotations
 
 import argparse
+import collections
+import dataclasses
 import json
 import os
 import platform
 import subprocess
 import time
 from pathlib import Path
+
+DEFAULT_POLICY = "policies/box_lift/policy.pt"
 
 
 def _sync(device) -> None:
@@ -50,51 +66,9 @@ def _timed(fn, repeats: int, device) -> float:
     return _timed_once(calls, device) / repeats
 
 
-def measure(task: str, num_envs: int, device: str, repeats: int, horizon: int, iterations: int) -> dict:
+def _training_columns(row: dict, runner, num_envs: int, horizon: int, iterations: int, dev) -> None:
+    """(d) update, rollout and (e) end-to-end training iterations of ``runner``, into ``row``."""
     import torch
-    import warp as wp
-
-    from .learning.ppo import equivariant_actor_critic
-    from .learning.runner import MultiTaskPPORunner, RunnerConfig
-    from .tasks import task_classes
-
-    env_class, config_class = task_classes(task)
-    cfg = config_class()
-    cfg.env.num_envs, cfg.env.device = num_envs, device
-    start = time.perf_counter()
-    env = env_class(cfg)
-    build_s = time.perf_counter() - start
-    sim, dev = env.sim, env.wp_device
-    row: dict = {"task": task, "num_envs": num_envs, "device": str(dev), "build_s": build_s}
-
-    if dev.is_cuda:
-        with wp.ScopedCapture(device=dev) as capture:
-            sim.simulate()
-        physics = lambda: wp.capture_launch(capture.graph)  # noqa: E731
-    else:
-        physics = sim.simulate
-    row["physics_step_ms"] = 1e3 * _timed(physics, repeats, dev)
-    row["a_physics_env_steps_per_s"] = num_envs / (row["physics_step_ms"] / 1e3)
-
-    generator = torch.Generator(device=env.device).manual_seed(0)
-    actions = torch.rand(num_envs, env.num_actions, device=env.device, generator=generator) * 2 - 1
-    env.reset()
-    row["env_step_ms"] = 1e3 * _timed(lambda: env.step(actions), repeats, dev)
-    row["env_step_cuda_graph"] = env._graph is not None
-    row["b_env_env_steps_per_s"] = num_envs / (row["env_step_ms"] / 1e3)
-    row["b_over_a"] = row["b_env_env_steps_per_s"] / row["a_physics_env_steps_per_s"]
-
-    runner_cfg = RunnerConfig(num_steps_per_env=horizon, eval_interval=0, save_interval=0)
-    runner = MultiTaskPPORunner(env, equivariant_actor_critic(obs_normalization=True), runner_cfg)
-    obs = env.get_observations()
-
-    def infer() -> None:
-        with torch.inference_mode():
-            for name, alg in runner.algorithms.items():
-                alg.act_inference(obs[name])
-
-    row["inference_ms"] = 1e3 * _timed(infer, repeats, dev)
-    row["c_inference_env_steps_per_s"] = num_envs / (row["inference_ms"] / 1e3)
 
     def update() -> None:
         for alg in runner.algorithms.values():
@@ -106,7 +80,6 @@ def measure(task: str, num_envs: int, device: str, repeats: int, horizon: int, i
     row["rollout_env_steps_per_s"] = horizon * num_envs / row["rollout_s"]
     row["update_s"] = _timed_once(update, dev)
     row["d_update_env_steps_per_s"] = horizon * num_envs / row["update_s"]
-
     runner.learn(1)
     _sync(dev)
     start = time.perf_counter()
@@ -115,17 +88,258 @@ def measure(task: str, num_envs: int, device: str, repeats: int, horizon: int, i
     row["iteration_s"] = (time.perf_counter() - start) / iterations
     row["e_train_env_steps_per_s"] = horizon * num_envs / row["iteration_s"]
     if dev.is_cuda:
+        import warp as wp
+
         row["peak_torch_mem_gib"] = torch.cuda.max_memory_allocated(dev.ordinal) / 2**30
         row["peak_warp_mempool_gib"] = wp.get_mempool_used_mem_high(dev) / 2**30
+
+
+def _step_columns(row: dict, env, runner, act, obs, repeats: int, dev, profile: bool):
+    """(a) physics, (b) env step and (c) inference columns while ``act`` (observations -> subtask
+    actions) drives the env; returns the observations the last step left.
+
+    (a) is the physics phase of steps the actions drive, each phase replayed from its own graph,
+    not a graph of physics alone replayed with the controls held still: held still, the solver
+    converges in fewer iterations (on the H200, 18.3 ms against 27.4 ms a step with the shipped
+    box-lift policy acting), which once made the env step look 45 % overhead."""
+    import torch
+
+    contacts = ContactStats(env.sim)
+    with torch.inference_mode():
+        phases, obs = phase_times(env, act, obs, repeats, dev)
+        row["phases_ms"] = phases
+        row["physics_step_ms"] = phases["physics"]
+        row["a_physics_env_steps_per_s"] = row["num_envs"] / (row["physics_step_ms"] / 1e3)
+        obs, *_ = runner._env_step(act(obs))  # records the whole step's graph
+        step_s = host_s = 0.0
+        for _ in range(repeats):
+            actions = act(obs)
+            _sync(dev)
+            start = time.perf_counter()
+            obs, *_ = runner._env_step(actions)
+            host_s += time.perf_counter() - start
+            _sync(dev)
+            step_s += time.perf_counter() - start
+            contacts.record()
+        row["env_step_ms"] = 1e3 * step_s / repeats
+        # Until the call returns: far below env_step_ms unless the host waits on the device inside it.
+        row["env_step_host_ms"] = 1e3 * host_s / repeats
+        row["env_step_cuda_graph"] = env._graph is not None
+        row["b_env_env_steps_per_s"] = row["num_envs"] / (row["env_step_ms"] / 1e3)
+        row["b_over_a"] = row["physics_step_ms"] / row["env_step_ms"]
+        row.update(contacts.summary())
+        actors = runner.algorithms.items()
+        row["inference_ms"] = 1e3 * _timed(lambda: [alg.act_inference(obs[key]) for key, alg in actors], repeats, dev)
+        row["c_inference_env_steps_per_s"] = row["num_envs"] / (row["inference_ms"] / 1e3)
+        if profile and dev.is_cuda:
+            row["profile"] = kernel_profile(env, runner, act, obs, steps=3)
+    runner._obs = runner.env.get_observations()
+    return obs
+
+
+def measure_random(task: str, num_envs: int, device: str, repeats: int, horizon: int, iterations: int,
+                   profile: bool = False) -> dict:
+    """The random-action row: the task's default config, fresh uniform actions every step, hands
+    mostly off the objects."""
+    import torch
+
+    from .learning.ppo import equivariant_actor_critic
+    from .learning.runner import MultiTaskPPORunner, RunnerConfig
+    from .tasks import task_classes
+
+    env_class, config_class = task_classes(task)
+    cfg = config_class()
+    cfg.env.num_envs, cfg.env.device = num_envs, device
+    start = time.perf_counter()
+    env = env_class(cfg)
+    row: dict = {"state": "random", "variant": "random actions", "task": task, "num_envs": num_envs,
+                 "device": str(env.wp_device), "build_s": time.perf_counter() - start}
+    runner_cfg = RunnerConfig(num_steps_per_env=horizon, eval_interval=0, save_interval=0)
+    runner = MultiTaskPPORunner(env, equivariant_actor_critic(obs_normalization=True), runner_cfg)
+    generator = torch.Generator(device=env.device).manual_seed(0)
+
+    def act(obs):
+        return [torch.rand(num_envs, spec.action_dim, device=env.device, generator=generator) * 2 - 1
+                for spec in env.subtasks]
+
+    _step_columns(row, env, runner, act, env.reset(), repeats, env.wp_device, profile)
+    _training_columns(row, runner, num_envs, horizon, iterations, env.wp_device)
     return row
 
 
-COLUMNS = (("num_envs", "worlds", "{:d}"), ("a_physics_env_steps_per_s", "(a) physics", "{:,.0f}"),
+def policy_train_config(policy, settings: list[str]):
+    """The policy's training config with ``settings`` (``--set`` syntax) on top, and a runner that
+    neither evaluates nor saves while it is timed."""
+    from .config import from_dict
+    from .train import TrainConfig, apply_settings
+
+    data = dataclasses.asdict(policy.train_config())
+    apply_settings(data, ["runner.eval_interval=0", "runner.save_interval=0", *settings])
+    return from_dict(TrainConfig, data, f"{policy.path} with the bench's settings")
+
+
+def measure_policy(policy, name: str, settings: list[str], num_envs: int, device: str, repeats: int,
+                   warm_steps: int, iterations: int, stage: int | None, evaluate: bool, profile: bool) -> dict:
+    """One row in the state ``policy`` drives the env into, with ``settings`` on its config."""
+    import torch
+
+    from .policy import build_for_policy
+
+    cfg = policy_train_config(policy, settings)
+    start = time.perf_counter()
+    env, runner = build_for_policy(policy, num_envs, device, seed=7, stage=stage, train_config=cfg)
+    dev = env.wp_device
+    row: dict = {"state": "policy", "variant": name, "settings": settings, "task": cfg.task, "num_envs": num_envs,
+                 "device": str(dev), "stage": env.curriculum_stage, "build_s": time.perf_counter() - start,
+                 "solver": dataclasses.asdict(env.sim.config.solver), "matmul_precision": runner.cfg.matmul_precision}
+    learners = runner.algorithms
+
+    def act(obs):
+        return [alg.act_inference(obs[key]) for key, alg in learners.items()]
+
+    with torch.inference_mode():
+        obs = env.reset()
+        for _ in range(warm_steps):
+            obs, *_ = runner._env_step(act(obs))
+    _step_columns(row, env, runner, act, obs, repeats, dev, profile)
+    _training_columns(row, runner, num_envs, runner.cfg.num_steps_per_env, iterations, dev)
+    if evaluate:
+        result = runner.evaluate(env.max_episode_length)
+        row["success_original"], row["success_mirrored"] = result.success_original, result.success_mirrored
+        row["eval_starts"] = [result.num_original, result.num_mirrored]
+    return row
+
+
+def phase_times(env, act, obs, repeats: int, dev) -> tuple[dict[str, float], object]:
+    """Milliseconds per step of each of the env step's phases (a graph each on CUDA), with ``act``
+    choosing the actions, and the observations the last step left."""
+    import warp as wp
+
+    from .learning.runner import scatter_subtask_actions
+
+    phases = env.step_phases()
+    if dev.is_cuda:
+        graphs = []
+        for _, phase in phases:
+            with wp.ScopedCapture(device=dev) as capture:
+                phase()
+            graphs.append(lambda graph=capture.graph: wp.capture_launch(graph))
+        phases = [(name, graph) for (name, _), graph in zip(phases, graphs)]
+    totals = dict.fromkeys((name for name, _ in phases), 0.0)
+    for name, phase in phases:  # warm-up: the first launches load (on a CPU, compile) kernels
+        phase()
+    obs = env.get_observations()
+    for _ in range(repeats):
+        env._actions_t.copy_(scatter_subtask_actions(act(obs), env.subtask_agent, env.num_agents))
+        for name, phase in phases:
+            totals[name] += 1e3 * _timed_once(phase, dev) / repeats
+        obs = env.get_observations()
+    return totals, obs
+
+
+class ContactStats:
+    """Contacts and constraint rows per world after each recorded step, and the solver's overflows."""
+
+    def __init__(self, sim) -> None:
+        self.sim = sim
+        self.contacts: list = []
+        self.rows: list = []
+        self.overflow = 0
+
+    def record(self) -> None:
+        import numpy as np
+
+        data = self.sim.solver.mjw_data
+        total = int(data.nacon.numpy()[0])
+        worlds = data.contact.worldid.numpy()[:min(total, data.contact.worldid.shape[0])]
+        self.contacts.append(np.bincount(worlds, minlength=self.sim.num_worlds))
+        self.rows.append(data.nefc.numpy().copy())
+        self.overflow += int((self.sim.step_overflow.numpy() != 0).sum())
+
+    def summary(self) -> dict:
+        import numpy as np
+
+        contacts, rows = np.concatenate(self.contacts), np.concatenate(self.rows)
+        solver = self.sim.config.solver
+        return {"contacts_mean": float(contacts.mean()), "contacts_max": int(contacts.max()),
+                "rows_mean": float(rows.mean()), "rows_p999": float(np.quantile(rows, 0.999)),
+                "rows_max": int(rows.max()), "nconmax": solver.nconmax, "njmax": solver.njmax,
+                "overflow_share": self.overflow / contacts.size}
+
+
+# Where a kernel lives, by the Python module that defines it: the stages of a physics substep.
+_STAGES = (("mujoco_warp._src.collision", "collision"), ("mujoco_warp._src.solver", "solver"),
+           ("mujoco_warp._src.constraint", "constraint rows"), ("mujoco_warp._src.smooth", "rigid-body dynamics"),
+           ("mujoco_warp._src.passive", "rigid-body dynamics"), ("mujoco_warp._src.forward", "rigid-body dynamics"),
+           ("mujoco_warp", "mujoco_warp, other"), ("newton._src.solvers", "Newton around MuJoCo-Warp"),
+           ("newton", "Newton, other"), ("symdex", "symdex (task and env kernels)"))
+
+
+def _kernel_modules() -> dict[str, str]:
+    """Every loaded Warp kernel's key -> the Python module of its function."""
+    import warp as wp
+
+    keys = {}
+    for module in wp._src.context.user_modules.values():
+        for kernel in module.kernels.values():
+            keys[kernel.key] = getattr(kernel.func, "__module__", module.name)
+    return keys
+
+
+def _stage_of(activity: str, modules: dict[str, str]) -> tuple[str, str]:
+    """(stage, module) of a CUDA activity. A Warp kernel's CUDA name is its key, a hash and a
+    suffix; anything else is a copy, a set or a library's kernel (torch's, cuBLAS's)."""
+    if activity.lower().startswith(("memcpy", "memset")):
+        return "memory copies and sets", "memory"
+    name = activity.removeprefix("forward kernel ").removesuffix("_cuda_kernel_forward")
+    while name and name not in modules:
+        name = name.rpartition("_")[0]
+    module = modules.get(name)
+    if module is None:
+        return "torch and other libraries", activity.split("(")[0][:60]
+    stage = next((stage for prefix, stage in _STAGES if module.startswith(prefix)), "other Warp kernels")
+    return stage, module
+
+
+def kernel_profile(env, runner, act, obs, steps: int) -> dict:
+    """GPU time per activity of ``steps`` eager env steps (the step graph set aside meanwhile)."""
+    import warp as wp
+
+    graph, failed = env._graph, env._graph_failed
+    env._graph, env._graph_failed = None, True
+    actions = act(obs)
+    runner._env_step(actions)  # loads every kernel, so each is in the module map
+    modules = _kernel_modules()
+    totals, counts = collections.Counter(), collections.Counter()
+    for _ in range(steps):
+        with wp.ScopedTimer("step", cuda_filter=wp.TIMING_ALL, synchronize=True, print=False) as timer:
+            runner._env_step(actions)
+        for result in timer.timing_results:
+            totals[result.name] += result.elapsed / steps
+            counts[result.name] += 1 / steps
+    env._graph, env._graph_failed = graph, failed
+    stages, per_module = collections.Counter(), collections.Counter()
+    for name, ms in totals.items():
+        stage, module = _stage_of(name, modules)
+        stages[stage] += ms
+        per_module[module] += ms
+    total = sum(totals.values())
+    return {"gpu_ms": total, "activities": sum(counts.values()),
+            "stages": {k: v for k, v in stages.most_common()},
+            "modules": {k: v for k, v in per_module.most_common(20)},
+            "kernels": [[name, ms, counts[name], _stage_of(name, modules)[1]] for name, ms in totals.most_common()]}
+
+
+COLUMNS = (("variant", "state", "{}"), ("num_envs", "worlds", "{:d}"),
+           ("a_physics_env_steps_per_s", "(a) physics", "{:,.0f}"),
            ("b_env_env_steps_per_s", "(b) env step", "{:,.0f}"), ("b_over_a", "b/a", "{:.2f}"),
            ("c_inference_env_steps_per_s", "(c) inference", "{:,.0f}"),
            ("rollout_env_steps_per_s", "rollout", "{:,.0f}"),
            ("d_update_env_steps_per_s", "(d) PPO update", "{:,.0f}"),
            ("e_train_env_steps_per_s", "(e) training", "{:,.0f}"),
+           ("contacts_mean", "contacts/world", "{:.1f}"), ("rows_p999", "rows p99.9", "{:.0f}"),
+           ("rows_max", "rows max", "{:d}"), ("overflow_share", "overflow", "{:.4f}"),
+           ("success_original", "success orig.", "{:.3f}"), ("success_mirrored", "success mirr.", "{:.3f}"),
            ("peak_torch_mem_gib", "torch GiB", "{:.2f}"), ("peak_warp_mempool_gib", "warp GiB", "{:.2f}"))
 
 
@@ -133,8 +347,41 @@ def table(rows: list[dict]) -> str:
     header = "| " + " | ".join(title for _, title, _ in COLUMNS) + " |"
     lines = [header, "|" + "---|" * len(COLUMNS)]
     for row in rows:
-        cells = [fmt.format(row[key]) if key in row else "-" for key, _, fmt in COLUMNS]
+        cells = [fmt.format(row[key]) if row.get(key) is not None else "-" for key, _, fmt in COLUMNS]
         lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def profile_table(rows: list[dict]) -> str:
+    """GPU ms per env step by stage, one column per profiled row."""
+    profiled = [row for row in rows if "profile" in row]
+    if not profiled:
+        return ""
+    stages = list(dict.fromkeys(stage for row in profiled for stage in row["profile"]["stages"]))
+    lines = ["| stage | " + " | ".join(row["variant"] for row in profiled) + " |",
+             "|" + "---|" * (len(profiled) + 1)]
+    for stage in stages:
+        cells = []
+        for row in profiled:
+            profile = row["profile"]
+            ms = profile["stages"].get(stage, 0.0)
+            cells.append(f"{ms:.2f} ms ({100 * ms / profile['gpu_ms']:.0f} %)")
+        lines.append(f"| {stage} | " + " | ".join(cells) + " |")
+    lines.append("| total GPU time / activities | " + " | ".join(
+        f"{row['profile']['gpu_ms']:.2f} ms / {row['profile']['activities']:.0f}" for row in profiled) + " |")
+    return "\n".join(lines)
+
+
+def phase_table(rows: list[dict]) -> str:
+    """Milliseconds per step of each phase of the env step, one column per row that has them."""
+    phased = [row for row in rows if "phases_ms" in row]
+    if not phased:
+        return ""
+    lines = ["| phase | " + " | ".join(row["variant"] for row in phased) + " |", "|" + "---|" * (len(phased) + 1)]
+    for phase in phased[0]["phases_ms"]:
+        lines.append(f"| {phase} | " + " | ".join(f"{row['phases_ms'].get(phase, 0.0):.2f}" for row in phased) + " |")
+    lines.append("| sum / whole step | " + " | ".join(
+        f"{sum(row['phases_ms'].values()):.2f} / {row['env_step_ms']:.2f}" for row in phased) + " |")
     return "\n".join(lines)
 
 
@@ -146,15 +393,33 @@ def _commit() -> str:
         return "unknown"
 
 
+def _variant(text: str) -> tuple[str, list[str]]:
+    name, colon, settings = text.partition(":")
+    if not colon or not name.strip():
+        raise argparse.ArgumentTypeError(f"expected NAME:KEY=VALUE[,KEY=VALUE...], got {text!r}")
+    return name.strip(), [s for s in settings.split(",") if s.strip()]
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(prog="python -m symdex.bench", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--task", default="box_lift")
+    parser.add_argument("--task", default="box_lift", help="the random-action rows' task")
     parser.add_argument("--num-envs", type=int, nargs="+", default=[1024, 4096, 8192])
     parser.add_argument("--device", default="cuda")
     parser.add_argument("--repeats", type=int, default=50, help="timed calls per measurement")
-    parser.add_argument("--horizon", type=int, default=64, help="rollout length of the PPO measurements")
+    parser.add_argument("--horizon", type=int, default=64, help="rollout length of the random rows' PPO")
     parser.add_argument("--iterations", type=int, default=3, help="timed training iterations")
+    parser.add_argument("--policy", nargs="?", const=DEFAULT_POLICY, metavar="FILE",
+                        help=f"measure in the state this policy drives the env into (default {DEFAULT_POLICY})")
+    parser.add_argument("--random", action="store_true", help="with --policy: the random-action rows too")
+    parser.add_argument("--stage", type=int, help="with --policy: the curriculum stage (default the policy's)")
+    parser.add_argument("--warm-steps", type=int, default=40, help="with --policy: policy steps before timing")
+    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", dest="settings",
+                        help="with --policy: a setting of every row, as in symdex.train")
+    parser.add_argument("--variant", action="append", default=[], type=_variant, metavar="NAME:KEY=VALUE,...",
+                        help="with --policy: another row, with these settings on top")
+    parser.add_argument("--evaluate", action="store_true", help="with --policy: each row's success per start")
+    parser.add_argument("--profile", action="store_true", help="on CUDA: each row's GPU time per kernel")
     parser.add_argument("--json", type=Path, help="write the rows here")
     args = parser.parse_args(argv)
 
@@ -162,16 +427,40 @@ def main(argv: list[str] | None = None) -> None:
 
     wp.config.quiet = True
     wp.config.log_level = wp.LOG_WARNING
-    rows = []
-    for n in args.num_envs:
-        row = measure(args.task, n, args.device, args.repeats, args.horizon, args.iterations)
-        rows.append(row)
-        print(json.dumps({k: (round(v, 4) if isinstance(v, float) else v) for k, v in row.items()}), flush=True)
+    rows: list[dict] = []
     meta = {"date": time.strftime("%Y-%m-%d"), "commit": _commit(), "host": platform.node(),
             "device_name": _device_name(args.device)}
-    print(f"\n{meta['device_name']}, {meta['date']}, commit {meta['commit']}\n{table(rows)}")
-    if args.json:
-        args.json.write_text(json.dumps({"meta": meta, "rows": rows}, indent=2))
+
+    def report(row: dict) -> None:
+        rows.append(row)
+        if args.json:  # after every row: a call cut short keeps what it measured
+            args.json.write_text(json.dumps({"meta": meta, "rows": rows}, indent=2))
+        brief = {k: (round(v, 4) if isinstance(v, float) else v) for k, v in row.items() if k != "profile"}
+        print(json.dumps(brief), flush=True)
+        if "profile" in row:
+            print(json.dumps({"variant": row["variant"], "stages": row["profile"]["stages"],
+                              "top_kernels": row["profile"]["kernels"][:8]}), flush=True)
+
+    if args.policy is None or args.random:
+        for n in args.num_envs:
+            report(measure_random(args.task, n, args.device, args.repeats, args.horizon, args.iterations,
+                                  args.profile))
+    if args.policy is not None:
+        from .policy import load_policy
+
+        policy = load_policy(args.policy)
+        variants = [("policy's config", []), *args.variant]
+        for n in args.num_envs:
+            for name, settings in variants:
+                report(measure_policy(policy, name, [*args.settings, *settings], n, args.device, args.repeats,
+                                      args.warm_steps, args.iterations, args.stage, args.evaluate, args.profile))
+    print(f"\n{meta['device_name']}, {meta['date']}, commit {meta['commit']}"
+          + (f", policy {args.policy}" if args.policy else ""))
+    print(table(rows))
+    print(f"milliseconds per env step by phase (each phase a graph on CUDA):\n{phase_table(rows)}")
+    profiles = profile_table(rows)
+    if profiles:
+        print(f"GPU time per env step (eager, by stage):\n{profiles}")
 
 
 def _device_name(device: str) -> str:

@@ -359,13 +359,31 @@ def test_configs_are_loaded_strictly(tmp_path):
 
 
 def test_benchmark_runs_on_cpu():
-    from symdex.bench import measure, table
+    from symdex.bench import measure_random, table
 
-    row = measure("box_lift", 4, "cpu", repeats=1, horizon=4, iterations=1)
+    row = measure_random("box_lift", 4, "cpu", repeats=1, horizon=4, iterations=1)
     for key in ("a_physics_env_steps_per_s", "b_env_env_steps_per_s", "c_inference_env_steps_per_s",
                 "rollout_env_steps_per_s", "d_update_env_steps_per_s", "e_train_env_steps_per_s"):
         assert row[key] > 0
     assert "(b) env step" in table([row])
+
+
+def test_policy_benchmark_measures_the_policy_state_and_each_variant_with_its_own_settings():
+    from symdex.bench import measure_policy, phase_table
+    from symdex.policy import load_policy
+
+    policy = load_policy("policies/box_lift/policy.pt")
+    small = ["runner.num_steps_per_env=4", "runner.ppo.num_mini_batches=2", "runner.ppo.num_learning_epochs=1"]
+    rows = [measure_policy(policy, name, small + settings, 4, "cpu", repeats=1, warm_steps=2, iterations=1,
+                           stage=None, evaluate=False, profile=False)
+            for name, settings in (("plain", []), ("two iterations", ["task_config.env.sim.solver.iterations=2"]))]
+    plain, capped = rows
+    assert plain["stage"] == policy.stage and plain["contacts_mean"] > 0
+    assert plain["physics_step_ms"] == plain["phases_ms"]["physics"] > 0
+    assert set(plain["phases_ms"]) == {"actions", "physics", "success and rewards", "final observations", "resets",
+                                       "observations"}
+    assert plain["solver"]["iterations"] != 2 and capped["solver"]["iterations"] == 2
+    assert "| physics |" in phase_table(rows)
 
 
 def test_sigterm_saves_a_checkpoint_and_exports(tmp_path):

@@ -1,18 +1,19 @@
 #!/usr/bin/env bash
-# One GPU lease call of box-lift training: resume every named variant from the newest checkpoint
-# carried in under runs/gpu/<name>/, train for BUDGET seconds (SIGTERM then saves a checkpoint),
+# One GPU lease call of training with a config of configs/: resume every named variant from the newest
+# checkpoint carried in under runs/gpu/<name>/, train for BUDGET seconds (SIGTERM then saves a checkpoint),
 # and leave each variant's log, newest checkpoint, policy file and newest TensorBoard events under $OUT/<name>/,
 # with Warp's kernel cache as $OUT/kernel-cache.tar.xz for the next fresh machine.
 #
-#   bash tools/gpu_call.sh BUDGET NAME[:ARGS] [NAME[:ARGS] ...]
-#   e.g. bash tools/gpu_call.sh 480 main "std05:--set model.init_std=0.5"
+#   bash tools/gpu_call.sh BUDGET CONFIG NAME[:ARGS] [NAME[:ARGS] ...]
+#   e.g. bash tools/gpu_call.sh 480 handover main "std05:--set model.init_std=0.5"
 #
 # MuJoCo-Warp's own overflow prints are left out of the logs (a few a step once the hands grasp;
-# the env logs the share of worlds hit as sim/overflow/*). ARGS are extra `python -m symdex.train` arguments after `--config box_lift`. Variants run as
-# separate processes on the one GPU, so each gets a share of it: compare their env-steps, not
-# their iterations per second against a single run's. Fetch with tools/gpu_fetch.sh.
+# the env logs the share of worlds hit as sim/overflow/*). ARGS are extra `python -m symdex.train`
+# arguments after `--config CONFIG`. Variants run as separate processes on the one GPU, so each gets
+# a share of it: compare their env-steps, not their iterations per second against a single run's.
+# Fetch with tools/gpu_fetch.sh.
 set -u
-budget=$1; shift
+budget=$1; config=$2; shift 2
 out=${OUT:?set OUT to the output folder}
 cache_tar=runs/gpu/kernel-cache.tar.xz
 cache_dir=$(python3 -c "import warp as wp; wp.init(); print(wp.config.kernel_cache_dir)" | tail -n 1)
@@ -24,7 +25,7 @@ for variant in "$@"; do
   extra=""; [ "$variant" != "$name" ] && extra=${variant#*:}
   mkdir -p "$out/$name" "runs/gpu/$name"
   # shellcheck disable=SC2086  # ARGS are meant to split into words
-  PYTHONUNBUFFERED=1 timeout -s TERM -k 90 "$budget" python3 -m symdex.train --config box_lift \
+  PYTHONUNBUFFERED=1 timeout -s TERM -k 90 "$budget" python3 -m symdex.train --config "$config" \
     --log-dir "runs/gpu/$name" --resume auto $extra 2>&1 |
     grep --line-buffered -v -e "overflow - please increase" -e "To disable the print warning" >"$out/$name/train.log" &
   pids+=($!)

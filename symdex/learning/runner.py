@@ -44,7 +44,7 @@ import time
 import warnings
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 import torch
@@ -103,6 +103,9 @@ class RunnerConfig:
     # in Isaac Lab: otherwise all worlds time out on the same step and every rollout is a
     # different, correlated slice of the episode.
     random_episode_lengths: bool = True
+    # torch's float32 matrix products on CUDA: "high" lets them use TF32 tensor cores (10 mantissa
+    # bits, so outputs agree to about 1e-3 and equivariance holds to that, not to float rounding).
+    matmul_precision: Literal["highest", "high"] = "highest"
 
     def ppo_for(self, subtask: str) -> PPOConfig:
         return self.subtask_ppo.get(subtask, self.ppo)
@@ -200,6 +203,7 @@ class MultiTaskPPORunner:
                 raise ValueError(f"{env.num_envs} worlds x {cfg.num_steps_per_env} steps cannot be split into "
                                  f"{minibatches} minibatches of at least 2 samples (subtask {spec.name!r})")
         seed_everything(distributed.rank_seed(cfg.seed, self.rank))
+        torch.set_float32_matmul_precision(cfg.matmul_precision)
         obs = env.get_observations()
         self._check_obs_shapes(obs)
         self.algorithms: dict[str, SubtaskPPO] = {}

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Literal
 
 import newton
 import numpy as np
@@ -34,6 +35,14 @@ class SolverConfig:
     ls_iterations: int = 10
     integrator: str = "implicitfast"
     cone: str = "pyramidal"
+    solver: Literal["newton", "cg"] = "newton"
+    tolerance: float = 1e-8  # MuJoCo's: the solver stops once the cost's relative improvement is below it
+    ls_tolerance: float = 0.01
+    # True: box-box pairs go through MuJoCo's general convex collider (GJK/EPA with polygon
+    # clipping); False: through its box-box primitive (separating axes and face clipping).
+    native_ccd: bool = True
+    ccd_iterations: int = 35  # MuJoCo's: GJK's iteration cap in the convex collider
+    ccd_tolerance: float = 1e-6
     nconmax: int | None = 100
     njmax: int | None = 400
 
@@ -138,19 +147,28 @@ class Simulation:
         self.robot_dofs = sum(len(r.joint_names) for r in self.robots)
         self._robot_coords, self._robot_dofs = self._robot_indices(world)
 
+        self.model.mujoco.flag_nativeccd.assign(np.array([config.solver.native_ccd]))
         self.solver = SolverMuJoCo(
             self.model,
             iterations=config.solver.iterations,
             ls_iterations=config.solver.ls_iterations,
             integrator=config.solver.integrator,
             cone=config.solver.cone,
+            solver=config.solver.solver,
+            tolerance=config.solver.tolerance,
+            ls_tolerance=config.solver.ls_tolerance,
+            ccd_iterations=config.solver.ccd_iterations,
+            ccd_tolerance=config.solver.ccd_tolerance,
             nconmax=config.solver.nconmax,
             njmax=config.solver.njmax,
         )
         self.solver.mjw_model.opt.warn_overflow = int(OverflowType.ALL) & ~UNPRINTED_OVERFLOWS
         self.contact_sensors: list = []  # newton.sensors.SensorContact, updated after every policy step
         self.contacts = None
-        self.observables = self.solver.observables(kinds={SolverMuJoCo.ObservableKind.OVERFLOW})
+        # Contact sensors read forces after a policy step's last substep only: the earlier substeps
+        # ask for the overflow bits alone and skip exporting every contact.
+        self._substep_observables = self.solver.observables(kinds={SolverMuJoCo.ObservableKind.OVERFLOW})
+        self.observables = self._substep_observables
         # The OR of the overflow bits of the last policy step's substeps, per world.
         self.step_overflow = wp.zeros(config.num_worlds, dtype=int, device=self.device)
         self.state_0 = self.model.state()
@@ -309,9 +327,10 @@ class Simulation:
         substeps = self.config.decimation
         self.step_overflow.zero_()
         for i in range(substeps):
+            observables = self.observables if i == substeps - 1 else self._substep_observables
             self.solver.step(self.state_0, self.state_1, self.control, self.contacts, self.config.physics_dt,
-                             observables=self.observables)
-            wp.launch(_merge_overflow, dim=self.num_worlds, inputs=[self.observables.overflow, self.step_overflow],
+                             observables=observables)
+            wp.launch(_merge_overflow, dim=self.num_worlds, inputs=[observables.overflow, self.step_overflow],
                       device=self.device)
             if substeps % 2 == 1 and i == substeps - 1:
                 self.state_0.assign(self.state_1)  # an odd count would otherwise end in the other buffers

@@ -493,6 +493,17 @@ class TaskEnv(ABC):
 
     def _step_on_device(self) -> None:
         """One policy step, kernels only, from the persistent action buffer."""
+        for _, phase in self.step_phases():
+            phase()
+
+    def step_phases(self) -> tuple[tuple[str, Any], ...]:
+        """The step's phases in order, by name (``symdex.bench`` times each on its own)."""
+        return (("actions", self._apply_step_actions), ("physics", self.sim.simulate),
+                ("success and rewards", self._evaluate_step), ("final observations", self._final_observations),
+                ("resets", self._reset_done_worlds),
+                ("observations", lambda: self._task_observations(self.obs, self.critic)))
+
+    def _apply_step_actions(self) -> None:
         # First, so that the observations a step ends with are drawn (noise) with the counter a
         # checkpoint saves: a restored env recomputes the very same ones.
         wp.launch(advance_counter, dim=1, inputs=[self.step_counter], device=self.wp_device)
@@ -502,18 +513,19 @@ class TaskEnv(ABC):
         if self.objects is not None:
             self.objects.pre_physics()
         self._task_pre_physics()
-        self.sim.simulate()
+
+    def _evaluate_step(self) -> None:
         wp.launch(_flag_nonfinite, dim=self.num_envs, device=self.wp_device, inputs=[
             self.sim.state_0.joint_q, self.sim.state_0.joint_qd, self.sim.coords_per_world, self.sim.dofs_per_world,
             self.nonfinite])
         self._task_evaluate()
         wp.launch(_finish_step, dim=self.num_envs, device=self.wp_device, inputs=[
             self.terminated, self.time_out, self.element, self.done, self.ended_element])
+
+    def _final_observations(self) -> None:
         self._task_observations(self.final_obs, self.final_critic)
         wp.launch(_discard_nonfinite_worlds, dim=(self.num_envs, self.num_subtasks), device=self.wp_device,
                   inputs=[self.nonfinite, self.rewards, self.terms, self.final_obs, self.final_critic])
-        self._reset_done_worlds()
-        self._task_observations(self.obs, self.critic)
 
     @property
     @abstractmethod
