@@ -124,7 +124,7 @@ def _step_columns(row: dict, env, runner, act, obs, repeats: int, dev, profile: 
         row["env_step_ms"] = 1e3 * step_s / repeats
         # Until the call returns: far below env_step_ms unless the host waits on the device inside it.
         row["env_step_host_ms"] = 1e3 * host_s / repeats
-        row["env_step_cuda_graph"] = env._graph is not None
+        row["env_step_graph"] = env._graph is not None
         row["b_env_env_steps_per_s"] = row["num_envs"] / (row["env_step_ms"] / 1e3)
         row["b_over_a"] = row["physics_step_ms"] / row["env_step_ms"]
         row.update(contacts.summary())

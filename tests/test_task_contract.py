@@ -144,6 +144,22 @@ def test_a_restored_state_steps_exactly_as_the_saved_one(task):
             torch.testing.assert_close(y, x, rtol=0, atol=0)
 
 
+def test_the_captured_step_replays_exactly_what_eager_launches_compute(task):
+    """The step graph (Warp's CPU graph here, a CUDA graph on a GPU) against the same launches made one
+    by one, through resets and the last stage's randomisation: bit-identical observations, rewards,
+    dones and final observations."""
+    eager, captured = (make(task, num_envs=2, seed=8, curriculum_stage=10, episode_length=3, cuda_graph=graph)
+                       for graph in (False, True))
+    rng = np.random.default_rng(6)
+    for _ in range(7):
+        action = torch.as_tensor(rng.uniform(-1, 1, (2, eager.num_actions)), dtype=torch.float32)
+        expected, got = eager.step(action), captured.step(action)
+        assert captured._graph is not None and eager._graph is None
+        for x, y in zip(expected[:3], got[:3]):
+            torch.testing.assert_close(y, x, rtol=0, atol=0)
+        torch.testing.assert_close(got[3]["final_observations"], expected[3]["final_observations"], rtol=0, atol=0)
+
+
 def test_each_subtask_sees_its_own_layout(task):
     """A subtask's observations are exactly as wide as its layouts, whatever the others' widths."""
     env = make(task, num_envs=2)

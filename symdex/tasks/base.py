@@ -63,7 +63,9 @@ class EnvConfig:
     mirror_first_reset: bool = True
     obs_clip: float = 50.0
     curriculum_stage: int = 0
-    cuda_graph: bool = True  # capture the step on CUDA devices (ignored on CPU)
+    # Capture the step once and replay it: a CUDA graph on a GPU, Warp's CPU graph on a CPU (its
+    # launches replayed from C++, without Python's cost per launch; the same numbers as eager).
+    cuda_graph: bool = True
     # Group orbits for viewing and symmetry checks: world |G| i + e always starts (and is pushed) as
     # the image of world |G| i under group element e; needs a multiple of |G| worlds; observation
     # noise is off.
@@ -466,7 +468,7 @@ class TaskEnv(ABC):
         self._actions_t.copy_(actions.detach())
         if self._graph is not None:
             wp.capture_launch(self._graph)
-        elif self.cfg.cuda_graph and self.wp_device.is_cuda and not self._graph_failed:
+        elif self.cfg.cuda_graph and not self._graph_failed:
             # The whole step (physics substeps, task kernels, resets and randomisation) is recorded once
             # and replayed: no host work and no synchronisation inside it.
             try:
@@ -474,7 +476,7 @@ class TaskEnv(ABC):
                     self._step_on_device()
             except Exception as error:  # noqa: BLE001 - any capture failure falls back to eager launches
                 self._graph_failed = True
-                warnings.warn(f"CUDA graph capture of the env step failed ({error}); stepping without a graph",
+                warnings.warn(f"graph capture of the env step failed ({error}); stepping without a graph",
                               stacklevel=2)
                 self._step_on_device()
             else:
