@@ -98,21 +98,27 @@ def _step_columns(row: dict, env, runner, act, obs, repeats: int, dev, profile: 
     """(a) physics, (b) env step and (c) inference columns while ``act`` (observations -> subtask
     actions) drives the env; returns the observations the last step left.
 
-    (a) is the physics phase of steps the actions drive, each phase replayed from its own graph,
-    not a graph of physics alone replayed with the controls held still: held still, the solver
-    converges in fewer iterations (on the H200, 18.3 ms against 27.4 ms a step with the shipped
-    box-lift policy acting), which once made the env step look 45 % overhead."""
+    Steps alternate between the whole step as the runner calls it (b) and the step phase by phase,
+    each phase replayed from its own graph ((a) is the physics phase), so that both see the same
+    mix of states: timed in two successive loops they did not (the hands close and the solver's
+    iterations grow as an episode goes on). Physics alone replayed with the controls held still
+    converges in fewer iterations (18.3 against 27.4 ms a step on the H200 with the shipped box-lift
+    policy acting) and is no measure of either."""
     import torch
+
+    from .learning.runner import scatter_subtask_actions
 
     contacts = ContactStats(env.sim)
     with torch.inference_mode():
-        phases, obs = phase_times(env, act, obs, repeats, dev)
-        row["phases_ms"] = phases
-        row["physics_step_ms"] = phases["physics"]
-        row["a_physics_env_steps_per_s"] = row["num_envs"] / (row["physics_step_ms"] / 1e3)
-        obs, *_ = runner._env_step(act(obs))  # records the whole step's graph
+        phases = phase_launches(env)
+        totals = dict.fromkeys((name for name, _ in phases), 0.0)
+        obs, *_ = runner._env_step(act(obs))  # warm-up: records the whole step's graph
         step_s = host_s = 0.0
         for _ in range(repeats):
+            env._actions_t.copy_(scatter_subtask_actions(act(obs), env.subtask_agent, env.num_agents))
+            for name, phase in phases:
+                totals[name] += 1e3 * _timed_once(phase, dev) / repeats
+            obs = env.get_observations()
             actions = act(obs)
             _sync(dev)
             start = time.perf_counter()
@@ -121,6 +127,9 @@ def _step_columns(row: dict, env, runner, act, obs, repeats: int, dev, profile: 
             _sync(dev)
             step_s += time.perf_counter() - start
             contacts.record()
+        row["phases_ms"] = totals
+        row["physics_step_ms"] = totals["physics"]
+        row["a_physics_env_steps_per_s"] = row["num_envs"] / (row["physics_step_ms"] / 1e3)
         row["env_step_ms"] = 1e3 * step_s / repeats
         # Until the call returns: far below env_step_ms unless the host waits on the device inside it.
         row["env_step_host_ms"] = 1e3 * host_s / repeats
@@ -210,31 +219,22 @@ def measure_policy(policy, name: str, settings: list[str], num_envs: int, device
     return row
 
 
-def phase_times(env, act, obs, repeats: int, dev) -> tuple[dict[str, float], object]:
-    """Milliseconds per step of each of the env step's phases (a graph each on CUDA), with ``act``
-    choosing the actions, and the observations the last step left."""
+def phase_launches(env) -> list[tuple[str, object]]:
+    """The env step's phases by name, each as a callable that replays it from its own graph (when
+    the env captures its step), loaded and warmed up."""
     import warp as wp
 
-    from .learning.runner import scatter_subtask_actions
-
-    phases = env.step_phases()
-    if dev.is_cuda:
-        graphs = []
-        for _, phase in phases:
-            with wp.ScopedCapture(device=dev) as capture:
-                phase()
-            graphs.append(lambda graph=capture.graph: wp.capture_launch(graph))
-        phases = [(name, graph) for (name, _), graph in zip(phases, graphs)]
-    totals = dict.fromkeys((name for name, _ in phases), 0.0)
-    for name, phase in phases:  # warm-up: the first launches load (on a CPU, compile) kernels
+    phases = list(env.step_phases())
+    for _, phase in phases:  # the first launches load (on a CPU, compile) the kernels
         phase()
-    obs = env.get_observations()
-    for _ in range(repeats):
-        env._actions_t.copy_(scatter_subtask_actions(act(obs), env.subtask_agent, env.num_agents))
-        for name, phase in phases:
-            totals[name] += 1e3 * _timed_once(phase, dev) / repeats
-        obs = env.get_observations()
-    return totals, obs
+    if not env.cfg.cuda_graph:
+        return phases
+    graphs = []
+    for name, phase in phases:
+        with wp.ScopedCapture(device=env.wp_device) as capture:
+            phase()
+        graphs.append((name, lambda graph=capture.graph: wp.capture_launch(graph)))
+    return graphs
 
 
 class ContactStats:
@@ -457,7 +457,7 @@ def main(argv: list[str] | None = None) -> None:
     print(f"\n{meta['device_name']}, {meta['date']}, commit {meta['commit']}"
           + (f", policy {args.policy}" if args.policy else ""))
     print(table(rows))
-    print(f"milliseconds per env step by phase (each phase a graph on CUDA):\n{phase_table(rows)}")
+    print(f"milliseconds per env step by phase (each phase replayed from its own graph):\n{phase_table(rows)}")
     profiles = profile_table(rows)
     if profiles:
         print(f"GPU time per env step (eager, by stage):\n{profiles}")
