@@ -165,7 +165,10 @@ def reference_rewards(env, w, k):
         if holding and p[2] > cfg.raised_height:
             values["bottle_axis"] = axis
         values["at_handover"] = float(1 <= at_h <= AT_H_STEPS)
-        if passed > LET_GO_STEPS:
+        receiver_rows = slice((w * 2 + 1 - agent) * 4, (w * 2 + 1 - agent) * 4 + 4)
+        receiver_on = np.linalg.norm(env.tip_sensor.force_matrix.numpy()[receiver_rows, 0], axis=-1) > \
+            cfg.contact_threshold
+        if passed > LET_GO_STEPS and receiver_on[3] and receiver_on[:3].any():
             if not on.any():
                 values["let_go"] = 20.0
                 side = 1.0 if env.arm_sides()[agent] < 0 else -1.0
@@ -185,7 +188,7 @@ def reference_rewards(env, w, k):
             values["fingers_at_rest"] = -np.linalg.norm(sim.state_0.joint_q.numpy()[hand] - start)
         else:
             top = p + r @ TOP
-            values["reach_top"] = max(0.6 - np.sum([1.5, 1, 1, 2] * np.linalg.norm(top - tips, axis=1)), 0.0)
+            values["reach_top"] = max(1.0 - np.sum([1.5, 1, 1, 2] * np.linalg.norm(top - tips, axis=1)), 0.0)
             if holding:
                 values["hold_at_handover"] = max(0.33 - np.linalg.norm(goal_p - p), 0.0)
                 values["axis_at_handover"] = axis
@@ -267,11 +270,14 @@ def test_the_receivers_fingers_are_at_rest_at_the_start_in_every_world(started):
     np.testing.assert_allclose(env._terms_t.numpy()[:, 1, column], 0.0, atol=1e-5)
 
 
-def place_at_handover(env, offset, giver_force, receiver_force):
-    """The bottle at H (+ offset) in its orientation, the arms at their starts, and the fingertip
-    forces on the bottle: ``giver_force``/``receiver_force`` newtons on each of the arm's tips."""
+def place_at_handover(env, offset, giver_force, receiver_force, receiver_hand=None):
+    """The bottle at H (+ offset) in its orientation, the arms at their starts (the receiver's hand
+    at ``receiver_hand``, if given), and the fingertip forces on the bottle:
+    ``giver_force``/``receiver_force`` newtons on each of the arm's tips."""
     n = env.num_envs
     q = np.tile(env.start_pose.numpy(), (n, 1))
+    if receiver_hand is not None:
+        q[:, 28:44] = receiver_hand  # the left arm's hand (the receiver unmirrored): level 1 is 0, no sign flips
     p, r = handover_frame(0)
     set_state(env, q, np.tile([*(p + offset), *matrix_to_quat(r)], (n, 1)), np.zeros(n, int), np.zeros((n, 44)))
     forces = np.zeros((n, 2, 4, 1, 3))
@@ -284,8 +290,8 @@ def place_at_handover(env, offset, giver_force, receiver_force):
 
 def test_success_needs_the_receiver_holding_the_bottle_near_h_let_go_by_the_giver_for_twenty_steps(env):
     """The paper's 20 steps (the release's 10), then the episode ends; a giver still touching, a
-    receiver not grasping or the bottle 9 cm off H count nothing. Success counts within 8 cm of H,
-    H's own counter within 5 cm, and it passes the bottle on (reach_middle) from its 5th step."""
+    receiver not grasping or the bottle 9 cm off H count nothing. Success and H's own counter count
+    within 8 cm of H, and the counter passes the bottle on (reach_middle) from its 5th step."""
     tolerance = env.task.goal_tolerance
     for offset, giver, receiver, succeeds in (((0.0, 0.03, 0.0), 0.0, 2.0, True), ((0.0, 0.06, 0.0), 0.0, 2.0, True),
                                               ((0.0, 0.0, 0.0), 2.0, 2.0, False), ((0.0, 0.0, 0.0), 0.0, 0.0, False),
@@ -301,6 +307,70 @@ def test_success_needs_the_receiver_holding_the_bottle_near_h_let_go_by_the_give
         assert not env.time_out.numpy().any()
     success = env.term_names.index("success")
     np.testing.assert_allclose(env._terms_t.numpy()[:, :, success], 0.0)  # the last case: nothing paid
+
+
+def receiver_terms(env):
+    """The receiver's weighted terms in world 0 (unmirrored: the left arm), by name."""
+    return dict(zip(env.term_names, env._terms_t.numpy()[0, 1]))
+
+
+def test_h_counts_the_bottle_where_success_does_and_the_receiver_takes_it_unpenalised(env):
+    """H's counter, which passes the bottle on to the receiver, counts it within success's 8 cm of
+    H. The release's 5 cm never counted the scripted handover's bottle (held 5-6.5 cm off H while
+    the receiver takes it), so the receiver's taking terms were never paid and its waiting terms
+    (hand at its start shape, palm at K) charged it for closing on the bottle. Here, with the bottle
+    6 cm off H and the receiver's hand closed on it, from the 5th step the receiver is paid for
+    holding it at H and charged nothing for having left its start hand."""
+    place_at_handover(env, (0.0, 0.0, -0.06), 0.0, 2.0, receiver_hand=CLOSED)
+    for _ in range(4):
+        env._task_evaluate()
+        assert receiver_terms(env)["fingers_at_rest"] < -1.0  # the bottle not yet passed on: waiting
+    env._task_evaluate()
+    np.testing.assert_array_equal(env.reach_middle.numpy(), 1)
+    terms = receiver_terms(env)
+    assert terms["fingers_at_rest"] == 0.0 and terms["pre_align"] == 0.0
+    np.testing.assert_allclose(terms["grasp_at_handover"], env.task.rewards.grasp_at_handover)
+    np.testing.assert_allclose(terms["hold_at_handover"], env.task.rewards.hold_at_handover * (0.33 - 0.06), rtol=1e-4)
+
+
+def test_the_giver_is_paid_for_letting_go_only_once_the_receiver_holds_the_bottle(env):
+    """After 15 steps at H the release paid the giver 20 (x4) for open fingers and its retreat
+    whether or not anyone held the bottle: for dropping it. Here letting go pays, and holding on is
+    charged, only while the receiver grasps the bottle; before that either costs nothing."""
+    weight = env.task.rewards.let_go
+    for giver, receiver, let_go in ((0.0, 0.0, 0.0), (2.0, 0.0, 0.0), (0.0, 2.0, 20.0 * weight),
+                                    (2.0, 2.0, -weight * 2.0 / 3.0)):
+        place_at_handover(env, (0.0, 0.0, 0.0), giver, receiver)
+        env.at_handover_steps.fill_(20)
+        env.reach_middle.fill_(15)
+        env._task_evaluate()
+        terms = dict(zip(env.term_names, env._terms_t.numpy()[0, 0]))
+        np.testing.assert_allclose(terms["let_go"], let_go, rtol=1e-5)
+        if let_go <= 0.0:
+            assert terms["retreat"] == 0.0
+
+
+def test_the_receiver_waiting_over_k_is_paid_for_reaching_the_top_once_the_bottle_is_passed_on(env):
+    """The receiver waits at its start, 5 cm over K, its fingertips 11-13 cm from the top of a
+    bottle at H. The release's reach term (0.6 less the weighted sum of those distances) paid
+    nothing there and had no gradient; now it pays, and more as the top comes nearer the tips."""
+    paid = []
+    for rise in (0.0, 0.01):
+        place_at_handover(env, (0.0, 0.0, rise), 0.0, 0.0)
+        env.at_handover_steps.fill_(5)
+        env.reach_middle.fill_(1)
+        env._task_evaluate()
+        paid.append(receiver_terms(env)["reach_top"])
+    assert 0.0 < paid[0] < paid[1]
+
+
+def test_the_receiver_starts_with_its_hand_shaped_for_the_pinch(env):
+    """Its "fingers at rest" term holds the receiver's hand at its start shape until the bottle is
+    passed on, and from there it has to close on the bottle within the episode: every hand joint
+    starts within 7 steps of the hand's action rate from where the pinch first presses (an open
+    hand took 24 steps, and the scripted handover with it succeeded at step 108 of 100)."""
+    scale = env.sim.action_scale.numpy()[6:22]
+    assert np.max(np.abs(CONTACT - np.asarray(RECEIVER_Q[6:])) / scale) < 7.0
 
 
 def test_the_bottle_rests_upright_where_it_starts():
@@ -346,9 +416,9 @@ GIVER_GRASP = np.column_stack([[0.0, 1.0, 0.0], [0.0, 0.0, 1.0], [1.0, 0.0, 0.0]
 # and 12 mm behind the knuckles (nearer the thumb, which closes on it as the fingers do).
 GRASP_IN_PALM = np.array([0.09, 0.06, -0.012])
 # The hand shape at which thumb and fingers first press the bottle in that grasp (measured; the
-# receiver's pinch is the same). Both hands close on the way in: the giver's to 60 % of the way from
-# its start shape while it slides down round the bottle, the receiver's to half of it while it
-# comes down onto it, across the bottle's axis.
+# receiver's pinch is the same). The giver's hand closes to 60 % of the way from its start shape
+# while it slides down round the bottle; the receiver's starts half-way (RECEIVER_Q) and keeps that
+# shape while it comes down onto the bottle, across its axis.
 CONTACT = np.array([0.0, 0.77, 0.94, 0.87] * 3 + [1.39, 0.38, 0.0, 0.38])
 CLOSED = np.array([0.0, 1.0, 1.0, 0.9] * 3 + [1.39, 1.0, 0.0, 0.6])
 SQUEEZE = 0.1  # rad a hand joint closes further once grasped, to hold on through the carry
@@ -469,9 +539,9 @@ def hand_over(seed, stage, element):
             at, rotation = seen(view, bottle_body)
             seed = np.concatenate([command_of(receiver), start[22:]])
             pinch["arm"] = receiver_pinch(planner, at, rotation[:, 2], seed)
-            return np.concatenate([pinch["arm"], part_closed(0.5)])
+            return np.concatenate([pinch["arm"], RECEIVER_Q[6:]])
 
-        return [(np.asarray(RECEIVER_Q), "wait"), (np.concatenate([over, part_closed(0.5)]), "over"), (down, "down"),
+        return [(np.asarray(RECEIVER_Q), "wait"), (np.concatenate([over, RECEIVER_Q[6:]]), "over"), (down, "down"),
                 (lambda _: np.concatenate([pinch["arm"], CLOSED]), "take")]
 
     plans = [None, None]
@@ -491,7 +561,7 @@ def hand_over(seed, stage, element):
 
     def on_step(e):
         pose = e.sim.body_poses()[0, bottle_body].astype(np.float64)
-        return pose[:3], quat_to_matrix(pose[3:])[:, 2], int(e.success_steps.numpy()[0])
+        return pose[:3], quat_to_matrix(pose[3:])[:, 2], int(e.success_steps.numpy()[0]), e._terms_t.numpy()[0].copy()
 
     return follow_plans(env, plans, may_leave, on_step=on_step, synchronised=True, passing=("descend",))
 
@@ -504,27 +574,49 @@ def plain_handover():
 def test_a_scripted_handover_succeeds_within_an_episode(plain_handover):
     """The task is solvable through the policy's action interface: the giver grasps the bottle,
     turns it and brings it near H (about 6 cm off it, its axis within 10 degrees of H's: inside
-    success's 8 cm, outside the 5 cm of H's own counter, which success does not read); the receiver
+    success's and H's counter's 8 cm, outside the release's 5 cm for the counter); the receiver
     pinches it there, the giver opens, and the receiver holds it for the 20 steps success needs:
     success at step 95 of the 100-step episode (stage 0). The margin is small: the receiver's pinch on
     the bottle's top half (the giver's hand takes the lower half) leaves the bottle's centre outside
     it, and within about 20 steps of the giver letting go the bottle tilts or slips out of the thumb;
     a pinch 5 mm nearer the bottle's centre, or waiting 1 cm lower, fails."""
     step, trace = plain_handover
-    assert step is not None, [(phases, position.round(3), axis.round(2), counted) for phases, (position, axis, counted)
-                              in trace[-25:]]
+    assert step is not None, [(phases, position.round(3), axis.round(2), counted)
+                              for phases, (position, axis, counted, _) in trace[-25:]]
 
 
 def test_the_scripted_handover_from_the_mirrored_start_is_the_mirror_image(plain_handover):
     """From the mirrored start (the left arm the giver) the same script succeeds at the same step;
     each subtask passes through the same phases at the same steps, and the bottle's path is the
-    mirror image of the plain run's until the giver lets go (within 2 mm: the solver's floating-point
-    differences, which the receiver's pinch then amplifies)."""
+    mirror image of the plain run's until the giver lets go (within 3 mm, its axis within 0.06: the
+    solver's floating-point differences, amplified where the bottle slides onto the giver's palm in
+    the carry and at the receiver's pinch; they follow any change elsewhere in the world, the
+    receiver's hand shape included, and were 2 mm and 0.018 with an open receiver's hand)."""
     step, trace = plain_handover
     mirrored_step, mirrored = hand_over(0, 0, 1)
     assert mirrored_step == step
     assert [phases for phases, _ in trace] == [phases[::-1] for phases, _ in mirrored]
     let_go = [phases[0] for phases, _ in trace].index("release")
-    for (_, (position, axis, _)), (_, (image, image_axis, _)) in zip(trace[:let_go], mirrored[:let_go]):
-        np.testing.assert_allclose(image, H @ position, atol=2e-3)
-        np.testing.assert_allclose(image_axis, H @ axis, atol=0.02)
+    for (_, (position, axis, *_)), (_, (image, image_axis, *_)) in zip(trace[:let_go], mirrored[:let_go]):
+        np.testing.assert_allclose(image, H @ position, atol=3e-3)
+        np.testing.assert_allclose(image_axis, H @ axis, atol=0.06)
+
+
+def test_the_scripted_handover_is_paid_through_each_phase(plain_handover):
+    """Along the scripted handover each subtask's reward follows its phases, with no stretch that
+    charges it for doing its part: the giver is paid for holding the bottle at H from its arrival
+    and, once the receiver holds it and the giver has opened, for having let go; the receiver is
+    charged next to nothing while it waits and comes over (its hand keeps its start shape) and is
+    paid for grasping and holding the bottle at H on every step from its first press to success."""
+    step, trace = plain_handover
+    names = HandoverEnv.reward_table.names
+    terms = np.array([t for _, (*_, t) in trace])  # (steps, subtasks, terms), weighted
+    giver, receiver = terms[:, 0], terms[:, 1]
+    waiting = receiver[:, names.index("fingers_at_rest")] + receiver[:, names.index("pre_align")]
+    assert waiting.min() > -0.3
+    grasping = np.flatnonzero(receiver[:, names.index("grasp_at_handover")] > 0)
+    assert len(grasping) > 0 and np.array_equal(grasping, np.arange(grasping[0], step))
+    assert np.all(receiver[grasping, names.index("hold_at_handover")] > 0)
+    assert giver[:, names.index("at_handover")].max() > 0
+    let_go = giver[:, names.index("let_go")]
+    assert np.all(let_go[-10:] > 0) and let_go.min() > -20.0

@@ -2,17 +2,23 @@
 
 The release's ``handover`` (tasks.md section 5), its bugs fixed rather than copied: the receiver's
 "fingers at rest" target is its own start hand in every world (the release read the configured
-default of whichever arm was the receiver, the giver's hand in mirrored worlds), and success needs
-the paper's 20 consecutive steps (the release's 10), ending the episode. Other deviations, each for
-its reason: the energy and collision penalties are paid to both slots, ramping to the paper's final
+default of whichever arm was the receiver, the giver's hand in mirrored worlds), success needs the
+paper's 20 consecutive steps (the release's 10), ending the episode, and the giver is paid for
+letting go (and its retreat) only once the receiver holds the bottle (the release paid it for
+dropping the bottle after 15 steps at H). Other deviations, each for its reason (docs/results.md has
+the evidence): H's counter counts the bottle at H within success's 8 cm (the release's 5 cm was
+never met by the scripted handover, so its receiver was only ever charged for taking the bottle);
+the receiver's reach pays from farther away (its waiting pose was outside the release's bound); the
+receiver starts with its hand pre-shaped for its pinch (closing from open took too long for the
+episode); the energy and collision penalties are paid to both slots, ramping to the paper's final
 values (the release configures none for this task, the paper lists them for all); the bottle's
-randomisation is the paper's final one (mass, position, yaw, friction, pushes, observation noise)
-on the project's curriculum (the release has no curriculum and only scales the mass once at
-start-up); an episode also ends when the bottle falls off the table; the start poses are this
-project's (GIVER_Q, RECEIVER_Q: the release's are for its own arm and hand mount); the bottle is
+randomisation is the paper's final one (mass, position, yaw, friction, pushes, observation noise) on
+the project's curriculum (the release has no curriculum and only scales the mass once at start-up);
+an episode also ends when the bottle falls off the table; the start poses are this project's
+(GIVER_Q, RECEIVER_Q: the release's are for its own arm and hand mount); the bottle is
 tools/scene_description.py's stand-in (the release's mesh is external), 0.25 kg nominal; the
-release's tip and distal links are one body here (see kernels). The release's +-1 "mirrored" flag
-at the end of its observation, read by no SYMDEX slice, is left out (102 entries, as its slices).
+release's tip and distal links are one body here (see kernels). The release's +-1 "mirrored" flag at
+the end of its observation, read by no SYMDEX slice, is left out (102 entries, as its slices).
 """
 
 from __future__ import annotations
@@ -61,10 +67,14 @@ RECEIVER_ARM_Q = (1.0562, -0.3762, -0.8313, -2.0407, -1.3527, 1.1681)
 # The hands' joints at reset (the right hand's, if mf pf th, four each). The giver's is shaped for
 # that grasp: the fingers curled at levels 2-4, the thumb turned across the palm (jth1 just inside
 # its upper limit) at the wrist end, so that the bottle fits between thumb and fingers. The
-# receiver's is opened wider to take the bottle, its thumb back (jth3 -0.1, as the release's
-# receiver). They differ, as the release's do, so that each arm's finger target is its own.
+# receiver's is pre-shaped for its pinch, half-way from the giver's shape to where thumb and fingers
+# first press the bottle: its "fingers at rest" term holds the hand at its start shape until the
+# bottle has been passed on, and at the hand rate of 0.03 rad a step an open start hand took 24
+# steps to close on the bottle, against 11 from this one: the scripted handover with it waiting
+# open succeeded at step 108 of a 100-step episode, against 95 (docs/results.md). They differ, as the
+# release's do, so that each arm's finger target is its own.
 GIVER_HAND_Q = (0.0, 0.4, 0.6, 0.6) * 3 + (1.39, 0.0, 0.0, 0.0)
-RECEIVER_HAND_Q = (0.0, 0.2, 0.3, 0.3) * 3 + (1.39, 0.0, -0.1, 0.0)
+RECEIVER_HAND_Q = (0.0, 0.585, 0.77, 0.735) * 3 + (1.39, 0.19, 0.0, 0.19)
 GIVER_Q = GIVER_ARM_Q + GIVER_HAND_Q
 RECEIVER_Q = RECEIVER_ARM_Q + RECEIVER_HAND_Q
 
@@ -91,7 +101,11 @@ class HandoverConfig:
     env: EnvConfig = field(default_factory=EnvConfig)
     rewards: HandoverRewards = field(default_factory=HandoverRewards)
     randomization: HandoverRandomization = field(default_factory=HandoverRandomization)
-    goal_tolerance: float = 0.05  # m: the bottle counts as at H (the release's goal threshold) ...
+    # m: the bottle counts as at H (H's counter, which passes the bottle on and times the giver's
+    # terms) within success's radius, not the release's 0.05: the scripted handover holds it 5-6.5 cm
+    # off H, where success counts it, and with 0.05 the receiver's taking terms were never paid and
+    # its waiting terms penalised the take.
+    goal_tolerance: float = 0.08
     goal_cos: float = 0.95  # ... with its axis this close to H's
     success_radius: float = 0.08  # m
     hold_steps: int = 20

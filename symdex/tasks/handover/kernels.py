@@ -48,11 +48,12 @@ REWARDS = RewardTable(
     RewardTerm("to_handover", 10.0, (GIVER,)),  # x nearer H than the bottle started (m), grasped, palm at the bottom
     RewardTerm("bottle_axis", 2.0, (GIVER,)),  # x sqrt 2 max(0, bottle axis . H's axis), grasped, bottle raised
     RewardTerm("at_handover", 25.0, (GIVER,)),  # x 1 in the first 15 consecutive steps at H
-    RewardTerm("let_go", 4.0, (GIVER,)),  # x (20 if let go, else -mean |force component|), once passed
-    RewardTerm("retreat", 200.0, (GIVER,)),  # x max(0, 0.5 - palm distance to its retreat point), let go, passed
+    RewardTerm("let_go", 4.0, (GIVER,)),  # x (20 if let go, else -mean |force component|), passed, receiver holding
+    RewardTerm("retreat", 200.0, (GIVER,)),  # x max(0, 0.5 - palm distance to its retreat point), let go, passed,
+    # receiver holding
     RewardTerm("pre_align", 0.2, (RECEIVER,)),  # x -(palm angle to K + 2 palm distance to K), before the handover
     RewardTerm("fingers_at_rest", 1.0, (RECEIVER,)),  # x -|hand joints - their start|, before the handover
-    RewardTerm("reach_top", 40.0, (RECEIVER,)),  # x max(0, 0.6 - weighted sum of tip distances to the top)
+    RewardTerm("reach_top", 40.0, (RECEIVER,)),  # x max(0, 1 - weighted sum of tip distances to the top)
     RewardTerm("hold_at_handover", 20.0, (RECEIVER,)),  # x max(0, 0.33 - bottle distance to H), grasped
     RewardTerm("axis_at_handover", 5.0, (RECEIVER,)),  # x sqrt 2 max(0, bottle axis . H's axis), grasped
     RewardTerm("grasp_at_handover", 20.0, (RECEIVER,)),  # x 1 while grasping the bottle at H
@@ -68,10 +69,15 @@ TermValues = REWARDS.vector
 NUM_TERMS = wp.constant(len(REWARDS.names))
 # The release's gates on its counters: the bottle counts as passed on (reach_middle grows) while it
 # has been at H for PASS_STEPS consecutive steps; the giver is paid for letting go and retreating
-# once it has counted LET_GO_STEPS such steps, and for being at H in the first AT_H_STEPS.
+# once it has counted LET_GO_STEPS such steps (and, unlike the release, the receiver holds the
+# bottle), and for being at H in the first AT_H_STEPS.
 PASS_STEPS = wp.constant(5)
 LET_GO_STEPS = wp.constant(10)
 AT_H_STEPS = wp.constant(15)
+# The receiver's reach pays within this weighted sum of tip distances to the bottle's top (weights
+# 5.5 in all). The release's 0.6 ends 11 cm from the top on average; this hand waits over K with
+# its tips 11-13 cm from a bottle at H (a sum of 0.68), where 0.6 paid nothing and had no gradient.
+TOP_REACH = wp.constant(1.0)
 COUNT_SCALE = wp.constant(20.0)  # the critic sees the counters in units of 20 steps, clipped to 1
 
 
@@ -228,8 +234,8 @@ def bottom_reach(view: SimView, w: int, tips: wp.array(dtype=int), first_tip: in
 
 @wp.func
 def top_reach(view: SimView, w: int, tips: wp.array(dtype=int), first_tip: int, target: wp.vec3) -> float:
-    """The receiver's reach: max(0, 0.6 - sum_i w_i |target - tip_i|), weighted 1.5 (index), 1, 1
-    and 2 (thumb): bounded, and nothing until the tips are within about 11 cm on average."""
+    """The receiver's reach: max(0, TOP_REACH - sum_i w_i |target - tip_i|), weighted 1.5 (index),
+    1, 1 and 2 (thumb): bounded, and nothing until the tips are within about 18 cm on average."""
     total = float(0.0)
     for i in range(4):
         weight = float(1.0)
@@ -239,7 +245,7 @@ def top_reach(view: SimView, w: int, tips: wp.array(dtype=int), first_tip: int, 
             weight = 2.0
         tip = body_position(view.body_q, w * view.bodies_per_world + tips[first_tip + i])
         total = total + weight * wp.length(target - tip)
-    return wp.max(0.6 - total, 0.0)
+    return wp.max(TOP_REACH - total, 0.0)
 
 
 @wp.func
@@ -299,7 +305,10 @@ def handover_rewards(
                 values[BOTTLE_AXIS] = alignment
         if at_h >= 1 and at_h <= AT_H_STEPS:
             values[AT_HANDOVER] = 1.0
-        if passed > LET_GO_STEPS:
+        # Letting go pays once the receiver holds the bottle: the release paid it (and the retreat)
+        # after 15 steps at H whether or not anyone held it, for dropping it.
+        taken = grasped(tip_force, tip_row(w, subtask_agent[w, 1]), column, threshold)
+        if passed > LET_GO_STEPS and taken:
             if released(tip_force, first_tip, column, threshold):
                 values[LET_GO] = 20.0
                 values[RETREAT] = wp.max(0.5 - wp.length(palm_p - layout.retreat[agent]), 0.0)
