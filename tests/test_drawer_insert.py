@@ -83,7 +83,7 @@ def reference_rewards(env, w, k):
     goal = env.cabinet_pose.numpy()[w, :3] + cfg.goal_offset
     start = env.initial_p.numpy()[w, 0]
     inside = bool(env.in_drawer.numpy()[w])
-    opening = sim.state_0.joint_q.numpy()[w * sim.coords_per_world + env.cabinet.joints["slide"].coord]
+    opening = max(sim.state_0.joint_q.numpy()[w * sim.coords_per_world + env.cabinet.joints["slide"].coord], 0.0)
     values = dict.fromkeys(env.term_names, 0.0)
     tips = env.tips.numpy()[4 * agent:4 * agent + 4]
     if k == 0:
@@ -102,7 +102,7 @@ def reference_rewards(env, w, k):
         handle_p, _ = handle(env, w)
         values["reach_handle"] = 2.0 / (np.linalg.norm(handle_p - body_q[tips[0], :3]) +
                                         np.linalg.norm(handle_p - body_q[tips[1], :3]))
-        if on_tray[0]:
+        if on_tray.any():
             values["open"] = 0.25 if inside else opening
             values["close"] = 10.0 * (0.25 - opening) if inside else 0.0
         values["collision"] = float((touching & ~on_tray).any())
@@ -134,6 +134,40 @@ def test_rewards_match_the_numpy_reference(env):
         for w in range(n):
             for k in range(env.num_subtasks):
                 np.testing.assert_allclose(terms[w, k], reference_rewards(env, w, k), rtol=1e-4, atol=1e-4)
+
+
+def drawer_terms(env, opening, pressing, toy_in_tray=False):
+    """The drawer arm's weighted terms in world 0 (unmirrored: the left arm) with the drawer opened
+    ``opening``, the fingertips ``pressing`` (0 index, 1 middle, 2 ring, 3 thumb) on it with 5 N,
+    and the toy let go in the tray or on the table in front of the cabinet."""
+    n = env.num_envs
+    q = np.tile(env.start_pose.numpy(), (n, 1))
+    toy = env.cabinet_pose.numpy()[:, :3] + [-0.4, 0.0, -0.08]
+    set_state(env, q, toy, np.full(n, opening), np.zeros(n, int), np.zeros((n, 44)))
+    if toy_in_tray:
+        tray = env.sim.body_poses()[:, env.cabinet.bodies["tray"], :3].astype(np.float64)
+        set_state(env, q, tray + [0.0, 0.0, -0.05], np.full(n, opening), np.zeros(n, int), np.zeros((n, 44)))
+    forces = np.zeros((n, 2, 4, 2, 3))
+    forces[:, 1, list(pressing), env.layout.tray_column, 0] = 5.0
+    env.tip_sensor.force_matrix.assign(forces.reshape(-1, 2, 3).astype(np.float32))
+    env.tip_sensor.total_force.assign(forces.sum(axis=3).reshape(-1, 3).astype(np.float32))
+    env._task_evaluate()
+    assert bool(env.in_drawer.numpy()[0]) == toy_in_tray
+    return dict(zip(env.term_names, env._terms_t.numpy()[0, 1]))
+
+
+def test_the_drawer_arm_is_paid_for_opening_and_closing_with_any_fingertip_on_the_drawer(env):
+    """The release gated both terms on the index fingertip alone. The scripted hook pulls the bar
+    with the middle and ring fingertips (100-270 N) while the index is off it on 17 of the 18 steps of
+    its pull and hold, so they earned nothing; any fingertip on the drawer counts now. A drawer pressed
+    against its closed stop (a few mm past it) pays nothing rather than a penalty for the touch."""
+    weight = env.task.rewards
+    np.testing.assert_allclose(drawer_terms(env, 0.12, (1, 2))["open"], weight.open * 0.12, rtol=1e-4)
+    assert drawer_terms(env, 0.12, ())["open"] == 0.0
+    assert drawer_terms(env, -0.003, (0,))["open"] == 0.0
+    terms = drawer_terms(env, 0.05, (2,), toy_in_tray=True)
+    np.testing.assert_allclose(terms["open"], weight.open * 0.25, rtol=1e-4)
+    np.testing.assert_allclose(terms["close"], weight.close * 10.0 * (0.25 - 0.05), rtol=1e-4)
 
 
 def test_the_cabinet_stands_on_the_drawer_arms_side_and_the_drawer_starts_closed():

@@ -2,8 +2,11 @@
 
 The release's ``insertDrawer`` (tasks.md section 2), its bugs fixed rather than copied: the toy
 counts as let go by whichever arm holds the toy subtask (the release always read the right arm's
-fingertips, so mirrored worlds never had to let go), and the energy and collision penalties are
-paid (the release configured them for neither slot). Ours too: the drawer has no spring closing it
+fingertips, so mirrored worlds never had to let go), and the energy and collision penalties are paid
+(the release configured them for neither slot). The drawer arm's opening and closing terms count any
+of its fingertips on the drawer (the release read the index's alone, which a hooked pull lifts off
+the bar: the scripted pull was unpaid), and never pay for an opening below 0 (a drawer pressed
+against its closed stop charged the hand touching it). Ours too: the drawer has no spring closing it
 (see tools/scene_description.py), and the cabinet, welded to the table, is placed per world at each
 reset (its x and y drawn from the release's ranges, mirrored with the world).
 """

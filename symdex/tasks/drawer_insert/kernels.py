@@ -41,8 +41,8 @@ REWARDS = RewardTable(
     RewardTerm("in_drawer", 100.0, (TOY,)),  # x 1 while the toy lies let go in the drawer
     RewardTerm("retreat", 1.0, (TOY,)),  # x 1 / distance of the palm to its (unreachable) retreat point, in drawer
     RewardTerm("reach_handle", 0.01, (DRAWER,)),  # x 1 / mean distance of index and middle tips to the handle
-    RewardTerm("open", 10.0, (DRAWER,)),  # x drawer opening (m; held at the maximum once the toy is in), index on handle
-    RewardTerm("close", 10.0, (DRAWER,)),  # x 10 (maximum - opening), index on the handle, toy in the drawer
+    RewardTerm("open", 10.0, (DRAWER,)),  # x drawer opening (m; held at the maximum once the toy is in), hand on it
+    RewardTerm("close", 10.0, (DRAWER,)),  # x 10 (maximum - opening), hand on the drawer, toy in the drawer
     RewardTerm("success", 5000.0),  # x 1 on the step the task succeeds
     RewardTerm("energy", Penalty(-1e-6, -1e-3)),  # x hand joints' power (W)
     RewardTerm("collision", Penalty(-0.01, -1000.0)),  # x 1 if a fingertip touches anything but its object
@@ -208,10 +208,14 @@ def drawer_rewards(
         index = body_position(view.body_q, base + tips[4 * agent])
         middle = body_position(view.body_q, base + tips[4 * agent + 1])
         values[REACH_HANDLE] = 2.0 / wp.max(wp.length(handle_p - index) + wp.length(handle_p - middle), 1e-6)
-        # The release's contact gate: the index fingertip on the drawer (its handle is part of the tray).
-        on_handle = wp.length(tip_force[first_tip, layout.tray_column]) > layout.contact_threshold
-        opening = drawer_opening(view, layout, w, coords_per_world)
-        if on_handle:
+        # The hand on the drawer (its handle is part of the tray): any fingertip. The release read the
+        # index's alone, and a hooked pull presses the bar with the middle and ring fingertips while
+        # the index comes off it (along the scripted pull and hold: on it at 1 step of 18).
+        on_drawer = not released(tip_force, first_tip, layout.tray_column, layout.contact_threshold)
+        # Never below 0: a hand pressing the closed drawer against its stop (a few mm past it) is not
+        # charged for touching it.
+        opening = wp.max(drawer_opening(view, layout, w, coords_per_world), 0.0)
+        if on_drawer:
             if inside:
                 values[OPEN] = layout.drawer_max
                 values[CLOSE] = 10.0 * (layout.drawer_max - opening)
