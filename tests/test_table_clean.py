@@ -226,7 +226,10 @@ def test_rewards_match_the_numpy_reference(env):
 
 
 # --- a scripted solution: both hands pick their cube top-down and drop it in the tote ------------
-CARRY_HEIGHT = 0.22  # the cube's centre while carried (it hangs a few cm lower): over the rim
+# The cube's centre while carried (it hangs 2-3 cm lower): at the tote point's height, where the
+# reward pays the carry (above 0.25 m) and counts the visit to the tote point (within 8 cm) that a
+# cube needs before it counts as placed; lower (0.22), the script succeeded unpaid for both.
+CARRY_HEIGHT = 0.30
 CARRY_SETTLE = 8  # steps over the drop point before the hand opens
 FALL_STEPS = 6  # steps from the first hand's opening until its cube is out of the second's way
 
@@ -258,7 +261,7 @@ def pick_and_drop(env, cube_p, cube_yaw, drop_p, start, wait=False):
 def clean_the_table(seed, stage, mirrored=False):
     """Run the scripted solution in one world (``mirrored``: of the mirror element, the left arm
     placing first); returns the step it succeeded at (None if it did not) and, per step, both arms'
-    phases and both cubes' positions."""
+    phases, both cubes' positions and the weighted reward terms (subtasks, terms)."""
     env = TableCleanEnv(TableCleanConfig(env=EnvConfig(num_envs=1, seed=seed, mirror_probability=float(mirrored),
                                                        curriculum_stage=stage)))
     env.reset()
@@ -288,8 +291,8 @@ def clean_the_table(seed, stage, mirrored=False):
             return there > 0 and first_released[0] > FALL_STEPS
         return there > 0
 
-    return follow_plans(env, plans, may_leave,
-                        on_step=lambda e: e.sim.body_poses()[0, e.layout.cube_body.numpy(), :3].round(3).tolist())
+    return follow_plans(env, plans, may_leave, on_step=lambda e: (
+        e.sim.body_poses()[0, e.layout.cube_body.numpy(), :3].round(3).tolist(), e._terms_t.numpy()[0].copy()))
 
 
 @pytest.mark.parametrize("seed, stage, mirrored", [(0, 0, False), (0, 0, True), (0, 10, False)])
@@ -297,6 +300,14 @@ def test_a_scripted_pick_and_place_cleans_the_table_within_an_episode(seed, stag
     """The task is solvable through the policy's own action interface: from the ready pose each hand
     grasps its cube and carries it over its half of the tote, the second waits there until the first
     cube has dropped in, and both cubes lie let go in the tote for the 5 steps success needs, inside
-    the 100-step episode (stage 10: cube poses, masses, friction and pushes from their full ranges)."""
+    the 100-step episode (stage 10: cube poses, masses, friction and pushes from their full ranges).
+    The reward pays it all the way: each subtask's carry to the tote point and its bonus for the cube
+    placed (the first's before the second's), then the first's retreat."""
     succeeded, trace = clean_the_table(seed, stage, mirrored)
-    assert succeeded is not None, trace[-1]
+    assert succeeded is not None, trace[-1][:2]
+    names = TableCleanEnv.reward_table.names
+    terms = np.array([t for _, (_, t) in trace])  # (steps, subtasks, terms), weighted
+    placed = [np.flatnonzero(terms[:, k, names.index("placed")] > 0) for k in range(2)]
+    assert [len(p) for p in placed] == [1, 1] and placed[0][0] < placed[1][0]
+    assert terms[:, 0, names.index("to_tote")].max() > 0 and terms[:, 1, names.index("to_tote_after_first")].max() > 0
+    assert terms[placed[0][0]:, 0, names.index("retreat")].max() > 0
