@@ -159,10 +159,11 @@ def reference_rewards(env, w, k):
         bottom = p + r @ BOTTOM
         links = np.vstack([tips, palm_p])
         values["reach"] = 1.0 / np.mean([1, 1, 1, 1.5, 2] * np.linalg.norm(bottom - links, axis=1))
-        if holding and np.linalg.norm(palm_p - bottom) < cfg.grasp_gate:
-            start = env.initial_p.numpy()[w, 0]
+        start = env.initial_p.numpy()[w, 0]
+        carried = holding or (on.any() and p[2] > start[2] + 0.01)  # grasped, or touched and lifted 1 cm
+        if carried and np.linalg.norm(palm_p - bottom) < cfg.grasp_gate:
             values["to_handover"] = max(np.linalg.norm(goal_p - start) - np.linalg.norm(goal_p - p), 0.0)
-        if holding and p[2] > cfg.raised_height:
+        if carried and p[2] > cfg.raised_height:
             values["bottle_axis"] = axis
         values["at_handover"] = float(1 <= at_h <= AT_H_STEPS)
         receiver_rows = slice((w * 2 + 1 - agent) * 4, (w * 2 + 1 - agent) * 4 + 4)
@@ -618,5 +619,10 @@ def test_the_scripted_handover_is_paid_through_each_phase(plain_handover):
     assert len(grasping) > 0 and np.array_equal(grasping, np.arange(grasping[0], step))
     assert np.all(receiver[grasping, names.index("hold_at_handover")] > 0)
     assert giver[:, names.index("at_handover")].max() > 0
+    # The carry to H is paid: the thumb leaves the bottle 5 steps into it (the bottle rests on the
+    # palm's face, the fingers on it), which with the grasp test alone paid 3 of its 31 steps.
+    carry = [s for s, (phases, _) in enumerate(trace) if phases[0] == "carry"]
+    to_h = giver[carry[0]:carry[0] + np.argmax(giver[carry, names.index("at_handover")] > 0), names.index("to_handover")]
+    assert np.mean(to_h > 0) > 0.75 and to_h[-1] > 2.0, to_h.round(2)
     let_go = giver[:, names.index("let_go")]
     assert np.all(let_go[-10:] > 0) and let_go.min() > -20.0

@@ -9,16 +9,20 @@ dropping the bottle after 15 steps at H). Other deviations, each for its reason 
 the evidence): H's counter counts the bottle at H within success's 8 cm (the release's 5 cm was
 never met by the scripted handover, so its receiver was only ever charged for taking the bottle);
 the receiver's reach pays from farther away (its waiting pose was outside the release's bound); the
-receiver starts with its hand pre-shaped for its pinch (closing from open took too long for the
-episode); the energy and collision penalties are paid to both slots, ramping to the paper's final
-values (the release configures none for this task, the paper lists them for all); the bottle's
-randomisation is the paper's final one (mass, position, yaw, friction, pushes, observation noise) on
-the project's curriculum (the release has no curriculum and only scales the mass once at start-up);
-an episode also ends when the bottle falls off the table; the start poses are this project's
-(GIVER_Q, RECEIVER_Q: the release's are for its own arm and hand mount); the bottle is
-tools/scene_description.py's stand-in (the release's mesh is external), 0.25 kg nominal; the
-release's tip and distal links are one body here (see kernels). The release's +-1 "mirrored" flag at
-the end of its observation, read by no SYMDEX slice, is left out (102 entries, as its slices).
+giver's carry terms (to H, the bottle's axis) count the bottle as carried while it is grasped or,
+lifted 1 cm over its start, touched by a fingertip (the release's grasp test alone: the scripted
+grasp's thumb leaves the bottle, settled on the palm's face, 5 steps into the carry, which was paid
+on 3 of its 31 steps); the receiver starts with its hand pre-shaped for its pinch (closing from open
+took too long for the episode); the energy and collision penalties are paid to both slots, ramping
+to the paper's final values (the release configures none for this task, the paper lists them for
+all); the bottle's randomisation is the paper's final one (mass, position, yaw, friction, pushes,
+observation noise) on the project's curriculum (the release has no curriculum and only scales the
+mass once at start-up); an episode also ends when the bottle falls off the table; the start poses
+are this project's (GIVER_Q, RECEIVER_Q: the release's are for its own arm and hand mount); the
+bottle is tools/scene_description.py's stand-in (the release's mesh is external), 0.25 kg nominal;
+the release's tip and distal links are one body here (see kernels). The release's +-1 "mirrored"
+flag at the end of its observation, read by no SYMDEX slice, is left out (102 entries, as its
+slices).
 """
 
 from __future__ import annotations

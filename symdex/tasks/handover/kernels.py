@@ -45,8 +45,8 @@ GIVER, RECEIVER = "giver", "receiver"
 # paper's final values (energy -1e-3, collision -1000) as in the other tasks.
 REWARDS = RewardTable(
     RewardTerm("reach", 0.05, (GIVER,)),  # x 1 / weighted mean distance of tips and palm to the bottle's bottom (1/m)
-    RewardTerm("to_handover", 10.0, (GIVER,)),  # x nearer H than the bottle started (m), grasped, palm at the bottom
-    RewardTerm("bottle_axis", 2.0, (GIVER,)),  # x sqrt 2 max(0, bottle axis . H's axis), grasped, bottle raised
+    RewardTerm("to_handover", 10.0, (GIVER,)),  # x nearer H than the bottle started (m), carried, palm at the bottom
+    RewardTerm("bottle_axis", 2.0, (GIVER,)),  # x sqrt 2 max(0, bottle axis . H's axis), carried, bottle raised
     RewardTerm("at_handover", 25.0, (GIVER,)),  # x 1 in the first 15 consecutive steps at H
     RewardTerm("let_go", 4.0, (GIVER,)),  # x (20 if let go, else -mean |force component|), passed, receiver holding
     RewardTerm("retreat", 200.0, (GIVER,)),  # x max(0, 0.5 - palm distance to its retreat point), let go, passed,
@@ -78,6 +78,11 @@ AT_H_STEPS = wp.constant(15)
 # 5.5 in all). The release's 0.6 ends 11 cm from the top on average; this hand waits over K with
 # its tips 11-13 cm from a bottle at H (a sum of 0.68), where 0.6 paid nothing and had no gradient.
 TOP_REACH = wp.constant(1.0)
+# The giver carries the bottle while it grasps it (thumb and a finger) or while a fingertip touches it
+# lifted this far (m) over its start: the scripted grasp's thumb sweeps the bottle onto the palm's
+# face and leaves it 5 steps after the lift, so that the release's grasp test paid its carry to H on
+# 3 of its 31 steps. 1 cm: a standing bottle tipped onto its base's edge rises 4.5 mm at most.
+LIFTED = wp.constant(0.01)
 COUNT_SCALE = wp.constant(20.0)  # the critic sees the counters in units of 20 steps, clipped to 1
 
 
@@ -298,7 +303,9 @@ def handover_rewards(
     if k == 0:
         bottom = bottle_p + bottle_r * layout.bottom
         values[REACH] = bottom_reach(view, w, tips, 4 * agent, layout.palm_body[agent], bottom)
-        if holding:
+        carried = holding or (not released(tip_force, first_tip, column, threshold)
+                              and bottle_p[2] > initial_p[w, 0][2] + LIFTED)
+        if carried:
             if wp.length(palm_p - bottom) < layout.grasp_gate:
                 values[TO_HANDOVER] = goal_progress(goal_p, initial_p[w, 0], bottle_p)
             if bottle_p[2] > layout.raised_height:
