@@ -9,8 +9,8 @@ import torch
 from kinematics import follow_plans, palm_down, palm_rotation, plan_for_arm, quat_to_matrix, solve_palm_ik, turn_about
 from symdex.sim.simulation import OVERFLOW_GROUPS, SimConfig, Simulation
 from symdex.tasks.base import EnvConfig
-from symdex.tasks.bowl_stir import (BALL_REST, BALL_RING, BOWL_INNER, BOWL_REST, WHISK_HEAD, BowlStirConfig,
-                                   BowlStirEnv)
+from symdex.tasks.bowl_stir import (BALL_REST, BALL_RING, BOWL_INNER, BOWL_REST, PUSH_STANCE, WHISK_HEAD,
+                                   BowlStirConfig, BowlStirEnv)
 from symdex.tasks.observations import PALM_SURFACE_POINT
 from world_state import angle, random_quat
 
@@ -151,17 +151,11 @@ def test_observations_match_the_numpy_reference(env):
                                        atol=3e-5)
 
 
-def test_goals_lie_on_the_mirror_plane_and_the_palm_frames_are_mirrored(env):
+def test_goals_lie_on_the_mirror_plane(env):
     for goals, position in ((env.whisk_goal.numpy(), env.task.whisk_goal), (env.bowl_goal.numpy(), env.task.bowl_goal)):
         np.testing.assert_allclose(goals[0, :3], position, atol=1e-6)
         np.testing.assert_allclose(goals[1, :3], H @ position, atol=1e-6)
         np.testing.assert_allclose(goals[:, 3:], [[0, 0, 0, 1]] * 2, atol=1e-6)
-    right, left = (env.arm_sides().index(s) for s in (-1.0, 1.0))
-    points, frames = env.layout.bowl_point.numpy(), env.layout.bowl_frame.numpy()
-    np.testing.assert_allclose(points[right], H @ points[left], atol=1e-7)
-    np.testing.assert_allclose(frames[right], H @ frames[left] @ H, atol=1e-7)
-    np.testing.assert_allclose(np.linalg.det(frames), 1.0, atol=1e-6)  # palm frames: rotations
-    assert points[left][1] > 0  # the left arm's target faces it
 
 
 def in_bowl(ball, bowl_p, bowl_r):
@@ -172,6 +166,14 @@ def in_bowl(ball, bowl_p, bowl_r):
 def head_in_bowl(cfg, whisk_p, whisk_r, bowl_p, bowl_r):
     local = bowl_r.T @ (whisk_p - cfg.head_tip * whisk_r[:, 2] - bowl_p)
     return np.hypot(local[0], local[1]) < cfg.head_in_bowl[0] and local[2] < cfg.head_in_bowl[1]
+
+
+def push_stance(bowl, start, goal):
+    """The bowl arm's palm target: PUSH_STANCE behind and above the bowl on the line from its start
+    to its goal, the palm's grasping face (x) along the line and its fingers (z) down."""
+    ahead = np.append(np.asarray(goal[:2]) - start[:2], 0.0)
+    ahead /= np.linalg.norm(ahead)
+    return bowl - PUSH_STANCE[0] * ahead + [0.0, 0.0, PUSH_STANCE[1]], palm_rotation(ahead, [0.0, 0.0, -1.0])
 
 
 def reference_rewards(env, w, k):
@@ -218,9 +220,9 @@ def reference_rewards(env, w, k):
         goal = (H if g else np.eye(3)) @ cfg.bowl_goal
         palm = body_q[sim.robots[agent].palm_body]
         palm_r = quat_to_matrix(palm[3:])
-        point, frame = env.layout.bowl_point.numpy()[agent], env.layout.bowl_frame.numpy()[agent]
-        values["palm_to_bowl"] = -np.linalg.norm(palm[:3] + palm_r @ PALM_SURFACE_POINT - (bowl[:3] + bowl_r @ point))
-        values["palm_to_bowl_rotation"] = -angle(palm_r, bowl_r @ frame)
+        point, frame = push_stance(bowl[:3], start[1], goal)
+        values["palm_to_bowl"] = -np.linalg.norm(palm[:3] + palm_r @ PALM_SURFACE_POINT - point)
+        values["palm_to_bowl_rotation"] = -angle(palm_r, frame)
         if bowl_r[2, 2] > cfg.bowl_upright:
             values["bowl_to_goal"] = progress(goal, start[1], bowl[:3])
             values["bowl_at_goal"] = float(np.linalg.norm(bowl[:3] - goal) < cfg.bowl_gate[0])
@@ -440,6 +442,14 @@ def planner_palm(planner, q):
     return p[:3], quat_to_matrix(p[3:])
 
 
+def pushing_palm(centre, d):
+    """The palm (origin, rotation) whose middle fingertip's front touches the outer wall of a bowl at
+    ``centre`` 6 cm above the table, to push it along the horizontal unit ``d``: upright behind it,
+    the grasping face along ``d``, fingers down."""
+    rot = palm_rotation(d, [0.0, 0.0, -1.0])
+    return np.array([centre[0], centre[1], 0.06]) - d * BOWL_OUTER - rot @ PUSH_IN_PALM, rot
+
+
 def push_the_bowl(planner, bowl, goal, start, legs=6):
     """The right arm's stops on a bowl at ``bowl``: the hand raised RAISE off the start, upright
     behind the bowl (fingers down), down to 6 cm over the table, then along the line to ``goal`` in
@@ -448,7 +458,7 @@ def push_the_bowl(planner, bowl, goal, start, legs=6):
     rot = palm_rotation(d, [0.0, 0.0, -1.0])
 
     def contact(centre):
-        return np.array([centre[0], centre[1], 0.06]) - d * BOWL_OUTER - rot @ PUSH_IN_PALM
+        return pushing_palm(centre, d)[0]
 
     palm = planner_palm(planner, start)
     q = reach(planner, palm[0] + [0.0, 0.0, RAISE], palm[1], start)
@@ -579,6 +589,42 @@ def stir_the_bowl(seed, stage, mirrored):
     capacity = OVERFLOW_GROUPS["contacts"] | OVERFLOW_GROUPS["constraints"]
     assert not np.any(seen[:, 2].astype(int) & capacity), "contacts or constraint rows overflowed"
     return succeeded, seen[:, :2].max(axis=0), seen[:, 3].sum(), trace[-1][0]
+
+
+def test_the_bowl_arms_palm_terms_measure_from_the_stance_that_pushes_the_bowl_to_its_goal():
+    """The bowl arm's palm terms pay nothing with the palm where the scripted push stands, upright
+    behind the bowl at its start (its curled middle fingertip on the outer wall, to push it along the
+    line to its goal), in a plain and a mirrored world, and charge the ready pose over the rim for
+    its 0.25 m and 1.72 rad from there. (They measured from a frame on the bowl's side, fingers down
+    at the wall's mid height: 0.19 m and 0.79 rad from this stance, 0.23 m and 2.09 rad from the
+    ready pose.)"""
+    env = BowlStirEnv(BowlStirConfig(env=EnvConfig(num_envs=2, seed=1)))
+    mirror = env.symmetry.joints(1)
+    start = env.start_pose.numpy().astype(np.float64)
+    bowl = np.array([0.10, 0.20, BOWL_REST])  # the nominal start, the left arm's side
+    goal = np.asarray(env.task.bowl_goal)
+    # The right arm pushes the bowl of a mirrored world: its stance behind the mirrored bowl, by IK.
+    d = np.append((H @ goal - H @ bowl)[:2], 0.0)
+    d /= np.linalg.norm(d)
+    palm, rotation = pushing_palm(H @ bowl, d)
+    stance = solve_palm_ik(env.sim, palm, rotation, mirror.apply(start))
+    poses = np.zeros((2, 5, 7))
+    poses[:, :, 6] = 1.0
+    for w, view in enumerate((np.eye(3), H)):
+        poses[w, 0, :3] = view @ [0.10, -0.325, 0.3]  # the whisk out of the way
+        poses[w, 1, :3] = view @ bowl
+        for b in range(3):
+            a = 2 * np.pi * b / 3
+            poses[w, 2 + b, :3] = view @ (bowl + [BALL_RING * np.cos(a), BALL_RING * np.sin(a), BALL_REST - BOWL_REST])
+    distance, turn = (env.term_names.index(t) for t in ("palm_to_bowl", "palm_to_bowl_rotation"))
+    terms = []
+    for q in (np.stack([mirror.apply(stance), stance]), np.stack([start, mirror.apply(start)])):
+        set_state(env, q, poses, np.zeros((2, 5, 3)), np.array([0, 1]), np.zeros((2, env.num_actions)))
+        env.initial_p.assign(poses[:, :2, :3].astype(np.float32))
+        env._task_evaluate()
+        terms.append(env._terms_t.numpy()[:, 1, [distance, turn]].astype(np.float64))
+    np.testing.assert_allclose(terms[0], 0.0, atol=3e-3)
+    np.testing.assert_allclose(terms[1], [[-2 * 0.251, -0.5 * 1.718]] * 2, atol=2e-3)
 
 
 @pytest.mark.parametrize("stage, seed, mirrored", [

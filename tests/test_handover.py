@@ -21,16 +21,10 @@ from symdex.tasks.handover import (
     HandoverEnv,
 )
 from symdex.tasks.handover.kernels import AT_H_STEPS, LET_GO_STEPS
-from world_state import angle, random_quat, write_worlds
+from world_state import angle, matrix_to_quat, random_quat, write_worlds
 
 H = np.diag([1.0, -1.0, 1.0])
 ELEMENT_SPACE = (np.eye(3), H)  # how each group element acts on space
-
-
-def matrix_to_quat(r):
-    """x, y, z, w of a proper rotation matrix (w > 0 branch is enough for the tests' near-goal poses)."""
-    w = np.sqrt(max(1e-12, 1 + np.trace(r))) / 2
-    return np.array([(r[2, 1] - r[1, 2]) / (4 * w), (r[0, 2] - r[2, 0]) / (4 * w), (r[1, 0] - r[0, 1]) / (4 * w), w])
 
 
 @pytest.fixture(scope="module")

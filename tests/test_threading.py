@@ -6,11 +6,11 @@ import pytest
 import torch
 
 from kinematics import (HAND_CLOSED, HAND_OPEN, Servo, follow_plans, palm_down, palm_jacobian, plan_for_arm,
-                        quat_to_matrix, solve_palm_ik)
+                        quat_to_matrix, solve_palm_ik, turn_about)
 from symdex.tasks.base import EnvConfig
 from symdex.tasks.observations import PALM_SURFACE_POINT
-from symdex.tasks.threading import HANDLE_POINT, PIN_TIP, ThreadingConfig, ThreadingEnv
-from world_state import angle, random_quat, write_worlds
+from symdex.tasks.threading import HOUSING, HOUSING_IN_PALM, PIN_TIP, ThreadingConfig, ThreadingEnv
+from world_state import angle, matrix_to_quat, random_quat, write_worlds
 
 H = np.diag([1.0, -1.0, 1.0])
 
@@ -126,11 +126,11 @@ def reference_rewards(env, w, k):
         on = forces[:, layout.drill_column]
         palm = body_q[sim.robots[agent].palm_body]
         palm_r = quat_to_matrix(palm[3:])
-        frame = drill_r @ env.layout.handle_frame.numpy()[agent]
+        frame = drill_r @ env.layout.grasp_frame.numpy()[agent]
         values["palm_to_drill"] = -np.linalg.norm(palm[:3] + palm_r @ PALM_SURFACE_POINT
-                                                  - (drill[:3] + drill_r @ HANDLE_POINT))
+                                                  - (drill[:3] + drill_r @ env.layout.grasp_point.numpy()[agent]))
         values["palm_to_drill_rotation"] = -angle(palm_r, frame)
-        values["reach_drill"] = reach(drill[:3])
+        values["reach_drill"] = reach(drill[:3] + drill_r @ np.asarray(HOUSING))
         if on[3] and on[:3].any() and drill_r[:, 2] @ goal_r[:, 2] > 0.75:
             values["drill_to_goal"] = progress(goal[:3], start[1], drill[:3])
         if drill[2] > 0.13:
@@ -186,6 +186,29 @@ def test_success_needs_the_pin_in_the_hole_up_in_the_air_for_twenty_steps(env):
         assert bool(env.terminated.numpy().all()) == succeeds
 
 
+def test_the_pin_in_the_hole_pays_with_the_drill_pitched_up_under_its_goal_height(env):
+    """The scripted solution's threaded state: the cube 1.5 cm under its goal, the pinched drill
+    pitched up 9 degrees with its pin tip 2 cm into the hole and its origin under 0.20 m (the
+    release's drill height for this term, which paid nothing here and 41 a step a centimetre further
+    out); the term pays 500 x (0.1 - 0.02) to both subtasks, in a plain and a mirrored world."""
+    n = env.num_envs
+    q = np.tile(np.clip(env.sim.default_q, *env.sim.joint_limits()), (n, 1))
+    cube = np.array([0.0, -0.15, 0.285])
+    pitched = turn_about([1.0, 0.0, 0.0], -0.15) @ quat_to_matrix(np.array([0.0, 0.0, np.sqrt(0.5), np.sqrt(0.5)]))
+    drill = cube + [0.0, 0.02, 0.0] - pitched @ PIN_TIP
+    assert 0.15 < drill[2] < 0.20
+    element = np.array([0, 1, 1, 0])
+    poses = np.zeros((n, 2, 7))
+    for w in range(n):
+        view = H if element[w] else np.eye(3)
+        poses[w, 0] = [*(view @ cube), 0.0, 0.0, 0.0, 1.0]
+        poses[w, 1] = [*(view @ drill), *matrix_to_quat(view @ pitched @ view)]
+    set_state(env, q, poses, element, np.zeros((n, env.num_actions)))
+    env.success_steps.zero_()
+    env._task_evaluate()
+    np.testing.assert_allclose(env._terms_t.numpy()[:, :, env.term_names.index("pin_to_hole")], 40.0, atol=0.05)
+
+
 def test_the_cube_and_the_drill_rest_where_they_start():
     env = ThreadingEnv(ThreadingConfig(env=EnvConfig(num_envs=4, seed=6, curriculum_stage=10)))
     start = env.sim.body_poses()[:, [env.layout.cube_body, env.layout.drill_body]].copy()
@@ -197,8 +220,6 @@ def test_the_cube_and_the_drill_rest_where_they_start():
 
 # --- a scripted solution: each hand picks its object top-down, then the drill's pin is servoed in ----
 CUBE_IN_GRASP = np.array([0.105, 0.015, -0.005])  # the grasped cube's centre in the palm frame
-HOUSING_IN_GRASP = np.array([0.11, 0.015, 0.0])  # the grasped drill housing's centre in the palm frame
-HOUSING = np.array([-0.01, 0.0, 0.07])  # the housing's centre in the drill frame (tools/scene_description.py)
 GRASP_YAW = np.pi  # both palms face down with their fingers along -x, as at reset
 # Index finger and thumb only: with the middle finger pressing too, the pinch is off its line and
 # turns the object 25-35 degrees about the palm's normal as it lifts.
@@ -225,10 +246,49 @@ def test_each_hand_starts_over_its_grasp():
     rotation = palm_down(GRASP_YAW)
     housing = H @ (drill[:3] + quat_to_matrix(drill[3:]) @ HOUSING)
     for arm, (at, grasp, over, view) in enumerate(((cube[:3], CUBE_IN_GRASP, [0.015, 0.0, 0.085], np.eye(3)),
-                                                  (housing, HOUSING_IN_GRASP, [0.0, 0.0, 0.07], H))):
+                                                  (housing, np.asarray(HOUSING_IN_PALM), [0.0, 0.0, 0.07], H))):
         palm = poses[env.sim.robots[arm].palm_body]
         np.testing.assert_allclose(view @ palm[:3], at + over - rotation @ grasp, atol=2e-3)
         np.testing.assert_allclose(view @ quat_to_matrix(palm[3:]) @ view, rotation, atol=2e-3)
+
+
+def test_the_drill_arms_palm_terms_measure_from_the_top_grasp_it_starts_over():
+    """The drill arm's palm terms pay nothing with the palm at the scripted top grasp of the housing
+    (face down, fingers along -x, the pinch round the housing) and charge 0.07 (metres) and no
+    rotation at reset, 7 cm over it: each step down towards the grasp pays, and its fingertips'
+    reach term pays more at the grasp (0.113, their weighted mean 8.8 cm from the housing's centre)
+    than at reset (0.072). In a plain and a mirrored world. (They measured from the release's frame
+    on the handle and the drill's origin, which charged 0.26 m and pi rad at reset and 0.19 m and pi
+    rad, the most a rotation can be off, at the grasp, where the reach term paid 0.072.)"""
+    env = ThreadingEnv(ThreadingConfig(env=EnvConfig(num_envs=2)))
+    mirror = env.symmetry.joints(1)
+    start = env.start_pose.numpy().astype(np.float64)
+    drill = np.array([0.15, 0.20, 0.0605])
+    quarter = np.array([0.0, 0.0, np.sqrt(0.5), np.sqrt(0.5)])
+    mirrored_r = H @ quat_to_matrix(quarter) @ H
+    # The right arm holds the drill in a mirrored world: its grasp of the mirrored housing, by IK.
+    housing = H @ drill + mirrored_r @ np.asarray(HOUSING)
+    rotation = palm_down(GRASP_YAW)
+    grasp = solve_palm_ik(env.sim, housing - rotation @ np.asarray(HOUSING_IN_PALM), rotation, mirror.apply(start))
+    poses = np.zeros((2, 2, 7))
+    poses[:, 0] = [0.10, -0.30, 0.0455, -np.sqrt(0.5), 0.0, 0.0, np.sqrt(0.5)]
+    poses[1, 0, :3] = H @ poses[1, 0, :3]
+    poses[1, 0, 3:] = [np.sqrt(0.5), 0.0, 0.0, np.sqrt(0.5)]
+    poses[0, 1] = [*drill, *quarter]
+    poses[1, 1] = [*(H @ drill), *matrix_to_quat(mirrored_r)]
+    distance, rotation_term, reach = (env.term_names.index(t) for t in ("palm_to_drill", "palm_to_drill_rotation",
+                                                                         "reach_drill"))
+    reached = []
+    for q, paid in ((np.stack([mirror.apply(grasp), grasp]), 0.0), (np.stack([start, mirror.apply(start)]), -0.07)):
+        set_state(env, q, poses, np.array([0, 1]), np.zeros((2, env.num_actions)))
+        env.tip_sensor.force_matrix.zero_()
+        env.tip_sensor.total_force.zero_()
+        env._task_evaluate()
+        terms = env._terms_t.numpy()[:, 1]
+        np.testing.assert_allclose(terms[:, distance], paid, atol=3e-3)
+        np.testing.assert_allclose(terms[:, rotation_term], 0.0, atol=3e-3)
+        reached.append(terms[:, reach].copy())
+    assert np.all(reached[0] > 0.1) and np.all(reached[0] > reached[1] + 0.03), reached
 
 
 def pick_plan(env, at, grasp, hand, carry_to, start, last):
@@ -292,13 +352,13 @@ def thread_the_pin(mirrored):
     cube_goal = env.cube_goal.numpy()[int(env.element.numpy()[0]), :3].astype(np.float64)
     cube_arm, drill_arm = env.subtask_agent_wp.numpy()[0]
     in_front = cube_goal + IN_FRONT * np.sign(drill[1] - cube[1]) * np.array([0.0, 1.0, 0.0])
-    housing = drill[:3] + drill_r @ HOUSING
+    housing = drill[:3] + drill_r @ np.asarray(HOUSING)
     carried_housing = housing + in_front - (drill[:3] + drill_r @ np.asarray(PIN_TIP))
     plans = [None, None]
     plans[cube_arm] = plan_for_arm(env, cube_arm, start, lambda view: pick_plan(
         env, view @ cube[:3], CUBE_IN_GRASP, CUBE_PINCH, view @ cube_goal, start, "hold"))
     plans[drill_arm] = plan_for_arm(env, drill_arm, start, lambda view: pick_plan(
-        env, view @ housing, HOUSING_IN_GRASP, DRILL_PINCH, view @ carried_housing, start, "wait"))
+        env, view @ housing, np.asarray(HOUSING_IN_PALM), DRILL_PINCH, view @ carried_housing, start, "wait"))
     carried = start.copy()
     carried[22 * drill_arm:22 * drill_arm + 22] = plans[drill_arm][-1][0]
     jacobian = palm_jacobian(env.sim, carried, drill_arm)

@@ -15,6 +15,12 @@ def random_quat(rng):
     return q / np.linalg.norm(q)
 
 
+def matrix_to_quat(r):
+    """x, y, z, w of a proper rotation matrix turned less than a half turn (the w > 0 branch)."""
+    w = np.sqrt(max(1e-12, 1 + np.trace(r))) / 2
+    return np.array([(r[2, 1] - r[1, 2]) / (4 * w), (r[0, 2] - r[2, 0]) / (4 * w), (r[1, 0] - r[0, 1]) / (4 * w), w])
+
+
 def yaw_quat(yaw):
     """The quaternion (x, y, z, w) of a turn by ``yaw`` about the vertical."""
     return [0.0, 0.0, np.sin(yaw / 2), np.cos(yaw / 2)]

@@ -17,8 +17,13 @@ and 0.25 kg, lie outside that range), friction, pushes on the bowl and the whisk
 balls, which a 0.5 N push would throw out), observation noise and the penalties.
 Ours too: the stand-in bowl, whisk and balls of tools/scene_description.py; the whisk lies with its
 head towards the right arm, 5.5 cm nearer the middle than the release's (see WHISK_LYING); the
-bowl's yaw is not drawn (it is round); the bowl arm's palm target is against the bowl's outer wall
-on its own side; the arms start from a ready pose over the objects (READY_Q).
+bowl's yaw is not drawn (it is round); the arms start from a ready pose over the objects (READY_Q).
+The bowl arm's palm target is a stance behind the bowl for pushing it to its goal (PUSH_STANCE),
+not a frame fixed on the bowl's side as the release's: that side pushes the bowl across the line
+to its goal, and the frame's translation to this project (fingers down, the palm at the wall's
+mid height) put the fingers through the table; 0.23 m and 2.1 rad from the start, it charged the
+push that solves the task 0.82 a step, and a first GPU run's bowl arm stayed where it started
+(docs/results.md).
 """
 
 from __future__ import annotations
@@ -68,11 +73,11 @@ WHISK_HEAD = (0.24, 0.025)  # the head's tip below the whisk's origin along its 
 _TILT, _SPIN = math.pi / 4, math.pi / 16
 WHISK_LYING = (-math.sin(_TILT) * math.cos(_SPIN), -math.sin(_TILT) * math.sin(_SPIN),
                -math.cos(_TILT) * math.sin(_SPIN), math.cos(_TILT) * math.cos(_SPIN))  # x, y, z, w
-# The bowl arm's palm target, for the left arm (the right arm's is its mirror): the grasping face
-# against the bowl's outer wall on the arm's side (+y) at mid height, facing the bowl (palm x along
-# -y), fingers down (palm z along -z).
-LEFT_BOWL_POINT = (0.0, 0.115, 0.045)
-LEFT_BOWL_FRAME = np.array([[0.0, -1.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])  # columns: palm x, y, z
+# The bowl arm's palm target (kernels.push_stance): behind the bowl on the line from its start to its
+# goal, the grasping face towards the goal, fingers down, the face's centre PUSH_STANCE[0] behind the
+# bowl's axis and PUSH_STANCE[1] above its bottom: where the palm stands while the curled fingertips
+# push the bowl's outer wall 6 cm above the table (tests/test_bowl_stir.py's scripted push).
+PUSH_STANCE = (0.222, 0.147)
 # The right arm's start: its palm face down 15 cm over the lying whisk's handle (fingers across it),
 # the fingertips and the thumb's tip 6 cm apart for a pinch; the left arm's mirrors it, its
 # fingertips over the bowl's rim and balls wherever the curriculum puts the bowl. From the robots'
@@ -171,17 +176,12 @@ class BowlStirEnv(TaskEnv):
         self.balls = RandomizedObjects(self, [f"/World/ball{i}" for i in range(3)],
                                        [((0.0, 0.0),) * 3 + (BALL_REST,)] * 3, [rnd.ball_mass] * 3, rnd.friction, 0.0)
         whisk, bowl = self.objects.objects
-        mirror = np.diag([1.0, -1.0, 1.0])
-        sides = self.arm_sides()
         layout = kernels.BowlStirLayout()
         layout.whisk_body, layout.bowl_body = whisk.body, bowl.body
         layout.ball_body = wp.array([b.body for b in self.balls.objects], dtype=int, device=dev)
         layout.palm_body = wp.array([r.palm_body for r in sim.robots], dtype=int, device=dev)
         layout.palm_point = wp.vec3(*PALM_SURFACE_POINT)
-        layout.bowl_point = wp.array([np.asarray(LEFT_BOWL_POINT) * (1.0 if s > 0 else np.diag(mirror)) for s in sides],
-                                     dtype=wp.vec3, device=dev)
-        frames = [LEFT_BOWL_FRAME if s > 0 else mirror @ LEFT_BOWL_FRAME @ mirror for s in sides]
-        layout.bowl_frame = wp.array(np.stack(frames).astype(np.float32), dtype=wp.mat33, device=dev)
+        layout.push_stance = wp.vec2(*PUSH_STANCE)
         layout.whisk_gate = t.whisk_gate
         layout.whisk_upright = wp.vec2(*t.whisk_upright)
         layout.bowl_gate = wp.vec2(*t.bowl_gate)

@@ -48,8 +48,8 @@ REWARDS = RewardTable(
     RewardTerm("to_goal", 50.0, (BEATER,)),  # x nearer the whisk goal than it started, grasped, high enough
     RewardTerm("face_down", 20.0, (BEATER,)),  # x sqrt2 max(0, cos) handle-up axis to the goal's, near it, grasped
     RewardTerm("stir", 1000.0, (BEATER,)),  # x |sum over balls in the bowl of |v - v_bowl|_xy| (m/s), head in it
-    RewardTerm("palm_to_bowl", 2.0, (BOWL,)),  # x -(palm grasping face to its frame on the bowl, m)
-    RewardTerm("palm_to_bowl_rotation", 0.5, (BOWL,)),  # x -(palm frame to its frame on the bowl, rad)
+    RewardTerm("palm_to_bowl", 2.0, (BOWL,)),  # x -(palm grasping face to its push stance behind the bowl, m)
+    RewardTerm("palm_to_bowl_rotation", 0.5, (BOWL,)),  # x -(palm frame to the stance's frame, rad)
     RewardTerm("bowl_to_goal", 10.0, (BOWL,)),  # x nearer the bowl goal than it started, upright
     RewardTerm("bowl_at_goal", 5.0, (BOWL,)),  # x 1 while the bowl is at its goal, upright
     RewardTerm("success", 2000.0),  # x 1 on the step the stirring succeeds
@@ -72,8 +72,7 @@ class BowlStirLayout:
     ball_body: wp.array(dtype=int)  # (3,)
     palm_body: wp.array(dtype=int)  # (agents,)
     palm_point: wp.vec3  # the palm's grasping face centre, in the palm frame
-    bowl_point: wp.array(dtype=wp.vec3)  # (agents,): where the bowl arm's palm goes, in the bowl frame
-    bowl_frame: wp.array(dtype=wp.mat33)  # (agents,): the palm's target frame there
+    push_stance: wp.vec2  # the bowl arm's palm target: this far behind the bowl's axis, this high over its bottom
     whisk_column: int  # in the fingertip sensor's force matrix
     bowl_column: int
     whisk_gate: float  # the whisk counts as at its goal within this
@@ -102,6 +101,18 @@ def head_in_bowl(layout: BowlStirLayout, whisk_p: wp.vec3, whisk_r: wp.mat33, bo
     bowl's frame."""
     local = wp.transpose(bowl_r) * (whisk_p - layout.head_tip * (whisk_r * wp.vec3(0.0, 0.0, 1.0)) - bowl_p)
     return wp.length(wp.vec2(local[0], local[1])) < layout.head_in_bowl[0] and local[2] < layout.head_in_bowl[1]
+
+
+@wp.func
+def push_stance(layout: BowlStirLayout, bowl: wp.vec3, start: wp.vec3, goal: wp.vec3):
+    """The bowl arm's palm target, the same for either arm (the mirror moves the line with the
+    bowl and its goal): behind the bowl on the line from where the bowl started to its goal, the
+    grasping face (palm x) along that line, the fingers (palm z) down."""
+    line = wp.vec3(goal[0] - start[0], goal[1] - start[1], 0.0)
+    ahead = line / wp.max(wp.length(line), 1e-6)
+    down = wp.vec3(0.0, 0.0, -1.0)
+    point = bowl - layout.push_stance[0] * ahead + wp.vec3(0.0, 0.0, layout.push_stance[1])
+    return point, wp.matrix_from_cols(ahead, wp.cross(down, ahead), down)
 
 
 @wp.func
@@ -282,8 +293,9 @@ def bowl_stir_rewards(
         goal = wp.transform_get_translation(bowl_goal[g])
         palm = base + layout.palm_body[agent]
         palm_r = body_rotation(view.body_q, palm)
+        stance, stance_r = push_stance(layout, bowl_p, initial_p[w, 1], goal)
         distance, angle = frame_alignment(body_position(view.body_q, palm) + palm_r * layout.palm_point, palm_r,
-                                          bowl_p + bowl_r * layout.bowl_point[agent], bowl_r * layout.bowl_frame[agent])
+                                          stance, stance_r)
         values[PALM_TO_BOWL] = -distance
         values[PALM_TO_BOWL_ROTATION] = -angle
         if bowl_r[2, 2] > layout.bowl_upright:

@@ -2,11 +2,17 @@
 
 The release's ``threading`` (tasks.md section 3) with its bugs fixed (the bounded drill orientation
 term and the drill progress gated on a grasp, see kernels.REWARDS) and the paper's penalties paid.
-Ours: the stand-in cube and drill of tools/scene_description.py, the drill arm's target palm frame
-on the handle (a pistol grip from behind, thumb up), the cube mass drawn from the paper's range
-(the drill's stays 0.5 kg), and the start poses (CUBE_Q, DRILL_Q: each hand pre-shaped over a top
-grasp of its object; the release's are for its own arm and hand mount and leave the thumb's
-slow swing to the policy, 75 of the episode's 100 steps from our default pose).
+Ours: the stand-in cube and drill of tools/scene_description.py, the cube mass drawn from the paper's
+range (the drill's stays 0.5 kg), and the start poses (CUBE_Q, DRILL_Q: each hand pre-shaped over a
+top grasp of its object; the release's are for its own arm and hand mount and leave the thumb's
+slow swing to the policy, 75 of the episode's 100 steps from our default pose). The drill arm's
+palm target is that top grasp of the housing (RIGHT_GRASP_FRAME), and its fingertips reach for the
+housing, not for the release's frame on the handle and the drill's origin: on the stand-in that
+frame (a pistol grip from behind) lies pi rad and 0.26 m from where the arm starts, puts the 11.3 cm
+palm across the 7 cm gap between the battery and the housing (1.8 cm into the battery), and charged
+the top grasp that the start sets up 0.96 a step; a first GPU run's drill arm turned its palm
+towards it and never moved the drill (docs/results.md). The pin-to-hole term needs the drill's
+origin above 0.15 m, not the release's 0.20 (ThreadingConfig.lifted).
 """
 
 from __future__ import annotations
@@ -35,10 +41,15 @@ CUBE_REST, DRILL_REST = 0.0455, 0.0605  # centre heights at rest
 ROLLED = (-math.sqrt(0.5), 0.0, 0.0, math.sqrt(0.5))  # x, y, z, w: the cube on its side, its hole along +y
 QUARTER = (0.0, 0.0, math.sqrt(0.5), math.sqrt(0.5))  # the drill turned to point its pin at -y
 PIN_TIP = (-0.15, 0.0, 0.07)  # in the drill frame (tools/scene_description.py)
-HANDLE_POINT = (0.062, 0.0, 0.0)  # behind the handle's back face, in the drill frame
-# The right palm's frame on the handle (columns: palm x, y, z in the drill frame): its grasping side
-# against the handle's back (-x), the thumb up (+z), the fingers round the handle's side (+y).
-RIGHT_HANDLE_FRAME = np.array([[-1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, 1.0, 0.0]])
+HOUSING = (-0.01, 0.0, 0.07)  # the housing's centre in the drill frame
+# The right palm's top grasp of the housing (columns: palm x, y, z in the drill frame): its grasping
+# face down (-z), its fingers across the housing (-y), the index finger and thumb pinching it with
+# the housing's centre at HOUSING_IN_PALM (in the palm frame, 11 cm below the grasping face's plane).
+RIGHT_GRASP_FRAME = np.array([[0.0, 1.0, 0.0], [0.0, 0.0, -1.0], [-1.0, 0.0, 0.0]])
+HOUSING_IN_PALM = (0.11, 0.015, 0.0)
+# Where that grasp puts the palm's grasping face centre, in the drill frame (the left arm's: its mirror).
+RIGHT_GRASP_POINT = tuple((np.asarray(HOUSING) + RIGHT_GRASP_FRAME @ (np.asarray(PALM_SURFACE_POINT)
+                                                                    - np.asarray(HOUSING_IN_PALM))).tolist())
 # The right arm's joints at reset as the cube arm and, in a mirrored world, as the drill arm (the
 # left arm starts from their mirror images): the palm face down, its fingers along -x, over a top
 # grasp of the nominal cube (across its solid x faces, clear of the hole; 8.5 cm over it and 1.5 cm
@@ -80,7 +91,12 @@ class ThreadingConfig:
     goal_gate: float = 0.1
     threaded: float = 0.03  # m, pin tip to cube centre
     threaded_height: float = 0.2  # m, the cube's centre above the table
-    lifted: tuple[float, float] = (0.25, 0.20)  # cube and drill heights for the pin-to-hole term
+    # Cube and drill heights for the pin-to-hole term. The release's drill height, 0.20 m, is 3 cm
+    # under the drill's at its goal: the scripted solution's pinched drill, pitched up 9 degrees with
+    # the pin in the hole of a cube held 1.5 cm under its goal, has its origin at 0.192-0.199 m for
+    # 13 of the 20 threaded steps, where a 0.20 gate drops the term from 41 a step to 0. With the cube
+    # above 0.25 m and the pin tip within 0.1 m of it, the drill is off the table anyway.
+    lifted: tuple[float, float] = (0.25, 0.15)
     hold_steps: int = 20
     drop_height: float = -0.2
     contact_threshold: float = 1.0  # N
@@ -118,13 +134,16 @@ class ThreadingEnv(TaskEnv):
             [rnd.cube_mass, (t.drill_mass, t.drill_mass)], rnd.friction, rnd.object_force)
         cube, drill = self.objects.objects
         mirror = np.diag([1.0, -1.0, 1.0])
-        frames = [RIGHT_HANDLE_FRAME if side < 0 else mirror @ RIGHT_HANDLE_FRAME @ mirror for side in self.arm_sides()]
+        right = [side < 0 for side in self.arm_sides()]
         layout = kernels.ThreadingLayout()
         layout.cube_body, layout.drill_body = cube.body, drill.body
         layout.palm_body = wp.array([r.palm_body for r in sim.robots], dtype=int, device=dev)
         layout.palm_point = wp.vec3(*PALM_SURFACE_POINT)
-        layout.handle_point = wp.vec3(*HANDLE_POINT)
-        layout.handle_frame = wp.array(np.stack(frames).astype(np.float32), dtype=wp.mat33, device=dev)
+        layout.grasp_point = wp.array([RIGHT_GRASP_POINT if r else mirror @ RIGHT_GRASP_POINT for r in right],
+                                      dtype=wp.vec3, device=dev)
+        frames = [RIGHT_GRASP_FRAME if r else mirror @ RIGHT_GRASP_FRAME @ mirror for r in right]
+        layout.grasp_frame = wp.array(np.stack(frames).astype(np.float32), dtype=wp.mat33, device=dev)
+        layout.housing = wp.vec3(*HOUSING)
         layout.pin_tip = wp.vec3(*PIN_TIP)
         layout.lifted = wp.vec2(*t.lifted)
         layout.goal_gate = t.goal_gate

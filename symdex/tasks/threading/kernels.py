@@ -35,16 +35,19 @@ from ..rewards import Penalty, RewardTable, RewardTerm
 CUBE, DRILL = "cube", "drill"
 # The release's terms and weights (per policy step), two of them fixed: its drill orientation
 # term 1 / error is unbounded and largest where the drill starts (here 1 / max(error, 0.1), at most
-# 10), and its drill progress had no grasp gate (pushing the drill along the table paid). Energy and
-# collision were configured and never paid; here they are, ramping to the paper's final values.
+# 10), and its drill progress had no grasp gate (pushing the drill along the table paid). The drill
+# arm's palm and reach terms measure from the top grasp of the housing that the arm starts over, not
+# from the release's frame on the handle and the drill's origin (the package docstring says why).
+# Energy and collision were configured and never paid; here they are, ramping to the paper's final
+# values.
 REWARDS = RewardTable(
     RewardTerm("reach_cube", 0.02, (CUBE,)),  # x 1 / weighted mean fingertip distance to the cube
     RewardTerm("lift_cube", 2.0, (CUBE,)),  # x share of the way up to the cube goal + 5 cm, grasped
     RewardTerm("cube_to_goal", 10.0, (CUBE,)),  # x nearer the cube goal than it started, grasped, above 0.2 m
     RewardTerm("cube_axis", 2.5, (CUBE,)),  # x sqrt2 max(0, cos) hole axis to the goal's, near it, grasped
-    RewardTerm("palm_to_drill", 1.0, (DRILL,)),  # x -(palm grasping face to the drill's handle frame, m)
-    RewardTerm("palm_to_drill_rotation", 0.25, (DRILL,)),  # x -(palm frame to the handle frame, rad)
-    RewardTerm("reach_drill", 0.01, (DRILL,)),  # x 1 / weighted mean fingertip distance to the drill
+    RewardTerm("palm_to_drill", 1.0, (DRILL,)),  # x -(palm grasping face to its top grasp of the housing, m)
+    RewardTerm("palm_to_drill_rotation", 0.25, (DRILL,)),  # x -(palm frame to that grasp's frame, rad)
+    RewardTerm("reach_drill", 0.01, (DRILL,)),  # x 1 / weighted mean fingertip distance to the drill's housing
     RewardTerm("drill_to_goal", 10.0, (DRILL,)),  # x nearer the drill goal than it started, grasped, upright-ish
     RewardTerm("drill_orientation", 0.4, (DRILL,)),  # x 1 / max(orientation error to the goal's, 0.1), lifted
     RewardTerm("pin_to_hole", 500.0),  # x max(0, 0.1 - pin tip to cube centre), both lifted
@@ -66,8 +69,9 @@ class ThreadingLayout:
     drill_body: int
     palm_body: wp.array(dtype=int)  # (agents,)
     palm_point: wp.vec3  # the palm's grasping face centre, in the palm frame
-    handle_point: wp.vec3  # where the drill arm's palm goes, in the drill frame
-    handle_frame: wp.array(dtype=wp.mat33)  # (agents,): the palm's target frame there, per arm
+    grasp_point: wp.array(dtype=wp.vec3)  # (agents,): where the drill arm's palm goes, in the drill frame
+    grasp_frame: wp.array(dtype=wp.mat33)  # (agents,): the palm's target frame there
+    housing: wp.vec3  # the housing's centre, in the drill frame: where the drill arm's fingertips go
     pin_tip: wp.vec3  # in the drill frame
     cube_column: int  # in the fingertip sensor's force matrix
     drill_column: int
@@ -184,10 +188,12 @@ def threading_rewards(
         palm = base + layout.palm_body[agent]
         palm_r = body_rotation(view.body_q, palm)
         distance, angle = frame_alignment(body_position(view.body_q, palm) + palm_r * layout.palm_point, palm_r,
-                                          drill_p + drill_r * layout.handle_point, drill_r * layout.handle_frame[agent])
+                                          drill_p + drill_r * layout.grasp_point[agent],
+                                          drill_r * layout.grasp_frame[agent])
         values[PALM_TO_DRILL] = -distance
         values[PALM_TO_DRILL_ROTATION] = -angle
-        values[REACH_DRILL] = weighted_fingertip_reach(view, w, tips, 4 * agent, drill_p, 1.5)
+        values[REACH_DRILL] = weighted_fingertip_reach(view, w, tips, 4 * agent, drill_p + drill_r * layout.housing,
+                                                       1.5)
         error = rotation_angle(drill_r, goal_r)
         if grasped(tip_force, first_tip, layout.drill_column, layout.contact_threshold):
             if wp.dot(drill_r * wp.vec3(0.0, 0.0, 1.0), goal_r * wp.vec3(0.0, 0.0, 1.0)) > 0.75:
