@@ -22,6 +22,7 @@ import copy
 import dataclasses
 import json
 import logging
+import math
 import os
 import re
 import signal
@@ -319,6 +320,22 @@ def newest_checkpoint(folder: Path) -> Path | None:
     return max(found)[1] if found else None
 
 
+def closing_evaluation(runner, writer, max_iterations: int):
+    """The evaluation a run ends with. Logged as ``eval/*`` at the last iteration once the run has
+    reached ``max_iterations`` (a config that never evaluates while learning, such as the default,
+    then still leaves symdex.compare a point), unless the periodic evaluation already logged that
+    iteration. A run stopped early (SIGTERM) prints it but logs nothing: its curve goes on when it
+    resumes, and a point at whichever iteration one seed stopped would be a point its other seeds lack."""
+    result = runner.evaluate(runner.cfg.eval_steps)
+    interval = runner.cfg.eval_interval
+    logged_by_learn = bool(interval) and runner.iteration % interval == 0
+    if runner.iteration >= max_iterations and not logged_by_learn:
+        for tag, value in result.metrics().items():
+            if not math.isnan(value):  # as the runner's own logging: NaN means no episode of that kind
+                writer.add_scalar(tag, value, runner.iteration)
+    return result
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(prog="python -m symdex.train", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -477,21 +494,23 @@ def train(args, cfg: TrainConfig, launch, device: str | None, run_dir: Path, res
     runner.callbacks.append(stop)
     remaining = max(cfg.max_iterations - runner.iteration, 0)
     try:
-        runner.learn(remaining, checkpoint_dir=str(checkpoints))
-    except StopRequest.Stop:
-        path = checkpoints / f"model_{runner.iteration}.pt"
-        runner.save(str(path))
-        say(f"stopped at iteration {runner.iteration}; saved {path}")
+        try:
+            runner.learn(remaining, checkpoint_dir=str(checkpoints))
+        except StopRequest.Stop:
+            path = checkpoints / f"model_{runner.iteration}.pt"
+            runner.save(str(path))
+            say(f"stopped at iteration {runner.iteration}; saved {path}")
+        finally:
+            stop.restore()
+            for closing in (progress, dashboard):
+                if closing is not None:
+                    closing.close()
+        if not lead:
+            return
+        result = closing_evaluation(runner, writer, cfg.max_iterations)
     finally:
-        stop.restore()
-        for closing in (progress, dashboard):
-            if closing is not None:
-                closing.close()
         if writer is not None:
             writer.stop()
-    if not lead:
-        return
-    result = runner.evaluate(runner.cfg.eval_steps)
     print(f"evaluation: success {result.success_rate:.3f} (original {result.success_original:.3f} on "
           f"{result.num_original}, mirrored {result.success_mirrored:.3f} on {result.num_mirrored}; per group "
           f"element {', '.join(f'{rate:.3f}' for rate in result.success_by_element)})")

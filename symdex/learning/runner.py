@@ -136,6 +136,12 @@ class EvalResult:
     success_by_element: tuple[float, ...] = ()
     num_by_element: tuple[int, ...] = ()
 
+    def metrics(self) -> dict[str, float]:
+        """The ``eval/*`` scalars an evaluation logs (symdex.compare reads them)."""
+        return {"eval/success": self.success_rate, "eval/success_original": self.success_original,
+                "eval/success_mirrored": self.success_mirrored,
+                **{f"eval/success_element_{g}": rate for g, rate in enumerate(self.success_by_element)}}
+
 
 def scatter_subtask_actions(
     actions: Sequence[torch.Tensor], subtask_agent: torch.Tensor, num_agents: int
@@ -368,14 +374,7 @@ class MultiTaskPPORunner:
             if self.cfg.eval_interval and self.iteration % self.cfg.eval_interval == 0 and self.rank == 0:
                 result = self.evaluate(self.cfg.eval_steps)
                 self._desynchronize_episodes()
-                metrics.update(
-                    {
-                        "eval/success": result.success_rate,
-                        "eval/success_original": result.success_original,
-                        "eval/success_mirrored": result.success_mirrored,
-                        **{f"eval/success_element_{g}": rate for g, rate in enumerate(result.success_by_element)},
-                    }
-                )
+                metrics.update(result.metrics())
             self._publish(metrics)
             if checkpoint_dir is not None and self._save_due():
                 self.save(os.path.join(checkpoint_dir, f"model_{self.iteration}.pt"))
