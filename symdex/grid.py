@@ -26,7 +26,8 @@ run it touched under DIR (its run.json, train.log, the event files written in th
 finished, its newest checkpoint: a finished run needs only its events, and ROOT must stay small
 enough to carry); ``--unpack DIR`` files such tars back into ROOT, keeping one checkpoint an
 unfinished run and none of a finished one, and the kernel cache beside them where
-``tools/gpu_call.sh`` keeps it.
+``tools/gpu_call.sh`` keeps it. ``--publish DIR`` writes the runs' run.json and the few scalars the
+figure needs, small enough to commit, for ``python -m symdex.compare DIR``.
 """
 
 from __future__ import annotations
@@ -66,6 +67,10 @@ THROUGHPUT = 100_000  # env-steps/s of one box-lift run on an H100 or H200 in th
 NOISE = ("overflow - please increase", "To disable the print warning")
 ECHOED = ("symdex:", "resumed from", "no checkpoint in", "stopped at", "evaluation:", "error", "Traceback")
 CHECKPOINT = re.compile(r"model_(\d+)\.pt")
+# The scalars --publish keeps: the figure's axes and rates, and the training's own success and reward
+# (~180 bytes an iteration, where the full events take ~3.7 kB).
+PUBLISHED = frozenset({"perf/env_steps", "eval/success", "eval/success_original", "eval/success_mirrored",
+                       "episode/success", "reward/all_subtasks"})
 
 
 @dataclass(frozen=True)
@@ -335,6 +340,32 @@ def unpack(source: Path, root: Path, runs: list[Run]) -> None:
         print(f"kernel cache -> {target}")
 
 
+def publish(runs: list[Run], root: Path, dest: Path) -> None:
+    """Each run's run.json and the scalars of ``PUBLISHED`` (merged over its event files, a later
+    call's replacing an earlier one's iterations) as one event file under ``dest``, in the grid's
+    layout: what symdex.compare draws the figure from, ~30 kB a run of 160 iterations where its full
+    events are ~0.6 MB."""
+    from .compare import read_scalars
+    from .learning.runner import TensorBoardLogWriter
+
+    for run in runs:
+        if not (run.folder / "run.json").is_file():
+            continue
+        target = dest / run.folder.relative_to(root)
+        (target / "tensorboard").mkdir(parents=True, exist_ok=True)
+        for stale in (target / "tensorboard").glob("events.out.tfevents.*"):
+            stale.unlink()
+        shutil.copyfile(run.folder / "run.json", target / "run.json")
+        scalars = read_scalars(run.folder / "tensorboard")
+        writer = TensorBoardLogWriter(str(target / "tensorboard"))
+        for tag, values in scalars.items():
+            if tag in PUBLISHED:
+                for iteration, value in sorted(values.items()):
+                    writer.add_scalar(tag, value, iteration)
+        writer.stop()
+        print(f"published {run.name} -> {target}")
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(prog="python -m symdex.grid", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -359,6 +390,9 @@ def main(argv: list[str] | None = None) -> None:
                              "save, evaluate and export; default 45)")
     parser.add_argument("--pack", type=Path, metavar="DIR", help="after training, one tar a touched run under DIR")
     parser.add_argument("--unpack", type=Path, metavar="DIR", help="file the tars of --pack in DIR into the grid")
+    parser.add_argument("--publish", type=Path, metavar="DIR",
+                        help="write each run's run.json and the scalars symdex.compare needs, small enough to "
+                             "commit, under DIR (e.g. docs/fig4), and train nothing")
     args = parser.parse_args(argv)
     seeds_given = len(set(args.seeds))
     if seeds_given != len(args.seeds) or min(args.seeds) < 0:
@@ -368,7 +402,7 @@ def main(argv: list[str] | None = None) -> None:
     unknown = [task for task in args.tasks if task not in TASKS]
     if unknown:
         parser.error(f"unknown tasks {unknown}; available tasks: {sorted(TASKS)}")
-    if not (args.list or args.unpack) and args.time_budget is None:
+    if not (args.list or args.unpack or args.publish) and args.time_budget is None:
         parser.error("--time-budget SECONDS is needed to train (--list prints the states alone)")
     if args.time_budget is not None and args.time_budget <= args.stop_margin:
         parser.error(f"--time-budget ({args.time_budget:g} s) must exceed --stop-margin ({args.stop_margin:g} s)")
@@ -386,7 +420,9 @@ def main(argv: list[str] | None = None) -> None:
           f"{args.env_steps:,} env-steps a run (" + ", ".join(
               f"{task}: {run.target} iterations" for task, run in {r.task: r for r in runs}.items()) + ")")
     print_table(statuses, root)
-    if args.list or args.unpack:
+    if args.publish:
+        publish(runs, root, args.publish.resolve())
+    if args.list or args.unpack or args.publish:
         return
     since = time.time()
     started, failed = run_grid(order(statuses), args.devices or [None], args.time_budget, args.min_start,

@@ -187,6 +187,25 @@ def test_the_tars_carry_what_the_next_call_needs_and_no_more(fake_grid, tmp_path
         grid.main([*args, "--unpack", str(other)])
 
 
+def test_published_events_keep_what_the_figure_needs_from_every_call(fake_grid, tmp_path):
+    root, runs, args = fake_grid
+    finished = runs["box_lift/symdex/seed1"]
+    writer = TensorBoardLogWriter(str(finished.folder / "tensorboard"))  # a later call's file
+    writer.add_scalar("eval/success_original", 0.5, 4)  # replaces the first call's 1.0 at iteration 4
+    writer.add_scalar("loss/side_a/surrogate", 1.0, 4)
+    writer.stop()
+    published = tmp_path / "docs_fig4"
+    grid.main([*args, "--publish", str(published)])
+    grid.main([*args, "--publish", str(published)])  # again: replaces, never adds
+    folder = published / "box_lift/symdex/seed1"
+    assert json.loads((folder / "run.json").read_text())["algo"] == "symdex"
+    assert len(list((folder / "tensorboard").iterdir())) == 1
+    scalars = compare.read_scalars(folder / "tensorboard")
+    assert set(scalars) == {"perf/env_steps", "eval/success_original", "eval/success_mirrored"}
+    assert scalars["eval/success_original"] == {2: 0.5, 4: 0.5} and len(scalars["perf/env_steps"]) == 4
+    assert not (published / "box_lift/symdex/seed0").exists()  # missing: nothing to publish
+
+
 def test_compare_tables_final_success_and_env_steps_to_threshold(tmp_path, capsys):
     """Synthetic events: the final success (each seed's last evaluation, mean of original and
     mirrored) averaged over seeds, its population std, and the env-steps to the threshold per seed
