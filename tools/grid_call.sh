@@ -6,7 +6,7 @@
 # `python -m symdex.grid --unpack FILES_AT` (the same grid arguments).
 #
 #   bash tools/grid_call.sh BUDGET [symdex.grid ARGS]
-#   e.g. bash tools/grid_call.sh 500 --tasks box_lift
+#   e.g. bash tools/grid_call.sh 520 --tasks box_lift
 #
 # BUDGET is the grid's: the kernel cache takes some seconds before and (when it changed) after it.
 set -u
