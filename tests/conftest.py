@@ -13,11 +13,13 @@ wp.config.quiet = True
 wp.config.log_level = wp.LOG_WARNING
 
 
-@pytest.fixture(scope="module")
+@pytest.fixture(autouse=True)
 def one_torch_thread():
-    """One intra-op thread through a module: its networks and batches are tiny (threads only add
-    overhead, 10x on a busy 2-core machine), results are reproducible run to run, and a single
-    process's initialisation and reductions round as each rank's of a distributed run do."""
+    """One intra-op thread in every test: the tests' networks and batches are tiny (threads only add
+    overhead: a box-lift iteration of two worlds takes 4 s instead of 0.6 on a busy 2-core
+    machine), results are reproducible run to run, and a single process's initialisation and
+    reductions round as each rank's of a distributed run do. Per test, as a CLI test may set its
+    config's thread count."""
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     yield

@@ -40,14 +40,6 @@ TINY_RUNNER = RunnerConfig(num_steps_per_env=4, eval_interval=1, eval_steps=8, s
 TOY_RUNNER = dataclasses.replace(TINY_RUNNER, eval_interval=0)  # toy episodes are longer than 8 steps
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)  # tiny networks: threads only add overhead, and keep CPU results reproducible
-    yield
-    torch.set_num_threads(threads)
-
-
 def tiny_task(task: str, **env) -> object:
     """One world per group element (unless told), short episodes, the task's own env defaults
     otherwise (the four-arm task's elliptic friction cones)."""

@@ -394,7 +394,7 @@ def _squeeze_and_lift_plan(env, box_p, box_yaw, start, tilt=0.0):
 # At stage 0 the box sits at its nominal pose, where squeezing it with the palms upright brings the
 # two upper arms together above it (link 3 on link 3): there the palms turn 0.3 rad about the sides'
 # normals, which keeps the arms apart.
-@pytest.mark.parametrize("seed, stage, tilt", [(0, 0, 0.3), (1, 10, 0.0)])
+@pytest.mark.parametrize("seed, stage, tilt", [(0, 0, 0.3), pytest.param(1, 10, 0.0, marks=pytest.mark.slow)])
 def test_a_scripted_squeeze_lifts_the_box_to_the_goal_within_an_episode(seed, stage, tilt):
     """The task is solvable in the simulation through the policy's own action interface: joint
     waypoints from inverse kinematics, tracked at the action's rate limit, hold the box at the goal

@@ -59,9 +59,6 @@ TOY_RUNNER = RunnerConfig(
 )
 
 
-pytestmark = pytest.mark.usefixtures("one_torch_thread")  # as in each rank: the reference rounds alike
-
-
 def toy_factory():
     return equivariant_actor_critic((32, 32), obs_normalization=True)
 

@@ -294,7 +294,7 @@ def insert_the_toy(seed, stage, mirrored, episode_length):
                         lambda e: (e.sim.body_poses()[0, e.layout.toy_body, :3].round(3).tolist(), round(opening(), 3)))
 
 
-@pytest.mark.parametrize("mirrored", [False, True])
+@pytest.mark.parametrize("mirrored", [False, pytest.param(True, marks=pytest.mark.slow)])  # mirrored: the slow run's
 def test_a_scripted_hook_pull_drop_and_push_puts_the_toy_in_the_closed_drawer(mirrored):
     """Solvable through the policy's action interface: one hand hooks its fingers behind the handle
     bar and pulls the drawer 0.15 m open, the other carries the toy over it and lets go, and once

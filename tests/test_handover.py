@@ -515,6 +515,7 @@ def test_a_scripted_handover_succeeds_within_an_episode(plain_handover):
                               in trace[-25:]]
 
 
+@pytest.mark.slow  # a second 100-step scripted episode
 def test_the_scripted_handover_from_the_mirrored_start_is_the_mirror_image(plain_handover):
     """From the mirrored start (the left arm the giver) the same script succeeds at the same step;
     each subtask passes through the same phases at the same steps, and the bottle's path is the

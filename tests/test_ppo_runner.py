@@ -46,9 +46,6 @@ SMALL = mlp_actor_critic((32, 32))
 SMALL_EQUIVARIANT = equivariant_actor_critic((32, 32), obs_normalization=True)
 
 
-pytestmark = pytest.mark.usefixtures("one_torch_thread")
-
-
 def small_config(**overrides) -> RunnerConfig:
     base = dict(
         num_steps_per_env=8,

@@ -292,7 +292,9 @@ def clean_the_table(seed, stage, mirrored=False):
                         on_step=lambda e: e.sim.body_poses()[0, e.layout.cube_body.numpy(), :3].round(3).tolist())
 
 
-@pytest.mark.parametrize("seed, stage, mirrored", [(0, 0, False), (0, 0, True), (0, 10, False)])
+@pytest.mark.parametrize("seed, stage, mirrored", [  # the mirrored start and the last stage: the slow run's
+    (0, 0, False), pytest.param(0, 0, True, marks=pytest.mark.slow),
+    pytest.param(0, 10, False, marks=pytest.mark.slow)])
 def test_a_scripted_pick_and_place_cleans_the_table_within_an_episode(seed, stage, mirrored):
     """The task is solvable through the policy's own action interface: from the ready pose each hand
     grasps its cube and carries it over its half of the tote, the second waits there until the first

@@ -1,5 +1,5 @@
 """The smallest box-lift training config, for the tests that run the train CLI: 4 steps a world an
-iteration, 8-step episodes, a checkpoint every iteration."""
+iteration, 8-step episodes, a checkpoint every iteration, one torch thread (as every test has)."""
 
 
 def write_tiny_config(tmp_path, max_iterations=1, eval_interval=0, num_envs=2):
@@ -8,6 +8,7 @@ def write_tiny_config(tmp_path, max_iterations=1, eval_interval=0, num_envs=2):
 name = "tiny"
 task = "box_lift"
 max_iterations = {max_iterations}
+torch_threads = 1
 [model]
 hidden_dims = [16, 16]
 [runner]
