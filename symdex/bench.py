@@ -34,6 +34,8 @@ import subprocess
 import time
 from pathlib import Path
 
+from .cli import Parser, non_negative_int, positive_int, quiet_warp
+
 DEFAULT_POLICY = "policies/box_lift/policy.pt"
 
 
@@ -147,12 +149,13 @@ def _step_columns(row: dict, env, runner, act, obs, repeats: int, dev, profile: 
 
 
 def measure_random(task: str, num_envs: int, device: str, repeats: int, horizon: int, iterations: int,
-                   profile: bool = False) -> dict:
+                   profile: bool = False, hidden_dims: tuple[int, ...] = (256, 256, 256), ppo=None) -> dict:
     """The random-action row: the task's default config, fresh uniform actions every step, hands
-    mostly off the objects."""
+    mostly off the objects; the networks and PPO settings (``ppo``: a PPOConfig) the paper's unless
+    given."""
     import torch
 
-    from .learning.ppo import equivariant_actor_critic
+    from .learning.ppo import PPOConfig, equivariant_actor_critic
     from .learning.runner import MultiTaskPPORunner, RunnerConfig
     from .tasks import task_classes
 
@@ -163,8 +166,8 @@ def measure_random(task: str, num_envs: int, device: str, repeats: int, horizon:
     env = env_class(cfg)
     row: dict = {"state": "random", "variant": "random actions", "task": task, "num_envs": num_envs,
                  "device": str(env.wp_device), "build_s": time.perf_counter() - start}
-    runner_cfg = RunnerConfig(num_steps_per_env=horizon, eval_interval=0, save_interval=0)
-    runner = MultiTaskPPORunner(env, equivariant_actor_critic(obs_normalization=True), runner_cfg)
+    runner_cfg = RunnerConfig(num_steps_per_env=horizon, eval_interval=0, save_interval=0, ppo=ppo or PPOConfig())
+    runner = MultiTaskPPORunner(env, equivariant_actor_critic(hidden_dims, obs_normalization=True), runner_cfg)
     generator = torch.Generator(device=env.device).manual_seed(0)
 
     def act(obs):
@@ -401,19 +404,21 @@ def _variant(text: str) -> tuple[str, list[str]]:
 
 
 def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(prog="python -m symdex.bench", description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = Parser(prog="python -m symdex.bench", description=__doc__,
+                    formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--task", default="box_lift", help="the random-action rows' task")
-    parser.add_argument("--num-envs", type=int, nargs="+", default=[1024, 4096, 8192])
+    parser.add_argument("--num-envs", type=positive_int, nargs="+", default=[1024, 4096, 8192])
     parser.add_argument("--device", default="cuda")
-    parser.add_argument("--repeats", type=int, default=50, help="timed calls per measurement")
-    parser.add_argument("--horizon", type=int, default=64, help="rollout length of the random rows' PPO")
-    parser.add_argument("--iterations", type=int, default=3, help="timed training iterations")
+    parser.add_argument("--repeats", type=positive_int, default=50, help="timed calls per measurement")
+    parser.add_argument("--horizon", type=positive_int, default=64, help="rollout length of the random rows' PPO")
+    parser.add_argument("--iterations", type=positive_int, default=3, help="timed training iterations")
     parser.add_argument("--policy", nargs="?", const=DEFAULT_POLICY, metavar="FILE",
                         help=f"measure in the state this policy drives the env into (default {DEFAULT_POLICY})")
     parser.add_argument("--random", action="store_true", help="with --policy: the random-action rows too")
-    parser.add_argument("--stage", type=int, help="with --policy: the curriculum stage (default the policy's)")
-    parser.add_argument("--warm-steps", type=int, default=40, help="with --policy: policy steps before timing")
+    parser.add_argument("--stage", type=non_negative_int,
+                        help="with --policy: the curriculum stage (default the policy's)")
+    parser.add_argument("--warm-steps", type=non_negative_int, default=40,
+                        help="with --policy: policy steps before timing")
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", dest="settings",
                         help="with --policy: a setting of every row, as in symdex.train")
     parser.add_argument("--variant", action="append", default=[], type=_variant, metavar="NAME:KEY=VALUE,...",
@@ -423,10 +428,40 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--json", type=Path, help="write the rows here")
     args = parser.parse_args(argv)
 
-    import warp as wp
+    from .config import ConfigError
+    from .learning.runner import CheckpointError
+    from .preflight import UsageError, check_device, check_output_file
+    from .kernels.randomization import MAX_STAGE
+    from .tasks import TASKS
+    from .train import resolve_configs
 
-    wp.config.quiet = True
-    wp.config.log_level = wp.LOG_WARNING
+    # Checked before measuring, which takes minutes: a typo must not cost them, nor a --json that cannot be written.
+    quiet_warp()
+    policy = None
+    try:
+        if args.task not in TASKS:
+            raise UsageError(f"--task {args.task!r} is not a task; choose from {sorted(TASKS)}")
+        check_device(args.device, "--device")
+        if args.json is not None:
+            check_output_file(args.json, "--json")
+        if args.policy is not None:
+            from .policy import load_policy
+
+            policy = load_policy(args.policy)
+            for _, settings in [("policy's config", []), *args.variant]:
+                resolve_configs(policy_train_config(policy, [*args.settings, *settings]), None, args.device, None)
+            if args.stage is not None and args.stage > MAX_STAGE:
+                raise UsageError(f"--stage {args.stage}: the curriculum's stages are 0..{MAX_STAGE}")
+        elif args.settings or args.variant:
+            raise UsageError("--set and --variant change the policy's config: they need --policy")
+    except (UsageError, ConfigError) as error:
+        parser.exit(2, f"error: {error}\n")
+    except KeyError as error:  # an unknown task in a --set
+        parser.exit(2, f"error: {error.args[0]}\n")
+    except CheckpointError as error:
+        parser.exit(2, f"error: --policy: {error}\n")
+    if args.json is not None:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
     rows: list[dict] = []
     meta = {"date": time.strftime("%Y-%m-%d"), "commit": _commit(), "host": platform.node(),
             "device_name": _device_name(args.device)}
@@ -445,10 +480,7 @@ def main(argv: list[str] | None = None) -> None:
         for n in args.num_envs:
             report(measure_random(args.task, n, args.device, args.repeats, args.horizon, args.iterations,
                                   args.profile))
-    if args.policy is not None:
-        from .policy import load_policy
-
-        policy = load_policy(args.policy)
+    if policy is not None:
         variants = [("policy's config", []), *args.variant]
         for n in args.num_envs:
             for name, settings in variants:

@@ -20,6 +20,8 @@ from pathlib import Path
 import numpy as np
 
 from .algorithms import ALGOS
+from .cli import Parser
+from .preflight import UsageError, check_output_file
 
 METRICS = {  # what a curve shows, from a run's two evaluation rates
     "mean": "success (mean of original and mirrored starts)",
@@ -28,13 +30,17 @@ METRICS = {  # what a curve shows, from a run's two evaluation rates
 }
 
 
+class CompareError(ValueError):
+    """What the command line names holds no runs to compare, or a run that does not read."""
+
+
 def find_runs(paths: list[str]) -> list[Path]:
     """The run directories at or under ``paths`` (those holding a run.json), in order, once each."""
     runs: list[Path] = []
     for path in map(Path, paths):
         found = [path] if (path / "run.json").is_file() else sorted(p.parent for p in path.rglob("run.json"))
         if not found:
-            raise SystemExit(f"error: {path} holds no symdex.train run (no run.json at or under it)")
+            raise CompareError(f"{path} holds no symdex.train run (no run.json at or under it)")
         runs += [run for run in found if run not in runs]
     return runs
 
@@ -57,10 +63,10 @@ def run_curve(run: Path) -> tuple[dict, list[tuple[float, float, float]]]:
     """A run's run.json and its evaluations as (env-steps, original, mirrored); NaN where an
     evaluation had no episode of that kind."""
     try:
-        info = json.loads((run / "run.json").read_text())
+        info = json.loads((run / "run.json").read_bytes().decode("utf-8"))
         info = {"task": str(info["task"]), "algo": str(info["algo"])}
-    except (json.JSONDecodeError, KeyError, TypeError) as error:
-        raise SystemExit(f"error: {run / 'run.json'} does not name the run's task and algo ({error!r})") from None
+    except (OSError, ValueError, KeyError, TypeError) as error:  # ValueError: not JSON, or not UTF-8
+        raise CompareError(f"{run / 'run.json'} does not name the run's task and algo ({error!r})") from None
     scalars = read_scalars(run / "tensorboard")
     steps, original, mirrored = (scalars.get(tag, {}) for tag in
                                  ("perf/env_steps", "eval/success_original", "eval/success_mirrored"))
@@ -138,18 +144,30 @@ def plot(rows: list[dict], metric: str, out: Path) -> None:
 
 
 def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(prog="python -m symdex.compare", description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = Parser(prog="python -m symdex.compare", description=__doc__,
+                    formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("runs", nargs="+", metavar="RUN_DIR")
     parser.add_argument("--out", default="compare.png", help="the PNG to write (the CSV goes beside it)")
     parser.add_argument("--metric", choices=METRICS, default="mean")
     args = parser.parse_args(argv)
-    if not args.out.endswith(".png"):
-        parser.error(f"--out names the PNG to write (the CSV goes beside it), got {args.out!r}")
-    rows = aggregate(find_runs(args.runs), args.metric)
+    out = Path(args.out)
+    try:
+        if out.suffix != ".png":
+            raise UsageError(f"--out names the PNG to write (the CSV goes beside it), got {args.out!r}")
+        for path in (out, out.with_suffix(".csv")):
+            check_output_file(path, "--out")
+        import matplotlib  # noqa: F401  (before the runs are read: it draws their curves at the end)
+    except UsageError as error:
+        parser.exit(2, f"error: {error}\n")
+    except ImportError:
+        parser.exit(2, "error: symdex.compare draws with matplotlib, which is not installed: "
+                       'pip install -e ".[plot]"\n')
+    try:
+        rows = aggregate(find_runs(args.runs), args.metric)
+    except CompareError as error:
+        parser.exit(2, f"error: {error}\n")
     if not rows:
         parser.exit(2, "error: no evaluations in these runs (they evaluate every runner.eval_interval iterations)\n")
-    out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     with open(out.with_suffix(".csv"), "w", newline="") as f:
         writer = csv.DictWriter(f, fieldnames=list(rows[0]))

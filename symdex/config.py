@@ -109,7 +109,14 @@ def read_toml(name_or_path: str | Path) -> tuple[Path, dict[str, Any]]:
         available = sorted(p.stem for p in CONFIG_ROOT.glob("*.toml"))
         raise ConfigError(f"config {str(name_or_path)!r} not found at {file}; available in configs/: {available}")
     try:
-        return file, tomllib.loads(file.read_text())
+        text = file.read_bytes().decode("utf-8")
+    except OSError as error:
+        raise ConfigError(f"{file}: cannot be read: {error.strerror}") from error
+    except UnicodeDecodeError as error:
+        raise ConfigError(f"{file}: not UTF-8 text (byte {error.start} is {error.object[error.start]:#04x}); "
+                          "TOML files are UTF-8") from error
+    try:
+        return file, tomllib.loads(text)
     except tomllib.TOMLDecodeError as error:
         raise ConfigError(f"{file}: not valid TOML: {error}") from error
 

@@ -22,6 +22,7 @@ import time
 import warnings
 from pathlib import Path
 
+from .cli import Parser, int_argument, non_negative_int, positive_int, quiet_warp
 from .config import ConfigError, from_dict, read_toml
 
 STUDENT_FORMAT = "symdex-student-v1"
@@ -147,28 +148,42 @@ def save_student(path: Path, runner, teacher_policy, card: dict) -> None:
         "card": card})
 
 
+def dataset_folder(path: Path) -> Path:
+    """The dataset a ``--dataset`` names: a dataset folder, a run's (its ``dataset/``) or, in an
+    experiment's folder of runs, its newest run's that holds one. Raises ``UsageError``."""
+    from .preflight import UsageError
+    from .runs import runs_newest_first
+
+    for folder in (path, path / "dataset", *(run / "dataset" for run in runs_newest_first(path))):
+        if (folder / "manifest.json").is_file():
+            return folder
+    raise UsageError(f"{path} holds no dataset (a manifest.json in it, in its dataset/ or in a run's under it)")
+
+
 def main(argv: list[str] | None = None) -> None:
     from .learning.students import STUDENTS
 
-    parser = argparse.ArgumentParser(prog="python -m symdex.distill", description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = Parser(prog="python -m symdex.distill", description=__doc__,
+                    formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--teacher", required=True, metavar="PATH", help="policy file or training checkpoint")
     parser.add_argument("--student", choices=STUDENTS, help="the student (default: the settings', equi-gaussian)")
     parser.add_argument("--config", metavar="TOML", help="a file of DistillConfig settings")
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", dest="settings",
                         help="override one setting, e.g. epochs=50 or diffusion.horizon=8 (repeatable)")
-    parser.add_argument("--num-envs", type=int, default=16, help="worlds (default 16)")
+    parser.add_argument("--num-envs", type=positive_int, default=16, help="worlds (default 16)")
     parser.add_argument("--device", default="cpu", help="cpu or cuda[:N] (default cpu)")
-    parser.add_argument("--seed", type=int, help="seed of the env and the student (default: the settings', 0)")
-    parser.add_argument("--stage", type=int, help="curriculum stage to distil at (default: the teacher's)")
-    parser.add_argument("--log-dir", help="run directory (default runs/distill/<task>_<student>)")
-    parser.add_argument("--resume", metavar="PATH|auto", help="checkpoint to continue from; 'auto': the newest")
+    parser.add_argument("--seed", type=int_argument, help="seed of the env and the student (default: the settings', 0)")
+    parser.add_argument("--stage", type=non_negative_int, help="curriculum stage to distil at (default: the teacher's)")
+    parser.add_argument("--log-dir",
+                        help="the run's folder (default: a new one, runs/distill/<task>_<student>/<date_time>)")
+    parser.add_argument("--resume", metavar="PATH|auto",
+                        help="checkpoint to continue from, in its run's folder; 'auto': the newest intact one of the "
+                             "newest run (of --log-dir, if given)")
     parser.add_argument("--dataset", metavar="DIR",
-                        help="train on the teacher shards another run of this teacher collected (its dataset/ "
-                             "folder or run directory): students compared on the same data, collected once")
+                        help="train on the teacher shards another run of this teacher collected (its dataset/, its "
+                             "folder, or its experiment's: the newest run's with a dataset): students compared on the "
+                             "same data, collected once")
     args = parser.parse_args(argv)
-    if args.num_envs < 1:
-        parser.exit(2, f"error: --num-envs must be positive, got {args.num_envs}\n")
 
     try:
         cfg = load_distill_config(args.config, args.settings)
@@ -177,11 +192,11 @@ def main(argv: list[str] | None = None) -> None:
     except (ConfigError, ValueError) as error:
         parser.exit(2, f"error: {error}\n")
 
-    from .learning.distillation import CHECKPOINT_FORMAT
-    from .learning.runner import CheckpointError, read_checkpoint
+    from .learning.distillation import CHECKPOINT_FORMAT, RolloutDataset
+    from .learning.runner import CheckpointError
     from .policy import load_policy
     from .preflight import UsageError, announce_kernel_builds, check_device, check_launch, check_writable_dir
-    from .train import newest_checkpoint, quiet_warp
+    from .runs import choose_run
 
     quiet_warp()
     try:
@@ -189,25 +204,31 @@ def main(argv: list[str] | None = None) -> None:
         task = teacher_policy.train_config().task
     except CheckpointError as error:
         parser.exit(2, f"error: teacher: {error}\n")
-    run_dir = Path(args.log_dir or os.path.join("runs", "distill", f"{task}_{cfg.student}"))
-    checkpoints, dataset_dir = run_dir / "checkpoints", run_dir / "dataset"
-    newest = newest_checkpoint(checkpoints)
-    resume = newest if args.resume == "auto" else args.resume
     try:
         check_launch(False, os.environ, "symdex.distill")
-        check_writable_dir(run_dir, "--log-dir" if args.log_dir else "run directory")
         check_device(args.device, "--device")
-        if not args.resume and (newest is not None or (dataset_dir / "manifest.json").exists()):
-            raise UsageError(f"{run_dir} already holds a distillation run: --resume auto continues it, "
-                             "--log-dir DIR starts a new one elsewhere")
-        if args.resume == "auto" and resume is None and (dataset_dir / "manifest.json").exists():
-            raise UsageError(f"{run_dir} holds a dataset but no checkpoint to resume from; --log-dir DIR starts anew")
-        if resume and read_checkpoint(str(resume)).get("format") != CHECKPOINT_FORMAT:
-            raise UsageError(f"{resume} is not a distillation checkpoint; resume from a run's checkpoints/model_N.pt")
+        run = choose_run(Path("runs") / "distill" / f"{task}_{cfg.student}", args.log_dir, args.resume)
+        run_dir, dataset_dir = run.folder, run.folder / "dataset"
+        check_writable_dir(run_dir, "--log-dir" if args.log_dir else "run folder")
+        if run.checkpoint is None and (dataset_dir / "manifest.json").exists():
+            how = ("it has no checkpoint to resume from; --log-dir DIR starts anew" if args.resume else
+                   "--resume auto continues it, --log-dir DIR starts a new one elsewhere")
+            raise UsageError(f"{run_dir} already holds a distillation run (its dataset): {how}")
+        if run.checkpoint is not None:
+            if run.state.get("format") != CHECKPOINT_FORMAT:
+                raise UsageError(f"{run.checkpoint} is not a distillation checkpoint; resume from a run's "
+                                 "checkpoints/model_N.pt")
+            RolloutDataset(dataset_dir)  # a manifest that does not read is refused before the build
     except CheckpointError as error:
         parser.exit(2, f"error: cannot resume: {error}\n")
     except UsageError as error:
         parser.exit(2, f"error: {error}\n")
+    if args.dataset:
+        try:
+            source = dataset_folder(Path(args.dataset))
+            RolloutDataset(source)
+        except (CheckpointError, UsageError) as error:
+            parser.exit(2, f"error: --dataset: {error}\n")
 
     from .learning.distillation import DistillationRunner, Teacher
     from .learning.runner import TensorBoardLogWriter
@@ -215,7 +236,9 @@ def main(argv: list[str] | None = None) -> None:
     from .tasks.global_view import global_view
     from .train import StopRequest, git_commit
 
-    print(f"symdex.distill: {cfg.student} student from {args.teacher} ({task}); run in {run_dir}")
+    print(f"symdex.distill: {cfg.student} student from {args.teacher} ({task})")
+    for note in run.notes:
+        print(f"symdex.distill: {note}")
     announce_kernel_builds()
     start = time.perf_counter()
     try:
@@ -223,23 +246,23 @@ def main(argv: list[str] | None = None) -> None:
         view = global_view(env)
         teacher = Teacher({name: alg.actor for name, alg in ppo_runner.algorithms.items()}, env.num_agents)
         runner = DistillationRunner(env, teacher, view, cfg, dataset_dir, action_clip=env.sim.config.actions.clip)
-    except (CheckpointError, ConfigError, KeyError, ValueError) as error:
+        run_dir = run.create()  # once nothing has refused the command line
+    except (CheckpointError, ConfigError, KeyError, UsageError, ValueError) as error:
         parser.exit(2, f"error: {error.args[0] if isinstance(error, KeyError) else error}\n")
+    checkpoints = run_dir / "checkpoints"
     runner.metadata["teacher"] = {"path": str(args.teacher), "sha256": file_digest(args.teacher)}
     print(f"built {env.num_envs} worlds on {env.sim.device} in {time.perf_counter() - start:.1f} s, stage "
           f"{env.curriculum_stage}; global observation {view.dim} (no privileged terms), action {view.action_dim}; "
           f"{len(runner.schedule)} iterations ({cfg.collect_shards} shards of {cfg.steps_per_shard} steps, "
-          f"{cfg.epochs} epochs, {cfg.dagger_rounds} DAgger rounds)")
-    if resume:
+          f"{cfg.epochs} epochs, {cfg.dagger_rounds} DAgger rounds); run in {run_dir}")
+    if run.checkpoint is not None:
         try:
-            runner.load(str(resume))
+            runner.load(str(run.checkpoint))
         except CheckpointError as error:
             parser.exit(2, f"error: cannot resume: {error}\n")
-        print(f"resumed from {resume} at iteration {runner.iteration}")
+        print(f"resumed from {run.checkpoint} at iteration {runner.iteration}")
     else:
         if args.dataset:
-            source = Path(args.dataset)
-            source = source / "dataset" if (source / "dataset" / "manifest.json").exists() else source
             try:
                 runner.adopt_teacher_shards(source)
             except (CheckpointError, OSError) as error:

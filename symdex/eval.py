@@ -14,26 +14,27 @@ import argparse
 import sys
 import time
 
+from .cli import Parser, int_argument, non_negative_int, positive_int, quiet_warp
+
 
 def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(prog="python -m symdex.eval", description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = Parser(prog="python -m symdex.eval", description=__doc__,
+                    formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--checkpoint", required=True, metavar="PATH",
                         help="policy file, training checkpoint or student file")
-    parser.add_argument("--num-envs", type=int, default=64, help="worlds, one episode each (default 64)")
+    parser.add_argument("--num-envs", type=positive_int, default=64, help="worlds, one episode each (default 64)")
     parser.add_argument("--device", default="cpu", help="cpu or cuda[:N] (default cpu)")
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--stage", type=int, help="curriculum stage to evaluate at (default: the policy's)")
+    parser.add_argument("--seed", type=int_argument, default=0)
+    parser.add_argument("--stage", type=non_negative_int,
+                        help="curriculum stage to evaluate at (default: the policy's)")
     parser.add_argument("--config", help="training config, for a checkpoint saved without one (configs/ name or path)")
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", dest="settings",
                         help="with --config: override one of its settings, as in symdex.train")
     args = parser.parse_args(argv)
-    if args.num_envs < 1:
-        parser.exit(2, f"error: --num-envs must be positive, got {args.num_envs}\n")
 
     from .config import ConfigError
     from .preflight import UsageError, announce_kernel_builds, check_device, check_networks
-    from .train import load_train_config, quiet_warp
+    from .train import load_train_config
 
     try:
         train_config = load_train_config(args.config, args.settings) if args.config else None

@@ -10,8 +10,10 @@ when the build ahead will be slow.
 from __future__ import annotations
 
 import dataclasses
+import ipaddress
 import json
 import os
+import socket
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -116,6 +118,33 @@ def check_writable_dir(path: Path, flag: str) -> None:
         raise UsageError(f"{flag} {path}: {existing} is a file, not a folder")
     if not os.access(existing, os.W_OK | os.X_OK):
         raise UsageError(f"{flag} {path}: {existing} is not writable")
+
+
+def check_output_file(path: Path, flag: str) -> None:
+    """A file can be written at ``path``: it is no folder, and its folder is or can be made one."""
+    if path.is_dir():
+        raise UsageError(f"{flag} {path} is a folder; name the file to write")
+    check_writable_dir(path.parent, flag)
+
+
+def check_host(host: str) -> None:
+    """This machine can serve on ``host`` (a name or address of one of its interfaces)."""
+    try:
+        family, kind, proto, _, address = socket.getaddrinfo(host, 0, type=socket.SOCK_STREAM)[0]
+        with socket.socket(family, kind, proto) as probe:
+            probe.bind(address)
+    except OSError as error:  # socket.gaierror too: a name that does not resolve
+        raise UsageError(f"--host {host!r}: this machine cannot serve there ({error.strerror or error}); give one "
+                         "of its addresses, 127.0.0.1 for itself alone or 0.0.0.0 for every interface") from None
+
+
+def is_loopback(host: str) -> bool:
+    """Whether only this machine reaches a server on ``host``."""
+    try:
+        addresses = {info[4][0] for info in socket.getaddrinfo(host, 0)}
+    except OSError:
+        return False
+    return all(ipaddress.ip_address(address.split("%")[0]).is_loopback for address in addresses)
 
 
 # Settings that make a checkpoint's networks other networks: another algorithm or architecture does

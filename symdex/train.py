@@ -34,6 +34,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 from .algorithms import ALGOS
+from .cli import KernelBuildTimer, Parser, int_argument, kernel_cache, port, positive_int, quiet_warp
 from .config import ConfigError, from_dict, read_toml
 
 ALGORITHMS = tuple(ALGOS)
@@ -60,6 +61,10 @@ class TrainConfig:
     model: ModelConfig = field(default_factory=ModelConfig)
     runner: dict[str, Any] = field(default_factory=dict)  # RunnerConfig fields
     task_config: dict[str, Any] = field(default_factory=dict)  # the task's config dataclass fields
+
+    def __post_init__(self) -> None:
+        if self.max_iterations < 1:  # a run of none would still evaluate and export over its run's policy
+            raise ValueError(f"max_iterations must be positive, got {self.max_iterations}")
 
 
 def load_train_config(name_or_path: str, settings: list[str] | tuple[str, ...] = ()) -> TrainConfig:
@@ -282,14 +287,6 @@ class ProgressPrinter:
         self.bar.close()
 
 
-def quiet_warp() -> None:
-    """Warp's per-module build lines off: a run prints its own progress."""
-    import warp as wp
-
-    wp.config.quiet = True
-    wp.config.log_level = wp.LOG_WARNING
-
-
 def git_commit() -> str:
     """The checkout's commit (with ``+changes`` when the tree differs from it), or "unknown"."""
     import subprocess
@@ -312,41 +309,35 @@ def config_device(cfg: TrainConfig) -> str | None:
     return device if isinstance(device, str) else None
 
 
-def newest_checkpoint(folder: Path) -> Path | None:
-    """The ``model_<iteration>.pt`` with the highest iteration in ``folder``, or None."""
-    found = [(int(match.group(1)), path) for path in folder.glob("model_*.pt")
-             if (match := re.fullmatch(r"model_(\d+)\.pt", path.name))]
-    return max(found)[1] if found else None
-
-
 def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(prog="python -m symdex.train", description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    started = time.perf_counter()
+    parser = Parser(prog="python -m symdex.train", description=__doc__,
+                    formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--config", default="cpu_default", help="a name under configs/ or a .toml path")
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", dest="settings",
                         help="override one config setting, e.g. task_config.rewards.progress=50.0 "
                              "(repeatable; applied before the flags below)")
     parser.add_argument("--task", help="override the config's task")
     parser.add_argument("--algo", choices=ALGORITHMS)
-    parser.add_argument("--num-envs", type=int, help="worlds in all (with --distributed: of all processes)")
+    parser.add_argument("--num-envs", type=positive_int, help="worlds in all (with --distributed: of all processes)")
     parser.add_argument("--device", help="cpu or cuda[:N] (with --distributed: cpu or cuda)")
-    parser.add_argument("--seed", type=int)
-    parser.add_argument("--max-iterations", type=int, help="total iterations of the run (resumed runs included)")
+    parser.add_argument("--seed", type=int_argument)
+    parser.add_argument("--max-iterations", type=positive_int,
+                        help="total iterations of the run (resumed runs included)")
     parser.add_argument("--resume", metavar="PATH|auto",
-                        help="checkpoint to continue from; 'auto': the newest in the run directory, if any "
-                             "(for jobs that are preempted and restarted with the same command)")
+                        help="checkpoint to continue from, in its run's folder; 'auto': the newest intact one of the "
+                             "newest run (of --log-dir, if given), or a new run if there is none (for jobs that are "
+                             "preempted and restarted with the same command)")
     parser.add_argument("--allow-config-change", action="store_true",
                         help="resume although runner or task settings differ from the checkpoint's (e.g. a new "
                              "learning-rate schedule; the seed and device may differ anyway); the differences "
                              "are printed")
-    parser.add_argument("--log-dir", help="run directory (default: <config log_dir>/<name>)")
-    parser.add_argument("--dashboard", nargs="?", type=int, const=8080, metavar="PORT",
+    parser.add_argument("--log-dir", help="the run's folder (default: a new one, <config log_dir>/<name>/<date_time>)")
+    parser.add_argument("--dashboard", nargs="?", type=port, const=8080, metavar="PORT",
                         help="serve live training curves on 127.0.0.1:PORT (default 8080)")
     parser.add_argument("--distributed", action="store_true",
                         help="one of several processes started by torchrun, each on its own device (see above)")
     args = parser.parse_args(argv)
-    if args.num_envs is not None and args.num_envs < 1:
-        parser.exit(2, f"error: --num-envs must be positive, got {args.num_envs}\n")
 
     try:
         cfg = load_train_config(args.config, args.settings)
@@ -356,46 +347,42 @@ def main(argv: list[str] | None = None) -> None:
                  if v is not None}
     cfg = dataclasses.replace(cfg, **overrides)
 
+    from .learning.runner import CheckpointError
     from .preflight import (UsageError, check_checkpoint_world_size, check_device, check_launch, check_networks,
                             check_writable_dir, launch_device)
+    from .runs import choose_run
 
     quiet_warp()
-    run_dir = Path(args.log_dir or os.path.join(cfg.log_dir, cfg.name))
-    checkpoints = run_dir / "checkpoints"
-    newest = newest_checkpoint(checkpoints)
-    resume = newest if args.resume == "auto" else args.resume
     try:
         launch = check_launch(args.distributed, os.environ)
-        check_writable_dir(run_dir, "--log-dir" if args.log_dir else "run directory")
-        if newest is not None and not args.resume:
-            # Its model_N.pt would be replaced one by one, and a later --resume auto pick from both runs.
-            raise UsageError(f"{run_dir} already holds a run ({newest.name}): --resume auto continues it, "
-                             "--log-dir DIR starts a new run elsewhere")
         device = args.device or config_device(cfg)
         origin = "--device" if args.device else f"config {cfg.name!r} sets task_config.env.device ="
         if launch is not None:
             device = launch_device(device, origin, launch)
         if device:
             check_device(device, origin)
+        run = choose_run(Path(cfg.log_dir) / cfg.name, args.log_dir, args.resume)
+        check_writable_dir(run.folder, "--log-dir" if args.log_dir else "run folder")
     except UsageError as error:
         parser.exit(2, f"error: {error}\n")
+    except CheckpointError as error:
+        parser.exit(2, f"error: cannot resume: {error}\n")
 
     import torch
 
     if cfg.torch_threads:
         torch.set_num_threads(cfg.torch_threads)
     from .learning import distributed
-    from .learning.runner import CheckpointError, read_checkpoint
     from .policy import POLICY_FORMAT
 
-    if resume:
+    if run.checkpoint is not None:
         try:
-            state = read_checkpoint(str(resume))
-            if state.get("format") == POLICY_FORMAT:
-                raise UsageError(f"{resume} is a policy file (the actors alone); resume from a checkpoints/model_N.pt")
-            check_networks((state.get("metadata") or {}).get("train_config"), cfg, str(resume))
-            check_checkpoint_world_size(state, launch, str(resume))
-        except (CheckpointError, UsageError) as error:
+            if run.state.get("format") == POLICY_FORMAT:
+                raise UsageError(f"{run.checkpoint} is a policy file (the actors alone); resume from a "
+                                 "checkpoints/model_N.pt")
+            check_networks((run.state.get("metadata") or {}).get("train_config"), cfg, str(run.checkpoint))
+            check_checkpoint_world_size(run.state, launch, str(run.checkpoint))
+        except UsageError as error:
             parser.exit(2, f"error: cannot resume: {error}\n")
     if launch is not None:
         try:
@@ -405,25 +392,31 @@ def main(argv: list[str] | None = None) -> None:
             parser.exit(2, f"error: {error.args[0] if isinstance(error, KeyError) else error}\n")
         distributed.init("nccl" if device.startswith("cuda") else "gloo", launch.rank, launch.world_size, device)
     try:
-        train(args, cfg, launch, device, run_dir, resume, parser)
+        with KernelBuildTimer() as builds:
+            train(args, cfg, launch, device, run, parser)
     finally:
         distributed.shutdown()
+    if launch is None or launch.rank == 0:
+        total = time.perf_counter() - started
+        print(f"symdex: {total:.0f} s in all, " + (
+            f"{builds.seconds:.0f} s of it compiling Warp's kernels (once: later runs load them from "
+            f"{kernel_cache()})" if builds.seconds >= 1 else "Warp's kernels loaded from its cache"))
 
 
-def train(args, cfg: TrainConfig, launch, device: str | None, run_dir: Path, resume, parser) -> None:
-    """The run ``main`` checked the command line for; under torch.distributed, one process's part
-    (rank 0 alone prints, logs, evaluates and exports; checkpoints are written by rank 0 for all)."""
+def train(args, cfg: TrainConfig, launch, device: str | None, run, parser) -> None:
+    """The run ``main`` checked the command line for (``run``: a ``symdex.runs.Run``); under
+    torch.distributed, one process's part (rank 0 alone prints, logs, evaluates, exports and makes
+    the run's folder; checkpoints are written by rank 0 for all)."""
     from .learning.runner import CheckpointError, TensorBoardLogWriter
     from .policy import save_policy
-    from .preflight import announce_kernel_builds
+    from .preflight import UsageError, announce_kernel_builds
 
     lead = launch is None or launch.rank == 0
     say = print if lead else (lambda *args, **kwargs: None)
     world_size = 1 if launch is None else launch.world_size
-    checkpoints = run_dir / "checkpoints"
     say(f"symdex: {cfg.name} ({cfg.task}, {cfg.algo}){': ' + cfg.description if cfg.description else ''}")
-    if args.resume == "auto" and resume is None:
-        say(f"no checkpoint in {checkpoints}: starting a new run")
+    for note in run.notes:
+        say(f"symdex: {note}")
     if lead:
         announce_kernel_builds()
     start = time.perf_counter()
@@ -431,23 +424,29 @@ def train(args, cfg: TrainConfig, launch, device: str | None, run_dir: Path, res
         env, runner = build(cfg, args.num_envs, device, args.seed, launch=launch)
     except (ConfigError, KeyError, ValueError) as error:
         parser.exit(2, f"error: {error.args[0] if isinstance(error, KeyError) else error}\n")
+    if run.checkpoint is not None:
+        try:
+            runner.load(str(run.checkpoint), allow_config_change=args.allow_config_change)
+        except CheckpointError as error:
+            parser.exit(2, f"error: cannot resume: {error}\n")
+    # Made once nothing can refuse the run any more, by rank 0 alone: each process would name its own.
+    try:
+        run_dir = run.create() if lead else run.folder
+    except UsageError as error:
+        parser.exit(2, f"error: {error}\n")
+    checkpoints = run_dir / "checkpoints"
     where = str(env.sim.device) if launch is None else f"each of {world_size} processes ({device.split(':')[0]})"
     say(f"built {env.num_envs} worlds on {where} in {time.perf_counter() - start:.1f} s; "
         f"subtasks {[s.name for s in env.subtasks]}, obs {env.obs_dim}, critic {env.critic_dim}; logs in {run_dir}")
     if ALGOS[cfg.algo].adapter != "SubtaskStreams":
         say(f"{cfg.algo} trains the streams " + ", ".join(f"{s.name} (obs {s.obs_dim}, critic {s.critic_obs_dim}, "
                                                          f"action {s.action_dim})" for s in runner.env.subtasks))
-    if resume:
-        try:
-            runner.load(str(resume), allow_config_change=args.allow_config_change)
-        except CheckpointError as error:
-            parser.exit(2, f"error: cannot resume: {error}\n")
-        say(f"resumed from {resume} at iteration {runner.iteration}")
+    if run.checkpoint is not None:
+        say(f"resumed from {run.checkpoint} at iteration {runner.iteration}")
     runner.metadata["train_config"] = dataclasses.asdict(cfg)
     total_envs = env.num_envs * world_size
-    if not resume and lead:
+    if run.checkpoint is None and lead:
         # What symdex.compare groups runs by; the command line's overrides are not in the config.
-        run_dir.mkdir(parents=True, exist_ok=True)
         (run_dir / "run.json").write_text(json.dumps({
             "task": cfg.task, "algo": cfg.algo, "seed": runner.cfg.seed, "num_envs": total_envs,
             "device": str(env.sim.device), "processes": world_size, "commit": git_commit(),

@@ -29,6 +29,7 @@ from symdex.train import (
     ModelConfig, TrainConfig, algorithm_runner, build, export_policies, load_train_config, main,
 )
 from tests.toy_envs import ToyReachEnv
+from refusals import assert_each_refused
 from tiny_train import write_tiny_config
 
 BASELINES = ("e-ppo", "ippo", "e-ippo", "sm-c")
@@ -430,14 +431,28 @@ def test_compare_averages_seeds_per_algorithm_and_task(tmp_path):
 
 
 def test_compare_refuses_bad_input_in_one_line(tmp_path, capsys):
-    with pytest.raises(SystemExit, match="holds no symdex.train run"):
-        compare.main([str(tmp_path)])
-    (tmp_path / "run.json").write_text(json.dumps({"task": "box_lift", "seed": 0}))
-    with pytest.raises(SystemExit, match="does not name the run's task and algo"):
-        compare.main([str(tmp_path)])
-    with pytest.raises(SystemExit):
-        compare.main([str(tmp_path), "--out", str(tmp_path / "curves.pdf")])
-    assert "--out names the PNG to write" in capsys.readouterr().err
+    runs = tmp_path / "runs"
+    for name, content in (("no_algo", json.dumps({"task": "box_lift", "seed": 0}).encode()),
+                          ("latin1", '{"task": "box_lift", "algo": "symdex", "note": "ö"}'.encode("latin-1")),
+                          ("cut", b'{"task": "box_lift", "al'), ("fine", json.dumps({"task": "box_lift",
+                                                                                  "algo": "symdex"}).encode())):
+        (runs / name).mkdir(parents=True)
+        (runs / name / "run.json").write_bytes(content)
+    (tmp_path / "empty").mkdir()
+    (tmp_path / "a_file").write_text("")
+    (tmp_path / "taken.png").mkdir()
+    fine = str(runs / "fine")
+    assert_each_refused(compare.main, (
+        ([str(tmp_path / "empty")], "holds no symdex.train run (no run.json at or under it)"),
+        ([str(runs / "no_algo")], "no_algo/run.json does not name the run's task and algo (KeyError('algo'))"),
+        ([str(runs / "latin1")], "latin1/run.json does not name the run's task and algo (UnicodeDecodeError"),
+        ([str(runs / "cut")], "cut/run.json does not name the run's task and algo (JSONDecodeError"),
+        ([fine], "no evaluations in these runs"),
+        ([fine, "--out", str(tmp_path / "curves.pdf")], "--out names the PNG to write (the CSV goes beside it)"),
+        ([fine, "--out", str(tmp_path / "a_file" / "compare.png")], "a_file is a file, not a folder"),
+        ([fine, "--out", str(tmp_path / "taken.png")], "taken.png is a folder; name the file to write"),
+        ([fine, "--metric", "median"], "argument --metric: invalid choice: 'median'"),
+    ), capsys, kept=tmp_path)
 
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")

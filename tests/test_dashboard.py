@@ -38,6 +38,7 @@ from symdex.sim.assets import scene_names
 from symdex.sim.symmetry import derive_symmetry
 from symdex.tasks import TASKS
 from symdex.train import load_train_config
+from refusals import assert_each_refused
 from tests.dashboard_client import ViserClient, chromium_page
 from tests.toy_envs import ToyReachEnv
 
@@ -48,8 +49,8 @@ H = np.diag([1.0, -1.0, 1.0])
 
 
 @pytest.fixture(scope="module")
-def dashboard(tabletop, tabletop_symmetry):
-    board = Dashboard(SceneRollout(tabletop, tabletop_symmetry), port=0)
+def dashboard(tabletop, tabletop_symmetry, tmp_path_factory):
+    board = Dashboard(SceneRollout(tabletop, tabletop_symmetry), port=0, output_dir=tmp_path_factory.mktemp("output"))
     board.start()
     yield board
     board.close()
@@ -163,9 +164,9 @@ def test_recording_round_trips_and_replays(client, dashboard, tmp_path):
     for step in range(start + 1, start + 3):
         press(client, "Step")
         wait_step(client, step)
-    path = tmp_path / "rollout.npz"
-    choose(client, "GuiTextMessage", "Recording file", str(path))
-    client.wait_for(lambda: dashboard.recording_file.value == str(path), what="the file name to arrive")
+    path = dashboard.output_dir / "recordings" / "rollout.npz"
+    choose(client, "GuiTextMessage", "Recording file", "recordings/rollout.npz")
+    client.wait_for(lambda: dashboard.recording_file.value == "recordings/rollout.npz", what="the file name to arrive")
     press(client, "Save recording")
     client.wait_for(lambda: any(t.startswith("saved") for t in client.markdowns()), what="the save")
     recorded = list(dashboard.timeline.frames)
@@ -203,6 +204,30 @@ def test_recording_round_trips_and_replays(client, dashboard, tmp_path):
     finally:
         process.terminate()
         process.wait(timeout=30)
+
+
+def test_a_page_writes_in_the_output_folder_only(client, dashboard, tmp_path):
+    """Any browser that reaches the server types the recording's file and the export's folder: one
+    that leads out of --output-dir (by .., an absolute path or a link) is refused on the page."""
+    (dashboard.output_dir / "elsewhere").symlink_to(tmp_path, target_is_directory=True)
+    for field, value, button, refusal in (
+            ("Recording file", "../rollout.npz", "Save recording", "not saved: ../rollout.npz is outside"),
+            ("Recording file", str(tmp_path / "rollout.npz"), "Save recording",
+             f"not saved: {tmp_path / 'rollout.npz'} is outside"),
+            ("Recording file", "elsewhere/rollout.npz", "Save recording",
+             "not saved: elsewhere/rollout.npz is outside"),
+            ("Export folder", "../../frames", "Export frames (PNG)", "export stopped: ../../frames is outside"),
+            ("Export folder", str(tmp_path / "frames"), "Export frames (PNG)",
+             f"export stopped: {tmp_path / 'frames'} is outside")):
+        choose(client, "GuiTextMessage", field, value)
+        client.wait_for(lambda: (dashboard.recording_file if field == "Recording file" else
+                                 dashboard.export_folder).value == value, what=f"{value} to arrive")
+        press(client, button)
+        status = client.wait_for(lambda: next((t for t in client.markdowns() if t.startswith(refusal)), None),
+                                 what=refusal)
+        assert f"is outside {dashboard.output_dir.resolve()}; the dashboard writes there only (--output-dir)" in status
+    assert list(tmp_path.iterdir()) == [] and list(dashboard.output_dir.parent.glob("rollout*")) == []
+    (dashboard.output_dir / "elsewhere").unlink()
 
 
 def test_training_view_gets_every_scalar_live_and_cheaply(dashboard, client):
@@ -422,25 +447,61 @@ def test_bad_input_stops_the_dashboard_before_the_build_in_one_line(tmp_path, ca
     write_events(tmp_path / "clean", kl_spike_at=1, wall_start=1e9)
     (tmp_path / "clean" / "run.json").write_text(json.dumps({"train_config": dataclasses.asdict(
         load_train_config("cpu_default", ["task='table_clean'"]))}))
-    for argv, message in (
-            (["--task", "box_lift", "--checkpoint", str(tmp_path / "missing.pt")], "cannot read checkpoint"),
-            (["--task", "box_lift", "--checkpoint", str(tmp_path / "side_a.onnx")], "is an ONNX export"),
-            (["--task", "box_lift", "--checkpoint", str(tmp_path / "small.pt"), "--config", "cpu_default"],
-             "was trained with model.hidden_dims [16, 16], --config cpu_default has [128, 128]"),
-            (["--replay", str(tmp_path / "missing.npz")], "missing.npz: no such file"),
-            (["--run", str(tmp_path / "no_run")], "no_run: no such directory"),
-            (["--run", str(tmp_path)], "holds no TensorBoard event files"),
-            (["--task", "box_lift", "--run", str(tmp_path / "clean")],
-             f"--task box_lift, but {tmp_path / 'clean'} trains table_clean: its checkpoints cannot play box_lift"),
-            (["--replay", str(tmp_path / "model_1.pt")], "model_1.pt is not a rollout recording"),
-            (["--task", "box_lfit"], f"'box_lfit' is neither a task {sorted(TASKS)} nor a scene "
-                                     f"{[name for name in scene_names() if name not in TASKS]}"),
-            (["--task", "tabletop", "--device", "cuda"], "Warp finds no CUDA device on this machine; use --device cpu"),
-            (["--task", "tabletop", "--checkpoint", "model.pt"], f"--checkpoint needs a task ({', '.join(sorted(TASKS))})")):
-        with pytest.raises(SystemExit) as stop:
-            main([*argv, "--port", "0"])
-        err = capsys.readouterr().err
-        assert stop.value.code == 2 and message in err and len(err.strip().splitlines()) == 1, (argv, err)
+    with (tmp_path / "cut.npz").open("wb") as out:  # a recording whose copy stopped halfway
+        np.savez_compressed(out, meta=np.array(json.dumps({"format": "symdex-rollout", "version": 3})),
+                            body_q=np.random.default_rng(0).random((50, 2, 40, 7)))
+    (tmp_path / "cut.npz").write_bytes((tmp_path / "cut.npz").read_bytes()[:20000])
+    (tmp_path / "latin1.toml").write_bytes('name = "Größe"\n'.encode("latin-1"))
+    (tmp_path / "a_file").write_text("")
+    assert_each_refused(main, [([*argv, "--port", "0"], message) for argv, message in (
+        (["--task", "box_lift", "--checkpoint", str(tmp_path / "missing.pt")], "cannot read checkpoint"),
+        (["--task", "box_lift", "--checkpoint", str(tmp_path / "side_a.onnx")], "is an ONNX export"),
+        (["--task", "box_lift", "--checkpoint", str(tmp_path / "small.pt"), "--config", "cpu_default"],
+         "was trained with model.hidden_dims [16, 16], --config cpu_default has [128, 128]"),
+        (["--task", "box_lift", "--config", str(tmp_path / "latin1.toml")], "latin1.toml: not UTF-8 text"),
+        (["--replay", str(tmp_path / "missing.npz")], "missing.npz: no such file"),
+        (["--replay", str(tmp_path / "cut.npz")], "cut.npz: a damaged recording"),
+        (["--replay", str(tmp_path / "model_1.pt")], "model_1.pt is not a rollout recording"),
+        (["--run", str(tmp_path / "no_run")], "no_run: no such directory"),
+        (["--run", str(tmp_path)], "holds no TensorBoard event files"),
+        (["--task", "box_lift", "--run", str(tmp_path / "clean")],
+         f"--task box_lift, but {tmp_path / 'clean'} trains table_clean: its checkpoints cannot play box_lift"),
+        (["--task", "box_lfit"], f"'box_lfit' is neither a task {sorted(TASKS)} nor a scene "
+                                 f"{[name for name in scene_names() if name not in TASKS]}"),
+        (["--task", "tabletop", "--device", "cuda"], "Warp finds no CUDA device on this machine; use --device cpu"),
+        (["--task", "tabletop", "--checkpoint", "model.pt"], f"--checkpoint needs a task ({', '.join(sorted(TASKS))})"),
+        (["--task", "tabletop", "--host", "192.0.2.1"], "--host '192.0.2.1': this machine cannot serve there"),
+        (["--task", "tabletop", "--output-dir", str(tmp_path / "a_file" / "out")], "a_file is a file, not a folder"),
+        (["--task", "tabletop", "--replay", str(tmp_path / "cut.npz")], "argument --replay: not allowed with"),
+        (["--task", "tabletop", "--seed", "x"], "argument --seed: expected a whole number, got 'x'"),
+        ([], "one of the arguments --task --replay --run is required"),
+    )] + [(["--task", "tabletop", "--port", port], f"argument --port: a port is 0 (any free one) to 65535, got {port}")
+          for port in ("70000", "-1")], capsys, kept=tmp_path)
+
+
+def test_served_beyond_this_machine_the_dashboard_says_who_can_drive_it(tmp_path, capsys, monkeypatch):
+    served = []
+    monkeypatch.setattr("symdex.dashboard.training.serve_runs", lambda runs, host, port: served.append(host))
+    write_events(tmp_path / "run", kl_spike_at=1, wall_start=1e9)
+    main(["--run", str(tmp_path / "run"), "--port", "0"])
+    assert capsys.readouterr().out == ""
+    main(["--run", str(tmp_path / "run"), "--port", "0", "--host", "0.0.0.0"])
+    assert capsys.readouterr().out == ("warning: serving on 0.0.0.0: every machine that reaches this port can open "
+                                       "the page, and every page drives its controls\n")
+    assert served == ["127.0.0.1", "0.0.0.0"]
+
+    class Built(Exception):
+        pass
+
+    def build(*args, **kwargs):
+        raise Built
+
+    monkeypatch.setattr("symdex.sim.simulation.Simulation", build)
+    with pytest.raises(Built):  # the warning comes before the build
+        main(["--task", "tabletop", "--port", "0", "--host", "0.0.0.0", "--output-dir", str(tmp_path / "out")])
+    assert capsys.readouterr().out.startswith(
+        "warning: serving on 0.0.0.0: every machine that reaches this port can open the page, and every page drives "
+        f"the simulation, and what it writes into {tmp_path / 'out'}\n")
 
 
 def test_timeline_steps_back_seeks_and_plays_at_a_speed(client, dashboard):
@@ -589,9 +650,9 @@ def test_in_headless_chromium_the_page_draws_and_exports_every_step(dashboard, c
     wait_step(client, 0)
     choose(client, "GuiNumberMessage", "Go to step", 2)
     wait_step(client, 2)
-    folder = tmp_path / "frames"
-    choose(client, "GuiTextMessage", "Export folder", str(folder))
-    client.wait_for(lambda: dashboard.export_folder.value == str(folder), what="the folder name to arrive")
+    folder = dashboard.output_dir / "frames"
+    choose(client, "GuiTextMessage", "Export folder", "frames")
+    client.wait_for(lambda: dashboard.export_folder.value == "frames", what="the folder name to arrive")
     from PIL import Image  # installed with tensorboard
 
     # Ready when the readout and both canvases (the 3-D view and a uPlot chart) are on the page.
@@ -634,7 +695,7 @@ def test_the_newest_checkpoint_of_a_run_plays_from_an_episode_boundary(tabletop,
     folder = tmp_path / "run" / "checkpoints"
     follower = CheckpointFollower(folder, env.subtasks, actors, poll_s=0.0)
     rollout = TaskRollout(env, subtask_actor_policy(env, actors), task="reach", follower=follower)
-    board = Dashboard(rollout, port=0, recording_path=str(tmp_path / "rollout.npz"))
+    board = Dashboard(rollout, port=0, output_dir=tmp_path)
     board.start()
     viewer = ViserClient(board.server.get_port())
 

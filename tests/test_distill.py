@@ -2,6 +2,7 @@
 a toy teacher distilled into a student that succeeds like it, and box-lift's shipped teacher
 through the CLI."""
 
+import json
 from pathlib import Path
 
 import pytest
@@ -9,7 +10,7 @@ import torch
 from torch import nn
 from torch.distributions import Normal
 
-from symdex.distill import build_for_student, save_student
+from symdex.distill import build_for_student, dataset_folder, save_student
 from symdex.distill import main as distill_main
 from symdex.eval import main as eval_main
 from symdex.groups import C4, Representation, SignedPerm, direct_sum, quarter_turn_z, trivial
@@ -17,8 +18,10 @@ from symdex.learning.distillation import DistillConfig, DistillationRunner, Roll
 from symdex.learning.runner import CheckpointError, read_checkpoint, write_checksummed
 from symdex.learning.students import DiffusionConfig, build_student
 from symdex.policy import build_for_policy, load_policy
+from symdex.preflight import UsageError
 from symdex.tasks import TASKS
 from symdex.tasks.global_view import GlobalView, action_representation, global_view
+from refusals import assert_each_refused
 from toy_envs import STEP, ToyReachEnv, _mirror_rep
 
 SHIPPED = Path(__file__).resolve().parents[1] / "policies" / "box_lift" / "policy.pt"
@@ -189,6 +192,43 @@ def test_the_dataset_round_trips_chunks_within_episodes_and_streams_a_few_shards
         reread.samples(1, 1)
 
 
+def test_a_manifest_lists_only_the_names_the_dataset_writes(tmp_path):
+    """A dataset deletes (on resume), links and reads the files its manifest names: a name that
+    leads out of its folder (``..``, an absolute path) is refused before any of that, and so is a
+    manifest that is not one."""
+    dataset = RolloutDataset(tmp_path / "data")
+    dataset.append(torch.zeros(2, 1, 3), torch.zeros(2, 1, 2), torch.ones(2, 1, 2), torch.zeros(2, 1, dtype=torch.bool),
+                   {"source": "teacher"})
+    outside = tmp_path / "outside.pt"
+    outside.write_bytes(b"someone else's")
+    manifest = tmp_path / "data" / "manifest.json"
+    entry = dict(dataset.shards[0])
+    for listed, message in ((["../outside.pt"], r"shard 1 is '../outside.pt', where the dataset names it "
+                                                r"'shard_00001.pt': not a manifest a dataset wrote"),
+                            ([str(outside)], "shard 1 is '/"),
+                            (["shard_00005.pt"], "shard 1 is 'shard_00005.pt'")):
+        manifest.write_text(json.dumps({"shards": [entry] + [{**entry, "file": name} for name in listed]}))
+        with pytest.raises(CheckpointError, match=message):
+            RolloutDataset(tmp_path / "data").truncate(1)  # what a resume from a 1-shard checkpoint does
+        assert outside.read_bytes() == b"someone else's"
+    for text, message in (("{not json", "is not a dataset manifest"), ('{"shards": {}}', "not a list"),
+                          (json.dumps({"shards": [{**entry, "steps": "2"}]}), "its steps and worlds as counts")):
+        manifest.write_text(text)
+        with pytest.raises(CheckpointError, match=message):
+            RolloutDataset(tmp_path / "data")
+
+
+def test_dataset_names_a_dataset_a_run_or_the_newest_run_of_an_experiment_with_one(tmp_path):
+    experiment = tmp_path / "box_lift_equi-gaussian"
+    older, newer = experiment / "2025-01-01_10-00-00", experiment / "2025-01-02_10-00-00"
+    (older / "dataset").mkdir(parents=True)
+    (older / "dataset" / "manifest.json").write_text('{"shards": []}')
+    (newer / "dataset").mkdir(parents=True)  # stopped before its first shard
+    assert [dataset_folder(path) for path in (older / "dataset", older, experiment)] == [older / "dataset"] * 3
+    with pytest.raises(UsageError, match="holds no dataset"):
+        dataset_folder(newer)
+
+
 def test_a_resumed_run_equals_an_unbroken_one(tmp_path):
     """Collect, train, a DAgger round (the diffusion student acting, so its action plans are
     state too); stopped between the DAgger shards, with the run going on past the checkpoint (the
@@ -294,6 +334,57 @@ def test_a_student_file_rebuilds_its_teachers_env_and_acts_as_the_student_it_sav
         build_for_student(str(SHIPPED), num_envs=2, device="cpu")
 
 
+def test_bad_input_stops_the_distill_cli_before_the_build_in_one_line(tmp_path, capsys, monkeypatch):
+    import warp
+
+    def built(*args, **kwargs):
+        raise AssertionError("the teacher's env was built")
+
+    monkeypatch.setattr("symdex.policy.build_for_policy", built)
+    monkeypatch.setattr(warp, "is_cuda_available", lambda: False)  # as on a machine without a GPU
+    checkpoint = {"format": "symdex-distill-v1"}
+    write_checksummed(str(tmp_path / "ran" / "checkpoints" / "model_4.pt"), checkpoint)
+    collected = RolloutDataset(tmp_path / "collected" / "dataset")
+    collected.append(torch.zeros(2, 1, 3), torch.zeros(2, 1, 2), torch.ones(2, 1, 2),
+                     torch.zeros(2, 1, dtype=torch.bool), {"source": "teacher"})
+    shard = collected.shards[0]
+    (tmp_path / "damaged" / "checkpoints").mkdir(parents=True)
+    (tmp_path / "damaged" / "checkpoints" / "model_2.pt").write_bytes(b"cut short")
+    write_checksummed(str(tmp_path / "hostile" / "checkpoints" / "model_2.pt"), checkpoint)
+    for folder, manifest in (("hostile", {"shards": [{**shard, "file": "../../outside.pt"}]}),
+                             ("foreign", {"shards": [{**shard, "file": str(tmp_path / "outside.pt")}]}),
+                             ("broken", "{not json")):
+        (tmp_path / folder / "dataset").mkdir(parents=True)
+        (tmp_path / folder / "dataset" / "manifest.json").write_text(
+            manifest if isinstance(manifest, str) else json.dumps(manifest))
+    (tmp_path / "outside.pt").write_bytes(b"someone else's")
+    (tmp_path / "latin1.toml").write_bytes("epochs = 3 # ½\n".encode("latin-1"))
+    teacher, new = ["--teacher", str(SHIPPED)], ["--log-dir", str(tmp_path / "new")]
+    assert_each_refused(distill_main, (
+        (teacher + ["--log-dir", str(tmp_path / "ran")], "ran already holds a run (model_4.pt): --resume auto"),
+        (teacher + ["--log-dir", str(tmp_path / "collected")],
+         "collected already holds a distillation run (its dataset): --resume auto continues it"),
+        (teacher + ["--log-dir", str(tmp_path / "collected"), "--resume", "auto"],
+         "it has no checkpoint to resume from"),
+        (teacher + ["--log-dir", str(tmp_path / "damaged"), "--resume", "auto"], "checkpoints is intact ("),
+        (teacher + ["--log-dir", str(tmp_path / "hostile"), "--resume", "auto"],
+         f"cannot resume: {tmp_path / 'hostile' / 'dataset' / 'manifest.json'}: shard 0 is '../../outside.pt'"),
+        (teacher + new + ["--dataset", str(tmp_path / "foreign")], f"--dataset: {tmp_path / 'foreign'}"),
+        (teacher + new + ["--dataset", str(tmp_path / "broken")], "is not a dataset manifest (JSON listing its"),
+        (teacher + new + ["--dataset", str(tmp_path / "ran")], f"--dataset: {tmp_path / 'ran'} holds no dataset"),
+        (teacher + new + ["--resume", str(SHIPPED)], "is not a distillation checkpoint"),
+        (teacher + new + ["--resume", str(tmp_path / "outside.pt")], "cannot resume: "),
+        (["--teacher", str(tmp_path / "missing.pt")], "error: teacher: cannot read checkpoint"),
+        (teacher + ["--set", "epoch=3"], "unknown key(s) ['epoch']"),
+        (teacher + ["--set", "epochs=0"], "epochs must be positive, got 0"),
+        (teacher + ["--num-envs", "0"], "argument --num-envs: must be positive, got 0"),
+        (teacher + ["--stage", "-1"], "argument --stage: must be 0 or more, got -1"),
+        (teacher + ["--student", "diffusion"], "argument --student: invalid choice: 'diffusion'"),
+        (teacher + ["--config", str(tmp_path / "latin1.toml")], "latin1.toml: not UTF-8 text"),
+        (teacher + ["--device", "cuda"], "Warp finds no CUDA device on this machine; use --device cpu"),
+    ), capsys, kept=tmp_path)
+
+
 @pytest.mark.slow  # two 100-step box-lift episodes (the teacher's and the student's evaluations)
 def test_distill_cli_on_box_lift_reports_both_starts_exports_and_refuses_bad_input(tmp_path, capsys):
     run = tmp_path / "run"
@@ -318,19 +409,10 @@ def test_distill_cli_on_box_lift_reports_both_starts_exports_and_refuses_bad_inp
     assert exit_info.value.code == 2 and "a student file rebuilds its teacher's env" in err
     assert len(err.splitlines()) == 1
 
-    bad = [
-        (args, "already holds a distillation run"),
-        (["--teacher", str(tmp_path / "missing.pt")], "error: teacher: cannot read checkpoint"),
-        (args[:2] + ["--set", "epoch=3"], "unknown key(s) ['epoch']"),
-        (args[:2] + ["--num-envs", "0"], "--num-envs must be positive"),
-        (args[:6] + ["--resume", str(SHIPPED)], "not a distillation checkpoint"),
+    assert_each_refused(distill_main, (
+        (args, f"{run} already holds a run (model_4.pt): --resume auto continues it"),
         (args[:6] + ["--resume", str(run / "export" / "student.onnx")], "is not a SYMDEX checkpoint"),
-    ]
-    for argv, message in bad:
-        with pytest.raises(SystemExit) as exit_info:
-            distill_main(argv)
-        err = capsys.readouterr().err
-        assert exit_info.value.code == 2 and message in err and len(err.strip().splitlines()) == 1, err
+    ), capsys, kept=run)
 
 
 def test_a_new_run_trains_on_another_runs_teacher_shards_of_the_same_teacher(tmp_path):

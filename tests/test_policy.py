@@ -1,6 +1,9 @@
 """Policy files, symdex.eval, and the shipped box-lift policy replayed to success on the CPU."""
 
 import dataclasses
+import re
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -10,19 +13,24 @@ from symdex.eval import main as eval_main
 from symdex.learning.runner import CheckpointError
 from symdex.policy import build_for_policy, load_policy, save_policy
 from symdex.train import build, load_train_config
+from refusals import assert_each_refused
+from tiny_train import write_tiny_config
 
 SHIPPED = Path(__file__).resolve().parents[1] / "policies" / "box_lift" / "policy.pt"
 
 
 def test_the_shipped_box_lift_policy_lifts_the_box_from_original_and_mirrored_starts():
-    """The GPU-trained policy, on the CPU's physics at its curriculum stage (the last): four mirror
+    """The GPU-trained policy, on the CPU's physics at its curriculum stage (the last): eight mirror
     pairs of worlds (orbit mode: world 2i + 1 starts as the mirror image of world 2i), one episode
-    each; at least three of the four succeed from each side (it succeeds in ~98 % of episodes, and a
-    pair's two worlds part at the grasp's first contacts, so one pair may split)."""
+    each; at least six of the eight succeed from each side. Which starts fail is the machine's: CPU
+    physics is not bitwise the same across processors (docs/results.md), and a pair's two worlds
+    part at the grasp's first contacts. At the lowest rate measured on a CPU, 0.951, three failures
+    of eight on either side would come on about one machine in 90 (starts taken as independent); a
+    policy that lifts from half its starts would pass one time in fifty."""
     policy = load_policy(str(SHIPPED))
-    env, runner = build_for_policy(policy, num_envs=8, device="cpu", seed=1, orbit=True)
+    env, runner = build_for_policy(policy, num_envs=16, device="cpu", seed=1, orbit=True)
     result = runner.evaluate(env.max_episode_length)
-    assert (result.num_original, result.num_mirrored, result.num_unfinished) == (4, 4, 0)
+    assert (result.num_original, result.num_mirrored, result.num_unfinished) == (8, 8, 0)
     assert result.success_original >= 0.75 and result.success_mirrored >= 0.75, result
 
 
@@ -58,24 +66,48 @@ def test_a_training_checkpoint_loads_as_a_policy_and_names_a_missing_config(tmp_
 
 
 def test_eval_prints_success_on_both_starts_and_one_line_for_bad_input(tmp_path, capsys, monkeypatch):
+    """On an untrained policy of 8-step episodes (how well the shipped one does is the test above's)."""
     import warp
 
-    eval_main(["--checkpoint", str(SHIPPED), "--num-envs", "2", "--seed", "3"])
+    cfg = load_train_config(str(write_tiny_config(tmp_path)))
+    _, runner = build(cfg, num_envs=2, device="cpu", seed=0)
+    save_policy(str(tmp_path / "untrained.pt"), runner, cfg, {"iterations": 0})
+    eval_main(["--checkpoint", str(tmp_path / "untrained.pt"), "--num-envs", "4", "--seed", "3"])
     out = capsys.readouterr().out
-    assert "success 1.000: original 1.000 on" in out and "mirrored 1.000 on" in out
+    assert "(box_lift, symdex, trained config 'tiny'); 4 worlds on cpu, stage 0, 8-step episodes" in out
+    counts = re.search(r"success \d\.\d{3}: original \d\.\d{3} on (\d) starts, mirrored \d\.\d{3} on (\d) "
+                       r"\(\d+ s\)", out)
+    assert counts and int(counts[1]) + int(counts[2]) == 4, out
+    assert re.search(r"per group element: 0 \d\.\d{3} on \d, 1 \d\.\d{3} on \d", out), out
     corrupt = tmp_path / "corrupt.pt"
     corrupt.write_bytes(SHIPPED.read_bytes()[:-10])
     (tmp_path / "side_a.onnx").write_bytes(b"\x08\x08")
+    (tmp_path / "latin1.toml").write_bytes('name = "Größe"\n'.encode("latin-1"))
     monkeypatch.setattr(warp, "is_cuda_available", lambda: False)  # as on a machine without a GPU
-    for argv, message in ((["--checkpoint", str(tmp_path / "missing.pt")], "cannot read checkpoint"),
-                          (["--checkpoint", str(corrupt)], "checksum mismatch"),
-                          (["--checkpoint", str(tmp_path / "side_a.onnx")], "is an ONNX export"),
-                          (["--checkpoint", str(SHIPPED), "--config", "cpu_default"],
-                           "was trained with model.hidden_dims [256, 256, 256], --config cpu_default has [128, 128]"),
-                          (["--checkpoint", str(SHIPPED), "--device", "cuda"], "Warp finds no CUDA device"),
-                          (["--checkpoint", str(SHIPPED), "--num-envs", "0"], "--num-envs must be positive"),
-                          (["--checkpoint", str(SHIPPED), "--stage", "11"], "curriculum stage must be in 0..10")):
-        with pytest.raises(SystemExit) as stop:
-            eval_main(argv)
-        err = capsys.readouterr().err
-        assert stop.value.code == 2 and message in err and len(err.strip().splitlines()) == 1, err
+    shipped = ["--checkpoint", str(SHIPPED)]
+    assert_each_refused(eval_main, (
+        (["--checkpoint", str(tmp_path / "missing.pt")], "cannot read checkpoint"),
+        (["--checkpoint", str(corrupt)], "checksum mismatch"),
+        (["--checkpoint", str(tmp_path / "side_a.onnx")], "is an ONNX export"),
+        (shipped + ["--config", "cpu_default"],
+         "was trained with model.hidden_dims [256, 256, 256], --config cpu_default has [128, 128]"),
+        (shipped + ["--config", str(tmp_path / "latin1.toml")], "latin1.toml: not UTF-8 text"),
+        (shipped + ["--set", "seed=1"], "--set needs --config"),
+        (shipped + ["--device", "cuda"], "Warp finds no CUDA device"),
+        (shipped + ["--num-envs", "0"], "argument --num-envs: must be positive, got 0"),
+        (shipped + ["--seed", "1.5"], "argument --seed: expected a whole number, got '1.5'"),
+        (shipped + ["--stage", "-1"], "argument --stage: must be 0 or more, got -1"),
+        (["--num-envs", "2"], "the following arguments are required: --checkpoint"),
+    ), capsys, kept=tmp_path)
+    with pytest.raises(SystemExit) as stop:  # found by the build (the stages are the env's)
+        eval_main(shipped + ["--stage", "11", "--num-envs", "2"])
+    assert stop.value.code == 2 and capsys.readouterr().err == "error: curriculum stage must be in 0..10, got 11\n"
+
+
+def test_a_refused_command_prints_its_one_line_alone(tmp_path):
+    """A real process: no traceback, and on a machine without a GPU driver no warning from Warp's
+    native library before the line (every CPU command started with one)."""
+    done = subprocess.run([sys.executable, "-m", "symdex.eval", "--checkpoint", str(tmp_path / "missing.pt")],
+                          capture_output=True, text=True, cwd=Path(__file__).resolve().parents[1], timeout=300)
+    assert (done.returncode, done.stdout) == (2, "") and done.stderr.startswith("error: cannot read checkpoint")
+    assert len(done.stderr.splitlines()) == 1, done.stderr

@@ -1,7 +1,9 @@
 """The runner on the real box-lift env, the train CLI end to end, configs and the benchmark smoke test."""
 
 import dataclasses
+import json
 import math
+import re
 import subprocess
 import sys
 import typing
@@ -16,12 +18,14 @@ from onnx.reference import ReferenceEvaluator
 from symdex.config import ConfigError, from_dict, load
 from symdex.learning import runner as runner_module
 from symdex.learning.ppo import PPOConfig, equivariant_actor_critic, mlp_actor_critic
-from symdex.learning.runner import CheckpointError, MultiTaskPPORunner, RunnerConfig, write_checksummed
+from symdex.learning.runner import CheckpointError, MultiTaskPPORunner, RunnerConfig, read_checkpoint, write_checksummed
 from symdex.policy import POLICY_FORMAT, load_actors, load_policy
+from symdex.runs import runs_newest_first
 from symdex.tasks.base import EnvConfig
 from symdex.tasks.box_lift import BoxLiftConfig, BoxLiftEnv, BoxLiftRewards
-from symdex.train import TrainConfig, build, load_train_config, main, newest_checkpoint
+from symdex.train import TrainConfig, build, load_train_config, main
 from tests.toy_envs import ToyReachEnv
+from refusals import assert_each_refused, files_under
 from tiny_train import write_tiny_config
 
 TINY_RUNNER = RunnerConfig(num_steps_per_env=6, eval_interval=0, save_interval=0,
@@ -158,51 +162,56 @@ def test_observations_handed_out_stay_valid_after_the_next_step():
             torch.testing.assert_close(extras["final_observations"][name][key], final[name][key], rtol=0, atol=0)
 
 
-def test_train_cli_writes_checkpoints_and_matching_onnx_policies(tmp_path, capsys):
-    config = write_tiny_config(tmp_path)
-    run = tmp_path / "run"
-    main(["--config", str(config), "--log-dir", str(run), "--seed", "3", "--dashboard", "0"])
+def test_train_cli_runs_again_and_again_resumes_and_writes_matching_onnx_policies(tmp_path, capsys):
+    """The README's first command, twice in a row: each run in a folder of its own, named by its
+    start, beside the other; --resume auto continues the newest from its newest intact checkpoint."""
+    config = write_tiny_config(tmp_path, max_iterations=2)
+    again = ["--config", str(config), "--set", f'log_dir="{tmp_path / "runs"}"', "--seed", "3"]
+    main(again + ["--dashboard", "0"])
+    main(again)
     out = capsys.readouterr().out
-    assert "evaluation: success" in out and "exported" in out
-    assert "training dashboard: http://127.0.0.1:" in out
-    checkpoint = run / "checkpoints" / "model_1.pt"
-    assert checkpoint.is_file() and any((run / "tensorboard").iterdir())
+    assert "training dashboard: http://127.0.0.1:" in out and out.count("evaluation: success") == 2
+    totals = re.findall(r"symdex: \d+ s in all, (\d+ s of it compiling Warp's kernels|Warp's kernels loaded)", out)
+    assert len(totals) == 2, out
+    second, first = runs_newest_first(tmp_path / "runs" / "tiny")
+    for run in (first, second):
+        assert (run / "checkpoints" / "model_2.pt").is_file() and (run / "run.json").is_file()
+        assert any((run / "tensorboard").iterdir()) and f"logs in {run}" in out
     env = tiny_env()
     runner = MultiTaskPPORunner(env, equivariant_actor_critic((16, 16), obs_normalization=True),
                                 dataclasses.replace(TINY_RUNNER, num_steps_per_env=4, eval_steps=8, save_interval=1))
-    runner.load(str(checkpoint))  # the tiny config's settings, built here by hand: nothing differs but the seed
+    runner.load(str(first / "checkpoints" / "model_2.pt"))  # the tiny config's, built by hand: only the seed differs
     obs = env.get_observations()
     for name in env.subtask_names:
-        session = ReferenceEvaluator(onnx.load(str(run / "export" / f"{name}.onnx")))
+        session = ReferenceEvaluator(onnx.load(str(first / "export" / f"{name}.onnx")))
         x = obs[name]["policy"].numpy()
         expected = runner.algorithms[name].actor(torch.as_tensor(x)).detach().numpy()
         np.testing.assert_allclose(session.run(None, {"obs": x})[0], expected, atol=1e-5)
-    # Resuming past the end trains nothing more and still exports.
-    main(["--config", str(config), "--log-dir", str(run), "--resume", str(checkpoint), "--seed", "3"])
-    assert "resumed from" in capsys.readouterr().out
-    # "auto" takes the newest checkpoint by iteration (not by name or file time), or starts fresh.
-    (run / "checkpoints" / "model_0.pt").write_bytes(checkpoint.read_bytes())
-    assert newest_checkpoint(run / "checkpoints") == checkpoint
-    main(["--config", str(config), "--log-dir", str(run), "--resume", "auto", "--seed", "3"])
-    assert f"resumed from {checkpoint} at iteration 1" in capsys.readouterr().out
-    # Another seed resumes (the checkpoint restores the RNG states); another setting is refused.
-    main(["--config", str(config), "--log-dir", str(run), "--resume", "auto", "--seed", "4"])
-    assert f"resumed from {checkpoint} at iteration 1" in capsys.readouterr().out
+
+    # Another seed resumes too (the checkpoint restores the RNG states); the damaged newest is passed over.
+    first_run = files_under(first)
+    damaged = second / "checkpoints" / "model_2.pt"
+    damaged.write_bytes(damaged.read_bytes()[:-9])
+    main(again[:4] + ["--resume", "auto", "--seed", "4"])
+    out = capsys.readouterr().out
+    assert f"symdex: passing over a damaged checkpoint: {damaged} is corrupt: checksum mismatch" in out
+    assert f"resumed from {second / 'checkpoints' / 'model_1.pt'} at iteration 1" in out
+    assert read_checkpoint(str(damaged))["iteration"] == 2 and files_under(first) == first_run
+    # Another setting is refused, and then allowed if asked for, naming the difference.
     with pytest.raises(SystemExit) as refused:
-        main(["--config", str(config), "--log-dir", str(run), "--resume", "auto", "--seed", "3",
-              "--set", "task_config.rewards.progress=50.0"])
+        main(again + ["--resume", "auto", "--set", "task_config.rewards.progress=50.0"])
     assert refused.value.code == 2 and "rewards.progress" in capsys.readouterr().err
-    # A changed config is refused unless asked for, and then named.
     changed = tmp_path / "changed.toml"
-    changed.write_text(config.read_text().replace("num_mini_batches = 2", "num_mini_batches = 2\nschedule = \"adaptive\""))
+    changed.write_text(config.read_text().replace("num_mini_batches = 2",
+                                                  'num_mini_batches = 2\nschedule = "adaptive"'))
+    changed_again = ["--config", str(changed), *again[2:], "--resume", "auto"]
     with pytest.raises(SystemExit) as refused:
-        main(["--config", str(changed), "--log-dir", str(run), "--resume", "auto", "--seed", "3"])
+        main(changed_again)
     assert refused.value.code == 2 and "ppo.schedule" in capsys.readouterr().err
     with pytest.warns(UserWarning, match="ppo.schedule"):
-        main(["--config", str(changed), "--log-dir", str(run), "--resume", "auto", "--seed", "3",
-              "--allow-config-change"])
-    assert f"resumed from {checkpoint} at iteration 1" in capsys.readouterr().out
-    assert newest_checkpoint(tmp_path / "nowhere") is None
+        main(changed_again + ["--allow-config-change"])
+    assert f"resumed from {damaged} at iteration 2" in capsys.readouterr().out
+    assert files_under(first) == first_run
 
 
 def fake_checkpoint(path, train_config=None, **payload):
@@ -220,34 +229,51 @@ def test_bad_input_stops_the_train_cli_before_the_build_in_one_line(tmp_path, ca
     monkeypatch.setattr(warp, "is_cuda_available", lambda: False)  # as on a machine without a GPU
     config = write_tiny_config(tmp_path)
     tiny = dataclasses.asdict(load_train_config(str(config)))
-    existing = tmp_path / "existing" / "checkpoints"
-    existing.mkdir(parents=True)
-    fake_checkpoint(existing / "model_5.pt", tiny)
-    kept = {path.name: path.read_bytes() for path in existing.iterdir()}
+    existing = tmp_path / "existing"
+    (existing / "checkpoints").mkdir(parents=True)
+    fake_checkpoint(existing / "checkpoints" / "model_3.pt", tiny)
+    fake_checkpoint(existing / "checkpoints" / "model_5.pt", tiny)
+    (existing / "export").mkdir()
+    (existing / "export" / "policy.pt").write_bytes(b"the run's policy")
+    damaged = tmp_path / "damaged" / "checkpoints"
+    damaged.mkdir(parents=True)
+    (damaged / "model_1.pt").write_bytes(b"cut short")
     fake_checkpoint(tmp_path / "mlp.pt", {**tiny, "algo": "symdex-mlp"})
     fake_checkpoint(tmp_path / "wide.pt", {**tiny, "model": {**tiny["model"], "hidden_dims": (64, 64)}})
     write_checksummed(str(tmp_path / "policy.pt"), {"format": POLICY_FORMAT})
     (tmp_path / "a_file").write_text("")
+    (tmp_path / "latin1.toml").write_bytes('description = "Größe"\n'.encode("latin-1"))
     run = ["--config", str(config), "--log-dir", str(tmp_path / "run")]
-    for argv, message in (
-            (["--config", str(config), "--log-dir", str(tmp_path / "existing")],
-             "already holds a run (model_5.pt): --resume auto continues it, --log-dir DIR starts a new run"),
-            (run + ["--device", "cuda"],
-             "--device 'cuda', but Warp finds no CUDA device on this machine; use --device cpu"),
-            (["--config", "box_lift", "--log-dir", str(tmp_path / "run")],
-             "config 'box_lift' sets task_config.env.device = 'cuda', but Warp finds no CUDA device"),
-            (["--config", str(config), "--log-dir", str(tmp_path / "a_file" / "run")],
-             "a_file is a file, not a folder"),
-            (run + ["--resume", str(tmp_path / "missing.pt")], "cannot resume: cannot read checkpoint"),
-            (run + ["--resume", str(tmp_path / "policy.pt")], "is a policy file"),
-            (run + ["--resume", str(tmp_path / "mlp.pt")], "was trained with --algo symdex-mlp, this run is symdex"),
-            (run + ["--resume", str(tmp_path / "wide.pt")], "model.hidden_dims [64, 64], this run has [16, 16]"),
-            (run + ["--num-envs", "0"], "--num-envs must be positive, got 0")):
-        with pytest.raises(SystemExit) as stop:
-            main(argv)
-        err = capsys.readouterr().err
-        assert stop.value.code == 2 and message in err and len(err.strip().splitlines()) == 1, (argv, err)
-    assert {path.name: path.read_bytes() for path in existing.iterdir()} == kept
+    assert_each_refused(main, (
+        (["--config", str(config), "--log-dir", str(existing)],
+         "already holds a run (model_5.pt): --resume auto continues it; another --log-dir, or none"),
+        (["--config", str(config), "--log-dir", str(existing), "--resume",
+          str(existing / "checkpoints" / "model_3.pt")],
+         "model_3.pt is not its run's newest checkpoint (model_5.pt is): continuing it there would overwrite"),
+        (["--config", str(config), "--log-dir", str(existing), "--resume", str(tmp_path / "wide.pt")],
+         "holds another run (model_5.pt): continuing"),
+        (["--config", str(config), "--log-dir", str(tmp_path / "damaged"), "--resume", "auto"],
+         "checkpoints is intact (" + str(damaged / "model_1.pt") + " is not a SYMDEX checkpoint (bad header))"),
+        (["--config", str(config), "--log-dir", str(existing), "--max-iterations", "0"],
+         "argument --max-iterations: must be positive, got 0"),
+        (run + ["--max-iterations", "-3"], "argument --max-iterations: must be positive, got -3"),
+        (run + ["--set", "max_iterations=0"], "max_iterations must be positive, got 0"),
+        (run + ["--num-envs", "0"], "argument --num-envs: must be positive, got 0"),
+        (run + ["--num-envs", "two"], "argument --num-envs: expected a whole number, got 'two'"),
+        (run + ["--dashboard", "70000"], "argument --dashboard: a port is 0 (any free one) to 65535, got 70000"),
+        (run + ["--algo", "ppo"], "argument --algo: invalid choice: 'ppo'"),
+        (run + ["--iterations", "3"], "unrecognized arguments: --iterations 3"),
+        (["--config", str(tmp_path / "latin1.toml")], "latin1.toml: not UTF-8 text (byte 17 is 0xf6)"),
+        (run + ["--device", "cuda"],
+         "--device 'cuda', but Warp finds no CUDA device on this machine; use --device cpu"),
+        (["--config", "box_lift", "--log-dir", str(tmp_path / "run")],
+         "config 'box_lift' sets task_config.env.device = 'cuda', but Warp finds no CUDA device"),
+        (["--config", str(config), "--log-dir", str(tmp_path / "a_file" / "run")], "a_file is a file, not a folder"),
+        (run + ["--resume", str(tmp_path / "missing.pt")], "cannot resume: cannot read checkpoint"),
+        (run + ["--resume", str(tmp_path / "policy.pt")], "is a policy file"),
+        (run + ["--resume", str(tmp_path / "mlp.pt")], "was trained with --algo symdex-mlp, this run is symdex"),
+        (run + ["--resume", str(tmp_path / "wide.pt")], "model.hidden_dims [64, 64], this run has [16, 16]"),
+    ), capsys, kept=tmp_path)
     with pytest.raises(ConfigError, match=r"task_config.env: num_envs must be positive, got 0"):  # set in a config
         build(load_train_config(str(config), ["task_config.env.num_envs=0"]), None, None, None)
 
@@ -267,24 +293,6 @@ def test_a_checkpoint_of_other_networks_is_refused_in_one_line(tmp_path):
         assert "\n" not in str(error) and "trained with another --algo or model settings?" in str(error)
     assert "(actor: 6 tensors of other shapes (e.g. mlp.0.weight saved [16, 4], here [32, 4]) and 2 missing " \
            "(e.g. mlp.6.weight); critic: " in str(refused.value), refused.value
-
-
-def test_the_export_prints_nothing(tmp_path):
-    """A newcomer's first run ends with the export: the ONNX exporter's progress, warnings and
-    logging would be its last lines (a fresh interpreter: some are printed once per process)."""
-    script = f"""
-import torch
-from symdex.learning.ppo import equivariant_actor_critic
-from symdex.learning.runner import MultiTaskPPORunner, RunnerConfig
-from symdex.train import export_policies
-from tests.toy_envs import ToyReachEnv
-runner = MultiTaskPPORunner(ToyReachEnv(num_envs=4), equivariant_actor_critic((16,)), RunnerConfig(eval_interval=0))
-export_policies(runner, __import__("pathlib").Path({str(tmp_path)!r}))
-"""
-    done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
-                          cwd=Path(__file__).resolve().parents[1], timeout=300)
-    assert done.returncode == 0 and done.stdout + done.stderr == "", done.stdout + done.stderr
-    assert all((tmp_path / name).is_file() for name in ("fetch.onnx", "fetch.pt", "home.onnx", "home.pt"))
 
 
 def test_a_first_run_says_that_it_compiles_kernels(tmp_path, capsys, monkeypatch):
@@ -359,9 +367,12 @@ def test_configs_are_loaded_strictly(tmp_path):
 
 
 def test_benchmark_runs_on_cpu():
+    """Every measurement, on networks and updates small enough for a smoke test (the paper's: 64
+    minibatch steps of [256, 256, 256] networks an update, a minute and a half on 2 cores)."""
     from symdex.bench import measure_random, table
 
-    row = measure_random("box_lift", 4, "cpu", repeats=1, horizon=4, iterations=1)
+    row = measure_random("box_lift", 4, "cpu", repeats=1, horizon=4, iterations=1, hidden_dims=(16, 16),
+                         ppo=PPOConfig(num_mini_batches=2, num_learning_epochs=1))
     for key in ("a_physics_env_steps_per_s", "b_env_env_steps_per_s", "c_inference_env_steps_per_s",
                 "rollout_env_steps_per_s", "d_update_env_steps_per_s", "e_train_env_steps_per_s"):
         assert row[key] > 0
@@ -386,6 +397,39 @@ def test_policy_benchmark_measures_the_policy_state_and_each_variant_with_its_ow
     assert "| physics |" in phase_table(rows)
 
 
+def test_the_benchmark_checks_its_command_line_before_measuring(tmp_path, capsys, monkeypatch):
+    import warp
+
+    from symdex import bench
+
+    for measure in ("measure_random", "measure_policy"):
+        monkeypatch.setattr(bench, measure, lambda *args: pytest.fail("measured"))
+    monkeypatch.setattr(warp, "is_cuda_available", lambda: False)  # as on a machine without a GPU
+    (tmp_path / "rows.json").write_text("the last measurements")
+    (tmp_path / "a_file").write_text("")
+    cpu = ["--device", "cpu"]
+    assert_each_refused(bench.main, (
+        (cpu + ["--num-envs", "64", "0"], "argument --num-envs: must be positive, got 0"),
+        (cpu + ["--num-envs", "many"], "argument --num-envs: expected a whole number, got 'many'"),
+        (cpu + ["--repeats", "0"], "argument --repeats: must be positive, got 0"),
+        (cpu + ["--horizon", "-4"], "argument --horizon: must be positive, got -4"),
+        (cpu + ["--iterations", "0"], "argument --iterations: must be positive, got 0"),
+        (cpu + ["--task", "box_lfit"], "--task 'box_lfit' is not a task; choose from ['bowl_stir', 'box_lift'"),
+        ([], "--device 'cuda', but Warp finds no CUDA device on this machine; use --device cpu"),
+        (cpu + ["--json", str(tmp_path)], f"--json {tmp_path} is a folder; name the file to write"),
+        (cpu + ["--json", str(tmp_path / "a_file" / "rows.json")], "a_file is a file, not a folder"),
+        (cpu + ["--warm-steps", "-1"], "argument --warm-steps: must be 0 or more, got -1"),
+        (cpu + ["--variant", "fewer iterations"], "argument --variant: expected NAME:KEY=VALUE[,KEY=VALUE...]"),
+        (cpu + ["--set", "task_config.env.sim.solver.iterations=2"], "--set and --variant change the policy's config"),
+        (cpu + ["--policy", str(tmp_path / "missing.pt")], "--policy: cannot read checkpoint"),
+        (cpu + ["--policy", "--variant", "v:task_config.env.sim.solver.iteration=2"], "unknown key(s) ['iteration']"),
+        (cpu + ["--policy", "--stage", "11"], "--stage 11: the curriculum's stages are 0..10"),
+    ), capsys, kept=tmp_path)
+    monkeypatch.setattr(bench, "measure_random", lambda task, num_envs, *args: {"num_envs": num_envs})
+    bench.main(cpu + ["--num-envs", "4", "--json", str(tmp_path / "new" / "rows.json")])
+    assert [row["num_envs"] for row in json.loads((tmp_path / "new" / "rows.json").read_text())["rows"]] == [4]
+
+
 def test_sigterm_saves_a_checkpoint_and_exports(tmp_path):
     import os
     import signal
@@ -405,7 +449,13 @@ def test_sigterm_saves_a_checkpoint_and_exports(tmp_path):
     out, _ = process.communicate(timeout=240)
     assert process.returncode == 0, out
     assert "SIGTERM received" in out and "stopped at iteration" in out
-    assert list((run / "checkpoints").glob("model_*.pt")) and (run / "export" / "side_a.onnx").is_file()
+    assert list((run / "checkpoints").glob("model_*.pt"))
+    assert all((run / "export" / f"side_{side}.{kind}").is_file() for side in "ab" for kind in ("onnx", "pt"))
+    # A newcomer's first run ends with the export: the ONNX exporter's progress, warnings and logging
+    # (some printed once per process) would be its last lines. The run's own lines alone follow the stop.
+    ending = out[out.index("stopped at iteration"):].splitlines()[1:]
+    own = re.compile(r"evaluation: success |[\w ]+: first \d+ iterations |exported |symdex: \d+ s in all, ")
+    assert ending and all(own.match(line) for line in ending), ending
 
 
 def test_algorithms_select_networks_and_augmentation(tmp_path):

@@ -19,7 +19,9 @@ import dataclasses
 import json
 from pathlib import Path
 
+from symdex.cli import Parser, int_argument, port, quiet_warp
 from symdex.groups import C2, C4, CyclicGroup, Representation, mirror_xz, quarter_turn_z
+from symdex.preflight import is_loopback
 
 # Bare scenes whose symmetry is not the bimanual xz mirror.
 SCENE_GROUPS: dict[str, tuple[CyclicGroup, Representation]] = {"four_arm_table": (C4, quarter_turn_z())}
@@ -47,8 +49,8 @@ def run_config(run: str, task: str):
 
 
 def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(prog="python -m symdex.dashboard", description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = Parser(prog="python -m symdex.dashboard", description=__doc__,
+                    formatter_class=argparse.RawDescriptionHelpFormatter)
     what = parser.add_mutually_exclusive_group()
     what.add_argument("--task", help="a task (box_lift) or a bare scene of usd/scenes (tabletop, four_arm_table)")
     what.add_argument("--replay", metavar="FILE", help="play back a recording saved from the dashboard")
@@ -60,22 +62,30 @@ def main(argv: list[str] | None = None) -> None:
                              "the run's newest checkpoint, followed while it trains)")
     parser.add_argument("--config", help="training config (configs/) the task env and networks follow (default: "
                                          "the checkpoint's own, else cpu_default)")
-    parser.add_argument("--host", default="127.0.0.1")
-    parser.add_argument("--port", type=int, default=8080, help="0 picks a free port")
+    parser.add_argument("--host", default="127.0.0.1",
+                        help="the address to serve on (default: this machine only; any other lets every machine "
+                             "that reaches it drive the dashboard)")
+    parser.add_argument("--port", type=port, default=8080, help="0 picks a free port")
+    parser.add_argument("--output-dir", metavar="DIR",
+                        help="where the page's Save recording and Export frames write, and nowhere else (default: "
+                             "the first --run's dashboard/, else dashboard/ in the working directory)")
     parser.add_argument("--device", default="cpu")
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--seed", type=int_argument, default=0)
     args = parser.parse_args(argv)
     if not (args.task or args.replay or args.run):
         parser.error("one of the arguments --task --replay --run is required")
+    output_dir = Path(args.output_dir or (Path(args.run[0]) / "dashboard" if args.run else "dashboard"))
 
     # Everything the command line names is checked before the build, which takes seconds (minutes on
     # an empty kernel cache); the device first, as the imports for the rest take seconds too.
-    from symdex.preflight import UsageError, announce_kernel_builds, check_device, check_networks
-    from symdex.train import quiet_warp
+    from symdex.preflight import (UsageError, announce_kernel_builds, check_device, check_host, check_networks,
+                                  check_writable_dir)
 
     quiet_warp()
     try:
         check_device(args.device, "--device")
+        check_host(args.host)
+        check_writable_dir(output_dir, "--output-dir" if args.output_dir else "the dashboard's output folder")
     except UsageError as error:
         parser.exit(2, f"error: {error}\n")
     from symdex.config import ConfigError
@@ -115,6 +125,11 @@ def main(argv: list[str] | None = None) -> None:
             cfg = dataclasses.replace(cfg or load_train_config("cpu_default"), task=args.task)
     except (CheckpointError, ConfigError, RecordingError, RunError, UsageError) as error:
         parser.exit(2, f"error: {error}\n")
+    if not is_loopback(args.host):
+        drives = (f"the simulation, and what it writes into {output_dir}" if args.task or args.replay else
+                  "its controls")
+        print(f"warning: serving on {args.host}: every machine that reaches this port can open the page, and every "
+              f"page drives {drives}", flush=True)
     if not (args.task or args.replay):
         from symdex.dashboard.training import serve_runs
 
@@ -164,7 +179,7 @@ def main(argv: list[str] | None = None) -> None:
         group, r3 = SCENE_GROUPS.get(args.task, (C2, mirror_xz()))
         sim = Simulation(SimConfig(scene=args.task, num_worlds=group.order, device=args.device))
         source = SceneRollout(sim, derive_symmetry(sim, group, r3))
-    dashboard = Dashboard(source, host=args.host, port=args.port, seed=args.seed)
+    dashboard = Dashboard(source, host=args.host, port=args.port, seed=args.seed, output_dir=output_dir)
     if args.run:
         dashboard.watch_runs(args.run)
     serve_forever(dashboard)

@@ -65,11 +65,13 @@ class _Command:
 
 
 class Dashboard:
-    """Serve ``source`` on ``host:port`` (port 0: a free one); call ``run`` (or ``start``) to animate it."""
+    """Serve ``source`` on ``host:port`` (port 0: a free one); call ``run`` (or ``start``) to animate it.
+    Recordings and exported frames are written in ``output_dir`` only, whatever a page asks for."""
 
     def __init__(self, source: RolloutSource, *, host: str = "127.0.0.1", port: int = 8080, seed: int = 0,
-                 recording_path: str = "rollout.npz", verbose: bool = False) -> None:
+                 output_dir: str | Path = "dashboard", verbose: bool = False) -> None:
         self.source = source
+        self.output_dir = Path(output_dir)
         # viser prints its URLs in a box whatever ``verbose`` says; serve_forever prints the one to open.
         with contextlib.redirect_stdout(io.StringIO()) if not verbose else contextlib.nullcontext():
             self.viewer = ViewerViser(host=host, port=port, paused=True, verbose=verbose, label="SYMDEX dashboard")
@@ -108,7 +110,7 @@ class Dashboard:
         self.viewer.world_offsets = wp.array(self.layout.offsets, dtype=wp.vec3, device=source.model.device)
         self.labels, self.plane = add_markers(self.server.scene, source.info.r3, self.layout)
         self.targets = self._add_targets(first)
-        self._build_gui(recording_path)
+        self._build_gui()
         self.viewer.set_reset_callback(lambda: self._reset(self._seed))
         self._set_camera("front")
         self._restart(source.frames if isinstance(source, RecordedRollout) else [first])
@@ -176,7 +178,7 @@ class Dashboard:
                 client.camera.position = np.asarray(client.camera.position) + shift
 
     # --- GUI ------------------------------------------------------------------------------------
-    def _build_gui(self, recording_path: str) -> None:
+    def _build_gui(self) -> None:
         gui, source = self.server.gui, self.source
         gui.configure_theme(control_width="large")  # room for the readout table and the plots
         put = self._commands.put
@@ -240,10 +242,11 @@ class Dashboard:
                 self._action_mode = getattr(source, "action_mode", "")
             self.driver = gui.add_markdown("")
             self.checkpoint_status = gui.add_markdown("")
-            self.recording_file = gui.add_text("Recording file", initial_value=recording_path)
+            where = f"in {self.output_dir.resolve()} (the dashboard's --output-dir)"
+            self.recording_file = gui.add_text("Recording file", initial_value="rollout.npz", hint=f"A .npz {where}")
             save = gui.add_button("Save recording")
             save.on_click(lambda _: put(_Command("save", self.recording_file.value)))
-            self.export_folder = gui.add_text("Export folder", initial_value="rollout_frames")
+            self.export_folder = gui.add_text("Export folder", initial_value="rollout_frames", hint=f"A folder {where}")
             export = gui.add_button("Export frames (PNG)",
                                     hint="Every step of the timeline as this browser's view draws it, one PNG a step; "
                                          "ffmpeg -i frame_%05d.png rollout.mp4 makes a video of them")
@@ -301,9 +304,11 @@ class Dashboard:
                 self._push_charts(force=True)
                 self._show(self._timeline.frame.step)
 
-    def _save(self, path: str) -> None:
+    def _save(self, name: str) -> None:
         frames = self._timeline.frames
         try:
+            path = inside(self.output_dir, name)
+            path.parent.mkdir(parents=True, exist_ok=True)
             written = save_recording(path, self.source.info, frames, self._action_mode)
         except (OSError, ValueError) as error:
             self.recording_status.content = f"not saved: {error}"
@@ -315,7 +320,7 @@ class Dashboard:
         """Each stored step, shown and drawn, then rendered by ``client``'s browser from its camera."""
         shown = self._timeline.frame.step
         try:
-            path = Path(folder)
+            path = inside(self.output_dir, folder)
             path.mkdir(parents=True, exist_ok=True)
             width, height = client.camera.image_width, client.camera.image_height
             for count, frame in enumerate(list(self._timeline.frames), start=1):
@@ -324,7 +329,7 @@ class Dashboard:
                 image = client.get_render(height=height, width=width, timeout=30.0)
                 iio.imwrite(path / f"frame_{frame.step:05d}.png", image)
                 self.recording_status.content = f"exporting: {count} of {len(self._timeline)} frames"
-        except (OSError, TimeoutError, RuntimeError) as error:
+        except (OSError, TimeoutError, RuntimeError, ValueError) as error:
             self.recording_status.content = f"export stopped: {error}"
         else:
             self.recording_status.content = f"exported {len(self._timeline)} frames to `{path.resolve()}`"
@@ -586,6 +591,18 @@ class Dashboard:
     @property
     def timeline(self) -> Timeline:
         return self._timeline
+
+
+def inside(folder: Path, name: str) -> Path:
+    """``name`` (relative to ``folder``, or absolute) as a path in ``folder``. Raises ValueError for
+    one that leads out of it, by ``..``, an absolute path or a link: any client of the page types
+    these names, and the server writes with its user's rights."""
+    if not name.strip():
+        raise ValueError("no name given")
+    path = folder / name
+    if not path.resolve().is_relative_to(folder.resolve()):
+        raise ValueError(f"{name} is outside {folder.resolve()}; the dashboard writes there only (--output-dir)")
+    return path
 
 
 def serve_forever(dashboard: Dashboard) -> None:

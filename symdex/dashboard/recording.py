@@ -18,6 +18,8 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import zipfile
+import zlib
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -34,6 +36,10 @@ READABLE = (2, VERSION)
 
 class RecordingError(ValueError):
     """A file is not a rollout recording this version can read."""
+
+
+# How a zip archive cut short (a full disk, a copy stopped) or overwritten in part fails to read.
+DAMAGED = (zipfile.BadZipFile, zlib.error, EOFError)
 
 
 def save_recording(path: str | Path, info: SourceInfo, frames: Sequence[Frame], action_mode: str = "") -> Path:
@@ -79,6 +85,8 @@ def load_recording(path: str | Path) -> tuple[SourceInfo, list[Frame], str]:
     try:
         data = np.load(path, allow_pickle=False)
         meta = json.loads(str(data["meta"]))
+    except DAMAGED as error:
+        raise RecordingError(f"{path}: a damaged recording ({error})") from error
     except (OSError, ValueError, KeyError) as error:
         # numpy's reasons (pickled data, a missing key of an archive) advise on numpy, not on the file.
         raise RecordingError(f"{path} is not a rollout recording (the .npz the dashboard's Save recording "
@@ -98,8 +106,8 @@ def load_recording(path: str | Path) -> tuple[SourceInfo, list[Frame], str]:
         steps = len(arrays["step"])
         arrays["policy"] = data["policy"] if meta["version"] >= 3 else np.full(steps, "")
         arrays["targets"] = data["targets"] if meta["version"] >= 3 else np.zeros((steps, 0, 0, 3), np.float32)
-    except (OSError, ValueError, KeyError) as error:
-        raise RecordingError(f"{path}: a damaged recording ({error.args[0]})") from error
+    except (*DAMAGED, OSError, ValueError, KeyError) as error:
+        raise RecordingError(f"{path}: a damaged recording ({error})") from error
     frames = []
     for t in range(len(arrays["step"])):
         curves: dict[str, dict[str, float]] = {}

@@ -109,7 +109,7 @@ class RolloutDataset:
     def __init__(self, folder: str | Path) -> None:
         self.folder = Path(folder)
         manifest = self.folder / "manifest.json"
-        self.shards: list[dict[str, Any]] = json.loads(manifest.read_text())["shards"] if manifest.exists() else []
+        self.shards: list[dict[str, Any]] = read_manifest(manifest) if manifest.exists() else []
 
     @property
     def num_samples(self) -> int:
@@ -117,7 +117,7 @@ class RolloutDataset:
 
     def append(self, obs: torch.Tensor, mean: torch.Tensor, std: torch.Tensor, done: torch.Tensor,
                info: Mapping[str, Any]) -> None:
-        name = f"shard_{len(self.shards):05d}.pt"
+        name = shard_name(len(self.shards))
         write_checksummed(str(self.folder / name), {"obs": obs.cpu(), "mean": mean.cpu(), "std": std.cpu(),
                                                     "done": done.cpu()})
         self.shards.append({"file": name, "steps": obs.shape[0], "worlds": obs.shape[1], **info})
@@ -178,6 +178,31 @@ class RolloutDataset:
             carry = tuple(x[perm[full:]] for x in pool)
         if carry is not None and carry[0].shape[0]:
             yield carry
+
+
+def shard_name(index: int) -> str:
+    """The file name of a dataset's shard ``index``: the only names a manifest may list."""
+    return f"shard_{index:05d}.pt"
+
+
+def read_manifest(path: Path) -> list[dict[str, Any]]:
+    """The shards a manifest lists, each checked to be what ``RolloutDataset`` writes: the dataset
+    deletes, links and reads the files it names, so a name from anywhere else (``../x``, an
+    absolute path) would reach files outside its folder. Raises ``CheckpointError``."""
+    try:
+        shards = json.loads(path.read_bytes().decode("utf-8"))["shards"]
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError, KeyError, TypeError) as error:
+        raise CheckpointError(f"{path} is not a dataset manifest (JSON listing its shards): {error}") from None
+    if not isinstance(shards, list):
+        raise CheckpointError(f"{path}: its shards are a {type(shards).__name__}, not a list")
+    for index, shard in enumerate(shards):
+        listed = shard.get("file") if isinstance(shard, dict) else shard
+        if listed != shard_name(index):
+            raise CheckpointError(f"{path}: shard {index} is {listed!r}, where the dataset names it "
+                                  f"{shard_name(index)!r}: not a manifest a dataset wrote")
+        if not all(isinstance(shard.get(key), int) and shard[key] >= 0 for key in ("steps", "worlds")):
+            raise CheckpointError(f"{path}: shard {index} does not give its steps and worlds as counts")
+    return shards
 
 
 MetricsCallback = Callable[[int, Mapping[str, float]], None]
@@ -353,7 +378,7 @@ class DistillationRunner:
             raise CheckpointError(f"{source}: its observations have {width} entries, this run's {self.view.dim}")
         self.dataset.folder.mkdir(parents=True, exist_ok=True)
         for shard in shards[:self.cfg.collect_shards]:
-            target = self.dataset.folder / f"shard_{len(self.dataset.shards):05d}.pt"
+            target = self.dataset.folder / shard_name(len(self.dataset.shards))
             try:
                 os.link(other.folder / shard["file"], target)
             except OSError:
