@@ -37,6 +37,8 @@ from pathlib import Path
 from .cli import Parser, non_negative_int, positive_int, quiet_warp
 
 DEFAULT_POLICY = "policies/box_lift/policy.pt"
+WARM_STEPS = 40  # policy steps before timing: the hands hold the object by then
+RANDOM_TASK, RANDOM_HORIZON = "box_lift", 64  # the random-action rows' task and rollout length (the paper's)
 
 
 def _sync(device) -> None:
@@ -398,27 +400,47 @@ def _commit() -> str:
 
 def _variant(text: str) -> tuple[str, list[str]]:
     name, colon, settings = text.partition(":")
-    if not colon or not name.strip():
+    listed = [s for s in settings.split(",") if s.strip()]
+    if not colon or not name.strip() or not listed:  # no settings: a second row of the policy's own config
         raise argparse.ArgumentTypeError(f"expected NAME:KEY=VALUE[,KEY=VALUE...], got {text!r}")
-    return name.strip(), [s for s in settings.split(",") if s.strip()]
+    return name.strip(), listed
+
+
+def _dropped_flags(args: argparse.Namespace) -> str:
+    """Why some given flags would shape no row of this call ("" if each shapes one): a benchmark
+    that drops a flag unsaid measures something other than what was asked for."""
+    if args.policy is None:
+        given = {"--set": args.settings, "--variant": args.variant, "--random": args.random,
+                 "--stage": args.stage is not None, "--warm-steps": args.warm_steps is not None,
+                 "--evaluate": args.evaluate}
+        rows = "the policy's rows: add --policy (alone, the shipped box-lift policy)"
+    else:
+        given = {"--task": args.task is not None and not args.random,
+                 "--horizon": args.horizon is not None and not args.random}
+        rows = "the random-action rows, which --policy leaves out unless --random asks for them too"
+    flags = [flag for flag, value in given.items() if value]
+    if not flags:
+        return ""
+    return f"{', '.join(flags)} only shape{'s' if len(flags) == 1 else ''} {rows}"
 
 
 def main(argv: list[str] | None = None) -> None:
     parser = Parser(prog="python -m symdex.bench", description=__doc__,
                     formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--task", default="box_lift", help="the random-action rows' task")
+    parser.add_argument("--task", help=f"the random-action rows' task (default {RANDOM_TASK})")
     parser.add_argument("--num-envs", type=positive_int, nargs="+", default=[1024, 4096, 8192])
     parser.add_argument("--device", default="cuda")
     parser.add_argument("--repeats", type=positive_int, default=50, help="timed calls per measurement")
-    parser.add_argument("--horizon", type=positive_int, default=64, help="rollout length of the random rows' PPO")
+    parser.add_argument("--horizon", type=positive_int,
+                        help=f"rollout length of the random rows' PPO (default {RANDOM_HORIZON})")
     parser.add_argument("--iterations", type=positive_int, default=3, help="timed training iterations")
     parser.add_argument("--policy", nargs="?", const=DEFAULT_POLICY, metavar="FILE",
                         help=f"measure in the state this policy drives the env into (default {DEFAULT_POLICY})")
     parser.add_argument("--random", action="store_true", help="with --policy: the random-action rows too")
     parser.add_argument("--stage", type=non_negative_int,
                         help="with --policy: the curriculum stage (default the policy's)")
-    parser.add_argument("--warm-steps", type=non_negative_int, default=40,
-                        help="with --policy: policy steps before timing")
+    parser.add_argument("--warm-steps", type=non_negative_int,
+                        help=f"with --policy: policy steps before timing (default {WARM_STEPS})")
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", dest="settings",
                         help="with --policy: a setting of every row, as in symdex.train")
     parser.add_argument("--variant", action="append", default=[], type=_variant, metavar="NAME:KEY=VALUE,...",
@@ -439,7 +461,10 @@ def main(argv: list[str] | None = None) -> None:
     quiet_warp()
     policy = None
     try:
-        if args.task not in TASKS:
+        dropped = _dropped_flags(args)
+        if dropped:
+            raise UsageError(dropped)
+        if args.task is not None and args.task not in TASKS:
             raise UsageError(f"--task {args.task!r} is not a task; choose from {sorted(TASKS)}")
         check_device(args.device, "--device")
         if args.json is not None:
@@ -452,8 +477,8 @@ def main(argv: list[str] | None = None) -> None:
                 resolve_configs(policy_train_config(policy, [*args.settings, *settings]), None, args.device, None)
             if args.stage is not None and args.stage > MAX_STAGE:
                 raise UsageError(f"--stage {args.stage}: the curriculum's stages are 0..{MAX_STAGE}")
-        elif args.settings or args.variant:
-            raise UsageError("--set and --variant change the policy's config: they need --policy")
+        if args.profile and not args.device.startswith("cuda"):
+            raise UsageError(f"--profile times CUDA kernels; --device {args.device} runs none")
     except (UsageError, ConfigError) as error:
         parser.exit(2, f"error: {error}\n")
     except KeyError as error:  # an unknown task in a --set
@@ -478,14 +503,15 @@ def main(argv: list[str] | None = None) -> None:
 
     if args.policy is None or args.random:
         for n in args.num_envs:
-            report(measure_random(args.task, n, args.device, args.repeats, args.horizon, args.iterations,
-                                  args.profile))
+            report(measure_random(args.task or RANDOM_TASK, n, args.device, args.repeats,
+                                  args.horizon or RANDOM_HORIZON, args.iterations, args.profile))
     if policy is not None:
+        warm_steps = WARM_STEPS if args.warm_steps is None else args.warm_steps
         variants = [("policy's config", []), *args.variant]
         for n in args.num_envs:
             for name, settings in variants:
                 report(measure_policy(policy, name, [*args.settings, *settings], n, args.device, args.repeats,
-                                      args.warm_steps, args.iterations, args.stage, args.evaluate, args.profile))
+                                      warm_steps, args.iterations, args.stage, args.evaluate, args.profile))
     print(f"\n{meta['device_name']}, {meta['date']}, commit {meta['commit']}"
           + (f", policy {args.policy}" if args.policy else ""))
     print(table(rows))

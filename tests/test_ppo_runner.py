@@ -195,6 +195,17 @@ def test_an_evaluation_shorter_than_an_episode_is_rejected():
     MultiTaskPPORunner(env, SMALL, small_config(eval_interval=0, eval_steps=29))  # no evaluation in learn()
 
 
+def test_a_batch_that_cannot_be_split_into_minibatches_is_rejected():
+    """The train CLI reports these in one line: --set runner.ppo.num_mini_batches=0 ended in a ZeroDivisionError."""
+    env = ToyReachEnv(num_envs=4)
+    for steps, minibatches in ((0, 2), (4, 0), (4, -1), (4, 9)):
+        split = fr"4 worlds x {steps} steps cannot be split into {minibatches} minibatches"
+        with pytest.raises(ValueError, match=split):
+            MultiTaskPPORunner(env, SMALL, small_config(num_steps_per_env=steps,
+                                                        ppo=PPOConfig(num_mini_batches=minibatches)))
+    MultiTaskPPORunner(env, SMALL, small_config(num_steps_per_env=4, ppo=PPOConfig(num_mini_batches=8)))
+
+
 def test_rollout_raises_on_two_subtasks_for_one_arm():
     runner = MultiTaskPPORunner(_OverloadingEnv(num_envs=8), SMALL, small_config())
     with pytest.raises(ValueError, match="two subtasks to one arm in world 6"):

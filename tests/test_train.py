@@ -420,14 +420,38 @@ def test_the_benchmark_checks_its_command_line_before_measuring(tmp_path, capsys
         (cpu + ["--json", str(tmp_path / "a_file" / "rows.json")], "a_file is a file, not a folder"),
         (cpu + ["--warm-steps", "-1"], "argument --warm-steps: must be 0 or more, got -1"),
         (cpu + ["--variant", "fewer iterations"], "argument --variant: expected NAME:KEY=VALUE[,KEY=VALUE...]"),
-        (cpu + ["--set", "task_config.env.sim.solver.iterations=2"], "--set and --variant change the policy's config"),
+        (cpu + ["--policy", "--variant", "same:"], "argument --variant: expected NAME:KEY=VALUE[,KEY=VALUE...]"),
+        (cpu + ["--set", "task_config.env.sim.solver.iterations=2"],
+         "--set only shapes the policy's rows: add --policy (alone, the shipped box-lift policy)"),
+        (cpu + ["--evaluate", "--stage", "3", "--warm-steps", "5", "--random"],
+         "--random, --stage, --warm-steps, --evaluate only shape the policy's rows: add --policy"),
+        (cpu + ["--policy", "--task", "handover", "--horizon", "8"],
+         "--task, --horizon only shape the random-action rows, which --policy leaves out unless --random"),
+        (cpu + ["--profile"], "--profile times CUDA kernels; --device cpu runs none"),
         (cpu + ["--policy", str(tmp_path / "missing.pt")], "--policy: cannot read checkpoint"),
+        (cpu + ["--policy", str(tmp_path / "rows.json")], f"--policy: {tmp_path / 'rows.json'} is not a SYMDEX"),
         (cpu + ["--policy", "--variant", "v:task_config.env.sim.solver.iteration=2"], "unknown key(s) ['iteration']"),
+        (cpu + ["--policy", "--variant", "v:task_config.env.sim.native_ccd=false"],
+         "box_lift.task_config.env.sim: unknown key(s) ['native_ccd']; valid keys are ['actions',"),
+        (cpu + ["--policy", "--variant", "v:task_config.env.sim.solver.iterations=many"],
+         "box_lift.task_config.env.sim.solver.iterations: expected int, got 'many'"),
+        (cpu + ["--policy", "--set", "task_config.env.sim.solver.iterations"], "expected KEY=VALUE"),
+        (cpu + ["--policy", "--set", "task=foo"], "unknown task 'foo'"),
         (cpu + ["--policy", "--stage", "11"], "--stage 11: the curriculum's stages are 0..10"),
     ), capsys, kept=tmp_path)
-    monkeypatch.setattr(bench, "measure_random", lambda task, num_envs, *args: {"num_envs": num_envs})
-    bench.main(cpu + ["--num-envs", "4", "--json", str(tmp_path / "new" / "rows.json")])
-    assert [row["num_envs"] for row in json.loads((tmp_path / "new" / "rows.json").read_text())["rows"]] == [4]
+    monkeypatch.setattr(bench, "measure_random", lambda task, num_envs, device, repeats, horizon, *args:
+                        {"variant": task, "num_envs": num_envs, "horizon": horizon})
+    monkeypatch.setattr(bench, "measure_policy", lambda policy, name, settings, num_envs, device, repeats, warm_steps,
+                        *args: {"variant": name, "num_envs": num_envs, "settings": settings, "warm_steps": warm_steps})
+    rows = tmp_path / "new" / "rows.json"
+    bench.main(cpu + ["--num-envs", "4", "--json", str(rows)])
+    assert json.loads(rows.read_text())["rows"] == [{"variant": "box_lift", "num_envs": 4, "horizon": 64}]
+    two = "task_config.env.sim.solver.iterations=2"
+    for warm_steps in ([], ["--warm-steps", "5"]):
+        bench.main(cpu + ["--num-envs", "4", "--json", str(rows), "--policy", "--variant", f"two:{two}", *warm_steps])
+        assert json.loads(rows.read_text())["rows"] == [
+            {"variant": variant, "num_envs": 4, "settings": settings, "warm_steps": 5 if warm_steps else 40}
+            for variant, settings in (("policy's config", []), ("two", [two]))]
 
 
 def test_sigterm_saves_a_checkpoint_and_exports(tmp_path):

@@ -199,7 +199,7 @@ class MultiTaskPPORunner:
         batch = env.num_envs * cfg.num_steps_per_env
         for spec in env.subtasks:
             minibatches = cfg.ppo_for(spec.name).num_mini_batches
-            if batch // minibatches < 2:  # advantage normalisation needs two samples per minibatch
+            if minibatches < 1 or batch // minibatches < 2:  # advantage normalisation needs two samples per minibatch
                 raise ValueError(f"{env.num_envs} worlds x {cfg.num_steps_per_env} steps cannot be split into "
                                  f"{minibatches} minibatches of at least 2 samples (subtask {spec.name!r})")
         seed_everything(distributed.rank_seed(cfg.seed, self.rank))
