@@ -296,8 +296,10 @@ def test_a_finished_run_is_served_from_its_tensorboard_logs(tmp_path):
         raw = np.asarray(kl["props"]["data"][1])
         assert raw.max() == pytest.approx(1.04) and int(np.asarray(kl["props"]["data"][0])[raw.argmax()]) == 7
         np.testing.assert_allclose(kl["props"]["data"][2], smooth(raw, 0.6), rtol=1e-6)
-        folders = {m["props"]["label"] for m in viewer.gui.values() if m["type"] == "GuiFolderMessage"}
-        assert {"loss", "reward"} <= folders
+        # The reward folder's messages may follow the KL chart's on a busy machine: waited for, not assumed there.
+        viewer.wait_for(lambda: {"loss", "reward"} <= {m["props"]["label"] for m in viewer.gui.values()
+                                                      if m["type"] == "GuiFolderMessage"},
+                        what="the loss and reward folders")
 
         choose(viewer, "GuiSliderMessage", "Smoothing", 0.0)
         viewer.wait_for(lambda: len(chart(viewer, "loss/side_a/kl")["props"]["series"]) == 3, what="no smoothing")
