@@ -92,8 +92,9 @@ def metric_value(original, mirrored, metric: str):
     return {"mean": (original + mirrored) / 2, "original": original, "mirrored": mirrored}[metric]
 
 
-def read_curves(runs: list[Path]) -> dict[tuple[str, str], list[list[tuple[float, float, float]]]]:
-    """Each run's evaluations (``run_curve``), by (task, algorithm), in the registry's order."""
+def read_curves(runs: list[Path]) -> tuple[dict[tuple[str, str], list[list[tuple[float, float, float]]]], list[str]]:
+    """Each run's evaluations (``run_curve``), by (task, algorithm), in the registry's order, and the
+    runs that have none yet."""
     curves: dict[tuple[str, str], list] = defaultdict(list)
     unevaluated = []
     for run in runs:
@@ -102,9 +103,7 @@ def read_curves(runs: list[Path]) -> dict[tuple[str, str], list[list[tuple[float
             curves[info["task"], info["algo"]].append(points)
         else:
             unevaluated.append(str(run))
-    if unevaluated:
-        print(f"left out, not evaluated yet: {', '.join(unevaluated)}")
-    return dict(sorted(curves.items(), key=lambda kv: (kv[0][0], _algo_order(kv[0][1]))))
+    return dict(sorted(curves.items(), key=lambda kv: (kv[0][0], _algo_order(kv[0][1])))), unevaluated
 
 
 def aggregate(curves: dict[tuple[str, str], list], metric: str) -> list[dict]:
@@ -240,13 +239,15 @@ def main(argv: list[str] | None = None) -> None:
         parser.exit(2, "error: symdex.compare draws with matplotlib, which is not installed: "
                        'pip install -e ".[plot]"\n')
     try:
-        curves = read_curves(find_runs(args.runs))
+        curves, unevaluated = read_curves(find_runs(args.runs))
     except CompareError as error:
         parser.exit(2, f"error: {error}\n")
     rows = aggregate(curves, args.metric)
     if not rows:
         parser.exit(2, "error: no evaluations in these runs (a run logs one at every runner.eval_interval "
                        "iterations and at its last)\n")
+    if unevaluated:
+        print(f"left out, not evaluated yet: {', '.join(unevaluated)}")
     table = summarise(curves, rows, args.metric, args.threshold)
     out.parent.mkdir(parents=True, exist_ok=True)
     write_csv(out.with_suffix(".csv"), rows)

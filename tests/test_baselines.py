@@ -441,6 +441,7 @@ def test_compare_refuses_bad_input_in_one_line(tmp_path, capsys):
     (tmp_path / "empty").mkdir()
     (tmp_path / "a_file").write_text("")
     (tmp_path / "taken.png").mkdir()
+    (tmp_path / "blocked_table.csv").mkdir()  # where the table beside blocked.png would go
     fine = str(runs / "fine")
     assert_each_refused(compare.main, (
         ([str(tmp_path / "empty")], "holds no symdex.train run (no run.json at or under it)"),
@@ -448,10 +449,13 @@ def test_compare_refuses_bad_input_in_one_line(tmp_path, capsys):
         ([str(runs / "latin1")], "latin1/run.json does not name the run's task and algo (UnicodeDecodeError"),
         ([str(runs / "cut")], "cut/run.json does not name the run's task and algo (JSONDecodeError"),
         ([fine], "no evaluations in these runs"),
-        ([fine, "--out", str(tmp_path / "curves.pdf")], "--out names the PNG to write (the CSV goes beside it)"),
+        ([fine, "--out", str(tmp_path / "curves.pdf")], "--out names the PNG to write (the CSVs go beside it)"),
         ([fine, "--out", str(tmp_path / "a_file" / "compare.png")], "a_file is a file, not a folder"),
         ([fine, "--out", str(tmp_path / "taken.png")], "taken.png is a folder; name the file to write"),
         ([fine, "--metric", "median"], "argument --metric: invalid choice: 'median'"),
+        ([fine, "--threshold", "1.5"], "--threshold is a success rate in (0, 1], got 1.5"),
+        ([fine, "--threshold", "0"], "--threshold is a success rate in (0, 1], got 0.0"),
+        ([fine, "--out", str(tmp_path / "blocked.png")], "blocked_table.csv is a folder; name the file to write"),
     ), capsys, kept=tmp_path)
 
 
