@@ -7,11 +7,13 @@ import numpy as np
 import pytest
 import torch
 
-from kinematics import quat_to_matrix
-from symdex.sim.simulation import SimConfig, SolverConfig
-from symdex.tasks import make_env
+from symdex.sim.simulation import SimConfig, Simulation, SolverConfig
+from symdex.sim.symmetry import rotation_matrices as quat_to_matrix
+from symdex.tasks import make_env, scripting
 from symdex.tasks.base import EnvConfig
 from symdex.tasks.box_lift import PALM_FACE_REAR_HALF, PALM_SURFACE_POINT, RIGHT_APPROACH, BoxLiftConfig, BoxLiftEnv
+from symdex.tasks.box_lift.script import READY_ABOVE, READY_OUTWARDS, TILT, grasp_point, scripted_solution
+from symdex.tasks.scripting import follow_plans
 from world_state import angle, write_worlds, yaw_quat
 
 H = np.diag([1.0, -1.0, 1.0])
@@ -31,12 +33,6 @@ def set_state(env, q, box_p, box_yaw, last_actions=None, mirrored=None):
         joint_q[c:c + 7] = [*box_p[w], *yaw_quat(box_yaw[w])]
     write_worlds(env, q, joint_q, None if mirrored is None else np.asarray(mirrored).astype(int), last_actions)
     env.link_force.zero_()
-
-
-def grasp_point(env, box_p, box_r, agent):
-    """The target for an arm's palm point: on the side facing it, the face's wrist end at the rear edge."""
-    half_x, half_y, _ = env.box_half_extents
-    return box_p + box_r @ [PALM_FACE_REAR_HALF - half_x, (-1.0 if agent == 0 else 1.0) * half_y, 0.0]
 
 
 def random_state(env, seed):
@@ -222,31 +218,12 @@ def test_reset_distribution_is_symmetric():
         assert np.abs(cdf - cdf_neg).max() < 0.1
 
 
-def solve_palm_ik(env, target_p, target_r, iterations=200, start=None):
-    """Damped least squares on the right arm's six joints (from ``start``, else the default pose),
-    with Newton's FK in the loop."""
+def solve_palm_ik(env, target_p, target_r, start=None):
+    """The palm's surface point at ``target_p`` turned ``target_r``, from ``start`` (else the default
+    pose), by the scripts' IK on the env's own simulation (which it moves)."""
     sim = env.sim
-    palm = sim.robots[0].palm_body
-    q = np.clip(sim.default_q.copy() if start is None else start.copy(), *sim.joint_limits())
-
-    def residual(qv):
-        sim.reset(np.ones(env.num_envs, bool), np.tile(qv, (env.num_envs, 1)))
-        b = sim.body_poses()[0, palm].astype(np.float64)
-        r = quat_to_matrix(b[3:])
-        return np.concatenate([b[:3] + r @ PALM_SURFACE_POINT - target_p, 0.1 * (r - target_r).ravel()])
-
-    for _ in range(iterations):
-        e = residual(q)
-        if np.linalg.norm(e) < 1e-6:
-            break
-        jac = np.zeros((12, 6))
-        for j in range(6):
-            dq = np.zeros_like(q)
-            dq[j] = 1e-4
-            jac[:, j] = (residual(q + dq) - e) / 1e-4
-        q[:6] += np.clip(-np.linalg.lstsq(jac, e, rcond=None)[0], -0.2, 0.2)
-    assert np.linalg.norm(residual(q)) < 1e-5, f"IK did not reach {target_p} (from {start})"
-    return q
+    return scripting.solve_palm_ik(sim, target_p, target_r, sim.default_q if start is None else start,
+                                   point=PALM_SURFACE_POINT)
 
 
 def _in_palm_frame(env, q, agent, bodies):
@@ -331,9 +308,6 @@ def test_palm_at_the_target_keeps_the_arm_out_of_the_box(env):
     assert min(clearance.values()) > 0.005, clearance
 
 
-READY_OUTWARDS, READY_ABOVE = 0.06, 0.15  # the ready pose's palm, from the nominal grasp point (m)
-
-
 def test_episodes_start_in_a_pre_grasp_that_touches_nothing():
     """Each palm starts in its target orientation, out from and above its grasp point on the nominal
     box; with the box at any corner of the reset range (x, y, yaw), holding that pose touches nothing."""
@@ -362,76 +336,23 @@ def test_episodes_start_in_a_pre_grasp_that_touches_nothing():
         assert moved.max() < 2e-3, moved
 
 
-def _squeeze_and_lift_plan(env, box_p, box_yaw, start, tilt=0.0):
-    """Right-arm joint waypoints from the ready pose ``start``: over to the box's pose (the palm
-    kept out from the side and above the box's top), down to 4 cm beside the grasp point,
-    2 cm into the box side, then on with the box to 4 cm above the goal (the arm sags that much).
-    ``tilt`` turns the palm about the side's normal (the alignment gate allows 0.5 rad)."""
-    def yawed(angle):
-        return np.array([[np.cos(angle), -np.sin(angle), 0.0], [np.sin(angle), np.cos(angle), 0.0], [0, 0, 1]])
-
-    def tilted(angle):  # about the box's y axis, the side's normal
-        return np.array([[np.cos(angle), 0.0, np.sin(angle)], [0.0, 1.0, 0.0], [-np.sin(angle), 0.0, np.cos(angle)]])
-
-    box_r = yawed(box_yaw)
-    outwards = box_r @ [0.0, -1.0, 0.0]
-    nominal = np.array([0.1, 0.0, box_p[2]])
-    ready = grasp_point(env, nominal, np.eye(3), 0) + [0.0, -READY_OUTWARDS, READY_ABOVE]
-    grasp = grasp_point(env, box_p, box_r, 0)
-    over = grasp + READY_OUTWARDS * outwards + [0.0, 0.0, READY_ABOVE]
-    targets = [(ready + (over - ready) * t, yawed(box_yaw * t) @ tilted(tilt * t)) for t in np.linspace(0.2, 1.0, 5)]
-    beside = grasp + 0.04 * outwards
-    squeezed = grasp - 0.02 * outwards
-    lift = np.asarray(env.task.goal) + [0.0, 0.0, 0.04] - box_p
-    targets += [(p, box_r @ tilted(tilt)) for p in [beside, squeezed] + [squeezed + lift * t for t in (1 / 3, 2 / 3, 1.0)]]
-    plan, q = [], start
-    for target_p, target_r in targets:
-        q = solve_palm_ik(env, target_p, target_r @ RIGHT_APPROACH, start=q)
-        plan.append(q[:6])
-    return plan
-
-
-# At stage 0 the box sits at its nominal pose, where squeezing it with the palms upright brings the
-# two upper arms together above it (link 3 on link 3): there the palms turn 0.3 rad about the sides'
-# normals, which keeps the arms apart.
-@pytest.mark.parametrize("seed, stage, tilt", [(0, 0, 0.3), (1, 10, 0.0)])
+@pytest.mark.parametrize("seed, stage, tilt", [(0, 0, TILT), (1, 10, 0.0)])
 def test_a_scripted_squeeze_lifts_the_box_to_the_goal_within_an_episode(seed, stage, tilt):
     """The task is solvable in the simulation through the policy's own action interface: joint
     waypoints from inverse kinematics, tracked at the action's rate limit, hold the box at the goal
     for the 20 steps success needs, well inside the 100-step episode, and no arm link touches
     anything (the last curriculum stage penalises that with -1000 a step). Stage 10 draws the box
-    pose, mass, friction and pushes from their full ranges."""
+    pose, mass, friction and pushes from their full ranges; at stage 0 the palms turn (TILT) to keep
+    the upper arms apart above the nominal box."""
     env = BoxLiftEnv(BoxLiftConfig(env=EnvConfig(num_envs=1, seed=seed, mirror_probability=0.0,
                                                  curriculum_stage=stage)))
     env.reset()
-    box = env.sim.state_0.body_q.numpy()[env.layout.box_body].astype(np.float64)
-    box_p, box_yaw = box[:3], 2 * np.arctan2(box[5], box[6])
-    ready = env.start_pose.numpy().astype(np.float64)
-    mirror = env.symmetry.joints(1)
-    right = _squeeze_and_lift_plan(env, box_p, box_yaw, ready, tilt)
-    left = [mirror.apply(np.concatenate([q, ready[6:]]))[22:28]  # the mirrored arm on the mirrored box
-            for q in _squeeze_and_lift_plan(env, *mirror_box(box_p, box_yaw), ready, tilt)]
-    set_state(env, ready[None], box_p[None], np.array([box_yaw]), np.zeros((1, 44)))
-    env.initial_box_p.assign(box_p[None].astype(np.float32))
-    env.episode_length.zero_()
-    env.success_steps.zero_()
-    scale = env.sim.action_scale.numpy().astype(np.float64)
-    arms = np.r_[0:6, 22:28]
-    plan = [np.concatenate(pair) for pair in zip(right, left)]
-    waypoint = 0
-    for step in range(1, env.max_episode_length + 1):
-        command = env.sim.command.numpy()[0, arms].astype(np.float64)
-        if np.abs(plan[waypoint] - command).max() < 1e-3 and waypoint < len(plan) - 1:
-            waypoint += 1  # both arms together, so neither pushes or lifts the box alone
-        action = np.zeros(44)
-        action[arms] = np.clip((plan[waypoint] - command) / scale[arms], -1.0, 1.0)
-        _, _, dones, extras = env.step(torch.as_tensor(action, dtype=torch.float32)[None])
-        assert not env.link_force.numpy().any(), f"an arm link touched something at step {step}"
-        if dones[0]:
-            break
-    box_end = env.sim.body_poses()[0, env.layout.box_body]
-    assert bool(extras["success"][0]) and not extras["time_outs"][0], (step, box_end)
-    assert step <= 80, step  # 55 and 56 steps
+    planner = Simulation(SimConfig(scene=env.scene, num_worlds=1))
+    succeeded, trace = follow_plans(scripted_solution(env, 0, planner, tilt),
+                                    on_step=lambda e: bool(e.link_force.numpy().any()))
+    touched = [step for step, (_, touching) in enumerate(trace, start=1) if touching]
+    assert not touched, f"an arm link touched something at steps {touched}"
+    assert succeeded is not None and succeeded <= 80, (len(trace), env.sim.body_poses()[0, env.layout.box_body])
 
 
 def palms_on_the_box_at(env, box_p):

@@ -5,17 +5,9 @@ import numpy as np
 import pytest
 import torch
 
-from kinematics import CUBE_IN_PALM, HAND_CLOSED, HAND_OPEN, HAND_RELEASE, palm_down, quat_to_matrix, solve_palm_ik
 from symdex.sim.simulation import SimConfig, Simulation, SolverConfig
-from symdex.tasks.four_arm_box import FLAP_POINT, FourArmBoxConfig, FourArmBoxEnv, four_arm_env
-from symdex.tasks.observations import PALM_SURFACE_POINT
-
-CARRY_SETTLE = 8  # steps over the drop point before the hand opens
-FALL_STEPS = 6  # steps from the first picker's opening until its cube is out of the second's way
-FLAT_HAND = np.array(FourArmBoxConfig().flap_ready_q[6:])
-# Flap angles the pushing palm passes through on the way shut (rad), then pressing on the shut flap.
-FLAP_ARC = (1.9, 1.6, 1.25, 0.9, 0.55, 0.25, 0.0)
-
+from symdex.tasks.four_arm_box import FourArmBoxConfig, FourArmBoxEnv, four_arm_env
+from symdex.tasks.four_arm_box.script import plan_world, scripted_solution, turn
 
 def make(**env):
     import dataclasses
@@ -26,94 +18,6 @@ def make(**env):
 def planning_sim():
     """One world of the scene for the IK (arm 0's kinematics; every arm's are its turned copy)."""
     return Simulation(SimConfig(scene="four_arm_box", num_worlds=1, solver=SolverConfig(cone="elliptic")))
-
-
-def turn(g):
-    """R_z(90 g degrees)."""
-    c, s = np.round(np.cos(np.pi / 2 * g)), np.round(np.sin(np.pi / 2 * g))
-    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-
-
-def arm0(sim, joints):
-    """All robots' joints for the planning sim: arm 0's ``joints``, the others at their default."""
-    q = np.clip(sim.default_q, *sim.joint_limits()).astype(np.float64)
-    q[:22] = joints
-    return q
-
-
-def pick_plan(sim, start, cube_p, cube_yaw, drop_p):
-    """Arm 0's waypoints (its 22 joints) for a cube at ``cube_p``: over it, down round it, close, up,
-    over ``drop_p``, wait there, open, back up and out to its start. The fingers point along the cube
-    face normal nearest +y, which keeps the wrist in reach."""
-    yaw = cube_yaw + np.round((np.pi / 2 - cube_yaw) / (np.pi / 2)) * np.pi / 2
-    rot = palm_down(yaw)
-
-    def palm_for(cube_at, q_from):
-        return solve_palm_ik(sim, np.asarray(cube_at) - rot @ CUBE_IN_PALM, rot, q_from)
-
-    q_over = palm_for(cube_p + [0.0, 0.0, 0.07], arm0(sim, start))
-    q_grasp = palm_for(cube_p, q_over)
-    q_up = palm_for([cube_p[0], cube_p[1], drop_p[2]], q_grasp)
-    q_drop = palm_for(drop_p, q_up)
-    stops = [(q_over, HAND_OPEN, "over"), (q_grasp, HAND_OPEN, "descend"), (q_grasp, HAND_CLOSED, "close"),
-             (q_up, HAND_CLOSED, "lift"), (q_drop, HAND_CLOSED, "carry"), (q_drop, HAND_CLOSED, "wait"),
-             (q_drop, HAND_RELEASE, "release"), (q_up, HAND_OPEN, "retreat"), (start, HAND_OPEN, "out")]
-    return [(np.concatenate([arm[:6], hand]), phase) for arm, hand, phase in stops]
-
-
-def flap_plan(sim, start, hinge, closed_u, normal):
-    """Arm 0's waypoints for a flap at its -x side: its palm face on the flap's push point, facing it,
-    fingers towards the hinge, pushed round the hinge until the flap is shut, then pressing on it.
-    ``hinge``, ``closed_u`` (across the box) and ``normal`` (the shut flap's outer face) are the
-    flap's, turned into arm 0's frame."""
-    def pose(theta, off):
-        u = np.cos(theta) * closed_u + np.sin(theta) * normal
-        n = np.cos(theta) * normal - np.sin(theta) * closed_u
-        x, z = -n, -u
-        rot = np.column_stack([x, np.cross(z, x), z])
-        return hinge + FLAP_POINT[1] * u + (FLAP_POINT[2] + off) * n, rot
-
-    q = arm0(sim, start)
-    stops = []
-    for theta, off, phase in [(FLAP_ARC[0], 0.06, "ready"), (FLAP_ARC[0], 0.03, "touch"), (FLAP_ARC[0], 0.03, "hold")] + [
-            (t, 0.0, "close") for t in FLAP_ARC[1:]] + [(0.0, -0.01, "press")]:
-        p, rot = pose(theta, off)
-        q = solve_palm_ik(sim, p, rot, q, point=PALM_SURFACE_POINT)
-        stops.append((np.concatenate([q[:6], FLAT_HAND]), phase))
-    return stops
-
-
-def plan_world(env, sim, w, roles=("place", "flap")):
-    """The waypoints of every arm of ``roles`` in world ``w`` (the others: None), from where its
-    objects are: each arm plans as arm 0 would on the scene turned back by the element that takes
-    arm 0 to it."""
-    start = env.start_pose.numpy().astype(np.float64)
-    poses = env.sim.body_poses()[w].astype(np.float64)
-    agent = env.subtask_agent.numpy()[w]
-    arm_element = env.arm_elements()
-    plans = [None] * 4
-    for k, name in enumerate(env.subtask_names):
-        arm = agent[k]
-        back = turn(-arm_element[arm])
-        if not name.startswith(roles):
-            continue
-        if name.startswith("place"):
-            cube = poses[env.layout.cube_body.numpy()[k // 2]]
-            yaw = 2 * np.arctan2(cube[5], cube[6]) - np.pi / 2 * arm_element[arm]
-            drop = env.goal_point.numpy()[w, k // 2].astype(np.float64)
-            plans[arm] = pick_plan(sim, start[:22], back @ cube[:3], yaw, back @ drop)
-        else:
-            flap = poses[env.layout.flap_body.numpy()[k // 2]]
-            box = poses[env.layout.box_body]
-            frame = quat_to_matrix(box[3:])
-            # The flap's hinge frame at rest, shut: its own frame at angle 0 (the hinge turns its +y up).
-            side = 1.0 if k == 3 else -1.0
-            hinge = box[:3] + frame @ [0.0, side * 0.12, 0.14]
-            across = frame @ [0.0, -side, 0.0]
-            # Arm 1's start is the flap arms' (the arms' joints map identically under the turns).
-            plans[arm] = flap_plan(sim, start[22:44], back @ hinge, back @ across, back @ (frame @ [0.0, 0.0, 1.0]))
-            assert np.linalg.norm(flap[:3] - hinge) < 1e-3
-    return plans
 
 
 def rotation_error(env):
@@ -127,49 +31,22 @@ def rotation_error(env):
     return bodies, joints
 
 
-def solve_from_every_rotation(stage, seed, plans=None, log=None):
+def solve_from_every_rotation(stage, seed):
     """The scripted solution in the four worlds of an orbit (world g starts as the g-th quarter turn
     of world 0, so each starts from another rotation), each arm following its own plan from its own
     world's state through the policy's action interface. Returns per world the step it succeeded at
     (None: not within the episode), the largest rotation error seen, and per step the arms' phases."""
     env = make(num_envs=4, seed=seed, orbit=True, curriculum_stage=stage)
     env.reset_orbit(seed)
-    if plans is None:
-        sim = planning_sim()
-        plans = [plan_world(env, sim, w) for w in range(4)]
-    scale = env.sim.action_scale.numpy().astype(np.float64)
-    agent = env.subtask_agent.numpy()
-    pickers = [[agent[w, 0], agent[w, 2]] for w in range(4)]
-    stops, there = np.zeros((4, 4), int), np.zeros((4, 4), int)
-    released_at = [None] * 4
+    sim = planning_sim()
+    followers = [scripted_solution(env, w, sim) for w in range(4)]
     succeeded, failed, worst, trace = [None] * 4, [False] * 4, (0.0, 0.0), []
     for step in range(1, env.max_episode_length + 1):
-        command = env.sim.command.numpy().astype(np.float64)
-        placed = env.placed.numpy()
-        action = np.zeros((4, env.num_actions))
-        for w in range(4):
-            both_in = bool((placed[w] >= 3).all())
-            out = all(plans[w][a][stops[w, a]][1] == "out" and there[w, a] > 0 for a in pickers[w])
-            for arm in range(4):
-                joints = slice(22 * arm, 22 * arm + 22)
-                target, phase = plans[w][arm][stops[w, arm]]
-                there[w, arm] = there[w, arm] + 1 if np.abs(target - command[w, joints]).max() < 1e-3 else 0
-                settled = there[w, arm] > (CARRY_SETTLE if phase == "carry" else 0)
-                second = arm == pickers[w][1]
-                blocked = (phase == "wait" and second and (released_at[w] is None or step - released_at[w] < FALL_STEPS)
-                           or phase == "hold" and not (both_in and out))
-                if settled and stops[w, arm] < len(plans[w][arm]) - 1 and not blocked:
-                    stops[w, arm], there[w, arm] = stops[w, arm] + 1, 0
-                    target, phase = plans[w][arm][stops[w, arm]]
-                if arm == pickers[w][0] and phase == "release" and released_at[w] is None:
-                    released_at[w] = step
-                action[w, joints] = np.clip((target - command[w, joints]) / scale[joints], -1.0, 1.0)
-        _, _, dones, extras = env.step(torch.as_tensor(action, dtype=torch.float32))
+        actions = np.stack([follower.action() for follower in followers])
+        _, _, dones, extras = env.step(torch.as_tensor(actions, dtype=torch.float32))
         error = rotation_error(env)
         worst = (max(worst[0], error[0]), max(worst[1], error[1]))
-        trace.append([[plans[w][a][stops[w, a]][1] for a in range(4)] for w in range(4)])
-        if log is not None:
-            log(step, env, trace[-1])
+        trace.append([follower.phases for follower in followers])
         for w in range(4):
             if succeeded[w] is None and not failed[w]:
                 if bool(extras["success"][w]):
@@ -177,7 +54,7 @@ def solve_from_every_rotation(stage, seed, plans=None, log=None):
                 failed[w] = bool(dones[w]) and succeeded[w] is None
         if all(s is not None or f for s, f in zip(succeeded, failed)):
             break
-    return succeeded, worst, trace, plans
+    return succeeded, worst, trace
 
 
 @pytest.fixture(scope="module")
@@ -286,7 +163,7 @@ def test_a_scripted_solution_succeeds_from_every_rotation(stage, seed):
     (steps 153-154 from the four rotations, at stage 0 and at stage 10: poses, masses, friction,
     pushes and the torque from their full ranges). Each world plans from its own state; the dropped
     cubes' bounces are chaotic, so the worlds are not held to one another here (the flap arms' are)."""
-    succeeded, _, trace, _ = solve_from_every_rotation(stage, seed)
+    succeeded, _, trace = solve_from_every_rotation(stage, seed)
     assert all(s is not None for s in succeeded), (succeeded, trace[-1])
 
 

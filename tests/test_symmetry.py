@@ -5,10 +5,10 @@ import dataclasses
 import numpy as np
 import pytest
 from conftest import random_joint_vectors
-from kinematics import quat_to_matrix
 
 from symdex.groups import C4, Representation, SignedPerm, quarter_turn_z
 from symdex.sim.symmetry import SymmetryError, derive_symmetry
+from symdex.sim.symmetry import rotation_matrices as quat_to_matrix
 
 # The release's joint representation (arm joints 1, 4, 6 and the index/middle/ring abduction joints
 # flip), written in our per-finger joint order: joint1..6, if1..4, mf1..4, pf1..4, th1..4.

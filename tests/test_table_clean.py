@@ -4,10 +4,12 @@ import numpy as np
 import pytest
 import torch
 
+from symdex.sim.simulation import SimConfig, Simulation
+from symdex.sim.symmetry import rotation_matrices as quat_to_matrix
 from symdex.tasks.base import EnvConfig
-from kinematics import (CUBE_IN_PALM, HAND_CLOSED, HAND_OPEN, HAND_RELEASE, follow_plans, palm_down, plan_for_arm,
-                        quat_to_matrix, solve_palm_ik)
+from symdex.tasks.scripting import follow_plans
 from symdex.tasks.table_clean import CUBE_HALF, TableCleanConfig, TableCleanEnv
+from symdex.tasks.table_clean.script import scripted_solution
 from symdex.tasks.table_clean.kernels import PLACED_STEPS
 from world_state import write_worlds, yaw_quat
 
@@ -225,39 +227,6 @@ def test_rewards_match_the_numpy_reference(env):
                 np.testing.assert_allclose(terms[w, k], reference_rewards(env, w, k), rtol=1e-4, atol=1e-4)
 
 
-# --- a scripted solution: both hands pick their cube top-down and drop it in the tote ------------
-# The cube's centre while carried (it hangs 2-3 cm lower): at the tote point's height, where the
-# reward pays the carry (above 0.25 m) and counts the visit to the tote point (within 8 cm) that a
-# cube needs before it counts as placed; lower (0.22), the script succeeded unpaid for both.
-CARRY_HEIGHT = 0.30
-CARRY_SETTLE = 8  # steps over the drop point before the hand opens
-FALL_STEPS = 6  # steps from the first hand's opening until its cube is out of the second's way
-
-
-def pick_and_drop(env, cube_p, cube_yaw, drop_p, start, wait=False):
-    """The right arm's waypoints (joints 0-21, hand included) on a cube at ``cube_p``: over it (the
-    ready pose's 7 cm above the grasp), down round it, close, up to CARRY_HEIGHT, over ``drop_p``
-    (with ``wait``, hovering there until told), open. The fingers point along the cube face normal
-    nearest 120 degrees, which keeps joint 6 in reach."""
-    yaw = cube_yaw + np.round((np.radians(120) - cube_yaw) / (np.pi / 2)) * np.pi / 2
-    rot = palm_down(yaw)
-
-    def palm_for(cube_at, q_from):
-        return solve_palm_ik(env.sim, np.asarray(cube_at) - rot @ CUBE_IN_PALM, rot, q_from)
-
-    q_over = palm_for(np.asarray(cube_p) + [0.0, 0.0, 0.07], start)
-    q_grasp = palm_for(cube_p, q_over)
-    q_up = palm_for([cube_p[0], cube_p[1], CARRY_HEIGHT], q_grasp)
-    stops = [(q_over, HAND_OPEN, "over"), (q_grasp, HAND_OPEN, "descend"), (q_grasp, HAND_CLOSED, "close"),
-             (q_up, HAND_CLOSED, "lift")]
-    q_drop = palm_for([*drop_p[:2], CARRY_HEIGHT], q_up)
-    stops.append((q_drop, HAND_CLOSED, "carry"))
-    if wait:
-        stops.append((q_drop, HAND_CLOSED, "wait"))
-    stops.append((q_drop, HAND_RELEASE, "release"))
-    return [(np.concatenate([arm[:6], hand]), phase) for arm, hand, phase in stops]
-
-
 def clean_the_table(seed, stage, mirrored=False):
     """Run the scripted solution in one world (``mirrored``: of the mirror element, the left arm
     placing first); returns the step it succeeded at (None if it did not) and, per step, both arms'
@@ -265,34 +234,10 @@ def clean_the_table(seed, stage, mirrored=False):
     env = TableCleanEnv(TableCleanConfig(env=EnvConfig(num_envs=1, seed=seed, mirror_probability=float(mirrored),
                                                        curriculum_stage=stage)))
     env.reset()
-    episode = env.state_dict()
-    start = env.start_pose.numpy().astype(np.float64)
-    poses = env.sim.body_poses()[0].astype(np.float64)
-    cubes = [poses[b] for b in env.layout.cube_body.numpy()]  # subtask first's, then second's
-    tote = env.initial_p.numpy()[0, 2].astype(np.float64)
-    agents = env.subtask_agent_wp.numpy()[0]
-    plans = [None, None]
-    for k, cube in enumerate(cubes):
-        yaw = 2 * np.arctan2(cube[5], cube[6])
-        # Each drops on its own arm's half of the tote.
-        plans[agents[k]] = plan_for_arm(env, agents[k], start, lambda view, cube=cube, yaw=yaw, k=k: pick_and_drop(
-            env, view @ cube[:3], view[1, 1] * yaw, view @ tote + [0.0, -0.03, 0.0], start, wait=k == 1))
-    first_arm = agents[0]
-    env.load_state_dict(episode)  # planning moved the robots: back to the episode's start
-    first_released = [0]  # steps since the first hand began to open
-
-    def may_leave(arm, phase, there, steps, phases):
-        if arm != first_arm:  # asked every step until it lets go itself
-            first_released[0] += phases[first_arm] == "release"
-        # The arm lags its command (the EMA, the PD): over the tote it settles before letting go.
-        if phase == "carry":
-            return there > CARRY_SETTLE
-        if phase == "wait":
-            return there > 0 and first_released[0] > FALL_STEPS
-        return there > 0
-
-    return follow_plans(env, plans, may_leave, on_step=lambda e: (
-        e.sim.body_poses()[0, e.layout.cube_body.numpy(), :3].round(3).tolist(), e._terms_t.numpy()[0].copy()))
+    planner = Simulation(SimConfig(scene=env.scene, num_worlds=1))
+    return follow_plans(scripted_solution(env, 0, planner),
+                        on_step=lambda e: (e.sim.body_poses()[0, e.layout.cube_body.numpy(), :3].round(3).tolist(),
+                                           e._terms_t.numpy()[0].copy()))
 
 
 @pytest.mark.parametrize("seed, stage, mirrored", [(0, 0, False), (0, 0, True), (0, 10, False)])

@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
@@ -41,6 +42,10 @@ from ..global_view import ARM_BLOCK, StudentLayout
 from ..observations import ARM_TERMS, LAST_ACTION, PALM_SURFACE_POINT, ObsLayout, ObsTerm
 from . import kernels
 from .kernels import BEATER, BOWL, REWARDS
+
+if TYPE_CHECKING:
+    from ...sim.simulation import Simulation
+    from ..scripting import PlanFollower
 
 BALL_TERMS = tuple(term for i in range(3) for term in (ObsTerm(f"ball{i}_position", "position"),
                                                          ObsTerm(f"ball{i}_linear_velocity", "velocity")))
@@ -76,7 +81,7 @@ WHISK_LYING = (-math.sin(_TILT) * math.cos(_SPIN), -math.sin(_TILT) * math.sin(_
 # The bowl arm's palm target (kernels.push_stance): behind the bowl on the line from its start to its
 # goal, the grasping face towards the goal, fingers down, the face's centre PUSH_STANCE[0] behind the
 # bowl's axis and PUSH_STANCE[1] above its bottom: where the palm stands while the curled fingertips
-# push the bowl's outer wall 6 cm above the table (tests/test_bowl_stir.py's scripted push).
+# push the bowl's outer wall 6 cm above the table (script.py's scripted push).
 PUSH_STANCE = (0.222, 0.147)
 # The right arm's start: its palm face down 15 cm over the lying whisk's handle (fingers across it),
 # the fingertips and the thumb's tip 6 cm apart for a pinch; the left arm's mirrors it, its
@@ -240,6 +245,13 @@ class BowlStirEnv(TaskEnv):
         stirring position holds."""
         return {"task/bowl_held": (self._bowl_hold_t >= self.task.bowl_hold_steps).float().mean(),
                 "task/stirring": (self._success_steps_t > 0).float().mean()}
+
+    def scripted_solution(self, world: int, planner: Simulation) -> PlanFollower:
+        """The task's scripted solution (``script.py``) for world ``world``, planned from where it is
+        now on ``planner``, a one-world simulation of the scene. Raises PlanError where it cannot be."""
+        from .script import scripted_solution
+
+        return scripted_solution(self, world, planner)
 
     def targets(self) -> Targets:
         """Where the whisk's head and the bowl go, as this world's group element moves the goals."""

@@ -11,6 +11,7 @@ A scripted squeeze-and-lift through the action interface succeeds with them (tes
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
@@ -25,6 +26,10 @@ from ..global_view import ARM_BLOCK, StudentLayout
 from ..observations import ARM_TERMS, LAST_ACTION, PALM_SURFACE_POINT, ObsLayout, ObsTerm
 from . import kernels
 from .kernels import REWARDS
+
+if TYPE_CHECKING:
+    from ...sim.simulation import Simulation
+    from ..scripting import PlanFollower
 
 POLICY_TERMS = ARM_TERMS + (
     ObsTerm("box_position", "position"), ObsTerm("box_rotation", "rotation"),
@@ -179,6 +184,13 @@ class BoxLiftEnv(TaskEnv):
 
     def _task_arrays(self) -> dict[str, wp.array]:
         return {"initial_box_p": self.initial_box_p, "object_params": self.object_params}
+
+    def scripted_solution(self, world: int, planner: Simulation) -> PlanFollower:
+        """The task's scripted solution (``script.py``) for world ``world``, planned from where it is
+        now on ``planner``, a one-world simulation of the scene. Raises PlanError where it cannot be."""
+        from .script import scripted_solution
+
+        return scripted_solution(self, world, planner)
 
     def targets(self) -> Targets:
         """Each subtask's grasp point on the box side facing its arm (kernels.side_frame), and the box's goal."""

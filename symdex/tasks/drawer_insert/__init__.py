@@ -14,6 +14,7 @@ reset (its x and y drawn from the release's ranges, mirrored with the world).
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
@@ -27,6 +28,10 @@ from ..global_view import ARM_BLOCK, StudentLayout
 from ..observations import ARM_TERMS, LAST_ACTION, ObsLayout, ObsTerm
 from . import kernels
 from .kernels import DRAWER, REWARDS, TOY
+
+if TYPE_CHECKING:
+    from ...sim.simulation import Simulation
+    from ..scripting import PlanFollower
 
 TOY_POLICY = ObsLayout(ARM_TERMS + (ObsTerm("toy_position", "position"), ObsTerm("drawer_opening", "scalar"),
                                     LAST_ACTION))  # 82, the release's
@@ -182,6 +187,13 @@ class DrawerInsertEnv(TaskEnv):
     def _task_log(self) -> dict[str, torch.Tensor]:
         """The share of worlds with the toy let go in the drawer."""
         return {"task/toy_in_drawer": self._in_drawer_t.float().mean()}
+
+    def scripted_solution(self, world: int, planner: Simulation) -> PlanFollower:
+        """The task's scripted solution (``script.py``) for world ``world``, planned from where it is
+        now on ``planner``, a one-world simulation of the scene. Raises PlanError where it cannot be."""
+        from .script import scripted_solution
+
+        return scripted_solution(self, world, planner)
 
     def targets(self) -> Targets:
         """The toy's goal over the open drawer: the cabinet's place plus the goal offset."""

@@ -36,6 +36,7 @@ rule; ours, with reasons:
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
@@ -50,6 +51,10 @@ from ..objects import RandomizedObjects
 from ..observations import ARM_TERMS, LAST_ACTION, PALM_SURFACE_POINT, ObsLayout, ObsTerm
 from . import kernels
 from .kernels import FLAP, FLAP_A, FLAP_B, PICK, PLACE_FIRST, PLACE_SECOND, REWARDS
+
+if TYPE_CHECKING:
+    from ...sim.simulation import Simulation
+    from ..scripting import PlanFollower
 
 PICK_POLICY = ObsLayout(ARM_TERMS + (ObsTerm("cube_position", "position"), ObsTerm("box_position", "position"),
                                      ObsTerm("goal_point", "position"), LAST_ACTION))  # 87
@@ -251,6 +256,13 @@ class FourArmBoxEnv(TaskEnv):
         """How far the task got: the share of worlds whose first and second cube count as placed."""
         placed = (self._placed_t >= int(kernels.PLACED_STEPS)).float().mean(dim=0)
         return {"task/first_placed": placed[0], "task/second_placed": placed[1]}
+
+    def scripted_solution(self, world: int, planner: Simulation) -> PlanFollower:
+        """The task's scripted solution (``script.py``) for world ``world``, planned from where it is
+        now on ``planner``, a one-world simulation of the scene. Raises PlanError where it cannot be."""
+        from .script import scripted_solution
+
+        return scripted_solution(self, world, planner)
 
     def targets(self) -> Targets:
         """Each picker's drop point in the box, and the second picker's waiting point until the first is placed."""

@@ -28,6 +28,7 @@ slices).
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
@@ -39,6 +40,10 @@ from ..global_view import ARM_BLOCK, StudentLayout
 from ..observations import ARM_TERMS, LAST_ACTION, ObsLayout, ObsTerm
 from . import kernels
 from .kernels import GIVER, RECEIVER, REWARDS
+
+if TYPE_CHECKING:
+    from ...sim.simulation import Simulation
+    from ..scripting import PlanFollower
 
 POLICY = ObsLayout(ARM_TERMS + (
     ObsTerm("bottle_position", "position"), ObsTerm("bottle_rotation", "rotation"),
@@ -211,6 +216,13 @@ class HandoverEnv(TaskEnv):
         (reach_middle > 0), and of those counting towards success."""
         reach_middle, success_steps = self._log_views
         return {"task/passed": (reach_middle > 0).float().mean(), "task/held": (success_steps > 0).float().mean()}
+
+    def scripted_solution(self, world: int, planner: Simulation) -> PlanFollower:
+        """The task's scripted solution (``script.py``) for world ``world``, planned from where it is
+        now on ``planner``, a one-world simulation of the scene. Raises PlanError where it cannot be."""
+        from .script import scripted_solution
+
+        return scripted_solution(self, world, planner)
 
     def targets(self) -> Targets:
         """The handover point H, where both hands bring the bottle, as this world's group element moves it."""

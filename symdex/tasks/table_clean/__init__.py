@@ -11,6 +11,7 @@ and cube masses are drawn per cube (the release gave every object one draw).
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
@@ -22,6 +23,10 @@ from ..global_view import ARM_BLOCK, StudentLayout
 from ..observations import ARM_TERMS, LAST_ACTION, ObsLayout, ObsTerm
 from . import kernels
 from .kernels import FIRST, REWARDS, SECOND
+
+if TYPE_CHECKING:
+    from ...sim.simulation import Simulation
+    from ..scripting import PlanFollower
 
 OWN = (ObsTerm("cube_position", "position"), ObsTerm("tote_position", "position"))
 PRIVILEGED = (
@@ -167,6 +172,13 @@ class TableCleanEnv(TaskEnv):
         """How far the task got: the share of worlds whose first and second cube count as placed."""
         placed = (self._placed_t >= int(kernels.PLACED_STEPS)).float().mean(dim=0)
         return {"task/first_placed": placed[0], "task/second_placed": placed[1]}
+
+    def scripted_solution(self, world: int, planner: Simulation) -> PlanFollower:
+        """The task's scripted solution (``script.py``) for world ``world``, planned from where it is
+        now on ``planner``, a one-world simulation of the scene. Raises PlanError where it cannot be."""
+        from .script import scripted_solution
+
+        return scripted_solution(self, world, planner)
 
     def targets(self) -> Targets:
         """The tote point both cubes go to, and the point the second arm waits at until the first is placed."""

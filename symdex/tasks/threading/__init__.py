@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 import warp as wp
@@ -29,6 +30,10 @@ from ..global_view import ARM_BLOCK, StudentLayout
 from ..observations import ARM_TERMS, LAST_ACTION, PALM_SURFACE_POINT, ObsLayout, ObsTerm
 from . import kernels
 from .kernels import CUBE, DRILL, REWARDS
+
+if TYPE_CHECKING:
+    from ...sim.simulation import Simulation
+    from ..scripting import PlanFollower
 
 POLICY = ObsLayout(ARM_TERMS + (
     ObsTerm("cube_position", "position"), ObsTerm("cube_rotation", "rotation"),
@@ -176,6 +181,13 @@ class ThreadingEnv(TaskEnv):
             self.tip_sensor.total_force, self.initial_p, self.element, self.cube_goal, self.drill_goal,
             self.success, self.weights],
             outputs=[self.terms, self.rewards])
+
+    def scripted_solution(self, world: int, planner: Simulation) -> PlanFollower:
+        """The task's scripted solution (``script.py``) for world ``world``, planned from where it is
+        now on ``planner``, a one-world simulation of the scene. Raises PlanError where it cannot be."""
+        from .script import scripted_solution
+
+        return scripted_solution(self, world, planner)
 
     def targets(self) -> Targets:
         """Where the cube and the drill go, as this world's group element moves the goals."""
