@@ -22,6 +22,15 @@ class UsageError(ValueError):
     """The command line asks for something that cannot work; the message says what instead."""
 
 
+def task_names() -> list[str]:
+    """The tasks' names: the task packages under symdex/tasks/, found without importing them (which
+    loads Newton, Warp and torch: seconds), so that a misspelt task is refused at once."""
+    import importlib.util
+
+    folder = Path(importlib.util.find_spec("symdex.tasks").submodule_search_locations[0])
+    return sorted(path.name for path in folder.iterdir() if (path / "__init__.py").is_file())
+
+
 def check_device(device: str, origin: str) -> None:
     """``device`` is one Warp can run on; ``origin`` says where it came from (``--device``, a config)."""
     import warp as wp

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import base64
 import contextlib
+import html
 import json
 import re
 import subprocess
@@ -64,6 +65,8 @@ class ViserClient:
         self.scene: dict[str, dict[str, Any]] = {}
         self.message_types: set[str] = set()
         self.downloads: dict[str, dict[str, Any]] = {}  # transfer uuid -> filename and parts
+        self.commands: dict[str, str] = {}  # command palette label -> uuid (a hotkey triggers it)
+        self.scripts: list[str] = []  # the page scripts the server sent
         self.camera: dict[str, np.ndarray] = {}  # what the server set: "position", "look_at"
         self.lock = threading.Condition()  # held while messages are applied; notified after
         self._thread = threading.Thread(target=self._receive, daemon=True)
@@ -107,6 +110,10 @@ class ViserClient:
             self.scene[message["name"]]["visible"] = message["visible"]
         elif kind == "SetPositionMessage" and message["name"] in self.scene:
             self.scene[message["name"]]["position"] = np.asarray(message["position"], dtype=np.float64)
+        elif kind == "RegisterCommandMessage":
+            self.commands[message["props"]["label"]] = message["uuid"]
+        elif kind == "RunJavascriptMessage":
+            self.scripts.append(message["source"])
         elif kind == "FileTransferStartDownload":
             self.downloads[message["transfer_uuid"]] = {**message, "parts": {}}
         elif kind == "FileTransferPart" and message["transfer_uuid"] in self.downloads:
@@ -152,6 +159,19 @@ class ViserClient:
         """What the browser sends when an input changes (a button press sets ``value`` to True)."""
         self.send({"type": "GuiUpdateMessage", "uuid": uuid, "updates": {"value": value}})
 
+    def trigger(self, label: str) -> None:
+        """What the browser sends when a command's hotkey is pressed."""
+        self.send({"type": "CommandTriggerMessage", "uuid": self.commands[label]})
+
+    def page_state(self) -> dict[str, Any] | None:
+        """What the dashboard's page script reads: the data-state of its element (symdex/dashboard/page.py)."""
+        for message in self.gui.values():
+            if message["type"] == "GuiHtmlMessage":
+                found = re.search(r'id="symdex-page" hidden data-state="([^"]*)"', message["props"]["content"])
+                if found:
+                    return json.loads(html.unescape(found[1]))
+        return None
+
     def close(self) -> None:
         self._ws.close()
         self._thread.join(timeout=5)
@@ -165,9 +185,9 @@ CHROMIUM_FLAGS = ("--headless", "--no-sandbox", "--disable-gpu", "--disable-quic
 def chromium_page(url: str, user_data_dir: str, chromium: str = "/usr/bin/chromium",
                   ready_js: str = "document.body.innerText.includes('mirror error')", timeout: float = 90.0,
                   size: tuple[int, int] = (1600, 1000)) -> Iterator[Callable[..., dict[str, Any]]]:
-    """Open ``url`` in headless Chromium and wait until ``ready_js`` is true (the GUI has arrived; a
-    plain ``--screenshot`` fires before it does). Yields ``call(method, **params)``, a DevTools
-    protocol call on the page; the browser is closed on exit."""
+    """Open ``url`` in headless Chromium with a ``size`` (width, height) viewport and wait until
+    ``ready_js`` is true (the GUI has arrived; a plain ``--screenshot`` fires before it does). Yields
+    ``call(method, **params)``, a DevTools protocol call on the page; the browser is closed on exit."""
     process = subprocess.Popen(
         [chromium, *CHROMIUM_FLAGS, f"--user-data-dir={user_data_dir}", "--remote-debugging-port=0",
          f"--window-size={size[0]},{size[1]}", "about:blank"],
@@ -198,6 +218,8 @@ def chromium_page(url: str, user_data_dir: str, chromium: str = "/usr/bin/chromi
                             raise RuntimeError(f"CDP {method}: {reply['error']}")
                         return reply["result"]
 
+            # The window's size less the browser's own frame: the page's viewport is set exactly.
+            call("Emulation.setDeviceMetricsOverride", width=size[0], height=size[1], deviceScaleFactor=1, mobile=False)
             call("Page.navigate", url=url)
             while True:
                 result = call("Runtime.evaluate", expression=f"Boolean({ready_js})", returnByValue=True)
@@ -211,6 +233,20 @@ def chromium_page(url: str, user_data_dir: str, chromium: str = "/usr/bin/chromi
     finally:
         process.kill()
         process.wait()
+
+
+def press_key(call: Callable[..., dict[str, Any]], key: str) -> None:
+    """A key press in the page, as a keyboard sends it: " ", "ArrowLeft", "ArrowRight", "Home", "End"."""
+    codes = {" ": ("Space", 32), "ArrowLeft": ("ArrowLeft", 37), "ArrowRight": ("ArrowRight", 39),
+             "Home": ("Home", 36), "End": ("End", 35)}
+    code, key_code = codes[key]
+    for kind in ("keyDown", "keyUp"):
+        call("Input.dispatchKeyEvent", type=kind, key=key, code=code, windowsVirtualKeyCode=key_code)
+
+
+def evaluate(call: Callable[..., dict[str, Any]], expression: str) -> Any:
+    """The value of a JavaScript expression in the page."""
+    return call("Runtime.evaluate", expression=expression, returnByValue=True)["result"].get("value")
 
 
 def screenshot(url: str, path: str, user_data_dir: str, chromium: str = "/usr/bin/chromium",

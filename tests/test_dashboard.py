@@ -21,7 +21,7 @@ import torch
 from tensordict import TensorDict
 
 from symdex.dashboard.__main__ import main
-from symdex.dashboard.app import Dashboard
+from symdex.dashboard.app import CAMERAS, Dashboard
 from symdex.dashboard.layout import layout_worlds
 from symdex.dashboard.recording import ReplaySource, load_recording
 from symdex.dashboard.rollout import MirrorMeter, SceneRollout
@@ -36,9 +36,10 @@ from symdex.policy import POLICY_FORMAT
 from symdex.sim.simulation import SimConfig, Simulation, SolverConfig
 from symdex.sim.assets import scene_names
 from symdex.sim.symmetry import derive_symmetry
+from symdex.sim.symmetry import rotation_matrices as quat_to_matrix
 from symdex.tasks import TASKS
 from symdex.train import load_train_config
-from tests.dashboard_client import ViserClient, chromium_page
+from tests.dashboard_client import ViserClient, chromium_page, evaluate, press_key
 from tests.toy_envs import ToyReachEnv
 
 SYMMETRIC_TOL = 1e-4  # float32 FK and MuJoCo round-off stay near 1e-6; the tolerance leaves 100x
@@ -249,23 +250,34 @@ def write_events(directory, kl_spike_at: int, wall_start: float) -> None:
     for step in range(1, 21):
         writer.add_scalar("loss/side_a/kl", 1.04 if step == kl_spike_at else 0.01, step, walltime=wall_start + step)
         writer.add_scalar("reward/side_a", float(step), step, walltime=wall_start + step)
+        # As runs logged the stage before the runner left out the env's copy of it.
+        for tag in ("curriculum/stage", "env/curriculum/stage"):
+            writer.add_scalar(tag, float(step // 10), step, walltime=wall_start + step)
     writer.close()
 
 
 def test_a_finished_run_is_served_from_its_tensorboard_logs(tmp_path):
     import viser
 
-    from symdex.dashboard.training import RunWatcher, ScalarBoard, smooth
+    from symdex.dashboard.training import RunWatcher, ScalarBoard, board_page, smooth
 
     write_events(tmp_path / "lift" / "tensorboard", kl_spike_at=7, wall_start=1e9)
     write_events(tmp_path / "lift_b", kl_spike_at=12, wall_start=2e9)  # events directly in the run folder
     server = viser.ViserServer(port=0, verbose=False)
-    board = ScalarBoard(server.gui)
+    board = ScalarBoard(server.gui, page=board_page(server, "SYMDEX · training runs: lift, lift_b"))
     watcher = RunWatcher(board, [tmp_path / "lift", tmp_path / "lift_b"])
     viewer = ViserClient(server.get_port())
     try:
         watcher.read()
         kl = viewer.wait_for(lambda: chart(viewer, "loss/side_a/kl"), what="the KL chart")
+        # Each chart in the page's grid, the env's copy of the stage not charted a second time.
+        charts = {m["uuid"]: m["props"]["title"] for m in viewer.gui.values() if m["type"] == "GuiUplotMessage"}
+        assert sorted(charts.values()) == ["curriculum/stage", "loss/side_a/kl", "reward/side_a"]
+        assert viewer.wait_for(lambda: (state := viewer.page_state()) and set(state["grid"]) == set(charts),
+                               what="the grid")
+        assert any("`env/curriculum/stage` (the env's copy of `curriculum/stage`) not charted" in t
+                   for t in viewer.markdowns())
+        assert any("SYMDEX · training runs: lift, lift_b" in script for script in viewer.scripts)
         assert [s["label"] for s in kl["props"]["series"]] == \
                ["step", "lift (raw)", "lift", "lift_b (raw)", "lift_b"]
         raw = np.asarray(kl["props"]["data"][1])
@@ -286,12 +298,21 @@ def test_a_finished_run_is_served_from_its_tensorboard_logs(tmp_path):
 
         press(viewer, "Download CSV")
         rows = viewer.wait_for(lambda: viewer.download("scalars.csv"), what="the CSV").decode().splitlines()
-        assert rows[0] == "run,tag,step,wall_time,value" and len(rows) == 1 + 2 * 2 * 20
+        assert rows[0] == "run,tag,step,wall_time,value" and len(rows) == 1 + 2 * 4 * 20
         spike = next(r for r in rows if r.startswith("lift_b,loss/side_a/kl,12,"))
         assert spike.split(",")[3] == "2000000012.000" and float(spike.split(",")[4]) == pytest.approx(1.04)
     finally:
         viewer.close()
         server.stop()
+
+
+def test_training_runs_sit_in_a_panel_of_their_own_beside_a_rollout(dashboard, client, tmp_path):
+    write_events(tmp_path / "lift", kl_spike_at=3, wall_start=1e9)
+    dashboard.watch_runs([str(tmp_path / "lift")])
+    kl = client.wait_for(lambda: chart(client, "loss/side_a/kl"), what="the run's charts")
+    assert "GuiPanelMessage" in client.message_types
+    state = client.wait_for(lambda: (s := client.page_state()) and kl["uuid"] in s["grid"] and s, what="the grid")
+    assert kl["uuid"] not in state["cursor"]  # iterations on its x axis, not the rollout's steps
 
 
 class OrbitReachEnv:
@@ -358,13 +379,51 @@ def test_task_rollout_follows_the_env_contract(tabletop, tabletop_symmetry):
     assert first["steps"] == {"all worlds": 1.0} and set(first["reward/still"]) == {"reach"}
     ended = frames[2]  # the episode ended at its third step: a new orbit starts
     assert ended.episode == 1 and ended.curves["successful episodes"] == {"s0": 1.0, "g·s0": 1.0}
-    assert ended.ended == "s0: success · g·s0: success" and not frames[1].ended
+    assert ended.ended == "s0: success at step 3 · g·s0: success at step 3" and not frames[1].ended
     assert ended.holders.tolist() == [[0, 1], [1, 0]]
     assert "| s0 | right_robot | left_robot |" in ended.assignment
     assert all(f.mirror.joints < SYMMETRIC_TOL and f.mirror.bodies < SYMMETRIC_TOL for f in frames)
     np.testing.assert_allclose(
         MirrorMeter(tabletop, tabletop_symmetry)(tabletop.robot_q(), tabletop.body_poses()).joints,
         frames[-1].mirror.joints)
+
+
+class StaggeredReachEnv(OrbitReachEnv):
+    """OrbitReachEnv whose world s0 succeeds at its third step and g·s0 times out at its fifth; a
+    world that ends is reset alone, at random, as the vec_env contract resets finished worlds."""
+
+    def step(self, actions: torch.Tensor):
+        self.sim.step(actions)
+        self.episode_length_buf += 1
+        rewards = -(self._arms() ** 2).sum(dim=2).float()
+        dones = self.episode_length_buf >= torch.tensor([3, 5])
+        extras = {"time_outs": dones & torch.tensor([False, True]), "success": dones & torch.tensor([True, False]),
+                  "element": torch.tensor([0, 1]), "log": {"reward/reach/still": float(rewards[:, 0].mean())}}
+        for n in torch.nonzero(dones).flatten().tolist():
+            q = self.sim.robot_q()
+            q[n] = np.clip(self.sim.default_q + np.random.default_rng(n).normal(0, 0.3, 44), *self.sim.joint_limits())
+            self.sim.reset(np.arange(2) == n, q)
+            self.episode_length_buf[n] = 0
+        return self.get_observations(), rewards, dones, extras
+
+
+def test_a_world_that_ends_first_is_held_and_both_outcomes_are_kept(tabletop, tabletop_symmetry):
+    rollout = TaskRollout(StaggeredReachEnv(tabletop, tabletop_symmetry), task="reach")
+    rollout.set_action_mode("random, mirrored")
+    rollout.reset(4)
+    frames = [rollout.step() for _ in range(6)]
+    assert [f.ended for f in frames] == ["", "", "s0: success at step 3 · g·s0: plays on", "",
+                                         "s0: success at step 3 · g·s0: time out at step 5", ""]
+    assert [f.episode for f in frames] == [0, 0, 0, 0, 1, 1]
+    assert frames[4].curves["successful episodes"] == {"s0": 1.0, "g·s0": 0.0}
+    # s0 is held where it ended while g·s0 plays on (its actions still mirrored: the error grows as
+    # the held world stands and the other moves), and both start the next episode on one orbit.
+    np.testing.assert_array_equal(frames[2].body_q[0], frames[3].body_q[0])
+    np.testing.assert_array_equal(frames[3].body_q[0], frames[4].body_q[0])
+    assert np.abs(frames[3].body_q[1] - frames[2].body_q[1]).max() > 1e-4
+    assert set(frames[3].curves["reward"]) == {"reach, g·s0", "rest, g·s0"}  # the held world's reward is not its
+    assert "reward/still" not in frames[3].curves  # the env's averages mix in s0's next episode
+    assert frames[5].mirror.joints < SYMMETRIC_TOL
 
 
 def test_c4_scene_shows_four_turned_copies():
@@ -411,7 +470,7 @@ def test_bad_input_stops_the_dashboard_before_the_build_in_one_line(tmp_path, ca
         raise AssertionError("a simulation was built")
 
     for builder in ("symdex.train.build", "symdex.policy.build_for_policy", "symdex.sim.simulation.Simulation",
-                    "symdex.dashboard.recording.build_model", "symdex.dashboard.app.serve_forever"):
+                    "symdex.sim.simulation.build_model", "symdex.dashboard.app.serve_forever"):
         monkeypatch.setattr(builder, built)
     monkeypatch.setattr(warp, "is_cuda_available", lambda: False)  # as on a machine without a GPU
     small = dataclasses.asdict(load_train_config("cpu_default", ["model.hidden_dims=[16, 16]"]))
@@ -436,11 +495,27 @@ def test_bad_input_stops_the_dashboard_before_the_build_in_one_line(tmp_path, ca
             (["--task", "box_lfit"], f"'box_lfit' is neither a task {sorted(TASKS)} nor a scene "
                                      f"{[name for name in scene_names() if name not in TASKS]}"),
             (["--task", "tabletop", "--device", "cuda"], "Warp finds no CUDA device on this machine; use --device cpu"),
-            (["--task", "tabletop", "--checkpoint", "model.pt"], f"--checkpoint needs a task ({', '.join(sorted(TASKS))})")):
+            (["--task", "tabletop", "--checkpoint", "model.pt"], f"--checkpoint needs a task ({', '.join(sorted(TASKS))})"),
+            (["--task", "handover", "--checkpoint", str(tmp_path / "small.pt")],
+             f"{tmp_path / 'small.pt'} is a box_lift policy; use --task box_lift")):
         with pytest.raises(SystemExit) as stop:
             main([*argv, "--port", "0"])
         err = capsys.readouterr().err
         assert stop.value.code == 2 and message in err and len(err.strip().splitlines()) == 1, (argv, err)
+
+
+def test_a_misspelt_command_line_is_refused_before_the_simulator_loads(tmp_path):
+    """Names and files are checked first: a misspelt task, a missing run or recording is refused
+    without importing torch, Warp or Newton (seconds each), and the names checked are the registry's."""
+    from symdex.preflight import task_names
+
+    assert task_names() == sorted(TASKS)
+    probe = ("import sys\nfrom symdex.dashboard.__main__ import main\ntry:\n    main(sys.argv[1:])\n"
+             "except SystemExit:\n    print(sorted(m for m in ('torch', 'warp', 'newton') if m in sys.modules))")
+    for argv in (["--task", "box_lfit"], ["--run", str(tmp_path / "no_run")], ["--replay", str(tmp_path / "x.npz")],
+                 ["--task", "box_lift", "--checkpoint", str(tmp_path / "missing.pt")]):
+        done = subprocess.run([sys.executable, "-c", probe, *argv], capture_output=True, text=True, timeout=120)
+        assert done.stdout.strip() == "[]" and done.stderr.count("\n") == 1, (argv, done.stdout, done.stderr)
 
 
 def test_timeline_steps_back_seeks_and_plays_at_a_speed(client, dashboard):
@@ -484,6 +559,100 @@ def test_timeline_steps_back_seeks_and_plays_at_a_speed(client, dashboard):
     choose(client, "GuiDropdownMessage", "Speed", "1×")
 
 
+def test_keys_step_seek_and_play_and_every_chart_marks_the_step_on_show(client, dashboard):
+    choose(client, "GuiNumberMessage", "Seed", 22)
+    wait_step(client, 0)
+    # The keys are commands of viser's palette with hotkeys: what the browser sends on a key press.
+    assert {"Play or pause", "Step back", "Step forward", "First step", "Last step"} <= set(client.commands)
+    for step in (1, 2, 3):
+        client.trigger("Step forward")  # at the newest step: simulated
+        wait_step(client, step)
+    client.trigger("Step back")
+    wait_step(client, 2)
+    client.trigger("First step")
+    wait_step(client, 0)
+    client.trigger("Last step")
+    wait_step(client, 3)
+    assert len(dashboard.timeline) == 4
+    # The page's script draws a cursor at the step on show on the error plot and every subtask chart,
+    # and seeks with "Go to step" when one is clicked.
+    state = client.wait_for(lambda: (s := client.page_state()) and s["step"] == 3 and s, what="the page state")
+    charts = {m["uuid"]: m["props"]["title"] for m in client.gui.values() if m["type"] == "GuiUplotMessage"}
+    assert {charts.get(uuid) for uuid in state["cursor"]} == {"mirror error, log10", "joint tracking error [rad]"}
+    assert state["seek"] == client.element("GuiNumberMessage", "Go to step")["uuid"] and state["episodes"] == []
+    assert any("SYMDEX · tabletop" in script for script in client.scripts)  # the tab's title
+    client.trigger("Play or pause")
+    client.wait_for(lambda: not dashboard.viewer.is_paused(), what="playing")
+    client.trigger("Play or pause")
+    client.wait_for(lambda: dashboard.viewer.is_paused(), what="paused again")
+
+
+def test_a_threshold_is_typed_in_scientific_notation_and_a_mistyped_one_is_refused_in_a_line(client, dashboard):
+    threshold = client.element("GuiTextMessage", "Threshold")["uuid"]
+    for text, value in (("1e-4", 1e-4), ("1e-5", 1e-5), ("0.002", 2e-3)):
+        client.set_value(threshold, text)
+        client.wait_for(lambda: dashboard.threshold_value == value, what=f"threshold {text}")
+        # Mirrored random actions stay within round-off: no step is above any of these.
+        client.wait_for(lambda: any(f"no stored step is above {value:.2e}" in t for t in client.markdowns()),
+                        what=f"the forensics at {text}")
+    client.set_value(threshold, "1e-")
+    said = client.wait_for(lambda: next((t for t in client.markdowns() if t.startswith("threshold ")), None),
+                           what="the refusal")
+    assert said == "threshold '1e-' is not a number: write one as 1e-4 or 0.0001; still 2e-03"
+    assert dashboard.threshold_value == 2e-3
+    client.set_value(threshold, "1e-3")
+    client.wait_for(lambda: dashboard.threshold_value == 1e-3, what="the threshold back")
+
+
+def test_a_long_seek_shows_on_the_page_and_is_cancelled(client, dashboard):
+    choose(client, "GuiNumberMessage", "Seed", 23)
+    wait_step(client, 0)
+    choose(client, "GuiNumberMessage", "Go to step", 100_000)
+    line = client.wait_for(lambda: next((t for t in client.markdowns()
+                                         if t.startswith("**Simulating to step 100000**")), None), what="the seek's status")
+    assert "at step" in line
+    cancel = client.wait_for(lambda: (e := client.element("GuiButtonMessage", "Cancel")) and e["props"]["visible"]
+                             and e, what="the Cancel button")
+    client.set_value(cancel["uuid"], True)
+    stopped = client.wait_for(lambda: next((t for t in client.markdowns() if "cancelled" in t), None),
+                              what="the seek cancelled")
+    assert stopped.startswith("stopped simulating to step 100000 at step ")
+    client.wait_for(lambda: not client.element("GuiButtonMessage", "Cancel")["props"]["visible"], what="Cancel hidden")
+    assert 1 < dashboard.frame.step < 100_000
+
+
+def test_slow_calls_say_so_on_the_page_and_when_warp_compiles(tmp_path, capsys):
+    from symdex.dashboard.page import PageStatus, SlowCalls
+    from symdex.dashboard.training import quiet_server
+
+    server = quiet_server("127.0.0.1", 0, "slow calls")
+    viewer = ViserClient(server.get_port())
+    status = PageStatus(server)
+    cache = tmp_path / "kernels"
+    cache.mkdir()
+    slow = SlowCalls(status, str(cache), poll_s=0.05)
+    try:
+        with slow.watching("simulating step 1"):
+            time.sleep(0.3)
+        assert not status.busy  # quick: nothing shown
+        with slow.watching("simulating step 1"):
+            said = viewer.wait_for(lambda: next((t for t in viewer.markdowns()
+                                                 if t.startswith("**Simulating step 1**")), None), what="the slow call")
+            assert said.endswith(" s so far")
+            (cache / "wp_symdex_new_module").mkdir()  # what Warp adds as it compiles a module
+            compiling = viewer.wait_for(lambda: next((t for t in viewer.markdowns() if "compiling" in t), None),
+                                        what="the compile named")
+            assert "Warp is compiling kernels, once for this machine (1 new in its cache)" in compiling
+        viewer.wait_for(lambda: not status.busy and not any(t.startswith("**Simulating") for t in viewer.markdowns()
+                                                            if t), what="the status cleared")
+        said = capsys.readouterr().out
+        assert said == "symdex: simulating step 1: Warp is compiling kernels (cached for next time)\n"
+    finally:
+        slow.close()
+        viewer.close()
+        server.stop()
+
+
 def test_camera_presets_and_marker_toggles(client, dashboard):
     def view(preset: str, looks_right, group: str = "Camera") -> None:
         client.set_value(client.element("GuiButtonGroupMessage", group)["uuid"], preset)
@@ -522,14 +691,52 @@ class PlantedAsymmetry(SceneRollout):
         return super().step()
 
 
-def diverging_instances(client: ViserClient) -> np.ndarray:
-    """Positions of the shape instances drawn in the diverging-body colour (yellow)."""
+def drawn_instances(client: ViserClient) -> tuple[np.ndarray, np.ndarray]:
+    """Every drawn shape instance's position and colour (0-255), all batches together."""
     with client.lock:
         batches = [(np.asarray(n["props"]["batched_positions"], dtype=np.float64).reshape(-1, 3),
-                    np.asarray(n["props"]["batched_colors"]).reshape(-1, 3))
+                    np.asarray(n["props"]["batched_colors"], dtype=np.float64).reshape(-1, 3))
                    for n in client.scene.values() if n["type"] == "BatchedMeshesMessage"]
-    red = [p[(c[:, 0] > 230) & (c[:, 1] > 200) & (c[:, 2] < 40)] for p, c in batches if len(c) == len(p)]
-    return np.concatenate(red or [np.zeros((0, 3))])
+    batches = [(p, c) for p, c in batches if len(p) == len(c)]
+    return (np.concatenate([p for p, _ in batches] or [np.zeros((0, 3))]),
+            np.concatenate([c for _, c in batches] or [np.zeros((0, 3))]))
+
+
+def on_error_scale(colours: np.ndarray) -> np.ndarray:
+    """Where along the mirror-error colour map (0: at the threshold, 3: 1000 times it) each colour
+    lies, NaN for a colour off it (a subtask's tint, an untinted body)."""
+    from symdex.dashboard.app import ERROR_STOPS
+
+    stops = ERROR_STOPS * 255.0
+    where = np.full(len(colours), np.nan)
+    for k in range(len(stops) - 1):
+        a, b = stops[k], stops[k + 1]
+        share = np.clip((colours - a) @ (b - a) / ((b - a) @ (b - a)), 0.0, 1.0)
+        near = np.linalg.norm(colours - (a + share[:, None] * (b - a)), axis=1) < 3.0
+        where[near & np.isnan(where)] = (k + share)[near & np.isnan(where)]
+    return where
+
+
+def diverging_instances(client: ViserClient) -> tuple[np.ndarray, np.ndarray]:
+    """Positions of the shape instances drawn in a mirror-error colour, and where on its scale."""
+    positions, colours = drawn_instances(client)
+    where = on_error_scale(colours)
+    return positions[~np.isnan(where)], where[~np.isnan(where)]
+
+
+def test_error_colours_grade_by_decades_over_the_threshold_and_the_threshold_reads_scientific_notation():
+    from symdex.dashboard.app import ERROR_STOPS, error_colours, error_legend, parse_threshold
+
+    colours = error_colours(np.array([1e-3, 1e-2, 3e-2, 1e-1, 1.0, 10.0]), 1e-3)
+    np.testing.assert_allclose(colours[[0, 1, 3, 4]], ERROR_STOPS)
+    np.testing.assert_allclose(colours[5], ERROR_STOPS[-1])  # past 1000x: the last colour
+    assert on_error_scale(colours[2:3] * 255.0)[0] == pytest.approx(1.0 + np.log10(3.0), abs=0.02)
+    assert [parse_threshold(text) for text in ("1e-4", "1e-5", " 2.5E-3 ", "0.0001")] == [1e-4, 1e-5, 2.5e-3, 1e-4]
+    for text, message in (("-14", "a threshold is a positive number"), ("1e", "'1e' is not a number"),
+                          ("0", "a threshold is a positive number")):
+        with pytest.raises(ValueError, match=message):
+            parse_threshold(text)
+    assert "1e-04</span>" in error_legend(1e-4) and "1e-01+</span>" in error_legend(1e-4)
 
 
 def test_mirror_error_forensics_find_a_planted_asymmetry(tabletop_symmetry):
@@ -541,8 +748,8 @@ def test_mirror_error_forensics_find_a_planted_asymmetry(tabletop_symmetry):
     try:
         viewer.wait_for(lambda: viewer.element("GuiButtonMessage", "First step above threshold"), what="the GUI")
         choose(viewer, "GuiDropdownMessage", "Measure", "joints [rad]")
-        choose(viewer, "GuiNumberMessage", "Threshold", 1e-3)
-        viewer.wait_for(lambda: board.threshold.value == 1e-3 and board.measure.value == "joints [rad]",
+        choose(viewer, "GuiTextMessage", "Threshold", "1e-3")
+        viewer.wait_for(lambda: board.threshold_value == 1e-3 and board.measure.value == "joints [rad]",
                         what="the threshold")
         # Nothing stored is above it: the live rollout is simulated until a step is.
         press(viewer, "First step above threshold")
@@ -552,10 +759,15 @@ def test_mirror_error_forensics_find_a_planted_asymmetry(tabletop_symmetry):
         assert board.frame.mirror.worst_body.startswith("left_") and board.frame.mirror.worst_body.endswith(" in g·s0")
         viewer.wait_for(lambda: any("**6**, at left_robot/joint4 in g·s0" in t for t in viewer.markdowns()),
                         what="the first crossing named")
-        # The diverging bodies are drawn yellow: world g·s0's left arm (drawn at +y) and its partner in s0.
-        highlighted = viewer.wait_for(lambda: [r] if len(r := diverging_instances(viewer)) else None,
-                                      what="highlighted bodies")[0]
+        # The diverging bodies are coloured by how far over the threshold: world g·s0's left arm (drawn
+        # at +y) and its partner in s0, graded (not one colour), the worst of them the furthest along.
+        highlighted, graded = viewer.wait_for(lambda: (r := diverging_instances(viewer)) and len(r[0]) and r,
+                                              what="highlighted bodies")
         assert (highlighted[:, 1] > 0).any() and (highlighted[:, 1] < 0).any()
+        assert len(np.unique(np.round(graded, 1))) >= 3, graded
+        errors = board.frame.mirror.body_errors
+        assert graded.max() == pytest.approx(np.log10(errors.max() / 1e-3), abs=0.05)
+        assert graded.min() >= 0.0
 
         # The error plot: log10 of the errors at every stored step, the jump at step 6.
         plot = viewer.wait_for(lambda: (p := chart(viewer, "mirror error, log10")) and len(p["props"]["data"][0]) == 7
@@ -568,7 +780,7 @@ def test_mirror_error_forensics_find_a_planted_asymmetry(tabletop_symmetry):
         go = viewer.element("GuiButtonGroupMessage", "Go")["uuid"]
         viewer.set_value(go, "|◀")
         wait_step(viewer, 0)
-        viewer.wait_for(lambda: len(diverging_instances(viewer)) == 0, what="no highlighted bodies at step 0")
+        viewer.wait_for(lambda: len(diverging_instances(viewer)[0]) == 0, what="no highlighted bodies at step 0")
         press(viewer, "First step above threshold")
         wait_step(viewer, 6)
         assert len(board.timeline) == 7
@@ -578,13 +790,139 @@ def test_mirror_error_forensics_find_a_planted_asymmetry(tabletop_symmetry):
 
 
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
+needs_chromium = pytest.mark.skipif(CHROMIUM is None, reason="headless Chromium is not installed (Debian: apt-get "
+                                                               "install -y --no-install-recommends chromium); .ci/run "
+                                                               "installs it")
+# Ready when the readout and both canvases (the 3-D view and a uPlot chart) are on the page.
+PAGE_READY = "document.body.innerText.includes('mirror error') && document.querySelectorAll('canvas').length > 1"
 
 
-@pytest.mark.skipif(CHROMIUM is None, reason="headless Chromium is not installed (Debian: apt-get install -y "
-                                              "--no-install-recommends chromium); .ci/run installs it")
-@pytest.mark.skipif(CHROMIUM is None, reason="headless Chromium is not installed (Debian: apt-get install -y "
-                                              "--no-install-recommends chromium); .ci/run installs it")
-def test_in_headless_chromium_the_page_draws_and_exports_every_step(dashboard, client, tmp_path):
+def browser_of(dashboard: Dashboard):
+    """The newest client of the dashboard: the browser the test opened last."""
+    return max(dashboard.server.get_clients().values(), key=lambda c: c.client_id)
+
+
+def project(camera, points: np.ndarray) -> np.ndarray:
+    """Where ``points`` (n, 3) fall in a browser's 3-D view (pixels from its top left), from the
+    camera it reported: OpenCV's convention (x right, y down, z forward), a vertical field of view."""
+    rotation = quat_to_matrix(np.roll(np.asarray(camera.wxyz, dtype=np.float64), -1))  # wxyz -> xyzw
+    local = (points - np.asarray(camera.position)) @ rotation
+    focal = camera.image_height / 2.0 / np.tan(camera.fov / 2.0)
+    return np.stack([camera.image_width / 2.0 + focal * local[:, 0] / local[:, 2],
+                     camera.image_height / 2.0 + focal * local[:, 1] / local[:, 2]], axis=1)
+
+
+def click(call, label: str) -> None:
+    """A click on the page's button (or button group segment) labelled ``label``."""
+    call("Runtime.evaluate", expression=f"[...document.querySelectorAll('button')].find(b => b.innerText.trim() === "
+                                        f"{json.dumps(label)}).click()")
+
+
+def chart_point(call, uuid: str, step: float) -> tuple[float, float]:
+    """Where on the page a chart (by element id) plots ``step``, halfway up its plot area."""
+    return tuple(evaluate(call, f"""(() => {{ const u = window.__viserTestpoints.uplots[{json.dumps(uuid)}].chart;
+        u.root.scrollIntoView(); const r = u.over.getBoundingClientRect();
+        return [r.left + u.valToPos({step}, 'x'), r.top + r.height / 2]; }})()"""))
+
+
+def type_into(call, label: str, text: str) -> str:
+    """Replace what the text input labelled ``label`` holds with ``text``, keystroke by keystroke as
+    typed; returns what the input then shows."""
+    find = f"""(() => {{ let row = [...document.querySelectorAll('*')].find(e => e.childElementCount === 0
+        && e.textContent.trim() === {json.dumps(label)});
+        for (let i = 0; i < 6 && row && !row.querySelector('input'); i++) row = row.parentElement;
+        return row.querySelector('input'); }})()"""
+    evaluate(call, f"(() => {{ const input = {find}; input.focus(); input.select(); }})()")
+    for character in text:
+        call("Input.insertText", text=character)
+    return evaluate(call, f"{find}.value")
+
+
+@needs_chromium
+def test_in_headless_chromium_the_panel_covers_no_world_the_keys_step_and_charts_mark_and_seek(dashboard, client,
+                                                                                            tmp_path):
+    choose(client, "GuiNumberMessage", "Seed", 31)
+    wait_step(client, 0)
+    drawn = dashboard.frame.body_q[1, :, :3].astype(np.float64) + dashboard.layout.offsets[1]  # g·s0's bodies
+    with chromium_page(dashboard.url, str(tmp_path / "profile"), chromium=CHROMIUM, ready_js=PAGE_READY,
+                       size=(1280, 800), timeout=300) as call:
+        browser = browser_of(dashboard)
+        # The panel is docked beside the 3-D view, and every preset frames g·s0 inside what is left:
+        # at each of its bodies the page's top element is the 3-D view, not the panel.
+        for width, height in ((1280, 800), (1600, 1000)):
+            call("Emulation.setDeviceMetricsOverride", width=width, height=height, deviceScaleFactor=1, mobile=False)
+            client.wait_for(lambda: 0 < browser.camera.image_width < width - 300 and browser.camera.image_height
+                            == height, what=f"the 3-D view at {width}x{height}")
+            for preset in CAMERAS:
+                click(call, preset)
+                time.sleep(1.0)  # the preset's camera set, and the browser's report of it back
+                at = project(browser.camera, drawn)
+                assert np.all((at > 10) & (at < [browser.camera.image_width - 10, browser.camera.image_height - 10])), \
+                    (width, preset, at)
+                tops = evaluate(call, "JSON.stringify(" + json.dumps(at.tolist()) + ".map(([x, y]) => { const e = "
+                                "document.elementFromPoint(x, y); return e.tagName + (e.closest('.uplot') ? ' chart' "
+                                ": ''); }))")
+                assert set(json.loads(tops)) == {"CANVAS"}, (width, preset, tops)
+        click(call, "front")
+        time.sleep(1.0)
+
+        # The arrows step (and no longer turn the camera), Home and End jump, space plays and pauses.
+        camera = np.asarray(browser.camera.position).copy()
+        for step in (1, 2, 3):
+            press_key(call, "ArrowRight")
+            wait_step(client, step)
+        press_key(call, "ArrowLeft")
+        wait_step(client, 2)
+        press_key(call, "Home")
+        wait_step(client, 0)
+        press_key(call, "End")
+        wait_step(client, 3)
+        np.testing.assert_allclose(browser.camera.position, camera, atol=1e-6)
+        press_key(call, " ")
+        client.wait_for(lambda: not dashboard.viewer.is_paused(), what="playing")
+        press_key(call, " ")
+        client.wait_for(lambda: dashboard.viewer.is_paused(), what="paused")
+        press_key(call, "Home")
+        press_key(call, "ArrowRight")
+        shown = wait_step(client, 1)[0]
+
+        # Every chart draws the cursor at the step on show (once the browser has it: a busy page applies
+        # the GUI's updates late); a click on a chart seeks to its step there.
+        state = client.wait_for(lambda: (s := client.page_state()) and s["step"] == shown and s, what="the cursor")
+        drawn = ("(() => { const text = document.getElementById('symdex-page').dataset.state; return "
+                 "JSON.parse(text).step === %d && JSON.parse(text).cursor.every(uuid => "
+                 "window.__viserTestpoints.uplots[uuid]?.chart.symdexDrawn === text); })()" % shown)
+        deadline = time.monotonic() + 30.0
+        while not evaluate(call, drawn):
+            assert time.monotonic() < deadline, "the browser never drew the cursor"
+            time.sleep(0.2)
+        for uuid in state["cursor"]:
+            x, y = chart_point(call, uuid, shown)
+            colour = evaluate(call, f"""(() => {{ const u = window.__viserTestpoints.uplots[{json.dumps(uuid)}].chart;
+                const x = Math.round(u.valToPos({shown}, 'x', true));
+                return [...u.ctx.getImageData(x - 2, Math.round(u.bbox.top + u.bbox.height / 3), 5, 1).data]; }})()""")
+            assert [240, 140, 0, 255] in [colour[i:i + 4] for i in range(0, 20, 4)], (uuid, colour)
+        x, y = chart_point(call, state["cursor"][0], 2)
+        for kind in ("mousePressed", "mouseReleased"):
+            call("Input.dispatchMouseEvent", type=kind, x=x, y=y, button="left", clickCount=1)
+        wait_step(client, 2)
+
+        # A threshold typed in scientific notation is taken as written (Mantine's number input made
+        # 1e-4 into -14 and 1e-5 into 0).
+        for text, value in (("1e-4", 1e-4), ("1e-5", 1e-5)):
+            assert type_into(call, "Threshold", text) == text
+            client.wait_for(lambda: dashboard.threshold_value == value, what=f"the threshold {text}")
+            client.wait_for(lambda: any(f"no stored step is above {value:.2e}" in t for t in client.markdowns()),
+                            what="no step above it")
+        type_into(call, "Threshold", "1e-3")
+        client.wait_for(lambda: dashboard.threshold_value == 1e-3, what="the threshold back")
+
+
+@needs_chromium
+def test_in_headless_chromium_frames_export_stamped_while_the_page_stays_live_and_an_export_cancels(
+        dashboard, client, tmp_path):
+    from PIL import Image
+
     choose(client, "GuiNumberMessage", "Seed", 4)
     wait_step(client, 0)
     choose(client, "GuiNumberMessage", "Go to step", 2)
@@ -592,26 +930,51 @@ def test_in_headless_chromium_the_page_draws_and_exports_every_step(dashboard, c
     folder = tmp_path / "frames"
     choose(client, "GuiTextMessage", "Export folder", str(folder))
     client.wait_for(lambda: dashboard.export_folder.value == str(folder), what="the folder name to arrive")
-    from PIL import Image  # installed with tensorboard
-
-    # Ready when the readout and both canvases (the 3-D view and a uPlot chart) are on the page.
-    ready = "document.body.innerText.includes('mirror error') && document.querySelectorAll('canvas').length > 1"
-    with chromium_page(dashboard.url, str(tmp_path / "profile"), chromium=CHROMIUM, ready_js=ready) as call:
+    # A small page: software WebGL renders a frame in seconds.
+    with chromium_page(dashboard.url, str(tmp_path / "profile"), chromium=CHROMIUM, ready_js=PAGE_READY,
+                       size=(900, 600), timeout=300) as call:
         # The browser that asks renders the frames: the button is pressed in Chromium, not by the test client.
-        time.sleep(5.0)  # the 3-D view settles
+        time.sleep(3.0)  # the 3-D view settles
         shot = np.asarray(Image.open(io.BytesIO(base64.b64decode(
             call("Page.captureScreenshot", format="png")["data"]))).convert("RGB"))
-        assert shot.shape[0] > 500 and shot.shape[1] > 800
-        # The 3-D view (left half) shows the scene, not a blank canvas: many distinct colours.
-        view = shot[:, : shot.shape[1] // 2]
+        # The 3-D view (left of the panel) shows the scene, not a blank canvas: many distinct colours.
+        view = shot[:, : shot.shape[1] // 3]
         assert view.std() > 10 and len(np.unique(view.reshape(-1, 3), axis=0)) > 100
-        call("Runtime.evaluate", expression="[...document.querySelectorAll('button')]"
-                                            ".find(b => b.innerText.includes('Export frames')).click()")
-        client.wait_for(lambda: any(t.startswith("exported 3 frames") for t in client.markdowns()), timeout=90,
+        click(call, "Export frames (PNG)")
+        # The page stays live: its status counts the frames, and what it is asked meanwhile happens.
+        client.wait_for(lambda: any(t.startswith("**Exporting frames**: ") for t in client.markdowns()),
+                        what="the export's status")
+        choose(client, "GuiCheckboxMessage", "World labels", False)
+        client.wait_for(lambda: client.scene["/symmetry/label_s0"].get("visible") is False, what="labels hidden")
+        choose(client, "GuiCheckboxMessage", "World labels", True)
+        client.wait_for(lambda: any(t.startswith("exported 3 frames") for t in client.markdowns()), timeout=120,
                         what="the export")
-    images = [np.asarray(Image.open(folder / f"frame_{step:05d}.png").convert("RGB")) for step in range(3)]
-    assert all(image.shape[0] > 300 and image.std() > 10 for image in images)
-    assert np.abs(images[2].astype(int) - images[0].astype(int)).max() > 0  # the arms moved
+        assert dashboard.frame.step == 2  # back where it was
+        images = [Image.open(folder / f"frame_{step:05d}.png") for step in range(3)]
+        assert [image.text["step"] for image in images] == ["0", "1", "2"]
+        pixels = [np.asarray(image.convert("RGB")).astype(int) for image in images]
+        assert all(p.shape[0] > 300 and p.std() > 10 for p in pixels)
+        assert np.abs(pixels[2] - pixels[0]).max() > 0  # the arms moved
+        # The stamp: light text on a dark box in the top-left corner.
+        corner = pixels[0][8:24, 8:60]
+        assert corner.min() < 40 and corner.max() > 200
+
+        # Cancelled after its first frame, an export stops there.
+        for step in range(3, 8):
+            press(client, "Step")
+            wait_step(client, step)
+        for image in folder.glob("*.png"):
+            image.unlink()
+        click(call, "Export frames (PNG)")
+        client.wait_for(lambda: (e := client.element("GuiButtonMessage", "Cancel")) and e["props"]["visible"],
+                        what="the Cancel button")
+        client.wait_for(lambda: any(folder.glob("*.png")), timeout=60, what="a first frame")
+        press(client, "Cancel")
+        said = client.wait_for(lambda: next((t for t in client.markdowns() if t.startswith("export cancelled")), None),
+                               timeout=60, what="the cancel")
+        done = int(said.split(" after ")[1].split(" of ")[0])
+        assert said.endswith(f"of 8 frames, in `{folder}`") and done < 8
+        assert dashboard.frame.step == 7
 
 
 def write_policy_file(path, subtasks, actors, scale: float) -> dict[str, torch.Tensor]:
@@ -699,6 +1062,7 @@ def box_lift_board():
     board = Dashboard(rollout, port=0, seed=2)
     board.start()
     viewer = ViserClient(board.server.get_port())
+    viewer.wait_for(lambda: viewer.element("GuiButtonMessage", "Save recording"), what="the GUI")
     yield env, board, viewer
     viewer.close()
     board.close()
@@ -731,3 +1095,124 @@ def test_box_lift_targets_are_drawn_where_the_env_puts_them_mirrored_in_g_s0(box
     viewer.wait_for(lambda: viewer.scene["/targets/s0/box goal"].get("visible") is False, what="the targets hidden")
     choose(viewer, "GuiCheckboxMessage", "Task targets", True)
     viewer.wait_for(lambda: viewer.scene["/targets/s0/box goal"].get("visible") is True, what="the targets shown")
+
+
+def test_the_scripted_solution_plays_in_both_worlds_and_the_reward_chart_clips_its_bonus(box_lift_board):
+    from symdex.dashboard.plots import VIEWS
+
+    env, board, viewer = box_lift_board
+    actions = viewer.element("GuiDropdownMessage", "Actions")
+    assert "scripted" in actions["props"]["options"]
+    viewer.set_value(actions["uuid"], "scripted")
+    viewer.wait_for(lambda: any(t.startswith("**actions** scripted") for t in viewer.markdowns()), what="scripted")
+    wait_step(viewer, 0)
+    choose(viewer, "GuiDropdownMessage", "Speed", "as fast as possible")
+    choose(viewer, "GuiCheckboxMessage", "Pause", False)
+    # Each world plans its own squeeze and lift from its start: the mirror image of the other's.
+    end = viewer.wait_for(lambda: next((t for t in viewer.markdowns() if t.startswith("**last episode end**")), None),
+                          timeout=240, what="the episode's end")
+    choose(viewer, "GuiCheckboxMessage", "Pause", True)
+    assert end == "**last episode end** step 55: s0: success at step 55 · g·s0: success at step 55"
+    frames = [f for f in board.timeline.frames if f.episode == 0]
+    assert max(f.mirror.bodies for f in frames) < 1e-3, max(f.mirror.bodies for f in frames)
+    held = frames[-1].body_q[:, env.box.body, :3]  # where each world's box was held at the end
+    assert np.all(np.linalg.norm(held - env.task.goal, axis=1) < env.task.goal_tolerance), held
+    viewer.wait_for(lambda: viewer.page_state()["episodes"][:1] == [55], what="the episode's end on the charts")
+
+    # The success bonus dwarfs the shaping terms; the clipped view caps it, the log view compresses it.
+    def reward_values():
+        data = chart(viewer, "reward")["props"]["data"]
+        return np.asarray(data[0]), np.stack([np.asarray(column) for column in data[1:]], axis=1)
+
+    viewer.wait_for(lambda: board.viewer.is_paused(), what="the pause")
+    choose(viewer, "GuiDropdownMessage", "Chart values", VIEWS[0])  # sent in full once chosen
+    steps, raw = viewer.wait_for(lambda: (r := reward_values()) and r[0][-1] == board.timeline.last_step and r,
+                                 what="the reward chart")
+    for view, expected in ((VIEWS[1], np.clip(raw, *np.percentile(raw, (2, 98)))),
+                           (VIEWS[2], np.sign(raw) * np.log10(1 + np.abs(raw) / 0.01))):
+        choose(viewer, "GuiDropdownMessage", "Chart values", view)
+        viewer.wait_for(lambda: np.allclose(reward_values()[1], expected), what=view)
+    assert raw.max() > 3 * np.percentile(raw, 98)
+    choose(viewer, "GuiDropdownMessage", "Chart values", VIEWS[0])
+    viewer.wait_for(lambda: np.allclose(reward_values()[1], raw), what="the values as logged")
+
+
+def select(call, label: str, option: str) -> None:
+    """Pick ``option`` in the page's dropdown labelled ``label``, as a mouse does."""
+    evaluate(call, f"""(() => {{ let row = [...document.querySelectorAll('*')].find(e => e.childElementCount === 0
+        && e.textContent.trim() === {json.dumps(label)});
+        for (let i = 0; i < 6 && row && !row.querySelector('input'); i++) row = row.parentElement;
+        row.querySelector('input').click(); }})()""")
+    time.sleep(0.5)
+    click_option = (f"(o => o ? (o.click(), 'clicked') : 'none')([...document.querySelectorAll('[role=option]')]"
+                    f".find(o => o.innerText.trim() === {json.dumps(option)}))")
+    assert evaluate(call, click_option) == "clicked", f"no option {option!r} in {label!r}"
+
+
+def page_shot(call, step: int):
+    """A screenshot once the browser shows ``step`` (a busy page applies what it is sent late)."""
+    from PIL import Image
+
+    deadline = time.monotonic() + 60.0
+    while evaluate(call, "JSON.parse(document.getElementById('symdex-page').dataset.state).step") != step:
+        assert time.monotonic() < deadline, f"the browser never showed step {step}"
+        time.sleep(0.2)
+    time.sleep(2.0)  # the 3-D view's poses come after the page's state
+    return Image.open(io.BytesIO(base64.b64decode(call("Page.captureScreenshot", format="png")["data"])))
+
+
+@needs_chromium
+def test_in_headless_chromium_box_lift_plays_its_scripted_solution_to_success_in_both_worlds(box_lift_board, tmp_path):
+    env, board, viewer = box_lift_board
+    choose(viewer, "GuiDropdownMessage", "Speed", "as fast as possible")
+    with chromium_page(board.url, str(tmp_path / "profile"), chromium=CHROMIUM, ready_js=PAGE_READY,
+                       size=(1280, 800), timeout=300) as call:
+        select(call, "Actions", "scripted")
+        viewer.wait_for(lambda: board.source.action_mode == "scripted", what="scripted")
+        choose(viewer, "GuiNumberMessage", "Seed", 3)  # a fresh episode, whichever mode the board was in
+        wait_step(viewer, 0)
+        start = page_shot(call, 0)
+        press_key(call, " ")
+        end = viewer.wait_for(lambda: next((t for t in viewer.markdowns() if t.startswith("**last episode end**")),
+                                           None), timeout=240, what="the episode's end")
+        press_key(call, " ")
+        assert end == "**last episode end** step 55: s0: success at step 55 · g·s0: success at step 55"
+        viewer.wait_for(lambda: board.viewer.is_paused(), what="paused")
+        choose(viewer, "GuiNumberMessage", "Go to step", 55)  # the worlds as they ended, boxes held at the goal
+        wait_step(viewer, 55)
+        lifted = page_shot(call, 55)
+    # The page drew the run: in the 3-D view (left of the panel) the arms and boxes moved.
+    view = slice(0, 800)
+    before, after = (np.asarray(image.convert("RGB"))[:, view].astype(int) for image in (start, lifted))
+    changed = (np.abs(after - before).max(axis=2) > 30).mean()
+    assert after.std() > 10 and changed > 0.005, changed
+
+
+@needs_chromium
+def test_in_headless_chromium_a_runs_charts_are_a_grid(tmp_path):
+    from symdex.dashboard.training import RunWatcher, ScalarBoard, board_page, quiet_server
+
+    server = quiet_server("127.0.0.1", 0, "runs")
+    board = ScalarBoard(server.gui, title="Training runs", page=board_page(server, "SYMDEX · training runs: box_lift"))
+    RunWatcher(board, ["policies/box_lift"]).read()  # the shipped policy's run: 61 tags
+    try:
+        with chromium_page(f"http://127.0.0.1:{server.get_port()}", str(tmp_path / "profile"), chromium=CHROMIUM,
+                           ready_js="document.querySelectorAll('.uplot').length >= 60", size=(1600, 1000),
+                           timeout=240) as call:
+            measure = ("JSON.stringify([...document.querySelectorAll('.uplot')].map(e => { "
+                       "const r = e.getBoundingClientRect(); return [r.left, r.top, r.bottom]; }))")
+            deadline = time.monotonic() + 60.0
+            while True:  # the charts were made a column wide: the grid narrows them, and they resize
+                rects = json.loads(evaluate(call, measure))
+                if max(bottom - top for _, top, bottom in rects) < 400 or time.monotonic() > deadline:
+                    break
+                time.sleep(0.5)
+            assert evaluate(call, "document.title") == "SYMDEX · training runs: box_lift"
+        lefts = {round(left) for left, _, _ in rects}
+        height = max(bottom for _, _, bottom in rects) - min(top for _, top, _ in rects)
+        # 60 charts (the env's copy of the stage left out), four abreast: about a fifth of the 18,900 px
+        # one column of them took.
+        assert len(rects) == 60 and len(lefts) >= 4, (len(rects), lefts)
+        assert height < 6000, height
+    finally:
+        server.stop()

@@ -3,6 +3,7 @@
     python -m symdex.dashboard --task tabletop            # the bare scene, random mirrored actions
     python -m symdex.dashboard --task four_arm_table      # C4: four rotated copies
     python -m symdex.dashboard --task box_lift --checkpoint policies/box_lift/policy.pt
+    python -m symdex.dashboard --task handover            # its scripted solution under "Actions"
     python -m symdex.dashboard --replay rollout.npz
     python -m symdex.dashboard --run runs/lift --run runs/lift_b   # every logged scalar of two runs
     python -m symdex.dashboard --task box_lift --checkpoint runs/lift/export/policy.pt --run runs/lift
@@ -69,51 +70,44 @@ def main(argv: list[str] | None = None) -> None:
         parser.error("one of the arguments --task --replay --run is required")
 
     # Everything the command line names is checked before the build, which takes seconds (minutes on
-    # an empty kernel cache); the device first, as the imports for the rest take seconds too.
-    from symdex.preflight import UsageError, announce_kernel_builds, check_device, check_networks
-    from symdex.train import quiet_warp
-
-    quiet_warp()
-    try:
-        check_device(args.device, "--device")
-    except UsageError as error:
-        parser.exit(2, f"error: {error}\n")
+    # an empty kernel cache), and in order of what the checks cost: names and files first, before
+    # any import of Warp (seconds), torch (for a checkpoint) or Newton (the build's).
     from symdex.config import ConfigError
-    from symdex.dashboard.recording import RecordingError, ReplaySource, load_recording
+    from symdex.dashboard.recording import RecordingError, load_recording
     from symdex.dashboard.training import RunError, event_directory
-    from symdex.learning.runner import CheckpointError
-    from symdex.sim.assets import AssetError, scene_names, scene_path
-    from symdex.tasks import TASKS
+    from symdex.preflight import UsageError, check_device, task_names
+    from symdex.sim.assets import scene_names
 
+    tasks = task_names()
     try:
         for run in args.run:
             event_directory(run)
-        if args.task and args.task not in TASKS:
-            try:
-                scene_path(args.task)
-            except AssetError:
-                scenes = [name for name in scene_names() if name not in TASKS]
-                raise UsageError(f"--task {args.task!r} is neither a task {sorted(TASKS)} nor a scene "
-                                 f"{scenes}") from None
+        if args.task and args.task not in tasks:
+            if args.task not in scene_names():
+                scenes = [name for name in scene_names() if name not in tasks]
+                raise UsageError(f"--task {args.task!r} is neither a task {tasks} nor a scene {scenes}")
             if args.checkpoint:
-                raise UsageError(f"--checkpoint needs a task ({', '.join(sorted(TASKS))}); "
-                                 f"{args.task!r} is a bare scene")
-        if args.replay:
-            recording = load_recording(args.replay)
-        elif args.task in TASKS:
-            from symdex.policy import load_policy
+                raise UsageError(f"--checkpoint needs a task ({', '.join(tasks)}); {args.task!r} is a bare scene")
+        if args.checkpoint and not Path(args.checkpoint).is_file():
+            raise UsageError(f"cannot read checkpoint {args.checkpoint}: no such file")
+        if args.task in tasks:
             from symdex.train import load_train_config
 
             cfg = load_train_config(args.config) if args.config else None
-            trained = load_policy(args.checkpoint) if args.checkpoint else None
-            if trained is None and args.run and cfg is None:
+        if args.replay:
+            recording = load_recording(args.replay)
+        from symdex.train import quiet_warp
+
+        quiet_warp()  # before Warp's first use, which prints its banner otherwise
+        check_device(args.device, "--device")
+        trained = None
+        if args.task in tasks:
+            if args.checkpoint:
+                trained, cfg = checked_policy(args.checkpoint, args.task, cfg, args.config)
+            elif args.run and cfg is None:
                 cfg = run_config(args.run[0], args.task)
-            if trained is not None:
-                if cfg is not None:
-                    check_networks(trained.saved_config, cfg, args.checkpoint, f"--config {args.config}")
-                cfg = trained.train_config(cfg)
             cfg = dataclasses.replace(cfg or load_train_config("cpu_default"), task=args.task)
-    except (CheckpointError, ConfigError, RecordingError, RunError, UsageError) as error:
+    except (ConfigError, RecordingError, RunError, UsageError) as error:
         parser.exit(2, f"error: {error}\n")
     if not (args.task or args.replay):
         from symdex.dashboard.training import serve_runs
@@ -121,53 +115,85 @@ def main(argv: list[str] | None = None) -> None:
         serve_runs(args.run, host=args.host, port=args.port)
         return
 
-    announce_kernel_builds()
     from symdex.dashboard.app import Dashboard, serve_forever
-    from symdex.dashboard.rollout import RolloutSource, SceneRollout
-    from symdex.dashboard.task import NotAnOrbitEnv, TaskRollout
+    from symdex.dashboard.task import NotAnOrbitEnv
 
-    source: RolloutSource
-    if args.replay:
-        try:
-            source = ReplaySource(args.replay, recording, device=args.device)
-        except (AssetError, RecordingError) as error:
-            parser.exit(2, f"error: {error}\n")
-    elif args.task in TASKS:
-        from symdex.policy import build_for_policy
-        from symdex.train import build
+    def build():
+        """The rollout to show; called once the page is served, which says what the build is doing."""
+        if args.replay:
+            from symdex.dashboard.recording import ReplaySource
+            from symdex.sim.assets import AssetError
 
-        # One world per element of the task's group (C2: two, C4: four), built and networked as the
-        # config trains them.
-        order = TASKS[args.task][0].space.group.order
-        try:
-            follower = None
-            if trained is not None:
-                env, runner = build_for_policy(trained, order, args.device, args.seed, orbit=True, train_config=cfg)
-                policy = runner.env.policy({name: alg.actor for name, alg in runner.algorithms.items()})
-            elif args.run:
-                from symdex.dashboard.follow import CheckpointFollower
-
-                env, runner = build(cfg, num_envs=order, device=args.device, seed=args.seed, orbit=True)
-                actors = {name: alg.actor for name, alg in runner.algorithms.items()}
-                policy = runner.env.policy(actors)
-                follower = CheckpointFollower(Path(args.run[0]) / "checkpoints", runner.env.subtasks, actors)
-            else:
-                env, _ = build(cfg, num_envs=order, device=args.device, seed=args.seed, orbit=True)
-                policy = None
-            source = TaskRollout(env, policy, task=args.task, policy_name=args.checkpoint or "", follower=follower)
-        except (CheckpointError, ConfigError, KeyError, ValueError, NotAnOrbitEnv) as error:
-            parser.exit(2, f"error: {error.args[0] if isinstance(error, KeyError) else error}\n")
-    else:
+            try:
+                return ReplaySource(args.replay, recording, device=args.device)
+            except AssetError as error:  # a FileNotFoundError: the one-line refusals catch ValueErrors
+                raise UsageError(str(error)) from None
+        if args.task in tasks:
+            return build_task(args, cfg, trained)
+        from symdex.dashboard.rollout import SceneRollout
         from symdex.sim.simulation import SimConfig, Simulation
         from symdex.sim.symmetry import derive_symmetry
 
         group, r3 = SCENE_GROUPS.get(args.task, (C2, mirror_xz()))
         sim = Simulation(SimConfig(scene=args.task, num_worlds=group.order, device=args.device))
-        source = SceneRollout(sim, derive_symmetry(sim, group, r3))
-    dashboard = Dashboard(source, host=args.host, port=args.port, seed=args.seed)
+        return SceneRollout(sim, derive_symmetry(sim, group, r3))
+
+    from symdex.learning.runner import CheckpointError
+
+    try:
+        dashboard = Dashboard(build, host=args.host, port=args.port, seed=args.seed,
+                              announce=lambda line: print(line, flush=True))
+    except (CheckpointError, ConfigError, KeyError, ValueError, NotAnOrbitEnv) as error:
+        parser.exit(2, f"error: {error.args[0] if isinstance(error, KeyError) else error}\n")
     if args.run:
         dashboard.watch_runs(args.run)
     serve_forever(dashboard)
+
+
+def checked_policy(path: str, task: str, cfg, config_name: str | None):
+    """The policy file or checkpoint at ``path`` and the config that rebuilds its env (``cfg``, from
+    ``--config``, if given), refused in one line where it plays another task or other networks."""
+    from symdex.learning.runner import CheckpointError
+    from symdex.policy import load_policy
+    from symdex.preflight import UsageError, check_networks
+
+    try:
+        trained = load_policy(path)
+        trained_task = (trained.saved_config or {}).get("task")
+        if trained_task is not None and trained_task != task:
+            raise UsageError(f"{path} is a {trained_task} policy; use --task {trained_task}")
+        if cfg is not None:
+            check_networks(trained.saved_config, cfg, path, f"--config {config_name}")
+        return trained, trained.train_config(cfg)
+    except CheckpointError as error:
+        raise UsageError(str(error)) from None
+
+
+def build_task(args: argparse.Namespace, cfg, trained):
+    """A task's rollout, with one world per element of the task's group (C2: two, C4: four), built
+    and networked as the config trains them, driven by ``trained``, by the newest checkpoint of the
+    first ``--run``, or by the action modes alone (random, zero, the task's scripted solution)."""
+    from symdex.dashboard.task import TaskRollout
+    from symdex.policy import build_for_policy
+    from symdex.tasks import TASKS
+    from symdex.train import build
+
+    order = TASKS[args.task][0].space.group.order
+    follower = None
+    if trained is not None:
+        env, runner = build_for_policy(trained, order, args.device, args.seed, orbit=True, train_config=cfg)
+        policy = runner.env.policy({name: alg.actor for name, alg in runner.algorithms.items()})
+    elif args.run:
+        from symdex.dashboard.follow import CheckpointFollower
+
+        env, runner = build(cfg, num_envs=order, device=args.device, seed=args.seed, orbit=True)
+        actors = {name: alg.actor for name, alg in runner.algorithms.items()}
+        policy = runner.env.policy(actors)
+        follower = CheckpointFollower(Path(args.run[0]) / "checkpoints", runner.env.subtasks, actors)
+    else:
+        env, _ = build(cfg, num_envs=order, device=args.device, seed=args.seed, orbit=True)
+        policy = None
+    return TaskRollout(env, policy, task=args.task, policy_name=args.checkpoint or "", follower=follower)
 
 
 if __name__ == "__main__":

@@ -15,7 +15,7 @@ import numpy as np
 import viser
 import viser.transforms as tf
 
-from symdex.dashboard.rollout import world_labels
+from symdex.dashboard.frames import world_labels
 from symdex.groups import Representation
 
 GAP = 0.9  # m between neighbouring worlds' link origins; arms and fingers reach past them

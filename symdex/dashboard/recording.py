@@ -23,9 +23,8 @@ from pathlib import Path
 
 import numpy as np
 
-from symdex.dashboard.rollout import Frame, MirrorError, SourceInfo
+from symdex.dashboard.frames import Frame, MirrorError, SourceInfo
 from symdex.groups import CyclicGroup, Representation, SignedPerm
-from symdex.sim.simulation import build_model
 
 FORMAT = "symdex-rollout"
 VERSION = 3
@@ -125,6 +124,8 @@ class ReplaySource:
     def __init__(self, path: str | Path, recording: tuple[SourceInfo, list[Frame], str] | None = None,
                  device: str = "cpu") -> None:
         """``recording``: ``load_recording(path)``, if read already."""
+        from symdex.sim.simulation import build_model  # Newton: seconds to import, which reading a file does not need
+
         self.info, self.frames, self.action_mode = recording or load_recording(path)
         self.info = dataclasses.replace(self.info, title=f"Replay of `{path}`: {self.info.title}")
         worlds, bodies = self.frames[0].body_q.shape[:2]

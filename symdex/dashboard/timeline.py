@@ -12,7 +12,7 @@ from collections.abc import Iterable
 
 import numpy as np
 
-from symdex.dashboard.rollout import Frame
+from symdex.dashboard.frames import Frame
 
 MEASURES = {"bodies [m]": "bodies", "joints [rad]": "joints"}
 """The mirror errors a threshold can be put on: label -> ``MirrorError`` field."""
@@ -25,16 +25,21 @@ class Timeline:
         self.capacity = capacity
         self.frames: list[Frame] = []
         self.index = 0
+        self.episode_ends: list[int] = []  # the steps at which an episode ended (its frame counts it finished)
 
     def restart(self, frames: Iterable[Frame] = ()) -> None:
         self.frames = list(frames)[-self.capacity:]
         self.index = 0
+        self.episode_ends = [b.step for a, b in zip(self.frames, self.frames[1:]) if b.episode != a.episode]
 
     def append(self, frame: Frame) -> None:
         """Add the newest frame and show it."""
         if len(self.frames) >= self.capacity:
             # Dropping a tenth at a time, not one per step: deleting from a list's front is O(length).
             del self.frames[: max(1, self.capacity // 10)]
+            self.episode_ends = [step for step in self.episode_ends if step > self.frames[0].step]
+        if self.frames and frame.episode != self.frames[-1].episode:
+            self.episode_ends.append(frame.step)
         self.frames.append(frame)
         self.index = len(self.frames) - 1
 

@@ -1,9 +1,11 @@
 """Training curves: every logged scalar of one or more runs, live from the runner or from TensorBoard logs.
 
 ``ScalarBoard`` is the view: a chart per scalar tag, in a folder per tag prefix (the part before
-the first ``/``, as TensorBoard groups them), one series per run, with TensorBoard's debiased
-exponential smoothing, a log scale, a step / relative-time / wall-clock axis, a tag filter and a
-CSV download of everything shown.
+the first ``/``, as TensorBoard groups them) laid out as a grid on a page with room for one, one
+series per run, with TensorBoard's debiased exponential smoothing, a log scale, a step /
+relative-time / wall-clock axis, a tag filter and a CSV download of everything shown. An ``env/``
+tag whose run logs the tag of its name itself (the env's copy of the runner's curriculum stage,
+which older runs logged) is not charted a second time.
 
 ``DashboardLogWriter`` is a ``symdex.learning.runner.MetricsCallback`` feeding a board live: pass it
 in the runner's ``callbacks``. A call only appends (iteration, time, metrics) to a list under a
@@ -30,9 +32,11 @@ import numpy as np
 import viser
 from viser import uplot
 
+from symdex.dashboard.page import Page, element_id
 from symdex.dashboard.plots import PALETTE
 
 X_AXES = ("step", "relative [h]", "wall clock")
+ENV_PREFIX = "env/"  # the runner's prefix for what the env logs
 
 
 class RunError(ValueError):
@@ -75,10 +79,13 @@ def tag_group(tag: str) -> str:
 
 
 class ScalarBoard:
-    """Charts of ``runs`` (run name -> tag -> ``Scalars``) in ``gui``, below the controls, at ``order``."""
+    """Charts of ``runs`` (run name -> tag -> ``Scalars``) in ``gui``, below the controls, at ``order``;
+    with a ``page``, laid out in a grid."""
 
-    def __init__(self, gui: viser.GuiApi, *, order: float = 3.0, title: str = "Training") -> None:
+    def __init__(self, gui: viser.GuiApi, *, order: float = 3.0, title: str = "Training",
+                 page: Page | None = None) -> None:
         self._gui = gui
+        self._page = page
         self.runs: dict[str, dict[str, Scalars]] = {}
         self._lock = threading.Lock()  # the runs' data: written by feeders, read by push
         self._push_lock = threading.Lock()  # the charts: a feeder's thread and the controls' push
@@ -121,10 +128,23 @@ class ScalarBoard:
             return sorted({tag for run in self.runs.values() for tag in run})
 
     def _shown(self, tag: str) -> bool:
+        if self._copied(tag):
+            return False
         try:
             return re.search(self.filter.value, tag) is not None
         except re.error:
             return True
+
+    def _copied(self, tag: str) -> bool:
+        """Whether ``tag`` is an env/ tag whose runs all log the tag of its name without the prefix
+        themselves: the env's copy of what the runner logs (its curriculum stage, which runs before
+        the runner left it out logged twice, the env's a rollout behind at each change)."""
+        if not tag.startswith(ENV_PREFIX):
+            return False
+        own = tag.removeprefix(ENV_PREFIX)
+        with self._lock:
+            runs = [scalars for scalars in self.runs.values() if tag in scalars]
+            return bool(runs) and all(own in scalars for scalars in runs)
 
     def _series(self, tag: str) -> tuple[tuple[np.ndarray, ...], list[uplot.Series]]:
         """The chart data of ``tag``: x (the union of every run's), then per run its raw and smoothed
@@ -208,8 +228,12 @@ class ScalarBoard:
         shown_groups = {tag_group(tag) for tag in self._charts}
         for group, folder in self._folders.items():
             folder.visible = group in shown_groups  # a filter that leaves a group empty hides it
+        if self._page is not None:
+            self._page.update(grid=[element_id(chart) for chart in self._charts.values()])
+        copies = "".join(f" · `{tag}` (the env's copy of `{tag.removeprefix(ENV_PREFIX)}`) not charted"
+                         for tag in self.tags() if self._copied(tag))
         self.status.content = f"{count} scalars of {len(self.runs)} run{'s' * (len(self.runs) != 1)}: " + \
-            ", ".join(f"`{name}`" for name in self.runs) + f" · updated {time.strftime('%H:%M:%S')}"
+            ", ".join(f"`{name}`" for name in self.runs) + copies + f" · updated {time.strftime('%H:%M:%S')}"
 
     def csv(self) -> bytes:
         """Every value of every run: ``run,tag,step,wall_time,value`` rows."""
@@ -233,9 +257,8 @@ class DashboardLogWriter:
         self._owns_server = server is None
         self.server = quiet_server(host, port, "SYMDEX training") if server is None else server
         self.url = f"http://{self.server.get_host()}:{self.server.get_port()}"
-        if self._owns_server:
-            self.server.gui.configure_theme(control_width="large")
-        self.board = ScalarBoard(self.server.gui)
+        self.board = ScalarBoard(self.server.gui, page=board_page(self.server, "SYMDEX · training (live)")
+                                 if self._owns_server else None)
         self.run = run
         self.refresh_s = refresh_s
         self._pending: list[tuple[int, float, dict[str, float]]] = []
@@ -349,11 +372,20 @@ def port_moved(requested: int, server: viser.ViserServer) -> str | None:
     return f"port {requested} is taken; serving on {server.get_port()} instead"
 
 
+def board_page(server: viser.ViserServer, title: str) -> Page:
+    """A page that is all training charts: the panel docked at the left as wide as the window lets
+    it (viser keeps a strip of its empty 3-D view), the charts in a grid."""
+    server.gui.main_panel.dock_left()
+    server.gui.main_panel.set_width(10_000)
+    return Page(server, title)
+
+
 def serve_runs(runs: Sequence[str | Path], *, host: str = "127.0.0.1", port: int = 8080) -> None:
     """Serve the training view of ``runs`` until Ctrl-C (``python -m symdex.dashboard --run DIR``)."""
     server = quiet_server(host, port, "SYMDEX training runs")
-    server.gui.configure_theme(control_width="large")
-    watcher = RunWatcher(ScalarBoard(server.gui, title="Training runs"), runs)
+    names = ", ".join(Path(run).resolve().name for run in runs)
+    watcher = RunWatcher(ScalarBoard(server.gui, title="Training runs", page=board_page(
+        server, f"SYMDEX · training runs: {names}")), runs)
     watcher.start()
     moved = port_moved(port, server)
     if moved:

@@ -407,7 +407,8 @@ class MultiTaskPPORunner:
         metrics["episode/success"] = _ratio(success_orig + success_mirr, done_orig + done_mirr)
         metrics["episode/success_original"] = _ratio(success_orig, done_orig)
         metrics["episode/success_mirrored"] = _ratio(success_mirr, done_mirr)
-        metrics.update({f"env/{key}": value for key, value in rollout["env_log"].items()})
+        # The env logs its curriculum stage too, which the runner has just logged as its own.
+        metrics.update({f"env/{key}": value for key, value in rollout["env_log"].items() if key not in metrics})
         return metrics
 
     def _publish(self, metrics: dict[str, float]) -> None:
