@@ -275,8 +275,9 @@ def test_a_finished_run_is_served_from_its_tensorboard_logs(tmp_path):
         assert sorted(charts.values()) == ["curriculum/stage", "loss/side_a/kl", "reward/side_a"]
         assert viewer.wait_for(lambda: (state := viewer.page_state()) and set(state["grid"]) == set(charts),
                                what="the grid")
-        assert any("`env/curriculum/stage` (the env's copy of `curriculum/stage`) not charted" in t
-                   for t in viewer.markdowns())
+        # The status line is updated after the charts it counts: waited for, not read at once.
+        viewer.wait_for(lambda: any("`env/curriculum/stage` (the env's copy of `curriculum/stage`) not charted" in t
+                                    for t in viewer.markdowns()), what="the status naming the copy left out")
         assert any("SYMDEX · training runs: lift, lift_b" in script for script in viewer.scripts)
         assert [s["label"] for s in kl["props"]["series"]] == \
                ["step", "lift (raw)", "lift", "lift_b (raw)", "lift_b"]
@@ -863,6 +864,7 @@ def test_in_headless_chromium_the_panel_covers_no_world_the_keys_step_and_charts
                                 "document.elementFromPoint(x, y); return e.tagName + (e.closest('.uplot') ? ' chart' "
                                 ": ''); }))")
                 assert set(json.loads(tops)) == {"CANVAS"}, (width, preset, tops)
+        call("Emulation.setDeviceMetricsOverride", width=1280, height=800, deviceScaleFactor=1, mobile=False)
         click(call, "front")
         time.sleep(1.0)
 
@@ -1165,8 +1167,9 @@ def page_shot(call, step: int):
 def test_in_headless_chromium_box_lift_plays_its_scripted_solution_to_success_in_both_worlds(box_lift_board, tmp_path):
     env, board, viewer = box_lift_board
     choose(viewer, "GuiDropdownMessage", "Speed", "as fast as possible")
+    # A small page: software WebGL draws the two worlds' every step.
     with chromium_page(board.url, str(tmp_path / "profile"), chromium=CHROMIUM, ready_js=PAGE_READY,
-                       size=(1280, 800), timeout=300) as call:
+                       size=(960, 600), timeout=300) as call:
         select(call, "Actions", "scripted")
         viewer.wait_for(lambda: board.source.action_mode == "scripted", what="scripted")
         choose(viewer, "GuiNumberMessage", "Seed", 3)  # a fresh episode, whichever mode the board was in
@@ -1182,7 +1185,7 @@ def test_in_headless_chromium_box_lift_plays_its_scripted_solution_to_success_in
         wait_step(viewer, 55)
         lifted = page_shot(call, 55)
     # The page drew the run: in the 3-D view (left of the panel) the arms and boxes moved.
-    view = slice(0, 800)
+    view = slice(0, 960 - 430)
     before, after = (np.asarray(image.convert("RGB"))[:, view].astype(int) for image in (start, lifted))
     changed = (np.abs(after - before).max(axis=2) > 30).mean()
     assert after.std() > 10 and changed > 0.005, changed
