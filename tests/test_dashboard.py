@@ -826,6 +826,18 @@ def chart_point(call, uuid: str, step: float) -> tuple[float, float]:
         return [r.left + u.valToPos({step}, 'x'), r.top + r.height / 2]; }})()"""))
 
 
+def boundary_share(call, uuid: str, step: int) -> float:
+    """The share of a chart's plot-area column at ``step`` (the two pixels a 1 px line at a whole
+    pixel's edge covers) drawn in the episode boundary's grey."""
+    return evaluate(call, f"""(() => {{ const u = window.__viserTestpoints.uplots[{json.dumps(uuid)}].chart;
+        const x = Math.round(u.valToPos({step}, 'x', true));
+        const d = u.ctx.getImageData(x - 1, Math.round(u.bbox.top), 2, Math.round(u.bbox.height)).data;
+        let grey = 0;
+        for (let i = 0; i < d.length; i += 4)
+            if (d[i + 3] > 40 && [0, 1, 2].every(c => Math.abs(d[i + c] - 110) <= 12)) grey++;
+        return grey / (d.length / 4); }})()""")
+
+
 def type_into(call, label: str, text: str) -> str:
     """Replace what the text input labelled ``label`` holds with ``text``, keystroke by keystroke as
     typed; returns what the input then shows."""
@@ -1184,6 +1196,18 @@ def test_in_headless_chromium_box_lift_plays_its_scripted_solution_to_success_in
         choose(viewer, "GuiNumberMessage", "Go to step", 55)  # the worlds as they ended, boxes held at the goal
         wait_step(viewer, 55)
         lifted = page_shot(call, 55)
+        # Every rollout chart spans the timeline (some charts' data start at step 55, where all their
+        # series first have a value) and marks the episode's end with a dashed grey line.
+        choose(viewer, "GuiNumberMessage", "Go to step", 30)
+        wait_step(viewer, 30)
+        state = viewer.wait_for(lambda: (s := viewer.page_state()) and s["step"] == 30 and s, what="the cursor at 30")
+        assert state["episodes"][:1] == [55] and state["cursor"]
+        deadline = time.monotonic() + 30.0
+        for uuid in state["cursor"]:
+            while (share := (boundary_share(call, uuid, 55), boundary_share(call, uuid, 45)))[0] < 0.3:
+                assert time.monotonic() < deadline, (uuid, share)  # a busy page draws late
+                time.sleep(0.2)
+            assert share[1] < 0.05, (uuid, share)
     # The page drew the run: in the 3-D view (left of the panel) the arms and boxes moved.
     view = slice(0, 960 - 430)
     before, after = (np.asarray(image.convert("RGB"))[:, view].astype(int) for image in (start, lifted))

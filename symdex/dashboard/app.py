@@ -674,7 +674,8 @@ class Dashboard:
                 for world, row in enumerate(self.targets):
                     for point, handle in enumerate(row):
                         handle.position = frame.targets[world, point] + self.layout.offsets[world]
-            self.page.update(step=frame.step, episodes=timeline.episode_ends)
+            self.page.update(step=frame.step, steps=(timeline.first_step, timeline.last_step),
+                             episodes=timeline.episode_ends)
         self._follow_world()
 
     def _readout(self, frame: Frame) -> str:

@@ -4,8 +4,8 @@
 // a step cursor and the episodes' ends on the rollout's charts, a click on one of them seeking
 // there, the left and right arrow keys stepping (viser's camera turns on them otherwise), and the
 // training charts laid out in a grid. The server says which charts are which, the step on show,
-// where episodes ended and which commands the keys trigger, in the data-state of the element with
-// id "symdex-page".
+// the first and last stored steps, where episodes ended and which commands the keys trigger, in
+// the data-state of the element with id "symdex-page".
 (() => {
   document.title = __TITLE__;
   const style = document.createElement("style");
@@ -16,7 +16,7 @@
   const CURSOR = "#f08c00";
   const BOUNDARY = "rgba(110, 110, 110, 0.8)";
   let text = "";
-  let state = { step: null, episodes: [], cursor: [], grid: [], seek: null, keys: {} };
+  let state = { step: null, steps: null, episodes: [], cursor: [], grid: [], seek: null, keys: {} };
 
   function charts() {
     return (window.__viserTestpoints && window.__viserTestpoints.uplots) || {};
@@ -38,18 +38,21 @@
       ctx.stroke();
     };
     ctx.save();
-    for (const start of state.episodes) line(start, BOUNDARY, 1, [4, 3]);
+    for (const end of state.episodes) line(end, BOUNDARY, 1, [4, 3]);
     line(state.step, CURSOR, 2, []);
     ctx.restore();
   }
 
   // A click that did not drag (uPlot zooms on a drag) seeks to the step under it, as typing it
-  // into "Go to step" does.
+  // into "Go to step" does. A drag zooms the chart until a double click resets it.
   function seekOnClick(chart) {
     let down = null;
     chart.over.addEventListener("mousedown", (e) => { down = [e.clientX, e.clientY]; });
+    chart.over.addEventListener("dblclick", () => { chart.symdexZoomed = false; });
     chart.over.addEventListener("click", (e) => {
-      if (!down || Math.abs(e.clientX - down[0]) + Math.abs(e.clientY - down[1]) > 4 || !state.seek) return;
+      const dragged = down && Math.abs(e.clientX - down[0]) + Math.abs(e.clientY - down[1]) > 4;
+      if (dragged) chart.symdexZoomed = true;
+      if (!down || dragged || !state.seek) return;
       const step = Math.round(chart.posToVal(e.offsetX, "x"));
       window.__viserMutable.sendMessage({ type: "GuiUpdateMessage", uuid: state.seek, updates: { value: step } });
     });
@@ -71,6 +74,13 @@
         chart.hooks.draw = chart.hooks.draw || [];
         if (!chart.hooks.draw.includes(drawCursor)) chart.hooks.draw.push(drawCursor);
         seekOnClick(chart);
+      }
+      // Unzoomed, every chart spans the stored timeline, so that the cursor and the episodes' ends
+      // fall on each: a chart's own range starts where all its series first had a value (step 55
+      // for box-lift's), and viser keeps it relative to the data's ends as the data changes.
+      const [first, last] = state.steps || [];
+      if (!chart.symdexZoomed && last > first && (chart.scales.x.min !== first || chart.scales.x.max !== last)) {
+        chart.setScale("x", { min: first, max: last });
       }
       // Each chart remembers the state it was drawn with: one rebuilt by viser, or missed, catches up.
       if (chart.symdexDrawn !== text) {

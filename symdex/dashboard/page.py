@@ -40,7 +40,7 @@ class Page:
         # message is replayed to every browser that connects later.
         server.gui._websock_interface.queue_message(
             _messages.RunJavascriptMessage(source=SCRIPT.replace("__TITLE__", json.dumps(title, ensure_ascii=False))))
-        self._state = {"step": None, "episodes": [], "cursor": [], "grid": [], "seek": None, "keys": {}}
+        self._state = {"step": None, "steps": None, "episodes": [], "cursor": [], "grid": [], "seek": None, "keys": {}}
         self._sent = ""
         self._element = server.gui.add_html(self._html(), order=-100.0)
         self._lock = threading.Lock()
@@ -48,16 +48,18 @@ class Page:
     def _html(self) -> str:
         return f'<div id="symdex-page" hidden data-state="{html.escape(self._sent, quote=True)}"></div>'
 
-    def update(self, *, step: int | None = None, episodes: Sequence[int] | None = None,
-               cursor: Sequence[str] | None = None, grid: Sequence[str] | None = None, seek: str | None = None,
+    def update(self, *, step: int | None = None, steps: tuple[int, int] | None = None,
+               episodes: Sequence[int] | None = None, cursor: Sequence[str] | None = None,
+               grid: Sequence[str] | None = None, seek: str | None = None,
                keys: Mapping[str, str] | None = None) -> None:
-        """Change what the script shows (None: leave as it is): the step the cursor marks, the steps
-        episodes ended at, the element ids of the charts with a cursor and of those in a grid, the
-        number input a click on a chart seeks with, and the commands keys trigger (a key's name as
-        the browser gives it, "ArrowLeft", -> a command's id)."""
+        """Change what the script shows (None: leave as it is): the step the cursor marks, the first
+        and last stored steps (every unzoomed chart with a cursor spans them), the steps episodes
+        ended at, the element ids of the charts with a cursor and of those in a grid, the number
+        input a click on a chart seeks with, and the commands keys trigger (a key's name as the
+        browser gives it, "ArrowLeft", -> a command's id)."""
         with self._lock:
-            for name, value in (("step", step), ("episodes", episodes), ("cursor", cursor), ("grid", grid),
-                                ("seek", seek), ("keys", keys)):
+            for name, value in (("step", step), ("steps", steps), ("episodes", episodes), ("cursor", cursor),
+                                ("grid", grid), ("seek", seek), ("keys", keys)):
                 if value is not None:
                     self._state[name] = (list(value) if isinstance(value, (list, tuple))
                                          else dict(value) if isinstance(value, Mapping) else value)
