@@ -51,7 +51,8 @@ from pathlib import Path
 
 from .algorithms import ALGOS
 from .config import ConfigError
-from .train import load_train_config, newest_checkpoint, resolve_configs
+from .runs import newest_checkpoint
+from .train import load_train_config, resolve_configs
 
 FIG4_TASKS = ("box_lift", "handover")
 FIG4_ALGOS = ("symdex", "symdex-aug", "e-ppo", "ippo", "e-ippo", "sm-c")  # SYMDEX and the paper's five baselines

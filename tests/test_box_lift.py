@@ -336,7 +336,7 @@ def test_episodes_start_in_a_pre_grasp_that_touches_nothing():
         assert moved.max() < 2e-3, moved
 
 
-@pytest.mark.parametrize("seed, stage, tilt", [(0, 0, TILT), (1, 10, 0.0)])
+@pytest.mark.parametrize("seed, stage, tilt", [(0, 0, TILT), pytest.param(1, 10, 0.0, marks=pytest.mark.slow)])
 def test_a_scripted_squeeze_lifts_the_box_to_the_goal_within_an_episode(seed, stage, tilt):
     """The task is solvable in the simulation through the policy's own action interface: joint
     waypoints from inverse kinematics, tracked at the action's rate limit, hold the box at the goal

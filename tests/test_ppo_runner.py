@@ -46,9 +46,6 @@ SMALL = mlp_actor_critic((32, 32))
 SMALL_EQUIVARIANT = equivariant_actor_critic((32, 32), obs_normalization=True)
 
 
-pytestmark = pytest.mark.usefixtures("one_torch_thread")
-
-
 def small_config(**overrides) -> RunnerConfig:
     base = dict(
         num_steps_per_env=8,
@@ -196,6 +193,17 @@ def test_an_evaluation_shorter_than_an_episode_is_rejected():
     with pytest.raises(ValueError, match=r"eval_steps \(29\) must cover an episode \(30 steps\)"):
         MultiTaskPPORunner(env, SMALL, small_config(eval_interval=1, eval_steps=29))
     MultiTaskPPORunner(env, SMALL, small_config(eval_interval=0, eval_steps=29))  # no evaluation in learn()
+
+
+def test_a_batch_that_cannot_be_split_into_minibatches_is_rejected():
+    """The train CLI reports these in one line: --set runner.ppo.num_mini_batches=0 ended in a ZeroDivisionError."""
+    env = ToyReachEnv(num_envs=4)
+    for steps, minibatches in ((0, 2), (4, 0), (4, -1), (4, 9)):
+        split = fr"4 worlds x {steps} steps cannot be split into {minibatches} minibatches"
+        with pytest.raises(ValueError, match=split):
+            MultiTaskPPORunner(env, SMALL, small_config(num_steps_per_env=steps,
+                                                        ppo=PPOConfig(num_mini_batches=minibatches)))
+    MultiTaskPPORunner(env, SMALL, small_config(num_steps_per_env=4, ppo=PPOConfig(num_mini_batches=8)))
 
 
 def test_rollout_raises_on_two_subtasks_for_one_arm():
