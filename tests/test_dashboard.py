@@ -21,7 +21,7 @@ import torch
 from tensordict import TensorDict
 
 from symdex.dashboard.__main__ import main
-from symdex.dashboard.app import CAMERAS, Dashboard
+from symdex.dashboard.app import CAMERA_DIRECTIONS, CAMERAS, Dashboard
 from symdex.dashboard.layout import layout_worlds
 from symdex.dashboard.recording import ReplaySource, load_recording
 from symdex.dashboard.rollout import MirrorMeter, SceneRollout
@@ -914,6 +914,20 @@ def type_into(call, label: str, text: str) -> str:
     return evaluate(call, f"{find}.value")
 
 
+def wait_camera(client, browser, preset: str) -> None:
+    """Until the browser reports its camera looking from ``preset``'s direction: the preset's position
+    and target are set together, and reach the browser and come back after a click's round trip (a
+    fixed second was not always enough on a loaded machine)."""
+    want = np.asarray(CAMERA_DIRECTIONS[preset], dtype=np.float64)
+    want /= np.linalg.norm(want)
+
+    def facing() -> bool:
+        seen = np.asarray(browser.camera.position, dtype=np.float64) - np.asarray(browser.camera.look_at)
+        return bool(np.allclose(seen / np.linalg.norm(seen), want, atol=1e-3))
+
+    client.wait_for(facing, what=f"the browser's camera at the {preset} preset")
+
+
 @needs_chromium
 def test_in_headless_chromium_the_panel_covers_no_world_the_keys_step_and_charts_mark_and_seek(dashboard, client,
                                                                                             tmp_path):
@@ -931,7 +945,7 @@ def test_in_headless_chromium_the_panel_covers_no_world_the_keys_step_and_charts
                             == height, what=f"the 3-D view at {width}x{height}")
             for preset in CAMERAS:
                 click(call, preset)
-                time.sleep(1.0)  # the preset's camera set, and the browser's report of it back
+                wait_camera(client, browser, preset)
                 at = project(browser.camera, drawn)
                 assert np.all((at > 10) & (at < [browser.camera.image_width - 10, browser.camera.image_height - 10])), \
                     (width, preset, at)
@@ -941,7 +955,7 @@ def test_in_headless_chromium_the_panel_covers_no_world_the_keys_step_and_charts
                 assert set(json.loads(tops)) == {"CANVAS"}, (width, preset, tops)
         call("Emulation.setDeviceMetricsOverride", width=1280, height=800, deviceScaleFactor=1, mobile=False)
         click(call, "front")
-        time.sleep(1.0)
+        wait_camera(client, browser, "front")
 
         # The arrows step (and no longer turn the camera), Home and End jump, space plays and pauses.
         camera = np.asarray(browser.camera.position).copy()
