@@ -1280,8 +1280,10 @@ def test_in_headless_chromium_box_lift_plays_its_scripted_solution_to_success_in
         state = viewer.wait_for(lambda: (s := viewer.page_state()) and s["step"] == 30 and s, what="the cursor at 30")
         assert state["episodes"][:1] == [55] and state["cursor"]
         deadline = time.monotonic() + 30.0
+        # The line's dashes (4 on, 3 off) cover 4/7 of one of the sampled column's two pixels, 0.29 of
+        # it, less where a series crosses (0.21-0.29 seen); no line at a step without a boundary.
         for uuid in state["cursor"]:
-            while (share := (boundary_share(call, uuid, 55), boundary_share(call, uuid, 45)))[0] < 0.3:
+            while (share := (boundary_share(call, uuid, 55), boundary_share(call, uuid, 45)))[0] < 0.15:
                 assert time.monotonic() < deadline, (uuid, share)  # a busy page draws late
                 time.sleep(0.2)
             assert share[1] < 0.05, (uuid, share)
