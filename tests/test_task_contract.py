@@ -80,7 +80,7 @@ def test_resets_are_distributed_symmetrically(task):
         obs = env.reset()
         elements.append(env._element_t.numpy().copy())
         agent = env.subtask_agent.numpy()
-        expected = env._element_agent_perm.numpy()[elements[-1]]
+        expected = env.group_view.agent_perm.numpy()[elements[-1]]
         np.testing.assert_array_equal(agent, expected)
         for spec in env.subtasks:
             first[spec.name].append(obs[spec.name]["policy"].numpy())

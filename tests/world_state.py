@@ -33,7 +33,7 @@ def write_worlds(env, q, joint_q, element=None, actions=None):
     sim.command.assign(q.astype(np.float32))
     if element is not None:
         env.element.assign(np.asarray(element, np.int32))
-        env.subtask_agent_wp.assign(env._element_agent_perm.numpy()[np.asarray(element)])
+        env.subtask_agent_wp.assign(env.group_view.agent_perm.numpy()[np.asarray(element)])
     if actions is not None:
         env.last_actions.assign(actions.astype(np.float32))
     sim._reset_q.assign(q.astype(np.float32))

@@ -12,7 +12,9 @@ stage it is uniform over the range. Stage 0 is therefore deterministic at the mi
 
 import warp as wp
 
-MAX_STAGE = 10
+from .state import GroupView
+
+MAX_STAGE = 10  # the last curriculum stage: randomisation is full there (the learner's curriculum stops there)
 
 # One random stream per purpose. The counters behind them (resets, steps, stage changes) take the
 # same values at times, so two purposes sharing a stream would draw the same numbers: observation
@@ -83,11 +85,8 @@ def reset_episodes(
     counter: wp.array(dtype=int),
     transform_probability: float,
     allow_transform: wp.array(dtype=bool),  # False in worlds whose first reset must start untransformed
-    joint_perm: wp.array2d(dtype=int),  # (group order, robot dofs): each element's joint representation
-    joint_sign: wp.array2d(dtype=float),
+    group: GroupView,
     start_pose: wp.array(dtype=float),
-    agent_perm: wp.array2d(dtype=int),  # (group order, agents): each element's permutation of the agents
-    orbit: int,
     element: wp.array(dtype=int),
     subtask_agent: wp.array2d(dtype=int),
     robot_reset_q: wp.array2d(dtype=float),
@@ -100,19 +99,19 @@ def reset_episodes(
     w = wp.tid()
     if not reset_mask[w]:
         return
-    order = joint_perm.shape[0]
-    state = world_rng(seed, counter, w, STREAM_ELEMENT, orbit)
+    order = group.joint_perm.shape[0]
+    state = world_rng(seed, counter, w, STREAM_ELEMENT, group.orbit)
     g = int(0)
     if allow_transform[w] and wp.randf(state) < transform_probability:
         g = 1 + wp.min(int(wp.randf(state) * float(order - 1)), order - 2)
-    if orbit != 0:
-        g = w % orbit
+    if group.orbit != 0:
+        g = w % group.orbit
     element[w] = g
     # The group acts on agent-task pairs: g hands subtask k to the arm that is g's image of arm k.
-    for k in range(agent_perm.shape[1]):
-        subtask_agent[w, k] = agent_perm[g, k]
+    for k in range(group.agent_perm.shape[1]):
+        subtask_agent[w, k] = group.agent_perm[g, k]
     for j in range(start_pose.shape[0]):
-        robot_reset_q[w, j] = joint_sign[g, j] * start_pose[joint_perm[g, j]]
+        robot_reset_q[w, j] = group.joint_sign[g, j] * start_pose[group.joint_perm[g, j]]
         last_actions[w, j] = 0.0
     episode_length[w] = 0
     success_steps[w] = 0
@@ -167,11 +166,9 @@ def reset_object_poses(
     counter: wp.array(dtype=int),
     stage: wp.array(dtype=int),
     element: wp.array(dtype=int),
-    element_rotation: wp.array(dtype=wp.mat33),
-    element_det: wp.array(dtype=float),
+    group: GroupView,
     objects: ObjectArrays,
     ranges: PoseRanges,
-    orbit: int,
     joint_q: wp.array(dtype=float),
     joint_qd: wp.array(dtype=float),
     initial_p: wp.array2d(dtype=wp.vec3),  # (worlds, objects): where each object started
@@ -182,15 +179,15 @@ def reset_object_poses(
     w = wp.tid()
     if not reset_mask[w]:
         return
-    state = world_rng(seed, counter, w, STREAM_OBJECT_POSE, orbit)
+    state = world_rng(seed, counter, w, STREAM_OBJECT_POSE, group.orbit)
     g = element[w]
     for i in range(objects.coord.shape[0]):
         x = curriculum_sample(wp.randf(state), wp.randn(state), ranges.x[i][0], ranges.x[i][1], stage[0])
         y = curriculum_sample(wp.randf(state), wp.randn(state), ranges.y[i][0], ranges.y[i][1], stage[0])
         yaw = curriculum_sample(wp.randf(state), wp.randn(state), ranges.yaw[i][0], ranges.yaw[i][1], stage[0])
-        p = transform_position(element_rotation[g], wp.vec3(x, y, ranges.z[i]))
+        p = transform_position(group.rotation[g], wp.vec3(x, y, ranges.z[i]))
         turned = wp.quat_from_axis_angle(wp.vec3(0.0, 0.0, 1.0), yaw) * ranges.rotation[i]
-        q = transform_quat(element_rotation[g], element_det[g], turned)
+        q = transform_quat(group.rotation[g], group.det[g], turned)
         c = w * objects.coords_per_world + objects.coord[i]
         for j in range(3):
             joint_q[c + j] = p[j]
@@ -275,10 +272,9 @@ def random_object_force(
     objects: ObjectArrays,
     body_mass: wp.array(dtype=float),
     element: wp.array(dtype=int),
-    element_rotation: wp.array(dtype=wp.mat33),  # (group order,) how each element acts on space
+    group: GroupView,
     body_f_a: wp.array(dtype=wp.spatial_vector),
     body_f_b: wp.array(dtype=wp.spatial_vector),
-    orbit: int,
 ):
     """A fresh random push on every object every policy step, written to both state buffers; drawn
     in the world's untransformed frame and turned by its group element (a force is a polar vector),
@@ -286,13 +282,13 @@ def random_object_force(
     and scales with its drawn mass: the same push on a cube drawn 5x lighter would slide it off the
     table within the episode."""
     w = wp.tid()
-    state = world_rng(seed, step_counter, w, STREAM_OBJECT_FORCE, orbit)
+    state = world_rng(seed, step_counter, w, STREAM_OBJECT_FORCE, group.orbit)
     scale = max_force * stage_fraction(stage[0])
     for i in range(objects.body.shape[0]):
         b = w * objects.bodies_per_world + objects.body[i]
         f = wp.vec3(wp.randf(state) * 2.0 - 1.0, wp.randf(state) * 2.0 - 1.0, wp.randf(state) * 2.0 - 1.0) * (
             scale * body_mass[b] / objects.mass[i])
-        wrench = wp.spatial_vector(transform_position(element_rotation[element[w]], f), wp.vec3(0.0))
+        wrench = wp.spatial_vector(transform_position(group.rotation[element[w]], f), wp.vec3(0.0))
         body_f_a[b] = wrench
         body_f_b[b] = wrench
 
@@ -304,13 +300,11 @@ def place_fixture(
     counter: wp.array(dtype=int),
     stage: wp.array(dtype=int),
     element: wp.array(dtype=int),
-    element_rotation: wp.array(dtype=wp.mat33),
-    element_det: wp.array(dtype=float),
+    group: GroupView,
     x_range: wp.vec2,
     y_range: wp.vec2,
     z: float,
     rotation: wp.quat,  # the fixture's orientation in the untransformed frame (not randomised)
-    orbit: int,
     pose: wp.array(dtype=wp.transform),  # (worlds,): where each world's fixture now stands
 ):
     """A fixture's place for the episode (an articulated object welded to the world), drawn in the
@@ -318,12 +312,12 @@ def place_fixture(
     w = wp.tid()
     if not reset_mask[w]:
         return
-    state = world_rng(seed, counter, w, STREAM_FIXTURE_POSE, orbit)
+    state = world_rng(seed, counter, w, STREAM_FIXTURE_POSE, group.orbit)
     x = curriculum_sample(wp.randf(state), wp.randn(state), x_range[0], x_range[1], stage[0])
     y = curriculum_sample(wp.randf(state), wp.randn(state), y_range[0], y_range[1], stage[0])
     g = element[w]
-    pose[w] = wp.transform(transform_position(element_rotation[g], wp.vec3(x, y, z)),
-                           transform_quat(element_rotation[g], element_det[g], rotation))
+    pose[w] = wp.transform(transform_position(group.rotation[g], wp.vec3(x, y, z)),
+                           transform_quat(group.rotation[g], group.det[g], rotation))
 
 
 @wp.kernel

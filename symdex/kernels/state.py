@@ -1,8 +1,10 @@
-"""The simulation arrays every task kernel reads, passed as one struct.
+"""What every task kernel reads of the simulation and of the scene's symmetry, passed as structs.
 
 ``Simulation.view()`` fills a ``SimView`` once: the state arrays it points at are the same buffers
 after every policy step (see ``Simulation.simulate``), so the view, like a captured CUDA graph,
-stays valid for the simulation's lifetime.
+stays valid for the simulation's lifetime. ``TaskEnv.group_view`` is the ``GroupView`` of the
+env's group: how each element acts, looked up by the element a world's episode started from
+(``TaskEnv.element``).
 """
 
 import warp as wp
@@ -24,3 +26,18 @@ class SimView:
     bodies_per_world: int
     agent_dofs: int  # one arm's dofs: the arm's joints first, then its hand's
     arm_dofs: int
+
+
+@wp.struct
+class GroupView:
+    """Each group element's action, indexed by element g (0: the identity)."""
+
+    rotation: wp.array(dtype=wp.mat33)  # (order,): Q_g on space (positions, forces)
+    det: wp.array(dtype=float)  # (order,): det Q_g, -1 for a reflection (transform_quat reads it)
+    # (order, robot dofs): the joint representation, (g . q)[j] = joint_sign[g, j] * q[joint_perm[g, j]]
+    joint_perm: wp.array2d(dtype=int)
+    joint_sign: wp.array2d(dtype=float)
+    agent_perm: wp.array2d(dtype=int)  # (order, agents): g hands subtask k to arm agent_perm[g, k]
+    # The group's order when the worlds form orbits (world |G| i + g starts as g . world |G| i, see
+    # EnvConfig.orbit), else 0.
+    orbit: int

@@ -23,6 +23,7 @@ from tensordict import TensorDict
 from ..groups import Representation, mirror_xz
 from ..kernels.geometry import signed_permutation_rows
 from ..kernels.randomization import MAX_STAGE, advance_counter, reset_episodes
+from ..kernels.state import GroupView
 from ..kernels.terms import EpisodeEnd, ObservationNoise
 from ..learning.vec_env import SubtaskSpec
 from ..sim.simulation import OVERFLOW_GROUPS, SimConfig, Simulation
@@ -169,24 +170,29 @@ class TaskEnv(ABC):
         self._graph = None
         self._graph_failed = False
         self._transform_maps: dict[tuple[str, str, int], tuple[wp.array, wp.array]] = {}
-        # Each element's action on the robots' joints, on the agents and on space, for the kernels.
-        elements = range(self.group.order)
-        joints = [self.symmetry.joints(g) for g in elements]
-        self._element_joint_perm = wp.array(np.array([j.perm for j in joints], np.int32), dtype=int, device=dev)
-        self._element_joint_sign = wp.array(np.array([j.sign for j in joints], np.float32), dtype=float, device=dev)
-        agents = [tuple(range(self.num_agents))]
-        for _ in elements[1:]:
-            agents.append(tuple(self.symmetry.agent_perm[a] for a in agents[-1]))
-        self._element_agent_perm = wp.array(np.array(agents, np.int32), dtype=int, device=dev)
-        space = [self.space(g).matrix() for g in elements]
-        self._element_rotation = wp.array(np.array(space, np.float32), dtype=wp.mat33, device=dev)
-        self._element_det = wp.array(np.array([np.linalg.det(m) for m in space], np.float32), dtype=float, device=dev)
-        self._orbit = self.group.order if env.orbit else 0
+        self.group_view = self._group_view()
         self.start_pose = wp.array(self._reset_pose().astype(np.float32), dtype=float, device=dev)
         self._task_setup()
         self._torch_views()
         self.set_curriculum_stage(env.curriculum_stage)
         self.reset()
+
+    def _group_view(self) -> GroupView:
+        """Each element's action on space, on the robots' joints and on the agents, for the kernels."""
+        dev, elements = self.wp_device, self.group.elements
+        joints = [self.symmetry.joints(g) for g in elements]
+        agents = [tuple(range(self.num_agents))]
+        for _ in elements[1:]:
+            agents.append(tuple(self.symmetry.agent_perm[a] for a in agents[-1]))
+        space = [self.space(g).matrix() for g in elements]
+        view = GroupView()
+        view.rotation = wp.array(np.array(space, np.float32), dtype=wp.mat33, device=dev)
+        view.det = wp.array(np.array([np.linalg.det(m) for m in space], np.float32), dtype=float, device=dev)
+        view.joint_perm = wp.array(np.array([j.perm for j in joints], np.int32), dtype=int, device=dev)
+        view.joint_sign = wp.array(np.array([j.sign for j in joints], np.float32), dtype=float, device=dev)
+        view.agent_perm = wp.array(np.array(agents, np.int32), dtype=int, device=dev)
+        view.orbit = self.group.order if self.cfg.orbit else 0
+        return view
 
     @classmethod
     def _space_permutes_axes(cls) -> bool:
@@ -284,7 +290,7 @@ class TaskEnv(ABC):
         frame as each group element moves it: Q p, and Q R Q^T (the quaternion's vector part turned
         by det(Q) Q)."""
         poses = []
-        for q_mat in self._element_rotation.numpy().astype(np.float64):
+        for q_mat in self.group_view.rotation.numpy().astype(np.float64):
             vector = np.linalg.det(q_mat) * (q_mat @ np.asarray(rotation[:3]))
             poses.append([*(q_mat @ np.asarray(position)), *vector, rotation[3]])
         return wp.array(np.asarray(poses, np.float32), dtype=wp.transform, device=self.wp_device)
@@ -449,10 +455,9 @@ class TaskEnv(ABC):
     def _reset_done_worlds(self) -> None:
         sim = self.sim
         wp.launch(reset_episodes, dim=self.num_envs, device=self.wp_device, inputs=[
-            self.done, self.seed, self.reset_counter, self.cfg.mirror_probability, self.allow_mirror,
-            self._element_joint_perm, self._element_joint_sign, self.start_pose, self._element_agent_perm, self._orbit,
-            self.element,
-            self.subtask_agent_wp, sim._reset_q, self.episode_length, self.success_steps, self.last_actions])
+            self.done, self.seed, self.reset_counter, self.cfg.mirror_probability, self.allow_mirror, self.group_view,
+            self.start_pose, self.element, self.subtask_agent_wp, sim._reset_q, self.episode_length, self.success_steps,
+            self.last_actions])
         if self.objects is not None:
             self.objects.reset(self.done)
         self._task_reset(self.done)

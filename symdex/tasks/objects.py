@@ -66,14 +66,14 @@ class RandomizedObjects:
     def reset(self, mask: wp.array) -> None:
         env, sim = self.env, self.env.sim
         wp.launch(reset_object_poses, dim=env.num_envs, device=env.wp_device, inputs=[
-            mask, env.seed, env.reset_counter, self.pose_stage, env.element, env._element_rotation, env._element_det,
-            self.set.arrays, self.pose_ranges, env._orbit],
+            mask, env.seed, env.reset_counter, self.pose_stage, env.element, env.group_view, self.set.arrays,
+            self.pose_ranges],
             outputs=[sim.state_0.joint_q, sim.state_0.joint_qd, self.initial_p])
         if env.curriculum_stage == 0:
             return  # stage 0 keeps friction at the middle of its range: nothing to write or notify
         wp.launch(randomize_friction, dim=env.num_envs, device=env.wp_device, inputs=[
             mask, env.seed, env.reset_counter, env.stage, wp.vec2(*self.friction), self.friction_shapes,
-            sim.model.shape_material_mu, self.params, env._orbit])
+            sim.model.shape_material_mu, self.params, env.group_view.orbit])
         sim.solver.notify_model_changed(newton.ModelFlags.SHAPE_PROPERTIES)
 
     def stage_changed(self) -> None:
@@ -81,7 +81,7 @@ class RandomizedObjects:
         env, model = self.env, self.env.sim.model
         wp.launch(randomize_object_mass, dim=env.num_envs, device=env.wp_device, inputs=[
             env.seed, env.stage_counter, env.stage, self.set.arrays, self.mass_ranges, model.body_mass,
-            model.body_inv_mass, model.body_inertia, model.body_inv_inertia, self.params, env._orbit])
+            model.body_inv_mass, model.body_inertia, model.body_inv_inertia, self.params, env.group_view.orbit])
         env.sim.solver.notify_model_changed(newton.ModelFlags.BODY_INERTIAL_PROPERTIES)
         wp.launch(advance_counter, dim=1, inputs=[env.stage_counter], device=env.wp_device)
 
@@ -89,7 +89,7 @@ class RandomizedObjects:
         env, s = self.env, self.env.sim
         wp.launch(random_object_force, dim=env.num_envs, device=env.wp_device, inputs=[
             env.seed, env.step_counter, env.stage, self.push, self.set.arrays, s.model.body_mass, env.element,
-            env._element_rotation, s.state_0.body_f, s.state_1.body_f, env._orbit])
+            env.group_view, s.state_0.body_f, s.state_1.body_f])
 
     def state_loaded(self) -> None:
         """After a checkpoint's draws are back: write them into the model again."""

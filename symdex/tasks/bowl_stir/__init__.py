@@ -211,7 +211,7 @@ class BowlStirEnv(TaskEnv):
         self.balls.reset(mask)
         arrays = self.balls.set.arrays
         wp.launch(kernels.place_balls, dim=self.num_envs, device=self.wp_device, inputs=[
-            mask, self.element, self._element_rotation, self.initial_p, self.ball_offsets, arrays.coord, arrays.dof,
+            mask, self.element, self.group_view, self.initial_p, self.ball_offsets, arrays.coord, arrays.dof,
             arrays.coords_per_world, arrays.dofs_per_world],
             outputs=[self.sim.state_0.joint_q, self.sim.state_0.joint_qd, self.balls.initial_p, self.bowl_hold])
 

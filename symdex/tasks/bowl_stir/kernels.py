@@ -9,7 +9,7 @@ goals and the bowl arm's palm frame are the world's, turned by its group element
 import warp as wp
 
 from ...kernels.geometry import body_position, body_rotation, write_mat33, write_vec3
-from ...kernels.state import SimView
+from ...kernels.state import GroupView, SimView
 from ...kernels.terms import (
     EpisodeEnd,
     ObservationNoise,
@@ -307,7 +307,7 @@ def bowl_stir_rewards(
 def place_balls(
     reset_mask: wp.array(dtype=bool),
     element: wp.array(dtype=int),
-    element_rotation: wp.array(dtype=wp.mat33),
+    group: GroupView,
     bowl_start: wp.array2d(dtype=wp.vec3),  # (worlds, 2): the whisk's and the bowl's starts, just drawn
     offsets: wp.array(dtype=wp.vec3),  # (3,): each ball's start from the bowl's origin, untransformed
     ball_coord: wp.array(dtype=int),  # (3,): first coordinate of each ball's free joint, world-local
@@ -327,7 +327,7 @@ def place_balls(
         return
     bowl_hold[w] = 0
     for i in range(NUM_BALLS):
-        p = bowl_start[w, 1] + element_rotation[element[w]] * offsets[i]
+        p = bowl_start[w, 1] + group.rotation[element[w]] * offsets[i]
         c = w * coords_per_world + ball_coord[i]
         for j in range(3):
             joint_q[c + j] = p[j]

@@ -143,8 +143,8 @@ class DrawerInsertEnv(TaskEnv):
     def _task_reset(self, mask: wp.array) -> None:
         sim, rnd = self.sim, self.task.randomization
         wp.launch(place_fixture, dim=self.num_envs, device=self.wp_device, inputs=[
-            mask, self.seed, self.reset_counter, self.stage, self.element, self._element_rotation, self._element_det,
-            wp.vec2(*rnd.cabinet_x), wp.vec2(*rnd.cabinet_y), CABINET_Z, wp.quat(*CABINET_ROTATION), self._orbit],
+            mask, self.seed, self.reset_counter, self.stage, self.element, self.group_view, wp.vec2(*rnd.cabinet_x),
+            wp.vec2(*rnd.cabinet_y), CABINET_Z, wp.quat(*CABINET_ROTATION)],
             outputs=[self.cabinet_pose])
         self._weld_cabinets()
         slide = self.cabinet.joints["slide"]

@@ -222,7 +222,7 @@ class FourArmBoxEnv(TaskEnv):
                 mask, hinge.coord, hinge.dof, hinge.upper, sim.coords_per_world, sim.dofs_per_world],
                 outputs=[sim.state_0.joint_q, sim.state_0.joint_qd])
         wp.launch(kernels.four_arm_goal_points, dim=self.num_envs, device=self.wp_device, inputs=[
-            mask, self.layout, self.element, self._element_rotation, self.initial_p],
+            mask, self.layout, self.element, self.group_view, self.initial_p],
             outputs=[self.goal_point, self.wait_point, self.placed])
 
     def _task_pre_physics(self) -> None:
@@ -242,7 +242,7 @@ class FourArmBoxEnv(TaskEnv):
             self.view, self.layout, sim.coords_per_world, self.subtask_agent_wp, self.tip_sensor.force_matrix,
             self.goal_point, self.episode_end(t.hold_steps, t.drop_height)], outputs=[self.placed, self.newly_placed])
         wp.launch(kernels.four_arm_rewards, dim=(self.num_envs, self.num_subtasks), device=self.wp_device, inputs=[
-            self.view, self.layout, sim.coords_per_world, self.subtask_agent_wp, self.element, self._element_rotation,
+            self.view, self.layout, sim.coords_per_world, self.subtask_agent_wp, self.element, self.group_view,
             self.tips, self.tip_sensor.force_matrix, self.tip_sensor.total_force, self.initial_p, self.goal_point,
             self.wait_point, self.placed, self.newly_placed, self.success, self.weights],
             outputs=[self.terms, self.rewards])

@@ -11,7 +11,7 @@ import warp as wp
 
 from ...kernels.geometry import body_position, body_rotation, normalized_joint, write_mat33, write_vec3
 from ...kernels.randomization import stage_fraction
-from ...kernels.state import SimView
+from ...kernels.state import GroupView, SimView
 from ...kernels.terms import (
     EpisodeEnd,
     ObservationNoise,
@@ -122,7 +122,7 @@ def four_arm_goal_points(
     reset_mask: wp.array(dtype=bool),
     layout: FourArmLayout,
     element: wp.array(dtype=int),
-    element_rotation: wp.array(dtype=wp.mat33),
+    group: GroupView,
     initial_p: wp.array2d(dtype=wp.vec3),  # (worlds, objects): cube_a, cube_b, the box
     goal_point: wp.array2d(dtype=wp.vec3),
     wait_point: wp.array(dtype=wp.vec3),
@@ -134,7 +134,7 @@ def four_arm_goal_points(
     if not reset_mask[w]:
         return
     box = initial_p[w, 2]
-    rotation = element_rotation[element[w]]
+    rotation = group.rotation[element[w]]
     for c in range(2):
         goal_point[w, c] = box + rotation * layout.drop_offset[c]
         placed[w, c] = 0
@@ -259,7 +259,7 @@ def four_arm_rewards(
     coords_per_world: int,
     subtask_agent: wp.array2d(dtype=int),
     element: wp.array(dtype=int),
-    element_rotation: wp.array(dtype=wp.mat33),
+    group: GroupView,
     tips: wp.array(dtype=int),  # (agents * 4,) world-local fingertip bodies, arm by arm (thumb last)
     tip_force: wp.array2d(dtype=wp.vec3),
     tip_total: wp.array(dtype=wp.vec3),  # (worlds * agents * 4,) every contact on each fingertip
@@ -292,7 +292,7 @@ def four_arm_rewards(
                 values[TO_GOAL] = wp.max(0.3 - wp.length(cube_p - goal), 0.0)
         values[PLACED] = float(newly_placed[w, item])
         if placed[w, item] >= PLACED_STEPS:
-            retreat = initial_p[w, 2] + element_rotation[element[w]] * layout.retreat[k]
+            retreat = initial_p[w, 2] + group.rotation[element[w]] * layout.retreat[k]
             values[RETREAT] = wp.max(0.25 - wp.length(body_position(view.body_q, palm) - retreat), 0.0)
     else:
         face = body_position(view.body_q, palm) + body_rotation(view.body_q, palm) * layout.palm_point

@@ -170,7 +170,7 @@ class HandoverEnv(TaskEnv):
 
     def _task_observations(self, obs: wp.array, critic: wp.array) -> None:
         wp.launch(kernels.handover_observations, dim=(self.num_envs, self.num_subtasks), device=self.wp_device,
-                  inputs=[self.view, self.layout, self.subtask_agent_wp, self.element, self._element_rotation,
+                  inputs=[self.view, self.layout, self.subtask_agent_wp, self.element, self.group_view,
                           self.last_actions, self.at_handover_steps, self.reach_middle, self.success_steps,
                           self.object_params, self.observation_noise()],
                   outputs=[obs, critic])
@@ -178,12 +178,11 @@ class HandoverEnv(TaskEnv):
     def _task_evaluate(self) -> None:
         t = self.task
         wp.launch(kernels.handover_success, dim=self.num_envs, device=self.wp_device, inputs=[
-            self.view, self.layout, self.subtask_agent_wp, self.element, self._element_rotation,
+            self.view, self.layout, self.subtask_agent_wp, self.element, self.group_view,
             self.tip_sensor.force_matrix, self.episode_end(t.hold_steps, t.drop_height)],
             outputs=[self.at_handover_steps, self.reach_middle])
         wp.launch(kernels.handover_rewards, dim=(self.num_envs, self.num_subtasks), device=self.wp_device, inputs=[
-            self.view, self.layout, self.subtask_agent_wp, self.element, self._element_rotation,
-            self._element_joint_perm, self._element_joint_sign, self.start_pose, self.tips,
+            self.view, self.layout, self.subtask_agent_wp, self.element, self.group_view, self.start_pose, self.tips,
             self.tip_sensor.force_matrix, self.tip_sensor.total_force, self.initial_p, self.at_handover_steps,
             self.reach_middle, self.success, self.weights],
             outputs=[self.terms, self.rewards])
@@ -196,7 +195,7 @@ class HandoverEnv(TaskEnv):
 
     def targets(self) -> Targets:
         """The handover point H, where both hands bring the bottle, as this world's group element moves it."""
-        rotations = self._element_rotation.numpy().astype(np.float64)[self.element.numpy()]
+        rotations = self.group_view.rotation.numpy().astype(np.float64)[self.element.numpy()]
         return Targets(("handover point",), (rotations @ np.asarray(HANDOVER_POINT))[:, None])
 
     def _task_arrays(self) -> dict[str, wp.array]:

@@ -16,7 +16,7 @@ their four.
 import warp as wp
 
 from ...kernels.geometry import body_position, body_rotation, write_mat33, write_vec3
-from ...kernels.state import SimView
+from ...kernels.state import GroupView, SimView
 from ...kernels.terms import (
     EpisodeEnd,
     ObservationNoise,
@@ -98,9 +98,9 @@ class HandoverLayout:
 
 
 @wp.func
-def world_frame(element_rotation: wp.array(dtype=wp.mat33), g: int, p: wp.vec3, r: wp.mat33):
+def world_frame(group: GroupView, g: int, p: wp.vec3, r: wp.mat33):
     """A frame of the untransformed world in a world of group element g: (Q p, Q R Q^T)."""
-    q = element_rotation[g]
+    q = group.rotation[g]
     return q * p, q * r * wp.transpose(q)
 
 
@@ -136,7 +136,7 @@ def handover_observations(
     layout: HandoverLayout,
     subtask_agent: wp.array2d(dtype=int),
     element: wp.array(dtype=int),
-    element_rotation: wp.array(dtype=wp.mat33),
+    group: GroupView,
     last_actions: wp.array2d(dtype=float),
     at_handover_steps: wp.array(dtype=int),
     reach_middle: wp.array(dtype=int),
@@ -157,7 +157,7 @@ def handover_observations(
     # Object noise first, the joints' after it (write_arm_block takes the state by value).
     bottle_p = body_position(view.body_q, bottle) + object_noise(observation) * wp.vec3(
         2.0 * wp.randf(rng) - 1.0, 2.0 * wp.randf(rng) - 1.0, 2.0 * wp.randf(rng) - 1.0)
-    goal_p, goal_r = world_frame(element_rotation, element[w], layout.handover_point, layout.handover_rotation)
+    goal_p, goal_r = world_frame(group, element[w], layout.handover_point, layout.handover_rotation)
     c = write_arm_block(view, obs, row, 0, w, agent, layout.palm_body[agent], joint_noise(observation), rng)
     c = write_vec3(obs, row, c, bottle_p)
     c = write_mat33(obs, row, c, body_rotation(view.body_q, bottle))
@@ -185,7 +185,7 @@ def handover_success(
     layout: HandoverLayout,
     subtask_agent: wp.array2d(dtype=int),
     element: wp.array(dtype=int),
-    element_rotation: wp.array(dtype=wp.mat33),
+    group: GroupView,
     tip_force: wp.array2d(dtype=wp.vec3),  # (worlds * agents * 4, 1): each fingertip's force from the bottle
     episode: EpisodeEnd,
     at_handover_steps: wp.array(dtype=int),
@@ -198,7 +198,7 @@ def handover_success(
     w = wp.tid()
     bottle = w * view.bodies_per_world + layout.bottle_body
     bottle_p = body_position(view.body_q, bottle)
-    goal_p, goal_r = world_frame(element_rotation, element[w], layout.handover_point, layout.handover_rotation)
+    goal_p, goal_r = world_frame(group, element[w], layout.handover_point, layout.handover_rotation)
     distance = wp.length(bottle_p - goal_p)
     aligned = wp.dot(z_axis(body_rotation(view.body_q, bottle)), z_axis(goal_r)) > layout.goal_cos
     at_handover_steps[w] = hold_count(at_handover_steps[w], aligned and distance < layout.goal_tolerance)
@@ -258,9 +258,7 @@ def handover_rewards(
     layout: HandoverLayout,
     subtask_agent: wp.array2d(dtype=int),
     element: wp.array(dtype=int),
-    element_rotation: wp.array(dtype=wp.mat33),
-    joint_perm: wp.array2d(dtype=int),  # (group order, robot dofs): each element's joint representation
-    joint_sign: wp.array2d(dtype=float),
+    group: GroupView,
     start_pose: wp.array(dtype=float),  # the untransformed world's start joints
     tips: wp.array(dtype=int),  # (agents * 4,) world-local fingertip bodies, arm by arm (thumb last)
     tip_force: wp.array2d(dtype=wp.vec3),  # (worlds * agents * 4, 1) from the bottle
@@ -281,7 +279,7 @@ def handover_rewards(
     bottle_p = body_position(view.body_q, bottle)
     bottle_r = body_rotation(view.body_q, bottle)
     palm_p = body_position(view.body_q, base + layout.palm_body[agent])
-    goal_p, goal_r = world_frame(element_rotation, g, layout.handover_point, layout.handover_rotation)
+    goal_p, goal_r = world_frame(group, g, layout.handover_point, layout.handover_rotation)
     first_tip = tip_row(w, agent)
     column, threshold = layout.bottle_column, layout.contact_threshold
     holding = grasped(tip_force, first_tip, column, threshold)
@@ -307,7 +305,7 @@ def handover_rewards(
                 values[LET_GO] = -mean_force_component(tip_force, first_tip, column)
     else:
         if passed == 0:
-            k_p, k_r = world_frame(element_rotation, g, layout.pregrasp_point, layout.pregrasp_rotation)
+            k_p, k_r = world_frame(group, g, layout.pregrasp_point, layout.pregrasp_rotation)
             distance, angle = frame_alignment(palm_p, body_rotation(view.body_q, base + layout.palm_body[agent]),
                                               k_p, k_r)
             values[PRE_ALIGN] = -(angle + 2.0 * distance)
@@ -317,7 +315,7 @@ def handover_rewards(
             spread = float(0.0)
             for j in range(view.arm_dofs, view.agent_dofs):
                 d = agent * view.agent_dofs + j
-                start = joint_sign[g, d] * start_pose[joint_perm[g, d]]
+                start = group.joint_sign[g, d] * start_pose[group.joint_perm[g, d]]
                 spread = spread + wp.pow(view.joint_q[view.coord_index[w, d]] - start, 2.0)
             values[FINGERS_AT_REST] = -wp.sqrt(spread)
         else:

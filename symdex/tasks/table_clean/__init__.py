@@ -142,7 +142,7 @@ class TableCleanEnv(TaskEnv):
 
     def _task_reset(self, mask: wp.array) -> None:
         wp.launch(kernels.table_clean_goal_points, dim=self.num_envs, device=self.wp_device, inputs=[
-            mask, self.layout, self.element, self._element_rotation, self.initial_p],
+            mask, self.layout, self.element, self.group_view, self.initial_p],
             outputs=[self.tote_point, self.wait_point, self.visited, self.placed])
 
     def _task_observations(self, obs: wp.array, critic: wp.array) -> None:

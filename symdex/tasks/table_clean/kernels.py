@@ -9,7 +9,7 @@ places it too. Subtask ``k`` of world ``w`` is observed and rewarded from the ar
 import warp as wp
 
 from ...kernels.geometry import body_position, body_rotation, write_mat33, write_vec3
-from ...kernels.state import SimView
+from ...kernels.state import GroupView, SimView
 from ...kernels.terms import (
     EpisodeEnd,
     ObservationNoise,
@@ -77,7 +77,7 @@ def table_clean_goal_points(
     reset_mask: wp.array(dtype=bool),
     layout: TableCleanLayout,
     element: wp.array(dtype=int),
-    element_rotation: wp.array(dtype=wp.mat33),
+    group: GroupView,
     initial_p: wp.array2d(dtype=wp.vec3),  # (worlds, objects): cube_a, cube_b, tote
     tote_point: wp.array(dtype=wp.vec3),
     wait_point: wp.array(dtype=wp.vec3),
@@ -91,7 +91,7 @@ def table_clean_goal_points(
         return
     tote = initial_p[w, 2]
     tote_point[w] = tote + wp.vec3(0.0, 0.0, layout.tote_point_height)
-    wait_point[w] = tote + element_rotation[element[w]] * layout.wait_offset
+    wait_point[w] = tote + group.rotation[element[w]] * layout.wait_offset
     for k in range(2):
         visited[w, k] = 0
         placed[w, k] = 0
