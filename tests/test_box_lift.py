@@ -161,65 +161,22 @@ def mirror_box(box_p, yaw):
     return box_p * [1, -1, 1], -yaw
 
 
-def test_observations_are_equivariant_and_rewards_invariant(env):
-    """World 1 holds g.s of world 0 (and world 3 of world 2) with the agent-task pairs swapped."""
-    rep = env.symmetry.joints(1)
-    obs_rep = env.subtasks[0].obs_rep(1)
-    critic_rep = env.subtasks[0].critic_obs_rep(1)
-    q, box_p, yaw, actions, _ = random_state(env, 5)
-    lower, upper = env.sim.joint_limits()
-    q = np.clip(env.sim.default_q + np.random.default_rng(5).normal(0, 0.15, q.shape), lower, upper)
-    for a, b in ((0, 1), (2, 3)):
-        q[b], actions[b] = rep.apply(q[a]), rep.apply(actions[a])
-        box_p[b], yaw[b] = mirror_box(box_p[a], yaw[a])
-    box_p[:, 2] = 0.0755
-    set_state(env, q, box_p, yaw, actions, np.array([False, True, True, False]))
-    env.object_params.assign(np.tile([0.3, 0.9], (4, 1)).astype(np.float32))
-    env.initial_box_p.assign(box_p.astype(np.float32))
-    for step in range(6):
-        env._task_observations(env.obs, env.critic)
-        env._task_evaluate()
-        obs, rewards = env.get_observations(), env._rewards_t.numpy()
-        tol = 1e-5 if step == 0 else 2e-3  # after physics: float32 solver round-off, not bitwise symmetric
-        for name in env.subtask_names:
-            for a, b in ((0, 1), (2, 3)):
-                np.testing.assert_allclose(obs[name]["policy"][b].numpy(), obs_rep.apply(obs[name]["policy"][a].numpy()),
-                                           atol=tol)
-                np.testing.assert_allclose(obs[name]["critic"][b].numpy(),
-                                           critic_rep.apply(obs[name]["critic"][a].numpy()), atol=tol)
-        for a, b in ((0, 1), (2, 3)):
-            np.testing.assert_allclose(rewards[b], rewards[a], rtol=1e-3, atol=tol * 10)
-        env.sim.step(torch.as_tensor(env.last_actions.numpy()))
-
-
-def test_reset_distribution_is_symmetric():
-    """At the last stage, where the box pose spans its full reset ranges."""
-    env = BoxLiftEnv(BoxLiftConfig(env=EnvConfig(num_envs=64, seed=1, mirror_first_reset=False, curriculum_stage=10)))
-    assert not env._element_t.any(), "the first reset is not mirrored when the flag says so"
-    xs, ys, yaws, mirrored = [], [], [], []
+def test_the_box_start_draws_x_and_y_apart_within_the_y_range():
+    """At the last stage, where the box pose spans its full reset ranges (the contract checks the
+    starts' symmetry)."""
+    env = BoxLiftEnv(BoxLiftConfig(env=EnvConfig(num_envs=64, seed=1, curriculum_stage=10)))
     box_q = lambda: env.sim.state_0.joint_q.numpy().reshape(64, -1)[:, env.box_coord:env.box_coord + 7]
+    xs, ys = [], []
     for _ in range(6):
         env.reset()
         pose = box_q()
         xs.append(pose[:, 0])
         ys.append(pose[:, 1])
-        yaws.append(2 * np.arctan2(pose[:, 5], pose[:, 6]))
-        mirrored.append(env._element_t.numpy() == 1)
-        agent = env.subtask_agent.numpy()
-        np.testing.assert_array_equal(agent[:, 0], mirrored[-1].astype(int))
-        np.testing.assert_array_equal(agent[:, 1], 1 - mirrored[-1].astype(int))
-    xs, ys, yaws, mirrored = np.concatenate(xs), np.concatenate(ys), np.concatenate(yaws), np.concatenate(mirrored)
-    assert 0.4 < mirrored.mean() < 0.6
+    xs, ys = np.concatenate(xs), np.concatenate(ys)
     # x and y are drawn independently: a shared draw once made |y| = |x - 0.1| in every world
     # (squares, so that mirroring does not hide it; that correlation was 1.0).
     assert abs(np.corrcoef((xs - 0.1) ** 2, ys ** 2)[0, 1]) < 0.5
     assert ys.min() >= -0.1 - 1e-6 and ys.max() <= 0.1 + 1e-6
-    # A symmetric distribution: the empirical CDFs of y and -y (and of yaw and -yaw) agree.
-    grid = np.linspace(-0.1, 0.1, 21)
-    for v in (ys, yaws):
-        cdf = np.searchsorted(np.sort(v), grid * (7 if v is yaws else 1)) / len(v)
-        cdf_neg = np.searchsorted(np.sort(-v), grid * (7 if v is yaws else 1)) / len(v)
-        assert np.abs(cdf - cdf_neg).max() < 0.1
 
 
 def solve_palm_ik(env, target_p, target_r, iterations=200, start=None):

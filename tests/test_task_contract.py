@@ -8,10 +8,13 @@ import dataclasses
 import numpy as np
 import pytest
 import torch
+import warp as wp
 
 from framework_task import PalmGoalConfig, PalmGoalEnv
 from symdex.config import ConfigError, from_dict
+from symdex.kernels.randomization import MAX_STAGE
 from symdex.tasks import TASKS
+from symdex.tasks.rewards import Penalty
 
 REGISTRY = {**TASKS, "palm_goal (tests)": (PalmGoalEnv, PalmGoalConfig)}
 pytestmark = pytest.mark.parametrize("task", sorted(REGISTRY))
@@ -161,28 +164,73 @@ def test_the_captured_step_replays_exactly_what_eager_launches_compute(task):
 
 
 def test_each_subtask_sees_its_own_layout(task):
-    """A subtask's observations are exactly as wide as its layouts, whatever the others' widths."""
+    """A subtask's rows are exactly as wide as its layouts, whatever the others' widths: its
+    observation kernel writes every column of its policy and critic layouts and none beyond them
+    (the shared buffers are as wide as the widest subtask's). The kernel runs twice on one state,
+    into buffers filled with two values: a column it writes holds the same value both times, one
+    it misses keeps each fill (inside the clip, which turns any value, NaN included, into one)."""
     env = make(task, num_envs=2)
+    n, joints = env.num_envs, env.agent_action_dim
+
+    def observed(fill: float) -> dict[str, np.ndarray]:
+        buffers = {kind: wp.array(np.full(array.shape, fill, np.float32), dtype=float, device=env.wp_device)
+                   for kind, array in (("policy", env.obs), ("critic", env.critic))}
+        env._task_observations(buffers["policy"], buffers["critic"])
+        return {kind: buffer.numpy() for kind, buffer in buffers.items()}
+
+    first, second = observed(0.25), observed(0.75)
     obs = env.get_observations()
-    for spec in env.subtasks:
-        policy, critic = env.layouts(spec.name)
-        assert obs[spec.name]["policy"].shape == (2, policy.dim(env.agent_action_dim)) == (2, spec.obs_dim)
-        assert obs[spec.name]["critic"].shape == (2, critic.dim(env.agent_action_dim)) == (2, spec.critic_obs_dim)
+    for k, spec in enumerate(env.subtasks):
+        for kind, layout in zip(("policy", "critic"), env.layouts(spec.name)):
+            width = layout.dim(joints)
+            assert obs[spec.name][kind].shape == (n, width) == (n, spec.obs_dim if kind == "policy" else
+                                                                spec.critic_obs_dim)
+            written = (first[kind] == second[kind])[k * n:(k + 1) * n]
+            missed = [name for name, columns in layout.offsets(joints).items() if not written[:, columns].all()]
+            assert not missed, f"{spec.name}'s {kind} terms {missed} are not written"
+            beyond = np.flatnonzero(written[:, width:].any(axis=0)) + width
+            assert not beyond.size, f"{spec.name}'s {kind} rows are written past its {width} columns, at {beyond}"
 
 
 def test_reward_terms_are_declared_once(task):
-    """The config's reward keys, the weights, the kernel's columns and the logged names all come
-    from the task's reward table."""
-    env = make(task, num_envs=2)
-    table = env.reward_table
-    rewards = env.config.rewards
-    assert tuple(f.name for f in dataclasses.fields(rewards)) == table.names == env.term_names
-    np.testing.assert_array_equal(env.weights.numpy(), table.weights(rewards, env.curriculum_stage, env.subtask_names))
-    _, _, _, extras = env.step(torch.zeros(2, env.num_actions))
-    logged = {key for key in extras["log"] if key.startswith("reward/")}
-    assert logged == {f"reward/{s}/{t}" for s in env.subtask_names for t in table.names}
-    terms = env._terms_t.sum(dim=2)
-    torch.testing.assert_close(terms, env._rewards_t, rtol=1e-5, atol=1e-4)  # the reward is the sum of its terms
+    """The table's terms are the config's keys, and each term's weight scales its column of the
+    reward kernel's terms alone, which is logged under its name: doubling one term's weight in the
+    config (exact in floating point) and replaying one step from the same state doubles that
+    column bit for bit and leaves every other column, and the other terms' logs, as they were; the
+    reward is the sum of the columns. At the last stage, a few random steps in: the columns that
+    state pays are checked value for value, the gated ones it leaves at zero (a grasp's, a
+    success's) only for staying zero; what each column computes is the tasks' NumPy references'."""
+    env = make(task, num_envs=4, seed=7, curriculum_stage=MAX_STAGE)
+    table, rewards = env.reward_table, env.config.rewards
+    assert [f.name for f in dataclasses.fields(rewards)] == list(table.names)
+    rng = np.random.default_rng(3)
+    for _ in range(3):
+        env.step(torch.as_tensor(rng.uniform(-1, 1, (env.num_envs, env.num_actions)), dtype=torch.float32))
+    saved = env.state_dict()
+    action = torch.as_tensor(rng.uniform(-1, 1, (env.num_envs, env.num_actions)), dtype=torch.float32)
+
+    def replay(weights):
+        env.config.rewards = weights
+        env.load_state_dict(saved)  # the weights follow the config's at the stage it restores
+        _, reward, _, extras = env.step(action)
+        return env._terms_t.numpy().copy(), reward.numpy(), {k: float(v) for k, v in extras["log"].items()
+                                                             if k.startswith("reward/")}
+
+    terms, reward, logged = replay(rewards)
+    assert set(logged) == {f"reward/{s}/{t}" for s in env.subtask_names for t in table.names}
+    np.testing.assert_allclose(reward, terms.sum(axis=2), rtol=1e-5, atol=1e-4)
+    assert np.any(terms != 0.0), "no term paid anything: the check below would see nothing"
+    for column, name in enumerate(table.names):
+        weight = getattr(rewards, name)
+        double = Penalty(2 * weight.start, 2 * weight.end) if isinstance(weight, Penalty) else 2 * weight
+        doubled, doubled_reward, doubled_log = replay(dataclasses.replace(rewards, **{name: double}))
+        expected = terms.copy()
+        expected[:, :, column] *= 2
+        np.testing.assert_array_equal(doubled, expected, err_msg=f"doubling {name}'s weight")
+        np.testing.assert_allclose(doubled_reward, doubled.sum(axis=2), rtol=1e-5, atol=1e-4)
+        for key, value in logged.items():
+            assert doubled_log[key] == pytest.approx(2 * value if key.endswith(f"/{name}") else value,
+                                                     rel=1e-6, abs=1e-12), (name, key)
 
 
 def test_bad_input_is_refused_with_its_name(task):
