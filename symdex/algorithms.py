@@ -1,6 +1,7 @@
 """The training algorithms of ``--algo``: SYMDEX and the paper's baselines (tasks.md section 7, the
-paper's Sec. 5 and Table 3), each an env adapter (``symdex.learning.adapters``), networks and PPO overrides on the one
-runner. All share the config's PPO settings otherwise.
+paper's Sec. 5 and Table 3), each an env adapter (``symdex.learning.adapters``), networks, the
+learners that train its streams (PPO for all of these) and PPO overrides, on the one runner. All
+share the config's PPO settings otherwise. docs/adding_an_algorithm.md adds a row.
 
 | | E-PPO | IPPO | E-IPPO | SM-c | SM-aug | SYMDEX |
 |---|---|---|---|---|---|---|
@@ -10,7 +11,8 @@ runner. All share the config's PPO settings otherwise.
 | value functions | 1 | 2 | 1 | 1 | 2 | 2 |
 | equivariant network | yes | no | yes | yes | no | yes |
 
-Kept light (no torch): the train CLI reads the names before it imports anything heavy.
+Kept light (no torch): the train CLI reads the names before it imports anything heavy, so a row
+names its adapter and learners rather than holding them.
 """
 
 from __future__ import annotations
@@ -25,6 +27,9 @@ class Algorithm:
     adapter: str  # a class of symdex.learning.adapters, applied to the task env
     networks: Literal["equivariant", "mlp"]  # equivariant actors and invariant critics, or plain MLPs
     ppo: dict[str, Any] = field(default_factory=dict)  # PPOConfig fields set for every stream
+    # "module:function": given the networks (a symdex.learning.models.ModelFactory), the function
+    # returns the runner's learner factory (symdex.learning.runner.LearnerFactory).
+    learners: str = "symdex.learning.ppo:ppo_learners"
 
 
 ALGOS: dict[str, Algorithm] = {

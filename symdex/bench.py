@@ -152,8 +152,9 @@ def measure_random(task: str, num_envs: int, device: str, repeats: int, horizon:
     mostly off the objects."""
     import torch
 
-    from .learning.ppo import equivariant_actor_critic
-    from .learning.runner import MultiTaskPPORunner, RunnerConfig
+    from .learning.models import equivariant_actor_critic
+    from .learning.ppo import ppo_learners
+    from .learning.runner import Runner, RunnerConfig
     from .tasks import task_classes
 
     env_class, config_class = task_classes(task)
@@ -164,7 +165,7 @@ def measure_random(task: str, num_envs: int, device: str, repeats: int, horizon:
     row: dict = {"state": "random", "variant": "random actions", "task": task, "num_envs": num_envs,
                  "device": str(env.wp_device), "build_s": time.perf_counter() - start}
     runner_cfg = RunnerConfig(num_steps_per_env=horizon, eval_interval=0, save_interval=0)
-    runner = MultiTaskPPORunner(env, equivariant_actor_critic(obs_normalization=True), runner_cfg)
+    runner = Runner(env, ppo_learners(equivariant_actor_critic(obs_normalization=True)), runner_cfg)
     generator = torch.Generator(device=env.device).manual_seed(0)
 
     def act(obs):
@@ -180,7 +181,7 @@ def policy_train_config(policy, settings: list[str]):
     """The policy's training config with ``settings`` (``--set`` syntax) on top, and a runner that
     neither evaluates nor saves while it is timed."""
     from .config import from_dict
-    from .train import TrainConfig, apply_settings
+    from .experiment import TrainConfig, apply_settings
 
     data = dataclasses.asdict(policy.train_config())
     apply_settings(data, ["runner.eval_interval=0", "runner.save_interval=0", *settings])
@@ -214,8 +215,8 @@ def measure_policy(policy, name: str, settings: list[str], num_envs: int, device
     _training_columns(row, runner, num_envs, runner.cfg.num_steps_per_env, iterations, dev)
     if evaluate:
         result = runner.evaluate(env.max_episode_length)
-        row["success_original"], row["success_mirrored"] = result.success_original, result.success_mirrored
-        row["eval_starts"] = [result.num_original, result.num_mirrored]
+        row.update({f"success_{name}": rate for name, rate in result.success.items()})
+        row["eval_starts"] = list(result.episodes.values())
     return row
 
 

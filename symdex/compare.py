@@ -2,11 +2,13 @@
 
 A RUN_DIR is a ``symdex.train`` run directory, or any folder holding some (found by their
 ``run.json``, which names the run's task, algorithm and seed). Each run's TensorBoard events give
-evaluation success on original and mirrored starts (``eval/success_original``,
-``eval/success_mirrored``; a run evaluates every ``runner.eval_interval`` iterations) against
-``perf/env_steps``. Runs of one task and algorithm (the seeds) are averaged at each evaluation, with
-a band of one standard deviation over them, one panel per task, as the paper's Fig. 4; the CSV next
-to the PNG holds the numbers. Needs matplotlib (``pip install -e ".[plot]"``).
+evaluation success from each group element's starts (``eval/success_<element>``: C2's
+``eval/success_original`` and ``eval/success_mirrored``, a larger group's ``eval/success_element_G``;
+a run evaluates every ``runner.eval_interval`` updates) against ``perf/env_steps``. A curve shows
+the mean over the elements (``--metric mean``) or one element's. Runs of one task and algorithm
+(the seeds) are averaged at each evaluation, with a band of one standard deviation over them, one
+panel per task, as the paper's Fig. 4; the CSV next to the PNG holds the numbers, with each
+element's mean. Needs matplotlib (``pip install -e ".[plot]"``).
 """
 
 from __future__ import annotations
@@ -14,18 +16,17 @@ from __future__ import annotations
 import argparse
 import csv
 import json
+import re
 from collections import defaultdict
 from pathlib import Path
 
 import numpy as np
 
 from .algorithms import ALGOS
+from .groups import CyclicGroup
 
-METRICS = {  # what a curve shows, from a run's two evaluation rates
-    "mean": "success (mean of original and mirrored starts)",
-    "original": "success on original starts",
-    "mirrored": "success on mirrored starts",
-}
+MEAN = "mean"  # the metric that averages a run's rates over its group's elements
+NUMBERED_ELEMENT = re.compile(r"eval/success_element_(\d+)")
 
 
 def find_runs(paths: list[str]) -> list[Path]:
@@ -53,42 +54,63 @@ def read_scalars(folder: Path) -> dict[str, dict[int, float]]:
     return scalars
 
 
-def run_curve(run: Path) -> tuple[dict, list[tuple[float, float, float]]]:
-    """A run's run.json and its evaluations as (env-steps, original, mirrored); NaN where an
-    evaluation had no episode of that kind."""
+def element_names(scalars: dict[str, dict[int, float]]) -> tuple[str, ...]:
+    """The group elements a run's evaluations report, by the names their rates are logged under.
+    A run of a group larger than C2 logs ``eval/success_element_G`` for G = 0 .. |G| - 1; runs from
+    before each element had its own tag logged "original" and "mirrored" (the latter pooled over
+    every element but the identity) beside those. A C2 run logs "original" and "mirrored" (and, as
+    such a run once did, element_0 and element_1, the same rates)."""
+    numbered = [int(match.group(1)) for tag in scalars if (match := NUMBERED_ELEMENT.fullmatch(tag))]
+    return CyclicGroup(max(numbered) + 1 if numbered and max(numbered) >= 2 else 2).element_names
+
+
+def run_curve(run: Path) -> tuple[dict, tuple[str, ...], list[tuple[float, dict[str, float]]]]:
+    """A run's run.json, its group's element names and its evaluations as (env-steps, rate per
+    element); NaN where an evaluation had no episode from an element."""
     try:
         info = json.loads((run / "run.json").read_text())
         info = {"task": str(info["task"]), "algo": str(info["algo"])}
     except (json.JSONDecodeError, KeyError, TypeError) as error:
         raise SystemExit(f"error: {run / 'run.json'} does not name the run's task and algo ({error!r})") from None
     scalars = read_scalars(run / "tensorboard")
-    steps, original, mirrored = (scalars.get(tag, {}) for tag in
-                                 ("perf/env_steps", "eval/success_original", "eval/success_mirrored"))
-    points = [(steps[i], original.get(i, np.nan), mirrored.get(i, np.nan))
-              for i in sorted(set(original) | set(mirrored)) if i in steps]
-    return info, points
+    names = element_names(scalars)
+    steps = scalars.get("perf/env_steps", {})
+    rates = {name: scalars.get(f"eval/success_{name}", {}) for name in names}
+    evaluated = sorted({i for by_iteration in rates.values() for i in by_iteration})
+    points = [(steps[i], {name: rates[name].get(i, np.nan) for name in names}) for i in evaluated if i in steps]
+    return info, names, points
 
 
 def aggregate(runs: list[Path], metric: str) -> list[dict]:
     """One row per (task, algorithm, env-steps): the metric's mean, std, min and max over the runs
-    evaluated there, and the means of the two rates."""
-    curves: dict[tuple[str, str], dict[float, list[tuple[float, float]]]] = defaultdict(lambda: defaultdict(list))
+    evaluated there, and the mean of each element's rate."""
+    curves: dict[tuple[str, str], dict[float, list[dict[str, float]]]] = defaultdict(lambda: defaultdict(list))
+    elements: dict[tuple[str, str], tuple[str, ...]] = {}
     for run in runs:
-        info, points = run_curve(run)
-        for env_steps, original, mirrored in points:
-            curves[info["task"], info["algo"]][env_steps].append((original, mirrored))
+        info, names, points = run_curve(run)
+        if metric != MEAN and metric not in names:
+            raise SystemExit(f"error: --metric {metric}: {run} reports the elements {', '.join(names)} (or {MEAN})")
+        key = info["task"], info["algo"]
+        elements.setdefault(key, names)
+        for env_steps, rates in points:
+            curves[key][env_steps].append(rates)
     rows = []
     for (task, algo), by_steps in sorted(curves.items(), key=lambda kv: (kv[0][0], _algo_order(kv[0][1]))):
-        for env_steps, rates in sorted(by_steps.items()):
-            original, mirrored = np.asarray(rates).T
-            value = {"mean": (original + mirrored) / 2, "original": original, "mirrored": mirrored}[metric]
-            value = value[~np.isnan(value)]  # "mean" needs both kinds of start in an evaluation
+        names = elements[task, algo]
+        for env_steps, evaluations in sorted(by_steps.items()):
+            rates = {name: np.asarray([e.get(name, np.nan) for e in evaluations]) for name in names}
+            value = np.mean(list(rates.values()), axis=0) if metric == MEAN else rates[metric]
+            value = value[~np.isnan(value)]  # the mean needs every element's starts in an evaluation
             if value.size:
                 rows.append({"task": task, "algo": algo, "env_steps": int(env_steps), "seeds": int(value.size),
                              "success_mean": float(value.mean()), "success_std": float(value.std()),
                              "success_min": float(value.min()), "success_max": float(value.max()),
-                             "original_mean": _finite_mean(original), "mirrored_mean": _finite_mean(mirrored)})
+                             **{f"{name}_mean": _finite_mean(rate) for name, rate in rates.items()}})
     return rows
+
+
+def metric_label(metric: str) -> str:
+    return "success (mean over the group elements' starts)" if metric == MEAN else f"success on {metric} starts"
 
 
 def _algo_order(algo: str) -> tuple[int, str]:
@@ -131,7 +153,7 @@ def plot(rows: list[dict], metric: str, out: Path) -> None:
         ax.set_ylim(-0.02, 1.02)
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8)
-    axes[0][0].set_ylabel(f"{METRICS[metric]}\nmean ± std over seeds")
+    axes[0][0].set_ylabel(f"{metric_label(metric)}\nmean ± std over seeds")
     fig.tight_layout()
     fig.savefig(out, dpi=120)
     plt.close(fig)
@@ -142,7 +164,8 @@ def main(argv: list[str] | None = None) -> None:
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("runs", nargs="+", metavar="RUN_DIR")
     parser.add_argument("--out", default="compare.png", help="the PNG to write (the CSV goes beside it)")
-    parser.add_argument("--metric", choices=METRICS, default="mean")
+    parser.add_argument("--metric", default=MEAN, help="mean (over the group's elements; the default) or an "
+                                                         "element's name: original or mirrored (C2), element_G")
     args = parser.parse_args(argv)
     if not args.out.endswith(".png"):
         parser.error(f"--out names the PNG to write (the CSV goes beside it), got {args.out!r}")
@@ -152,14 +175,14 @@ def main(argv: list[str] | None = None) -> None:
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     with open(out.with_suffix(".csv"), "w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=list(rows[0]))
+        writer = csv.DictWriter(f, fieldnames=list(dict.fromkeys(key for row in rows for key in row)))
         writer.writeheader()
         writer.writerows(rows)
     plot(rows, args.metric, out)
     for task, algo in dict.fromkeys((row["task"], row["algo"]) for row in rows):
         last = [row for row in rows if row["task"] == task and row["algo"] == algo][-1]
-        print(f"{task:12s} {algo:11s} {METRICS[args.metric]} {last['success_mean']:.3f} ± {last['success_std']:.3f} "
-              f"over {last['seeds']} seeds at {last['env_steps']:,} env-steps")
+        print(f"{task:12s} {algo:11s} {metric_label(args.metric)} {last['success_mean']:.3f} ± "
+              f"{last['success_std']:.3f} over {last['seeds']} seeds at {last['env_steps']:,} env-steps")
     print(f"wrote {out} and {out.with_suffix('.csv')}")
 
 

@@ -2,67 +2,49 @@
 
 The teacher is a policy file (``policies/<task>/policy.pt``, a run's ``export/policy.pt``) or a
 training checkpoint; its env is rebuilt from the config it was trained with, at its curriculum
-stage. The run collects the teacher's rollouts from original and mirrored starts into
-``<log dir>/dataset`` (checksummed shards that stream from disk), trains the student (``gaussian``,
-``equi-gaussian`` or ``equi-diffusion``) on the global observation, which holds no privileged
-terms, evaluates it and the teacher on original and mirrored starts, and exports it (ONNX and a
-student file). Progress bar, TensorBoard logs, checkpoints; ``--resume`` continues exactly.
-DAgger rounds are ``--set dagger_rounds=N`` (off by default, see DistillConfig).
+stage. The run (built by ``symdex.student``, on the training runner) collects the teacher's
+rollouts from every group element's starts (C2: original and mirrored) into ``<log dir>/dataset``
+(checksummed shards that stream from disk), trains the student (``gaussian``, ``equi-gaussian`` or
+``equi-diffusion``) on the global observation, which holds no privileged terms, evaluates it and
+the teacher per group element, and exports it (ONNX and a student file). Progress bar,
+TensorBoard logs, checkpoints; ``--resume`` continues exactly. DAgger rounds are ``--set
+dagger_rounds=N`` (off by default, see DistillConfig).
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
-import hashlib
-import logging
 import os
 import sys
 import time
-import warnings
 from pathlib import Path
 
-from .config import ConfigError, from_dict, read_toml
-
-STUDENT_FORMAT = "symdex-student-v1"
-
-
-def load_distill_config(path: str | None, settings: list[str]):
-    from .learning.distillation import DistillConfig
-    from .train import apply_settings
-
-    data = read_toml(path)[1] if path else {}
-    apply_settings(data, settings)
-    return from_dict(DistillConfig, data, path or "distillation settings")
-
-
-def file_digest(path: str) -> str:
-    with open(path, "rb") as f:
-        return hashlib.sha256(f.read()).hexdigest()[:16]
+from .config import ConfigError
 
 
 class Progress:
     """A progress bar over the run's iterations with the last loss, collection and evaluation."""
 
-    def __init__(self, total: int, start: int) -> None:
+    def __init__(self, total: int, start: int, element_names: tuple[str, ...]) -> None:
         from tqdm import tqdm
 
         self.bar = tqdm(total=total, initial=start, unit="it", dynamic_ncols=True, file=sys.stdout,
                         disable=None if sys.stdout.isatty() else True)
         self.interactive = not self.bar.disable
+        self.element_names = element_names
 
     def __call__(self, iteration: int, metrics) -> None:
         unit = next(k.removeprefix("unit/") for k in metrics if k.startswith("unit/"))
         text = f"{unit:7s} epochs {int(metrics['progress/epochs'])}"
-        if "loss/train" in metrics:
-            text += f"  loss {metrics['loss/train']:.4f}"
-        if "dataset/samples" in metrics:
-            text += (f"  samples {int(metrics['dataset/samples'])}  episodes {int(metrics['collect/episodes'])}  "
-                     f"success orig {metrics['collect/success_original']:.3f} "
-                     f"mirr {metrics['collect/success_mirrored']:.3f}")
+        if "loss/student/train" in metrics:
+            text += f"  loss {metrics['loss/student/train']:.4f}"
+        if "episode/count" in metrics:
+            text += (f"  samples {int(metrics['dataset/samples'])}  episodes {int(metrics['episode/count'])}  success "
+                     + " ".join(f"{name} {metrics[f'episode/success_{name}']:.3f}" for name in self.element_names))
         if "eval/success" in metrics:
-            text += (f"  eval orig {metrics['eval/success_original']:.3f} "
-                     f"mirr {metrics['eval/success_mirrored']:.3f}")
+            text += "  eval " + " ".join(f"{name} {metrics[f'eval/success_{name}']:.3f}"
+                                         for name in self.element_names)
         if self.interactive:
             self.bar.set_postfix_str(text)
             self.bar.update(1)
@@ -73,82 +55,9 @@ class Progress:
         self.bar.close()
 
 
-def export_student(runner, out_dir: Path) -> Path:
-    """The student's deterministic policy as ONNX: obs -> action (Gaussian), or (obs, noise) ->
-    action chunk (diffusion: the DDIM loop unrolled)."""
-    import torch
-
-    module = runner.student.export_module().cpu().eval()
-    examples = (torch.zeros(2, runner.view.dim),)
-    names = ["obs"]
-    if runner.cfg.student == "equi-diffusion":
-        examples += (torch.zeros(2, runner.horizon * runner.view.action_dim),)
-        names.append("noise")
-    path = out_dir / "student.onnx"
-    out_dir.mkdir(parents=True, exist_ok=True)
-    onnx_logger = logging.getLogger("torch.onnx")
-    level = onnx_logger.level
-    onnx_logger.setLevel(logging.ERROR)  # as in symdex.train: the exporter's notes are not the run's
-    try:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            batch = torch.export.Dim("batch")
-            torch.onnx.export(module, examples, str(path), input_names=names, output_names=["action"],
-                              dynamic_shapes=tuple({0: batch} for _ in examples), verbose=False)
-    finally:
-        onnx_logger.setLevel(level)
-    return path
-
-
-def build_for_student(path: str, num_envs: int, device: str, seed: int = 0, stage: int | None = None,
-                      state: dict | None = None):
-    """The env a student file's teacher was trained in (at the student's curriculum stage unless
-    ``stage``), an evaluation-only DistillationRunner holding the student, and what it is; ``state``:
-    the file's contents, if already read. Raises ``CheckpointError`` for a file that is no student or
-    does not fit the rebuilt env."""
-    from .learning.distillation import DistillationRunner, DistillConfig
-    from .learning.runner import CheckpointError, read_checkpoint
-    from .tasks.global_view import global_view
-    from .train import TrainConfig, build
-
-    state = read_checkpoint(path) if state is None else state
-    if state.get("format") != STUDENT_FORMAT:
-        raise CheckpointError(f"{path}: not a student file (a distillation run's export/student.pt)")
-    try:
-        cfg = from_dict(DistillConfig, state["distill_config"], f"{path} (distillation settings)")
-        train_config = from_dict(TrainConfig, state["teacher_train_config"], f"{path} (the teacher's config)")
-    except (ConfigError, KeyError) as error:
-        raise CheckpointError(str(error)) from error
-    env, _ = build(train_config, num_envs=num_envs, device=device, seed=seed)
-    env.set_curriculum_stage(int(state["stage"]) if stage is None else stage)
-    view = global_view(env)
-    saved, built = list(state["observation"]), list(view.names)
-    if saved != built:
-        first = next(i for i in range(min(len(saved), len(built)) + 1) if saved[i:i + 1] != built[i:i + 1])
-        raise CheckpointError(f"{path}: the student reads other global observation terms than this code's "
-                              f"{train_config.task} gives (term {first}: {saved[first:first + 1]} against "
-                              f"{built[first:first + 1]}): made by another version?")
-    runner = DistillationRunner(env, None, view, cfg, None, action_clip=env.sim.config.actions.clip)
-    try:
-        runner.student.load_state_dict(state["student"])
-    except RuntimeError as error:
-        raise CheckpointError(f"{path}: the student's weights do not fit its settings: {error}") from error
-    runner.student.eval()
-    return env, runner, f"{cfg.student} student of a {train_config.task} teacher"
-
-
-def save_student(path: Path, runner, teacher_policy, card: dict) -> None:
-    from .learning.runner import write_checksummed
-
-    write_checksummed(str(path), {
-        "format": STUDENT_FORMAT, "distill_config": dataclasses.asdict(runner.cfg),
-        "teacher_train_config": teacher_policy.saved_config, "stage": runner.env.curriculum_stage,
-        "observation": list(runner.view.names), "student": {k: v.cpu() for k, v in runner.student.state_dict().items()},
-        "card": card})
-
-
 def main(argv: list[str] | None = None) -> None:
     from .learning.students import STUDENTS
+    from .student import load_distill_config
 
     parser = argparse.ArgumentParser(prog="python -m symdex.distill", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -177,11 +86,11 @@ def main(argv: list[str] | None = None) -> None:
     except (ConfigError, ValueError) as error:
         parser.exit(2, f"error: {error}\n")
 
-    from .learning.distillation import CHECKPOINT_FORMAT
-    from .learning.runner import CheckpointError, read_checkpoint
+    from .experiment import newest_checkpoint, quiet_warp
+    from .learning.checkpoint import CheckpointError, read_checkpoint
+    from .learning.distillation import check_distillation_checkpoint
     from .policy import load_policy
     from .preflight import UsageError, announce_kernel_builds, check_device, check_launch, check_writable_dir
-    from .train import newest_checkpoint, quiet_warp
 
     quiet_warp()
     try:
@@ -202,33 +111,32 @@ def main(argv: list[str] | None = None) -> None:
                              "--log-dir DIR starts a new one elsewhere")
         if args.resume == "auto" and resume is None and (dataset_dir / "manifest.json").exists():
             raise UsageError(f"{run_dir} holds a dataset but no checkpoint to resume from; --log-dir DIR starts anew")
-        if resume and read_checkpoint(str(resume)).get("format") != CHECKPOINT_FORMAT:
-            raise UsageError(f"{resume} is not a distillation checkpoint; resume from a run's checkpoints/model_N.pt")
+        if resume:
+            check_distillation_checkpoint(read_checkpoint(str(resume)), str(resume))
     except CheckpointError as error:
         parser.exit(2, f"error: cannot resume: {error}\n")
     except UsageError as error:
         parser.exit(2, f"error: {error}\n")
 
-    from .learning.distillation import DistillationRunner, Teacher
+    from .experiment import StopRequest, git_commit
+    from .learning.adapters import STUDENT_STREAM
     from .learning.runner import TensorBoardLogWriter
-    from .policy import build_for_policy
-    from .tasks.global_view import global_view
-    from .train import StopRequest, git_commit
+    from .student import adopt_teacher_shards, build_distillation, export_student, file_digest, save_student
 
     print(f"symdex.distill: {cfg.student} student from {args.teacher} ({task}); run in {run_dir}")
     announce_kernel_builds()
     start = time.perf_counter()
+    teacher_digest = file_digest(args.teacher)
     try:
-        env, ppo_runner = build_for_policy(teacher_policy, args.num_envs, args.device, seed=cfg.seed, stage=args.stage)
-        view = global_view(env)
-        teacher = Teacher({name: alg.actor for name, alg in ppo_runner.algorithms.items()}, env.num_agents)
-        runner = DistillationRunner(env, teacher, view, cfg, dataset_dir, action_clip=env.sim.config.actions.clip)
+        env, runner = build_distillation(teacher_policy, teacher_digest, args.num_envs, args.device, cfg, dataset_dir,
+                                         stage=args.stage)
     except (CheckpointError, ConfigError, KeyError, ValueError) as error:
         parser.exit(2, f"error: {error.args[0] if isinstance(error, KeyError) else error}\n")
-    runner.metadata["teacher"] = {"path": str(args.teacher), "sha256": file_digest(args.teacher)}
+    learner, view = runner.algorithms[STUDENT_STREAM], runner.env.view
+    runner.metadata["teacher"] = {"path": str(args.teacher), "sha256": teacher_digest}
     print(f"built {env.num_envs} worlds on {env.sim.device} in {time.perf_counter() - start:.1f} s, stage "
           f"{env.curriculum_stage}; global observation {view.dim} (no privileged terms), action {view.action_dim}; "
-          f"{len(runner.schedule)} iterations ({cfg.collect_shards} shards of {cfg.steps_per_shard} steps, "
+          f"{len(learner.schedule)} iterations ({cfg.collect_shards} shards of {cfg.steps_per_shard} steps, "
           f"{cfg.epochs} epochs, {cfg.dagger_rounds} DAgger rounds)")
     if resume:
         try:
@@ -241,21 +149,20 @@ def main(argv: list[str] | None = None) -> None:
             source = Path(args.dataset)
             source = source / "dataset" if (source / "dataset" / "manifest.json").exists() else source
             try:
-                runner.adopt_teacher_shards(source)
+                adopt_teacher_shards(runner, source)
             except (CheckpointError, OSError) as error:
                 parser.exit(2, f"error: --dataset: {error}\n")
-            print(f"training on {runner.dataset.num_samples} samples of {source}")
-        result = runner.evaluate("teacher")
-        runner.metadata["teacher_success"] = [result.success_original, result.success_mirrored]
-        print(f"teacher: success original {result.success_original:.3f} on {result.num_original}, mirrored "
-              f"{result.success_mirrored:.3f} on {result.num_mirrored}")
+            print(f"training on {learner.dataset.num_samples} samples of {source}")
+        result = runner.evaluate(env.max_episode_length, acting={STUDENT_STREAM: learner.teacher_acting()})
+        runner.metadata["teacher_success"] = result.success
+        print(f"teacher: {result.describe()}")
     writer = TensorBoardLogWriter(str(run_dir / "tensorboard"))
     runner.log_writers.append(writer)
-    progress = Progress(len(runner.schedule), runner.iteration)
+    progress = Progress(len(learner.schedule), runner.iteration, env.group.element_names)
     stop = StopRequest()
     runner.callbacks += [progress, stop]
     try:
-        runner.run(checkpoints)
+        runner.learn(len(learner.schedule) - runner.iteration, str(checkpoints))
     except StopRequest.Stop:
         path = checkpoints / f"model_{runner.iteration}.pt"
         runner.save(str(path))
@@ -267,17 +174,15 @@ def main(argv: list[str] | None = None) -> None:
         stop.restore()
         progress.close()
         writer.stop()
-    result = runner.evaluate()
-    teacher_o, teacher_m = runner.metadata.get("teacher_success", [float("nan")] * 2)
-    print(f"student: success original {result.success_original:.3f} on {result.num_original}, mirrored "
-          f"{result.success_mirrored:.3f} on {result.num_mirrored} (teacher {teacher_o:.3f}, {teacher_m:.3f}); "
-          f"{runner.dataset.num_samples} samples in {len(runner.dataset.shards)} shards")
+    result = runner.evaluate(env.max_episode_length)
+    teacher = runner.metadata.get("teacher_success", {})
+    print(f"student: {result.describe()} (teacher " + ", ".join(f"{name} {rate:.3f}" for name, rate in teacher.items())
+          + f"); {learner.dataset.num_samples} samples in {len(learner.dataset.shards)} shards")
     onnx_path = export_student(runner, run_dir / "export")
     student_path = run_dir / "export" / "student.pt"
     save_student(student_path, runner, teacher_policy, {
         "teacher": runner.metadata["teacher"], "commit": git_commit(), "device": str(env.sim.device),
-        "num_envs": env.num_envs, "samples": runner.dataset.num_samples,
-        "success_original": result.success_original, "success_mirrored": result.success_mirrored,
+        "num_envs": env.num_envs, "samples": learner.dataset.num_samples, "success_by_element": result.success,
         "teacher_success": runner.metadata.get("teacher_success")})
     print(f"exported {onnx_path} and {student_path}")
 

@@ -1,11 +1,12 @@
 """Evaluate a trained policy: ``python -m symdex.eval --checkpoint PATH [--num-envs N] [--device cpu]``.
 
-Rolls the policy's deterministic actions out for one episode in every world, from fresh resets of
-which about half start mirrored, and prints the success of those first episodes on original and
-mirrored starts. PATH is a policy file (``policies/``, a run's ``export/policy.pt``), a training
-checkpoint, or a distilled student (a ``symdex.distill`` run's ``export/student.pt``, acting on the
-global observation); the env follows the config the policy (the student's teacher) was trained
-with, at the policy's curriculum stage unless ``--stage`` says otherwise.
+Rolls the policy's deterministic actions out for one episode in every world, from fresh resets
+spread over the task's group elements (C2: about half start mirrored), and prints the success of
+those first episodes from each element's starts (C2: original and mirrored). PATH is a policy
+file (``policies/``, a run's ``export/policy.pt``), a training checkpoint, or a distilled student
+(a ``symdex.distill`` run's ``export/student.pt``, acting on the global observation); the env
+follows the config the policy (the student's teacher) was trained with, at the policy's
+curriculum stage unless ``--stage`` says otherwise.
 """
 
 from __future__ import annotations
@@ -32,8 +33,8 @@ def main(argv: list[str] | None = None) -> None:
         parser.exit(2, f"error: --num-envs must be positive, got {args.num_envs}\n")
 
     from .config import ConfigError
+    from .experiment import load_train_config, quiet_warp
     from .preflight import UsageError, announce_kernel_builds, check_device, check_networks
-    from .train import load_train_config, quiet_warp
 
     try:
         train_config = load_train_config(args.config, args.settings) if args.config else None
@@ -46,9 +47,9 @@ def main(argv: list[str] | None = None) -> None:
         check_device(args.device, "--device")
     except UsageError as error:
         parser.exit(2, f"error: {error}\n")
-    from .distill import STUDENT_FORMAT
-    from .learning.runner import CheckpointError
+    from .learning.checkpoint import CheckpointError
     from .policy import build_for_policy, policy_from_state, read_policy_file
+    from .student import STUDENT_FORMAT
 
     start = time.perf_counter()
     try:
@@ -77,24 +78,19 @@ def main(argv: list[str] | None = None) -> None:
     print(f"symdex.eval: {args.checkpoint} ({cfg.task}, {cfg.algo}, trained config {cfg.name!r}); "
           f"{env.num_envs} worlds on {env.sim.device}, stage {env.curriculum_stage}, "
           f"{env.max_episode_length}-step episodes")
-    result = runner.evaluate(env.max_episode_length)
-    print_success(result, start)
-    print("per group element: " + ", ".join(f"{g} {rate:.3f} on {count}" for g, (rate, count) in
-                                             enumerate(zip(result.success_by_element, result.num_by_element))))
+    print_success(runner.evaluate(env.max_episode_length), start)
     sys.stdout.flush()
 
 
 def print_success(result, start: float) -> None:
-    print(f"success {result.success_rate:.3f}: original {result.success_original:.3f} on {result.num_original} "
-          f"starts, mirrored {result.success_mirrored:.3f} on {result.num_mirrored} "
-          f"({time.perf_counter() - start:.0f} s)")
+    print(f"{result.describe()} ({time.perf_counter() - start:.0f} s)")
 
 
 def evaluate_student(args, parser, start: float, state: dict) -> None:
     from .config import ConfigError
-    from .distill import build_for_student
-    from .learning.runner import CheckpointError
+    from .learning.checkpoint import CheckpointError
     from .preflight import announce_kernel_builds
+    from .student import build_for_student
 
     announce_kernel_builds()
     try:
@@ -104,7 +100,7 @@ def evaluate_student(args, parser, start: float, state: dict) -> None:
         parser.exit(2, f"error: {error.args[0] if isinstance(error, KeyError) else error}\n")
     print(f"symdex.eval: {args.checkpoint} ({what}); {env.num_envs} worlds on {env.sim.device}, "
           f"stage {env.curriculum_stage}, {env.max_episode_length}-step episodes")
-    print_success(runner.evaluate(), start)
+    print_success(runner.evaluate(env.max_episode_length), start)
     sys.stdout.flush()
 
 

@@ -115,6 +115,15 @@ class CyclicGroup:
     def elements(self) -> range:
         return range(self.order)
 
+    @property
+    def element_names(self) -> tuple[str, ...]:
+        """What reports call the elements (the start a world's episode is transformed by): C2's
+        are the untransformed and the mirror image, "original" and "mirrored"; a larger group's
+        "element_0" (the identity) to "element_<n-1>"."""
+        if self.order == 2:
+            return ("original", "mirrored")
+        return tuple(f"element_{g}" for g in self.elements)
+
     def multiply(self, a: int, b: int) -> int:
         return (a + b) % self.order
 

@@ -3,9 +3,10 @@ the training config that rebuilds their networks and their env, the curriculum s
 trained to, and a card of how they were made. No critics, optimisers or env state: a policy file
 is a few MB where a 4096-world checkpoint is 12.
 
-Both a policy file (``save_policy``) and a training checkpoint (``MultiTaskPPORunner.save``) load
-with ``load_policy``; the container is the checkpoint's (checksummed, written atomically). A
-training checkpoint from before the train CLI saved its config needs that config given.
+Both a policy file (``save_policy``) and a training checkpoint (``Runner.save``) load with
+``load_policy``; the container is the checkpoint's (checksummed, written atomically). A training
+checkpoint from before the train CLI saved its config needs that config given. ``build_for_policy``
+rebuilds the env and networks a policy was trained with (through ``symdex.experiment``).
 """
 
 from __future__ import annotations
@@ -18,7 +19,9 @@ from typing import Any
 import torch
 
 from .config import ConfigError, from_dict
-from .learning.runner import CheckpointError, network_mismatch, read_checkpoint, write_checksummed
+from .experiment import TrainConfig, build
+from .learning.adapters import STUDENT_STREAM
+from .learning.checkpoint import CheckpointError, network_mismatch, read_checkpoint, write_checksummed
 
 POLICY_FORMAT = "symdex-policy-v1"
 
@@ -32,11 +35,9 @@ class Policy:
     card: dict[str, Any] = field(default_factory=dict)
     path: str = ""
 
-    def train_config(self, override=None):
+    def train_config(self, override: TrainConfig | None = None) -> TrainConfig:
         """The TrainConfig that rebuilds the policy's env and networks: ``override`` if given, else
         the saved one. Raises ``CheckpointError`` if there is neither."""
-        from .train import TrainConfig
-
         if override is not None:
             return override
         if self.saved_config is None:
@@ -81,6 +82,9 @@ def policy_from_state(state: dict, path: str) -> Policy:
             return Policy(state["train_config"], int(state["stage"]), [list(s) for s in state["subtasks"]],
                           state["actors"], dict(state["card"]), path)
         if "algorithms" in state and "signature" in state:
+            if STUDENT_STREAM in state["algorithms"]:
+                raise CheckpointError(f"{path} is a distillation run's checkpoint: its student is the run's "
+                                      "export/student.pt")
             return Policy((state.get("metadata") or {}).get("train_config"), int(state["curriculum"]["stage"]),
                           [list(s) for s in state["signature"]["subtasks"]],
                           {name: alg["actor"] for name, alg in state["algorithms"].items()},
@@ -113,8 +117,6 @@ def build_for_policy(policy: Policy, num_envs: int, device: str, seed: int = 0, 
     """The env and runner the policy's config (or ``train_config``) describes, at ``num_envs``
     worlds on ``device``, with the policy's actors (one per stream of the algorithm's adapter,
     ``runner.env``) loaded and the env at ``stage`` (default: the policy's own)."""
-    from .train import build
-
     env, runner = build(policy.train_config(train_config), num_envs=num_envs, device=device, seed=seed, orbit=orbit)
     load_actors(policy, runner.env.subtasks, {name: alg.actor for name, alg in runner.algorithms.items()})
     stage = policy.stage if stage is None else stage

@@ -16,18 +16,20 @@ from onnx.reference import ReferenceEvaluator
 from tensordict import TensorDict
 
 from symdex import compare
-from symdex.algorithms import ALGOS
+from symdex.algorithms import ALGOS, Algorithm
 from symdex.config import ConfigError, from_dict
 from symdex.groups import trivial
 from symdex.learning.curriculum import CurriculumConfig
 from symdex.learning.equivariant import equivariance_error
-from symdex.learning.ppo import PPOConfig
+from symdex.learning.models import MLPGaussianActor
+from symdex.learning.ppo import PPOConfig, ppo_learners
 from symdex.learning.runner import TASK_REWARD, RunnerConfig, TensorBoardLogWriter
 from symdex.policy import build_for_policy, load_policy
 from symdex.tasks import TASKS
-from symdex.train import (
-    ModelConfig, TrainConfig, algorithm_runner, build, export_policies, load_train_config, main,
+from symdex.experiment import (
+    ModelConfig, TrainConfig, algorithm_runner, build, export_policies, load_train_config,
 )
+from symdex.train import main
 from tests.toy_envs import ToyReachEnv
 from tiny_train import write_tiny_config
 
@@ -64,6 +66,35 @@ def test_algo_lists_the_seven_choices():
     assert typing.get_args(typing.get_type_hints(TrainConfig)["algo"]) == names
     with pytest.raises(ConfigError, match="expected one of"):
         from_dict(TrainConfig, {"algo": "mappo"})
+
+
+LEARNERS_BUILT: list[str] = []
+
+
+def recorded_ppo_learners(networks):
+    """PPO's learners, noting the streams they were built for (a row's ``learners`` names this)."""
+    build = ppo_learners(networks)
+
+    def recorded(env, obs, cfg):
+        LEARNERS_BUILT.extend(s.name for s in env.subtasks)
+        return build(env, obs, cfg)
+
+    return recorded
+
+
+def test_a_row_is_an_algorithm(monkeypatch):
+    """docs/adding_an_algorithm.md's first worked example: SM-c's adapter on plain MLPs is one row,
+    and the learner factory its ``learners`` names is the one the runner's learners come from."""
+    row = Algorithm("SM-c's structure with plain MLPs", "CentralCritic", "mlp",
+                    learners=f"{__name__}:recorded_ppo_learners")
+    monkeypatch.setitem(ALGOS, "sm-c-mlp", row)
+    LEARNERS_BUILT.clear()
+    runner = algorithm_runner("sm-c-mlp", ToyReachEnv(num_envs=8), TINY_MODEL, TOY_RUNNER)
+    assert LEARNERS_BUILT == ["fetch", "home"] and list(runner.algorithms) == ["fetch", "home"]
+    fetch, home = runner.algorithms.values()
+    assert isinstance(fetch.actor, MLPGaussianActor) and home.critic is fetch.critic and not home.trains_critic
+    runner.learn(1)
+    assert runner.iteration == runner.policy_updates == 1
 
 
 def test_the_streams_each_algorithm_presents():
@@ -141,7 +172,7 @@ def test_a_rows_adapter_ends_every_row_of_a_world_with_it_and_counts_worlds_once
         ended |= dones[:8]
     assert ended.all()  # every world's first episode ended within its 3 steps
     result = runner.evaluate(3)
-    assert result.num_original + result.num_mirrored == 8 and result.num_unfinished == 0
+    assert result.episodes["original"] + result.episodes["mirrored"] == 8 and result.num_unfinished == 0
 
 
 def test_sm_c_trains_one_critic_on_the_total_reward():
@@ -199,10 +230,10 @@ def test_each_baseline_learns_the_toy_problem_from_both_sides(algo):
     for _ in range(6):
         runner.learn(5)
         result = runner.evaluate(30)
-        if result.success_original >= 0.9 and result.success_mirrored >= 0.9:
+        if result.success["original"] >= 0.9 and result.success["mirrored"] >= 0.9:
             break
-    assert result.success_original >= 0.9 and result.success_mirrored >= 0.9, (runner.iteration, result)
-    assert result.num_original + result.num_mirrored + result.num_unfinished == 64
+    assert result.success["original"] >= 0.9 and result.success["mirrored"] >= 0.9, (runner.iteration, result)
+    assert result.episodes["original"] + result.episodes["mirrored"] + result.num_unfinished == 64
 
 
 def world_zero_orbit(env, obs: TensorDict) -> TensorDict:
@@ -303,9 +334,10 @@ EVERY_TASK = [pytest.param(task, False, id=task) for task in sorted(TASKS) if ta
 
 @pytest.mark.parametrize(("task", "full"), EVERY_TASK)
 def test_every_algorithm_runs_on_every_task(task, full, tmp_path):
-    """On one CPU world per group element of each task, every algorithm trains an iteration with an evaluation on
-    original and mirrored starts and checkpoints into a fresh runner with the same networks; the
-    full run also trains that one on and exports ONNX policies that compute its actors."""
+    """On one CPU world per group element of each task, every algorithm trains an iteration with an evaluation
+    from each element's starts (C2: original and mirrored) and checkpoints into a fresh runner with
+    the same networks; the full run also trains that one on and exports ONNX policies that compute
+    its actors."""
     env = tiny_task(task)
     for algo in ALGOS:
         runner = algorithm_runner(algo, env, TINY_MODEL, TINY_RUNNER)
@@ -314,7 +346,7 @@ def test_every_algorithm_runs_on_every_task(task, full, tmp_path):
         runner.learn(1)
         (metrics,) = seen
         assert metrics["perf/env_steps"] == TINY_RUNNER.num_steps_per_env * env.num_envs, algo
-        assert {"eval/success_original", "eval/success_mirrored"} <= set(metrics), algo
+        assert {f"eval/success_{name}" for name in env.group.element_names} <= set(metrics), algo
         assert all(math.isfinite(metrics[f"reward/{s.name}"]) for s in runner.env.subtasks), algo
         path = tmp_path / f"{algo}.pt"
         runner.save(str(path))
@@ -329,7 +361,7 @@ def test_every_algorithm_runs_on_every_task(task, full, tmp_path):
         resumed.learn(1)
         assert resumed.iteration == 2, algo
         result = resumed.evaluate(env.max_episode_length)
-        assert result.num_original + result.num_mirrored + result.num_unfinished == env.num_envs, algo
+        assert sum(result.episodes.values()) + result.num_unfinished == env.num_envs, algo
         obs = resumed.env.get_observations()
         for spec, onnx_path in zip(resumed.env.subtasks, export_policies(resumed, tmp_path / algo), strict=True):
             x = obs[spec.name]["policy"]
@@ -395,7 +427,7 @@ def test_baseline_runs_from_the_cli_export_evaluate_and_compare(tmp_path, capsys
             expected = runner.algorithms[spec.name].actor(torch.as_tensor(x)).detach().numpy()
             np.testing.assert_allclose(session.run(None, {"obs": x})[0], expected, atol=1e-5)
         result = runner.evaluate(env.max_episode_length)
-        assert result.num_original + result.num_mirrored + result.num_unfinished == 4
+        assert result.episodes["original"] + result.episodes["mirrored"] + result.num_unfinished == 4
 
     compare.main([str(tmp_path), "--out", str(tmp_path / "grid" / "compare.png")])
     png, table = tmp_path / "grid" / "compare.png", tmp_path / "grid" / "compare.csv"
@@ -435,6 +467,41 @@ def test_compare_averages_seeds_per_algorithm_and_task(tmp_path):
     assert rows["box_lift", "symdex", "2000"]["seeds"] == "1"  # seed 1 had no mirrored start there
     assert float(rows["box_lift", "symdex", "2000"]["original_mean"]) == pytest.approx(0.7)
     assert (tmp_path / "out.png").stat().st_size > 0
+
+
+def test_compare_reads_each_group_elements_rate_from_new_and_old_event_files(tmp_path, capsys):
+    """A four-arm run logs eval/success_element_G for its four elements; one from before the
+    elements had their own tags logged a pooled eval/success_mirrored beside them, which is not
+    read. C2 runs keep "original" and "mirrored" (old ones logged element_0/element_1 too, the same
+    rates). The CSV has each element's mean; --metric names one element."""
+    def run(name, task, tags):
+        folder = tmp_path / name
+        folder.mkdir()
+        (folder / "run.json").write_text(json.dumps({"task": task, "algo": "symdex", "seed": 0}))
+        writer = TensorBoardLogWriter(str(folder / "tensorboard"))
+        writer.add_scalar("perf/env_steps", 1000.0, 10)
+        for tag, value in tags.items():
+            writer.add_scalar(f"eval/success_{tag}", value, 10)
+        writer.stop()
+
+    elements = {f"element_{g}": rate for g, rate in enumerate((1.0, 0.5, 0.0, 0.5))}
+    run("c4", "four_arm_box", elements)
+    run("c4_old", "four_arm_box", {**elements, "original": 1.0, "mirrored": 1.0 / 3})
+    run("c2_old", "box_lift", {"original": 0.2, "mirrored": 0.4, "element_0": 0.2, "element_1": 0.4})
+    compare.main([str(tmp_path), "--out", str(tmp_path / "out.png")])
+    rows = {r["task"]: r for r in csv.DictReader((tmp_path / "out.csv").open())}
+    four = rows["four_arm_box"]
+    assert (four["seeds"], float(four["success_mean"]), float(four["success_std"])) == ("2", 0.5, 0.0)
+    assert [float(four[f"element_{g}_mean"]) for g in range(4)] == [1.0, 0.5, 0.0, 0.5]
+    assert float(rows["box_lift"]["success_mean"]) == pytest.approx(0.3) and rows["box_lift"]["element_0_mean"] == ""
+    assert float(rows["box_lift"]["original_mean"]) == pytest.approx(0.2)
+    assert rows["four_arm_box"]["original_mean"] == ""
+    compare.main([str(tmp_path / "c4"), str(tmp_path / "c4_old"), "--out", str(tmp_path / "e2.png"),
+                  "--metric", "element_2"])
+    assert float(next(csv.DictReader((tmp_path / "e2.csv").open()))["success_mean"]) == 0.0
+    with pytest.raises(SystemExit, match="--metric mirrored: .*c4 reports the elements element_0, element_1, "
+                                         "element_2, element_3 \\(or mean\\)"):
+        compare.main([str(tmp_path / "c4"), "--out", str(tmp_path / "m.png"), "--metric", "mirrored"])
 
 
 def test_compare_refuses_bad_input_in_one_line(tmp_path, capsys):

@@ -29,15 +29,17 @@ from symdex.dashboard.task import TaskRollout, checkpoint_policy
 from symdex.dashboard.training import DashboardLogWriter
 from symdex.groups import C2, C4, quarter_turn_z, trivial
 from symdex.learning.curriculum import CurriculumConfig
-from symdex.learning.ppo import PPOConfig, mlp_actor_critic
-from symdex.learning.runner import MultiTaskPPORunner, RunnerConfig, scatter_subtask_actions, write_checksummed
+from symdex.learning.checkpoint import write_checksummed
+from symdex.learning.models import mlp_actor_critic
+from symdex.learning.ppo import PPOConfig, ppo_learners
+from symdex.learning.runner import Runner, RunnerConfig, scatter_subtask_actions
 from symdex.learning.vec_env import SubtaskSpec
 from symdex.policy import POLICY_FORMAT
 from symdex.sim.simulation import SimConfig, Simulation, SolverConfig
 from symdex.sim.assets import scene_names
 from symdex.sim.symmetry import derive_symmetry
 from symdex.tasks import TASKS
-from symdex.train import load_train_config
+from symdex.experiment import load_train_config
 from tests.dashboard_client import ViserClient, chromium_page
 from tests.toy_envs import ToyReachEnv
 
@@ -210,7 +212,7 @@ def test_training_view_gets_every_scalar_live_and_cheaply(dashboard, client):
     logged: set[str] = set()
     cfg = RunnerConfig(num_steps_per_env=8, ppo=PPOConfig(num_learning_epochs=1, num_mini_batches=2),
                        curriculum=CurriculumConfig(enabled=False), eval_interval=0, save_interval=0)
-    runner = MultiTaskPPORunner(ToyReachEnv(num_envs=16), mlp_actor_critic((16,)), cfg,
+    runner = Runner(ToyReachEnv(num_envs=16), ppo_learners(mlp_actor_critic((16,))), cfg,
                                 callbacks=[writer, lambda iteration, metrics: logged.update(metrics)])
     runner.learn(3)
 
@@ -388,7 +390,7 @@ def test_checkpoint_policy_acts_like_the_trained_runner(tmp_path):
     cfg = RunnerConfig(num_steps_per_env=8, ppo=PPOConfig(num_learning_epochs=1, num_mini_batches=2),
                        curriculum=CurriculumConfig(enabled=False), eval_interval=0, save_interval=0)
     factory = mlp_actor_critic((16,))
-    runner = MultiTaskPPORunner(ToyReachEnv(num_envs=16), factory, cfg)
+    runner = Runner(ToyReachEnv(num_envs=16), ppo_learners(factory), cfg)
     runner.learn(1, checkpoint_dir=str(tmp_path))
     env = ToyReachEnv(num_envs=2, seed=1)  # any number of worlds loads
     policy = checkpoint_policy(str(tmp_path / "model_1.pt"), env, {s.name: factory(s).actor for s in env.subtasks})
@@ -410,7 +412,7 @@ def test_bad_input_stops_the_dashboard_before_the_build_in_one_line(tmp_path, ca
     def built(*args, **kwargs):
         raise AssertionError("a simulation was built")
 
-    for builder in ("symdex.train.build", "symdex.policy.build_for_policy", "symdex.sim.simulation.Simulation",
+    for builder in ("symdex.experiment.build", "symdex.policy.build_for_policy", "symdex.sim.simulation.Simulation",
                     "symdex.dashboard.recording.build_model", "symdex.dashboard.app.serve_forever"):
         monkeypatch.setattr(builder, built)
     monkeypatch.setattr(warp, "is_cuda_available", lambda: False)  # as on a machine without a GPU

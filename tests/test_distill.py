@@ -6,54 +6,29 @@ from pathlib import Path
 
 import pytest
 import torch
-from torch import nn
-from torch.distributions import Normal
 
-from symdex.distill import build_for_student, save_student
 from symdex.distill import main as distill_main
 from symdex.eval import main as eval_main
 from symdex.groups import C4, Representation, SignedPerm, direct_sum, quarter_turn_z, trivial
-from symdex.learning.distillation import DistillConfig, DistillationRunner, RolloutDataset, Teacher
-from symdex.learning.runner import CheckpointError, read_checkpoint, write_checksummed
+from symdex.learning.adapters import STUDENT_STREAM, StudentStream
+from symdex.learning.checkpoint import CheckpointError, read_checkpoint, write_checksummed
+from symdex.learning.distillation import (
+    DistillConfig, RolloutDataset, Teacher, check_distillation_checkpoint, distillation_runner_config, student_learners,
+)
+from symdex.learning.runner import Runner
 from symdex.learning.students import DiffusionConfig, build_student
 from symdex.policy import build_for_policy, load_policy
+from symdex.student import adopt_teacher_shards, build_distillation, build_for_student, save_student
 from symdex.tasks import TASKS
 from symdex.tasks.global_view import GlobalView, action_representation, global_view
-from toy_envs import STEP, ToyReachEnv, _mirror_rep
+from toy_distill import learner, run_schedule, toy_runner, toy_view
 
 SHIPPED = Path(__file__).resolve().parents[1] / "policies" / "box_lift" / "policy.pt"
 
 
-class ScriptedToyActor(nn.Module):
-    """The toy's solution: a unit action towards the point the subtask observes at ``columns``
-    (fetch: the object, home: the base), as a Gaussian of std 0.1."""
-
-    def __init__(self, columns):
-        super().__init__()
-        self.columns = columns
-
-    def forward(self, obs):
-        return (obs[:, self.columns] / STEP).clamp(-1.0, 1.0)
-
-    def distribution(self, obs):
-        mean = self(obs)
-        return Normal(mean, torch.full_like(mean, 0.1))
-
-
-def toy_view() -> GlobalView:
-    """Per arm: its point and the vector to the point its subtask goes to (fetch's columns 0-3,
-    home's 0-1 and 4-5: the object, so that the student must tell from the scene who fetches)."""
-    arm = _mirror_rep(2)
-    return GlobalView(["fetch", "home"], [[0, 1, 2, 3], [0, 1, 4, 5]], arm, [], None, (1, 0),
-                      action_representation(_mirror_rep(1), (1, 0)))
-
-
-def toy_runner(folder, num_envs=16, seed=0, **settings) -> DistillationRunner:
-    env = ToyReachEnv(num_envs=num_envs, max_episode_length=30, seed=seed)
-    teacher = Teacher({"fetch": ScriptedToyActor([2, 3]), "home": ScriptedToyActor([2, 3])}, env.num_agents)
-    cfg = DistillConfig(**{"hidden_dims": (32, 32), "steps_per_shard": 30, "collect_shards": 2, "epochs": 2,
-                           "batch_size": 128, "eval_interval": 0, "save_interval": 0, **settings})
-    return DistillationRunner(env, teacher, toy_view(), cfg, folder)
+def evaluate(runner: Runner, policy: str = "student"):
+    acting = {STUDENT_STREAM: learner(runner).teacher_acting()} if policy == "teacher" else None
+    return runner.evaluate(runner.env.max_episode_length, acting)
 
 
 @pytest.mark.parametrize("task", [pytest.param(name, marks=pytest.mark.skip(
@@ -196,46 +171,61 @@ def test_a_resumed_run_equals_an_unbroken_one(tmp_path):
     settings = {"student": "equi-diffusion", "dagger_rounds": 1, "dagger_shards": 2, "dagger_epochs": 1,
                 "diffusion": DiffusionConfig(horizon=3, action_steps=2, sample_steps=3, train_steps=20)}
     unbroken = toy_runner(tmp_path / "a", num_envs=8, **settings)
-    unbroken.run()
-    assert unbroken.schedule == ["collect", "collect", "train", "train", "dagger", "dagger", "train"]
+    run_schedule(unbroken)
+    assert learner(unbroken).schedule == ["collect", "collect", "train", "train", "dagger", "dagger", "train"]
 
     broken = toy_runner(tmp_path / "b", num_envs=8, **settings)
-    broken.run(until=5)
+    run_schedule(broken, until=5)
     broken.save(str(tmp_path / "model_5.pt"))
-    broken.run()  # past the checkpoint: a later crash loses this
+    run_schedule(broken)  # past the checkpoint: a later crash loses this
     resumed = toy_runner(tmp_path / "b", num_envs=8, **settings)
     resumed.load(str(tmp_path / "model_5.pt"))
-    assert resumed.iteration == 5 and len(resumed.dataset.shards) == 3
-    resumed.run()
-    for name, value in unbroken.student.state_dict().items():
-        assert torch.equal(value, resumed.student.state_dict()[name]), name
-    assert unbroken.dataset.shards == resumed.dataset.shards and len(resumed.dataset.shards) == 4
+    assert resumed.iteration == 5 and len(learner(resumed).dataset.shards) == 3
+    run_schedule(resumed)
+    for name, value in learner(unbroken).student.state_dict().items():
+        assert torch.equal(value, learner(resumed).student.state_dict()[name]), name
+    shards = learner(resumed).dataset.shards
+    assert learner(unbroken).dataset.shards == shards and len(shards) == 4
     for index in range(4):
-        a, b = unbroken.dataset.load(index), resumed.dataset.load(index)
+        a, b = learner(unbroken).dataset.load(index), learner(resumed).dataset.load(index)
         assert all(torch.equal(a[key], b[key]) for key in a), index
 
     other = toy_runner(tmp_path / "c", num_envs=8, **{**settings, "epochs": 3})
-    with pytest.raises(Exception, match="epochs"):
+    with pytest.raises(CheckpointError, match=r"subtask 'student' does not load: the distillation settings "
+                                              r"\['epochs'\] differ from this run's"):
         other.load(str(tmp_path / "model_5.pt"))
+    another_teacher = toy_runner(tmp_path / "d", num_envs=8, teacher_digest="another", **settings)
+    with pytest.raises(CheckpointError, match="distilled from teacher toy, this run's is another"):
+        another_teacher.load(str(tmp_path / "model_5.pt"))
     stale = toy_runner(tmp_path / "a", num_envs=8, **settings)
-    with pytest.raises(Exception, match="holds 4 shards, iteration 0 of this run expects 0"):
-        stale.run()
+    with pytest.raises(CheckpointError, match="holds 4 shards, iteration 0 of this run expects 0"):
+        run_schedule(stale)
+    with pytest.raises(ValueError, match="the distillation's 7 iterations are done"):
+        resumed.learn(1)
+    # What a distillation checkpoint is: no policy file; one from before the runner is refused by why.
+    with pytest.raises(CheckpointError, match="is a distillation run's checkpoint: its student is the run's "
+                                              "export/student.pt"):
+        load_policy(str(tmp_path / "model_5.pt"))
+    check_distillation_checkpoint(read_checkpoint(str(tmp_path / "model_5.pt")), "model_5.pt")
+    with pytest.raises(CheckpointError, match="model_1.pt was written before distillation ran on the training "
+                                              r"runner \(symdex-distill-v1\) and does not resume"):
+        check_distillation_checkpoint({"format": "symdex-distill-v1", "iteration": 1}, "model_1.pt")
 
 
 def test_the_toy_teacher_distils_into_an_equivariant_student_that_succeeds_like_it(tmp_path):
     runner = toy_runner(tmp_path / "toy", num_envs=32, collect_shards=4, epochs=8, learning_rate=3e-3,
                         hidden_dims=(64, 64))
     losses = []
-    runner.callbacks.append(lambda i, m: losses.append(m["loss/train"]) if "loss/train" in m else None)
-    runner.run()
-    shards = runner.dataset.shards
-    assert sum(s["episodes_original"] for s in shards) > 10 and sum(s["episodes_mirrored"] for s in shards) > 10
+    runner.callbacks.append(lambda i, m: losses.append(m["loss/student/train"]) if "loss/student/train" in m else None)
+    run_schedule(runner)
+    shards = learner(runner).dataset.shards
+    assert all(sum(s["episodes"][name] for s in shards) > 10 for name in ("original", "mirrored"))
     assert losses[-1] < 0.5 * losses[0]
-    teacher = runner.evaluate("teacher")
-    student = runner.evaluate()
-    assert teacher.success_original == teacher.success_mirrored == 1.0
-    assert student.num_original >= 8 and student.num_mirrored >= 8
-    assert student.success_original >= 0.9 and student.success_mirrored >= 0.9, student
+    teacher = evaluate(runner, "teacher")
+    student = evaluate(runner)
+    assert teacher.success == {"original": 1.0, "mirrored": 1.0}
+    assert student.episodes["original"] >= 8 and student.episodes["mirrored"] >= 8
+    assert student.success["original"] >= 0.9 and student.success["mirrored"] >= 0.9, student
 
 
 def test_box_lift_teacher_data_from_mirrored_worlds_is_the_mirror_of_the_original(tmp_path):
@@ -247,9 +237,11 @@ def test_box_lift_teacher_data_from_mirrored_worlds_is_the_mirror_of_the_origina
     view = global_view(env)
     cfg = DistillConfig(hidden_dims=(16,), steps_per_shard=12, collect_shards=1, epochs=1, executed="mean",
                         eval_interval=0, save_interval=0)
-    runner = DistillationRunner(env, teacher, view, cfg, tmp_path / "data", env.sim.config.actions.clip)
-    runner.run(until=1)
-    shard = runner.dataset.load(0)
+    runner = Runner(StudentStream(env, view), student_learners(cfg, teacher, tmp_path / "data",
+                                                               env.sim.config.actions.clip),
+                    distillation_runner_config(cfg, env.max_episode_length))
+    run_schedule(runner, until=1)
+    shard = learner(runner).dataset.load(0)
     assert shard["obs"].shape == (12, 2, view.dim) and shard["mean"].shape == (12, 2, 44)
     assert (shard["obs"][:, 1] - view.obs_rep.apply(1, shard["obs"][:, 0])).abs().max() < 1e-3
     assert (shard["mean"][:, 1] - view.action_rep.apply(1, shard["mean"][:, 0])).abs().max() < 1e-3
@@ -262,27 +254,25 @@ def test_a_student_file_rebuilds_its_teachers_env_and_acts_as_the_student_it_sav
     weights, its action plans (a diffusion student's chunks) as in the run; a file that does not
     fit the rebuilt env is refused by name."""
     policy = load_policy(str(SHIPPED))
-    env, ppo = build_for_policy(policy, num_envs=2, device="cpu", seed=0, stage=3)
-    teacher = Teacher({name: alg.actor for name, alg in ppo.algorithms.items()}, env.num_agents)
     cfg = DistillConfig(student=kind, hidden_dims=(16,), eval_interval=0, save_interval=0)
-    trained = DistillationRunner(env, teacher, global_view(env), cfg, tmp_path / "data", env.sim.config.actions.clip)
+    env, trained = build_distillation(policy, "shipped", 2, "cpu", cfg, tmp_path / "data", stage=3)
     with torch.no_grad():  # weights no fresh student of the same seed starts from
-        for parameter in trained.student.parameters():
+        for parameter in learner(trained).student.parameters():
             parameter.add_(0.1 * torch.randn_like(parameter))
     path = tmp_path / "student.pt"
     save_student(path, trained, policy, {"samples": 0})
     loaded_env, loaded, what = build_for_student(str(path), num_envs=2, device="cpu", seed=0)
     assert what == f"{kind} student of a box_lift teacher" and loaded_env.curriculum_stage == 3
-    obs = trained.view(env.reset(), env.subtask_agent)
-    loaded_obs = loaded.view(loaded_env.reset(), loaded_env.subtask_agent)
+    obs = trained.env.view(env.reset(), env.subtask_agent)
+    loaded_obs = loaded.env.view(loaded_env.reset(), loaded_env.subtask_agent)
     torch.testing.assert_close(loaded_obs, obs, rtol=0, atol=0)
     torch.manual_seed(4)
-    expected = [trained.student_actions(obs) for _ in range(3)]
+    expected = [learner(trained).student_actions(obs) for _ in range(3)]
     torch.manual_seed(4)
-    torch.testing.assert_close(torch.stack([loaded.student_actions(loaded_obs) for _ in range(3)]),
+    torch.testing.assert_close(torch.stack([learner(loaded).student_actions(loaded_obs) for _ in range(3)]),
                                torch.stack(expected), rtol=0, atol=0)
     with pytest.raises(ValueError, match="evaluates its student only"):
-        loaded.run()
+        loaded.learn(1)
 
     state = read_checkpoint(str(path))
     last = len(state["observation"]) - 1
@@ -303,7 +293,7 @@ def test_distill_cli_on_box_lift_reports_both_starts_exports_and_refuses_bad_inp
     distill_main(args)
     out = capsys.readouterr().out
     assert "global observation 193 (no privileged terms), action 44" in out
-    assert "teacher: success original" in out and "student: success original" in out and "mirrored" in out
+    assert "teacher: success" in out and "student: success" in out and "original" in out and "mirrored" in out
     assert (run / "export" / "student.onnx").is_file()
     card = read_checkpoint(str(run / "export" / "student.pt"))
     assert card["format"] == "symdex-student-v1" and card["card"]["samples"] == 32
@@ -335,16 +325,14 @@ def test_distill_cli_on_box_lift_reports_both_starts_exports_and_refuses_bad_inp
 
 def test_a_new_run_trains_on_another_runs_teacher_shards_of_the_same_teacher(tmp_path):
     first = toy_runner(tmp_path / "a")
-    first.metadata["teacher"] = {"sha256": "toy"}
-    first.run(until=2)
+    run_schedule(first, until=2)
     second = toy_runner(tmp_path / "b", student="gaussian")
-    second.metadata["teacher"] = {"sha256": "toy"}
-    second.adopt_teacher_shards(tmp_path / "a")
-    assert second.iteration == 2 and [s["file"] for s in second.dataset.shards] == ["shard_00000.pt", "shard_00001.pt"]
-    assert torch.equal(second.dataset.load(1)["obs"], first.dataset.load(1)["obs"])
-    second.run()
-    assert second.epochs_trained == 2
-    other = toy_runner(tmp_path / "c")
-    other.metadata["teacher"] = {"sha256": "another"}
-    with pytest.raises(Exception, match="holds 0 shards of this teacher's rollouts, this run collects 2"):
-        other.adopt_teacher_shards(tmp_path / "a")
+    adopt_teacher_shards(second, tmp_path / "a")
+    shards = learner(second).dataset.shards
+    assert second.iteration == 2 and [s["file"] for s in shards] == ["shard_00000.pt", "shard_00001.pt"]
+    assert torch.equal(learner(second).dataset.load(1)["obs"], learner(first).dataset.load(1)["obs"])
+    run_schedule(second)
+    assert learner(second).epochs_trained == 2
+    other = toy_runner(tmp_path / "c", teacher_digest="another")
+    with pytest.raises(CheckpointError, match="holds 0 shards of this teacher's rollouts, this run collects 2"):
+        adopt_teacher_shards(other, tmp_path / "a")

@@ -30,8 +30,10 @@ from tensordict import TensorDict
 from symdex.learning import adapters
 from symdex.learning.curriculum import CurriculumConfig
 from symdex.learning.distributed import rank_seed
-from symdex.learning.ppo import NonFiniteError, PPOConfig, equivariant_actor_critic
-from symdex.learning.runner import CheckpointError, MultiTaskPPORunner, RunnerConfig, read_checkpoint
+from symdex.learning.checkpoint import CheckpointError, read_checkpoint
+from symdex.learning.models import equivariant_actor_critic
+from symdex.learning.ppo import NonFiniteError, PPOConfig, ppo_learners
+from symdex.learning.runner import Runner, RunnerConfig
 from tests.toy_envs import ToyReachEnv
 from tiny_train import write_tiny_config
 
@@ -107,7 +109,7 @@ def _join_group(rank: int, worker, folder: str, *args) -> None:
         dist.destroy_process_group()
 
 
-def record_updates(runner: MultiTaskPPORunner) -> list[dict]:
+def record_updates(runner: Runner) -> list[dict]:
     """From now on, each subtask update appends what it was given (rollout, minibatches, state)
     and what it left (state) to the returned list."""
     records: list[dict] = []
@@ -151,30 +153,30 @@ def record_episodes(env) -> list[tuple[torch.Tensor, torch.Tensor]]:
     return steps
 
 
-def snapshot(runner: MultiTaskPPORunner) -> dict:
+def snapshot(runner: Runner) -> dict:
     return {"algorithms": {name: copy.deepcopy(alg.state_dict()) for name, alg in runner.algorithms.items()},
             "env": runner.env.state_dict(), "stage": runner.curriculum.stage, "rng": torch.rand(3)}
 
 
 def toy_worker(rank: int, folder: Path) -> dict:
     seed = rank_seed(3, rank)
-    runner = MultiTaskPPORunner(toy_env(TOY_WORLDS // WORLD_SIZE, seed), toy_factory(), TOY_RUNNER)
+    runner = Runner(toy_env(TOY_WORLDS // WORLD_SIZE, seed), ppo_learners(toy_factory()), TOY_RUNNER)
     updates, episodes = record_updates(runner), record_episodes(runner.env)
     writer, metrics, windows = ListWriter(), [], []
     runner.log_writers.append(writer)
     runner.callbacks.append(lambda iteration, m: (metrics.append(m), windows.append(runner.curriculum.state_dict())))
     runner.learn(2, checkpoint_dir=str(folder / "checkpoints"))  # saves model_2.pt
-    resumed = MultiTaskPPORunner(toy_env(TOY_WORLDS // WORLD_SIZE, seed + 99), toy_factory(), TOY_RUNNER)
+    resumed = Runner(toy_env(TOY_WORLDS // WORLD_SIZE, seed + 99), ppo_learners(toy_factory()), TOY_RUNNER)
     resumed.load(str(folder / "checkpoints" / "model_2.pt"))
     resumed.learn(1)
     resumed_state = snapshot(resumed)
-    straight = MultiTaskPPORunner(toy_env(TOY_WORLDS // WORLD_SIZE, seed), toy_factory(), TOY_RUNNER)
+    straight = Runner(toy_env(TOY_WORLDS // WORLD_SIZE, seed), ppo_learners(toy_factory()), TOY_RUNNER)
     straight.learn(3)
     straight_state = snapshot(straight)
     baselines = {}
     for adapter in BASELINE_ADAPTERS:
-        baseline = MultiTaskPPORunner(getattr(adapters, adapter)(toy_env(TOY_WORLDS // WORLD_SIZE, seed)),
-                                      toy_factory(), TOY_RUNNER)
+        baseline = Runner(getattr(adapters, adapter)(toy_env(TOY_WORLDS // WORLD_SIZE, seed)),
+                                      ppo_learners(toy_factory()), TOY_RUNNER)
         baselines[adapter] = record_updates(baseline)
         baseline.learn(1)
     return {"updates": updates, "episodes": episodes, "written": writer.scalars, "metrics": metrics,
@@ -184,7 +186,7 @@ def toy_worker(rank: int, folder: Path) -> dict:
 
 def non_finite_error(rank: int, seed: int) -> str:
     """What each rank raises when rank 1's world 3 reports a NaN reward."""
-    runner = MultiTaskPPORunner(toy_env(TOY_WORLDS // WORLD_SIZE, seed), toy_factory(), TOY_RUNNER)
+    runner = Runner(toy_env(TOY_WORLDS // WORLD_SIZE, seed), ppo_learners(toy_factory()), TOY_RUNNER)
     step = runner.env.step
 
     def poisoned_step(actions):
@@ -222,7 +224,7 @@ def to_global(index: torch.Tensor, rank: int, local_worlds: int, worlds: int) ->
     return index // local_worlds * worlds + rank * local_worlds + index % local_worlds
 
 
-def replay_updates(reference: MultiTaskPPORunner, ranks: list[list[dict]]) -> list[float]:
+def replay_updates(reference: Runner, ranks: list[list[dict]]) -> list[float]:
     """Run the reference's updates on the ranks' rollouts laid end to end, with the union of their
     minibatches, each from where its previous one left it; the largest difference from the ranks'
     result after each."""
@@ -253,12 +255,12 @@ def replay_updates(reference: MultiTaskPPORunner, ranks: list[list[dict]]) -> li
 
 def test_two_gloo_ranks_update_as_one_process_on_their_worlds_and_resume(tmp_path):
     ranks = run_ranks(toy_worker, tmp_path)
-    reference = MultiTaskPPORunner(toy_env(TOY_WORLDS, 3), toy_factory(), TOY_RUNNER)
+    reference = Runner(toy_env(TOY_WORLDS, 3), ppo_learners(toy_factory()), TOY_RUNNER)
     differences = replay_updates(reference, [r["updates"] for r in ranks])
     assert len(differences) == 2 * len(reference.algorithms)  # two iterations of both subtasks
     assert max(differences) < TOLERANCE, differences
     for adapter in BASELINE_ADAPTERS:
-        baseline = MultiTaskPPORunner(getattr(adapters, adapter)(toy_env(TOY_WORLDS, 3)), toy_factory(), TOY_RUNNER)
+        baseline = Runner(getattr(adapters, adapter)(toy_env(TOY_WORLDS, 3)), ppo_learners(toy_factory()), TOY_RUNNER)
         assert max(replay_updates(baseline, [r["baselines"][adapter] for r in ranks])) < TOLERANCE, adapter
     # Each subtask's networks moved (a non-update would also "agree").
     for records in ranks[0]["updates"]:
@@ -293,7 +295,7 @@ def test_two_gloo_ranks_update_as_one_process_on_their_worlds_and_resume(tmp_pat
     assert [r["error"] for r in ranks] == ["non-finite reward for subtask 'fetch', first in world 11"] * WORLD_SIZE
 
     # A checkpoint of two ranks is refused by one process, in one line.
-    single = MultiTaskPPORunner(toy_env(TOY_WORLDS // WORLD_SIZE, 3), toy_factory(), TOY_RUNNER)
+    single = Runner(toy_env(TOY_WORLDS // WORLD_SIZE, 3), ppo_learners(toy_factory()), TOY_RUNNER)
     with pytest.raises(CheckpointError, match="saved by 2 processes, this run has 1: .* torchrun --nproc-per-node 2"):
         single.load(str(tmp_path / "checkpoints" / "model_2.pt"))
 
@@ -303,12 +305,12 @@ BOX_LIFT_RUNNER = RunnerConfig(num_steps_per_env=6, eval_interval=0, save_interv
                                ppo=PPOConfig(num_mini_batches=2, num_learning_epochs=2, schedule="adaptive"))
 
 
-def box_lift_runner(num_envs: int, seed: int) -> MultiTaskPPORunner:
+def box_lift_runner(num_envs: int, seed: int) -> Runner:
     from symdex.tasks.base import EnvConfig
     from symdex.tasks.box_lift import BoxLiftConfig, BoxLiftEnv
 
     env = BoxLiftEnv(BoxLiftConfig(env=EnvConfig(num_envs=num_envs, seed=seed, episode_length=8)))
-    return MultiTaskPPORunner(env, equivariant_actor_critic((32, 32), obs_normalization=True), BOX_LIFT_RUNNER)
+    return Runner(env, ppo_learners(equivariant_actor_critic((32, 32), obs_normalization=True)), BOX_LIFT_RUNNER)
 
 
 def box_lift_worker(rank: int, folder: Path) -> dict:
@@ -333,7 +335,8 @@ def test_bad_distributed_launches_stop_the_train_cli_in_one_line(tmp_path, capsy
     import warp
 
     from symdex import distill, train
-    from symdex.learning.runner import write_checksummed
+    from symdex.experiment import load_train_config
+    from symdex.learning.checkpoint import write_checksummed
 
     def build_called(*args, **kwargs):
         raise AssertionError("the env was built")
@@ -341,7 +344,7 @@ def test_bad_distributed_launches_stop_the_train_cli_in_one_line(tmp_path, capsy
     monkeypatch.setattr(train, "build", build_called)
     monkeypatch.setattr(dist, "init_process_group", build_called)
     config = write_tiny_config(tmp_path, num_envs=4)
-    tiny = train.load_train_config(str(config))
+    tiny = load_train_config(str(config))
     for world_size in (1, 2):
         write_checksummed(str(tmp_path / f"ranks{world_size}.pt"), {
             "format_version": 1, "metadata": {"train_config": dataclasses.asdict(tiny)}, "world_size": world_size})

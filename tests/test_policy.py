@@ -7,9 +7,9 @@ import pytest
 import torch
 
 from symdex.eval import main as eval_main
-from symdex.learning.runner import CheckpointError
+from symdex.experiment import build, load_train_config
+from symdex.learning.checkpoint import CheckpointError
 from symdex.policy import build_for_policy, load_policy, save_policy
-from symdex.train import build, load_train_config
 
 SHIPPED = Path(__file__).resolve().parents[1] / "policies" / "box_lift" / "policy.pt"
 
@@ -22,8 +22,8 @@ def test_the_shipped_box_lift_policy_lifts_the_box_from_original_and_mirrored_st
     policy = load_policy(str(SHIPPED))
     env, runner = build_for_policy(policy, num_envs=8, device="cpu", seed=1, orbit=True)
     result = runner.evaluate(env.max_episode_length)
-    assert (result.num_original, result.num_mirrored, result.num_unfinished) == (4, 4, 0)
-    assert result.success_original >= 0.75 and result.success_mirrored >= 0.75, result
+    assert (result.episodes["original"], result.episodes["mirrored"], result.num_unfinished) == (4, 4, 0)
+    assert result.success["original"] >= 0.75 and result.success["mirrored"] >= 0.75, result
 
 
 def test_a_policy_file_round_trips_the_actors_and_the_training_config(tmp_path):

@@ -1,4 +1,4 @@
-"""Multi-critic PPO runner on the toy symmetric environment (CPU)."""
+"""The runner with SYMDEX's PPO learners (one per subtask) on the toy symmetric environment (CPU)."""
 
 from __future__ import annotations
 
@@ -14,12 +14,15 @@ from tensordict import TensorDict
 from torch import nn
 
 from symdex.groups import C2, trivial
-from symdex.learning import runner as runner_module
+from symdex.kernels.randomization import MAX_STAGE
+from symdex.learning import checkpoint
+from symdex.learning.checkpoint import CheckpointError
 from symdex.learning.curriculum import CurriculumConfig, CurriculumManager
 from symdex.learning.equivariant import SymmetricNormalizer, equivariance_error
+from symdex.learning.learner import Episodes
+from symdex.learning.models import ActorCritic, equivariant_actor_critic, mlp_actor_critic
 from symdex.learning.ppo import (
     NO_WORLD,
-    ActorCritic,
     FiniteGuard,
     NonFiniteError,
     PPOConfig,
@@ -27,12 +30,10 @@ from symdex.learning.ppo import (
     _match_run,
     _parameters_changed,
     adapted_lr,
-    equivariant_actor_critic,
-    mlp_actor_critic,
+    ppo_learners,
 )
 from symdex.learning.runner import (
-    CheckpointError,
-    MultiTaskPPORunner,
+    Runner,
     RunnerConfig,
     TensorBoardLogWriter,
     lowest_overloaded_world,
@@ -68,25 +69,25 @@ LEARNING = RunnerConfig(
 
 def test_learns_toy_problem_from_both_sides():
     env = ToyReachEnv(num_envs=64, seed=0)
-    runner = MultiTaskPPORunner(env, mlp_actor_critic((64, 64)), LEARNING)
+    runner = Runner(env, ppo_learners(mlp_actor_critic((64, 64))), LEARNING)
     before = runner.evaluate(30)
     assert before.success_rate < 0.3
     for _ in range(4):  # at most 20 iterations
         runner.learn(5)
         result = runner.evaluate(30)
-        if result.success_original >= 0.9 and result.success_mirrored >= 0.9:
+        if result.success["original"] >= 0.9 and result.success["mirrored"] >= 0.9:
             break
-    assert result.success_original >= 0.9 and result.success_mirrored >= 0.9, result
-    assert result.num_original > 0 and result.num_mirrored > 0
-    assert result.num_original + result.num_mirrored + result.num_unfinished == env.num_envs
+    assert result.success["original"] >= 0.9 and result.success["mirrored"] >= 0.9, result
+    assert result.episodes["original"] > 0 and result.episodes["mirrored"] > 0
+    assert result.episodes["original"] + result.episodes["mirrored"] + result.num_unfinished == env.num_envs
 
 
 def test_equivariant_models_learn_and_stay_equivariant():
     env = ToyReachEnv(num_envs=64, seed=0)
-    runner = MultiTaskPPORunner(env, equivariant_actor_critic((64, 64), obs_normalization=True), LEARNING)
+    runner = Runner(env, ppo_learners(equivariant_actor_critic((64, 64), obs_normalization=True)), LEARNING)
     runner.learn(10)
     result = runner.evaluate(30)
-    assert result.success_original >= 0.9 and result.success_mirrored >= 0.9, result
+    assert result.success["original"] >= 0.9 and result.success["mirrored"] >= 0.9, result
     obs = env.get_observations()
     for spec in env.subtasks:
         alg = runner.algorithms[spec.name]
@@ -151,7 +152,7 @@ def test_timeout_bootstrap_three_steps(mode: str, bootstrapped_r1: float):
     for x, reward, done, time_out in ((2.0, 1.0, False, False), (3.0, 0.5, True, timeout), (5.0, -1.0, False, False)):
         ppo.act(_obs(x))
         ppo.process_env_step(torch.tensor([reward]), torch.tensor([done]), torch.tensor([time_out]), final)
-    ppo.compute_returns(_obs(7.0))
+    ppo.finish_rollout(_obs(7.0), Episodes((1,), (0,)))
 
     gamma, lam = 0.99, 0.95
     a2 = -1.0 + gamma * 7.0 - 5.0
@@ -194,12 +195,12 @@ def test_an_evaluation_shorter_than_an_episode_is_rejected():
     """It would count only the episodes that end early, so its success rate would be biased upwards."""
     env = ToyReachEnv(num_envs=8, max_episode_length=30)
     with pytest.raises(ValueError, match=r"eval_steps \(29\) must cover an episode \(30 steps\)"):
-        MultiTaskPPORunner(env, SMALL, small_config(eval_interval=1, eval_steps=29))
-    MultiTaskPPORunner(env, SMALL, small_config(eval_interval=0, eval_steps=29))  # no evaluation in learn()
+        Runner(env, ppo_learners(SMALL), small_config(eval_interval=1, eval_steps=29))
+    Runner(env, ppo_learners(SMALL), small_config(eval_interval=0, eval_steps=29))  # no evaluation in learn()
 
 
 def test_rollout_raises_on_two_subtasks_for_one_arm():
-    runner = MultiTaskPPORunner(_OverloadingEnv(num_envs=8), SMALL, small_config())
+    runner = Runner(_OverloadingEnv(num_envs=8), ppo_learners(SMALL), small_config())
     with pytest.raises(ValueError, match="two subtasks to one arm in world 6"):
         runner.learn(1)
 
@@ -218,7 +219,7 @@ class _ReusedBufferEnv(ToyReachEnv):
 
 @pytest.mark.parametrize("factory", [SMALL, SMALL_EQUIVARIANT], ids=["mlp", "equivariant"])
 def test_an_env_that_rewrites_handed_out_observations_is_refused(factory):
-    runner = MultiTaskPPORunner(_ReusedBufferEnv(num_envs=8, seed=0), factory, small_config())
+    runner = Runner(_ReusedBufferEnv(num_envs=8, seed=0), ppo_learners(factory), small_config())
     before = [p.clone() for alg in runner.algorithms.values() for p in alg.actor.parameters()]
     with pytest.raises(ValueError, match="observations changed after the actions were drawn"):
         runner.learn(1)
@@ -226,7 +227,7 @@ def test_an_env_that_rewrites_handed_out_observations_is_refused(factory):
     assert all(torch.equal(a, b) for a, b in zip(before, after)) and runner.iteration == 0
     assert all(alg.storage.step == 0 for alg in runner.algorithms.values())
     # The same env with copies trains.
-    MultiTaskPPORunner(ToyReachEnv(num_envs=8, seed=0), factory, small_config()).learn(1)
+    Runner(ToyReachEnv(num_envs=8, seed=0), ppo_learners(factory), small_config()).learn(1)
 
 
 class _RecordingEnv(ToyReachEnv):
@@ -241,7 +242,7 @@ class _RecordingEnv(ToyReachEnv):
 
 def test_rollout_actions_follow_subtask_agent():
     env = _RecordingEnv(num_envs=16, max_episode_length=3, seed=1)
-    runner = MultiTaskPPORunner(env, SMALL, small_config())
+    runner = Runner(env, ppo_learners(SMALL), small_config())
     runner._rollout()  # keeps the storage filled (update() would clear it)
     assert len(env.calls) == 8
     both = set()
@@ -258,7 +259,7 @@ def test_episode_lengths_start_spread_and_respread_after_evaluation():
     """Worlds do not all time out on one step: lengths start uniform in [0, max), and again after
     an evaluation (which resets every world)."""
     env = ToyReachEnv(num_envs=64, max_episode_length=30)
-    runner = MultiTaskPPORunner(env, SMALL, small_config(num_steps_per_env=30, eval_interval=1, eval_steps=30))
+    runner = Runner(env, ppo_learners(SMALL), small_config(num_steps_per_env=30, eval_interval=1, eval_steps=30))
     lengths = env.episode_length_buf.clone()
     assert 0 <= int(lengths.min()) and int(lengths.max()) < 30 and lengths.unique().numel() > 15
     runner._rollout()
@@ -269,7 +270,7 @@ def test_episode_lengths_start_spread_and_respread_after_evaluation():
     runner.learn(1)
     assert env.episode_length_buf.unique().numel() > 15
     synchronized = ToyReachEnv(num_envs=64, max_episode_length=30)
-    MultiTaskPPORunner(synchronized, SMALL, small_config(random_episode_lengths=False))
+    Runner(synchronized, ppo_learners(SMALL), small_config(random_episode_lengths=False))
     assert bool(synchronized.episode_length_buf.eq(0).all())
 
 
@@ -282,24 +283,29 @@ class _StageRecorder:
 
 
 def test_curriculum_advances_exactly_when_it_should():
+    """From the env's stage up to the last one (MAX_STAGE, the env's randomisation's): here from two
+    below it."""
     env = _StageRecorder()
-    cur = CurriculumManager(CurriculumConfig(update_freq=3, threshold=0.7, window=10, max_stage=2))
+    first = MAX_STAGE - 2
+    cur = CurriculumManager(CurriculumConfig(update_freq=3, threshold=0.7, window=10), stage=first)
     cur.record(torch.tensor([False] * 3 + [True] * 7))  # rate 0.7: not above the threshold
     assert [cur.on_iteration_end(i, env) for i in (1, 2, 3)] == [False, False, False]
     cur.record(torch.tensor([True]))  # the window keeps the last 10 (one False drops out): rate 0.8
     assert not cur.on_iteration_end(4, env)  # not a multiple of update_freq
-    assert cur.on_iteration_end(6, env) and cur.stage == 1 and env.stages == [1]
+    assert cur.on_iteration_end(6, env) and cur.stage == first + 1 and env.stages == [first + 1]
     cur.record(torch.ones(9, dtype=torch.bool))  # window emptied on advancing: 9 < 10 episodes
     assert not cur.on_iteration_end(9, env)
     cur.record(torch.ones(1, dtype=torch.bool))
     saved = cur.state_dict()
-    assert cur.on_iteration_end(12, env) and env.stages == [1, 2]
+    assert cur.on_iteration_end(12, env) and env.stages == [first + 1, MAX_STAGE]
     cur.record(torch.ones(10, dtype=torch.bool))
-    assert not cur.on_iteration_end(15, env) and cur.stage == 2  # max stage
+    assert not cur.on_iteration_end(15, env) and cur.stage == MAX_STAGE  # the last stage
     restored = CurriculumManager(cur.cfg)
     restored.load_state_dict(saved)
-    assert restored.stage == 1 and restored.success_rate == 1.0
-    assert restored.on_iteration_end(12, env) and restored.stage == 2
+    assert restored.stage == first + 1 and restored.success_rate == 1.0
+    assert restored.on_iteration_end(12, env) and restored.stage == MAX_STAGE
+    with pytest.raises(ValueError, match=f"outside 0..{MAX_STAGE}"):
+        restored.load_state_dict({**saved, "stage": MAX_STAGE + 1})
 
 
 def _resume_config() -> RunnerConfig:
@@ -314,7 +320,7 @@ def _resume_config() -> RunnerConfig:
     )
 
 
-def _snapshot(runner: MultiTaskPPORunner) -> dict[str, torch.Tensor]:
+def _snapshot(runner: Runner) -> dict[str, torch.Tensor]:
     out = {}
     for name, alg in runner.algorithms.items():
         for part, module in (("actor", alg.actor), ("critic", alg.critic)):
@@ -331,16 +337,16 @@ def _snapshot(runner: MultiTaskPPORunner) -> dict[str, torch.Tensor]:
 
 @pytest.mark.parametrize("factory", [SMALL, SMALL_EQUIVARIANT], ids=["mlp", "equivariant"])
 def test_checkpoint_resume_equals_uninterrupted(tmp_path, factory):
-    straight = MultiTaskPPORunner(ToyReachEnv(num_envs=16, max_episode_length=6, seed=3), factory, _resume_config())
+    straight = Runner(ToyReachEnv(num_envs=16, max_episode_length=6, seed=3), ppo_learners(factory), _resume_config())
     straight.learn(4)
     expected = _snapshot(straight)
 
-    first = MultiTaskPPORunner(ToyReachEnv(num_envs=16, max_episode_length=6, seed=3), factory, _resume_config())
+    first = Runner(ToyReachEnv(num_envs=16, max_episode_length=6, seed=3), ppo_learners(factory), _resume_config())
     first.learn(2)
     path = str(tmp_path / "ckpt.pt")
     first.save(path)
     assert os.listdir(tmp_path) == ["ckpt.pt"]  # the temporary file was renamed, none left behind
-    resumed = MultiTaskPPORunner(ToyReachEnv(num_envs=16, max_episode_length=6, seed=99), factory, _resume_config())
+    resumed = Runner(ToyReachEnv(num_envs=16, max_episode_length=6, seed=99), ppo_learners(factory), _resume_config())
     resumed.load(path)
     assert resumed.iteration == 2
     resumed.learn(2)
@@ -353,7 +359,7 @@ def test_checkpoint_resume_equals_uninterrupted(tmp_path, factory):
 
 
 def test_bad_checkpoints_raise_clear_errors(tmp_path):
-    runner = MultiTaskPPORunner(ToyReachEnv(num_envs=8, seed=0), SMALL, small_config())
+    runner = Runner(ToyReachEnv(num_envs=8, seed=0), ppo_learners(SMALL), small_config())
     runner.learn(1)
     path = tmp_path / "ckpt.pt"
     runner.save(str(path))
@@ -364,7 +370,7 @@ def test_bad_checkpoints_raise_clear_errors(tmp_path):
     (tmp_path / "flipped.pt").write_bytes(bytes(flipped))
     (tmp_path / "truncated.pt").write_bytes(good[: len(good) - 100])
     (tmp_path / "garbage.pt").write_bytes(b"definitely not a checkpoint")
-    fresh = MultiTaskPPORunner(ToyReachEnv(num_envs=8, seed=0), SMALL, small_config())
+    fresh = Runner(ToyReachEnv(num_envs=8, seed=0), ppo_learners(SMALL), small_config())
     for name, message in (
         ("flipped.pt", "corrupt"),
         ("truncated.pt", "corrupt"),
@@ -382,35 +388,49 @@ def test_bad_checkpoints_raise_clear_errors(tmp_path):
         buffer = io.BytesIO()
         torch.save(payload, buffer)
         data = buffer.getvalue()
-        header = runner_module._MAGIC + hashlib.sha256(data).hexdigest().encode() + b"\n"
+        header = checkpoint.MAGIC + hashlib.sha256(data).hexdigest().encode() + b"\n"
         (tmp_path / name).write_bytes(header + data)
         with pytest.raises(CheckpointError, match=message):
             fresh.load(str(tmp_path / name))
 
     # A checkpoint from before a setting existed loads, with a warning, and the run's value applies.
-    payload = runner_module.read_checkpoint(str(path))
+    payload = checkpoint.read_checkpoint(str(path))
     del payload["config"]["random_episode_lengths"], payload["config"]["ppo"]["cuda_graph"]
     buffer = io.BytesIO()
     torch.save(payload, buffer)
     data = buffer.getvalue()
-    (tmp_path / "older.pt").write_bytes(runner_module._MAGIC + hashlib.sha256(data).hexdigest().encode() + b"\n" + data)
+    (tmp_path / "older.pt").write_bytes(checkpoint.MAGIC + hashlib.sha256(data).hexdigest().encode() + b"\n" + data)
     with pytest.warns(UserWarning, match=r"settings \['ppo.cuda_graph', 'random_episode_lengths'\]|"
                                          r"settings \['random_episode_lengths', 'ppo.cuda_graph'\]"):
         fresh.load(str(tmp_path / "older.pt"))
     assert fresh.iteration == 1
+    # From before the stage count was the env's alone and before learners other than PPO's: a saved
+    # curriculum.max_stage at that count loads, every iteration counts as an update of 8 steps.
+    for max_stage in (MAX_STAGE, 7):
+        payload = checkpoint.read_checkpoint(str(path))
+        payload["config"]["curriculum"]["max_stage"] = max_stage
+        del payload["policy_updates"], payload["env_steps"]
+        checkpoint.write_checksummed(str(tmp_path / "before_learners.pt"), payload)
+        if max_stage != MAX_STAGE:
+            with pytest.raises(CheckpointError, match=r"sets curriculum.max_stage = 7, which is no longer a setting "
+                                                      rf"\(fixed at {MAX_STAGE}\)"):
+                fresh.load(str(tmp_path / "before_learners.pt"))
+            continue
+        fresh.load(str(tmp_path / "before_learners.pt"))
+        assert (fresh.iteration, fresh.policy_updates, fresh.env_steps) == (1, 1, 8 * 8)
     # A per-subtask override is data, not a new setting: its absence from the checkpoint is a difference.
     overriding = small_config(subtask_ppo={"fetch": PPOConfig(num_learning_epochs=2, num_mini_batches=4,
                                                                clip_param=0.3)})
     with pytest.raises(CheckpointError, match="subtask_ppo.fetch"):
-        MultiTaskPPORunner(ToyReachEnv(num_envs=8), SMALL, overriding).load(str(path))
+        Runner(ToyReachEnv(num_envs=8), ppo_learners(SMALL), overriding).load(str(path))
 
-    other_config = MultiTaskPPORunner(ToyReachEnv(num_envs=8), SMALL, small_config(num_steps_per_env=4))
+    other_config = Runner(ToyReachEnv(num_envs=8), ppo_learners(SMALL), small_config(num_steps_per_env=4))
     with pytest.raises(CheckpointError, match="num_steps_per_env"):
         other_config.load(str(path))
-    other_envs = MultiTaskPPORunner(ToyReachEnv(num_envs=4), SMALL, small_config())
+    other_envs = Runner(ToyReachEnv(num_envs=4), ppo_learners(SMALL), small_config())
     with pytest.raises(CheckpointError, match="num_envs"):
         other_envs.load(str(path))
-    other_model = MultiTaskPPORunner(ToyReachEnv(num_envs=8), mlp_actor_critic((16,)), small_config())
+    other_model = Runner(ToyReachEnv(num_envs=8), ppo_learners(mlp_actor_critic((16,))), small_config())
     with pytest.raises(CheckpointError, match="subtask 'fetch' does not load"):
         other_model.load(str(path))
 
@@ -442,7 +462,7 @@ class _NaNEnv(ToyReachEnv):
     ],
 )
 def test_non_finite_input_names_subtask_term_and_world(target: str, message: str):
-    runner = MultiTaskPPORunner(_NaNEnv(target, num_envs=16), SMALL, small_config())
+    runner = Runner(_NaNEnv(target, num_envs=16), ppo_learners(SMALL), small_config())
     with pytest.raises(NonFiniteError, match=message):
         runner.learn(1)
     runner.learn(1)  # the bad rollout was dropped: a caller that handles the error can train on
@@ -481,7 +501,7 @@ def test_non_finite_loss_restores_the_models(previous_updates: int):
     """A NaN loss surfaces after the epochs; networks, optimisers, the adapted learning rate and the
     value statistics are as before that update."""
     adaptive = PPOConfig(num_learning_epochs=2, num_mini_batches=4, schedule="adaptive")
-    runner = MultiTaskPPORunner(ToyReachEnv(num_envs=16), SMALL_EQUIVARIANT, small_config(ppo=adaptive))
+    runner = Runner(ToyReachEnv(num_envs=16), ppo_learners(SMALL_EQUIVARIANT), small_config(ppo=adaptive))
     runner.learn(previous_updates)
     runner._rollout()
     alg = runner.algorithms["home"]
@@ -506,7 +526,7 @@ def test_bounds_loss_pulls_saturated_means_back():
         # A large learning rate: Adam moves each parameter by about lr per step whatever the loss scale.
         config = small_config(ppo=PPOConfig(num_learning_epochs=4, num_mini_batches=2, entropy_coef=0.0,
                                             actor_lr=0.05, bounds_loss_coef=coef))
-        runner = MultiTaskPPORunner(ToyReachEnv(num_envs=16), SMALL, config)
+        runner = Runner(ToyReachEnv(num_envs=16), ppo_learners(SMALL), config)
         actor = runner.algorithms["fetch"].actor
         with torch.no_grad():
             actor.mlp[-1].bias.fill_(5.0)  # every mean saturated at +5
@@ -523,7 +543,7 @@ def test_update_reports_the_clipped_share_and_the_largest_minibatch_kl():
     """clip_fraction is the mean over minibatches of the share of samples whose ratio left
     [1 - clip, 1 + clip] before the step; kl_max is the largest minibatch KL, not the mean."""
     ppo = PPOConfig(num_learning_epochs=4, num_mini_batches=2, schedule="fixed", actor_lr=0.02)
-    runner = MultiTaskPPORunner(ToyReachEnv(num_envs=16), SMALL, small_config(ppo=ppo))
+    runner = Runner(ToyReachEnv(num_envs=16), ppo_learners(SMALL), small_config(ppo=ppo))
     alg = runner.algorithms["fetch"]
     runner._rollout()
     shares, kls = [], []
@@ -551,7 +571,7 @@ def test_update_reports_the_clipped_share_and_the_largest_minibatch_kl():
 def test_update_reports_the_critics_explained_variance_and_the_policy_std():
     """Both describe the rollout as collected: explained variance from its stored values and returns
     (1 - Var(R - V) / Var(R)), the std as the mean of the Gaussians the actions were drawn from."""
-    runner = MultiTaskPPORunner(ToyReachEnv(num_envs=16), SMALL, small_config())
+    runner = Runner(ToyReachEnv(num_envs=16), ppo_learners(SMALL), small_config())
     alg = runner.algorithms["fetch"]
     runner._rollout()
     returns, values = alg.storage.returns.flatten(), alg.storage.values.flatten()
@@ -584,7 +604,7 @@ def test_adaptive_rule_on_a_device_tensor_follows_the_host_rule():
     for on_device in (False, True):
         torch.manual_seed(0)
         ppo = PPOConfig(num_learning_epochs=2, num_mini_batches=4, schedule="adaptive")
-        runner = MultiTaskPPORunner(ToyReachEnv(num_envs=64), SMALL_EQUIVARIANT, small_config(ppo=ppo))
+        runner = Runner(ToyReachEnv(num_envs=64), ppo_learners(SMALL_EQUIVARIANT), small_config(ppo=ppo))
         if on_device:
             for alg in runner.algorithms.values():
                 _device_learning_rate(alg)
@@ -608,7 +628,7 @@ def test_cuda_graph_replay_repeats_the_eager_step(schedule: str):
     """From the same state and minibatch, a replay of the captured step changes networks, Adam state,
     (adaptive) learning rate and KL exactly as the eager step does, at every step of an update."""
     ppo = PPOConfig(num_learning_epochs=2, num_mini_batches=4, schedule=schedule)
-    runner = MultiTaskPPORunner(ToyReachEnv(num_envs=64, device="cuda"), SMALL_EQUIVARIANT, small_config(ppo=ppo))
+    runner = Runner(ToyReachEnv(num_envs=64, device="cuda"), ppo_learners(SMALL_EQUIVARIANT), small_config(ppo=ppo))
     runner._rollout()
     for alg in runner.algorithms.values():
         alg.update()  # warm-up and capture
@@ -641,7 +661,7 @@ def test_cuda_graph_update_matches_eager():
     results = []
     for graphed in (True, False):
         ppo = PPOConfig(num_learning_epochs=2, num_mini_batches=4, cuda_graph=graphed)
-        runner = MultiTaskPPORunner(ToyReachEnv(num_envs=64, device="cuda"), SMALL_EQUIVARIANT, small_config(ppo=ppo))
+        runner = Runner(ToyReachEnv(num_envs=64, device="cuda"), ppo_learners(SMALL_EQUIVARIANT), small_config(ppo=ppo))
         losses = []
         for _ in range(3):  # warm-up and capture in the first update, replays after
             runner._rollout()
@@ -678,15 +698,16 @@ class _FirstEpisodeEnv(ToyReachEnv):
 
 def test_evaluate_splits_first_episodes_by_mirroring():
     env = _FirstEpisodeEnv(num_envs=32, seed=5)
-    runner = MultiTaskPPORunner(env, SMALL, small_config())
+    runner = Runner(env, ppo_learners(SMALL), small_config())
     result = runner.evaluate(10)
-    assert result.success_original == 0.0 and result.success_mirrored == 1.0
-    assert result.num_original + result.num_mirrored == 32 and result.num_unfinished == 0
-    assert result.success_rate == result.num_mirrored / 32
-    assert result.success_by_element == (0.0, 1.0) and result.num_by_element == (result.num_original, result.num_mirrored)
+    assert result.success == {"original": 0.0, "mirrored": 1.0}
+    assert sum(result.episodes.values()) == 32 and result.num_unfinished == 0
+    assert result.success_rate == result.episodes["mirrored"] / 32 == result.successes["mirrored"] / 32
+    assert result.describe() == (f"success {result.success_rate:.3f}: original 0.000 on {result.episodes['original']} "
+                                 f"starts, mirrored 1.000 on {result.episodes['mirrored']}")
     short = runner.evaluate(3)  # too short for most first episodes: those count as unfinished
     assert short.num_unfinished > 0
-    assert short.num_original + short.num_mirrored + short.num_unfinished == 32
+    assert short.episodes["original"] + short.episodes["mirrored"] + short.num_unfinished == 32
 
 
 class _ChangingLogEnv(ToyReachEnv):
@@ -702,7 +723,7 @@ class _ChangingLogEnv(ToyReachEnv):
 
 
 def test_env_logs_are_averaged_per_name_over_the_rollout():
-    runner = MultiTaskPPORunner(_ChangingLogEnv(num_envs=4), SMALL, small_config(num_steps_per_env=6))
+    runner = Runner(_ChangingLogEnv(num_envs=4), ppo_learners(SMALL), small_config(num_steps_per_env=6))
     log = runner._rollout()["env_log"]
     assert log == pytest.approx({"a": (1.0 + 3.0) * 2 / 6, "b": 4.0 * 2 / 6})
 
@@ -710,9 +731,9 @@ def test_env_logs_are_averaged_per_name_over_the_rollout():
 def test_logging_writes_tensorboard_and_calls_back(tmp_path):
     seen: list[tuple[int, dict[str, float]]] = []
     writer = TensorBoardLogWriter(str(tmp_path))
-    runner = MultiTaskPPORunner(
+    runner = Runner(
         ToyReachEnv(num_envs=16, max_episode_length=5),
-        SMALL,
+        ppo_learners(SMALL),
         small_config(eval_interval=1, eval_steps=6, save_interval=2),
         log_writers=[writer],
         callbacks=[lambda it, m: seen.append((it, dict(m)))],
@@ -746,7 +767,7 @@ def test_symmetry_augmentation_trains_on_group_images():
     advantages and old log-probabilities; a plain MLP then learns both sides."""
     env = ToyReachEnv(num_envs=64, seed=0)
     config = dataclasses.replace(LEARNING, ppo=dataclasses.replace(LEARNING.ppo, symmetry_augmentation=True))
-    runner = MultiTaskPPORunner(env, mlp_actor_critic((64, 64)), config)
+    runner = Runner(env, ppo_learners(mlp_actor_critic((64, 64))), config)
     spec, alg = env.subtasks[0], runner.algorithms[env.subtasks[0].name]
     seen = []
     original = alg.actor.distribution
@@ -759,4 +780,4 @@ def test_symmetry_augmentation_trains_on_group_images():
     torch.testing.assert_close(update_inputs[0][half:], spec.obs_rep.apply(1, update_inputs[0][:half]))
     runner.learn(9)
     result = runner.evaluate(30)
-    assert result.success_original >= 0.9 and result.success_mirrored >= 0.9, result
+    assert result.success["original"] >= 0.9 and result.success["mirrored"] >= 0.9, result

@@ -14,13 +14,16 @@ import torch
 from onnx.reference import ReferenceEvaluator
 
 from symdex.config import ConfigError, from_dict, load
+from symdex.experiment import TrainConfig, build, load_train_config, newest_checkpoint
 from symdex.learning import runner as runner_module
-from symdex.learning.ppo import PPOConfig, equivariant_actor_critic, mlp_actor_critic
-from symdex.learning.runner import CheckpointError, MultiTaskPPORunner, RunnerConfig, write_checksummed
+from symdex.learning.checkpoint import CheckpointError, read_checkpoint, write_checksummed
+from symdex.learning.models import equivariant_actor_critic, mlp_actor_critic
+from symdex.learning.ppo import PPOConfig, ppo_learners
+from symdex.learning.runner import Runner, RunnerConfig
 from symdex.policy import POLICY_FORMAT, load_actors, load_policy
 from symdex.tasks.base import EnvConfig
 from symdex.tasks.box_lift import BoxLiftConfig, BoxLiftEnv, BoxLiftRewards
-from symdex.train import TrainConfig, build, load_train_config, main, newest_checkpoint
+from symdex.train import main
 from tests.toy_envs import ToyReachEnv
 from tiny_train import write_tiny_config
 
@@ -35,7 +38,7 @@ def tiny_env(seed: int = 0, rewards: BoxLiftRewards | None = None) -> BoxLiftEnv
 
 def test_runner_trains_box_lift_end_to_end_and_resumes(tmp_path):
     env = tiny_env()
-    runner = MultiTaskPPORunner(env, equivariant_actor_critic((32, 32), obs_normalization=True), TINY_RUNNER)
+    runner = Runner(env, ppo_learners(equivariant_actor_critic((32, 32), obs_normalization=True)), TINY_RUNNER)
     seen = []
     runner.callbacks.append(lambda it, m: seen.append(m))
     runner.learn(2)
@@ -47,7 +50,7 @@ def test_runner_trains_box_lift_end_to_end_and_resumes(tmp_path):
     runner.save(str(path))
 
     fresh_env = tiny_env(seed=9)
-    fresh = MultiTaskPPORunner(fresh_env, equivariant_actor_critic((32, 32), obs_normalization=True), TINY_RUNNER)
+    fresh = Runner(fresh_env, ppo_learners(equivariant_actor_critic((32, 32), obs_normalization=True)), TINY_RUNNER)
     fresh.load(str(path))
     assert fresh.iteration == 2
     for name in env.subtask_names:
@@ -67,7 +70,7 @@ def test_a_resumed_box_lift_run_equals_an_unbroken_one_bit_for_bit(tmp_path):
     network and optimiser tensor equals those of 4 iterations straight (CPU)."""
     def fresh():
         factory = equivariant_actor_critic((32, 32), obs_normalization=True)
-        runner = MultiTaskPPORunner(tiny_env(seed=3), factory, TINY_RUNNER)
+        runner = Runner(tiny_env(seed=3), ppo_learners(factory), TINY_RUNNER)
         logged = []
         runner.callbacks.append(lambda iteration, metrics: logged.append(
             {k: v for k, v in metrics.items() if not k.startswith("perf/")}))
@@ -101,8 +104,8 @@ def test_resuming_with_other_task_settings_is_refused(tmp_path):
     differ (the checkpoint's env state restores it), as in the resume test above."""
     factory = equivariant_actor_critic((32, 32), obs_normalization=True)
     path = tmp_path / "ckpt.pt"
-    MultiTaskPPORunner(tiny_env(), factory, TINY_RUNNER).save(str(path))
-    changed = MultiTaskPPORunner(tiny_env(rewards=BoxLiftRewards(progress=50.0)), factory, TINY_RUNNER)
+    Runner(tiny_env(), ppo_learners(factory), TINY_RUNNER).save(str(path))
+    changed = Runner(tiny_env(rewards=BoxLiftRewards(progress=50.0)), ppo_learners(factory), TINY_RUNNER)
     with pytest.raises(CheckpointError, match=r"env config differs in \['rewards.progress: saved 100.0, now 50.0'\]"):
         changed.load(str(path))
     with pytest.warns(UserWarning, match="resuming with this run's env config"):
@@ -120,8 +123,8 @@ def test_a_checkpoint_from_before_env_configs_were_saved_loads_with_a_warning(tm
 
     with monkeypatch.context() as patch:  # what a runner before ConfiguredEnv wrote
         patch.setattr(runner_module, "ConfiguredEnv", Unconfigured)
-        MultiTaskPPORunner(tiny_env(), factory, TINY_RUNNER).save(str(path))
-    reweighted = MultiTaskPPORunner(tiny_env(rewards=BoxLiftRewards(progress=50.0)), factory, TINY_RUNNER)
+        Runner(tiny_env(), ppo_learners(factory), TINY_RUNNER).save(str(path))
+    reweighted = Runner(tiny_env(rewards=BoxLiftRewards(progress=50.0)), ppo_learners(factory), TINY_RUNNER)
     with pytest.warns(UserWarning, match="saved without its env config"):
         reweighted.load(str(path))
 
@@ -131,7 +134,7 @@ def test_the_rollout_stores_the_observation_each_action_was_drawn_from():
     action with the observation it was sampled from, so that the update's policy on the stored
     observations is the rollout's policy (zero KL, equal log-probs and values before any step)."""
     env = tiny_env()
-    runner = MultiTaskPPORunner(env, equivariant_actor_critic((32, 32), obs_normalization=True), TINY_RUNNER)
+    runner = Runner(env, ppo_learners(equivariant_actor_critic((32, 32), obs_normalization=True)), TINY_RUNNER)
     runner._rollout()
     for name, alg in runner.algorithms.items():
         st = alg.storage
@@ -168,7 +171,7 @@ def test_train_cli_writes_checkpoints_and_matching_onnx_policies(tmp_path, capsy
     checkpoint = run / "checkpoints" / "model_1.pt"
     assert checkpoint.is_file() and any((run / "tensorboard").iterdir())
     env = tiny_env()
-    runner = MultiTaskPPORunner(env, equivariant_actor_critic((16, 16), obs_normalization=True),
+    runner = Runner(env, ppo_learners(equivariant_actor_critic((16, 16), obs_normalization=True)),
                                 dataclasses.replace(TINY_RUNNER, num_steps_per_env=4, eval_steps=8, save_interval=1))
     runner.load(str(checkpoint))  # the tiny config's settings, built here by hand: nothing differs but the seed
     obs = env.get_observations()
@@ -257,8 +260,8 @@ def test_a_checkpoint_of_other_networks_is_refused_in_one_line(tmp_path):
     says the networks differ and in what, not torch's list of every tensor."""
     runner_config = RunnerConfig(num_steps_per_env=4, eval_interval=0, ppo=PPOConfig(num_mini_batches=2))
     path = str(tmp_path / "model_0.pt")
-    MultiTaskPPORunner(ToyReachEnv(num_envs=4), mlp_actor_critic((16, 16)), runner_config).save(path)
-    other = MultiTaskPPORunner(ToyReachEnv(num_envs=4), mlp_actor_critic((32, 32, 32)), runner_config)
+    Runner(ToyReachEnv(num_envs=4), ppo_learners(mlp_actor_critic((16, 16))), runner_config).save(path)
+    other = Runner(ToyReachEnv(num_envs=4), ppo_learners(mlp_actor_critic((32, 32, 32))), runner_config)
     with pytest.raises(CheckpointError) as refused:
         other.load(path)
     with pytest.raises(CheckpointError) as actors_refused:
@@ -274,11 +277,12 @@ def test_the_export_prints_nothing(tmp_path):
     logging would be its last lines (a fresh interpreter: some are printed once per process)."""
     script = f"""
 import torch
-from symdex.learning.ppo import equivariant_actor_critic
-from symdex.learning.runner import MultiTaskPPORunner, RunnerConfig
-from symdex.train import export_policies
+from symdex.experiment import export_policies
+from symdex.learning.models import equivariant_actor_critic
+from symdex.learning.ppo import ppo_learners
+from symdex.learning.runner import Runner, RunnerConfig
 from tests.toy_envs import ToyReachEnv
-runner = MultiTaskPPORunner(ToyReachEnv(num_envs=4), equivariant_actor_critic((16,)), RunnerConfig(eval_interval=0))
+runner = Runner(ToyReachEnv(num_envs=4), ppo_learners(equivariant_actor_critic((16,))), RunnerConfig(eval_interval=0))
 export_policies(runner, __import__("pathlib").Path({str(tmp_path)!r}))
 """
     done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
@@ -410,7 +414,6 @@ def test_sigterm_saves_a_checkpoint_and_exports(tmp_path):
 
 def test_algorithms_select_networks_and_augmentation(tmp_path):
     from symdex.learning.equivariant import EquivariantGaussianActor
-    from symdex.train import build
 
     cfg = load_train_config(str(write_tiny_config(tmp_path)))
     for algo, equivariant, augmented in (("symdex", True, False), ("symdex-mlp", False, False),
@@ -455,16 +458,16 @@ def test_a_checkpoint_from_before_the_solver_state_and_the_group_element_resumes
     """The shipped GPU run's checkpoints keep a mirrored flag and no solver warm start: they load,
     the flag as the group element, the solver cold (with a warning)."""
     factory = equivariant_actor_critic((32, 32), obs_normalization=True)
-    saved = MultiTaskPPORunner(tiny_env(seed=3), factory, TINY_RUNNER)
+    saved = Runner(tiny_env(seed=3), ppo_learners(factory), TINY_RUNNER)
     saved.learn(1)
     saved.save(str(tmp_path / "new.pt"))
-    state = runner_module.read_checkpoint(str(tmp_path / "new.pt"))
+    state = read_checkpoint(str(tmp_path / "new.pt"))
     env_state = state["env"]
     element = env_state.pop("element")
     env_state.pop("solver_qacc_warmstart")
     env_state["mirrored"] = element.bool()
-    runner_module.write_checksummed(str(tmp_path / "old.pt"), state)
-    resumed = MultiTaskPPORunner(tiny_env(seed=4), factory, TINY_RUNNER)
+    write_checksummed(str(tmp_path / "old.pt"), state)
+    resumed = Runner(tiny_env(seed=4), ppo_learners(factory), TINY_RUNNER)
     with pytest.warns(UserWarning, match="cold solver"):
         resumed.load(str(tmp_path / "old.pt"))
     np.testing.assert_array_equal(resumed.env.element.numpy(), element.numpy())

@@ -31,7 +31,7 @@ def run_config(run: str, task: str):
     trains another task than ``task``."""
     from symdex.config import ConfigError, from_dict
     from symdex.preflight import UsageError
-    from symdex.train import TrainConfig
+    from symdex.experiment import TrainConfig
 
     path = Path(run) / "run.json"
     if not path.is_file():
@@ -71,7 +71,7 @@ def main(argv: list[str] | None = None) -> None:
     # Everything the command line names is checked before the build, which takes seconds (minutes on
     # an empty kernel cache); the device first, as the imports for the rest take seconds too.
     from symdex.preflight import UsageError, announce_kernel_builds, check_device, check_networks
-    from symdex.train import quiet_warp
+    from symdex.experiment import quiet_warp
 
     quiet_warp()
     try:
@@ -81,7 +81,7 @@ def main(argv: list[str] | None = None) -> None:
     from symdex.config import ConfigError
     from symdex.dashboard.recording import RecordingError, ReplaySource, load_recording
     from symdex.dashboard.training import RunError, event_directory
-    from symdex.learning.runner import CheckpointError
+    from symdex.learning.checkpoint import CheckpointError
     from symdex.sim.assets import AssetError, scene_names, scene_path
     from symdex.tasks import TASKS
 
@@ -102,7 +102,7 @@ def main(argv: list[str] | None = None) -> None:
             recording = load_recording(args.replay)
         elif args.task in TASKS:
             from symdex.policy import load_policy
-            from symdex.train import load_train_config
+            from symdex.experiment import load_train_config
 
             cfg = load_train_config(args.config) if args.config else None
             trained = load_policy(args.checkpoint) if args.checkpoint else None
@@ -134,7 +134,7 @@ def main(argv: list[str] | None = None) -> None:
             parser.exit(2, f"error: {error}\n")
     elif args.task in TASKS:
         from symdex.policy import build_for_policy
-        from symdex.train import build
+        from symdex.experiment import build
 
         # One world per element of the task's group (C2: two, C4: four), built and networked as the
         # config trains them.

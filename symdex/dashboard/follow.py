@@ -17,7 +17,7 @@ from pathlib import Path
 
 from torch import nn
 
-from symdex.learning.runner import CheckpointError
+from symdex.learning.checkpoint import CheckpointError
 from symdex.learning.vec_env import SubtaskSpec
 from symdex.policy import Policy, load_actors, load_policy
 

@@ -13,6 +13,8 @@ multi-agent env as one agent; the registry ``symdex.algorithms.ALGOS`` pairs eac
 - ``ArmStreams`` (IPPO): one stream per arm, observing whatever subtask its arm holds.
 - ``SharedArmStream`` (E-IPPO): one stream whose rows are the arms of all worlds (2N rows for N
   worlds): one policy trained on both arms' data.
+- ``StudentStream`` (distillation): one stream "student", E-PPO's cut of the worlds seen through
+  the task's global view (no privileged terms), carrying what the subtask teachers act on.
 
 Why the representations are right: under a group element g a world's subtasks keep their order and
 their observations (o_k(g.s) = rho_k(g) o_k(s), the task env's contract); only the arm holding each
@@ -270,3 +272,27 @@ class SharedArmStream(_ArmView):
 
     def task_actions(self, actions: torch.Tensor, held: torch.Tensor) -> torch.Tensor:
         return actions.view(self.env.num_agents, self.env.num_envs, -1).transpose(0, 1).reshape(self.env.num_envs, -1)
+
+
+STUDENT_STREAM = "student"
+
+
+class StudentStream(GlobalStream):
+    """Distillation: E-PPO's one stream, named "student", whose policy observation is ``view``'s
+    global observation (``symdex.tasks.global_view``: every arm's block in arm order, then the
+    scene's terms, nothing privileged). Its observation also carries what the subtask teachers act
+    on, the task env's own observations ("teacher") and which arm holds each subtask
+    ("subtask_agent"): a teacher labels every state the student sees."""
+
+    def __init__(self, env: SymmetricVecEnv, view) -> None:
+        super().__init__(env)
+        self.view = view
+        (stream,) = self.subtasks
+        self.subtasks = (dataclasses.replace(stream, name=STUDENT_STREAM, obs_dim=view.dim, obs_rep=view.obs_rep,
+                                             action_rep=view.action_rep),)
+
+    def observe(self, obs: TensorDict, held: torch.Tensor) -> TensorDict:
+        critic = torch.cat([obs[s.name]["critic"] for s in self.env.subtasks], dim=1)
+        student = TensorDict({"policy": self.view(obs, held), "critic": critic, "teacher": obs, "subtask_agent": held},
+                             batch_size=[self.num_envs])
+        return TensorDict({STUDENT_STREAM: student}, batch_size=[self.num_envs])

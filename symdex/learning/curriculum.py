@@ -1,7 +1,8 @@
 """Success-gated curriculum: every ``update_freq`` iterations, advance a stage if training succeeds.
 
 The paper (Appendix, curriculum) checks every 100 policy updates whether the training success rate
-(the release: the last 1000 finished episodes) exceeds 0.7 and then moves to the next of 10 stages.
+(the release: the last 1000 finished episodes) exceeds 0.7 and then moves to the next of 10 stages
+(stage 0 to ``MAX_STAGE``, the stages the env's randomisation and reward schedules span).
 Two choices beyond that: a check needs a full window (a handful of lucky early episodes must not
 advance the stage), and the window is emptied on advancing, so the next decision is measured on
 the new stage only rather than on episodes of the easier one.
@@ -14,6 +15,8 @@ from typing import Any, Protocol
 
 import torch
 
+from symdex.kernels.randomization import MAX_STAGE
+
 
 @dataclass(frozen=True)
 class CurriculumConfig:
@@ -21,7 +24,6 @@ class CurriculumConfig:
     update_freq: int = 100
     threshold: float = 0.7
     window: int = 1000
-    max_stage: int = 10
 
 
 class CurriculumEnv(Protocol):
@@ -29,13 +31,14 @@ class CurriculumEnv(Protocol):
 
 
 class CurriculumManager:
-    """Tracks finished episodes' success and advances ``stage`` (0..max_stage) on the environment."""
+    """Tracks finished episodes' success and advances ``stage`` (from ``stage``, the env's at the
+    start, up to ``MAX_STAGE``) on the environment."""
 
-    def __init__(self, cfg: CurriculumConfig) -> None:
+    def __init__(self, cfg: CurriculumConfig, stage: int = 0) -> None:
         if cfg.update_freq < 1 or cfg.window < 1:
             raise ValueError(f"update_freq and window must be positive, got {cfg}")
         self.cfg = cfg
-        self.stage = 0
+        self.stage = stage
         self._successes = torch.zeros(0)
 
     def record(self, successes: torch.Tensor) -> None:
@@ -58,7 +61,7 @@ class CurriculumManager:
         if (
             not cfg.enabled
             or iteration % cfg.update_freq != 0
-            or self.stage >= cfg.max_stage
+            or self.stage >= MAX_STAGE
             or self.num_episodes < cfg.window
             or self.success_rate <= cfg.threshold
         ):
@@ -73,7 +76,7 @@ class CurriculumManager:
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         stage = int(state["stage"])
-        if not 0 <= stage <= self.cfg.max_stage:
-            raise ValueError(f"curriculum stage {stage} outside 0..{self.cfg.max_stage}")
+        if not 0 <= stage <= MAX_STAGE:
+            raise ValueError(f"curriculum stage {stage} outside 0..{MAX_STAGE}")
         self.stage = stage
         self._successes = state["successes"].float().cpu()[-self.cfg.window :]

@@ -1,41 +1,46 @@
 """Teacher-student distillation: subtask teachers' rollouts on disk, one global student fitted to them.
 
 The teachers act as they were trained (subtask ``k``'s actor on its observation, written into the
-slice of the arm that holds ``k``), in worlds that start original or mirrored, so the dataset holds
-both assignments. What is stored per step is what the student needs: its global observation (no
-privileged terms, see ``symdex.tasks.global_view``), the teachers' Gaussian (mean clipped to the
-env's action clip, std) over all arms, and the done flag that ends action chunks.
+slice of the arm that holds ``k``), in worlds that start from every group element, so the dataset
+holds every assignment. What is stored per step is what the student needs: its global observation
+(no privileged terms, see ``symdex.tasks.global_view``), the teachers' Gaussian (mean clipped to
+the env's action clip, std) over all arms, and the done flag that ends action chunks.
 
+Distillation runs on the training runner (``symdex.learning.runner``) as the learner of one stream,
+``StudentLearner``, over the env as the student sees it (``symdex.learning.adapters.StudentStream``).
 The run is a schedule of iterations, each one unit of work: collect one shard (``steps_per_shard``
-steps of every world), or train one epoch over all shards so far. DAgger rounds (off by default)
-append shards of the student's own rollouts, labelled by the teachers, then train more. A
-checkpoint after any iteration holds the student, optimiser, env state, RNG states and the number
-of shards, so a resumed run repeats an unbroken one exactly (shards written after the checkpoint
-are dropped and collected again, identically).
+steps of every world), or train one epoch over all shards so far (no env steps). DAgger rounds (off
+by default) append shards of the student's own rollouts, labelled by the teachers, then train more.
+The runner evaluates the student every ``eval_interval`` epochs, logs, and checkpoints; a
+checkpoint after any iteration holds the student, optimiser, action plans, env state, RNG states
+and the number of shards, so a resumed run repeats an unbroken one exactly (shards written after
+the checkpoint are dropped and collected again, identically).
 """
 
 from __future__ import annotations
 
 import dataclasses
 import json
-import math
 import os
 import shutil
-from collections.abc import Callable, Iterator, Mapping
+from collections.abc import Iterator, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
 import torch
-from rsl_rl.utils.log_writer import LogWriter
 from tensordict import TensorDict
 
-from .runner import (CheckpointError, EvalResult, _ratio, _rng_state, _set_rng_state, read_checkpoint,
-                     scatter_subtask_actions, seed_everything, write_checksummed)
+from .adapters import STUDENT_STREAM
+from .checkpoint import CheckpointError, read_checkpoint, write_checksummed
+from .curriculum import CurriculumConfig
+from .learner import Episodes, Iteration
+from .runner import LearnerFactory, RunnerConfig, scatter_subtask_actions
 from .students import STUDENTS, DiffusionConfig, build_student
-from .vec_env import StatefulEnv
+from .vec_env import SubtaskSpec, SymmetricVecEnv
 
-CHECKPOINT_FORMAT = "symdex-distill-v1"
+# What a distillation checkpoint was before distillation ran on the training runner.
+OLD_CHECKPOINT_FORMAT = "symdex-distill-v1"
 
 
 @dataclass(frozen=True)
@@ -180,47 +185,43 @@ class RolloutDataset:
             yield carry
 
 
-MetricsCallback = Callable[[int, Mapping[str, float]], None]
+class StudentLearner:
+    """Distillation as the learner of the stream "student" (see the module docstring).
 
-
-class DistillationRunner:
-    """Collects, trains and evaluates one student (see the module docstring).
-
-    ``view`` maps ``env.get_observations()`` and ``env.subtask_agent`` to the global observation
-    and carries its representations (``obs_rep``, ``action_rep``); ``action_clip`` is the env's
-    action clip (labels are clipped to it, the diffusion student's chunks scaled by it). Without a
-    teacher and a dataset it only evaluates its student (a student file's, see symdex.distill).
+    ``spec`` is the stream's (the global observation and its representation, all arms' joints);
+    ``action_clip`` is the env's action clip (labels are clipped to it, the diffusion student's
+    chunks scaled by it); ``teacher_digest`` names the teacher in shards and checkpoints. Without
+    a teacher and a dataset it only acts, for evaluation (a student file's, see symdex.student).
+    The stream's observation carries what the teacher acts on: the subtasks' own observations
+    ("teacher") and which arm holds each ("subtask_agent").
     """
 
-    def __init__(self, env, teacher: Teacher | None, view, cfg: DistillConfig, dataset_dir: str | Path | None,
-                 action_clip: float = 1.0, log_writers: list[LogWriter] | None = None,
-                 callbacks: list[MetricsCallback] | None = None) -> None:
-        self.env, self.teacher, self.view, self.cfg = env, teacher, view, cfg
-        self.device = str(env.device)
+    def __init__(self, spec: SubtaskSpec, cfg: DistillConfig, teacher: Teacher | None,
+                 dataset: RolloutDataset | None, action_clip: float, num_envs: int, device: str,
+                 teacher_digest: str | None = None) -> None:
+        self.cfg, self.teacher, self.dataset = cfg, teacher, dataset
+        self.device = device
         self.action_clip = float(action_clip)
-        self.log_writers = list(log_writers or [])
-        self.callbacks = list(callbacks or [])
-        self.metadata: dict[str, Any] = {}
-        seed_everything(cfg.seed)
-        self.student = build_student(cfg.student, view.obs_rep, view.action_rep, cfg.hidden_dims, cfg.activation,
-                                     cfg.diffusion, self.action_clip).to(self.device)
+        self.teacher_digest = teacher_digest
+        self.element_names = spec.obs_rep.group.element_names
+        self.student = build_student(cfg.student, spec.obs_rep, spec.action_rep, cfg.hidden_dims, cfg.activation,
+                                     cfg.diffusion, self.action_clip).to(device)
+        self.actor = self.student
         self.horizon = self.student.horizon
         self.action_steps = cfg.diffusion.action_steps if cfg.student == "equi-diffusion" else 1
         self.optimizer = torch.optim.Adam(self.student.parameters(), lr=cfg.learning_rate)
-        self.dataset = RolloutDataset(dataset_dir) if dataset_dir is not None else None
         self.schedule = cfg.schedule()
         self.iteration = 0
         self.epochs_trained = 0
-        n = env.num_envs
-        self._plan = torch.zeros(n, self.horizon, env.num_actions, device=self.device)
-        self._plan_age = torch.zeros(n, dtype=torch.long, device=self.device)
-        self._fresh = torch.ones(n, dtype=torch.bool, device=self.device)
-        self._obs = env.get_observations()
+        self._plan = torch.zeros(num_envs, self.horizon, spec.action_dim, device=device)
+        self._plan_age = torch.zeros(num_envs, dtype=torch.long, device=device)
+        self._fresh = torch.ones(num_envs, dtype=torch.bool, device=device)
+        self._shard: dict[str, list[torch.Tensor]] = {"obs": [], "mean": [], "std": [], "done": []}
 
     # ------------------------------------------------------------------ acting
 
     def _teacher_actions(self, obs: TensorDict, sample: bool) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        mean, std = self.teacher(obs, self.env.subtask_agent)
+        mean, std = self.teacher(obs["teacher"], obs["subtask_agent"])
         executed = mean + std * torch.randn_like(mean) if sample else mean
         return executed, mean.clamp(-self.action_clip, self.action_clip), std
 
@@ -230,7 +231,7 @@ class DistillationRunner:
         was just reset, else its next action."""
         need = self._fresh | (self._plan_age >= self.action_steps)
         if bool(need.any()):
-            noise = torch.randn(global_obs.shape[0], self.horizon * self.env.num_actions, device=self.device)
+            noise = torch.randn(global_obs.shape[0], self.horizon * self._plan.shape[-1], device=self.device)
             plan = self.student.act(global_obs, noise)
             self._plan = torch.where(need[:, None, None], plan, self._plan)
             self._plan_age = torch.where(need, 0, self._plan_age)
@@ -238,42 +239,65 @@ class DistillationRunner:
         self._plan_age = self._plan_age + 1
         return action
 
-    def _step(self, action: torch.Tensor):
-        obs, rewards, dones, extras = self.env.step(action)
+    def act_inference(self, obs: TensorDict) -> torch.Tensor:
+        return self.student_actions(obs["policy"])
+
+    def reset(self, dones: torch.Tensor) -> None:
         self._fresh = dones.clone()
-        return obs, dones, extras
 
-    # ------------------------------------------------------------------ units of work
+    def teacher_acting(self) -> TeacherActing:
+        """The teacher's deterministic actions on this stream, for evaluating it as the student is."""
+        return TeacherActing(self)
 
-    def _collect(self, source: str) -> dict[str, float]:
-        """One shard: ``steps_per_shard`` steps of the teacher (or the student, for DAgger), labelled by
-        the teacher."""
-        self.student.eval()
-        rows: dict[str, list[torch.Tensor]] = {"obs": [], "mean": [], "std": [], "done": []}
-        counts = torch.zeros(2, 2, dtype=torch.long, device=self.device)  # [original, transformed] x [ended, won]
-        obs = self._obs
-        with torch.inference_mode():
-            for _ in range(self.cfg.steps_per_shard):
-                global_obs = self.view(obs, self.env.subtask_agent)
-                executed, mean, std = self._teacher_actions(obs, self.cfg.executed == "sample")
-                if source == "dagger":
-                    executed = self.student_actions(global_obs)
-                obs, dones, extras = self._step(executed)
-                for key, value in (("obs", global_obs), ("mean", mean), ("std", std), ("done", dones)):
-                    rows[key].append(value)
-                transformed = (extras["element"] != 0).long()
-                counts.index_put_((transformed, torch.zeros_like(transformed)), dones.long(), accumulate=True)
-                counts.index_put_((transformed, torch.ones_like(transformed)), (dones & extras["success"]).long(),
-                                  accumulate=True)
-        self._obs = obs
-        (ended_o, won_o), (ended_m, won_m) = counts.tolist()
-        self.dataset.append(*(torch.stack(rows[k]) for k in ("obs", "mean", "std", "done")),
-                            {"source": "teacher" if source == "collect" else "student",
-                             "teacher": self.metadata.get("teacher", {}).get("sha256"),
-                             "episodes_original": ended_o, "episodes_mirrored": ended_m,
-                             "successes_original": won_o, "successes_mirrored": won_m})
-        return {"collect/success_original": _ratio(won_o, ended_o), "collect/success_mirrored": _ratio(won_m, ended_m),
-                "collect/episodes": float(ended_o + ended_m), "dataset/samples": float(self.dataset.num_samples)}
+    # ------------------------------------------------------------------ the schedule as iterations
+
+    def next_iteration(self) -> Iteration:
+        if self.teacher is None or self.dataset is None:
+            raise ValueError("this learner has no teacher or dataset: it evaluates its student only")
+        if self.iteration >= len(self.schedule):
+            raise ValueError(f"the distillation's {len(self.schedule)} iterations are done")
+        expected = sum(unit != "train" for unit in self.schedule[:self.iteration])
+        if len(self.dataset.shards) != expected:
+            raise CheckpointError(f"{self.dataset.folder} holds {len(self.dataset.shards)} shards, iteration "
+                                  f"{self.iteration} of this run expects {expected}: resume the run that wrote them "
+                                  "(its checkpoint), or collect into another folder")
+        unit = self.schedule[self.iteration]
+        return Iteration(0 if unit == "train" else self.cfg.steps_per_shard, trains_policy=unit == "train")
+
+    def act(self, obs: TensorDict) -> torch.Tensor:
+        """The teacher's action (or, for DAgger, the student's), labelled by the teacher."""
+        executed, mean, std = self._teacher_actions(obs, self.cfg.executed == "sample")
+        if self.schedule[self.iteration] == "dagger":
+            executed = self.student_actions(obs["policy"])
+        for key, value in (("obs", obs["policy"]), ("mean", mean), ("std", std)):
+            self._shard[key].append(value)
+        return executed
+
+    def process_env_step(self, rewards: torch.Tensor, dones: torch.Tensor, time_outs: torch.Tensor,
+                         final_obs: TensorDict | None) -> None:
+        self._shard["done"].append(dones)
+        self.reset(dones)
+
+    def finish_rollout(self, last_obs: TensorDict, episodes: Episodes) -> None:
+        """The rollout as one shard, with its episodes by start element."""
+        source = "teacher" if self.schedule[self.iteration] == "collect" else "student"
+        self.dataset.append(*(torch.stack(self._shard[key]) for key in ("obs", "mean", "std", "done")),
+                            {"source": source, "teacher": self.teacher_digest,
+                             "episodes": dict(zip(self.element_names, episodes.ended)),
+                             "successes": dict(zip(self.element_names, episodes.succeeded))})
+        self.discard_rollout()
+
+    def discard_rollout(self) -> None:
+        self._shard = {key: [] for key in self._shard}
+
+    def update(self) -> dict[str, float]:
+        """Train an epoch (a "train" unit); a collecting unit's shard is already written."""
+        unit = self.schedule[self.iteration]
+        metrics = {"train": self._train_epoch()} if unit == "train" else {}
+        self.iteration += 1
+        metrics.update({"dataset/samples": float(self.dataset.num_samples),
+                        "progress/epochs": float(self.epochs_trained), f"unit/{unit}": 1.0})
+        return metrics
 
     def _fit_to_teacher_shards(self) -> None:
         """Observation statistics of the teacher's shards, then frozen (the student's input scale
@@ -287,7 +311,8 @@ class DistillationRunner:
         if hasattr(self.student, "start_std_at"):
             self.student.start_std_at(std_sum / count)
 
-    def _train_epoch(self) -> dict[str, float]:
+    def _train_epoch(self) -> float:
+        """One epoch over every shard; the mean loss."""
         if int(self.student.normalizer.count) == 0:
             self._fit_to_teacher_shards()
         self.student.train()
@@ -308,34 +333,10 @@ class DistillationRunner:
             count += obs.shape[0]
         self.epochs_trained += 1
         self.student.eval()
-        return {"loss/train": total / count}
+        return total / count
 
-    @torch.no_grad()
-    def evaluate(self, policy: Literal["student", "teacher"] = "student") -> EvalResult:
-        """Deterministic actions from fresh resets of every world for one episode; success of each
-        world's first episode on original and mirrored starts (as ``MultiTaskPPORunner.evaluate``)."""
-        self.student.eval()
-        env, n = self.env, self.env.num_envs
-        finished, success, mirrored = (torch.zeros(n, dtype=torch.bool, device=self.device) for _ in range(3))
-        with torch.inference_mode():
-            obs = env.reset()
-            self._fresh = torch.ones(n, dtype=torch.bool, device=self.device)
-            for _ in range(env.max_episode_length):
-                if policy == "teacher":
-                    action = self._teacher_actions(obs, sample=False)[0]
-                else:
-                    action = self.student_actions(self.view(obs, env.subtask_agent))
-                obs, dones, extras = self._step(action)
-                first = dones & ~finished
-                success |= first & extras["success"]
-                mirrored |= first & (extras["element"] != 0)
-                finished |= dones
-        self._obs = obs
-        counts = torch.stack([(finished & ~mirrored).sum(), (success & ~mirrored).sum(), mirrored.sum(),
-                              (success & mirrored).sum()]).tolist()
-        done_o, won_o, done_m, won_m = counts
-        return EvalResult(_ratio(won_o + won_m, done_o + done_m), _ratio(won_o, done_o), _ratio(won_m, done_m),
-                          done_o, done_m, n - done_o - done_m)
+    def train_mode(self, training: bool) -> None:
+        self.student.train(training)
 
     def adopt_teacher_shards(self, source: str | Path) -> None:
         """Start a new run from another run's first ``collect_shards`` teacher shards (hard links where
@@ -343,14 +344,14 @@ class DistillationRunner:
         if self.iteration or self.dataset.shards:
             raise CheckpointError("only a new run can start from another run's dataset")
         other = RolloutDataset(source)
-        teacher = self.metadata.get("teacher", {}).get("sha256")
-        shards = [s for s in other.shards if s.get("source") == "teacher" and s.get("teacher") == teacher]
+        shards = [s for s in other.shards if s.get("source") == "teacher" and s.get("teacher") == self.teacher_digest]
         if len(shards) < self.cfg.collect_shards:
             raise CheckpointError(f"{source} holds {len(shards)} shards of this teacher's rollouts, this run collects "
                                   f"{self.cfg.collect_shards}")
         width = other.load(other.shards.index(shards[0]))["obs"].shape[-1]
-        if width != self.view.dim:
-            raise CheckpointError(f"{source}: its observations have {width} entries, this run's {self.view.dim}")
+        if width != self.student.obs_rep.dim:
+            raise CheckpointError(f"{source}: its observations have {width} entries, this run's "
+                                  f"{self.student.obs_rep.dim}")
         self.dataset.folder.mkdir(parents=True, exist_ok=True)
         for shard in shards[:self.cfg.collect_shards]:
             target = self.dataset.folder / f"shard_{len(self.dataset.shards):05d}.pt"
@@ -362,86 +363,81 @@ class DistillationRunner:
         self.dataset._write_manifest()
         self.iteration = self.cfg.collect_shards
 
-    # ------------------------------------------------------------------ the run
-
-    def run(self, checkpoint_dir: str | Path | None = None, until: int | None = None) -> None:
-        """Run the schedule's remaining iterations (up to ``until``), checkpointing every
-        ``save_interval`` iterations and at the end."""
-        if self.teacher is None or self.dataset is None:
-            raise ValueError("this runner has no teacher or dataset: it evaluates its student only")
-        last = len(self.schedule) if until is None else min(until, len(self.schedule))
-        expected = sum(unit != "train" for unit in self.schedule[:self.iteration])
-        if len(self.dataset.shards) != expected:
-            raise CheckpointError(f"{self.dataset.folder} holds {len(self.dataset.shards)} shards, iteration "
-                                  f"{self.iteration} of this run expects {expected}: resume the run that wrote them "
-                                  "(its checkpoint), or collect into another folder")
-        while self.iteration < last:
-            unit = self.schedule[self.iteration]
-            metrics = self._train_epoch() if unit == "train" else self._collect(unit)
-            self.iteration += 1
-            metrics["progress/epochs"] = float(self.epochs_trained)
-            interval = self.cfg.eval_interval
-            if unit == "train" and interval and self.epochs_trained % interval == 0:
-                result = self.evaluate()
-                metrics.update({"eval/success": result.success_rate, "eval/success_original": result.success_original,
-                                "eval/success_mirrored": result.success_mirrored})
-            self._publish(unit, metrics)
-            save_due = self.cfg.save_interval and self.iteration % self.cfg.save_interval == 0
-            if checkpoint_dir is not None and (save_due or self.iteration == last):
-                self.save(str(Path(checkpoint_dir) / f"model_{self.iteration}.pt"))
-
-    def _publish(self, unit: str, metrics: dict[str, float]) -> None:
-        for writer in self.log_writers:
-            for tag, value in metrics.items():
-                if not math.isnan(value):
-                    writer.add_scalar(tag, value, self.iteration)
-        for callback in self.callbacks:
-            callback(self.iteration, {"unit/" + unit: 1.0, **metrics})
-
     # ------------------------------------------------------------------ checkpoints
 
-    def save(self, path: str) -> None:
-        write_checksummed(path, {
-            "format": CHECKPOINT_FORMAT,
+    def state_dict(self) -> dict[str, Any]:
+        return {
             "config": dataclasses.asdict(self.cfg),
+            "teacher": self.teacher_digest,
             "iteration": self.iteration,
             "epochs_trained": self.epochs_trained,
             "student": self.student.state_dict(),
             "optimizer": self.optimizer.state_dict(),
-            "env": self.env.state_dict() if isinstance(self.env, StatefulEnv) else None,
             "acting": {"plan": self._plan.cpu(), "plan_age": self._plan_age.cpu(), "fresh": self._fresh.cpu()},
             "shards": len(self.dataset.shards),
-            "rng": _rng_state(),
-            "metadata": self.metadata,
-        })
+        }
 
-    def load(self, path: str) -> None:
-        """Restore a checkpoint of this run (same config and, in ``metadata["teacher"]``, teacher)."""
-        state = read_checkpoint(path)
-        if state.get("format") != CHECKPOINT_FORMAT:
-            raise CheckpointError(f"{path} is not a distillation checkpoint (format {state.get('format')!r})")
-        try:
-            saved = state["config"]
-            own = json.loads(json.dumps(dataclasses.asdict(self.cfg)))
-            differences = sorted(k for k in set(saved) | set(own) if json.loads(json.dumps(saved.get(k))) != own.get(k))
-            if differences:
-                raise CheckpointError(f"{path}: the distillation settings {differences} differ from this run's")
-            teacher = (state.get("metadata") or {}).get("teacher")
-            if teacher != self.metadata.get("teacher"):
-                raise CheckpointError(f"{path}: distilled from teacher {teacher}, this run's is "
-                                      f"{self.metadata.get('teacher')}")
-            self.dataset = RolloutDataset(self.dataset.folder)
-            self.dataset.truncate(int(state["shards"]))
-            self.student.load_state_dict(state["student"])
-            self.optimizer.load_state_dict(state["optimizer"])
-            if state["env"] is not None and isinstance(self.env, StatefulEnv):
-                self.env.load_state_dict(state["env"])
-            acting = state["acting"]
-            self._plan, self._plan_age, self._fresh = (acting[k].to(self.device) for k in ("plan", "plan_age", "fresh"))
-            self.iteration = int(state["iteration"])
-            self.epochs_trained = int(state["epochs_trained"])
-            self.metadata = dict(state.get("metadata") or {})
-            _set_rng_state(state["rng"])
-        except (KeyError, TypeError, RuntimeError) as error:
-            raise CheckpointError(f"{path}: incomplete or inconsistent checkpoint: {error!r}") from error
-        self._obs = self.env.get_observations()
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Restore a state of this run (same settings and teacher); the dataset keeps the shards it had."""
+        saved = state["config"]
+        own = json.loads(json.dumps(dataclasses.asdict(self.cfg)))
+        differences = sorted(k for k in set(saved) | set(own) if json.loads(json.dumps(saved.get(k))) != own.get(k))
+        if differences:
+            raise ValueError(f"the distillation settings {differences} differ from this run's")
+        if state["teacher"] != self.teacher_digest:
+            raise ValueError(f"distilled from teacher {state['teacher']}, this run's is {self.teacher_digest}")
+        self.dataset = RolloutDataset(self.dataset.folder)
+        self.dataset.truncate(int(state["shards"]))
+        self.student.load_state_dict(state["student"])
+        self.optimizer.load_state_dict(state["optimizer"])
+        acting = state["acting"]
+        self._plan, self._plan_age, self._fresh = (acting[k].to(self.device) for k in ("plan", "plan_age", "fresh"))
+        self.iteration = int(state["iteration"])
+        self.epochs_trained = int(state["epochs_trained"])
+
+
+class TeacherActing:
+    """The teacher's deterministic (mean) actions on the student's stream; episode starts are the
+    student learner's, whose action plans then start afresh as after its own evaluation."""
+
+    def __init__(self, learner: StudentLearner) -> None:
+        self.learner = learner
+
+    def act_inference(self, obs: TensorDict) -> torch.Tensor:
+        return self.learner._teacher_actions(obs, sample=False)[0]
+
+    def reset(self, dones: torch.Tensor) -> None:
+        self.learner.reset(dones)
+
+
+def student_learners(cfg: DistillConfig, teacher: Teacher | None, dataset_dir: str | Path | None,
+                     action_clip: float, teacher_digest: str | None = None) -> LearnerFactory:
+    """The runner's learner of the stream "student" (``StudentStream``), collecting into ``dataset_dir``."""
+
+    def build(env: SymmetricVecEnv, obs: TensorDict, runner_cfg: RunnerConfig) -> dict[str, StudentLearner]:
+        (spec,) = env.subtasks
+        dataset = RolloutDataset(dataset_dir) if dataset_dir is not None else None
+        return {spec.name: StudentLearner(spec, cfg, teacher, dataset, action_clip, env.num_envs, str(env.device),
+                                          teacher_digest)}
+
+    return build
+
+
+def distillation_runner_config(cfg: DistillConfig, max_episode_length: int,
+                               matmul_precision: Literal["highest", "high"] = "highest") -> RunnerConfig:
+    """The runner's part of a distillation: its seed, evaluations (every ``eval_interval`` epochs,
+    an episode long) and checkpoints, at a fixed curriculum stage and with the episodes as reset."""
+    return RunnerConfig(num_steps_per_env=cfg.steps_per_shard, curriculum=CurriculumConfig(enabled=False),
+                        eval_interval=cfg.eval_interval, eval_steps=max_episode_length,
+                        save_interval=cfg.save_interval, seed=cfg.seed, random_episode_lengths=False,
+                        matmul_precision=matmul_precision)
+
+
+def check_distillation_checkpoint(state: Mapping[str, Any], path: str) -> None:
+    """Raise ``CheckpointError`` unless ``state`` is a distillation run's checkpoint this code resumes."""
+    if state.get("format") == OLD_CHECKPOINT_FORMAT:
+        raise CheckpointError(f"{path} was written before distillation ran on the training runner "
+                              f"({OLD_CHECKPOINT_FORMAT}) and does not resume: start a new run (--dataset with its "
+                              "run folder trains on the teacher shards it collected)")
+    if STUDENT_STREAM not in (state.get("algorithms") or {}):
+        raise CheckpointError(f"{path} is not a distillation checkpoint; resume from a run's checkpoints/model_N.pt")

@@ -1,12 +1,13 @@
 """PPO for one subtask: its own actor, critic, optimisers, value normaliser and rollout storage.
 
-SYMDEX trains one actor-critic per subtask; the runner (``runner.py``) owns K of these. rsl_rl's
-``PPO`` cannot be used as is: it builds one optimiser over actor and critic with one learning rate,
-has no value normalisation, normalises advantages over the whole batch by default, bootstraps
-timeouts only with V(s_t), and its models take TensorDicts (ours take tensors, so plain
+SYMDEX trains one actor-critic (``symdex.learning.models``) per subtask: ``ppo_learners`` gives
+the runner (``runner.py``) one ``SubtaskPPO`` per stream, each a ``symdex.learning.learner.Learner``.
+rsl_rl's ``PPO`` cannot be used as is: it builds one optimiser over actor and critic with one
+learning rate, has no value normalisation, normalises advantages over the whole batch by default,
+bootstraps timeouts only with V(s_t), and its models take TensorDicts (ours take tensors, so plain
 ``nn.Module``s such as ``symdex.learning.equivariant``'s networks plug in). Reused from rsl_rl:
 ``RolloutStorage`` (via ``SubtaskRolloutStorage``), ``EmpiricalNormalization`` (running mean/std
-of returns), ``MLP`` and ``resolve_optimizer``.
+of returns) and ``resolve_optimizer``.
 
 Value normalisation is the simple (rl_games-style) kind, not PopArt: the critic predicts returns in
 normalised units; before each update the running mean/std is updated with the new returns, and the
@@ -27,14 +28,13 @@ its step then runs without a CUDA graph.
 
 from __future__ import annotations
 
-import math
 import warnings
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
-from typing import Any, Literal
+from typing import Any, Literal, Protocol
 
 import torch
-from rsl_rl.modules import MLP, EmpiricalNormalization
+from rsl_rl.modules import EmpiricalNormalization
 from rsl_rl.utils import resolve_optimizer
 from tensordict import TensorDict
 from torch import nn
@@ -43,10 +43,13 @@ from torch.distributions import Normal, kl_divergence
 
 from symdex.groups import SignedPerm
 from symdex.learning import distributed
+from symdex.learning.checkpoint import network_mismatch
 from symdex.learning.distributed import NO_WORLD
-from symdex.learning.equivariant import EquivariantGaussianActor, EquivariantLinear, InvariantValue
+from symdex.learning.equivariant import EquivariantLinear
+from symdex.learning.learner import Episodes, Iteration
+from symdex.learning.models import ActorCritic, ModelFactory
 from symdex.learning.storage import SubtaskRolloutStorage
-from symdex.learning.vec_env import SubtaskSpec
+from symdex.learning.vec_env import SubtaskSpec, SymmetricVecEnv
 
 
 class NonFiniteError(FloatingPointError):
@@ -131,76 +134,6 @@ class FiniteGuard:
             site.lowest_bad_world.fill_(NO_WORLD)
         if self._seen is not None:
             self._seen.fill_(False)
-
-
-@dataclass(frozen=True)
-class ActorCritic:
-    """One subtask's networks.
-
-    ``actor(obs (B, obs_dim)) -> mean (B, action_dim)`` (the deterministic action) and
-    ``actor.distribution(obs) -> Normal`` (diagonal, summed over the last dim for log-probs);
-    ``critic(critic_obs (B, critic_obs_dim)) -> (B, 1)``, in normalised units when value
-    normalisation is on. A network with a ``normalizer`` submodule that has ``update(x)`` (e.g.
-    ``SymmetricNormalizer``) gets the rollout's observations after every update, as rsl_rl's
-    ``update_normalization`` does. ``EquivariantGaussianActor`` / ``InvariantValue`` fit as they are.
-    """
-
-    actor: nn.Module
-    critic: nn.Module
-
-
-ModelFactory = Callable[[SubtaskSpec], ActorCritic]
-"""Builds a subtask's actor-critic from its spec (dims and representations)."""
-
-
-class MLPGaussianActor(nn.Module):
-    """Plain MLP mean with a state-independent, learned log-std (initialised to ``log(init_std)``)."""
-
-    def __init__(self, obs_dim: int, action_dim: int, hidden_dims: Sequence[int], activation: str, init_std: float):
-        super().__init__()
-        self.mlp = MLP(obs_dim, action_dim, list(hidden_dims), activation)
-        self.log_std = nn.Parameter(torch.full((action_dim,), math.log(init_std)))
-
-    def forward(self, obs: torch.Tensor) -> torch.Tensor:
-        return self.mlp(obs)
-
-    def distribution(self, obs: torch.Tensor) -> Normal:
-        mean = self(obs)
-        return Normal(mean, self.log_std.exp().expand_as(mean), validate_args=False)
-
-
-def mlp_actor_critic(
-    hidden_dims: Sequence[int] = (256, 256, 256), activation: str = "elu", init_std: float = 1.0
-) -> ModelFactory:
-    """Plain (non-equivariant) MLP actor-critics, e.g. for the IPPO-style baselines."""
-
-    def build(spec: SubtaskSpec) -> ActorCritic:
-        return ActorCritic(
-            actor=MLPGaussianActor(spec.obs_dim, spec.action_dim, hidden_dims, activation, init_std),
-            critic=MLP(spec.critic_obs_dim, 1, list(hidden_dims), activation),
-        )
-
-    return build
-
-
-def equivariant_actor_critic(
-    hidden_dims: Sequence[int] = (256, 256, 256),
-    activation: str = "elu",
-    obs_normalization: bool = False,
-    init_std: float = 1.0,
-) -> ModelFactory:
-    """SYMDEX's networks: a G-equivariant Gaussian actor and a G-invariant critic per subtask."""
-
-    def build(spec: SubtaskSpec) -> ActorCritic:
-        return ActorCritic(
-            actor=EquivariantGaussianActor(
-                spec.obs_rep, spec.action_rep, hidden_dims, activation, obs_normalization=obs_normalization,
-                init_log_std=math.log(init_std),
-            ),
-            critic=InvariantValue(spec.critic_obs_rep, hidden_dims, activation, obs_normalization=obs_normalization),
-        )
-
-    return build
 
 
 @dataclass(frozen=True)
@@ -329,6 +262,12 @@ class SubtaskPPO:
         """Deterministic actions (the Gaussian means)."""
         return self.actor(obs["policy"])
 
+    def reset(self, dones: torch.Tensor) -> None:
+        """Nothing to forget: an action depends on the current observation alone."""
+
+    def next_iteration(self) -> Iteration:
+        return Iteration(self.storage.num_transitions_per_env, trains_policy=True)
+
     def process_env_step(
         self, rewards: torch.Tensor, dones: torch.Tensor, time_outs: torch.Tensor, final_obs: TensorDict | None
     ) -> None:
@@ -346,8 +285,12 @@ class SubtaskPPO:
         self.storage.add_transition(t)
         t.clear()
 
-    def compute_returns(self, last_obs: TensorDict) -> None:
+    def finish_rollout(self, last_obs: TensorDict, episodes: Episodes) -> None:
+        """GAE over the stored rollout, bootstrapped with V(``last_obs``)."""
         self.storage.compute_returns(self.value(last_obs["critic"]), self.cfg.gamma, self.cfg.lam)
+
+    def discard_rollout(self) -> None:
+        self.storage.clear()
 
     def update(self) -> dict[str, float]:
         """PPO epochs over the stored rollout; returns mean losses, the mean and largest minibatch KL,
@@ -628,6 +571,11 @@ class SubtaskPPO:
 
     def load_state_dict(self, state: Mapping[str, Any]) -> None:
         """Strict load; a missing or mismatching entry raises (the runner names the subtask)."""
+        differences = [f"{label}: {difference}" for label, (module, _) in self._trained.items()
+                       if (difference := network_mismatch(state[label], module))]
+        if differences:
+            raise ValueError(f"the saved networks differ from this run's ({'; '.join(differences)}); trained with "
+                             "another --algo or model settings?")
         for label, (module, _) in self._trained.items():
             module.load_state_dict(state[label])
         for label, optimizer in self._optimizers.items():
@@ -686,3 +634,50 @@ def _match_run(optimizer: torch.optim.Optimizer, capturable: bool, lr_on_device:
             if "step" in state:
                 device = param.device if capturable else torch.device("cpu")
                 state["step"] = state["step"].to(dtype=torch.float32, device=device)
+
+
+class PPOSettings(Protocol):
+    """What the PPO learners read of the runner's config (``symdex.learning.runner.RunnerConfig``)."""
+
+    num_steps_per_env: int
+    subtask_ppo: Mapping[str, PPOConfig]
+
+    def ppo_for(self, subtask: str) -> PPOConfig: ...
+
+
+def ppo_learners(model_factory: ModelFactory) -> Callable[[SymmetricVecEnv, TensorDict, PPOSettings],
+                                                          dict[str, SubtaskPPO]]:
+    """The runner's learner factory of PPO: one ``SubtaskPPO`` per stream, on ``model_factory``'s
+    networks, with the runner config's PPO settings (``ppo``, per-stream ``subtask_ppo`` overrides,
+    ``num_steps_per_env`` steps a rollout). Where the env's streams share one critic
+    (``shared_critic``), the first stream trains it and the others read it."""
+
+    def build(env: SymmetricVecEnv, obs: TensorDict, cfg: PPOSettings) -> dict[str, SubtaskPPO]:
+        unknown = set(cfg.subtask_ppo) - {s.name for s in env.subtasks}
+        if unknown:
+            raise ValueError(f"subtask_ppo names unknown subtasks {sorted(unknown)}")
+        batch = env.num_envs * cfg.num_steps_per_env
+        for spec in env.subtasks:
+            minibatches = cfg.ppo_for(spec.name).num_mini_batches
+            if batch // minibatches < 2:  # advantage normalisation needs two samples per minibatch
+                raise ValueError(f"{env.num_envs} worlds x {cfg.num_steps_per_env} steps cannot be split into "
+                                 f"{minibatches} minibatches of at least 2 samples (subtask {spec.name!r})")
+        device = str(env.device)
+        algorithms: dict[str, SubtaskPPO] = {}
+        for spec in env.subtasks:
+            storage = SubtaskRolloutStorage(env.num_envs, cfg.num_steps_per_env, obs[spec.name], spec.action_dim,
+                                            device)
+            models = model_factory(spec)
+            if algorithms and getattr(env, "shared_critic", False):
+                # One value function for all streams (their critic input and reward are the same): the
+                # first stream's critic, which that stream trains.
+                source = next(iter(algorithms.values()))
+                models = ActorCritic(models.actor, source.critic)
+            else:
+                source = None
+            algorithms[spec.name] = SubtaskPPO(spec, models, cfg.ppo_for(spec.name), storage, device,
+                                               value_source=source)
+        distributed.broadcast_modules(module for alg in algorithms.values() for module in alg.trained_modules())
+        return algorithms
+
+    return build

@@ -1,27 +1,29 @@
-"""Multi-critic PPO runner (the paper's Algorithm 1): one actor-critic per subtask.
+"""The runner: one loop over the env for every algorithm, each stream trained by its learner.
 
-Each rollout step, subtask ``k``'s policy acts on its observation in every world and its action is
-written into the slice of the arm that holds ``k`` there (``env.subtask_agent``); subtask ``k``'s
-PPO stores that (observation, action, reward ``rewards[:, k]``) stream, so whichever arm did the
-subtask, its own critic, GAE, value normaliser and optimisers see it. Dones are shared.
-
-The paper's baselines run on this runner unchanged: an env adapter (``symdex.learning.adapters``)
-presents other streams than the task's subtasks (one global stream, one per arm, the arms as rows
-of one stream, streams that share one critic), and the registry ``symdex.algorithms.ALGOS`` pairs
-each with its networks.
+An env (``symdex.learning.vec_env``), directly or through an adapter (``symdex.learning.adapters``),
+presents streams: SYMDEX's are the task's subtasks (the paper's Algorithm 1, one actor-critic per
+subtask), the baselines' other cuts of the same worlds, a distilled student's the global view.
+Each rollout step, stream ``k``'s learner (``symdex.learning.learner``) acts on its observation
+in every world and its action is written into the slice of the arm that holds ``k`` there
+(``env.subtask_agent``); the learner is then given that stream's reward ``rewards[:, k]``, so
+whichever arm did the subtask, its own critic, GAE, value normaliser and optimisers see it. Dones
+are shared. The runner owns what every algorithm shares: the env step and its checks (non-finite
+values, two subtasks on one arm), the curriculum, evaluation from fresh resets (success per group
+element), logging, and checkpoints; a learner owns its networks and its update. The registry
+``symdex.algorithms.ALGOS`` pairs adapters with networks and learners.
 
 rsl_rl's ``OnPolicyRunner`` and ``Logger`` are not used: they drive one PPO over one reward, and
 their logger is tied to rsl_rl's config dict. Reused: ``LogWriter`` (the writer interface, so
 rsl_rl's W&B/Neptune writers or a dashboard plug in) and the rollout-under-inference-mode pattern.
 
-Exact resume: a checkpoint holds models, optimisers, value normalisers, curriculum, iteration,
-config and the torch/numpy/python (and CUDA) RNG states, plus the environment's own state (incl.
-its RNG) when the environment is a ``StatefulEnv``. With that, N iterations equal k iterations,
-save, load into a fresh runner and environment, and N - k more. An environment without state is
-reset on load (the resumed run is then statistically, not bitwise, the same). Episode statistics
-kept only for logging restart after a load. A load refuses a changed runner config, and a changed
-env config when the environment is a ``ConfiguredEnv``, unless told to accept them; seeds may differ,
-as the checkpoint restores the RNG states they fed.
+Exact resume: a checkpoint holds the learners' states (models, optimisers, value normalisers,
+...), curriculum, iteration, config and the torch/numpy/python (and CUDA) RNG states, plus the
+environment's own state (incl. its RNG) when the environment is a ``StatefulEnv``. With that, N
+iterations equal k iterations, save, load into a fresh runner and environment, and N - k more. An
+environment without state is reset on load (the resumed run is then statistically, not bitwise,
+the same). Episode statistics kept only for logging restart after a load. A load refuses a
+changed runner config, and a changed env config when the environment is a ``ConfiguredEnv``,
+unless told to accept them; seeds may differ, as the checkpoint restores the RNG states they fed.
 
 Under torch.distributed (a process group of R ranks, e.g. from torchrun) each rank runs this runner
 on its own environment, which the caller seeds apart (``distributed.rank_seed``; the runner does so
@@ -34,12 +36,9 @@ RNG state, which ``load`` gives back to each rank; a checkpoint loads only into 
 from __future__ import annotations
 
 import dataclasses
-import hashlib
-import io
 import math
 import os
 import random
-import tempfile
 import time
 import warnings
 from collections.abc import Callable, Mapping, Sequence
@@ -51,23 +50,24 @@ import torch
 from rsl_rl.utils.log_writer import LogWriter
 from tensordict import TensorDict
 
+from symdex.kernels.randomization import MAX_STAGE
 from symdex.learning import distributed
-from symdex.learning.curriculum import CurriculumConfig, CurriculumManager
-from symdex.learning.ppo import (
-    NO_WORLD, ActorCritic, FiniteGuard, ModelFactory, NonFiniteError, PPOConfig, SubtaskPPO,
+from symdex.learning.checkpoint import (
+    CheckpointError, check_config, read_checkpoint, rng_state, set_rng_state, write_checksummed,
 )
-from symdex.learning.storage import SubtaskRolloutStorage
+from symdex.learning.curriculum import CurriculumConfig, CurriculumManager
+from symdex.learning.distributed import NO_WORLD
+from symdex.learning.learner import Acting, Episodes, Iteration, Learner
+from symdex.learning.ppo import FiniteGuard, NonFiniteError, PPOConfig
 from symdex.learning.vec_env import ConfiguredEnv, StatefulEnv, SymmetricVecEnv
 
 MetricsCallback = Callable[[int, Mapping[str, float]], None]
 """Called after every iteration with (iteration, metrics); e.g. a live dashboard."""
 
-_MAGIC = b"SYMDEX-CHECKPOINT v1\n"
 _FORMAT_VERSION = 1
-
-
-class CheckpointError(RuntimeError):
-    """A checkpoint file is unreadable, corrupt, or does not fit this runner."""
+# Settings the runner config no longer has, with the value the code now fixes them at: the last
+# curriculum stage is the env's randomisation's, no longer a setting of its own.
+_RETIRED_SETTINGS = {"curriculum.max_stage": MAX_STAGE}
 
 
 class TensorBoardLogWriter(LogWriter):
@@ -88,13 +88,15 @@ class TensorBoardLogWriter(LogWriter):
 @dataclass(frozen=True)
 class RunnerConfig:
     """Runner hyper-parameters; defaults are the paper's (horizon 64, curriculum) and the release's
-    evaluation schedule (every 20 iterations, 100 deterministic steps)."""
+    evaluation schedule (every 20 policy updates, 100 deterministic steps). The PPO learners'
+    settings live here too (``num_steps_per_env``, ``ppo``, ``subtask_ppo``: a config's
+    ``[runner]`` table, as the paper's algorithm is the runner's default)."""
 
     num_steps_per_env: int = 64
     ppo: PPOConfig = PPOConfig()
     subtask_ppo: Mapping[str, PPOConfig] = field(default_factory=dict)  # per-subtask overrides
     curriculum: CurriculumConfig = CurriculumConfig()
-    eval_interval: int = 20  # 0: never during learn()
+    eval_interval: int = 20  # policy updates; 0: never during learn()
     eval_steps: int = 100
     save_interval: int = 100  # 0: only at the end of learn()
     seed: int = 0
@@ -111,6 +113,11 @@ class RunnerConfig:
         return self.subtask_ppo.get(subtask, self.ppo)
 
 
+LearnerFactory = Callable[[SymmetricVecEnv, TensorDict, RunnerConfig], dict[str, Learner]]
+"""Every stream's learner, by stream name in ``env.subtasks`` order, from the env, its first
+observations and the runner's config; the runner calls it once it has seeded the RNGs, so
+initial weights follow the seed."""
+
 # The task's reward per world and step, summed over its subtasks: comparable across algorithms,
 # whose per-stream rewards (reward/<stream>) are not.
 TASK_REWARD = "reward/all_subtasks"
@@ -118,23 +125,33 @@ TASK_REWARD = "reward/all_subtasks"
 
 @dataclass(frozen=True)
 class EvalResult:
-    """Success of each world's first episode; split by whether that episode started mirrored (for a
-    group larger than C2: from any non-identity element).
+    """Success of each world's first episode, by the group element that episode started from.
 
-    Worlds whose first episode did not finish within the evaluated steps are left out of the rates
-    (their start's mirror flag is only reported when an episode ends) and counted in ``num_unfinished``.
-    ``success_by_element[g]`` is the success of the first episodes that started from element g (NaN
-    where none did), ``num_by_element[g]`` their count: four numbers for C4.
+    ``episodes`` and ``successes`` count the finished first episodes and their successes under the
+    group's element names (``CyclicGroup.element_names``: C2's "original" and "mirrored", C4's
+    "element_0" to "element_3"). Worlds whose first episode did not finish within the evaluated
+    steps are left out (their start element is only reported when an episode ends) and counted in
+    ``num_unfinished``.
     """
 
-    success_rate: float
-    success_original: float
-    success_mirrored: float
-    num_original: int
-    num_mirrored: int
+    episodes: dict[str, int]
+    successes: dict[str, int]
     num_unfinished: int
-    success_by_element: tuple[float, ...] = ()
-    num_by_element: tuple[int, ...] = ()
+
+    @property
+    def success(self) -> dict[str, float]:
+        """The success rate per element (NaN where no first episode started from it)."""
+        return {name: _ratio(self.successes[name], count) for name, count in self.episodes.items()}
+
+    @property
+    def success_rate(self) -> float:
+        """Over all finished first episodes."""
+        return _ratio(sum(self.successes.values()), sum(self.episodes.values()))
+
+    def describe(self) -> str:
+        """One line: the rate, then each element's rate and count ("original 0.950 on 31 starts, ...")."""
+        parts = [f"{name} {self.success[name]:.3f} on {count}" for name, count in self.episodes.items()]
+        return f"success {self.success_rate:.3f}: {parts[0]} starts" + "".join(f", {part}" for part in parts[1:])
 
 
 def scatter_subtask_actions(
@@ -166,13 +183,13 @@ def seed_everything(seed: int) -> None:
     torch.manual_seed(seed)  # also seeds every CUDA device
 
 
-class MultiTaskPPORunner:
-    """Trains ``env.subtasks`` with one ``SubtaskPPO`` each; see the module docstring."""
+class Runner:
+    """Trains ``env.subtasks`` with the learners ``learners`` builds; see the module docstring."""
 
     def __init__(
         self,
         env: SymmetricVecEnv,
-        model_factory: ModelFactory,
+        learners: LearnerFactory,
         cfg: RunnerConfig = RunnerConfig(),
         log_writers: Sequence[LogWriter] = (),
         callbacks: Sequence[MetricsCallback] = (),
@@ -193,38 +210,18 @@ class MultiTaskPPORunner:
             # and report the early endings (successes, drops) as if they were all the episodes.
             raise ValueError(f"eval_steps ({cfg.eval_steps}) must cover an episode ({env.max_episode_length} "
                              "steps) for the evaluation's success rate to count the episodes that time out")
-        unknown = set(cfg.subtask_ppo) - {s.name for s in env.subtasks}
-        if unknown:
-            raise ValueError(f"subtask_ppo names unknown subtasks {sorted(unknown)}")
-        batch = env.num_envs * cfg.num_steps_per_env
-        for spec in env.subtasks:
-            minibatches = cfg.ppo_for(spec.name).num_mini_batches
-            if batch // minibatches < 2:  # advantage normalisation needs two samples per minibatch
-                raise ValueError(f"{env.num_envs} worlds x {cfg.num_steps_per_env} steps cannot be split into "
-                                 f"{minibatches} minibatches of at least 2 samples (subtask {spec.name!r})")
         seed_everything(distributed.rank_seed(cfg.seed, self.rank))
         torch.set_float32_matmul_precision(cfg.matmul_precision)
         obs = env.get_observations()
         self._check_obs_shapes(obs)
-        self.algorithms: dict[str, SubtaskPPO] = {}
-        for spec in env.subtasks:
-            storage = SubtaskRolloutStorage(
-                env.num_envs, cfg.num_steps_per_env, obs[spec.name], spec.action_dim, self.device
-            )
-            models = model_factory(spec)
-            if self.algorithms and getattr(env, "shared_critic", False):
-                # One value function for all streams (their critic input and reward are the same): the
-                # first stream's critic, which that stream trains.
-                source = next(iter(self.algorithms.values()))
-                models = ActorCritic(models.actor, source.critic)
-            else:
-                source = None
-            self.algorithms[spec.name] = SubtaskPPO(
-                spec, models, cfg.ppo_for(spec.name), storage, self.device, value_source=source
-            )
-        distributed.broadcast_modules(module for alg in self.algorithms.values() for module in alg.trained_modules())
-        self.curriculum = CurriculumManager(cfg.curriculum)
+        self.algorithms: dict[str, Learner] = learners(env, obs, cfg)
+        if list(self.algorithms) != [s.name for s in env.subtasks]:
+            raise ValueError(f"learners for {list(self.algorithms)}, the env's streams are "
+                             f"{[s.name for s in env.subtasks]}")
+        self.curriculum = CurriculumManager(cfg.curriculum, env.curriculum_stage)
         self.iteration = 0
+        self.policy_updates = 0  # iterations whose update trained the acting policy (evaluations count these)
+        self.env_steps = 0  # of every world on every rank
         # What the caller wants kept with the checkpoints (the train CLI: its whole config, so a
         # policy can be rebuilt from a checkpoint alone); saved and restored, never compared.
         self.metadata: dict[str, Any] = {}
@@ -297,13 +294,22 @@ class MultiTaskPPORunner:
 
     def _discard_rollout(self) -> None:
         for alg in self.algorithms.values():
-            alg.storage.clear()
+            alg.discard_rollout()
         self._obs = self.env.get_observations()
 
-    def _rollout(self) -> dict[str, Any]:
-        env, steps, w = self.env, self.cfg.num_steps_per_env, self.num_worlds
-        # done, success, transformed (the episode started from a non-identity group element), per world
-        flags = torch.zeros(3, steps, w, dtype=torch.bool, device=self.device)
+    def _next_iteration(self) -> Iteration:
+        plans = {name: alg.next_iteration() for name, alg in self.algorithms.items()}
+        if len(set(plans.values())) > 1:
+            raise ValueError(f"the streams' learners plan different iterations: {plans}")
+        return next(iter(plans.values()))
+
+    def _rollout(self, steps: int | None = None) -> dict[str, Any]:
+        """``steps`` env steps (default: those of the learners' next iteration) acted, processed and
+        finished by every learner; their rewards, episodes and the env's logs."""
+        steps = self._next_iteration().env_steps if steps is None else steps
+        env, w = self.env, self.num_worlds
+        # Per step and world: done, success, and the group element the episode that ended started from.
+        record = torch.zeros(3, steps, w, dtype=torch.long, device=self.device)
         reward_sum = torch.zeros(len(self.algorithms), device=self.device)
         # The task's reward summed over its subtasks, per world: what every algorithm's streams split
         # or share differently (SM-c's two streams both get it, E-IPPO's rows each get one arm's).
@@ -320,8 +326,8 @@ class MultiTaskPPORunner:
                     alg.process_env_step(rewards[:, k], dones, time_outs, None if final is None else final[name])
                 reward_sum += rewards.sum(dim=0)
                 task_reward_sum += extras.get("task_reward", rewards).sum()
-                flags[:, step] = torch.stack([dones[:w], (extras["success"] & dones)[:w],
-                                              ((extras["element"] != 0) & dones)[:w]])
+                record[:, step] = torch.stack([dones[:w].long(), (extras["success"] & dones)[:w].long(),
+                                               extras["element"][:w].long()])
                 log = extras["log"]
                 if log:
                     names = tuple(log)  # normally the same every step; summed per name set otherwise
@@ -329,10 +335,14 @@ class MultiTaskPPORunner:
                                           for v in log.values()])
                     env_log[names] = values if names not in env_log else env_log[names] + values
             self._raise_recorded_errors()
-            for name, alg in self.algorithms.items():
-                alg.compute_returns(obs[name])
             # Over the ranks (their worlds end to end): the curriculum and the logs count the whole run's episodes.
-            done, success, mirrored = distributed.gather_worlds(flags, dim=2)
+            done, success, element = distributed.gather_worlds(record, dim=2)
+            done, success = done.bool(), success.bool()
+            ended = torch.stack([torch.stack([(done & (element == g)).sum(), (success & (element == g)).sum()])
+                                 for g in env.group.elements]).tolist()
+            episodes = Episodes(tuple(count for count, _ in ended), tuple(won for _, won in ended))
+            for name, alg in self.algorithms.items():
+                alg.finish_rollout(obs[name], episodes)
             totals = distributed.all_reduce_(torch.cat([reward_sum, task_reward_sum.reshape(1)]))
         self._obs = obs
         # Time-major boolean indexing keeps the order in which the episodes finished.
@@ -341,9 +351,7 @@ class MultiTaskPPORunner:
         return {
             "reward_mean": (totals[:-1] / (steps * env.num_envs * ranks)).tolist(),
             "task_reward_mean": float(totals[-1] / (steps * w * ranks)),
-            "counts": torch.stack(
-                [(done & ~mirrored).sum(), (success & ~mirrored).sum(), mirrored.sum(), (success & mirrored).sum()]
-            ).tolist(),
+            "episodes": episodes,
             "env_log": _mean_per_name(distributed.all_gather_objects(_per_name(env_log, steps))),
         }
 
@@ -351,64 +359,71 @@ class MultiTaskPPORunner:
         """Run ``num_iterations`` more iterations; checkpoint every ``save_interval`` and at the end."""
         for _ in range(num_iterations):
             start = time.perf_counter()
+            iteration = self._next_iteration()
             try:
-                rollout = self._rollout()
+                rollout = self._rollout(iteration.env_steps) if iteration.env_steps else None
                 collected = time.perf_counter()
                 losses = {name: alg.update() for name, alg in self.algorithms.items()}
             except (NonFiniteError, ValueError):
-                # The failed subtask's update was undone and earlier subtasks' stand; drop the
+                # The failed stream's update was undone and earlier streams' stand; drop the
                 # rollout everywhere so that a caller who handles the error can train on.
                 self._discard_rollout()
                 raise
             learned = time.perf_counter()
             self.iteration += 1
+            self.env_steps += iteration.env_steps * self.num_worlds * self.world_size
+            self.policy_updates += int(iteration.trains_policy)
             self.curriculum.on_iteration_end(self.iteration, self.env)
-            metrics = self._metrics(rollout, losses, collected - start, learned - start)
+            metrics = self._metrics(rollout, losses, iteration.env_steps, collected - start, learned - start)
             # Rank 0's worlds alone: the others wait for it at the next rollout's first collective.
-            if self.cfg.eval_interval and self.iteration % self.cfg.eval_interval == 0 and self.rank == 0:
+            if iteration.trains_policy and self._evaluation_due() and self.rank == 0:
                 result = self.evaluate(self.cfg.eval_steps)
                 self._desynchronize_episodes()
-                metrics.update(
-                    {
-                        "eval/success": result.success_rate,
-                        "eval/success_original": result.success_original,
-                        "eval/success_mirrored": result.success_mirrored,
-                        **{f"eval/success_element_{g}": rate for g, rate in enumerate(result.success_by_element)},
-                    }
-                )
+                metrics["eval/success"] = result.success_rate
+                metrics.update({f"eval/success_{name}": rate for name, rate in result.success.items()})
             self._publish(metrics)
             if checkpoint_dir is not None and self._save_due():
                 self.save(os.path.join(checkpoint_dir, f"model_{self.iteration}.pt"))
         if checkpoint_dir is not None and not self._save_due():
             self.save(os.path.join(checkpoint_dir, f"model_{self.iteration}.pt"))
 
+    def _evaluation_due(self) -> bool:
+        return bool(self.cfg.eval_interval) and self.policy_updates % self.cfg.eval_interval == 0
+
     def _save_due(self) -> bool:
         return bool(self.cfg.save_interval) and self.iteration % self.cfg.save_interval == 0
 
-    def _metrics(
-        self, rollout: dict[str, Any], losses: dict[str, dict[str, float]], collect_s: float, total_s: float
-    ) -> dict[str, float]:
-        steps = self.cfg.num_steps_per_env * self.num_worlds * self.world_size
+    def _metrics(self, rollout: dict[str, Any] | None, losses: dict[str, dict[str, float]], steps: int,
+                 collect_s: float, total_s: float) -> dict[str, float]:
         metrics: dict[str, float] = {
             "curriculum/stage": float(self.curriculum.stage),
             "episode/success_window": self.curriculum.success_rate,
-            "perf/steps_per_s": steps / total_s,
-            "perf/collect_steps_per_s": steps / collect_s,
-            "perf/env_steps": float(self.iteration * steps),  # the x-axis of success curves (symdex.compare)
         }
-        for name, mean in zip(self.algorithms, rollout["reward_mean"]):
-            metrics[f"reward/{name}"] = mean
-        metrics[TASK_REWARD] = rollout["task_reward_mean"]
+        if steps:
+            env_steps = steps * self.num_worlds * self.world_size
+            metrics["perf/steps_per_s"] = env_steps / total_s
+            metrics["perf/collect_steps_per_s"] = env_steps / collect_s
+        metrics["perf/env_steps"] = float(self.env_steps)  # the x-axis of success curves (symdex.compare)
+        if rollout is not None:
+            for name, mean in zip(self.algorithms, rollout["reward_mean"]):
+                metrics[f"reward/{name}"] = mean
+            metrics[TASK_REWARD] = rollout["task_reward_mean"]
         for name, loss in losses.items():
             for key, value in loss.items():
-                tag = f"lr/{name}/{key.removesuffix('_lr')}" if key.endswith("_lr") else f"loss/{name}/{key}"
+                if "/" in key:
+                    tag = key
+                elif key.endswith("_lr"):
+                    tag = f"lr/{name}/{key.removesuffix('_lr')}"
+                else:
+                    tag = f"loss/{name}/{key}"
                 metrics[tag] = value
-        done_orig, success_orig, done_mirr, success_mirr = rollout["counts"]
-        metrics["episode/count"] = float(done_orig + done_mirr)
-        metrics["episode/success"] = _ratio(success_orig + success_mirr, done_orig + done_mirr)
-        metrics["episode/success_original"] = _ratio(success_orig, done_orig)
-        metrics["episode/success_mirrored"] = _ratio(success_mirr, done_mirr)
-        metrics.update({f"env/{key}": value for key, value in rollout["env_log"].items()})
+        if rollout is not None:
+            episodes: Episodes = rollout["episodes"]
+            metrics["episode/count"] = float(sum(episodes.ended))
+            metrics["episode/success"] = _ratio(sum(episodes.succeeded), sum(episodes.ended))
+            for name, ended, won in zip(self.env.group.element_names, episodes.ended, episodes.succeeded):
+                metrics[f"episode/success_{name}"] = _ratio(won, ended)
+            metrics.update({f"env/{key}": value for key, value in rollout["env_log"].items()})
         return metrics
 
     def _publish(self, metrics: dict[str, float]) -> None:
@@ -422,50 +437,45 @@ class MultiTaskPPORunner:
 
     # ------------------------------------------------------------------ evaluation
 
-    def evaluate(self, num_steps: int) -> EvalResult:
+    def evaluate(self, num_steps: int, acting: Mapping[str, Acting] | None = None) -> EvalResult:
         """Deterministic actions on all worlds from fresh resets; success of each world's first episode.
 
+        ``acting``: another policy per stream than the learners' own (a distillation's teacher).
         Training continues from the state evaluation leaves the worlds in (each world's episodes
         remain valid; no rollout is in flight between iterations). Of this rank's worlds only: no
         collective, so rank 0 may evaluate alone.
         """
+        acting = self.algorithms if acting is None else acting
         for alg in self.algorithms.values():
             alg.train_mode(False)
         n = self.num_worlds
-        finished, success, mirrored = (torch.zeros(n, dtype=torch.bool, device=self.device) for _ in range(3))
+        finished, success = (torch.zeros(n, dtype=torch.bool, device=self.device) for _ in range(2))
         element = torch.zeros(n, dtype=torch.long, device=self.device)
         with torch.inference_mode():
             obs = self.env.reset()
+            started = torch.ones(self.env.num_envs, dtype=torch.bool, device=self.device)
+            for policy in acting.values():
+                policy.reset(started)
             for _ in range(num_steps):
-                actions = [alg.act_inference(obs[name]) for name, alg in self.algorithms.items()]
+                actions = [acting[name].act_inference(obs[name]) for name in self.algorithms]
                 obs, _, dones, extras = self._env_step(actions)
-                dones = dones[:n]
-                first = dones & ~finished
+                for policy in acting.values():
+                    policy.reset(dones)
+                ended = dones[:n]
+                first = ended & ~finished
                 success |= first & extras["success"][:n]
-                mirrored |= first & (extras["element"][:n] != 0)
                 element = torch.where(first, extras["element"][:n].long(), element)
-                finished |= dones
+                finished |= ended
             self._raise_recorded_errors(across_ranks=False)
         for alg in self.algorithms.values():
             alg.train_mode(True)
         self._obs = obs
-        counts = torch.stack(
-            [(finished & ~mirrored).sum(), (success & ~mirrored).sum(), mirrored.sum(), (success & mirrored).sum()]
-        ).tolist()
-        done_orig, success_orig, done_mirr, success_mirr = counts
-        order = self.env.group.order
-        by_element = torch.stack([torch.stack([(finished & (element == g)).sum(), (success & (element == g)).sum()])
-                                  for g in range(order)]).tolist()
-        return EvalResult(
-            success_rate=_ratio(success_orig + success_mirr, done_orig + done_mirr),
-            success_original=_ratio(success_orig, done_orig),
-            success_mirrored=_ratio(success_mirr, done_mirr),
-            num_original=done_orig,
-            num_mirrored=done_mirr,
-            num_unfinished=n - done_orig - done_mirr,
-            success_by_element=tuple(_ratio(won, done) for done, won in by_element),
-            num_by_element=tuple(done for done, _ in by_element),
-        )
+        counts = torch.stack([torch.stack([(finished & (element == g)).sum(), (success & (element == g)).sum()])
+                              for g in self.env.group.elements]).tolist()
+        names = self.env.group.element_names
+        return EvalResult(episodes={name: count for name, (count, _) in zip(names, counts)},
+                          successes={name: won for name, (_, won) in zip(names, counts)},
+                          num_unfinished=n - sum(count for count, _ in counts))
 
     # ------------------------------------------------------------------ checkpoints
 
@@ -478,7 +488,7 @@ class MultiTaskPPORunner:
     def save(self, path: str) -> None:
         """Write a checkpoint (see ``write_checksummed``). Under torch.distributed every rank calls
         this: rank 0 writes it, with every rank's env and RNG states, and all return once it is written."""
-        own = {"env": self.env.state_dict() if isinstance(self.env, StatefulEnv) else None, "rng": _rng_state()}
+        own = {"env": self.env.state_dict() if isinstance(self.env, StatefulEnv) else None, "rng": rng_state()}
         ranks = distributed.gather_objects(own)
         if ranks is not None:
             self._write(path, own, ranks[1:])
@@ -490,6 +500,8 @@ class MultiTaskPPORunner:
             "signature": self._signature(),
             "config": dataclasses.asdict(self.cfg),
             "iteration": self.iteration,
+            "policy_updates": self.policy_updates,
+            "env_steps": self.env_steps,
             "algorithms": {name: alg.state_dict() for name, alg in self.algorithms.items()},
             "curriculum": self.curriculum.state_dict(),
             "env": own["env"],
@@ -525,25 +537,18 @@ class MultiTaskPPORunner:
             if state["signature"] != self._signature():
                 raise CheckpointError(f"{path}: saved for {state['signature']}, this runner has {self._signature()}")
             # The seed only starts a run: a checkpoint restores every RNG state it fed.
-            _check_config(path, "config", state["config"], self.cfg, frozenset({"seed"}), allow_config_change)
+            check_config(path, "config", state["config"], self.cfg, frozenset({"seed"}), allow_config_change,
+                         _RETIRED_SETTINGS)
             if isinstance(self.env, ConfiguredEnv):
                 if state.get("env_config") is None:
                     warnings.warn(f"{path} was saved without its env config: the env's settings are not compared",
                                   stacklevel=2)
                 else:
-                    _check_config(path, "env config", state["env_config"], self.env.config,
-                                  self.env.resumable_settings, allow_config_change)
+                    check_config(path, "env config", state["env_config"], self.env.config,
+                                 self.env.resumable_settings, allow_config_change)
             for name, alg in self.algorithms.items():
-                saved = state["algorithms"][name]
-                parts = ("actor", "critic") if alg.trains_critic else ("actor",)
-                differences = [f"{part}: {d}" for part in parts
-                               if (d := network_mismatch(saved[part], getattr(alg, part)))]
-                if differences:
-                    raise CheckpointError(f"{path}: subtask {name!r} does not load: the saved networks differ from "
-                                          f"this run's ({'; '.join(differences)}); trained with another --algo or "
-                                          "model settings?")
                 try:
-                    alg.load_state_dict(saved)
+                    alg.load_state_dict(state["algorithms"][name])
                 except (KeyError, RuntimeError, ValueError) as err:
                     raise CheckpointError(f"{path}: subtask {name!r} does not load: {err}") from err
             self.curriculum.load_state_dict(state["curriculum"])
@@ -557,31 +562,16 @@ class MultiTaskPPORunner:
                 self.env.reset()
                 self._desynchronize_episodes()
             self.iteration = int(state["iteration"])
+            # A checkpoint from before other learners than PPO's: every iteration updated the policy,
+            # and collected num_steps_per_env steps of every world.
+            self.policy_updates = int(state.get("policy_updates", self.iteration))
+            self.env_steps = int(state.get("env_steps", self.iteration * self.cfg.num_steps_per_env
+                                           * self.num_worlds * self.world_size))
             self.metadata = dict(state.get("metadata") or {})
-            _set_rng_state(own["rng"])
+            set_rng_state(own["rng"])
         except (KeyError, TypeError, ValueError) as err:
             raise CheckpointError(f"{path}: incomplete or inconsistent checkpoint: {err!r}") from err
         self._obs = self.env.get_observations()
-
-
-def network_mismatch(saved: Mapping[str, Any], module: torch.nn.Module) -> str | None:
-    """How a saved state dict differs from ``module``'s, in one line (None: the keys and shapes fit);
-    torch's own error lists every tensor, dozens of lines for a network of another size."""
-    own = module.state_dict()
-    missing = [key for key in own if key not in saved]
-    unexpected = [key for key in saved if key not in own]
-    reshaped = [key for key in own if key in saved and isinstance(saved[key], torch.Tensor)
-                and saved[key].shape != own[key].shape]
-    parts = []
-    if reshaped:
-        key = reshaped[0]
-        parts.append(f"{len(reshaped)} tensors of other shapes (e.g. {key} saved {list(saved[key].shape)}, "
-                     f"here {list(own[key].shape)})")
-    if missing:
-        parts.append(f"{len(missing)} missing (e.g. {missing[0]})")
-    if unexpected:
-        parts.append(f"{len(unexpected)} unexpected (e.g. {unexpected[0]})")
-    return " and ".join(parts) or None
 
 
 def _per_name(sums: Mapping[tuple[str, ...], torch.Tensor], steps: int) -> dict[str, float]:
@@ -602,103 +592,3 @@ def _mean_per_name(logs: Sequence[Mapping[str, float]]) -> dict[str, float]:
 
 def _ratio(numerator: int, denominator: int) -> float:
     return numerator / denominator if denominator else float("nan")
-
-
-def _check_config(path: str, what: str, saved: dict[str, Any], config: Any, skip: frozenset[str],
-                  allow_change: bool) -> None:
-    """Warn of settings added since ``saved``; refuse (or, allowed, warn of) other differences."""
-    added = _added_settings(saved, config)
-    if added:
-        warnings.warn(f"{path} was saved before the {what} settings {added} existed; they take this run's "
-                      "values", stacklevel=3)
-    differences = _differences(saved, dataclasses.asdict(config), skip=skip | frozenset(added))
-    if differences and not allow_change:
-        raise CheckpointError(f"{path}: {what} differs in {differences} (allow_config_change=True accepts)")
-    if differences:
-        warnings.warn(f"{path}: resuming with this run's {what} {differences}", stacklevel=3)
-
-
-def _added_settings(saved: dict[str, Any], config: Any, prefix: str = "") -> list[str]:
-    """Fields of the ``config`` dataclass (nested ones included) that a saved config lacks: settings
-    added to the code since it was saved. Mapping-valued fields hold data, not settings: their keys
-    are compared as values."""
-    added = []
-    for field_ in dataclasses.fields(config):
-        name, value = f"{prefix}{field_.name}", getattr(config, field_.name)
-        if field_.name not in saved:
-            added.append(name)
-        elif dataclasses.is_dataclass(value) and isinstance(saved[field_.name], dict):
-            added += _added_settings(saved[field_.name], value, f"{name}.")
-    return added
-
-
-def _differences(saved: Any, current: Any, prefix: str = "", skip: frozenset[str] = frozenset()) -> list[str]:
-    """Settings that differ, as "path: saved ..., now ..."; paths in ``skip`` are not compared."""
-    if prefix[:-1] in skip:
-        return []
-    if isinstance(saved, dict) and isinstance(current, dict):
-        keys = sorted(set(saved) | set(current))
-        return [d for key in keys for d in _differences(saved.get(key), current.get(key), f"{prefix}{key}.", skip)]
-    return [] if saved == current else [f"{prefix[:-1]}: saved {saved!r}, now {current!r}"]
-
-
-def write_checksummed(path: str, payload: dict[str, Any]) -> None:
-    """Write ``payload`` (torch-saved) behind a header with its sha256, atomically: a temporary
-    file in the same folder, then ``os.replace``, so a crash never leaves a half-written file."""
-    buffer = io.BytesIO()
-    torch.save(payload, buffer)
-    data = buffer.getvalue()
-    folder = os.path.dirname(os.path.abspath(path))
-    os.makedirs(folder, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=folder, prefix=f".{os.path.basename(path)}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(_MAGIC + hashlib.sha256(data).hexdigest().encode() + b"\n" + data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        os.unlink(tmp)
-        raise
-
-
-def read_checkpoint(path: str) -> dict[str, Any]:
-    try:
-        with open(path, "rb") as f:
-            raw = f.read()
-    except OSError as err:
-        raise CheckpointError(f"cannot read checkpoint {path}: {err}") from err
-    header_end = len(_MAGIC) + 65  # sha256 hex digest and newline
-    if not raw.startswith(_MAGIC) or len(raw) < header_end:
-        raise CheckpointError(f"{path} is not a SYMDEX checkpoint (bad header)")
-    digest, data = raw[len(_MAGIC) : header_end - 1], raw[header_end:]
-    if hashlib.sha256(data).hexdigest().encode() != digest:
-        raise CheckpointError(f"{path} is corrupt: checksum mismatch (truncated or modified file)")
-    try:
-        # CPU first: RNG states must stay CPU tensors; model/optimiser loads move tensors to their devices.
-        state = torch.load(io.BytesIO(data), map_location="cpu", weights_only=True)
-    except Exception as err:  # the checksum matched, so this is a foreign or version-incompatible payload
-        raise CheckpointError(f"{path}: payload does not unpickle: {err}") from err
-    if not isinstance(state, dict):
-        raise CheckpointError(f"{path}: payload is a {type(state).__name__}, not a checkpoint dict")
-    return state
-
-
-def _rng_state() -> dict[str, Any]:
-    kind, keys, pos, has_gauss, cached = np.random.get_state()
-    return {
-        "torch": torch.get_rng_state(),
-        "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else None,
-        "numpy": [kind, torch.from_numpy(keys.astype(np.int64)), pos, has_gauss, cached],
-        "python": random.getstate(),
-    }
-
-
-def _set_rng_state(state: dict[str, Any]) -> None:
-    torch.set_rng_state(state["torch"])
-    # A checkpoint moved between CPU-only and CUDA machines cannot resume bitwise anyway; keep going.
-    if state["cuda"] is not None and torch.cuda.is_available() and len(state["cuda"]) == torch.cuda.device_count():
-        torch.cuda.set_rng_state_all(state["cuda"])
-    kind, keys, pos, has_gauss, cached = state["numpy"]
-    np.random.set_state((kind, keys.numpy().astype(np.uint32), pos, has_gauss, cached))
-    random.setstate(state["python"])
