@@ -268,7 +268,7 @@ def train(args, cfg: TrainConfig, launch, device: str | None, run_dir: Path, res
     policy_path = run_dir / "export" / "policy.pt"
     save_policy(str(policy_path), runner, cfg, {
         "config": cfg.name, "commit": git_commit(), "iterations": runner.iteration,
-        "env_steps": runner.iteration * runner.cfg.num_steps_per_env * total_envs,
+        "env_steps": runner.env_steps,
         "wall_clock_s": round(float(runner.metadata.get("wall_clock_s", 0.0)), 1),
         "device": str(env.sim.device), "num_envs": total_envs, "processes": world_size,
         "stage": runner.curriculum.stage, "success_by_element": result.success,
