@@ -55,6 +55,10 @@ class TrainConfig:
     runner: dict[str, Any] = field(default_factory=dict)  # RunnerConfig fields
     task_config: dict[str, Any] = field(default_factory=dict)  # the task's config dataclass fields
 
+    def __post_init__(self) -> None:
+        if self.max_iterations < 1:  # a run of none would still evaluate and export over its run's policy
+            raise ValueError(f"max_iterations must be positive, got {self.max_iterations}")
+
 
 def load_train_config(name_or_path: str, settings: list[str] | tuple[str, ...] = ()) -> TrainConfig:
     """A config from configs/ (or a .toml path), with ``settings`` (``--set``) applied on top."""
@@ -228,14 +232,6 @@ class StopRequest:
             signal.signal(sig, handler)
 
 
-def quiet_warp() -> None:
-    """Warp's per-module build lines off: a run prints its own progress."""
-    import warp as wp
-
-    wp.config.quiet = True
-    wp.config.log_level = wp.LOG_WARNING
-
-
 def git_commit() -> str:
     """The checkout's commit (with ``+changes`` when the tree differs from it), or "unknown"."""
     root = Path(__file__).resolve().parents[1]
@@ -254,10 +250,3 @@ def config_device(cfg: TrainConfig) -> str | None:
     env = cfg.task_config.get("env")
     device = env.get("device") if isinstance(env, dict) else None
     return device if isinstance(device, str) else None
-
-
-def newest_checkpoint(folder: Path) -> Path | None:
-    """The ``model_<iteration>.pt`` with the highest iteration in ``folder``, or None."""
-    found = [(int(match.group(1)), path) for path in folder.glob("model_*.pt")
-             if (match := re.fullmatch(r"model_(\d+)\.pt", path.name))]
-    return max(found)[1] if found else None

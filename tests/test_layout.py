@@ -10,18 +10,19 @@ PACKAGE = Path(__file__).resolve().parents[1] / "symdex"
 # Each stage may import its own and the earlier ones. learning.vec_env is the contract a task env
 # keeps with the learner, so the tasks sit above it and below the rest of the learning side.
 STAGES = (
-    ("symdex.groups", "symdex.config", "symdex.algorithms", "symdex.preflight"),
+    ("symdex.groups", "symdex.config", "symdex.algorithms", "symdex.preflight", "symdex.cli"),
     ("symdex.kernels",),
     ("symdex.sim",),
     ("symdex.learning.vec_env",),
     ("symdex.tasks",),
     ("symdex.learning",),
-    ("symdex.experiment",),
+    ("symdex.experiment", "symdex.runs"),
     ("symdex.policy",),
     ("symdex.student",),
-    ("symdex.dashboard", "symdex.train", "symdex.eval", "symdex.distill", "symdex.bench", "symdex.compare"),
+    ("symdex.dashboard", "symdex.train", "symdex.eval", "symdex.distill", "symdex.bench", "symdex.compare",
+     "symdex.grid"),
 )
-ENTRY_POINTS = {"symdex.train", "symdex.eval", "symdex.distill", "symdex.bench", "symdex.compare",
+ENTRY_POINTS = {"symdex.train", "symdex.eval", "symdex.distill", "symdex.bench", "symdex.compare", "symdex.grid",
                 "symdex.dashboard.__main__"}
 
 

@@ -659,7 +659,7 @@ def ppo_learners(model_factory: ModelFactory) -> Callable[[SymmetricVecEnv, Tens
         batch = env.num_envs * cfg.num_steps_per_env
         for spec in env.subtasks:
             minibatches = cfg.ppo_for(spec.name).num_mini_batches
-            if batch // minibatches < 2:  # advantage normalisation needs two samples per minibatch
+            if minibatches < 1 or batch // minibatches < 2:  # advantage normalisation needs two samples per minibatch
                 raise ValueError(f"{env.num_envs} worlds x {cfg.num_steps_per_env} steps cannot be split into "
                                  f"{minibatches} minibatches of at least 2 samples (subtask {spec.name!r})")
         device = str(env.device)

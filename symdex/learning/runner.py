@@ -153,6 +153,12 @@ class EvalResult:
         parts = [f"{name} {self.success[name]:.3f} on {count}" for name, count in self.episodes.items()]
         return f"success {self.success_rate:.3f}: {parts[0]} starts" + "".join(f", {part}" for part in parts[1:])
 
+    def metrics(self) -> dict[str, float]:
+        """The ``eval/*`` scalars an evaluation logs, one per element (``eval/success_original``,
+        ``eval/success_element_2``) beside the rate over all: symdex.compare and symdex.grid read them."""
+        return {"eval/success": self.success_rate,
+                **{f"eval/success_{name}": rate for name, rate in self.success.items()}}
+
 
 def scatter_subtask_actions(
     actions: Sequence[torch.Tensor], subtask_agent: torch.Tensor, num_agents: int
@@ -222,6 +228,9 @@ class Runner:
         self.iteration = 0
         self.policy_updates = 0  # iterations whose update trained the acting policy (evaluations count these)
         self.env_steps = 0  # of every world on every rank
+        # The iteration learn() last logged a periodic evaluation at, in this process: a run's
+        # closing evaluation (symdex.train) is not logged a second time there.
+        self.evaluated_at: int | None = None
         # What the caller wants kept with the checkpoints (the train CLI: its whole config, so a
         # policy can be rebuilt from a checkpoint alone); saved and restored, never compared.
         self.metadata: dict[str, Any] = {}
@@ -379,8 +388,8 @@ class Runner:
             if iteration.trains_policy and self._evaluation_due() and self.rank == 0:
                 result = self.evaluate(self.cfg.eval_steps)
                 self._desynchronize_episodes()
-                metrics["eval/success"] = result.success_rate
-                metrics.update({f"eval/success_{name}": rate for name, rate in result.success.items()})
+                metrics.update(result.metrics())
+                self.evaluated_at = self.iteration
             self._publish(metrics)
             if checkpoint_dir is not None and self._save_due():
                 self.save(os.path.join(checkpoint_dir, f"model_{self.iteration}.pt"))
