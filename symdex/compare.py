@@ -98,9 +98,9 @@ class Curves:
     runs: list[Points] = field(default_factory=list)
 
 
-def read_curves(runs: list[Path], metric: str) -> tuple[dict[tuple[str, str], Curves], list[Path]]:
-    """Each run's evaluations (``run_curve``), by (task, algorithm), in the registry's order, and
-    the runs not evaluated yet. Raises ``CompareError`` for a run whose group has no element ``metric``."""
+def read_curves(runs: list[Path], metric: str) -> tuple[dict[tuple[str, str], Curves], list[str]]:
+    """Each run's evaluations (``run_curve``), by (task, algorithm), in the registry's order, and the
+    runs that have none yet. Raises ``CompareError`` for a run whose group has no element ``metric``."""
     curves: dict[tuple[str, str], Curves] = {}
     unevaluated = []
     for run in runs:
@@ -110,7 +110,7 @@ def read_curves(runs: list[Path], metric: str) -> tuple[dict[tuple[str, str], Cu
         if points:
             curves.setdefault((info["task"], info["algo"]), Curves(names)).runs.append(points)
         else:
-            unevaluated.append(run)
+            unevaluated.append(str(run))
     return dict(sorted(curves.items(), key=lambda kv: (kv[0][0], _algo_order(kv[0][1])))), unevaluated
 
 
@@ -262,8 +262,8 @@ def main(argv: list[str] | None = None) -> None:
     if not rows:
         parser.exit(2, "error: no evaluations in these runs (a run logs one at every runner.eval_interval "
                        "iterations and at its last)\n")
-    if unevaluated:  # after the refusal above, which must stand alone
-        print(f"left out, not evaluated yet: {', '.join(map(str, unevaluated))}")
+    if unevaluated:
+        print(f"left out, not evaluated yet: {', '.join(unevaluated)}")
     table = summarise(curves, rows, args.metric, args.threshold)
     out.parent.mkdir(parents=True, exist_ok=True)
     write_csv(out.with_suffix(".csv"), rows)
