@@ -5,7 +5,7 @@ import time
 
 import pytest
 
-from symdex.learning.runner import CheckpointError, write_checksummed
+from symdex.learning.checkpoint import CheckpointError, write_checksummed
 from symdex.preflight import UsageError
 from symdex.runs import STARTED, Run, choose_run, newest_checkpoint, runs_newest_first
 

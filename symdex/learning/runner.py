@@ -432,7 +432,8 @@ class Runner:
             metrics["episode/success"] = _ratio(sum(episodes.succeeded), sum(episodes.ended))
             for name, ended, won in zip(self.env.group.element_names, episodes.ended, episodes.succeeded):
                 metrics[f"episode/success_{name}"] = _ratio(won, ended)
-            metrics.update({f"env/{key}": value for key, value in rollout["env_log"].items()})
+            # The env logs its curriculum stage too, which the runner has just logged as its own.
+            metrics.update({f"env/{key}": value for key, value in rollout["env_log"].items() if key not in metrics})
         return metrics
 
     def _publish(self, metrics: dict[str, float]) -> None:
