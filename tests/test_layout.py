@@ -1,7 +1,10 @@
 """The package's imports follow its data flow: no circles, no module reaching up to a later stage,
 and no module needing an entry point (an entry point parses its command line and calls the
 library). Read from the source, the imports inside functions included; those under
-``TYPE_CHECKING`` run for type checkers only and are left out."""
+``TYPE_CHECKING`` run for type checkers only and are left out, and so is a package's import of its
+own submodule inside a function: that is how a task offers its scripted solution
+(``TaskEnv.scripted_solution`` loads the task's ``script.py``, which reads the task's constants)
+without loading it when the task is imported."""
 
 import ast
 from pathlib import Path
@@ -39,20 +42,24 @@ def imports(module: str, path: Path, modules: set[str]) -> set[str]:
     package = module if path.name == "__init__.py" else module.rpartition(".")[0]
     found: set[str] = set()
 
-    def visit(node: ast.AST) -> None:
+    def visit(node: ast.AST, in_function: bool = False) -> None:
         if isinstance(node, ast.If) and ast.unparse(node.test) in ("TYPE_CHECKING", "typing.TYPE_CHECKING"):
             for child in node.orelse:
-                visit(child)
+                visit(child, in_function)
             return
+        named: set[str] = set()
         if isinstance(node, ast.ImportFrom):
             base = package.split(".")[:len(package.split(".")) - node.level + 1] if node.level else []
             source = ".".join(base + ([node.module] if node.module else []))
-            for alias in node.names:
-                found.add(f"{source}.{alias.name}" if f"{source}.{alias.name}" in modules else source)
+            named = {f"{source}.{alias.name}" if f"{source}.{alias.name}" in modules else source
+                     for alias in node.names}
         elif isinstance(node, ast.Import):
-            found.update(alias.name for alias in node.names)
+            named = {alias.name for alias in node.names}
+        own_lazy = in_function and path.name == "__init__.py"
+        found.update(name for name in named if not (own_lazy and name.startswith(module + ".")))
+        inside = in_function or isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef, ast.Lambda))
         for child in ast.iter_child_nodes(node):
-            visit(child)
+            visit(child, inside)
 
     visit(ast.parse(path.read_text()))
     return {name for name in found if name in modules and name != module}
