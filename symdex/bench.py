@@ -157,8 +157,9 @@ def measure_random(task: str, num_envs: int, device: str, repeats: int, horizon:
     given."""
     import torch
 
-    from .learning.ppo import PPOConfig, equivariant_actor_critic
-    from .learning.runner import MultiTaskPPORunner, RunnerConfig
+    from .learning.models import equivariant_actor_critic
+    from .learning.ppo import PPOConfig, ppo_learners
+    from .learning.runner import Runner, RunnerConfig
     from .tasks import task_classes
 
     env_class, config_class = task_classes(task)
@@ -169,7 +170,7 @@ def measure_random(task: str, num_envs: int, device: str, repeats: int, horizon:
     row: dict = {"state": "random", "variant": "random actions", "task": task, "num_envs": num_envs,
                  "device": str(env.wp_device), "build_s": time.perf_counter() - start}
     runner_cfg = RunnerConfig(num_steps_per_env=horizon, eval_interval=0, save_interval=0, ppo=ppo or PPOConfig())
-    runner = MultiTaskPPORunner(env, equivariant_actor_critic(hidden_dims, obs_normalization=True), runner_cfg)
+    runner = Runner(env, ppo_learners(equivariant_actor_critic(hidden_dims, obs_normalization=True)), runner_cfg)
     generator = torch.Generator(device=env.device).manual_seed(0)
 
     def act(obs):
@@ -185,7 +186,7 @@ def policy_train_config(policy, settings: list[str]):
     """The policy's training config with ``settings`` (``--set`` syntax) on top, and a runner that
     neither evaluates nor saves while it is timed."""
     from .config import from_dict
-    from .train import TrainConfig, apply_settings
+    from .experiment import TrainConfig, apply_settings
 
     data = dataclasses.asdict(policy.train_config())
     apply_settings(data, ["runner.eval_interval=0", "runner.save_interval=0", *settings])
@@ -219,8 +220,8 @@ def measure_policy(policy, name: str, settings: list[str], num_envs: int, device
     _training_columns(row, runner, num_envs, runner.cfg.num_steps_per_env, iterations, dev)
     if evaluate:
         result = runner.evaluate(env.max_episode_length)
-        row["success_original"], row["success_mirrored"] = result.success_original, result.success_mirrored
-        row["eval_starts"] = [result.num_original, result.num_mirrored]
+        row.update({f"success_{name}": rate for name, rate in result.success.items()})
+        row["eval_starts"] = list(result.episodes.values())
     return row
 
 
@@ -451,11 +452,11 @@ def main(argv: list[str] | None = None) -> None:
     args = parser.parse_args(argv)
 
     from .config import ConfigError
-    from .learning.runner import CheckpointError
-    from .preflight import UsageError, check_device, check_output_file
+    from .experiment import resolve_configs
     from .kernels.randomization import MAX_STAGE
+    from .learning.checkpoint import CheckpointError
+    from .preflight import UsageError, check_device, check_output_file
     from .tasks import TASKS
-    from .train import resolve_configs
 
     # Checked before measuring, which takes minutes: a typo must not cost them, nor a --json that cannot be written.
     quiet_warp()

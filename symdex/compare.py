@@ -2,14 +2,16 @@
 
 A RUN_DIR is a ``symdex.train`` run directory, or any folder holding some (found by their
 ``run.json``, which names the run's task, algorithm and seed). Each run's TensorBoard events give
-evaluation success on original and mirrored starts (``eval/success_original``,
-``eval/success_mirrored``; a run evaluates every ``runner.eval_interval`` iterations) against
-``perf/env_steps``. Runs of one task and algorithm (the seeds) are averaged at each evaluation, with
-a band of one standard deviation over them, one panel per task, as the paper's Fig. 4; the CSV next
-to the PNG holds the curves' numbers, and ``<name>_table.csv`` one row per task and algorithm: each
-seed's last evaluation (final success: mean and std over seeds) and the env-steps at which it first
-reached ``--threshold`` (default 0.8), per seed and on the mean curve. A run evaluates at the end
-(the train CLI logs its closing evaluation at its last iteration), so a config that never evaluates
+evaluation success from each group element's starts (``eval/success_<element>``: C2's
+``eval/success_original`` and ``eval/success_mirrored``, a larger group's ``eval/success_element_G``;
+a run evaluates every ``runner.eval_interval`` updates) against ``perf/env_steps``. A curve shows
+the mean over the elements (``--metric mean``) or one element's. Runs of one task and algorithm
+(the seeds) are averaged at each evaluation, with a band of one standard deviation over them, one
+panel per task, as the paper's Fig. 4; the CSV next to the PNG holds the curves' numbers, with each
+element's mean, and ``<name>_table.csv`` one row per task and algorithm: each seed's last
+evaluation (final success: mean and std over seeds) and the env-steps at which it first reached
+``--threshold`` (default 0.8), per seed and on the mean curve. A run evaluates at the end (the
+train CLI logs its closing evaluation at its last iteration), so a config that never evaluates
 while learning still gives one point. Needs matplotlib (``pip install -e ".[plot]"``).
 """
 
@@ -19,20 +21,22 @@ import argparse
 import csv
 import json
 import math
+import re
 from collections import defaultdict
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from .algorithms import ALGOS
 from .cli import Parser
+from .groups import CyclicGroup
 from .preflight import UsageError, check_output_file
+from .runs import read_scalars
 
-METRICS = {  # what a curve shows, from a run's two evaluation rates
-    "mean": "success (mean of original and mirrored starts)",
-    "original": "success on original starts",
-    "mirrored": "success on mirrored starts",
-}
+MEAN = "mean"  # the metric that averages a run's rates over its group's elements
+NUMBERED_ELEMENT = re.compile(r"eval/success_element_(\d+)")
+METRIC = re.compile(r"mean|original|mirrored|element_\d+")  # what --metric may name, in any group
 
 
 class CompareError(ValueError):
@@ -50,94 +54,102 @@ def find_runs(paths: list[str]) -> list[Path]:
     return runs
 
 
-def read_scalars(folder: Path) -> dict[str, dict[int, float]]:
-    """Every scalar of the event files in ``folder`` by tag and iteration; a later file (a resumed
-    call) replaces an earlier one's iterations."""
-    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
-
-    scalars: dict[str, dict[int, float]] = {}
-    for path in sorted(folder.glob("events.out.tfevents.*"), key=event_file_time):
-        events = EventAccumulator(str(path), size_guidance={"scalars": 0})
-        events.Reload()
-        for tag in events.Tags()["scalars"]:
-            scalars.setdefault(tag, {}).update({e.step: e.value for e in events.Scalars(tag)})
-    return scalars
+def element_names(scalars: dict[str, dict[int, float]]) -> tuple[str, ...]:
+    """The group elements a run's evaluations report, by the names their rates are logged under.
+    A run of a group larger than C2 logs ``eval/success_element_G`` for G = 0 .. |G| - 1; runs from
+    before each element had its own tag logged "original" and "mirrored" (the latter pooled over
+    every element but the identity) beside those. A C2 run logs "original" and "mirrored" (and, as
+    such a run once did, element_0 and element_1, the same rates)."""
+    numbered = [int(match.group(1)) for tag in scalars if (match := NUMBERED_ELEMENT.fullmatch(tag))]
+    return CyclicGroup(max(numbered) + 1 if numbered and max(numbered) >= 2 else 2).element_names
 
 
-def event_file_time(path: Path) -> tuple[float, str]:
-    """When an event file was created: the time its name carries (``events.out.tfevents.<unix
-    time>.<host>...``), which copying between machines keeps, where a file's mtime may not."""
-    stamp = path.name.removeprefix("events.out.tfevents.").split(".", 1)[0]
-    return (float(stamp) if stamp.isdigit() else path.stat().st_mtime), path.name
+Points = list[tuple[float, dict[str, float]]]  # a run's evaluations: (env-steps, rate per element)
 
 
-def run_curve(run: Path) -> tuple[dict, list[tuple[float, float, float]]]:
-    """A run's run.json and its evaluations as (env-steps, original, mirrored); NaN where an
-    evaluation had no episode of that kind."""
+def run_curve(run: Path) -> tuple[dict, tuple[str, ...], Points]:
+    """A run's run.json, its group's element names and its evaluations as (env-steps, rate per
+    element); NaN where an evaluation had no episode from an element."""
     try:
         info = json.loads((run / "run.json").read_bytes().decode("utf-8"))
         info = {"task": str(info["task"]), "algo": str(info["algo"])}
     except (OSError, ValueError, KeyError, TypeError) as error:  # ValueError: not JSON, or not UTF-8
         raise CompareError(f"{run / 'run.json'} does not name the run's task and algo ({error!r})") from None
     scalars = read_scalars(run / "tensorboard")
-    steps, original, mirrored = (scalars.get(tag, {}) for tag in
-                                 ("perf/env_steps", "eval/success_original", "eval/success_mirrored"))
-    points = [(steps[i], original.get(i, np.nan), mirrored.get(i, np.nan))
-              for i in sorted(set(original) | set(mirrored)) if i in steps]
-    return info, points
+    names = element_names(scalars)
+    steps = scalars.get("perf/env_steps", {})
+    rates = {name: scalars.get(f"eval/success_{name}", {}) for name in names}
+    evaluated = sorted({i for by_iteration in rates.values() for i in by_iteration})
+    points = [(steps[i], {name: rates[name].get(i, np.nan) for name in names}) for i in evaluated if i in steps]
+    return info, names, points
 
 
-def metric_value(original, mirrored, metric: str):
-    """The curve's value from an evaluation's two rates ("mean" is NaN unless both are measured)."""
-    return {"mean": (original + mirrored) / 2, "original": original, "mirrored": mirrored}[metric]
+def metric_value(rates: dict, metric: str):
+    """The curve's value from an evaluation's rates per element (arrays of them, one entry a run,
+    or single rates): the mean over the elements, NaN unless each is measured, or one element's."""
+    return np.mean(list(rates.values()), axis=0) if metric == MEAN else rates[metric]
 
 
-def read_curves(runs: list[Path]) -> tuple[dict[tuple[str, str], list[list[tuple[float, float, float]]]], list[str]]:
+@dataclass
+class Curves:
+    """The runs of one task and algorithm: their group's element names and each run's evaluations."""
+
+    elements: tuple[str, ...]
+    runs: list[Points] = field(default_factory=list)
+
+
+def read_curves(runs: list[Path], metric: str) -> tuple[dict[tuple[str, str], Curves], list[str]]:
     """Each run's evaluations (``run_curve``), by (task, algorithm), in the registry's order, and the
-    runs that have none yet."""
-    curves: dict[tuple[str, str], list] = defaultdict(list)
+    runs that have none yet. Raises ``CompareError`` for a run whose group has no element ``metric``."""
+    curves: dict[tuple[str, str], Curves] = {}
     unevaluated = []
     for run in runs:
-        info, points = run_curve(run)
+        info, names, points = run_curve(run)
+        if metric != MEAN and metric not in names:
+            raise CompareError(f"--metric {metric}: {run} reports the elements {', '.join(names)} (or {MEAN})")
         if points:
-            curves[info["task"], info["algo"]].append(points)
+            curves.setdefault((info["task"], info["algo"]), Curves(names)).runs.append(points)
         else:
             unevaluated.append(str(run))
     return dict(sorted(curves.items(), key=lambda kv: (kv[0][0], _algo_order(kv[0][1])))), unevaluated
 
 
-def aggregate(curves: dict[tuple[str, str], list], metric: str) -> list[dict]:
+def aggregate(curves: dict[tuple[str, str], Curves], metric: str) -> list[dict]:
     """One row per (task, algorithm, env-steps): the metric's mean, std, min and max over the runs
-    evaluated there, and the means of the two rates."""
+    evaluated there, and the mean of each element's rate."""
     rows = []
-    for (task, algo), runs in curves.items():
-        by_steps: dict[float, list[tuple[float, float]]] = defaultdict(list)
-        for points in runs:
-            for env_steps, original, mirrored in points:
-                by_steps[env_steps].append((original, mirrored))
-        for env_steps, rates in sorted(by_steps.items()):
-            original, mirrored = np.asarray(rates).T
-            value = metric_value(original, mirrored, metric)
-            value = value[~np.isnan(value)]  # "mean" needs both kinds of start in an evaluation
+    for (task, algo), group in curves.items():
+        by_steps: dict[float, list[dict[str, float]]] = defaultdict(list)
+        for points in group.runs:
+            for env_steps, rates in points:
+                by_steps[env_steps].append(rates)
+        for env_steps, evaluations in sorted(by_steps.items()):
+            rates = {name: np.asarray([e.get(name, np.nan) for e in evaluations]) for name in group.elements}
+            value = metric_value(rates, metric)
+            value = value[~np.isnan(value)]  # the mean needs every element's starts in an evaluation
             if value.size:
                 rows.append({"task": task, "algo": algo, "env_steps": int(env_steps), "seeds": int(value.size),
                              "success_mean": float(value.mean()), "success_std": float(value.std()),
                              "success_min": float(value.min()), "success_max": float(value.max()),
-                             "original_mean": _finite_mean(original), "mirrored_mean": _finite_mean(mirrored)})
+                             **{f"{name}_mean": _finite_mean(rate) for name, rate in rates.items()}})
     return rows
 
 
-def summarise(curves: dict[tuple[str, str], list], curve_rows: list[dict], metric: str,
+def metric_label(metric: str) -> str:
+    return "success (mean over the group elements' starts)" if metric == MEAN else f"success on {metric} starts"
+
+
+def summarise(curves: dict[tuple[str, str], Curves], curve_rows: list[dict], metric: str,
               threshold: float) -> list[dict]:
     """One row per (task, algorithm): each seed's last evaluation (the final success, mean and std
     over seeds, and where the seeds' last evaluations lie), how many seeds reached ``threshold`` and
     the env-steps of their first evaluation at or above it (mean over those seeds, and each seed's,
     blank where one never did), and the env-steps at which the mean curve first reached it."""
     table = []
-    for (task, algo), runs in curves.items():
+    for (task, algo), group in curves.items():
         finals, final_steps, reached = [], [], []
-        for points in runs:
-            measured = [(steps, metric_value(o, m, metric)) for steps, o, m in points]
+        for points in group.runs:
+            measured = [(steps, float(metric_value(rates, metric))) for steps, rates in points]
             measured = [(steps, value) for steps, value in measured if not math.isnan(value)]
             if not measured:
                 continue
@@ -202,7 +214,7 @@ def plot(rows: list[dict], metric: str, threshold: float, out: Path) -> None:
         ax.set_ylim(-0.02, 1.02)
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8)
-    axes[0][0].set_ylabel(f"{METRICS[metric]}\nmean ± std over seeds")
+    axes[0][0].set_ylabel(f"{metric_label(metric)}\nmean ± std over seeds")
     fig.tight_layout()
     fig.savefig(out, dpi=120)
     plt.close(fig)
@@ -210,7 +222,8 @@ def plot(rows: list[dict], metric: str, threshold: float, out: Path) -> None:
 
 def write_csv(path: Path, rows: list[dict]) -> None:
     with open(path, "w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=list(rows[0]))
+        # Rows of different groups have different elements' columns (original_mean, element_2_mean).
+        writer = csv.DictWriter(f, fieldnames=list(dict.fromkeys(key for row in rows for key in row)))
         writer.writeheader()
         writer.writerows(rows)
 
@@ -220,7 +233,8 @@ def main(argv: list[str] | None = None) -> None:
                     formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("runs", nargs="+", metavar="RUN_DIR")
     parser.add_argument("--out", default="compare.png", help="the PNG to write (the CSVs go beside it)")
-    parser.add_argument("--metric", choices=METRICS, default="mean")
+    parser.add_argument("--metric", default=MEAN, help="mean (over the group's elements; the default) or an "
+                                                         "element's name: original or mirrored (C2), element_G")
     parser.add_argument("--threshold", type=float, default=0.8, help="the success the table's env-steps are to")
     args = parser.parse_args(argv)
     out = Path(args.out)
@@ -228,6 +242,8 @@ def main(argv: list[str] | None = None) -> None:
     try:
         if out.suffix != ".png":
             raise UsageError(f"--out names the PNG to write (the CSVs go beside it), got {args.out!r}")
+        if not METRIC.fullmatch(args.metric):
+            raise UsageError(f"--metric {args.metric!r}: expected mean, original, mirrored or element_G")
         if not 0.0 < args.threshold <= 1.0:
             raise UsageError(f"--threshold is a success rate in (0, 1], got {args.threshold}")
         for path in (out, out.with_suffix(".csv"), table_path):
@@ -239,7 +255,7 @@ def main(argv: list[str] | None = None) -> None:
         parser.exit(2, "error: symdex.compare draws with matplotlib, which is not installed: "
                        'pip install -e ".[plot]"\n')
     try:
-        curves, unevaluated = read_curves(find_runs(args.runs))
+        curves, unevaluated = read_curves(find_runs(args.runs), args.metric)
     except CompareError as error:
         parser.exit(2, f"error: {error}\n")
     rows = aggregate(curves, args.metric)
@@ -253,7 +269,7 @@ def main(argv: list[str] | None = None) -> None:
     write_csv(out.with_suffix(".csv"), rows)
     write_csv(table_path, table)
     plot(rows, args.metric, args.threshold, out)
-    print(f"{METRICS[args.metric]}: final (each seed's last evaluation), mean ± std over seeds; "
+    print(f"{metric_label(args.metric)}: final (each seed's last evaluation), mean ± std over seeds; "
           f"env-steps to {args.threshold:g}")
     for row in table:
         ends = (f"{row['final_env_steps_min']:,}" if row["final_env_steps_min"] == row["final_env_steps_max"]

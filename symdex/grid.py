@@ -52,7 +52,7 @@ from pathlib import Path
 from .algorithms import ALGOS
 from .config import ConfigError
 from .runs import newest_checkpoint
-from .train import load_train_config, resolve_configs
+from .experiment import load_train_config, resolve_configs
 
 FIG4_TASKS = ("box_lift", "handover")
 FIG4_ALGOS = ("symdex", "symdex-aug", "e-ppo", "ippo", "e-ippo", "sm-c")  # SYMDEX and the paper's five baselines
@@ -130,7 +130,7 @@ def plan(root: Path, tasks, algos, seeds, env_steps: int, config: str | None, se
 
 def read_status(run: Run) -> Status:
     """A run's state from its folder (see the module docstring)."""
-    from .compare import read_scalars
+    from .runs import read_scalars
 
     info_path = run.folder / "run.json"
     if info_path.is_file():
@@ -346,7 +346,7 @@ def publish(runs: list[Run], root: Path, dest: Path) -> None:
     call's replacing an earlier one's iterations) as one event file under ``dest``, in the grid's
     layout: what symdex.compare draws the figure from, ~30 kB a run of 160 iterations where its full
     events are ~0.6 MB."""
-    from .compare import read_scalars
+    from .runs import read_scalars
     from .learning.runner import TensorBoardLogWriter
 
     for run in runs:

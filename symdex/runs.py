@@ -7,7 +7,8 @@ a new run in a folder that holds checkpoints is refused, and so is continuing a 
 folder that holds another run's, or in its own run's folder from other than the newest (the later
 ones would be overwritten). ``--resume PATH`` continues a run in its folder; ``--resume auto`` the
 newest run of the experiment (or the ``--log-dir``'s) from its newest intact checkpoint, passing
-over damaged ones with a note, and starts a new run where there is none.
+over damaged ones with a note, and starts a new run where there is none. ``read_scalars`` reads
+what a run logged (symdex.compare and symdex.grid read runs through it).
 """
 
 from __future__ import annotations
@@ -112,7 +113,7 @@ def continue_newest(folder: Path, new: Run) -> Run:
     if not candidates:
         return Run(new.folder, new.new_folder,
                    notes=(f"no checkpoint in {folder / 'checkpoints'}: starting a new run",))
-    from .learning.runner import CheckpointError, read_checkpoint
+    from .learning.checkpoint import CheckpointError, read_checkpoint
 
     damaged = []
     for path in candidates:
@@ -130,7 +131,7 @@ def continue_newest(folder: Path, new: Run) -> Run:
 
 def continue_from(path: Path, folder: Path, new_folder: bool) -> Run:
     """Checkpoint ``path`` continued in ``folder``, which must hold no other run's checkpoints."""
-    from .learning.runner import read_checkpoint
+    from .learning.checkpoint import read_checkpoint
 
     state = read_checkpoint(str(path))
     held = checkpoints_newest_first(folder / "checkpoints")
@@ -150,3 +151,24 @@ def checkpoint_iteration(path: Path) -> int:
     """The iteration in a checkpoint's name; -1 for a name the runner does not write."""
     match = CHECKPOINT.fullmatch(path.name)
     return int(match[1]) if match else -1
+
+
+def read_scalars(folder: Path) -> dict[str, dict[int, float]]:
+    """Every scalar of the event files in ``folder`` by tag and iteration; a later file (a resumed
+    call) replaces an earlier one's iterations."""
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    scalars: dict[str, dict[int, float]] = {}
+    for path in sorted(folder.glob("events.out.tfevents.*"), key=event_file_time):
+        events = EventAccumulator(str(path), size_guidance={"scalars": 0})
+        events.Reload()
+        for tag in events.Tags()["scalars"]:
+            scalars.setdefault(tag, {}).update({e.step: e.value for e in events.Scalars(tag)})
+    return scalars
+
+
+def event_file_time(path: Path) -> tuple[float, str]:
+    """When an event file was created: the time its name carries (``events.out.tfevents.<unix
+    time>.<host>...``), which copying between machines keeps, where a file's mtime may not."""
+    stamp = path.name.removeprefix("events.out.tfevents.").split(".", 1)[0]
+    return (float(stamp) if stamp.isdigit() else path.stat().st_mtime), path.name

@@ -14,8 +14,9 @@ import pytest
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
 from symdex import compare, grid
+from symdex.experiment import StopRequest
 from symdex.learning.runner import TensorBoardLogWriter
-from symdex.train import StopRequest, main
+from symdex.train import main
 from tiny_train import write_tiny_config
 
 ENV_STEPS_PER_ITERATION = 2 * 4  # the tiny config: 2 worlds x 4 steps

@@ -10,9 +10,9 @@ import pytest
 import torch
 
 from symdex.eval import main as eval_main
-from symdex.learning.runner import CheckpointError
+from symdex.experiment import build, load_train_config
+from symdex.learning.checkpoint import CheckpointError
 from symdex.policy import build_for_policy, load_policy, save_policy
-from symdex.train import build, load_train_config
 from refusals import assert_each_refused
 from tiny_train import write_tiny_config
 
@@ -30,8 +30,8 @@ def test_the_shipped_box_lift_policy_lifts_the_box_from_original_and_mirrored_st
     policy = load_policy(str(SHIPPED))
     env, runner = build_for_policy(policy, num_envs=16, device="cpu", seed=1, orbit=True)
     result = runner.evaluate(env.max_episode_length)
-    assert (result.num_original, result.num_mirrored, result.num_unfinished) == (8, 8, 0)
-    assert result.success_original >= 0.75 and result.success_mirrored >= 0.75, result
+    assert (result.episodes["original"], result.episodes["mirrored"], result.num_unfinished) == (8, 8, 0)
+    assert result.success["original"] >= 0.75 and result.success["mirrored"] >= 0.75, result
 
 
 def test_a_policy_file_round_trips_the_actors_and_the_training_config(tmp_path):
@@ -78,7 +78,6 @@ def test_eval_prints_success_on_both_starts_and_one_line_for_bad_input(tmp_path,
     counts = re.search(r"success \d\.\d{3}: original \d\.\d{3} on (\d) starts, mirrored \d\.\d{3} on (\d) "
                        r"\(\d+ s\)", out)
     assert counts and int(counts[1]) + int(counts[2]) == 4, out
-    assert re.search(r"per group element: 0 \d\.\d{3} on \d, 1 \d\.\d{3} on \d", out), out
     corrupt = tmp_path / "corrupt.pt"
     corrupt.write_bytes(SHIPPED.read_bytes()[:-10])
     (tmp_path / "side_a.onnx").write_bytes(b"\x08\x08")

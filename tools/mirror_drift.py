@@ -29,7 +29,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from symdex.dashboard.rollout import MirrorMeter  # noqa: E402
 from symdex.policy import build_for_policy, load_policy  # noqa: E402
-from symdex.train import quiet_warp  # noqa: E402
+from symdex.cli import quiet_warp  # noqa: E402
 
 ONSET = 1e-5  # m: an error this large is past round-off (float32 FK of a mirrored pose: ~1e-6)
 

@@ -34,7 +34,7 @@ def run_config(run: str, task: str):
     trains another task than ``task``."""
     from symdex.config import ConfigError, from_dict
     from symdex.preflight import UsageError
-    from symdex.train import TrainConfig
+    from symdex.experiment import TrainConfig
 
     path = Path(run) / "run.json"
     if not path.is_file():
@@ -101,7 +101,7 @@ def main(argv: list[str] | None = None) -> None:
         if args.checkpoint and not Path(args.checkpoint).is_file():
             raise UsageError(f"cannot read checkpoint {args.checkpoint}: no such file")
         if args.task in tasks:
-            from symdex.train import load_train_config
+            from symdex.experiment import load_train_config
 
             cfg = load_train_config(args.config) if args.config else None
         if args.replay:
@@ -151,7 +151,7 @@ def main(argv: list[str] | None = None) -> None:
         sim = Simulation(SimConfig(scene=args.task, num_worlds=group.order, device=args.device))
         return SceneRollout(sim, derive_symmetry(sim, group, r3))
 
-    from symdex.learning.runner import CheckpointError
+    from symdex.learning.checkpoint import CheckpointError
 
     try:
         dashboard = Dashboard(build, host=args.host, port=args.port, seed=args.seed, output_dir=output_dir,
@@ -166,7 +166,7 @@ def main(argv: list[str] | None = None) -> None:
 def checked_policy(path: str, task: str, cfg, config_name: str | None):
     """The policy file or checkpoint at ``path`` and the config that rebuilds its env (``cfg``, from
     ``--config``, if given), refused in one line where it plays another task or other networks."""
-    from symdex.learning.runner import CheckpointError
+    from symdex.learning.checkpoint import CheckpointError
     from symdex.policy import load_policy
     from symdex.preflight import UsageError, check_networks
 
@@ -189,7 +189,7 @@ def build_task(args: argparse.Namespace, cfg, trained):
     from symdex.dashboard.task import TaskRollout
     from symdex.policy import build_for_policy
     from symdex.tasks import TASKS
-    from symdex.train import build
+    from symdex.experiment import build
 
     order = TASKS[args.task][0].space.group.order
     follower = None
