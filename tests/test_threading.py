@@ -222,7 +222,7 @@ def test_the_cube_and_the_drill_rest_where_they_start():
 
 def test_each_hand_starts_over_its_grasp():
     """At reset each palm is face down over its top grasp of its object's nominal pose (the cube
-    arm's 8.5 cm over it and 1.5 cm back towards the wrist, the drill arm's 7 cm over), the drill
+    arm's 9.75 cm over it and 1.5 cm back towards the wrist, the drill arm's 7 cm over), the drill
     arm's the mirror image of the right arm's over the mirrored drill."""
     env = ThreadingEnv(ThreadingConfig(env=EnvConfig(num_envs=1, mirror_probability=0.0)))
     env.reset()
@@ -230,7 +230,7 @@ def test_each_hand_starts_over_its_grasp():
     cube, drill = poses[env.layout.cube_body], poses[env.layout.drill_body]
     rotation = palm_down(GRASP_YAW)
     housing = H @ (drill[:3] + quat_to_matrix(drill[3:]) @ HOUSING)
-    for arm, (at, grasp, over, view) in enumerate(((cube[:3], CUBE_IN_GRASP, [0.015, 0.0, 0.085], np.eye(3)),
+    for arm, (at, grasp, over, view) in enumerate(((cube[:3], CUBE_IN_GRASP, [0.015, 0.0, 0.0975], np.eye(3)),
                                                   (housing, np.asarray(HOUSING_IN_PALM), [0.0, 0.0, 0.07], H))):
         palm = poses[env.sim.robots[arm].palm_body]
         np.testing.assert_allclose(view @ palm[:3], at + over - rotation @ grasp, atol=2e-3)
@@ -299,6 +299,7 @@ def test_a_scripted_pick_and_servo_threads_the_pin_into_the_hole(mirrored):
     (index finger and thumb), the cube's carries it to the cube goal, the drill's brings the pin
     tip in front of the hole and then, servoing on both objects' poses, lines it up with the hole
     and pushes it 3 cm in, where it stays the 20 steps success needs, the cube up in the air
-    (success at step 85 of 100 from the original start, 86 from the mirrored one)."""
+    (success at step 83 of 100 from the original start, 85 from the mirrored one; 90 and 91 on the
+    box-box primitive collider, native_ccd off)."""
     succeeded, trace = thread_the_pin(mirrored)
     assert succeeded is not None, trace[-25:]

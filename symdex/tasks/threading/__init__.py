@@ -57,7 +57,7 @@ RIGHT_GRASP_POINT = tuple((np.asarray(HOUSING) + RIGHT_GRASP_FRAME @ (np.asarray
                                                                     - np.asarray(HOUSING_IN_PALM))).tolist())
 # The right arm's joints at reset as the cube arm and, in a mirrored world, as the drill arm (the
 # left arm starts from their mirror images): the palm face down, its fingers along -x, over a top
-# grasp of the nominal cube (across its solid x faces, clear of the hole; 8.5 cm over it and 1.5 cm
+# grasp of the nominal cube (across its solid x faces, clear of the hole; 9.75 cm over it and 1.5 cm
 # back) and of the nominal drill's housing (7 cm over it), the hand pre-shaped open as
 # table-clean's (tests/test_threading.py checks both).
 CUBE_ARM_Q = (0.3171, -0.9916, -1.3302, 0.3348, -1.8919, -4.603)

@@ -20,7 +20,13 @@ if TYPE_CHECKING:
     from ...sim.simulation import Simulation
     from . import ThreadingEnv
 
-CUBE_IN_GRASP = np.array([0.105, 0.015, -0.005])  # the grasped cube's centre in the palm frame
+# The grasped cube's centre in the palm frame: 9.25 cm out along the palm's normal, not 10.5. From
+# 10.5 the pinch held the cube only on the convex collider's contacts, which draw it up to 11.7 cm
+# as the fingers close; on the box-box primitive's (native_ccd off) it stays at 12.9 cm, slides out
+# to 14 cm through the lift and carry and drops out of the hand when the carry stops. Reaching 1.25
+# cm further down, both hold it (at 10.6 and 12.1 cm) and the pin goes in; 10 cm still drops it on the
+# primitive, 9 cm lets the pin tip it in the pinch and out of the hole on the convex collider.
+CUBE_IN_GRASP = np.array([0.0925, 0.015, -0.005])
 GRASP_YAW = np.pi  # both palms face down with their fingers along -x, as at reset
 # Index finger and thumb only: with the middle finger pressing too, the pinch is off its line and
 # turns the object 25-35 degrees about the palm's normal as it lifts.
