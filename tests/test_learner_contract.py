@@ -3,7 +3,6 @@ checkpoint holds all a learner carries from one iteration to the next (a resumed
 unbroken one, bit for bit), and a rollout dropped after an error leaves nothing behind. Every
 learner factory that ``symdex.algorithms`` names, and distillation's, has a case here."""
 
-import math
 import shutil
 
 import pytest
@@ -16,7 +15,7 @@ from symdex.learning.ppo import NonFiniteError, PPOConfig, ppo_learners
 from symdex.learning.runner import Runner, RunnerConfig
 from symdex.learning.students import DiffusionConfig
 from toy_distill import toy_runner
-from toy_envs import ToyReachEnv
+from toy_envs import NonFiniteReachEnv, ToyReachEnv
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
@@ -50,21 +49,6 @@ CASES = {
 
 def toy_env(seed: int = 3) -> ToyReachEnv:
     return ToyReachEnv(num_envs=8, max_episode_length=30, seed=seed)
-
-
-class NaNEnv(ToyReachEnv):
-    """An infinite critic observation in world 5 at the third step (every stream reads it)."""
-
-    def __init__(self, **kwargs) -> None:
-        self.steps = 0
-        super().__init__(**kwargs)
-
-    def step(self, actions: torch.Tensor):
-        obs, rewards, dones, extras = super().step(actions)
-        self.steps += 1
-        if self.steps == 3:
-            obs["fetch"]["critic"][5, 0] = math.inf
-        return obs, rewards, dones, extras
 
 
 def assert_same(a, b, where: str = "state") -> None:
@@ -124,7 +108,7 @@ def test_a_rollout_dropped_after_an_error_leaves_nothing_behind(case, tmp_path):
     the run from there equals a fresh runner's from a checkpoint taken there (a checkpoint holds
     what spans iterations, and nothing of a dropped rollout)."""
     _, make, iterations, _ = CASES[case]
-    survivor = make(tmp_path / "survivor", NaNEnv(num_envs=8, max_episode_length=30, seed=3))
+    survivor = make(tmp_path / "survivor", NonFiniteReachEnv("obs", [5], num_envs=8, max_episode_length=30, seed=3))
     with pytest.raises(NonFiniteError, match="critic obs"):
         survivor.learn(1)
     assert survivor.iteration == 0

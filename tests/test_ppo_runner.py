@@ -41,7 +41,7 @@ from symdex.learning.runner import (
 )
 from symdex.learning.storage import SubtaskRolloutStorage
 from symdex.learning.vec_env import SubtaskSpec
-from tests.toy_envs import ToyReachEnv
+from tests.toy_envs import NonFiniteReachEnv, ToyReachEnv
 
 SMALL = mlp_actor_critic((32, 32))
 SMALL_EQUIVARIANT = equivariant_actor_critic((32, 32), obs_normalization=True)
@@ -443,25 +443,6 @@ def test_bad_checkpoints_raise_clear_errors(tmp_path):
         other_model.load(str(path))
 
 
-class _NaNEnv(ToyReachEnv):
-    """Puts a NaN into one subtask's reward or critic observation at the third step."""
-
-    def __init__(self, target: str, **kwargs) -> None:
-        self.target = target
-        self.steps = 0
-        super().__init__(**kwargs)
-
-    def step(self, actions: torch.Tensor):
-        obs, rewards, dones, extras = super().step(actions)
-        self.steps += 1
-        if self.steps == 3:
-            if self.target == "reward":
-                rewards[[5, 9], 1] = math.nan
-            else:
-                obs["fetch"]["critic"][[12, 7], 0] = math.inf
-        return obs, rewards, dones, extras
-
-
 @pytest.mark.parametrize(
     "target, message",
     [
@@ -470,7 +451,8 @@ class _NaNEnv(ToyReachEnv):
     ],
 )
 def test_non_finite_input_names_subtask_term_and_world(target: str, message: str):
-    runner = Runner(_NaNEnv(target, num_envs=16), ppo_learners(SMALL), small_config())
+    worlds = [5, 9] if target == "reward" else [12, 7]
+    runner = Runner(NonFiniteReachEnv(target, worlds, num_envs=16), ppo_learners(SMALL), small_config())
     with pytest.raises(NonFiniteError, match=message):
         runner.learn(1)
     runner.learn(1)  # the bad rollout was dropped: a caller that handles the error can train on

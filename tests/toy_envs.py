@@ -13,6 +13,7 @@ Fully vectorised; randomness comes from the environment's own seeded generator, 
 
 from __future__ import annotations
 
+import math
 from types import SimpleNamespace
 from typing import Any
 
@@ -147,3 +148,24 @@ class ToyReachEnv:
         self.episode_length_buf = state["episode_length_buf"].to(self.device)
         self._stage = int(state["stage"])
         self.generator.set_state(state["generator"])
+
+
+class NonFiniteReachEnv(ToyReachEnv):
+    """ToyReachEnv whose third step hands the learner a non-finite input in ``worlds``: a NaN reward
+    of subtask "home" (``target`` "reward") or an infinite first critic observation of "fetch"
+    ("obs"), which every stream reads."""
+
+    def __init__(self, target: str, worlds: list[int], **kwargs) -> None:
+        self.target, self.worlds = target, worlds
+        self.steps = 0
+        super().__init__(**kwargs)
+
+    def step(self, actions: torch.Tensor):
+        obs, rewards, dones, extras = super().step(actions)
+        self.steps += 1
+        if self.steps == 3:
+            if self.target == "reward":
+                rewards[self.worlds, 1] = math.nan
+            else:
+                obs["fetch"]["critic"][self.worlds, 0] = math.inf
+        return obs, rewards, dones, extras
