@@ -13,13 +13,12 @@
 set -u
 budget=$1; tag=$2; shift 2
 out=${OUT:?set OUT to the output folder}
-cache_tar=runs/gpu/kernel-cache.tar.xz
-cache_dir=$(python3 -c "import warp as wp; wp.config.quiet = True; wp.init(); print(wp.config.kernel_cache_dir)" | tail -n 1)
-mkdir -p "$cache_dir"
-if [ -f "$cache_tar" ]; then tar -C "$cache_dir" -xJf "$cache_tar"; fi
+# shellcheck source=tools/kernel_cache.sh
+. "$(dirname "$0")/kernel_cache.sh"
+restore_kernel_cache
 nvidia-smi --query-gpu=name,memory.used,memory.total --format=csv,noheader
 # MuJoCo-Warp prints a line per overflowing step; the rows count them (overflow share) instead.
 PYTHONUNBUFFERED=1 timeout -s TERM -k 30 "$budget" python3 -m symdex.bench --json "$out/$tag.json" "$@" 2>&1 |
   grep --line-buffered -v -e "overflow - please increase" -e "To disable the print warning" | tee "$out/$tag.log" |
   grep -v '^{"' | cut -c1-600
-tar -C "$cache_dir" -cJf "$out/kernel-cache.tar.xz" . && ls -la "$out/kernel-cache.tar.xz"
+pack_kernel_cache "$out"

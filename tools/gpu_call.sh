@@ -15,9 +15,9 @@
 set -u
 budget=$1; config=$2; shift 2
 out=${OUT:?set OUT to the output folder}
-cache_tar=runs/gpu/kernel-cache.tar.xz
-cache_dir=$(python3 -c "import warp as wp; wp.init(); print(wp.config.kernel_cache_dir)" | tail -n 1)
-if [ -f "$cache_tar" ]; then mkdir -p "$cache_dir" && tar -C "$cache_dir" -xJf "$cache_tar"; fi
+# shellcheck source=tools/kernel_cache.sh
+. "$(dirname "$0")/kernel_cache.sh"
+restore_kernel_cache
 nvidia-smi --query-gpu=name,memory.used,memory.total --format=csv,noheader
 pids=()
 for variant in "$@"; do
@@ -40,4 +40,4 @@ for variant in "$@"; do
   [ -f "runs/gpu/$name/export/policy.pt" ] && cp "runs/gpu/$name/export/policy.pt" "$out/$name/"
   tail -n 4 "$out/$name/train.log"
 done
-tar -C "$cache_dir" -cJf "$out/kernel-cache.tar.xz" . && ls -la "$out/kernel-cache.tar.xz"
+pack_kernel_cache "$out"

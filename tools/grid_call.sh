@@ -12,15 +12,14 @@
 set -u
 budget=$1; shift
 out=${OUT:?set OUT to the output folder}
-cache_tar=runs/gpu/kernel-cache.tar.xz
-cache_dir=$(python3 -c "import warp as wp; wp.init(); print(wp.config.kernel_cache_dir)" | tail -n 1)
-mkdir -p "$cache_dir"
-if [ -f "$cache_tar" ]; then tar -C "$cache_dir" -xJf "$cache_tar"; fi
+# shellcheck source=tools/kernel_cache.sh
+. "$(dirname "$0")/kernel_cache.sh"
+restore_kernel_cache
 marker=$(mktemp)
 nvidia-smi --query-gpu=name,memory.used,memory.total --format=csv,noheader
 PYTHONUNBUFFERED=1 python3 -m symdex.grid --time-budget "$budget" --pack "$out" "$@"
 status=$?
-if [ -n "$(find "$cache_dir" -type f -newer "$marker" -print -quit)" ]; then
-  tar -C "$cache_dir" -cf - . | xz -T0 -6 >"$out/kernel-cache.tar.xz" && ls -la "$out/kernel-cache.tar.xz"
+if [ -n "$(find "$kernel_cache_dir" -type f -newer "$marker" -print -quit)" ]; then
+  pack_kernel_cache "$out"
 fi
 exit $status
