@@ -98,9 +98,10 @@ class ThreadingConfig:
     threaded_height: float = 0.2  # m, the cube's centre above the table
     # Cube and drill heights for the pin-to-hole term. The release's drill height, 0.20 m, is 3 cm
     # under the drill's at its goal: the scripted solution's pinched drill, pitched up 9 degrees with
-    # the pin in the hole of a cube held 1.5 cm under its goal, has its origin at 0.192-0.199 m for
-    # 13 of the 20 threaded steps, where a 0.20 gate drops the term from 41 a step to 0. With the cube
-    # above 0.25 m and the pin tip within 0.1 m of it, the drill is off the table anyway.
+    # the pin in the hole of a cube held 1.5 cm under its goal, has its origin at 0.197-0.213 m over
+    # the 20 threaded steps and under 0.20 for the last 5 of them from either start, where a 0.20
+    # gate would drop the term from 41 a step to 0. With the cube above 0.25 m and the pin tip
+    # within 0.1 m of it, the drill is off the table anyway.
     lifted: tuple[float, float] = (0.25, 0.15)
     hold_steps: int = 20
     drop_height: float = -0.2
