@@ -9,8 +9,8 @@ import torch
 from symdex.sim.simulation import OVERFLOW_GROUPS, SimConfig, Simulation
 from symdex.sim.symmetry import rotation_matrices as quat_to_matrix
 from symdex.tasks.base import EnvConfig
-from symdex.tasks.bowl_stir import (BALL_REST, BALL_RING, BOWL_INNER, BOWL_REST, PUSH_STANCE, BowlStirConfig,
-                                   BowlStirEnv)
+from symdex.tasks.bowl_stir import BALL_REST, BOWL_INNER, BOWL_REST, PUSH_STANCE, BowlStirConfig, BowlStirEnv
+from symdex.tasks.bowl_stir.scene import STIR_BALL_RADIUS, STIR_BALL_RING
 from symdex.tasks.bowl_stir.script import pushing_palm, scripted_solution
 from symdex.tasks.observations import PALM_SURFACE_POINT
 from symdex.tasks.scripting import follow_plans, palm_rotation, solve_palm_ik
@@ -288,7 +288,7 @@ def place_for_stirring(env, ball_out=False, whisk_offset=(0.0, 0.0, 0.0), tilt=0
     poses[:, 1, :3] = bowl
     for b in range(3):
         a = 2 * np.pi * b / 3
-        poses[:, 2 + b, :3] = bowl + [BALL_RING * np.cos(a), BALL_RING * np.sin(a), BALL_REST - BOWL_REST]
+        poses[:, 2 + b, :3] = bowl + [STIR_BALL_RING * np.cos(a), STIR_BALL_RING * np.sin(a), BALL_REST - BOWL_REST]
     if ball_out:
         poses[:, 4, :3] = bowl + [0.2, 0.0, BALL_REST]
     set_state(env, q, poses, np.zeros((n, 5, 3)), np.zeros(n, int), np.zeros((n, 44)))
@@ -340,12 +340,12 @@ def test_the_balls_start_apart_in_the_bowl_and_stay_in_it():
     assert 0 < element.sum() < 4
     bowl = env.initial_p.numpy()[:, 1].astype(np.float64)
     balls = env.balls.initial_p.numpy().astype(np.float64)
-    ring = np.array([[BALL_RING * np.cos(a), BALL_RING * np.sin(a), BALL_REST - BOWL_REST]
+    ring = np.array([[STIR_BALL_RING * np.cos(a), STIR_BALL_RING * np.sin(a), BALL_REST - BOWL_REST]
                      for a in np.radians([0.0, 120.0, 240.0])])
     for w in range(4):
         np.testing.assert_allclose(balls[w], bowl[w] + ring @ (H if element[w] else np.eye(3)), atol=1e-6)
         gaps = np.linalg.norm(balls[w][:, None] - balls[w][None], axis=-1)[np.triu_indices(3, 1)]
-        assert gaps.min() > 2 * 0.03  # the release's overlapped
+        assert gaps.min() > 2 * STIR_BALL_RADIUS  # the release's overlapped
     contacts = []
     for _ in range(30):
         _, _, dones, extras = env.step(torch.zeros(4, env.num_actions))
@@ -427,7 +427,8 @@ def test_the_bowl_arms_palm_terms_measure_from_the_stance_that_pushes_the_bowl_t
         poses[w, 1, :3] = view @ bowl
         for b in range(3):
             a = 2 * np.pi * b / 3
-            poses[w, 2 + b, :3] = view @ (bowl + [BALL_RING * np.cos(a), BALL_RING * np.sin(a), BALL_REST - BOWL_REST])
+            ring = [STIR_BALL_RING * np.cos(a), STIR_BALL_RING * np.sin(a), BALL_REST - BOWL_REST]
+            poses[w, 2 + b, :3] = view @ (bowl + ring)
     distance, turn = (env.term_names.index(t) for t in ("palm_to_bowl", "palm_to_bowl_rotation"))
     terms = []
     for q in (np.stack([mirror.apply(stance), stance]), np.stack([start, mirror.apply(start)])):

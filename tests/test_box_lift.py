@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 import torch
 
+from symdex.sim.scene_description import CLEARANCE
 from symdex.sim.simulation import SimConfig, Simulation, SolverConfig
 from symdex.sim.symmetry import rotation_matrices as quat_to_matrix
 from symdex.tasks import make_env, scripting
@@ -284,7 +285,7 @@ def test_episodes_start_in_a_pre_grasp_that_touches_nothing():
 
     rnd = env.task.randomization
     corners = np.array([(x, y, yaw) for x in rnd.box_x for y in rnd.box_y for yaw in rnd.box_yaw])
-    box_p = np.column_stack([corners[:, :2], np.full(n, half_z + 0.0005)])
+    box_p = np.column_stack([corners[:, :2], np.full(n, half_z + CLEARANCE)])
     set_state(env, ready, box_p, corners[:, 2], np.zeros((n, 44)), np.zeros(n, bool))
     for _ in range(10):
         env.step(torch.zeros(n, env.num_actions))

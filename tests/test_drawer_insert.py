@@ -8,7 +8,8 @@ import torch
 from symdex.sim.simulation import SimConfig, Simulation
 from symdex.sim.symmetry import rotation_matrices as quat_to_matrix
 from symdex.tasks.base import EnvConfig
-from symdex.tasks.drawer_insert import HANDLE_OFFSET, DrawerInsertConfig, DrawerInsertEnv
+from symdex.tasks.drawer_insert import DrawerInsertConfig, DrawerInsertEnv
+from symdex.tasks.drawer_insert.scene import DRAWER_TRAVEL, HANDLE_OFFSET, TOY_REST
 from symdex.tasks.drawer_insert.script import scripted_solution
 from symdex.tasks.scripting import follow_plans
 from world_state import write_worlds
@@ -39,7 +40,7 @@ def random_state(env, seed):
     lower, upper = env.sim.joint_limits()
     q = rng.uniform(np.maximum(lower, -np.pi), np.minimum(upper, np.pi), (n, env.num_actions))
     toy = rng.uniform([-0.1, -0.45, 0.02], [0.4, 0.45, 0.35], (n, 3))
-    return q, toy, rng.uniform(0.0, 0.25, n), np.array([0, 1, 1, 0]), rng.uniform(-1, 1, (n, env.num_actions))
+    return q, toy, rng.uniform(0.0, DRAWER_TRAVEL, n), np.array([0, 1, 1, 0]), rng.uniform(-1, 1, (n, env.num_actions))
 
 
 def handle(env, w):
@@ -69,7 +70,7 @@ def test_observations_match_the_numpy_reference(env):
                 if k == 1:
                     handle_p, handle_r = handle(env, w)
                     expected += [handle_p, handle_r.ravel()]
-                expected += [[2 * opening[w] / 0.25 - 1], actions[w, own]]
+                expected += [[2 * opening[w] / DRAWER_TRAVEL - 1], actions[w, own]]
                 np.testing.assert_allclose(obs[name]["policy"][w].numpy(), np.concatenate(expected), atol=3e-5)
 
 
@@ -105,8 +106,8 @@ def reference_rewards(env, w, k):
         values["reach_handle"] = 2.0 / (np.linalg.norm(handle_p - body_q[tips[0], :3]) +
                                         np.linalg.norm(handle_p - body_q[tips[1], :3]))
         if on_tray.any():
-            values["open"] = 0.25 if inside else opening
-            values["close"] = 10.0 * (0.25 - opening) if inside else 0.0
+            values["open"] = DRAWER_TRAVEL if inside else opening
+            values["close"] = 10.0 * (DRAWER_TRAVEL - opening) if inside else 0.0
         values["collision"] = float((touching & ~on_tray).any())
     values["success"] = float(env.success.numpy()[w])
     hand = np.arange(agent * 22 + 6, agent * 22 + 22)
@@ -125,7 +126,7 @@ def test_rewards_match_the_numpy_reference(env):
     for seed in range(3):
         q, toy, opening, element, actions = random_state(env, 20 + seed)
         set_state(env, q, toy, opening, element, actions)
-        env.initial_p.assign(np.column_stack([toy[:, :2], np.full(n, 0.0205)])[:, None].astype(np.float32))
+        env.initial_p.assign(np.column_stack([toy[:, :2], np.full(n, TOY_REST)])[:, None].astype(np.float32))
         env.sim.step(torch.as_tensor(actions, dtype=torch.float32))
         matrix = RNG.choice([0.0, 2.0], size=(4 * n * 2, 2, 1)) * np.array([0.0, 0.0, 1.0])
         env.tip_sensor.force_matrix.assign(matrix.astype(np.float32))
@@ -168,8 +169,8 @@ def test_the_drawer_arm_is_paid_for_opening_and_closing_with_any_fingertip_on_th
     assert drawer_terms(env, 0.12, ())["open"] == 0.0
     assert drawer_terms(env, -0.003, (0,))["open"] == 0.0
     terms = drawer_terms(env, 0.05, (2,), toy_in_tray=True)
-    np.testing.assert_allclose(terms["open"], weight.open * 0.25, rtol=1e-4)
-    np.testing.assert_allclose(terms["close"], weight.close * 10.0 * (0.25 - 0.05), rtol=1e-4)
+    np.testing.assert_allclose(terms["open"], weight.open * DRAWER_TRAVEL, rtol=1e-4)
+    np.testing.assert_allclose(terms["close"], weight.close * 10.0 * (DRAWER_TRAVEL - 0.05), rtol=1e-4)
 
 
 def test_the_cabinet_stands_on_the_drawer_arms_side_and_the_drawer_starts_closed():

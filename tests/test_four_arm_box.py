@@ -7,6 +7,7 @@ import torch
 
 from symdex.sim.simulation import SimConfig, Simulation, SolverConfig
 from symdex.tasks.four_arm_box import FourArmBoxConfig, FourArmBoxEnv, four_arm_env
+from symdex.tasks.four_arm_box.scene import FLAP_OPEN
 from symdex.tasks.four_arm_box.script import plan_world, scripted_solution, turn
 
 def make(**env):
@@ -106,7 +107,7 @@ def test_the_torque_opens_a_let_go_flap_and_holds_it_at_its_stop(env):
     for _ in range(15):
         env.step(torch.zeros(env.num_envs, env.num_actions))
     q = env.sim.state_0.joint_q.numpy().reshape(env.num_envs, -1)[:, [h.coord for h in env.hinges]]
-    np.testing.assert_allclose(q, 1.9, atol=0.02)
+    np.testing.assert_allclose(q, FLAP_OPEN, atol=0.02)
     dofs = [h.dof for h in env.hinges]
     torque = env.sim.control.joint_f.numpy().reshape(env.num_envs, -1)[:, dofs]
     np.testing.assert_allclose(torque, env.task.randomization.flap_torque[1], rtol=1e-6)

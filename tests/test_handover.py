@@ -20,6 +20,7 @@ from symdex.tasks.handover import (
     HandoverEnv,
 )
 from symdex.tasks.handover.kernels import AT_H_STEPS, LET_GO_STEPS
+from symdex.tasks.handover.scene import BOTTLE_HEIGHT, BOTTLE_RADIUS, BOTTLE_START
 from symdex.tasks.handover.script import CLOSED, CONTACT, scripted_solution
 from symdex.tasks.scripting import follow_plans
 from world_state import angle, matrix_to_quat, random_quat, write_worlds
@@ -395,13 +396,14 @@ def test_the_arms_start_where_their_subtasks_begin_in_every_world(started):
         q = ELEMENT_SPACE[element[w]]
         giver, receiver = (int(a) for a in env.subtask_agent[w])
         palm = body_q[w, env.sim.robots[giver].palm_body]
-        np.testing.assert_allclose(palm[:3], q @ [0.20, -0.25 - 0.035 - 0.015 - face, 0.33], atol=2e-3)
+        over = [BOTTLE_START[0], BOTTLE_START[1] - BOTTLE_RADIUS - 0.015 - face, 0.33]  # 1.5 cm out from its side
+        np.testing.assert_allclose(palm[:3], q @ over, atol=2e-3)
         assert angle(quat_to_matrix(palm[3:]), q @ giver_r @ q.T) < 0.01
         palm = body_q[w, env.sim.robots[receiver].palm_body]
         np.testing.assert_allclose(palm[:3], q @ (np.asarray(PREGRASP_POINT) + [0.0, 0.0, 0.05]), atol=2e-3)
         assert angle(quat_to_matrix(palm[3:]), q @ np.asarray(PREGRASP_ROTATION) @ q.T) < 0.01
         hands = [b for r in env.sim.robots for b in (r.palm_body, *r.fingertip_bodies)]
-        assert body_q[w, hands, 2].min() > 0.24 + 0.03  # over the bottle's top, wherever it stands
+        assert body_q[w, hands, 2].min() > BOTTLE_HEIGHT + 0.03  # over the bottle's top, wherever it stands
 
 
 def hand_over(seed, stage, element):

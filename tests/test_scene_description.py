@@ -16,13 +16,13 @@ from pxr import Usd, UsdGeom, UsdPhysics
 from symdex.groups import C2, mirror_xz
 from symdex.sim.assets import AssetError, read_robots, scene_path
 from symdex.sim.entities import RigidObject
+from symdex.sim.scene_description import ArticulatedObject, Joint, Link, MeshSpec, Scene, Shape
 from symdex.sim.simulation import SimConfig, Simulation
 from symdex.sim.symmetry import derive_symmetry
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tools"))
 import author_usd  # noqa: E402
-from scene_description import (BOWL, DRAWER_TRAVEL, FRAMEWORK_DEMO, ArticulatedObject, Joint, Link,  # noqa: E402
-                               MeshSpec, Scene, Shape, half_bowl)
+from framework_demo import BOWL, DRAWER_TRAVEL, FRAMEWORK_DEMO, half_bowl  # noqa: E402
 
 MIRROR = np.array([1.0, -1.0, 1.0])
 # Measured on Warp CPU (float32) over 20 policy steps (120 physics steps) with random mirrored

@@ -4,11 +4,13 @@ import numpy as np
 import pytest
 import torch
 
+from symdex.sim.scene_description import CLEARANCE
 from symdex.sim.simulation import SimConfig, Simulation
 from symdex.sim.symmetry import rotation_matrices as quat_to_matrix
 from symdex.tasks.base import EnvConfig
 from symdex.tasks.scripting import follow_plans
-from symdex.tasks.table_clean import CUBE_HALF, TableCleanConfig, TableCleanEnv
+from symdex.tasks.table_clean import TableCleanConfig, TableCleanEnv
+from symdex.tasks.table_clean.scene import CUBE_HALF, TOTE_WALL
 from symdex.tasks.table_clean.script import scripted_solution
 from symdex.tasks.table_clean.kernels import PLACED_STEPS
 from world_state import write_worlds, yaw_quat
@@ -36,7 +38,7 @@ def random_state(env, seed):
     lower, upper = env.sim.joint_limits()
     q = rng.uniform(np.maximum(lower, -np.pi), np.minimum(upper, np.pi), (n, env.num_actions))
     p = np.stack([rng.uniform([0.0, -0.45, 0.04], [0.25, 0.45, 0.4], (n, 3)) for _ in range(3)], axis=1)
-    p[:, 2, 2] = 0.0005  # the tote on the table
+    p[:, 2, 2] = CLEARANCE  # the tote on the table
     return q, p, rng.uniform(-1.5, 1.5, (n, 3)), np.array([0, 1, 1, 0]), rng.uniform(-1, 1, (n, env.num_actions))
 
 
@@ -92,16 +94,17 @@ def test_cubes_start_on_their_subtasks_arm_side_and_rest_on_the_table():
         start = env.initial_p.numpy()
         first_arm_y = np.where(env._element_t.numpy() == 1, 1.0, -1.0)  # the right arm (y < 0) holds "first" unmirrored
         assert np.all(start[:, 0, 1] * first_arm_y > 0.2) and np.all(start[:, 1, 1] * first_arm_y < -0.2)
-        np.testing.assert_allclose(start[:, :2, 2], CUBE_HALF + 0.0005, atol=1e-6)
+        np.testing.assert_allclose(start[:, :2, 2], CUBE_HALF + CLEARANCE, atol=1e-6)
 
 
 def place(env, inside, released_hands=True):
     """Both cubes in the tote (inside) or cube_b beside it, hands away from everything."""
     n = env.num_envs
     q = np.tile(np.clip(env.sim.default_q, *env.sim.joint_limits()), (n, 1))
-    tote = np.array([0.10, 0.0, 0.0005])
-    cube_a = tote + [0.0, -0.045, CUBE_HALF + 0.0105]
-    cube_b = tote + [0.0, 0.045, CUBE_HALF + 0.0105] if inside else np.array([0.10, 0.35, CUBE_HALF + 0.0005])
+    tote = np.array([0.10, 0.0, CLEARANCE])
+    on_floor = CUBE_HALF + TOTE_WALL + CLEARANCE  # above the tote's origin
+    cube_a = tote + [0.0, -0.045, on_floor]
+    cube_b = tote + [0.0, 0.045, on_floor] if inside else np.array([0.10, 0.35, CUBE_HALF + CLEARANCE])
     p = np.tile(np.stack([cube_a, cube_b, tote]), (n, 1, 1))
     set_state(env, q, p, np.zeros((n, 3)), np.zeros(n, int))
     env.tote_point.assign(np.tile(tote + [0, 0, 0.3], (n, 1)).astype(np.float32))

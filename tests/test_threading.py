@@ -10,7 +10,8 @@ from symdex.sim.symmetry import rotation_matrices as quat_to_matrix
 from symdex.tasks.base import EnvConfig
 from symdex.tasks.observations import PALM_SURFACE_POINT
 from symdex.tasks.scripting import follow_plans, palm_down, solve_palm_ik, turn_about
-from symdex.tasks.threading import HOUSING, HOUSING_IN_PALM, PIN_TIP, ThreadingConfig, ThreadingEnv
+from symdex.tasks.threading import HOUSING_IN_PALM, ThreadingConfig, ThreadingEnv
+from symdex.tasks.threading.scene import CUBE_REST, DRILL_REST, HOUSING, PIN_TIP
 from symdex.tasks.threading.script import CUBE_IN_GRASP, GRASP_YAW, scripted_solution
 from world_state import angle, matrix_to_quat, random_quat, write_worlds
 
@@ -248,7 +249,7 @@ def test_the_drill_arms_palm_terms_measure_from_the_top_grasp_it_starts_over():
     env = ThreadingEnv(ThreadingConfig(env=EnvConfig(num_envs=2)))
     mirror = env.symmetry.joints(1)
     start = env.start_pose.numpy().astype(np.float64)
-    drill = np.array([0.15, 0.20, 0.0605])
+    drill = np.array([0.15, 0.20, DRILL_REST])
     quarter = np.array([0.0, 0.0, np.sqrt(0.5), np.sqrt(0.5)])
     mirrored_r = H @ quat_to_matrix(quarter) @ H
     # The right arm holds the drill in a mirrored world: its grasp of the mirrored housing, by IK.
@@ -256,7 +257,7 @@ def test_the_drill_arms_palm_terms_measure_from_the_top_grasp_it_starts_over():
     rotation = palm_down(GRASP_YAW)
     grasp = solve_palm_ik(env.sim, housing - rotation @ np.asarray(HOUSING_IN_PALM), rotation, mirror.apply(start))
     poses = np.zeros((2, 2, 7))
-    poses[:, 0] = [0.10, -0.30, 0.0455, -np.sqrt(0.5), 0.0, 0.0, np.sqrt(0.5)]
+    poses[:, 0] = [0.10, -0.30, CUBE_REST, -np.sqrt(0.5), 0.0, 0.0, np.sqrt(0.5)]
     poses[1, 0, :3] = H @ poses[1, 0, :3]
     poses[1, 0, 3:] = [np.sqrt(0.5), 0.0, 0.0, np.sqrt(0.5)]
     poses[0, 1] = [*drill, *quarter]

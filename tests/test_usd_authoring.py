@@ -1,6 +1,7 @@
 """The committed usd/ is the authoring tool's output, reproducibly, and carries what the release says."""
 
 import filecmp
+import importlib
 import math
 import subprocess
 import sys
@@ -12,7 +13,10 @@ from pxr import Usd, UsdGeom, UsdPhysics
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "tools"))
-from scene_description import SCENES  # noqa: E402
+import author_usd  # noqa: E402
+from author_usd import SCENES  # noqa: E402
+
+from symdex.tasks import TASKS  # noqa: E402
 
 
 def author(out: Path) -> None:
@@ -29,6 +33,15 @@ def test_tool_is_deterministic_and_matches_the_committed_files(tmp_path):
     for f in files:
         assert (tmp_path / "a" / f).read_bytes() == (tmp_path / "b" / f).read_bytes(), f
         assert filecmp.cmp(tmp_path / "a" / f, ROOT / "usd" / f, shallow=False), f"usd/{f} is stale: rerun the tool"
+
+
+def test_each_task_scene_comes_from_its_folder_under_its_env_scene_name():
+    for env_class, _ in TASKS.values():
+        assert SCENES[env_class.scene] is importlib.import_module(f"{env_class.__module__}.scene").SCENE
+    stray = type("StrayEnv", (), {"scene": "tabletop", "__module__": "symdex.tasks.box_lift"})
+    with pytest.raises(ValueError, match="symdex.tasks.box_lift.scene describes 'box_lift', but StrayEnv loads "
+                                         "'tabletop'"):
+        author_usd.task_scene(stray)
 
 
 @pytest.fixture(scope="module")

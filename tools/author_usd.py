@@ -1,15 +1,17 @@
-"""Author the robots and scenes under usd/ from robot_description.py and scene_description.py.
+"""Author the robots and scenes under usd/ from their descriptions.
 
     python tools/author_usd.py [--out usd]
 
-Writes usd/robots/uf850_allegro_{right,left}.usda and usd/scenes/<name>.usda for every scene of
-scene_description.SCENES. The output is a pure function of the descriptions: running the tool
-twice gives byte-identical files.
+Writes usd/robots/uf850_allegro_{right,left}.usda (robot_description.py) and usd/scenes/<name>.usda
+for every scene of SCENES: the base scenes of symdex/sim/scene_description.py, the scene of every
+task in symdex.tasks.TASKS (its folder's scene.py) and the framework demo (framework_demo.py). The
+output is a pure function of the descriptions: running the tool twice gives byte-identical files.
 """
 
 from __future__ import annotations
 
 import argparse
+import importlib
 import math
 import sys
 from pathlib import Path
@@ -19,12 +21,29 @@ from pxr import Gf, Sdf, Usd, UsdGeom, UsdPhysics, UsdShade, Vt
 
 import coacd  # after pxr: imported before it, coacd makes USD write empty index arrays
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
+# This checkout's scenes, not those of a symdex installed elsewhere.
+sys.path[:0] = [str(Path(__file__).resolve().parent), str(Path(__file__).resolve().parents[1])]
+from framework_demo import FRAMEWORK_DEMO  # noqa: E402
 from robot_description import Body, Joint, Robot, Shape, left_robot, right_robot  # noqa: E402
-from scene_description import (SCENES, ArticulatedObject, Fixture, Link, MeshSpec, RigidObject,  # noqa: E402
-                               Scene)
-from scene_description import Joint as ObjectJoint  # noqa: E402
-from scene_description import Shape as ObjectShape  # noqa: E402
+
+from symdex.sim.scene_description import (BASE_SCENES, ArticulatedObject, Fixture, Link, MeshSpec,  # noqa: E402
+                                          RigidObject, Scene)
+from symdex.sim.scene_description import Joint as ObjectJoint  # noqa: E402
+from symdex.sim.scene_description import Shape as ObjectShape  # noqa: E402
+from symdex.tasks import TASKS  # noqa: E402
+
+
+def task_scene(env_class: type) -> Scene:
+    """A task's scene: the ``SCENE`` of its folder's scene.py, which names the scene its env loads."""
+    scene = importlib.import_module(f"{env_class.__module__}.scene").SCENE
+    if scene.name != env_class.scene:
+        raise ValueError(f"{env_class.__module__}.scene describes {scene.name!r}, but {env_class.__name__} loads "
+                         f"{env_class.scene!r}")
+    return scene
+
+
+SCENES: dict[str, Scene] = {scene.name: scene for scene in (
+    *BASE_SCENES, *(task_scene(env_class) for env_class, _ in TASKS.values()), FRAMEWORK_DEMO)}
 
 ROBOT_FRICTION = (1.5, 1.0, 0.0)  # static, dynamic, restitution (release)
 TABLE_FRICTION = (1.0, 1.0, 0.0)

@@ -17,6 +17,8 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
+from symdex.sim.scene_description import box_inertia
+
 MIRROR = np.diag([1.0, -1.0, 1.0])  # reflection through the base frame's xz-plane (y -> -y)
 LOCAL_MIRROR = np.diag([1.0, -1.0, 1.0])  # the hand's own mirror (its local y -> -y)
 
@@ -128,11 +130,6 @@ def _rotation_z_to(direction: np.ndarray) -> np.ndarray:
         return np.eye(3) if c > 0 else np.diag([1.0, -1.0, -1.0])
     vx = np.array([[0, -v[2], v[1]], [v[2], 0, -v[0]], [-v[1], v[0], 0]])
     return np.eye(3) + vx + vx @ vx * (1.0 / (1.0 + c))
-
-
-def box_inertia(mass: float, half: tuple[float, float, float]) -> np.ndarray:
-    x, y, z = (2 * h for h in half)
-    return np.diag([mass * (y * y + z * z) / 12, mass * (x * x + z * z) / 12, mass * (x * x + y * y) / 12])
 
 
 def _rod_inertia(mass: float, radius: float, length: float) -> np.ndarray:

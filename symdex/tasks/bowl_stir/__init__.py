@@ -15,7 +15,7 @@ Added as the paper lists (the release has none): the curriculum's randomisation 
 balls' masses (the paper's [0.02, 0.2] kg: it does not say which object, and the bowl and whisk, 1.0
 and 0.25 kg, lie outside that range), friction, pushes on the bowl and the whisk (not on the 0.1 kg
 balls, which a 0.5 N push would throw out), observation noise and the penalties.
-Ours too: the stand-in bowl, whisk and balls of tools/scene_description.py; the whisk lies with its
+Ours too: the stand-in bowl, whisk and balls of scene.py; the whisk lies with its
 head towards the right arm, 5.5 cm nearer the middle than the release's (see WHISK_LYING); the
 bowl's yaw is not drawn (it is round); the arms start from a ready pose over the objects (READY_Q).
 The bowl arm's palm target is a stance behind the bowl for pushing it to its goal (PUSH_STANCE),
@@ -42,6 +42,8 @@ from ..global_view import ARM_BLOCK, StudentLayout
 from ..observations import ARM_TERMS, LAST_ACTION, PALM_SURFACE_POINT, ObsLayout, ObsTerm
 from . import kernels
 from .kernels import BEATER, BOWL, REWARDS
+from .scene import (BOWL_DEPTH, BOWL_FLOOR, BOWL_MASS, BOWL_REST, BOWL_RIM, SCENE, STIR_BALL_RADIUS, STIR_BALL_RING,
+                    WHISK_BLADE, WHISK_MASS, WHISK_REST, WHISK_TIP)
 
 if TYPE_CHECKING:
     from ...sim.simulation import Simulation
@@ -64,12 +66,10 @@ BOWL_CRITIC = ObsLayout(BOWL_POLICY.terms + (
     ObsTerm("whisk_position", "position"), ObsTerm("bowl_angular_velocity", "angular_velocity"),
     ObsTerm("bowl_held", "scalar"), ObsTerm("friction", "scalar")))
 
-BOWL_REST = 0.0005  # the bowl's origin (its bottom) above the table
-BALL_REST = 0.048  # a ball's centre on the bowl's 18 mm floor
-BALL_RING = 0.042  # the balls start this far from the bowl's axis, 120 degrees apart
-BOWL_INNER = (0.115, 0.08)  # the bowl's inner radius at its rim, and the rim's height
-WHISK_REST = 0.0240  # the whisk's origin above the table, lying on its knob and its blades
-WHISK_HEAD = (0.24, 0.025)  # the head's tip below the whisk's origin along its axis, the blades' half-width
+BALL_REST = BOWL_FLOOR + STIR_BALL_RADIUS  # a ball's centre on the bowl's floor
+BOWL_INNER = (BOWL_RIM, BOWL_DEPTH)  # the bowl's inner radius at its rim, and the rim's height
+# The head's tip below the whisk's origin along its axis, and the blades' half-width.
+WHISK_HEAD = (WHISK_TIP, WHISK_BLADE[1])
 # Lying, its head towards the right arm (-y) and its handle towards the middle: turned onto its side
 # (-90 degrees about x, its head-to-handle axis then along +y) with its blades turned -22.5 degrees
 # about that axis, so that it rests on two of them and on its knob. Picked by the handle, it stands
@@ -137,14 +137,14 @@ class BowlStirConfig:
     hold_steps: int = 10  # stirring position held before success
     drop_height: float = -0.2
     contact_threshold: float = 1.0  # N
-    whisk_mass: float = 0.25
-    bowl_mass: float = 1.0
+    whisk_mass: float = WHISK_MASS
+    bowl_mass: float = BOWL_MASS
     # The right arm's 22 joints at reset (the left's mirror them); None (from Python): the default pose.
     ready_q: tuple[float, ...] | None = READY_Q
 
 
 class BowlStirEnv(TaskEnv):
-    scene = "bowl_stir"
+    scene = SCENE.name
     subtask_names = (BEATER, BOWL)  # beater: the right arm's in an unmirrored world
     obs_layout = BEATER_POLICY
     critic_layout = BEATER_CRITIC
@@ -206,7 +206,7 @@ class BowlStirEnv(TaskEnv):
         self.whisk_goal = self.goal_per_element(t.whisk_goal, (0.0, 0.0, 0.0, 1.0))
         self.bowl_goal = self.goal_per_element(t.bowl_goal, (0.0, 0.0, 0.0, 1.0))
         self.bowl_hold = wp.zeros(self.num_envs, dtype=int, device=dev)
-        ring = [(BALL_RING * math.cos(a), BALL_RING * math.sin(a), BALL_REST - BOWL_REST)
+        ring = [(STIR_BALL_RING * math.cos(a), STIR_BALL_RING * math.sin(a), BALL_REST - BOWL_REST)
                 for a in np.radians([0.0, 120.0, 240.0])]
         self.ball_offsets = wp.array(np.asarray(ring, np.float32), dtype=wp.vec3, device=dev)
         self._bowl_hold_t = wp.to_torch(self.bowl_hold)

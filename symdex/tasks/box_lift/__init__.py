@@ -18,6 +18,7 @@ import torch
 import warp as wp
 
 from ...sim.entities import RigidObject
+from ...sim.scene_description import CLEARANCE
 from ...sim.simulation import ARM_JOINTS
 from ...sim.symmetry import rotation_matrices
 from ..base import EnvConfig, Targets, TaskEnv
@@ -26,6 +27,7 @@ from ..global_view import ARM_BLOCK, StudentLayout
 from ..observations import ARM_TERMS, LAST_ACTION, PALM_SURFACE_POINT, ObsLayout, ObsTerm
 from . import kernels
 from .kernels import REWARDS
+from .scene import SCENE
 
 if TYPE_CHECKING:
     from ...sim.simulation import Simulation
@@ -100,7 +102,7 @@ class BoxLiftConfig:
 
 
 class BoxLiftEnv(TaskEnv):
-    scene = "box_lift"
+    scene = SCENE.name
     subtask_names = ("side_a", "side_b")  # side_a: the right arm's in an unmirrored world
     obs_layout = ObsLayout(POLICY_TERMS)
     critic_layout = ObsLayout(POLICY_TERMS + PRIVILEGED_TERMS)
@@ -130,8 +132,9 @@ class BoxLiftEnv(TaskEnv):
         rnd = self.task.randomization
         self.box = RigidObject.find(sim, "/World/box")
         half = self.box.half_extents(sim)
-        self.objects = RandomizedObjects(self, [self.box.path], [(rnd.box_x, rnd.box_y, rnd.box_yaw, half[2] + 0.0005)],
-                                         [rnd.mass], rnd.friction, rnd.object_force, rnd.pose_follows_curriculum)
+        self.objects = RandomizedObjects(self, [self.box.path],
+                                         [(rnd.box_x, rnd.box_y, rnd.box_yaw, half[2] + CLEARANCE)], [rnd.mass],
+                                         rnd.friction, rnd.object_force, rnd.pose_follows_curriculum)
         n = self.num_envs
         sides = self.arm_sides()  # the right arm faces the box's -y side
         mirror = np.diag([1.0, -1.0, 1.0])

@@ -7,7 +7,7 @@ fingertips, so mirrored worlds never had to let go), and the energy and collisio
 of its fingertips on the drawer (the release read the index's alone, which a hooked pull lifts off
 the bar: the scripted pull was unpaid), and never pay for an opening below 0 (a drawer pressed
 against its closed stop charged the hand touching it). Ours too: the drawer has no spring closing it
-(see tools/scene_description.py), and the cabinet, welded to the table, is placed per world at each
+(see scene.py), and the cabinet, welded to the table, is placed per world at each
 reset (its x and y drawn from the release's ranges, mirrored with the world).
 """
 
@@ -28,6 +28,7 @@ from ..global_view import ARM_BLOCK, StudentLayout
 from ..observations import ARM_TERMS, LAST_ACTION, ObsLayout, ObsTerm
 from . import kernels
 from .kernels import DRAWER, REWARDS, TOY
+from .scene import CABINET_POSITION, CABINET_ROT, HANDLE_OFFSET, SCENE, TOY_REST, TRAY_INSIDE
 
 if TYPE_CHECKING:
     from ...sim.simulation import Simulation
@@ -43,17 +44,12 @@ PRIVILEGED = (
     ObsTerm("cabinet_position", "position"), ObsTerm("drawer_speed", "scalar"), ObsTerm("toy_in_drawer", "scalar"),
     ObsTerm("toy_mass", "scalar"), ObsTerm("friction", "scalar"),
 )
-TOY_REST = 0.0205  # the toy's centre above the table, at rest
-HANDLE_OFFSET = (0.20, 0.0, 0.0)  # the handle bar's centre in the tray's frame (tools/scene_description.py)
-# The tray's inside, from its floor to its rim and wall to wall, in its frame (centre, half extents).
-TRAY_INSIDE = ((0.015, 0.0, -0.0175), (0.125, 0.125, 0.0575))
 # The right arm's start: the pick-and-place ready pose's open hand, its palm 7 cm above its grasp of
 # the toy's nominal place with the fingers 45 degrees off the x-axis: half-way between grasping the
 # toy across its width and hooking the handle from above (fingers along x), so whichever arm holds
 # which subtask turns its wrist by 45 degrees; clear of the opening drawer.
 READY_ARM_Q = (-0.1189, -0.8044, -0.2814, 2.169, -1.8848, -5.1379)
-CABINET_Z = 0.10  # its centre: on the table
-CABINET_ROTATION = (0.0, 0.0, 1.0, 0.0)  # x, y, z, w: turned 180 degrees, its opening towards the arms
+CABINET_ROTATION = (*CABINET_ROT[1:], CABINET_ROT[0])  # x, y, z, w: turned as the scene turns it
 
 DrawerInsertRewards = REWARDS.config_class("DrawerInsertRewards", "Drawer-insert's reward weights per policy step.")
 
@@ -90,7 +86,7 @@ class DrawerInsertConfig:
 
 
 class DrawerInsertEnv(TaskEnv):
-    scene = "drawer_insert"
+    scene = SCENE.name
     subtask_names = (TOY, DRAWER)  # toy: the right arm's in an unmirrored world
     obs_layout = TOY_POLICY
     critic_layout = ObsLayout(TOY_POLICY.terms + PRIVILEGED)
@@ -152,7 +148,7 @@ class DrawerInsertEnv(TaskEnv):
         sim, rnd = self.sim, self.task.randomization
         wp.launch(place_fixture, dim=self.num_envs, device=self.wp_device, inputs=[
             mask, self.seed, self.reset_counter, self.stage, self.element, self.group_view, wp.vec2(*rnd.cabinet_x),
-            wp.vec2(*rnd.cabinet_y), CABINET_Z, wp.quat(*CABINET_ROTATION)],
+            wp.vec2(*rnd.cabinet_y), CABINET_POSITION[2], wp.quat(*CABINET_ROTATION)],
             outputs=[self.cabinet_pose])
         self._weld_cabinets()
         slide = self.cabinet.joints["slide"]

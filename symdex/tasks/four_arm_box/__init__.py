@@ -3,7 +3,7 @@
 The paper's C4 demonstration (tasks.md section 6), which gives no sizes, forces, rewards or success
 rule; ours, with reasons:
 
-- Scene (tools/scene_description.py ``four_arm_box``): four right-handed arms at the sides of a 1.2 m
+- Scene (scene.py, ``four_arm_box``): four right-handed arms at the sides of a 1.2 m
   square table, a 4 kg cardboard box of 0.24 x 0.24 x 0.14 m at its centre (heavy, so that a flap
   arm's push does not slide it) with two 0.235 x 0.118 m flaps hinged on the tops of two opposite
   walls, and two 0.072 m cubes (table-clean's, so its grasp carries over) in front of the picking arms,
@@ -45,12 +45,15 @@ import warp as wp
 from ...groups import quarter_turn_z
 from ...kernels.randomization import reset_object_joint
 from ...sim.entities import Articulation
+from ...sim.scene_description import CLEARANCE
 from ...sim.simulation import SimConfig, SolverConfig
 from ..base import EnvConfig, Targets, TaskEnv
 from ..objects import RandomizedObjects
 from ..observations import ARM_TERMS, LAST_ACTION, PALM_SURFACE_POINT, ObsLayout, ObsTerm
+from ..table_clean.scene import CUBE_HALF
 from . import kernels
 from .kernels import FLAP, FLAP_A, FLAP_B, PICK, PLACE_FIRST, PLACE_SECOND, REWARDS
+from .scene import BOX_INNER_HALF, FLAP_THICKNESS, FOUR_ARM_BOX_MASS, FOUR_ARM_BOX_OUTER, SCENE
 
 if TYPE_CHECKING:
     from ...sim.simulation import Simulation
@@ -67,10 +70,7 @@ PRIVILEGED = (
     ObsTerm("first_placed", "scalar"), ObsTerm("second_placed", "scalar"), ObsTerm("cube_a_mass", "scalar"),
     ObsTerm("cube_b_mass", "scalar"), ObsTerm("friction", "scalar"),
 )
-CUBE_HALF = 0.036
-BOX_INNER_HALF = 0.11  # the box: 0.24 m square outside, 1 cm walls, 0.14 m high
-BOX_RIM = 0.14
-FLAP_POINT = (0.0, 0.08, 0.006)  # the push point on a flap's outer face, 8 cm from its hinge (flap frame)
+FLAP_POINT = (0.0, 0.08, FLAP_THICKNESS)  # the push point on a flap's outer face, 8 cm from its hinge (flap frame)
 SUBTASKS = (PLACE_FIRST, FLAP_A, PLACE_SECOND, FLAP_B)  # subtask k is arm k's in an untransformed world
 # Arm 0 as a picker: palm face down 7 cm above its grasp of the nominal cube_a, fingers along +y
 # (table-clean's hand pre-shape); as a flap arm (its flap at -x, a quarter turn back from flap_a):
@@ -131,7 +131,7 @@ class FourArmBoxConfig:
     hold_steps: int = 10
     drop_height: float = -0.2
     contact_threshold: float = 1.0  # N
-    box_mass: float = 4.0
+    box_mass: float = FOUR_ARM_BOX_MASS
     # Arm 0's 22 joints at reset as a picker and as a flap arm (see PICK_READY_Q); None (from Python):
     # the default pose.
     pick_ready_q: tuple[float, ...] | None = PICK_READY_Q
@@ -139,7 +139,7 @@ class FourArmBoxConfig:
 
 
 class FourArmBoxEnv(TaskEnv):
-    scene = "four_arm_box"
+    scene = SCENE.name
     space = quarter_turn_z()
     subtask_names = SUBTASKS
     obs_layout = PICK_POLICY
@@ -169,9 +169,9 @@ class FourArmBoxEnv(TaskEnv):
         turned_x, turned_y = (-rnd.cube_x[1], -rnd.cube_x[0]), (-rnd.cube_y[1], -rnd.cube_y[0])
         self.objects = RandomizedObjects(
             self, ["/World/cube_a", "/World/cube_b", "/World/box/carcass"],
-            [(rnd.cube_x, rnd.cube_y, rnd.cube_yaw, CUBE_HALF + 0.0005),
-             (turned_x, turned_y, rnd.cube_yaw, CUBE_HALF + 0.0005),
-             (rnd.box_x, rnd.box_y, rnd.box_yaw, 0.0005)],
+            [(rnd.cube_x, rnd.cube_y, rnd.cube_yaw, CUBE_HALF + CLEARANCE),
+             (turned_x, turned_y, rnd.cube_yaw, CUBE_HALF + CLEARANCE),
+             (rnd.box_x, rnd.box_y, rnd.box_yaw, CLEARANCE)],
             [rnd.cube_mass, rnd.cube_mass, (t.box_mass, t.box_mass)], rnd.friction, rnd.object_force)
         cube_a, cube_b, box = self.objects.objects
         self.box = Articulation.find(sim, "/World/box")
@@ -200,7 +200,7 @@ class FourArmBoxEnv(TaskEnv):
         layout.flap_open = hinges[0].upper
         layout.flap_shut = t.flap_shut
         layout.box_inner_half = BOX_INNER_HALF
-        layout.box_rim = BOX_RIM
+        layout.box_rim = FOUR_ARM_BOX_OUTER[2]
         layout.place_radius = t.place_radius
         layout.contact_threshold = t.contact_threshold
         tips = [b for r in sim.robots for b in r.fingertip_bodies]

@@ -18,6 +18,7 @@ from ..observations import PALM_SURFACE_POINT
 from ..scripting import (CUBE_IN_PALM, HAND_CLOSED, HAND_OPEN, HAND_RELEASE, PlanError, PlanFollower, palm_down,
                          solve_palm_ik)
 from . import FLAP_POINT, FourArmBoxConfig
+from .scene import FLAP_OPEN, FOUR_ARM_BOX_OUTER
 
 if TYPE_CHECKING:
     from ...sim.simulation import Simulation
@@ -27,7 +28,7 @@ CARRY_SETTLE = 8  # steps over the drop point before the hand opens
 FALL_STEPS = 6  # steps from the first picker's opening until its cube is out of the second's way
 FLAT_HAND = np.array(FourArmBoxConfig().flap_ready_q[6:])
 # Flap angles the pushing palm passes through on the way shut (rad), then pressing on the shut flap.
-FLAP_ARC = (1.9, 1.6, 1.25, 0.9, 0.55, 0.25, 0.0)
+FLAP_ARC = (FLAP_OPEN, 1.6, 1.25, 0.9, 0.55, 0.25, 0.0)
 
 
 def turn(g):
@@ -110,7 +111,8 @@ def plan_world(env: FourArmBoxEnv, sim: Simulation, w: int, roles=("place", "fla
             frame = rotation_matrices(box[3:])
             # The flap's hinge frame at rest, shut: its own frame at angle 0 (the hinge turns its +y up).
             side = 1.0 if k == 3 else -1.0
-            hinge = box[:3] + frame @ [0.0, side * 0.12, 0.14]
+            _, half_y, height = FOUR_ARM_BOX_OUTER
+            hinge = box[:3] + frame @ [0.0, side * half_y, height]
             across = frame @ [0.0, -side, 0.0]
             # Arm 1's start is the flap arms' (the arms' joints map identically under the turns).
             plans[arm] = flap_plan(sim, start[22:44], back @ hinge, back @ across, back @ (frame @ [0.0, 0.0, 1.0]))

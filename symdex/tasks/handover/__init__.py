@@ -19,7 +19,7 @@ all); the bottle's randomisation is the paper's final one (mass, position, yaw, 
 observation noise) on the project's curriculum (the release has no curriculum and only scales the
 mass once at start-up); an episode also ends when the bottle falls off the table; the start poses
 are this project's (GIVER_Q, RECEIVER_Q: the release's are for its own arm and hand mount); the
-bottle is tools/scene_description.py's stand-in (the release's mesh is external), 0.25 kg nominal;
+bottle is scene.py's stand-in (the release's mesh is external), 0.25 kg nominal;
 the release's tip and distal links are one body here (see kernels). The release's +-1 "mirrored"
 flag at the end of its observation, read by no SYMDEX slice, is left out (102 entries, as its
 slices).
@@ -40,6 +40,7 @@ from ..global_view import ARM_BLOCK, StudentLayout
 from ..observations import ARM_TERMS, LAST_ACTION, ObsLayout, ObsTerm
 from . import kernels
 from .kernels import GIVER, RECEIVER, REWARDS
+from .scene import BOTTLE_REST, SCENE
 
 if TYPE_CHECKING:
     from ...sim.simulation import Simulation
@@ -54,7 +55,6 @@ PRIVILEGED = (
     ObsTerm("reach_middle", "scalar"), ObsTerm("success_steps", "scalar"), ObsTerm("bottle_mass", "scalar"),
     ObsTerm("friction", "scalar"),
 )
-BOTTLE_REST = 0.1205  # the bottle's centre at its start: 0.12 m over its base, 0.5 mm over the table
 # Frames of the untransformed world (rotations as matrices, columns the frame's axes). H: the
 # bottle's axis along +y, towards the receiver (the release's roll -pi/2). K: the receiver's palm
 # facing down (its grasping side, palm x, along -z), the fingers (palm z) along +x (the release's
@@ -131,7 +131,7 @@ class HandoverConfig:
 
 
 class HandoverEnv(TaskEnv):
-    scene = "handover"
+    scene = SCENE.name
     subtask_names = (GIVER, RECEIVER)  # giver: the right arm's in an unmirrored world
     obs_layout = POLICY
     critic_layout = ObsLayout(POLICY.terms + PRIVILEGED)

@@ -17,12 +17,14 @@ import numpy as np
 import torch
 import warp as wp
 
+from ...sim.scene_description import CLEARANCE
 from ..base import READY_Q, EnvConfig, Targets, TaskEnv
 from ..objects import RandomizedObjects
 from ..global_view import ARM_BLOCK, StudentLayout
 from ..observations import ARM_TERMS, LAST_ACTION, ObsLayout, ObsTerm
 from . import kernels
 from .kernels import FIRST, REWARDS, SECOND
+from .scene import CUBE_HALF, SCENE, TOTE_INNER_HALF, TOTE_MASS, TOTE_RIM
 
 if TYPE_CHECKING:
     from ...sim.simulation import Simulation
@@ -36,9 +38,6 @@ PRIVILEGED = (
 )
 FIRST_POLICY = ObsLayout(ARM_TERMS + OWN + (LAST_ACTION,))  # 84, the release's
 SECOND_POLICY = ObsLayout(ARM_TERMS + OWN + (ObsTerm("goal_point", "position"), LAST_ACTION))  # 87
-CUBE_HALF = 0.036  # the release's DexCube at scale 1.2: a 0.072 m cube
-TOTE_INNER_HALF = (0.07, 0.11)  # the tote stand-in: 0.16 x 0.24 x 0.12 m outside, 0.01 m walls
-TOTE_RIM = 0.12
 TableCleanRewards = REWARDS.config_class("TableCleanRewards", "Table-clean's reward weights per policy step.")
 
 
@@ -74,13 +73,13 @@ class TableCleanConfig:
     contact_threshold: float = 1.0  # N (the release's)
     # Where each arm's palm goes once its cube is placed (the right arm's; the left's is its mirror).
     retreat_point: tuple[float, float, float] = (0.0462, -0.3045, 0.4468)
-    tote_mass: float = 5.0
+    tote_mass: float = TOTE_MASS
     # The right arm's 22 joints at reset (the left's mirror them); None (from Python): the default pose.
     ready_q: tuple[float, ...] | None = READY_Q
 
 
 class TableCleanEnv(TaskEnv):
-    scene = "table_clean"
+    scene = SCENE.name
     subtask_names = (FIRST, SECOND)  # first: the right arm's in an unmirrored world
     obs_layout = FIRST_POLICY
     critic_layout = ObsLayout(FIRST_POLICY.terms + PRIVILEGED)
@@ -108,9 +107,9 @@ class TableCleanEnv(TaskEnv):
         mirrored_y = (-rnd.cube_y[1], -rnd.cube_y[0])
         self.objects = RandomizedObjects(
             self, ["/World/cube_a", "/World/cube_b", "/World/tote"],
-            [(rnd.cube_x, rnd.cube_y, rnd.cube_yaw, CUBE_HALF + 0.0005),
-             (rnd.cube_x, mirrored_y, rnd.cube_yaw, CUBE_HALF + 0.0005),
-             (rnd.tote_x, rnd.tote_y, (0.0, 0.0), 0.0005)],
+            [(rnd.cube_x, rnd.cube_y, rnd.cube_yaw, CUBE_HALF + CLEARANCE),
+             (rnd.cube_x, mirrored_y, rnd.cube_yaw, CUBE_HALF + CLEARANCE),
+             (rnd.tote_x, rnd.tote_y, (0.0, 0.0), CLEARANCE)],
             [rnd.cube_mass, rnd.cube_mass, (t.tote_mass, t.tote_mass)], rnd.friction, rnd.object_force)
         cube_a, cube_b, tote = self.objects.objects
         n = self.num_envs

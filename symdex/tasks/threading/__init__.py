@@ -2,7 +2,7 @@
 
 The release's ``threading`` (tasks.md section 3) with its bugs fixed (the bounded drill orientation
 term and the drill progress gated on a grasp, see kernels.REWARDS) and the paper's penalties paid.
-Ours: the stand-in cube and drill of tools/scene_description.py, the cube mass drawn from the paper's
+Ours: the stand-in cube and drill of scene.py, the cube mass drawn from the paper's
 range (the drill's stays 0.5 kg), and the start poses (CUBE_Q, DRILL_Q: each hand pre-shaped over a
 top grasp of its object; the release's are for its own arm and hand mount and leave the thumb's
 slow swing to the policy, 75 of the episode's 100 steps from our default pose). The drill arm's
@@ -30,6 +30,7 @@ from ..global_view import ARM_BLOCK, StudentLayout
 from ..observations import ARM_TERMS, LAST_ACTION, PALM_SURFACE_POINT, ObsLayout, ObsTerm
 from . import kernels
 from .kernels import CUBE, DRILL, REWARDS
+from .scene import CUBE_REST, DRILL_MASS, DRILL_REST, HOUSING, PIN_TIP, SCENE
 
 if TYPE_CHECKING:
     from ...sim.simulation import Simulation
@@ -42,11 +43,8 @@ CRITIC = ObsLayout(POLICY.terms + (
     ObsTerm("cube_linear_velocity", "velocity"), ObsTerm("drill_linear_velocity", "velocity"),
     ObsTerm("pin_tip", "position"), ObsTerm("cube_mass", "scalar"), ObsTerm("drill_mass", "scalar"),
     ObsTerm("friction", "scalar")))
-CUBE_REST, DRILL_REST = 0.0455, 0.0605  # centre heights at rest
 ROLLED = (-math.sqrt(0.5), 0.0, 0.0, math.sqrt(0.5))  # x, y, z, w: the cube on its side, its hole along +y
 QUARTER = (0.0, 0.0, math.sqrt(0.5), math.sqrt(0.5))  # the drill turned to point its pin at -y
-PIN_TIP = (-0.15, 0.0, 0.07)  # in the drill frame (tools/scene_description.py)
-HOUSING = (-0.01, 0.0, 0.07)  # the housing's centre in the drill frame
 # The right palm's top grasp of the housing (columns: palm x, y, z in the drill frame): its grasping
 # face down (-z), its fingers across the housing (-y), the index finger and thumb pinching it with
 # the housing's centre at HOUSING_IN_PALM (in the palm frame, 11 cm below the grasping face's plane).
@@ -105,13 +103,13 @@ class ThreadingConfig:
     hold_steps: int = 20
     drop_height: float = -0.2
     contact_threshold: float = 1.0  # N
-    drill_mass: float = 0.5
+    drill_mass: float = DRILL_MASS
     cube_q: tuple[float, ...] = CUBE_Q
     drill_q: tuple[float, ...] = DRILL_Q
 
 
 class ThreadingEnv(TaskEnv):
-    scene = "threading"
+    scene = SCENE.name
     subtask_names = (CUBE, DRILL)  # cube: the right arm's in an unmirrored world
     obs_layout = POLICY
     critic_layout = CRITIC

@@ -14,7 +14,8 @@ import numpy as np
 from ...sim.symmetry import rotation_matrices
 from ..scripting import (HAND_CLOSED, HAND_OPEN, PlanFollower, Servo, palm_down, palm_jacobian, plan_for_arm,
                          solve_palm_ik)
-from . import HOUSING, HOUSING_IN_PALM, PIN_TIP
+from . import HOUSING_IN_PALM
+from .scene import HOLED_HALF, HOUSING, PIN_TIP
 
 if TYPE_CHECKING:
     from ...sim.simulation import Simulation
@@ -38,7 +39,6 @@ IN_FRONT = 0.08  # m from the cube goal along the hole's axis: where the drill c
 SERVO_GAIN = 0.5  # of the least-squares step, each policy step (the arm lags its command)
 STANDOFF = 0.07  # m: the pin tip this far out from the cube's centre (2.5 cm out of the hole) until lined up
 LINED_UP = 0.01  # m: the pin tip this near the hole's axis goes in (the pin has 9 mm to the hole's walls)
-CUBE_HALF = 0.045  # m: a tip nearer the cube's centre along the axis is in the hole, and stays in
 INSERTED = 0.015  # the servo's aim: the pin tip this far from the cube's centre, 3 cm into the hole
 
 
@@ -77,7 +77,8 @@ def pin_servo(env: ThreadingEnv, world: int, drill_arm: int, jacobian: np.ndarra
         tip = drill[:3] + drill_r @ np.asarray(PIN_TIP)
         out = (tip - cube[:3]) @ hole
         across = cube[:3] + out * hole - tip
-        aim = INSERTED if np.linalg.norm(across) < LINED_UP or out < CUBE_HALF else STANDOFF
+        # A tip nearer the cube's centre along the axis than the cube's half size is in the hole, and stays in.
+        aim = INSERTED if np.linalg.norm(across) < LINED_UP or out < HOLED_HALF else STANDOFF
         error = np.concatenate([across + np.clip(aim - out, -0.01, 0.01) * hole, np.cross(drill_r[:, 0], hole)])
         lever = tip - palm[:3]
         cross = np.array([[0.0, -lever[2], lever[1]], [lever[2], 0.0, -lever[0]], [-lever[1], lever[0], 0.0]])
