@@ -288,7 +288,7 @@ def place_for_stirring(env, ball_out=False, whisk_offset=(0.0, 0.0, 0.0), tilt=0
     poses[:, 1, :3] = bowl
     for b in range(3):
         a = 2 * np.pi * b / 3
-        poses[:, 2 + b, :3] = bowl + [STIR_BALL_RING * np.cos(a), STIR_BALL_RING * np.sin(a), BALL_REST - BOWL_REST]
+        poses[:, 2 + b, :3] = bowl + [STIR_BALL_RING * np.cos(a), STIR_BALL_RING * np.sin(a), BALL_REST]
     if ball_out:
         poses[:, 4, :3] = bowl + [0.2, 0.0, BALL_REST]
     set_state(env, q, poses, np.zeros((n, 5, 3)), np.zeros(n, int), np.zeros((n, 44)))
@@ -340,10 +340,12 @@ def test_the_balls_start_apart_in_the_bowl_and_stay_in_it():
     assert 0 < element.sum() < 4
     bowl = env.initial_p.numpy()[:, 1].astype(np.float64)
     balls = env.balls.initial_p.numpy().astype(np.float64)
-    ring = np.array([[STIR_BALL_RING * np.cos(a), STIR_BALL_RING * np.sin(a), BALL_REST - BOWL_REST]
+    ring = np.array([[STIR_BALL_RING * np.cos(a), STIR_BALL_RING * np.sin(a), BALL_REST]
                      for a in np.radians([0.0, 120.0, 240.0])])
     for w in range(4):
         np.testing.assert_allclose(balls[w], bowl[w] + ring @ (H if element[w] else np.eye(3)), atol=1e-6)
+        # Half a millimetre over the floor (1.8 cm thick), as authored: not half a millimetre into it.
+        np.testing.assert_allclose(balls[w][:, 2] - STIR_BALL_RADIUS - bowl[w][2], 0.0185, atol=1e-6)
         gaps = np.linalg.norm(balls[w][:, None] - balls[w][None], axis=-1)[np.triu_indices(3, 1)]
         assert gaps.min() > 2 * STIR_BALL_RADIUS  # the release's overlapped
     contacts = []
@@ -427,7 +429,7 @@ def test_the_bowl_arms_palm_terms_measure_from_the_stance_that_pushes_the_bowl_t
         poses[w, 1, :3] = view @ bowl
         for b in range(3):
             a = 2 * np.pi * b / 3
-            ring = [STIR_BALL_RING * np.cos(a), STIR_BALL_RING * np.sin(a), BALL_REST - BOWL_REST]
+            ring = [STIR_BALL_RING * np.cos(a), STIR_BALL_RING * np.sin(a), BALL_REST]
             poses[w, 2 + b, :3] = view @ (bowl + ring)
     distance, turn = (env.term_names.index(t) for t in ("palm_to_bowl", "palm_to_bowl_rotation"))
     terms = []

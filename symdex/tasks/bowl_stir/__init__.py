@@ -36,6 +36,7 @@ import numpy as np
 import torch
 import warp as wp
 
+from ...sim.scene_description import CLEARANCE
 from ..base import EnvConfig, Targets, TaskEnv
 from ..objects import RandomizedObjects
 from ..global_view import ARM_BLOCK, StudentLayout
@@ -66,7 +67,9 @@ BOWL_CRITIC = ObsLayout(BOWL_POLICY.terms + (
     ObsTerm("whisk_position", "position"), ObsTerm("bowl_angular_velocity", "angular_velocity"),
     ObsTerm("bowl_held", "scalar"), ObsTerm("friction", "scalar")))
 
-BALL_REST = BOWL_FLOOR + STIR_BALL_RADIUS  # a ball's centre on the bowl's floor
+# A ball's centre from the bowl's origin at the start: the authored scene's, a clearance above the
+# floor (on it, the floor's contact would push the 0.5 mm overlap out at the first step).
+BALL_REST = BOWL_FLOOR + STIR_BALL_RADIUS + CLEARANCE
 BOWL_INNER = (BOWL_RIM, BOWL_DEPTH)  # the bowl's inner radius at its rim, and the rim's height
 # The head's tip below the whisk's origin along its axis, and the blades' half-width.
 WHISK_HEAD = (WHISK_TIP, WHISK_BLADE[1])
@@ -179,7 +182,7 @@ class BowlStirEnv(TaskEnv):
         # The balls draw their masses and the world's friction (the same draw: one stream per purpose)
         # and are never pushed; place_balls puts them in the bowl.
         self.balls = RandomizedObjects(self, [f"/World/ball{i}" for i in range(3)],
-                                       [((0.0, 0.0),) * 3 + (BALL_REST,)] * 3, [rnd.ball_mass] * 3, rnd.friction, 0.0)
+                                       [((0.0, 0.0),) * 3 + (BOWL_REST + BALL_REST,)] * 3, [rnd.ball_mass] * 3, rnd.friction, 0.0)
         whisk, bowl = self.objects.objects
         layout = kernels.BowlStirLayout()
         layout.whisk_body, layout.bowl_body = whisk.body, bowl.body
@@ -206,7 +209,7 @@ class BowlStirEnv(TaskEnv):
         self.whisk_goal = self.goal_per_element(t.whisk_goal, (0.0, 0.0, 0.0, 1.0))
         self.bowl_goal = self.goal_per_element(t.bowl_goal, (0.0, 0.0, 0.0, 1.0))
         self.bowl_hold = wp.zeros(self.num_envs, dtype=int, device=dev)
-        ring = [(STIR_BALL_RING * math.cos(a), STIR_BALL_RING * math.sin(a), BALL_REST - BOWL_REST)
+        ring = [(STIR_BALL_RING * math.cos(a), STIR_BALL_RING * math.sin(a), BALL_REST)
                 for a in np.radians([0.0, 120.0, 240.0])]
         self.ball_offsets = wp.array(np.asarray(ring, np.float32), dtype=wp.vec3, device=dev)
         self._bowl_hold_t = wp.to_torch(self.bowl_hold)
