@@ -13,7 +13,7 @@ from symdex.kernels.geometry import body_position, write_vec3
 from symdex.kernels.state import SimView
 from symdex.kernels.terms import EpisodeEnd, end_step, hand_joint_power, write_arm_actions, write_arm_block
 from symdex.tasks.base import EnvConfig, TaskEnv
-from symdex.tasks.observations import ARM_TERMS, LAST_ACTION, ObsLayout, ObsTerm
+from symdex.tasks.observations import ABSENT, ARM_TERMS, LAST_ACTION, ObsLayout, ObsTerm, column_struct
 from symdex.tasks.rewards import Penalty, RewardTable, RewardTerm
 
 REWARDS = RewardTable(RewardTerm("palm_to_goal", 0.5), RewardTerm("energy", Penalty(-1e-6, -1e-3)))
@@ -22,6 +22,7 @@ TermValues = REWARDS.vector
 GOAL = (0.1, -0.2, 0.3)  # the right arm's; the left arm's is its mirror image
 PLAIN = ObsLayout(ARM_TERMS + (LAST_ACTION,))
 WITH_GOAL = ObsLayout(ARM_TERMS + (ObsTerm("goal", "position"), LAST_ACTION))
+PalmGoalColumns = column_struct("PalmGoalColumns", __name__, PLAIN, WITH_GOAL)
 
 PalmGoalRewards = REWARDS.config_class("PalmGoalRewards", "the test task's weights")
 
@@ -34,16 +35,18 @@ class PalmGoalConfig:
 
 @wp.kernel
 def _observe(view: SimView, palm_body: wp.array(dtype=int), goals: wp.array(dtype=wp.vec3),
-             subtask_agent: wp.array2d(dtype=int), last_actions: wp.array2d(dtype=float), obs: wp.array2d(dtype=float),
-             critic: wp.array2d(dtype=float)):
+             subtask_agent: wp.array2d(dtype=int), last_actions: wp.array2d(dtype=float),
+             columns: wp.array(dtype=PalmGoalColumns), obs: wp.array2d(dtype=float), critic: wp.array2d(dtype=float)):
     w, k = wp.tid()
     row = k * subtask_agent.shape[0] + w
     agent = subtask_agent[w, k]
-    c = write_arm_block(view, obs, row, 0, w, agent, palm_body[agent], 0.0, wp.rand_init(0))
-    if k == 1:
-        c = write_vec3(obs, row, c, goals[agent])
-    c = write_arm_actions(last_actions, obs, row, c, w, agent, view.agent_dofs)
-    for i in range(c):
+    cols = columns[k]
+    write_arm_block(view, obs, row, cols.palm_position, cols.palm_rotation, cols.joint_position, cols.joint_velocity,
+                    w, agent, palm_body[agent], 0.0, wp.rand_init(0))
+    if cols.goal != ABSENT:
+        write_vec3(obs, row, cols.goal, goals[agent])
+    write_arm_actions(last_actions, obs, row, cols.last_action, w, agent, view.agent_dofs)
+    for i in range(cols.policy_end):
         critic[row, i] = obs[row, i]
 
 
@@ -74,6 +77,7 @@ class PalmGoalEnv(TaskEnv):
     obs_layout = PLAIN
     critic_layout = PLAIN
     subtask_layouts = {"with_goal": (WITH_GOAL, WITH_GOAL)}
+    obs_columns = PalmGoalColumns
     reward_table = REWARDS
 
     def __init__(self, config: PalmGoalConfig) -> None:
@@ -93,7 +97,8 @@ class PalmGoalEnv(TaskEnv):
 
     def _task_observations(self, obs: wp.array, critic: wp.array) -> None:
         wp.launch(_observe, dim=(self.num_envs, self.num_subtasks), device=self.wp_device,
-                  inputs=[self.view, self.palm_body, self.goals, self.subtask_agent_wp, self.last_actions],
+                  inputs=[self.view, self.palm_body, self.goals, self.subtask_agent_wp, self.last_actions,
+                          self.columns],
                   outputs=[obs, critic])
 
     def _task_evaluate(self) -> None:

@@ -14,6 +14,7 @@ from framework_task import PalmGoalConfig, PalmGoalEnv
 from symdex.config import ConfigError, from_dict
 from symdex.kernels.randomization import MAX_STAGE
 from symdex.tasks import TASKS
+from symdex.tasks.observations import ObsLayout, subtask_columns
 from symdex.tasks.rewards import Penalty
 
 REGISTRY = {**TASKS, "palm_goal (tests)": (PalmGoalEnv, PalmGoalConfig)}
@@ -163,12 +164,21 @@ def test_the_captured_step_replays_exactly_what_eager_launches_compute(task):
         torch.testing.assert_close(got[3]["final_observations"], expected[3]["final_observations"], rtol=0, atol=0)
 
 
+def reordered(policy: ObsLayout, critic: ObsLayout) -> tuple[ObsLayout, ObsLayout]:
+    """The layouts with their terms in reverse order, the critic's still starting with the policy's."""
+    own = tuple(reversed(policy.terms))
+    return ObsLayout(own), ObsLayout(own + tuple(reversed(critic.terms[len(policy.terms):])))
+
+
 def test_each_subtask_sees_its_own_layout(task):
     """A subtask's rows are exactly as wide as its layouts, whatever the others' widths: its
     observation kernel writes every column of its policy and critic layouts and none beyond them
     (the shared buffers are as wide as the widest subtask's). The kernel runs twice on one state,
     into buffers filled with two values: a column it writes holds the same value both times, one
-    it misses keeps each fill (inside the clip, which turns any value, NaN included, into one)."""
+    it misses keeps each fill (inside the clip, which turns any value, NaN included, into one).
+    And it writes each term where its layout puts it, by the term's name: with every layout's
+    terms reversed (the "joints" terms' columns then depend on the joint count differently) each
+    term holds the same values bit for bit, so no term is written at an offset of the kernel's own."""
     env = make(task, num_envs=2)
     n, joints = env.num_envs, env.agent_action_dim
 
@@ -179,9 +189,14 @@ def test_each_subtask_sees_its_own_layout(task):
         return {kind: buffer.numpy() for kind, buffer in buffers.items()}
 
     first, second = observed(0.25), observed(0.75)
+    reversed_layouts = [reordered(*env.layouts(name)) for name in env.subtask_names]
+    kept = env.columns
+    env.columns = subtask_columns(env.obs_columns, reversed_layouts, joints, env.wp_device)
+    moved = observed(0.25)
+    env.columns = kept
     obs = env.get_observations()
     for k, spec in enumerate(env.subtasks):
-        for kind, layout in zip(("policy", "critic"), env.layouts(spec.name)):
+        for kind, layout, moved_layout in zip(("policy", "critic"), env.layouts(spec.name), reversed_layouts[k]):
             width = layout.dim(joints)
             assert obs[spec.name][kind].shape == (n, width) == (n, spec.obs_dim if kind == "policy" else
                                                                 spec.critic_obs_dim)
@@ -190,6 +205,11 @@ def test_each_subtask_sees_its_own_layout(task):
             assert not missed, f"{spec.name}'s {kind} terms {missed} are not written"
             beyond = np.flatnonzero(written[:, width:].any(axis=0)) + width
             assert not beyond.size, f"{spec.name}'s {kind} rows are written past its {width} columns, at {beyond}"
+            there = moved_layout.offsets(joints)
+            rows = slice(k * n, (k + 1) * n)
+            misplaced = [name for name, columns in layout.offsets(joints).items()
+                         if first[kind][rows, columns].tobytes() != moved[kind][rows, there[name]].tobytes()]
+            assert not misplaced, f"{spec.name}'s {kind} terms {misplaced} move when their layout reorders its terms"
 
 
 def test_reward_terms_are_declared_once(task):

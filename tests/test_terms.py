@@ -99,8 +99,9 @@ def _view_terms(view: SimView, tips: wp.array(dtype=int), target: wp.vec3, palm_
     out[w * 2 + agent, 0] = terms.hand_joint_power(view, w, agent)
     out[w * 2 + agent, 1] = terms.weighted_fingertip_reach(view, w, tips, 4 * agent, target, 1.5)
     rng = wp.rand_init(0)
-    c = terms.write_arm_block(view, obs, w * 2 + agent, 0, w, agent, palm_body, 0.0, rng)
-    terms.write_arm_actions(actions, obs, w * 2 + agent, c, w, agent, view.agent_dofs)
+    d = view.agent_dofs  # ARM_TERMS then LAST_ACTION, as every task's layout starts
+    terms.write_arm_block(view, obs, w * 2 + agent, 0, 3, 12, 12 + d, w, agent, palm_body, 0.0, rng)
+    terms.write_arm_actions(actions, obs, w * 2 + agent, 12 + 2 * d, w, agent, d)
 
 
 def test_terms_that_read_the_simulation_match_numpy(tabletop):

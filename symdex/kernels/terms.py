@@ -47,7 +47,7 @@ def joint_noise(observation: ObservationNoise) -> float:
 def clip_policy_columns(obs: wp.array2d(dtype=float), critic: wp.array2d(dtype=float), row: int, end: int,
                         clip: float):
     """Clip the policy's columns 0 .. end - 1 and copy them into the critic's row (whose first
-    columns are the policy's)."""
+    columns are the policy's: ``subtask_columns`` checks each critic layout starts with its policy's)."""
     for i in range(end):
         obs[row, i] = wp.clamp(obs[row, i], -clip, clip)
         critic[row, i] = obs[row, i]
@@ -60,30 +60,29 @@ def clip_columns(values: wp.array2d(dtype=float), row: int, start: int, end: int
 
 
 @wp.func
-def write_arm_block(view: SimView, obs: wp.array2d(dtype=float), row: int, col: int, w: int, agent: int,
-                    palm_body: int, joint_noise: float, rng: wp.uint32) -> int:
-    """The arm's own block of every task's observation: palm position and rotation (world frame),
-    its joints normalised to [-1, 1] by their limits (plus N(0, joint_noise) on the positions),
-    and its joint velocities. Returns the column after it (12 + 2 * agent_dofs entries)."""
+def write_arm_block(view: SimView, obs: wp.array2d(dtype=float), row: int, palm_position: int, palm_rotation: int,
+                    joint_position: int, joint_velocity: int, w: int, agent: int, palm_body: int, joint_noise: float,
+                    rng: wp.uint32):
+    """The arm's own terms of every task's observation, each from its column: palm position and
+    rotation (world frame), its joints normalised to [-1, 1] by their limits (plus N(0,
+    joint_noise) on the positions), and its joint velocities (``agent_dofs`` entries each)."""
     palm = w * view.bodies_per_world + palm_body
-    c = write_vec3(obs, row, col, body_position(view.body_q, palm))
-    c = write_mat33(obs, row, c, body_rotation(view.body_q, palm))
+    write_vec3(obs, row, palm_position, body_position(view.body_q, palm))
+    write_mat33(obs, row, palm_rotation, body_rotation(view.body_q, palm))
     first = agent * view.agent_dofs
     for j in range(view.agent_dofs):
         d = first + j
         q = view.joint_q[view.coord_index[w, d]] + joint_noise * wp.randn(rng)
-        obs[row, c + j] = normalized_joint(q, view.joint_lower[d], view.joint_upper[d])
-        obs[row, c + view.agent_dofs + j] = view.joint_qd[view.dof_index[w, d]]
-    return c + 2 * view.agent_dofs
+        obs[row, joint_position + j] = normalized_joint(q, view.joint_lower[d], view.joint_upper[d])
+        obs[row, joint_velocity + j] = view.joint_qd[view.dof_index[w, d]]
 
 
 @wp.func
 def write_arm_actions(actions: wp.array2d(dtype=float), obs: wp.array2d(dtype=float), row: int, col: int, w: int,
-                      agent: int, agent_dofs: int) -> int:
-    """The arm's last (clipped) action."""
+                      agent: int, agent_dofs: int):
+    """The arm's last (clipped) action, from column ``col``."""
     for j in range(agent_dofs):
         obs[row, col + j] = actions[w, agent * agent_dofs + j]
-    return col + agent_dofs
 
 
 # --- rewards --------------------------------------------------------------------------------------

@@ -29,7 +29,7 @@ from ..learning.vec_env import SubtaskSpec
 from ..sim.simulation import OVERFLOW_GROUPS, SimConfig, Simulation
 from ..sim.symmetry import SceneSymmetry, agent_joint_representation, derive_symmetry
 from .global_view import StudentLayout
-from .observations import ObsLayout
+from .observations import ObsLayout, subtask_columns
 from .rewards import RewardTable
 
 if TYPE_CHECKING:
@@ -94,6 +94,9 @@ class TaskEnv(ABC):
     # Subtasks whose observations differ from (obs_layout, critic_layout): name -> (policy, critic).
     # Every subtask's rows live in one buffer as wide as the widest; each subtask sees its own columns.
     subtask_layouts: dict[str, tuple[ObsLayout, ObsLayout]] = {}
+    # The observation kernel's column struct (observations.column_struct over the layouts above):
+    # ``self.columns`` holds one per subtask, filled from its layouts, which the kernel writes by.
+    obs_columns: type
     # What a global policy (a distilled student) reads of the policy observations, per arm and once
     # (tasks/global_view.py); None: the task offers no global view.
     student_layout: StudentLayout | None = None
@@ -133,6 +136,8 @@ class TaskEnv(ABC):
         self.agent_joint_rep: Representation = agent_joint_representation(self.symmetry, self.agent_action_dim)
         self.subtasks = self._subtask_specs()
         self.num_subtasks = len(self.subtasks)
+        self.columns = subtask_columns(self.obs_columns, [self.layouts(name) for name in self.subtask_names],
+                                       self.agent_action_dim, self.wp_device)
         n, k = self.num_envs, self.num_subtasks
         # Buffer widths: the widest subtask's (box-lift's subtasks all have the same).
         self.obs_dim = max(spec.obs_dim for spec in self.subtasks)

@@ -39,32 +39,15 @@ import warp as wp
 from ..base import EnvConfig, Targets, TaskEnv
 from ..objects import RandomizedObjects
 from ..global_view import ARM_BLOCK, StudentLayout
-from ..observations import ARM_TERMS, LAST_ACTION, PALM_SURFACE_POINT, ObsLayout, ObsTerm
+from ..observations import PALM_SURFACE_POINT
 from . import kernels
-from .kernels import BEATER, BOWL, REWARDS
+from .kernels import BEATER, BEATER_CRITIC, BEATER_POLICY, BOWL, BOWL_CRITIC, BOWL_POLICY, REWARDS
 from .scene import (BOWL_DEPTH, BOWL_FLOOR, BOWL_MASS, BOWL_REST, BOWL_RIM, SCENE, STIR_BALL_RADIUS, STIR_BALL_RING,
                     WHISK_BLADE, WHISK_MASS, WHISK_REST, WHISK_TIP)
 
 if TYPE_CHECKING:
     from ...sim.simulation import Simulation
     from ..scripting import PlanFollower
-
-BALL_TERMS = tuple(term for i in range(3) for term in (ObsTerm(f"ball{i}_position", "position"),
-                                                         ObsTerm(f"ball{i}_linear_velocity", "velocity")))
-BEATER_POLICY = ObsLayout(ARM_TERMS + (
-    ObsTerm("whisk_position", "position"), ObsTerm("whisk_rotation", "rotation"), *BALL_TERMS,
-    ObsTerm("whisk_goal_position", "position"), ObsTerm("whisk_goal_rotation", "rotation"), LAST_ACTION))  # 120
-BOWL_POLICY = ObsLayout(ARM_TERMS + (
-    ObsTerm("bowl_position", "position"), ObsTerm("bowl_rotation", "rotation"),
-    ObsTerm("bowl_linear_velocity", "velocity"), ObsTerm("bowl_goal_position", "position"),
-    ObsTerm("bowl_goal_rotation", "rotation"), LAST_ACTION))  # 105, the release's
-BEATER_CRITIC = ObsLayout(BEATER_POLICY.terms + (
-    ObsTerm("bowl_position", "position"), ObsTerm("whisk_linear_velocity", "velocity"),
-    ObsTerm("whisk_angular_velocity", "angular_velocity"), ObsTerm("bowl_held", "scalar"),
-    ObsTerm("ball_mass", "scalar"), ObsTerm("friction", "scalar")))
-BOWL_CRITIC = ObsLayout(BOWL_POLICY.terms + (
-    ObsTerm("whisk_position", "position"), ObsTerm("bowl_angular_velocity", "angular_velocity"),
-    ObsTerm("bowl_held", "scalar"), ObsTerm("friction", "scalar")))
 
 BALL_REST = BOWL_FLOOR + STIR_BALL_RADIUS  # a ball's centre on the bowl's floor
 BOWL_INNER = (BOWL_RIM, BOWL_DEPTH)  # the bowl's inner radius at its rim, and the rim's height
@@ -149,6 +132,7 @@ class BowlStirEnv(TaskEnv):
     obs_layout = BEATER_POLICY
     critic_layout = BEATER_CRITIC
     subtask_layouts = {BOWL: (BOWL_POLICY, BOWL_CRITIC)}
+    obs_columns = kernels.BowlStirColumns
     # The student sees the poses a camera would give, not the objects' velocities.
     student_layout = StudentLayout(ARM_BLOCK, (
         "whisk_position", "whisk_rotation", *(f"ball{i}_position" for i in range(3)), "bowl_position",
@@ -226,7 +210,8 @@ class BowlStirEnv(TaskEnv):
     def _task_observations(self, obs: wp.array, critic: wp.array) -> None:
         wp.launch(kernels.bowl_stir_observations, dim=(self.num_envs, self.num_subtasks), device=self.wp_device,
                   inputs=[self.view, self.layout, self.subtask_agent_wp, self.last_actions, self.element,
-                          self.whisk_goal, self.bowl_goal, self.bowl_hold, self.balls.params, self.observation_noise()],
+                          self.whisk_goal, self.bowl_goal, self.bowl_hold, self.balls.params, self.observation_noise(),
+                          self.columns],
                   outputs=[obs, critic])
 
     def _task_evaluate(self) -> None:

@@ -31,6 +31,7 @@ from ...kernels.terms import (
     write_arm_actions,
     write_arm_block,
 )
+from ..observations import ARM_TERMS, LAST_ACTION, ObsLayout, ObsTerm, column_struct
 from ..rewards import Penalty, RewardTable, RewardTerm
 
 BEATER, BOWL = "beater", "bowl"
@@ -62,6 +63,24 @@ REWARDS = RewardTable(
     "bowl_at_goal", "success", "energy", "collision")
 TermValues = REWARDS.vector
 NUM_TERMS = wp.constant(len(REWARDS.names))
+
+BALL_TERMS = tuple(term for i in range(3) for term in (ObsTerm(f"ball{i}_position", "position"),
+                                                         ObsTerm(f"ball{i}_linear_velocity", "velocity")))
+BEATER_POLICY = ObsLayout(ARM_TERMS + (
+    ObsTerm("whisk_position", "position"), ObsTerm("whisk_rotation", "rotation"), *BALL_TERMS,
+    ObsTerm("whisk_goal_position", "position"), ObsTerm("whisk_goal_rotation", "rotation"), LAST_ACTION))  # 120
+BOWL_POLICY = ObsLayout(ARM_TERMS + (
+    ObsTerm("bowl_position", "position"), ObsTerm("bowl_rotation", "rotation"),
+    ObsTerm("bowl_linear_velocity", "velocity"), ObsTerm("bowl_goal_position", "position"),
+    ObsTerm("bowl_goal_rotation", "rotation"), LAST_ACTION))  # 105, the release's
+BEATER_CRITIC = ObsLayout(BEATER_POLICY.terms + (
+    ObsTerm("bowl_position", "position"), ObsTerm("whisk_linear_velocity", "velocity"),
+    ObsTerm("whisk_angular_velocity", "angular_velocity"), ObsTerm("bowl_held", "scalar"),
+    ObsTerm("ball_mass", "scalar"), ObsTerm("friction", "scalar")))
+BOWL_CRITIC = ObsLayout(BOWL_POLICY.terms + (
+    ObsTerm("whisk_position", "position"), ObsTerm("bowl_angular_velocity", "angular_velocity"),
+    ObsTerm("bowl_held", "scalar"), ObsTerm("friction", "scalar")))
+BowlStirColumns = column_struct("BowlStirColumns", __name__, BEATER_CRITIC, BOWL_CRITIC)
 NUM_BALLS = wp.constant(3)
 
 
@@ -135,6 +154,7 @@ def bowl_stir_observations(
     bowl_hold: wp.array(dtype=int),
     ball_params: wp.array2d(dtype=float),  # (worlds, 3 + 1): the balls' masses, then the friction
     observation: ObservationNoise,
+    columns: wp.array(dtype=BowlStirColumns),  # (subtasks,)
     obs: wp.array2d(dtype=float),
     critic: wp.array2d(dtype=float),
 ):
@@ -146,6 +166,7 @@ def bowl_stir_observations(
     noise = object_noise(observation)
     whisk, bowl = base + layout.whisk_body, base + layout.bowl_body
     g = element[w]
+    cols = columns[k]
     held = float(0.0)
     if bowl_hold[w] >= layout.bowl_hold_steps:
         held = 1.0
@@ -155,45 +176,44 @@ def bowl_stir_observations(
         ball_0 = noisy(body_position(view.body_q, base + layout.ball_body[0]), noise, rng, 2)
         ball_1 = noisy(body_position(view.body_q, base + layout.ball_body[1]), noise, rng, 3)
         ball_2 = noisy(body_position(view.body_q, base + layout.ball_body[2]), noise, rng, 4)
-        c = write_arm_block(view, obs, row, 0, w, agent, layout.palm_body[agent],
-                            joint_noise(observation), rng)
-        c = write_vec3(obs, row, c, whisk_p)
-        c = write_mat33(obs, row, c, body_rotation(view.body_q, whisk))
-        c = write_vec3(obs, row, c, ball_0)
-        c = write_vec3(obs, row, c, wp.spatial_top(view.body_qd[base + layout.ball_body[0]]))
-        c = write_vec3(obs, row, c, ball_1)
-        c = write_vec3(obs, row, c, wp.spatial_top(view.body_qd[base + layout.ball_body[1]]))
-        c = write_vec3(obs, row, c, ball_2)
-        c = write_vec3(obs, row, c, wp.spatial_top(view.body_qd[base + layout.ball_body[2]]))
-        c = write_vec3(obs, row, c, wp.transform_get_translation(whisk_goal[g]))
-        c = write_mat33(obs, row, c, wp.quat_to_matrix(wp.transform_get_rotation(whisk_goal[g])))
-        c = write_arm_actions(last_actions, obs, row, c, w, agent, view.agent_dofs)
-        clip_policy_columns(obs, critic, row, c, observation.clip)
+        write_arm_block(view, obs, row, cols.palm_position, cols.palm_rotation, cols.joint_position,
+                        cols.joint_velocity, w, agent, layout.palm_body[agent], joint_noise(observation), rng)
+        write_vec3(obs, row, cols.whisk_position, whisk_p)
+        write_mat33(obs, row, cols.whisk_rotation, body_rotation(view.body_q, whisk))
+        write_vec3(obs, row, cols.ball0_position, ball_0)
+        write_vec3(obs, row, cols.ball0_linear_velocity, wp.spatial_top(view.body_qd[base + layout.ball_body[0]]))
+        write_vec3(obs, row, cols.ball1_position, ball_1)
+        write_vec3(obs, row, cols.ball1_linear_velocity, wp.spatial_top(view.body_qd[base + layout.ball_body[1]]))
+        write_vec3(obs, row, cols.ball2_position, ball_2)
+        write_vec3(obs, row, cols.ball2_linear_velocity, wp.spatial_top(view.body_qd[base + layout.ball_body[2]]))
+        write_vec3(obs, row, cols.whisk_goal_position, wp.transform_get_translation(whisk_goal[g]))
+        write_mat33(obs, row, cols.whisk_goal_rotation, wp.quat_to_matrix(wp.transform_get_rotation(whisk_goal[g])))
+        write_arm_actions(last_actions, obs, row, cols.last_action, w, agent, view.agent_dofs)
+        clip_policy_columns(obs, critic, row, cols.policy_end, observation.clip)
         # Privileged: the bowl, the whisk's motion, whether the bowl is held, the sampled physics.
-        cc = write_vec3(critic, row, c, body_position(view.body_q, bowl))
-        cc = write_vec3(critic, row, cc, wp.spatial_top(view.body_qd[whisk]))
-        cc = write_vec3(critic, row, cc, wp.spatial_bottom(view.body_qd[whisk]))
-        critic[row, cc] = held
-        critic[row, cc + 1] = ball_params[w, 0]
-        critic[row, cc + 2] = ball_params[w, ball_params.shape[1] - 1]
-        clip_columns(critic, row, c, cc + 3, observation.clip)
+        write_vec3(critic, row, cols.bowl_position, body_position(view.body_q, bowl))
+        write_vec3(critic, row, cols.whisk_linear_velocity, wp.spatial_top(view.body_qd[whisk]))
+        write_vec3(critic, row, cols.whisk_angular_velocity, wp.spatial_bottom(view.body_qd[whisk]))
+        critic[row, cols.bowl_held] = held
+        critic[row, cols.ball_mass] = ball_params[w, 0]
+        critic[row, cols.friction] = ball_params[w, ball_params.shape[1] - 1]
     else:
         bowl_p = noisy(body_position(view.body_q, bowl), noise, rng, 1)
-        c = write_arm_block(view, obs, row, 0, w, agent, layout.palm_body[agent],
-                            joint_noise(observation), rng)
-        c = write_vec3(obs, row, c, bowl_p)
-        c = write_mat33(obs, row, c, body_rotation(view.body_q, bowl))
-        c = write_vec3(obs, row, c, wp.spatial_top(view.body_qd[bowl]))
-        c = write_vec3(obs, row, c, wp.transform_get_translation(bowl_goal[g]))
-        c = write_mat33(obs, row, c, wp.quat_to_matrix(wp.transform_get_rotation(bowl_goal[g])))
-        c = write_arm_actions(last_actions, obs, row, c, w, agent, view.agent_dofs)
-        clip_policy_columns(obs, critic, row, c, observation.clip)
+        write_arm_block(view, obs, row, cols.palm_position, cols.palm_rotation, cols.joint_position,
+                        cols.joint_velocity, w, agent, layout.palm_body[agent], joint_noise(observation), rng)
+        write_vec3(obs, row, cols.bowl_position, bowl_p)
+        write_mat33(obs, row, cols.bowl_rotation, body_rotation(view.body_q, bowl))
+        write_vec3(obs, row, cols.bowl_linear_velocity, wp.spatial_top(view.body_qd[bowl]))
+        write_vec3(obs, row, cols.bowl_goal_position, wp.transform_get_translation(bowl_goal[g]))
+        write_mat33(obs, row, cols.bowl_goal_rotation, wp.quat_to_matrix(wp.transform_get_rotation(bowl_goal[g])))
+        write_arm_actions(last_actions, obs, row, cols.last_action, w, agent, view.agent_dofs)
+        clip_policy_columns(obs, critic, row, cols.policy_end, observation.clip)
         # Privileged: the whisk, the bowl's spin, whether it is held, the sampled friction.
-        cc = write_vec3(critic, row, c, body_position(view.body_q, whisk))
-        cc = write_vec3(critic, row, cc, wp.spatial_bottom(view.body_qd[bowl]))
-        critic[row, cc] = held
-        critic[row, cc + 1] = ball_params[w, ball_params.shape[1] - 1]
-        clip_columns(critic, row, c, cc + 2, observation.clip)
+        write_vec3(critic, row, cols.whisk_position, body_position(view.body_q, whisk))
+        write_vec3(critic, row, cols.bowl_angular_velocity, wp.spatial_bottom(view.body_qd[bowl]))
+        critic[row, cols.bowl_held] = held
+        critic[row, cols.friction] = ball_params[w, ball_params.shape[1] - 1]
+    clip_columns(critic, row, cols.policy_end, cols.critic_end, observation.clip)
 
 
 @wp.func

@@ -24,25 +24,14 @@ from ...sim.symmetry import rotation_matrices
 from ..base import EnvConfig, Targets, TaskEnv
 from ..objects import RandomizedObjects
 from ..global_view import ARM_BLOCK, StudentLayout
-from ..observations import ARM_TERMS, LAST_ACTION, PALM_SURFACE_POINT, ObsLayout, ObsTerm
+from ..observations import PALM_SURFACE_POINT
 from . import kernels
-from .kernels import REWARDS
+from .kernels import CRITIC, POLICY, REWARDS
 from .scene import SCENE
 
 if TYPE_CHECKING:
     from ...sim.simulation import Simulation
     from ..scripting import PlanFollower
-
-POLICY_TERMS = ARM_TERMS + (
-    ObsTerm("box_position", "position"), ObsTerm("box_rotation", "rotation"),
-    ObsTerm("side_position", "position"), ObsTerm("side_rotation", "rotation"),
-    ObsTerm("box_half_length", "scalar"), LAST_ACTION,
-)
-PRIVILEGED_TERMS = (
-    ObsTerm("box_linear_velocity", "velocity"), ObsTerm("box_angular_velocity", "angular_velocity"),
-    ObsTerm("other_palm_position", "position"), ObsTerm("other_palm_rotation", "rotation"),
-    ObsTerm("box_mass", "scalar"), ObsTerm("box_friction", "scalar"),
-)
 
 # The palm's target orientation on the box's -y side, in the box frame (columns: palm x, y, z):
 # the grasping side (+x, towards which the fingers flex) against the box, the thumb's side (+y) up,
@@ -104,8 +93,9 @@ class BoxLiftConfig:
 class BoxLiftEnv(TaskEnv):
     scene = SCENE.name
     subtask_names = ("side_a", "side_b")  # side_a: the right arm's in an unmirrored world
-    obs_layout = ObsLayout(POLICY_TERMS)
-    critic_layout = ObsLayout(POLICY_TERMS + PRIVILEGED_TERMS)
+    obs_layout = POLICY
+    critic_layout = CRITIC
+    obs_columns = kernels.BoxLiftColumns
     # The side facing an arm is that arm's: a global policy reads it per arm.
     student_layout = StudentLayout(ARM_BLOCK[:-1] + ("side_position", "side_rotation", ARM_BLOCK[-1]),
                                    ("box_position", "box_rotation", "box_half_length"))
@@ -165,7 +155,7 @@ class BoxLiftEnv(TaskEnv):
     def _task_observations(self, obs: wp.array, critic: wp.array) -> None:
         wp.launch(kernels.box_lift_observations, dim=(self.num_envs, self.num_subtasks), device=self.wp_device,
                   inputs=[self.view, self.layout, self.subtask_agent_wp, self.last_actions, self.object_params,
-                          self.observation_noise()],
+                          self.observation_noise(), self.columns],
                   outputs=[obs, critic])
 
     def _task_evaluate(self) -> None:

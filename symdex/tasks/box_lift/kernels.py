@@ -25,7 +25,20 @@ from ...kernels.terms import (
     write_arm_actions,
     write_arm_block,
 )
+from ..observations import ARM_TERMS, LAST_ACTION, ObsLayout, ObsTerm, column_struct
 from ..rewards import Penalty, RewardTable, RewardTerm
+
+POLICY = ObsLayout(ARM_TERMS + (
+    ObsTerm("box_position", "position"), ObsTerm("box_rotation", "rotation"),
+    ObsTerm("side_position", "position"), ObsTerm("side_rotation", "rotation"),
+    ObsTerm("box_half_length", "scalar"), LAST_ACTION,
+))
+CRITIC = ObsLayout(POLICY.terms + (
+    ObsTerm("box_linear_velocity", "velocity"), ObsTerm("box_angular_velocity", "angular_velocity"),
+    ObsTerm("other_palm_position", "position"), ObsTerm("other_palm_rotation", "rotation"),
+    ObsTerm("box_mass", "scalar"), ObsTerm("box_friction", "scalar"),
+))
+BoxLiftColumns = column_struct("BoxLiftColumns", __name__, POLICY, CRITIC)
 
 # Weights per policy step. Palm distance/rotation, the gated box orientation and the bonus are the
 # release's. Progress is 100 (the release: 20): once both palms are aligned, the gated orientation
@@ -98,6 +111,7 @@ def box_lift_observations(
     last_actions: wp.array2d(dtype=float),
     object_params: wp.array2d(dtype=float),  # (worlds, 2): mass, friction
     observation: ObservationNoise,
+    columns: wp.array(dtype=BoxLiftColumns),  # (subtasks,)
     obs: wp.array2d(dtype=float),  # (subtasks * worlds, obs dim), row k * worlds + w
     critic: wp.array2d(dtype=float),  # (subtasks * worlds, critic dim)
 ):
@@ -115,27 +129,29 @@ def box_lift_observations(
         2.0 * wp.randf(rng) - 1.0, 2.0 * wp.randf(rng) - 1.0, 2.0 * wp.randf(rng) - 1.0)
     side_p, side_r = side_frame(layout, body_q, base, agent)
 
-    c = write_arm_block(view, obs, row, 0, w, agent, layout.palm_body[agent], joint_noise(observation), rng)
-    c = write_vec3(obs, row, c, box_p)
-    c = write_mat33(obs, row, c, body_rotation(body_q, box))
-    c = write_vec3(obs, row, c, side_p)
-    c = write_mat33(obs, row, c, side_r)
-    obs[row, c] = layout.half_length
-    c = write_arm_actions(last_actions, obs, row, c + 1, w, agent, view.agent_dofs)
-    clip_policy_columns(obs, critic, row, c, observation.clip)
+    cols = columns[k]
+    write_arm_block(view, obs, row, cols.palm_position, cols.palm_rotation, cols.joint_position, cols.joint_velocity,
+                    w, agent, layout.palm_body[agent], joint_noise(observation), rng)
+    write_vec3(obs, row, cols.box_position, box_p)
+    write_mat33(obs, row, cols.box_rotation, body_rotation(body_q, box))
+    write_vec3(obs, row, cols.side_position, side_p)
+    write_mat33(obs, row, cols.side_rotation, side_r)
+    obs[row, cols.box_half_length] = layout.half_length
+    write_arm_actions(last_actions, obs, row, cols.last_action, w, agent, view.agent_dofs)
+    clip_policy_columns(obs, critic, row, cols.policy_end, observation.clip)
 
     # Privileged: the box's twist, the other palm and the sampled physics. No elapsed time: time-outs
     # are bootstrapped with V(final observation), which at a time no stored sample has would be
     # the critic's guess.
     twist = view.body_qd[box]
-    cc = write_vec3(critic, row, c, wp.spatial_top(twist))
-    cc = write_vec3(critic, row, cc, wp.spatial_bottom(twist))
+    write_vec3(critic, row, cols.box_linear_velocity, wp.spatial_top(twist))
+    write_vec3(critic, row, cols.box_angular_velocity, wp.spatial_bottom(twist))
     other_palm = base + layout.palm_body[other]
-    cc = write_vec3(critic, row, cc, body_position(body_q, other_palm))
-    cc = write_mat33(critic, row, cc, body_rotation(body_q, other_palm))
-    critic[row, cc] = object_params[w, 0]
-    critic[row, cc + 1] = object_params[w, 1]
-    clip_columns(critic, row, c, cc + 2, observation.clip)
+    write_vec3(critic, row, cols.other_palm_position, body_position(body_q, other_palm))
+    write_mat33(critic, row, cols.other_palm_rotation, body_rotation(body_q, other_palm))
+    critic[row, cols.box_mass] = object_params[w, 0]
+    critic[row, cols.box_friction] = object_params[w, 1]
+    clip_columns(critic, row, cols.policy_end, cols.critic_end, observation.clip)
 
 
 @wp.kernel

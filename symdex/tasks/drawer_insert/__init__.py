@@ -25,25 +25,14 @@ from ...sim.entities import Articulation
 from ..base import READY_Q, EnvConfig, Targets, TaskEnv
 from ..objects import RandomizedObjects
 from ..global_view import ARM_BLOCK, StudentLayout
-from ..observations import ARM_TERMS, LAST_ACTION, ObsLayout, ObsTerm
 from . import kernels
-from .kernels import DRAWER, REWARDS, TOY
+from .kernels import DRAWER, DRAWER_CRITIC, DRAWER_POLICY, REWARDS, TOY, TOY_CRITIC, TOY_POLICY
 from .scene import CABINET_POSITION, CABINET_ROT, HANDLE_OFFSET, SCENE, TOY_REST, TRAY_INSIDE
 
 if TYPE_CHECKING:
     from ...sim.simulation import Simulation
     from ..scripting import PlanFollower
 
-TOY_POLICY = ObsLayout(ARM_TERMS + (ObsTerm("toy_position", "position"), ObsTerm("drawer_opening", "scalar"),
-                                    LAST_ACTION))  # 82, the release's
-DRAWER_POLICY = ObsLayout(ARM_TERMS + (
-    ObsTerm("toy_position", "position"), ObsTerm("handle_position", "position"),
-    ObsTerm("handle_rotation", "rotation"), ObsTerm("drawer_opening", "scalar"), LAST_ACTION))  # 94, the release's
-PRIVILEGED = (
-    ObsTerm("toy_rotation", "rotation"), ObsTerm("toy_linear_velocity", "velocity"),
-    ObsTerm("cabinet_position", "position"), ObsTerm("drawer_speed", "scalar"), ObsTerm("toy_in_drawer", "scalar"),
-    ObsTerm("toy_mass", "scalar"), ObsTerm("friction", "scalar"),
-)
 # The right arm's start: the pick-and-place ready pose's open hand, its palm 7 cm above its grasp of
 # the toy's nominal place with the fingers 45 degrees off the x-axis: half-way between grasping the
 # toy across its width and hooking the handle from above (fingers along x), so whichever arm holds
@@ -89,8 +78,9 @@ class DrawerInsertEnv(TaskEnv):
     scene = SCENE.name
     subtask_names = (TOY, DRAWER)  # toy: the right arm's in an unmirrored world
     obs_layout = TOY_POLICY
-    critic_layout = ObsLayout(TOY_POLICY.terms + PRIVILEGED)
-    subtask_layouts = {DRAWER: (DRAWER_POLICY, ObsLayout(DRAWER_POLICY.terms + PRIVILEGED))}
+    critic_layout = TOY_CRITIC
+    subtask_layouts = {DRAWER: (DRAWER_POLICY, DRAWER_CRITIC)}
+    obs_columns = kernels.DrawerColumns
     student_layout = StudentLayout(ARM_BLOCK, ("toy_position", "drawer_opening", "handle_position", "handle_rotation"))
     reward_table = REWARDS
 
@@ -166,7 +156,7 @@ class DrawerInsertEnv(TaskEnv):
         wp.launch(kernels.drawer_observations, dim=(self.num_envs, self.num_subtasks), device=self.wp_device,
                   inputs=[self.view, self.layout, sim.coords_per_world, sim.dofs_per_world, self.subtask_agent_wp,
                           self.last_actions, self.cabinet_pose, self.in_drawer, self.object_params,
-                          self.observation_noise()],
+                          self.observation_noise(), self.columns],
                   outputs=[obs, critic])
 
     def _task_evaluate(self) -> None:

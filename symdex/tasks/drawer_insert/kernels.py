@@ -28,6 +28,7 @@ from ...kernels.terms import (
     write_arm_actions,
     write_arm_block,
 )
+from ..observations import ABSENT, ARM_TERMS, LAST_ACTION, ObsLayout, ObsTerm, column_struct
 from ..rewards import Penalty, RewardTable, RewardTerm
 
 TOY, DRAWER = "toy", "drawer"
@@ -52,6 +53,20 @@ REWARDS = RewardTable(
                               "success", "energy", "collision")
 TermValues = REWARDS.vector
 NUM_TERMS = wp.constant(len(REWARDS.names))
+
+TOY_POLICY = ObsLayout(ARM_TERMS + (ObsTerm("toy_position", "position"), ObsTerm("drawer_opening", "scalar"),
+                                    LAST_ACTION))  # 82, the release's
+DRAWER_POLICY = ObsLayout(ARM_TERMS + (
+    ObsTerm("toy_position", "position"), ObsTerm("handle_position", "position"),
+    ObsTerm("handle_rotation", "rotation"), ObsTerm("drawer_opening", "scalar"), LAST_ACTION))  # 94, the release's
+PRIVILEGED = (
+    ObsTerm("toy_rotation", "rotation"), ObsTerm("toy_linear_velocity", "velocity"),
+    ObsTerm("cabinet_position", "position"), ObsTerm("drawer_speed", "scalar"), ObsTerm("toy_in_drawer", "scalar"),
+    ObsTerm("toy_mass", "scalar"), ObsTerm("friction", "scalar"),
+)
+TOY_CRITIC = ObsLayout(TOY_POLICY.terms + PRIVILEGED)
+DRAWER_CRITIC = ObsLayout(DRAWER_POLICY.terms + PRIVILEGED)
+DrawerColumns = column_struct("DrawerColumns", __name__, TOY_CRITIC, DRAWER_CRITIC)
 
 
 @wp.struct
@@ -99,6 +114,7 @@ def drawer_observations(
     in_drawer: wp.array(dtype=bool),
     object_params: wp.array2d(dtype=float),  # (worlds, 1 + 1): the toy's mass, friction
     observation: ObservationNoise,
+    columns: wp.array(dtype=DrawerColumns),  # (subtasks,)
     obs: wp.array2d(dtype=float),
     critic: wp.array2d(dtype=float),
 ):
@@ -112,25 +128,27 @@ def drawer_observations(
     toy_p = body_position(view.body_q, toy) + object_noise(observation) * wp.vec3(
         2.0 * wp.randf(rng) - 1.0, 2.0 * wp.randf(rng) - 1.0, 2.0 * wp.randf(rng) - 1.0)
     opening = normalized_joint(drawer_opening(view, layout, w, coords_per_world), 0.0, layout.drawer_max)
-    c = write_arm_block(view, obs, row, 0, w, agent, layout.palm_body[agent], joint_noise(observation), rng)
-    c = write_vec3(obs, row, c, toy_p)
-    if k == 1:
+    cols = columns[k]
+    write_arm_block(view, obs, row, cols.palm_position, cols.palm_rotation, cols.joint_position, cols.joint_velocity,
+                    w, agent, layout.palm_body[agent], joint_noise(observation), rng)
+    write_vec3(obs, row, cols.toy_position, toy_p)
+    if cols.handle_position != ABSENT:  # the drawer subtask's
         handle_p, handle_r = handle_pose(view, layout, base)
-        c = write_vec3(obs, row, c, handle_p)
-        c = write_mat33(obs, row, c, handle_r)
-    obs[row, c] = opening
-    c = write_arm_actions(last_actions, obs, row, c + 1, w, agent, view.agent_dofs)
-    clip_policy_columns(obs, critic, row, c, observation.clip)
+        write_vec3(obs, row, cols.handle_position, handle_p)
+        write_mat33(obs, row, cols.handle_rotation, handle_r)
+    obs[row, cols.drawer_opening] = opening
+    write_arm_actions(last_actions, obs, row, cols.last_action, w, agent, view.agent_dofs)
+    clip_policy_columns(obs, critic, row, cols.policy_end, observation.clip)
     # Privileged: the toy's orientation and velocity, where the cabinet stands (the toy arm does not
     # observe it although it moves), the drawer's speed, whether the toy is in, the sampled physics.
-    cc = write_mat33(critic, row, c, body_rotation(view.body_q, toy))
-    cc = write_vec3(critic, row, cc, wp.spatial_top(view.body_qd[toy]))
-    cc = write_vec3(critic, row, cc, wp.transform_get_translation(cabinet[w]))
-    critic[row, cc] = view.joint_qd[w * dofs_per_world + layout.drawer_dof]
-    critic[row, cc + 1] = float(in_drawer[w])
-    critic[row, cc + 2] = object_params[w, 0]
-    critic[row, cc + 3] = object_params[w, 1]
-    clip_columns(critic, row, c, cc + 4, observation.clip)
+    write_mat33(critic, row, cols.toy_rotation, body_rotation(view.body_q, toy))
+    write_vec3(critic, row, cols.toy_linear_velocity, wp.spatial_top(view.body_qd[toy]))
+    write_vec3(critic, row, cols.cabinet_position, wp.transform_get_translation(cabinet[w]))
+    critic[row, cols.drawer_speed] = view.joint_qd[w * dofs_per_world + layout.drawer_dof]
+    critic[row, cols.toy_in_drawer] = float(in_drawer[w])
+    critic[row, cols.toy_mass] = object_params[w, 0]
+    critic[row, cols.friction] = object_params[w, 1]
+    clip_columns(critic, row, cols.policy_end, cols.critic_end, observation.clip)
 
 
 @wp.func

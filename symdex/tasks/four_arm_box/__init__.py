@@ -49,27 +49,17 @@ from ...sim.scene_description import CLEARANCE
 from ...sim.simulation import SimConfig, SolverConfig
 from ..base import EnvConfig, Targets, TaskEnv
 from ..objects import RandomizedObjects
-from ..observations import ARM_TERMS, LAST_ACTION, PALM_SURFACE_POINT, ObsLayout, ObsTerm
+from ..observations import PALM_SURFACE_POINT
 from ..table_clean.scene import CUBE_HALF
 from . import kernels
-from .kernels import FLAP, FLAP_A, FLAP_B, PICK, PLACE_FIRST, PLACE_SECOND, REWARDS
+from .kernels import (FLAP, FLAP_A, FLAP_B, FLAP_CRITIC, FLAP_POLICY, PICK, PICK_CRITIC, PICK_POLICY, PLACE_FIRST,
+                      PLACE_SECOND, REWARDS)
 from .scene import BOX_INNER_HALF, FLAP_THICKNESS, FOUR_ARM_BOX_MASS, FOUR_ARM_BOX_OUTER, SCENE
 
 if TYPE_CHECKING:
     from ...sim.simulation import Simulation
     from ..scripting import PlanFollower
 
-PICK_POLICY = ObsLayout(ARM_TERMS + (ObsTerm("cube_position", "position"), ObsTerm("box_position", "position"),
-                                     ObsTerm("goal_point", "position"), LAST_ACTION))  # 87
-FLAP_POLICY = ObsLayout(ARM_TERMS + (ObsTerm("flap_point", "position"), ObsTerm("flap_angle", "scalar"),
-                                     ObsTerm("box_position", "position"), ObsTerm("cubes_placed", "scalar"),
-                                     LAST_ACTION))  # 86
-PRIVILEGED = (
-    ObsTerm("cube_a_position", "position"), ObsTerm("cube_b_position", "position"),
-    ObsTerm("box_rotation", "rotation"), ObsTerm("flap_a_angle", "scalar"), ObsTerm("flap_b_angle", "scalar"),
-    ObsTerm("first_placed", "scalar"), ObsTerm("second_placed", "scalar"), ObsTerm("cube_a_mass", "scalar"),
-    ObsTerm("cube_b_mass", "scalar"), ObsTerm("friction", "scalar"),
-)
 FLAP_POINT = (0.0, 0.08, FLAP_THICKNESS)  # the push point on a flap's outer face, 8 cm from its hinge (flap frame)
 SUBTASKS = (PLACE_FIRST, FLAP_A, PLACE_SECOND, FLAP_B)  # subtask k is arm k's in an untransformed world
 # Arm 0 as a picker: palm face down 7 cm above its grasp of the nominal cube_a, fingers along +y
@@ -143,8 +133,9 @@ class FourArmBoxEnv(TaskEnv):
     space = quarter_turn_z()
     subtask_names = SUBTASKS
     obs_layout = PICK_POLICY
-    critic_layout = ObsLayout(PICK_POLICY.terms + PRIVILEGED)
-    subtask_layouts = {name: (FLAP_POLICY, ObsLayout(FLAP_POLICY.terms + PRIVILEGED)) for name in (FLAP_A, FLAP_B)}
+    critic_layout = PICK_CRITIC
+    subtask_layouts = {name: (FLAP_POLICY, FLAP_CRITIC) for name in (FLAP_A, FLAP_B)}
+    obs_columns = kernels.FourArmColumns
     reward_table = REWARDS
 
     def __init__(self, config: FourArmBoxConfig) -> None:
@@ -238,7 +229,8 @@ class FourArmBoxEnv(TaskEnv):
     def _task_observations(self, obs: wp.array, critic: wp.array) -> None:
         wp.launch(kernels.four_arm_observations, dim=(self.num_envs, self.num_subtasks), device=self.wp_device,
                   inputs=[self.view, self.layout, self.sim.coords_per_world, self.subtask_agent_wp, self.last_actions,
-                          self.goal_point, self.wait_point, self.placed, self.object_params, self.observation_noise()],
+                          self.goal_point, self.wait_point, self.placed, self.object_params, self.observation_noise(),
+                          self.columns],
                   outputs=[obs, critic])
 
     def _task_evaluate(self) -> None:

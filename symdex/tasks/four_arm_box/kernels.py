@@ -30,6 +30,7 @@ from ...kernels.terms import (
     write_arm_actions,
     write_arm_block,
 )
+from ..observations import ARM_TERMS, LAST_ACTION, ObsLayout, ObsTerm, column_struct
 from ..rewards import Penalty, RewardTable, RewardTerm
 
 PLACE_FIRST, FLAP_A, PLACE_SECOND, FLAP_B = "place_first", "flap_a", "place_second", "flap_b"
@@ -56,6 +57,21 @@ REWARDS = RewardTable(
                               "flap_close", "flap_shut", "success", "energy", "collision")
 TermValues = REWARDS.vector
 NUM_TERMS = wp.constant(len(REWARDS.names))
+
+PICK_POLICY = ObsLayout(ARM_TERMS + (ObsTerm("cube_position", "position"), ObsTerm("box_position", "position"),
+                                     ObsTerm("goal_point", "position"), LAST_ACTION))  # 87
+FLAP_POLICY = ObsLayout(ARM_TERMS + (ObsTerm("flap_point", "position"), ObsTerm("flap_angle", "scalar"),
+                                     ObsTerm("box_position", "position"), ObsTerm("cubes_placed", "scalar"),
+                                     LAST_ACTION))  # 86
+PRIVILEGED = (
+    ObsTerm("cube_a_position", "position"), ObsTerm("cube_b_position", "position"),
+    ObsTerm("box_rotation", "rotation"), ObsTerm("flap_a_angle", "scalar"), ObsTerm("flap_b_angle", "scalar"),
+    ObsTerm("first_placed", "scalar"), ObsTerm("second_placed", "scalar"), ObsTerm("cube_a_mass", "scalar"),
+    ObsTerm("cube_b_mass", "scalar"), ObsTerm("friction", "scalar"),
+)
+PICK_CRITIC = ObsLayout(PICK_POLICY.terms + PRIVILEGED)
+FLAP_CRITIC = ObsLayout(FLAP_POLICY.terms + PRIVILEGED)
+FourArmColumns = column_struct("FourArmColumns", __name__, PICK_CRITIC, FLAP_CRITIC)
 PLACED_STEPS = wp.constant(3)  # steps a cube must count as placed before it is "placed" (table-clean's)
 PICK = wp.constant(0)  # a subtask's role
 FLAP = wp.constant(1)
@@ -153,6 +169,7 @@ def four_arm_observations(
     placed: wp.array2d(dtype=int),
     object_params: wp.array2d(dtype=float),  # (worlds, 3 + 1): cube masses, the box's, friction
     observation: ObservationNoise,
+    columns: wp.array(dtype=FourArmColumns),  # (subtasks,)
     obs: wp.array2d(dtype=float),
     critic: wp.array2d(dtype=float),
 ):
@@ -172,29 +189,35 @@ def four_arm_observations(
     else:
         seen = flap_push_point(view, layout, base, item)
     seen = seen + noise * wp.vec3(2.0 * wp.randf(rng) - 1.0, 2.0 * wp.randf(rng) - 1.0, 2.0 * wp.randf(rng) - 1.0)
-    c = write_arm_block(view, obs, row, 0, w, agent, layout.palm_body[agent], joint_noise(observation), rng)
-    c = write_vec3(obs, row, c, seen)
+    cols = columns[k]
+    write_arm_block(view, obs, row, cols.palm_position, cols.palm_rotation, cols.joint_position, cols.joint_velocity,
+                    w, agent, layout.palm_body[agent], joint_noise(observation), rng)
+    write_vec3(obs, row, cols.box_position, box_p)
     if layout.role[k] == PICK:
-        c = write_vec3(obs, row, c, box_p)
-        c = write_vec3(obs, row, c, cube_goal(layout, w, item, placed, goal_point, wait_point))
+        write_vec3(obs, row, cols.cube_position, seen)
+        write_vec3(obs, row, cols.goal_point, cube_goal(layout, w, item, placed, goal_point, wait_point))
     else:
-        obs[row, c] = normalized_joint(flap_angle(view, layout, w, coords_per_world, item), 0.0, layout.flap_open)
-        c = write_vec3(obs, row, c + 1, box_p)
-        obs[row, c] = placed_flag(placed, w, 0) * placed_flag(placed, w, 1)
-        c = c + 1
-    c = write_arm_actions(last_actions, obs, row, c, w, agent, view.agent_dofs)
-    clip_policy_columns(obs, critic, row, c, observation.clip)
+        write_vec3(obs, row, cols.flap_point, seen)
+        obs[row, cols.flap_angle] = normalized_joint(flap_angle(view, layout, w, coords_per_world, item), 0.0,
+                                                     layout.flap_open)
+        obs[row, cols.cubes_placed] = placed_flag(placed, w, 0) * placed_flag(placed, w, 1)
+    write_arm_actions(last_actions, obs, row, cols.last_action, w, agent, view.agent_dofs)
+    clip_policy_columns(obs, critic, row, cols.policy_end, observation.clip)
     # Privileged, the same for every subtask: both cubes, the box's orientation, both flaps, the
     # counters' state, the sampled physics.
-    cc = write_vec3(critic, row, c, body_position(body_q, base + layout.cube_body[0]))
-    cc = write_vec3(critic, row, cc, body_position(body_q, base + layout.cube_body[1]))
-    cc = write_mat33(critic, row, cc, body_rotation(body_q, base + layout.box_body))
-    for f in range(2):
-        critic[row, cc + f] = normalized_joint(flap_angle(view, layout, w, coords_per_world, f), 0.0, layout.flap_open)
-        critic[row, cc + 2 + f] = placed_flag(placed, w, f)
-        critic[row, cc + 4 + f] = object_params[w, f]
-    critic[row, cc + 6] = object_params[w, object_params.shape[1] - 1]
-    clip_columns(critic, row, c, cc + 7, observation.clip)
+    write_vec3(critic, row, cols.cube_a_position, body_position(body_q, base + layout.cube_body[0]))
+    write_vec3(critic, row, cols.cube_b_position, body_position(body_q, base + layout.cube_body[1]))
+    write_mat33(critic, row, cols.box_rotation, body_rotation(body_q, base + layout.box_body))
+    critic[row, cols.flap_a_angle] = normalized_joint(flap_angle(view, layout, w, coords_per_world, 0), 0.0,
+                                                      layout.flap_open)
+    critic[row, cols.flap_b_angle] = normalized_joint(flap_angle(view, layout, w, coords_per_world, 1), 0.0,
+                                                      layout.flap_open)
+    critic[row, cols.first_placed] = placed_flag(placed, w, 0)
+    critic[row, cols.second_placed] = placed_flag(placed, w, 1)
+    critic[row, cols.cube_a_mass] = object_params[w, 0]
+    critic[row, cols.cube_b_mass] = object_params[w, 1]
+    critic[row, cols.friction] = object_params[w, object_params.shape[1] - 1]
+    clip_columns(critic, row, cols.policy_end, cols.critic_end, observation.clip)
 
 
 @wp.func

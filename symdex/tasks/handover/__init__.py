@@ -37,24 +37,14 @@ import warp as wp
 from ..base import EnvConfig, Targets, TaskEnv
 from ..objects import RandomizedObjects
 from ..global_view import ARM_BLOCK, StudentLayout
-from ..observations import ARM_TERMS, LAST_ACTION, ObsLayout, ObsTerm
 from . import kernels
-from .kernels import GIVER, RECEIVER, REWARDS
+from .kernels import CRITIC, GIVER, POLICY, RECEIVER, REWARDS
 from .scene import BOTTLE_REST, SCENE
 
 if TYPE_CHECKING:
     from ...sim.simulation import Simulation
     from ..scripting import PlanFollower
 
-POLICY = ObsLayout(ARM_TERMS + (
-    ObsTerm("bottle_position", "position"), ObsTerm("bottle_rotation", "rotation"),
-    ObsTerm("handover_position", "position"), ObsTerm("handover_rotation", "rotation"), LAST_ACTION))  # 102
-PRIVILEGED = (
-    ObsTerm("bottle_linear_velocity", "velocity"), ObsTerm("bottle_angular_velocity", "angular_velocity"),
-    ObsTerm("other_palm_position", "position"), ObsTerm("at_handover_steps", "scalar"),
-    ObsTerm("reach_middle", "scalar"), ObsTerm("success_steps", "scalar"), ObsTerm("bottle_mass", "scalar"),
-    ObsTerm("friction", "scalar"),
-)
 # Frames of the untransformed world (rotations as matrices, columns the frame's axes). H: the
 # bottle's axis along +y, towards the receiver (the release's roll -pi/2). K: the receiver's palm
 # facing down (its grasping side, palm x, along -z), the fingers (palm z) along +x (the release's
@@ -134,7 +124,8 @@ class HandoverEnv(TaskEnv):
     scene = SCENE.name
     subtask_names = (GIVER, RECEIVER)  # giver: the right arm's in an unmirrored world
     obs_layout = POLICY
-    critic_layout = ObsLayout(POLICY.terms + PRIVILEGED)
+    critic_layout = CRITIC
+    obs_columns = kernels.HandoverColumns
     student_layout = StudentLayout(ARM_BLOCK, ("bottle_position", "bottle_rotation", "handover_position",
                                                "handover_rotation"))
     reward_table = REWARDS
@@ -195,7 +186,7 @@ class HandoverEnv(TaskEnv):
         wp.launch(kernels.handover_observations, dim=(self.num_envs, self.num_subtasks), device=self.wp_device,
                   inputs=[self.view, self.layout, self.subtask_agent_wp, self.element, self.group_view,
                           self.last_actions, self.at_handover_steps, self.reach_middle, self.success_steps,
-                          self.object_params, self.observation_noise()],
+                          self.object_params, self.observation_noise(), self.columns],
                   outputs=[obs, critic])
 
     def _task_evaluate(self) -> None:

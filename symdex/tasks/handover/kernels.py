@@ -37,6 +37,7 @@ from ...kernels.terms import (
     write_arm_actions,
     write_arm_block,
 )
+from ..observations import ARM_TERMS, LAST_ACTION, ObsLayout, ObsTerm, column_struct
 from ..rewards import Penalty, RewardTable, RewardTerm
 
 GIVER, RECEIVER = "giver", "receiver"
@@ -67,6 +68,18 @@ REWARDS = RewardTable(
     "reach_top", "hold_at_handover", "axis_at_handover", "grasp_at_handover", "success", "energy", "collision")
 TermValues = REWARDS.vector
 NUM_TERMS = wp.constant(len(REWARDS.names))
+
+POLICY = ObsLayout(ARM_TERMS + (
+    ObsTerm("bottle_position", "position"), ObsTerm("bottle_rotation", "rotation"),
+    ObsTerm("handover_position", "position"), ObsTerm("handover_rotation", "rotation"), LAST_ACTION))  # 102
+CRITIC = ObsLayout(POLICY.terms + (
+    ObsTerm("bottle_linear_velocity", "velocity"), ObsTerm("bottle_angular_velocity", "angular_velocity"),
+    ObsTerm("other_palm_position", "position"), ObsTerm("at_handover_steps", "scalar"),
+    ObsTerm("reach_middle", "scalar"), ObsTerm("success_steps", "scalar"), ObsTerm("bottle_mass", "scalar"),
+    ObsTerm("friction", "scalar"),
+))
+HandoverColumns = column_struct("HandoverColumns", __name__, POLICY, CRITIC)
+
 # The release's gates on its counters: the bottle counts as passed on (reach_middle grows) while it
 # has been at H for PASS_STEPS consecutive steps; the giver is paid for letting go and retreating
 # once it has counted LET_GO_STEPS such steps (and, unlike the release, the receiver holds the
@@ -154,6 +167,7 @@ def handover_observations(
     success_steps: wp.array(dtype=int),
     object_params: wp.array2d(dtype=float),  # (worlds, 1 + 1): the bottle's mass, friction
     observation: ObservationNoise,
+    columns: wp.array(dtype=HandoverColumns),  # (subtasks,)
     obs: wp.array2d(dtype=float),
     critic: wp.array2d(dtype=float),
 ):
@@ -169,25 +183,27 @@ def handover_observations(
     bottle_p = body_position(view.body_q, bottle) + object_noise(observation) * wp.vec3(
         2.0 * wp.randf(rng) - 1.0, 2.0 * wp.randf(rng) - 1.0, 2.0 * wp.randf(rng) - 1.0)
     goal_p, goal_r = world_frame(group, element[w], layout.handover_point, layout.handover_rotation)
-    c = write_arm_block(view, obs, row, 0, w, agent, layout.palm_body[agent], joint_noise(observation), rng)
-    c = write_vec3(obs, row, c, bottle_p)
-    c = write_mat33(obs, row, c, body_rotation(view.body_q, bottle))
-    c = write_vec3(obs, row, c, goal_p)
-    c = write_mat33(obs, row, c, goal_r)
-    c = write_arm_actions(last_actions, obs, row, c, w, agent, view.agent_dofs)
-    clip_policy_columns(obs, critic, row, c, observation.clip)
+    cols = columns[k]
+    write_arm_block(view, obs, row, cols.palm_position, cols.palm_rotation, cols.joint_position, cols.joint_velocity,
+                    w, agent, layout.palm_body[agent], joint_noise(observation), rng)
+    write_vec3(obs, row, cols.bottle_position, bottle_p)
+    write_mat33(obs, row, cols.bottle_rotation, body_rotation(view.body_q, bottle))
+    write_vec3(obs, row, cols.handover_position, goal_p)
+    write_mat33(obs, row, cols.handover_rotation, goal_r)
+    write_arm_actions(last_actions, obs, row, cols.last_action, w, agent, view.agent_dofs)
+    clip_policy_columns(obs, critic, row, cols.policy_end, observation.clip)
     # Privileged: the bottle's twist, the other palm, the counters the rewards are gated on, the
     # sampled physics.
     twist = view.body_qd[bottle]
-    cc = write_vec3(critic, row, c, wp.spatial_top(twist))
-    cc = write_vec3(critic, row, cc, wp.spatial_bottom(twist))
-    cc = write_vec3(critic, row, cc, body_position(view.body_q, base + layout.palm_body[1 - agent]))
-    critic[row, cc] = scaled_count(at_handover_steps[w])
-    critic[row, cc + 1] = scaled_count(reach_middle[w])
-    critic[row, cc + 2] = scaled_count(success_steps[w])
-    critic[row, cc + 3] = object_params[w, 0]
-    critic[row, cc + 4] = object_params[w, 1]
-    clip_columns(critic, row, c, cc + 5, observation.clip)
+    write_vec3(critic, row, cols.bottle_linear_velocity, wp.spatial_top(twist))
+    write_vec3(critic, row, cols.bottle_angular_velocity, wp.spatial_bottom(twist))
+    write_vec3(critic, row, cols.other_palm_position, body_position(view.body_q, base + layout.palm_body[1 - agent]))
+    critic[row, cols.at_handover_steps] = scaled_count(at_handover_steps[w])
+    critic[row, cols.reach_middle] = scaled_count(reach_middle[w])
+    critic[row, cols.success_steps] = scaled_count(success_steps[w])
+    critic[row, cols.bottle_mass] = object_params[w, 0]
+    critic[row, cols.friction] = object_params[w, 1]
+    clip_columns(critic, row, cols.policy_end, cols.critic_end, observation.clip)
 
 
 @wp.kernel

@@ -21,23 +21,14 @@ from ...sim.scene_description import CLEARANCE
 from ..base import READY_Q, EnvConfig, Targets, TaskEnv
 from ..objects import RandomizedObjects
 from ..global_view import ARM_BLOCK, StudentLayout
-from ..observations import ARM_TERMS, LAST_ACTION, ObsLayout, ObsTerm
 from . import kernels
-from .kernels import FIRST, REWARDS, SECOND
+from .kernels import FIRST, FIRST_CRITIC, FIRST_POLICY, REWARDS, SECOND, SECOND_CRITIC, SECOND_POLICY
 from .scene import CUBE_HALF, SCENE, TOTE_INNER_HALF, TOTE_MASS, TOTE_RIM
 
 if TYPE_CHECKING:
     from ...sim.simulation import Simulation
     from ..scripting import PlanFollower
 
-OWN = (ObsTerm("cube_position", "position"), ObsTerm("tote_position", "position"))
-PRIVILEGED = (
-    ObsTerm("cube_rotation", "rotation"), ObsTerm("cube_linear_velocity", "velocity"),
-    ObsTerm("other_cube_position", "position"), ObsTerm("own_cube_placed", "scalar"),
-    ObsTerm("first_cube_placed", "scalar"), ObsTerm("cube_mass", "scalar"), ObsTerm("friction", "scalar"),
-)
-FIRST_POLICY = ObsLayout(ARM_TERMS + OWN + (LAST_ACTION,))  # 84, the release's
-SECOND_POLICY = ObsLayout(ARM_TERMS + OWN + (ObsTerm("goal_point", "position"), LAST_ACTION))  # 87
 TableCleanRewards = REWARDS.config_class("TableCleanRewards", "Table-clean's reward weights per policy step.")
 
 
@@ -82,8 +73,9 @@ class TableCleanEnv(TaskEnv):
     scene = SCENE.name
     subtask_names = (FIRST, SECOND)  # first: the right arm's in an unmirrored world
     obs_layout = FIRST_POLICY
-    critic_layout = ObsLayout(FIRST_POLICY.terms + PRIVILEGED)
-    subtask_layouts = {SECOND: (SECOND_POLICY, ObsLayout(SECOND_POLICY.terms + PRIVILEGED))}
+    critic_layout = FIRST_CRITIC
+    subtask_layouts = {SECOND: (SECOND_POLICY, SECOND_CRITIC)}
+    obs_columns = kernels.TableCleanColumns
     # Each arm's cube is the one on its side, whichever slot the arm holds.
     student_layout = StudentLayout(ARM_BLOCK + ("cube_position",), ("tote_position", "goal_point"))
     reward_table = REWARDS
@@ -152,7 +144,8 @@ class TableCleanEnv(TaskEnv):
     def _task_observations(self, obs: wp.array, critic: wp.array) -> None:
         wp.launch(kernels.table_clean_observations, dim=(self.num_envs, self.num_subtasks), device=self.wp_device,
                   inputs=[self.view, self.layout, self.subtask_agent_wp, self.last_actions, self.tote_point,
-                          self.wait_point, self.placed, self.object_params, self.observation_noise()],
+                          self.wait_point, self.placed, self.object_params, self.observation_noise(),
+                          self.columns],
                   outputs=[obs, critic])
 
     def _task_evaluate(self) -> None:

@@ -28,6 +28,7 @@ from ...kernels.terms import (
     write_arm_actions,
     write_arm_block,
 )
+from ..observations import ABSENT, ARM_TERMS, LAST_ACTION, ObsLayout, ObsTerm, column_struct
 from ..rewards import Penalty, RewardTable, RewardTerm
 
 FIRST, SECOND = "first", "second"
@@ -50,6 +51,18 @@ REACH, LIFT, TO_TOTE, TO_WAIT, TO_TOTE_AFTER_FIRST, PLACED, RETREAT, ENERGY, COL
     "reach", "lift", "to_tote", "to_wait", "to_tote_after_first", "placed", "retreat", "energy", "collision")
 TermValues = REWARDS.vector
 NUM_TERMS = wp.constant(len(REWARDS.names))
+
+OWN = (ObsTerm("cube_position", "position"), ObsTerm("tote_position", "position"))
+PRIVILEGED = (
+    ObsTerm("cube_rotation", "rotation"), ObsTerm("cube_linear_velocity", "velocity"),
+    ObsTerm("other_cube_position", "position"), ObsTerm("own_cube_placed", "scalar"),
+    ObsTerm("first_cube_placed", "scalar"), ObsTerm("cube_mass", "scalar"), ObsTerm("friction", "scalar"),
+)
+FIRST_POLICY = ObsLayout(ARM_TERMS + OWN + (LAST_ACTION,))  # 84, the release's
+SECOND_POLICY = ObsLayout(ARM_TERMS + OWN + (ObsTerm("goal_point", "position"), LAST_ACTION))  # 87
+FIRST_CRITIC = ObsLayout(FIRST_POLICY.terms + PRIVILEGED)
+SECOND_CRITIC = ObsLayout(SECOND_POLICY.terms + PRIVILEGED)
+TableCleanColumns = column_struct("TableCleanColumns", __name__, FIRST_CRITIC, SECOND_CRITIC)
 PLACED_STEPS = wp.constant(3)  # steps a cube must count as placed before it is "placed" (the release's)
 
 
@@ -116,6 +129,7 @@ def table_clean_observations(
     placed: wp.array2d(dtype=int),
     object_params: wp.array2d(dtype=float),  # (worlds, 3 + 1): masses, then friction
     observation: ObservationNoise,
+    columns: wp.array(dtype=TableCleanColumns),  # (subtasks,)
     obs: wp.array2d(dtype=float),
     critic: wp.array2d(dtype=float),
 ):
@@ -132,29 +146,31 @@ def table_clean_observations(
         2.0 * wp.randf(rng) - 1.0, 2.0 * wp.randf(rng) - 1.0, 2.0 * wp.randf(rng) - 1.0)
     tote_p = body_position(body_q, base + layout.tote_body) + noise * wp.vec3(
         2.0 * wp.randf(rng) - 1.0, 2.0 * wp.randf(rng) - 1.0, 0.0)
-    c = write_arm_block(view, obs, row, 0, w, agent, layout.palm_body[agent], joint_noise(observation), rng)
-    c = write_vec3(obs, row, c, cube_p)
-    c = write_vec3(obs, row, c, tote_p)
-    if k == 1:
-        c = write_vec3(obs, row, c, goal_point(placed[w, 0], tote_point[w], wait_point[w]))
-    c = write_arm_actions(last_actions, obs, row, c, w, agent, view.agent_dofs)
-    clip_policy_columns(obs, critic, row, c, observation.clip)
+    cols = columns[k]
+    write_arm_block(view, obs, row, cols.palm_position, cols.palm_rotation, cols.joint_position, cols.joint_velocity,
+                    w, agent, layout.palm_body[agent], joint_noise(observation), rng)
+    write_vec3(obs, row, cols.cube_position, cube_p)
+    write_vec3(obs, row, cols.tote_position, tote_p)
+    if cols.goal_point != ABSENT:  # the second subtask's
+        write_vec3(obs, row, cols.goal_point, goal_point(placed[w, 0], tote_point[w], wait_point[w]))
+    write_arm_actions(last_actions, obs, row, cols.last_action, w, agent, view.agent_dofs)
+    clip_policy_columns(obs, critic, row, cols.policy_end, observation.clip)
     # Privileged: the own cube's orientation and velocity, the other cube, the counters' state, the
     # sampled physics.
-    cc = write_mat33(critic, row, c, body_rotation(body_q, cube))
-    cc = write_vec3(critic, row, cc, wp.spatial_top(view.body_qd[cube]))
-    cc = write_vec3(critic, row, cc, body_position(body_q, base + layout.cube_body[1 - k]))
+    write_mat33(critic, row, cols.cube_rotation, body_rotation(body_q, cube))
+    write_vec3(critic, row, cols.cube_linear_velocity, wp.spatial_top(view.body_qd[cube]))
+    write_vec3(critic, row, cols.other_cube_position, body_position(body_q, base + layout.cube_body[1 - k]))
     own_placed = float(0.0)
     first_placed = float(0.0)
     if placed[w, k] >= PLACED_STEPS:
         own_placed = 1.0
     if placed[w, 0] >= PLACED_STEPS:
         first_placed = 1.0
-    critic[row, cc] = own_placed
-    critic[row, cc + 1] = first_placed
-    critic[row, cc + 2] = object_params[w, k]
-    critic[row, cc + 3] = object_params[w, object_params.shape[1] - 1]
-    clip_columns(critic, row, c, cc + 4, observation.clip)
+    critic[row, cols.own_cube_placed] = own_placed
+    critic[row, cols.first_cube_placed] = first_placed
+    critic[row, cols.cube_mass] = object_params[w, k]
+    critic[row, cols.friction] = object_params[w, object_params.shape[1] - 1]
+    clip_columns(critic, row, cols.policy_end, cols.critic_end, observation.clip)
 
 
 @wp.func

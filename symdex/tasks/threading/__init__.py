@@ -27,22 +27,15 @@ import warp as wp
 from ..base import READY_Q, EnvConfig, Targets, TaskEnv
 from ..objects import RandomizedObjects
 from ..global_view import ARM_BLOCK, StudentLayout
-from ..observations import ARM_TERMS, LAST_ACTION, PALM_SURFACE_POINT, ObsLayout, ObsTerm
+from ..observations import PALM_SURFACE_POINT
 from . import kernels
-from .kernels import CUBE, DRILL, REWARDS
+from .kernels import CRITIC, CUBE, DRILL, POLICY, REWARDS
 from .scene import CUBE_REST, DRILL_MASS, DRILL_REST, HOUSING, PIN_TIP, SCENE
 
 if TYPE_CHECKING:
     from ...sim.simulation import Simulation
     from ..scripting import PlanFollower
 
-POLICY = ObsLayout(ARM_TERMS + (
-    ObsTerm("cube_position", "position"), ObsTerm("cube_rotation", "rotation"),
-    ObsTerm("drill_position", "position"), ObsTerm("drill_rotation", "rotation"), LAST_ACTION))  # 102, the release's
-CRITIC = ObsLayout(POLICY.terms + (
-    ObsTerm("cube_linear_velocity", "velocity"), ObsTerm("drill_linear_velocity", "velocity"),
-    ObsTerm("pin_tip", "position"), ObsTerm("cube_mass", "scalar"), ObsTerm("drill_mass", "scalar"),
-    ObsTerm("friction", "scalar")))
 ROLLED = (-math.sqrt(0.5), 0.0, 0.0, math.sqrt(0.5))  # x, y, z, w: the cube on its side, its hole along +y
 QUARTER = (0.0, 0.0, math.sqrt(0.5), math.sqrt(0.5))  # the drill turned to point its pin at -y
 # The right palm's top grasp of the housing (columns: palm x, y, z in the drill frame): its grasping
@@ -114,6 +107,7 @@ class ThreadingEnv(TaskEnv):
     subtask_names = (CUBE, DRILL)  # cube: the right arm's in an unmirrored world
     obs_layout = POLICY
     critic_layout = CRITIC
+    obs_columns = kernels.ThreadingColumns
     student_layout = StudentLayout(ARM_BLOCK, ("cube_position", "cube_rotation", "drill_position", "drill_rotation"))
     reward_table = REWARDS
 
@@ -168,7 +162,7 @@ class ThreadingEnv(TaskEnv):
     def _task_observations(self, obs: wp.array, critic: wp.array) -> None:
         wp.launch(kernels.threading_observations, dim=(self.num_envs, self.num_subtasks), device=self.wp_device,
                   inputs=[self.view, self.layout, self.subtask_agent_wp, self.last_actions, self.object_params,
-                          self.observation_noise()],
+                          self.observation_noise(), self.columns],
                   outputs=[obs, critic])
 
     def _task_evaluate(self) -> None:

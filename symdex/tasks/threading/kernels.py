@@ -30,6 +30,7 @@ from ...kernels.terms import (
     write_arm_actions,
     write_arm_block,
 )
+from ..observations import ARM_TERMS, LAST_ACTION, ObsLayout, ObsTerm, column_struct
 from ..rewards import Penalty, RewardTable, RewardTerm
 
 CUBE, DRILL = "cube", "drill"
@@ -62,6 +63,15 @@ REWARDS = RewardTable(
 TermValues = REWARDS.vector
 NUM_TERMS = wp.constant(len(REWARDS.names))
 
+POLICY = ObsLayout(ARM_TERMS + (
+    ObsTerm("cube_position", "position"), ObsTerm("cube_rotation", "rotation"),
+    ObsTerm("drill_position", "position"), ObsTerm("drill_rotation", "rotation"), LAST_ACTION))  # 102, the release's
+CRITIC = ObsLayout(POLICY.terms + (
+    ObsTerm("cube_linear_velocity", "velocity"), ObsTerm("drill_linear_velocity", "velocity"),
+    ObsTerm("pin_tip", "position"), ObsTerm("cube_mass", "scalar"), ObsTerm("drill_mass", "scalar"),
+    ObsTerm("friction", "scalar")))
+ThreadingColumns = column_struct("ThreadingColumns", __name__, POLICY, CRITIC)
+
 
 @wp.struct
 class ThreadingLayout:
@@ -90,6 +100,7 @@ def threading_observations(
     last_actions: wp.array2d(dtype=float),
     object_params: wp.array2d(dtype=float),  # (worlds, 2 + 1): cube mass, drill mass, friction
     observation: ObservationNoise,
+    columns: wp.array(dtype=ThreadingColumns),  # (subtasks,)
     obs: wp.array2d(dtype=float),
     critic: wp.array2d(dtype=float),
 ):
@@ -105,22 +116,24 @@ def threading_observations(
         2.0 * wp.randf(rng) - 1.0, 2.0 * wp.randf(rng) - 1.0, 2.0 * wp.randf(rng) - 1.0)
     drill_p = body_position(view.body_q, drill) + noise * wp.vec3(
         2.0 * wp.randf(rng) - 1.0, 2.0 * wp.randf(rng) - 1.0, 2.0 * wp.randf(rng) - 1.0)
-    c = write_arm_block(view, obs, row, 0, w, agent, layout.palm_body[agent],
-                        joint_noise(observation), rng)
-    c = write_vec3(obs, row, c, cube_p)
-    c = write_mat33(obs, row, c, body_rotation(view.body_q, cube))
-    c = write_vec3(obs, row, c, drill_p)
-    c = write_mat33(obs, row, c, body_rotation(view.body_q, drill))
-    c = write_arm_actions(last_actions, obs, row, c, w, agent, view.agent_dofs)
-    clip_policy_columns(obs, critic, row, c, observation.clip)
+    cols = columns[k]
+    write_arm_block(view, obs, row, cols.palm_position, cols.palm_rotation, cols.joint_position, cols.joint_velocity,
+                    w, agent, layout.palm_body[agent], joint_noise(observation), rng)
+    write_vec3(obs, row, cols.cube_position, cube_p)
+    write_mat33(obs, row, cols.cube_rotation, body_rotation(view.body_q, cube))
+    write_vec3(obs, row, cols.drill_position, drill_p)
+    write_mat33(obs, row, cols.drill_rotation, body_rotation(view.body_q, drill))
+    write_arm_actions(last_actions, obs, row, cols.last_action, w, agent, view.agent_dofs)
+    clip_policy_columns(obs, critic, row, cols.policy_end, observation.clip)
     # Privileged: both objects' velocities, the pin tip, the sampled physics.
-    cc = write_vec3(critic, row, c, wp.spatial_top(view.body_qd[cube]))
-    cc = write_vec3(critic, row, cc, wp.spatial_top(view.body_qd[drill]))
+    write_vec3(critic, row, cols.cube_linear_velocity, wp.spatial_top(view.body_qd[cube]))
+    write_vec3(critic, row, cols.drill_linear_velocity, wp.spatial_top(view.body_qd[drill]))
     tip = body_position(view.body_q, drill) + body_rotation(view.body_q, drill) * layout.pin_tip
-    cc = write_vec3(critic, row, cc, tip)
-    for i in range(3):
-        critic[row, cc + i] = object_params[w, i]
-    clip_columns(critic, row, c, cc + 3, observation.clip)
+    write_vec3(critic, row, cols.pin_tip, tip)
+    critic[row, cols.cube_mass] = object_params[w, 0]
+    critic[row, cols.drill_mass] = object_params[w, 1]
+    critic[row, cols.friction] = object_params[w, 2]
+    clip_columns(critic, row, cols.policy_end, cols.critic_end, observation.clip)
 
 
 @wp.func
