@@ -94,9 +94,10 @@ class TaskEnv(ABC):
     # Subtasks whose observations differ from (obs_layout, critic_layout): name -> (policy, critic).
     # Every subtask's rows live in one buffer as wide as the widest; each subtask sees its own columns.
     subtask_layouts: dict[str, tuple[ObsLayout, ObsLayout]] = {}
-    # The observation kernel's column struct (observations.column_struct over the layouts above):
-    # ``self.columns`` holds one per subtask, filled from its layouts, which the kernel writes by.
-    obs_columns: type
+    # The observation kernel's column struct, a wp.struct (observations.column_struct over the
+    # layouts above): ``self.columns`` holds one per subtask, filled from its layouts, which the
+    # kernel writes by.
+    obs_columns: object
     # What a global policy (a distilled student) reads of the policy observations, per arm and once
     # (tasks/global_view.py); None: the task offers no global view.
     student_layout: StudentLayout | None = None

@@ -81,6 +81,7 @@ BOWL_CRITIC = ObsLayout(BOWL_POLICY.terms + (
     ObsTerm("whisk_position", "position"), ObsTerm("bowl_angular_velocity", "angular_velocity"),
     ObsTerm("bowl_held", "scalar"), ObsTerm("friction", "scalar")))
 BowlStirColumns = column_struct("BowlStirColumns", __name__, BEATER_CRITIC, BOWL_CRITIC)
+
 NUM_BALLS = wp.constant(3)
 
 

@@ -72,6 +72,7 @@ PRIVILEGED = (
 PICK_CRITIC = ObsLayout(PICK_POLICY.terms + PRIVILEGED)
 FLAP_CRITIC = ObsLayout(FLAP_POLICY.terms + PRIVILEGED)
 FourArmColumns = column_struct("FourArmColumns", __name__, PICK_CRITIC, FLAP_CRITIC)
+
 PLACED_STEPS = wp.constant(3)  # steps a cube must count as placed before it is "placed" (table-clean's)
 PICK = wp.constant(0)  # a subtask's role
 FLAP = wp.constant(1)

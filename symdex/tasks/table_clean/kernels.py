@@ -63,6 +63,7 @@ SECOND_POLICY = ObsLayout(ARM_TERMS + OWN + (ObsTerm("goal_point", "position"), 
 FIRST_CRITIC = ObsLayout(FIRST_POLICY.terms + PRIVILEGED)
 SECOND_CRITIC = ObsLayout(SECOND_POLICY.terms + PRIVILEGED)
 TableCleanColumns = column_struct("TableCleanColumns", __name__, FIRST_CRITIC, SECOND_CRITIC)
+
 PLACED_STEPS = wp.constant(3)  # steps a cube must count as placed before it is "placed" (the release's)
 
 
