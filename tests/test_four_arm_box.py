@@ -1,12 +1,15 @@
-"""The four-arm box task: its flaps and rules, and a scripted solution that succeeds from each of the
-four rotations (C4), with the worlds staying rotated copies of one another through the contacts."""
+"""The four-arm box task: its observations against a NumPy reference, its flaps and rules, and a
+scripted solution that succeeds from each of the four rotations (C4), with the worlds staying rotated
+copies of one another through the contacts."""
 
 import numpy as np
 import pytest
 import torch
 
 from symdex.sim.simulation import SimConfig, Simulation, SolverConfig
-from symdex.tasks.four_arm_box import FourArmBoxConfig, FourArmBoxEnv, four_arm_env
+from symdex.sim.symmetry import rotation_matrices
+from symdex.tasks.four_arm_box import FLAP_POINT, FourArmBoxConfig, FourArmBoxEnv, four_arm_env
+from symdex.tasks.four_arm_box.kernels import PICK, PLACED_STEPS
 from symdex.tasks.four_arm_box.scene import FLAP_OPEN
 from symdex.tasks.four_arm_box.script import plan_world, scripted_solution, turn
 
@@ -81,6 +84,65 @@ def set_objects(env, cubes, flap_angles):
     sim.reset_device()
     env.tip_sensor.force_matrix.zero_()
     env.tip_sensor.total_force.zero_()
+
+
+def reference_terms(env, w, k):
+    """Subtask k's observation terms in world w by name, from the NumPy copies of the state (no
+    noise: stage 0)."""
+    sim, layout, d = env.sim, env.layout, env.agent_action_dim
+    body_q = sim.body_poses()[w].astype(np.float64)
+    agent = int(env.subtask_agent.numpy()[w, k])
+    own = np.arange(agent * d, agent * d + d)
+    lower, upper = sim.joint_limits()
+    joint_q, joint_qd = sim.state_0.joint_q.numpy(), sim.state_0.joint_qd.numpy()
+    flaps = 2 * joint_q[w * sim.coords_per_world + layout.flap_coord.numpy()] / layout.flap_open - 1
+    placed = env.placed.numpy()[w] >= PLACED_STEPS
+    palm, box = body_q[sim.robots[agent].palm_body], body_q[layout.box_body]
+    cubes = body_q[layout.cube_body.numpy(), :3]
+    params = env.object_params.numpy()[w]
+    terms = {"palm_position": palm[:3], "palm_rotation": rotation_matrices(palm[3:]).ravel(),
+             "joint_position": 2 * (joint_q[sim._robot_coords[w, own]] - lower[own]) / (upper[own] - lower[own]) - 1,
+             "joint_velocity": joint_qd[sim._robot_dofs[w, own]], "box_position": box[:3],
+             "last_action": env.last_actions.numpy()[w, own],
+             "cube_a_position": cubes[0], "cube_b_position": cubes[1],
+             "box_rotation": rotation_matrices(box[3:]).ravel(),
+             "flap_a_angle": flaps[0], "flap_b_angle": flaps[1], "first_placed": placed[0], "second_placed": placed[1],
+             "cube_a_mass": params[0], "cube_b_mass": params[1], "friction": params[-1]}
+    item = int(layout.item.numpy()[k])
+    if layout.role.numpy()[k] == PICK:
+        terms["cube_position"] = cubes[item]
+        waits = item == 1 and not placed[0]
+        terms["goal_point"] = env.wait_point.numpy()[w] if waits else env.goal_point.numpy()[w, item]
+    else:
+        flap = body_q[layout.flap_body.numpy()[item]]
+        terms["flap_point"] = flap[:3] + rotation_matrices(flap[3:]) @ FLAP_POINT
+        terms["flap_angle"] = flaps[item]
+        terms["cubes_placed"] = placed.all()
+    return {name: np.clip(np.atleast_1d(np.asarray(value, np.float64)), -env.cfg.obs_clip, env.cfg.obs_clip)
+            for name, value in terms.items()}
+
+
+def test_observations_match_the_numpy_reference(env):
+    """Every term of every subtask's policy and critic rows, by name, after a step of random actions
+    (the arms moving, the flaps' angles set apart) with the counters at each of their cases: no
+    cube placed, the first, both, the first still counting."""
+    env.set_curriculum_stage(0)
+    env.reset()
+    set_objects(env, env.initial_p.numpy()[:, :2], np.random.default_rng(2).uniform(0.0, 1.5, (env.num_envs, 2)))
+    env.step(torch.as_tensor(np.random.default_rng(1).uniform(-1, 1, (env.num_envs, env.num_actions)),
+                             dtype=torch.float32))
+    env.placed.assign(np.array([[0, 0], [PLACED_STEPS, 0], [PLACED_STEPS, PLACED_STEPS], [1, 0]], np.int32))
+    env._task_observations(env.obs, env.critic)
+    obs = env.get_observations()
+    for k, spec in enumerate(env.subtasks):
+        for kind, layout in zip(("policy", "critic"), env.layouts(spec.name)):
+            row = obs[spec.name][kind].numpy()
+            for w in range(env.num_envs):
+                expected = reference_terms(env, w, k)
+                for name, columns in layout.offsets(env.agent_action_dim).items():
+                    np.testing.assert_allclose(row[w, columns], expected[name], atol=2e-5,
+                                               err_msg=f"{spec.name}'s {kind} {name}, world {w}")
+    env.set_curriculum_stage(10)
 
 
 def test_goal_points_turn_with_the_world(env):
