@@ -2,17 +2,26 @@
 
 An unknown key, a wrong type or a missing file is an error that names the file and the key: a
 typo in a config must never silently fall back to a default.
+
+A number's allowed range is declared once, on its field: ``physics_dt: PositiveFloat`` or
+``ema_alpha: Annotated[float, Range(0, 1, low_open=True)]`` (on a tuple's elements or a table's
+values too: ``tuple[PositiveFloat, PositiveFloat]``, ``dict[str, NonNegativeFloat]``). ``from_dict``
+refuses a value outside it with its key path and the range; a dataclass that derives from
+``Checked`` refuses it when made in code as well (its own ``__post_init__``, for checks across
+fields, runs after).
 """
 
 from __future__ import annotations
 
 import collections.abc
 import dataclasses
+import functools
 import tomllib
 import types
 import typing
+from collections.abc import Iterator
 from pathlib import Path
-from typing import Any, TypeVar
+from typing import Annotated, Any, TypeVar
 
 CONFIG_ROOT = Path(__file__).resolve().parents[1] / "configs"
 
@@ -23,10 +32,116 @@ class ConfigError(ValueError):
     """A configuration file or value is malformed."""
 
 
+@dataclasses.dataclass(frozen=True)
+class Range:
+    """The numbers a field allows, from ``low`` to ``high`` (None: unbounded), each end included
+    unless it is open."""
+
+    low: float | None = None
+    high: float | None = None
+    low_open: bool = False
+    high_open: bool = False
+
+    def __contains__(self, value: float) -> bool:
+        above_low = self.low is None or (value > self.low if self.low_open else value >= self.low)
+        below_high = self.high is None or (value < self.high if self.high_open else value <= self.high)
+        return above_low and below_high  # NaN is in no range: both comparisons fail
+
+    def __str__(self) -> str:
+        if self.high is None:
+            return f"{'>' if self.low_open else '>='} {self.low:g}"
+        if self.low is None:
+            return f"{'<' if self.high_open else '<='} {self.high:g}"
+        return f"in {'(' if self.low_open else '['}{self.low:g}, {self.high:g}{')' if self.high_open else ']'}"
+
+
+def above(low: float) -> Range:
+    return Range(low, low_open=True)
+
+
+def at_least(low: float) -> Range:
+    return Range(low)
+
+
+def below(high: float) -> Range:
+    return Range(high=high, high_open=True)
+
+
+def between(low: float, high: float) -> Range:
+    return Range(low, high)
+
+
+PositiveFloat = Annotated[float, above(0)]
+NonNegativeFloat = Annotated[float, at_least(0)]
+Probability = Annotated[float, between(0, 1)]
+Cosine = Annotated[float, between(-1, 1)]
+PositiveInt = Annotated[int, at_least(1)]
+NonNegativeInt = Annotated[int, at_least(0)]
+
+
+def _range_errors(value: Any, annotation: Any, where: str) -> Iterator[str]:
+    """A line for each number in ``value`` outside the range ``annotation`` declares for it."""
+    origin = typing.get_origin(annotation)
+    args = typing.get_args(annotation)
+    if origin is Annotated:
+        is_number = isinstance(value, (int, float)) and not isinstance(value, bool)
+        for allowed in args[1:]:
+            if isinstance(allowed, Range) and is_number and value not in allowed:
+                yield f"{where} must be {allowed}, got {value!r}"
+        yield from _range_errors(value, args[0], where)
+    elif origin in (typing.Union, types.UnionType):
+        for option in args:  # each looks only at values of its own kind
+            yield from _range_errors(value, option, where)
+    elif origin is tuple and isinstance(value, tuple):
+        element_types = [args[0]] * len(value) if len(args) == 2 and args[1] is Ellipsis else args
+        for i, (element, element_type) in enumerate(zip(value, element_types)):
+            yield from _range_errors(element, element_type, f"{where}[{i}]")
+    elif origin in (dict, collections.abc.Mapping) and isinstance(value, collections.abc.Mapping):
+        for key, element in value.items():
+            yield from _range_errors(element, args[1], f"{where}.{key}")
+
+
+@functools.cache
+def _hints(cls: type) -> dict[str, Any]:
+    return typing.get_type_hints(cls, include_extras=True)
+
+
+def check_ranges(instance: Any) -> None:
+    """Raise ``ValueError`` (one line: class, field, range) if a field of the dataclass ``instance``
+    lies outside its declared range."""
+    hints = _hints(type(instance))
+    for field in dataclasses.fields(instance):
+        error = next(_range_errors(getattr(instance, field.name), hints[field.name],
+                                   f"{type(instance).__name__}.{field.name}"), None)
+        if error is not None:
+            raise ValueError(error)
+
+
+class Checked:
+    """Base of the config dataclasses: making one checks the ranges its fields declare, before the
+    class's own ``__post_init__`` (if it has one) runs."""
+
+    def __post_init__(self) -> None:
+        check_ranges(self)
+
+    def __init_subclass__(cls, **kwargs: Any) -> None:
+        super().__init_subclass__(**kwargs)
+        own = cls.__dict__.get("__post_init__")
+        if own is not None:
+            @functools.wraps(own)
+            def post_init(self) -> None:
+                check_ranges(self)
+                own(self)
+
+            cls.__post_init__ = post_init
+
+
 def _convert(value: Any, annotation: Any, where: str, default: Any = None) -> Any:
     if annotation is Any:  # checked later against the dataclass it is meant for
         return value
     origin = typing.get_origin(annotation)
+    if origin is Annotated:  # its range is checked on the converted value
+        return _convert(value, typing.get_args(annotation)[0], where, default)
     if dataclasses.is_dataclass(annotation):
         if not isinstance(value, dict):
             raise ConfigError(f"{where}: expected a table, got {type(value).__name__}")
@@ -84,7 +199,7 @@ def from_dict(cls: type[T], data: dict[str, Any], where: str = "config", base: T
     """``cls`` from a table: keys it leaves out keep ``base``'s values, or else the field defaults. A
     nested table starts from its field's default, so a task whose config defaults its ``env``
     differently (the four-arm task's friction cone) keeps those defaults under a partial [env] table."""
-    hints = typing.get_type_hints(cls)
+    hints = _hints(cls)
     fields = {f.name: f for f in dataclasses.fields(cls) if f.init}
     unknown = sorted(set(data) - set(fields))
     if unknown:
@@ -93,6 +208,9 @@ def from_dict(cls: type[T], data: dict[str, Any], where: str = "config", base: T
     for name, value in data.items():
         default = getattr(base, name) if base is not None else _field_default(fields[name])
         values[name] = _convert(value, hints[name], f"{where}.{name}", default)
+        error = next(_range_errors(values[name], hints[name], f"{where}.{name}"), None)
+        if error is not None:
+            raise ConfigError(error)
     try:
         return cls(**values)
     except (TypeError, ValueError) as error:

@@ -28,36 +28,33 @@ from pathlib import Path
 from typing import Any, Literal
 
 from .algorithms import ALGOS
-from .config import ConfigError, from_dict, read_toml
+from .config import Checked, ConfigError, NonNegativeInt, PositiveFloat, PositiveInt, from_dict, read_toml
 
 ALGORITHMS = tuple(ALGOS)
 
 
 @dataclass(frozen=True)
-class ModelConfig:
-    hidden_dims: tuple[int, ...] = (256, 256, 256)
+class ModelConfig(Checked):
+    hidden_dims: tuple[PositiveInt, ...] = (256, 256, 256)
     activation: str = "elu"
     # Symmetrised statistics keep the networks exactly equivariant (the release runs without).
     obs_normalization: bool = True
-    init_std: float = 1.0  # the Gaussian policy's initial standard deviation (in action units, |a| <= 1)
+    init_std: PositiveFloat = 1.0  # the Gaussian policy's initial standard deviation (in action units, |a| <= 1)
 
 
 @dataclass(frozen=True)
-class TrainConfig:
+class TrainConfig(Checked):
     name: str = "box_lift"
     description: str = ""
     task: str = "box_lift"
     algo: Literal[ALGORITHMS] = "symdex"  # see symdex.algorithms
-    max_iterations: int = 1500
+    # A run of none would still evaluate and export over its run's policy.
+    max_iterations: PositiveInt = 1500
     log_dir: str = "runs"
-    torch_threads: int = 0  # 0: leave torch's default
+    torch_threads: NonNegativeInt = 0  # 0: leave torch's default
     model: ModelConfig = field(default_factory=ModelConfig)
     runner: dict[str, Any] = field(default_factory=dict)  # RunnerConfig fields
     task_config: dict[str, Any] = field(default_factory=dict)  # the task's config dataclass fields
-
-    def __post_init__(self) -> None:
-        if self.max_iterations < 1:  # a run of none would still evaluate and export over its run's policy
-            raise ValueError(f"max_iterations must be positive, got {self.max_iterations}")
 
 
 def load_train_config(name_or_path: str, settings: list[str] | tuple[str, ...] = ()) -> TrainConfig:

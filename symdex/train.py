@@ -177,12 +177,14 @@ def main(argv: list[str] | None = None) -> None:
             check_checkpoint_world_size(run.state, launch, str(run.checkpoint))
         except UsageError as error:
             parser.exit(2, f"error: cannot resume: {error}\n")
-    if launch is not None:
-        try:
-            _, task_config, _ = resolve_configs(cfg, args.num_envs, device, args.seed)
+    # The task's and the runner's tables are checked here, before the run says anything or makes its folder.
+    try:
+        _, task_config, _ = resolve_configs(cfg, args.num_envs, device, args.seed)
+        if launch is not None:
             rank_task_config(task_config, launch, "--num-envs" if args.num_envs else "task_config.env.num_envs")
-        except (ConfigError, KeyError, ValueError) as error:
-            parser.exit(2, f"error: {error.args[0] if isinstance(error, KeyError) else error}\n")
+    except (ConfigError, KeyError, ValueError) as error:
+        parser.exit(2, f"error: {error.args[0] if isinstance(error, KeyError) else error}\n")
+    if launch is not None:
         distributed.init("nccl" if device.startswith("cuda") else "gloo", launch.rank, launch.world_size, device)
     try:
         with KernelBuildTimer() as builds:

@@ -197,13 +197,16 @@ def test_an_evaluation_shorter_than_an_episode_is_rejected():
 
 
 def test_a_batch_that_cannot_be_split_into_minibatches_is_rejected():
-    """The train CLI reports these in one line: --set runner.ppo.num_mini_batches=0 ended in a ZeroDivisionError."""
+    """The train CLI reports these in one line: --set runner.ppo.num_mini_batches=0 ended in a ZeroDivisionError
+    (now refused by the config's range, as are no steps)."""
     env = ToyReachEnv(num_envs=4)
-    for steps, minibatches in ((0, 2), (4, 0), (4, -1), (4, 9)):
-        split = fr"4 worlds x {steps} steps cannot be split into {minibatches} minibatches"
-        with pytest.raises(ValueError, match=split):
-            Runner(env, ppo_learners(SMALL), small_config(num_steps_per_env=steps,
-                                                          ppo=PPOConfig(num_mini_batches=minibatches)))
+    with pytest.raises(ValueError, match=r"RunnerConfig.num_steps_per_env must be >= 1, got 0"):
+        small_config(num_steps_per_env=0)
+    for minibatches in (0, -1):
+        with pytest.raises(ValueError, match=fr"PPOConfig.num_mini_batches must be >= 1, got {minibatches}"):
+            PPOConfig(num_mini_batches=minibatches)
+    with pytest.raises(ValueError, match=r"4 worlds x 4 steps cannot be split into 9 minibatches of at least 2"):
+        Runner(env, ppo_learners(SMALL), small_config(num_steps_per_env=4, ppo=PPOConfig(num_mini_batches=9)))
     Runner(env, ppo_learners(SMALL), small_config(num_steps_per_env=4, ppo=PPOConfig(num_mini_batches=8)))
 
 

@@ -259,7 +259,7 @@ def test_bad_input_stops_the_train_cli_before_the_build_in_one_line(tmp_path, ca
         (["--config", str(config), "--log-dir", str(existing), "--max-iterations", "0"],
          "argument --max-iterations: must be positive, got 0"),
         (run + ["--max-iterations", "-3"], "argument --max-iterations: must be positive, got -3"),
-        (run + ["--set", "max_iterations=0"], "max_iterations must be positive, got 0"),
+        (run + ["--set", "max_iterations=0"], "tiny.toml.max_iterations must be >= 1, got 0"),
         (run + ["--num-envs", "0"], "argument --num-envs: must be positive, got 0"),
         (run + ["--num-envs", "two"], "argument --num-envs: expected a whole number, got 'two'"),
         (run + ["--dashboard", "70000"], "argument --dashboard: a port is 0 (any free one) to 65535, got 70000"),
@@ -276,7 +276,7 @@ def test_bad_input_stops_the_train_cli_before_the_build_in_one_line(tmp_path, ca
         (run + ["--resume", str(tmp_path / "mlp.pt")], "was trained with --algo symdex-mlp, this run is symdex"),
         (run + ["--resume", str(tmp_path / "wide.pt")], "model.hidden_dims [64, 64], this run has [16, 16]"),
     ), capsys, kept=tmp_path)
-    with pytest.raises(ConfigError, match=r"task_config.env: num_envs must be positive, got 0"):  # set in a config
+    with pytest.raises(ConfigError, match=r"tiny.task_config.env.num_envs must be >= 1, got 0"):  # set in a config
         build(load_train_config(str(config), ["task_config.env.num_envs=0"]), None, None, None)
 
 

@@ -11,19 +11,21 @@ the new stage only rather than on episodes of the easier one.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any, Protocol
+from typing import Annotated, Any, Protocol
 
 import torch
 
+from symdex.config import Checked, PositiveInt, below
 from symdex.kernels.randomization import MAX_STAGE
 
 
 @dataclass(frozen=True)
-class CurriculumConfig:
+class CurriculumConfig(Checked):
     enabled: bool = True
-    update_freq: int = 100
-    threshold: float = 0.7
-    window: int = 1000
+    update_freq: PositiveInt = 100
+    # A success rate above it advances; one of 1 or more could never be (enabled = false says so).
+    threshold: Annotated[float, below(1)] = 0.7
+    window: PositiveInt = 1000
 
 
 class CurriculumEnv(Protocol):
@@ -35,8 +37,6 @@ class CurriculumManager:
     start, up to ``MAX_STAGE``) on the environment."""
 
     def __init__(self, cfg: CurriculumConfig, stage: int = 0) -> None:
-        if cfg.update_freq < 1 or cfg.window < 1:
-            raise ValueError(f"update_freq and window must be positive, got {cfg}")
         self.cfg = cfg
         self.stage = stage
         self._successes = torch.zeros(0)

@@ -31,6 +31,7 @@ from typing import Any, Literal
 import torch
 from tensordict import TensorDict
 
+from ..config import Checked, NonNegativeInt, PositiveFloat, PositiveInt
 from .adapters import STUDENT_STREAM
 from .checkpoint import CheckpointError, read_checkpoint, write_checksummed
 from .curriculum import CurriculumConfig
@@ -44,39 +45,36 @@ OLD_CHECKPOINT_FORMAT = "symdex-distill-v1"
 
 
 @dataclass(frozen=True)
-class DistillConfig:
+class DistillConfig(Checked):
     """A distillation run. Defaults distil box-lift's teacher on 16 CPU worlds in minutes; the paper
     gives no dataset size, network or loss (tasks.md section 8)."""
 
     student: Literal["gaussian", "equi-gaussian", "equi-diffusion"] = "equi-gaussian"
-    hidden_dims: tuple[int, ...] = (256, 256, 256)
+    hidden_dims: tuple[PositiveInt, ...] = (256, 256, 256)
     activation: str = "elu"
-    steps_per_shard: int = 100  # one episode of every world per shard
-    collect_shards: int = 8
+    steps_per_shard: PositiveInt = 100  # one episode of every world per shard
+    collect_shards: PositiveInt = 8
     # What the teacher executes while collecting: "sample" draws from its Gaussian (the states around
     # its path that a student's errors lead to, DART's remedy for covariate shift, at no extra cost),
     # "mean" its deterministic action. The label is always its mean and std.
     executed: Literal["sample", "mean"] = "sample"
-    epochs: int = 30
-    batch_size: int = 512
-    learning_rate: float = 1e-3
-    max_grad_norm: float = 1.0
-    shuffle_shards: int = 8  # shards mixed in memory when shuffling (the rest stays on disk)
+    epochs: PositiveInt = 30
+    batch_size: PositiveInt = 512
+    learning_rate: PositiveFloat = 1e-3
+    max_grad_norm: PositiveFloat = 1.0
+    shuffle_shards: PositiveInt = 8  # shards mixed in memory when shuffling (the rest stays on disk)
     # DAgger: rounds of student rollouts relabelled by the teacher. Off by default: the paper's
     # students learn from a fixed teacher dataset, and the teacher's sampled actions already cover
     # the states next to its path; a round costs a rollout and retraining.
-    dagger_rounds: int = 0
-    dagger_shards: int = 2
-    dagger_epochs: int = 10
-    eval_interval: int = 10  # epochs; 0: only at the end
-    save_interval: int = 10  # iterations; 0: only at the end
+    dagger_rounds: NonNegativeInt = 0
+    dagger_shards: PositiveInt = 2
+    dagger_epochs: NonNegativeInt = 10
+    eval_interval: NonNegativeInt = 10  # epochs; 0: only at the end
+    save_interval: NonNegativeInt = 10  # iterations; 0: only at the end
     seed: int = 0
     diffusion: DiffusionConfig = field(default_factory=DiffusionConfig)
 
     def __post_init__(self) -> None:
-        for name in ("steps_per_shard", "collect_shards", "epochs", "batch_size", "shuffle_shards", "dagger_shards"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
         if self.student not in STUDENTS:
             raise ValueError(f"unknown student {self.student!r}; choose from {list(STUDENTS)}")
 

@@ -41,6 +41,7 @@ from torch import nn
 from torch.distributed import ReduceOp
 from torch.distributions import Normal, kl_divergence
 
+from symdex.config import Checked, NonNegativeFloat, PositiveFloat, PositiveInt, Probability
 from symdex.groups import SignedPerm
 from symdex.learning import distributed
 from symdex.learning.checkpoint import network_mismatch
@@ -137,32 +138,32 @@ class FiniteGuard:
 
 
 @dataclass(frozen=True)
-class PPOConfig:
+class PPOConfig(Checked):
     """PPO hyper-parameters of one subtask; defaults are the paper's (Appendix, Tab. hyperparameters)."""
 
-    actor_lr: float = 3e-4
-    critic_lr: float = 5e-4
+    actor_lr: PositiveFloat = 3e-4
+    critic_lr: PositiveFloat = 5e-4
     optimizer: Literal["adam", "adamw"] = "adam"
-    num_learning_epochs: int = 8
-    num_mini_batches: int = 8
-    clip_param: float = 0.15
-    value_clip_param: float = 0.15
-    gamma: float = 0.99
-    lam: float = 0.95
-    entropy_coef: float = 0.01
+    num_learning_epochs: PositiveInt = 8
+    num_mini_batches: PositiveInt = 8
+    clip_param: PositiveFloat = 0.15
+    value_clip_param: PositiveFloat = 0.15
+    gamma: Probability = 0.99
+    lam: Probability = 0.95
+    entropy_coef: NonNegativeFloat = 0.01
     # rl_games' bounds loss: coef * sum((|mean| - 1.1)_+^2) keeps Gaussian means near the [-1, 1]
     # action clip, where a mean far outside gets no gradient from the environment. 0 (off) is the
     # paper's PPO; rl_games' dexterous-hand configs use 1e-4.
-    bounds_loss_coef: float = 0.0
+    bounds_loss_coef: NonNegativeFloat = 0.0
     # Applied to actor and critic separately. There is no value-loss coefficient: with separate
     # optimisers it would only rescale the critic's gradient ahead of this clip.
-    max_grad_norm: float = 0.5
+    max_grad_norm: PositiveFloat = 0.5
     normalize_value: bool = True
     # "adaptive" follows rsl_rl's KL rule (lr /1.5 above 2*desired_kl, *1.5 below desired_kl/2),
     # applied to the actor's learning rate only: the KL measures the policy's step, not the critic's.
     # Under a CUDA graph the rule runs on the device, on a tensor learning rate.
     schedule: Literal["fixed", "adaptive"] = "fixed"
-    desired_kl: float = 0.01
+    desired_kl: PositiveFloat = 0.01
     # SYMDEX-aug: every minibatch also trains on its group images (g.o, g.a) with the original
     # advantages, returns and old log-probabilities (exact for the equivariant optimum, where
     # pi(g.a | g.o) = pi(a | o)). For non-equivariant networks; equivariant ones need no augmentation.
@@ -659,7 +660,7 @@ def ppo_learners(model_factory: ModelFactory) -> Callable[[SymmetricVecEnv, Tens
         batch = env.num_envs * cfg.num_steps_per_env
         for spec in env.subtasks:
             minibatches = cfg.ppo_for(spec.name).num_mini_batches
-            if minibatches < 1 or batch // minibatches < 2:  # advantage normalisation needs two samples per minibatch
+            if batch // minibatches < 2:  # advantage normalisation needs two samples per minibatch
                 raise ValueError(f"{env.num_envs} worlds x {cfg.num_steps_per_env} steps cannot be split into "
                                  f"{minibatches} minibatches of at least 2 samples (subtask {spec.name!r})")
         device = str(env.device)

@@ -50,6 +50,7 @@ import torch
 from rsl_rl.utils.log_writer import LogWriter
 from tensordict import TensorDict
 
+from symdex.config import Checked, NonNegativeInt, PositiveInt
 from symdex.kernels.randomization import MAX_STAGE
 from symdex.learning import distributed
 from symdex.learning.checkpoint import (
@@ -86,19 +87,19 @@ class TensorBoardLogWriter(LogWriter):
 
 
 @dataclass(frozen=True)
-class RunnerConfig:
+class RunnerConfig(Checked):
     """Runner hyper-parameters; defaults are the paper's (horizon 64, curriculum) and the release's
     evaluation schedule (every 20 policy updates, 100 deterministic steps). The PPO learners'
     settings live here too (``num_steps_per_env``, ``ppo``, ``subtask_ppo``: a config's
     ``[runner]`` table, as the paper's algorithm is the runner's default)."""
 
-    num_steps_per_env: int = 64
+    num_steps_per_env: PositiveInt = 64
     ppo: PPOConfig = PPOConfig()
     subtask_ppo: Mapping[str, PPOConfig] = field(default_factory=dict)  # per-subtask overrides
     curriculum: CurriculumConfig = CurriculumConfig()
-    eval_interval: int = 20  # policy updates; 0: never during learn()
-    eval_steps: int = 100
-    save_interval: int = 100  # 0: only at the end of learn()
+    eval_interval: NonNegativeInt = 20  # policy updates; 0: never during learn()
+    eval_steps: PositiveInt = 100
+    save_interval: NonNegativeInt = 100  # 0: only at the end of learn()
     seed: int = 0
     # Start training (and resume after each evaluation, which resets every world) with episode
     # lengths drawn uniformly from [0, max_episode_length), as rsl_rl's init_at_random_ep_len does

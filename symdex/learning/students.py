@@ -24,6 +24,7 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
+from ..config import Checked, PositiveInt
 from ..groups import CyclicGroup, Representation, direct_sum, trivial
 from .equivariant import EquivariantGaussianActor, EquivariantMLP, SymmetricNormalizer
 
@@ -32,23 +33,23 @@ C1 = CyclicGroup(1)
 
 
 @dataclass(frozen=True)
-class DiffusionConfig:
+class DiffusionConfig(Checked):
     """Schedule and sampling of the diffusion student (Chi et al.'s state-based defaults, shortened
     for a 20 Hz policy whose episodes are 100 steps)."""
 
-    train_steps: int = 100  # DDPM forward-process steps
-    sample_steps: int = 10  # DDIM steps at inference
-    horizon: int = 4  # actions predicted per sample
-    action_steps: int = 2  # of which executed before sampling again
-    timestep_features: int = 32  # sinusoidal embedding of the timestep (invariant features)
+    train_steps: PositiveInt = 100  # DDPM forward-process steps
+    sample_steps: PositiveInt = 10  # DDIM steps at inference
+    horizon: PositiveInt = 4  # actions predicted per sample
+    action_steps: PositiveInt = 2  # of which executed before sampling again
+    timestep_features: PositiveInt = 32  # sinusoidal embedding of the timestep (invariant features)
 
     def __post_init__(self) -> None:
-        if not 1 <= self.sample_steps <= self.train_steps:
-            raise ValueError(f"sample_steps must be in 1..train_steps ({self.train_steps}), got {self.sample_steps}")
-        if not 1 <= self.action_steps <= self.horizon:
-            raise ValueError(f"action_steps must be in 1..horizon ({self.horizon}), got {self.action_steps}")
-        if self.timestep_features < 2 or self.timestep_features % 2:
-            raise ValueError(f"timestep_features must be even and at least 2, got {self.timestep_features}")
+        if self.sample_steps > self.train_steps:
+            raise ValueError(f"sample_steps must be at most train_steps ({self.train_steps}), got {self.sample_steps}")
+        if self.action_steps > self.horizon:
+            raise ValueError(f"action_steps must be at most horizon ({self.horizon}), got {self.action_steps}")
+        if self.timestep_features % 2:
+            raise ValueError(f"timestep_features must be even, got {self.timestep_features}")
 
 
 def plain(rep: Representation) -> Representation:

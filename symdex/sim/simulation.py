@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Literal
+from typing import Annotated, Literal
 
 import newton
 import numpy as np
@@ -18,54 +18,55 @@ import warp as wp
 from mujoco_warp import OverflowType
 from newton.solvers import SolverMuJoCo
 
+from ..config import Checked, NonNegativeFloat, PositiveFloat, PositiveInt, Range
 from ..kernels.actions import articulation_mask_from_worlds, relative_joint_targets, reset_robot_joints
 from ..kernels.state import SimView
 from .assets import AssetError, RobotInfo, read_robots, scene_path
 
 
 @dataclass
-class SolverConfig:
+class SolverConfig(Checked):
     """MuJoCo solver settings. Capacities are per world: two hands on a box and the table need far
     more constraint rows than the 64 Newton would allot, and an overflow drops contacts (MuJoCo
     prints a warning; the env logs the share of worlds affected, see OVERFLOW_GROUPS).
     ``cone="elliptic"`` is needed for exact C4 symmetry: pyramidal friction cones are only
     mirror-, not quarter-turn-, symmetric."""
 
-    iterations: int = 20
-    ls_iterations: int = 10
+    iterations: PositiveInt = 20
+    ls_iterations: PositiveInt = 10
     integrator: str = "implicitfast"
     cone: str = "pyramidal"
     solver: Literal["newton", "cg"] = "newton"
-    tolerance: float = 1e-8  # MuJoCo's: the solver stops once the cost's relative improvement is below it
-    ls_tolerance: float = 0.01
+    tolerance: NonNegativeFloat = 1e-8  # MuJoCo's: the solver stops once the cost's relative improvement is below it
+    ls_tolerance: NonNegativeFloat = 0.01
     # True: box-box pairs go through MuJoCo's general convex collider (GJK/EPA with polygon
     # clipping); False: through its box-box primitive (separating axes and face clipping).
     native_ccd: bool = True
-    ccd_iterations: int = 35  # MuJoCo's: GJK's iteration cap in the convex collider
-    ccd_tolerance: float = 1e-6
-    nconmax: int | None = 100
-    njmax: int | None = 400
+    ccd_iterations: PositiveInt = 35  # MuJoCo's: GJK's iteration cap in the convex collider
+    ccd_tolerance: NonNegativeFloat = 1e-6
+    nconmax: PositiveInt | None = 100
+    njmax: PositiveInt | None = 400
 
 
 @dataclass
-class ActionConfig:
+class ActionConfig(Checked):
     """The release's action processing: joint command += scale * clip(a); EMA onto the PD target."""
 
-    arm_scale: float = 0.05
-    hand_scale: float = 0.03
-    joint_scales: dict[str, float] = field(default_factory=lambda: {"jth3": 0.015})
-    ema_alpha: float = 0.2
-    clip: float = 1.0
+    arm_scale: NonNegativeFloat = 0.05
+    hand_scale: NonNegativeFloat = 0.03
+    joint_scales: dict[str, NonNegativeFloat] = field(default_factory=lambda: {"jth3": 0.015})
+    ema_alpha: Annotated[float, Range(0, 1, low_open=True)] = 0.2  # 1: the target is the command; 0 would never move
+    clip: PositiveFloat = 1.0
 
 
 @dataclass
-class SimConfig:
+class SimConfig(Checked):
     scene: str = "tabletop"
-    num_worlds: int = 16
+    num_worlds: PositiveInt = 16
     device: str = "cpu"
-    physics_dt: float = 1.0 / 120.0
-    decimation: int = 6
-    contact_gap: float = 0.005  # Newton's default 0.1 m margin would create hundreds of idle contacts
+    physics_dt: PositiveFloat = 1.0 / 120.0
+    decimation: PositiveInt = 6
+    contact_gap: NonNegativeFloat = 0.005  # Newton's default 0.1 m margin would create hundreds of idle contacts
     solver: SolverConfig = field(default_factory=SolverConfig)
     actions: ActionConfig = field(default_factory=ActionConfig)
 
@@ -126,10 +127,6 @@ class Simulation:
     """N replicated worlds of one scene, stepped at ``physics_dt`` with ``decimation`` substeps."""
 
     def __init__(self, config: SimConfig) -> None:
-        if config.num_worlds < 1:
-            raise ValueError(f"num_worlds must be at least 1, got {config.num_worlds}")
-        if config.decimation < 1:
-            raise ValueError(f"decimation must be at least 1, got {config.decimation}")
         self.config = config
         self.device = wp.get_device(config.device)
         self.num_worlds = config.num_worlds

@@ -12,7 +12,7 @@ from __future__ import annotations
 import warnings
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Any, NamedTuple
+from typing import TYPE_CHECKING, Annotated, Any, NamedTuple
 
 import newton
 import numpy as np
@@ -20,6 +20,7 @@ import torch
 import warp as wp
 from tensordict import TensorDict
 
+from ..config import Checked, PositiveFloat, PositiveInt, Probability, between
 from ..groups import Representation, mirror_xz
 from ..kernels.geometry import signed_permutation_rows
 from ..kernels.randomization import MAX_STAGE, advance_counter, reset_episodes
@@ -53,17 +54,17 @@ class Targets(NamedTuple):
 
 
 @dataclass
-class EnvConfig:
-    num_envs: int = 16
+class EnvConfig(Checked):
+    num_envs: PositiveInt = 16
     device: str = "cpu"
     seed: int = 0
-    episode_length: int = 100  # policy steps (5 s at 20 Hz)
+    episode_length: PositiveInt = 100  # policy steps (5 s at 20 Hz)
     # The chance that a reset starts from a transformed state (for C2 the mirror image; for a larger
     # group the non-identity elements are equally likely), and whether the first reset may.
-    mirror_probability: float = 0.5
+    mirror_probability: Probability = 0.5
     mirror_first_reset: bool = True
-    obs_clip: float = 50.0
-    curriculum_stage: int = 0
+    obs_clip: PositiveFloat = 50.0
+    curriculum_stage: Annotated[int, between(0, MAX_STAGE)] = 0
     # Capture the step once and replay it: a CUDA graph on a GPU, Warp's CPU graph on a CPU (its
     # launches replayed from C++, without Python's cost per launch; the same numbers as eager).
     cuda_graph: bool = True
@@ -72,16 +73,6 @@ class EnvConfig:
     # noise is off.
     orbit: bool = False
     sim: SimConfig = field(default_factory=SimConfig)
-
-    def __post_init__(self) -> None:
-        if self.num_envs < 1:  # here, as the simulation's own check names num_worlds, which no setting is called
-            raise ValueError(f"num_envs must be positive, got {self.num_envs}")
-        if not 0.0 <= self.mirror_probability <= 1.0:
-            raise ValueError(f"mirror_probability must be in [0, 1], got {self.mirror_probability}")
-        if self.episode_length < 1:
-            raise ValueError(f"episode_length must be positive, got {self.episode_length}")
-        if not 0 <= self.curriculum_stage <= MAX_STAGE:
-            raise ValueError(f"curriculum_stage must be in 0..{MAX_STAGE}, got {self.curriculum_stage}")
 
 
 class TaskEnv(ABC):

@@ -36,6 +36,7 @@ import numpy as np
 import torch
 import warp as wp
 
+from ...config import Checked, Cosine, NonNegativeFloat, NonNegativeInt, PositiveFloat, PositiveInt
 from ..base import EnvConfig, Targets, TaskEnv
 from ..objects import RandomizedObjects
 from ..global_view import ARM_BLOCK, StudentLayout
@@ -94,7 +95,7 @@ BowlStirRewards = REWARDS.config_class("BowlStirRewards", "Bowl-stir's reward we
 
 
 @dataclass
-class BowlStirRandomization:
+class BowlStirRandomization(Checked):
     """Ranges at the last curriculum stage; stage 0 is each range's midpoint, the release's start."""
 
     whisk_x: tuple[float, float] = (0.0, 0.20)
@@ -102,15 +103,15 @@ class BowlStirRandomization:
     whisk_yaw: tuple[float, float] = (-0.6, 0.6)
     bowl_x: tuple[float, float] = (0.0, 0.20)
     bowl_y: tuple[float, float] = (0.10, 0.30)
-    ball_mass: tuple[float, float] = (0.02, 0.2)  # paper Table 5
-    friction: tuple[float, float] = (0.24, 1.6)
-    object_force: float = 0.5  # N, on the bowl and the whisk
-    object_position_noise: float = 0.01  # m, uniform
-    joint_position_noise: float = 0.005  # rad, normal
+    ball_mass: tuple[PositiveFloat, PositiveFloat] = (0.02, 0.2)  # paper Table 5
+    friction: tuple[NonNegativeFloat, NonNegativeFloat] = (0.24, 1.6)
+    object_force: NonNegativeFloat = 0.5  # N, on the bowl and the whisk
+    object_position_noise: NonNegativeFloat = 0.01  # m, uniform
+    joint_position_noise: NonNegativeFloat = 0.005  # rad, normal
 
 
 @dataclass
-class BowlStirConfig:
+class BowlStirConfig(Checked):
     # The solver's default capacities (100 contacts, 400 constraint rows per world) hold the busiest
     # states measured on CPU: 10 contacts at rest, 36 contacts and 92 rows with the whisk among the
     # balls, 52 and 89 with one hand pushing the bowl and the other closing on the whisk, at most 53
@@ -120,8 +121,8 @@ class BowlStirConfig:
     randomization: BowlStirRandomization = field(default_factory=BowlStirRandomization)
     whisk_goal: tuple[float, float, float] = (-0.10, 0.0, 0.28)  # head down (its handle axis up) there
     bowl_goal: tuple[float, float, float] = (-0.10, 0.0, BOWL_REST)  # the release's, on the table
-    whisk_gate: float = 0.1
-    whisk_upright: tuple[float, float] = (0.8, 0.7)  # axis cos for the stir term, and for success
+    whisk_gate: PositiveFloat = 0.1
+    whisk_upright: tuple[Cosine, Cosine] = (0.8, 0.7)  # axis cos for the stir term, and for success
     # Stirring (the stir term, success) needs the whisk's head down in the bowl: its tip, head_tip
     # below the whisk's origin along its axis, nearer the bowl's axis than the rim's inner radius less
     # the blades' half-width (the head clear of the rim, not straddling it) and below the rim's
@@ -130,15 +131,15 @@ class BowlStirConfig:
     # and the blades' middle 2 cm above the rim, and the middle below the rim would leave the tip 2 mm
     # to spare over the floor.
     head_tip: float = WHISK_HEAD[0]
-    head_in_bowl: tuple[float, float] = (BOWL_INNER[0] - WHISK_HEAD[1], BOWL_INNER[1])  # m: radius, height
-    bowl_gate: tuple[float, float] = (0.05, 0.1)  # at its goal, and near enough for success
-    bowl_upright: float = 0.97
-    bowl_hold_steps: int = 5  # at its goal before stirring pays
-    hold_steps: int = 10  # stirring position held before success
+    head_in_bowl: tuple[PositiveFloat, float] = (BOWL_INNER[0] - WHISK_HEAD[1], BOWL_INNER[1])  # m: radius, height
+    bowl_gate: tuple[PositiveFloat, PositiveFloat] = (0.05, 0.1)  # at its goal, and near enough for success
+    bowl_upright: Cosine = 0.97
+    bowl_hold_steps: NonNegativeInt = 5  # at its goal before stirring pays
+    hold_steps: PositiveInt = 10  # stirring position held before success
     drop_height: float = -0.2
-    contact_threshold: float = 1.0  # N
-    whisk_mass: float = 0.25
-    bowl_mass: float = 1.0
+    contact_threshold: NonNegativeFloat = 1.0  # N
+    whisk_mass: PositiveFloat = 0.25
+    bowl_mass: PositiveFloat = 1.0
     # The right arm's 22 joints at reset (the left's mirror them); None (from Python): the default pose.
     ready_q: tuple[float, ...] | None = READY_Q
 

@@ -17,6 +17,7 @@ import numpy as np
 import torch
 import warp as wp
 
+from ...config import Checked, NonNegativeFloat, PositiveFloat, PositiveInt
 from ...sim.entities import RigidObject
 from ...sim.simulation import ARM_JOINTS
 from ...sim.symmetry import rotation_matrices
@@ -64,7 +65,7 @@ BoxLiftRewards = REWARDS.config_class("BoxLiftRewards", "Box-lift's reward weigh
 
 
 @dataclass
-class BoxLiftRandomization:
+class BoxLiftRandomization(Checked):
     """Ranges at the last curriculum stage (paper Table 5; release reset ranges)."""
 
     box_x: tuple[float, float] = (0.0, 0.2)
@@ -75,26 +76,26 @@ class BoxLiftRandomization:
     # while over the full ranges an untrained policy never has both palms in the reward's gate.
     # False draws from the full ranges at every stage.
     pose_follows_curriculum: bool = True
-    mass: tuple[float, float] = (0.1, 0.5)
-    friction: tuple[float, float] = (0.24, 1.6)
-    object_force: float = 0.5  # N
-    object_position_noise: float = 0.01  # m, uniform
-    joint_position_noise: float = 0.005  # rad, normal
+    mass: tuple[PositiveFloat, PositiveFloat] = (0.1, 0.5)
+    friction: tuple[NonNegativeFloat, NonNegativeFloat] = (0.24, 1.6)
+    object_force: NonNegativeFloat = 0.5  # N
+    object_position_noise: NonNegativeFloat = 0.01  # m, uniform
+    joint_position_noise: NonNegativeFloat = 0.005  # rad, normal
 
 
 @dataclass
-class BoxLiftConfig:
+class BoxLiftConfig(Checked):
     env: EnvConfig = field(default_factory=EnvConfig)
     rewards: BoxLiftRewards = field(default_factory=BoxLiftRewards)
     randomization: BoxLiftRandomization = field(default_factory=BoxLiftRandomization)
     goal: tuple[float, float, float] = (0.15, 0.0, 0.18)
-    goal_tolerance: float = 0.05  # m, box centre to goal
-    goal_angle_tolerance: float = 0.5  # rad, box orientation to the goal's (upright, unrotated)
-    hold_steps: int = 20
-    align_distance: float = 0.1
-    align_angle: float = 0.5
+    goal_tolerance: PositiveFloat = 0.05  # m, box centre to goal
+    goal_angle_tolerance: PositiveFloat = 0.5  # rad, box orientation to the goal's (upright, unrotated)
+    hold_steps: PositiveInt = 20
+    align_distance: PositiveFloat = 0.1
+    align_angle: PositiveFloat = 0.5
     drop_height: float = -0.2  # below the table top: the box fell off
-    contact_threshold: float = 0.1  # N
+    contact_threshold: NonNegativeFloat = 0.1  # N
     # None (from Python; TOML has no null): the robot's default pose.
     ready_arm_q: tuple[float, float, float, float, float, float] | None = READY_ARM_Q
 

@@ -20,6 +20,7 @@ import numpy as np
 import torch
 import warp as wp
 
+from ...config import Checked, NonNegativeFloat, PositiveFloat, PositiveInt
 from ...kernels.randomization import place_fixture, reset_object_joint, set_root_transforms
 from ...sim.entities import Articulation
 from ..base import READY_Q, EnvConfig, Targets, TaskEnv
@@ -59,7 +60,7 @@ DrawerInsertRewards = REWARDS.config_class("DrawerInsertRewards", "Drawer-insert
 
 
 @dataclass
-class DrawerInsertRandomization:
+class DrawerInsertRandomization(Checked):
     """Ranges at the last curriculum stage; stage 0 is each range's midpoint."""
 
     toy_x: tuple[float, float] = (-0.10, 0.20)  # the release's first stage (its last: -0.20 .. 0.30)
@@ -67,23 +68,23 @@ class DrawerInsertRandomization:
     toy_yaw: tuple[float, float] = (-1.57, 1.57)  # the paper's orientation range (the release: +-pi)
     cabinet_x: tuple[float, float] = (0.36, 0.44)  # the release's, every stage
     cabinet_y: tuple[float, float] = (0.06, 0.14)  # on the drawer arm's side
-    toy_mass: tuple[float, float] = (0.02, 0.2)  # paper Table 5
-    friction: tuple[float, float] = (0.24, 1.6)
-    object_force: float = 0.5  # N
-    object_position_noise: float = 0.01  # m, uniform
-    joint_position_noise: float = 0.005  # rad, normal
+    toy_mass: tuple[PositiveFloat, PositiveFloat] = (0.02, 0.2)  # paper Table 5
+    friction: tuple[NonNegativeFloat, NonNegativeFloat] = (0.24, 1.6)
+    object_force: NonNegativeFloat = 0.5  # N
+    object_position_noise: NonNegativeFloat = 0.01  # m, uniform
+    joint_position_noise: NonNegativeFloat = 0.005  # rad, normal
 
 
 @dataclass
-class DrawerInsertConfig:
+class DrawerInsertConfig(Checked):
     env: EnvConfig = field(default_factory=EnvConfig)
     rewards: DrawerInsertRewards = field(default_factory=DrawerInsertRewards)
     randomization: DrawerInsertRandomization = field(default_factory=DrawerInsertRandomization)
     goal_offset: tuple[float, float, float] = (-0.30, 0.0, 0.18)  # the toy's goal: cabinet + this
-    closed: float = 0.1  # m of opening
-    hold_steps: int = 20
+    closed: PositiveFloat = 0.1  # m of opening
+    hold_steps: PositiveInt = 20
     drop_height: float = -0.2
-    contact_threshold: float = 1.0  # N
+    contact_threshold: NonNegativeFloat = 1.0  # N
     # The toy arm's retreat point once the toy is in (the right arm's; the release's, out of reach).
     retreat_point: tuple[float, float, float] = (-0.1277, -0.3174, 1.2583)
     ready_q: tuple[float, ...] | None = READY_ARM_Q + READY_Q[6:]  # the right arm's start (None: the default pose)

@@ -42,6 +42,7 @@ import numpy as np
 import torch
 import warp as wp
 
+from ...config import Checked, NonNegativeFloat, PositiveFloat, PositiveInt
 from ...groups import quarter_turn_z
 from ...kernels.randomization import reset_object_joint
 from ...sim.entities import Articulation
@@ -94,7 +95,7 @@ def four_arm_env() -> EnvConfig:
 
 
 @dataclass
-class FourArmBoxRandomization:
+class FourArmBoxRandomization(Checked):
     """Ranges at the last curriculum stage (untransformed frame); stage 0 is each range's midpoint.
     Cube_b's are cube_a's turned half a turn."""
 
@@ -104,16 +105,16 @@ class FourArmBoxRandomization:
     box_x: tuple[float, float] = (-0.02, 0.02)
     box_y: tuple[float, float] = (-0.02, 0.02)
     box_yaw: tuple[float, float] = (-0.1, 0.1)
-    cube_mass: tuple[float, float] = (0.02, 0.2)  # paper Table 5
-    friction: tuple[float, float] = (0.24, 1.6)
-    flap_torque: tuple[float, float] = (0.1, 0.25)  # N m, stage 0 and the last stage
-    object_force: float = 0.5  # N, on each cube and the box
-    object_position_noise: float = 0.01  # m, uniform
-    joint_position_noise: float = 0.005  # rad, normal
+    cube_mass: tuple[PositiveFloat, PositiveFloat] = (0.02, 0.2)  # paper Table 5
+    friction: tuple[NonNegativeFloat, NonNegativeFloat] = (0.24, 1.6)
+    flap_torque: tuple[NonNegativeFloat, NonNegativeFloat] = (0.1, 0.25)  # N m, stage 0 and the last stage
+    object_force: NonNegativeFloat = 0.5  # N, on each cube and the box
+    object_position_noise: NonNegativeFloat = 0.01  # m, uniform
+    joint_position_noise: NonNegativeFloat = 0.005  # rad, normal
 
 
 @dataclass
-class FourArmBoxConfig:
+class FourArmBoxConfig(Checked):
     env: EnvConfig = field(default_factory=four_arm_env)
     rewards: FourArmBoxRewards = field(default_factory=FourArmBoxRewards)
     randomization: FourArmBoxRandomization = field(default_factory=FourArmBoxRandomization)
@@ -126,12 +127,12 @@ class FourArmBoxConfig:
     # A placed picker's palm goes here (box start + this, the first picker's; the second's is its
     # half-turn image), out of the flaps' way.
     retreat_offset: tuple[float, float, float] = (-0.30, 0.0, 0.35)
-    place_radius: float = 0.08
-    flap_shut: float = 0.15  # rad
-    hold_steps: int = 10
+    place_radius: PositiveFloat = 0.08
+    flap_shut: PositiveFloat = 0.15  # rad
+    hold_steps: PositiveInt = 10
     drop_height: float = -0.2
-    contact_threshold: float = 1.0  # N
-    box_mass: float = 4.0
+    contact_threshold: NonNegativeFloat = 1.0  # N
+    box_mass: PositiveFloat = 4.0
     # Arm 0's 22 joints at reset as a picker and as a flap arm (see PICK_READY_Q); None (from Python):
     # the default pose.
     pick_ready_q: tuple[float, ...] | None = PICK_READY_Q

@@ -34,6 +34,7 @@ import numpy as np
 import torch
 import warp as wp
 
+from ...config import Checked, Cosine, NonNegativeFloat, PositiveFloat, PositiveInt
 from ..base import EnvConfig, Targets, TaskEnv
 from ..objects import RandomizedObjects
 from ..global_view import ARM_BLOCK, StudentLayout
@@ -91,22 +92,22 @@ HandoverRewards = REWARDS.config_class("HandoverRewards", "Handover's reward wei
 
 
 @dataclass
-class HandoverRandomization:
+class HandoverRandomization(Checked):
     """Ranges at the last curriculum stage (the paper's final values, Table 5); stage 0 is each
     range's midpoint, the release's pose."""
 
     bottle_x: tuple[float, float] = (0.10, 0.30)  # the release's (0.20, -0.25) start +- 0.10
     bottle_y: tuple[float, float] = (-0.35, -0.15)
     bottle_yaw: tuple[float, float] = (-1.57, 1.57)
-    bottle_mass: tuple[float, float] = (0.1, 0.4)
-    friction: tuple[float, float] = (0.24, 1.6)
-    object_force: float = 0.5  # N
-    object_position_noise: float = 0.01  # m, uniform
-    joint_position_noise: float = 0.005  # rad, normal
+    bottle_mass: tuple[PositiveFloat, PositiveFloat] = (0.1, 0.4)
+    friction: tuple[NonNegativeFloat, NonNegativeFloat] = (0.24, 1.6)
+    object_force: NonNegativeFloat = 0.5  # N
+    object_position_noise: NonNegativeFloat = 0.01  # m, uniform
+    joint_position_noise: NonNegativeFloat = 0.005  # rad, normal
 
 
 @dataclass
-class HandoverConfig:
+class HandoverConfig(Checked):
     env: EnvConfig = field(default_factory=EnvConfig)
     rewards: HandoverRewards = field(default_factory=HandoverRewards)
     randomization: HandoverRandomization = field(default_factory=HandoverRandomization)
@@ -114,14 +115,14 @@ class HandoverConfig:
     # terms) within success's radius, not the release's 0.05: the scripted handover holds it 5-6.5 cm
     # off H, where success counts it, and with 0.05 the receiver's taking terms were never paid and
     # its waiting terms penalised the take.
-    goal_tolerance: float = 0.08
-    goal_cos: float = 0.95  # ... with its axis this close to H's
-    success_radius: float = 0.08  # m
-    hold_steps: int = 20
-    grasp_gate: float = 0.15  # m, the giver's palm to the bottle's bottom
+    goal_tolerance: PositiveFloat = 0.08
+    goal_cos: Cosine = 0.95  # ... with its axis this close to H's
+    success_radius: PositiveFloat = 0.08  # m
+    hold_steps: PositiveInt = 20
+    grasp_gate: PositiveFloat = 0.15  # m, the giver's palm to the bottle's bottom
     raised_height: float = 0.17  # m, the bottle's centre for the giver's axis term
     drop_height: float = -0.2
-    contact_threshold: float = 1.0  # N
+    contact_threshold: NonNegativeFloat = 1.0  # N
     # Where the giver's palm goes once it has let go (the right arm's; the release's).
     retreat_point: tuple[float, float, float] = (0.0462, -0.5045, 0.4468)
     # The right arm's 22 joints at reset as the giver and, in a mirrored world, as the receiver (the

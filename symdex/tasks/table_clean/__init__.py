@@ -17,6 +17,7 @@ import numpy as np
 import torch
 import warp as wp
 
+from ...config import Checked, NonNegativeFloat, PositiveFloat, PositiveInt
 from ..base import READY_Q, EnvConfig, Targets, TaskEnv
 from ..objects import RandomizedObjects
 from ..global_view import ARM_BLOCK, StudentLayout
@@ -43,7 +44,7 @@ TableCleanRewards = REWARDS.config_class("TableCleanRewards", "Table-clean's rew
 
 
 @dataclass
-class TableCleanRandomization:
+class TableCleanRandomization(Checked):
     """Ranges at the last curriculum stage; stage 0 is each range's midpoint. Cube_b's are cube_a's
     mirrored (y negated), so the second cube starts on the other arm's side."""
 
@@ -52,29 +53,29 @@ class TableCleanRandomization:
     cube_yaw: tuple[float, float] = (-1.57, 1.57)  # the paper's orientation range (the release: +-pi)
     tote_x: tuple[float, float] = (0.06, 0.14)  # the release's last stage
     tote_y: tuple[float, float] = (-0.05, 0.0)  # towards the first arm, which stays the nearer one
-    cube_mass: tuple[float, float] = (0.02, 0.2)  # paper Table 5
-    friction: tuple[float, float] = (0.24, 1.6)
-    object_force: float = 0.5  # N
-    object_position_noise: float = 0.01  # m, uniform
-    joint_position_noise: float = 0.005  # rad, normal
+    cube_mass: tuple[PositiveFloat, PositiveFloat] = (0.02, 0.2)  # paper Table 5
+    friction: tuple[NonNegativeFloat, NonNegativeFloat] = (0.24, 1.6)
+    object_force: NonNegativeFloat = 0.5  # N
+    object_position_noise: NonNegativeFloat = 0.01  # m, uniform
+    joint_position_noise: NonNegativeFloat = 0.005  # rad, normal
 
 
 @dataclass
-class TableCleanConfig:
+class TableCleanConfig(Checked):
     env: EnvConfig = field(default_factory=EnvConfig)
     rewards: TableCleanRewards = field(default_factory=TableCleanRewards)
     randomization: TableCleanRandomization = field(default_factory=TableCleanRandomization)
     tote_point_height: float = 0.30  # T = tote + (0, 0, 0.30)
     wait_offset: tuple[float, float, float] = (0.0, 0.20, 0.30)  # W = tote + this, over the second arm's side
-    place_radius: tuple[float, float] = (0.15, 0.20)  # the release's (first, second)
+    place_radius: tuple[PositiveFloat, PositiveFloat] = (0.15, 0.20)  # the release's (first, second)
     place_height: float = 0.2
-    visit_radius: float = 0.08
-    hold_steps: int = 5
+    visit_radius: PositiveFloat = 0.08
+    hold_steps: PositiveInt = 5
     drop_height: float = -0.2
-    contact_threshold: float = 1.0  # N (the release's)
+    contact_threshold: NonNegativeFloat = 1.0  # N (the release's)
     # Where each arm's palm goes once its cube is placed (the right arm's; the left's is its mirror).
     retreat_point: tuple[float, float, float] = (0.0462, -0.3045, 0.4468)
-    tote_mass: float = 5.0
+    tote_mass: PositiveFloat = 5.0
     # The right arm's 22 joints at reset (the left's mirror them); None (from Python): the default pose.
     ready_q: tuple[float, ...] | None = READY_Q
 

@@ -24,6 +24,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 import warp as wp
 
+from ...config import Checked, NonNegativeFloat, PositiveFloat, PositiveInt
 from ..base import READY_Q, EnvConfig, Targets, TaskEnv
 from ..objects import RandomizedObjects
 from ..global_view import ARM_BLOCK, StudentLayout
@@ -69,7 +70,7 @@ ThreadingRewards = REWARDS.config_class("ThreadingRewards", "Threading's reward 
 
 
 @dataclass
-class ThreadingRandomization:
+class ThreadingRandomization(Checked):
     """Ranges at the last curriculum stage (the paper's final: position +-0.05, orientation +-0.75);
     stage 0 is each range's midpoint, the release's start."""
 
@@ -79,22 +80,22 @@ class ThreadingRandomization:
     drill_x: tuple[float, float] = (0.10, 0.20)
     drill_y: tuple[float, float] = (0.15, 0.25)
     drill_yaw: tuple[float, float] = (-0.75, 0.75)  # about its start, the pin towards -y
-    cube_mass: tuple[float, float] = (0.1, 0.3)  # paper Table 5
-    friction: tuple[float, float] = (0.24, 1.6)
-    object_force: float = 0.5  # N
-    object_position_noise: float = 0.01  # m, uniform
-    joint_position_noise: float = 0.005  # rad, normal
+    cube_mass: tuple[PositiveFloat, PositiveFloat] = (0.1, 0.3)  # paper Table 5
+    friction: tuple[NonNegativeFloat, NonNegativeFloat] = (0.24, 1.6)
+    object_force: NonNegativeFloat = 0.5  # N
+    object_position_noise: NonNegativeFloat = 0.01  # m, uniform
+    joint_position_noise: NonNegativeFloat = 0.005  # rad, normal
 
 
 @dataclass
-class ThreadingConfig:
+class ThreadingConfig(Checked):
     env: EnvConfig = field(default_factory=EnvConfig)
     rewards: ThreadingRewards = field(default_factory=ThreadingRewards)
     randomization: ThreadingRandomization = field(default_factory=ThreadingRandomization)
     cube_goal: tuple[float, float, float] = (0.0, -0.15, 0.30)  # the cube on its side there (hole along +y)
     drill_goal: tuple[float, float, float] = (0.0, 0.05, 0.23)  # the drill level there, pin towards -y
-    goal_gate: float = 0.1
-    threaded: float = 0.03  # m, pin tip to cube centre
+    goal_gate: PositiveFloat = 0.1
+    threaded: PositiveFloat = 0.03  # m, pin tip to cube centre
     threaded_height: float = 0.2  # m, the cube's centre above the table
     # Cube and drill heights for the pin-to-hole term. The release's drill height, 0.20 m, is 3 cm
     # under the drill's at its goal: the scripted solution's pinched drill, pitched up 9 degrees with
@@ -103,10 +104,10 @@ class ThreadingConfig:
     # gate would drop the term from 41 a step to 0. With the cube above 0.25 m and the pin tip
     # within 0.1 m of it, the drill is off the table anyway.
     lifted: tuple[float, float] = (0.25, 0.15)
-    hold_steps: int = 20
+    hold_steps: PositiveInt = 20
     drop_height: float = -0.2
-    contact_threshold: float = 1.0  # N
-    drill_mass: float = 0.5
+    contact_threshold: NonNegativeFloat = 1.0  # N
+    drill_mass: PositiveFloat = 0.5
     cube_q: tuple[float, ...] = CUBE_Q
     drill_q: tuple[float, ...] = DRILL_Q
 
