@@ -197,8 +197,9 @@ def test_an_evaluation_shorter_than_an_episode_is_rejected():
 
 
 def test_a_batch_that_cannot_be_split_into_minibatches_is_rejected():
-    """The train CLI reports these in one line: --set runner.ppo.num_mini_batches=0 ended in a ZeroDivisionError
-    (now refused by the config's range, as are no steps)."""
+    """The train CLI reports these in one line (--set runner.ppo.num_mini_batches=0 once ended in a
+    ZeroDivisionError): no steps or no minibatches by the configs' ranges, more minibatches than
+    pairs of samples by the learners."""
     env = ToyReachEnv(num_envs=4)
     with pytest.raises(ValueError, match=r"RunnerConfig.num_steps_per_env must be >= 1, got 0"):
         small_config(num_steps_per_env=0)
