@@ -84,7 +84,9 @@ def _range_errors(value: Any, annotation: Any, where: str) -> Iterator[str]:
     origin = typing.get_origin(annotation)
     args = typing.get_args(annotation)
     if origin is Annotated:
-        is_number = isinstance(value, (int, float)) and not isinstance(value, bool)
+        # A float field made in code may hold an int (physics_dt=0); bools are ints to Python, not numbers here.
+        kinds = {int: (int,), float: (int, float)}.get(args[0], ())
+        is_number = isinstance(value, kinds) and not isinstance(value, bool)
         for allowed in args[1:]:
             if isinstance(allowed, Range) and is_number and value not in allowed:
                 yield f"{where} must be {allowed}, got {value!r}"
