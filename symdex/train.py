@@ -203,6 +203,7 @@ def train(args, cfg: TrainConfig, launch, device: str | None, run, parser) -> No
     torch.distributed, one process's part (rank 0 alone prints, logs, evaluates, exports and makes
     the run's folder; checkpoints are written by rank 0 for all)."""
     from .learning.checkpoint import CheckpointError
+    from .learning.ppo import NonFiniteError
     from .learning.runner import TensorBoardLogWriter
     from .policy import save_policy
     from .preflight import UsageError, announce_kernel_builds
@@ -278,6 +279,13 @@ def train(args, cfg: TrainConfig, launch, device: str | None, run, parser) -> No
             path = checkpoints / f"model_{runner.iteration}.pt"
             runner.save(str(path))
             say(f"stopped at iteration {runner.iteration}; saved {path}")
+        except (NonFiniteError, ValueError) as error:
+            # The runner undid the failed update and dropped its rollout: the iterations since the
+            # last checkpoint stand and are kept.
+            path = checkpoints / f"model_{runner.iteration}.pt"
+            runner.save(str(path))
+            parser.exit(1, f"error: training stopped at iteration {runner.iteration}: {error}; saved {path} "
+                           "(--resume auto continues from it)\n" if lead else None)
         finally:
             stop.restore()
             for closing in (progress, dashboard):

@@ -229,17 +229,30 @@ class _ReusedBufferEnv(ToyReachEnv):
         return self._buffer
 
 
-@pytest.mark.parametrize("factory", [SMALL, SMALL_EQUIVARIANT], ids=["mlp", "equivariant"])
-def test_an_env_that_rewrites_handed_out_observations_is_refused(factory):
-    runner = Runner(_ReusedBufferEnv(num_envs=8, seed=0), ppo_learners(factory), small_config())
+@pytest.mark.parametrize("factory,precision", [(SMALL, "highest"), (SMALL_EQUIVARIANT, "highest"), (SMALL, "high")],
+                         ids=["mlp", "equivariant", "mlp-tf32"])
+def test_an_env_that_rewrites_handed_out_observations_is_refused(factory, precision):
+    """The shifted observations move the means by 0.041 (MLP) and 0.002 (equivariant) here: over
+    the full-precision tolerance, and the MLP's over TF32's too, which a fresh equivariant policy's
+    small steps stay under."""
+    previous = torch.get_float32_matmul_precision()
+    try:
+        runner = Runner(_ReusedBufferEnv(num_envs=8, seed=0), ppo_learners(factory),
+                        small_config(matmul_precision=precision))
+        _refused_untouched(runner)
+    finally:
+        torch.set_float32_matmul_precision(previous)
+    # The same env with copies trains.
+    Runner(ToyReachEnv(num_envs=8, seed=0), ppo_learners(factory), small_config()).learn(1)
+
+
+def _refused_untouched(runner: Runner) -> None:
     before = [p.clone() for alg in runner.algorithms.values() for p in alg.actor.parameters()]
     with pytest.raises(ValueError, match="observations changed after the actions were drawn"):
         runner.learn(1)
     after = [p for alg in runner.algorithms.values() for p in alg.actor.parameters()]
     assert all(torch.equal(a, b) for a, b in zip(before, after)) and runner.iteration == 0
     assert all(alg.storage.step == 0 for alg in runner.algorithms.values())
-    # The same env with copies trains.
-    Runner(ToyReachEnv(num_envs=8, seed=0), ppo_learners(factory), small_config()).learn(1)
 
 
 class _RecordingEnv(ToyReachEnv):

@@ -456,6 +456,38 @@ def test_the_benchmark_checks_its_command_line_before_measuring(tmp_path, capsys
             for variant, settings in (("policy's config", []), ("two", [two]))]
 
 
+def test_a_failed_update_stops_the_train_cli_in_one_line_and_keeps_the_iterations(tmp_path, capsys, monkeypatch):
+    """A NaN in the third update (the runner has undone it and dropped its rollout) ends the run with
+    one line naming it, after saving the two iterations done since the last checkpoint; the run
+    resumes from there."""
+    from symdex.learning.ppo import NonFiniteError, SubtaskPPO
+
+    config = write_tiny_config(tmp_path, max_iterations=4)
+    config.write_text(config.read_text().replace("save_interval = 1", "save_interval = 0"))
+    run = tmp_path / "run"
+    real_update, updates = SubtaskPPO.update, []
+
+    def update(self):
+        updates.append(self.name)
+        if len(updates) == 5:  # two subtasks an iteration: the first subtask of the third
+            raise NonFiniteError(self.name, "value loss", 0)
+        return real_update(self)
+
+    monkeypatch.setattr(SubtaskPPO, "update", update)
+    with pytest.raises(SystemExit) as stopped:
+        main(["--config", str(config), "--log-dir", str(run)])
+    err = capsys.readouterr().err.strip().splitlines()
+    saved = run / "checkpoints" / "model_2.pt"
+    assert stopped.value.code == 1 and err == [
+        f"error: training stopped at iteration 2: non-finite value loss for subtask 'side_a', first in world 0; "
+        f"saved {saved} (--resume auto continues from it)"]
+    assert sorted(p.name for p in (run / "checkpoints").iterdir()) == ["model_2.pt"]
+    monkeypatch.setattr(SubtaskPPO, "update", real_update)
+    main(["--config", str(config), "--log-dir", str(run), "--resume", "auto"])
+    out = capsys.readouterr().out
+    assert f"resumed from {saved} at iteration 2" in out and (run / "checkpoints" / "model_4.pt").is_file()
+
+
 def test_sigterm_saves_a_checkpoint_and_exports(tmp_path):
     import os
     import signal

@@ -64,8 +64,11 @@ class NonFiniteError(FloatingPointError):
 
 
 _SOFT_ACTION_BOUND = 1.1  # bounds loss: means beyond this are pulled back (actions are clipped at 1)
-_REPLAY_SAMPLES = 512  # stored samples on which each update re-checks the rollout's action means
-_REPLAY_TOLERANCE = 1e-3  # far above float noise, far below what a one-step observation shift gives
+_REPLAY_STEPS = 4  # stored rollout steps on which each update re-checks the action means
+# Far above the float noise of recomputing the means, far below what a one-step observation shift
+# gives, by torch's float32 matrix-product precision: with TF32 ("high") box-lift's recomputed means
+# differed by 1.01e-3 at 4096 worlds (H200, a batch of 512 samples against the rollout's 4096).
+_REPLAY_TOLERANCE = {"highest": 1e-3, "high": 1e-2, "medium": 5e-2}
 
 
 @dataclass
@@ -363,17 +366,18 @@ class SubtaskPPO:
         the next step (the storage copies an observation after that step, as rsl_rl's does).
         """
         st = self.storage
-        total = st.num_transitions_per_env * st.num_envs
-        index = torch.arange(0, total, max(1, total // _REPLAY_SAMPLES), device=self.device)
+        # Whole rollout steps: the batches the actions were drawn in, so the products run as they did.
+        steps = torch.linspace(0, st.num_transitions_per_env - 1, _REPLAY_STEPS, device=self.device).long().unique()
         with torch.no_grad():
-            now = self.actor(st.observations["policy"].flatten(0, 1)[index])
-            recorded = st.distribution_params[0].flatten(0, 1)[index]
+            now = torch.stack([self.actor(st.observations["policy"][t]) for t in steps.tolist()])
+            recorded = st.distribution_params[0][steps]
             gap = float(distributed.all_reduce_((now - recorded).abs().max(), ReduceOp.MAX))
-        if not gap <= _REPLAY_TOLERANCE:
+        tolerance = _REPLAY_TOLERANCE[torch.get_float32_matmul_precision()]
+        if not gap <= tolerance:
             st.clear()
             raise ValueError(
                 f"subtask {self.name!r}: the policy's action means on the stored observations differ from "
-                f"those recorded in the rollout by up to {gap:.3g} (tolerance {_REPLAY_TOLERANCE:g}): the "
+                f"those recorded in the rollout by up to {gap:.3g} (tolerance {tolerance:g}): the "
                 "observations changed after the actions were drawn from them. An environment must hand out "
                 "observations that its later steps do not overwrite (see symdex.learning.vec_env).")
 
