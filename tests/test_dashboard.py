@@ -1035,8 +1035,10 @@ def test_in_headless_chromium_frames_export_stamped_while_the_page_stays_live_an
         assert view.std() > 10 and len(np.unique(view.reshape(-1, 3), axis=0)) > 100
         click(call, "Export frames (PNG)")
         # The page stays live: its status counts the frames, and what it is asked meanwhile happens.
+        # The status follows the first frame, which software WebGL took over 30 s to render on a
+        # machine running three other test sessions.
         client.wait_for(lambda: any(t.startswith("**Exporting frames**: ") for t in client.markdowns()),
-                        what="the export's status")
+                        timeout=120, what="the export's status")
         choose(client, "GuiCheckboxMessage", "World labels", False)
         client.wait_for(lambda: client.scene["/symmetry/label_s0"].get("visible") is False, what="labels hidden")
         choose(client, "GuiCheckboxMessage", "World labels", True)
