@@ -12,6 +12,7 @@ from symdex.tasks.drawer_insert import DrawerInsertConfig, DrawerInsertEnv
 from symdex.tasks.drawer_insert.scene import DRAWER_TRAVEL, HANDLE_OFFSET, TOY_REST
 from symdex.tasks.drawer_insert.script import scripted_solution
 from symdex.tasks.scripting import follow_plans
+from physics import FAST_SIM
 from world_state import write_worlds
 
 RNG = np.random.default_rng(8)
@@ -225,13 +226,20 @@ def test_success_needs_the_toy_let_go_in_the_closed_drawer_for_twenty_steps(env)
         assert bool(env.success.numpy().all()) == succeeds and bool(env.terminated.numpy().all()) == succeeds
 
 
-def insert_the_toy(seed, stage, mirrored, episode_length):
+PHYSICS = {"default": SimConfig(), "fast": FAST_SIM}
+# The fast physics the GPU configs train on (tests/physics.py) drops the toy: it creeps out of the
+# grasp as the arm lifts it (issue #30). Strict, so that a fixed
+# script shows here.
+TOY_SLIPS_ON_FAST = pytest.mark.xfail(strict=True, reason="the toy creeps out of the grasp on the fast physics")
+
+
+def insert_the_toy(seed, stage, mirrored, episode_length, physics="default"):
     """The scripted solution in one world (``mirrored``: of the mirror element, the left arm placing
-    the toy); returns the step it succeeded at (None if it did not) and, per step, both arms' phases,
-    the toy's position and the drawer's opening."""
+    the toy) on ``physics`` (a PHYSICS key); returns the step it succeeded at (None if it did not)
+    and, per step, both arms' phases, the toy's position and the drawer's opening."""
     env = DrawerInsertEnv(DrawerInsertConfig(env=EnvConfig(
         num_envs=1, seed=seed, mirror_probability=float(mirrored), curriculum_stage=stage,
-        episode_length=episode_length)))
+        episode_length=episode_length, sim=PHYSICS[physics])))
     env.reset()
     planner = Simulation(SimConfig(scene=env.scene, num_worlds=1))
     slide = env.cabinet.joints["slide"].coord
@@ -240,13 +248,16 @@ def insert_the_toy(seed, stage, mirrored, episode_length):
         round(float(e.sim.state_0.joint_q.numpy()[slide]), 3)))
 
 
+@pytest.mark.parametrize("physics", ["default", pytest.param("fast", marks=[pytest.mark.slow, TOY_SLIPS_ON_FAST])])
 @pytest.mark.parametrize("mirrored", [False, pytest.param(True, marks=pytest.mark.slow)])  # mirrored: the slow run's
-def test_a_scripted_hook_pull_drop_and_push_puts_the_toy_in_the_closed_drawer(mirrored):
+def test_a_scripted_hook_pull_drop_and_push_puts_the_toy_in_the_closed_drawer(mirrored, physics):
     """Solvable through the policy's action interface: one hand hooks its fingers behind the handle
     bar and pulls the drawer 0.15 m open, the other carries the toy over it and lets go, and once
     the toy lies in the tray the first pushes the drawer shut; the toy then stays let go in the closed
     drawer for the 20 steps success needs. Done one motion at a time (a policy overlaps them), it
-    succeeds at step 99 of the episode's 100."""
+    succeeds at step 99 of the episode's 100 on the default physics (98 from the mirrored start): no
+    margin. On the fast physics (1/60 s substeps, the box-box primitive, capped solver) the toy slips
+    out of the grasp during the lift and the episode ends without success (marked xfail)."""
     succeeded, trace = insert_the_toy(seed=0, stage=0, mirrored=mirrored,
-                                      episode_length=DrawerInsertConfig().env.episode_length)
+                                      episode_length=DrawerInsertConfig().env.episode_length, physics=physics)
     assert succeeded is not None, trace[-1]

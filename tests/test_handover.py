@@ -23,6 +23,7 @@ from symdex.tasks.handover.kernels import AT_H_STEPS, LET_GO_STEPS
 from symdex.tasks.handover.scene import BOTTLE_HEIGHT, BOTTLE_RADIUS, BOTTLE_START
 from symdex.tasks.handover.script import CLOSED, CONTACT, scripted_solution
 from symdex.tasks.scripting import follow_plans
+from physics import FAST_SIM
 from world_state import angle, matrix_to_quat, random_quat, write_worlds
 
 H = np.diag([1.0, -1.0, 1.0])
@@ -406,12 +407,20 @@ def test_the_arms_start_where_their_subtasks_begin_in_every_world(started):
         assert body_q[w, hands, 2].min() > BOTTLE_HEIGHT + 0.03  # over the bottle's top, wherever it stands
 
 
-def hand_over(seed, stage, element):
+PHYSICS = {"default": SimConfig(), "fast": FAST_SIM}
+# On the fast physics the GPU configs train on (tests/physics.py) the giver's thumb knocks the bottle
+# aside at its first touch and never presses it, so the plan stays in 'close' (issue #30). Strict,
+# so that a fixed script shows here.
+GRASP_FAILS_ON_FAST = pytest.mark.xfail(strict=True, reason="the giver's grasp fails on the fast physics")
+ON_EACH_PHYSICS = ["default", pytest.param("fast", marks=[pytest.mark.slow, GRASP_FAILS_ON_FAST])]
+
+
+def hand_over(seed, stage, element, physics="default"):
     """The scripted handover in one world of group element ``element``, through the action
-    interface. Returns the step of success (None if none) and per step the phases, the bottle's
-    position and axis in this world, and the env's success counter."""
+    interface, on ``physics`` (a PHYSICS key). Returns the step of success (None if none) and per
+    step the phases, the bottle's position and axis in this world, and the env's success counter."""
     env = HandoverEnv(HandoverConfig(env=EnvConfig(num_envs=1, seed=seed, mirror_probability=float(element),
-                                                   curriculum_stage=stage)))
+                                                   curriculum_stage=stage, sim=PHYSICS[physics])))
     assert int(env.element.numpy()[0]) == element
     planner = Simulation(SimConfig(scene=env.scene, num_worlds=1))
 
@@ -423,35 +432,50 @@ def hand_over(seed, stage, element):
 
 
 @pytest.fixture(scope="module")
-def plain_handover():
-    return hand_over(0, 0, 0)
+def plain_handovers():
+    """The plain start's scripted handover on a physics, run once for all of the module's tests."""
+    runs = {}
+
+    def run(physics):
+        if physics not in runs:
+            runs[physics] = hand_over(0, 0, 0, physics)
+        return runs[physics]
+
+    return run
 
 
-def test_a_scripted_handover_succeeds_within_an_episode(plain_handover):
+@pytest.fixture(scope="module")
+def plain_handover(plain_handovers):
+    return plain_handovers("default")
+
+
+@pytest.mark.parametrize("physics", ON_EACH_PHYSICS)
+def test_a_scripted_handover_succeeds_within_an_episode(plain_handovers, physics):
     """The task is solvable through the policy's action interface: the giver grasps the bottle,
     turns it and brings it near H (about 6 cm off it, its axis within 10 degrees of H's: inside
     success's and H's counter's 8 cm, outside the release's 5 cm for the counter); the receiver
     pinches it there, the giver opens, and the receiver holds it for the 20 steps success needs:
-    success at step 95 of the 100-step episode (stage 0). The margin is small: the receiver's pinch on
-    the bottle's top half (the giver's hand takes the lower half) leaves the bottle's centre outside
-    it, and within about 20 steps of the giver letting go the bottle tilts or slips out of the thumb;
-    a pinch 5 mm nearer the bottle's centre, or waiting 1 cm lower, fails."""
-    step, trace = plain_handover
+    success at step 95 of the 100-step episode (stage 0, default physics). The margin is small: the
+    receiver's pinch on the bottle's top half (the giver's hand takes the lower half) leaves the
+    bottle's centre outside it, and within about 20 steps of the giver letting go the bottle tilts or
+    slips out of the thumb; a pinch 5 mm nearer the bottle's centre, or waiting 1 cm lower, fails."""
+    step, trace = plain_handovers(physics)
     assert step is not None, [(phases, position.round(3), axis.round(2), counted)
                               for phases, (position, axis, counted, _) in trace[-25:]]
 
 
 @pytest.mark.slow  # a second 100-step scripted episode
-def test_the_scripted_handover_from_the_mirrored_start_is_the_mirror_image(plain_handover):
+@pytest.mark.parametrize("physics", ON_EACH_PHYSICS)
+def test_the_scripted_handover_from_the_mirrored_start_is_the_mirror_image(plain_handovers, physics):
     """From the mirrored start (the left arm the giver) the same script succeeds at the same step;
     each subtask passes through the same phases at the same steps, and the bottle's path is the
     mirror image of the plain run's until the giver lets go (within 3 mm, its axis within 0.06: the
     solver's floating-point differences, amplified where the bottle slides onto the giver's palm in
     the carry and at the receiver's pinch; they follow any change elsewhere in the world, the
     receiver's hand shape included, and were 2 mm and 0.018 with an open receiver's hand)."""
-    step, trace = plain_handover
-    mirrored_step, mirrored = hand_over(0, 0, 1)
-    assert mirrored_step == step
+    step, trace = plain_handovers(physics)
+    mirrored_step, mirrored = hand_over(0, 0, 1, physics)
+    assert step is not None and mirrored_step == step, (step, mirrored_step)
     assert [phases for phases, _ in trace] == [phases[::-1] for phases, _ in mirrored]
     let_go = [phases[0] for phases, _ in trace].index("release")
     for (_, (position, axis, *_)), (_, (image, image_axis, *_)) in zip(trace[:let_go], mirrored[:let_go]):
