@@ -13,10 +13,20 @@ from symdex.tasks.bowl_stir import BALL_REST, BOWL_INNER, BOWL_REST, PUSH_STANCE
 from symdex.tasks.bowl_stir.scene import STIR_BALL_RADIUS, STIR_BALL_RING
 from symdex.tasks.bowl_stir.script import pushing_palm, scripted_solution
 from symdex.tasks.observations import PALM_SURFACE_POINT
-from symdex.tasks.scripting import follow_plans, palm_rotation, solve_palm_ik
+from symdex.tasks.scripting import PlanError, follow_plans, palm_rotation, solve_palm_ik
+from physics import FAST_SIM
 from world_state import angle, random_quat
 
 H = np.diag([1.0, -1.0, 1.0])
+PHYSICS = {"default": SimConfig(), "fast": FAST_SIM}
+# Not solved yet on the fast physics: at its 1/60 s step the whisk slides 5 cm along its axis while
+# the fingers wrap it (0.09 m from the palm's origin along the handle, 0.04 on the task's physics)
+# and its rise is planned out of the arm's reach (PlanError, the 1/60 s step alone); with the solver
+# caps and the primitive too the wrap lets it go as the hand turns it upright (step 60). The solver
+# caps alone and the primitive alone succeed, and so does the task's 1/120 s step with the scene's
+# contact time constant raised to the 0.033 s that MuJoCo uses at 1/60 s (step 94).
+FAST_PHYSICS_MARKS = [pytest.mark.slow, pytest.mark.xfail(strict=True, raises=(AssertionError, PlanError),
+                                                          reason="the wrap lets the whisk go on the fast physics")]
 
 
 @pytest.fixture(scope="module")
@@ -330,12 +340,13 @@ def test_success_needs_the_whisks_head_in_the_held_bowl_with_every_ball_in_it(en
     np.testing.assert_allclose(np.sum(paid, axis=0), env.task.rewards.success if succeeds else 0.0)
 
 
-def test_the_balls_start_apart_in_the_bowl_and_stay_in_it():
+@pytest.mark.parametrize("physics", ["default", pytest.param("fast", marks=pytest.mark.slow)])
+def test_the_balls_start_apart_in_the_bowl_and_stay_in_it(physics):
     """At the last stage (bowl and whisk moved, masses and friction drawn, pushes on): the balls
     start on the bowl's floor 120 degrees apart, ball i of a mirrored world where the mirror puts
     ball i of a plain one, and with the arms still the balls stay in the bowl for 30 steps; the
-    contacts fit the capacities (no overflow, every step logged)."""
-    env = BowlStirEnv(BowlStirConfig(env=EnvConfig(num_envs=4, seed=6, curriculum_stage=10)))
+    contacts fit the capacities (no overflow, every step logged); on the task's physics and on the fast one."""
+    env = BowlStirEnv(BowlStirConfig(env=EnvConfig(num_envs=4, seed=6, curriculum_stage=10, sim=PHYSICS[physics])))
     element = env._element_t.numpy()
     assert 0 < element.sum() < 4
     bowl = env.initial_p.numpy()[:, 1].astype(np.float64)
@@ -359,7 +370,9 @@ def test_the_balls_start_apart_in_the_bowl_and_stay_in_it():
     for w in range(4):
         bowl_p, bowl_r = poses[w, env.layout.bowl_body, :3], quat_to_matrix(poses[w, env.layout.bowl_body, 3:])
         assert all(in_bowl(poses[w, b, :3], bowl_p, bowl_r) for b in env.layout.ball_body.numpy())
-    assert max(contacts) <= 12  # at rest: balls on the floor, the floor's corners, the whisk on two blades
+    # At rest: balls on the floor, the floor's corners, the whisk on two blades and its knob; the
+    # box-box primitive of the fast physics puts 9-11 contacts, not 5, under the lying whisk.
+    assert max(contacts) <= {"default": 12, "fast": 18}[physics]
 
 
 @pytest.mark.parametrize("offset", [(0.0, 0.0), (0.03, -0.02), (0.06, -0.02)])
@@ -382,12 +395,12 @@ def test_the_whisk_among_the_balls_fits_the_solver_capacities(env, offset):
         assert data.nefc.numpy().max() < 0.5 * solver.njmax
 
 
-def stir_the_bowl(seed, stage, mirrored):
-    """Run the scripted solution in one world, plain or mirrored. Returns the step it succeeded at
-    (None if it did not), the largest contact count and constraint rows seen, the stir term paid over
-    the episode and the last phases."""
+def stir_the_bowl(seed, stage, mirrored, physics="default"):
+    """Run the scripted solution in one world, plain or mirrored, on ``physics`` (a PHYSICS key).
+    Returns the step it succeeded at (None if it did not), the largest contact count and constraint
+    rows seen, the stir term paid over the episode and the last phases."""
     env = BowlStirEnv(BowlStirConfig(env=EnvConfig(num_envs=1, seed=seed, mirror_probability=float(mirrored),
-                                                   curriculum_stage=stage)))
+                                                   curriculum_stage=stage, sim=PHYSICS[physics])))
     env.reset()
     assert env._element_t.tolist() == [int(mirrored)]
     planner = Simulation(SimConfig(scene=env.scene, num_worlds=1))
@@ -442,10 +455,11 @@ def test_the_bowl_arms_palm_terms_measure_from_the_stance_that_pushes_the_bowl_t
     np.testing.assert_allclose(terms[1], [[-2 * 0.251, -0.5 * 1.718]] * 2, atol=2e-3)
 
 
+@pytest.mark.parametrize("physics", ["default", pytest.param("fast", marks=FAST_PHYSICS_MARKS)])
 @pytest.mark.parametrize("stage, seed, mirrored", [
     (0, 0, False), pytest.param(0, 0, True, marks=pytest.mark.slow),
     pytest.param(10, 4, False, marks=pytest.mark.slow), pytest.param(10, 4, True, marks=pytest.mark.slow)])
-def test_a_scripted_wrap_and_push_stirs_the_balls_and_succeeds_within_an_episode(stage, seed, mirrored):
+def test_a_scripted_wrap_and_push_stirs_the_balls_and_succeeds_within_an_episode(stage, seed, mirrored, physics):
     """The task's success is reached through the policy's own action interface, by stirring: from
     the ready pose one hand wraps its fingers round the lying whisk's handle, turns it head down while
     it carries it over the bowl's goal, lowers its head among the balls and circles it there, while
@@ -456,8 +470,8 @@ def test_a_scripted_wrap_and_push_stirs_the_balls_and_succeeds_within_an_episode
     turned, masses, friction and pushes drawn: step 87 both). Of the last stage's seeds 0-7, 6
     succeed from the plain start and 5 from the mirrored one, three of each after step 95; seeds 5
     and 6 put the whisk where the palm cannot come down over its handle with its fingers that way
-    round."""
-    succeeded, busiest, stirred, last = stir_the_bowl(seed, stage, mirrored)
+    round. Not yet on the fast physics (FAST_PHYSICS_MARKS)."""
+    succeeded, busiest, stirred, last = stir_the_bowl(seed, stage, mirrored, physics)
     assert succeeded is not None, last
     assert stirred > 0.0
     assert busiest[0] < 100 and busiest[1] < 400
