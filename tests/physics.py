@@ -2,8 +2,19 @@
 substeps, the box-box primitive, capped solver iterations), read from that file, so that a scripted
 solution can prove its task solvable on the physics a teacher trains on as well as on the default."""
 
+from dataclasses import replace
+
 from symdex.config import from_dict, read_toml
 from symdex.sim.simulation import SimConfig
 
 _, _tables = read_toml("box_lift")
 FAST_SIM = from_dict(SimConfig, _tables["task_config"]["env"]["sim"], "configs/box_lift.toml: task_config.env.sim")
+
+
+def one_world(sim: SimConfig) -> SimConfig:
+    """``sim`` for a test's one world with the contact room it has among the GPU's 4096: MuJoCo-Warp
+    pools nconmax x worlds contacts over all worlds, so a world may hold more than nconmax (on the
+    box-box primitive a palm squeeze or a grasp reaches 105-120), where one world alone would
+    overflow and drop contacts that training keeps. The constraint rows (njmax) are per world there
+    too, and stay as configured."""
+    return replace(sim, solver=replace(sim.solver, nconmax=4 * sim.solver.nconmax))

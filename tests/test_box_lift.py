@@ -15,6 +15,7 @@ from symdex.tasks.base import EnvConfig
 from symdex.tasks.box_lift import PALM_FACE_REAR_HALF, PALM_SURFACE_POINT, RIGHT_APPROACH, BoxLiftConfig, BoxLiftEnv
 from symdex.tasks.box_lift.script import READY_ABOVE, READY_OUTWARDS, TILT, grasp_point, scripted_solution
 from symdex.tasks.scripting import follow_plans
+from physics import FAST_SIM, one_world
 from world_state import angle, write_worlds, yaw_quat
 
 H = np.diag([1.0, -1.0, 1.0])
@@ -294,16 +295,22 @@ def test_episodes_start_in_a_pre_grasp_that_touches_nothing():
         assert moved.max() < 2e-3, moved
 
 
-@pytest.mark.parametrize("seed, stage, tilt", [(0, 0, TILT), pytest.param(1, 10, 0.0, marks=pytest.mark.slow)])
-def test_a_scripted_squeeze_lifts_the_box_to_the_goal_within_an_episode(seed, stage, tilt):
+@pytest.mark.parametrize("physics", ["default", pytest.param("fast", marks=pytest.mark.slow)])
+@pytest.mark.parametrize("seed, stage, tilt, mirrored", [
+    (0, 0, TILT, False), pytest.param(0, 0, TILT, True, marks=pytest.mark.slow),
+    pytest.param(1, 10, 0.0, False, marks=pytest.mark.slow)])
+def test_a_scripted_squeeze_lifts_the_box_to_the_goal_within_an_episode(seed, stage, tilt, mirrored, physics):
     """The task is solvable in the simulation through the policy's own action interface: joint
     waypoints from inverse kinematics, tracked at the action's rate limit, hold the box at the goal
     for the 20 steps success needs, well inside the 100-step episode, and no arm link touches
     anything (the last curriculum stage penalises that with -1000 a step). Stage 10 draws the box
     pose, mass, friction and pushes from their full ranges; at stage 0 the palms turn (TILT) to keep
-    the upper arms apart above the nominal box."""
-    env = BoxLiftEnv(BoxLiftConfig(env=EnvConfig(num_envs=1, seed=seed, mirror_probability=0.0,
-                                                 curriculum_stage=stage)))
+    the upper arms apart above the nominal box. Mirrored: the world of the mirror element, each arm
+    on the other's side. On the task's physics and on the fast one the GPU config trains on
+    (success at steps 54 / 57 at stage 0, plain and mirrored alike, 55 / 55 at stage 10)."""
+    sim = SimConfig() if physics == "default" else one_world(FAST_SIM)
+    env = BoxLiftEnv(BoxLiftConfig(env=EnvConfig(num_envs=1, seed=seed, mirror_probability=float(mirrored),
+                                                 curriculum_stage=stage, sim=sim)))
     env.reset()
     planner = Simulation(SimConfig(scene=env.scene, num_worlds=1))
     succeeded, trace = follow_plans(scripted_solution(env, 0, planner, tilt),

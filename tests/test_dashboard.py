@@ -1205,12 +1205,12 @@ def test_the_scripted_solution_plays_in_both_worlds_and_the_reward_chart_clips_i
     end = viewer.wait_for(lambda: next((t for t in viewer.markdowns() if t.startswith("**last episode end**")), None),
                           timeout=240, what="the episode's end")
     choose(viewer, "GuiCheckboxMessage", "Pause", True)
-    assert end == "**last episode end** step 55: s0: success at step 55 · g·s0: success at step 55"
+    assert end == "**last episode end** step 54: s0: success at step 54 · g·s0: success at step 54"
     frames = [f for f in board.timeline.frames if f.episode == 0]
     assert max(f.mirror.bodies for f in frames) < 1e-3, max(f.mirror.bodies for f in frames)
     held = frames[-1].body_q[:, env.box.body, :3]  # where each world's box was held at the end
     assert np.all(np.linalg.norm(held - env.task.goal, axis=1) < env.task.goal_tolerance), held
-    viewer.wait_for(lambda: viewer.page_state()["episodes"][:1] == [55], what="the episode's end on the charts")
+    viewer.wait_for(lambda: viewer.page_state()["episodes"][:1] == [54], what="the episode's end on the charts")
 
     # The success bonus dwarfs the shaping terms; the clipped view caps it, the log view compresses it.
     def reward_values():
@@ -1270,22 +1270,22 @@ def test_in_headless_chromium_box_lift_plays_its_scripted_solution_to_success_in
         end = viewer.wait_for(lambda: next((t for t in viewer.markdowns() if t.startswith("**last episode end**")),
                                            None), timeout=240, what="the episode's end")
         press_key(call, " ")
-        assert end == "**last episode end** step 55: s0: success at step 55 · g·s0: success at step 55"
+        assert end == "**last episode end** step 54: s0: success at step 54 · g·s0: success at step 54"
         viewer.wait_for(lambda: board.viewer.is_paused(), what="paused")
-        choose(viewer, "GuiNumberMessage", "Go to step", 55)  # the worlds as they ended, boxes held at the goal
-        wait_step(viewer, 55)
-        lifted = page_shot(call, 55)
-        # Every rollout chart spans the timeline (some charts' data start at step 55, where all their
+        choose(viewer, "GuiNumberMessage", "Go to step", 54)  # the worlds as they ended, boxes held at the goal
+        wait_step(viewer, 54)
+        lifted = page_shot(call, 54)
+        # Every rollout chart spans the timeline (some charts' data start at step 54, where all their
         # series first have a value) and marks the episode's end with a dashed grey line.
         choose(viewer, "GuiNumberMessage", "Go to step", 30)
         wait_step(viewer, 30)
         state = viewer.wait_for(lambda: (s := viewer.page_state()) and s["step"] == 30 and s, what="the cursor at 30")
-        assert state["episodes"][:1] == [55] and state["cursor"]
+        assert state["episodes"][:1] == [54] and state["cursor"]
         deadline = time.monotonic() + 30.0
         # The line's dashes (4 on, 3 off) cover 4/7 of one of the sampled column's two pixels, 0.29 of
         # it, less where a series crosses (0.21-0.29 seen); no line at a step without a boundary.
         for uuid in state["cursor"]:
-            while (share := (boundary_share(call, uuid, 55), boundary_share(call, uuid, 45)))[0] < 0.15:
+            while (share := (boundary_share(call, uuid, 54), boundary_share(call, uuid, 45)))[0] < 0.15:
                 assert time.monotonic() < deadline, (uuid, share)  # a busy page draws late
                 time.sleep(0.2)
             assert share[1] < 0.05, (uuid, share)

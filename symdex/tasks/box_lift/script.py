@@ -26,6 +26,13 @@ READY_OUTWARDS, READY_ABOVE = 0.06, 0.15  # the ready pose's palm, from the nomi
 # from there, where upright palms do better (stages 5 and 10, seeds 0-7: 5 of 8 succeed upright,
 # 3 and 2 tilted).
 TILT = 0.3
+# The palms' lift target over the goal: the box rides lower than the palms aim, as the arms sag and
+# the box slides down between the tilted palms. 4 cm was enough on the convex collider's contacts
+# (the box peaked at the goal's 0.18 m), not on the box-box primitive's (native_ccd off), where the
+# tilted grip let the box slide 5 cm further and it peaked at 0.13 m, outside the goal's 5 cm. From
+# 8 cm the box peaks at 0.183 m on the task's physics (success at step 54) and 0.171 m on the fast
+# physics the GPU config trains on (1/60 s substeps, the primitive, solver 4 / 2: step 57).
+LIFT_OVER_GOAL = 0.08
 
 
 def grasp_point(env: BoxLiftEnv, box_p, box_r, agent: int) -> np.ndarray:
@@ -46,8 +53,8 @@ def squeeze_and_lift_plan(env: BoxLiftEnv, planner: Simulation, box_p, box_yaw: 
                           tilt: float = TILT) -> list[tuple[np.ndarray, str]]:
     """The right arm's stops from the ready pose ``start``: over to the box's pose (the palm kept
     out from the side and above the box's top), down to 4 cm beside the grasp point, 2 cm into the
-    box side, then on with the box to 4 cm above the goal (the arm sags that much). ``tilt`` turns
-    the palm about the side's normal."""
+    box side, then on with the box to LIFT_OVER_GOAL above the goal. ``tilt`` turns the palm about
+    the side's normal."""
     box_r = _yawed(box_yaw)
     outwards = box_r @ [0.0, -1.0, 0.0]
     nominal = np.array([0.1, 0.0, box_p[2]])
@@ -58,7 +65,7 @@ def squeeze_and_lift_plan(env: BoxLiftEnv, planner: Simulation, box_p, box_yaw: 
                for i, t in enumerate(np.linspace(0.2, 1.0, 5), start=1)]
     beside = grasp + 0.04 * outwards
     squeezed = grasp - 0.02 * outwards
-    lift = np.asarray(env.task.goal) + [0.0, 0.0, 0.04] - box_p
+    lift = np.asarray(env.task.goal) + [0.0, 0.0, LIFT_OVER_GOAL] - box_p
     targets += [(beside, box_r @ _tilted(tilt), "beside"), (squeezed, box_r @ _tilted(tilt), "squeeze")]
     targets += [(squeezed + lift * t, box_r @ _tilted(tilt), f"lift {i}") for i, t in enumerate((1 / 3, 2 / 3, 1.0), 1)]
     stops, q = [], start
