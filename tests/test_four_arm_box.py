@@ -2,6 +2,8 @@
 scripted solution that succeeds from each of the four rotations (C4), with the worlds staying rotated
 copies of one another through the contacts."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
@@ -12,10 +14,24 @@ from symdex.tasks.four_arm_box import FLAP_POINT, FourArmBoxConfig, FourArmBoxEn
 from symdex.tasks.four_arm_box.kernels import PICK, PLACED_STEPS
 from symdex.tasks.four_arm_box.scene import FLAP_OPEN
 from symdex.tasks.four_arm_box.script import plan_world, scripted_solution, turn
+from physics import FAST_SIM
+
+# The fast physics the GPU configs train on, with the task's elliptic cones and contact capacity.
+PHYSICS = {"default": four_arm_env().sim,
+           "fast": dataclasses.replace(FAST_SIM, solver=dataclasses.replace(
+               FAST_SIM.solver, cone="elliptic", nconmax=four_arm_env().sim.solver.nconmax,
+               njmax=four_arm_env().sim.solver.njmax))}
+# On it neither half of the scripted solution works, both for the 1/60 s substeps: the flap arms
+# leave two of the four rotated worlds' flaps open and the worlds drift apart (0.4-0.7 m, 0.7-0.9
+# rad; with the full solver too), and the pickers' grasp slips, as table-clean's does (the cube rises
+# 1.3 cm and drops back), so no cube is placed and the flap arms never start. Not the box-box
+# primitive's contacts: with it and the capped solver at 1/120 s (or 1/80 s) every flap shuts by
+# step 42, the worlds within 1.5 cm and 0.03 rad.
+FAST_FLAPS_FAIL = pytest.mark.xfail(strict=True, reason="flaps stay open at 1/60 s substeps: see FAST_FLAPS_FAIL")
+FAST_GRASP_SLIPS = pytest.mark.xfail(strict=True, reason="the grasp slips at 1/60 s substeps: see FAST_FLAPS_FAIL")
+
 
 def make(**env):
-    import dataclasses
-
     return FourArmBoxEnv(FourArmBoxConfig(env=dataclasses.replace(four_arm_env(), **env)))
 
 
@@ -35,12 +51,12 @@ def rotation_error(env):
     return bodies, joints
 
 
-def solve_from_every_rotation(stage, seed):
+def solve_from_every_rotation(stage, seed, physics="default"):
     """The scripted solution in the four worlds of an orbit (world g starts as the g-th quarter turn
     of world 0, so each starts from another rotation), each arm following its own plan from its own
     world's state through the policy's action interface. Returns per world the step it succeeded at
     (None: not within the episode), the largest rotation error seen, and per step the arms' phases."""
-    env = make(num_envs=4, seed=seed, orbit=True, curriculum_stage=stage)
+    env = make(num_envs=4, seed=seed, orbit=True, curriculum_stage=stage, sim=PHYSICS[physics])
     env.reset_orbit(seed)
     sim = planning_sim()
     followers = [scripted_solution(env, w, sim) for w in range(4)]
@@ -204,21 +220,23 @@ def test_success_needs_both_cubes_placed_and_both_flaps_shut_for_ten_steps(env):
 
 
 @pytest.mark.slow
+@pytest.mark.parametrize("physics", ["default", pytest.param("fast", marks=FAST_FLAPS_FAIL)])
 @pytest.mark.parametrize("stage", [0, 10])
-def test_scripted_flap_arms_shut_their_flaps_from_every_rotation(stage):
+def test_scripted_flap_arms_shut_their_flaps_from_every_rotation(stage, physics):
     """The flap arms' part is solvable from each of C4's four rotations through the policy's action
     interface: from the ready pose each palm pushes its flap round its hinge, against the opening
     torque (the last stage's 0.25 N m at stage 10), until both are shut, well inside the episode.
     Each world plans from its own state; the four stay turned copies of one another through the
     contacts to within 2.5 cm and 0.03 rad (float32 contact solving, not bitwise symmetric)."""
-    shut, worst = shut_the_flaps_from_every_rotation(stage, seed=0)
+    shut, worst = shut_the_flaps_from_every_rotation(stage, seed=0, physics=physics)
     assert all(s is not None and s <= 60 for s in shut), shut
     assert worst[0] < 0.025 and worst[1] < 0.03, worst
 
 
 @pytest.mark.slow
+@pytest.mark.parametrize("physics", ["default", pytest.param("fast", marks=FAST_GRASP_SLIPS)])
 @pytest.mark.parametrize("stage, seed", [(0, 0), (10, 0)])
-def test_a_scripted_solution_succeeds_from_every_rotation(stage, seed):
+def test_a_scripted_solution_succeeds_from_every_rotation(stage, seed, physics):
     """The task is solvable from each of C4's four rotations through the policy's own action
     interface: the pickers carry their cubes over the open flaps into the box (the second waits over
     its side until the first has dropped), step out of the way, and the flap arms push their flaps
@@ -226,16 +244,16 @@ def test_a_scripted_solution_succeeds_from_every_rotation(stage, seed):
     (steps 153-154 from the four rotations, at stage 0 and at stage 10: poses, masses, friction,
     pushes and the torque from their full ranges). Each world plans from its own state; the dropped
     cubes' bounces are chaotic, so the worlds are not held to one another here (the flap arms' are)."""
-    succeeded, _, trace = solve_from_every_rotation(stage, seed)
+    succeeded, _, trace = solve_from_every_rotation(stage, seed, physics)
     assert all(s is not None for s in succeeded), (succeeded, trace[-1])
 
 
-def shut_the_flaps_from_every_rotation(stage, seed):
+def shut_the_flaps_from_every_rotation(stage, seed, physics="default"):
     """The flap arms' half of the scripted solution in the four worlds of an orbit, the pickers
     still: from their ready poses each pushes its flap shut against the opening torque. Returns per
     world the first step both flaps were shut (None: not within 100 steps) and the largest rotation
     error seen."""
-    env = make(num_envs=4, seed=seed, orbit=True, curriculum_stage=stage)
+    env = make(num_envs=4, seed=seed, orbit=True, curriculum_stage=stage, sim=PHYSICS[physics])
     env.reset_orbit(seed)
     sim = planning_sim()
     plans = [plan_world(env, sim, w, roles=("flap",)) for w in range(4)]

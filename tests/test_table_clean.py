@@ -13,6 +13,7 @@ from symdex.tasks.table_clean import TableCleanConfig, TableCleanEnv
 from symdex.tasks.table_clean.scene import CUBE_HALF, TOTE_WALL
 from symdex.tasks.table_clean.script import scripted_solution
 from symdex.tasks.table_clean.kernels import PLACED_STEPS
+from physics import FAST_SIM, one_world
 from world_state import write_worlds, yaw_quat
 
 
@@ -230,12 +231,13 @@ def test_rewards_match_the_numpy_reference(env):
                 np.testing.assert_allclose(terms[w, k], reference_rewards(env, w, k), rtol=1e-4, atol=1e-4)
 
 
-def clean_the_table(seed, stage, mirrored=False):
+def clean_the_table(seed, stage, mirrored=False, sim=None):
     """Run the scripted solution in one world (``mirrored``: of the mirror element, the left arm
-    placing first); returns the step it succeeded at (None if it did not) and, per step, both arms'
-    phases, both cubes' positions and the weighted reward terms (subtasks, terms)."""
+    placing first) on ``sim`` (default: the task's physics); returns the step it succeeded at (None
+    if it did not) and, per step, both arms' phases, both cubes' positions and the weighted reward
+    terms (subtasks, terms)."""
     env = TableCleanEnv(TableCleanConfig(env=EnvConfig(num_envs=1, seed=seed, mirror_probability=float(mirrored),
-                                                       curriculum_stage=stage)))
+                                                       curriculum_stage=stage, sim=sim or SimConfig())))
     env.reset()
     planner = Simulation(SimConfig(scene=env.scene, num_worlds=1))
     return follow_plans(scripted_solution(env, 0, planner),
@@ -243,17 +245,25 @@ def clean_the_table(seed, stage, mirrored=False):
                                            e._terms_t.numpy()[0].copy()))
 
 
+# On the fast physics the GPU configs train on, the grasp does not hold: at 1/60 s substeps the cube
+# slides out of the closed hand as the lift starts (at 1/80 s and finer it holds, on either collider
+# and the capped solver alike), so the pick-and-place never gets a cube off the table.
+FAST_GRASP_SLIPS = pytest.mark.xfail(strict=True, reason="the grasp slips at 1/60 s substeps: see FAST_GRASP_SLIPS")
+
+
+@pytest.mark.parametrize("physics", ["default", pytest.param("fast", marks=[pytest.mark.slow, FAST_GRASP_SLIPS])])
 @pytest.mark.parametrize("seed, stage, mirrored", [  # the mirrored start and the last stage: the slow run's
     (0, 0, False), pytest.param(0, 0, True, marks=pytest.mark.slow),
     pytest.param(0, 10, False, marks=pytest.mark.slow)])
-def test_a_scripted_pick_and_place_cleans_the_table_within_an_episode(seed, stage, mirrored):
+def test_a_scripted_pick_and_place_cleans_the_table_within_an_episode(seed, stage, mirrored, physics):
     """The task is solvable through the policy's own action interface: from the ready pose each hand
     grasps its cube and carries it over its half of the tote, the second waits there until the first
     cube has dropped in, and both cubes lie let go in the tote for the 5 steps success needs, inside
     the 100-step episode (stage 10: cube poses, masses, friction and pushes from their full ranges).
     The reward pays it all the way: each subtask's carry to the tote point and its bonus for the cube
     placed (the first's before the second's), then the first's retreat."""
-    succeeded, trace = clean_the_table(seed, stage, mirrored)
+    sim = SimConfig() if physics == "default" else one_world(FAST_SIM)
+    succeeded, trace = clean_the_table(seed, stage, mirrored, sim)
     assert succeeded is not None, trace[-1][:2]
     names = TableCleanEnv.reward_table.names
     terms = np.array([t for _, (_, t) in trace])  # (steps, subtasks, terms), weighted
