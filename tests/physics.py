@@ -9,6 +9,8 @@ from symdex.sim.simulation import SimConfig
 
 _, _tables = read_toml("box_lift")
 FAST_SIM = from_dict(SimConfig, _tables["task_config"]["env"]["sim"], "configs/box_lift.toml: task_config.env.sim")
+# The scripted tests' "physics" parameter: the task's own and the fast one.
+PHYSICS = {"default": SimConfig(), "fast": FAST_SIM}
 
 
 def one_world(sim: SimConfig) -> SimConfig:

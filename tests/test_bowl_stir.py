@@ -14,11 +14,10 @@ from symdex.tasks.bowl_stir.scene import STIR_BALL_RADIUS, STIR_BALL_RING
 from symdex.tasks.bowl_stir.script import pushing_palm, scripted_solution
 from symdex.tasks.observations import PALM_SURFACE_POINT
 from symdex.tasks.scripting import PlanError, follow_plans, palm_rotation, solve_palm_ik
-from physics import FAST_SIM
+from physics import PHYSICS
 from world_state import angle, random_quat
 
 H = np.diag([1.0, -1.0, 1.0])
-PHYSICS = {"default": SimConfig(), "fast": FAST_SIM}
 # Not solved yet on the fast physics: at its 1/60 s step the whisk slides 5 cm along its axis while
 # the fingers wrap it (0.09 m from the palm's origin along the handle, 0.04 on the task's physics)
 # and its rise is planned out of the arm's reach (PlanError, the 1/60 s step alone); with the solver

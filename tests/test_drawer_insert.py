@@ -12,7 +12,7 @@ from symdex.tasks.drawer_insert import DrawerInsertConfig, DrawerInsertEnv
 from symdex.tasks.drawer_insert.scene import DRAWER_TRAVEL, HANDLE_OFFSET, TOY_REST
 from symdex.tasks.drawer_insert.script import scripted_solution
 from symdex.tasks.scripting import follow_plans
-from physics import FAST_SIM
+from physics import PHYSICS
 from world_state import write_worlds
 
 RNG = np.random.default_rng(8)
@@ -226,7 +226,6 @@ def test_success_needs_the_toy_let_go_in_the_closed_drawer_for_twenty_steps(env)
         assert bool(env.success.numpy().all()) == succeeds and bool(env.terminated.numpy().all()) == succeeds
 
 
-PHYSICS = {"default": SimConfig(), "fast": FAST_SIM}
 # The fast physics the GPU configs train on (tests/physics.py) drops the toy: it creeps out of the
 # grasp as the arm lifts it (issue #30). Strict, so that a fixed
 # script shows here.

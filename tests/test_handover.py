@@ -23,7 +23,7 @@ from symdex.tasks.handover.kernels import AT_H_STEPS, LET_GO_STEPS
 from symdex.tasks.handover.scene import BOTTLE_HEIGHT, BOTTLE_RADIUS, BOTTLE_START
 from symdex.tasks.handover.script import CLOSED, CONTACT, scripted_solution
 from symdex.tasks.scripting import follow_plans
-from physics import FAST_SIM
+from physics import PHYSICS
 from world_state import angle, matrix_to_quat, random_quat, write_worlds
 
 H = np.diag([1.0, -1.0, 1.0])
@@ -407,7 +407,6 @@ def test_the_arms_start_where_their_subtasks_begin_in_every_world(started):
         assert body_q[w, hands, 2].min() > BOTTLE_HEIGHT + 0.03  # over the bottle's top, wherever it stands
 
 
-PHYSICS = {"default": SimConfig(), "fast": FAST_SIM}
 # On the fast physics the GPU configs train on (tests/physics.py) the giver's thumb knocks the bottle
 # aside at its first touch and never presses it, so the plan stays in 'close' (issue #30). Strict,
 # so that a fixed script shows here.

@@ -13,7 +13,7 @@ from symdex.tasks.scripting import follow_plans, palm_down, solve_palm_ik, turn_
 from symdex.tasks.threading import HOUSING_IN_PALM, ThreadingConfig, ThreadingEnv
 from symdex.tasks.threading.scene import CUBE_REST, DRILL_REST, HOUSING, PIN_TIP
 from symdex.tasks.threading.script import CUBE_IN_GRASP, GRASP_YAW, scripted_solution
-from physics import FAST_SIM
+from physics import PHYSICS
 from world_state import angle, matrix_to_quat, random_quat, write_worlds
 
 H = np.diag([1.0, -1.0, 1.0])
@@ -278,7 +278,6 @@ def test_the_drill_arms_palm_terms_measure_from_the_top_grasp_it_starts_over():
     assert np.all(reached[0] > 0.1) and np.all(reached[0] > reached[1] + 0.03), reached
 
 
-PHYSICS = {"default": SimConfig(), "fast": FAST_SIM}
 # Not solved yet on the fast physics: at its 1/60 s step MuJoCo raises the contacts' time constant to
 # twice the step (0.033 s, not the scene's 0.02 s), and the drill turns in the two-finger pinch as
 # it is lifted and carried (16 degrees by step 29) and falls out at step 33. The 1/60 s step alone
