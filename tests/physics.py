@@ -1,5 +1,5 @@
-"""The fast physics the GPU configs train on (configs/box_lift.toml's [task_config.env.sim]: 1/60 s
-substeps, the box-box primitive, capped solver iterations), read from that file, so that a scripted
+"""The fast physics the GPU configs train on (configs/box_lift.toml's [task_config.env.sim]: the
+box-box primitive, capped GJK and solver iterations), read from that file, so that a scripted
 solution can prove its task solvable on the physics a teacher trains on as well as on the default."""
 
 from dataclasses import replace

@@ -13,21 +13,11 @@ from symdex.tasks.bowl_stir import BALL_REST, BOWL_INNER, BOWL_REST, PUSH_STANCE
 from symdex.tasks.bowl_stir.scene import STIR_BALL_RADIUS, STIR_BALL_RING
 from symdex.tasks.bowl_stir.script import pushing_palm, scripted_solution
 from symdex.tasks.observations import PALM_SURFACE_POINT
-from symdex.tasks.scripting import PlanError, follow_plans, palm_rotation, solve_palm_ik
+from symdex.tasks.scripting import follow_plans, palm_rotation, solve_palm_ik
 from physics import PHYSICS
 from world_state import angle, random_quat
 
 H = np.diag([1.0, -1.0, 1.0])
-# Not solved yet on the fast physics: at its 1/60 s step the whisk slides 5 cm along its axis while
-# the fingers wrap it (0.09 m from the palm's origin along the handle, 0.04 on the task's physics)
-# and its rise is planned out of the arm's reach (PlanError, the 1/60 s step alone); with the solver
-# caps and the primitive too the wrap lets it go as the hand turns it upright (step 60). The solver
-# caps alone and the primitive alone succeed, and so does the task's 1/120 s step with the scene's
-# contact time constant raised to the 0.033 s that MuJoCo uses at 1/60 s (step 94).
-FAST_PHYSICS_MARKS = [pytest.mark.slow, pytest.mark.xfail(strict=True, raises=(AssertionError, PlanError),
-                                                          reason="the wrap lets the whisk go on the fast physics")]
-
-
 @pytest.fixture(scope="module")
 def env() -> BowlStirEnv:
     return BowlStirEnv(BowlStirConfig(env=EnvConfig(num_envs=4, seed=3)))
@@ -454,7 +444,7 @@ def test_the_bowl_arms_palm_terms_measure_from_the_stance_that_pushes_the_bowl_t
     np.testing.assert_allclose(terms[1], [[-2 * 0.251, -0.5 * 1.718]] * 2, atol=2e-3)
 
 
-@pytest.mark.parametrize("physics", ["default", pytest.param("fast", marks=FAST_PHYSICS_MARKS)])
+@pytest.mark.parametrize("physics", ["default", pytest.param("fast", marks=pytest.mark.slow)])
 @pytest.mark.parametrize("stage, seed, mirrored", [
     (0, 0, False), pytest.param(0, 0, True, marks=pytest.mark.slow),
     pytest.param(10, 4, False, marks=pytest.mark.slow), pytest.param(10, 4, True, marks=pytest.mark.slow)])
@@ -469,7 +459,8 @@ def test_a_scripted_wrap_and_push_stirs_the_balls_and_succeeds_within_an_episode
     turned, masses, friction and pushes drawn: step 87 both). Of the last stage's seeds 0-7, 6
     succeed from the plain start and 5 from the mirrored one, three of each after step 95; seeds 5
     and 6 put the whisk where the palm cannot come down over its handle with its fingers that way
-    round. Not yet on the fast physics (FAST_PHYSICS_MARKS)."""
+    round. Also on the fast physics the GPU configs train on; not at 1/60 s substeps, where the whisk
+    slides along its axis through the wrapping fingers and the hand lets it go as it turns it upright."""
     succeeded, busiest, stirred, last = stir_the_bowl(seed, stage, mirrored, physics)
     assert succeeded is not None, last
     assert stirred > 0.0

@@ -298,7 +298,7 @@ def test_episodes_start_in_a_pre_grasp_that_touches_nothing():
 @pytest.mark.parametrize("physics", ["default", pytest.param("fast", marks=pytest.mark.slow)])
 @pytest.mark.parametrize("seed, stage, tilt, mirrored", [
     (0, 0, TILT, False), pytest.param(0, 0, TILT, True, marks=pytest.mark.slow),
-    pytest.param(1, 10, 0.0, False, marks=pytest.mark.slow)])
+    pytest.param(1, 10, 0.0, False, marks=pytest.mark.slow), (4, 10, 0.0, False)])
 def test_a_scripted_squeeze_lifts_the_box_to_the_goal_within_an_episode(seed, stage, tilt, mirrored, physics):
     """The task is solvable in the simulation through the policy's own action interface: joint
     waypoints from inverse kinematics, tracked at the action's rate limit, hold the box at the goal
@@ -306,8 +306,10 @@ def test_a_scripted_squeeze_lifts_the_box_to_the_goal_within_an_episode(seed, st
     anything (the last curriculum stage penalises that with -1000 a step). Stage 10 draws the box
     pose, mass, friction and pushes from their full ranges; at stage 0 the palms turn (TILT) to keep
     the upper arms apart above the nominal box. Mirrored: the world of the mirror element, each arm
-    on the other's side. On the task's physics and on the fast one the GPU config trains on
-    (success at steps 54 / 57 at stage 0, plain and mirrored alike, 55 / 55 at stage 10)."""
+    on the other's side. The carry turns the box to the goal's yaw: seed 4's box starts 0.54 rad
+    (31 degrees) off it, more than the goal's 0.5 rad orientation tolerance. On the task's physics
+    and on the fast one the GPU config trains on (success at steps 54 / 55 at stage 0, plain and
+    mirrored alike, 55 / 55 at stage 10 seed 1, 65 / 65 at seed 4)."""
     sim = SimConfig() if physics == "default" else one_world(FAST_SIM)
     env = BoxLiftEnv(BoxLiftConfig(env=EnvConfig(num_envs=1, seed=seed, mirror_probability=float(mirrored),
                                                  curriculum_stage=stage, sim=sim)))

@@ -227,8 +227,8 @@ def test_success_needs_the_toy_let_go_in_the_closed_drawer_for_twenty_steps(env)
 
 
 # The fast physics the GPU configs train on (tests/physics.py) drops the toy: it creeps out of the
-# grasp as the arm lifts it (issue #30). Strict, so that a fixed
-# script shows here.
+# grasp as the arm lifts it; with the solver at 8 / 4 instead of 4 / 2 it holds (issue #30). Strict,
+# so that a fixed script shows here.
 TOY_SLIPS_ON_FAST = pytest.mark.xfail(strict=True, reason="the toy creeps out of the grasp on the fast physics")
 
 
@@ -255,7 +255,7 @@ def test_a_scripted_hook_pull_drop_and_push_puts_the_toy_in_the_closed_drawer(mi
     the toy lies in the tray the first pushes the drawer shut; the toy then stays let go in the closed
     drawer for the 20 steps success needs. Done one motion at a time (a policy overlaps them), it
     succeeds at step 99 of the episode's 100 on the default physics (98 from the mirrored start): no
-    margin. On the fast physics (1/60 s substeps, the box-box primitive, capped solver) the toy slips
+    margin. On the fast physics (the box-box primitive, GJK and the solver capped) the toy slips
     out of the grasp during the lift and the episode ends without success (marked xfail)."""
     succeeded, trace = insert_the_toy(seed=0, stage=0, mirrored=mirrored,
                                       episode_length=DrawerInsertConfig().env.episode_length, physics=physics)

@@ -21,14 +21,6 @@ PHYSICS = {"default": four_arm_env().sim,
            "fast": dataclasses.replace(FAST_SIM, solver=dataclasses.replace(
                FAST_SIM.solver, cone="elliptic", nconmax=four_arm_env().sim.solver.nconmax,
                njmax=four_arm_env().sim.solver.njmax))}
-# On it neither half of the scripted solution works, both for the 1/60 s substeps: the flap arms
-# leave two of the four rotated worlds' flaps open and the worlds drift apart (0.4-0.7 m, 0.7-0.9
-# rad; with the full solver too), and the pickers' grasp slips, as table-clean's does (the cube rises
-# 1.3 cm and drops back), so no cube is placed and the flap arms never start. Not the box-box
-# primitive's contacts: with it and the capped solver at 1/120 s (or 1/80 s) every flap shuts by
-# step 42, the worlds within 1.5 cm and 0.03 rad.
-FAST_FLAPS_FAIL = pytest.mark.xfail(strict=True, reason="flaps stay open at 1/60 s substeps: see FAST_FLAPS_FAIL")
-FAST_GRASP_SLIPS = pytest.mark.xfail(strict=True, reason="the grasp slips at 1/60 s substeps: see FAST_FLAPS_FAIL")
 
 
 def make(**env):
@@ -220,7 +212,7 @@ def test_success_needs_both_cubes_placed_and_both_flaps_shut_for_ten_steps(env):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("physics", ["default", pytest.param("fast", marks=FAST_FLAPS_FAIL)])
+@pytest.mark.parametrize("physics", ["default", "fast"])
 @pytest.mark.parametrize("stage", [0, 10])
 def test_scripted_flap_arms_shut_their_flaps_from_every_rotation(stage, physics):
     """The flap arms' part is solvable from each of C4's four rotations through the policy's action
@@ -234,7 +226,7 @@ def test_scripted_flap_arms_shut_their_flaps_from_every_rotation(stage, physics)
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("physics", ["default", pytest.param("fast", marks=FAST_GRASP_SLIPS)])
+@pytest.mark.parametrize("physics", ["default", "fast"])
 @pytest.mark.parametrize("stage, seed", [(0, 0), (10, 0)])
 def test_a_scripted_solution_succeeds_from_every_rotation(stage, seed, physics):
     """The task is solvable from each of C4's four rotations through the policy's own action

@@ -407,11 +407,12 @@ def test_the_arms_start_where_their_subtasks_begin_in_every_world(started):
         assert body_q[w, hands, 2].min() > BOTTLE_HEIGHT + 0.03  # over the bottle's top, wherever it stands
 
 
-# On the fast physics the GPU configs train on (tests/physics.py) the giver's thumb knocks the bottle
-# aside at its first touch and never presses it, so the plan stays in 'close' (issue #30). Strict,
-# so that a fixed script shows here.
-GRASP_FAILS_ON_FAST = pytest.mark.xfail(strict=True, reason="the giver's grasp fails on the fast physics")
-ON_EACH_PHYSICS = ["default", pytest.param("fast", marks=[pytest.mark.slow, GRASP_FAILS_ON_FAST])]
+# On the fast physics the GPU configs train on (tests/physics.py) the plain start's handover succeeds
+# (step 95, as on the task's), the mirrored one does not: its giver's grasp fails. With GJK's own 35
+# iterations and the solver at 8 / 4 both succeed; with GJK capped at 10 the mirrored run falls out
+# of step with the plain one (issue #30). Strict, so that a fixed script shows here.
+ON_EACH_PHYSICS = ["default", pytest.param("fast", marks=pytest.mark.slow)]
+MIRRORED_FAILS_ON_FAST = pytest.mark.xfail(strict=True, reason="the mirrored giver's grasp fails on the fast physics")
 
 
 def hand_over(seed, stage, element, physics="default"):
@@ -464,7 +465,7 @@ def test_a_scripted_handover_succeeds_within_an_episode(plain_handovers, physics
 
 
 @pytest.mark.slow  # a second 100-step scripted episode
-@pytest.mark.parametrize("physics", ON_EACH_PHYSICS)
+@pytest.mark.parametrize("physics", ["default", pytest.param("fast", marks=MIRRORED_FAILS_ON_FAST)])
 def test_the_scripted_handover_from_the_mirrored_start_is_the_mirror_image(plain_handovers, physics):
     """From the mirrored start (the left arm the giver) the same script succeeds at the same step;
     each subtask passes through the same phases at the same steps, and the bottle's path is the

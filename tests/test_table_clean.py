@@ -245,10 +245,11 @@ def clean_the_table(seed, stage, mirrored=False, sim=None):
                                            e._terms_t.numpy()[0].copy()))
 
 
-# On the fast physics the GPU configs train on, the grasp does not hold: at 1/60 s substeps the cube
-# slides out of the closed hand as the lift starts (at 1/80 s and finer it holds, on either collider
-# and the capped solver alike), so the pick-and-place never gets a cube off the table.
-FAST_GRASP_SLIPS = pytest.mark.xfail(strict=True, reason="the grasp slips at 1/60 s substeps: see FAST_GRASP_SLIPS")
+# On the fast physics the GPU configs train on, the pick-and-place fails: on the box-box primitive's
+# contacts between the cube and the fingers (at the task's 1/120 s with the full solver too) the
+# grasp does not carry the cube through; on the convex collider with the same capped solver it
+# succeeds (issue #30).
+FAST_GRASP_SLIPS = pytest.mark.xfail(strict=True, reason="the grasp fails on the box-box primitive")
 
 
 @pytest.mark.parametrize("physics", ["default", pytest.param("fast", marks=[pytest.mark.slow, FAST_GRASP_SLIPS])])

@@ -278,16 +278,6 @@ def test_the_drill_arms_palm_terms_measure_from_the_top_grasp_it_starts_over():
     assert np.all(reached[0] > 0.1) and np.all(reached[0] > reached[1] + 0.03), reached
 
 
-# Not solved yet on the fast physics: at its 1/60 s step MuJoCo raises the contacts' time constant to
-# twice the step (0.033 s, not the scene's 0.02 s), and the drill turns in the two-finger pinch as
-# it is lifted and carried (16 degrees by step 29) and falls out at step 33. The 1/60 s step alone
-# fails, so does the task's 1/120 s step with the scene's time constant set to 0.033 s; the solver
-# caps alone and the primitive alone do not.
-FAST_PHYSICS_MARKS = [pytest.mark.slow, pytest.mark.xfail(strict=True, raises=AssertionError,
-                                                          reason="the drill turns out of the pinch on the fast "
-                                                                 "physics' softer contacts")]
-
-
 def thread_the_pin(mirrored, physics="default"):
     """The scripted solution in one world (``mirrored``: of the mirror element, the left arm holding
     the cube) on ``physics`` (a PHYSICS key); returns the step it succeeded at (None if it did not)
@@ -307,7 +297,7 @@ def thread_the_pin(mirrored, physics="default"):
                         lambda e: (round(pin_distance(e), 3), int(e.success_steps.numpy()[0])))
 
 
-@pytest.mark.parametrize("physics", ["default", pytest.param("fast", marks=FAST_PHYSICS_MARKS)])
+@pytest.mark.parametrize("physics", ["default", pytest.param("fast", marks=pytest.mark.slow)])
 @pytest.mark.parametrize("mirrored", [False, pytest.param(True, marks=pytest.mark.slow)])
 def test_a_scripted_pick_and_servo_threads_the_pin_into_the_hole(mirrored, physics):
     """Solvable through the policy's action interface: each hand pinches its object from above
@@ -315,6 +305,8 @@ def test_a_scripted_pick_and_servo_threads_the_pin_into_the_hole(mirrored, physi
     tip in front of the hole and then, servoing on both objects' poses, lines it up with the hole
     and pushes it 3 cm in, where it stays the 20 steps success needs, the cube up in the air
     (success at step 83 of 100 from the original start, 85 from the mirrored one; 90 and 91 on the
-    box-box primitive collider, native_ccd off). Not yet on the fast physics (FAST_PHYSICS_MARKS)."""
+    box-box primitive collider, native_ccd off) and on the fast physics the GPU configs train on.
+    At 1/60 s substeps it fails: MuJoCo raises the contacts' time constant to twice the step there
+    (0.033 s, not the scene's 0.02 s) and the drill turns out of the two-finger pinch as it is carried."""
     succeeded, trace = thread_the_pin(mirrored, physics)
     assert succeeded is not None, trace[-25:]

@@ -30,8 +30,8 @@ TILT = 0.3
 # the box slides down between the tilted palms. 4 cm was enough on the convex collider's contacts
 # (the box peaked at the goal's 0.18 m), not on the box-box primitive's (native_ccd off), where the
 # tilted grip let the box slide 5 cm further and it peaked at 0.13 m, outside the goal's 5 cm. From
-# 8 cm the box peaks at 0.183 m on the task's physics (success at step 54) and 0.171 m on the fast
-# physics the GPU config trains on (1/60 s substeps, the primitive, solver 4 / 2: step 57).
+# 8 cm the box peaks at 0.183 m on the task's physics (success at step 54) and 0.171 m at 1/60 s
+# substeps with the primitive and solver 4 / 2 (step 57).
 LIFT_OVER_GOAL = 0.08
 
 
@@ -39,6 +39,12 @@ def grasp_point(env: BoxLiftEnv, box_p, box_r, agent: int) -> np.ndarray:
     """The target for an arm's palm point: on the side facing it, the face's wrist end at the rear edge."""
     half_x, half_y, _ = env.box_half_extents
     return box_p + box_r @ [PALM_FACE_REAR_HALF - half_x, (-1.0 if agent == 0 else 1.0) * half_y, 0.0]
+
+
+def squeezed_at(env: BoxLiftEnv, box_p, box_yaw: float) -> np.ndarray:
+    """The right palm point's target 2 cm into the side of a box at ``box_p`` turned by ``box_yaw``."""
+    box_r = _yawed(box_yaw)
+    return grasp_point(env, box_p, box_r, 0) - 0.02 * (box_r @ [0.0, -1.0, 0.0])
 
 
 def _yawed(angle: float) -> np.ndarray:
@@ -53,8 +59,8 @@ def squeeze_and_lift_plan(env: BoxLiftEnv, planner: Simulation, box_p, box_yaw: 
                           tilt: float = TILT) -> list[tuple[np.ndarray, str]]:
     """The right arm's stops from the ready pose ``start``: over to the box's pose (the palm kept
     out from the side and above the box's top), down to 4 cm beside the grasp point, 2 cm into the
-    box side, then on with the box to LIFT_OVER_GOAL above the goal. ``tilt`` turns the palm about
-    the side's normal."""
+    box side, then on with the box to LIFT_OVER_GOAL above the goal, turning it to the goal's yaw
+    over the last two thirds of the rise. ``tilt`` turns the palm about the side's normal."""
     box_r = _yawed(box_yaw)
     outwards = box_r @ [0.0, -1.0, 0.0]
     nominal = np.array([0.1, 0.0, box_p[2]])
@@ -64,10 +70,14 @@ def squeeze_and_lift_plan(env: BoxLiftEnv, planner: Simulation, box_p, box_yaw: 
     targets = [(ready + (over - ready) * t, _yawed(box_yaw * t) @ _tilted(tilt * t), f"over {i}")
                for i, t in enumerate(np.linspace(0.2, 1.0, 5), start=1)]
     beside = grasp + 0.04 * outwards
-    squeezed = grasp - 0.02 * outwards
+    targets += [(beside, box_r @ _tilted(tilt), "beside"),
+                (squeezed_at(env, box_p, box_yaw), box_r @ _tilted(tilt), "squeeze")]
+    # The goal is unrotated and the last stage's boxes start up to 0.7 rad off it, past the hold's 0.5:
+    # the palms stay on the box's sides while it turns about its centre, once it is off the table.
     lift = np.asarray(env.task.goal) + [0.0, 0.0, LIFT_OVER_GOAL] - box_p
-    targets += [(beside, box_r @ _tilted(tilt), "beside"), (squeezed, box_r @ _tilted(tilt), "squeeze")]
-    targets += [(squeezed + lift * t, box_r @ _tilted(tilt), f"lift {i}") for i, t in enumerate((1 / 3, 2 / 3, 1.0), 1)]
+    for i, (t, turned) in enumerate(((1 / 3, 0.0), (2 / 3, 0.5), (1.0, 1.0)), 1):
+        yaw = box_yaw * (1.0 - turned)
+        targets.append((squeezed_at(env, box_p + lift * t, yaw), _yawed(yaw) @ _tilted(tilt), f"lift {i}"))
     stops, q = [], start
     for target_p, target_r, phase in targets:
         q = solve_palm_ik(planner, target_p, target_r @ RIGHT_APPROACH, q, point=PALM_SURFACE_POINT)
