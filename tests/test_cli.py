@@ -13,6 +13,9 @@ def double(values: wp.array(dtype=float)):
 
 
 def test_the_kernel_build_timer_counts_compiling_and_not_loading_from_the_cache(tmp_path, monkeypatch):
+    # Warp fills in its cache folder when it initialises: patched before that, the test would hand
+    # back None to every later test of the process, whose kernels then have nowhere to load from.
+    wp.init()
     monkeypatch.setattr(wp.config, "kernel_cache_dir", str(tmp_path))  # empty: the kernel is compiled
     values = wp.ones(4, dtype=float, device="cpu")
     with KernelBuildTimer() as compiling:
