@@ -5,7 +5,8 @@ typo in a config must never silently fall back to a default.
 
 A number's allowed range is declared once, on its field: ``physics_dt: PositiveFloat`` or
 ``ema_alpha: Annotated[float, Range(0, 1, low_open=True)]`` (on a tuple's elements or a table's
-values too: ``tuple[PositiveFloat, PositiveFloat]``, ``dict[str, NonNegativeFloat]``). ``from_dict``
+values too: ``tuple[PositiveFloat, PositiveFloat]``, ``dict[str, NonNegativeFloat]``), and a
+(low, high) range's order as ``Interval`` (``PositiveInterval``: both ends > 0 as well). ``from_dict``
 refuses a value outside it with its key path and the range; a dataclass that derives from
 ``Checked`` refuses it when made in code as well (its own ``__post_init__``, for checks across
 fields, runs after).
@@ -71,12 +72,24 @@ def between(low: float, high: float) -> Range:
     return Range(low, high)
 
 
+class Ascending:
+    """A (low, high) pair whose low end is not above its high end: a randomisation range written the
+    wrong way round would otherwise be drawn from as given (the curriculum's clip to [low, high]
+    then returns one end for every draw)."""
+
+    def __str__(self) -> str:
+        return "(low, high) with low <= high"
+
+
 PositiveFloat = Annotated[float, above(0)]
 NonNegativeFloat = Annotated[float, at_least(0)]
 Probability = Annotated[float, between(0, 1)]
 Cosine = Annotated[float, between(-1, 1)]
 PositiveInt = Annotated[int, at_least(1)]
 NonNegativeInt = Annotated[int, at_least(0)]
+Interval = Annotated[tuple[float, float], Ascending()]
+PositiveInterval = Annotated[tuple[PositiveFloat, PositiveFloat], Ascending()]
+NonNegativeInterval = Annotated[tuple[NonNegativeFloat, NonNegativeFloat], Ascending()]
 
 
 def _range_errors(value: Any, annotation: Any, where: str) -> Iterator[str]:
@@ -89,6 +102,8 @@ def _range_errors(value: Any, annotation: Any, where: str) -> Iterator[str]:
         is_number = isinstance(value, kinds) and not isinstance(value, bool)
         for allowed in args[1:]:
             if isinstance(allowed, Range) and is_number and value not in allowed:
+                yield f"{where} must be {allowed}, got {value!r}"
+            if isinstance(allowed, Ascending) and isinstance(value, tuple) and not value[0] <= value[1]:
                 yield f"{where} must be {allowed}, got {value!r}"
         yield from _range_errors(value, args[0], where)
     elif origin in (typing.Union, types.UnionType):

@@ -7,7 +7,7 @@ import typing
 
 import pytest
 
-from symdex.config import CONFIG_ROOT, Checked, ConfigError, Range, from_dict
+from symdex.config import CONFIG_ROOT, Ascending, Checked, ConfigError, Range, from_dict
 from symdex.experiment import TrainConfig, load_train_config, resolve_configs
 from symdex.learning.distillation import DistillConfig
 from symdex.learning.ppo import PPOConfig
@@ -15,7 +15,7 @@ from symdex.learning.runner import RunnerConfig
 from symdex.learning.students import DiffusionConfig
 from symdex.sim.simulation import SimConfig, SolverConfig
 from symdex.tasks import TASKS
-from symdex.tasks.box_lift import BoxLiftConfig
+from symdex.tasks.box_lift import BoxLiftConfig, BoxLiftRandomization
 from symdex.tasks.handover import HandoverConfig
 from symdex.train import main
 from refusals import assert_each_refused
@@ -47,6 +47,12 @@ def test_every_shipped_config_loads_within_its_ranges():
     (BoxLiftConfig, {"env": {"curriculum_stage": 11}}, "t.env.curriculum_stage must be in [0, 10], got 11"),
     (BoxLiftConfig, {"env": {"obs_clip": 0}}, "t.env.obs_clip must be > 0, got 0.0"),
     (BoxLiftConfig, {"randomization": {"mass": [0.0, 0.5]}}, "t.randomization.mass[0] must be > 0, got 0.0"),
+    (BoxLiftConfig, {"randomization": {"box_x": [0.2, 0.0]}},
+     "t.randomization.box_x must be (low, high) with low <= high, got (0.2, 0.0)"),
+    (BoxLiftConfig, {"randomization": {"mass": [0.5, 0.1]}},
+     "t.randomization.mass must be (low, high) with low <= high, got (0.5, 0.1)"),
+    (HandoverConfig, {"randomization": {"friction": [1.6, math.nan]}},
+     "t.randomization.friction must be (low, high) with low <= high, got (1.6, nan)"),
     (BoxLiftConfig, {"randomization": {"joint_position_noise": -0.005}},
      "t.randomization.joint_position_noise must be >= 0, got -0.005"),
     (BoxLiftConfig, {"hold_steps": 0}, "t.hold_steps must be >= 1, got 0"),
@@ -81,6 +87,9 @@ def test_a_config_made_in_code_is_held_to_the_same_ranges():
         SimConfig(physics_dt=0)
     with pytest.raises(ValueError, match=r"^PPOConfig.gamma must be in \[0, 1\], got 1.5$"):
         dataclasses.replace(PPOConfig(), gamma=1.5)
+    with pytest.raises(ValueError, match=r"^BoxLiftRandomization.box_yaw must be \(low, high\) with low <= high, "
+                                         r"got \(0.7, -0.7\)$"):
+        BoxLiftRandomization(box_yaw=(0.7, -0.7))
     with pytest.raises(ValueError, match=r"^DiffusionConfig.train_steps must be >= 1, got 0$"):
         DiffusionConfig(train_steps=0, sample_steps=0)  # the range, before the class's check across fields
     with pytest.raises(ValueError, match=r"sample_steps must be at most train_steps \(20\), got 30"):
@@ -95,7 +104,7 @@ def _dataclasses_under(annotation) -> list[type]:
 
 def _declares_a_range(annotation) -> bool:
     if typing.get_origin(annotation) is typing.Annotated and any(
-            isinstance(mark, Range) for mark in annotation.__metadata__):
+            isinstance(mark, (Range, Ascending)) for mark in annotation.__metadata__):
         return True
     return any(_declares_a_range(arg) for arg in typing.get_args(annotation))
 
@@ -125,6 +134,8 @@ def test_the_train_cli_refuses_a_value_out_of_range_in_one_line_and_writes_nothi
         (run + ["--set", "task_config.env.sim.physics_dt=0"], "tiny.task_config.env.sim.physics_dt must be > 0, got 0.0"),
         (run + ["--set", "task_config.randomization.friction=[-0.1, 1.0]"],
          "tiny.task_config.randomization.friction[0] must be >= 0, got -0.1"),
+        (run + ["--set", "task_config.randomization.box_yaw=[0.7, -0.7]"],
+         "tiny.task_config.randomization.box_yaw must be (low, high) with low <= high, got (0.7, -0.7)"),
         (run + ["--set", "runner.ppo.gamma=1.01"], "tiny.runner.ppo.gamma must be in [0, 1], got 1.01"),
         (run + ["--set", "runner.curriculum.window=0"], "tiny.runner.curriculum.window must be >= 1, got 0"),
         (run + ["--set", "torch_threads=-1"], "tiny.toml.torch_threads must be >= 0, got -1"),

@@ -36,7 +36,8 @@ import numpy as np
 import torch
 import warp as wp
 
-from ...config import Checked, Cosine, NonNegativeFloat, NonNegativeInt, PositiveFloat, PositiveInt
+from ...config import (Checked, Cosine, Interval, NonNegativeFloat, NonNegativeInt, NonNegativeInterval,
+                       PositiveFloat, PositiveInt, PositiveInterval)
 from ...sim.scene_description import CLEARANCE
 from ..base import EnvConfig, Targets, TaskEnv
 from ..objects import RandomizedObjects
@@ -84,13 +85,13 @@ BowlStirRewards = REWARDS.config_class("BowlStirRewards", "Bowl-stir's reward we
 class BowlStirRandomization(Checked):
     """Ranges at the last curriculum stage; stage 0 is each range's midpoint, the release's start."""
 
-    whisk_x: tuple[float, float] = (0.0, 0.20)
-    whisk_y: tuple[float, float] = (-0.345, -0.195)  # its head's tip stays on the table
-    whisk_yaw: tuple[float, float] = (-0.6, 0.6)
-    bowl_x: tuple[float, float] = (0.0, 0.20)
-    bowl_y: tuple[float, float] = (0.10, 0.30)
-    ball_mass: tuple[PositiveFloat, PositiveFloat] = (0.02, 0.2)  # paper Table 5
-    friction: tuple[NonNegativeFloat, NonNegativeFloat] = (0.24, 1.6)
+    whisk_x: Interval = (0.0, 0.20)
+    whisk_y: Interval = (-0.345, -0.195)  # its head's tip stays on the table
+    whisk_yaw: Interval = (-0.6, 0.6)
+    bowl_x: Interval = (0.0, 0.20)
+    bowl_y: Interval = (0.10, 0.30)
+    ball_mass: PositiveInterval = (0.02, 0.2)  # paper Table 5
+    friction: NonNegativeInterval = (0.24, 1.6)
     object_force: NonNegativeFloat = 0.5  # N, on the bowl and the whisk
     object_position_noise: NonNegativeFloat = 0.01  # m, uniform
     joint_position_noise: NonNegativeFloat = 0.005  # rad, normal

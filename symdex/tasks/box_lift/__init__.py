@@ -17,7 +17,8 @@ import numpy as np
 import torch
 import warp as wp
 
-from ...config import Checked, NonNegativeFloat, PositiveFloat, PositiveInt
+from ...config import (Checked, Interval, NonNegativeFloat, NonNegativeInterval, PositiveFloat, PositiveInt,
+                       PositiveInterval)
 from ...sim.entities import RigidObject
 from ...sim.scene_description import CLEARANCE
 from ...sim.simulation import ARM_JOINTS
@@ -59,16 +60,16 @@ BoxLiftRewards = REWARDS.config_class("BoxLiftRewards", "Box-lift's reward weigh
 class BoxLiftRandomization(Checked):
     """Ranges at the last curriculum stage (paper Table 5; release reset ranges)."""
 
-    box_x: tuple[float, float] = (0.0, 0.2)
-    box_y: tuple[float, float] = (-0.1, 0.1)
-    box_yaw: tuple[float, float] = (-0.7, 0.7)
+    box_x: Interval = (0.0, 0.2)
+    box_y: Interval = (-0.1, 0.1)
+    box_yaw: Interval = (-0.7, 0.7)
     # The box starts at the ranges' midpoint at stage 0 and its spread widens with the curriculum (the
     # paper's "object poses are gradually introduced"): from the ready pose a fixed box is a short reach,
     # while over the full ranges an untrained policy never has both palms in the reward's gate.
     # False draws from the full ranges at every stage.
     pose_follows_curriculum: bool = True
-    mass: tuple[PositiveFloat, PositiveFloat] = (0.1, 0.5)
-    friction: tuple[NonNegativeFloat, NonNegativeFloat] = (0.24, 1.6)
+    mass: PositiveInterval = (0.1, 0.5)
+    friction: NonNegativeInterval = (0.24, 1.6)
     object_force: NonNegativeFloat = 0.5  # N
     object_position_noise: NonNegativeFloat = 0.01  # m, uniform
     joint_position_noise: NonNegativeFloat = 0.005  # rad, normal

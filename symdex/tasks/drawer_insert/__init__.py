@@ -20,7 +20,8 @@ import numpy as np
 import torch
 import warp as wp
 
-from ...config import Checked, NonNegativeFloat, PositiveFloat, PositiveInt
+from ...config import (Checked, Interval, NonNegativeFloat, NonNegativeInterval, PositiveFloat, PositiveInt,
+                       PositiveInterval)
 from ...kernels.randomization import place_fixture, reset_object_joint, set_root_transforms
 from ...sim.entities import Articulation
 from ..base import READY_Q, EnvConfig, Targets, TaskEnv
@@ -48,13 +49,13 @@ DrawerInsertRewards = REWARDS.config_class("DrawerInsertRewards", "Drawer-insert
 class DrawerInsertRandomization(Checked):
     """Ranges at the last curriculum stage; stage 0 is each range's midpoint."""
 
-    toy_x: tuple[float, float] = (-0.10, 0.20)  # the release's first stage (its last: -0.20 .. 0.30)
-    toy_y: tuple[float, float] = (-0.50, -0.20)  # the release's last stage
-    toy_yaw: tuple[float, float] = (-1.57, 1.57)  # the paper's orientation range (the release: +-pi)
-    cabinet_x: tuple[float, float] = (0.36, 0.44)  # the release's, every stage
-    cabinet_y: tuple[float, float] = (0.06, 0.14)  # on the drawer arm's side
-    toy_mass: tuple[PositiveFloat, PositiveFloat] = (0.02, 0.2)  # paper Table 5
-    friction: tuple[NonNegativeFloat, NonNegativeFloat] = (0.24, 1.6)
+    toy_x: Interval = (-0.10, 0.20)  # the release's first stage (its last: -0.20 .. 0.30)
+    toy_y: Interval = (-0.50, -0.20)  # the release's last stage
+    toy_yaw: Interval = (-1.57, 1.57)  # the paper's orientation range (the release: +-pi)
+    cabinet_x: Interval = (0.36, 0.44)  # the release's, every stage
+    cabinet_y: Interval = (0.06, 0.14)  # on the drawer arm's side
+    toy_mass: PositiveInterval = (0.02, 0.2)  # paper Table 5
+    friction: NonNegativeInterval = (0.24, 1.6)
     object_force: NonNegativeFloat = 0.5  # N
     object_position_noise: NonNegativeFloat = 0.01  # m, uniform
     joint_position_noise: NonNegativeFloat = 0.005  # rad, normal

@@ -42,7 +42,8 @@ import numpy as np
 import torch
 import warp as wp
 
-from ...config import Checked, NonNegativeFloat, PositiveFloat, PositiveInt
+from ...config import (Checked, Interval, NonNegativeFloat, NonNegativeInterval, PositiveFloat, PositiveInt,
+                       PositiveInterval)
 from ...groups import quarter_turn_z
 from ...kernels.randomization import reset_object_joint
 from ...sim.entities import Articulation
@@ -89,14 +90,14 @@ class FourArmBoxRandomization(Checked):
     """Ranges at the last curriculum stage (untransformed frame); stage 0 is each range's midpoint.
     Cube_b's are cube_a's turned half a turn."""
 
-    cube_x: tuple[float, float] = (-0.30, -0.24)  # between the box (its side at -0.12) and arm 0
-    cube_y: tuple[float, float] = (-0.05, 0.05)
-    cube_yaw: tuple[float, float] = (-1.57, 1.57)
-    box_x: tuple[float, float] = (-0.02, 0.02)
-    box_y: tuple[float, float] = (-0.02, 0.02)
-    box_yaw: tuple[float, float] = (-0.1, 0.1)
-    cube_mass: tuple[PositiveFloat, PositiveFloat] = (0.02, 0.2)  # paper Table 5
-    friction: tuple[NonNegativeFloat, NonNegativeFloat] = (0.24, 1.6)
+    cube_x: Interval = (-0.30, -0.24)  # between the box (its side at -0.12) and arm 0
+    cube_y: Interval = (-0.05, 0.05)
+    cube_yaw: Interval = (-1.57, 1.57)
+    box_x: Interval = (-0.02, 0.02)
+    box_y: Interval = (-0.02, 0.02)
+    box_yaw: Interval = (-0.1, 0.1)
+    cube_mass: PositiveInterval = (0.02, 0.2)  # paper Table 5
+    friction: NonNegativeInterval = (0.24, 1.6)
     flap_torque: tuple[NonNegativeFloat, NonNegativeFloat] = (0.1, 0.25)  # N m, stage 0 and the last stage
     object_force: NonNegativeFloat = 0.5  # N, on each cube and the box
     object_position_noise: NonNegativeFloat = 0.01  # m, uniform

@@ -34,7 +34,8 @@ import numpy as np
 import torch
 import warp as wp
 
-from ...config import Checked, Cosine, NonNegativeFloat, PositiveFloat, PositiveInt
+from ...config import (Checked, Cosine, Interval, NonNegativeFloat, NonNegativeInterval, PositiveFloat,
+                       PositiveInt, PositiveInterval)
 from ..base import EnvConfig, Targets, TaskEnv
 from ..objects import RandomizedObjects
 from ..global_view import ARM_BLOCK, StudentLayout
@@ -86,11 +87,11 @@ class HandoverRandomization(Checked):
     """Ranges at the last curriculum stage (the paper's final values, Table 5); stage 0 is each
     range's midpoint, the release's pose."""
 
-    bottle_x: tuple[float, float] = (0.10, 0.30)  # the release's (0.20, -0.25) start +- 0.10
-    bottle_y: tuple[float, float] = (-0.35, -0.15)
-    bottle_yaw: tuple[float, float] = (-1.57, 1.57)
-    bottle_mass: tuple[PositiveFloat, PositiveFloat] = (0.1, 0.4)
-    friction: tuple[NonNegativeFloat, NonNegativeFloat] = (0.24, 1.6)
+    bottle_x: Interval = (0.10, 0.30)  # the release's (0.20, -0.25) start +- 0.10
+    bottle_y: Interval = (-0.35, -0.15)
+    bottle_yaw: Interval = (-1.57, 1.57)
+    bottle_mass: PositiveInterval = (0.1, 0.4)
+    friction: NonNegativeInterval = (0.24, 1.6)
     object_force: NonNegativeFloat = 0.5  # N
     object_position_noise: NonNegativeFloat = 0.01  # m, uniform
     joint_position_noise: NonNegativeFloat = 0.005  # rad, normal

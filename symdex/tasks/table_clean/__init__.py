@@ -17,7 +17,8 @@ import numpy as np
 import torch
 import warp as wp
 
-from ...config import Checked, NonNegativeFloat, PositiveFloat, PositiveInt
+from ...config import (Checked, Interval, NonNegativeFloat, NonNegativeInterval, PositiveFloat, PositiveInt,
+                       PositiveInterval)
 from ...sim.scene_description import CLEARANCE
 from ..base import READY_Q, EnvConfig, Targets, TaskEnv
 from ..objects import RandomizedObjects
@@ -38,13 +39,13 @@ class TableCleanRandomization(Checked):
     """Ranges at the last curriculum stage; stage 0 is each range's midpoint. Cube_b's are cube_a's
     mirrored (y negated), so the second cube starts on the other arm's side."""
 
-    cube_x: tuple[float, float] = (0.025, 0.225)  # the release's (0.10, 0.15) start +- the paper's 0.10
-    cube_y: tuple[float, float] = (-0.45, -0.25)
-    cube_yaw: tuple[float, float] = (-1.57, 1.57)  # the paper's orientation range (the release: +-pi)
-    tote_x: tuple[float, float] = (0.06, 0.14)  # the release's last stage
-    tote_y: tuple[float, float] = (-0.05, 0.0)  # towards the first arm, which stays the nearer one
-    cube_mass: tuple[PositiveFloat, PositiveFloat] = (0.02, 0.2)  # paper Table 5
-    friction: tuple[NonNegativeFloat, NonNegativeFloat] = (0.24, 1.6)
+    cube_x: Interval = (0.025, 0.225)  # the release's (0.10, 0.15) start +- the paper's 0.10
+    cube_y: Interval = (-0.45, -0.25)
+    cube_yaw: Interval = (-1.57, 1.57)  # the paper's orientation range (the release: +-pi)
+    tote_x: Interval = (0.06, 0.14)  # the release's last stage
+    tote_y: Interval = (-0.05, 0.0)  # towards the first arm, which stays the nearer one
+    cube_mass: PositiveInterval = (0.02, 0.2)  # paper Table 5
+    friction: NonNegativeInterval = (0.24, 1.6)
     object_force: NonNegativeFloat = 0.5  # N
     object_position_noise: NonNegativeFloat = 0.01  # m, uniform
     joint_position_noise: NonNegativeFloat = 0.005  # rad, normal

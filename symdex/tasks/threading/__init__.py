@@ -24,7 +24,8 @@ from typing import TYPE_CHECKING
 import numpy as np
 import warp as wp
 
-from ...config import Checked, NonNegativeFloat, PositiveFloat, PositiveInt
+from ...config import (Checked, Interval, NonNegativeFloat, NonNegativeInterval, PositiveFloat, PositiveInt,
+                       PositiveInterval)
 from ..base import READY_Q, EnvConfig, Targets, TaskEnv
 from ..objects import RandomizedObjects
 from ..global_view import ARM_BLOCK, StudentLayout
@@ -65,14 +66,14 @@ class ThreadingRandomization(Checked):
     """Ranges at the last curriculum stage (the paper's final: position +-0.05, orientation +-0.75);
     stage 0 is each range's midpoint, the release's start."""
 
-    cube_x: tuple[float, float] = (0.05, 0.15)
-    cube_y: tuple[float, float] = (-0.35, -0.25)
-    cube_yaw: tuple[float, float] = (-0.75, 0.75)
-    drill_x: tuple[float, float] = (0.10, 0.20)
-    drill_y: tuple[float, float] = (0.15, 0.25)
-    drill_yaw: tuple[float, float] = (-0.75, 0.75)  # about its start, the pin towards -y
-    cube_mass: tuple[PositiveFloat, PositiveFloat] = (0.1, 0.3)  # paper Table 5
-    friction: tuple[NonNegativeFloat, NonNegativeFloat] = (0.24, 1.6)
+    cube_x: Interval = (0.05, 0.15)
+    cube_y: Interval = (-0.35, -0.25)
+    cube_yaw: Interval = (-0.75, 0.75)
+    drill_x: Interval = (0.10, 0.20)
+    drill_y: Interval = (0.15, 0.25)
+    drill_yaw: Interval = (-0.75, 0.75)  # about its start, the pin towards -y
+    cube_mass: PositiveInterval = (0.1, 0.3)  # paper Table 5
+    friction: NonNegativeInterval = (0.24, 1.6)
     object_force: NonNegativeFloat = 0.5  # N
     object_position_noise: NonNegativeFloat = 0.01  # m, uniform
     joint_position_noise: NonNegativeFloat = 0.005  # rad, normal
