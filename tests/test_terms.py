@@ -55,6 +55,39 @@ def test_geometric_terms_match_numpy():
 
 
 @wp.kernel
+def _noisy_positions(points: wp.array(dtype=wp.vec3), scale: float, out: wp.array2d(dtype=wp.vec3)):
+    """Three objects' noise from one state, as an observation kernel draws it, then the state's next
+    draw in the last column (what the joints' noise would start from)."""
+    i = wp.tid()
+    rng = wp.rand_init(11, i)
+    first, rng = terms.noisy_position(points[i], scale, rng)
+    second, rng = terms.noisy_position(points[i], scale, rng)
+    on_table, rng = terms.noisy_table_position(points[i], scale, rng)
+    out[i, 0] = first
+    out[i, 1] = second
+    out[i, 2] = on_table
+    out[i, 3] = wp.vec3(wp.randf(rng), 0.0, 0.0)
+
+
+def test_object_noise_is_uniform_within_its_half_width_and_each_draw_carries_the_state_on():
+    """Each call adds noise of at most ``scale`` an axis (the table's version none on z) and returns
+    the state after its draws, so objects observed one after another draw apart, and what follows
+    them (the joints' noise) does not repeat theirs."""
+    n, scale = 256, 0.02
+    points = RNG.uniform(-0.3, 0.3, (n, 3)).astype(np.float32)
+    out = wp.zeros((n, 4), dtype=wp.vec3)
+    wp.launch(_noisy_positions, dim=n, inputs=[wp.array(points, dtype=wp.vec3), scale], outputs=[out])
+    got = out.numpy()
+    noise = got[:, :3] - points[:, None, :]
+    assert np.abs(noise).max() <= scale * (1 + 1e-5) and np.abs(noise).max() > 0.95 * scale
+    np.testing.assert_array_equal(noise[:, 2, 2], np.zeros(n, dtype=np.float32))
+    assert np.abs(noise[:, 0] - noise[:, 1]).min() > 0.0  # the second object's draw is not the first's
+    assert abs(np.mean(noise[:, :2]) / scale) < 0.05  # centred, as U(-scale, scale) is
+    following = got[:, 3, 0]
+    assert len(np.unique(following)) == n and not np.isin(following, (noise[:, 0] / scale + 1) / 2).any()
+
+
+@wp.kernel
 def _force_terms(total: wp.array(dtype=wp.vec3), matrix: wp.array2d(dtype=wp.vec3), threshold: float,
                  out: wp.array2d(dtype=float)):
     i = wp.tid()

@@ -44,6 +44,25 @@ def joint_noise(observation: ObservationNoise) -> float:
 
 
 @wp.func
+def noisy_position(p: wp.vec3, scale: float, rng: wp.uint32):
+    """``p`` plus uniform noise of half-width ``scale`` on each axis, and the RNG state after the
+    draws: a wp.func gets the state by value, so the caller passes the returned one on (to its next
+    object, then to ``write_arm_block``'s joints) and every observed quantity draws apart."""
+    x = 2.0 * wp.randf(rng) - 1.0
+    y = 2.0 * wp.randf(rng) - 1.0
+    z = 2.0 * wp.randf(rng) - 1.0
+    return p + scale * wp.vec3(x, y, z), rng
+
+
+@wp.func
+def noisy_table_position(p: wp.vec3, scale: float, rng: wp.uint32):
+    """As ``noisy_position``, across the table only (x and y): for an object standing on it."""
+    x = 2.0 * wp.randf(rng) - 1.0
+    y = 2.0 * wp.randf(rng) - 1.0
+    return p + scale * wp.vec3(x, y, 0.0), rng
+
+
+@wp.func
 def clip_policy_columns(obs: wp.array2d(dtype=float), critic: wp.array2d(dtype=float), row: int, end: int,
                         clip: float):
     """Clip the policy's columns 0 .. end - 1 and copy them into the critic's row (whose first

@@ -25,6 +25,7 @@ from ...kernels.terms import (
     joint_noise,
     lift_fraction,
     noise_rng,
+    noisy_position,
     object_noise,
     touches_other_than,
     weighted_fingertip_reach,
@@ -135,14 +136,6 @@ def push_stance(layout: BowlStirLayout, bowl: wp.vec3, start: wp.vec3, goal: wp.
     return point, wp.matrix_from_cols(ahead, wp.cross(down, ahead), down)
 
 
-@wp.func
-def noisy(p: wp.vec3, scale: float, rng: wp.uint32, draw: int) -> wp.vec3:
-    """``p`` plus uniform noise of half-width ``scale``, from draw ``draw`` of the row's state: a
-    wp.func takes the state by value, so each object (and the joints, draw 0) needs its own."""
-    state = wp.rand_init(wp.int32(rng), draw)
-    return p + scale * wp.vec3(2.0 * wp.randf(state) - 1.0, 2.0 * wp.randf(state) - 1.0, 2.0 * wp.randf(state) - 1.0)
-
-
 @wp.kernel
 def bowl_stir_observations(
     view: SimView,
@@ -171,12 +164,11 @@ def bowl_stir_observations(
     held = float(0.0)
     if bowl_hold[w] >= layout.bowl_hold_steps:
         held = 1.0
-    # Each object's noise from its own draw of the row's state, the joints' from the state itself.
     if k == 0:
-        whisk_p = noisy(body_position(view.body_q, whisk), noise, rng, 1)
-        ball_0 = noisy(body_position(view.body_q, base + layout.ball_body[0]), noise, rng, 2)
-        ball_1 = noisy(body_position(view.body_q, base + layout.ball_body[1]), noise, rng, 3)
-        ball_2 = noisy(body_position(view.body_q, base + layout.ball_body[2]), noise, rng, 4)
+        whisk_p, rng = noisy_position(body_position(view.body_q, whisk), noise, rng)
+        ball_0, rng = noisy_position(body_position(view.body_q, base + layout.ball_body[0]), noise, rng)
+        ball_1, rng = noisy_position(body_position(view.body_q, base + layout.ball_body[1]), noise, rng)
+        ball_2, rng = noisy_position(body_position(view.body_q, base + layout.ball_body[2]), noise, rng)
         write_arm_block(view, obs, row, cols.palm_position, cols.palm_rotation, cols.joint_position,
                         cols.joint_velocity, w, agent, layout.palm_body[agent], joint_noise(observation), rng)
         write_vec3(obs, row, cols.whisk_position, whisk_p)
@@ -199,7 +191,7 @@ def bowl_stir_observations(
         critic[row, cols.ball_mass] = ball_params[w, 0]
         critic[row, cols.friction] = ball_params[w, ball_params.shape[1] - 1]
     else:
-        bowl_p = noisy(body_position(view.body_q, bowl), noise, rng, 1)
+        bowl_p, rng = noisy_position(body_position(view.body_q, bowl), noise, rng)
         write_arm_block(view, obs, row, cols.palm_position, cols.palm_rotation, cols.joint_position,
                         cols.joint_velocity, w, agent, layout.palm_body[agent], joint_noise(observation), rng)
         write_vec3(obs, row, cols.bowl_position, bowl_p)

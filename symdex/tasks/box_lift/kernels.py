@@ -21,6 +21,7 @@ from ...kernels.terms import (
     hand_joint_power,
     joint_noise,
     noise_rng,
+    noisy_position,
     object_noise,
     write_arm_actions,
     write_arm_block,
@@ -124,9 +125,7 @@ def box_lift_observations(
     body_q = view.body_q
     rng = noise_rng(observation, w, k)
     box = base + layout.box_body
-    # The box's noise is drawn first, the joints' after it (write_arm_block takes the state by value).
-    box_p = body_position(body_q, box) + object_noise(observation) * wp.vec3(
-        2.0 * wp.randf(rng) - 1.0, 2.0 * wp.randf(rng) - 1.0, 2.0 * wp.randf(rng) - 1.0)
+    box_p, rng = noisy_position(body_position(body_q, box), object_noise(observation), rng)
     side_p, side_r = side_frame(layout, body_q, base, agent)
 
     cols = columns[k]

@@ -21,6 +21,7 @@ from ...kernels.terms import (
     joint_noise,
     lift_fraction,
     noise_rng,
+    noisy_position,
     object_noise,
     released,
     touches_other_than,
@@ -124,9 +125,7 @@ def drawer_observations(
     base = w * view.bodies_per_world
     rng = noise_rng(observation, w, k)
     toy = base + layout.toy_body
-    # Object noise first, the joints' after it (write_arm_block takes the state by value).
-    toy_p = body_position(view.body_q, toy) + object_noise(observation) * wp.vec3(
-        2.0 * wp.randf(rng) - 1.0, 2.0 * wp.randf(rng) - 1.0, 2.0 * wp.randf(rng) - 1.0)
+    toy_p, rng = noisy_position(body_position(view.body_q, toy), object_noise(observation), rng)
     opening = normalized_joint(drawer_opening(view, layout, w, coords_per_world), 0.0, layout.drawer_max)
     cols = columns[k]
     write_arm_block(view, obs, row, cols.palm_position, cols.palm_rotation, cols.joint_position, cols.joint_velocity,

@@ -23,6 +23,8 @@ from ...kernels.terms import (
     joint_noise,
     lift_fraction,
     noise_rng,
+    noisy_position,
+    noisy_table_position,
     object_noise,
     released,
     touches_other_than,
@@ -182,14 +184,12 @@ def four_arm_observations(
     rng = noise_rng(observation, w, k)
     noise = object_noise(observation)
     item = layout.item[k]
-    box_p = body_position(body_q, base + layout.box_body) + noise * wp.vec3(
-        2.0 * wp.randf(rng) - 1.0, 2.0 * wp.randf(rng) - 1.0, 0.0)
-    # Object noise first, the joints' after it (write_arm_block takes the state by value).
+    box_p, rng = noisy_table_position(body_position(body_q, base + layout.box_body), noise, rng)
     if layout.role[k] == PICK:
         seen = body_position(body_q, base + layout.cube_body[item])
     else:
         seen = flap_push_point(view, layout, base, item)
-    seen = seen + noise * wp.vec3(2.0 * wp.randf(rng) - 1.0, 2.0 * wp.randf(rng) - 1.0, 2.0 * wp.randf(rng) - 1.0)
+    seen, rng = noisy_position(seen, noise, rng)
     cols = columns[k]
     write_arm_block(view, obs, row, cols.palm_position, cols.palm_rotation, cols.joint_position, cols.joint_velocity,
                     w, agent, layout.palm_body[agent], joint_noise(observation), rng)

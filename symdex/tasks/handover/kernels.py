@@ -31,6 +31,7 @@ from ...kernels.terms import (
     hold_count,
     joint_noise,
     noise_rng,
+    noisy_position,
     object_noise,
     released,
     touches_other_than,
@@ -179,9 +180,7 @@ def handover_observations(
     base = w * view.bodies_per_world
     bottle = base + layout.bottle_body
     rng = noise_rng(observation, w, k)
-    # Object noise first, the joints' after it (write_arm_block takes the state by value).
-    bottle_p = body_position(view.body_q, bottle) + object_noise(observation) * wp.vec3(
-        2.0 * wp.randf(rng) - 1.0, 2.0 * wp.randf(rng) - 1.0, 2.0 * wp.randf(rng) - 1.0)
+    bottle_p, rng = noisy_position(body_position(view.body_q, bottle), object_noise(observation), rng)
     goal_p, goal_r = world_frame(group, element[w], layout.handover_point, layout.handover_rotation)
     cols = columns[k]
     write_arm_block(view, obs, row, cols.palm_position, cols.palm_rotation, cols.joint_position, cols.joint_velocity,

@@ -21,6 +21,8 @@ from ...kernels.terms import (
     joint_noise,
     lift_fraction,
     noise_rng,
+    noisy_position,
+    noisy_table_position,
     object_noise,
     released,
     touches_other_than,
@@ -142,11 +144,8 @@ def table_clean_observations(
     rng = noise_rng(observation, w, k)
     noise = object_noise(observation)
     cube = base + layout.cube_body[k]
-    # Object noise first, the joints' after it (write_arm_block takes the state by value).
-    cube_p = body_position(body_q, cube) + noise * wp.vec3(
-        2.0 * wp.randf(rng) - 1.0, 2.0 * wp.randf(rng) - 1.0, 2.0 * wp.randf(rng) - 1.0)
-    tote_p = body_position(body_q, base + layout.tote_body) + noise * wp.vec3(
-        2.0 * wp.randf(rng) - 1.0, 2.0 * wp.randf(rng) - 1.0, 0.0)
+    cube_p, rng = noisy_position(body_position(body_q, cube), noise, rng)
+    tote_p, rng = noisy_table_position(body_position(body_q, base + layout.tote_body), noise, rng)
     cols = columns[k]
     write_arm_block(view, obs, row, cols.palm_position, cols.palm_rotation, cols.joint_position, cols.joint_velocity,
                     w, agent, layout.palm_body[agent], joint_noise(observation), rng)

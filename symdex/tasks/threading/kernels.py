@@ -24,6 +24,7 @@ from ...kernels.terms import (
     joint_noise,
     lift_fraction,
     noise_rng,
+    noisy_position,
     object_noise,
     touches_other_than,
     weighted_fingertip_reach,
@@ -111,11 +112,8 @@ def threading_observations(
     rng = noise_rng(observation, w, k)
     noise = object_noise(observation)
     cube, drill = base + layout.cube_body, base + layout.drill_body
-    # Object noise first, the joints' after it (write_arm_block takes the state by value).
-    cube_p = body_position(view.body_q, cube) + noise * wp.vec3(
-        2.0 * wp.randf(rng) - 1.0, 2.0 * wp.randf(rng) - 1.0, 2.0 * wp.randf(rng) - 1.0)
-    drill_p = body_position(view.body_q, drill) + noise * wp.vec3(
-        2.0 * wp.randf(rng) - 1.0, 2.0 * wp.randf(rng) - 1.0, 2.0 * wp.randf(rng) - 1.0)
+    cube_p, rng = noisy_position(body_position(view.body_q, cube), noise, rng)
+    drill_p, rng = noisy_position(body_position(view.body_q, drill), noise, rng)
     cols = columns[k]
     write_arm_block(view, obs, row, cols.palm_position, cols.palm_rotation, cols.joint_position, cols.joint_velocity,
                     w, agent, layout.palm_body[agent], joint_noise(observation), rng)
