@@ -17,10 +17,11 @@ from symdex.tasks.four_arm_box.script import plan_world, scripted_solution, turn
 from physics import FAST_SIM
 
 # The fast physics the GPU configs train on, with the task's elliptic cones and contact capacity.
-PHYSICS = {"default": four_arm_env().sim,
+_TASK_SIM = four_arm_env().sim
+_TASK_SOLVER = _TASK_SIM.solver
+PHYSICS = {"default": _TASK_SIM,
            "fast": dataclasses.replace(FAST_SIM, solver=dataclasses.replace(
-               FAST_SIM.solver, cone="elliptic", nconmax=four_arm_env().sim.solver.nconmax,
-               njmax=four_arm_env().sim.solver.njmax))}
+               FAST_SIM.solver, cone=_TASK_SOLVER.cone, nconmax=_TASK_SOLVER.nconmax, njmax=_TASK_SOLVER.njmax))}
 
 
 def make(**env):
