@@ -15,6 +15,7 @@ from symdex.tasks.base import EnvConfig
 from symdex.tasks.box_lift import PALM_FACE_REAR_HALF, PALM_SURFACE_POINT, RIGHT_APPROACH, BoxLiftConfig, BoxLiftEnv
 from symdex.tasks.box_lift.script import READY_ABOVE, READY_OUTWARDS, TILT, grasp_point, scripted_solution
 from symdex.tasks.scripting import follow_plans
+from holding import assert_finishing_outweighs_holding
 from physics import FAST_SIM, one_world
 from world_state import angle, write_worlds, yaw_quat
 
@@ -309,17 +310,19 @@ def test_a_scripted_squeeze_lifts_the_box_to_the_goal_within_an_episode(seed, st
     on the other's side. The carry turns the box to the goal's yaw: seed 4's box starts 0.54 rad
     (31 degrees) off it, more than the goal's 0.5 rad orientation tolerance. On the task's physics
     and on the fast one the GPU config trains on (success at steps 54 / 55 at stage 0, plain and
-    mirrored alike, 55 / 55 at stage 10 seed 1, 65 / 65 at seed 4)."""
+    mirrored alike, 55 / 55 at stage 10 seed 1, 65 / 65 at seed 4), and finishing pays more than
+    holding the box there unfinished would (tests/holding.py)."""
     sim = SimConfig() if physics == "default" else one_world(FAST_SIM)
     env = BoxLiftEnv(BoxLiftConfig(env=EnvConfig(num_envs=1, seed=seed, mirror_probability=float(mirrored),
                                                  curriculum_stage=stage, sim=sim)))
     env.reset()
     planner = Simulation(SimConfig(scene=env.scene, num_worlds=1))
     succeeded, trace = follow_plans(scripted_solution(env, 0, planner, tilt),
-                                    on_step=lambda e: bool(e.link_force.numpy().any()))
-    touched = [step for step, (_, touching) in enumerate(trace, start=1) if touching]
+                                    on_step=lambda e: (bool(e.link_force.numpy().any()), e.terms.numpy()[0].copy()))
+    touched = [step for step, (_, (touching, _)) in enumerate(trace, start=1) if touching]
     assert not touched, f"an arm link touched something at steps {touched}"
     assert succeeded is not None and succeeded <= 80, (len(trace), env.sim.body_poses()[0, env.layout.box_body])
+    assert_finishing_outweighs_holding(env, [paid for _, (_, paid) in trace])
 
 
 def palms_on_the_box_at(env, box_p):

@@ -12,6 +12,7 @@ from symdex.tasks.drawer_insert import DrawerInsertConfig, DrawerInsertEnv
 from symdex.tasks.drawer_insert.scene import DRAWER_TRAVEL, HANDLE_OFFSET, TOY_REST
 from symdex.tasks.drawer_insert.script import scripted_solution
 from symdex.tasks.scripting import follow_plans
+from holding import assert_finishing_outweighs_holding
 from physics import PHYSICS
 from world_state import write_worlds
 
@@ -235,16 +236,21 @@ TOY_SLIPS_ON_FAST = pytest.mark.xfail(strict=True, reason="the toy creeps out of
 def insert_the_toy(seed, stage, mirrored, episode_length, physics="default"):
     """The scripted solution in one world (``mirrored``: of the mirror element, the left arm placing
     the toy) on ``physics`` (a PHYSICS key); returns the step it succeeded at (None if it did not)
-    and, per step, both arms' phases, the toy's position and the drawer's opening."""
+    and, per step, both arms' phases, the toy's position, the drawer's opening and the weighted reward
+    terms; where it succeeded, finishing pays more than holding the toy in the open drawer would
+    (tests/holding.py)."""
     env = DrawerInsertEnv(DrawerInsertConfig(env=EnvConfig(
         num_envs=1, seed=seed, mirror_probability=float(mirrored), curriculum_stage=stage,
         episode_length=episode_length, sim=PHYSICS[physics])))
     env.reset()
     planner = Simulation(SimConfig(scene=env.scene, num_worlds=1))
     slide = env.cabinet.joints["slide"].coord
-    return follow_plans(scripted_solution(env, 0, planner), lambda e: (
+    succeeded, trace = follow_plans(scripted_solution(env, 0, planner), lambda e: (
         e.sim.body_poses()[0, e.layout.toy_body, :3].round(3).tolist(),
-        round(float(e.sim.state_0.joint_q.numpy()[slide]), 3)))
+        round(float(e.sim.state_0.joint_q.numpy()[slide]), 3), e.terms.numpy()[0].copy()))
+    if succeeded is not None:
+        assert_finishing_outweighs_holding(env, [paid for _, (*_, paid) in trace])
+    return succeeded, trace
 
 
 @pytest.mark.parametrize("physics", ["default", pytest.param("fast", marks=[pytest.mark.slow, TOY_SLIPS_ON_FAST])])

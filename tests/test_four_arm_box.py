@@ -14,6 +14,7 @@ from symdex.tasks.four_arm_box import FLAP_POINT, FourArmBoxConfig, FourArmBoxEn
 from symdex.tasks.four_arm_box.kernels import PICK, PLACED_STEPS
 from symdex.tasks.four_arm_box.scene import FLAP_OPEN
 from symdex.tasks.four_arm_box.script import plan_world, scripted_solution, turn
+from holding import assert_finishing_outweighs_holding
 from physics import FAST_SIM
 
 # The fast physics the GPU configs train on, with the task's elliptic cones and contact capacity.
@@ -48,15 +49,18 @@ def solve_from_every_rotation(stage, seed, physics="default"):
     """The scripted solution in the four worlds of an orbit (world g starts as the g-th quarter turn
     of world 0, so each starts from another rotation), each arm following its own plan from its own
     world's state through the policy's action interface. Returns per world the step it succeeded at
-    (None: not within the episode), the largest rotation error seen, and per step the arms' phases."""
+    (None: not within the episode), the largest rotation error seen, and per step the arms' phases;
+    where a world succeeded, finishing pays more than holding its last state unfinished would
+    (tests/holding.py)."""
     env = make(num_envs=4, seed=seed, orbit=True, curriculum_stage=stage, sim=PHYSICS[physics])
     env.reset_orbit(seed)
     sim = planning_sim()
     followers = [scripted_solution(env, w, sim) for w in range(4)]
-    succeeded, failed, worst, trace = [None] * 4, [False] * 4, (0.0, 0.0), []
+    succeeded, failed, worst, trace, paid = [None] * 4, [False] * 4, (0.0, 0.0), [], []
     for step in range(1, env.max_episode_length + 1):
         actions = np.stack([follower.action() for follower in followers])
         _, _, dones, extras = env.step(torch.as_tensor(actions, dtype=torch.float32))
+        paid.append(env.terms.numpy().copy())
         error = rotation_error(env)
         worst = (max(worst[0], error[0]), max(worst[1], error[1]))
         trace.append([follower.phases for follower in followers])
@@ -67,6 +71,9 @@ def solve_from_every_rotation(stage, seed, physics="default"):
                 failed[w] = bool(dones[w]) and succeeded[w] is None
         if all(s is not None or f for s, f in zip(succeeded, failed)):
             break
+    for w, step in enumerate(succeeded):
+        if step is not None:
+            assert_finishing_outweighs_holding(env, np.asarray(paid)[:step, w])
     return succeeded, worst, trace
 
 

@@ -23,6 +23,7 @@ from symdex.tasks.handover.kernels import AT_H_STEPS, LET_GO_STEPS
 from symdex.tasks.handover.scene import BOTTLE_HEIGHT, BOTTLE_RADIUS, BOTTLE_START
 from symdex.tasks.handover.script import CLOSED, CONTACT, scripted_solution
 from symdex.tasks.scripting import follow_plans
+from holding import assert_finishing_outweighs_holding
 from physics import PHYSICS
 from world_state import angle, matrix_to_quat, random_quat, write_worlds
 
@@ -418,7 +419,9 @@ MIRRORED_FAILS_ON_FAST = pytest.mark.xfail(strict=True, reason="the mirrored giv
 def hand_over(seed, stage, element, physics="default"):
     """The scripted handover in one world of group element ``element``, through the action
     interface, on ``physics`` (a PHYSICS key). Returns the step of success (None if none) and per
-    step the phases, the bottle's position and axis in this world, and the env's success counter."""
+    step the phases, the bottle's position and axis in this world, the env's success counter and the
+    weighted reward terms; after a success, finishing pays more than holding the bottle at H
+    unfinished would (tests/holding.py)."""
     env = HandoverEnv(HandoverConfig(env=EnvConfig(num_envs=1, seed=seed, mirror_probability=float(element),
                                                    curriculum_stage=stage, sim=PHYSICS[physics])))
     assert int(env.element.numpy()[0]) == element
@@ -428,7 +431,10 @@ def hand_over(seed, stage, element, physics="default"):
         pose = e.sim.body_poses()[0, e.layout.bottle_body].astype(np.float64)
         return pose[:3], quat_to_matrix(pose[3:])[:, 2], int(e.success_steps.numpy()[0]), e._terms_t.numpy()[0].copy()
 
-    return follow_plans(scripted_solution(env, 0, planner), on_step)
+    step, trace = follow_plans(scripted_solution(env, 0, planner), on_step)
+    if step is not None:
+        assert_finishing_outweighs_holding(env, [paid for _, (*_, paid) in trace])
+    return step, trace
 
 
 @pytest.fixture(scope="module")

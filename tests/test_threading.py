@@ -13,6 +13,7 @@ from symdex.tasks.scripting import follow_plans, palm_down, solve_palm_ik, turn_
 from symdex.tasks.threading import HOUSING_IN_PALM, ThreadingConfig, ThreadingEnv
 from symdex.tasks.threading.scene import CUBE_REST, DRILL_REST, HOUSING, PIN_TIP
 from symdex.tasks.threading.script import CUBE_IN_GRASP, GRASP_YAW, scripted_solution
+from holding import assert_finishing_outweighs_holding
 from physics import PHYSICS
 from world_state import angle, matrix_to_quat, random_quat, write_worlds
 
@@ -282,7 +283,8 @@ def thread_the_pin(mirrored, physics="default"):
     """The scripted solution in one world (``mirrored``: of the mirror element, the left arm holding
     the cube) on ``physics`` (a PHYSICS key); returns the step it succeeded at (None if it did not)
     and, per step, both arms' phases, the pin tip's distance from the cube's centre and the env's
-    count of steps threaded."""
+    count of steps threaded and the weighted reward terms; where it succeeded, finishing pays more
+    than holding the pin at the hole unfinished would (tests/holding.py)."""
     env = ThreadingEnv(ThreadingConfig(env=EnvConfig(num_envs=1, mirror_probability=float(mirrored),
                                                      sim=PHYSICS[physics])))
     env.reset()
@@ -293,8 +295,11 @@ def thread_the_pin(mirrored, physics="default"):
         cube, drill = poses[e.layout.cube_body], poses[e.layout.drill_body]
         return float(np.linalg.norm(drill[:3] + quat_to_matrix(drill[3:]) @ np.asarray(PIN_TIP) - cube[:3]))
 
-    return follow_plans(scripted_solution(env, 0, planner),
-                        lambda e: (round(pin_distance(e), 3), int(e.success_steps.numpy()[0])))
+    succeeded, trace = follow_plans(scripted_solution(env, 0, planner), lambda e: (
+        round(pin_distance(e), 3), int(e.success_steps.numpy()[0]), e.terms.numpy()[0].copy()))
+    if succeeded is not None:
+        assert_finishing_outweighs_holding(env, [paid for _, (*_, paid) in trace])
+    return succeeded, trace
 
 
 @pytest.mark.parametrize("physics", ["default", pytest.param("fast", marks=pytest.mark.slow)])

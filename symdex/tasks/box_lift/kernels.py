@@ -49,7 +49,11 @@ BoxLiftColumns = column_struct("BoxLiftColumns", __name__, POLICY, CRITIC)
 # (BENCHMARKS.md, 2026-12-16). The collision penalty starts at -1 (the release: -10), which under an
 # untrained policy (mostly the wrist brushing the box) outweighs the reach term (0.3 per metre) and
 # drives the palms away; both penalties ramp with the curriculum to the paper's final values (Table
-# 5: collision -1000, energy -1e-3).
+# 5: collision -1000, energy -1e-3). The success bonus is 5000 (the release: 2000): the scripted hold
+# is paid 17.8 a step, which a world holding the box at the goal unfinished (tilted past the 0.5 rad
+# tolerance) keeps earning, and with the time-out bootstrapped that is worth 17.8 / (1 - 0.99) = 1780,
+# about the bonus. Trained on, success fell from 0.81 to 0.45 at stage 6 with 2000 and rose to 0.99
+# with 5000 (H100, from the same checkpoint; docs/results.md). tests/holding.py checks the margin.
 REWARDS = RewardTable(
     RewardTerm("palm_distance", 0.3),  # x -(palm grasping face to its grasp point on the box side, m)
     RewardTerm("palm_rotation", 0.05),  # x -(palm frame to its target frame, rad)
@@ -57,7 +61,7 @@ REWARDS = RewardTable(
     RewardTerm("box_rotation", 4.0),  # x (2.5 - box frame to upright, rad), both palms aligned
     RewardTerm("arm_contact", Penalty(-1.0, -1000.0)),  # x (1 if an arm link 1-5 touches anything)
     RewardTerm("energy", Penalty(-1e-6, -1e-3)),  # x (hand joints' power, W)
-    RewardTerm("success", 2000.0),  # x (1 on the step the hold completes)
+    RewardTerm("success", 5000.0),  # x (1 on the step the hold completes)
 )
 PALM_DISTANCE, PALM_ROTATION, PROGRESS, BOX_ROTATION, ARM_CONTACT, ENERGY, SUCCESS = REWARDS.columns(
     "palm_distance", "palm_rotation", "progress", "box_rotation", "arm_contact", "energy", "success")

@@ -35,7 +35,9 @@ from ..rewards import Penalty, RewardTable, RewardTerm
 TOY, DRAWER = "toy", "drawer"
 # The release's terms and weights (per policy step). Its energy and collision terms never reached a
 # subtask (tasks.md 2.4); here both slots pay them, ramping with the curriculum to the paper's final
-# values (energy -1e-3, collision -1000).
+# values (energy -1e-3, collision -1000). The success bonus is 25000 (the release: 5000): the toy arm
+# is paid 101 a step with the toy let go in the drawer, and with the time-out bootstrapped a drawer
+# left open is worth 101 / (1 - 0.99) = 10100 to it, twice the release's bonus (tests/holding.py).
 REWARDS = RewardTable(
     RewardTerm("reach", 0.01, (TOY,)),  # x 1 / weighted mean fingertip distance to the toy (1/m)
     RewardTerm("lift", 5.0, (TOY,)),  # x share of the way from the toy's start height to the goal + 5 cm, grasped
@@ -45,7 +47,7 @@ REWARDS = RewardTable(
     RewardTerm("reach_handle", 0.01, (DRAWER,)),  # x 1 / mean distance of index and middle tips to the handle
     RewardTerm("open", 10.0, (DRAWER,)),  # x drawer opening (m; held at the maximum once the toy is in), hand on it
     RewardTerm("close", 10.0, (DRAWER,)),  # x 10 (maximum - opening), hand on the drawer, toy in the drawer
-    RewardTerm("success", 5000.0),  # x 1 on the step the task succeeds
+    RewardTerm("success", 25000.0),  # x 1 on the step the task succeeds
     RewardTerm("energy", Penalty(-1e-6, -1e-3)),  # x hand joints' power (W)
     RewardTerm("collision", Penalty(-0.01, -1000.0)),  # x 1 if a fingertip touches anything but its object
 )

@@ -40,6 +40,9 @@ PICKERS, FLAPS = (PLACE_FIRST, PLACE_SECOND), (FLAP_A, FLAP_B)
 # Ours (the paper gives none): table-clean's picking terms and weights, a flap arm's bounded reach
 # to its flap's push point, a small share for keeping its flap open while the cubes go in, then the
 # share of the way shut and a bonus per step shut; the penalties ramp to the paper's final values.
+# The success bonus (8000) is over twice what the scripted hold pays a step (a flap arm 30.6 with its
+# flap shut, a picker 21.8 for having retreated) held forever, 30.6 / (1 - 0.99) = 3060, as a world
+# that keeps the box short of success would with its time-out bootstrapped (tests/holding.py).
 REWARDS = RewardTable(
     RewardTerm("reach", 0.01, PICKERS),  # x 1 / weighted mean fingertip distance to the own cube (1/m)
     RewardTerm("lift", 1.0, PICKERS),  # x share of the way from the cube's start height to its goal + 5 cm, grasped
@@ -50,7 +53,7 @@ REWARDS = RewardTable(
     RewardTerm("flap_open", 1.0, FLAPS),  # x flap angle / its open limit, until both cubes are placed
     RewardTerm("flap_close", 10.0, FLAPS),  # x share of the way shut, once both cubes are placed
     RewardTerm("flap_shut", 20.0, FLAPS),  # x 1 while shut, once both cubes are placed
-    RewardTerm("success", 2000.0),  # x 1 on the step the task succeeds
+    RewardTerm("success", 8000.0),  # x 1 on the step the task succeeds
     RewardTerm("energy", Penalty(-1e-6, -1e-3)),  # x hand joints' power (W)
     RewardTerm("collision", Penalty(-0.01, -1000.0)),  # x 1 if a fingertip touches anything but its cube or flap
 )

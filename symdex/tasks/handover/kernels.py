@@ -44,7 +44,10 @@ from ..rewards import Penalty, RewardTable, RewardTerm
 GIVER, RECEIVER = "giver", "receiver"
 # The release's terms and weights (per policy step, tasks.md 5.5). It configures no energy or
 # collision penalty for handover; both slots pay them here, ramping with the curriculum to the
-# paper's final values (energy -1e-3, collision -1000) as in the other tasks.
+# paper's final values (energy -1e-3, collision -1000) as in the other tasks. The success bonus is
+# 20000 (the release: 3000): over the scripted hold the giver is paid 88 a step for having let go and
+# the receiver 56 for holding the bottle at H, which a handover held short of success keeps earning,
+# worth 88 / (1 - 0.99) = 8800 with the time-out bootstrapped (tests/holding.py).
 REWARDS = RewardTable(
     RewardTerm("reach", 0.05, (GIVER,)),  # x 1 / weighted mean distance of tips and palm to the bottle's bottom (1/m)
     RewardTerm("to_handover", 10.0, (GIVER,)),  # x nearer H than the bottle started (m), carried, palm at the bottom
@@ -59,7 +62,7 @@ REWARDS = RewardTable(
     RewardTerm("hold_at_handover", 20.0, (RECEIVER,)),  # x max(0, 0.33 - bottle distance to H), grasped
     RewardTerm("axis_at_handover", 5.0, (RECEIVER,)),  # x sqrt 2 max(0, bottle axis . H's axis), grasped
     RewardTerm("grasp_at_handover", 20.0, (RECEIVER,)),  # x 1 while grasping the bottle at H
-    RewardTerm("success", 3000.0),  # x 1 on the step the task succeeds
+    RewardTerm("success", 20000.0),  # x 1 on the step the task succeeds
     RewardTerm("energy", Penalty(-1e-6, -1e-3)),  # x hand joints' power (W)
     RewardTerm("collision", Penalty(-0.01, -1000.0)),  # x 1 if a fingertip touches anything but the bottle
 )

@@ -41,7 +41,10 @@ CUBE, DRILL = "cube", "drill"
 # arm's palm and reach terms measure from the top grasp of the housing that the arm starts over, not
 # from the release's frame on the handle and the drill's origin (the package docstring says why).
 # Energy and collision were configured and never paid; here they are, ramping to the paper's final
-# values.
+# values. The success bonus is 10000 (the release: 2000): over the scripted hold the arms are paid 48
+# and 44 a step (pin_to_hole 40 of it), which holding the pin at the hole unthreaded keeps earning,
+# worth 48 / (1 - 0.99) = 4800 with the time-out bootstrapped, more than 2000. Resumed from 287
+# iterations at success 0, the bonus at 10000 took it to 1.00 in 50 iterations (H100; docs/results.md).
 REWARDS = RewardTable(
     RewardTerm("reach_cube", 0.02, (CUBE,)),  # x 1 / weighted mean fingertip distance to the cube
     RewardTerm("lift_cube", 2.0, (CUBE,)),  # x share of the way up to the cube goal + 5 cm, grasped
@@ -53,7 +56,7 @@ REWARDS = RewardTable(
     RewardTerm("drill_to_goal", 10.0, (DRILL,)),  # x nearer the drill goal than it started, grasped, upright-ish
     RewardTerm("drill_orientation", 0.4, (DRILL,)),  # x 1 / max(orientation error to the goal's, 0.1), lifted
     RewardTerm("pin_to_hole", 500.0),  # x max(0, 0.1 - pin tip to cube centre), both lifted
-    RewardTerm("success", 2000.0),  # x 1 on the step the threading succeeds
+    RewardTerm("success", 10000.0),  # x 1 on the step the threading succeeds
     RewardTerm("energy", Penalty(-1e-6, -1e-3)),  # x hand joints' power (W)
     RewardTerm("collision", Penalty(-0.01, -1000.0)),  # x 1 if a fingertip touches anything but its object
 )
