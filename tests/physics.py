@@ -1,5 +1,5 @@
 """The fast physics the GPU configs train on (configs/box_lift.toml's [task_config.env.sim]: the
-box-box primitive, capped GJK and solver iterations), read from that file, so that a scripted
+box-box primitive, capped GJK and solver iterations), read from the configs, so that a scripted
 solution can prove its task solvable on the physics a teacher trains on as well as on the default."""
 
 from dataclasses import replace
@@ -7,9 +7,17 @@ from dataclasses import replace
 from symdex.config import from_dict, read_toml
 from symdex.sim.simulation import SimConfig
 
-_, _tables = read_toml("box_lift")
-FAST_SIM = from_dict(SimConfig, _tables["task_config"]["env"]["sim"], "configs/box_lift.toml: task_config.env.sim")
-# The scripted tests' "physics" parameter: the task's own and the fast one.
+
+def trained_sim(config: str) -> SimConfig:
+    """The simulation settings of ``configs/<config>.toml`` (the task default where it sets none)."""
+    _, tables = read_toml(config)
+    sim = tables.get("task_config", {}).get("env", {}).get("sim", {})
+    return from_dict(SimConfig, sim, f"configs/{config}.toml: task_config.env.sim")
+
+
+FAST_SIM = trained_sim("box_lift")
+# The scripted tests' "physics" parameter: the task's own and the fast one (box-lift's; a task that
+# trains on it itself reads its own config, trained_sim).
 PHYSICS = {"default": SimConfig(), "fast": FAST_SIM}
 
 

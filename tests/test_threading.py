@@ -14,10 +14,12 @@ from symdex.tasks.threading import HOUSING_IN_PALM, ThreadingConfig, ThreadingEn
 from symdex.tasks.threading.scene import CUBE_REST, DRILL_REST, HOUSING, PIN_TIP
 from symdex.tasks.threading.script import CUBE_IN_GRASP, GRASP_YAW, scripted_solution
 from holding import assert_finishing_outweighs_holding
-from physics import PHYSICS
+from physics import trained_sim
 from world_state import angle, matrix_to_quat, random_quat, write_worlds
 
 H = np.diag([1.0, -1.0, 1.0])
+# The task's own physics and the one configs/threading.toml trains on.
+PHYSICS = {"default": SimConfig(), "fast": trained_sim("threading")}
 
 
 @pytest.fixture(scope="module")
@@ -310,7 +312,7 @@ def test_a_scripted_pick_and_servo_threads_the_pin_into_the_hole(mirrored, physi
     tip in front of the hole and then, servoing on both objects' poses, lines it up with the hole
     and pushes it 3 cm in, where it stays the 20 steps success needs, the cube up in the air
     (success at step 83 of 100 from the original start, 85 from the mirrored one; 90 and 91 on the
-    box-box primitive collider, native_ccd off) and on the fast physics the GPU configs train on.
+    box-box primitive collider, native_ccd off) and on the fast physics configs/threading.toml trains on.
     At 1/60 s substeps it fails: MuJoCo raises the contacts' time constant to twice the step there
     (0.033 s, not the scene's 0.02 s) and the drill turns out of the two-finger pinch as it is carried."""
     succeeded, trace = thread_the_pin(mirrored, physics)
