@@ -71,7 +71,7 @@ CHECKPOINT = re.compile(r"model_(\d+)\.pt")
 # The scalars --publish keeps: the figure's axes and rates, and the training's own success and reward
 # (~180 bytes an iteration, where the full events take ~3.7 kB).
 PUBLISHED = frozenset({"perf/env_steps", "eval/success", "eval/success_original", "eval/success_mirrored",
-                       "episode/success", "reward/all_subtasks"})
+                       "eval/overflowed_worlds", "episode/success", "reward/all_subtasks"})
 
 
 @dataclass(frozen=True)

@@ -63,6 +63,8 @@ class ProgressPrinter:
         if "eval/success" in metrics:
             text += "  eval " + " ".join(f"{name} {metrics[f'eval/success_{name}']:.3f}"
                                          for name in self.element_names)
+            if metrics.get("eval/overflowed_worlds", 0.0) > 0:
+                text += f" (contacts dropped in {metrics['eval/overflowed_worlds']:.1%} of its worlds)"
         if self.interactive:
             self.bar.set_postfix_str(text)
             self.bar.update(1)

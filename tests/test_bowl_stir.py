@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from symdex.sim.simulation import OVERFLOW_GROUPS, SimConfig, Simulation
+from symdex.sim.simulation import CAPACITY_OVERFLOWS, SimConfig, Simulation
 from symdex.sim.symmetry import rotation_matrices as quat_to_matrix
 from symdex.tasks.base import EnvConfig
 from symdex.tasks.bowl_stir import BALL_REST, BOWL_INNER, BOWL_REST, PUSH_STANCE, BowlStirConfig, BowlStirEnv
@@ -402,8 +402,7 @@ def stir_the_bowl(seed, stage, mirrored, physics="default"):
 
     succeeded, trace = follow_plans(scripted_solution(env, 0, planner), on_step)
     seen = np.array([t[1] for t in trace])
-    capacity = OVERFLOW_GROUPS["contacts"] | OVERFLOW_GROUPS["constraints"]
-    assert not np.any(seen[:, 2].astype(int) & capacity), "contacts or constraint rows overflowed"
+    assert not np.any(seen[:, 2].astype(int) & CAPACITY_OVERFLOWS), "contacts or constraint rows overflowed"
     return succeeded, seen[:, :2].max(axis=0), seen[:, 3].sum(), trace[-1][0]
 
 

@@ -103,6 +103,17 @@ def test_eval_prints_success_on_both_starts_and_one_line_for_bad_input(tmp_path,
     assert stop.value.code == 2 and capsys.readouterr().err == "error: curriculum stage must be in 0..10, got 11\n"
 
 
+def test_eval_says_when_the_simulation_dropped_contacts_in_the_evaluated_episodes(tmp_path, capsys):
+    """Room for 8 constraint rows a world, where the box resting on the table alone needs 16: every
+    world's episode is simulated wrongly, and the line that gives its success says so."""
+    cfg = load_train_config(str(write_tiny_config(tmp_path)), ["task_config.env.sim.solver.njmax=8"])
+    _, runner = build(cfg, num_envs=2, device="cpu", seed=0)
+    save_policy(str(tmp_path / "cramped.pt"), runner, cfg, {"iterations": 0})
+    eval_main(["--checkpoint", str(tmp_path / "cramped.pt"), "--num-envs", "4"])
+    assert ("; NOT TO BE TRUSTED: the simulation dropped contacts or constraint rows in 4 of the 4 worlds' episodes "
+            "(raise task_config.env.sim.solver.nconmax / njmax)") in capsys.readouterr().out
+
+
 def test_a_refused_command_prints_its_one_line_alone(tmp_path):
     """A real process: no traceback, and on a machine without a GPU driver no warning from Warp's
     native library before the line (every CPU command started with one)."""

@@ -715,6 +715,28 @@ def test_evaluate_splits_first_episodes_by_mirroring():
     short = runner.evaluate(3)  # too short for most first episodes: those count as unfinished
     assert short.num_unfinished > 0
     assert short.episodes["original"] + short.episodes["mirrored"] + short.num_unfinished == 32
+    assert result.num_overflowed == short.num_overflowed == 0 and result.metrics()["eval/overflowed_worlds"] == 0
+
+
+class _OverflowingEnv(_FirstEpisodeEnv):
+    """The simulation drops contacts in worlds 0-4 throughout their first episode, and in worlds 5-9
+    only once their first episode has ended."""
+
+    def step(self, actions: torch.Tensor):
+        obs, rewards, dones, extras = super().step(actions)
+        worlds = torch.arange(self.num_envs)
+        first = (self.episodes == 0) | (dones & (self.episodes == 1))  # counted after this step's end
+        extras["capacity_overflow"] = ((worlds < 5) & first) | ((worlds >= 5) & (worlds < 10) & ~first)
+        return obs, rewards, dones, extras
+
+
+def test_evaluation_names_the_worlds_whose_first_episode_lost_contacts():
+    """Such an outcome was simulated wrongly: it is counted, and the line that reports it says so."""
+    runner = Runner(_OverflowingEnv(num_envs=32, seed=5), ppo_learners(SMALL), small_config())
+    result = runner.evaluate(10)
+    assert result.num_overflowed == 5 and result.metrics()["eval/overflowed_worlds"] == 5 / 32
+    assert result.describe().endswith("; NOT TO BE TRUSTED: the simulation dropped contacts or constraint rows in 5 "
+                                      "of the 32 worlds' episodes (raise task_config.env.sim.solver.nconmax / njmax)")
 
 
 class _ChangingLogEnv(ToyReachEnv):

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 import torch
 
-from symdex.sim.simulation import SimConfig, Simulation
+from symdex.sim.simulation import CAPACITY_OVERFLOWS, SimConfig, Simulation
 from symdex.sim.symmetry import rotation_matrices as quat_to_matrix
 from symdex.tasks.base import EnvConfig
 from symdex.tasks.observations import PALM_SURFACE_POINT
@@ -286,7 +286,9 @@ def thread_the_pin(mirrored, physics="default"):
     the cube) on ``physics`` (a PHYSICS key); returns the step it succeeded at (None if it did not)
     and, per step, both arms' phases, the pin tip's distance from the cube's centre and the env's
     count of steps threaded and the weighted reward terms; where it succeeded, finishing pays more
-    than holding the pin at the hole unfinished would (tests/holding.py)."""
+    than holding the pin at the hole unfinished would (tests/holding.py). The simulation keeps every
+    contact and constraint row on the way: a world as crowded as this one's would overflow the
+    capacities the GPU's 4096 worlds pool, as the synchronised starts of an evaluation make them."""
     env = ThreadingEnv(ThreadingConfig(env=EnvConfig(num_envs=1, mirror_probability=float(mirrored),
                                                      sim=PHYSICS[physics])))
     env.reset()
@@ -297,8 +299,15 @@ def thread_the_pin(mirrored, physics="default"):
         cube, drill = poses[e.layout.cube_body], poses[e.layout.drill_body]
         return float(np.linalg.norm(drill[:3] + quat_to_matrix(drill[3:]) @ np.asarray(PIN_TIP) - cube[:3]))
 
-    succeeded, trace = follow_plans(scripted_solution(env, 0, planner), lambda e: (
-        round(pin_distance(e), 3), int(e.success_steps.numpy()[0]), e.terms.numpy()[0].copy()))
+    dropped = []
+
+    def on_step(e):
+        if e.sim.step_overflow.numpy()[0] & CAPACITY_OVERFLOWS:
+            dropped.append(int(e.episode_length.numpy()[0]))
+        return round(pin_distance(e), 3), int(e.success_steps.numpy()[0]), e.terms.numpy()[0].copy()
+
+    succeeded, trace = follow_plans(scripted_solution(env, 0, planner), on_step)
+    assert not dropped, f"contacts or constraint rows dropped at steps {dropped}"
     if succeeded is not None:
         assert_finishing_outweighs_holding(env, [paid for _, (*_, paid) in trace])
     return succeeded, trace

@@ -8,7 +8,8 @@
 #   e.g. bash tools/gpu_call.sh 480 handover main "std05:--set model.init_std=0.5"
 #
 # MuJoCo-Warp's own overflow prints are left out of the logs (a few a step once the hands grasp;
-# the env logs the share of worlds hit as sim/overflow/*). ARGS are extra `python -m symdex.train`
+# the env logs the share of worlds hit as sim/overflow/*, an evaluation the worlds whose episode
+# lost contacts), and the log's last line counts them. ARGS are extra `python -m symdex.train`
 # arguments after `--config CONFIG`. Variants run as separate processes on the one GPU, so each gets
 # a share of it: compare their env-steps, not their iterations per second against a single run's.
 # Fetch with tools/gpu_fetch.sh.
@@ -27,7 +28,9 @@ for variant in "$@"; do
   # shellcheck disable=SC2086  # ARGS are meant to split into words
   PYTHONUNBUFFERED=1 timeout -s TERM -k 90 "$budget" python3 -m symdex.train --config "$config" \
     --log-dir "runs/gpu/$name" --resume auto $extra 2>&1 |
-    grep --line-buffered -v -e "overflow - please increase" -e "To disable the print warning" >"$out/$name/train.log" &
+    awk '/overflow - please increase|To disable the print warning/ { dropped++; next } { print; fflush() }
+         END { if (dropped) print "MuJoCo printed " dropped " overflow warning lines, left out of this log" }' \
+      >"$out/$name/train.log" &
   pids+=($!)
 done
 for pid in "${pids[@]}"; do wait "$pid"; done

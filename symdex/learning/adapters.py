@@ -37,6 +37,9 @@ from symdex.groups import direct_sum, trivial
 from symdex.learning.runner import scatter_subtask_actions
 from symdex.learning.vec_env import SubtaskSpec, SymmetricVecEnv
 
+# The task env's per-world extras, which every row of a world repeats.
+REPEATED_EXTRAS = ("time_outs", "success", "element", "capacity_overflow")
+
 
 class SubtaskStreams:
     """The task env's subtasks as the streams, unchanged; the base of the other adapters, which
@@ -96,7 +99,7 @@ class SubtaskStreams:
         held = self.env.subtask_agent.clone()
         obs, rewards, dones, extras = self.env.step(self.task_actions(actions, held))
         rows = self.num_envs // self.num_worlds  # every row of a world ends its episode with it
-        extras = {**extras, **{key: extras[key].repeat(rows) for key in ("time_outs", "success", "element")},
+        extras = {**extras, **{key: extras[key].repeat(rows) for key in REPEATED_EXTRAS if key in extras},
                   "task_reward": rewards.sum(dim=1)}
         if extras.get("final_observations") is not None:  # the state before the reset: the old assignment
             extras["final_observations"] = self.observe(extras["final_observations"], held)

@@ -132,12 +132,15 @@ class EvalResult:
     group's element names (``CyclicGroup.element_names``: C2's "original" and "mirrored", C4's
     "element_0" to "element_3"). Worlds whose first episode did not finish within the evaluated
     steps are left out (their start element is only reported when an episode ends) and counted in
-    ``num_unfinished``.
+    ``num_unfinished``. ``num_overflowed`` counts the worlds whose first episode had contacts or
+    constraint rows dropped by the simulation (its capacities too small for the state): their
+    outcomes are counted, but the physics behind them was wrong.
     """
 
     episodes: dict[str, int]
     successes: dict[str, int]
     num_unfinished: int
+    num_overflowed: int = 0
 
     @property
     def success(self) -> dict[str, float]:
@@ -152,13 +155,20 @@ class EvalResult:
     def describe(self) -> str:
         """One line: the rate, then each element's rate and count ("original 0.950 on 31 starts, ...")."""
         parts = [f"{name} {self.success[name]:.3f} on {count}" for name, count in self.episodes.items()]
-        return f"success {self.success_rate:.3f}: {parts[0]} starts" + "".join(f", {part}" for part in parts[1:])
+        line = f"success {self.success_rate:.3f}: {parts[0]} starts" + "".join(f", {part}" for part in parts[1:])
+        if self.num_overflowed:
+            evaluated = sum(self.episodes.values()) + self.num_unfinished
+            line += (f"; NOT TO BE TRUSTED: the simulation dropped contacts or constraint rows in {self.num_overflowed} "
+                     f"of the {evaluated} worlds' episodes (raise task_config.env.sim.solver.nconmax / njmax)")
+        return line
 
     def metrics(self) -> dict[str, float]:
         """The ``eval/*`` scalars an evaluation logs, one per element (``eval/success_original``,
         ``eval/success_element_2``) beside the rate over all: symdex.compare and symdex.grid read them."""
+        evaluated = sum(self.episodes.values()) + self.num_unfinished
         return {"eval/success": self.success_rate,
-                **{f"eval/success_{name}": rate for name, rate in self.success.items()}}
+                **{f"eval/success_{name}": rate for name, rate in self.success.items()},
+                "eval/overflowed_worlds": self.num_overflowed / evaluated if evaluated else math.nan}
 
 
 def scatter_subtask_actions(
@@ -460,7 +470,7 @@ class Runner:
         for alg in self.algorithms.values():
             alg.train_mode(False)
         n = self.num_worlds
-        finished, success = (torch.zeros(n, dtype=torch.bool, device=self.device) for _ in range(2))
+        finished, success, overflowed = (torch.zeros(n, dtype=torch.bool, device=self.device) for _ in range(3))
         element = torch.zeros(n, dtype=torch.long, device=self.device)
         with torch.inference_mode():
             obs = self.env.reset()
@@ -473,6 +483,8 @@ class Runner:
                 for policy in acting.values():
                     policy.reset(dones)
                 ended = dones[:n]
+                if "capacity_overflow" in extras:
+                    overflowed |= extras["capacity_overflow"][:n] & ~finished
                 first = ended & ~finished
                 success |= first & extras["success"][:n]
                 element = torch.where(first, extras["element"][:n].long(), element)
@@ -486,7 +498,8 @@ class Runner:
         names = self.env.group.element_names
         return EvalResult(episodes={name: count for name, (count, _) in zip(names, counts)},
                           successes={name: won for name, (_, won) in zip(names, counts)},
-                          num_unfinished=n - sum(count for count, _ in counts))
+                          num_unfinished=n - sum(count for count, _ in counts),
+                          num_overflowed=int(overflowed.sum()))
 
     # ------------------------------------------------------------------ checkpoints
 

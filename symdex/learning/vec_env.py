@@ -15,6 +15,9 @@ the step its action caused, as rsl_rl does). Extras the runner reads:
 - ``"success"`` (N,) bool: the episode that ended this step succeeded.
 - ``"element"`` (N,) long: the group element the episode that ended this step started from (0: the
   identity; for C2, 1 is the mirror image).
+- ``"capacity_overflow"`` (optional) (N,) bool: the simulation dropped contacts or constraint rows
+  of this world in this step, so its physics is wrong there; evaluation counts the worlds it
+  spoils (``EvalResult.num_overflowed``).
 - ``"log"`` dict name -> float: scalars to log (reward terms, ...).
 - ``"final_observations"`` (optional) TensorDict shaped like ``get_observations()``: for done worlds
   the observation of the state reached *before* the reset, under the old subtask assignment (other

@@ -94,6 +94,8 @@ _CAPACITY_AND_LIMITS = {
 }
 OVERFLOW_GROUPS = {**_CAPACITY_AND_LIMITS, "other": ~int(np.bitwise_or.reduce(list(_CAPACITY_AND_LIMITS.values())))}
 UNPRINTED_OVERFLOWS = OVERFLOW_GROUPS["iterations"] | OVERFLOW_GROUPS["line_search"]
+# The bits after which a world's physics is wrong (contacts or constraint rows were dropped).
+CAPACITY_OVERFLOWS = OVERFLOW_GROUPS["contacts"] | OVERFLOW_GROUPS["constraints"]
 
 
 @dataclass(frozen=True)

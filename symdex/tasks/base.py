@@ -27,7 +27,7 @@ from ..kernels.randomization import MAX_STAGE, advance_counter, reset_episodes
 from ..kernels.state import GroupView
 from ..kernels.terms import EpisodeEnd, ObservationNoise
 from ..learning.vec_env import SubtaskSpec
-from ..sim.simulation import OVERFLOW_GROUPS, SimConfig, Simulation
+from ..sim.simulation import CAPACITY_OVERFLOWS, OVERFLOW_GROUPS, SimConfig, Simulation
 from ..sim.symmetry import SceneSymmetry, agent_joint_representation, derive_symmetry
 from .global_view import StudentLayout
 from .observations import ObsLayout, subtask_columns
@@ -490,6 +490,7 @@ class TaskEnv(ABC):
             "time_outs": self._time_out_t.clone(),
             "success": self._success_t.clone(),
             "element": self._ended_element_t.long(),
+            "capacity_overflow": (self._step_overflow_t & CAPACITY_OVERFLOWS) != 0,
             "final_observations": self._group(self._final_obs_t.clone(), self._final_critic_t.clone()),
             "log": self._log(),
         }
