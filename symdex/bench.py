@@ -11,9 +11,9 @@ env step as training calls it (physics, the task's kernels, resets and randomisa
 out to torch and the runner's checks), their ratio, (c) policy inference of every subtask's
 actor, the rollout (env steps with sampling, values and storage: what (e) spends collecting),
 (d) the PPO update (all subtasks, one rollout's worth of data), (e) end-to-end training
-iterations (rollout + update), peak device memory, the contacts and constraint rows per world,
-the share of worlds that hit a solver limit or capacity, and each phase of the step on its own
-(a graph each on CUDA).
+iterations (rollout + update), peak device memory, the contacts (also by the pair of scene parts
+they join: which shapes the solver pays for) and constraint rows per world, the share of worlds
+that hit a solver limit or capacity, and each phase of the step on its own (a graph each on CUDA).
 
 ``--variant NAME:KEY=VALUE,KEY=VALUE`` adds a row with those settings on top of the policy's
 config (keys as ``symdex.train --set``), built and measured in the same process after the
@@ -243,22 +243,47 @@ def phase_launches(env) -> list[tuple[str, object]]:
     return graphs
 
 
+def scene_parts(sim) -> list[str]:
+    """The part of the scene each MuJoCo geom belongs to, from its shape's path: a robot's "palm",
+    "arm", "fingertip" or "finger link", else the object or fixture it belongs to ("table", "box")."""
+    robots = {robot.name for robot in sim.robots}
+    labels = sim.model.shape_label
+    parts = []
+    for shape in sim.solver.mjc_geom_to_newton_shape.numpy()[0]:
+        path = str(labels[shape]).strip("/").split("/")  # World / prim / [body /] shape
+        if len(path) < 3 or path[1] not in robots:
+            parts.append(path[1] if len(path) > 1 else path[0])
+            continue
+        body = path[2].split("_", 1)[-1] if path[2].startswith(("left_", "right_")) else path[2]
+        if body == "palm_link":
+            parts.append("palm")
+        elif body.startswith("link"):
+            parts.append("arm")
+        else:
+            parts.append("fingertip" if path[-1] == "tip" else "finger link")
+    return parts
+
+
 class ContactStats:
-    """Contacts and constraint rows per world after each recorded step, and the solver's overflows."""
+    """Contacts and constraint rows per world after each recorded step, the solver's overflows, and
+    the contacts by the pair of scene parts they join (which shapes the solver pays for)."""
 
     def __init__(self, sim) -> None:
         self.sim = sim
         self.contacts: list = []
         self.rows: list = []
         self.overflow = 0
+        self.parts = scene_parts(sim)
+        self.pairs: collections.Counter = collections.Counter()
 
     def record(self) -> None:
         import numpy as np
 
         data = self.sim.solver.mjw_data
-        total = int(data.nacon.numpy()[0])
-        worlds = data.contact.worldid.numpy()[:min(total, data.contact.worldid.shape[0])]
+        total = min(int(data.nacon.numpy()[0]), data.contact.worldid.shape[0])
+        worlds = data.contact.worldid.numpy()[:total]
         self.contacts.append(np.bincount(worlds, minlength=self.sim.num_worlds))
+        self.pairs.update(" / ".join(sorted((self.parts[a], self.parts[b]))) for a, b in data.contact.geom.numpy()[:total])
         self.rows.append(data.nefc.numpy().copy())
         self.overflow += int((self.sim.step_overflow.numpy() != 0).sum())
 
@@ -267,7 +292,8 @@ class ContactStats:
 
         contacts, rows = np.concatenate(self.contacts), np.concatenate(self.rows)
         solver = self.sim.config.solver
-        return {"contacts_mean": float(contacts.mean()), "contacts_max": int(contacts.max()),
+        by_pair = {pair: count / contacts.size for pair, count in self.pairs.most_common()}
+        return {"contacts_mean": float(contacts.mean()), "contacts_max": int(contacts.max()), "contacts_by_pair": by_pair,
                 "rows_mean": float(rows.mean()), "rows_p999": float(np.quantile(rows, 0.999)),
                 "rows_max": int(rows.max()), "nconmax": solver.nconmax, "njmax": solver.njmax,
                 "overflow_share": self.overflow / contacts.size}
@@ -375,6 +401,21 @@ def profile_table(rows: list[dict]) -> str:
         lines.append(f"| {stage} | " + " | ".join(cells) + " |")
     lines.append("| total GPU time / activities | " + " | ".join(
         f"{row['profile']['gpu_ms']:.2f} ms / {row['profile']['activities']:.0f}" for row in profiled) + " |")
+    return "\n".join(lines)
+
+
+def pair_table(rows: list[dict], top: int = 8) -> str:
+    """Contacts a world by the pair of scene parts they join: each row's largest ``top`` pairs."""
+    counted = [row for row in rows if row.get("contacts_by_pair")]
+    if not counted:
+        return ""
+    pairs = list(dict.fromkeys(pair for row in counted for pair in list(row["contacts_by_pair"])[:top]))
+    lines = ["| parts in contact | " + " | ".join(row["variant"] for row in counted) + " |",
+             "|" + "---|" * (len(counted) + 1)]
+    for pair in pairs:
+        lines.append(f"| {pair} | " + " | ".join(f"{row['contacts_by_pair'].get(pair, 0.0):.1f}" for row in counted)
+                     + " |")
+    lines.append("| all | " + " | ".join(f"{row['contacts_mean']:.1f}" for row in counted) + " |")
     return "\n".join(lines)
 
 
@@ -496,7 +537,8 @@ def main(argv: list[str] | None = None) -> None:
         rows.append(row)
         if args.json:  # after every row: a call cut short keeps what it measured
             args.json.write_text(json.dumps({"meta": meta, "rows": rows}, indent=2))
-        brief = {k: (round(v, 4) if isinstance(v, float) else v) for k, v in row.items() if k != "profile"}
+        brief = {k: (round(v, 4) if isinstance(v, float) else v) for k, v in row.items()
+                 if k not in ("profile", "contacts_by_pair")}
         print(json.dumps(brief), flush=True)
         if "profile" in row:
             print(json.dumps({"variant": row["variant"], "stages": row["profile"]["stages"],
@@ -517,6 +559,9 @@ def main(argv: list[str] | None = None) -> None:
           + (f", policy {args.policy}" if args.policy else ""))
     print(table(rows))
     print(f"milliseconds per env step by phase (each phase replayed from its own graph):\n{phase_table(rows)}")
+    pairs = pair_table(rows)
+    if pairs:
+        print(f"contacts a world by the parts they join:\n{pairs}")
     profiles = profile_table(rows)
     if profiles:
         print(f"GPU time per env step (eager, by stage):\n{profiles}")

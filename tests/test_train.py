@@ -382,7 +382,7 @@ def test_benchmark_runs_on_cpu():
 
 
 def test_policy_benchmark_measures_the_policy_state_and_each_variant_with_its_own_settings():
-    from symdex.bench import measure_policy, phase_table
+    from symdex.bench import measure_policy, pair_table, phase_table
     from symdex.policy import load_policy
 
     policy = load_policy("policies/box_lift/policy.pt")
@@ -397,6 +397,13 @@ def test_policy_benchmark_measures_the_policy_state_and_each_variant_with_its_ow
                                        "observations"}
     assert plain["solver"]["iterations"] != 2 and capped["solver"]["iterations"] == 2
     assert "| physics |" in phase_table(rows)
+    # Two steps in, the box still rests on the table on its four corners and the fingers reach it;
+    # every contact is counted once, and robot parts are named by their role.
+    by_pair = plain["contacts_by_pair"]
+    assert sum(by_pair.values()) == pytest.approx(plain["contacts_mean"])
+    assert by_pair["box / table"] == 4.0 and by_pair["box / finger link"] > 0, by_pair
+    assert set(" / ".join(by_pair).split(" / ")) <= {"box", "table", "palm", "arm", "fingertip", "finger link"}
+    assert "| box / finger link |" in pair_table(rows)
 
 
 def test_the_benchmark_checks_its_command_line_before_measuring(tmp_path, capsys, monkeypatch):
