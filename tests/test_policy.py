@@ -11,26 +11,32 @@ import torch
 
 from symdex.eval import main as eval_main
 from symdex.experiment import build, load_train_config
+from symdex.kernels.randomization import MAX_STAGE
 from symdex.learning.checkpoint import CheckpointError
 from symdex.policy import build_for_policy, load_policy, save_policy
 from refusals import assert_each_refused
 from tiny_train import write_tiny_config
 
-SHIPPED = Path(__file__).resolve().parents[1] / "policies" / "box_lift" / "policy.pt"
+POLICIES = Path(__file__).resolve().parents[1] / "policies"
+SHIPPED = POLICIES / "box_lift" / "policy.pt"
 
 
-def test_the_shipped_box_lift_policy_lifts_the_box_from_original_and_mirrored_starts():
-    """The GPU-trained policy, on the CPU's physics at its curriculum stage (the last): eight mirror
-    pairs of worlds (orbit mode: world 2i + 1 starts as the mirror image of world 2i), one episode
-    each; at least six of the eight succeed from each side. Which starts fail is the machine's: CPU
-    physics is not bitwise the same across processors (docs/results.md), and a pair's two worlds
-    part at the grasp's first contacts. At the lowest rate measured on a CPU, 0.951, three failures
-    of eight on either side would come on about one machine in 90 (starts taken as independent); a
-    policy that lifts from half its starts would pass one time in fifty."""
-    policy = load_policy(str(SHIPPED))
+@pytest.mark.parametrize("task", sorted(path.parent.name for path in POLICIES.glob("*/policy.pt")))
+def test_each_shipped_policy_succeeds_from_original_and_mirrored_starts_at_the_last_stage(task):
+    """A GPU-trained teacher of policies/<task>/, on the CPU's physics at the last curriculum stage,
+    which it was trained through: eight mirror pairs of worlds (orbit mode: world 2i + 1 starts as
+    the mirror image of world 2i), one episode each; at least six of the eight succeed from each
+    side, with no contact dropped. Which starts fail is the machine's: CPU physics is not bitwise the
+    same across processors (docs/results.md), and a pair's two worlds part at the grasp's first
+    contacts. At the lowest rate measured on a CPU for box-lift, 0.951, three failures of eight on
+    either side would come on about one machine in 90 (starts taken as independent); a policy that
+    succeeds from half its starts would pass one time in fifty."""
+    policy = load_policy(str(POLICIES / task / "policy.pt"))
+    assert policy.train_config().task == task and policy.stage == MAX_STAGE
     env, runner = build_for_policy(policy, num_envs=16, device="cpu", seed=1, orbit=True)
     result = runner.evaluate(env.max_episode_length)
     assert (result.episodes["original"], result.episodes["mirrored"], result.num_unfinished) == (8, 8, 0)
+    assert result.num_overflowed == 0, result.describe()
     assert result.success["original"] >= 0.75 and result.success["mirrored"] >= 0.75, result
 
 
