@@ -164,7 +164,8 @@ class EvalResult:
 
     def metrics(self) -> dict[str, float]:
         """The ``eval/*`` scalars an evaluation logs, one per element (``eval/success_original``,
-        ``eval/success_element_2``) beside the rate over all: symdex.compare and symdex.grid read them."""
+        ``eval/success_element_2``) beside the rate over all, which symdex.compare and symdex.grid
+        read, and ``eval/overflowed_worlds``, the share of evaluated worlds whose episode lost contacts."""
         evaluated = sum(self.episodes.values()) + self.num_unfinished
         return {"eval/success": self.success_rate,
                 **{f"eval/success_{name}": rate for name, rate in self.success.items()},
