@@ -269,12 +269,17 @@ class ContactStats:
     the contacts by the pair of scene parts they join (which shapes the solver pays for)."""
 
     def __init__(self, sim) -> None:
+        import numpy as np
+
         self.sim = sim
         self.contacts: list = []
         self.rows: list = []
         self.overflow = 0
-        self.parts = scene_parts(sim)
-        self.pairs: collections.Counter = collections.Counter()
+        parts = scene_parts(sim)
+        self.part_names = sorted(set(parts))
+        self.geom_part = np.array([self.part_names.index(part) for part in parts])
+        # Contacts counted per unordered pair of parts, coded low * len(part_names) + high.
+        self.pair_counts = np.zeros(len(self.part_names) ** 2, dtype=np.int64)
 
     def record(self) -> None:
         import numpy as np
@@ -283,7 +288,9 @@ class ContactStats:
         total = min(int(data.nacon.numpy()[0]), data.contact.worldid.shape[0])
         worlds = data.contact.worldid.numpy()[:total]
         self.contacts.append(np.bincount(worlds, minlength=self.sim.num_worlds))
-        self.pairs.update(" / ".join(sorted((self.parts[a], self.parts[b]))) for a, b in data.contact.geom.numpy()[:total])
+        pair_parts = np.sort(self.geom_part[data.contact.geom.numpy()[:total]], axis=1)
+        self.pair_counts += np.bincount(pair_parts[:, 0] * len(self.part_names) + pair_parts[:, 1],
+                                        minlength=self.pair_counts.size)
         self.rows.append(data.nefc.numpy().copy())
         self.overflow += int((self.sim.step_overflow.numpy() != 0).sum())
 
@@ -292,7 +299,9 @@ class ContactStats:
 
         contacts, rows = np.concatenate(self.contacts), np.concatenate(self.rows)
         solver = self.sim.config.solver
-        by_pair = {pair: count / contacts.size for pair, count in self.pairs.most_common()}
+        n = len(self.part_names)
+        by_pair = {f"{self.part_names[code // n]} / {self.part_names[code % n]}": float(self.pair_counts[code] / contacts.size)
+                   for code in np.argsort(-self.pair_counts, kind="stable") if self.pair_counts[code]}
         return {"contacts_mean": float(contacts.mean()), "contacts_max": int(contacts.max()), "contacts_by_pair": by_pair,
                 "rows_mean": float(rows.mean()), "rows_p999": float(np.quantile(rows, 0.999)),
                 "rows_max": int(rows.max()), "nconmax": solver.nconmax, "njmax": solver.njmax,

@@ -148,6 +148,11 @@ class EvalResult:
         return {name: _ratio(self.successes[name], count) for name, count in self.episodes.items()}
 
     @property
+    def num_worlds(self) -> int:
+        """The worlds evaluated: every finished first episode and every unfinished one."""
+        return sum(self.episodes.values()) + self.num_unfinished
+
+    @property
     def success_rate(self) -> float:
         """Over all finished first episodes."""
         return _ratio(sum(self.successes.values()), sum(self.episodes.values()))
@@ -157,19 +162,17 @@ class EvalResult:
         parts = [f"{name} {self.success[name]:.3f} on {count}" for name, count in self.episodes.items()]
         line = f"success {self.success_rate:.3f}: {parts[0]} starts" + "".join(f", {part}" for part in parts[1:])
         if self.num_overflowed:
-            evaluated = sum(self.episodes.values()) + self.num_unfinished
             line += (f"; NOT TO BE TRUSTED: the simulation dropped contacts or constraint rows in {self.num_overflowed} "
-                     f"of the {evaluated} worlds' episodes (raise task_config.env.sim.solver.nconmax / njmax)")
+                     f"of the {self.num_worlds} worlds' episodes (raise task_config.env.sim.solver.nconmax / njmax)")
         return line
 
     def metrics(self) -> dict[str, float]:
         """The ``eval/*`` scalars an evaluation logs, one per element (``eval/success_original``,
         ``eval/success_element_2``) beside the rate over all, which symdex.compare and symdex.grid
         read, and ``eval/overflowed_worlds``, the share of evaluated worlds whose episode lost contacts."""
-        evaluated = sum(self.episodes.values()) + self.num_unfinished
         return {"eval/success": self.success_rate,
                 **{f"eval/success_{name}": rate for name, rate in self.success.items()},
-                "eval/overflowed_worlds": self.num_overflowed / evaluated if evaluated else math.nan}
+                "eval/overflowed_worlds": _ratio(self.num_overflowed, self.num_worlds)}
 
 
 def scatter_subtask_actions(
