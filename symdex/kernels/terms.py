@@ -225,7 +225,7 @@ class EpisodeEnd:
 
     length: wp.array(dtype=int)  # policy steps of the episode so far
     max_length: int
-    nonfinite: wp.array(dtype=bool)  # the world's simulation diverged this step
+    diverged: wp.array(dtype=bool)  # the world's simulation diverged this step (TaskEnv's DIVERGED_SPEED)
     hold_steps: int
     drop_height: float  # m: an object below it has fallen off the table
     ends_on_success: bool
@@ -241,6 +241,7 @@ def end_step(episode: EpisodeEnd, w: int, holding: bool, fell: bool):
     settle success, termination (``fell``: an object dropped) and time-out."""
     episode.length[w] = episode.length[w] + 1
     episode.success_steps[w] = hold_count(episode.success_steps[w], holding)
-    episode.success[w] = episode.success_steps[w] >= episode.hold_steps
-    episode.terminated[w] = (episode.success[w] and episode.ends_on_success) or fell or episode.nonfinite[w]
+    # A diverged world's numbers may still be finite, and so satisfy a success condition.
+    episode.success[w] = episode.success_steps[w] >= episode.hold_steps and not episode.diverged[w]
+    episode.terminated[w] = (episode.success[w] and episode.ends_on_success) or fell or episode.diverged[w]
     episode.time_out[w] = (not episode.terminated[w]) and episode.length[w] >= episode.max_length

@@ -45,6 +45,12 @@ if TYPE_CHECKING:
 READY_Q = (-0.1675, -0.7996, -0.7767, 1.4033, -1.567, -4.735,
            -0.12, 1.05, 0.15, 0.0, 0.03, 1.0, 0.27, 0.0, 0.0, 0.7, 0.3, 0.0, 1.396, 0.63, 0.08, 0.55)
 
+# rad/s or m/s: a world with a joint faster than this has diverged even where its numbers are still
+# finite. Teachers acting move joints at up to 44 rad/s and objects at up to 117 (threading, CPU);
+# a threading world that blew up on the GPU reached about 1e7 and its energy penalty, -2.5e6 on
+# the iteration's mean, ruined the drill critic's return statistics for good.
+DIVERGED_SPEED = 1e3
+
 
 class Targets(NamedTuple):
     """Where a task wants things to go, in every world (the dashboard's markers, and checks of them)."""
@@ -162,7 +168,7 @@ class TaskEnv(ABC):
         self.time_out = zeros(n, bool)
         self.done = zeros(n, bool)
         self.ended_element = zeros(n, int)
-        self.nonfinite = zeros(n, bool)
+        self.diverged = zeros(n, bool)
         self.actions_in = zeros((n, self.num_actions))
         self._graph = None
         self._graph_failed = False
@@ -306,7 +312,7 @@ class TaskEnv(ABC):
         """The success kernel's episode settings and the flags it writes (see kernels.terms.end_step)."""
         episode = EpisodeEnd()
         episode.length, episode.max_length = self.episode_length, self.max_episode_length
-        episode.nonfinite = self.nonfinite
+        episode.diverged = self.diverged
         episode.hold_steps, episode.drop_height, episode.ends_on_success = hold_steps, drop_height, ends_on_success
         episode.success_steps, episode.success = self.success_steps, self.success
         episode.terminated, episode.time_out = self.terminated, self.time_out
@@ -368,7 +374,7 @@ class TaskEnv(ABC):
         self._success_t = wp.to_torch(self.success)
         self._ended_element_t = wp.to_torch(self.ended_element)
         self._element_t = wp.to_torch(self.element)
-        self._nonfinite_t = wp.to_torch(self.nonfinite)
+        self._diverged_t = wp.to_torch(self.diverged)
         self._stage_t = wp.to_torch(self.stage)
         self._actions_t = wp.to_torch(self.actions_in)
 
@@ -520,17 +526,17 @@ class TaskEnv(ABC):
         self._task_pre_physics()
 
     def _evaluate_step(self) -> None:
-        wp.launch(_flag_nonfinite, dim=self.num_envs, device=self.wp_device, inputs=[
+        wp.launch(_flag_diverged, dim=self.num_envs, device=self.wp_device, inputs=[
             self.sim.state_0.joint_q, self.sim.state_0.joint_qd, self.sim.coords_per_world, self.sim.dofs_per_world,
-            self.nonfinite])
+            DIVERGED_SPEED, self.diverged])
         self._task_evaluate()
         wp.launch(_finish_step, dim=self.num_envs, device=self.wp_device, inputs=[
             self.terminated, self.time_out, self.element, self.done, self.ended_element])
 
     def _final_observations(self) -> None:
         self._task_observations(self.final_obs, self.final_critic)
-        wp.launch(_discard_nonfinite_worlds, dim=(self.num_envs, self.num_subtasks), device=self.wp_device,
-                  inputs=[self.nonfinite, self.rewards, self.terms, self.final_obs, self.final_critic])
+        wp.launch(_discard_diverged_worlds, dim=(self.num_envs, self.num_subtasks), device=self.wp_device,
+                  inputs=[self.diverged, self.rewards, self.terms, self.final_obs, self.final_critic])
 
     @property
     @abstractmethod
@@ -538,12 +544,12 @@ class TaskEnv(ABC):
         """The task's config dataclass, with this env's EnvConfig as ``env`` (saved in checkpoints)."""
 
     def _log(self) -> dict[str, torch.Tensor]:
-        """Per-subtask means of each weighted reward term, the simulation's health (non-finite resets,
+        """Per-subtask means of each weighted reward term, the simulation's health (resets of diverged worlds,
         solver overflows) and the stage, as device scalars: no host sync here."""
         means = self._terms_t.mean(dim=0)
         log = {f"reward/{s}/{t}": means[i, j] for i, s in enumerate(self.subtask_names)
                for j, t in enumerate(self.term_names)}
-        log["sim/nonfinite_resets"] = self._nonfinite_t.float().sum()
+        log["sim/diverged_resets"] = self._diverged_t.float().sum()
         shares = ((self._step_overflow_t[:, None] & self._overflow_bits_t) != 0).float().mean(dim=0)
         log.update({f"sim/overflow/{group}": shares[i] for i, group in enumerate(OVERFLOW_GROUPS)})
         log["curriculum/stage"] = self._stage_t[0].float()
@@ -626,15 +632,16 @@ def _store_actions(actions: wp.array2d(dtype=float), clip: float, last_actions: 
 
 
 @wp.kernel
-def _flag_nonfinite(joint_q: wp.array(dtype=float), joint_qd: wp.array(dtype=float), coords: int, dofs: int,
-                    out: wp.array(dtype=bool)):
+def _flag_diverged(joint_q: wp.array(dtype=float), joint_qd: wp.array(dtype=float), coords: int, dofs: int,
+                   max_speed: float, out: wp.array(dtype=bool)):
     w = wp.tid()
     bad = bool(False)
     for i in range(coords):
         if not wp.isfinite(joint_q[w * coords + i]):
             bad = True
     for i in range(dofs):
-        if not wp.isfinite(joint_qd[w * dofs + i]):
+        speed = joint_qd[w * dofs + i]
+        if not (wp.abs(speed) <= max_speed):  # also true of NaN
             bad = True
     out[w] = bad
 
@@ -648,18 +655,19 @@ def _finish_step(terminated: wp.array(dtype=bool), time_out: wp.array(dtype=bool
 
 
 @wp.kernel
-def _discard_nonfinite_worlds(nonfinite: wp.array(dtype=bool), rewards: wp.array2d(dtype=float),
+def _discard_diverged_worlds(diverged: wp.array(dtype=bool), rewards: wp.array2d(dtype=float),
                               terms: wp.array3d(dtype=float), final_obs: wp.array2d(dtype=float),
                               final_critic: wp.array2d(dtype=float)):
-    """A diverged world is terminated and reset; its last reward and observation are zeroed so no
-    NaN reaches the learner (the count is logged as sim/nonfinite_resets)."""
+    """A diverged world is terminated and reset; its last reward and observation are zeroed so
+    neither a NaN nor a blown-up penalty reaches the learner (the count is logged as
+    sim/diverged_resets)."""
     w, k = wp.tid()
-    if not nonfinite[w]:
+    if not diverged[w]:
         return
     rewards[w, k] = 0.0
     for t in range(terms.shape[2]):
         terms[w, k, t] = 0.0
-    row = k * nonfinite.shape[0] + w
+    row = k * diverged.shape[0] + w
     for i in range(final_obs.shape[1]):
         final_obs[row, i] = 0.0
     for i in range(final_critic.shape[1]):
