@@ -46,9 +46,10 @@ READY_Q = (-0.1675, -0.7996, -0.7767, 1.4033, -1.567, -4.735,
            -0.12, 1.05, 0.15, 0.0, 0.03, 1.0, 0.27, 0.0, 0.0, 0.7, 0.3, 0.0, 1.396, 0.63, 0.08, 0.55)
 
 # rad/s or m/s: a world with a joint faster than this has diverged even where its numbers are still
-# finite. Teachers acting move joints at up to 44 rad/s and objects at up to 117 (threading, CPU);
-# a threading world that blew up on the GPU reached about 1e7 and its energy penalty, -2.5e6 on
-# the iteration's mean, ruined the drill critic's return statistics for good.
+# finite. Teachers acting move joints at up to 44 rad/s and objects at up to 117 (threading, CPU),
+# random bang-bang actions at stage 10 at up to 15 and 64 (every task, CPU). A threading world that
+# blew up on the GPU reached about 1e7, and its energy penalty, -2.5e6 on the iteration's mean,
+# ruined the drill critic's return statistics for good.
 DIVERGED_SPEED = 1e3
 
 
