@@ -657,8 +657,8 @@ def _finish_step(terminated: wp.array(dtype=bool), time_out: wp.array(dtype=bool
 
 @wp.kernel
 def _discard_diverged_worlds(diverged: wp.array(dtype=bool), rewards: wp.array2d(dtype=float),
-                              terms: wp.array3d(dtype=float), final_obs: wp.array2d(dtype=float),
-                              final_critic: wp.array2d(dtype=float)):
+                             terms: wp.array3d(dtype=float), final_obs: wp.array2d(dtype=float),
+                             final_critic: wp.array2d(dtype=float)):
     """A diverged world is terminated and reset; its last reward and observation are zeroed so
     neither a NaN nor a blown-up penalty reaches the learner (the count is logged as
     sim/diverged_resets)."""
