@@ -102,28 +102,21 @@ def test_resets_are_distributed_symmetrically(task):
             np.testing.assert_allclose(moved.std(axis=0), image.std(axis=0), rtol=0.5, atol=1e-3)
 
 
-def _nan_position(env, world):
-    q = env.sim.state_0.joint_q.numpy()
-    q[env.sim._robot_coords[world, 3]] = np.nan
-    env.sim.state_0.joint_q.assign(q)
-
-
-def _runaway_speed(env, world):
-    """A kick the solver integrates into a finite blow-up (box-lift's arm reaches 2e7 rad/s and an
-    energy penalty of -5e6 in one step): still finite, so only a speed bound catches it."""
-    qd = env.sim.state_0.joint_qd.numpy()
-    qd[env.sim._robot_dofs[world, 3]] = 1e5
-    env.sim.state_0.joint_qd.assign(qd)
-
-
-@pytest.mark.parametrize("divergence", [_nan_position, _runaway_speed], ids=["nan position", "runaway speed"])
-def test_a_diverged_world_is_reset_and_reported(task, divergence):
+def test_a_diverged_world_is_reset_and_reported(task):
+    """World 1 gets a NaN position, world 2 a kick the solver integrates into a finite blow-up
+    (box-lift's arm reaches 2e7 rad/s and an energy penalty of -5e6 in one step): still finite,
+    so only the speed bound catches it."""
     env = make(task, num_envs=4, seed=2)
-    divergence(env, 1)
+    q, qd = env.sim.state_0.joint_q.numpy(), env.sim.state_0.joint_qd.numpy()
+    q[env.sim._robot_coords[1, 3]] = np.nan
+    qd[env.sim._robot_dofs[2, 3]] = 1e5
+    env.sim.state_0.joint_q.assign(q)
+    env.sim.state_0.joint_qd.assign(qd)
     obs, rewards, dones, extras = env.step(torch.zeros(env.num_envs, env.num_actions))
-    assert bool(dones[1]) and not bool(extras["time_outs"][1]) and not bool(extras["success"][1])
-    assert extras["log"]["sim/diverged_resets"].item() >= 1
-    assert torch.all(rewards[1] == 0)
+    for world in (1, 2):
+        assert bool(dones[world]) and not bool(extras["time_outs"][world]) and not bool(extras["success"][world])
+        assert torch.all(rewards[world] == 0), world
+    assert extras["log"]["sim/diverged_resets"].item() == 2
     assert torch.isfinite(rewards).all() and rewards.abs().max() < 100
     for name in env.subtask_names:
         for kind in ("policy", "critic"):
