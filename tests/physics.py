@@ -1,6 +1,6 @@
-"""The fast physics the GPU configs train on (configs/box_lift.toml's [task_config.env.sim]: the
-box-box primitive, capped GJK and solver iterations), read from the configs, so that a scripted
-solution can prove its task solvable on the physics a teacher trains on as well as on the default."""
+"""The fast physics the GPU configs train on (configs/box_lift.toml's solver settings: the box-box
+primitive, capped GJK and solver iterations), read from the configs, so that a scripted solution
+can prove its task solvable on the physics a teacher trains on as well as on the default."""
 
 from dataclasses import replace
 
@@ -15,7 +15,9 @@ def trained_sim(config: str) -> SimConfig:
     return from_dict(SimConfig, sim, f"configs/{config}.toml: task_config.env.sim")
 
 
-FAST_SIM = trained_sim("box_lift")
+# Box-lift's solver settings at the task default's 1/120 s x 6, which threading and bowl-stir train
+# on; box-lift itself trains at 1/100 s x 5 (its test reads its own config, trained_sim).
+FAST_SIM = replace(trained_sim("box_lift"), physics_dt=SimConfig().physics_dt, decimation=SimConfig().decimation)
 # The scripted tests' "physics" parameter: the task's own and the fast one (box-lift's; a task that
 # trains on it itself reads its own config, trained_sim).
 PHYSICS = {"default": SimConfig(), "fast": FAST_SIM}

@@ -16,7 +16,7 @@ from symdex.tasks.box_lift import PALM_FACE_REAR_HALF, PALM_SURFACE_POINT, RIGHT
 from symdex.tasks.box_lift.script import READY_ABOVE, READY_OUTWARDS, TILT, grasp_point, scripted_solution
 from symdex.tasks.scripting import follow_plans
 from holding import assert_finishing_outweighs_holding
-from physics import FAST_SIM, one_world
+from physics import one_world, trained_sim
 from world_state import angle, write_worlds, yaw_quat
 
 H = np.diag([1.0, -1.0, 1.0])
@@ -309,10 +309,10 @@ def test_a_scripted_squeeze_lifts_the_box_to_the_goal_within_an_episode(seed, st
     the upper arms apart above the nominal box. Mirrored: the world of the mirror element, each arm
     on the other's side. The carry turns the box to the goal's yaw: seed 4's box starts 0.54 rad
     (31 degrees) off it, more than the goal's 0.5 rad orientation tolerance. On the task's physics
-    and on the fast one the GPU config trains on (success at steps 54 / 55 at stage 0, plain and
-    mirrored alike, 55 / 55 at stage 10 seed 1, 65 / 65 at seed 4), and finishing pays more than
-    holding the box there unfinished would (tests/holding.py)."""
-    sim = SimConfig() if physics == "default" else one_world(FAST_SIM)
+    and on the fast one configs/box_lift.toml trains on, 1/100 s substeps (success at steps 54 / 61
+    at stage 0, plain and mirrored alike, 55 / 55 at stage 10 seed 1, 66 / 66 at seed 4), and
+    finishing pays more than holding the box there unfinished would (tests/holding.py)."""
+    sim = SimConfig() if physics == "default" else one_world(trained_sim("box_lift"))
     env = BoxLiftEnv(BoxLiftConfig(env=EnvConfig(num_envs=1, seed=seed, mirror_probability=float(mirrored),
                                                  curriculum_stage=stage, sim=sim)))
     env.reset()

@@ -41,10 +41,17 @@ def grasp_point(env: BoxLiftEnv, box_p, box_r, agent: int) -> np.ndarray:
     return box_p + box_r @ [PALM_FACE_REAR_HALF - half_x, (-1.0 if agent == 0 else 1.0) * half_y, 0.0]
 
 
+# How far into the box's side each palm aims: the grip the PD controllers' error holds it by. At
+# 2 cm stage-10 seed 1's box was never lifted at 1/100 s substeps (configs/box_lift.toml); 3 cm
+# lifts it at 1/80 s, 1/100 s, 1/120 s and on the task default alike (stage-10 seeds 0-7: 8 of 8 on
+# each).
+SQUEEZE_DEPTH = 0.03
+
+
 def squeezed_at(env: BoxLiftEnv, box_p, box_yaw: float) -> np.ndarray:
-    """The right palm point's target 2 cm into the side of a box at ``box_p`` turned by ``box_yaw``."""
+    """The right palm point's target SQUEEZE_DEPTH into the side of a box at ``box_p`` turned by ``box_yaw``."""
     box_r = _yawed(box_yaw)
-    return grasp_point(env, box_p, box_r, 0) - 0.02 * (box_r @ [0.0, -1.0, 0.0])
+    return grasp_point(env, box_p, box_r, 0) - SQUEEZE_DEPTH * (box_r @ [0.0, -1.0, 0.0])
 
 
 def _yawed(angle: float) -> np.ndarray:
