@@ -14,12 +14,13 @@ from symdex.tasks.bowl_stir.scene import STIR_BALL_RADIUS, STIR_BALL_RING
 from symdex.tasks.bowl_stir.script import pushing_palm, scripted_solution
 from symdex.tasks.observations import PALM_SURFACE_POINT
 from symdex.tasks.scripting import follow_plans, palm_rotation, solve_palm_ik
-from physics import trained_sim
+from physics import task_physics
 from world_state import angle, random_quat
 
 H = np.diag([1.0, -1.0, 1.0])
-# The task's own physics and the one configs/bowl_stir.toml trains on.
-PHYSICS = {"default": SimConfig(), "fast": trained_sim("bowl_stir")}
+PHYSICS = task_physics("bowl_stir")
+
+
 @pytest.fixture(scope="module")
 def env() -> BowlStirEnv:
     return BowlStirEnv(BowlStirConfig(env=EnvConfig(num_envs=4, seed=3)))

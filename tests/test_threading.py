@@ -14,12 +14,11 @@ from symdex.tasks.threading import HOUSING_IN_PALM, ThreadingConfig, ThreadingEn
 from symdex.tasks.threading.scene import CUBE_REST, DRILL_REST, HOUSING, PIN_TIP
 from symdex.tasks.threading.script import CUBE_IN_GRASP, GRASP_YAW, scripted_solution
 from holding import assert_finishing_outweighs_holding
-from physics import trained_sim
+from physics import task_physics
 from world_state import angle, matrix_to_quat, random_quat, write_worlds
 
 H = np.diag([1.0, -1.0, 1.0])
-# The task's own physics and the one configs/threading.toml trains on.
-PHYSICS = {"default": SimConfig(), "fast": trained_sim("threading")}
+PHYSICS = task_physics("threading")
 
 
 @pytest.fixture(scope="module")
