@@ -16,7 +16,7 @@ def trained_sim(config: str) -> SimConfig:
 
 
 # Box-lift's solver settings at the task default's 1/120 s x 6, which threading and bowl-stir train
-# on; box-lift itself trains at 1/100 s x 5 (its test reads its own config, trained_sim).
+# on; box-lift itself trains at 1/80 s x 4 (its test reads its own config, trained_sim).
 FAST_SIM = replace(trained_sim("box_lift"), physics_dt=SimConfig().physics_dt, decimation=SimConfig().decimation)
 # The scripted tests' "physics" parameter: the task's own and the fast one (box-lift's solver
 # settings; a task that trains on them itself reads its own config, task_physics).

@@ -309,7 +309,7 @@ def test_a_scripted_squeeze_lifts_the_box_to_the_goal_within_an_episode(seed, st
     the upper arms apart above the nominal box. Mirrored: the world of the mirror element, each arm
     on the other's side. The carry turns the box to the goal's yaw: seed 4's box starts 0.54 rad
     (31 degrees) off it, more than the goal's 0.5 rad orientation tolerance. On the task's physics
-    and on the fast one configs/box_lift.toml trains on, 1/100 s substeps (success at steps 54 / 61
+    and on the fast one configs/box_lift.toml trains on, 1/80 s substeps (success at steps 54 / 58
     at stage 0, plain and mirrored alike, 55 / 55 at stage 10 seed 1, 66 / 66 at seed 4), and
     finishing pays more than holding the box there unfinished would (tests/holding.py)."""
     sim = SimConfig() if physics == "default" else one_world(trained_sim("box_lift"))

@@ -1304,10 +1304,10 @@ def test_in_headless_chromium_a_runs_charts_are_a_grid(tmp_path):
 
     server = quiet_server("127.0.0.1", 0, "runs")
     board = ScalarBoard(server.gui, title="Training runs", page=board_page(server, "SYMDEX · training runs: box_lift"))
-    RunWatcher(board, ["policies/box_lift"]).read()  # the shipped policy's run: 61 tags
+    RunWatcher(board, ["policies/box_lift"]).read()  # the shipped policy's run: 63 tags
     try:
         with chromium_page(f"http://127.0.0.1:{server.get_port()}", str(tmp_path / "profile"), chromium=CHROMIUM,
-                           ready_js="document.querySelectorAll('.uplot').length >= 60", size=(1600, 1000),
+                           ready_js="document.querySelectorAll('.uplot').length >= 62", size=(1600, 1000),
                            timeout=240) as call:
             measure = ("JSON.stringify([...document.querySelectorAll('.uplot')].map(e => { "
                        "const r = e.getBoundingClientRect(); return [r.left, r.top, r.bottom]; }))")
@@ -1320,9 +1320,9 @@ def test_in_headless_chromium_a_runs_charts_are_a_grid(tmp_path):
             assert evaluate(call, "document.title") == "SYMDEX · training runs: box_lift"
         lefts = {round(left) for left, _, _ in rects}
         height = max(bottom for _, _, bottom in rects) - min(top for _, top, _ in rects)
-        # 60 charts (the env's copy of the stage left out), four abreast: about a fifth of the 18,900 px
-        # one column of them took.
-        assert len(rects) == 60 and len(lefts) >= 4, (len(rects), lefts)
+        # 62 charts (the env's copy of the stage left out), four abreast: about a fifth of the 18,900 px
+        # one column of 60 took.
+        assert len(rects) == 62 and len(lefts) >= 4, (len(rects), lefts)
         assert height < 6000, height
     finally:
         server.stop()

@@ -42,9 +42,9 @@ def grasp_point(env: BoxLiftEnv, box_p, box_r, agent: int) -> np.ndarray:
 
 
 # How far into the box's side each palm aims: the grip the PD controllers' error holds it by. At
-# 2 cm stage-10 seed 1's box was never lifted at 1/100 s substeps (configs/box_lift.toml); 3 cm
-# lifts it at 1/80 s, 1/100 s, 1/120 s and on the task default alike (stage-10 seeds 0-7: 8 of 8 on
-# each).
+# 2 cm stage-10 seed 1's box was never lifted at 1/100 s or 1/80 s substeps (configs/box_lift.toml);
+# 3 cm lifts it at 1/80 s, 1/100 s, 1/120 s and on the task default alike (stage-10 seeds 0-7: 8 of
+# 8 on each).
 SQUEEZE_DEPTH = 0.03
 
 
