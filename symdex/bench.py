@@ -19,7 +19,9 @@ that hit a solver limit or capacity, and each phase of the step on its own (a gr
 config (keys as ``symdex.train --set``), built and measured in the same process after the
 policy's own, so rows of one call compare on one card. ``--evaluate`` adds each row's success
 from original and mirrored starts (one episode in every world); ``--profile`` each row's GPU time
-per kernel of an eager env step (Warp's CUDA activity timing), grouped by where the kernel lives.
+per kernel of an eager env step (Warp's CUDA activity timing), grouped by where the kernel lives,
+and of one PPO update as training runs it (its CUDA graphs replayed; torch's profiler), grouped by
+kind of kernel, beside the update's wall time: what the GPU is busy with, and for how much of it.
 """
 
 from __future__ import annotations
@@ -70,7 +72,8 @@ def _timed(fn, repeats: int, device) -> float:
     return _timed_once(calls, device) / repeats
 
 
-def _training_columns(row: dict, runner, num_envs: int, horizon: int, iterations: int, dev) -> None:
+def _training_columns(row: dict, runner, num_envs: int, horizon: int, iterations: int, dev,
+                      profile: bool = False) -> None:
     """(d) update, rollout and (e) end-to-end training iterations of ``runner``, into ``row``."""
     import torch
 
@@ -96,6 +99,9 @@ def _training_columns(row: dict, runner, num_envs: int, horizon: int, iterations
 
         row["peak_torch_mem_gib"] = torch.cuda.max_memory_allocated(dev.ordinal) / 2**30
         row["peak_warp_mempool_gib"] = wp.get_mempool_used_mem_high(dev) / 2**30
+    if profile:
+        runner._rollout()
+        row["update_profile"] = update_profile(runner, dev)
 
 
 def _step_columns(row: dict, env, runner, act, obs, repeats: int, dev, profile: bool):
@@ -178,7 +184,7 @@ def measure_random(task: str, num_envs: int, device: str, repeats: int, horizon:
                 for spec in env.subtasks]
 
     _step_columns(row, env, runner, act, env.reset(), repeats, env.wp_device, profile)
-    _training_columns(row, runner, num_envs, horizon, iterations, env.wp_device)
+    _training_columns(row, runner, num_envs, horizon, iterations, env.wp_device, profile)
     return row
 
 
@@ -217,7 +223,7 @@ def measure_policy(policy, name: str, settings: list[str], num_envs: int, device
         for _ in range(warm_steps):
             obs, *_ = runner._env_step(act(obs))
     _step_columns(row, env, runner, act, obs, repeats, dev, profile)
-    _training_columns(row, runner, num_envs, runner.cfg.num_steps_per_env, iterations, dev)
+    _training_columns(row, runner, num_envs, runner.cfg.num_steps_per_env, iterations, dev, profile)
     if evaluate:
         result = runner.evaluate(env.max_episode_length)
         row.update({f"success_{name}": rate for name, rate in result.success.items()})
@@ -371,6 +377,49 @@ def kernel_profile(env, runner, act, obs, steps: int) -> dict:
             "kernels": [[name, ms, counts[name], _stage_of(name, modules)[1]] for name, ms in totals.most_common()]}
 
 
+# Kinds of kernel in a PPO update, by the first of these fragments its name holds (CUDA kernels;
+# on the CPU, operators); the rest are elementwise kernels (activations, losses, distributions).
+UPDATE_KINDS = (("matrix products", ("gemm", "cutlass", "cublas", "sm90_", "sm80_", "aten::mm", "aten::addmm")),
+                ("indexing and sorting", ("index", "gather", "scatter", "sort", "radix")),
+                ("optimiser", ("multi_tensor", "adam", "foreach", "lerp", "addcdiv", "addcmul")),
+                ("reductions", ("reduce", "aten::sum", "aten::mean", "aten::norm", "aten::var", "aten::max")),
+                ("memory copies and sets", ("memcpy", "memset", "aten::copy_", "aten::fill_", "aten::zero_")))
+
+
+def update_kind(name: str) -> str:
+    lowered = name.lower()
+    return next((kind for kind, fragments in UPDATE_KINDS if any(f in lowered for f in fragments)),
+                "elementwise and other")
+
+
+def update_profile(runner, dev) -> dict:
+    """Device time of one PPO update of every subtask, on the rollout in their storage, by kind of
+    kernel (on the CPU: of operator, self time), the busiest kernels, and the update's wall time
+    under the profiler: device time far below the wall time means the host or launches hold it up."""
+    from torch.profiler import ProfilerActivity, profile
+
+    on_device = dev.is_cuda
+    with profile(activities=[ProfilerActivity.CUDA if on_device else ProfilerActivity.CPU]) as prof:
+        start = time.perf_counter()
+        for alg in runner.algorithms.values():
+            alg.update()
+        _sync(dev)
+        wall_s = time.perf_counter() - start
+    times, counts = collections.Counter(), collections.Counter()
+    for event in prof.key_averages():
+        us = (getattr(event, "self_device_time_total", None) or getattr(event, "self_cuda_time_total", 0.0)
+              if on_device else event.self_cpu_time_total)
+        if us > 0:
+            times[event.key] += us / 1e3
+            counts[event.key] += event.count
+    kinds = collections.Counter()
+    for name, ms in times.items():
+        kinds[update_kind(name)] += ms
+    return {"device_ms": sum(times.values()), "wall_ms": 1e3 * wall_s, "launches": sum(counts.values()),
+            "kinds": dict(kinds.most_common()),
+            "kernels": [[name[:100], ms, counts[name], update_kind(name)] for name, ms in times.most_common(12)]}
+
+
 COLUMNS = (("variant", "state", "{}"), ("num_envs", "worlds", "{:d}"),
            ("a_physics_env_steps_per_s", "(a) physics", "{:,.0f}"),
            ("b_env_env_steps_per_s", "(b) env step", "{:,.0f}"), ("b_over_a", "b/a", "{:.2f}"),
@@ -393,24 +442,34 @@ def table(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
-def profile_table(rows: list[dict]) -> str:
-    """GPU ms per env step by stage, one column per profiled row."""
-    profiled = [row for row in rows if "profile" in row]
+def _shares_table(rows: list[dict], key: str, parts: str, total: str, title: str, footer: str, footer_cell: str,
+                  ms_format: str) -> str:
+    """Milliseconds and share of ``row[key][total]`` of each of ``row[key][parts]``, one column per
+    row that has ``key``, and a footer line of ``footer_cell`` filled from ``row[key]``."""
+    profiled = [row for row in rows if key in row]
     if not profiled:
         return ""
-    stages = list(dict.fromkeys(stage for row in profiled for stage in row["profile"]["stages"]))
-    lines = ["| stage | " + " | ".join(row["variant"] for row in profiled) + " |",
+    names = list(dict.fromkeys(name for row in profiled for name in row[key][parts]))
+    lines = [f"| {title} | " + " | ".join(row["variant"] for row in profiled) + " |",
              "|" + "---|" * (len(profiled) + 1)]
-    for stage in stages:
-        cells = []
-        for row in profiled:
-            profile = row["profile"]
-            ms = profile["stages"].get(stage, 0.0)
-            cells.append(f"{ms:.2f} ms ({100 * ms / profile['gpu_ms']:.0f} %)")
-        lines.append(f"| {stage} | " + " | ".join(cells) + " |")
-    lines.append("| total GPU time / activities | " + " | ".join(
-        f"{row['profile']['gpu_ms']:.2f} ms / {row['profile']['activities']:.0f}" for row in profiled) + " |")
+    for name in names:
+        cells = [f"{ms_format.format(row[key][parts].get(name, 0.0))} ms "
+                 f"({100 * row[key][parts].get(name, 0.0) / row[key][total]:.0f} %)" for row in profiled]
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    lines.append(f"| {footer} | " + " | ".join(footer_cell.format(**row[key]) for row in profiled) + " |")
     return "\n".join(lines)
+
+
+def profile_table(rows: list[dict]) -> str:
+    """GPU ms per env step by stage, one column per profiled row."""
+    return _shares_table(rows, "profile", "stages", "gpu_ms", "stage", "total GPU time / activities",
+                         "{gpu_ms:.2f} ms / {activities:.0f}", "{:.2f}")
+
+
+def update_profile_table(rows: list[dict]) -> str:
+    """Milliseconds of device time per PPO update by kind of kernel, one column per profiled row."""
+    return _shares_table(rows, "update_profile", "kinds", "device_ms", "kind", "device time / wall time / launches",
+                         "{device_ms:.1f} ms / {wall_ms:.1f} ms / {launches:.0f}", "{:.1f}")
 
 
 def pair_table(rows: list[dict], top: int = 8) -> str:
@@ -547,11 +606,14 @@ def main(argv: list[str] | None = None) -> None:
         if args.json:  # after every row: a call cut short keeps what it measured
             args.json.write_text(json.dumps({"meta": meta, "rows": rows}, indent=2))
         brief = {k: (round(v, 4) if isinstance(v, float) else v) for k, v in row.items()
-                 if k not in ("profile", "contacts_by_pair")}
+                 if k not in ("profile", "update_profile", "contacts_by_pair")}
         print(json.dumps(brief), flush=True)
         if "profile" in row:
             print(json.dumps({"variant": row["variant"], "stages": row["profile"]["stages"],
                               "top_kernels": row["profile"]["kernels"][:8]}), flush=True)
+        if "update_profile" in row:
+            print(json.dumps({"variant": row["variant"], "update_kinds": row["update_profile"]["kinds"],
+                              "top_update_kernels": row["update_profile"]["kernels"][:8]}), flush=True)
 
     if args.policy is None or args.random:
         for n in args.num_envs:
@@ -574,6 +636,9 @@ def main(argv: list[str] | None = None) -> None:
     profiles = profile_table(rows)
     if profiles:
         print(f"GPU time per env step (eager, by stage):\n{profiles}")
+    updates = update_profile_table(rows)
+    if updates:
+        print(f"device time of one PPO update (graphed, as in training), by kind of kernel:\n{updates}")
 
 
 def _device_name(device: str) -> str:

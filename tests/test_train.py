@@ -381,6 +381,29 @@ def test_benchmark_runs_on_cpu():
     assert "(b) env step" in table([row])
 
 
+def test_the_update_profile_splits_one_updates_time_by_kind_of_kernel():
+    """On the CPU it counts the operators' own times; on CUDA the kernels', named as below."""
+    from symdex.bench import measure_random, update_kind, update_profile_table
+
+    row = measure_random("box_lift", 4, "cpu", repeats=1, horizon=4, iterations=1, profile=True, hidden_dims=(16, 16),
+                         ppo=PPOConfig(num_mini_batches=2, num_learning_epochs=1))
+    profile = row["update_profile"]
+    assert sum(profile["kinds"].values()) == pytest.approx(profile["device_ms"])
+    assert profile["kinds"]["matrix products"] > 0 and profile["kinds"]["optimiser"] > 0, profile["kinds"]
+    assert 0 < profile["device_ms"] and profile["launches"] >= len(profile["kernels"])
+    assert "| matrix products |" in update_profile_table([row])
+    assert [update_kind(name) for name in (
+        "sm90_xmma_gemm_f32f32_tf32f32_f32_nt_n_tilesize128x128x32_warpgroupsize1x1x1_execute_kernel__5x_cublas",
+        "void at::native::index_elementwise_kernel<128, 4, at::native::gpu_index_kernel<...> >",
+        "void at_cuda_detail::cub::DeviceRadixSortOnesweepKernel<...>",
+        "void at::native::(anonymous namespace)::multi_tensor_apply_kernel<at::native::FusedAdamMathFunctor<...> >",
+        "void at::native::reduce_kernel<512, 1, at::native::ReduceOp<float, at::native::MeanOps<float, float> > >",
+        "Memcpy DtoD (Device -> Device)",
+        "void at::native::vectorized_elementwise_kernel<4, at::native::elu_kernel(...)::{lambda(float)#1}, ...>",
+    )] == ["matrix products", "indexing and sorting", "indexing and sorting", "optimiser", "reductions",
+           "memory copies and sets", "elementwise and other"]
+
+
 def test_policy_benchmark_measures_the_policy_state_and_each_variant_with_its_own_settings():
     from symdex.bench import measure_policy, pair_table, phase_table
     from symdex.policy import load_policy
