@@ -211,7 +211,7 @@ def reference_rewards(env, w, k):
             if whisk[2] > goal[2] - 0.05:
                 values["to_goal"] = progress(goal, start[0], whisk[:3])
             if near:
-                values["face_down"] = np.sqrt(2) * max(whisk_r[2, 2], 0.0)
+                values["face_down"] = np.sqrt(2) * (1.0 + whisk_r[2, 2]) / 2.0
             if near and whisk_r[2, 2] > cfg.whisk_upright[0] and env.bowl_hold.numpy()[w] >= cfg.bowl_hold_steps \
                     and head_in_bowl(cfg, whisk[:3], whisk_r, bowl[:3], bowl_r):
                 speed = np.zeros(2)
@@ -297,6 +297,28 @@ def place_for_stirring(env, ball_out=False, whisk_offset=(0.0, 0.0, 0.0), tilt=0
     env.episode_length.zero_()
     env.success_steps.zero_()
     env.bowl_hold.zero_()
+
+
+def test_the_face_down_term_pays_a_whisk_held_head_up_at_its_goal_for_turning_it_over(env):
+    """The iteration-589 GPU teacher carries the whisk to within 10 cm of its goal in a grasp that
+    holds it head up, its handle axis at cos -0.54 to -0.64 to the goal's (CPU, 64 sampled worlds,
+    100 steps: never above 0 while near). The release's axis term, sqrt2 max(0, cos), pays that 0
+    and so does every small turn from it: no gradient towards the head-down stance stirring needs.
+    The term now pays sqrt2 (1 + cos) / 2, rising the whole way over, the same where the axes agree."""
+    tilts = [2.6, 2.2, 1.6, 0.8, 0.0]  # about x, from head up to head down: cos -0.86 ... 1
+    paid = []
+    for tilt in tilts:
+        place_for_stirring(env, tilt=tilt)
+        matrix = np.zeros((4 * env.num_envs * 2, 2, 3))
+        matrix[3::4, env.layout.whisk_column] = matrix[::4, env.layout.whisk_column] = [0.0, 0.0, 2.0]  # grasped
+        env.tip_sensor.force_matrix.assign(matrix.astype(np.float32))
+        env.tip_sensor.total_force.assign(matrix.sum(axis=1).astype(np.float32))
+        env._task_evaluate()
+        paid.append(env._terms_t[:, 0, env.term_names.index("face_down")].numpy().copy())
+    weight = env.task.rewards.face_down
+    np.testing.assert_allclose(np.array(paid), [np.full(env.num_envs, weight * np.sqrt(2) * (1 + np.cos(t)) / 2)
+                                                for t in tilts], rtol=1e-4)
+    assert np.all(np.diff(np.array(paid)[:, 0]) > 0) and paid[0][0] > 0
 
 
 # Each case's whisk origin (from its goal) and tilt, and where that puts the head's tip (0.24 m below

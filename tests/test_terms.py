@@ -31,13 +31,14 @@ def _geometry_terms(points: wp.array(dtype=wp.vec3), rotations: wp.array(dtype=w
     goal_axis = wp.normalize(points[4 * i + 3])
     out[i, 3] = terms.axis_alignment(axis, goal_axis)
     out[i, 4] = terms.lift_fraction(points[4 * i][2], 0.05, 0.2, 0.05)
+    out[i, 5] = terms.axis_agreement(axis, goal_axis)
 
 
 def test_geometric_terms_match_numpy():
     n = 64
     points = RNG.uniform(-0.3, 0.3, (4 * n, 3))
     rotations = np.stack([rotation(RNG) for _ in range(2 * n)])
-    out = wp.zeros((n, 5), dtype=float)
+    out = wp.zeros((n, 6), dtype=float)
     wp.launch(_geometry_terms, dim=n, inputs=[wp.array(points, dtype=wp.vec3), wp.array(rotations, dtype=wp.mat33)],
               outputs=[out])
     got = out.numpy()
@@ -49,6 +50,7 @@ def test_geometric_terms_match_numpy():
         np.testing.assert_allclose(got[i, 2], progress, rtol=1e-5, atol=1e-6)
         cos = np.dot(goal / np.linalg.norm(goal), start / np.linalg.norm(start))
         np.testing.assert_allclose(got[i, 3], np.sqrt(2) * max(cos, 0.0), rtol=1e-5, atol=1e-6)
+        np.testing.assert_allclose(got[i, 5], np.sqrt(2) * (1.0 + cos) / 2.0, rtol=1e-5, atol=1e-6)
         z = p[2]
         lift = 0.0 if z >= 0.25 else np.clip((z - 0.05) / (0.25 - 0.05), 0.0, 1.0)
         np.testing.assert_allclose(got[i, 4], lift, rtol=1e-5, atol=1e-6)

@@ -209,6 +209,14 @@ def axis_alignment(axis: wp.vec3, goal_axis: wp.vec3) -> float:
 
 
 @wp.func
+def axis_agreement(axis: wp.vec3, goal_axis: wp.vec3) -> float:
+    """sqrt(2) * (1 + cos) / 2 of the angle between two unit axes: the release's axis term where the
+    axes agree, but still paying, and still with a gradient, where they point more than 90 degrees
+    apart (where the release's pays 0 whichever way the object turns)."""
+    return 1.4142135 * 0.5 * (1.0 + wp.dot(axis, goal_axis))
+
+
+@wp.func
 def hold_count(count: int, holding: bool) -> int:
     """Consecutive steps a success condition has held: +1 while it holds, 0 when it breaks."""
     if holding:

@@ -23,7 +23,10 @@ not a frame fixed on the bowl's side as the release's: that side pushes the bowl
 to its goal, and the frame's translation to this project (fingers down, the palm at the wall's
 mid height) put the fingers through the table; 0.23 m and 2.1 rad from the start, it charged the
 push that solves the task 0.82 a step, and a first GPU run's bowl arm stayed where it started
-(docs/results.md).
+(docs/results.md). The beater's face-down term pays sqrt2 (1 + cos) / 2 of its handle axis to the
+goal's, not the release's sqrt2 max(0, cos): a teacher that learnt to carry the whisk to its goal
+held it head up there (cos about -0.6), where the release's term pays nothing for any turn, and
+stirring and success need it head down (docs/results.md).
 """
 
 from __future__ import annotations

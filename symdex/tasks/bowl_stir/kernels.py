@@ -13,7 +13,7 @@ from ...kernels.state import GroupView, SimView
 from ...kernels.terms import (
     EpisodeEnd,
     ObservationNoise,
-    axis_alignment,
+    axis_agreement,
     clip_columns,
     clip_policy_columns,
     end_step,
@@ -48,7 +48,7 @@ REWARDS = RewardTable(
     RewardTerm("reach", 0.01, (BEATER,)),  # x 1 / weighted mean fingertip distance to the whisk (1/m)
     RewardTerm("lift", 5.0, (BEATER,)),  # x share of the way up to the whisk goal + 5 cm, grasped
     RewardTerm("to_goal", 50.0, (BEATER,)),  # x nearer the whisk goal than it started, grasped, high enough
-    RewardTerm("face_down", 20.0, (BEATER,)),  # x sqrt2 max(0, cos) handle-up axis to the goal's, near it, grasped
+    RewardTerm("face_down", 20.0, (BEATER,)),  # x sqrt2 (1 + cos) / 2, handle-up axis to the goal's, near it, grasped
     RewardTerm("stir", 1000.0, (BEATER,)),  # x |sum over balls in the bowl of |v - v_bowl|_xy| (m/s), head in it
     RewardTerm("palm_to_bowl", 2.0, (BOWL,)),  # x -(palm grasping face to its push stance behind the bowl, m)
     RewardTerm("palm_to_bowl_rotation", 0.5, (BOWL,)),  # x -(palm frame to the stance's frame, rad)
@@ -289,7 +289,7 @@ def bowl_stir_rewards(
             if whisk_p[2] > goal[2] - 0.05:
                 values[TO_GOAL] = goal_progress(goal, initial_p[w, 0], whisk_p)
             if near:
-                values[FACE_DOWN] = axis_alignment(axis, goal_axis)
+                values[FACE_DOWN] = axis_agreement(axis, goal_axis)
             if near and wp.dot(axis, goal_axis) > layout.whisk_upright[0] and bowl_hold[w] >= layout.bowl_hold_steps \
                     and head_in_bowl(layout, whisk_p, whisk_r, bowl_p, bowl_r):
                 bowl_v = wp.spatial_top(view.body_qd[bowl])
