@@ -24,6 +24,7 @@ import math
 import os
 import sys
 import time
+import warnings
 from pathlib import Path
 
 from .algorithms import ALGOS
@@ -225,9 +226,19 @@ def train(args, cfg: TrainConfig, launch, device: str | None, run, parser) -> No
         parser.exit(2, f"error: {error.args[0] if isinstance(error, KeyError) else error}\n")
     if run.checkpoint is not None:
         try:
-            runner.load(str(run.checkpoint), allow_config_change=args.allow_config_change)
+            # What the load lets through with a warning (a setting changed on --allow-config-change, a
+            # checkpoint without its env config) is said in one line of the run's log, not as a
+            # warning's two lines naming this file's source.
+            with warnings.catch_warnings(record=True) as caught:
+                warnings.simplefilter("always", UserWarning)
+                runner.load(str(run.checkpoint), allow_config_change=args.allow_config_change)
         except CheckpointError as error:
             parser.exit(2, f"error: cannot resume: {error}\n")
+        for warning in caught:
+            if issubclass(warning.category, UserWarning):
+                say(f"symdex: {warning.message}")
+            else:
+                warnings.warn_explicit(warning.message, warning.category, warning.filename, warning.lineno)
     # Made once nothing can refuse the run any more, by rank 0 alone: each process would name its own.
     try:
         run_dir = run.create() if lead else run.folder

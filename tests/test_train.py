@@ -210,9 +210,10 @@ def test_train_cli_runs_again_and_again_resumes_and_writes_matching_onnx_policie
     with pytest.raises(SystemExit) as refused:
         main(changed_again)
     assert refused.value.code == 2 and "ppo.schedule" in capsys.readouterr().err
-    with pytest.warns(UserWarning, match="ppo.schedule"):
-        main(changed_again + ["--allow-config-change"])
-    assert f"resumed from {damaged} at iteration 2" in capsys.readouterr().out
+    main(changed_again + ["--allow-config-change"])
+    out = capsys.readouterr().out
+    assert f"symdex: {damaged}: resuming with this run's config [\"ppo.schedule: saved 'fixed', now 'adaptive'\"]" in out
+    assert f"resumed from {damaged} at iteration 2" in out
     assert files_under(first) == first_run
 
 
