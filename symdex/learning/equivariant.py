@@ -133,8 +133,13 @@ class EquivariantLinear(nn.Module):
         p_out, s_out = _images(out_rep)
         # Entry (i, j) of rho_out(g) W rho_in(g)^-1 is s_out[i] s_in[j] W[p_out[i], p_in[j]]: rows, then
         # columns, selected by permutation. Selecting along a dimension differentiates into an index_add,
-        # where one gather of W's flat entries differentiated into a sort-based index_put (5.6x slower
-        # forward and backward on a 256-wide C2 layer, CPU; the same result to the bit).
+        # where one gather of W's flat entries differentiated into a sort-based index_put (BENCHMARKS.md:
+        # 3.2x slower forward and backward on a 256-wide C2 layer, CPU, with the two skips below; the
+        # same result to the bit).
+        # Element 0, the identity, images W as W, and a sign of +1 everywhere (every hidden layer's
+        # regular representation) multiplies by nothing: both are left out, to the same result.
+        self._images_used = tuple((g, bool((s_out[g] != 1).any() or (s_in[g] != 1).any()))
+                                  for g in range(1, in_rep.group.order))
         self.register_buffer("_p_out", p_out, persistent=False)
         self.register_buffer("_p_in", p_in, persistent=False)
         self.register_buffer("_w_sign", s_out[:, :, None] * s_in[:, None, :], persistent=False)
@@ -157,13 +162,13 @@ class EquivariantLinear(nn.Module):
     def projected(self) -> tuple[torch.Tensor, torch.Tensor | None]:
         """The equivariant weight and the bias projected onto the invariant subspace of ``out_rep``."""
         order = self.in_rep.group.order
-        w = b = None
-        for g in range(order):
-            image = self.weight.index_select(0, self._p_out[g]).index_select(1, self._p_in[g]) * self._w_sign[g]
-            w = image if w is None else w + image
+        w, b = self.weight, self.bias
+        for g, signed in self._images_used:
+            image = self.weight.index_select(0, self._p_out[g]).index_select(1, self._p_in[g])
+            w = w + (image * self._w_sign[g] if signed else image)
             if self.bias is not None:
-                image = self.bias.index_select(0, self._p_out[g]) * self._b_sign[g]
-                b = image if b is None else b + image
+                image = self.bias.index_select(0, self._p_out[g])
+                b = b + (image * self._b_sign[g] if signed else image)
         return w / order, None if b is None else b / order
 
     def _cached(self) -> tuple[torch.Tensor, torch.Tensor | None]:
