@@ -19,9 +19,10 @@ that hit a solver limit or capacity, and each phase of the step on its own (a gr
 config (keys as ``symdex.train --set``), built and measured in the same process after the
 policy's own, so rows of one call compare on one card. ``--evaluate`` adds each row's success
 from original and mirrored starts (one episode in every world); ``--profile`` each row's GPU time
-per kernel of an eager env step (Warp's CUDA activity timing), grouped by where the kernel lives,
-and of one PPO update as training runs it (its CUDA graphs replayed; torch's profiler), grouped by
-kind of kernel, beside the update's wall time: what the GPU is busy with, and for how much of it.
+per kernel of an eager env step on CUDA (Warp's CUDA activity timing), grouped by where the kernel
+lives, and the device time of one PPO update as training runs it (its CUDA graphs replayed; torch's
+profiler; on the CPU its operators' own time), grouped by kind of kernel, beside the update's wall
+time: what the device is busy with, and for how much of it.
 """
 
 from __future__ import annotations
@@ -396,9 +397,11 @@ def update_profile(runner, dev) -> dict:
     """Device time of one PPO update of every subtask, on the rollout in their storage, by kind of
     kernel (on the CPU: of operator, self time), the busiest kernels, and the update's wall time
     under the profiler: device time far below the wall time means the host or launches hold it up."""
+    from torch.autograd import DeviceType
     from torch.profiler import ProfilerActivity, profile
 
     on_device = dev.is_cuda
+    kind = DeviceType.CUDA if on_device else DeviceType.CPU
     with profile(activities=[ProfilerActivity.CUDA if on_device else ProfilerActivity.CPU]) as prof:
         start = time.perf_counter()
         for alg in runner.algorithms.values():
@@ -407,8 +410,9 @@ def update_profile(runner, dev) -> dict:
         wall_s = time.perf_counter() - start
     times, counts = collections.Counter(), collections.Counter()
     for event in prof.key_averages():
-        us = (getattr(event, "self_device_time_total", None) or getattr(event, "self_cuda_time_total", 0.0)
-              if on_device else event.self_cpu_time_total)
+        if event.device_type != kind:
+            continue
+        us = event.self_device_time_total if on_device else event.self_cpu_time_total
         if us > 0:
             times[event.key] += us / 1e3
             counts[event.key] += event.count
@@ -453,8 +457,11 @@ def _shares_table(rows: list[dict], key: str, parts: str, total: str, title: str
     lines = [f"| {title} | " + " | ".join(row["variant"] for row in profiled) + " |",
              "|" + "---|" * (len(profiled) + 1)]
     for name in names:
-        cells = [f"{ms_format.format(row[key][parts].get(name, 0.0))} ms "
-                 f"({100 * row[key][parts].get(name, 0.0) / row[key][total]:.0f} %)" for row in profiled]
+        cells = []
+        for row in profiled:
+            ms = row[key][parts].get(name, 0.0)
+            share = f"{100 * ms / row[key][total]:.0f} %" if row[key][total] else "-"  # a profiler that saw nothing
+            cells.append(f"{ms_format.format(ms)} ms ({share})")
         lines.append(f"| {name} | " + " | ".join(cells) + " |")
     lines.append(f"| {footer} | " + " | ".join(footer_cell.format(**row[key]) for row in profiled) + " |")
     return "\n".join(lines)
@@ -556,7 +563,9 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--variant", action="append", default=[], type=_variant, metavar="NAME:KEY=VALUE,...",
                         help="with --policy: another row, with these settings on top")
     parser.add_argument("--evaluate", action="store_true", help="with --policy: each row's success per start")
-    parser.add_argument("--profile", action="store_true", help="on CUDA: each row's GPU time per kernel")
+    parser.add_argument("--profile", action="store_true",
+                        help="each row's PPO update by kind of kernel (of operator on the CPU), and on CUDA "
+                             "its env step's GPU time per kernel")
     parser.add_argument("--json", type=Path, help="write the rows here")
     args = parser.parse_args(argv)
 
@@ -587,8 +596,6 @@ def main(argv: list[str] | None = None) -> None:
                 resolve_configs(policy_train_config(policy, [*args.settings, *settings]), None, args.device, None)
             if args.stage is not None and args.stage > MAX_STAGE:
                 raise UsageError(f"--stage {args.stage}: the curriculum's stages are 0..{MAX_STAGE}")
-        if args.profile and not args.device.startswith("cuda"):
-            raise UsageError(f"--profile times CUDA kernels; --device {args.device} runs none")
     except (UsageError, ConfigError) as error:
         parser.exit(2, f"error: {error}\n")
     except KeyError as error:  # an unknown task in a --set

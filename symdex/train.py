@@ -205,7 +205,7 @@ def train(args, cfg: TrainConfig, launch, device: str | None, run, parser) -> No
     """The run ``main`` checked the command line for (``run``: a ``symdex.runs.Run``); under
     torch.distributed, one process's part (rank 0 alone prints, logs, evaluates, exports and makes
     the run's folder; checkpoints are written by rank 0 for all)."""
-    from .learning.checkpoint import CheckpointError
+    from .learning.checkpoint import CheckpointError, ResumeNote
     from .learning.ppo import NonFiniteError
     from .learning.runner import TensorBoardLogWriter
     from .policy import save_policy
@@ -225,20 +225,23 @@ def train(args, cfg: TrainConfig, launch, device: str | None, run, parser) -> No
     except (ConfigError, KeyError, ValueError) as error:
         parser.exit(2, f"error: {error.args[0] if isinstance(error, KeyError) else error}\n")
     if run.checkpoint is not None:
-        try:
-            # What the load lets through with a warning (a setting changed on --allow-config-change, a
-            # checkpoint without its env config) is said in one line of the run's log, not as a
-            # warning's two lines naming this file's source.
-            with warnings.catch_warnings(record=True) as caught:
-                warnings.simplefilter("always", UserWarning)
+        # What the load lets through and says (a setting changed on --allow-config-change, a checkpoint
+        # without its env config) is a line of the run's log, not a warning naming this file's source;
+        # any other warning is shown as it would have been.
+        refused = None
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always", ResumeNote)
+            try:
                 runner.load(str(run.checkpoint), allow_config_change=args.allow_config_change)
-        except CheckpointError as error:
-            parser.exit(2, f"error: cannot resume: {error}\n")
+            except CheckpointError as error:
+                refused = error
         for warning in caught:
-            if issubclass(warning.category, UserWarning):
+            if not issubclass(warning.category, ResumeNote):
+                warnings.showwarning(warning.message, warning.category, warning.filename, warning.lineno)
+            elif refused is None:
                 say(f"symdex: {warning.message}")
-            else:
-                warnings.warn_explicit(warning.message, warning.category, warning.filename, warning.lineno)
+        if refused is not None:
+            parser.exit(2, f"error: cannot resume: {refused}\n")
     # Made once nothing can refuse the run any more, by rank 0 alone: each process would name its own.
     try:
         run_dir = run.create() if lead else run.folder

@@ -391,7 +391,7 @@ def test_the_update_profile_splits_one_updates_time_by_kind_of_kernel():
     profile = row["update_profile"]
     assert sum(profile["kinds"].values()) == pytest.approx(profile["device_ms"])
     assert profile["kinds"]["matrix products"] > 0 and profile["kinds"]["optimiser"] > 0, profile["kinds"]
-    assert 0 < profile["device_ms"] and profile["launches"] >= len(profile["kernels"])
+    assert 0 < profile["device_ms"] <= profile["wall_ms"]  # the operators' own times do not overlap
     assert "| matrix products |" in update_profile_table([row])
     assert [update_kind(name) for name in (
         "sm90_xmma_gemm_f32f32_tf32f32_f32_nt_n_tilesize128x128x32_warpgroupsize1x1x1_execute_kernel__5x_cublas",
@@ -460,7 +460,6 @@ def test_the_benchmark_checks_its_command_line_before_measuring(tmp_path, capsys
          "--random, --stage, --warm-steps, --evaluate only shape the policy's rows: add --policy"),
         (cpu + ["--policy", "--task", "handover", "--horizon", "8"],
          "--task, --horizon only shape the random-action rows, which --policy leaves out unless --random"),
-        (cpu + ["--profile"], "--profile times CUDA kernels; --device cpu runs none"),
         (cpu + ["--policy", str(tmp_path / "missing.pt")], "--policy: cannot read checkpoint"),
         (cpu + ["--policy", str(tmp_path / "rows.json")], f"--policy: {tmp_path / 'rows.json'} is not a SYMDEX"),
         (cpu + ["--policy", "--variant", "v:task_config.env.sim.solver.iteration=2"], "unknown key(s) ['iteration']"),

@@ -29,6 +29,11 @@ class CheckpointError(RuntimeError):
     """A checkpoint file is unreadable, corrupt, or does not fit this run."""
 
 
+class ResumeNote(UserWarning):
+    """What a checkpoint's load lets through and says so: a setting changed on request, one added since,
+    a config the file does not hold (the train CLI prints these as lines of its log)."""
+
+
 def write_checksummed(path: str, payload: dict[str, Any]) -> None:
     """Write ``payload`` (torch-saved) behind a header with its sha256, atomically: a temporary
     file in the same folder, then ``os.replace``, so a crash never leaves a half-written file."""
@@ -124,12 +129,12 @@ def check_config(path: str, what: str, saved: dict[str, Any], config: Any, skip:
     added = _added_settings(saved, config)
     if added:
         warnings.warn(f"{path} was saved before the {what} settings {added} existed; they take this run's "
-                      "values", stacklevel=3)
+                      "values", ResumeNote, stacklevel=3)
     differences = _differences(saved, dataclasses.asdict(config), skip=skip | frozenset(added))
     if differences and not allow_change:
         raise CheckpointError(f"{path}: {what} differs in {differences} (allow_config_change=True accepts)")
     if differences:
-        warnings.warn(f"{path}: resuming with this run's {what} {differences}", stacklevel=3)
+        warnings.warn(f"{path}: resuming with this run's {what} {differences}", ResumeNote, stacklevel=3)
 
 
 def _without_retired(path: str, what: str, saved: dict[str, Any], retired: Mapping[str, Any]) -> dict[str, Any]:

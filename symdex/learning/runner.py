@@ -54,7 +54,7 @@ from symdex.config import Checked, NonNegativeInt, PositiveInt
 from symdex.kernels.randomization import MAX_STAGE
 from symdex.learning import distributed
 from symdex.learning.checkpoint import (
-    CheckpointError, check_config, read_checkpoint, rng_state, set_rng_state, write_checksummed,
+    CheckpointError, ResumeNote, check_config, read_checkpoint, rng_state, set_rng_state, write_checksummed,
 )
 from symdex.learning.curriculum import CurriculumConfig, CurriculumManager
 from symdex.learning.distributed import NO_WORLD
@@ -570,7 +570,7 @@ class Runner:
             if isinstance(self.env, ConfiguredEnv):
                 if state.get("env_config") is None:
                     warnings.warn(f"{path} was saved without its env config: the env's settings are not compared",
-                                  stacklevel=2)
+                                  ResumeNote, stacklevel=2)
                 else:
                     check_config(path, "env config", state["env_config"], self.env.config,
                                  self.env.resumable_settings, allow_config_change)
