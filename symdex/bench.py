@@ -401,7 +401,7 @@ def update_profile(runner, dev) -> dict:
     from torch.profiler import ProfilerActivity, profile
 
     on_device = dev.is_cuda
-    kind = DeviceType.CUDA if on_device else DeviceType.CPU
+    device_type = DeviceType.CUDA if on_device else DeviceType.CPU
     with profile(activities=[ProfilerActivity.CUDA if on_device else ProfilerActivity.CPU]) as prof:
         start = time.perf_counter()
         for alg in runner.algorithms.values():
@@ -410,7 +410,7 @@ def update_profile(runner, dev) -> dict:
         wall_s = time.perf_counter() - start
     times, counts = collections.Counter(), collections.Counter()
     for event in prof.key_averages():
-        if event.device_type != kind:
+        if event.device_type != device_type:
             continue
         us = event.self_device_time_total if on_device else event.self_cpu_time_total
         if us > 0:
