@@ -24,15 +24,15 @@ def author(out: Path) -> None:
                    capture_output=True)
 
 
-def test_tool_is_deterministic_and_matches_the_committed_files(tmp_path):
-    author(tmp_path / "a")
-    author(tmp_path / "b")
-    files = sorted(p.relative_to(tmp_path / "a") for p in (tmp_path / "a").rglob("*.usda"))
+def test_a_fresh_process_of_the_tool_writes_the_committed_files_byte_for_byte(tmp_path):
+    """The committed files came from another process of the tool (another hash seed), so one fresh run
+    that matches them byte for byte shows both that usd/ is current and that the output is reproducible."""
+    author(tmp_path)
+    files = sorted(p.relative_to(tmp_path) for p in tmp_path.rglob("*.usda"))
     assert {str(f) for f in files} == {"robots/uf850_allegro_right.usda", "robots/uf850_allegro_left.usda",
                                        *(f"scenes/{name}.usda" for name in SCENES)}
     for f in files:
-        assert (tmp_path / "a" / f).read_bytes() == (tmp_path / "b" / f).read_bytes(), f
-        assert filecmp.cmp(tmp_path / "a" / f, ROOT / "usd" / f, shallow=False), f"usd/{f} is stale: rerun the tool"
+        assert filecmp.cmp(tmp_path / f, ROOT / "usd" / f, shallow=False), f"usd/{f} is stale: rerun the tool"
 
 
 def test_each_task_scene_comes_from_its_folder_under_its_env_scene_name():
