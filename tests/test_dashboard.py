@@ -930,6 +930,7 @@ def wait_camera(client, browser, preset: str) -> None:
     client.wait_for(facing, what=f"the browser's camera at the {preset} preset")
 
 
+@pytest.mark.slow  # 29 s on 2 cores; the default run keeps Chromium's playback and chart-grid tests
 @needs_chromium
 def test_in_headless_chromium_the_panel_covers_no_world_the_keys_step_and_charts_mark_and_seek(dashboard, client,
                                                                                             tmp_path):
@@ -1011,6 +1012,7 @@ def test_in_headless_chromium_the_panel_covers_no_world_the_keys_step_and_charts
         client.wait_for(lambda: dashboard.threshold_value == 1e-3, what="the threshold back")
 
 
+@pytest.mark.slow  # 17 s on 2 cores; the default run keeps Chromium's playback and chart-grid tests
 @needs_chromium
 def test_in_headless_chromium_frames_export_stamped_while_the_page_stays_live_and_an_export_cancels(
         dashboard, client, tmp_path):
