@@ -383,6 +383,64 @@ def test_checkpoint_resume_equals_uninterrupted(tmp_path, factory):
         assert torch.equal(got[key], expected[key]), key
 
 
+def _graphed_act_config() -> RunnerConfig:
+    config = _resume_config()
+    return dataclasses.replace(config, ppo=dataclasses.replace(config.ppo, cuda_graph_act=True))
+
+
+def test_sampling_from_fixed_buffers_trains_exactly_as_sampling_eagerly():
+    """PPOConfig.cuda_graph_act on the CPU: the rollout step's fixed input and output buffers (what
+    its CUDA graph reads and writes), with the outputs reused by every step, change nothing."""
+    snapshots = []
+    for config in (_resume_config(), _graphed_act_config()):  # one after the other: the runner seeds torch
+        runner = Runner(ToyReachEnv(num_envs=16, max_episode_length=6, seed=3), ppo_learners(SMALL_EQUIVARIANT), config)
+        runner.learn(4)
+        snapshots.append(_snapshot(runner))
+    eager, fixed = snapshots
+    for key in eager:
+        assert torch.equal(fixed[key], eager[key]), key
+
+
+@pytest.mark.parametrize("device", ["cpu", pytest.param("cuda", marks=pytest.mark.skipif(
+    not torch.cuda.is_available(), reason="the rollout step's CUDA graph needs a GPU"))])
+def test_every_stored_step_holds_the_current_networks_outputs_for_its_own_observations(device, tmp_path):
+    """Rollouts after updates and after a checkpoint's load: each stored transition's value,
+    mean, std and log-probability are the networks' as they are for that rollout, of that step's
+    observation and action. On CUDA the steps are replayed from a graph recorded at each rollout's
+    first step, which would hold the weights, projections or value statistics of an earlier one if
+    it were not recorded again."""
+    runner = Runner(ToyReachEnv(num_envs=16, max_episode_length=6, seed=3, device=device),
+                    ppo_learners(SMALL_EQUIVARIANT), _graphed_act_config())
+    other = Runner(ToyReachEnv(num_envs=16, max_episode_length=6, seed=5, device=device),
+                   ppo_learners(SMALL_EQUIVARIANT), _graphed_act_config())
+    other.learn(3)
+    other.save(str(tmp_path / "other.pt"))
+    checked = 0
+    for iteration in range(5):
+        if iteration == 3:
+            runner.load(str(tmp_path / "other.pt"))  # other weights and value statistics
+        runner._rollout()
+        for alg in runner.algorithms.values():
+            st = alg.storage
+            with torch.inference_mode():
+                obs = st.observations.flatten(0, 1)
+                dist = alg.actor.distribution(obs["policy"])
+                values = alg.value(obs["critic"])
+            actions = st.actions.flatten(0, 1)
+            torch.testing.assert_close(st.values.flatten(0, 1), values, rtol=1e-5, atol=1e-5)
+            mean, std = (p.flatten(0, 1) for p in st.distribution_params)
+            torch.testing.assert_close(mean, dist.mean, rtol=1e-5, atol=1e-5)
+            torch.testing.assert_close(std, dist.stddev, rtol=1e-5, atol=1e-5)
+            torch.testing.assert_close(st.actions_log_prob.flatten(0, 1).squeeze(-1),
+                                       dist.log_prob(actions).sum(-1), rtol=1e-5, atol=1e-5)
+            checked += 1
+        for alg in runner.algorithms.values():
+            alg.update()
+    assert checked == 5 * len(runner.algorithms)
+    if device == "cuda":
+        assert all(alg._act_graph is not None for alg in runner.algorithms.values())
+
+
 def test_bad_checkpoints_raise_clear_errors(tmp_path):
     runner = Runner(ToyReachEnv(num_envs=8, seed=0), ppo_learners(SMALL), small_config())
     runner.learn(1)

@@ -195,6 +195,11 @@ class EquivariantLinear(nn.Module):
         """Drop the cached projection after an update its version counters miss (CUDA graph replays)."""
         self._cache = None
 
+    def refresh_projection(self) -> None:
+        """Bring the cached projection up to date now, so that a CUDA graph recording a forward reads
+        it instead of recording the projection itself."""
+        self._cached()
+
     def to_plain(self) -> nn.Linear:
         w, b = self.projected()
         linear = nn.Linear(self.in_features, self.out_features, bias=b is not None, device=w.device, dtype=w.dtype)

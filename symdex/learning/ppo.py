@@ -173,6 +173,10 @@ class PPOConfig(Checked):
     symmetry_augmentation: bool = False
     # Replay each minibatch step from a CUDA graph (CUDA devices only).
     cuda_graph: bool = True
+    # Replay each rollout step's sampling and values from a CUDA graph recorded at the rollout's first
+    # step (CUDA devices only; elsewhere the same fixed buffers, filled eagerly): the rollout is bound
+    # by the host's launches, not by the GPU (BENCHMARKS.md, call 27). Off until measured on a GPU.
+    cuda_graph_act: bool = False
 
 
 class SubtaskPPO:
@@ -241,6 +245,13 @@ class SubtaskPPO:
         self._guard = FiniteGuard()
         self._graph: torch.cuda.CUDAGraph | None = None
         self._warmup_left = self._WARMUP_STEPS
+        # PPOConfig.cuda_graph_act: the buffers the rollout step's graph reads and writes (the
+        # outputs made by the first, eager rollout) and the graph of the rollout under way.
+        self._act_inputs: tuple[torch.Tensor, ...] = ()
+        self._act_outputs: tuple[torch.Tensor, ...] = ()
+        self._act_capturable = cfg.cuda_graph_act and torch.device(device).type == "cuda"
+        self._act_graph: torch.cuda.CUDAGraph | None = None
+        self._act_recorded = False
 
     def _normalize(self, values: torch.Tensor) -> torch.Tensor:
         return values if self.value_normalizer is None else self.value_normalizer(values)
@@ -252,15 +263,77 @@ class SubtaskPPO:
 
     def act(self, obs: TensorDict) -> torch.Tensor:
         """Sample actions for ``obs`` ({"policy", "critic"}) and record the pre-step half of a transition."""
-        dist = self.actor.distribution(obs["policy"])
-        actions = dist.sample()
+        if self.cfg.cuda_graph_act:
+            actions, values, log_prob, mean, std = self._act_from_fixed_buffers(obs)
+        else:
+            actions, values, log_prob, mean, std = self._sample(obs["policy"], obs["critic"])
         t = self._transition
         t.observations = obs
         t.actions = actions
-        t.values = self.value(obs["critic"])
-        t.actions_log_prob = dist.log_prob(actions).sum(-1)
-        t.distribution_params = (dist.mean, dist.stddev)
+        t.values = values
+        t.actions_log_prob = log_prob
+        t.distribution_params = (mean, std)
         return actions
+
+    def _sample(self, policy_obs: torch.Tensor, critic_obs: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        """Actions, values, log-probabilities and the Gaussian's mean and std; device work only."""
+        dist = self.actor.distribution(policy_obs)
+        actions = dist.sample()
+        return actions, self.value(critic_obs), dist.log_prob(actions).sum(-1), dist.mean, dist.stddev
+
+    def _act_from_fixed_buffers(self, obs: TensorDict) -> tuple[torch.Tensor, ...]:
+        """``_sample`` from fixed input buffers into fixed output buffers, which it returns: valid until
+        the next call, which the storage's copy of the transition comes before. On CUDA the learner's
+        first rollout runs eagerly (cuBLAS and the RNG then exist), and every later one is recorded
+        as a graph at its first step and replayed for all of its steps: within a rollout nothing the
+        networks read changes, while between two an update, a restore or a load may make new tensors
+        of the layers' cached projections and of the value normaliser's statistics."""
+        if not self._act_inputs:
+            with torch.inference_mode(False):  # buffers written in place in and out of inference mode
+                self._act_inputs = (torch.empty_like(obs["policy"]), torch.empty_like(obs["critic"]))
+        policy, critic = self._act_inputs
+        policy.copy_(obs["policy"])
+        critic.copy_(obs["critic"])
+        if self.storage.step == 0:
+            self._act_graph = self._record_act() if self._act_capturable and self._act_outputs else None
+        if self._act_graph is not None:
+            self._act_graph.replay()
+            return self._act_outputs
+        outputs = self._sample(policy, critic)
+        if not self._act_outputs:
+            with torch.inference_mode(False):
+                self._act_outputs = tuple(torch.empty_like(x) for x in outputs)
+        for fixed, x in zip(self._act_outputs, outputs):
+            fixed.copy_(x)
+        return self._act_outputs
+
+    def _record_act(self) -> torch.cuda.CUDAGraph | None:
+        """The rollout step's graph, reading the layers' projections as they are now; None (and eager
+        sampling from then on) if it cannot be recorded."""
+        if self._act_graph is not None:
+            self._act_graph.reset()
+        elif not self._act_recorded:
+            # Once, as the update's graph does: lazily made state of the recording's stream first.
+            side = torch.cuda.Stream(device=self.device)
+            side.wait_stream(torch.cuda.current_stream(self.device))
+            with torch.cuda.stream(side):
+                self._sample(*self._act_inputs)
+            torch.cuda.current_stream(self.device).wait_stream(side)
+        self._act_recorded = True
+        for module in (*self.actor.modules(), *self.critic.modules()):
+            if isinstance(module, EquivariantLinear):
+                module.refresh_projection()
+        graph = torch.cuda.CUDAGraph()
+        try:
+            with torch.cuda.graph(graph):
+                for fixed, x in zip(self._act_outputs, self._sample(*self._act_inputs)):
+                    fixed.copy_(x)
+        except RuntimeError as error:  # e.g. a custom network that syncs the host in its forward
+            warnings.warn(f"subtask {self.name!r}: CUDA graph capture of the rollout step failed ({error}); "
+                          "sampling eagerly", RuntimeWarning, stacklevel=4)
+            self._act_capturable = False
+            return None
+        return graph
 
     def act_inference(self, obs: TensorDict) -> torch.Tensor:
         """Deterministic actions (the Gaussian means)."""
