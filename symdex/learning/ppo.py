@@ -173,10 +173,62 @@ class PPOConfig(Checked):
     symmetry_augmentation: bool = False
     # Replay each minibatch step from a CUDA graph (CUDA devices only).
     cuda_graph: bool = True
-    # Replay each rollout step's sampling and values from a CUDA graph recorded at the rollout's first
+    # Replay each rollout step's sampling and storing from CUDA graphs recorded at the rollout's first
     # step (CUDA devices only; elsewhere the same fixed buffers, filled eagerly): the rollout is bound
     # by the host's launches, not by the GPU (BENCHMARKS.md, call 27). Off until measured on a GPU.
     cuda_graph_act: bool = False
+
+
+class _RolloutGraph:
+    """One kind of rollout-step work (``PPOConfig.cuda_graph_act``), recorded as a CUDA graph at a
+    rollout's first step and replayed for its other steps. Recorded again every rollout: within one,
+    nothing the networks read changes, while between two an update, a restore or a load makes new
+    tensors of the layers' cached projections and of the value normaliser's statistics. The first
+    rollout runs eagerly (lazily made cuBLAS and RNG state exists before any recording); a
+    recording that fails leaves the work eager, with a warning. Elsewhere than on CUDA: eager."""
+
+    def __init__(self, subtask: str, what: str, capturable: bool, device: str, warm_up: bool = False) -> None:
+        """``warm_up``: run the work once on a side stream before the first recording, as the update's
+        graph does, for lazily made state of the recording's stream; only for work that a replay
+        right after undoes (it must not advance anything)."""
+        self.subtask, self.what, self.capturable, self.device = subtask, what, capturable, device
+        self.warm_up = warm_up
+        self.rollouts = 0  # first steps seen
+        self.graph: torch.cuda.CUDAGraph | None = None
+
+    def run(self, work: Callable[[], None], first_step: bool, modules: tuple[nn.Module, ...] = ()) -> None:
+        if first_step:
+            self.rollouts += 1
+            if self.graph is not None:
+                self.graph.reset()
+                self.graph = None
+            if self.capturable and self.rollouts > 1:
+                self.graph = self._record(work, modules)
+        if self.graph is not None:
+            self.graph.replay()
+        else:
+            work()
+
+    def _record(self, work: Callable[[], None], modules: tuple[nn.Module, ...]) -> torch.cuda.CUDAGraph | None:
+        for module in (m for root in modules for m in root.modules()):
+            if isinstance(module, EquivariantLinear):
+                module.refresh_projection()  # read by the graph, not recomputed in it every step
+        if self.warm_up and self.rollouts == 2:
+            side = torch.cuda.Stream(device=self.device)
+            side.wait_stream(torch.cuda.current_stream(self.device))
+            with torch.cuda.stream(side):
+                work()
+            torch.cuda.current_stream(self.device).wait_stream(side)
+        graph = torch.cuda.CUDAGraph()
+        try:
+            with torch.cuda.graph(graph):
+                work()
+        except RuntimeError as error:  # e.g. a custom network that syncs the host in its forward
+            warnings.warn(f"subtask {self.subtask!r}: CUDA graph capture of the rollout's {self.what} failed "
+                          f"({error}); running it eagerly", RuntimeWarning, stacklevel=5)
+            self.capturable = False
+            return None
+        return graph
 
 
 class SubtaskPPO:
@@ -245,13 +297,16 @@ class SubtaskPPO:
         self._guard = FiniteGuard()
         self._graph: torch.cuda.CUDAGraph | None = None
         self._warmup_left = self._WARMUP_STEPS
-        # PPOConfig.cuda_graph_act: the buffers the rollout step's graph reads and writes (the
-        # outputs made by the first, eager rollout) and the graph of the rollout under way.
-        self._act_inputs: tuple[torch.Tensor, ...] = ()
+        # PPOConfig.cuda_graph_act: the buffers the rollout step's graphs read and write, the step
+        # index they store at, and the graphs of the rollout under way.
+        self._act_inputs: dict[str, torch.Tensor] = {}
         self._act_outputs: tuple[torch.Tensor, ...] = ()
-        self._act_capturable = cfg.cuda_graph_act and torch.device(device).type == "cuda"
-        self._act_graph: torch.cuda.CUDAGraph | None = None
-        self._act_recorded = False
+        self._process_inputs: dict[str, torch.Tensor] = {}
+        self._step_index = torch.zeros(1, dtype=torch.long, device=device)
+        capturable = cfg.cuda_graph_act and torch.device(device).type == "cuda"
+        # Sampling's warm-up writes what its first replay then overwrites; storing advances the index.
+        self._act_graph = _RolloutGraph(self.name, "sampling", capturable, device, warm_up=True)
+        self._process_graph = _RolloutGraph(self.name, "storing", capturable, device)
 
     def _normalize(self, values: torch.Tensor) -> torch.Tensor:
         return values if self.value_normalizer is None else self.value_normalizer(values)
@@ -264,9 +319,8 @@ class SubtaskPPO:
     def act(self, obs: TensorDict) -> torch.Tensor:
         """Sample actions for ``obs`` ({"policy", "critic"}) and record the pre-step half of a transition."""
         if self.cfg.cuda_graph_act:
-            actions, values, log_prob, mean, std = self._act_from_fixed_buffers(obs)
-        else:
-            actions, values, log_prob, mean, std = self._sample(obs["policy"], obs["critic"])
+            return self._act_from_fixed_buffers(obs)
+        actions, values, log_prob, mean, std = self._sample(obs["policy"], obs["critic"])
         t = self._transition
         t.observations = obs
         t.actions = actions
@@ -281,59 +335,74 @@ class SubtaskPPO:
         actions = dist.sample()
         return actions, self.value(critic_obs), dist.log_prob(actions).sum(-1), dist.mean, dist.stddev
 
-    def _act_from_fixed_buffers(self, obs: TensorDict) -> tuple[torch.Tensor, ...]:
-        """``_sample`` from fixed input buffers into fixed output buffers, which it returns: valid until
-        the next call, which the storage's copy of the transition comes before. On CUDA the learner's
-        first rollout runs eagerly (cuBLAS and the RNG then exist), and every later one is recorded
-        as a graph at its first step and replayed for all of its steps: within a rollout nothing the
-        networks read changes, while between two an update, a restore or a load may make new tensors
-        of the layers' cached projections and of the value normaliser's statistics."""
+    def _act_from_fixed_buffers(self, obs: TensorDict) -> torch.Tensor:
+        """``act`` through fixed buffers (``PPOConfig.cuda_graph_act``): the observation is copied in,
+        and the sample, its value, log-probability and Gaussian are written to fixed outputs and
+        into the storage at a step index held on the device. Returns the fixed actions, valid until
+        the next call."""
+        st = self.storage
         if not self._act_inputs:
-            with torch.inference_mode(False):  # buffers written in place in and out of inference mode
-                self._act_inputs = (torch.empty_like(obs["policy"]), torch.empty_like(obs["critic"]))
-        policy, critic = self._act_inputs
-        policy.copy_(obs["policy"])
-        critic.copy_(obs["critic"])
-        if self.storage.step == 0:
-            self._act_graph = self._record_act() if self._act_capturable and self._act_outputs else None
-        if self._act_graph is not None:
-            self._act_graph.replay()
-            return self._act_outputs
-        outputs = self._sample(policy, critic)
-        if not self._act_outputs:
-            with torch.inference_mode(False):
-                self._act_outputs = tuple(torch.empty_like(x) for x in outputs)
+            with torch.inference_mode(False):  # written in place in and out of inference mode
+                self._act_inputs = {key: torch.empty_like(value) for key, value in obs.items()}
+        for key, fixed in self._act_inputs.items():
+            fixed.copy_(obs[key])
+        first = st.step == 0
+        if first:
+            self._step_index.zero_()
+            if not self._act_outputs:  # the first rollout's first step: eager, and it makes the buffers
+                outputs = self._sample(self._act_inputs["policy"], self._act_inputs["critic"])
+                with torch.inference_mode(False):
+                    self._act_outputs = tuple(torch.empty_like(x) for x in outputs)
+                    if st.distribution_params is None:
+                        st.distribution_params = tuple(torch.zeros(st.num_transitions_per_env, *x.shape,
+                                                                   device=x.device) for x in outputs[3:])
+                self._store_sample(outputs)
+                self._act_graph.rollouts += 1
+                return self._act_outputs[0]
+        self._act_graph.run(lambda: self._store_sample(self._sample(self._act_inputs["policy"],
+                                                                    self._act_inputs["critic"])),
+                            first, (self.actor, self.critic))
+        return self._act_outputs[0]
+
+    def _store_sample(self, outputs: tuple[torch.Tensor, ...]) -> None:
+        st, at = self.storage, self._step_index
         for fixed, x in zip(self._act_outputs, outputs):
             fixed.copy_(x)
-        return self._act_outputs
+        actions, values, log_prob, mean, std = self._act_outputs
+        for key, fixed in self._act_inputs.items():
+            st.observations[key].index_copy_(0, at, fixed.unsqueeze(0))
+        st.actions.index_copy_(0, at, actions.unsqueeze(0))
+        st.values.index_copy_(0, at, values.unsqueeze(0))
+        st.actions_log_prob.index_copy_(0, at, log_prob.view(1, -1, 1))
+        for stored, x in zip(st.distribution_params, (mean, std)):
+            stored.index_copy_(0, at, x.unsqueeze(0))
 
-    def _record_act(self) -> torch.cuda.CUDAGraph | None:
-        """The rollout step's graph, reading the layers' projections as they are now; None (and eager
-        sampling from then on) if it cannot be recorded."""
-        if self._act_graph is not None:
-            self._act_graph.reset()
-        elif not self._act_recorded:
-            # Once, as the update's graph does: lazily made state of the recording's stream first.
-            side = torch.cuda.Stream(device=self.device)
-            side.wait_stream(torch.cuda.current_stream(self.device))
-            with torch.cuda.stream(side):
-                self._sample(*self._act_inputs)
-            torch.cuda.current_stream(self.device).wait_stream(side)
-        self._act_recorded = True
-        for module in (*self.actor.modules(), *self.critic.modules()):
-            if isinstance(module, EquivariantLinear):
-                module.refresh_projection()
-        graph = torch.cuda.CUDAGraph()
-        try:
-            with torch.cuda.graph(graph):
-                for fixed, x in zip(self._act_outputs, self._sample(*self._act_inputs)):
-                    fixed.copy_(x)
-        except RuntimeError as error:  # e.g. a custom network that syncs the host in its forward
-            warnings.warn(f"subtask {self.name!r}: CUDA graph capture of the rollout step failed ({error}); "
-                          "sampling eagerly", RuntimeWarning, stacklevel=4)
-            self._act_capturable = False
-            return None
-        return graph
+    def _process_through_fixed_buffers(self, rewards: torch.Tensor, dones: torch.Tensor, time_outs: torch.Tensor,
+                                       final_obs: TensorDict | None) -> None:
+        """``process_env_step`` through fixed buffers, the step index advanced on the device."""
+        st = self.storage
+        if st.step >= st.num_transitions_per_env:
+            raise OverflowError("rollout storage full: the learner's update clears it")
+        inputs = {"rewards": rewards, "dones": dones, "time_outs": time_outs}
+        if final_obs is not None:
+            inputs["final_critic"] = final_obs["critic"]
+        if self._process_inputs.keys() != inputs.keys():  # made once (a task gives final observations or never)
+            with torch.inference_mode(False):
+                self._process_inputs = {key: torch.empty_like(value) for key, value in inputs.items()}
+            self._process_graph = _RolloutGraph(self.name, "storing", self._process_graph.capturable, self.device)
+        for key, fixed in self._process_inputs.items():
+            fixed.copy_(inputs[key])
+        self._process_graph.run(self._store_step, st.step == 0, (self.critic,))
+        st.step += 1
+
+    def _store_step(self) -> None:
+        st, at, x = self.storage, self._step_index, self._process_inputs
+        values = self._act_outputs[1]
+        bootstrap = values if "final_critic" not in x else self.value(x["final_critic"])
+        rewards = torch.where(x["time_outs"], x["rewards"] + self.cfg.gamma * bootstrap.squeeze(-1), x["rewards"])
+        st.rewards.index_copy_(0, at, rewards.view(1, -1, 1))
+        st.dones.index_copy_(0, at, x["dones"].view(1, -1, 1).to(st.dones.dtype))
+        at += 1
 
     def act_inference(self, obs: TensorDict) -> torch.Tensor:
         """Deterministic actions (the Gaussian means)."""
@@ -353,6 +422,9 @@ class SubtaskPPO:
         Without ``final_obs`` the value of the observation the action was taken from stands in for
         it (rsl_rl's approximation); done worlds are otherwise cut in GAE.
         """
+        if self.cfg.cuda_graph_act:
+            self._process_through_fixed_buffers(rewards, dones, time_outs, final_obs)
+            return
         t = self._transition
         bootstrap = t.values if final_obs is None else self.value(final_obs["critic"])
         # where, not multiply: a timeout-free world's final observation may hold anything finite,
