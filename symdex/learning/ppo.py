@@ -181,27 +181,25 @@ class PPOConfig(Checked):
 
 class _RolloutGraph:
     """One kind of rollout-step work (``PPOConfig.cuda_graph_act``), recorded as a CUDA graph at a
-    rollout's first step and replayed for its other steps. Recorded again every rollout: within one,
-    nothing the networks read changes, while between two an update, a restore or a load makes new
-    tensors of the layers' cached projections and of the value normaliser's statistics. The first
-    rollout runs eagerly (lazily made cuBLAS and RNG state exists before any recording); a
+    rollout's first step and replayed for its other steps, then dropped with the rollout: between two
+    rollouts an update, a restore or a load makes new tensors of the layers' cached projections and
+    of the value normaliser's statistics, while within one nothing the networks read changes. The
+    first rollout runs eagerly (lazily made cuBLAS and RNG state exists before any recording); a
     recording that fails leaves the work eager, with a warning. Elsewhere than on CUDA: eager."""
 
     def __init__(self, subtask: str, what: str, capturable: bool, device: str, warm_up: bool = False) -> None:
-        """``warm_up``: run the work once on a side stream before the first recording, as the update's
-        graph does, for lazily made state of the recording's stream; only for work that a replay
-        right after undoes (it must not advance anything)."""
+        """``warm_up``: run the work once on the recording's stream before its first recording, as the
+        update's graph does; only for work that a replay right after undoes (it must not advance anything)."""
         self.subtask, self.what, self.capturable, self.device = subtask, what, capturable, device
         self.warm_up = warm_up
         self.rollouts = 0  # first steps seen
         self.graph: torch.cuda.CUDAGraph | None = None
+        self._stream: torch.cuda.Stream | None = None
 
     def run(self, work: Callable[[], None], first_step: bool, modules: tuple[nn.Module, ...] = ()) -> None:
         if first_step:
             self.rollouts += 1
-            if self.graph is not None:
-                self.graph.reset()
-                self.graph = None
+            self.drop()
             if self.capturable and self.rollouts > 1:
                 self.graph = self._record(work, modules)
         if self.graph is not None:
@@ -209,25 +207,39 @@ class _RolloutGraph:
         else:
             work()
 
+    def drop(self) -> None:
+        """Forget the rollout's graph, whose tensors an update may free."""
+        if self.graph is not None:
+            self.graph.reset()
+            self.graph = None
+
     def _record(self, work: Callable[[], None], modules: tuple[nn.Module, ...]) -> torch.cuda.CUDAGraph | None:
         for module in (m for root in modules for m in root.modules()):
             if isinstance(module, EquivariantLinear):
                 module.refresh_projection()  # read by the graph, not recomputed in it every step
-        if self.warm_up and self.rollouts == 2:
-            side = torch.cuda.Stream(device=self.device)
-            side.wait_stream(torch.cuda.current_stream(self.device))
-            with torch.cuda.stream(side):
-                work()
-            torch.cuda.current_stream(self.device).wait_stream(side)
+        if self._stream is None:
+            self._stream = torch.cuda.Stream(device=self.device)
+        current = torch.cuda.current_stream(self.device)
+        self._stream.wait_stream(current)
         graph = torch.cuda.CUDAGraph()
-        try:
-            with torch.cuda.graph(graph):
+        # Outside inference mode (the rollout's), where older torch could not start a capture that
+        # draws random numbers; and not through torch.cuda.graph, whose context synchronises, collects
+        # garbage and empties the allocator's cache, at every rollout here.
+        with torch.cuda.stream(self._stream), torch.inference_mode(False), torch.no_grad():
+            if self.warm_up and self.rollouts == 2:
                 work()
-        except RuntimeError as error:  # e.g. a custom network that syncs the host in its forward
-            warnings.warn(f"subtask {self.subtask!r}: CUDA graph capture of the rollout's {self.what} failed "
-                          f"({error}); running it eagerly", RuntimeWarning, stacklevel=5)
-            self.capturable = False
-            return None
+            try:
+                graph.capture_begin(capture_error_mode="thread_local")
+                try:
+                    work()
+                finally:
+                    graph.capture_end()
+            except RuntimeError as error:  # e.g. a custom network that syncs the host in its forward
+                warnings.warn(f"subtask {self.subtask!r}: CUDA graph capture of the rollout's {self.what} failed "
+                              f"({error}); running it eagerly", RuntimeWarning, stacklevel=5)
+                self.capturable = False
+                graph = None
+        current.wait_stream(self._stream)
         return graph
 
 
@@ -436,9 +448,13 @@ class SubtaskPPO:
 
     def finish_rollout(self, last_obs: TensorDict, episodes: Episodes) -> None:
         """GAE over the stored rollout, bootstrapped with V(``last_obs``)."""
+        self._act_graph.drop()
+        self._process_graph.drop()
         self.storage.compute_returns(self.value(last_obs["critic"]), self.cfg.gamma, self.cfg.lam)
 
     def discard_rollout(self) -> None:
+        self._act_graph.drop()
+        self._process_graph.drop()
         self.storage.clear()
 
     def update(self) -> dict[str, float]:
