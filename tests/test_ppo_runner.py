@@ -437,8 +437,9 @@ def test_every_stored_step_holds_the_current_networks_outputs_for_its_own_observ
         for alg in runner.algorithms.values():
             alg.update()
     assert checked == 5 * len(runner.algorithms)
-    if device == "cuda":
-        assert all(alg._act_graph is not None for alg in runner.algorithms.values())
+    recorded = 4 if device == "cuda" else 0  # every rollout after the first, from its graphs
+    assert all((alg._act_graph.recorded, alg._process_graph.recorded) == (recorded, recorded)
+               for alg in runner.algorithms.values())
 
 
 def test_bad_checkpoints_raise_clear_errors(tmp_path):

@@ -193,6 +193,7 @@ class _RolloutGraph:
         self.subtask, self.what, self.capturable, self.device = subtask, what, capturable, device
         self.warm_up = warm_up
         self.rollouts = 0  # first steps seen
+        self.recorded = 0  # rollouts replayed from a graph
         self.graph: torch.cuda.CUDAGraph | None = None
         self._stream: torch.cuda.Stream | None = None
 
@@ -202,6 +203,7 @@ class _RolloutGraph:
             self.drop()
             if self.capturable and self.rollouts > 1:
                 self.graph = self._record(work, modules)
+                self.recorded += self.graph is not None
         if self.graph is not None:
             self.graph.replay()
         else:
