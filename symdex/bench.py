@@ -86,6 +86,9 @@ def _training_columns(row: dict, runner, num_envs: int, horizon: int, iterations
     update()  # warm-up: records the update's CUDA graphs
     row["rollout_s"] = _timed_once(runner._rollout, dev)  # fills every subtask's storage again
     row["rollout_env_steps_per_s"] = horizon * num_envs / row["rollout_s"]
+    # What a rollout step spends beyond the env step: the learners' sampling, storing and checks,
+    # host work the GPU waits for where it is not recorded in a graph (BENCHMARKS.md, call 27).
+    row["rollout_beyond_env_step_ms"] = 1e3 * row["rollout_s"] / horizon - row["env_step_ms"]
     row["update_s"] = _timed_once(update, dev)
     row["d_update_env_steps_per_s"] = horizon * num_envs / row["update_s"]
     runner.learn(1)
@@ -429,6 +432,7 @@ COLUMNS = (("variant", "state", "{}"), ("num_envs", "worlds", "{:d}"),
            ("b_env_env_steps_per_s", "(b) env step", "{:,.0f}"), ("b_over_a", "b/a", "{:.2f}"),
            ("c_inference_env_steps_per_s", "(c) inference", "{:,.0f}"),
            ("rollout_env_steps_per_s", "rollout", "{:,.0f}"),
+           ("rollout_beyond_env_step_ms", "rollout - (b), ms a step", "{:.2f}"),
            ("d_update_env_steps_per_s", "(d) PPO update", "{:,.0f}"),
            ("e_train_env_steps_per_s", "(e) training", "{:,.0f}"),
            ("contacts_mean", "contacts/world", "{:.1f}"), ("rows_p999", "rows p99.9", "{:.0f}"),

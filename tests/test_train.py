@@ -379,7 +379,8 @@ def test_benchmark_runs_on_cpu():
     for key in ("a_physics_env_steps_per_s", "b_env_env_steps_per_s", "c_inference_env_steps_per_s",
                 "rollout_env_steps_per_s", "d_update_env_steps_per_s", "e_train_env_steps_per_s"):
         assert row[key] > 0
-    assert "(b) env step" in table([row])
+    assert row["rollout_beyond_env_step_ms"] == pytest.approx(1e3 * row["rollout_s"] / 4 - row["env_step_ms"])
+    assert "(b) env step" in table([row]) and "rollout - (b), ms a step" in table([row])
 
 
 def test_the_update_profile_splits_one_updates_time_by_kind_of_kernel():
