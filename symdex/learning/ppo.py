@@ -29,7 +29,7 @@ its step then runs without a CUDA graph.
 from __future__ import annotations
 
 import warnings
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass
 from typing import Any, Literal, Protocol
 
@@ -216,9 +216,8 @@ class _RolloutGraph:
             self.graph = None
 
     def _record(self, work: Callable[[], None], modules: tuple[nn.Module, ...]) -> torch.cuda.CUDAGraph | None:
-        for module in (m for root in modules for m in root.modules()):
-            if isinstance(module, EquivariantLinear):
-                module.refresh_projection()  # read by the graph, not recomputed in it every step
+        for layer in _equivariant_layers(*modules):
+            layer.refresh_projection()  # read by the graph, not recomputed in it every step
         if self._stream is None:
             self._stream = torch.cuda.Stream(device=self.device)
         current = torch.cuda.current_stream(self.device)
@@ -363,16 +362,6 @@ class SubtaskPPO:
         first = st.step == 0
         if first:
             self._step_index.zero_()
-            if not self._act_outputs:  # the first rollout's first step: eager, and it makes the buffers
-                outputs = self._sample(self._act_inputs["policy"], self._act_inputs["critic"])
-                with torch.inference_mode(False):
-                    self._act_outputs = tuple(torch.empty_like(x) for x in outputs)
-                    if st.distribution_params is None:
-                        st.distribution_params = tuple(torch.zeros(st.num_transitions_per_env, *x.shape,
-                                                                   device=x.device) for x in outputs[3:])
-                self._store_sample(outputs)
-                self._act_graph.rollouts += 1
-                return self._act_outputs[0]
         self._act_graph.run(lambda: self._store_sample(self._sample(self._act_inputs["policy"],
                                                                     self._act_inputs["critic"])),
                             first, (self.actor, self.critic))
@@ -380,6 +369,12 @@ class SubtaskPPO:
 
     def _store_sample(self, outputs: tuple[torch.Tensor, ...]) -> None:
         st, at = self.storage, self._step_index
+        if not self._act_outputs:  # at the first rollout's first step, which runs eagerly
+            with torch.inference_mode(False):
+                self._act_outputs = tuple(torch.empty_like(x) for x in outputs)
+                if st.distribution_params is None:
+                    st.distribution_params = tuple(torch.zeros(st.num_transitions_per_env, *x.shape, device=x.device)
+                                                   for x in outputs[3:])
         for fixed, x in zip(self._act_outputs, outputs):
             fixed.copy_(x)
         actions, values, log_prob, mean, std = self._act_outputs
@@ -403,7 +398,7 @@ class SubtaskPPO:
         if self._process_inputs.keys() != inputs.keys():  # made once (a task gives final observations or never)
             with torch.inference_mode(False):
                 self._process_inputs = {key: torch.empty_like(value) for key, value in inputs.items()}
-            self._process_graph = _RolloutGraph(self.name, "storing", self._process_graph.capturable, self.device)
+            self._process_graph.drop()  # it read the buffers before these
         for key, fixed in self._process_inputs.items():
             fixed.copy_(inputs[key])
         self._process_graph.run(self._store_step, st.step == 0, (self.critic,))
@@ -773,13 +768,19 @@ def _index_and_sign(perm: SignedPerm, device: str) -> tuple[torch.Tensor, torch.
             torch.tensor(perm.sign, dtype=torch.float32, device=device))
 
 
-def _parameters_changed(*modules: nn.Module) -> None:
-    """Tell modules that cache functions of their parameters that the parameters changed behind
-    autograd's back (a graph replay or an in-place restore bumps no version counter)."""
+def _equivariant_layers(*modules: nn.Module) -> Iterator[EquivariantLinear]:
+    """The layers in ``modules`` that cache their projected weights."""
     for module in modules:
         for sub in module.modules():
             if isinstance(sub, EquivariantLinear):
-                sub.parameters_changed()
+                yield sub
+
+
+def _parameters_changed(*modules: nn.Module) -> None:
+    """Tell modules that cache functions of their parameters that the parameters changed behind
+    autograd's back (a graph replay or an in-place restore bumps no version counter)."""
+    for layer in _equivariant_layers(*modules):
+        layer.parameters_changed()
 
 
 def adapted_lr(lr: torch.Tensor, kl: torch.Tensor, desired_kl: float) -> torch.Tensor:
