@@ -401,8 +401,10 @@ def test_sampling_from_fixed_buffers_trains_exactly_as_sampling_eagerly():
         assert torch.equal(fixed[key], eager[key]), key
 
 
-@pytest.mark.parametrize("device", ["cpu", pytest.param("cuda", marks=pytest.mark.skipif(
-    not torch.cuda.is_available(), reason="the rollout step's CUDA graph needs a GPU"))])
+_NEEDS_CUDA = pytest.mark.skipif(not torch.cuda.is_available(), reason="the rollout step's CUDA graph needs a GPU")
+
+
+@pytest.mark.parametrize("device", ["cpu", pytest.param("cuda", marks=_NEEDS_CUDA)])
 def test_every_stored_step_holds_the_current_networks_outputs_for_its_own_observations(device, tmp_path):
     """Rollouts after updates and after a checkpoint's load: each stored transition's value,
     mean, std and log-probability are the networks' as they are for that rollout, of that step's
@@ -433,6 +435,9 @@ def test_every_stored_step_holds_the_current_networks_outputs_for_its_own_observ
             torch.testing.assert_close(std, dist.stddev, rtol=1e-5, atol=1e-5)
             torch.testing.assert_close(st.actions_log_prob.flatten(0, 1).squeeze(-1),
                                        dist.log_prob(actions).sum(-1), rtol=1e-5, atol=1e-5)
+            # A replayed graph draws anew: no two steps' standardised noise alike.
+            noise = ((actions - mean) / std).reshape(st.num_transitions_per_env, -1)
+            assert torch.cdist(noise, noise).add(torch.eye(len(noise), device=device)).min() > 0.1
             checked += 1
         for alg in runner.algorithms.values():
             alg.update()
@@ -440,6 +445,29 @@ def test_every_stored_step_holds_the_current_networks_outputs_for_its_own_observ
     recorded = 4 if device == "cuda" else 0  # every rollout after the first, from its graphs
     assert all((alg._act_graph.recorded, alg._process_graph.recorded) == (recorded, recorded)
                for alg in runner.algorithms.values())
+
+
+@_NEEDS_CUDA
+def test_rollout_work_that_waits_for_the_host_is_left_eager_with_a_warning():
+    """A value function that reads a number back to the host cannot be recorded: found by the
+    warm-up before any capture (a failed capture that drew random numbers would leave torch's CUDA
+    generator unusable), and the rollout runs eagerly, storing the same outputs."""
+    runner = Runner(ToyReachEnv(num_envs=16, max_episode_length=6, seed=3, device="cuda"),
+                    ppo_learners(SMALL_EQUIVARIANT), _graphed_act_config())
+    for alg in runner.algorithms.values():
+        def waiting_value(critic_obs, value=alg.value):
+            out = value(critic_obs)
+            float(out.sum())
+            return out
+        alg.value = waiting_value
+    with pytest.warns(RuntimeWarning, match="waits for the host"):
+        runner.learn(2)  # the second rollout's first step would record
+    runner._rollout()
+    for alg in runner.algorithms.values():
+        assert alg._act_graph.recorded == 0
+        with torch.inference_mode():
+            values = alg.value(alg.storage.observations.flatten(0, 1)["critic"])
+        torch.testing.assert_close(alg.storage.values.flatten(0, 1), values, rtol=1e-5, atol=1e-5)
 
 
 def test_bad_checkpoints_raise_clear_errors(tmp_path):

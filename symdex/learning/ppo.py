@@ -184,14 +184,21 @@ class _RolloutGraph:
     rollout's first step and replayed for its other steps, then dropped with the rollout: between two
     rollouts an update, a restore or a load makes new tensors of the layers' cached projections and
     of the value normaliser's statistics, while within one nothing the networks read changes. The
-    first rollout runs eagerly (lazily made cuBLAS and RNG state exists before any recording); a
-    recording that fails leaves the work eager, with a warning. Elsewhere than on CUDA: eager."""
+    first rollout runs eagerly (lazily made cuBLAS and RNG state exists before any recording).
+    Elsewhere than on CUDA: eager.
 
-    def __init__(self, subtask: str, what: str, capturable: bool, device: str, warm_up: bool = False) -> None:
-        """``warm_up``: run the work once on the recording's stream before its first recording, as the
-        update's graph does; only for work that a replay right after undoes (it must not advance anything)."""
+    Before its first recording the work runs once on the recording's stream with torch's sync
+    debugging set to raise: work that waits for the host (a custom network's ``.item()``) would
+    invalidate the capture, and a capture that fails after drawing random numbers leaves torch's
+    CUDA generator in capture mode for good, so such work is found there and left eager, with a
+    warning. A capture that fails for another reason raises."""
+
+    def __init__(self, subtask: str, what: str, capturable: bool, device: str,
+                 undo_warm_up: Callable[[], None] | None = None) -> None:
+        """``undo_warm_up``: what puts back the state the warm-up run advanced (the replay right
+        after it then redoes that step)."""
         self.subtask, self.what, self.capturable, self.device = subtask, what, capturable, device
-        self.warm_up = warm_up
+        self.undo_warm_up = undo_warm_up
         self.rollouts = 0  # first steps seen
         self.recorded = 0  # rollouts replayed from a graph
         self.graph: torch.cuda.CUDAGraph | None = None
@@ -227,21 +234,38 @@ class _RolloutGraph:
         # draws random numbers; and not through torch.cuda.graph, whose context synchronises, collects
         # garbage and empties the allocator's cache, at every rollout here.
         with torch.cuda.stream(self._stream), torch.inference_mode(False), torch.no_grad():
-            if self.warm_up and self.rollouts == 2:
-                work()
+            if self.rollouts == 2 and not self._warm_up(work):
+                current.wait_stream(self._stream)
+                return None
             try:
                 graph.capture_begin(capture_error_mode="thread_local")
                 try:
                     work()
                 finally:
                     graph.capture_end()
-            except RuntimeError as error:  # e.g. a custom network that syncs the host in its forward
-                warnings.warn(f"subtask {self.subtask!r}: CUDA graph capture of the rollout's {self.what} failed "
-                              f"({error}); running it eagerly", RuntimeWarning, stacklevel=5)
-                self.capturable = False
-                graph = None
+            except RuntimeError as error:
+                cause = error.__context__ or error
+                raise RuntimeError(f"subtask {self.subtask!r}: CUDA graph capture of the rollout's {self.what} failed "
+                                   f"({cause}); train with runner.ppo.cuda_graph_act=false") from error
         current.wait_stream(self._stream)
         return graph
+
+    def _warm_up(self, work: Callable[[], None]) -> bool:
+        """Run ``work`` once, eagerly, raising on any wait for the host; False (and eager from now on) if it waits."""
+        previous = torch.cuda.get_sync_debug_mode()
+        torch.cuda.set_sync_debug_mode("error")
+        try:
+            work()
+        except RuntimeError as error:
+            warnings.warn(f"subtask {self.subtask!r}: the rollout's {self.what} waits for the host, which a CUDA "
+                          f"graph cannot record ({error}); running it eagerly", RuntimeWarning, stacklevel=6)
+            self.capturable = False
+            return False
+        finally:
+            torch.cuda.set_sync_debug_mode(previous)
+        if self.undo_warm_up is not None:
+            self.undo_warm_up()
+        return True
 
 
 class SubtaskPPO:
@@ -317,9 +341,10 @@ class SubtaskPPO:
         self._process_inputs: dict[str, torch.Tensor] = {}
         self._step_index = torch.zeros(1, dtype=torch.long, device=device)
         capturable = cfg.cuda_graph_act and torch.device(device).type == "cuda"
-        # Sampling's warm-up writes what its first replay then overwrites; storing advances the index.
-        self._act_graph = _RolloutGraph(self.name, "sampling", capturable, device, warm_up=True)
-        self._process_graph = _RolloutGraph(self.name, "storing", capturable, device)
+        # Sampling's warm-up writes what its first replay then overwrites; storing's also advances the index.
+        self._act_graph = _RolloutGraph(self.name, "sampling", capturable, device)
+        self._process_graph = _RolloutGraph(self.name, "storing", capturable, device,
+                                            undo_warm_up=lambda: self._step_index.sub_(1))
 
     def _normalize(self, values: torch.Tensor) -> torch.Tensor:
         return values if self.value_normalizer is None else self.value_normalizer(values)
@@ -345,7 +370,9 @@ class SubtaskPPO:
     def _sample(self, policy_obs: torch.Tensor, critic_obs: torch.Tensor) -> tuple[torch.Tensor, ...]:
         """Actions, values, log-probabilities and the Gaussian's mean and std; device work only."""
         dist = self.actor.distribution(policy_obs)
-        actions = dist.sample()
+        # Not dist.sample(): torch.normal checks on the host that every std is >= 0, a wait a CUDA
+        # graph cannot record. This is its own arithmetic on the same draws, bit for bit.
+        actions = torch.randn_like(dist.mean) * dist.stddev + dist.mean
         return actions, self.value(critic_obs), dist.log_prob(actions).sum(-1), dist.mean, dist.stddev
 
     def _act_from_fixed_buffers(self, obs: TensorDict) -> torch.Tensor:
