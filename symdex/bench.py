@@ -34,7 +34,9 @@ import json
 import os
 import platform
 import subprocess
+import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 from .cli import Parser, non_negative_int, positive_int, quiet_warp
@@ -626,17 +628,31 @@ def main(argv: list[str] | None = None) -> None:
             print(json.dumps({"variant": row["variant"], "update_kinds": row["update_profile"]["kinds"],
                               "top_update_kernels": row["update_profile"]["kernels"][:8]}), flush=True)
 
+    failures: list[str] = []
+
+    def measure(name: str, num_envs: int, measurement: Callable[[], dict]) -> None:
+        """One row; a row that fails is one line, and the rows after it are still measured: GPU time
+        is scarce, and one variant's failure (a capture that cannot record, say) says nothing of the others'."""
+        try:
+            report(measurement())
+        except Exception as error:  # whatever fails, the row is reported and the next one measured
+            first_line = (str(error).strip().splitlines() or [type(error).__name__])[0]
+            failures.append(f"{name} at {num_envs} worlds failed: {type(error).__name__}: {first_line}")
+            print(f"error: {failures[-1]}", file=sys.stderr, flush=True)
+
     if args.policy is None or args.random:
+        task = args.task or RANDOM_TASK
         for n in args.num_envs:
-            report(measure_random(args.task or RANDOM_TASK, n, args.device, args.repeats,
-                                  args.horizon or RANDOM_HORIZON, args.iterations, args.profile))
+            measure(f"random actions ({task})", n, lambda n=n: measure_random(
+                task, n, args.device, args.repeats, args.horizon or RANDOM_HORIZON, args.iterations, args.profile))
     if policy is not None:
         warm_steps = WARM_STEPS if args.warm_steps is None else args.warm_steps
         variants = [("policy's config", []), *args.variant]
         for n in args.num_envs:
             for name, settings in variants:
-                report(measure_policy(policy, name, [*args.settings, *settings], n, args.device, args.repeats,
-                                      warm_steps, args.iterations, args.stage, args.evaluate, args.profile))
+                measure(name, n, lambda n=n, name=name, settings=settings: measure_policy(
+                    policy, name, [*args.settings, *settings], n, args.device, args.repeats, warm_steps,
+                    args.iterations, args.stage, args.evaluate, args.profile))
     print(f"\n{meta['device_name']}, {meta['date']}, commit {meta['commit']}"
           + (f", policy {args.policy}" if args.policy else ""))
     print(table(rows))
@@ -650,6 +666,8 @@ def main(argv: list[str] | None = None) -> None:
     updates = update_profile_table(rows)
     if updates:
         print(f"device time of one PPO update (graphed, as in training), by kind of kernel:\n{updates}")
+    if failures:
+        parser.exit(1, "".join(f"error: {line}\n" for line in failures))
 
 
 def _device_name(device: str) -> str:

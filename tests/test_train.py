@@ -487,6 +487,29 @@ def test_the_benchmark_checks_its_command_line_before_measuring(tmp_path, capsys
             for variant, settings in (("policy's config", []), ("two", [two]))]
 
 
+def test_a_benchmark_row_that_fails_is_one_line_and_the_rows_after_it_are_still_measured(tmp_path, capsys, monkeypatch):
+    """Call 28 lost its printed tables to one variant's traceback: a failed row is reported in one
+    line (when it fails and again at the end, exit status 1), and the next rows are measured and kept."""
+    from symdex import bench
+
+    def measure_policy(policy, name, settings, num_envs, *args):
+        if name == "broken":
+            raise RuntimeError("subtask 'side_a': CUDA graph capture of the rollout's sampling failed\nmore detail")
+        return {"variant": name, "num_envs": num_envs}
+
+    monkeypatch.setattr(bench, "measure_policy", measure_policy)
+    rows, two = tmp_path / "rows.json", "task_config.env.sim.solver.iterations=2"
+    with pytest.raises(SystemExit) as ended:
+        bench.main(["--device", "cpu", "--num-envs", "4", "--json", str(rows), "--policy",
+                    "--variant", f"broken:{two}", "--variant", f"after:{two}"])
+    assert ended.value.code == 1
+    assert [row["variant"] for row in json.loads(rows.read_text())["rows"]] == ["policy's config", "after"]
+    out, err = capsys.readouterr()
+    line = "error: broken at 4 worlds failed: RuntimeError: subtask 'side_a': CUDA graph capture of the rollout's sampling failed"
+    assert err.splitlines() == [line, line]
+    assert "| after |" in out
+
+
 def test_a_failed_update_stops_the_train_cli_in_one_line_and_keeps_the_iterations(tmp_path, capsys, monkeypatch):
     """A NaN in the third update (the runner has undone it and dropped its rollout) ends the run with
     one line naming it, after saving the two iterations done since the last checkpoint; the run
