@@ -206,7 +206,7 @@ def train(args, cfg: TrainConfig, launch, device: str | None, run, parser) -> No
     torch.distributed, one process's part (rank 0 alone prints, logs, evaluates, exports and makes
     the run's folder; checkpoints are written by rank 0 for all)."""
     from .learning.checkpoint import CheckpointError, ResumeNote
-    from .learning.ppo import NonFiniteError
+    from .learning.ppo import NonFiniteError, RolloutCaptureError
     from .learning.runner import TensorBoardLogWriter
     from .policy import save_policy
     from .preflight import UsageError, announce_kernel_builds
@@ -295,9 +295,9 @@ def train(args, cfg: TrainConfig, launch, device: str | None, run, parser) -> No
             path = checkpoints / f"model_{runner.iteration}.pt"
             runner.save(str(path))
             say(f"stopped at iteration {runner.iteration}; saved {path}")
-        except (NonFiniteError, ValueError) as error:
-            # The runner undid the failed update and dropped its rollout: the iterations since the
-            # last checkpoint stand and are kept.
+        except (NonFiniteError, ValueError, RolloutCaptureError) as error:
+            # The runner undid the failed update (or failed before its rollout's first step) and
+            # dropped its rollout: the iterations since the last checkpoint stand and are kept.
             path = checkpoints / f"model_{runner.iteration}.pt"
             runner.save(str(path))
             parser.exit(1, f"error: training stopped at iteration {runner.iteration}: {error}; saved {path} "

@@ -542,6 +542,33 @@ def test_a_failed_update_stops_the_train_cli_in_one_line_and_keeps_the_iteration
     assert f"resumed from {saved} at iteration 2" in out and (run / "checkpoints" / "model_4.pt").is_file()
 
 
+def test_a_rollout_that_cannot_be_recorded_stops_the_train_cli_in_one_line_and_keeps_the_iterations(
+        tmp_path, capsys, monkeypatch):
+    """runner.ppo.cuda_graph_act's capture failing (on CUDA; raised by hand here) at the third
+    iteration's first step: one line that says how to go on, the two iterations saved."""
+    from symdex.learning.ppo import RolloutCaptureError, SubtaskPPO
+
+    config = write_tiny_config(tmp_path, max_iterations=4)
+    config.write_text(config.read_text().replace("save_interval = 1", "save_interval = 0"))
+    run = tmp_path / "run"
+    real_act, steps = SubtaskPPO.act, []
+
+    def act(self, obs):
+        steps.append(self.name)
+        if len(steps) == 2 * 4 * 2 + 1:  # two subtasks a step, four steps an iteration
+            raise RolloutCaptureError("subtask 'side_a': CUDA graph capture of the rollout's sampling failed (why)")
+        return real_act(self, obs)
+
+    monkeypatch.setattr(SubtaskPPO, "act", act)
+    with pytest.raises(SystemExit) as stopped:
+        main(["--config", str(config), "--log-dir", str(run)])
+    saved = run / "checkpoints" / "model_2.pt"
+    assert stopped.value.code == 1 and capsys.readouterr().err.strip().splitlines() == [
+        "error: training stopped at iteration 2: subtask 'side_a': CUDA graph capture of the rollout's sampling "
+        f"failed (why); saved {saved} (--resume auto continues from it)"]
+    assert sorted(p.name for p in (run / "checkpoints").iterdir()) == ["model_2.pt"]
+
+
 def test_sigterm_saves_a_checkpoint_and_exports(tmp_path):
     import os
     import signal

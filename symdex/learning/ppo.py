@@ -53,6 +53,10 @@ from symdex.learning.storage import SubtaskRolloutStorage
 from symdex.learning.vec_env import SubtaskSpec, SymmetricVecEnv
 
 
+class RolloutCaptureError(RuntimeError):
+    """A rollout step's work (``PPOConfig.cuda_graph_act``) could not be recorded as a CUDA graph."""
+
+
 class NonFiniteError(FloatingPointError):
     """A NaN or Inf reached training; names the subtask, the term and the first world holding it."""
 
@@ -245,8 +249,9 @@ class _RolloutGraph:
                     graph.capture_end()
             except RuntimeError as error:
                 cause = error.__context__ or error
-                raise RuntimeError(f"subtask {self.subtask!r}: CUDA graph capture of the rollout's {self.what} failed "
-                                   f"({cause}); train with runner.ppo.cuda_graph_act=false") from error
+                raise RolloutCaptureError(f"subtask {self.subtask!r}: CUDA graph capture of the rollout's {self.what} "
+                                          f"failed ({cause}); continue with --set runner.ppo.cuda_graph_act=false "
+                                          "--allow-config-change") from error
         current.wait_stream(self._stream)
         return graph
 

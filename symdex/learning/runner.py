@@ -59,7 +59,7 @@ from symdex.learning.checkpoint import (
 from symdex.learning.curriculum import CurriculumConfig, CurriculumManager
 from symdex.learning.distributed import NO_WORLD
 from symdex.learning.learner import Acting, Episodes, Iteration, Learner
-from symdex.learning.ppo import FiniteGuard, NonFiniteError, PPOConfig
+from symdex.learning.ppo import FiniteGuard, NonFiniteError, PPOConfig, RolloutCaptureError
 from symdex.learning.vec_env import ConfiguredEnv, StatefulEnv, SymmetricVecEnv
 
 MetricsCallback = Callable[[int, Mapping[str, float]], None]
@@ -388,9 +388,10 @@ class Runner:
                 rollout = self._rollout(iteration.env_steps) if iteration.env_steps else None
                 collected = time.perf_counter()
                 losses = {name: alg.update() for name, alg in self.algorithms.items()}
-            except (NonFiniteError, ValueError):
-                # The failed stream's update was undone and earlier streams' stand; drop the
-                # rollout everywhere so that a caller who handles the error can train on.
+            except (NonFiniteError, ValueError, RolloutCaptureError):
+                # The failed stream's update was undone and earlier streams' stand (a capture fails
+                # before its rollout's first env step); drop the rollout everywhere so that a caller
+                # who handles the error can train on.
                 self._discard_rollout()
                 raise
             learned = time.perf_counter()
