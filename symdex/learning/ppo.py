@@ -237,22 +237,23 @@ class _RolloutGraph:
         # Outside inference mode (the rollout's), where older torch could not start a capture that
         # draws random numbers; and not through torch.cuda.graph, whose context synchronises, collects
         # garbage and empties the allocator's cache, at every rollout here.
-        with torch.cuda.stream(self._stream), torch.inference_mode(False), torch.no_grad():
-            if self.rollouts == 2 and not self._warm_up(work):
-                current.wait_stream(self._stream)
-                return None
-            try:
-                graph.capture_begin(capture_error_mode="thread_local")
+        try:
+            with torch.cuda.stream(self._stream), torch.inference_mode(False), torch.no_grad():
+                if self.rollouts == 2 and not self._warm_up(work):
+                    return None
                 try:
-                    work()
-                finally:
-                    graph.capture_end()
-            except RuntimeError as error:
-                cause = error.__context__ or error
-                raise RolloutCaptureError(f"subtask {self.subtask!r}: CUDA graph capture of the rollout's {self.what} "
-                                          f"failed ({cause}); continue with --set runner.ppo.cuda_graph_act=false "
-                                          "--allow-config-change") from error
-        current.wait_stream(self._stream)
+                    graph.capture_begin(capture_error_mode="thread_local")
+                    try:
+                        work()
+                    finally:
+                        graph.capture_end()
+                except RuntimeError as error:
+                    cause = error.__context__ or error
+                    raise RolloutCaptureError(
+                        f"subtask {self.subtask!r}: CUDA graph capture of the rollout's {self.what} failed ({cause}); "
+                        "continue with --set runner.ppo.cuda_graph_act=false --allow-config-change") from error
+        finally:
+            current.wait_stream(self._stream)  # whichever way it ends, later work follows the recording's stream
         return graph
 
     def _warm_up(self, work: Callable[[], None]) -> bool:
@@ -438,12 +439,19 @@ class SubtaskPPO:
 
     def _store_step(self) -> None:
         st, at, x = self.storage, self._step_index, self._process_inputs
-        values = self._act_outputs[1]
-        bootstrap = values if "final_critic" not in x else self.value(x["final_critic"])
-        rewards = torch.where(x["time_outs"], x["rewards"] + self.cfg.gamma * bootstrap.squeeze(-1), x["rewards"])
+        rewards = self._bootstrapped(x["rewards"], x["time_outs"], self._act_outputs[1], x.get("final_critic"))
         st.rewards.index_copy_(0, at, rewards.view(1, -1, 1))
         st.dones.index_copy_(0, at, x["dones"].view(1, -1, 1).to(st.dones.dtype))
         at += 1
+
+    def _bootstrapped(self, rewards: torch.Tensor, time_outs: torch.Tensor, values: torch.Tensor,
+                      final_critic_obs: torch.Tensor | None) -> torch.Tensor:
+        """Rewards with gamma * V(final observation) added where the episode timed out (V of the
+        observation acted on where there is no final one)."""
+        bootstrap = values if final_critic_obs is None else self.value(final_critic_obs)
+        # where, not multiply: a timeout-free world's final observation may hold anything finite,
+        # and a bogus large value times zero must not leak in.
+        return torch.where(time_outs, rewards + self.cfg.gamma * bootstrap.squeeze(-1), rewards)
 
     def act_inference(self, obs: TensorDict) -> torch.Tensor:
         """Deterministic actions (the Gaussian means)."""
@@ -467,10 +475,7 @@ class SubtaskPPO:
             self._process_through_fixed_buffers(rewards, dones, time_outs, final_obs)
             return
         t = self._transition
-        bootstrap = t.values if final_obs is None else self.value(final_obs["critic"])
-        # where, not multiply: a timeout-free world's final observation may hold anything finite,
-        # and a bogus large value times zero must not leak in.
-        t.rewards = torch.where(time_outs, rewards + self.cfg.gamma * bootstrap.squeeze(-1), rewards)
+        t.rewards = self._bootstrapped(rewards, time_outs, t.values, None if final_obs is None else final_obs["critic"])
         t.dones = dones
         self.storage.add_transition(t)
         t.clear()
