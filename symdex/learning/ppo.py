@@ -178,8 +178,9 @@ class PPOConfig(Checked):
     # Replay each minibatch step from a CUDA graph (CUDA devices only).
     cuda_graph: bool = True
     # Replay each rollout step's sampling and storing from CUDA graphs recorded at the rollout's first
-    # step (CUDA devices only; elsewhere the same fixed buffers, filled eagerly): the rollout is bound
-    # by the host's launches, not by the GPU (BENCHMARKS.md, call 27). Off until measured on a GPU.
+    # step (CUDA devices only; elsewhere the same fixed buffers, filled eagerly): between env steps
+    # the learners issue a couple of hundred small kernels, each paying its launch (BENCHMARKS.md,
+    # calls 27-28: 2-3 ms a step beyond the env step). Off until measured on a GPU.
     cuda_graph_act: bool = False
 
 
